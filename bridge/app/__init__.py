@@ -1,0 +1,1 @@
+"""The asyncio service: config, mission, failsafes, loops, telemetry."""

@@ -1,0 +1,31 @@
+"""Typed errors shared by the core, the drivers and the service."""
+
+from __future__ import annotations
+
+
+class AerograspError(Exception):
+    """Base of every error the project raises on purpose."""
+
+
+class ConfigError(AerograspError):
+    """A configuration value is missing, of the wrong type or out of range (names the key)."""
+
+
+class InvalidInputError(AerograspError, ValueError):
+    """A law or estimator was handed a NaN/Inf, a wrong shape or a physically impossible value."""
+
+
+class ProtocolError(AerograspError):
+    """A wire codec rejected bytes (bad CRC, bad length, unknown instruction...)."""
+
+
+class LinkError(AerograspError):
+    """A transport is down or a device stopped answering."""
+
+
+class CommandRejected(AerograspError):
+    """A device answered a command with a refusal (e.g. MAVLink COMMAND_ACK != ACCEPTED)."""
+
+
+class DeviceTimeout(LinkError, TimeoutError):
+    """A request got no answer in time (after retries)."""

@@ -1,0 +1,1 @@
+"""Arm drivers: Dynamixel Protocol 2.0 over serial, CAN servo actuators via python-can."""

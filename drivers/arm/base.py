@@ -1,0 +1,82 @@
+"""The arm interface (7 joints + gripper) the service talks to.
+
+Public methods are final (validate, enforce limits, count) and call a small backend hook.
+Joint values are in the model's convention (radians, zero and direction from config). A cycle is
+one write of goal joint velocities and one read of the state; the backend runs blocking serial
+work off the event loop.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import final
+
+import numpy as np
+
+from bridge.errors import InvalidInputError
+from bridge.types import F64, ArmState
+
+N_JOINTS = 7
+
+
+class Arm(ABC):
+    def __init__(self) -> None:
+        self.cycles = 0
+        self.errors = 0
+
+    @final
+    async def connect(self) -> None:
+        """Open the bus, ping and check every servo, configure modes/watchdog, torque on."""
+        await self._connect()
+
+    @final
+    async def close(self) -> None:
+        """Torque off (joints hold by brake/gear only) and close the bus."""
+        await self._close()
+
+    @final
+    async def cycle(self, dq_goal: F64) -> ArmState:
+        """Send goal joint rates [rad/s] (7,) and return the freshly read state."""
+        dq = np.asarray(dq_goal, dtype=float)
+        if dq.shape != (N_JOINTS,) or not np.all(np.isfinite(dq)):
+            raise InvalidInputError(f"goal joint rates must be 7 finite values, got {dq!r}")
+        try:
+            st = await self._cycle(dq)
+        except Exception:
+            self.errors += 1
+            raise
+        self.cycles += 1
+        return st
+
+    @final
+    async def set_gripper(self, opening_m: float, current_limit_A: float | None = None) -> None:
+        """Gripper goal opening [m] (current-based position mode: stalls on the object)."""
+        if not math.isfinite(opening_m) or opening_m < 0.0:
+            raise InvalidInputError(f"gripper opening must be finite and >= 0, got {opening_m}")
+        await self._set_gripper(opening_m, current_limit_A)
+
+    @final
+    async def stop(self) -> None:
+        """Zero joint rates now (servos hold position)."""
+        await self._cycle(np.zeros(N_JOINTS))
+
+    @final
+    async def reboot(self, servo_index: int) -> None:
+        """Reboot one servo (torque drops: the service allows this only on the ground)."""
+        await self._reboot(servo_index)
+
+    @abstractmethod
+    async def _connect(self) -> None: ...
+
+    @abstractmethod
+    async def _close(self) -> None: ...
+
+    @abstractmethod
+    async def _cycle(self, dq_goal: F64) -> ArmState: ...
+
+    @abstractmethod
+    async def _set_gripper(self, opening_m: float, current_limit_A: float | None) -> None: ...
+
+    @abstractmethod
+    async def _reboot(self, servo_index: int) -> None: ...

@@ -1,0 +1,1 @@
+"""Motion capture: NatNet codec and NatNet→Zenoh relay, Zenoh subscriber backend."""

@@ -1,0 +1,1 @@
+"""Vehicle (flight controller) drivers: MAVLink 2 via pymavlink or mavsdk."""
