@@ -10,10 +10,16 @@ import sys
 from importlib import import_module
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "sim": ("bridge.app.sim_demo", "start the SITL world and the bridge, grasp a moving target, write a report"),
+    "sim": (
+        "bridge.app.sim_demo",
+        "start the SITL world and the bridge, grasp a moving target, write a report",
+    ),
     "run": ("bridge.app.service", "run the bridge service with a config file (hardware or SITL)"),
     "world": ("sim.world", "start the SITL world standalone and print its endpoints"),
-    "bench": ("bridge.bench", "benchmark one full control cycle (estimator + Ω + outer + inner + IK)"),
+    "bench": (
+        "bridge.bench",
+        "benchmark one full control cycle (estimator + Ω + outer + inner + IK)",
+    ),
     "natnet-relay": ("drivers.mocap.relay", "relay OptiTrack NatNet frames onto Zenoh"),
     "plot": ("bridge.app.report", "plot a run log into PNG figures"),
     "replay": ("bridge.app.replay", "replay a run log (print or republish)"),

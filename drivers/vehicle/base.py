@@ -19,9 +19,9 @@ import numpy as np
 
 from bridge.errors import InvalidInputError
 from bridge.types import (
+    F64,
     AttitudeSample,
     BatterySample,
-    F64,
     FlightMode,
     ImuSample,
     LocalPositionSample,
@@ -79,7 +79,9 @@ class Vehicle(ABC):
 
     # -- setpoints (fire and forget) -----------------------------------------------------------
     @final
-    def send_attitude_target(self, q_IB_d: F64, thrust_N: float, yaw_rate: float | None = None) -> None:
+    def send_attitude_target(
+        self, q_IB_d: F64, thrust_N: float, yaw_rate: float | None = None
+    ) -> None:
         """Attitude + total thrust [N] setpoint (SET_ATTITUDE_TARGET). The backend maps newtons to
         MAVLink's normalised thrust through its configured thrust curve."""
         q = np.asarray(q_IB_d, dtype=float)
@@ -101,8 +103,9 @@ class Vehicle(ABC):
         self._send_com_offset(r)
 
     @final
-    def send_vision_pose(self, t_local: float, p_I: F64, q_IB: F64, pos_var: float = 1e-4,
-                         ang_var: float = 1e-4) -> None:
+    def send_vision_pose(
+        self, t_local: float, p_I: F64, q_IB: F64, pos_var: float = 1e-4, ang_var: float = 1e-4
+    ) -> None:
         """Forward a mocap pose to the FC's estimator (VISION_POSITION_ESTIMATE/ODOMETRY)."""
         p = np.asarray(p_I, dtype=float)
         q = np.asarray(q_IB, dtype=float)
@@ -146,5 +149,6 @@ class Vehicle(ABC):
     def _send_com_offset(self, r_oc_B: F64) -> None: ...
 
     @abstractmethod
-    def _send_vision_pose(self, t_local: float, p_I: F64, q_IB: F64, pos_var: float,
-                          ang_var: float) -> None: ...
+    def _send_vision_pose(
+        self, t_local: float, p_I: F64, q_IB: F64, pos_var: float, ang_var: float
+    ) -> None: ...

@@ -1,0 +1,275 @@
+"""Service configuration: TOML, validated on load, every error names the bad key.
+
+The schema is a tree of frozen dataclasses; :func:`load` walks the TOML table against it, rejects
+unknown keys, wrong types and out-of-range values with :class:`~bridge.errors.ConfigError`
+(``"control.pos_kp: must be > 0, got -1"``). Defaults are the nominal SITL values; hardware
+configs (``deploy/nuc.toml``) override what differs. Angles in config are degrees where the key
+says ``_deg``; everything else SI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar, get_type_hints
+
+from bridge.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def _positive(x: float) -> bool:
+    return x > 0
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    backend: str = "pymavlink"  # "pymavlink" | "mavsdk"
+    url: str = "udpin:127.0.0.1:14540"
+    baud: int = 921600
+    setpoint_rate_hz: float = 100.0
+    vision_rate_hz: float = 30.0
+    heartbeat_timeout_s: float = 1.5
+    signing_key_hex: str = ""
+    # Normalised hover thrust first guess (PX4 MPC_THR_HOVER); the estimator refines it online.
+    hover_thrust: float = 0.37
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    backend: str = "dynamixel"  # "dynamixel" | "can"
+    port: str = "/dev/ttyUSB0"
+    baud: int = 4_000_000
+    joint_ids: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7)
+    gripper_id: int = 8
+    directions: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    zero_offsets_rad: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    watchdog_ms: int = 100
+    rate_hz: float = 100.0
+    can_channel: str = "aerograsp"
+    can_interface: str = "virtual"
+
+
+@dataclass(frozen=True)
+class MocapConfig:
+    backend: str = "zenoh"
+    mode: str = "peer"  # "peer" | "client"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ()
+    key_prefix: str = "aerograsp/mocap/v1/rigid_body"
+    vehicle_body: str = "hex"
+    target_body: str = "target"
+    up_axis: str = "y"  # Motive default is Y-up
+    yaw_offset_deg: float = 0.0  # Motive ground-plane x axis → north
+    vehicle_pivot_B: tuple[float, float, float] = (0.0, 0.0, 0.0)  # pivot → O, in Σ_B [m]
+    target_pivot_T: tuple[float, float, float] = (0.0, 0.0, 0.0)  # pivot → T, in Σ_T [m]
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    pos_kp: tuple[float, float, float] = (1.0, 1.0, 1.2)
+    vel_kp: tuple[float, float, float] = (3.0, 3.0, 4.0)
+    vel_ki: tuple[float, float, float] = (0.4, 0.4, 1.0)
+    vel_kd: tuple[float, float, float] = (0.2, 0.2, 0.0)
+    max_tilt_deg: float = 30.0
+    max_speed_mps: float = 2.0
+    compensation: bool = True  # ΔF/ΔM (the paper's experiment A compares on/off)
+    yaw_rate_max_deg_s: float = 60.0
+
+
+@dataclass(frozen=True)
+class SafeSpaceConfig:
+    """Ω of eqs. (10)–(11): shell l_min…l_max around T, cone β_min…β_max from the upward vertical."""
+
+    l_min_m: float = 0.45
+    l_max_m: float = 0.75
+    beta_min_deg: float = 10.0
+    beta_max_deg: float = 40.0
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    takeoff_altitude_m: float = 1.5
+    track_settle_s: float = 3.0  # step I: track inside Ω with the arm still
+    capture_tolerance_m: float = 0.03
+    capture_dwell_s: float = 0.3
+    pull_out_s: float = 1.5
+    retreat_climb_m: float = 0.6
+    reach_timeout_s: float = 15.0
+    gripper_open_m: float = 0.12
+    gripper_closed_m: float = 0.0
+    yaw_agreement_deg: float = 10.0  # preflight: FC heading vs mocap yaw
+    min_battery_fraction: float = 0.3
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    mocap_stale_s: float = 0.1
+    fc_link_timeout_s: float = 1.5
+    arm_silent_s: float = 0.2
+    target_lost_s: float = 0.5
+    geofence_min_I: tuple[float, float, float] = (-6.0, -6.0, -4.0)  # NED box [m]
+    geofence_max_I: tuple[float, float, float] = (6.0, 6.0, 0.5)
+    max_tilt_deg: float = 45.0
+    max_tracking_error_m: float = 1.5
+    low_battery_fraction: float = 0.2
+    descent_rate_mps: float = 0.4  # the level thrust-ramp descent when mocap is lost
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    key_prefix: str = "aerograsp/telemetry"
+    command_key: str = "aerograsp/cmd"
+    rate_hz: float = 20.0
+    log_dir: str = "runs"
+
+
+@dataclass(frozen=True)
+class Config:
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    mocap: MocapConfig = field(default_factory=MocapConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    safe_space: SafeSpaceConfig = field(default_factory=SafeSpaceConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+
+
+# Checks beyond types: key path → (predicate, message).
+_CHECKS: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
+    "vehicle.backend": (lambda v: v in ("pymavlink", "mavsdk"), "must be 'pymavlink' or 'mavsdk'"),
+    "vehicle.setpoint_rate_hz": (lambda v: 10 <= v <= 1000, "must be in [10, 1000]"),
+    "vehicle.vision_rate_hz": (lambda v: 1 <= v <= 100, "must be in [1, 100] (30–50 Hz advised)"),
+    "vehicle.hover_thrust": (lambda v: 0.05 <= v <= 0.9, "must be in [0.05, 0.9]"),
+    "vehicle.heartbeat_timeout_s": (_positive, "must be > 0"),
+    "arm.backend": (lambda v: v in ("dynamixel", "can"), "must be 'dynamixel' or 'can'"),
+    "arm.joint_ids": (lambda v: len(v) == 7 and len(set(v)) == 7, "must be 7 distinct ids"),
+    "arm.directions": (
+        lambda v: len(v) == 7 and all(d in (-1.0, 1.0) for d in v),
+        "must be 7 values of +1 or -1",
+    ),
+    "arm.zero_offsets_rad": (lambda v: len(v) == 7, "must have 7 values"),
+    "arm.rate_hz": (lambda v: 10 <= v <= 1000, "must be in [10, 1000]"),
+    "mocap.mode": (lambda v: v in ("peer", "client"), "must be 'peer' or 'client'"),
+    "mocap.up_axis": (lambda v: v in ("y", "z"), "must be 'y' or 'z'"),
+    "safe_space.l_min_m": (_positive, "must be > 0"),
+    "safe_space.beta_min_deg": (lambda v: 0 <= v < 90, "must be in [0, 90)"),
+    "safe_space.beta_max_deg": (lambda v: 0 < v <= 90, "must be in (0, 90]"),
+    "control.max_tilt_deg": (lambda v: 0 < v <= 60, "must be in (0, 60]"),
+    "failsafe.mocap_stale_s": (_positive, "must be > 0"),
+    "mission.takeoff_altitude_m": (lambda v: 0.3 <= v <= 10, "must be in [0.3, 10]"),
+    "mission.capture_tolerance_m": (_positive, "must be > 0"),
+}
+
+
+def _coerce(path: str, tp: Any, value: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: must be a table, got {type(value).__name__}")
+        return _build(tp, value, path)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{path}: must be an array, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(f"{path}[{i}]", args[0], v) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{path}: must have {len(args)} elements, got {len(value)}")
+        return tuple(
+            _coerce(f"{path}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value, strict=True))
+        )
+    if origin in (types.UnionType, typing.Union):
+        raise ConfigError(f"{path}: unsupported union type in schema")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{path}: must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: must be finite, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{path}: unsupported schema type {tp!r}")
+
+
+def _build(cls: type[T], table: dict[str, Any], prefix: str = "") -> T:
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(table) - names)
+    if unknown:
+        where = prefix or "top level"
+        raise ConfigError(
+            f"{where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(sorted(names))})"
+        )
+    kwargs: dict[str, Any] = {}
+    for name, value in table.items():
+        path = f"{prefix}.{name}" if prefix else name
+        v = _coerce(path, hints[name], value)
+        check = _CHECKS.get(path)
+        if check is not None and not check[0](v):
+            raise ConfigError(f"{path}: {check[1]}, got {v!r}")
+        kwargs[name] = v
+    return cls(**kwargs)
+
+
+def _validate_cross(cfg: Config) -> None:
+    s = cfg.safe_space
+    if not s.l_min_m < s.l_max_m:
+        raise ConfigError(f"safe_space.l_max_m: must exceed l_min_m ({s.l_max_m} <= {s.l_min_m})")
+    if not s.beta_min_deg < s.beta_max_deg:
+        raise ConfigError("safe_space.beta_max_deg: must exceed beta_min_deg")
+    lo, hi = cfg.failsafe.geofence_min_I, cfg.failsafe.geofence_max_I
+    if not all(a < b for a, b in zip(lo, hi, strict=True)):
+        raise ConfigError("failsafe.geofence_max_I: every axis must exceed geofence_min_I")
+
+
+def from_dict(table: dict[str, Any]) -> Config:
+    cfg = _build(Config, table)
+    _validate_cross(cfg)
+    return cfg
+
+
+def load(path: str | Path) -> Config:
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"cannot read config {p}: {e.strerror}") from e
+    try:
+        table = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from e
+    try:
+        return from_dict(table)
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from e
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain dict (tuples as lists) for reports and TOML round trips."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out

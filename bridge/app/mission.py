@@ -1,0 +1,338 @@
+"""The mission state machine: explicit phases, explicit reasons, no I/O.
+
+``Mission.update(obs)`` takes one :class:`Observation` (built by the service from the estimator,
+the drivers' telemetry and the failsafe monitor) and returns an :class:`Intent` that the service
+executes (which setpoint generator flies the vehicle, what the arm does, which FC commands to
+send). Every phase change is recorded with its time and reason in :attr:`Mission.transitions`.
+
+Normal path (the paper's steps I–IV, Sec. V-B)::
+
+    IDLE → PREFLIGHT → ARMING → TAKEOFF → APPROACH → TRACK (step I, arm still)
+         → REACH (step II: unstow, servo the end effector onto the target)
+         → GRASP (close the gripper) → PULL_OUT (step III) → RETREAT (climb)
+         → STOW (with payload) → LAND → DONE (disarmed)
+
+Safe states (entered from any phase by a failsafe or an abort; see ``bridge.app.failsafe``):
+``ABORT_LAND`` (stow, land on mocap, disarm), ``BLIND_DESCENT`` (mocap lost: stow, level thrust
+ramp down, disarm on touchdown), ``HOLD`` (arm fault or target lost: vehicle keeps position, arm
+stowed; lands after ``hold_timeout_s``), ``FC_CONTROL`` (the FC left OFFBOARD or the link is lost:
+stop commanding, stow, report), ``DONE``.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+from bridge.app.failsafe import Failsafe
+
+
+class Phase(enum.Enum):
+    IDLE = "idle"
+    PREFLIGHT = "preflight"
+    ARMING = "arming"
+    TAKEOFF = "takeoff"
+    APPROACH = "approach"
+    TRACK = "track"
+    REACH = "reach"
+    GRASP = "grasp"
+    PULL_OUT = "pull_out"
+    RETREAT = "retreat"
+    STOW = "stow"
+    LAND = "land"
+    DONE = "done"
+    # safe states
+    ABORT_LAND = "abort_land"
+    BLIND_DESCENT = "blind_descent"
+    HOLD = "hold"
+    FC_CONTROL = "fc_control"
+
+
+SAFE_PHASES = frozenset(
+    {Phase.ABORT_LAND, Phase.BLIND_DESCENT, Phase.HOLD, Phase.FC_CONTROL, Phase.DONE}
+)
+AIRBORNE_PHASES = frozenset(
+    {
+        Phase.TAKEOFF,
+        Phase.APPROACH,
+        Phase.TRACK,
+        Phase.REACH,
+        Phase.GRASP,
+        Phase.PULL_OUT,
+        Phase.RETREAT,
+        Phase.STOW,
+        Phase.LAND,
+        Phase.ABORT_LAND,
+        Phase.BLIND_DESCENT,
+        Phase.HOLD,
+    }
+)
+
+
+class VehicleIntent(enum.Enum):
+    NONE = "none"  # send nothing (FC in charge, or on the ground disarmed)
+    IDLE = "idle"  # on the ground: stream minimum-thrust level setpoints (needed to enter OFFBOARD)
+    TAKEOFF = "takeoff"  # climb over the take-off point to the take-off altitude
+    HOLD = "hold"  # hold the recorded position
+    FOLLOW = "follow"  # path generator: stay in Ω around the target, yaw at the target (eqs. 10–15)
+    RETREAT = "retreat"  # climb above the current position
+    LAND = "land"  # descend on mocap to touchdown
+    BLIND_DESCENT = "blind_descent"  # level attitude, thrust ramp below hover: no position feedback
+
+
+class ArmIntent(enum.Enum):
+    STOW = "stow"  # go to / stay in the stowed pose
+    READY = "ready"  # unstow to the ready pose
+    REACH = "reach"  # servo the end effector onto the target (eqs. 26–28)
+    HOLD = "hold"  # zero joint rates
+    LIMP = "limp"  # nothing sent (arm faulted)
+
+
+class Command(enum.Enum):
+    START = "start"
+    PAUSE = "pause"  # hold where you are (vehicle HOLD, arm HOLD)
+    RESUME = "resume"
+    ABORT = "abort"
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the service knows this cycle. Times [s] on the NUC clock."""
+
+    t: float
+    fc_link_ok: bool = False
+    armed: bool = False
+    offboard: bool = False
+    landed: bool = True
+    mocap_ok: bool = False  # vehicle pose fresh
+    target_ok: bool = False  # target pose fresh
+    arm_ok: bool = False  # servos present, answering, error-free
+    yaw_agrees: bool = False  # FC heading vs mocap yaw (preflight)
+    battery_fraction: float = 1.0
+    altitude_m: float = 0.0  # height above the take-off point (−z NED) [m]
+    at_takeoff_altitude: bool = False
+    in_omega: bool = False  # vehicle inside the safe operational space
+    tracking_error_m: float = 0.0  # ‖p_b − p_b,d‖
+    arm_at_goal: bool = False  # the commanded joint trajectory (stow/ready) has finished
+    grasp_aligned: bool = False  # end effector within tolerance of the target for the dwell
+    gripper_closed_on_object: bool = False  # opening stalled at the object's width, current high
+    failsafes: tuple[Failsafe, ...] = ()
+
+
+@dataclass(frozen=True)
+class Intent:
+    phase: Phase
+    vehicle: VehicleIntent
+    arm: ArmIntent
+    gripper_closed: bool = False
+    request_arm: bool = False  # service: stream setpoints, arm, then OFFBOARD
+    request_disarm: bool = False
+    payload_attached: bool = False  # the model (ΔF/ΔM, thrust map) includes the payload
+
+
+@dataclass
+class Transition:
+    t: float
+    src: Phase
+    dst: Phase
+    reason: str
+
+
+@dataclass
+class MissionParams:
+    track_settle_s: float = 3.0
+    reach_timeout_s: float = 15.0
+    grasp_close_timeout_s: float = 2.0
+    pull_out_s: float = 1.5
+    retreat_s: float = 2.0
+    hold_timeout_s: float = 20.0
+    arming_timeout_s: float = 10.0
+    preflight_timeout_s: float = 30.0
+    min_battery_fraction: float = 0.3
+
+
+@dataclass
+class Mission:
+    params: MissionParams = field(default_factory=MissionParams)
+    phase: Phase = Phase.IDLE
+    transitions: list[Transition] = field(default_factory=list)
+    _t_enter: float = 0.0
+    _pending: list[Command] = field(default_factory=list)
+    _paused: bool = False
+    _payload: bool = False
+    _gripper_closed: bool = False
+    outcome: str = ""  # "grasped", "aborted: ...", "failsafe: ..."
+
+    # -- operator --------------------------------------------------------------------------
+    def command(self, cmd: Command) -> None:
+        self._pending.append(cmd)
+
+    @property
+    def payload_attached(self) -> bool:
+        return self._payload
+
+    # -- the machine -----------------------------------------------------------------------
+    def _go(self, t: float, dst: Phase, reason: str) -> None:
+        if dst is self.phase:
+            return
+        self.transitions.append(Transition(t, self.phase, dst, reason))
+        self.phase = dst
+        self._t_enter = t
+
+    def _in_phase_for(self, t: float) -> float:
+        return t - self._t_enter
+
+    def _handle_commands(self, o: Observation) -> None:
+        while self._pending:
+            cmd = self._pending.pop(0)
+            if cmd is Command.START and self.phase is Phase.IDLE:
+                self._go(o.t, Phase.PREFLIGHT, "operator: start")
+            elif cmd is Command.ABORT:
+                if self.phase in (Phase.IDLE, Phase.PREFLIGHT, Phase.DONE) or (
+                    self.phase is Phase.ARMING and o.landed
+                ):
+                    self.outcome = self.outcome or "aborted: operator (on ground)"
+                    self._go(o.t, Phase.DONE, "operator: abort on the ground")
+                elif self.phase not in SAFE_PHASES:
+                    self.outcome = "aborted: operator"
+                    self._go(o.t, Phase.ABORT_LAND, "operator: abort")
+            elif cmd is Command.PAUSE:
+                self._paused = True
+            elif cmd is Command.RESUME:
+                self._paused = False
+
+    def _handle_failsafes(self, o: Observation) -> None:
+        if not o.failsafes or self.phase in (Phase.IDLE, Phase.DONE):
+            return
+        worst = max(o.failsafes, key=lambda f: f.severity)
+        dst = worst.action_phase()
+        if dst is None:
+            return
+        target = Phase(dst)
+        # Never escalate *down*: a BLIND_DESCENT is not replaced by a HOLD, FC_CONTROL by nothing.
+        rank = {Phase.HOLD: 1, Phase.ABORT_LAND: 2, Phase.BLIND_DESCENT: 3, Phase.FC_CONTROL: 4}
+        cur = rank.get(self.phase, 0)
+        if rank.get(target, 0) > cur:
+            self.outcome = f"failsafe: {worst.kind.value}"
+            self._go(o.t, target, f"failsafe {worst.kind.value}: {worst.detail}")
+
+    def update(self, o: Observation) -> Intent:
+        self._handle_commands(o)
+        self._handle_failsafes(o)
+        p = self.phase
+        prm = self.params
+        dt_phase = self._in_phase_for(o.t)
+
+        if p is Phase.PREFLIGHT:
+            missing = [
+                name
+                for name, ok in (
+                    ("fc link", o.fc_link_ok),
+                    ("mocap", o.mocap_ok),
+                    ("target", o.target_ok),
+                    ("arm", o.arm_ok),
+                    ("yaw agreement", o.yaw_agrees),
+                    ("battery", o.battery_fraction >= prm.min_battery_fraction),
+                )
+                if not ok
+            ]
+            if not missing:
+                self._go(o.t, Phase.ARMING, "preflight passed")
+            elif dt_phase > prm.preflight_timeout_s:
+                self.outcome = f"aborted: preflight failed ({', '.join(missing)})"
+                self._go(o.t, Phase.DONE, self.outcome)
+        elif p is Phase.ARMING:
+            if o.armed and o.offboard:
+                self._go(o.t, Phase.TAKEOFF, "armed, offboard")
+            elif dt_phase > prm.arming_timeout_s:
+                self.outcome = "aborted: could not arm / enter offboard"
+                self._go(o.t, Phase.DONE, self.outcome)
+        elif p is Phase.TAKEOFF:
+            if o.at_takeoff_altitude:
+                self._go(o.t, Phase.APPROACH, "take-off altitude reached")
+        elif p is Phase.APPROACH:
+            if o.in_omega:
+                self._go(o.t, Phase.TRACK, "inside Ω")
+        elif p is Phase.TRACK:
+            if not o.in_omega:
+                self._t_enter = o.t  # settle time restarts whenever Ω is left
+            elif dt_phase >= prm.track_settle_s and not self._paused:
+                self._go(o.t, Phase.REACH, f"tracked inside Ω for {prm.track_settle_s:.1f} s")
+        elif p is Phase.REACH:
+            if o.grasp_aligned and not self._paused:
+                self._gripper_closed = True
+                self._go(o.t, Phase.GRASP, "end effector within tolerance for the dwell")
+            elif dt_phase > prm.reach_timeout_s:
+                self.outcome = "aborted: reach timeout"
+                self._go(o.t, Phase.ABORT_LAND, self.outcome)
+        elif p is Phase.GRASP:
+            if o.gripper_closed_on_object:
+                self._payload = True
+                self._go(o.t, Phase.PULL_OUT, "gripper closed on the object")
+            elif dt_phase > prm.grasp_close_timeout_s:
+                # missed: open again and go back to reaching
+                self._gripper_closed = False
+                self._go(o.t, Phase.REACH, "gripper closed on nothing: retry")
+        elif p is Phase.PULL_OUT:
+            if dt_phase >= prm.pull_out_s:
+                self._go(o.t, Phase.RETREAT, "pulled out")
+        elif p is Phase.RETREAT:
+            if dt_phase >= prm.retreat_s:
+                self._go(o.t, Phase.STOW, "retreated")
+        elif p is Phase.STOW:
+            if o.arm_at_goal:
+                self.outcome = self.outcome or "grasped"
+                self._go(o.t, Phase.LAND, "stowed with payload")
+        elif p in (Phase.LAND, Phase.ABORT_LAND, Phase.BLIND_DESCENT):
+            if o.landed and not o.armed:
+                self._go(o.t, Phase.DONE, "landed and disarmed")
+        elif p is Phase.HOLD and dt_phase > prm.hold_timeout_s:
+            self._go(o.t, Phase.ABORT_LAND, "hold timeout")
+
+        return self._intent(o)
+
+    def _intent(self, o: Observation) -> Intent:
+        p = self.phase
+        V, A = VehicleIntent, ArmIntent
+        table: dict[Phase, tuple[VehicleIntent, ArmIntent]] = {
+            Phase.IDLE: (V.NONE, A.STOW),
+            Phase.PREFLIGHT: (V.NONE, A.STOW),
+            Phase.ARMING: (V.IDLE, A.STOW),
+            Phase.TAKEOFF: (V.TAKEOFF, A.STOW),
+            Phase.APPROACH: (V.FOLLOW, A.STOW),
+            Phase.TRACK: (V.FOLLOW, A.STOW),
+            Phase.REACH: (V.FOLLOW, A.REACH),
+            Phase.GRASP: (V.FOLLOW, A.REACH),
+            Phase.PULL_OUT: (V.RETREAT, A.HOLD),
+            Phase.RETREAT: (V.RETREAT, A.HOLD),
+            Phase.STOW: (V.HOLD, A.STOW),
+            Phase.LAND: (V.LAND, A.STOW),
+            Phase.DONE: (V.NONE, A.STOW),
+            Phase.ABORT_LAND: (V.LAND, A.STOW),
+            Phase.BLIND_DESCENT: (V.BLIND_DESCENT, A.STOW),
+            Phase.HOLD: (V.HOLD, A.STOW),
+            Phase.FC_CONTROL: (V.NONE, A.STOW),
+        }
+        veh, arm = table[p]
+        if self._paused and p in (Phase.APPROACH, Phase.TRACK, Phase.REACH):
+            veh, arm = V.HOLD, A.HOLD
+        if not o.arm_ok and arm is not A.LIMP:
+            # a faulted arm gets no motion commands; the failsafe monitor decides the vehicle side
+            arm = A.HOLD if o.arm_ok else A.LIMP
+        # an aborted grasp opens the gripper unless we hold the payload
+        closed = self._gripper_closed if (self._payload or p is Phase.GRASP) else False
+        if p in (Phase.PULL_OUT, Phase.RETREAT, Phase.STOW, Phase.LAND) and self._payload:
+            closed = True
+        return Intent(
+            phase=p,
+            vehicle=veh,
+            arm=arm,
+            gripper_closed=closed,
+            request_arm=p is Phase.ARMING and not (o.armed and o.offboard),
+            request_disarm=(
+                p in (Phase.LAND, Phase.ABORT_LAND, Phase.BLIND_DESCENT, Phase.DONE)
+                and o.landed
+                and o.armed
+            ),
+            payload_attached=self._payload,
+        )
