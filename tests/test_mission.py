@@ -1,0 +1,162 @@
+"""The mission state machine: the normal path, operator commands, failsafe escalation."""
+
+import math
+
+import numpy as np
+import pytest
+
+from bridge.app.failsafe import Failsafe, FailsafeKind, FailsafeThresholds, Health, check
+from bridge.app.mission import (
+    SAFE_PHASES,
+    ArmIntent,
+    Command,
+    Mission,
+    MissionParams,
+    Observation,
+    Phase,
+    VehicleIntent,
+)
+
+GOOD = dict(fc_link_ok=True, mocap_ok=True, target_ok=True, arm_ok=True, yaw_agrees=True)
+
+
+def fly_to(m: Mission, phase: Phase, t0: float = 0.0) -> float:
+    """Drive a mission along the nominal path until ``phase``; returns the time."""
+    t = t0
+    m.command(Command.START)
+    steps = [
+        dict(),  # PREFLIGHT → ARMING
+        dict(armed=True, offboard=True),  # → TAKEOFF
+        dict(armed=True, offboard=True, landed=False, at_takeoff_altitude=True),  # → APPROACH
+        dict(armed=True, offboard=True, landed=False, in_omega=True),  # → TRACK
+    ]
+    for extra in steps:
+        if m.phase is phase:
+            return t
+        t += 0.01
+        m.update(Observation(t=t, **GOOD, **extra))
+    while m.phase is Phase.TRACK and m.phase is not phase:
+        t += 0.1
+        m.update(Observation(t=t, **GOOD, armed=True, offboard=True, landed=False, in_omega=True))
+    return t
+
+
+def test_nominal_path_reaches_done_with_grasp():
+    m = Mission(MissionParams(track_settle_s=1.0, pull_out_s=0.5, retreat_s=0.5))
+    t = fly_to(m, Phase.REACH)
+    assert m.phase is Phase.REACH
+    air = dict(**GOOD, armed=True, offboard=True, landed=False, in_omega=True)
+    i = m.update(Observation(t=t + 0.1, **air))
+    assert i.vehicle is VehicleIntent.FOLLOW and i.arm is ArmIntent.REACH and not i.gripper_closed
+    i = m.update(Observation(t=t + 0.2, **air, grasp_aligned=True))
+    assert m.phase is Phase.GRASP and i.gripper_closed
+    i = m.update(Observation(t=t + 0.3, **air, gripper_closed_on_object=True))
+    assert m.phase is Phase.PULL_OUT and i.payload_attached and i.gripper_closed
+    for k in range(30):
+        i = m.update(Observation(t=t + 0.4 + 0.1 * k, **air, arm_at_goal=True))
+    assert m.phase is Phase.LAND and i.gripper_closed and i.arm is ArmIntent.STOW
+    i = m.update(Observation(t=t + 10, **GOOD, armed=True, offboard=True, landed=True))
+    assert i.request_disarm
+    m.update(Observation(t=t + 11, **GOOD, armed=False, landed=True))
+    assert m.phase is Phase.DONE and m.outcome == "grasped"
+    phases = [tr.dst for tr in m.transitions]
+    assert phases[:6] == [Phase.PREFLIGHT, Phase.ARMING, Phase.TAKEOFF, Phase.APPROACH,
+                          Phase.TRACK, Phase.REACH]
+    assert all(tr.reason for tr in m.transitions)
+
+
+def test_track_settle_restarts_when_omega_is_left():
+    m = Mission(MissionParams(track_settle_s=1.0))
+    t = fly_to(m, Phase.TRACK)
+    air = dict(**GOOD, armed=True, offboard=True, landed=False)
+    m.update(Observation(t=t + 0.9, **air, in_omega=False))
+    m.update(Observation(t=t + 1.5, **air, in_omega=True))
+    assert m.phase is Phase.TRACK
+    m.update(Observation(t=t + 2.0, **air, in_omega=True))
+    assert m.phase is Phase.REACH
+
+
+def test_preflight_waits_then_fails_with_the_missing_items():
+    m = Mission(MissionParams(preflight_timeout_s=1.0))
+    m.command(Command.START)
+    m.update(Observation(t=0.0, fc_link_ok=True, mocap_ok=True, target_ok=True, arm_ok=False,
+                         yaw_agrees=False))
+    assert m.phase is Phase.PREFLIGHT
+    m.update(Observation(t=2.0, fc_link_ok=True, mocap_ok=True, target_ok=True))
+    assert m.phase is Phase.DONE
+    assert "arm" in m.outcome and "yaw agreement" in m.outcome
+
+
+@pytest.mark.parametrize("phase", [Phase.TAKEOFF, Phase.APPROACH, Phase.TRACK, Phase.REACH])
+def test_abort_in_air_lands(phase):
+    m = Mission(MissionParams(track_settle_s=0.5))
+    t = fly_to(m, phase)
+    m.command(Command.ABORT)
+    i = m.update(Observation(t=t + 0.1, **GOOD, armed=True, offboard=True, landed=False))
+    assert m.phase is Phase.ABORT_LAND
+    assert i.vehicle is VehicleIntent.LAND and i.arm is ArmIntent.STOW and not i.gripper_closed
+
+
+def test_abort_on_ground_is_done():
+    m = Mission()
+    m.command(Command.START)
+    m.update(Observation(t=0.0))
+    m.command(Command.ABORT)
+    m.update(Observation(t=0.1))
+    assert m.phase is Phase.DONE and m.outcome.startswith("aborted")
+
+
+def test_failsafes_escalate_never_down():
+    m = Mission(MissionParams(track_settle_s=0.5))
+    t = fly_to(m, Phase.REACH)
+    air = dict(**GOOD, armed=True, offboard=True, landed=False)
+    m.update(Observation(t=t + 0.1, **air, failsafes=(Failsafe(FailsafeKind.TARGET_LOST, "x"),)))
+    assert m.phase is Phase.HOLD
+    m.update(Observation(t=t + 0.2, **air, failsafes=(Failsafe(FailsafeKind.MOCAP_STALE, "x"),)))
+    assert m.phase is Phase.BLIND_DESCENT
+    m.update(Observation(t=t + 0.3, **air, failsafes=(Failsafe(FailsafeKind.ARM_FAULT, "x"),)))
+    assert m.phase is Phase.BLIND_DESCENT  # not a milder one
+    i = m.update(Observation(t=t + 0.4, **air, failsafes=(Failsafe(FailsafeKind.LEFT_OFFBOARD, "x"),)))
+    assert m.phase is Phase.FC_CONTROL and i.vehicle is VehicleIntent.NONE
+    assert m.outcome == "failsafe: left_offboard"
+    assert m.phase in SAFE_PHASES
+
+
+def test_pause_holds_and_resume_continues():
+    m = Mission(MissionParams(track_settle_s=0.5))
+    t = fly_to(m, Phase.TRACK)
+    m.command(Command.PAUSE)
+    air = dict(**GOOD, armed=True, offboard=True, landed=False, in_omega=True)
+    i = m.update(Observation(t=t + 5, **air))
+    assert m.phase is Phase.TRACK and i.vehicle is VehicleIntent.HOLD and i.arm is ArmIntent.HOLD
+    m.command(Command.RESUME)
+    m.update(Observation(t=t + 6, **air))
+    assert m.phase is Phase.REACH
+
+
+def _health(**kw):
+    base = dict(airborne=True, commanding=True, fc_link_age_s=0.1, offboard=True,
+                mocap_age_s=0.01, target_age_s=0.01, grasping=False, arm_age_s=0.01,
+                arm_hw_error=False, tilt_rad=0.05, tracking_error_m=0.1,
+                p_b_I=np.array([0.0, 0.0, -1.5]), battery_fraction=0.9)
+    base.update(kw)
+    return Health(**base)
+
+
+def test_failsafe_thresholds():
+    th = FailsafeThresholds()
+    assert check(_health(), th) == ()
+    kinds = lambda h: {f.kind for f in check(h, th)}  # noqa: E731
+    assert kinds(_health(mocap_age_s=0.11)) == {FailsafeKind.MOCAP_STALE}
+    assert kinds(_health(mocap_age_s=0.09)) == set()
+    assert kinds(_health(mocap_age_s=math.nan)) == {FailsafeKind.MOCAP_STALE}
+    assert kinds(_health(fc_link_age_s=2.0)) == {FailsafeKind.FC_LINK_LOST}
+    assert kinds(_health(offboard=False)) == {FailsafeKind.LEFT_OFFBOARD}
+    assert kinds(_health(tilt_rad=math.radians(50))) == {FailsafeKind.TILT}
+    assert kinds(_health(p_b_I=np.array([7.0, 0, -1]))) == {FailsafeKind.GEOFENCE}
+    assert kinds(_health(battery_fraction=0.1)) == {FailsafeKind.LOW_BATTERY}
+    assert kinds(_health(arm_age_s=0.5)) == {FailsafeKind.ARM_FAULT}
+    assert kinds(_health(target_age_s=1.0)) == set()  # only matters while grasping
+    assert kinds(_health(target_age_s=1.0, grasping=True)) == {FailsafeKind.TARGET_LOST}
+    # on the ground nothing but the link checks apply
+    assert kinds(_health(airborne=False, commanding=False, mocap_age_s=5.0)) == set()
