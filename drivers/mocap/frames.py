@@ -1,0 +1,133 @@
+"""Motive's frame → NED, and the rigid-body pivot → the body's reference point.
+
+Motive's world frame Σ_M is right-handed. **Y-up** (Motive's default streaming setting): +Y up,
++X and +Z on the ground plane as set by the calibration square (+Z along its long leg, +X along
+its short leg), so ``x × y = z``. **Z-up** (streaming option): +Z up, +X, +Y on the ground.
+
+At zero yaw alignment Motive's +X axis points north:
+
+* Y-up: ``N = x, E = z, D = −y``
+* Z-up: ``N = x, E = −y, D = −z``
+
+A configured yaw ``yaw_align`` [rad] is the heading of Motive's +X axis measured from north
+towards east (a rotation about NED's down axis): ``R_IM = Rz(yaw_align) · R_canon``. An optional
+``origin_I`` is Motive's origin expressed in NED.
+
+Rigid bodies: Motive streams the pivot position ``p_P_M`` and ``q_MR`` (rigid-body frame Σ_R →
+Σ_M). Σ_R is the frame Motive assigned when the rigid body was created; ``q_RB`` (Σ_B → Σ_R) says
+how the vehicle's FRD frame (or the target's Σ_T) sits in it. The default assumes the body was
+created level with its forward axis along Motive's +X, i.e. ``R_RB = R_canon^T``, so that a body
+that has not moved since creation reads ``R_IB = Rz(yaw_align)``. The pivot offset ``r_po_B`` is
+the vector from the pivot P to the reference point (O for the vehicle, T for the target) in Σ_B:
+``p_O_I = p_P_I + R_IB r_po_B``. Quaternions are (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.core.frames import quat_to_rot, rot_to_quat, rot_zyx
+from bridge.errors import InvalidInputError
+
+F64 = NDArray[np.float64]
+
+# Σ_M → NED at zero yaw: rows are N, E, D expressed in Motive coordinates.
+_R_CANON_Y_UP: F64 = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+_R_CANON_Z_UP: F64 = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+class UpAxis(enum.Enum):
+    Y = "y"
+    Z = "z"
+
+
+def r_canon(up: UpAxis) -> F64:
+    """Σ_M → NED at zero yaw alignment."""
+    return (_R_CANON_Y_UP if up is UpAxis.Y else _R_CANON_Z_UP).copy()
+
+
+def _vec3(v: object, what: str) -> F64:
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise InvalidInputError(f"{what} must be 3 finite numbers, got {v!r}")
+    return a
+
+
+def _quat(q: object, what: str) -> F64:
+    a = np.asarray(q, dtype=float).reshape(-1)
+    if a.shape != (4,) or not np.all(np.isfinite(a)):
+        raise InvalidInputError(f"{what} must be 4 finite numbers (w, x, y, z), got {q!r}")
+    n = float(np.linalg.norm(a))
+    if abs(n - 1.0) > 1e-3:
+        raise InvalidInputError(f"{what} is not a unit quaternion (norm {n})")
+    return a / n
+
+
+@dataclass(frozen=True)
+class MotiveAlignment:
+    """How Motive's world sits in NED (see module docstring)."""
+
+    up: UpAxis = UpAxis.Y
+    yaw_align: float = 0.0  # [rad] heading of Motive +X from north, towards east
+    origin_I: F64 = field(default_factory=lambda: np.zeros(3))  # [m] Motive origin in NED
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.yaw_align):
+            raise InvalidInputError("yaw_align must be finite")
+        object.__setattr__(self, "origin_I", _vec3(self.origin_I, "origin_I"))
+
+    @property
+    def R_IM(self) -> F64:
+        """Σ_M → Σ_I (NED)."""
+        return rot_zyx(0.0, 0.0, self.yaw_align) @ r_canon(self.up)
+
+
+@dataclass(frozen=True)
+class RigidBodyMount:
+    """Where the body's reference frame sits relative to its Motive rigid body."""
+
+    r_po_B: F64 = field(default_factory=lambda: np.zeros(3))  # [m] pivot → O (or T), in Σ_B
+    q_RB: F64 | None = None  # Σ_B → Σ_R (w, x, y, z); None = created level, facing Motive +X
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "r_po_B", _vec3(self.r_po_B, "r_po_B"))
+        if self.q_RB is not None:
+            object.__setattr__(self, "q_RB", _quat(self.q_RB, "q_RB"))
+
+    def R_RB(self, up: UpAxis) -> F64:
+        if self.q_RB is None:
+            return r_canon(up).T
+        return quat_to_rot(self.q_RB)
+
+
+def motive_to_ned(
+    p_P_M: object, q_MR: object, align: MotiveAlignment, mount: RigidBodyMount | None = None
+) -> tuple[F64, F64]:
+    """Pivot pose in Motive's frame → reference-point pose ``(p_I, q_IB)`` in NED."""
+    mount = mount or RigidBodyMount()
+    p = _vec3(p_P_M, "p_P_M")
+    R_MR = quat_to_rot(_quat(q_MR, "q_MR"))
+    R_IM = align.R_IM
+    R_IB = R_IM @ R_MR @ mount.R_RB(align.up)
+    p_I = align.origin_I + R_IM @ p + R_IB @ mount.r_po_B
+    return p_I, rot_to_quat(R_IB)
+
+
+def ned_to_motive(
+    p_I: object, q_IB: object, align: MotiveAlignment, mount: RigidBodyMount | None = None
+) -> tuple[F64, F64]:
+    """Inverse of :func:`motive_to_ned`: reference-point pose in NED → pivot pose in Motive's frame
+    ``(p_P_M, q_MR)`` (the emulator's view of the world)."""
+    mount = mount or RigidBodyMount()
+    p = _vec3(p_I, "p_I")
+    R_IB = quat_to_rot(_quat(q_IB, "q_IB"))
+    R_IM = align.R_IM
+    p_P_I = p - R_IB @ mount.r_po_B
+    p_P_M = R_IM.T @ (p_P_I - align.origin_I)
+    R_MR = R_IM.T @ R_IB @ mount.R_RB(align.up).T
+    return p_P_M, rot_to_quat(R_MR)
