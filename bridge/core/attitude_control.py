@@ -1,0 +1,327 @@
+"""Inner loop: attitude P → body-rate controller, eqs. (22)–(25), and a stock-PX4 variant.
+
+Frames: ``R_IB`` and ``R_d`` map Σ_B (FRD) → Σ_I (NED); rates ``omega_B`` [rad/s] and torques
+``M_B`` [N·m] are in Σ_B about O; ``r_oc_B`` [m] is the CoM offset O→C in Σ_B; ``F_d`` [N] is the
+collective thrust the outer loop commands (along −z_B).
+
+Two controllers share one call signature (the SITL flight controller runs either at ≥ 250 Hz):
+
+``update(R_IB, R_d, omega_B, dt, r_oc_B, F_d) -> M_B``
+
+* :class:`GeometricAttitudeController` — the paper's inner loop (``px4-com`` profile):
+  e_R = ½ S⁻¹(R_dᵀR − RᵀR_d) (22), ω_d = −K_R e_R (23, erratum: the print's sign is positive
+  feedback), M = K_p,ω e_ω + K_d,ω ė_ω − ΔM (24) with ΔM = r_OC × F_d e₃ (25). In eq. (5) the CoM
+  offset adds +r_OC × F e₃ to the torque, so subtracting ΔM cancels it exactly when F = F_d.
+* :class:`Px4AttitudeController` — stock PX4 (``px4`` profile): mc_att_control's quaternion P with
+  tilt priority and MC_YAW_WEIGHT, then mc_rate_control's rate PID with integrator limit, on
+  *normalised* torque; the CoM-offset input is ignored, as on stock firmware. Normalised torque is
+  converted to N·m with the airframe's full-scale torque :func:`max_torque_B` (documented there).
+
+Both apply PX4's yaw weighting (MC_YAW_WEIGHT): the tilt error is corrected first, only the share
+``yaw_weight`` of the yaw error enters the setpoint, and the yaw gain is divided by the weight so that
+small yaw errors still see the nominal gain. The D term acts on the measured rate (−ω̇, low-pass
+filtered), as PX4 does, so that the 100 Hz steps of R_d do not kick it (the paper writes ė_ω; they
+agree when ω_d is constant).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bridge.core.frames import E3, Mat3, Vec3, exp_so3, quat_mul, rot_to_quat, vee
+from bridge.core.params import HexParams
+from bridge.errors import InvalidInputError
+
+Tuple3 = tuple[float, float, float]
+
+
+# --- input checks (cheap: these run at the FC rate) -----------------------------------------
+
+
+def _vec3(name: str, v: object) -> Vec3:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,):
+        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise InvalidInputError(f"{name} is not finite: {a!r}")
+    return a
+
+
+def _rot(name: str, R: object) -> Mat3:
+    a = np.asarray(R, dtype=float)
+    if a.shape != (3, 3):
+        raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise InvalidInputError(f"{name} is not finite")
+    # Loose check: catches a transposed-by-mistake non-rotation or garbage, not float drift.
+    if abs(np.linalg.det(a) - 1.0) > 1e-3 or not np.allclose(a.T @ a, np.eye(3), atol=1e-3):
+        raise InvalidInputError(f"{name} is not a rotation matrix")
+    return a
+
+
+def _scalar(name: str, x: float, *, positive: bool = False, nonneg: bool = False) -> float:
+    v = float(x)
+    if not math.isfinite(v):
+        raise InvalidInputError(f"{name} is not finite: {x!r}")
+    if positive and v <= 0.0:
+        raise InvalidInputError(f"{name} must be > 0, got {v}")
+    if nonneg and v < 0.0:
+        raise InvalidInputError(f"{name} must be >= 0, got {v}")
+    return v
+
+
+def _lpf_alpha(cutoff_hz: float, dt: float) -> float:
+    """First-order low-pass blend factor; cutoff <= 0 disables the filter."""
+    if cutoff_hz <= 0.0:
+        return 1.0
+    rc = 1.0 / (2.0 * math.pi * cutoff_hz)
+    return dt / (rc + dt)
+
+
+# --- shared attitude-error pieces ---------------------------------------------------------------
+
+
+def attitude_error(R_IB: Mat3, R_d: Mat3) -> Vec3:
+    """Eq. (22): e_R = ½ S⁻¹(R_dᵀR − RᵀR_d) [rad, ≈ angle·axis in Σ_B for small errors].
+
+    Sign: for R = R_d exp(S(θ)), e_R ≈ +θ (the body is rotated by +θ past the setpoint)."""
+    E = R_d.T @ R_IB
+    # frames.vee already takes the antisymmetric part: vee(E) = ½ S⁻¹(E − Eᵀ).
+    return vee(E)
+
+
+def yaw_weighted_setpoint(R_IB: Mat3, R_d: Mat3, yaw_weight: float) -> Mat3:
+    """PX4's tilt-priority setpoint: correct the full tilt, only ``yaw_weight`` ∈ [0, 1] of yaw.
+
+    R_red = rotation taking the current thrust axis z_B onto the desired one (shortest arc, in Σ_I)
+    applied to R_IB; the remainder R_redᵀR_d is a pure rotation about z_B by α; the returned setpoint
+    is R_red Rz(w α). ``yaw_weight = 1`` returns ``R_d`` (to rounding)."""
+    w = min(1.0, max(0.0, yaw_weight))
+    if w >= 1.0:
+        return R_d
+    z = R_IB[:, 2]
+    z_d = R_d[:, 2]
+    axis = np.cross(z, z_d)
+    s = float(np.linalg.norm(axis))
+    c = float(z @ z_d)
+    if s < 1e-9:
+        # Upside down: any axis ⊥ z works; take the body x axis.
+        R_red = R_IB if c > 0.0 else exp_so3(R_IB[:, 0] * math.pi) @ R_IB
+    else:
+        R_red = exp_so3(axis * (math.atan2(s, c) / s)) @ R_IB
+    R_mix = R_red.T @ R_d
+    alpha = math.atan2(float(R_mix[1, 0]), float(R_mix[0, 0]))
+    ca, sa = math.cos(w * alpha), math.sin(w * alpha)
+    Rz = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
+    R_out: Mat3 = R_red @ Rz
+    return R_out
+
+
+def _yaw_scaled_gain(k: Tuple3, yaw_weight: float) -> Vec3:
+    g = np.array(k, dtype=float)
+    if 1e-4 < yaw_weight < 1.0:
+        g[2] /= yaw_weight
+    return g
+
+
+def max_torque_B(hex_params: HexParams | None = None) -> Vec3:
+    """Full-scale body torque [N·m] of one unit of PX4 normalised torque, per axis (Σ_B).
+
+    Convention (documented, used for both directions of the conversion): around mid-thrust, a unit
+    roll (pitch) command drives every rotor ±T_max/2 in proportion to its lever arm sign, so
+    M_max,x = Σ|y_i|·T_max/2, M_max,y = Σ|x_i|·T_max/2, and M_max,z = n·k_yaw·T_max/2 (k_yaw =
+    yaw moment per thrust). For the default hex-X (L = 0.40 m, 20.6 N): (16.5, 14.3, 0.62) N·m.
+    PX4's allocator scales its effectiveness columns in a similar way; identify the real factor
+    (e.g. from a step response) before trusting stock gains in N·m."""
+    hp = hex_params or HexParams()
+    pos = hp.rotor_positions_B()
+    half = 0.5 * hp.max_thrust_per_rotor_N
+    return np.array(
+        [
+            float(np.abs(pos[:, 1]).sum()) * half,
+            float(np.abs(pos[:, 0]).sum()) * half,
+            hp.n_rotors * hp.yaw_moment_per_thrust_m * half,
+        ]
+    )
+
+
+# --- the paper's controller ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GeometricAttitudeParams:
+    """Gains of eqs. (22)–(25). Default gains suit the Table I hex-rotor (I ≈ diag(0.13, 0.13,
+    0.25) kg m² plus the arm): rate-loop crossover ≈ 15 rad/s, attitude P as PX4's MC_*_P."""
+
+    k_R: Tuple3 = (6.5, 6.5, 2.8)  # [1/s] attitude P, eq. (23)
+    k_p_omega: Tuple3 = (2.0, 2.0, 1.5)  # [N·m/(rad/s)] rate P, eq. (24)
+    k_d_omega: Tuple3 = (0.03, 0.03, 0.0)  # [N·m/(rad/s²)] rate D, eq. (24)
+    rate_max: Tuple3 = (math.radians(220.0), math.radians(220.0), math.radians(200.0))  # [rad/s]
+    torque_max_B: Tuple3 | None = None  # [N·m] per-axis clamp of the output; None = no clamp
+    yaw_weight: float = 0.4  # MC_YAW_WEIGHT
+    d_cutoff_hz: float = 30.0  # D-term low-pass (PX4 IMU_DGYRO_CUTOFF default)
+    compensation: bool = True  # apply ΔM of eq. (25)
+
+
+class GeometricAttitudeController:
+    """Eqs. (22)–(25): attitude P → rate PD − ΔM. Output torque in N·m, Σ_B.
+
+    Attributes after each ``update`` (for telemetry): ``omega_d_B``, ``e_R``, ``delta_M_B``."""
+
+    def __init__(self, params: GeometricAttitudeParams | None = None) -> None:
+        self.params = params or GeometricAttitudeParams()
+        p = self.params
+        self._k_R = _yaw_scaled_gain(p.k_R, p.yaw_weight)
+        self._k_p = np.array(p.k_p_omega, dtype=float)
+        self._k_d = np.array(p.k_d_omega, dtype=float)
+        self._rate_max = np.array(p.rate_max, dtype=float)
+        self._m_max = None if p.torque_max_B is None else np.array(p.torque_max_B, dtype=float)
+        self.omega_d_B: Vec3 = np.zeros(3)
+        self.e_R: Vec3 = np.zeros(3)
+        self.delta_M_B: Vec3 = np.zeros(3)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the derivative filter state (call on arming / mode change)."""
+        self._omega_prev: Vec3 | None = None
+        self._omega_dot_f: Vec3 = np.zeros(3)
+
+    def rate_setpoint(self, R_IB: Mat3, R_d: Mat3) -> Vec3:
+        """Eqs. (22)–(23) with yaw weighting and per-axis rate limits → ω_d [rad/s], Σ_B."""
+        R_sp = yaw_weighted_setpoint(R_IB, R_d, self.params.yaw_weight)
+        self.e_R = attitude_error(R_IB, R_sp)
+        w_d = -self._k_R * self.e_R  # eq. (23), erratum sign
+        np.clip(w_d, -self._rate_max, self._rate_max, out=w_d)
+        return w_d
+
+    def update(
+        self, R_IB: Mat3, R_d: Mat3, omega_B: Vec3, dt: float, r_oc_B: Vec3, F_d: float
+    ) -> Vec3:
+        """One inner-loop step → M_B [N·m] about O in Σ_B."""
+        R_IB = _rot("R_IB", R_IB)
+        R_d = _rot("R_d", R_d)
+        omega_B = _vec3("omega_B", omega_B)
+        r_oc_B = _vec3("r_oc_B", r_oc_B)
+        dt = _scalar("dt", dt, positive=True)
+        F_d = _scalar("F_d", F_d, nonneg=True)
+
+        w_d = self.rate_setpoint(R_IB, R_d)
+        self.omega_d_B = w_d
+        e_w = w_d - omega_B
+        if self._omega_prev is not None:
+            a = _lpf_alpha(self.params.d_cutoff_hz, dt)
+            self._omega_dot_f += a * ((omega_B - self._omega_prev) / dt - self._omega_dot_f)
+        self._omega_prev = omega_B.copy()
+        # eq. (24), D on measurement: ė_ω = ω̇_d − ω̇ ≈ −ω̇ between outer-loop updates.
+        M = self._k_p * e_w - self._k_d * self._omega_dot_f
+        if self.params.compensation:
+            # eq. (25): ΔM = r_OC × F_d e₃, subtracted to cancel +r_OC × F e₃ of eq. (5).
+            self.delta_M_B = np.cross(r_oc_B, F_d * E3)
+            M -= self.delta_M_B
+        else:
+            self.delta_M_B = np.zeros(3)
+        if self._m_max is not None:
+            np.clip(M, -self._m_max, self._m_max, out=M)
+        return M
+
+
+# --- stock PX4 ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Px4AttitudeParams:
+    """PX4 defaults (PARAMS.md): mc_att_control and mc_rate_control, normalised-torque gains."""
+
+    att_p: Tuple3 = (6.5, 6.5, 2.8)  # MC_ROLL_P, MC_PITCH_P, MC_YAW_P [1/s]
+    yaw_weight: float = 0.4  # MC_YAW_WEIGHT
+    rate_max: Tuple3 = (math.radians(220.0), math.radians(220.0), math.radians(200.0))
+    rate_p: Tuple3 = (0.15, 0.15, 0.2)  # MC_*RATE_P [1/(rad/s)]
+    rate_i: Tuple3 = (0.2, 0.2, 0.1)  # MC_*RATE_I [1/rad]
+    rate_d: Tuple3 = (0.003, 0.003, 0.0)  # MC_*RATE_D [1/(rad/s²)]
+    rate_ff: Tuple3 = (0.0, 0.0, 0.0)  # MC_*RATE_FF
+    int_lim: Tuple3 = (0.3, 0.3, 0.3)  # MC_RR_INT_LIM, MC_PR_INT_LIM, MC_YR_INT_LIM
+    d_cutoff_hz: float = 30.0  # IMU_DGYRO_CUTOFF
+    # Full-scale torque per unit normalised torque [N·m]; None = max_torque_B(HexParams()).
+    torque_scale_B: Tuple3 | None = None
+
+
+class Px4AttitudeController:
+    """Stock PX4 inner loop: quaternion attitude P → rate PID on normalised torque → N·m.
+
+    ``r_oc_B`` and ``F_d`` are accepted for signature compatibility and ignored (stock firmware has
+    no torque feed-forward); the rate integrator absorbs a static CoM torque slowly instead.
+    Attributes after ``update``: ``omega_d_B``, ``torque_norm`` (before the N·m conversion),
+    ``integrator`` (normalised), ``saturated`` (per axis)."""
+
+    def __init__(self, params: Px4AttitudeParams | None = None) -> None:
+        self.params = params or Px4AttitudeParams()
+        p = self.params
+        self._k_att = _yaw_scaled_gain(p.att_p, p.yaw_weight)
+        self._rate_max = np.array(p.rate_max, dtype=float)
+        self._kp = np.array(p.rate_p, dtype=float)
+        self._ki = np.array(p.rate_i, dtype=float)
+        self._kd = np.array(p.rate_d, dtype=float)
+        self._kff = np.array(p.rate_ff, dtype=float)
+        self._ilim = np.array(p.int_lim, dtype=float)
+        self._scale = (
+            max_torque_B() if p.torque_scale_B is None else np.array(p.torque_scale_B, dtype=float)
+        )
+        self.omega_d_B: Vec3 = np.zeros(3)
+        self.torque_norm: Vec3 = np.zeros(3)
+        self.saturated = np.zeros(3, dtype=bool)
+        self.reset()
+
+    def reset(self) -> None:
+        """Zero the rate integrator and the D filter (PX4 does this while landed)."""
+        self.integrator: Vec3 = np.zeros(3)
+        self._omega_prev: Vec3 | None = None
+        self._omega_dot_f: Vec3 = np.zeros(3)
+
+    def rate_setpoint(self, R_IB: Mat3, R_d: Mat3) -> Vec3:
+        """mc_att_control: q_e = q⁻¹ ⊗ q_sp, ω_d = K ⊙ 2·sign(q_e,w)·vec(q_e), limited per axis."""
+        R_sp = yaw_weighted_setpoint(R_IB, R_d, self.params.yaw_weight)
+        q = rot_to_quat(R_IB)
+        q_inv = np.array([q[0], -q[1], -q[2], -q[3]])
+        q_e = quat_mul(q_inv, rot_to_quat(R_sp))
+        e = 2.0 * q_e[1:] if q_e[0] >= 0.0 else -2.0 * q_e[1:]
+        w_d = self._k_att * e
+        np.clip(w_d, -self._rate_max, self._rate_max, out=w_d)
+        return w_d
+
+    def update(
+        self, R_IB: Mat3, R_d: Mat3, omega_B: Vec3, dt: float, r_oc_B: Vec3, F_d: float
+    ) -> Vec3:
+        """One inner-loop step → M_B [N·m] in Σ_B (normalised torque × ``torque_scale_B``)."""
+        R_IB = _rot("R_IB", R_IB)
+        R_d = _rot("R_d", R_d)
+        omega_B = _vec3("omega_B", omega_B)
+        _vec3("r_oc_B", r_oc_B)  # validated, then ignored (stock PX4)
+        dt = _scalar("dt", dt, positive=True)
+        _scalar("F_d", F_d, nonneg=True)
+
+        w_d = self.rate_setpoint(R_IB, R_d)
+        self.omega_d_B = w_d
+        e = w_d - omega_B
+        if self._omega_prev is not None:
+            a = _lpf_alpha(self.params.d_cutoff_hz, dt)
+            self._omega_dot_f += a * ((omega_B - self._omega_prev) / dt - self._omega_dot_f)
+        self._omega_prev = omega_B.copy()
+
+        u = self._kp * e + self.integrator - self._kd * self._omega_dot_f + self._kff * w_d
+        sat_hi = u > 1.0
+        sat_lo = u < -1.0
+        self.saturated = sat_hi | sat_lo
+        np.clip(u, -1.0, 1.0, out=u)
+        self.torque_norm = u
+
+        # mc_rate_control integrator: reduced for large errors (factor 1 − (e/400°/s)²), frozen in
+        # the direction of output saturation, clamped to the integrator limit.
+        e_lim = math.radians(400.0)
+        i_factor = np.clip(1.0 - (e / e_lim) ** 2, 0.0, 1.0)
+        inc = i_factor * self._ki * e * dt
+        inc[(sat_hi & (inc > 0.0)) | (sat_lo & (inc < 0.0))] = 0.0
+        self.integrator = np.clip(self.integrator + inc, -self._ilim, self._ilim)
+        return u * self._scale
