@@ -1,0 +1,605 @@
+"""Vehicle state estimator: error-state EKF over IMU + mocap pose, with latency compensation.
+
+Nominal state (Σ_I NED, Σ_B FRD): position ``p_I`` [m], velocity ``v_I`` [m/s], attitude ``q_IB``
+(w, x, y, z; rotates Σ_B into Σ_I), accelerometer bias ``b_a`` [m/s²] and gyro bias ``b_g``
+[rad/s] (both Σ_B). The error state is 15-dimensional, ``[δp, δv, δθ, δb_a, δb_g]`` with the
+attitude error in the body frame (``R_true = R_nom Exp(δθ)``), as in the usual ESKF and PX4 EKF2.
+
+IMU model: ``acc_B = R_IBᵀ (a_I − g e₃) + b_a + n_a`` (specific force, ≈ (0, 0, −g) at rest level),
+``gyro_B = ω_B + b_g + n_g``.
+
+Without IMU (the first end-to-end path may only have mocap), the estimator runs a constant-velocity
+/ constant-body-rate model, error state ``[δp, δv, δθ, δω_B]`` (12), driven by white acceleration
+and angular acceleration noise. It switches to the inertial model on the first IMU sample and back
+when the IMU goes silent for ``imu_timeout_s``.
+
+Latency compensation: every sample carries its capture time on the NUC clock. The estimator keeps
+a short log (``horizon_s``) of events (IMU samples and poses) with the filter state after each;
+a pose captured in the past is inserted at its capture time and the events after it are replayed,
+so the current state is what it would have been had the pose arrived without delay. IMU samples
+are linearly interpolated between samples during propagation (the state between two IMU samples
+is recomputed when the later one arrives).
+
+Rejected samples (NaN/Inf, wrong shape, non-unit quaternion, time going backwards, older than the
+log, duplicate, innovation gate) leave the state untouched; the reason is returned and counted.
+"""
+
+from __future__ import annotations
+
+import bisect
+import enum
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from bridge.core.frames import quat_mul, quat_to_rot, skew
+from bridge.core.params import G0
+from bridge.errors import InvalidInputError
+from bridge.types import ImuSample, RigidBodyPose
+
+F64 = NDArray[np.float64]
+
+_I3 = np.eye(3)
+_G_I = np.array([0.0, 0.0, G0])  # gravity in NED [m/s²]
+
+
+# --- shared result types (also used by the target estimator) ----------------------------------
+
+
+class Reject(enum.Enum):
+    """Why a sample was not used."""
+
+    NON_FINITE = "non_finite"  # NaN or Inf in a value or a time
+    BAD_SHAPE = "bad_shape"
+    BAD_QUATERNION = "bad_quaternion"  # norm far from 1
+    TIME_BACKWARDS = "time_backwards"  # older than the newest sample of the same stream
+    TOO_OLD = "too_old"  # older than the latency-compensation log
+    DUPLICATE = "duplicate"  # same capture time as a sample already fused
+    INNOVATION_GATE = "innovation_gate"  # normalised innovation squared above the gate
+    NOT_INITIALISED = "not_initialised"
+    TRACKING_LOST = "tracking_lost"  # the mocap flagged the rigid body as not tracked
+
+
+@dataclass(frozen=True, slots=True)
+class FusionResult:
+    """Outcome of offering one sample to an estimator. ``nis``: normalised innovation squared."""
+
+    accepted: bool
+    reason: Reject | None = None
+    nis: float = math.nan
+
+    def __bool__(self) -> bool:
+        return self.accepted
+
+
+class SampleRejected(InvalidInputError):
+    """Raised (by the ``*_or_raise`` helpers and :meth:`VehicleEstimator.state_at`) for a sample
+    or a query the estimator cannot use; ``reason`` says why."""
+
+    def __init__(self, reason: Reject, detail: str = "") -> None:
+        super().__init__(f"{reason.value}: {detail}" if detail else reason.value)
+        self.reason = reason
+
+
+def _vec(x: ArrayLike, n: int) -> F64 | Reject:
+    a = np.asarray(x, dtype=float)
+    if a.shape != (n,):
+        return Reject.BAD_SHAPE
+    if not np.all(np.isfinite(a)):
+        return Reject.NON_FINITE
+    return a
+
+
+def check_pose(p_I: ArrayLike, q_IB: ArrayLike, t: float) -> tuple[F64, F64] | Reject:
+    """Validate a pose sample; returns (p_I, unit q_IB with w ≥ 0) or the reason to reject it."""
+    if not math.isfinite(t):
+        return Reject.NON_FINITE
+    p = _vec(p_I, 3)
+    if isinstance(p, Reject):
+        return p
+    q = _vec(q_IB, 4)
+    if isinstance(q, Reject):
+        return q
+    n = float(np.linalg.norm(q))
+    if abs(n - 1.0) > 1e-2:  # a wire or frame bug, not rounding
+        return Reject.BAD_QUATERNION
+    q = q / n
+    return p, (q if q[0] >= 0.0 else -q)
+
+
+# --- small SO(3) helpers ----------------------------------------------------------------------
+
+
+def quat_exp(th: F64) -> F64:
+    """Quaternion (w, x, y, z) of the rotation vector ``th`` [rad]."""
+    a = math.sqrt(float(th[0] * th[0] + th[1] * th[1] + th[2] * th[2]))
+    if a < 1e-12:
+        return np.array([1.0, 0.5 * th[0], 0.5 * th[1], 0.5 * th[2]])
+    s = math.sin(0.5 * a) / a
+    return np.array([math.cos(0.5 * a), s * th[0], s * th[1], s * th[2]])
+
+
+def quat_log(q: F64) -> F64:
+    """Rotation vector [rad] of a unit quaternion (w, x, y, z), shortest way round."""
+    if q[0] < 0.0:
+        q = -q
+    v = q[1:4]
+    s = math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+    if s < 1e-12:
+        return 2.0 * np.asarray(v, dtype=float)
+    return (2.0 * math.atan2(s, float(q[0])) / s) * np.asarray(v, dtype=float)
+
+
+def _rot_of_vec(th: F64) -> F64:
+    return quat_to_rot(quat_exp(th))
+
+
+def _normalise(q: F64) -> F64:
+    q = q / math.sqrt(float(q @ q))
+    return q if q[0] >= 0.0 else -q
+
+
+# --- configuration and state ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Noise model and buffer sizes. Sources: PX4 ekf2 ``module.yaml`` defaults, PARAMS.md."""
+
+    gyro_noise: float = 0.015  # [rad/s] EKF2_GYR_NOISE
+    acc_noise: float = 0.35  # [m/s²] EKF2_ACC_NOISE
+    gyro_bias_rw: float = 1.0e-3  # [rad/s²] EKF2_GYR_B_NOISE
+    acc_bias_rw: float = 3.0e-3  # [m/s³] EKF2_ACC_B_NOISE
+    # EKF2 adds (noise·dt)² per IMU step. We propagate over variable intervals (a pose splits an IMU
+    # step), so we use the equivalent density noise²·dt_imu per second: same at the nominal rate.
+    imu_dt_nominal_s: float = 0.004  # 250 Hz
+    # Mocap pose noise: OptiTrack Prime ±0.2–0.3 mm plus pivot calibration (estimate), rotation
+    # noise ~0.05–0.1° (PARAMS.md).
+    mocap_pos_std_m: float = 1.0e-3
+    mocap_att_std_rad: float = math.radians(0.1)
+    # Constant-velocity model (no IMU): white-noise densities (estimate: the grasp manoeuvres are
+    # gentle, ~1 m/s²; larger values track faster but double the velocity noise).
+    cv_acc_density: float = 1.0  # [m/s²/√Hz]
+    cv_angacc_density: float = 2.0  # [rad/s²/√Hz]
+    # Initial uncertainty (EKF2 init values for the biases).
+    init_vel_std: float = 1.0  # [m/s]
+    init_acc_bias_std: float = 0.2  # [m/s²]
+    init_gyro_bias_std: float = 0.1  # [rad/s]
+    init_rate_std: float = 1.0  # [rad/s] (CV model)
+    horizon_s: float = 0.25  # latency-compensation log length (EKF2_EV_DELAY ≤ 300 ms)
+    imu_timeout_s: float = 0.1  # no IMU for this long: fall back to the CV model
+    max_step_s: float = 0.01  # sub-step long propagation intervals
+    gate_nis: float = 200.0  # 6-dof NIS gate (χ²₆ 99.9 % is 22.5: loose against tuning errors)
+    reset_after_gated: int = 10  # consecutive gated poses: re-initialise on the measurement
+
+    def __post_init__(self) -> None:
+        for k, v in self.__dict__.items():
+            if isinstance(v, float | int) and not (math.isfinite(v) and v > 0):
+                raise InvalidInputError(f"EstimatorConfig.{k} must be finite and > 0, got {v!r}")
+
+
+class VehicleState(NamedTuple):
+    """Estimate at one time: NED position/velocity, attitude (w, x, y, z), FRD body rate."""
+
+    p_I: F64
+    v_I: F64
+    q_IB: F64
+    omega_B: F64
+
+
+@dataclass(slots=True)
+class _State:
+    t: float
+    p: F64
+    v: F64
+    q: F64
+    ba: F64  # inertial model
+    bg: F64  # inertial model
+    w: F64  # CV model: body rate [rad/s]
+    P: F64  # 15×15 (inertial) or 12×12 (CV)
+
+    def copy(self) -> _State:
+        return _State(self.t, self.p.copy(), self.v.copy(), self.q.copy(), self.ba.copy(),
+                      self.bg.copy(), self.w.copy(), self.P.copy())
+
+    @property
+    def inertial(self) -> bool:
+        return bool(self.P.shape[0] == 15)
+
+
+@dataclass(slots=True)
+class _Entry:
+    """One log event and the state right after it."""
+
+    t: float
+    kind: int  # _IMU or _POSE
+    z: tuple[F64, F64, F64] | None  # pose: (p, q, R diag)
+    s: _State
+
+
+_IMU = 0
+_POSE = 1
+_ATT = np.array([6, 7, 8])
+_POSE_IDX = np.array([0, 1, 2, 6, 7, 8])
+
+
+@dataclass
+class _ImuLog:
+    t: list[float] = field(default_factory=list)
+    acc: list[F64] = field(default_factory=list)
+    gyro: list[F64] = field(default_factory=list)
+
+    def at(self, t: float) -> tuple[F64, F64] | None:
+        """IMU value at ``t``: linear between samples, held after the last one."""
+        n = len(self.t)
+        if n == 0:
+            return None
+        i = bisect.bisect_right(self.t, t)
+        if i >= n:
+            return self.acc[-1], self.gyro[-1]
+        if i == 0:
+            return self.acc[0], self.gyro[0]
+        t0, t1 = self.t[i - 1], self.t[i]
+        a = (t - t0) / (t1 - t0)
+        return (
+            self.acc[i - 1] + a * (self.acc[i] - self.acc[i - 1]),
+            self.gyro[i - 1] + a * (self.gyro[i] - self.gyro[i - 1]),
+        )
+
+    def prune_before(self, t: float) -> None:
+        """Drop samples older than the last one at or before ``t`` (it is still needed)."""
+        i = bisect.bisect_right(self.t, t) - 1
+        if i > 0:
+            del self.t[:i], self.acc[:i], self.gyro[:i]
+
+
+class VehicleEstimator:
+    """ESKF over IMU + mocap pose with latency compensation (see the module docstring).
+
+    Pure: time comes in with every sample (``t_local`` on the NUC clock, seconds).
+    """
+
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        self.cfg = config or EstimatorConfig()
+        self.rejections: Counter[Reject] = Counter()
+        self.fused_poses = 0
+        self.resets = 0
+        self._log: list[_Entry] = []
+        self._imu = _ImuLog()
+        self._gated_in_row = 0
+        self._ba_keep = np.zeros(3)
+        self._bg_keep = np.zeros(3)
+
+    # --- public API ---------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget everything (state, logs); rejection counters are kept."""
+        self._log.clear()
+        self._imu = _ImuLog()
+        self._gated_in_row = 0
+        self._ba_keep = np.zeros(3)
+        self._bg_keep = np.zeros(3)
+        self.resets += 1
+
+    @property
+    def initialised(self) -> bool:
+        return bool(self._log)
+
+    @property
+    def inertial(self) -> bool:
+        """True while the IMU model runs (False: mocap-only constant-velocity model)."""
+        return bool(self._log) and self._log[-1].s.inertial
+
+    @property
+    def t_latest(self) -> float:
+        """Capture time of the newest event fused [s] (NaN before initialisation)."""
+        return self._log[-1].t if self._log else math.nan
+
+    def predict(self, imu: ImuSample) -> FusionResult:
+        """Offer one IMU sample (``imu.stamp.t_local`` is its capture time on the NUC clock)."""
+        t = float(imu.stamp.t_local)
+        acc = _vec(imu.acc_B, 3)
+        gyro = _vec(imu.gyro_B, 3)
+        bad = (Reject.NON_FINITE if not math.isfinite(t) else
+               acc if isinstance(acc, Reject) else gyro if isinstance(gyro, Reject) else None)
+        if bad is not None:
+            return self._reject(bad)
+        assert not isinstance(acc, Reject) and not isinstance(gyro, Reject)
+        imu_log = self._imu
+        if imu_log.t and t <= imu_log.t[-1]:
+            return self._reject(Reject.DUPLICATE if t == imu_log.t[-1] else Reject.TIME_BACKWARDS)
+        if self._log and t < self._log[0].t:
+            return self._reject(Reject.TOO_OLD)
+        t_prev = imu_log.t[-1] if imu_log.t else -math.inf
+        imu_log.t.append(t)
+        imu_log.acc.append(acc)
+        imu_log.gyro.append(gyro)
+        if not self._log:
+            imu_log.prune_before(t)
+            return FusionResult(True)
+        if not self._log[-1].s.inertial:
+            self._switch_model(inertial=True, t=t)
+            return FusionResult(True)
+        # The interval after the previous IMU sample is recomputed with the interpolated value.
+        k = self._last_index_at_or_before(max(t_prev, self._log[0].t))
+        self._replay(k, _Entry(t, _IMU, None, self._log[k].s))
+        self._prune()
+        return FusionResult(True)
+
+    def update_pose(
+        self,
+        p_I: ArrayLike,
+        q_IB: ArrayLike,
+        t_local: float,
+        *,
+        pos_std_m: float | None = None,
+        att_std_rad: float | None = None,
+    ) -> FusionResult:
+        """Fuse a mocap pose (NED position of O [m], attitude (w, x, y, z)) captured at ``t_local``.
+
+        ``t_local`` may lie in the past (up to ``horizon_s``): the pose is fused at that time and
+        the estimate brought back to the newest event.
+        """
+        t = float(t_local)
+        chk = check_pose(p_I, q_IB, t)
+        if isinstance(chk, Reject):
+            return self._reject(chk)
+        p, q = chk
+        sp = self.cfg.mocap_pos_std_m if pos_std_m is None else float(pos_std_m)
+        sa = self.cfg.mocap_att_std_rad if att_std_rad is None else float(att_std_rad)
+        if not (math.isfinite(sp) and math.isfinite(sa) and sp > 0 and sa > 0):
+            return self._reject(Reject.NON_FINITE)
+        rdiag = np.array([sp * sp] * 3 + [sa * sa] * 3)
+        if not self._log:
+            self._initialise(t, p, q, rdiag)
+            return FusionResult(True)
+        if t < self._log[0].t:
+            return self._reject(Reject.TOO_OLD)
+        use_imu = bool(self._imu.t) and t - self._imu.t[-1] <= self.cfg.imu_timeout_s
+        if self._log[-1].s.inertial and not use_imu and t > self._log[-1].t:
+            self._switch_model(inertial=False, t=self._log[-1].t)
+        k = self._last_index_at_or_before(t)
+        j = k
+        while j >= 0 and self._log[j].t == t:
+            if self._log[j].kind == _POSE:
+                return self._reject(Reject.DUPLICATE)
+            j -= 1
+        # Gate against the state propagated to the capture time, before touching the log.
+        s = self._log[k].s.copy()
+        self._propagate(s, t)
+        nis = self._nis(s, p, q, rdiag)
+        if nis > self.cfg.gate_nis:
+            self._gated_in_row += 1
+            if self._gated_in_row >= self.cfg.reset_after_gated and t >= self._log[-1].t:
+                self._reinitialise_at(t, p, q, rdiag)
+                return FusionResult(True, nis=nis)
+            return self._reject(Reject.INNOVATION_GATE, nis)
+        self._gated_in_row = 0
+        self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s))
+        self.fused_poses += 1
+        self._prune()
+        return FusionResult(True, nis=nis)
+
+    def update_rigid_body(self, pose: RigidBodyPose) -> FusionResult:
+        """:meth:`update_pose` from a driver sample (skipped if tracking is not valid)."""
+        if not pose.tracking_valid:
+            return self._reject(Reject.TRACKING_LOST)
+        return self.update_pose(pose.p_I, pose.q_IB, pose.stamp.t_local)
+
+    def state_at(self, t: float) -> VehicleState:
+        """Estimate at NUC time ``t`` [s]: propagated (nominal only) from the last event before it.
+
+        Raises :class:`SampleRejected` before initialisation or for ``t`` older than the log.
+        """
+        if not self._log:
+            raise SampleRejected(Reject.NOT_INITIALISED)
+        if not math.isfinite(t):
+            raise SampleRejected(Reject.NON_FINITE, f"t = {t!r}")
+        if t < self._log[0].t:
+            raise SampleRejected(Reject.TOO_OLD, f"t = {t} < {self._log[0].t}")
+        s = self._log[self._last_index_at_or_before(t)].s.copy()
+        self._propagate(s, t, with_cov=False)
+        if s.inertial:
+            u = self._imu.at(t)
+            w = (u[1] - s.bg) if u is not None else np.zeros(3)
+        else:
+            w = s.w.copy()
+        return VehicleState(s.p, s.v, s.q, w)
+
+    def covariance(self) -> F64:
+        """Error-state covariance after the newest event (15×15 inertial, 12×12 CV)."""
+        if not self._log:
+            raise SampleRejected(Reject.NOT_INITIALISED)
+        return self._log[-1].s.P.copy()
+
+    def biases(self) -> tuple[F64, F64]:
+        """(accelerometer bias [m/s²], gyro bias [rad/s]) in Σ_B (zeros in the CV model)."""
+        if not self._log:
+            raise SampleRejected(Reject.NOT_INITIALISED)
+        s = self._log[-1].s
+        return s.ba.copy(), s.bg.copy()
+
+    # --- internals ----------------------------------------------------------------------------
+
+    def _reject(self, reason: Reject, nis: float = math.nan) -> FusionResult:
+        self.rejections[reason] += 1
+        return FusionResult(False, reason, nis)
+
+    def _last_index_at_or_before(self, t: float) -> int:
+        lo, hi = 0, len(self._log)
+        while lo < hi:  # bisect on entry times
+            mid = (lo + hi) // 2
+            if self._log[mid].t <= t:
+                lo = mid + 1
+            else:
+                hi = mid
+        return max(lo - 1, 0)
+
+    def _initialise(self, t: float, p: F64, q: F64, rdiag: F64) -> None:
+        c = self.cfg
+        inertial = bool(self._imu.t) and t - self._imu.t[-1] <= c.imu_timeout_s
+        if inertial:
+            P = np.diag(np.concatenate([rdiag[:3], [c.init_vel_std**2] * 3, rdiag[3:],
+                                        [c.init_acc_bias_std**2] * 3,
+                                        [c.init_gyro_bias_std**2] * 3]))
+        else:
+            P = np.diag(np.concatenate([rdiag[:3], [c.init_vel_std**2] * 3, rdiag[3:],
+                                        [c.init_rate_std**2] * 3]))
+        s = _State(t, p.copy(), np.zeros(3), q.copy(), self._ba_keep.copy(),
+                   self._bg_keep.copy(), np.zeros(3), P)
+        self._log = [_Entry(t, _POSE, None, s)]
+        self._gated_in_row = 0
+
+    def _reinitialise_at(self, t: float, p: F64, q: F64, rdiag: F64) -> None:
+        self.resets += 1
+        self._initialise(t, p, q, rdiag)
+        self._imu.prune_before(t)
+
+    def _switch_model(self, *, inertial: bool, t: float) -> None:
+        """Restart the log with the other model, seeded from the current estimate at ``t``."""
+        c = self.cfg
+        last = self._log[-1].s.copy()
+        t = max(t, last.t)
+        self._propagate(last, t)
+        P9 = last.P[:9, :9]
+        if inertial:
+            P = np.zeros((15, 15))
+            P[:9, :9] = P9
+            P[9:12, 9:12] = np.eye(3) * c.init_acc_bias_std**2
+            P[12:15, 12:15] = np.eye(3) * c.init_gyro_bias_std**2
+            s = _State(t, last.p, last.v, last.q, self._ba_keep.copy(), self._bg_keep.copy(),
+                       np.zeros(3), P)
+        else:
+            self._ba_keep, self._bg_keep = last.ba.copy(), last.bg.copy()
+            u = self._imu.at(t)
+            w = (u[1] - last.bg) if u is not None else np.zeros(3)
+            P = np.zeros((12, 12))
+            P[:9, :9] = P9
+            P[9:12, 9:12] = np.eye(3) * c.init_rate_std**2
+            s = _State(t, last.p, last.v, last.q, last.ba, last.bg, w, P)
+        self._log = [_Entry(t, _IMU if inertial else _POSE, None, s)]
+
+    def _replay(self, k: int, new: _Entry) -> None:
+        """Keep log[:k+1], insert ``new`` in time order, recompute every state after log[k]."""
+        tail = self._log[k + 1:]
+        del self._log[k + 1:]
+        i = 0
+        while i < len(tail) and tail[i].t <= new.t:
+            i += 1
+        tail.insert(i, new)
+        s = self._log[k].s.copy()
+        for e in tail:
+            self._propagate(s, e.t)
+            if e.kind == _POSE and e.z is not None:
+                self._update(s, *e.z)
+            e.s = s.copy()
+            self._log.append(e)
+
+    def _prune(self) -> None:
+        t_keep = self._log[-1].t - self.cfg.horizon_s
+        i = self._last_index_at_or_before(t_keep)
+        if i > 0:
+            del self._log[:i]
+        self._imu.prune_before(self._log[0].t)
+
+    def _propagate(self, s: _State, t: float, with_cov: bool = True) -> None:
+        """Move ``s`` forward to time ``t`` (sub-stepped; IMU interpolated at mid-step)."""
+        while t - s.t > 1e-12:
+            dt = min(t - s.t, self.cfg.max_step_s)
+            if s.inertial:
+                u = self._imu.at(s.t + 0.5 * dt)
+                assert u is not None
+                self._step_inertial(s, dt, u[0], u[1], with_cov)
+            else:
+                self._step_cv(s, dt, with_cov)
+            s.t += dt
+
+    def _step_inertial(self, s: _State, dt: float, acc: F64, gyro: F64, with_cov: bool) -> None:
+        c = self.cfg
+        R = quat_to_rot(s.q)
+        a_B = acc - s.ba
+        w = gyro - s.bg
+        dq = quat_exp(w * dt)
+        # Attitude at mid-step for the velocity increment (second order in ω dt).
+        R_mid = R @ _rot_of_vec(0.5 * dt * w)
+        a_I = R_mid @ a_B + _G_I
+        s.p = s.p + s.v * dt + (0.5 * dt * dt) * a_I
+        s.v = s.v + a_I * dt
+        s.q = _normalise(quat_mul(s.q, dq))
+        if not with_cov:
+            return
+        F = np.eye(15)
+        F[0:3, 3:6] = _I3 * dt
+        F[3:6, 6:9] = -(R @ skew(a_B)) * dt
+        F[3:6, 9:12] = -R * dt
+        F[6:9, 6:9] = quat_to_rot(dq).T
+        F[6:9, 12:15] = -_I3 * dt
+        q_a = c.acc_noise**2 * c.imu_dt_nominal_s * dt
+        q_g = c.gyro_noise**2 * c.imu_dt_nominal_s * dt
+        Q = np.concatenate([[0.0] * 3, [q_a] * 3, [q_g] * 3, [c.acc_bias_rw**2 * dt] * 3,
+                            [c.gyro_bias_rw**2 * dt] * 3])
+        P = F @ s.P @ F.T
+        P[np.diag_indices(15)] += Q
+        s.P = 0.5 * (P + P.T)
+
+    def _step_cv(self, s: _State, dt: float, with_cov: bool) -> None:
+        c = self.cfg
+        dq = quat_exp(s.w * dt)
+        s.p = s.p + s.v * dt
+        s.q = _normalise(quat_mul(s.q, dq))
+        if not with_cov:
+            return
+        F = np.eye(12)
+        F[0:3, 3:6] = _I3 * dt
+        F[6:9, 6:9] = quat_to_rot(dq).T
+        F[6:9, 9:12] = _I3 * dt
+        P = F @ s.P @ F.T
+        # Discretised white-noise acceleration (position/velocity and angle/rate pairs).
+        for i0, qd in ((0, c.cv_acc_density**2), (6, c.cv_angacc_density**2)):
+            for j in range(3):
+                a, b = i0 + j, i0 + 3 + j
+                P[a, a] += qd * dt**3 / 3.0
+                P[a, b] += qd * dt**2 / 2.0
+                P[b, a] += qd * dt**2 / 2.0
+                P[b, b] += qd * dt
+        s.P = 0.5 * (P + P.T)
+
+    @staticmethod
+    def _residual(s: _State, p: F64, q: F64) -> F64:
+        return np.concatenate([p - s.p, quat_log(quat_mul(np.array([s.q[0], -s.q[1], -s.q[2],
+                                                                    -s.q[3]]), q))])
+
+    def _nis(self, s: _State, p: F64, q: F64, rdiag: F64) -> float:
+        r = self._residual(s, p, q)
+        S = s.P[np.ix_(_POSE_IDX, _POSE_IDX)] + np.diag(rdiag)
+        return float(r @ np.linalg.solve(S, r))
+
+    def _update(self, s: _State, p: F64, q: F64, rdiag: F64) -> None:
+        """Pose update: H selects δp and δθ; Joseph form keeps P symmetric PSD."""
+        n = s.P.shape[0]
+        r = self._residual(s, p, q)
+        PHt = s.P[:, _POSE_IDX]
+        S = PHt[_POSE_IDX, :] + np.diag(rdiag)
+        K = np.linalg.solve(S, PHt.T).T  # S is symmetric
+        dx = K @ r
+        IKH = np.eye(n)
+        IKH[:, _POSE_IDX] -= K
+        P = IKH @ s.P @ IKH.T + (K * rdiag) @ K.T
+        # Inject the error into the nominal state and reset (attitude block of the reset Jacobian).
+        s.p = s.p + dx[0:3]
+        s.v = s.v + dx[3:6]
+        dth = dx[6:9]
+        s.q = _normalise(quat_mul(s.q, quat_exp(dth)))
+        if n == 15:
+            s.ba = s.ba + dx[9:12]
+            s.bg = s.bg + dx[12:15]
+        else:
+            s.w = s.w + dx[9:12]
+        G = np.eye(n)
+        G[6:9, 6:9] -= 0.5 * skew(dth)
+        P = G @ P @ G.T
+        s.P = 0.5 * (P + P.T)

@@ -1,0 +1,243 @@
+"""Vehicle ESKF: convergence on a synthetic flight, latency compensation, biases, rejections,
+covariance properties. The synthetic IMU is derived analytically from the trajectory."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bridge.core import frames as fr
+from bridge.core.estimator import (
+    EstimatorConfig,
+    Reject,
+    SampleRejected,
+    VehicleEstimator,
+    quat_exp,
+    quat_log,
+)
+from bridge.core.params import G0
+from bridge.types import ImuSample, RigidBodyPose, Stamp
+
+G_I = np.array([0.0, 0.0, G0])
+
+
+def truth(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Circle (r = 1 m, 0.6 m/s) with a slow climb wave, yaw turning at 0.4 rad/s, and small
+    roll/pitch waves: returns p_I, v_I, a_I, R_IB, ω_B."""
+    r, w = 1.0, 0.6
+    p = np.array([r * math.cos(w * t), r * math.sin(w * t), -1.5 + 0.2 * math.sin(0.7 * t)])
+    v = np.array([-r * w * math.sin(w * t), r * w * math.cos(w * t), 0.14 * math.cos(0.7 * t)])
+    a = np.array([-r * w * w * math.cos(w * t), -r * w * w * math.sin(w * t),
+                  -0.098 * math.sin(0.7 * t)])
+
+    def R_of(tt: float) -> np.ndarray:
+        return fr.rot_zyx(0.1 * math.sin(1.1 * tt), 0.08 * math.cos(0.9 * tt), 0.4 * tt)
+
+    h = 1e-6
+    R = R_of(t)
+    Rdot = (R_of(t + h) - R_of(t - h)) / (2 * h)
+    return p, v, a, R, fr.vee(R.T @ Rdot)
+
+
+def imu_at(t, rng, ba=np.zeros(3), bg=np.zeros(3), sa=0.05, sg=0.003):
+    _, _, a, R, w = truth(t)
+    acc = R.T @ (a - G_I) + ba + rng.normal(0, sa, 3)
+    gyro = w + bg + rng.normal(0, sg, 3)
+    return ImuSample(Stamp(t, t), acc, gyro)
+
+
+def pose_at(t, rng, sp=5e-4, sa=math.radians(0.05)):
+    p, _, _, R, _ = truth(t)
+    q = fr.quat_mul(fr.rot_to_quat(R), quat_exp(rng.normal(0, sa, 3)))
+    return p + rng.normal(0, sp, 3), q
+
+
+def att_err(q, R):
+    return float(np.linalg.norm(quat_log(fr.quat_mul(fr.quat_conj(fr.rot_to_quat(R)), q))))
+
+
+def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, ba=np.zeros(3),
+        bg=np.zeros(3), use_imu=True, seed=1, t_eval_from=3.0):
+    """Feed events in arrival order; return the estimator and per-sample errors at 'now'."""
+    rng = np.random.default_rng(seed)
+    est = VehicleEstimator()
+    events = []
+    if use_imu:
+        events += [(k / imu_hz, 0, k / imu_hz) for k in range(int(duration * imu_hz))]
+    events += [(k / mocap_hz + delay, 1, k / mocap_hz) for k in range(int(duration * mocap_hz))]
+    events.sort()
+    errs = []
+    for t_arr, kind, t_cap in events:
+        if kind == 0:
+            assert est.predict(imu_at(t_cap, rng, ba, bg))
+        else:
+            p, q = pose_at(t_cap, rng)
+            res = est.update_pose(p, q, t_cap if compensate else t_arr)
+            assert res.accepted, res
+        if t_arr >= t_eval_from and est.initialised:
+            s = est.state_at(t_arr)
+            p_t, v_t, _, R_t, w_t = truth(t_arr)
+            errs.append((np.linalg.norm(s.p_I - p_t), np.linalg.norm(s.v_I - v_t),
+                         att_err(s.q_IB, R_t), np.linalg.norm(s.omega_B - w_t)))
+    return est, np.array(errs)
+
+
+def test_synthetic_imu_is_consistent():
+    # Integrating the synthetic specific force and gyro reproduces the trajectory (test of the test).
+    rng = np.random.default_rng(0)
+    est = VehicleEstimator()
+    p0, q0 = truth(0.0)[0], fr.rot_to_quat(truth(0.0)[3])
+    est.predict(imu_at(0.0, rng, sa=0, sg=0))
+    est.update_pose(p0, q0, 0.0)
+    est._log[-1].s.v = truth(0.0)[1].copy()
+    for k in range(1, 501):
+        est.predict(imu_at(k * 0.002, rng, sa=0, sg=0))
+    s = est.state_at(1.0)
+    p, v, _, R, _ = truth(1.0)
+    assert np.linalg.norm(s.p_I - p) < 1e-4
+    assert np.linalg.norm(s.v_I - v) < 1e-4
+    assert att_err(s.q_IB, R) < 1e-5
+
+
+def test_converges_on_circle_with_rotation():
+    est, e = run(8.0)
+    rms = np.sqrt((e**2).mean(axis=0))
+    print(f"ESKF rms errors p {rms[0]*1e3:.2f} mm, v {rms[1]*1e3:.1f} mm/s, "
+          f"att {math.degrees(rms[2]):.3f} deg, omega {rms[3]:.4f} rad/s")
+    assert est.inertial
+    assert rms[0] < 2e-3 and rms[1] < 0.03 and rms[2] < math.radians(0.2) and rms[3] < 0.02
+
+
+def test_latency_compensation_beats_naive_fusion():
+    _, comp = run(6.0, delay=0.015, compensate=True)
+    _, naive = run(6.0, delay=0.015, compensate=False)
+    rc = np.sqrt((comp**2).mean(axis=0))
+    rn = np.sqrt((naive**2).mean(axis=0))
+    print(f"15 ms delay: compensated p {rc[0]*1e3:.2f} mm att {math.degrees(rc[2]):.3f} deg; "
+          f"naive p {rn[0]*1e3:.2f} mm att {math.degrees(rn[2]):.3f} deg")
+    assert rc[0] < 2e-3 and rc[0] < 0.5 * rn[0]
+    assert rc[2] < 0.5 * rn[2]
+
+
+def test_bias_estimation_converges():
+    ba = np.array([0.15, -0.10, 0.12])
+    bg = np.array([0.02, -0.015, 0.01])
+    est, _ = run(20.0, ba=ba, bg=bg, imu_hz=200.0, mocap_hz=100.0)
+    eba, ebg = est.biases()
+    print(f"bias errors: acc {np.abs(eba - ba)} m/s², gyro {np.abs(ebg - bg)} rad/s")
+    assert np.all(np.abs(ebg - bg) < 2e-3)
+    assert np.all(np.abs(eba - ba) < 0.03)
+
+
+def test_mocap_only_constant_velocity_mode():
+    est, e = run(6.0, use_imu=False, delay=0.01)
+    rms = np.sqrt((e**2).mean(axis=0))
+    print(f"mocap-only rms p {rms[0]*1e3:.2f} mm v {rms[1]*1e3:.1f} mm/s omega {rms[3]:.3f}")
+    assert not est.inertial
+    assert rms[0] < 3e-3 and rms[1] < 0.07 and rms[3] < 0.15
+
+
+def test_switches_to_imu_and_back_on_timeout():
+    rng = np.random.default_rng(3)
+    est = VehicleEstimator()
+    for k in range(60):  # 0.5 s mocap only
+        est.update_pose(*pose_at(k / 120, rng), k / 120)
+    assert not est.inertial
+    t = 0.5
+    for k in range(250):  # 1 s with IMU at 250 Hz and mocap
+        t = 0.5 + k / 250
+        assert est.predict(imu_at(t, rng))
+        if k % 2 == 0:
+            assert est.update_pose(*pose_at(t, rng), t)
+    assert est.inertial
+    for k in range(1, 40):  # IMU goes silent
+        tk = t + k / 120
+        assert est.update_pose(*pose_at(tk, rng), tk)
+    assert not est.inertial
+    s = est.state_at(tk)
+    assert np.linalg.norm(s.p_I - truth(tk)[0]) < 5e-3
+
+
+def test_rejections_are_typed_and_counted():
+    rng = np.random.default_rng(4)
+    est = VehicleEstimator(EstimatorConfig(horizon_s=0.1))
+    with pytest.raises(SampleRejected) as ei:
+        est.state_at(0.0)
+    assert ei.value.reason is Reject.NOT_INITIALISED
+    for k in range(100):
+        est.predict(imu_at(k / 250, rng))
+        if k % 2 == 0:
+            est.update_pose(*pose_at(k / 250, rng), k / 250)
+    before = est.state_at(est.t_latest)
+    p, q = pose_at(0.3, rng)
+    bad = [
+        (est.predict(ImuSample(Stamp(1, 1), np.array([0, np.nan, 0]), np.zeros(3))),
+         Reject.NON_FINITE),
+        (est.predict(ImuSample(Stamp(0.2, 0.2), np.zeros(3), np.zeros(3))),
+         Reject.TIME_BACKWARDS),
+        (est.predict(imu_at(99 / 250, rng)), Reject.DUPLICATE),
+        (est.predict(ImuSample(Stamp(1, 1), np.zeros(2), np.zeros(3))), Reject.BAD_SHAPE),
+        (est.update_pose(p, q, math.inf), Reject.NON_FINITE),
+        (est.update_pose([0, 0, math.nan], q, 0.39), Reject.NON_FINITE),
+        (est.update_pose(p, 2 * q, 0.39), Reject.BAD_QUATERNION),
+        (est.update_pose(p, q, 0.2), Reject.TOO_OLD),
+        (est.update_pose(p, q, 98 / 250), Reject.DUPLICATE),
+        (est.update_pose(p + 1.0, q, 0.395), Reject.INNOVATION_GATE),
+        (est.update_rigid_body(RigidBodyPose("uav", Stamp(0.397, 0.397), p, q,
+                                             tracking_valid=False)), Reject.TRACKING_LOST),
+    ]
+    for res, reason in bad:
+        assert not res.accepted and res.reason is reason
+        assert not res
+    assert sum(est.rejections.values()) == len(bad)
+    assert est.rejections[Reject.NON_FINITE] == 3
+    after = est.state_at(est.t_latest)
+    for a, b in zip(before, after, strict=True):
+        assert np.array_equal(a, b)  # nothing was touched
+    with pytest.raises(SampleRejected):
+        est.state_at(0.0)
+
+
+def test_gated_outliers_then_reset_on_persistent_jump():
+    rng = np.random.default_rng(5)
+    est = VehicleEstimator()
+    for k in range(120):
+        est.update_pose(*pose_at(k / 120, rng), k / 120)
+    # The rigid body is re-defined 0.5 m away (persistent): after N gated samples, re-initialise.
+    for k in range(120, 140):
+        p, q = pose_at(k / 120, rng)
+        est.update_pose(p + 0.5, q, k / 120)
+    assert est.resets >= 1
+    assert np.linalg.norm(est.state_at(139 / 120).p_I - (truth(139 / 120)[0] + 0.5)) < 0.02
+
+
+finite = st.floats(-20, 20, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.tuples(st.integers(0, 2), st.lists(finite, min_size=6, max_size=6),
+                       st.floats(0.0005, 0.02), st.floats(0.0, 0.03)), min_size=5, max_size=60),
+    st.booleans(),
+)
+def test_covariance_stays_symmetric_psd(ops, with_imu):
+    est = VehicleEstimator()
+    rng = np.random.default_rng(0)
+    t = 0.0
+    est.update_pose(np.zeros(3), np.array([1.0, 0, 0, 0]), t)
+    for kind, xs, dt, lag in ops:
+        t += dt
+        if kind == 0 and with_imu:
+            est.predict(ImuSample(Stamp(t, t), np.array(xs[:3]) + [0, 0, -G0],
+                                  0.2 * np.array(xs[3:])))
+        else:
+            q = fr.quat_mul(np.array([1.0, 0, 0, 0]), quat_exp(rng.normal(0, 0.01, 3)))
+            est.update_pose(0.01 * np.array(xs[:3]), q, t - lag)
+        P = est.covariance()
+        assert np.all(np.isfinite(P))
+        assert np.allclose(P, P.T, atol=1e-12 * max(1.0, np.abs(P).max()))
+        assert np.linalg.eigvalsh(P).min() > -1e-9 * max(1.0, np.abs(P).max())
