@@ -1,0 +1,359 @@
+"""Reports from run logs: ``metrics.json`` and the paper's figures as PNG.
+
+``aerograsp plot LOG [--out DIR]`` regenerates a report from any run log. Figures: trajectories of
+vehicle and target (paper Fig. 8), tracking error ‖p_b − p_b,d‖ with the distance to Ω's boundary
+(Fig. 10), end-effector–target error (Fig. 11), the mission phases on the time axis; for the
+hover-swing experiment the position/attitude errors (Fig. 7) and Table III.
+
+``metrics.json`` keys (documented in the README):
+``outcome``, ``grasped``, ``grasp_time_s``, ``ee_error_at_grasp_m``, ``duration_s``,
+``tracking_error_m`` (``{x,y,z,norm}: {mean, std, max}`` over the airborne phases),
+``ee_error_m`` (same over REACH/GRASP), ``deadline_misses`` (``{vehicle, arm}``),
+``phases`` (list of ``{t, phase, reason}``), ``failsafes``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridge.app.telemetry import read_log
+
+AIRBORNE = {"approach", "track", "reach", "grasp", "pull_out", "retreat", "stow"}
+PHASE_COLORS = {
+    "takeoff": "#dddddd",
+    "approach": "#cce5ff",
+    "track": "#b3ffb3",
+    "reach": "#ffe0b3",
+    "grasp": "#ffb3b3",
+    "pull_out": "#e0b3ff",
+    "retreat": "#ffffb3",
+    "stow": "#eeeeee",
+    "land": "#d9d9d9",
+    "abort_land": "#ff9999",
+    "blind_descent": "#ff6666",
+    "hold": "#ffcc99",
+    "fc_control": "#ff3333",
+}
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"mean": math.nan, "std": math.nan, "max": math.nan, "var": math.nan}
+    return {
+        "mean": float(np.mean(x)),
+        "std": float(np.std(x)),
+        "max": float(np.max(x)),
+        "var": float(np.var(x)),
+    }
+
+
+def _arr(ticks: list[dict[str, Any]], key: str, width: int | None = None) -> np.ndarray:
+    out = []
+    for r in ticks:
+        v = r.get(key)
+        if v is None:
+            out.append([math.nan] * width if width else math.nan)
+        else:
+            out.append([math.nan if c is None else c for c in v] if width else v)
+    return np.asarray(out, dtype=float)
+
+
+def load(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]]]:
+    header: dict[str, Any] = {}
+    ticks: list[dict[str, Any]] = []
+    events: list[dict[str, Any]] = []
+    for rec in read_log(path):
+        kind = rec.get("kind")
+        if kind == "header":
+            header = rec
+        elif kind == "tick":
+            ticks.append(rec)
+        elif kind == "event":
+            events.append(rec)
+    return header, ticks, events
+
+
+def mission_metrics(
+    header: dict[str, Any], ticks: list[dict[str, Any]], events: list[dict[str, Any]]
+) -> dict[str, Any]:
+    t = _arr(ticks, "t")
+    phase = [r.get("phase", "") for r in ticks]
+    p_b, p_bd = _arr(ticks, "p_b_I", 3), _arr(ticks, "p_bd_I", 3)
+    ee = _arr(ticks, "ee_err_m")
+    air = np.array([ph in AIRBORNE for ph in phase], dtype=bool)
+    reach = np.array([ph in ("reach", "grasp") for ph in phase], dtype=bool)
+    err = p_b - p_bd
+    trk: dict[str, Any] = {}
+    for i, ax in enumerate("xyz"):
+        trk[ax] = _stats(np.abs(err[air, i])) if air.any() else _stats(np.array([]))
+    trk["norm"] = _stats(np.linalg.norm(err[air], axis=1)) if air.any() else _stats(np.array([]))
+    transitions = [e for e in events if e.get("what") == "transition"]
+    grasp_t = next((e["t"] for e in transitions if e.get("dst") == "pull_out"), None)
+    ee_at_grasp = None
+    if grasp_t is not None and t.size:
+        k = int(np.searchsorted(t, grasp_t))
+        before = [
+            j
+            for j in range(max(0, k - 50), min(k + 1, len(ticks)))
+            if phase[j] == "grasp" or phase[j] == "reach"
+        ]
+        if before:
+            ee_at_grasp = float(ee[before[-1]])
+    outcome = next((e.get("outcome") for e in reversed(events) if e.get("what") == "outcome"), "")
+    misses = ticks[-1].get("misses", {}) if ticks else {}
+    return {
+        "outcome": outcome or ("grasped" if grasp_t is not None else "incomplete"),
+        "grasped": grasp_t is not None,
+        "grasp_time_s": grasp_t,
+        "ee_error_at_grasp_m": ee_at_grasp,
+        "duration_s": float(t[-1] - t[0]) if t.size else 0.0,
+        "tracking_error_m": trk,
+        "ee_error_m": _stats(ee[reach]) if reach.any() else _stats(np.array([])),
+        "deadline_misses": misses,
+        "phases": [
+            {"t": e["t"], "phase": e.get("dst"), "reason": e.get("reason")} for e in transitions
+        ],
+        "failsafes": [e for e in events if e.get("what") == "failsafe"],
+        "scenario": header.get("scenario"),
+        "profile": header.get("profile"),
+        "seed": header.get("seed"),
+    }
+
+
+def _shade_phases(ax: Any, t: np.ndarray, phase: list[str]) -> None:
+    if not phase:
+        return
+    start = 0
+    for k in range(1, len(phase) + 1):
+        if k == len(phase) or phase[k] != phase[start]:
+            c = PHASE_COLORS.get(phase[start])
+            if c:
+                ax.axvspan(t[start], t[min(k, len(t) - 1)], color=c, alpha=0.5, lw=0)
+            start = k
+
+
+def plot_mission(ticks: list[dict[str, Any]], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    t = _arr(ticks, "t")
+    phase = [r.get("phase", "") for r in ticks]
+    p_b, p_t, p_bd = _arr(ticks, "p_b_I", 3), _arr(ticks, "p_t_I", 3), _arr(ticks, "p_bd_I", 3)
+    # Fig. 8: trajectories (x north, y east; plotted east right, north up)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    ax.plot(p_b[:, 1], p_b[:, 0], label="hex-rotor")
+    ax.plot(p_t[:, 1], p_t[:, 0], label="target")
+    for arr in (p_b, p_t):
+        ok = np.isfinite(arr[:, 0])
+        if ok.any():
+            first, last = np.argmax(ok), len(ok) - 1 - np.argmax(ok[::-1])
+            ax.plot(arr[first, 1], arr[first, 0], "g*", ms=12)
+            ax.plot(arr[last, 1], arr[last, 0], "gx", ms=10)
+    ax.set_xlabel("east y [m]")
+    ax.set_ylabel("north x [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend()
+    ax.set_title("Trajectories (Fig. 8): ★ start, × end")
+    files.append(out / "fig8_trajectories.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    # Fig. 10: tracking error and distance to Ω's boundary
+    fig, ax = plt.subplots(figsize=(8, 4))
+    _shade_phases(ax, t, phase)
+    ax.plot(t, np.linalg.norm(p_b - p_bd, axis=1), label="‖p_b − p_b,d‖ [m]")
+    ax.plot(t, _arr(ticks, "omega_dist_m"), label="distance to Ω boundary [m] (>0 inside)")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("t [s]")
+    ax.legend()
+    ax.set_title("Vehicle position error (Fig. 10); phases shaded")
+    files.append(out / "fig10_vehicle_error.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    # Fig. 11: end-effector – target error
+    fig, ax = plt.subplots(figsize=(8, 4))
+    _shade_phases(ax, t, phase)
+    ax.plot(t, _arr(ticks, "ee_err_m"), label="‖p_e − p_t‖ [m]")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("[m]")
+    ax.legend()
+    ax.set_title("End effector to target (Fig. 11)")
+    files.append(out / "fig11_ee_error.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    # phases timeline
+    fig, ax = plt.subplots(figsize=(8, 1.8))
+    names = list(dict.fromkeys(phase))
+    idx = [names.index(p) for p in phase]
+    ax.step(t, idx, where="post")
+    ax.set_yticks(range(len(names)), names, fontsize=7)
+    ax.set_xlabel("t [s]")
+    ax.set_title("Mission phases")
+    fig.tight_layout()
+    files.append(out / "phases.png")
+    fig.savefig(files[-1], dpi=110)
+    plt.close(fig)
+    return files
+
+
+def hover_swing_metrics(ticks: list[dict[str, Any]], t_switch: float) -> dict[str, Any]:
+    """Table III: mean and variance of |error| in x, y, z, φ, θ, ψ before/after the switch."""
+    t = _arr(ticks, "t")
+    e_p = _arr(ticks, "p_b_I", 3) - _arr(ticks, "p_bd_I", 3)
+    eul, eul_d = _arr(ticks, "euler", 3), _arr(ticks, "euler_d", 3)
+    e_a = np.arctan2(np.sin(eul - eul_d), np.cos(eul - eul_d))
+    err = np.concatenate([e_p, e_a], axis=1)
+    names = ["x", "y", "z", "phi", "theta", "psi"]
+    t0 = float(t[0]) if t.size else 0.0
+    halves = {"uncompensated": (t >= t0 + 1.0) & (t < t_switch), "compensated": t >= t_switch + 1.0}
+    out: dict[str, Any] = {}
+    for h, m in halves.items():
+        out[h] = (
+            {
+                n: {
+                    "mean": float(np.mean(np.abs(err[m, i]))),
+                    "var": float(np.var(np.abs(err[m, i]))),
+                }
+                for i, n in enumerate(names)
+            }
+            if m.any()
+            else {}
+        )
+    if out.get("uncompensated") and out.get("compensated"):
+        out["ratio_mean"] = {
+            n: out["compensated"][n]["mean"] / max(out["uncompensated"][n]["mean"], 1e-12)
+            for n in names
+        }
+    return out
+
+
+def plot_hover_swing(ticks: list[dict[str, Any]], t_switch: float, out: Path, tag: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = _arr(ticks, "t")
+    e_p = _arr(ticks, "p_b_I", 3) - _arr(ticks, "p_bd_I", 3)
+    eul, eul_d = _arr(ticks, "euler", 3), _arr(ticks, "euler_d", 3)
+    e_a = np.arctan2(np.sin(eul - eul_d), np.cos(eul - eul_d))
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for i, n in enumerate("xyz"):
+        axes[0].plot(t, e_p[:, i], label=n)
+    for i, n in enumerate(("φ", "θ", "ψ")):
+        axes[1].plot(t, e_a[:, i], label=n)
+    for ax in axes:
+        ax.axvline(t_switch, color="k", ls="--", lw=1)
+        ax.legend(loc="upper right")
+    axes[0].set_ylabel("position error [m]")
+    axes[1].set_ylabel("attitude error [rad]")
+    axes[1].set_xlabel("t [s]  (dashed: compensation on)")
+    axes[0].set_title(f"Hover with a swinging arm (Fig. 7), profile {tag}")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"fig7_hover_swing_{tag}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+PAPER_TABLE_III = {
+    "uncompensated": {
+        "x": 0.0431,
+        "y": 0.0478,
+        "z": 0.0272,
+        "phi": 0.0123,
+        "theta": 0.0126,
+        "psi": 0.0109,
+    },
+    "compensated": {
+        "x": 0.0233,
+        "y": 0.0231,
+        "z": 0.0137,
+        "phi": 0.0070,
+        "theta": 0.0062,
+        "psi": 0.0055,
+    },
+}
+
+
+def table_iii_markdown(results: dict[str, dict[str, Any]]) -> str:
+    """Table III next to the paper's: rows x..ψ, columns per profile (uncomp / comp / ratio)."""
+    names = ["x", "y", "z", "phi", "theta", "psi"]
+    head = "| error | paper uncomp. | paper comp. | paper ratio |"
+    sep = "|---|---|---|---|"
+    for prof in results:
+        head += f" {prof} uncomp. (var) | {prof} comp. (var) | {prof} ratio |"
+        sep += "---|---|---|"
+    lines = [head, sep]
+    for n in names:
+        pu, pc = PAPER_TABLE_III["uncompensated"][n], PAPER_TABLE_III["compensated"][n]
+        row = f"| {n} | {pu:.4f} | {pc:.4f} | {pc / pu:.2f} |"
+        for r in results.values():
+            u, c = r.get("uncompensated", {}).get(n), r.get("compensated", {}).get(n)
+            if u and c:
+                row += (
+                    f" {u['mean']:.4f} ({u['var'] * 1e3:.3f}e-3) | {c['mean']:.4f} ({c['var'] * 1e3:.3f}e-3)"
+                    f" | {c['mean'] / max(u['mean'], 1e-12):.2f} |"
+                )
+            else:
+                row += " – | – | – |"
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def metrics_table_markdown(m: dict[str, Any]) -> str:
+    trk = m["tracking_error_m"]
+    rows = [
+        ("outcome", m["outcome"]),
+        ("grasp time [s]", f"{m['grasp_time_s']:.2f}" if m["grasp_time_s"] is not None else "–"),
+        (
+            "EE error at grasp [m]",
+            f"{m['ee_error_at_grasp_m']:.4f}" if m["ee_error_at_grasp_m"] is not None else "–",
+        ),
+        ("duration [s]", f"{m['duration_s']:.1f}"),
+    ]
+    for ax in ("x", "y", "z", "norm"):
+        s = trk[ax]
+        rows.append(
+            (f"|e_{ax}| mean / std / max [m]", f"{s['mean']:.4f} / {s['std']:.4f} / {s['max']:.4f}")
+        )
+    rows.append(("deadline misses", json.dumps(m["deadline_misses"])))
+    return "\n".join(["| metric | value |", "|---|---|"] + [f"| {a} | {b} |" for a, b in rows])
+
+
+def make_report(log_path: str | Path, out_dir: str | Path) -> dict[str, Any]:
+    header, ticks, events = load(log_path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    m = mission_metrics(header, ticks, events)
+    if ticks:
+        plot_mission(ticks, out)
+    (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str))
+    (out / "metrics.md").write_text(metrics_table_markdown(m) + "\n")
+    return m
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(
+        prog="aerograsp plot", description="Plot a run log into a report folder."
+    )
+    ap.add_argument(
+        "log", help="run log (JSON Lines) written by `aerograsp run` or `aerograsp sim`"
+    )
+    ap.add_argument("--out", default=None, help="report folder (default: next to the log)")
+    a = ap.parse_args(argv)
+    out = Path(a.out) if a.out else Path(a.log).with_suffix("")
+    m = make_report(a.log, out)
+    print(metrics_table_markdown(m))
+    print(f"report: {out}")
+    return 0

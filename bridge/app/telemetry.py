@@ -1,0 +1,101 @@
+"""Run logs (JSON Lines) and live telemetry.
+
+One log file per run: a header line (``{"kind": "header", ...}`` with config and versions), then
+``{"kind": "tick", ...}`` records at the telemetry rate and ``{"kind": "event", ...}`` records
+for every phase transition, failsafe and vehicle event. The file replays and plots
+(``aerograsp plot``/``replay``) and is what the report is computed from.
+
+Live telemetry publishes the same records on Zenoh under ``<key_prefix>/<kind>`` as UTF-8 JSON
+(keys: ``aerograsp/telemetry/tick``, ``aerograsp/telemetry/event``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+Publisher = Callable[[str, bytes], None]
+
+
+def _clean(v: Any) -> Any:
+    """JSON-safe copy: arrays to lists, non-finite floats to None (JSON has no NaN)."""
+    if isinstance(v, np.ndarray):
+        return [_clean(x) for x in v.tolist()]
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.floating | float):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
+class RunLog:
+    """Append-only JSONL writer; flushes every ``flush_every`` records so a crash loses little."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        header: dict[str, Any],
+        flush_every: int = 20,
+        publish: Publisher | None = None,
+        key_prefix: str = "aerograsp/telemetry",
+    ) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f: IO[str] | None = self.path.open("w", encoding="utf-8")
+        self._n = 0
+        self._flush_every = flush_every
+        self._publish = publish
+        self._prefix = key_prefix
+        self.publish_errors = 0
+        self._write({"kind": "header", **header})
+
+    def _write(self, rec: dict[str, Any]) -> None:
+        if self._f is None:
+            return
+        line = json.dumps(_clean(rec), separators=(",", ":"))
+        self._f.write(line + "\n")
+        self._n += 1
+        if self._n % self._flush_every == 0:
+            self._f.flush()
+        if self._publish is not None and rec.get("kind") in ("tick", "event"):
+            try:
+                self._publish(f"{self._prefix}/{rec['kind']}", line.encode("utf-8"))
+            except Exception:  # telemetry must never take the control loops down
+                self.publish_errors += 1
+
+    def tick(self, **fields: Any) -> None:
+        self._write({"kind": "tick", **fields})
+
+    def event(self, t: float, what: str, **fields: Any) -> None:
+        self._write({"kind": "event", "t": t, "what": what, **fields})
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.flush()
+            self._f.close()
+            self._f = None
+
+
+def read_log(path: str | Path) -> Iterator[dict[str, Any]]:
+    """Records of a run log; a truncated last line (crash) is skipped, not fatal."""
+    with Path(path).open(encoding="utf-8") as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                yield json.loads(line)
+            except json.JSONDecodeError:
+                continue
