@@ -43,14 +43,16 @@ def truth(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.
     return p, v, a, R, fr.vee(R.T @ Rdot)
 
 
-def imu_at(t, rng, ba=np.zeros(3), bg=np.zeros(3), sa=0.05, sg=0.003):
+def imu_at(t, rng, ba=None, bg=None, sa=0.05, sg=0.003):
     _, _, a, R, w = truth(t)
+    ba = np.zeros(3) if ba is None else ba
+    bg = np.zeros(3) if bg is None else bg
     acc = R.T @ (a - G_I) + ba + rng.normal(0, sa, 3)
     gyro = w + bg + rng.normal(0, sg, 3)
     return ImuSample(Stamp(t, t), acc, gyro)
 
 
-def pose_at(t, rng, sp=5e-4, sa=math.radians(0.05)):
+def pose_at(t, rng, sp=5e-4, sa=8.7e-4):  # 0.05°
     p, _, _, R, _ = truth(t)
     q = fr.quat_mul(fr.rot_to_quat(R), quat_exp(rng.normal(0, sa, 3)))
     return p + rng.normal(0, sp, 3), q
@@ -60,8 +62,8 @@ def att_err(q, R):
     return float(np.linalg.norm(quat_log(fr.quat_mul(fr.quat_conj(fr.rot_to_quat(R)), q))))
 
 
-def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, ba=np.zeros(3),
-        bg=np.zeros(3), use_imu=True, seed=1, t_eval_from=3.0):
+def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, ba=None,
+        bg=None, use_imu=True, seed=1, t_eval_from=3.0):
     """Feed events in arrival order; return the estimator and per-sample errors at 'now'."""
     rng = np.random.default_rng(seed)
     est = VehicleEstimator()
@@ -232,7 +234,7 @@ def test_covariance_stays_symmetric_psd(ops, with_imu):
     for kind, xs, dt, lag in ops:
         t += dt
         if kind == 0 and with_imu:
-            est.predict(ImuSample(Stamp(t, t), np.array(xs[:3]) + [0, 0, -G0],
+            est.predict(ImuSample(Stamp(t, t), np.array(xs[:3]) + np.array([0, 0, -G0]),
                                   0.2 * np.array(xs[3:])))
         else:
             q = fr.quat_mul(np.array([1.0, 0, 0, 0]), quat_exp(rng.normal(0, 0.01, 3)))
