@@ -1,0 +1,510 @@
+"""MAVLink 2 transport and message helpers shared by the vehicle backends.
+
+Three pieces, each usable alone:
+
+* :class:`MavlinkLink` — an asyncio transport (UDP in/out, or a serial port) around pymavlink's
+  ``MAVLink`` codec. Reading is callback-driven (``loop.create_datagram_endpoint`` /
+  ``loop.add_reader``), so the event loop never blocks; writes are non-blocking ``sendto`` /
+  ``write``. It counts everything (sent, received, bad CRC, bad signature, sequence gaps).
+* Pure parsers ``*_from_msg`` from decoded messages (anything with the MAVLink field names as
+  attributes) to the typed samples of :mod:`bridge.types`.
+* :class:`RttTimesync` — a small TIMESYNC offset/drift estimator used until/unless
+  ``bridge.core.clock_sync.TimesyncEstimator`` is available.
+
+URL formats (``parse_url``):
+``udpin:HOST:PORT`` (listen; replies go to the last sender), ``udpout:HOST:PORT`` (send first),
+``serial:/dev/ttyACM0[:BAUD]`` or a bare device path ``/dev/ttyACM0`` (``baud`` argument).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import os
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from bridge.errors import ConfigError, LinkError
+from bridge.types import (
+    AttitudeSample,
+    BatterySample,
+    ImuSample,
+    LandedState,
+    LocalPositionSample,
+    Stamp,
+    VehicleStatus,
+)
+from drivers.vehicle import px4_modes
+
+log = logging.getLogger(__name__)
+
+MAV = mavlink2  # the dialect: enums and message classes (MAVLink "common", v2 framing)
+
+MAV_TYPE_GCS = 6
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+
+# SET_ATTITUDE_TARGET type_mask bits (MAVLink ATTITUDE_TARGET_TYPEMASK)
+IGNORE_ROLL_RATE = 1
+IGNORE_PITCH_RATE = 2
+IGNORE_YAW_RATE = 4
+IGNORE_THRUST = 64
+IGNORE_ATTITUDE = 128
+
+MAV_FRAME_LOCAL_FRD = 20
+UINT16_MAX = 0xFFFF
+
+
+# --- URLs -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LinkUrl:
+    kind: str  # "udpin" | "udpout" | "serial"
+    host: str = ""
+    port: int = 0
+    device: str = ""
+    baud: int = 921600
+
+
+def parse_url(url: str, baud: int = 921600) -> LinkUrl:
+    """Parse a connection URL (see module doc). Raises ConfigError on anything else."""
+    u = url.strip()
+    if u.startswith("/dev/") or u.startswith("COM"):
+        return LinkUrl("serial", device=u, baud=baud)
+    scheme, _, rest = u.partition(":")
+    rest = rest.lstrip("/")  # accept udpin://host:port as well
+    if scheme in ("udpin", "udpout", "udp"):
+        host, _, port_s = rest.rpartition(":")
+        try:
+            port = int(port_s)
+        except ValueError:
+            raise ConfigError(f"vehicle url {url!r}: port {port_s!r} is not a number") from None
+        if not host or not 0 <= port <= 65535:
+            raise ConfigError(f"vehicle url {url!r}: expected {scheme}:HOST:PORT")
+        return LinkUrl("udpout" if scheme == "udpout" else "udpin", host=host, port=port)
+    if scheme == "serial":
+        dev, _, b = rest.partition(":")
+        dev = "/" + dev if not dev.startswith("/") else dev
+        try:
+            b_val = int(b) if b else baud
+        except ValueError:
+            raise ConfigError(f"vehicle url {url!r}: baud {b!r} is not a number") from None
+        return LinkUrl("serial", device=dev, baud=b_val)
+    raise ConfigError(
+        f"vehicle url {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, serial:DEV[:BAUD] or /dev/..."
+    )
+
+
+# --- counters -------------------------------------------------------------------------------
+
+
+@dataclass
+class LinkCounters:
+    """Everything that crossed (or failed to cross) the link."""
+
+    tx_msgs: int = 0
+    tx_bytes: int = 0
+    tx_dropped: int = 0  # no peer yet / transport full or closed
+    rx_msgs: int = 0
+    rx_bytes: int = 0
+    rx_bad_crc: int = 0
+    rx_bad_signature: int = 0
+    rx_bad_data: int = 0  # garbage between frames, bad length/flags
+    rx_seq_lost: int = 0  # frames missing according to the sender's sequence numbers
+    rx_by_type: dict[str, int] = field(default_factory=dict)
+    tx_by_type: dict[str, int] = field(default_factory=dict)
+
+
+# --- transport ------------------------------------------------------------------------------
+
+
+class _Writer:
+    """File-like sink for pymavlink's ``MAVLink.send``."""
+
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def write(self, buf: bytes) -> None:
+        self._link._write(bytes(buf))
+
+
+class _Datagrams(asyncio.DatagramProtocol):
+    def __init__(self, link: MavlinkLink) -> None:
+        self._link = link
+
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        self._link._on_bytes(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable while the peer is not up yet: expected, not fatal.
+        log.debug("udp error: %s", exc)
+
+
+class MavlinkLink:
+    """MAVLink 2 over UDP or serial, callback-driven on the running loop.
+
+    ``on_message(msg, t_rx)`` is called on the loop for every good frame, with ``t_rx`` the NUC
+    time of reception (``clock_now()``). Frames from our own (system, component) are ignored.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        on_message: Callable[[Any, float], None],
+        clock_now: Callable[[], float],
+        *,
+        baud: int = 921600,
+        source_system: int = 1,
+        source_component: int = 191,  # MAV_COMP_ID_ONBOARD_COMPUTER
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        allow_unsigned: bool = False,
+    ) -> None:
+        self.url = parse_url(url, baud)
+        self._on_message = on_message
+        self._now = clock_now
+        self.counters = LinkCounters()
+        self.mav = mavlink2.MAVLink(_Writer(self), srcSystem=source_system,
+                                    srcComponent=source_component)
+        self.mav.robust_parsing = True  # bad frames come back as MAVLink_bad_data: count, resync
+        if signing_key is not None:
+            self._setup_signing(signing_key, signing_link_id, allow_unsigned)
+        self._transport: asyncio.DatagramTransport | None = None
+        self._serial: Any = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._peer: tuple[str, int] | None = None
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self.local_address: tuple[str, int] | None = None
+
+    # -- signing ---------------------------------------------------------------------------
+    def _setup_signing(self, key: bytes, link_id: int, allow_unsigned: bool) -> None:
+        """MAVLink 2 signing, as pymavlink's ``mavfile.setup_signing`` does it."""
+        if len(key) != 32:
+            raise ConfigError(f"MAVLink signing key must be 32 bytes, got {len(key)}")
+        s = self.mav.signing
+        s.secret_key = key
+        s.sign_outgoing = True
+        s.link_id = link_id
+        # 10 µs units since 2015-01-01 (MAVLink signing spec); must never go backward.
+        import time
+
+        s.timestamp = int(max(time.time() - 1420070400, 0) * 100_000)
+        s.allow_unsigned_callback = (lambda _mav, _msgid: True) if allow_unsigned else None
+
+    # -- lifecycle -------------------------------------------------------------------------
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        u = self.url
+        try:
+            if u.kind == "udpin":
+                tr, _ = await loop.create_datagram_endpoint(
+                    lambda: _Datagrams(self), local_addr=(u.host, u.port))
+                self._transport = tr
+            elif u.kind == "udpout":
+                self._peer = (u.host, u.port)
+                tr, _ = await loop.create_datagram_endpoint(
+                    lambda: _Datagrams(self), local_addr=(u.host, 0))
+                self._transport = tr
+            else:
+                self._open_serial(loop)
+        except OSError as e:
+            raise LinkError(f"cannot open MAVLink link {u}: {e}") from e
+        if self._transport is not None:
+            self.local_address = self._transport.get_extra_info("sockname")[:2]
+
+    def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
+        import serial  # pyserial
+
+        try:
+            self._serial = serial.Serial(self.url.device, self.url.baud, timeout=0,
+                                         write_timeout=0)
+        except (serial.SerialException, ValueError) as e:
+            raise LinkError(f"cannot open serial port {self.url.device}: {e}") from e
+        loop.add_reader(self._serial.fileno(), self._on_serial_readable)
+
+    def _on_serial_readable(self) -> None:
+        try:
+            data = os.read(self._serial.fileno(), 4096)
+        except BlockingIOError:
+            return
+        except OSError as e:
+            log.warning("serial read failed: %s", e)
+            return
+        if data:
+            self._on_bytes(data, None)
+
+    async def close(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._serial is not None:
+            if self._loop is not None:
+                with contextlib.suppress(Exception):
+                    self._loop.remove_reader(self._serial.fileno())
+            with contextlib.suppress(Exception):
+                self._serial.close()
+            self._serial = None
+
+    @property
+    def is_open(self) -> bool:
+        return self._transport is not None or self._serial is not None
+
+    @property
+    def peer(self) -> tuple[str, int] | None:
+        return self._peer
+
+    # -- tx ----------------------------------------------------------------------------------
+    def send(self, msg: Any) -> bool:
+        """Pack (sequence number, signature) and send. False when it could not go out."""
+        before = self.counters.tx_dropped
+        self.mav.send(msg)
+        ok = self.counters.tx_dropped == before
+        if ok:
+            name = msg.get_type()
+            self.counters.tx_by_type[name] = self.counters.tx_by_type.get(name, 0) + 1
+        return ok
+
+    def _write(self, buf: bytes) -> None:
+        c = self.counters
+        if self._transport is not None:
+            if self._peer is None:
+                c.tx_dropped += 1  # udpin: nobody has talked to us yet
+                return
+            self._transport.sendto(buf, self._peer)
+        elif self._serial is not None:
+            try:
+                n = os.write(self._serial.fileno(), buf)
+            except (BlockingIOError, OSError):
+                c.tx_dropped += 1
+                return
+            if n < len(buf):  # never block the loop: a partial frame is resynced by the peer
+                c.tx_dropped += 1
+                return
+        else:
+            c.tx_dropped += 1
+            return
+        c.tx_msgs += 1
+        c.tx_bytes += len(buf)
+
+    # -- rx ----------------------------------------------------------------------------------
+    def _on_bytes(self, data: bytes, addr: tuple[str | Any, int] | None) -> None:
+        t_rx = self._now()
+        c = self.counters
+        c.rx_bytes += len(data)
+        try:
+            msgs = self.mav.parse_buffer(data)
+        except mavlink2.MAVError as e:  # robust parsing should not raise; be safe anyway
+            c.rx_bad_data += 1
+            log.debug("mavlink parse error: %s", e)
+            return
+        if not msgs:
+            return
+        for m in msgs:
+            if isinstance(m, mavlink2.MAVLink_bad_data):
+                reason = str(getattr(m, "reason", "")).lower()
+                if "crc" in reason:
+                    c.rx_bad_crc += 1
+                elif "signature" in reason:
+                    c.rx_bad_signature += 1
+                else:
+                    c.rx_bad_data += 1
+                continue
+            src = (m.get_srcSystem(), m.get_srcComponent())
+            if src == (self.mav.srcSystem, self.mav.srcComponent):
+                continue  # our own echo (e.g. a router)
+            if addr is not None and self.url.kind == "udpin":
+                self._peer = (str(addr[0]), int(addr[1]))
+            seq = m.get_seq()
+            last = self._last_seq.get(src)
+            if last is not None:
+                gap = (seq - last - 1) & 0xFF
+                if gap < 128:  # a large jump is a restarted sender, not 200 lost frames
+                    c.rx_seq_lost += gap
+            self._last_seq[src] = seq
+            c.rx_msgs += 1
+            name = m.get_type()
+            c.rx_by_type[name] = c.rx_by_type.get(name, 0) + 1
+            try:
+                self._on_message(m, t_rx)
+            except Exception:  # a consumer bug must not kill the reader
+                log.exception("handler failed on %s", name)
+
+
+# --- time sync ------------------------------------------------------------------------------
+
+
+class RttTimesync:
+    """Offset (and drift) of a remote clock from TIMESYNC round trips.
+
+    Each exchange gives ``t_remote`` (the FC's ``tc1``) bracketed by our send and receive times;
+    assuming a symmetric path, ``t_remote ≈ t_fc((t_tx + t_rx)/2)``. We keep the last ``window``
+    samples, drop those whose round trip is well above the best recent one (queued behind other
+    traffic), and fit ``t_remote = a + (1 + d) t_local`` by least squares.
+    """
+
+    def __init__(self, window: int = 32, rtt_max: float = 0.05) -> None:
+        self._samples: deque[tuple[float, float, float]] = deque(maxlen=window)
+        self.rtt_max = rtt_max
+        self._a = math.nan
+        self._d = 0.0
+        self._t0 = 0.0
+        self.n_accepted = 0
+        self.n_rejected = 0
+        self.last_rtt = math.nan
+
+    @property
+    def synced(self) -> bool:
+        return math.isfinite(self._a)
+
+    def update(self, t_tx_local: float, t_remote: float, t_rx_local: float) -> bool:
+        rtt = t_rx_local - t_tx_local
+        self.last_rtt = rtt
+        if not (math.isfinite(rtt) and 0.0 <= rtt <= self.rtt_max and math.isfinite(t_remote)):
+            self.n_rejected += 1
+            return False
+        best = min((s[2] for s in self._samples), default=rtt)
+        if len(self._samples) >= 4 and rtt > 3.0 * best + 2e-3:
+            self.n_rejected += 1
+            return False
+        t_mid = 0.5 * (t_tx_local + t_rx_local)
+        # A jump of the remote clock (FC reboot) invalidates the history.
+        if self.synced and abs(self.to_remote(t_mid) - t_remote) > 0.5:
+            self._samples.clear()
+        self._samples.append((t_mid, t_remote, rtt))
+        self.n_accepted += 1
+        self._fit()
+        return True
+
+    def _fit(self) -> None:
+        arr = np.asarray(self._samples)
+        tl, tr = arr[:, 0], arr[:, 1]
+        self._t0 = float(tl[-1])
+        x = tl - self._t0
+        y = tr - tl
+        if len(arr) >= 8 and float(np.ptp(x)) > 1.0:
+            d, a = np.polyfit(x, y, 1)
+            self._d, self._a = float(d), float(a)
+        else:
+            self._d, self._a = 0.0, float(np.median(y))
+
+    @property
+    def offset(self) -> float:
+        """t_remote − t_local [s] now-ish (at the newest sample)."""
+        return self._a
+
+    @property
+    def drift(self) -> float:
+        return self._d
+
+    def to_remote(self, t_local: float) -> float:
+        return t_local + self._a + self._d * (t_local - self._t0)
+
+    def to_local(self, t_remote: float) -> float:
+        # invert t_r = t_l + a + d (t_l - t0)
+        return (t_remote - self._a + self._d * self._t0) / (1.0 + self._d)
+
+
+# --- parsers (sans-IO) ----------------------------------------------------------------------
+
+
+def heartbeat_is_autopilot(msg: Any) -> bool:
+    return int(msg.type) != MAV_TYPE_GCS and int(msg.autopilot) != MAV_AUTOPILOT_INVALID
+
+
+def status_from_heartbeat(msg: Any, stamp: Stamp, landed: LandedState) -> VehicleStatus:
+    armed = bool(int(msg.base_mode) & px4_modes.MAV_MODE_FLAG_SAFETY_ARMED)
+    return VehicleStatus(stamp=stamp, armed=armed, mode=px4_modes.decode(int(msg.custom_mode)),
+                         landed=landed, system_status=int(msg.system_status))
+
+
+def landed_from_extended_sys_state(msg: Any) -> LandedState:
+    try:
+        return LandedState(int(msg.landed_state))
+    except ValueError:
+        return LandedState.UNDEFINED
+
+
+def attitude_from_msg(msg: Any, stamp: Stamp) -> AttitudeSample | None:
+    """ATTITUDE_QUATERNION → AttitudeSample. q is (w, x, y, z) on the wire too (q1 = w)."""
+    q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
+    w = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+    n = float(np.linalg.norm(q))
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(w))) or n < 0.5:
+        return None
+    return AttitudeSample(stamp=stamp, q_IB=q / n, omega_B=w)
+
+
+def imu_from_msg(msg: Any, stamp: Stamp) -> ImuSample | None:
+    acc = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float)
+    gyro = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=float)
+    if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro))):
+        return None
+    return ImuSample(stamp=stamp, acc_B=acc, gyro_B=gyro)
+
+
+def local_position_from_msg(msg: Any, stamp: Stamp) -> LocalPositionSample | None:
+    p = np.array([msg.x, msg.y, msg.z], dtype=float)
+    v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        return None
+    return LocalPositionSample(stamp=stamp, p_I=p, v_I=v)
+
+
+def battery_from_sys_status(msg: Any, stamp: Stamp) -> BatterySample:
+    v = msg.voltage_battery / 1000.0 if msg.voltage_battery != UINT16_MAX else math.nan
+    i = msg.current_battery / 100.0 if msg.current_battery >= 0 else math.nan
+    r = msg.battery_remaining / 100.0 if msg.battery_remaining >= 0 else math.nan
+    return BatterySample(stamp=stamp, voltage_V=v, current_A=i, remaining=r)
+
+
+def battery_from_battery_status(msg: Any, stamp: Stamp) -> BatterySample:
+    cells = [c for c in msg.voltages if c != UINT16_MAX]
+    ext = [c for c in (getattr(msg, "voltages_ext", None) or []) if c not in (0, UINT16_MAX)]
+    v = sum(cells + ext) / 1000.0 if cells else math.nan
+    i = msg.current_battery / 100.0 if msg.current_battery >= 0 else math.nan
+    r = msg.battery_remaining / 100.0 if msg.battery_remaining >= 0 else math.nan
+    return BatterySample(stamp=stamp, voltage_V=v, current_A=i, remaining=r)
+
+
+def statustext_str(msg: Any) -> str:
+    t = msg.text
+    if isinstance(t, bytes | bytearray):
+        t = bytes(t).split(b"\0", 1)[0].decode("utf-8", "replace")
+    return str(t).rstrip("\0")
+
+
+def vision_covariance_ut21(pos_var: float, ang_var: float) -> list[float]:
+    """Upper-triangular 6×6 (x, y, z, roll, pitch, yaw) row-major: diagonal at 0,6,11,15,18,20."""
+    cov = [0.0] * 21
+    for k, idx in enumerate((0, 6, 11, 15, 18, 20)):
+        cov[idx] = pos_var if k < 3 else ang_var
+    return cov
+
+
+def quat_to_euler_zyx(q: Any) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) [rad] of a (w, x, y, z) quaternion, Z-Y-X convention (eq. 1)."""
+    w, x, y, z = (float(v) for v in q)
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
+    pitch = math.asin(s)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def command_name(cmd: int) -> str:
+    e = mavlink2.enums.get("MAV_CMD", {}).get(cmd)
+    return e.name if e is not None else str(cmd)
+
+
+def result_name(res: int) -> str:
+    e = mavlink2.enums.get("MAV_RESULT", {}).get(res)
+    return e.name if e is not None else str(res)

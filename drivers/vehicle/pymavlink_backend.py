@@ -1,0 +1,756 @@
+"""PX4 over MAVLink 2 with pymavlink's codec on the asyncio loop (the full-featured backend).
+
+Transport and parsers: :mod:`drivers.vehicle.mavlink_link`. Everything runs on the event loop:
+frames arrive through a datagram protocol (UDP) or ``add_reader`` (serial), writes never block.
+
+What it does on the wire (MAVLink common, v2 framing):
+
+* HEARTBEAT out at 1 Hz as ``MAV_TYPE_ONBOARD_CONTROLLER``; the autopilot's HEARTBEAT gives
+  armed / PX4 custom mode; none for ``heartbeat_timeout_s`` → ``LINK_LOST``, next one → ``LINK_UP``.
+* TIMESYNC requests at ``timesync_rate_hz`` (and answers to the FC's own requests); the fitted
+  offset maps every FC timestamp (``time_boot_ms`` / ``time_usec``) onto the NUC clock. Until it
+  has converged a sample is stamped with its arrival time. A mapped time is never later than the
+  arrival time.
+* Commands: COMMAND_LONG with retries (``confirmation`` counts up) until COMMAND_ACK;
+  ``IN_PROGRESS`` extends the wait; any other non-ACCEPTED result → :class:`CommandRejected`
+  (with the FC's last STATUSTEXT), no answer → :class:`DeviceTimeout`. Mode changes are
+  DO_SET_MODE (PX4 custom modes) and are confirmed by the next HEARTBEAT.
+* The FC leaving OFFBOARD while we expect OFFBOARD → ``LEFT_OFFBOARD`` with the last STATUSTEXT.
+* SET_ATTITUDE_TARGET: q (w, x, y, z — MAVLink's order too), thrust in [0, 1] through the thrust
+  curve, roll/pitch rates masked (yaw rate too unless given). Streamed at ``setpoint_rate_hz``:
+  a new setpoint goes out at once if the slot is free, else at the next tick; the latest one is
+  repeated for at most ``setpoint_hold_s`` (then the FC's offboard-loss failsafe must see silence).
+* CoM offset → ``DEBUG_VECT`` "COM_OFS" (x, y, z = r_OC^B [m] FRD, time_usec = NUC time [µs]).
+* Mocap → VISION_POSITION_ESTIMATE (or ODOMETRY, LOCAL_FRD / estimator VISION), at most
+  ``vision_rate_hz``: calls in between only replace the pending pose (newest wins).
+  ``vision_time_base="fc"`` stamps ``usec`` in FC time through the TIMESYNC offset;
+  ``"local"`` sends NUC time, which stock PX4 converts itself when *its* TIMESYNC to us converged.
+* Parameters: PARAM_REQUEST_READ / PARAM_SET → PARAM_VALUE with retries (PX4 bytewise int32).
+* SET_MESSAGE_INTERVAL for the streams in ``message_rates_hz`` right after connecting.
+* Optional MAVLink 2 signing (32-byte key, hex string accepted).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bridge.clock import Clock, MonotonicClock
+from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, LinkError
+from bridge.types import (
+    F64,
+    FlightMode,
+    LandedState,
+    Stamp,
+    VehicleEvent,
+    VehicleEventKind,
+)
+from drivers.registry import register
+from drivers.vehicle import mavlink_link as ml
+from drivers.vehicle import px4_modes
+from drivers.vehicle.base import Vehicle
+from drivers.vehicle.thrust import as_thrust_map
+
+log = logging.getLogger(__name__)
+
+M = ml.MAV
+
+DEFAULT_MESSAGE_RATES_HZ: dict[str, float] = {
+    "ATTITUDE_QUATERNION": 100.0,
+    "HIGHRES_IMU": 100.0,
+    "LOCAL_POSITION_NED": 50.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "SYS_STATUS": 2.0,
+    "BATTERY_STATUS": 2.0,
+}
+
+_REJECT_RESULTS = {
+    M.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected",
+    M.MAV_RESULT_DENIED: "denied",
+    M.MAV_RESULT_UNSUPPORTED: "unsupported",
+    M.MAV_RESULT_FAILED: "failed",
+}
+
+
+@dataclass
+class VehicleCounters:
+    """Backend-level counters (the link's own are in ``link.counters``)."""
+
+    setpoints_sent: int = 0
+    setpoints_repeated: int = 0  # hold-last re-sends
+    setpoints_superseded: int = 0  # replaced before their slot came
+    thrust_saturated: int = 0
+    com_sent: int = 0
+    vision_sent: int = 0
+    vision_superseded: int = 0  # rate-limited away (newest wins)
+    vision_unsynced: int = 0  # sent before TIMESYNC converged
+    commands_sent: int = 0
+    command_retries: int = 0
+    commands_rejected: int = 0
+    commands_timed_out: int = 0
+    timesync_sent: int = 0
+    timesync_answered: int = 0  # FC's requests we answered
+    heartbeats_rx: int = 0
+    link_losses: int = 0
+    param_retries: int = 0
+
+
+class _Throttle:
+    """At most one send per ``period``; calls in between replace a pending item, flushed when the
+    slot opens (newest wins). Runs on the loop; ``now`` is the injected clock."""
+
+    def __init__(self, period: float, now: Callable[[], float]) -> None:
+        self.period = period
+        self._now = now
+        self._last = -math.inf
+        self._pending: Callable[[], None] | None = None
+        self._handle: asyncio.TimerHandle | None = None
+        self.superseded = 0
+
+    def offer(self, send: Callable[[], None]) -> None:
+        t = self._now()
+        if self._pending is None and t - self._last >= self.period:
+            self._last = t
+            send()
+            return
+        if self._pending is not None:
+            self.superseded += 1
+        self._pending = send
+        if self._handle is None:
+            delay = max(0.0, self._last + self.period - t)
+            self._handle = asyncio.get_running_loop().call_later(delay, self._flush)
+
+    def _flush(self) -> None:
+        self._handle = None
+        send, self._pending = self._pending, None
+        if send is not None:
+            self._last = self._now()
+            send()
+
+    def cancel(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+        self._pending = None
+
+
+@register("vehicle", "pymavlink")
+class PymavlinkVehicle(Vehicle):
+    """PX4 over MAVLink 2 (UDP or serial) with pymavlink.
+
+    ``url``: ``udpin:HOST:PORT`` (listen, answer the last sender; the FC/SITL sends to us),
+    ``udpout:HOST:PORT`` (we talk first), ``serial:/dev/ttyACM0[:BAUD]`` or ``/dev/ttyACM0``.
+    ``thrust_curve``: callable N → normalised thrust, or a curve object (see
+    :func:`drivers.vehicle.thrust.as_thrust_map`); None → linear through ``hover_thrust``.
+    """
+
+    def __init__(
+        self,
+        url: str = "udpin:127.0.0.1:14540",
+        baud: int = 921600,
+        clock: Clock | None = None,
+        thrust_curve: Any = None,
+        source_system: int = 1,
+        source_component: int = 191,
+        target_system: int | None = None,
+        target_component: int = 1,
+        signing_key: bytes | str | None = None,
+        signing_link_id: int = 0,
+        setpoint_rate_hz: float = 100.0,
+        setpoint_hold_s: float = 0.25,
+        vision_rate_hz: float = 30.0,
+        vision_message: str = "vision_position_estimate",
+        vision_time_base: str = "fc",
+        heartbeat_timeout_s: float = 1.5,
+        heartbeat_rate_hz: float = 1.0,
+        timesync_rate_hz: float = 10.0,
+        command_timeout_s: float = 0.5,
+        command_retries: int = 3,
+        mode_confirm_timeout_s: float = 2.5,
+        message_rates_hz: dict[str, float] | None = None,
+        hover_thrust: float = 0.37,
+        timesync: Any = None,
+    ) -> None:
+        super().__init__()
+        if not 1.0 <= setpoint_rate_hz <= 1000.0:
+            raise ConfigError(f"setpoint_rate_hz {setpoint_rate_hz} must be in [1, 1000]")
+        if not 1.0 <= vision_rate_hz <= 100.0:
+            raise ConfigError(f"vision_rate_hz {vision_rate_hz} must be in [1, 100]")
+        if vision_message not in ("vision_position_estimate", "odometry"):
+            raise ConfigError("vision_message must be 'vision_position_estimate' or 'odometry'")
+        if vision_time_base not in ("fc", "local"):
+            raise ConfigError("vision_time_base must be 'fc' or 'local'")
+        if heartbeat_timeout_s <= 0 or command_timeout_s <= 0 or command_retries < 0:
+            raise ConfigError("timeouts must be > 0 and retries >= 0")
+        key: bytes | None
+        if isinstance(signing_key, str):
+            key = bytes.fromhex(signing_key) if signing_key else None
+        else:
+            key = signing_key
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.thrust_map = as_thrust_map(thrust_curve, hover_thrust)
+        self.link = ml.MavlinkLink(url, self._on_message, self.clock.now, baud=baud,
+                                   source_system=source_system, source_component=source_component,
+                                   signing_key=key, signing_link_id=signing_link_id)
+        self.target_system = target_system
+        self.target_component = target_component
+        self.setpoint_period = 1.0 / setpoint_rate_hz
+        self.setpoint_hold_s = setpoint_hold_s
+        self.vision_message = vision_message
+        self.vision_time_base = vision_time_base
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.heartbeat_period = 1.0 / heartbeat_rate_hz
+        self.timesync_period = 1.0 / timesync_rate_hz
+        self.command_timeout_s = command_timeout_s
+        self.command_retries = command_retries
+        self.mode_confirm_timeout_s = mode_confirm_timeout_s
+        self.message_rates_hz = (dict(DEFAULT_MESSAGE_RATES_HZ) if message_rates_hz is None
+                                 else dict(message_rates_hz))
+        self.timesync = timesync if timesync is not None else ml.RttTimesync()
+        self.counters = VehicleCounters()
+
+        self._vision_throttle = _Throttle(1.0 / vision_rate_hz, self.clock.now)
+        self._tasks: list[asyncio.Task[None]] = []
+        self._first_hb: asyncio.Event | None = None
+        self._link_up = False
+        self._landed = LandedState.UNDEFINED
+        self._expected_mode: FlightMode | None = None  # what we asked for last (None: not ours)
+        self._last_statustext = ""
+        self._cmd_waiters: dict[int, asyncio.Future[Any]] = {}
+        self._cmd_in_progress: set[int] = set()
+        self._param_waiters: dict[str, list[asyncio.Future[Any]]] = {}
+        self._status_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
+        self._ts_outstanding: dict[int, float] = {}  # our ts1 [ns] → send time [s]
+        # setpoint streaming state
+        self._sp_msg: Any = None
+        self._sp_t = -math.inf  # when the newest setpoint was given
+        self._sp_pending = False
+        self._sp_last_tx = -math.inf
+        self._vision_reset_counter = 0
+        self._t_boot = self.clock.now()
+        self._closed = False
+
+    # ---------------------------------------------------------------------------- lifecycle --
+    async def _connect(self, timeout: float) -> None:
+        self._first_hb = asyncio.Event()
+        await self.link.open()
+        self._closed = False
+        self._tasks = [
+            asyncio.create_task(self._heartbeat_loop(), name="mav-heartbeat"),
+            asyncio.create_task(self._watchdog_loop(), name="mav-watchdog"),
+            asyncio.create_task(self._timesync_loop(), name="mav-timesync"),
+            asyncio.create_task(self._setpoint_loop(), name="mav-setpoints"),
+        ]
+        try:
+            await asyncio.wait_for(self._first_hb.wait(), timeout)
+        except TimeoutError:
+            await self._close()
+            raise DeviceTimeout(f"no autopilot HEARTBEAT on {self.link.url} within {timeout} s"
+                                ) from None
+        # Give TIMESYNC a moment so the first samples are already mapped (not required).
+        t_end = self.clock.now() + min(0.5, timeout)
+        while not self.timesync.synced and self.clock.now() < t_end:
+            await asyncio.sleep(0.02)
+        self._tasks.append(asyncio.create_task(self._request_intervals(), name="mav-intervals"))
+
+    async def _close(self) -> None:
+        self._closed = True
+        self._vision_throttle.cancel()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._tasks = []
+        for fut in self._cmd_waiters.values():
+            if not fut.done():
+                fut.set_exception(LinkError("vehicle link closed"))
+        self._cmd_waiters.clear()
+        await self.link.close()
+
+    @property
+    def link_up(self) -> bool:
+        return self._link_up
+
+    # ------------------------------------------------------------------------- periodic loops --
+    async def _every(self, period: float, fn: Callable[[], None]) -> None:
+        t_next = self.clock.now()
+        while True:
+            try:
+                fn()
+            except Exception:
+                log.exception("periodic %s failed", getattr(fn, "__name__", fn))
+            t_next += period
+            now = self.clock.now()
+            if t_next < now - period:  # fell behind (loop stalled): don't burst
+                t_next = now
+            await self.clock.sleep_until(t_next)
+
+    async def _heartbeat_loop(self) -> None:
+        await self._every(self.heartbeat_period, self._send_heartbeat)
+
+    def _send_heartbeat(self) -> None:
+        self.link.send(M.MAVLink_heartbeat_message(
+            ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE, 3))
+
+    async def _watchdog_loop(self) -> None:
+        await self._every(0.05, self._check_link)
+
+    def _check_link(self) -> None:
+        t_hb = self.telemetry.last_heartbeat_local
+        if self._link_up and self.clock.now() - t_hb > self.heartbeat_timeout_s:
+            self._link_up = False
+            self.counters.link_losses += 1
+            self._emit(VehicleEvent(VehicleEventKind.LINK_LOST, self.clock.now(),
+                                    f"no HEARTBEAT for {self.heartbeat_timeout_s} s"))
+
+    async def _timesync_loop(self) -> None:
+        await self._every(self.timesync_period, self._send_timesync)
+
+    def _send_timesync(self) -> None:
+        if self.link.peer is None:
+            return
+        t = self.clock.now()
+        ts1 = int(t * 1e9)
+        self._ts_outstanding[ts1] = t
+        if len(self._ts_outstanding) > 32:  # unanswered ones
+            for k in sorted(self._ts_outstanding)[:-16]:
+                del self._ts_outstanding[k]
+        self.link.send(M.MAVLink_timesync_message(0, ts1))
+        self.counters.timesync_sent += 1
+
+    async def _setpoint_loop(self) -> None:
+        await self._every(self.setpoint_period, self._setpoint_tick)
+
+    def _setpoint_tick(self) -> None:
+        if self._sp_msg is None:
+            return
+        now = self.clock.now()
+        if self._sp_pending:
+            self._tx_setpoint(now)
+        elif now - self._sp_t <= self.setpoint_hold_s and now - self._sp_last_tx >= 0.5 * self.setpoint_period:
+            self._tx_setpoint(now)
+            self.counters.setpoints_repeated += 1
+
+    def _tx_setpoint(self, now: float) -> None:
+        self._sp_msg.time_boot_ms = self._boot_ms(now)
+        if self.link.send(self._sp_msg):
+            self.counters.setpoints_sent += 1
+        self._sp_pending = False
+        self._sp_last_tx = now
+
+    async def _request_intervals(self) -> None:
+        for name, hz in self.message_rates_hz.items():
+            msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}", None)
+            if msg_id is None:
+                log.warning("unknown message %s in message_rates_hz", name)
+                continue
+            try:
+                await self.set_message_interval(int(msg_id), hz)
+            except (CommandRejected, DeviceTimeout) as e:
+                log.info("SET_MESSAGE_INTERVAL %s: %s", name, e)
+
+    # -------------------------------------------------------------------------------- time --
+    def _boot_ms(self, t: float) -> int:
+        return int((t - self._t_boot) * 1000.0) & 0xFFFFFFFF
+
+    def _stamp(self, t_fc: float, t_rx: float) -> Stamp:
+        """FC time [s] → Stamp on the NUC clock; arrival time until TIMESYNC converged."""
+        if self.timesync.synced and math.isfinite(t_fc):
+            return Stamp(t_fc, min(self.timesync.to_local(t_fc), t_rx))
+        return Stamp(t_fc, t_rx)
+
+    def _stamp_arrival(self, t_rx: float) -> Stamp:
+        """For messages without a timestamp: FC time estimated at arrival."""
+        t_fc = self.timesync.to_remote(t_rx) if self.timesync.synced else math.nan
+        return Stamp(t_fc, t_rx)
+
+    def fc_time(self, t_local: float) -> float:
+        """NUC time → FC time [s] (NaN until TIMESYNC converged)."""
+        return self.timesync.to_remote(t_local) if self.timesync.synced else math.nan
+
+    # ------------------------------------------------------------------------------- receive --
+    def _from_target(self, msg: Any) -> bool:
+        return self.target_system is None or msg.get_srcSystem() == self.target_system
+
+    def _on_message(self, msg: Any, t_rx: float) -> None:
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            self._on_heartbeat(msg, t_rx)
+            return
+        if not self._from_target(msg):
+            return
+        tel = self.telemetry
+        if kind == "TIMESYNC":
+            self._on_timesync(msg, t_rx)
+        elif kind == "ATTITUDE_QUATERNION":
+            a = ml.attitude_from_msg(msg, self._stamp(msg.time_boot_ms * 1e-3, t_rx))
+            if a is not None:
+                tel.attitude = a
+        elif kind == "HIGHRES_IMU":
+            imu = ml.imu_from_msg(msg, self._stamp(msg.time_usec * 1e-6, t_rx))
+            if imu is not None:
+                tel.imu = imu
+        elif kind == "LOCAL_POSITION_NED":
+            lp = ml.local_position_from_msg(msg, self._stamp(msg.time_boot_ms * 1e-3, t_rx))
+            if lp is not None:
+                tel.local_position = lp
+        elif kind == "BATTERY_STATUS":
+            tel.battery = ml.battery_from_battery_status(msg, self._stamp_arrival(t_rx))
+        elif kind == "SYS_STATUS":
+            # BATTERY_STATUS is richer; SYS_STATUS only until one arrived
+            if tel.battery is None or self.link.counters.rx_by_type.get("BATTERY_STATUS", 0) == 0:
+                tel.battery = ml.battery_from_sys_status(msg, self._stamp_arrival(t_rx))
+        elif kind == "EXTENDED_SYS_STATE":
+            self._landed = ml.landed_from_extended_sys_state(msg)
+            st = tel.status
+            if st is not None and st.landed is not self._landed:
+                tel.status = type(st)(stamp=st.stamp, armed=st.armed, mode=st.mode,
+                                      landed=self._landed, system_status=st.system_status)
+        elif kind == "STATUSTEXT":
+            text = ml.statustext_str(msg)
+            self._last_statustext = text
+            self._emit(VehicleEvent(VehicleEventKind.STATUSTEXT, t_rx,
+                                    f"[{int(msg.severity)}] {text}"))
+        elif kind == "COMMAND_ACK":
+            self._on_command_ack(msg)
+        elif kind == "PARAM_VALUE":
+            self._on_param_value(msg)
+
+    def _on_heartbeat(self, msg: Any, t_rx: float) -> None:
+        if not ml.heartbeat_is_autopilot(msg):
+            return
+        if self.target_system is None:
+            self.target_system = msg.get_srcSystem()
+            self.target_component = msg.get_srcComponent()
+        elif (msg.get_srcSystem(), msg.get_srcComponent()) != (self.target_system,
+                                                               self.target_component):
+            return
+        self.counters.heartbeats_rx += 1
+        prev = self.telemetry.status
+        st = ml.status_from_heartbeat(msg, self._stamp_arrival(t_rx), self._landed)
+        self.telemetry.status = st
+        self.telemetry.last_heartbeat_local = t_rx
+        if not self._link_up:
+            self._link_up = True
+            self._emit(VehicleEvent(VehicleEventKind.LINK_UP, t_rx,
+                                    f"sys {self.target_system} comp {self.target_component}"))
+        if self._first_hb is not None:
+            self._first_hb.set()
+        if prev is not None:
+            if st.armed != prev.armed:
+                self._emit(VehicleEvent(VehicleEventKind.ARMED if st.armed
+                                        else VehicleEventKind.DISARMED, t_rx))
+            if st.mode is not prev.mode:
+                self._emit(VehicleEvent(VehicleEventKind.MODE_CHANGED, t_rx,
+                                        f"{prev.mode.value}->{st.mode.value}"))
+                if (prev.mode is FlightMode.OFFBOARD
+                        and self._expected_mode is FlightMode.OFFBOARD):
+                    reason = self._last_statustext or "no STATUSTEXT"
+                    self._expected_mode = None
+                    self._emit(VehicleEvent(VehicleEventKind.LEFT_OFFBOARD, t_rx,
+                                            f"FC switched to {st.mode.value}: {reason}"))
+        for pred, fut in list(self._status_waiters):
+            if not fut.done() and pred():
+                fut.set_result(None)
+
+    def _on_timesync(self, msg: Any, t_rx: float) -> None:
+        if msg.tc1 == 0:  # the FC asks: answer with our time, echo its ts1
+            self.link.send(M.MAVLink_timesync_message(int(t_rx * 1e9), msg.ts1))
+            self.counters.timesync_answered += 1
+            return
+        t_tx = self._ts_outstanding.pop(int(msg.ts1), None)
+        if t_tx is None:
+            return  # not ours (another client's exchange on a shared link) or too old
+        self.timesync.update(t_tx, msg.tc1 * 1e-9, t_rx)
+
+    # ------------------------------------------------------------------------------ commands --
+    def _on_command_ack(self, msg: Any) -> None:
+        fut = self._cmd_waiters.get(int(msg.command))
+        if fut is None or fut.done():
+            return
+        if int(msg.result) == M.MAV_RESULT_IN_PROGRESS:
+            # keep waiting; the sender loop sees the flag and stops retransmitting
+            self._cmd_in_progress.add(int(msg.command))
+            return
+        fut.set_result(msg)
+
+    async def command_long(self, command: int, *params: float, timeout: float | None = None,
+                           retries: int | None = None) -> Any:
+        """Send COMMAND_LONG and await its final COMMAND_ACK (returns it when ACCEPTED).
+
+        Raises CommandRejected (any other result) or DeviceTimeout (no ack after retries)."""
+        if not self.link.is_open:
+            raise LinkError("vehicle link is not open")
+        if len(params) > 7:
+            raise ValueError("COMMAND_LONG takes 7 params")
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        timeout = self.command_timeout_s if timeout is None else timeout
+        retries = self.command_retries if retries is None else retries
+        if command in self._cmd_waiters and not self._cmd_waiters[command].done():
+            raise CommandRejected(f"{ml.command_name(command)} already in flight")
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[Any] = loop.create_future()
+        self._cmd_waiters[command] = fut
+        tgt_s = self.target_system if self.target_system is not None else 1
+        try:
+            for attempt in range(retries + 1):
+                if attempt:
+                    self.counters.command_retries += 1
+                self.link.send(M.MAVLink_command_long_message(
+                    tgt_s, self.target_component, command, min(attempt, 255), *p))
+                self.counters.commands_sent += 1
+                try:
+                    ack = await asyncio.wait_for(asyncio.shield(fut), timeout)
+                    break
+                except TimeoutError:
+                    if command in self._cmd_in_progress:
+                        # FC is working on it: wait (longer) without resending
+                        try:
+                            ack = await asyncio.wait_for(asyncio.shield(fut), 10 * timeout)
+                            break
+                        except TimeoutError:
+                            pass
+                    continue
+            else:
+                self.counters.commands_timed_out += 1
+                raise DeviceTimeout(f"{ml.command_name(command)}: no COMMAND_ACK after "
+                                    f"{retries + 1} tries of {timeout} s")
+        finally:
+            if self._cmd_waiters.get(command) is fut:
+                del self._cmd_waiters[command]
+            self._cmd_in_progress.discard(command)
+            if not fut.done():
+                fut.cancel()
+        res = int(ack.result)
+        if res != M.MAV_RESULT_ACCEPTED:
+            self.counters.commands_rejected += 1
+            why = _REJECT_RESULTS.get(res, ml.result_name(res))
+            raise CommandRejected(f"{ml.command_name(command)} {why}"
+                                  + (f" ({self._last_statustext})" if self._last_statustext else ""))
+        return ack
+
+    async def _wait_status(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
+        if pred():
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        entry = (pred, fut)
+        self._status_waiters.append(entry)
+        try:
+            await asyncio.wait_for(fut, timeout)
+        except TimeoutError:
+            raise DeviceTimeout(f"{what} not confirmed by HEARTBEAT within {timeout} s") from None
+        finally:
+            self._status_waiters.remove(entry)
+
+    async def _arm(self, arm: bool, force: bool = False) -> None:
+        await self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
+                                21196.0 if force else 0.0)
+        await self._wait_status(lambda: self.telemetry.status is not None
+                                and self.telemetry.status.armed == arm,
+                                self.mode_confirm_timeout_s, "armed" if arm else "disarmed")
+
+    async def _set_mode(self, mode: FlightMode) -> None:
+        try:
+            main, sub = px4_modes.encode(mode)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        st = self.telemetry.status
+        base = px4_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if st is not None and st.armed:
+            base |= px4_modes.MAV_MODE_FLAG_SAFETY_ARMED
+        await self._mode_command(mode, M.MAV_CMD_DO_SET_MODE, float(base), float(main), float(sub))
+
+    async def _mode_command(self, mode: FlightMode, command: int, *params: float) -> None:
+        """Send a command that changes the mode; record the intent first so the heartbeat that
+        may beat the ACK is not taken for the FC acting on its own."""
+        prev_expected = self._expected_mode
+        self._expected_mode = mode
+        try:
+            await self.command_long(command, *params)
+        except BaseException:
+            self._expected_mode = prev_expected
+            raise
+        await self._wait_status(lambda: self.telemetry.status is not None
+                                and self.telemetry.status.mode is mode,
+                                self.mode_confirm_timeout_s, f"mode {mode.value}")
+
+    async def _land(self) -> None:
+        nan = math.nan
+        await self._mode_command(FlightMode.AUTO_LAND, M.MAV_CMD_NAV_LAND, nan, nan, nan, nan,
+                                 nan, nan, nan)
+
+    async def takeoff(self, altitude_amsl_m: float = math.nan) -> None:
+        """MAV_CMD_NAV_TAKEOFF (PX4: AUTO.TAKEOFF to MIS_TAKEOFF_ALT if altitude is NaN)."""
+        nan = math.nan
+        await self._mode_command(FlightMode.AUTO_TAKEOFF, M.MAV_CMD_NAV_TAKEOFF, nan, nan, nan,
+                                 nan, nan, nan, altitude_amsl_m)
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL (rate 0 → stop the stream)."""
+        interval = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+        await self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval)
+
+    # ---------------------------------------------------------------------------- parameters --
+    def _on_param_value(self, msg: Any) -> None:
+        pid = msg.param_id
+        if isinstance(pid, bytes | bytearray):
+            pid = bytes(pid).split(b"\0", 1)[0].decode("ascii", "replace")
+        for fut in self._param_waiters.pop(str(pid).rstrip("\0"), []):
+            if not fut.done():
+                fut.set_result(msg)
+
+    async def _param_exchange(self, name: str, send: Callable[[], None],
+                              accept: Callable[[Any], bool], timeout: float | None,
+                              retries: int | None) -> Any:
+        if len(name) > 16:
+            raise ConfigError(f"parameter name {name!r} longer than 16 characters")
+        timeout = 4 * self.command_timeout_s if timeout is None else timeout
+        retries = self.command_retries if retries is None else retries
+        loop = asyncio.get_running_loop()
+        for attempt in range(retries + 1):
+            if attempt:
+                self.counters.param_retries += 1
+            fut: asyncio.Future[Any] = loop.create_future()
+            self._param_waiters.setdefault(name, []).append(fut)
+            send()
+            try:
+                msg = await asyncio.wait_for(fut, timeout)
+            except TimeoutError:
+                continue
+            finally:
+                waiters = self._param_waiters.get(name, [])
+                if fut in waiters:
+                    waiters.remove(fut)
+            if accept(msg):
+                return msg
+        raise DeviceTimeout(f"parameter {name}: no (matching) PARAM_VALUE after {retries + 1} tries")
+
+    @staticmethod
+    def _decode_param(msg: Any) -> float | int:
+        t = int(msg.param_type)
+        if t in (M.MAV_PARAM_TYPE_REAL32, M.MAV_PARAM_TYPE_REAL64):
+            return float(msg.param_value)
+        # PX4 sends integers bytewise in the float's four bytes
+        raw = struct.pack("<f", msg.param_value)
+        fmt = {M.MAV_PARAM_TYPE_UINT8: "<Bxxx", M.MAV_PARAM_TYPE_INT8: "<bxxx",
+               M.MAV_PARAM_TYPE_UINT16: "<Hxx", M.MAV_PARAM_TYPE_INT16: "<hxx",
+               M.MAV_PARAM_TYPE_UINT32: "<I"}.get(t, "<i")
+        return int(struct.unpack(fmt, raw)[0])
+
+    async def get_param(self, name: str, timeout: float | None = None,
+                        retries: int | None = None) -> float | int:
+        """PARAM_REQUEST_READ → value (float, or int for integer parameters)."""
+        tgt = self.target_system if self.target_system is not None else 1
+
+        def send() -> None:
+            self.link.send(M.MAVLink_param_request_read_message(
+                tgt, self.target_component, name.encode("ascii"), -1))
+
+        msg = await self._param_exchange(name, send, lambda _m: True, timeout, retries)
+        return self._decode_param(msg)
+
+    async def set_param(self, name: str, value: float | int, timeout: float | None = None,
+                        retries: int | None = None) -> float | int:
+        """PARAM_SET until a PARAM_VALUE echoes the new value; ints go as INT32 (bytewise)."""
+        tgt = self.target_system if self.target_system is not None else 1
+        if isinstance(value, int):  # bool too
+            ptype = M.MAV_PARAM_TYPE_INT32
+            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        else:
+            if not math.isfinite(value):
+                raise ConfigError(f"parameter {name}: value {value} not finite")
+            ptype = M.MAV_PARAM_TYPE_REAL32
+            wire = float(value)
+        want = struct.pack("<f", wire)
+
+        def send() -> None:
+            self.link.send(M.MAVLink_param_set_message(
+                tgt, self.target_component, name.encode("ascii"), wire, ptype))
+
+        def accept(m: Any) -> bool:
+            return struct.pack("<f", m.param_value) == want
+
+        msg = await self._param_exchange(name, send, accept, timeout, retries)
+        return self._decode_param(msg)
+
+    # ----------------------------------------------------------------------------- setpoints --
+    def _send_attitude_target(self, q: F64, thrust_N: float, yaw_rate: float | None) -> None:
+        u = float(self.thrust_map(thrust_N))
+        if not math.isfinite(u):
+            raise ConfigError(f"thrust curve returned {u} for {thrust_N} N")
+        if u < 0.0 or u > 1.0:
+            self.counters.thrust_saturated += 1
+            u = min(max(u, 0.0), 1.0)
+        mask = ml.IGNORE_ROLL_RATE | ml.IGNORE_PITCH_RATE
+        yr = 0.0
+        if yaw_rate is None or not math.isfinite(yaw_rate):
+            mask |= ml.IGNORE_YAW_RATE
+        else:
+            yr = float(yaw_rate)
+        tgt = self.target_system if self.target_system is not None else 1
+        now = self.clock.now()
+        msg = M.MAVLink_set_attitude_target_message(
+            self._boot_ms(now), tgt, self.target_component, mask,
+            [float(q[0]), float(q[1]), float(q[2]), float(q[3])], 0.0, 0.0, yr, u)
+        if self._sp_pending:
+            self.counters.setpoints_superseded += 1
+        self._sp_msg = msg
+        self._sp_t = now
+        self._sp_pending = True
+        if now - self._sp_last_tx >= 0.9 * self.setpoint_period:
+            self._tx_setpoint(now)  # slot free: no added latency
+
+    def _send_com_offset(self, r_oc_B: F64) -> None:
+        t_us = int(self.clock.now() * 1e6)
+        self.link.send(M.MAVLink_debug_vect_message(
+            b"COM_OFS", t_us, float(r_oc_B[0]), float(r_oc_B[1]), float(r_oc_B[2])))
+        self.counters.com_sent += 1
+
+    def vision_reset(self) -> None:
+        """Tell the FC's estimator the vision frame jumped (bumps reset_counter)."""
+        self._vision_reset_counter = (self._vision_reset_counter + 1) & 0xFF
+
+    def _send_vision_pose(self, t_local: float, p_I: F64, q_IB: F64, pos_var: float,
+                          ang_var: float) -> None:
+        p = p_I.copy()
+        q = q_IB / float(np.linalg.norm(q_IB))
+
+        def send() -> None:
+            self._tx_vision(t_local, p, q, pos_var, ang_var)
+
+        self._vision_throttle.offer(send)
+        self.counters.vision_superseded = self._vision_throttle.superseded
+
+    def _tx_vision(self, t_local: float, p: F64, q: F64, pos_var: float, ang_var: float) -> None:
+        if self.vision_time_base == "fc":
+            if self.timesync.synced:
+                t_us = int(max(self.timesync.to_remote(t_local), 0.0) * 1e6)
+            else:
+                t_us = 0  # "unknown": PX4 then stamps it on arrival
+                self.counters.vision_unsynced += 1
+        else:
+            t_us = int(t_local * 1e6)
+        cov = ml.vision_covariance_ut21(pos_var, ang_var)
+        if self.vision_message == "odometry":
+            nan21 = [math.nan] + [0.0] * 20
+            msg = M.MAVLink_odometry_message(
+                t_us, ml.MAV_FRAME_LOCAL_FRD, M.MAV_FRAME_BODY_FRD,
+                float(p[0]), float(p[1]), float(p[2]), [float(v) for v in q],
+                math.nan, math.nan, math.nan, math.nan, math.nan, math.nan,
+                cov, nan21, self._vision_reset_counter, M.MAV_ESTIMATOR_TYPE_VISION, 0)
+        else:
+            roll, pitch, yaw = ml.quat_to_euler_zyx(q)
+            msg = M.MAVLink_vision_position_estimate_message(
+                t_us, float(p[0]), float(p[1]), float(p[2]), roll, pitch, yaw, cov,
+                self._vision_reset_counter)
+        if self.link.send(msg):
+            self.counters.vision_sent += 1

@@ -1,0 +1,530 @@
+"""One contract for every vehicle backend, run over real UDP loopback.
+
+Targets: ``FakeAutopilot`` below (a small PX4-like MAVLink peer written with pymavlink: heartbeat,
+COMMAND_ACK, TIMESYNC with a known clock offset and drift, telemetry streams, params, an offboard
+setpoint timeout) and, when ``sim.fc`` is importable, the SITL flight controller.
+``test_vehicle_pymavlink.py`` imports ``FakeAutopilot`` for its backend-specific tests.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import math
+import os
+import socket
+import struct
+import time
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from bridge.errors import CommandRejected, DeviceTimeout
+from bridge.types import FlightMode, VehicleEvent, VehicleEventKind
+from drivers.vehicle import px4_modes
+
+# ----------------------------------------------------------------------------- fake autopilot --
+
+
+class _Sink:
+    def __init__(self, write: Callable[[bytes], None]) -> None:
+        self.write = write
+
+
+class FakeAutopilot:
+    """A PX4-like autopilot on UDP (or any byte pipe) for driver tests.
+
+    FC clock: ``t_fc = fc_offset + (1 + fc_drift) (t_mono − t0)`` — known, so TIMESYNC accuracy
+    can be measured. Telemetry is stamped ``telemetry_latency`` before it is sent.
+    """
+
+    def __init__(self, *, hb_rate: float = 10.0, telem_rate: float = 50.0, fc_offset: float = 500.0,
+                 fc_drift: float = 50e-6, sysid: int = 1, compid: int = 1,
+                 telemetry_latency: float = 0.003, offboard_timeout: float = 0.5,
+                 signing_key: bytes | None = None) -> None:
+        self.mav = M.MAVLink(_Sink(self._write), srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            s = self.mav.signing
+            s.secret_key = signing_key
+            s.sign_outgoing = True
+            s.link_id = 1
+            s.timestamp = int((time.time() - 1420070400) * 100_000)
+        self.hb_rate = hb_rate
+        self.telem_rate = telem_rate
+        self.fc_offset = fc_offset
+        self.fc_drift = fc_drift
+        self.t0 = time.monotonic()
+        self.telemetry_latency = telemetry_latency
+        self.offboard_timeout = offboard_timeout
+        self.armed = False
+        self.mode = FlightMode.POSCTL
+        self.silent = False  # stop sending anything (link loss)
+        self.deaf = False  # ignore everything received
+        self.drop_commands: dict[int, int] = {}  # command → how many to ignore first
+        self.reject_commands: dict[int, int] = {}  # command → MAV_RESULT to answer
+        self.in_progress_commands: set[int] = set()
+        self.params: dict[str, tuple[float, int]] = {"MPC_THR_HOVER": (0.37, M.MAV_PARAM_TYPE_REAL32),
+                                                     "COM_RC_IN_MODE": (struct.unpack("<f", struct.pack("<i", 4))[0], M.MAV_PARAM_TYPE_INT32)}
+        self.received: dict[str, list[tuple[float, Any]]] = {}
+        self.commands: list[Any] = []
+        self.message_intervals: dict[int, float] = {}
+        self.last_setpoint_t = -math.inf
+        self._peer: tuple[str, int] | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._write_fn: Callable[[bytes], None] | None = None
+        self._task: asyncio.Task[None] | None = None
+        self.yaw = 0.3
+
+    # -- clock ----------------------------------------------------------------------------
+    def fc_time(self, t_local: float | None = None) -> float:
+        t = time.monotonic() if t_local is None else t_local
+        return self.fc_offset + (1.0 + self.fc_drift) * (t - self.t0)
+
+    def fc_to_local(self, t_fc: float) -> float:
+        return (t_fc - self.fc_offset) / (1.0 + self.fc_drift) + self.t0
+
+    # -- transport ------------------------------------------------------------------------
+    async def start_udp(self, vehicle_addr: tuple[str, int] | None = None,
+                        bind: tuple[str, int] = ("127.0.0.1", 0)) -> tuple[str, int]:
+        """Bind; send to ``vehicle_addr`` (udpin vehicle) or to whoever talks first."""
+        loop = asyncio.get_running_loop()
+        fake = self
+
+        class P(asyncio.DatagramProtocol):
+            def datagram_received(self, data: bytes, addr: Any) -> None:
+                if fake._peer is None or vehicle_addr is None:
+                    fake._peer = (addr[0], addr[1])
+                fake.feed(data)
+
+            def error_received(self, exc: Exception) -> None:
+                pass
+
+        tr, _ = await loop.create_datagram_endpoint(P, local_addr=bind)
+        self._transport = tr
+        self._peer = vehicle_addr
+        self._task = asyncio.create_task(self._run())
+        return tr.get_extra_info("sockname")[:2]  # type: ignore[no-any-return]
+
+    def start_pipe(self, write: Callable[[bytes], None]) -> None:
+        self._write_fn = write
+        self._task = asyncio.create_task(self._run())
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        if self._transport is not None:
+            self._transport.close()
+
+    def _write(self, buf: bytes) -> None:
+        if self.silent:
+            return
+        if self._write_fn is not None:
+            self._write_fn(bytes(buf))
+        elif self._transport is not None and self._peer is not None:
+            self._transport.sendto(bytes(buf), self._peer)
+
+    def send(self, msg: Any) -> None:
+        self.mav.send(msg)
+
+    # -- rx ---------------------------------------------------------------------------------
+    def feed(self, data: bytes) -> None:
+        if self.deaf:
+            return
+        t = time.monotonic()
+        for m in self.mav.parse_buffer(data) or []:
+            if isinstance(m, M.MAVLink_bad_data):
+                continue
+            name = m.get_type()
+            self.received.setdefault(name, []).append((t, m))
+            h = getattr(self, f"_on_{name.lower()}", None)
+            if h is not None:
+                h(m, t)
+
+    def count(self, name: str, since: float = -math.inf) -> int:
+        return sum(1 for t, _ in self.received.get(name, []) if t >= since)
+
+    def _ack(self, cmd: int, result: int) -> None:
+        self.send(M.MAVLink_command_ack_message(cmd, result, 0, 0, 0, 0))
+
+    def statustext(self, text: str, severity: int = M.MAV_SEVERITY_WARNING) -> None:
+        self.send(M.MAVLink_statustext_message(severity, text.encode()))
+
+    def _on_command_long(self, m: Any, t: float) -> None:
+        self.commands.append(m)
+        cmd = int(m.command)
+        if self.drop_commands.get(cmd, 0) > 0:
+            self.drop_commands[cmd] -= 1
+            return
+        if cmd in self.reject_commands:
+            self.statustext(f"command {cmd} denied by test")
+            self._ack(cmd, self.reject_commands[cmd])
+            return
+        if cmd in self.in_progress_commands:
+            self.in_progress_commands.discard(cmd)
+            self._ack(cmd, M.MAV_RESULT_IN_PROGRESS)
+            asyncio.get_running_loop().call_later(0.8, self._on_command_long, m, t)
+            return
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            self.armed = m.param1 > 0.5
+            self._ack(cmd, M.MAV_RESULT_ACCEPTED)
+            self._heartbeat()
+        elif cmd == M.MAV_CMD_DO_SET_MODE:
+            mode = px4_modes.decode_set_mode(m.param2, m.param3)
+            if mode is FlightMode.UNKNOWN:
+                self._ack(cmd, M.MAV_RESULT_DENIED)
+            elif mode is FlightMode.OFFBOARD and t - self.last_setpoint_t > self.offboard_timeout:
+                self.statustext("Switching to Offboard is currently not available")
+                self._ack(cmd, M.MAV_RESULT_TEMPORARILY_REJECTED)
+            else:
+                self.mode = mode
+                self._ack(cmd, M.MAV_RESULT_ACCEPTED)
+                self._heartbeat()
+        elif cmd == M.MAV_CMD_NAV_LAND:
+            self.mode = FlightMode.AUTO_LAND
+            self._ack(cmd, M.MAV_RESULT_ACCEPTED)
+            self._heartbeat()
+        elif cmd == M.MAV_CMD_NAV_TAKEOFF:
+            self.mode = FlightMode.AUTO_TAKEOFF
+            self._ack(cmd, M.MAV_RESULT_ACCEPTED)
+            self._heartbeat()
+        elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.message_intervals[int(m.param1)] = float(m.param2)
+            self._ack(cmd, M.MAV_RESULT_ACCEPTED)
+        elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
+            self._ack(cmd, M.MAV_RESULT_ACCEPTED)
+            if int(m.param1) == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                self.send(M.MAVLink_autopilot_version_message(
+                    M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                    | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+                    0x010E0000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1))
+        else:
+            self._ack(cmd, M.MAV_RESULT_UNSUPPORTED)
+
+    def _on_command_int(self, m: Any, t: float) -> None:
+        self._on_command_long(m, t)
+
+    def _on_set_attitude_target(self, m: Any, t: float) -> None:
+        self.last_setpoint_t = t
+
+    def _on_timesync(self, m: Any, t: float) -> None:
+        if m.tc1 == 0:
+            self.send(M.MAVLink_timesync_message(int(self.fc_time(t) * 1e9), m.ts1))
+
+    def _on_param_request_read(self, m: Any, t: float) -> None:
+        name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+        if name in self.params:
+            self._param_value(name)
+
+    def _on_param_set(self, m: Any, t: float) -> None:
+        name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+        self.params[name] = (m.param_value, int(m.param_type))
+        self._param_value(name)
+
+    def _param_value(self, name: str) -> None:
+        v, ty = self.params[name]
+        idx = sorted(self.params).index(name)
+        self.send(M.MAVLink_param_value_message(name.encode(), v, ty, len(self.params), idx))
+
+    # -- tx loop ----------------------------------------------------------------------------
+    def _heartbeat(self) -> None:
+        base = px4_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+            px4_modes.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_HEXAROTOR, M.MAV_AUTOPILOT_PX4, base,
+                                              px4_modes.custom_mode(self.mode),
+                                              M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY, 3))
+
+    def force_mode(self, mode: FlightMode, reason: str) -> None:
+        """The FC changes mode on its own (failsafe), announcing why."""
+        self.statustext(reason, M.MAV_SEVERITY_CRITICAL)
+        self.mode = mode
+        self._heartbeat()
+
+    def _telemetry(self, t: float) -> None:
+        t_meas = self.fc_time(t - self.telemetry_latency)
+        ms = int(t_meas * 1e3)
+        cy, sy = math.cos(self.yaw / 2), math.sin(self.yaw / 2)
+        self.send(M.MAVLink_attitude_quaternion_message(ms, cy, 0.0, 0.0, sy, 0.01, -0.02, 0.03,
+                                                        [0.0] * 4))
+        self.send(M.MAVLink_highres_imu_message(int(t_meas * 1e6), 0.1, -0.2, -9.81, 0.01, -0.02,
+                                                0.03, 0.2, 0.0, 0.4, 1013.0, 0.0, 10.0, 25.0, 0x1FFF, 0))
+        self.send(M.MAVLink_local_position_ned_message(ms, 1.0, 2.0, -3.0, 0.1, 0.2, -0.3))
+
+    async def _run(self) -> None:
+        period = 1.0 / self.telem_rate
+        t_hb = 0.0
+        t_slow = 0.0
+        while True:
+            t = time.monotonic()
+            if t - t_hb >= 1.0 / self.hb_rate:
+                t_hb = t
+                self._heartbeat()
+            if t - t_slow >= 0.2:
+                t_slow = t
+                self.send(M.MAVLink_extended_sys_state_message(0, M.MAV_LANDED_STATE_ON_GROUND))
+                self.send(M.MAVLink_sys_status_message(0, 0, 0, 500, 24200, 1250, 87, 0, 0, 0, 0,
+                                                       0, 0))
+                cells = [4030] * 6 + [0xFFFF] * 4
+                self.send(M.MAVLink_battery_status_message(0, 0, 0, 2500, cells, 1250, 100, 0,
+                                                           86, 0, 0))
+            self._telemetry(t)
+            if (self.mode is FlightMode.OFFBOARD and t - self.last_setpoint_t > self.offboard_timeout):
+                self.force_mode(FlightMode.AUTO_LOITER, "Offboard signal lost, switching to hold")
+            await asyncio.sleep(period)
+
+
+# ------------------------------------------------------------------------------ helpers --
+
+
+def run_async(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Run an async test body in a fresh event loop (no asyncio pytest plugin needed)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        return asyncio.run(fn(*args, **kwargs))
+
+    return wrapper
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def wait_event(veh: Any, kind: VehicleEventKind, timeout: float) -> VehicleEvent:
+    t_end = time.monotonic() + timeout
+    while True:
+        left = t_end - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"no {kind} within {timeout} s")
+        ev = await asyncio.wait_for(veh.next_event(), left)
+        if ev.kind is kind:
+            return ev
+
+
+async def wait_until(pred: Callable[[], bool], timeout: float, what: str = "") -> None:
+    t_end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > t_end:
+            raise TimeoutError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+def level_q(yaw: float = 0.0) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+async def stream_setpoints(veh: Any, duration: float, rate: float = 100.0, thrust_N: float = 30.0) -> None:
+    t_end = time.monotonic() + duration
+    while time.monotonic() < t_end:
+        veh.send_attitude_target(level_q(), thrust_N)
+        await asyncio.sleep(1.0 / rate)
+
+
+# ----------------------------------------------------------------------------- targets --
+
+
+class Target:
+    """A flight controller to test against: the fake or the SITL FC."""
+
+    name = "fake"
+
+    def __init__(self) -> None:
+        self.fake: FakeAutopilot | None = None
+
+    async def start(self, vehicle_port: int) -> None:
+        self.fake = FakeAutopilot()
+        await self.fake.start_udp(("127.0.0.1", vehicle_port))
+
+    async def stop(self) -> None:
+        if self.fake is not None:
+            await self.fake.stop()
+
+    def go_silent(self) -> None:
+        assert self.fake is not None
+        self.fake.silent = True
+
+    def resume(self) -> None:
+        assert self.fake is not None
+        self.fake.silent = False
+
+    def setpoints_received(self) -> list[Any]:
+        assert self.fake is not None
+        return [m for _, m in self.fake.received.get("SET_ATTITUDE_TARGET", [])]
+
+    def com_offsets_received(self) -> list[Any]:
+        assert self.fake is not None
+        return [m for _, m in self.fake.received.get("DEBUG_VECT", [])]
+
+    def force_failsafe(self) -> None:
+        assert self.fake is not None
+        self.fake.force_mode(FlightMode.AUTO_LOITER, "Failsafe: test-induced hold")
+
+    def fc_time(self, t_local: float) -> float:
+        assert self.fake is not None
+        return self.fake.fc_time(t_local)
+
+
+TARGETS: dict[str, Callable[[], Target]] = {"fake": Target}
+
+
+def make_vehicle(backend: str, port: int) -> Any:
+    if backend == "pymavlink":
+        from drivers.vehicle.pymavlink_backend import PymavlinkVehicle
+
+        return PymavlinkVehicle(url=f"udpin:127.0.0.1:{port}", heartbeat_timeout_s=1.0)
+    if backend == "mavsdk":
+        from drivers.vehicle.mavsdk_backend import MavsdkVehicle
+
+        return MavsdkVehicle(url=f"udpin://127.0.0.1:{port}", heartbeat_timeout_s=1.0)
+    raise ValueError(backend)
+
+
+BACKENDS = ["pymavlink"]
+if os.environ.get("AEROGRASP_SKIP_MAVSDK") != "1":
+    try:
+        import drivers.vehicle.mavsdk_backend  # noqa: F401
+
+        BACKENDS.append("mavsdk")
+    except ImportError:
+        pass
+
+
+@contextlib.asynccontextmanager
+async def session(backend: str, target_name: str) -> AsyncIterator[tuple[Any, Target]]:
+    port = free_udp_port()
+    target = TARGETS[target_name]()
+    veh = make_vehicle(backend, port)
+    # The vehicle listens first (udpin), then the FC starts sending to it.
+    connect = asyncio.create_task(veh.connect(timeout=8.0))
+    await asyncio.sleep(0.05)
+    await target.start(port)
+    try:
+        await connect
+        yield veh, target
+    finally:
+        with contextlib.suppress(Exception):
+            await veh.close()
+        await target.stop()
+
+
+params = pytest.mark.parametrize(
+    ("backend", "target"), [(b, t) for b in BACKENDS for t in TARGETS])
+
+
+# ------------------------------------------------------------------------------- suite --
+
+
+@params
+@pytest.mark.timeout(20)
+@run_async
+async def test_connect_and_telemetry(backend: str, target: str) -> None:
+    async with session(backend, target) as (veh, _tgt):
+        ev = await wait_event(veh, VehicleEventKind.LINK_UP, 3.0)
+        assert ev.kind is VehicleEventKind.LINK_UP
+        await wait_until(lambda: veh.telemetry.attitude is not None
+                         and veh.telemetry.local_position is not None, 5.0, "telemetry")
+        await asyncio.sleep(0.5)  # let the clock offset converge
+        now = time.monotonic()
+        st = veh.telemetry.status
+        assert st is not None and st.armed is False
+        att = veh.telemetry.attitude
+        assert np.isclose(np.linalg.norm(att.q_IB), 1.0)
+        # stamped in the past, not far in the past, not in the future
+        for s in (att.stamp, veh.telemetry.local_position.stamp):
+            assert now - 0.5 < s.t_local <= now + 1e-6
+            assert math.isfinite(s.t_source)
+        lp = veh.telemetry.local_position
+        assert lp.p_I.shape == (3,) and np.all(np.isfinite(lp.p_I))
+
+
+@params
+@pytest.mark.timeout(20)
+@run_async
+async def test_arm_and_offboard_needs_setpoints(backend: str, target: str) -> None:
+    async with session(backend, target) as (veh, _tgt):
+        await veh.arm()
+        await wait_until(lambda: veh.telemetry.status.armed, 3.0, "armed")
+        with pytest.raises(CommandRejected):
+            await veh.set_mode(FlightMode.OFFBOARD)
+        stream = asyncio.create_task(stream_setpoints(veh, 3.0))
+        await asyncio.sleep(0.3)
+        await veh.set_mode(FlightMode.OFFBOARD)
+        await wait_until(lambda: veh.telemetry.status.mode is FlightMode.OFFBOARD, 3.0, "offboard")
+        stream.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await stream
+
+
+@params
+@pytest.mark.timeout(20)
+@run_async
+async def test_attitude_setpoints_and_com_offset_reach_fc(backend: str, target: str) -> None:
+    async with session(backend, target) as (veh, tgt):
+        q = np.array([math.cos(0.2), 0.0, math.sin(0.2), 0.0])  # 0.4 rad pitch
+        for _ in range(20):
+            veh.send_attitude_target(q, 40.0)
+            veh.send_com_offset(np.array([0.01, -0.02, 0.05]))
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)
+        sps = tgt.setpoints_received()
+        assert len(sps) >= 5
+        last = sps[-1]
+        assert np.allclose(list(last.q), q, atol=1e-4)
+        assert last.type_mask & 0b11 == 0b11  # roll/pitch rates masked
+        assert 0.0 < last.thrust < 1.0
+        coms = [m for m in tgt.com_offsets_received() if m.name.rstrip("\0") == "COM_OFS"]
+        assert coms, "no DEBUG_VECT COM_OFS"
+        c = coms[-1]
+        assert (c.x, c.y, c.z) == pytest.approx((0.01, -0.02, 0.05), abs=1e-6)
+
+
+@params
+@pytest.mark.timeout(25)
+@run_async
+async def test_mode_change_detection(backend: str, target: str) -> None:
+    async with session(backend, target) as (veh, tgt):
+        await veh.arm()
+        stream = asyncio.create_task(stream_setpoints(veh, 6.0))
+        await asyncio.sleep(0.3)
+        await veh.set_mode(FlightMode.OFFBOARD)
+        await wait_until(lambda: veh.telemetry.status.mode is FlightMode.OFFBOARD, 3.0, "offboard")
+        while not veh._events.empty():
+            veh._events.get_nowait()
+        tgt.force_failsafe()
+        ev = await wait_event(veh, VehicleEventKind.LEFT_OFFBOARD, 3.0)
+        assert "test-induced" in ev.detail
+        stream.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await stream
+
+
+@params
+@pytest.mark.timeout(20)
+@run_async
+async def test_link_loss_and_recovery(backend: str, target: str) -> None:
+    async with session(backend, target) as (veh, tgt):
+        await wait_event(veh, VehicleEventKind.LINK_UP, 3.0)
+        tgt.go_silent()
+        t0 = time.monotonic()
+        await wait_event(veh, VehicleEventKind.LINK_LOST, 6.0)
+        assert time.monotonic() - t0 >= 0.5
+        tgt.resume()
+        await wait_event(veh, VehicleEventKind.LINK_UP, 5.0)
+
+
+@params
+@pytest.mark.timeout(15)
+@run_async
+async def test_connect_times_out_without_fc(backend: str, target: str) -> None:
+    veh = make_vehicle(backend, free_udp_port())
+    with pytest.raises(DeviceTimeout):
+        await veh.connect(timeout=0.5)
+    await veh.close()
