@@ -1,0 +1,536 @@
+"""JSBSim flight-dynamics model of the hex-rotor aerial manipulator (SI / NED / FRD facade).
+
+Interface (what the flight controller, the mocap emulator and the world use)::
+
+    fdm = HexFDM(params=HexParams(), dt=0.001, seed=0)      # sits on the ground at the origin
+    fdm.step(u)              # u: (6,) motor commands in [0, 1], rotor order of rotors.RotorTable
+    s = fdm.state()          # TruthState (below), SI units
+    fdm.set_arm(q, dq, ddq)  # arm joint state → point masses + recoil (needs an arm model)
+    fdm.attach_payload(m, p_B) / fdm.detach_payload()
+    fdm.apply_force_I(f_I, at_B) / fdm.clear_applied_force()
+    fdm.battery_factor = 0.95   # T_max scale for voltage sag (the world sets it)
+
+Frames and conventions: Σ_I is a local NED frame whose origin is the point on the WGS84 ellipsoid
+at ``origin_lat_deg``/``origin_lon_deg`` (the floor, z_I = 0; the ground is flat to < 1e-5 m over
+the arena); Σ_B is FRD with origin O = the hex-rotor's own CoM (not the system CoM, which moves
+with the arm). ``q_IB`` is (w, x, y, z) and rotates Σ_B vectors into Σ_I.
+
+Motors: command u_i ∈ [0, 1] (clipped; NaN/Inf rejected) → steady thrust
+``T_ss = battery_factor · T_max · (f u² + (1 − f) u)``, f = ``HexParams.thrust_model_factor`` (PX4's
+THR_MDL_FAC), then a first-order lag with τ_up when T_ss > T and τ_down otherwise (exact
+discretisation). Rotor positions, spin directions and the yaw-moment sign: :mod:`sim.fdm.rotors`.
+
+Arm and payload ("counted once"): each arm link is a JSBSim point mass at its CoM, so weight and
+CG shift come from the mass model. JSBSim keeps the *system CG's* position and velocity when a
+point mass moves in flight (measured; on the ground it holds the structure instead), which already
+conserves linear momentum — so the arm's RNEA mount reaction (f_O, τ_O) is NOT applied as a force
+(it would be counted twice); only its moment about the system CG, ``τ_C = τ_O − r_OC × f_O``,
+is applied. Neglected: the links' own rotational inertia (point masses) and the J̇ω term.
+
+Gravity: JSBSim's WGS84 gravitation plus Earth rotation; ``gravity_mps2`` is the effective local
+free-fall acceleration measured at start-up (≈ 9.809 at 48° N), use it instead of 9.80665.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.core.frames import quat_to_rot, rot_to_quat, rot_zyx
+from bridge.core.params import HexParams
+from bridge.errors import InvalidInputError
+
+from . import aircraft_xml
+from .rotors import RotorTable
+from .wind import WindModel
+
+os.environ.setdefault("JSBSIM_DEBUG", "0")
+import jsbsim
+
+F64 = NDArray[np.float64]
+VecLike = Sequence[float] | NDArray[np.float64]
+
+FT = 0.3048  # [m/ft]
+LBF = 4.4482216152605  # [N/lbf]
+KG_PER_LB = 0.45359237
+IN = 0.0254
+SLUG = 14.59390294  # [kg]
+# WGS84 as JSBSim defines it [ft]
+_A_FT = 20925646.3255
+_B_FT = 20855486.5951
+_E2 = 1.0 - (_B_FT / _A_FT) ** 2
+
+PACKAGE_ROOT = pathlib.Path(__file__).parent / "jsbsim_root"
+
+
+class ArmMassModel(Protocol):
+    """What the FDM needs from ``bridge.core.arm_model.ArmModel``."""
+
+    def link_masses_and_positions(self, q: F64) -> list[tuple[float, F64]]:
+        """Per link (mass [kg], CoM position [m] in Σ_B)."""
+        ...
+
+    def rnea_mount_wrench(self, q: F64, dq: F64, ddq: F64) -> tuple[F64, F64]:
+        """Gravity-free fixed-base reaction on the hex (f_B [N], τ_B about O [N m])."""
+        ...
+
+
+@dataclass(frozen=True)
+class TruthState:
+    """True vehicle state at sim time ``t`` [s]. Point O (hex-rotor CoM) in Σ_I NED."""
+
+    t: float
+    p_I: F64  # [m] position of O
+    v_I: F64  # [m/s] velocity of O
+    q_IB: F64  # (w, x, y, z) Σ_B → Σ_I
+    omega_B: F64  # [rad/s] body rates, FRD
+    acc_B: F64  # [m/s²] specific force at O, FRD (≈ (0, 0, −g) at rest)
+    omega_dot_B: F64  # [rad/s²]
+    r_oc_B: F64 = field(default_factory=lambda: np.zeros(3))  # [m] O → system CoM, Σ_B
+    mass_kg: float = 0.0  # total (hex + arm + payload)
+    thrusts_N: F64 = field(default_factory=lambda: np.zeros(6))  # per-rotor actual thrust
+    on_ground: bool = False
+
+    @property
+    def R_IB(self) -> F64:
+        return quat_to_rot(self.q_IB)
+
+
+def _geodetic_to_ecef_ft(lat: float, lon: float, h_ft: float) -> F64:
+    sl, cl = math.sin(lat), math.cos(lat)
+    n = _A_FT / math.sqrt(1.0 - _E2 * sl * sl)
+    return np.array(
+        [
+            (n + h_ft) * cl * math.cos(lon),
+            (n + h_ft) * cl * math.sin(lon),
+            (n * (1.0 - _E2) + h_ft) * sl,
+        ]
+    )
+
+
+def _ecef_to_geodetic(p_ft: F64) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in p_ft)
+    lon = math.atan2(y, x)
+    r = math.hypot(x, y)
+    lat = math.atan2(z, r * (1.0 - _E2))
+    h = 0.0
+    for _ in range(6):
+        sl = math.sin(lat)
+        n = _A_FT / math.sqrt(1.0 - _E2 * sl * sl)
+        h = r / math.cos(lat) - n
+        lat = math.atan2(z, r * (1.0 - _E2 * n / (n + h)))
+    return lat, lon, h
+
+
+def _R_NE(lat: float, lon: float) -> F64:
+    """Rows: north, east, down unit vectors in ECEF."""
+    sf, cf, sl, cl = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    return np.array([[-sf * cl, -sf * sl, cf], [-sl, cl, 0.0], [-cf * cl, -cf * sl, -sf]])
+
+
+def _finite(name: str, x: Any, shape: tuple[int, ...]) -> F64:
+    a = np.asarray(x, dtype=float)
+    if a.shape != shape:
+        raise InvalidInputError(f"{name}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InvalidInputError(f"{name}: NaN/Inf rejected: {a!r}")
+    return a
+
+
+class HexFDM:
+    """The hex-rotor (plus arm point masses and payload) on JSBSim, stepped at ``dt``.
+
+    ``p0_I`` is the initial position of O [m, NED]; ``None`` = resting on the floor at the origin.
+    ``wind`` adds seeded gusts and drag (off by default).
+    """
+
+    def __init__(
+        self,
+        params: HexParams | None = None,
+        dt: float = 0.001,
+        seed: int = 0,
+        *,
+        p0_I: VecLike | None = None,
+        yaw0_rad: float = 0.0,
+        origin_lat_deg: float = 48.1351,
+        origin_lon_deg: float = 11.5820,
+        arm: ArmMassModel | None = None,
+        wind: WindModel | None = None,
+    ) -> None:
+        self.params = params or HexParams()
+        if not (0.0 < dt <= 0.01):
+            raise InvalidInputError(f"dt must be in (0, 0.01] s, got {dt}")
+        self.dt = float(dt)
+        self.seed = seed
+        self.rotors = RotorTable.from_params(self.params)
+        self.arm = arm
+        self.wind = wind
+        self.battery_factor = 1.0
+        self._lat0 = math.radians(origin_lat_deg)
+        self._lon0 = math.radians(origin_lon_deg)
+        self._ecef0_ft = _geodetic_to_ecef_ft(self._lat0, self._lon0, 0.0)
+        self._R_NE = _R_NE(self._lat0, self._lon0)
+
+        self._tmpdir: tempfile.TemporaryDirectory[str] | None = None
+        if self.params == HexParams():
+            root = PACKAGE_ROOT
+        else:
+            self._tmpdir = tempfile.TemporaryDirectory(prefix="hexarm_")
+            root = pathlib.Path(self._tmpdir.name)
+            (root / "aircraft/hexarm").mkdir(parents=True)
+            (root / "aircraft/hexarm/hexarm.xml").write_text(aircraft_xml.render(self.params))
+        self._fdm = jsbsim.FGFDMExec(root_dir=str(root))
+        self._fdm.set_debug_level(0)
+        if not self._fdm.load_model("hexarm"):
+            raise RuntimeError(f"JSBSim could not load the hexarm model from {root}")
+        self._fdm.set_dt(self.dt)
+        pm = self._fdm.get_property_manager()
+
+        def node(path: str) -> Any:
+            n = pm.get_node(path)
+            if n is None:
+                raise RuntimeError(f"JSBSim property {path!r} missing from the hexarm model")
+            return n
+
+        self._n_rotor = [node(f"external_reactions/rotor_{i}/magnitude") for i in range(6)]
+        self._n_yaw = node("external_reactions/rotor_yaw/magnitude-lbsft")
+        self._n_ext = [node(f"external_reactions/ext/{a}") for a in ("x", "y", "z")]
+        self._n_ext_m = [node(f"external_reactions/ext_m/{a}") for a in ("l", "m", "n")]
+        self._n_pm_w = [
+            node(f"inertia/pointmass-weight-lbs[{i}]") for i in range(aircraft_xml.N_POINT_MASSES)
+        ]
+        self._n_pm_xyz = [
+            [node(f"inertia/pointmass-location-{a}-inches[{i}]") for a in ("X", "Y", "Z")]
+            for i in range(aircraft_xml.N_POINT_MASSES)
+        ]
+        r = [
+            "position/ecef-x-ft",
+            "position/ecef-y-ft",
+            "position/ecef-z-ft",
+            "velocities/v-north-fps",
+            "velocities/v-east-fps",
+            "velocities/v-down-fps",
+            "attitude/phi-rad",
+            "attitude/theta-rad",
+            "attitude/psi-rad",
+            "velocities/p-rad_sec",
+            "velocities/q-rad_sec",
+            "velocities/r-rad_sec",
+            "forces/fbx-total-lbs",
+            "forces/fby-total-lbs",
+            "forces/fbz-total-lbs",
+            "accelerations/pdot-rad_sec2",
+            "accelerations/qdot-rad_sec2",
+            "accelerations/rdot-rad_sec2",
+            "inertia/mass-slugs",
+            "forces/fbz-gear-lbs",
+        ]
+        self._n_state = [node(k) for k in r]
+        self._node_ext_mag = node("external_reactions/ext/magnitude")
+        self._node_ext_m_mag = node("external_reactions/ext_m/magnitude-lbsft")
+
+        # State of the wrapper's own models.
+        self._thrust = np.zeros(6)
+        self._u = np.zeros(6)
+        self._masses: list[tuple[float, F64]] = []  # arm point masses (kg, p_B)
+        self._payload: tuple[float, F64] | None = None
+        self._recoil_f_B = np.zeros(3)
+        self._recoil_tau_B = np.zeros(3)
+        self._applied: tuple[F64, F64] | None = None  # (f_I, at_B)
+        self._r_oc_B = np.zeros(3)
+        self._m_total = self.params.mass_kg
+        self._steps = 0
+        a_up = 1.0 - math.exp(-self.dt / self.params.motor_tau_up_s)
+        a_dn = 1.0 - math.exp(-self.dt / self.params.motor_tau_down_s)
+        self._alpha_up, self._alpha_dn = a_up, a_dn
+
+        for nd in (*self._n_ext, *self._n_ext_m):
+            nd.set_double_value(0.0)
+        self._node_ext_mag.set_double_value(1.0)  # the direction vectors carry the components
+        self._node_ext_m_mag.set_double_value(1.0)
+        self.gravity_mps2 = self._calibrate_gravity()
+        if p0_I is None:
+            # Pads 1 mm into the floor so the contacts are loaded from the first step.
+            zmax = max(c[2] for c in self.params.gear_contacts_B)
+            p0 = np.array([0.0, 0.0, -(zmax - 0.001)])
+        else:
+            p0 = _finite("p0_I", p0_I, (3,))
+        # The IC places the system CG; O is what the caller gave. Re-placed whenever the mass
+        # model changes before the first step, and once more at the first step with its forces
+        # set (JSBSim's multistep integrator remembers the derivatives of the IC).
+        self._pending_ic: tuple[F64, float] | None = (p0, float(yaw0_rad))
+        self._place_ic()
+
+    def _place_ic(self) -> None:
+        if self._pending_ic is None:
+            return
+        p0, yaw = self._pending_ic
+        self._set_ic(p0 + rot_zyx(0.0, 0.0, yaw) @ self._r_oc_B, yaw)
+
+    # ------------------------------------------------------------------ set-up
+    def _set_ic(self, p_I: F64, yaw: float) -> None:
+        ecef = self._ecef0_ft + self._R_NE.T @ (p_I / FT)
+        lat, lon, h = _ecef_to_geodetic(ecef)
+        f = self._fdm
+        f["ic/lat-geod-rad"] = lat
+        f["ic/long-gc-rad"] = lon
+        f["ic/h-sl-ft"] = h
+        f["ic/psi-true-rad"] = yaw
+        f["ic/theta-rad"] = 0.0
+        f["ic/phi-rad"] = 0.0
+        for k in (
+            "ic/u-fps",
+            "ic/v-fps",
+            "ic/w-fps",
+            "ic/p-rad_sec",
+            "ic/q-rad_sec",
+            "ic/r-rad_sec",
+        ):
+            f[k] = 0.0
+        f["ic/terrain-elevation-ft"] = 0.0
+        if not f.run_ic():
+            raise RuntimeError("JSBSim run_ic failed")
+
+    def _calibrate_gravity(self) -> float:
+        """Effective free-fall acceleration at the origin (gravitation + Earth rotation) [m/s²]."""
+        self._set_ic(np.array([0.0, 0.0, -10.0]), 0.0)  # gravity falls 3e-6/m
+        vd = self._n_state[5]
+        for _ in range(10):
+            self._fdm.run()
+        v0 = vd.get_double_value()
+        for _ in range(100):
+            self._fdm.run()
+        return float(vd.get_double_value() - v0) * FT / (100 * self.dt)
+
+    # ------------------------------------------------------------------ inputs
+    def step(self, u_motors: VecLike) -> None:
+        """Advance one ``dt`` with motor commands ``u_motors`` (6,) in [0, 1]."""
+        u = np.clip(_finite("u_motors", u_motors, (6,)), 0.0, 1.0)
+        self._u = u
+        f = self.params.thrust_model_factor
+        t_ss = self.battery_factor * self.params.max_thrust_per_rotor_N * (f * u * u + (1 - f) * u)
+        alpha = np.where(t_ss > self._thrust, self._alpha_up, self._alpha_dn)
+        self._thrust += alpha * (t_ss - self._thrust)
+        T = self._thrust
+        for i in range(6):
+            self._n_rotor[i].set_double_value(T[i] / LBF)
+        self._n_yaw.set_double_value(
+            self.rotors.k_yaw_m * float(self.rotors.spin_dirs @ T) / (LBF * FT)
+        )
+        self._apply_ext()
+        if self._pending_ic is not None:
+            self._place_ic()
+            self._pending_ic = None
+        self._fdm.run()
+        self._steps += 1
+
+    def steady_thrust_N(self, u: float) -> float:
+        """Steady thrust of one rotor at command ``u`` [N] (thrust curve × battery factor)."""
+        f = self.params.thrust_model_factor
+        uc = min(max(float(u), 0.0), 1.0)
+        return (
+            self.battery_factor * self.params.max_thrust_per_rotor_N * (f * uc * uc + (1 - f) * uc)
+        )
+
+    def prime_motors(self, u_motors: VecLike) -> None:
+        """Set the motor-lag states to their steady value for ``u_motors`` (initial conditions,
+        tests); takes effect at the next :meth:`step`."""
+        u = np.clip(_finite("u_motors", u_motors, (6,)), 0.0, 1.0)
+        self._thrust = np.array([self.steady_thrust_N(x) for x in u])
+
+    def run(self, n: int, u_motors: VecLike) -> None:
+        """``n`` steps with the same motor command."""
+        for _ in range(n):
+            self.step(u_motors)
+
+    def command_for_thrust(self, thrust_N: float) -> float:
+        """Motor command u whose steady thrust is ``thrust_N`` for one rotor (inverse curve)."""
+        t_max = self.battery_factor * self.params.max_thrust_per_rotor_N
+        f = self.params.thrust_model_factor
+        x = min(max(thrust_N / t_max, 0.0), 1.0)
+        if f == 0.0:
+            return x
+        return (-(1 - f) + math.sqrt((1 - f) ** 2 + 4 * f * x)) / (2 * f)
+
+    def hover_command(self) -> float:
+        """Motor command u (same on all six) whose steady thrust carries the current total weight."""
+        return self.command_for_thrust(self._m_total * self.gravity_mps2 / 6.0)
+
+    def _apply_ext(self) -> None:
+        f_B = np.zeros(3)
+        tau_O = self._recoil_tau_B - np.cross(self._r_oc_B, self._recoil_f_B)
+        if self._applied is not None or self.wind is not None:
+            R = self._R_IB()
+            f_I = np.zeros(3)
+            if self.wind is not None:
+                self.wind.update(self.dt)
+                f_I += self.wind.drag_force_I(self._v_O_I(R))
+            f_B += R.T @ f_I
+            if self._applied is not None:
+                fa_B = R.T @ self._applied[0]
+                f_B += fa_B
+                tau_O = tau_O + np.cross(self._applied[1], fa_B)
+        for i in range(3):
+            self._n_ext[i].set_double_value(f_B[i] / LBF)
+            self._n_ext_m[i].set_double_value(tau_O[i] / (LBF * FT))
+
+    def set_point_masses(self, masses: Sequence[tuple[float, VecLike]]) -> None:
+        """Arm link point masses: (mass [kg], CoM position [m] in Σ_B), at most 8."""
+        if len(masses) > aircraft_xml.N_ARM_SLOTS:
+            raise InvalidInputError(
+                f"at most {aircraft_xml.N_ARM_SLOTS} arm point masses, got {len(masses)}"
+            )
+        ms = []
+        for i, (m, p) in enumerate(masses):
+            if not (math.isfinite(m) and m >= 0.0):
+                raise InvalidInputError(f"point mass {i}: bad mass {m!r}")
+            ms.append((float(m), _finite(f"point mass {i} position", p, (3,))))
+        self._masses = ms
+        for i in range(aircraft_xml.N_ARM_SLOTS):
+            if i < len(ms):
+                self._write_pm(i, *ms[i])
+            else:
+                self._write_pm(i, 0.0, np.asarray(self.params.arm_mount_B, dtype=float))
+        self._update_com()
+
+    def set_recoil_wrench(self, f_B: VecLike, tau_B: VecLike) -> None:
+        """The arm's motion reaction on the hex: force [N] and moment about O [N m], Σ_B."""
+        self._recoil_f_B = _finite("f_B", f_B, (3,))
+        self._recoil_tau_B = _finite("tau_B", tau_B, (3,))
+
+    def set_arm(self, q: VecLike, dq: VecLike, ddq: VecLike) -> None:
+        """True arm joint angles/rates/accelerations [rad, rad/s, rad/s²] → masses and recoil."""
+        if self.arm is None:
+            raise InvalidInputError("HexFDM has no arm model (pass arm=ArmModel.load())")
+        qa = np.asarray(q, dtype=float)
+        n = qa.shape
+        qa = _finite("q", qa, n)
+        dqa = _finite("dq", dq, n)
+        ddqa = _finite("ddq", ddq, n)
+        self.set_point_masses(
+            [
+                (float(m), np.asarray(p, dtype=float))
+                for m, p in self.arm.link_masses_and_positions(qa)
+            ]
+        )
+        f_B, tau_B = self.arm.rnea_mount_wrench(qa, dqa, ddqa)
+        self.set_recoil_wrench(f_B, tau_B)
+
+    def attach_payload(self, mass_kg: float, p_B: VecLike) -> None:
+        """The gripped target joins the vehicle: point mass [kg] at ``p_B`` [m, Σ_B]."""
+        if not (math.isfinite(mass_kg) and mass_kg >= 0.0):
+            raise InvalidInputError(f"payload mass {mass_kg!r}")
+        p = _finite("payload p_B", p_B, (3,))
+        self._payload = (float(mass_kg), p)
+        self._write_pm(aircraft_xml.PAYLOAD_SLOT, float(mass_kg), p)
+        self._update_com()
+
+    def detach_payload(self) -> None:
+        self._payload = None
+        self._write_pm(aircraft_xml.PAYLOAD_SLOT, 0.0, np.zeros(3))
+        self._update_com()
+
+    def apply_force_I(self, f_I: VecLike, at_B: VecLike) -> None:
+        """A force [N, NED] (fixed in Σ_I, e.g. the holder's pull-out) acting at ``at_B`` [m, Σ_B].
+        Stays on until :meth:`clear_applied_force` or the next call."""
+        self._applied = (_finite("f_I", f_I, (3,)), _finite("at_B", at_B, (3,)))
+
+    def clear_applied_force(self) -> None:
+        self._applied = None
+
+    def _write_pm(self, i: int, m: float, p_B: F64) -> None:
+        self._n_pm_w[i].set_double_value(m / KG_PER_LB)
+        s = aircraft_xml.body_to_structural_m(p_B)
+        for k in range(3):
+            self._n_pm_xyz[i][k].set_double_value(s[k] / IN)
+
+    def _update_com(self) -> None:
+        m_tot = self.params.mass_kg
+        s = np.zeros(3)
+        items = list(self._masses)
+        if self._payload is not None:
+            items.append(self._payload)
+        for m, p in items:
+            m_tot += m
+            s += m * p
+        self._m_total = m_tot
+        self._r_oc_B = s / m_tot
+        if getattr(self, "_pending_ic", None) is not None:
+            self._place_ic()
+
+    # ------------------------------------------------------------------ outputs
+    @property
+    def t(self) -> float:
+        return self._steps * self.dt
+
+    @property
+    def mass_kg(self) -> float:
+        return self._m_total
+
+    @property
+    def r_oc_B(self) -> F64:
+        """O → system CoM [m, Σ_B] (hex + arm point masses + payload)."""
+        return self._r_oc_B.copy()
+
+    @property
+    def thrusts_N(self) -> F64:
+        return self._thrust.copy()
+
+    def _R_IB(self) -> F64:
+        n = self._n_state
+        return rot_zyx(n[6].get_double_value(), n[7].get_double_value(), n[8].get_double_value())
+
+    def _v_O_I(self, R: F64) -> F64:
+        n = self._n_state
+        v_c = (
+            np.array([n[3].get_double_value(), n[4].get_double_value(), n[5].get_double_value()])
+            * FT
+        )
+        w = np.array([n[9].get_double_value(), n[10].get_double_value(), n[11].get_double_value()])
+        return v_c - R @ np.cross(w, self._r_oc_B)
+
+    def com_I(self) -> F64:
+        """System CoM (JSBSim's CG) [m, NED]."""
+        n = self._n_state
+        ecef = np.array([n[0].get_double_value(), n[1].get_double_value(), n[2].get_double_value()])
+        return self._R_NE @ (ecef - self._ecef0_ft) * FT
+
+    def state(self) -> TruthState:
+        """True state of O at the current sim time."""
+        v = [n.get_double_value() for n in self._n_state]
+        R = rot_zyx(v[6], v[7], v[8])
+        p_c = self._R_NE @ (np.array(v[0:3]) - self._ecef0_ft) * FT
+        v_c = np.array(v[3:6]) * FT
+        w = np.array(v[9:12])
+        wd = np.array(v[15:18])
+        r = self._r_oc_B
+        m = v[18] * SLUG
+        a_c = np.array(v[12:15]) * LBF / m  # specific force at the CG (no weight in 'total')
+        # Rigid-body transfer CG → O (r_CO = −r_OC).
+        a_o = a_c - np.cross(wd, r) - np.cross(w, np.cross(w, r))
+        return TruthState(
+            t=self.t,
+            p_I=p_c - R @ r,
+            v_I=v_c - R @ np.cross(w, r),
+            q_IB=rot_to_quat(R),
+            omega_B=w,
+            acc_B=a_o,
+            omega_dot_B=wd,
+            r_oc_B=r.copy(),
+            mass_kg=m,
+            thrusts_N=self._thrust.copy(),
+            on_ground=abs(v[19]) > 1e-6,  # any load on the pads
+        )
+
+    def close(self) -> None:
+        if self._tmpdir is not None:
+            self._tmpdir.cleanup()
+            self._tmpdir = None
