@@ -49,7 +49,7 @@ def test_effective_gravity_is_plausible() -> None:
 def test_initial_position_in_local_ned() -> None:
     f = _air((3.0, -2.0, -5.0), yaw0_rad=0.7)
     s = f.state()
-    np.testing.assert_allclose(s.p_I, [3.0, -2.0, -5.0], atol=1e-4)
+    np.testing.assert_allclose(s.p_I, [3.0, -2.0, -5.0], atol=1e-6)
     R = quat_to_rot(s.q_IB)
     assert math.atan2(R[1, 0], R[0, 0]) == pytest.approx(0.7, abs=1e-9)
 
@@ -282,3 +282,37 @@ def test_wind_is_seeded_and_pushes_downwind() -> None:
         runs.append(f.state().p_I)
     np.testing.assert_array_equal(runs[0], runs[1])
     assert runs[0][0] > 0.05
+
+
+def test_set_arm_with_the_arm_model_counts_mass_and_com_once() -> None:
+    from bridge.core.arm_model import Q_READY, ArmModel
+
+    arm = ArmModel.load()
+    f = _air(arm=arm)
+    f.set_arm(Q_READY, np.zeros(7), np.zeros(7))
+    np.testing.assert_allclose(f.r_oc_B, arm.com_offset(Q_READY), atol=1e-12)
+    assert f.mass_kg == pytest.approx(arm.total_mass())
+    f.run(2, np.zeros(6))
+    assert f.state().mass_kg == pytest.approx(arm.total_mass(), rel=1e-6)
+    np.testing.assert_allclose(f.state().p_I, [0.0, 0.0, -20.0], atol=1e-4)  # O, not C
+
+
+def test_arm_model_swing_conserves_com_in_free_fall() -> None:
+    from bridge.core.arm_model import Q_READY, ArmModel
+
+    arm = ArmModel.load()
+    f = _air((0.0, 0.0, -50.0), arm=arm)
+    ref = _air((0.0, 0.0, -50.0), arm=arm)
+    ref.set_arm(Q_READY, np.zeros(7), np.zeros(7))
+    w = 2 * math.pi * 2.0
+    amp = np.array([0.5, 0.4, 0.3, 0.6, 0.5, 0.4, 0.3])
+    for k in range(600):
+        t = k * f.dt
+        q = Q_READY + amp * math.sin(w * t)
+        dq = amp * w * math.cos(w * t)
+        ddq = -amp * w * w * math.sin(w * t)
+        f.set_arm(q, dq, ddq)
+        f.step(np.zeros(6))
+        ref.step(np.zeros(6))
+    assert np.linalg.norm(f.com_I() - ref.com_I()) < 1e-3
+    assert np.linalg.norm(f.state().omega_B) > 1e-2  # the recoil moment did act

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from bridge.core.params import HexParams
 
 M_PER_IN = 0.0254
-N_ARM_SLOTS = 8  # point masses reserved for arm links (a 7-DoF arm + gripper)
+N_ARM_SLOTS = 10  # point masses reserved for arm links (arm7.urdf has 9 massive links)
 PAYLOAD_SLOT = N_ARM_SLOTS  # the gripped target
 N_POINT_MASSES = N_ARM_SLOTS + 1
 

@@ -256,6 +256,9 @@ class HexFDM:
             nd.set_double_value(0.0)
         self._node_ext_mag.set_double_value(1.0)  # the direction vectors carry the components
         self._node_ext_m_mag.set_double_value(1.0)
+        # The origin is where JSBSim puts (lat0, lon0, 0 ft): the floor is z_I = 0 exactly.
+        self._run_ic_at(np.zeros(3), 0.0)
+        self._ecef0_ft = np.array([n.get_double_value() for n in self._n_state[0:3]])
         self.gravity_mps2 = self._calibrate_gravity()
         if p0_I is None:
             # Pads 1 mm into the floor so the contacts are loaded from the first step.
@@ -277,6 +280,15 @@ class HexFDM:
 
     # ------------------------------------------------------------------ set-up
     def _set_ic(self, p_I: F64, yaw: float) -> None:
+        """Place the system CG at ``p_I`` [m, NED], level, at rest, heading ``yaw``. One
+        correction pass removes the (sub-mm) mismatch between our geodesy and JSBSim's."""
+        target = np.asarray(p_I, dtype=float)
+        aim = target.copy()
+        for _ in range(2):
+            self._run_ic_at(aim, yaw)
+            aim = aim - (self.com_I() - target)
+
+    def _run_ic_at(self, p_I: F64, yaw: float) -> None:
         ecef = self._ecef0_ft + self._R_NE.T @ (p_I / FT)
         lat, lon, h = _ecef_to_geodetic(ecef)
         f = self._fdm
@@ -383,7 +395,7 @@ class HexFDM:
             self._n_ext_m[i].set_double_value(tau_O[i] / (LBF * FT))
 
     def set_point_masses(self, masses: Sequence[tuple[float, VecLike]]) -> None:
-        """Arm link point masses: (mass [kg], CoM position [m] in Σ_B), at most 8."""
+        """Arm link point masses: (mass [kg], CoM position [m] in Σ_B), at most ``N_ARM_SLOTS``."""
         if len(masses) > aircraft_xml.N_ARM_SLOTS:
             raise InvalidInputError(
                 f"at most {aircraft_xml.N_ARM_SLOTS} arm point masses, got {len(masses)}"

@@ -21,6 +21,8 @@
   <pointmass name="arm_link_5"><weight unit="KG">0.0</weight><location unit="M"><x>-0.000000</x><y>0.000000</y><z>-0.120000</z></location></pointmass>
   <pointmass name="arm_link_6"><weight unit="KG">0.0</weight><location unit="M"><x>-0.000000</x><y>0.000000</y><z>-0.120000</z></location></pointmass>
   <pointmass name="arm_link_7"><weight unit="KG">0.0</weight><location unit="M"><x>-0.000000</x><y>0.000000</y><z>-0.120000</z></location></pointmass>
+  <pointmass name="arm_link_8"><weight unit="KG">0.0</weight><location unit="M"><x>-0.000000</x><y>0.000000</y><z>-0.120000</z></location></pointmass>
+  <pointmass name="arm_link_9"><weight unit="KG">0.0</weight><location unit="M"><x>-0.000000</x><y>0.000000</y><z>-0.120000</z></location></pointmass>
   <pointmass name="payload"><weight unit="KG">0.0</weight><location unit="M"><x>-0.000000</x><y>0.000000</y><z>-0.120000</z></location></pointmass>
  </mass_balance>
  <ground_reactions>
