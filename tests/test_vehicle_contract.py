@@ -76,7 +76,7 @@ class FakeAutopilot:
         self.last_setpoint_t = -math.inf
         self._peer: tuple[str, int] | None = None
         self._transport: asyncio.DatagramTransport | None = None
-        self._write_fn: Callable[[bytes], None] | None = None
+        self._write_fn: Callable[[bytes], object] | None = None
         self._task: asyncio.Task[None] | None = None
         self.yaw = 0.3
 
@@ -110,7 +110,7 @@ class FakeAutopilot:
         self._task = asyncio.create_task(self._run())
         return tr.get_extra_info("sockname")[:2]  # type: ignore[no-any-return]
 
-    def start_pipe(self, write: Callable[[bytes], None]) -> None:
+    def start_pipe(self, write: Callable[[bytes], object]) -> None:
         self._write_fn = write
         self._task = asyncio.create_task(self._run())
 
@@ -158,6 +158,9 @@ class FakeAutopilot:
 
     def _on_command_long(self, m: Any, t: float) -> None:
         self.commands.append(m)
+        self._handle_command(m, t)
+
+    def _handle_command(self, m: Any, t: float) -> None:
         cmd = int(m.command)
         if self.drop_commands.get(cmd, 0) > 0:
             self.drop_commands[cmd] -= 1
@@ -169,7 +172,7 @@ class FakeAutopilot:
         if cmd in self.in_progress_commands:
             self.in_progress_commands.discard(cmd)
             self._ack(cmd, M.MAV_RESULT_IN_PROGRESS)
-            asyncio.get_running_loop().call_later(0.8, self._on_command_long, m, t)
+            asyncio.get_running_loop().call_later(0.8, self._handle_command, m, t)
             return
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
             self.armed = m.param1 > 0.5
@@ -304,7 +307,7 @@ async def wait_event(veh: Any, kind: VehicleEventKind, timeout: float) -> Vehicl
         left = t_end - time.monotonic()
         if left <= 0:
             raise TimeoutError(f"no {kind} within {timeout} s")
-        ev = await asyncio.wait_for(veh.next_event(), left)
+        ev: VehicleEvent = await asyncio.wait_for(veh.next_event(), left)
         if ev.kind is kind:
             return ev
 

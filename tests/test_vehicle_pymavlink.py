@@ -1,0 +1,454 @@
+"""pymavlink backend: behaviour the contract does not cover, over real UDP loopback and a real pty."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import socket
+import struct
+import time
+import tty
+from collections.abc import AsyncIterator
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as M
+from test_vehicle_contract import (
+    FakeAutopilot,
+    level_q,
+    run_async,
+    stream_setpoints,
+    wait_event,
+    wait_until,
+)
+
+from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, InvalidInputError
+from bridge.types import FlightMode, VehicleEventKind, VehicleStatus
+from drivers import registry
+from drivers.vehicle import mavlink_link as ml
+from drivers.vehicle.pymavlink_backend import PymavlinkVehicle
+from drivers.vehicle.thrust import LinearThrustCurve
+
+
+@contextlib.asynccontextmanager
+async def connected(fake: FakeAutopilot | None = None, **kw: Any) -> AsyncIterator[
+        tuple[PymavlinkVehicle, FakeAutopilot]]:
+    fake = fake or FakeAutopilot()
+    veh = PymavlinkVehicle(url="udpin:127.0.0.1:0", **kw)  # ephemeral port, read back below
+    task = asyncio.create_task(veh.connect(timeout=3.0))
+    while veh.link.local_address is None and not task.done():
+        await asyncio.sleep(0.005)
+    if veh.link.local_address is not None:
+        await fake.start_udp(("127.0.0.1", veh.link.local_address[1]))
+    try:
+        await task
+        yield veh, fake
+    finally:
+        await veh.close()
+        await fake.stop()
+
+
+def _st(veh: PymavlinkVehicle) -> VehicleStatus:
+    st = veh.telemetry.status
+    assert st is not None
+    return st
+
+
+# ------------------------------------------------------------------------------ pure parts --
+
+
+def test_parse_url() -> None:
+    assert ml.parse_url("udpin:127.0.0.1:14540") == ml.LinkUrl("udpin", "127.0.0.1", 14540)
+    assert ml.parse_url("udpin://127.0.0.1:14540").port == 14540
+    assert ml.parse_url("udpout:127.0.0.1:14580").kind == "udpout"
+    u = ml.parse_url("/dev/ttyACM0", baud=57600)
+    assert (u.kind, u.device, u.baud) == ("serial", "/dev/ttyACM0", 57600)
+    assert ml.parse_url("serial:/dev/ttyUSB1:921600").device == "/dev/ttyUSB1"
+    for bad in ("tcp:1.2.3.4:5", "udpin:127.0.0.1", "udpin:127.0.0.1:x", "serial:/dev/x:fast"):
+        with pytest.raises(ConfigError):
+            ml.parse_url(bad)
+
+
+def test_registry_and_config_errors() -> None:
+    assert registry.lookup("vehicle", "pymavlink") is PymavlinkVehicle
+    with pytest.raises(ConfigError):
+        PymavlinkVehicle(setpoint_rate_hz=0.1)
+    with pytest.raises(ConfigError):
+        PymavlinkVehicle(vision_message="mocap")
+    with pytest.raises(ConfigError):
+        PymavlinkVehicle(signing_key=b"short")
+
+
+def test_euler_and_covariance() -> None:
+    r, p, y = 0.1, -0.2, 2.5
+    cr, sr, cp, sp, cy, sy = (math.cos(r / 2), math.sin(r / 2), math.cos(p / 2), math.sin(p / 2),
+                              math.cos(y / 2), math.sin(y / 2))
+    q = [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+         cr * cp * sy - sr * sp * cy]
+    assert ml.quat_to_euler_zyx(q) == pytest.approx((r, p, y), abs=1e-12)
+    cov = ml.vision_covariance_ut21(1e-4, 4e-4)
+    # upper triangle row-major: the diagonal of row i sits at sum_{k<i} (6-k)
+    diag = [sum(6 - k for k in range(i)) for i in range(6)]
+    assert [cov[i] for i in diag] == [1e-4] * 3 + [4e-4] * 3
+    assert sum(cov) == pytest.approx(3 * 1e-4 + 3 * 4e-4)
+
+
+def test_rtt_timesync_recovers_offset_and_drift() -> None:
+    rng = np.random.default_rng(1)
+    ts = ml.RttTimesync(window=64)
+    off, drift = 123.456, 40e-6
+    for k in range(200):
+        t0 = 10.0 + 0.1 * k
+        up, down = rng.uniform(1e-4, 5e-4), rng.uniform(1e-4, 5e-4)
+        if k % 10 == 3:
+            down += 0.02  # queued reply: rejected by the RTT gate
+        remote = off + (1 + drift) * (t0 + up)
+        ts.update(t0, remote, t0 + up + down)
+    t = 30.0
+    assert ts.to_remote(t) == pytest.approx(off + (1 + drift) * t, abs=3e-4)
+    assert ts.to_local(ts.to_remote(t)) == pytest.approx(t, abs=1e-9)
+    assert ts.drift == pytest.approx(drift, abs=20e-6)
+    assert ts.n_rejected > 0
+
+
+def test_thrust_curve_linear_through_hover() -> None:
+    c = LinearThrustCurve(hover_thrust=0.4, hover_force_N=40.0)
+    assert c(40.0) == pytest.approx(0.4)
+    assert c(0.0) == 0.0
+    assert c.inverse(c(25.0)) == pytest.approx(25.0)
+    with pytest.raises(ConfigError):
+        LinearThrustCurve(hover_thrust=1.5)
+
+
+# --------------------------------------------------------------------------------- timing --
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_timesync_maps_fc_stamps_onto_nuc_clock() -> None:
+    fake = FakeAutopilot(fc_offset=8123.25, fc_drift=80e-6, telemetry_latency=0.004)
+    async with connected(fake) as (veh, _):
+        await asyncio.sleep(1.5)
+        errs = []
+        for _ in range(20):
+            t = time.monotonic()
+            errs.append(veh.fc_time(t) - fake.fc_time(t))
+            await asyncio.sleep(0.01)
+        err = max(abs(e) for e in errs)
+        print(f"\nTIMESYNC offset error vs fake FC clock: max |err| = {err * 1e6:.0f} us")
+        assert err < 2e-3
+        # A sample measured 4 ms before it was sent is stamped ~4 ms before its arrival.
+        att = veh.telemetry.attitude
+        assert att is not None
+        true_local = fake.fc_to_local(att.stamp.t_source)
+        assert att.stamp.t_local == pytest.approx(true_local, abs=2e-3)
+        # the FC also asked us (PX4 does); we answered? (the fake doesn't ask: count stays 0)
+        assert veh.counters.timesync_sent > 5
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_setpoint_stream_rate_mask_thrust_and_hold() -> None:
+    curve = LinearThrustCurve(hover_thrust=0.5, hover_force_N=50.0)
+    async with connected(thrust_curve=curve, setpoint_rate_hz=100.0, setpoint_hold_s=0.2) as (
+            veh, fake):
+        # the controller calls at 250 Hz: the link carries 100 Hz, newest wins
+        t0 = time.monotonic()
+        await stream_setpoints(veh, 1.0, rate=250.0, thrust_N=25.0)
+        n = fake.count("SET_ATTITUDE_TARGET", since=t0)
+        print(f"\nsetpoints at the FC: {n} in 1 s (offered ~250/s, configured 100/s)")
+        assert 80 <= n <= 115
+        last = fake.received["SET_ATTITUDE_TARGET"][-1][1]
+        assert last.type_mask == ml.IGNORE_ROLL_RATE | ml.IGNORE_PITCH_RATE | ml.IGNORE_YAW_RATE
+        assert last.thrust == pytest.approx(0.25)
+        assert list(last.q) == pytest.approx(list(level_q()))
+        # stop calling: the last setpoint is repeated for hold_s, then silence (FC failsafe)
+        await asyncio.sleep(0.5)
+        t_last = fake.received["SET_ATTITUDE_TARGET"][-1][0]
+        assert 0.1 < t_last - (t0 + 1.0) < 0.35
+        assert veh.counters.setpoints_repeated > 5
+        # yaw rate given → unmasked; thrust saturates at 1
+        veh.send_attitude_target(level_q(), 500.0, yaw_rate=0.3)
+        await asyncio.sleep(0.05)
+        m = fake.received["SET_ATTITUDE_TARGET"][-1][1]
+        assert m.type_mask == ml.IGNORE_ROLL_RATE | ml.IGNORE_PITCH_RATE
+        assert m.body_yaw_rate == pytest.approx(0.3) and m.thrust == 1.0
+        assert veh.counters.thrust_saturated == 1
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_setpoint_stream_250hz_capable() -> None:
+    async with connected(setpoint_rate_hz=250.0) as (veh, fake):
+        t0 = time.monotonic()
+        await stream_setpoints(veh, 1.0, rate=250.0)
+        n = fake.count("SET_ATTITUDE_TARGET", since=t0)
+        print(f"\nsetpoints at the FC with setpoint_rate_hz=250: {n} in 1 s")
+        assert n >= 150  # generous: 2 shared cores, asyncio sleep granularity
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_setpoint_input_validation() -> None:
+    async with connected() as (veh, fake):
+        with pytest.raises(InvalidInputError):
+            veh.send_attitude_target(np.array([1.0, 0, 0, math.nan]), 10.0)
+        with pytest.raises(InvalidInputError):
+            veh.send_attitude_target(np.array([2.0, 0, 0, 0]), 10.0)
+        with pytest.raises(InvalidInputError):
+            veh.send_attitude_target(level_q(), -1.0)
+        with pytest.raises(InvalidInputError):
+            veh.send_com_offset(np.array([0.0, math.inf, 0.0]))
+        await asyncio.sleep(0.05)
+        assert fake.count("SET_ATTITUDE_TARGET") == 0
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_vision_rate_limited_fc_time_and_odometry_option() -> None:
+    fake = FakeAutopilot(fc_offset=321.0)
+    async with connected(fake, vision_rate_hz=30.0) as (veh, _):
+        await asyncio.sleep(0.3)
+        t0 = time.monotonic()
+        stamps = []
+        while time.monotonic() - t0 < 1.0:  # mocap at ~240 Hz
+            t = time.monotonic() - 0.01
+            stamps.append(t)
+            veh.send_vision_pose(t, np.array([1.0, -2.0, -1.5]), level_q(0.7), 1e-4, 4e-4)
+            await asyncio.sleep(1 / 240)
+        await asyncio.sleep(0.1)
+        vis = [m for t, m in fake.received.get("VISION_POSITION_ESTIMATE", []) if t >= t0]
+        print(f"\nVISION_POSITION_ESTIMATE at the FC: {len(vis)}/s from {len(stamps)} poses")
+        assert 25 <= len(vis) <= 33
+        m = vis[-1]
+        assert (m.x, m.y, m.z) == pytest.approx((1.0, -2.0, -1.5))
+        assert m.yaw == pytest.approx(0.7) and m.roll == pytest.approx(0.0, abs=1e-9)
+        assert m.covariance[0] == pytest.approx(1e-4) and m.covariance[20] == pytest.approx(4e-4)
+        # usec is FC time of the pose's measurement (within TIMESYNC accuracy)
+        t_fc = m.usec * 1e-6
+        assert min(abs(t_fc - fake.fc_time(t)) for t in stamps) < 2e-3
+        assert veh.counters.vision_superseded > 100
+
+    async with connected(vision_message="odometry") as (veh, fake):
+        await asyncio.sleep(0.3)
+        veh.vision_reset()
+        veh.send_vision_pose(time.monotonic(), np.zeros(3), level_q(0.2))
+        await asyncio.sleep(0.1)
+        od = fake.received["ODOMETRY"][-1][1]
+        assert od.frame_id == M.MAV_FRAME_LOCAL_FRD
+        assert od.estimator_type == M.MAV_ESTIMATOR_TYPE_VISION
+        assert list(od.q) == pytest.approx(list(level_q(0.2)))
+        assert od.reset_counter == 1
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_com_offset_debug_vect() -> None:
+    async with connected() as (veh, fake):
+        t = time.monotonic()
+        veh.send_com_offset(np.array([0.012, -0.003, 0.081]))
+        await asyncio.sleep(0.05)
+        m = fake.received["DEBUG_VECT"][-1][1]
+        assert m.name == "COM_OFS"
+        assert (m.x, m.y, m.z) == pytest.approx((0.012, -0.003, 0.081))
+        assert abs(m.time_usec * 1e-6 - t) < 0.05  # NUC time
+
+
+# ------------------------------------------------------------------------------- commands --
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_command_retry_timeout_rejection_in_progress() -> None:
+    async with connected(command_timeout_s=0.2, command_retries=2) as (veh, fake):
+        fake.drop_commands[M.MAV_CMD_COMPONENT_ARM_DISARM] = 2  # two lost, the third gets through
+        await veh.arm()
+        assert _st(veh).armed
+        assert veh.counters.command_retries == 2
+        arms = [c for c in fake.commands if c.command == M.MAV_CMD_COMPONENT_ARM_DISARM]
+        assert [c.confirmation for c in arms] == [0, 1, 2]
+
+        fake.drop_commands[M.MAV_CMD_NAV_LAND] = 99
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeout):
+            await veh.land()
+        assert 0.55 < time.monotonic() - t0 < 1.5  # 3 tries of 0.2 s
+
+        fake.reject_commands[M.MAV_CMD_COMPONENT_ARM_DISARM] = M.MAV_RESULT_DENIED
+        with pytest.raises(CommandRejected, match="denied"):
+            await veh.disarm()
+        assert _st(veh).armed  # nothing changed
+
+        del fake.reject_commands[M.MAV_CMD_COMPONENT_ARM_DISARM]
+        fake.in_progress_commands.add(M.MAV_CMD_COMPONENT_ARM_DISARM)
+        n0 = len(fake.commands)
+        await veh.disarm()  # IN_PROGRESS then ACCEPTED after 0.8 s: no resend meanwhile
+        assert len(fake.commands) - n0 == 1
+        assert not _st(veh).armed
+
+        await veh.set_mode(FlightMode.AUTO_LOITER)
+        await veh.takeoff()
+        assert _st(veh).mode is FlightMode.AUTO_TAKEOFF
+        # message intervals were requested on connect
+        await wait_until(lambda: M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION in fake.message_intervals,
+                         2.0, "SET_MESSAGE_INTERVAL")
+        assert fake.message_intervals[M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION] == pytest.approx(1e4)
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_left_offboard_only_when_not_asked() -> None:
+    async with connected() as (veh, _fake):
+        await veh.arm()
+        stream = asyncio.create_task(stream_setpoints(veh, 5.0))
+        await asyncio.sleep(0.2)
+        await veh.set_mode(FlightMode.OFFBOARD)
+        await veh.set_mode(FlightMode.POSCTL)  # our own request: no LEFT_OFFBOARD
+        await veh.set_mode(FlightMode.OFFBOARD)
+        stream.cancel()  # the controller dies: the FC's offboard timeout takes over
+        ev = await wait_event(veh, VehicleEventKind.LEFT_OFFBOARD, 3.0)
+        assert "Offboard signal lost" in ev.detail and "auto.loiter" in ev.detail
+        kinds = []
+        while not veh._events.empty():
+            kinds.append(veh._events.get_nowait().kind)
+        assert VehicleEventKind.LEFT_OFFBOARD not in kinds  # exactly one
+        assert _st(veh).mode is FlightMode.AUTO_LOITER
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_params_get_set() -> None:
+    async with connected() as (veh, fake):
+        assert await veh.get_param("MPC_THR_HOVER") == pytest.approx(0.37)
+        assert await veh.get_param("COM_RC_IN_MODE") == 4
+        assert await veh.set_param("MPC_THR_HOVER", 0.42) == pytest.approx(0.42)
+        assert fake.params["MPC_THR_HOVER"][0] == pytest.approx(0.42)
+        assert await veh.set_param("COM_RC_IN_MODE", 1) == 1
+        with pytest.raises(DeviceTimeout):
+            await veh.get_param("NO_SUCH_PARAM", timeout=0.1, retries=1)
+        assert veh.counters.param_retries >= 1
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_telemetry_parsing() -> None:
+    async with connected() as (veh, _fake):
+        await asyncio.sleep(0.6)
+        tel = veh.telemetry
+        assert tel.attitude is not None and tel.imu is not None and tel.local_position is not None
+        assert tel.attitude.omega_B == pytest.approx([0.01, -0.02, 0.03])
+        assert tel.imu.acc_B == pytest.approx([0.1, -0.2, -9.81])
+        assert tel.local_position.p_I == pytest.approx([1.0, 2.0, -3.0])
+        assert tel.local_position.v_I == pytest.approx([0.1, 0.2, -0.3])
+        assert tel.battery is not None
+        assert tel.battery.voltage_V == pytest.approx(6 * 4.03)  # BATTERY_STATUS cells summed
+        assert tel.battery.current_A == pytest.approx(12.5)
+        assert tel.battery.remaining == pytest.approx(0.86)
+        assert tel.status is not None and tel.status.landed.name == "ON_GROUND"
+        assert tel.status.mode is FlightMode.POSCTL
+
+
+# ------------------------------------------------------------------------------ link layer --
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_bad_crc_garbage_and_seq_gaps_counted() -> None:
+    async with connected() as (veh, fake):
+        await asyncio.sleep(0.2)
+        port = veh.link.local_address[1]  # type: ignore[index]
+        good = M.MAVLink_statustext_message(4, b"hello").pack(M.MAVLink(None, 1, 1))
+        bad = bytearray(good)
+        bad[-1] ^= 0xFF
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(b"\x00garbage\x13\x37" + bytes(bad), ("127.0.0.1", port))
+            s.sendto(bytes(bad), ("127.0.0.1", port))
+        fake.mav.seq = (fake.mav.seq + 5) % 256  # five frames "lost"
+        await asyncio.sleep(0.2)
+        c = veh.link.counters
+        assert c.rx_bad_crc >= 2 and c.rx_bad_data >= 1
+        assert c.rx_seq_lost >= 5
+        n = c.rx_msgs
+        await asyncio.sleep(0.1)
+        assert veh.link.counters.rx_msgs > n  # still parsing after the garbage
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_signing() -> None:
+    key = bytes(range(32))
+    async with connected(FakeAutopilot(signing_key=key), signing_key=key.hex()) as (veh, fake):
+        await veh.arm()
+        assert fake.mav.signing.goodsig_count > 0
+        assert veh.link.mav.signing.goodsig_count > 0
+    # unsigned FC, signing vehicle: nothing gets in
+    with pytest.raises(DeviceTimeout):
+        async with connected(FakeAutopilot(), signing_key=key):
+            pass
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_serial_over_pty() -> None:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    fake = FakeAutopilot()
+    loop = asyncio.get_running_loop()
+
+    def on_master() -> None:
+        with contextlib.suppress(BlockingIOError):
+            fake.feed(os.read(master, 4096))
+
+    loop.add_reader(master, on_master)
+    fake.start_pipe(lambda b: os.write(master, b))
+    veh = PymavlinkVehicle(url=os.ttyname(slave), baud=921600)
+    try:
+        await veh.connect(timeout=3.0)
+        await veh.arm()
+        veh.send_attitude_target(level_q(), 20.0)
+        await asyncio.sleep(0.1)
+        assert fake.count("SET_ATTITUDE_TARGET") >= 1
+        assert veh.telemetry.attitude is not None
+    finally:
+        await veh.close()
+        await fake.stop()
+        loop.remove_reader(master)
+        os.close(master)
+        os.close(slave)
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_udpout_mode() -> None:
+    fake = FakeAutopilot()
+    addr = await fake.start_udp(None)  # answers whoever talks first
+    veh = PymavlinkVehicle(url=f"udpout:{addr[0]}:{addr[1]}")
+    try:
+        await veh.connect(timeout=3.0)
+        assert veh.telemetry.status is not None
+    finally:
+        await veh.close()
+        await fake.stop()
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_answers_fc_timesync_requests() -> None:
+    async with connected() as (veh, fake):
+        fake.send(M.MAVLink_timesync_message(0, 777))
+        await asyncio.sleep(0.1)
+        replies = [m for _, m in fake.received.get("TIMESYNC", []) if m.ts1 == 777]
+        assert replies and replies[-1].tc1 == pytest.approx(time.monotonic() * 1e9, abs=2e8)
+        assert veh.counters.timesync_answered == 1
+
+
+def test_int_param_bytewise_roundtrip() -> None:
+    class Msg:
+        param_type = M.MAV_PARAM_TYPE_INT32
+        param_value = struct.unpack("<f", struct.pack("<i", -12345))[0]
+
+    assert PymavlinkVehicle._decode_param(Msg()) == -12345
