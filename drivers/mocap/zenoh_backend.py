@@ -1,0 +1,258 @@
+"""Mocap backend ``"zenoh"``: rigid-body samples (payload v1) from Zenoh → NED poses.
+
+Subscribes to ``aerograsp/mocap/v1/rigid_body/<name>`` for each configured body
+(:mod:`drivers.mocap.payload`), published either by ``aerograsp natnet-relay`` next to Motive or by
+the SITL OptiTrack emulator.
+
+Threading: Zenoh calls back on its own thread. The callback only stamps the arrival time (the
+service's clock), copies the bytes and hands them to the event loop with
+``loop.call_soon_threadsafe``; decoding, validation and the frame transform run on the loop.
+
+Per sample, on the loop:
+
+1. decode strictly (bad length/magic/version/reserved bits, NaN/Inf, non-unit quaternion → counted
+   in ``rejected[reason]`` and logged, rate-limited); a frame number not newer than the last one of
+   that body is rejected as ``"out_of_order"`` (duplicates, reordering);
+2. map the capture time: ``LatencyMapper.map(t_transmit, latency, t_arrival)`` (bridge.core.
+   clock_sync) gives the mid-exposure instant on the NUC clock — the sample's ``stamp.t_local``;
+   ``stamp.t_source`` is the mid-exposure time on the mocap clock;
+3. convert Motive → NED with the configured alignment (up axis from the payload's flag, which must
+   match ``up_axis`` when that is configured) and move the pivot to O / T
+   (:mod:`drivers.mocap.frames`);
+4. store as ``latest(name)`` and push to a bounded newest-wins queue (oldest dropped and counted in
+   ``dropped``) that ``next_pose()`` reads.
+
+Tracking lost (flag bit 0 clear): counted in ``counters["invalid_tracking"]``; ``latest(name)``
+then returns the last valid pose with ``tracking_valid=False`` (and its old stamp, so its age
+grows); ``next_pose()`` never returns it. ``is_stale(name, now)`` says whether the newest valid
+pose is older than ``stale_after_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import time
+from collections import Counter, deque
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from bridge.clock import Clock, MonotonicClock
+from bridge.core.clock_sync import ClockSampleRejected, LatencyMapper, LatencyMapperConfig
+from bridge.errors import ConfigError, InvalidInputError
+from bridge.types import RigidBodyPose, Stamp
+from drivers.mocap import payload as pl
+from drivers.mocap.base import Mocap
+from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis, motive_to_ned
+from drivers.registry import register
+
+log = logging.getLogger(__name__)
+
+
+def _mount(cfg: object) -> RigidBodyMount:
+    if isinstance(cfg, RigidBodyMount):
+        return cfg
+    if cfg is None:
+        return RigidBodyMount()
+    if isinstance(cfg, Mapping):
+        unknown = set(cfg) - {"r_po_B", "q_RB"}
+        if unknown:
+            raise ConfigError(f"mocap body keys {sorted(unknown)} unknown (r_po_B, q_RB)")
+        try:
+            return RigidBodyMount(
+                np.asarray(cfg.get("r_po_B", (0.0, 0.0, 0.0)), dtype=float),
+                None if cfg.get("q_RB") is None else np.asarray(cfg["q_RB"], dtype=float),
+            )
+        except (InvalidInputError, ValueError, TypeError) as e:
+            raise ConfigError(f"mocap body mount: {e}") from None
+    raise ConfigError(f"mocap body config {cfg!r} is not a table")
+
+
+@register("mocap", "zenoh")
+class ZenohMocap(Mocap):
+    """See the module docstring. ``bodies`` maps rigid-body names to their mount
+    (``{"r_po_B": [x, y, z], "q_RB": [w, x, y, z]}`` or a :class:`RigidBodyMount`), or is a list of
+    names (no pivot offset)."""
+
+    def __init__(
+        self,
+        bodies: Mapping[str, object] | Sequence[str],
+        *,
+        mode: str = "peer",
+        connect: Iterable[str] = (),
+        listen: Iterable[str] = (),
+        session: Any = None,
+        up_axis: str | None = None,
+        yaw_align: float = 0.0,
+        origin_I: Sequence[float] = (0.0, 0.0, 0.0),
+        queue_size: int = 32,
+        stale_after_s: float = 0.05,
+        clock: Clock | None = None,
+        mapper: LatencyMapper | None = None,
+        mapper_config: LatencyMapperConfig | None = None,
+        zenoh_extra: Mapping[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        items = bodies.items() if isinstance(bodies, Mapping) else ((n, None) for n in bodies)
+        self._mounts: dict[str, RigidBodyMount] = {}
+        for name, cfg in items:
+            try:
+                pl.key_for(name)
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
+            self._mounts[name] = _mount(cfg)
+        if not self._mounts:
+            raise ConfigError("mocap: no rigid bodies configured")
+        if queue_size < 1:
+            raise ConfigError("mocap queue_size must be >= 1")
+        self._up_cfg = None if up_axis is None else UpAxis(up_axis.lower())
+        try:
+            self._align = {
+                up: MotiveAlignment(up, float(yaw_align), np.asarray(origin_I, dtype=float))
+                for up in UpAxis
+            }
+        except InvalidInputError as e:
+            raise ConfigError(f"mocap alignment: {e}") from None
+        self._mode, self._connect_eps, self._listen_eps = mode, list(connect), list(listen)
+        self._zenoh_extra = dict(zenoh_extra or {})
+        self._session = session
+        self._owns_session = session is None
+        self._subs: list[Any] = []
+        self._clock: Clock = clock or MonotonicClock()
+        self._mapper = mapper or LatencyMapper(mapper_config)
+        self.stale_after_s = stale_after_s
+        self._queue_size = queue_size
+        self._queue: asyncio.Queue[RigidBodyPose] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._newest: dict[str, RigidBodyPose] = {}
+        self._last_valid: dict[str, RigidBodyPose] = {}
+        self._last_frame: dict[str, int] = {}
+        self.counters: Counter[str] = Counter()
+        self.dropped = 0
+        self.recent_age_s: deque[float] = deque(maxlen=1024)  # capture → arrival [s], newest last
+        self._last_log = 0.0
+
+    # --- Mocap hooks ------------------------------------------------------------------------
+
+    async def _connect(self) -> None:
+        if self._subs:
+            return
+        self._loop = asyncio.get_running_loop()
+        self._queue = asyncio.Queue(maxsize=self._queue_size)
+        if self._session is None:
+            from drivers.zenoh_session import open_session
+
+            self._session = await self._loop.run_in_executor(
+                None, lambda: open_session(self._mode, self._listen_eps, self._connect_eps, self._zenoh_extra)
+            )
+            self._owns_session = True
+        for name in self._mounts:
+            self._subs.append(self._session.declare_subscriber(pl.key_for(name), self._callback(name)))
+
+    async def _close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:  # already gone with its session
+                log.debug("undeclare failed", exc_info=True)
+        self._subs.clear()
+        if self._owns_session and self._session is not None:
+            self._session.close()
+            self._session = None
+
+    async def _next_pose(self) -> RigidBodyPose:
+        if self._queue is None:
+            raise RuntimeError("mocap not connected")
+        return await self._queue.get()
+
+    def _latest(self, name: str) -> RigidBodyPose | None:
+        return self._newest.get(name)
+
+    # --- extras -----------------------------------------------------------------------------
+
+    def is_stale(self, name: str, now: float | None = None) -> bool:
+        """True if there is no valid pose of ``name`` newer than ``stale_after_s``."""
+        p = self._last_valid.get(name)
+        t = self._clock.now() if now is None else now
+        return p is None or t - p.stamp.t_local > self.stale_after_s
+
+    @property
+    def mapper(self) -> LatencyMapper:
+        return self._mapper
+
+    # --- Zenoh thread → loop ----------------------------------------------------------------
+
+    def _callback(self, name: str) -> Any:
+        def cb(sample: Any) -> None:
+            t_arrival = self._clock.now()
+            raw = sample.payload.to_bytes()
+            loop = self._loop
+            if loop is None:
+                return
+            with contextlib.suppress(RuntimeError):  # loop closed during shutdown
+                loop.call_soon_threadsafe(self._ingest, name, raw, t_arrival)
+
+        return cb
+
+    def _reject(self, reason: str, name: str, detail: object = "") -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        now = time.monotonic()
+        if now - self._last_log > 1.0:  # rate-limited: a broken publisher must not flood the log
+            self._last_log = now
+            log.warning("mocap %s: rejected sample (%s) %s; totals %s", name, reason, detail, self.rejected)
+
+    def _ingest(self, name: str, raw: bytes, t_arrival: float) -> None:
+        self.counters["received"] += 1
+        try:
+            s = pl.decode(raw)
+        except pl.PayloadError as e:
+            self._reject(e.reason, name, e)
+            return
+        up = UpAxis.Z if s.z_up else UpAxis.Y
+        if self._up_cfg is not None and up is not self._up_cfg:
+            self._reject("up_axis_mismatch", name, up)
+            return
+        last = self._last_frame.get(name)
+        if last is not None and s.frame_number <= last:
+            self._reject("out_of_order", name, f"frame {s.frame_number} after {last}")
+            return
+        self._last_frame[name] = s.frame_number
+        try:
+            t_local = self._mapper.map(s.t_transmit, s.latency, t_arrival)
+        except ClockSampleRejected as e:
+            self._reject(f"clock_{e.reason.value if e.reason else 'unsynchronised'}", name, e)
+            return
+        self.recent_age_s.append(t_arrival - t_local)
+        if not s.tracking_valid:
+            self.counters["invalid_tracking"] += 1
+            prev = self._last_valid.get(name)
+            if prev is not None:
+                self._newest[name] = dataclasses.replace(prev, tracking_valid=False)
+            return
+        try:
+            p_I, q_IB = motive_to_ned(s.position, s.quaternion_wxyz, self._align[up], self._mounts[name])
+        except InvalidInputError as e:
+            self._reject("bad_pose", name, e)
+            return
+        pose = RigidBodyPose(
+            name=name,
+            stamp=Stamp(t_source=s.t_exposure, t_local=t_local),
+            p_I=p_I,
+            q_IB=q_IB,
+            tracking_valid=True,
+            mean_marker_error=s.mean_marker_error,
+            frame_number=s.frame_number,
+        )
+        self.counters["accepted"] += 1
+        self._newest[name] = pose
+        self._last_valid[name] = pose
+        q = self._queue
+        if q is not None:
+            if q.full():  # newest wins: a slow consumer sees fresh poses, not a backlog
+                q.get_nowait()
+                self.dropped += 1
+            q.put_nowait(pose)
