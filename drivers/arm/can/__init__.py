@@ -1,0 +1,1 @@
+"""Arms built from MIT-mode CAN actuators: codec and bridge backend."""

@@ -1,0 +1,124 @@
+"""Half-duplex DYNAMIXEL transactions over a serial port (pyserial), blocking, for one I/O thread.
+
+The bridge's backend runs every transaction in its own single worker thread, so these blocking
+calls never run on the event loop. Reads wait in ``select`` (no busy polling).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import select
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import serial
+
+from bridge.errors import DeviceTimeout, LinkError
+from drivers.arm.dynamixel.protocol import FrameError, Packet, PacketParser
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LinkCounters:
+    transactions: int = 0
+    retries: int = 0
+    timeouts: int = 0
+    bad_frames: int = 0  # CRC mismatches, garbage
+    status_errors: int = 0
+    bytes_tx: int = 0
+    bytes_rx: int = 0
+
+
+def usb_latency_timer_ms(port: str) -> int | None:
+    """The FTDI ``latency_timer`` [ms] of a USB serial port, or None (not USB / not readable)."""
+    name = os.path.basename(os.path.realpath(port))
+    path = f"/sys/bus/usb-serial/devices/{name}/latency_timer"
+    try:
+        with open(path) as f:
+            return int(f.read().strip())
+    except (OSError, ValueError):
+        return None
+
+
+class SerialTransport:
+    def __init__(self, port: str, baudrate: int = 4_000_000) -> None:
+        self.port = port
+        self.baudrate = baudrate
+        self.counters = LinkCounters()
+        self._ser: serial.Serial | None = None
+        self._fd = -1
+        self._parser = PacketParser()
+
+    def open(self) -> None:
+        try:
+            self._ser = serial.Serial(self.port, self.baudrate, timeout=0, write_timeout=0.1,
+                                      exclusive=True)
+        except (serial.SerialException, OSError) as e:
+            raise LinkError(f"cannot open DYNAMIXEL port {self.port}: {e}") from e
+        self._fd = self._ser.fileno()
+        lat = usb_latency_timer_ms(self.port)
+        if lat is not None and lat > 1:
+            log.warning("%s: USB latency_timer is %d ms (set 1 ms, see the udev rule)", self.port,
+                        lat)
+
+    def close(self) -> None:
+        if self._ser is not None:
+            self._ser.close()
+            self._ser = None
+
+    @property
+    def is_open(self) -> bool:
+        return self._ser is not None
+
+    def send(self, tx: bytes) -> None:
+        if self._ser is None:
+            raise LinkError("DYNAMIXEL port is not open")
+        try:
+            self._ser.reset_input_buffer()  # drop stale replies of a timed-out transaction
+            self._ser.write(tx)
+        except (serial.SerialException, OSError) as e:
+            raise LinkError(f"{self.port}: write failed: {e}") from e
+        self.counters.bytes_tx += len(tx)
+
+    def transact(self, tx: bytes, reply_ids: Sequence[int], timeout_s: float) -> list[Packet]:
+        """Write ``tx`` and collect one status packet per id in ``reply_ids`` (in that order).
+
+        Raises :class:`DeviceTimeout` (names the missing ids) when they are not all in by
+        ``timeout_s``; packets from other ids or failed frames are skipped and counted.
+        """
+        self.counters.transactions += 1
+        self._parser.reset()
+        self.send(tx)
+        if not reply_ids:
+            return []
+        want = list(reply_ids)
+        got: dict[int, Packet] = {}
+        deadline = time.monotonic() + timeout_s
+        while len(got) < len(want):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            r, _, _ = select.select([self._fd], [], [], remaining)
+            if not r:
+                continue
+            try:
+                data = os.read(self._fd, 4096)
+            except BlockingIOError:
+                continue
+            except OSError as e:
+                raise LinkError(f"{self.port}: read failed: {e}") from e
+            self.counters.bytes_rx += len(data)
+            for ev in self._parser.feed(data):
+                if isinstance(ev, FrameError):
+                    self.counters.bad_frames += 1
+                elif ev.is_status and ev.id in want and ev.id not in got:
+                    got[ev.id] = ev
+        if len(got) < len(want):
+            self.counters.timeouts += 1
+            missing = [i for i in want if i not in got]
+            raise DeviceTimeout(f"{self.port}: no status from id(s) {missing} in "
+                                f"{timeout_s * 1e3:.1f} ms")
+        return [got[i] for i in want]
