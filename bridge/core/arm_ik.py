@@ -1,0 +1,269 @@
+"""Velocity inverse kinematics of the 7-DoF arm: eqs. (26)–(28) (English & Maciejewski, ref. [23]).
+
+    q̇_d = [ J_e^B(q) ; N_Jᵀ W ]⁻¹ [ V_d ; −α N_Jᵀ ∇f(q) ]                         (27)
+    f(q) = 1 / (σ̄₁ σ̄₂ … σ̄₆ + ε),   σ̄_i singular values of J_W = D_T J_e^B D_J      (28)
+
+J_e^B is 6×7 (eq. 26, from :class:`bridge.core.arm_model.ArmModel`), so null(J) is 1-D away from
+singularities and the stacked matrix is 7×7. Its solution satisfies J q̇ = V_d exactly and, among
+those, minimises ½ q̇ᵀ W q̇ + α ḟ: the self-motion descends f, i.e. moves away from singularities.
+
+∇f is analytic: with P = ∏σ̄_i, ∂P/∂q_k = Σ_i (∏_{j≠i} σ̄_j) u_iᵀ (D_T ∂J/∂q_k D_J) v_i (no
+division, so it stays finite at a singularity), ∂f/∂q_k = −∂P/∂q_k / (P + ε)², and ∂J/∂q_k of a
+serial chain of revolute joints follows from J itself (see :func:`jacobian_derivatives`).
+
+Where J loses rank the 7×7 system is singular: it is then solved by damped least squares
+(singular-value filtering, damping growing as σ_min falls) and the result says so
+(``IkResult.singular``). Joint-rate limits scale the whole q̇ (its direction is kept); joints
+running into a position limit are slowed near the stop, saturated, and the task is re-solved with
+the remaining joints (one joint fixed per pass).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.core.arm_model import N_JOINTS, ArmModel
+from bridge.errors import ConfigError, InvalidInputError
+
+F64 = NDArray[np.float64]
+
+
+def _default_D_T() -> tuple[float, ...]:
+    # Linear rows divided by the reach (0.534 m, Table II) so that J_W is dimensionless.
+    L = 0.534
+    return (1.0 / L, 1.0 / L, 1.0 / L, 1.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class IkParams:
+    """Gains and weights of eqs. (27)–(28).
+
+    ``W_diag``: None = (min q̇_max / q̇_max)², i.e. rates measured against each servo's capacity,
+    so the slow, heavy XM540 shoulder joints are the most expensive to move (which also keeps the
+    CoM disturbance small). ``alpha`` [rad²/s per unit f-gradient] scales the self-motion.
+    """
+
+    alpha: float = 0.05
+    W_diag: tuple[float, ...] | None = None
+    D_T: tuple[float, ...] = field(default_factory=_default_D_T)
+    D_J: tuple[float, ...] = (1.0,) * N_JOINTS
+    eps: float = 1e-3  # ε of eq. (28): keeps f finite at a singularity
+    sigma_damp: float = 0.02  # σ_min(J_W) below which the solve is damped (and flagged singular)
+    lambda_max: float = 0.05  # damping at σ_min = 0
+    limit_margin: float = 0.25  # [rad] from a position stop where joint rates start to be slowed
+    max_null_rate: float = 0.5  # [rad/s] cap on the self-motion part (‖q̇_null‖∞)
+
+    def __post_init__(self) -> None:
+        vals = [self.alpha, self.eps, self.sigma_damp, self.lambda_max, self.limit_margin]
+        if not all(math.isfinite(v) and v >= 0.0 for v in vals):
+            raise ConfigError(f"IkParams: gains must be finite and >= 0: {self!r}")
+        if self.eps <= 0.0 or self.limit_margin <= 0.0 or self.max_null_rate <= 0.0:
+            raise ConfigError("IkParams: eps, limit_margin and max_null_rate must be > 0")
+        if len(self.D_T) != 6 or len(self.D_J) != N_JOINTS:
+            raise ConfigError("IkParams: D_T needs 6 entries, D_J needs 7")
+        if any(d <= 0.0 for d in (*self.D_T, *self.D_J)):
+            raise ConfigError("IkParams: D_T, D_J must be positive diagonals")
+        if self.W_diag is not None and (
+            len(self.W_diag) != N_JOINTS or any(not (w > 0.0) for w in self.W_diag)
+        ):
+            raise ConfigError("IkParams: W_diag needs 7 positive entries (W symmetric pos. def.)")
+
+
+@dataclass(frozen=True)
+class IkResult:
+    """One solution of eq. (27) after limits. ``dq`` [rad/s]."""
+
+    dq: F64
+    singular: bool  # damped solve: J q̇ = V_d is only approximated
+    sigma_min: float  # smallest singular value of J_W
+    f: float  # eq. (28) at q
+    rate_scale: float  # uniform factor applied for the joint-rate limits (1 = none)
+    saturated: tuple[int, ...]  # joints held at a position-limit bound
+    residual: float  # ‖J q̇ − V_d‖ after everything
+
+
+def jacobian_derivatives(J: F64) -> F64:
+    """∂J/∂q_k for a serial chain of revolute joints, from its point Jacobian J = [J_v; J_ω].
+
+    Returns H with H[k] = ∂J/∂q_k (7, 6, 7). Column j of J is [z_j × (p_e − p_j); z_j]; a joint
+    k proximal to j (k < j) rotates that column rigidly: ∂J_j/∂q_k = [z_k × J_v,j; z_k × z_j];
+    for k ≥ j only p_e moves: ∂J_v,j/∂q_k = z_j × J_v,k, ∂z_j/∂q_k = 0. Valid in any fixed frame.
+    """
+    Jv = J[:3].T  # (n, 3)
+    Jw = J[3:].T
+    n = J.shape[1]
+    # [k, j] entries
+    zk_x_vj = np.cross(Jw[:, None, :], Jv[None, :, :])
+    zk_x_zj = np.cross(Jw[:, None, :], Jw[None, :, :])
+    zj_x_vk = np.cross(Jw[None, :, :], Jv[:, None, :])
+    k_idx, j_idx = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    prox = (k_idx < j_idx)[:, :, None]
+    dv = np.where(prox, zk_x_vj, zj_x_vk)
+    dw = np.where(prox, zk_x_zj, 0.0)
+    H = np.empty((n, 6, n))
+    H[:, :3, :] = np.transpose(dv, (0, 2, 1))
+    H[:, 3:, :] = np.transpose(dw, (0, 2, 1))
+    return H
+
+
+def objective(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, float]:
+    """Eq. (28): (f, σ_min) of J_W = D_T J D_J."""
+    s = np.linalg.svd(D_T[:, None] * J * D_J[None, :], compute_uv=False)
+    return 1.0 / (float(np.prod(s[:6])) + eps), float(s[5])
+
+
+def objective_and_gradient(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float]:
+    """(f, ∇f (7,), σ_min) of eq. (28), ∇f analytic (module docstring)."""
+    Jw = D_T[:, None] * J * D_J[None, :]
+    U, s, Vt = np.linalg.svd(Jw, full_matrices=False)  # U 6×6, s 6, Vt 6×7
+    P = float(np.prod(s))
+    # ∏_{j≠i} σ_j without dividing by σ_i
+    others = np.array([np.prod(np.delete(s, i)) for i in range(6)])
+    H = jacobian_derivatives(J)
+    dA = D_T[None, :, None] * H * D_J[None, None, :]
+    G = np.einsum("ri,krc,ic->ki", U, dA, Vt)  # G[k, i] = u_iᵀ dA_k v_i
+    dP = G @ others
+    f = 1.0 / (P + eps)
+    return f, -dP * f * f, float(s[-1])
+
+
+def null_space_vector(J: F64, prev: F64 | None = None) -> F64:
+    """Unit spanning vector N_J of null(J) (6×7, rank 6), with a continuous sign: det([J; N_Jᵀ])
+    > 0 (the signed 6×6 minors of J point this way). Near a rank loss that determinant vanishes;
+    then the sign follows ``prev`` if given. Eq. (27) itself does not depend on the sign."""
+    _, _, Vt = np.linalg.svd(J)
+    n: F64 = np.array(Vt[-1], dtype=float)
+    d = float(np.linalg.det(np.vstack([J, n[None, :]])))
+    if prev is not None and abs(d) < 1e-9:
+        if float(n @ prev) < 0.0:
+            n = -n
+    elif d < 0.0:
+        n = -n
+    return n
+
+
+def _damped_solve(A: F64, b: F64, sigma_damp: float, lambda_max: float) -> tuple[F64, bool, float]:
+    """x ≈ A⁻¹ b by SVD; damped least squares when σ_min(A) < sigma_damp."""
+    U, s, Vt = np.linalg.svd(A, full_matrices=False)
+    smin = float(s[-1]) if s.size else 0.0
+    if smin >= sigma_damp:
+        return Vt.T @ ((U.T @ b) / s), False, smin
+    lam2 = lambda_max**2 * (1.0 - (smin / sigma_damp) ** 2)
+    return Vt.T @ ((s / (s * s + lam2)) * (U.T @ b)), True, smin
+
+
+def _scale_to_rates(dq: F64, dq_max: F64) -> tuple[F64, float]:
+    """dq scaled by one factor s ≤ 1 so that |dq_i| ≤ dq_max_i; (dq, s)."""
+    rmax = float(np.max(np.abs(dq) / dq_max))
+    if rmax <= 1.0:
+        return dq.copy(), 1.0
+    return dq / rmax, 1.0 / rmax
+
+
+class ArmIk:
+    """Eq. (27) with the singularity-avoiding objective (28) on an :class:`ArmModel`."""
+
+    def __init__(self, arm: ArmModel, params: IkParams | None = None) -> None:
+        self.arm = arm
+        self.params = params if params is not None else IkParams()
+        p = self.params
+        dqm = arm.dq_max
+        w = (float(dqm.min()) / dqm) ** 2 if p.W_diag is None else np.asarray(p.W_diag, float)
+        self.W_diag: F64 = np.asarray(w, dtype=float)
+        self.D_T: F64 = np.asarray(p.D_T, dtype=float)
+        self.D_J: F64 = np.asarray(p.D_J, dtype=float)
+
+    # ---------------------------------------------------------------- objective (eq. 28)
+    def objective(self, q: object) -> float:
+        """f(q) of eq. (28)."""
+        return objective(self.arm.jacobian(q), self.D_T, self.D_J, self.params.eps)[0]
+
+    def objective_and_gradient(self, q: object) -> tuple[float, F64]:
+        """(f(q), ∇f(q)) of eq. (28), gradient analytic."""
+        f, g, _ = objective_and_gradient(self.arm.jacobian(q), self.D_T, self.D_J, self.params.eps)
+        return f, g
+
+    # ---------------------------------------------------------------- eq. (27)
+    def solve(self, q: object, V_d: object, alpha: float | None = None) -> IkResult:
+        """q̇_d [rad/s] for the desired end-effector twist V_d = [v_e,d^B; ω_e,d^B] (Σ_B, m/s and
+        rad/s) at joint angles q [rad], then joint-rate and position limits."""
+        J = self.arm.jacobian(q)  # validates q
+        qa = np.asarray(q, dtype=float)
+        V = np.asarray(V_d, dtype=float)
+        if V.shape != (6,) or not np.all(np.isfinite(V)):
+            raise InvalidInputError(f"V_d must be a finite (6,) twist, got {V_d!r}")
+        p = self.params
+        a = p.alpha if alpha is None else float(alpha)
+        if not math.isfinite(a) or a < 0.0:
+            raise InvalidInputError(f"alpha must be finite and >= 0, got {alpha!r}")
+
+        f, grad, smin = objective_and_gradient(J, self.D_T, self.D_J, p.eps)
+        n = null_space_vector(J)
+        Wn = self.W_diag * n
+        A = np.vstack([J, Wn[None, :]])
+        # self-motion rhs, capped so a steep ∇f near a singularity cannot demand huge rates
+        c = -a * float(n @ grad)
+        nWn = float(n @ Wn)
+        c_max = p.max_null_rate * nWn / max(float(np.max(np.abs(n))), 1e-12)
+        c = max(-c_max, min(c_max, c))
+        b = np.concatenate([V, [c]])
+        # damping is decided on J_W's σ_min (the physical rank measure), applied to A's SVD
+        if smin >= p.sigma_damp:
+            dq = np.linalg.solve(A, b)
+            singular = False
+        else:
+            lam = p.lambda_max * math.sqrt(1.0 - (smin / p.sigma_damp) ** 2)
+            dq, _, _ = _damped_solve(A, b, np.inf, lam)
+            singular = True
+
+        dq, scale, sat = self._apply_limits(qa, J, V, dq, singular)
+        res = float(np.linalg.norm(J @ dq - V))
+        return IkResult(dq, singular, smin, f, scale, sat, res)
+
+    # ---------------------------------------------------------------- limits
+    def joint_rate_bounds(self, q: F64) -> tuple[F64, F64]:
+        """(lb, ub) [rad/s] allowed per joint: ±q̇_max, tapered to 0 linearly over
+        ``limit_margin`` towards a position stop; a joint past a stop may only move back."""
+        arm = self.arm
+        m = self.params.limit_margin
+        up = np.clip((arm.q_upper - q) / m, 0.0, 1.0)
+        dn = np.clip((q - arm.q_lower) / m, 0.0, 1.0)
+        return -arm.dq_max * dn, arm.dq_max * up
+
+    def _apply_limits(
+        self, q: F64, J: F64, V: F64, dq: F64, singular: bool
+    ) -> tuple[F64, float, tuple[int, ...]]:
+        arm = self.arm
+        lb, ub = self.joint_rate_bounds(q)
+        sat: list[int] = []
+        # Rate limits first: one uniform factor keeps the direction of q̇.
+        dq, scale = _scale_to_rates(dq, arm.dq_max)
+        # Position limits (only the taper near a stop can still be violated now): saturate the
+        # worst offender, re-solve the task with the others (W-weighted damped least squares),
+        # repeat; then the rate limits once more (bounds contain 0, so scaling keeps them).
+        for _ in range(N_JOINTS):
+            over = np.maximum(dq - ub, lb - dq)
+            over[sat] = -np.inf
+            k = int(np.argmax(over))
+            if over[k] <= 1e-12:
+                break
+            sat.append(k)
+            dq[k] = ub[k] if dq[k] > ub[k] else lb[k]
+            free = [i for i in range(N_JOINTS) if i not in sat]
+            if not free:
+                break
+            r = scale * V - J[:, sat] @ dq[sat]
+            wi = 1.0 / np.sqrt(self.W_diag[free])  # q̇_f = W^-1/2 x
+            x, _, _ = _damped_solve(
+                J[:, free] * wi[None, :], r, self.params.sigma_damp, self.params.lambda_max
+            )
+            dq[free] = wi * x
+        if sat:
+            dq, s2 = _scale_to_rates(dq, arm.dq_max)
+            scale *= s2
+            dq = np.clip(dq, np.minimum(lb, 0.0), np.maximum(ub, 0.0))
+        return dq, scale, tuple(sorted(sat))
