@@ -35,10 +35,13 @@ from bridge.errors import ConfigError, LinkError
 from bridge.types import (
     AttitudeSample,
     BatterySample,
+    FlightMode,
     ImuSample,
     LandedState,
     LocalPositionSample,
     Stamp,
+    VehicleEvent,
+    VehicleEventKind,
     VehicleStatus,
 )
 from drivers.vehicle import px4_modes
@@ -339,6 +342,45 @@ class MavlinkLink:
                 log.exception("handler failed on %s", name)
 
 
+class Throttle:
+    """At most one send per ``period``; calls in between replace a pending item, flushed when the
+    slot opens (newest wins). Runs on the loop; ``now`` is the injected clock."""
+
+    def __init__(self, period: float, now: Callable[[], float]) -> None:
+        self.period = period
+        self._now = now
+        self._last = -math.inf
+        self._pending: Callable[[], None] | None = None
+        self._handle: asyncio.TimerHandle | None = None
+        self.superseded = 0
+
+    def offer(self, send: Callable[[], None]) -> None:
+        t = self._now()
+        if self._pending is None and t - self._last >= self.period:
+            self._last = t
+            send()
+            return
+        if self._pending is not None:
+            self.superseded += 1
+        self._pending = send
+        if self._handle is None:
+            delay = max(0.0, self._last + self.period - t)
+            self._handle = asyncio.get_running_loop().call_later(delay, self._flush)
+
+    def _flush(self) -> None:
+        self._handle = None
+        send, self._pending = self._pending, None
+        if send is not None:
+            self._last = self._now()
+            send()
+
+    def cancel(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+        self._pending = None
+
+
 # --- time sync ------------------------------------------------------------------------------
 
 
@@ -414,6 +456,26 @@ class RttTimesync:
 
 
 # --- parsers (sans-IO) ----------------------------------------------------------------------
+
+
+def status_events(prev: VehicleStatus | None, st: VehicleStatus, t_rx: float,
+                  expected_mode: FlightMode | None, last_statustext: str) -> list[VehicleEvent]:
+    """Events implied by a new HEARTBEAT status. LEFT_OFFBOARD when the FC left OFFBOARD while
+    OFFBOARD is what we last asked for (failsafe, RC override, battery), with its last STATUSTEXT."""
+    out: list[VehicleEvent] = []
+    if prev is None:
+        return out
+    if st.armed != prev.armed:
+        out.append(VehicleEvent(VehicleEventKind.ARMED if st.armed else VehicleEventKind.DISARMED,
+                                t_rx))
+    if st.mode is not prev.mode:
+        out.append(VehicleEvent(VehicleEventKind.MODE_CHANGED, t_rx,
+                                f"{prev.mode.value}->{st.mode.value}"))
+        if prev.mode is FlightMode.OFFBOARD and expected_mode is FlightMode.OFFBOARD:
+            reason = last_statustext or "no STATUSTEXT"
+            out.append(VehicleEvent(VehicleEventKind.LEFT_OFFBOARD, t_rx,
+                                    f"FC switched to {st.mode.value}: {reason}"))
+    return out
 
 
 def heartbeat_is_autopilot(msg: Any) -> bool:

@@ -103,45 +103,6 @@ class VehicleCounters:
     param_retries: int = 0
 
 
-class _Throttle:
-    """At most one send per ``period``; calls in between replace a pending item, flushed when the
-    slot opens (newest wins). Runs on the loop; ``now`` is the injected clock."""
-
-    def __init__(self, period: float, now: Callable[[], float]) -> None:
-        self.period = period
-        self._now = now
-        self._last = -math.inf
-        self._pending: Callable[[], None] | None = None
-        self._handle: asyncio.TimerHandle | None = None
-        self.superseded = 0
-
-    def offer(self, send: Callable[[], None]) -> None:
-        t = self._now()
-        if self._pending is None and t - self._last >= self.period:
-            self._last = t
-            send()
-            return
-        if self._pending is not None:
-            self.superseded += 1
-        self._pending = send
-        if self._handle is None:
-            delay = max(0.0, self._last + self.period - t)
-            self._handle = asyncio.get_running_loop().call_later(delay, self._flush)
-
-    def _flush(self) -> None:
-        self._handle = None
-        send, self._pending = self._pending, None
-        if send is not None:
-            self._last = self._now()
-            send()
-
-    def cancel(self) -> None:
-        if self._handle is not None:
-            self._handle.cancel()
-            self._handle = None
-        self._pending = None
-
-
 @register("vehicle", "pymavlink")
 class PymavlinkVehicle(Vehicle):
     """PX4 over MAVLink 2 (UDP or serial) with pymavlink.
@@ -217,7 +178,7 @@ class PymavlinkVehicle(Vehicle):
         self.timesync = timesync if timesync is not None else ml.RttTimesync()
         self.counters = VehicleCounters()
 
-        self._vision_throttle = _Throttle(1.0 / vision_rate_hz, self.clock.now)
+        self._vision_throttle = ml.Throttle(1.0 / vision_rate_hz, self.clock.now)
         self._tasks: list[asyncio.Task[None]] = []
         self._first_hb: asyncio.Event | None = None
         self._link_up = False
@@ -445,19 +406,10 @@ class PymavlinkVehicle(Vehicle):
                                     f"sys {self.target_system} comp {self.target_component}"))
         if self._first_hb is not None:
             self._first_hb.set()
-        if prev is not None:
-            if st.armed != prev.armed:
-                self._emit(VehicleEvent(VehicleEventKind.ARMED if st.armed
-                                        else VehicleEventKind.DISARMED, t_rx))
-            if st.mode is not prev.mode:
-                self._emit(VehicleEvent(VehicleEventKind.MODE_CHANGED, t_rx,
-                                        f"{prev.mode.value}->{st.mode.value}"))
-                if (prev.mode is FlightMode.OFFBOARD
-                        and self._expected_mode is FlightMode.OFFBOARD):
-                    reason = self._last_statustext or "no STATUSTEXT"
-                    self._expected_mode = None
-                    self._emit(VehicleEvent(VehicleEventKind.LEFT_OFFBOARD, t_rx,
-                                            f"FC switched to {st.mode.value}: {reason}"))
+        for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._last_statustext):
+            if ev.kind is VehicleEventKind.LEFT_OFFBOARD:
+                self._expected_mode = None
+            self._emit(ev)
         for pred, fut in list(self._status_waiters):
             if not fut.done() and pred():
                 fut.set_result(None)
