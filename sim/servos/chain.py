@@ -89,7 +89,8 @@ class ServoChain:
         self._out: list[tuple[float, bytes]] = []  # (due time.monotonic(), bytes)
         self.t = 0.0
         self.rx_packets = 0
-        self.rx_errors = 0
+        self.rx_errors = 0  # every dropped frame or garbage run
+        self.rx_crc_errors = 0
         self.tx_dropped = 0
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
@@ -166,6 +167,8 @@ class ServoChain:
         return None
 
     def _on_bad_frame(self, ev: FrameError, now: float) -> None:
+        if ev.reason == "CRC mismatch":
+            self.rx_crc_errors += 1
         if self.reply_crc_error and ev.reason == "CRC mismatch" and ev.id is not None:
             s = self._by_id(ev.id)
             if s is not None and s.mem[ct.STATUS_RETURN_LEVEL] == 2:
