@@ -134,8 +134,11 @@ def quat_log(q: F64) -> F64:
     return (2.0 * math.atan2(s, float(q[0])) / s) * np.asarray(v, dtype=float)
 
 
-def _rot_of_vec(th: F64) -> F64:
-    return quat_to_rot(quat_exp(th))
+def _cross(a: F64, b: F64) -> F64:
+    """a × b without np.cross's generality (it costs ~10 µs per call)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _normalise(q: F64) -> F64:
@@ -225,6 +228,7 @@ _IMU = 0
 _POSE = 1
 _ATT = np.array([6, 7, 8])
 _POSE_IDX = np.array([0, 1, 2, 6, 7, 8])
+_DIAG15 = np.diag_indices(15)
 
 
 @dataclass
@@ -273,6 +277,12 @@ class VehicleEstimator:
         self._gated_in_row = 0
         self._ba_keep = np.zeros(3)
         self._bg_keep = np.zeros(3)
+        c = self.cfg
+        self._F15 = np.eye(15)
+        # Process noise per second of propagation (every term is linear in dt, see the config).
+        self._q15 = np.array([0.0] * 3 + [c.acc_noise**2 * c.imu_dt_nominal_s] * 3
+                             + [c.gyro_noise**2 * c.imu_dt_nominal_s] * 3
+                             + [c.acc_bias_rw**2] * 3 + [c.gyro_bias_rw**2] * 3)
 
     # --- public API ---------------------------------------------------------------------------
 
@@ -379,7 +389,7 @@ class VehicleEstimator:
                 return FusionResult(True, nis=nis)
             return self._reject(Reject.INNOVATION_GATE, nis)
         self._gated_in_row = 0
-        self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s))
+        self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s), s_at_new=s)
         self.fused_poses += 1
         self._prune()
         return FusionResult(True, nis=nis)
@@ -483,8 +493,10 @@ class VehicleEstimator:
             s = _State(t, last.p, last.v, last.q, last.ba, last.bg, w, P)
         self._log = [_Entry(t, _IMU if inertial else _POSE, None, s)]
 
-    def _replay(self, k: int, new: _Entry) -> None:
-        """Keep log[:k+1], insert ``new`` in time order, recompute every state after log[k]."""
+    def _replay(self, k: int, new: _Entry, s_at_new: _State | None = None) -> None:
+        """Keep log[:k+1], insert ``new`` in time order, recompute every state after log[k].
+
+        ``s_at_new``: log[k]'s state already propagated to ``new.t`` (saves one propagation)."""
         tail = self._log[k + 1:]
         del self._log[k + 1:]
         i = 0
@@ -492,8 +504,11 @@ class VehicleEstimator:
             i += 1
         tail.insert(i, new)
         s = self._log[k].s.copy()
-        for e in tail:
-            self._propagate(s, e.t)
+        for j, e in enumerate(tail):
+            if j == 0 and i == 0 and s_at_new is not None:
+                s = s_at_new.copy()
+            else:
+                self._propagate(s, e.t)
             if e.kind == _POSE and e.z is not None:
                 self._update(s, *e.z)
             e.s = s.copy()
@@ -519,31 +534,26 @@ class VehicleEstimator:
             s.t += dt
 
     def _step_inertial(self, s: _State, dt: float, acc: F64, gyro: F64, with_cov: bool) -> None:
-        c = self.cfg
         R = quat_to_rot(s.q)
         a_B = acc - s.ba
         w = gyro - s.bg
-        dq = quat_exp(w * dt)
-        # Attitude at mid-step for the velocity increment (second order in ω dt).
-        R_mid = R @ _rot_of_vec(0.5 * dt * w)
-        a_I = R_mid @ a_B + _G_I
+        th = w * dt
+        dq = quat_exp(th)
+        # Velocity increment with the attitude at mid-step: R Exp(θ/2) a_B ≈ R (a_B + ½ θ × a_B).
+        a_I = R @ (a_B + 0.5 * _cross(th, a_B)) + _G_I
         s.p = s.p + s.v * dt + (0.5 * dt * dt) * a_I
         s.v = s.v + a_I * dt
         s.q = _normalise(quat_mul(s.q, dq))
         if not with_cov:
             return
-        F = np.eye(15)
+        F = self._F15.copy()
         F[0:3, 3:6] = _I3 * dt
         F[3:6, 6:9] = -(R @ skew(a_B)) * dt
         F[3:6, 9:12] = -R * dt
         F[6:9, 6:9] = quat_to_rot(dq).T
         F[6:9, 12:15] = -_I3 * dt
-        q_a = c.acc_noise**2 * c.imu_dt_nominal_s * dt
-        q_g = c.gyro_noise**2 * c.imu_dt_nominal_s * dt
-        Q = np.concatenate([[0.0] * 3, [q_a] * 3, [q_g] * 3, [c.acc_bias_rw**2 * dt] * 3,
-                            [c.gyro_bias_rw**2 * dt] * 3])
         P = F @ s.P @ F.T
-        P[np.diag_indices(15)] += Q
+        P[_DIAG15] += self._q15 * dt
         s.P = 0.5 * (P + P.T)
 
     def _step_cv(self, s: _State, dt: float, with_cov: bool) -> None:
