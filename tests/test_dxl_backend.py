@@ -1,0 +1,241 @@
+"""The bridge's DYNAMIXEL backend against the simulated chain on a real pty."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import struct
+import time
+from collections.abc import Awaitable, Callable, Iterator
+
+import numpy as np
+import pytest
+
+from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError
+from drivers.arm.dynamixel import control_table as ct
+from drivers.arm.dynamixel.backend import DynamixelArm
+from drivers.registry import lookup
+from sim.servos import ServoChain, ServoChainThread
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def runner() -> Iterator[ServoChainThread]:
+    r = ServoChainThread(ServoChain()).start()
+    yield r
+    r.stop()
+    assert r.error is None
+
+
+def run(arm: DynamixelArm, body: Callable[[DynamixelArm], Awaitable[None]]) -> None:
+    async def main() -> None:
+        await arm.connect()
+        try:
+            await body(arm)
+        finally:
+            await arm.close()
+
+    asyncio.run(main())
+
+
+async def drive(arm: DynamixelArm, dq: np.ndarray, seconds: float, rate: float = 200.0):  # type: ignore[no-untyped-def]
+    st = await arm.cycle(dq)
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        await asyncio.sleep(1.0 / rate)
+        st = await arm.cycle(dq)
+    return st
+
+
+def test_registered() -> None:
+    assert lookup("arm", "dynamixel") is DynamixelArm
+
+
+def test_connect_configures_the_chain(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port, watchdog_s=0.1)
+
+    async def body(arm: DynamixelArm) -> None:
+        c = runner.chain
+        for s in c.joints:
+            assert s.mem[ct.RETURN_DELAY_TIME] == 0
+            assert s.mode == ct.OperatingMode.VELOCITY
+            assert s.mem[ct.BUS_WATCHDOG] == 5
+            assert s.torque_enabled
+        assert c.gripper.mode == ct.OperatingMode.CURRENT_BASED_POSITION
+        assert c.gripper.torque_enabled
+        assert arm.models[1].name == "XM540-W270" and arm.models[3].name == "XM430-W350"
+        st = await arm.cycle(np.zeros(7))
+        assert st.q.shape == (7,) and np.allclose(st.q, 0.0)
+        assert st.gripper_pos == pytest.approx(0.12, abs=1e-3)
+        assert st.hardware_errors == (0,) * 8
+
+    run(arm, body)
+    assert not any(runner.chain.torque_enabled())  # close() drops torque
+
+
+def test_cycle_moves_joints_in_commanded_direction(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port)
+    dq = np.array([0.3, -0.3, 0.5, -0.5, 0.2, -0.2, 0.4])
+
+    async def body(arm: DynamixelArm) -> None:
+        st0 = await arm.cycle(np.zeros(7))
+        st = await drive(arm, dq, 0.4)
+        moved = st.q - st0.q
+        assert np.all(np.sign(moved) == np.sign(dq))
+        assert np.allclose(st.dq, dq, atol=ct.RAD_S_PER_VEL_COUNT)
+        with runner.lock:
+            q_true = runner.chain.joint_positions()
+        assert np.allclose(st.q, q_true, atol=0.02)  # the sim moved on since the read
+        assert st.stamp.t_local > st0.stamp.t_local
+        st = await drive(arm, np.zeros(7), 0.1)
+        assert np.allclose(st.dq, 0.0, atol=1e-9)
+
+    run(arm, body)
+    assert arm.cycles > 10 and arm.errors == 0
+    assert arm.counters.timeouts == 0
+
+
+def test_directions_offsets_limits(runner: ServoChainThread) -> None:
+    dirs = [1, -1, 1, -1, 1, -1, 1]
+    offs = [0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 0.3]
+    arm = DynamixelArm(runner.port, directions=dirs, zero_offsets=offs, q_max=0.05, dq_max=0.5)
+
+    async def body(arm: DynamixelArm) -> None:
+        st = await arm.cycle(np.zeros(7))
+        # q = direction · (servo angle − offset), servo angle 0 at start
+        assert np.allclose(st.q, -np.array(dirs) * np.array(offs), atol=2e-3)
+        st = await drive(arm, np.full(7, 0.3), 0.1)
+        assert np.allclose(st.dq, 0.3, atol=ct.RAD_S_PER_VEL_COUNT)  # directions applied
+        st = await drive(arm, np.full(7, 2.0), 0.9)  # clamped to 0.5 rad/s, stops at q_max
+        with runner.lock:
+            servo_rates = runner.chain.joint_velocities()
+        assert np.all(np.abs(servo_rates) < 1e-6)
+        assert np.all(st.q >= 0.05)
+        assert np.all(st.q <= 0.05 + 0.5 * 0.03)  # at most a cycle's overshoot
+        st = await drive(arm, np.full(7, -0.5), 0.1)  # away from the limit is allowed
+        assert np.all(st.dq < 0)
+
+    run(arm, body)
+
+
+def test_gripper_grasp_detection(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port)
+
+    async def body(arm: DynamixelArm) -> None:
+        await arm.set_gripper(0.09)
+        st = await drive(arm, np.zeros(7), 0.6)
+        assert st.gripper_pos == pytest.approx(0.09, abs=1e-3)
+        runner.chain.set_obstacle_width(0.06)
+        await arm.set_gripper(0.0, current_limit_A=0.4)
+        st = await drive(arm, np.zeros(7), 0.8)
+        assert st.gripper_pos == pytest.approx(0.06, abs=1e-3)
+        assert abs(st.gripper_current_A) == pytest.approx(0.4, abs=0.005)
+        assert arm.gripper_opening_m == st.gripper_pos
+        with pytest.raises(InvalidInputError):
+            await arm.set_gripper(0.5)
+        with pytest.raises(InvalidInputError):
+            await arm.set_gripper(0.05, current_limit_A=50.0)
+        with pytest.raises(InvalidInputError):
+            await arm.set_gripper(math.nan)
+
+    run(arm, body)
+
+
+def test_hardware_error_and_reboot(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port)
+
+    async def body(arm: DynamixelArm) -> None:
+        await arm.cycle(np.zeros(7))
+        with runner.lock:
+            runner.chain.inject_hardware_error(2, ct.HardwareError.OVERLOAD)
+        st = await arm.cycle(np.zeros(7))
+        assert st.hardware_errors[2] == ct.HardwareError.OVERLOAD
+        assert sum(1 for e in st.hardware_errors if e) == 1
+        await arm.reboot(2)
+        assert runner.chain.torque_enabled()[2]  # re-armed after the reboot
+        st = await arm.cycle(np.zeros(7))
+        assert st.hardware_errors == (0,) * 8
+        assert runner.chain.servo(3).mem[ct.BUS_WATCHDOG] == arm.watchdog_counts
+        with pytest.raises(InvalidInputError):
+            await arm.reboot(8)
+
+    run(arm, body)
+
+
+def test_watchdog_rearmed_after_a_pause(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port, watchdog_s=0.06)
+
+    async def body(arm: DynamixelArm) -> None:
+        await drive(arm, np.full(7, 0.3), 0.1)
+        await asyncio.sleep(0.2)  # the bridge "hangs": the servos stop on their own
+        with runner.lock:
+            assert np.allclose(runner.chain.joint_velocities(), 0.0, atol=1e-6)
+            assert runner.chain.servo(1).watchdog_tripped
+        n = arm.watchdog_rearms
+        st = await drive(arm, np.full(7, 0.3), 0.1)
+        assert arm.watchdog_rearms == n + 1
+        assert np.allclose(st.dq, 0.3, atol=ct.RAD_S_PER_VEL_COUNT)  # moving again
+
+    run(arm, body)
+
+
+def test_bad_input_and_config() -> None:
+    with pytest.raises(ConfigError):
+        DynamixelArm("/dev/null", joint_ids=(1, 2, 3))
+    with pytest.raises(ConfigError):
+        DynamixelArm("/dev/null", joint_models=["XM430-W350"] * 6 + ["AX-12"])
+    with pytest.raises(ConfigError):
+        DynamixelArm("/dev/null", directions=[1, 1, 1, 1, 1, 1, 2])
+    with pytest.raises(ConfigError):
+        DynamixelArm("/dev/null", watchdog_s=10.0)
+
+
+def test_missing_servo_times_out(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port, joint_ids=(1, 2, 3, 4, 5, 6, 9), timeout_s=0.01, retries=1)
+
+    async def main() -> None:
+        with pytest.raises(DeviceTimeout, match=r"\[9\]"):
+            await arm.connect()
+        await arm.close()
+
+    asyncio.run(main())
+    assert arm.counters.timeouts == 2 and arm.counters.retries == 1
+
+
+def test_wrong_model_rejected(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port, joint_models=["XM430-W350"] * 7)
+
+    async def main() -> None:
+        with pytest.raises(ConfigError, match="servo 1"):
+            await arm.connect()
+        await arm.close()
+
+    asyncio.run(main())
+
+
+def test_bad_goal_rejected_before_the_wire(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port)
+
+    async def body(arm: DynamixelArm) -> None:
+        n = arm.counters.transactions
+        for bad in (np.full(7, np.nan), np.zeros(6), np.array([0, 0, 0, np.inf, 0, 0, 0])):
+            with pytest.raises(InvalidInputError):
+                await arm.cycle(bad)
+        assert arm.counters.transactions == n
+
+    run(arm, body)
+
+
+def test_sync_write_goal_bytes_on_the_wire(runner: ServoChainThread) -> None:
+    """The goal the backend writes is the rate over 0.229 rpm, signed, per servo."""
+    arm = DynamixelArm(runner.port)
+
+    async def body(arm: DynamixelArm) -> None:
+        dq = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 0.7])
+        await arm.cycle(dq)
+        with runner.lock:
+            raw = [struct.unpack("<i", bytes(s.mem[104:108]))[0] for s in runner.chain.joints]
+        assert raw == [round(v / ct.RAD_S_PER_VEL_COUNT) for v in dq]
+
+    run(arm, body)
