@@ -1,0 +1,725 @@
+"""PX4 through MAVSDK 4.x (the native ``libcmavsdk`` API, no gRPC server).
+
+Same :class:`~drivers.vehicle.base.Vehicle` contract as the pymavlink backend. MAVSDK owns the
+link (its own threads); its callbacks are handed to the event loop with
+``call_soon_threadsafe``, its blocking calls run in executors, and fire-and-forget sends go
+through one single-thread executor so they keep their order and never block the loop.
+
+Which MAVSDK part does what:
+
+* ``Mavsdk(Configuration(COMPANION_COMPUTER))``, ``add_any_connection``, ``first_autopilot``.
+* Action: arm / disarm / takeoff / land / hold (AUTO.LOITER) / RTL.
+* Offboard plugin (``offboard_via="plugin"``): ``set_attitude`` + ``start``/``stop``.
+* Telemetry: attitude quaternion (+ body rates), IMU, battery, landed state, STATUSTEXT.
+* Mocap: VISION_POSITION_ESTIMATE / ODOMETRY (LOCAL_FRD, estimator VISION).
+* Param: get/set float and int.
+* MavlinkDirect for what the plugins lack: DEBUG_VECT ``COM_OFS``; SET_ATTITUDE_TARGET with the
+  quaternion itself and the yaw-rate bit (``offboard_via="direct"``, the default); DO_SET_MODE
+  for any PX4 mode (POSCTL, OFFBOARD...); SET_MESSAGE_INTERVAL; HEARTBEAT (exact PX4 custom
+  mode, for link-loss and LEFT_OFFBOARD detection at our own timeout); TIMESYNC (MAVSDK keeps its
+  offset private, so we run our own exchange to stamp samples); LOCAL_POSITION_NED (the
+  Telemetry plugin's position_velocity_ned carries no timestamp).
+
+What it cannot do that the pymavlink backend can:
+
+* No MAVLink 2 signing setup and no link counters (bad CRC, sequence gaps): MAVSDK hides them.
+* TIMESYNC precision is lower: replies cross MAVSDK's thread and a JSON decode before we see
+  them (measured in the tests: still ≪ 1 ms RTT on loopback).
+* With ``offboard_via="plugin"``: attitude goes as Euler degrees (MAVSDK rebuilds the quaternion),
+  the yaw rate is always masked (type_mask 7), and MAVSDK repeats the last setpoint at 20 Hz
+  forever — a dead controller does not trigger PX4's offboard-loss failsafe. The default
+  ``"direct"`` path has the pymavlink semantics (hold the last setpoint ``setpoint_hold_s``).
+* Command retries/timeouts are MAVSDK's (not configurable here); TEMPORARILY_REJECTED and DENIED
+  both surface as ``COMMAND_DENIED`` from Action.
+* Parameter types are chosen by the caller (int vs float); no bytewise-encoding choice.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import json
+import logging
+import math
+from collections.abc import Callable
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from bridge.clock import Clock, MonotonicClock
+from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, LinkError
+from bridge.types import (
+    F64,
+    AttitudeSample,
+    BatterySample,
+    FlightMode,
+    ImuSample,
+    LandedState,
+    Stamp,
+    VehicleEvent,
+    VehicleEventKind,
+    VehicleStatus,
+)
+from drivers.registry import register
+from drivers.vehicle import mavlink_link as ml
+from drivers.vehicle import px4_modes
+from drivers.vehicle.base import Vehicle
+from drivers.vehicle.pymavlink_backend import DEFAULT_MESSAGE_RATES_HZ, VehicleCounters
+from drivers.vehicle.thrust import as_thrust_map
+
+log = logging.getLogger(__name__)
+M = ml.MAV
+
+_MAV_RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported",
+                     4: "failed", 5: "in progress", 6: "cancelled"}
+
+
+def mavsdk_url(url: str, baud: int = 921600) -> str:
+    """pymavlink-style URLs → MAVSDK's (``udpin:H:P`` → ``udpin://H:P``, ``/dev/x`` → serial)."""
+    u = url.strip()
+    if "://" in u:
+        return u
+    if u.startswith("/dev/"):
+        return f"serial://{u}:{baud}"
+    lu = ml.parse_url(u, baud)
+    if lu.kind == "serial":
+        return f"serial://{lu.device}:{lu.baud}"
+    return f"{lu.kind}://{lu.host}:{lu.port}"
+
+
+@register("vehicle", "mavsdk")
+class MavsdkVehicle(Vehicle):
+    """PX4 via MAVSDK 4.x. ``url``: ``udpin://127.0.0.1:14540`` (or pymavlink-style
+    ``udpin:127.0.0.1:14540``, ``udpout://HOST:PORT``, ``serial:///dev/ttyACM0:921600``)."""
+
+    def __init__(
+        self,
+        url: str = "udpin://127.0.0.1:14540",
+        baud: int = 921600,
+        clock: Clock | None = None,
+        thrust_curve: Any = None,
+        hover_thrust: float = 0.37,
+        setpoint_rate_hz: float = 100.0,
+        setpoint_hold_s: float = 0.25,
+        vision_rate_hz: float = 30.0,
+        vision_message: str = "vision_position_estimate",
+        vision_time_base: str = "fc",
+        heartbeat_timeout_s: float = 1.5,
+        timesync_rate_hz: float = 10.0,
+        mode_confirm_timeout_s: float = 2.5,
+        command_timeout_s: float = 5.0,
+        offboard_via: str = "direct",
+        message_rates_hz: dict[str, float] | None = None,
+        signing_key: bytes | str | None = None,
+    ) -> None:
+        super().__init__()
+        if not 1.0 <= setpoint_rate_hz <= 1000.0:
+            raise ConfigError(f"setpoint_rate_hz {setpoint_rate_hz} must be in [1, 1000]")
+        if not 1.0 <= vision_rate_hz <= 100.0:
+            raise ConfigError(f"vision_rate_hz {vision_rate_hz} must be in [1, 100]")
+        if offboard_via not in ("direct", "plugin"):
+            raise ConfigError("offboard_via must be 'direct' or 'plugin'")
+        if vision_message not in ("vision_position_estimate", "odometry"):
+            raise ConfigError("vision_message must be 'vision_position_estimate' or 'odometry'")
+        if vision_time_base not in ("fc", "local"):
+            raise ConfigError("vision_time_base must be 'fc' or 'local'")
+        if signing_key:
+            raise ConfigError("MAVLink signing is not available with the mavsdk backend "
+                              "(use backend 'pymavlink')")
+        self.url = mavsdk_url(url, baud)
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.thrust_map = as_thrust_map(thrust_curve, hover_thrust)
+        self.setpoint_period = 1.0 / setpoint_rate_hz
+        self.setpoint_hold_s = setpoint_hold_s
+        self.vision_message = vision_message
+        self.vision_time_base = vision_time_base
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.timesync_period = 1.0 / timesync_rate_hz
+        self.mode_confirm_timeout_s = mode_confirm_timeout_s
+        self.command_timeout_s = command_timeout_s
+        self.offboard_via = offboard_via
+        self.message_rates_hz = (dict(DEFAULT_MESSAGE_RATES_HZ) if message_rates_hz is None
+                                 else dict(message_rates_hz))
+        self.timesync = ml.RttTimesync()
+        self.counters = VehicleCounters()
+        self.target_system = 1
+        self.target_component = 1
+
+        self._mavsdk: Any = None
+        self._system: Any = None
+        self._plugins: dict[str, Any] = {}
+        self._subs: list[tuple[Any, str, Any]] = []  # (plugin, unsubscribe name, handle)
+        self._tx: concurrent.futures.ThreadPoolExecutor | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._link_up = False
+        self._landed = LandedState.UNDEFINED
+        self._expected_mode: FlightMode | None = None
+        self._last_statustext = ""
+        self._status_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
+        self._ts_outstanding: dict[int, float] = {}
+        self._omega_B = np.zeros(3)
+        self._sp: dict[str, Any] | None = None
+        self._sp_plugin: tuple[float, float, float, float] | None = None
+        self._sp_t = -math.inf
+        self._sp_pending = False
+        self._sp_last_tx = -math.inf
+        self._vision_throttle = ml.Throttle(1.0 / vision_rate_hz, self.clock.now)
+        self._vision_reset_counter = 0
+        self._t_boot = self.clock.now()
+        self._closed = True
+
+    # ---------------------------------------------------------------------------- lifecycle --
+    async def _connect(self, timeout: float) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        self._loop = asyncio.get_running_loop()
+        self._closed = False
+        self._tx = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-tx")
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        self._mavsdk = Mavsdk(cfg)
+        try:
+            await self._mavsdk.add_any_connection(self.url)
+        except Exception as e:
+            await self._close()
+            raise LinkError(f"MAVSDK cannot open {self.url}: {e}") from e
+        system = await self._mavsdk.first_autopilot(timeout_s=timeout)
+        if system is None:
+            await self._close()
+            raise DeviceTimeout(f"no autopilot on {self.url} within {timeout} s")
+        self._system = system
+        self._make_plugins()
+        self._subscribe()
+        # wait for the first HEARTBEAT through our own subscription (status known)
+        try:
+            await self._wait_status(lambda: self.telemetry.status is not None, timeout,
+                                    "first HEARTBEAT")
+        except DeviceTimeout:
+            await self._close()
+            raise
+        self._tasks = [
+            asyncio.create_task(self._every(0.05, self._check_link), name="mavsdk-watchdog"),
+            asyncio.create_task(self._every(self.timesync_period, self._send_timesync),
+                                name="mavsdk-timesync"),
+            asyncio.create_task(self._every(self.setpoint_period, self._setpoint_tick),
+                                name="mavsdk-setpoints"),
+        ]
+        t_end = self.clock.now() + min(0.5, timeout)
+        while not self.timesync.synced and self.clock.now() < t_end:
+            await asyncio.sleep(0.02)
+        self._tasks.append(asyncio.create_task(self._request_intervals(), name="mavsdk-intervals"))
+
+    def _make_plugins(self) -> None:
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.asyncio.plugins.param import ParamAsync
+        from mavsdk.plugins.mavlink_direct import MavlinkDirect
+        from mavsdk.plugins.mocap import Mocap
+        from mavsdk.plugins.telemetry import Telemetry
+
+        raw = self._system._system
+        self._plugins = {
+            "action": ActionAsync(self._system),
+            "offboard": OffboardAsync(self._system),
+            "param": ParamAsync(self._system),
+            "direct": MavlinkDirect(raw),
+            "mocap": Mocap(raw),
+            "telemetry": Telemetry(raw),
+        }
+
+    def _subscribe(self) -> None:
+        tel = self._plugins["telemetry"]
+        direct = self._plugins["direct"]
+
+        def sub(plugin: Any, name: str, handler: Callable[[Any, float], None],
+                *args: Any) -> None:
+            def cb(data: Any, _ud: Any) -> None:  # MAVSDK thread
+                t_rx = self.clock.now()
+                loop = self._loop
+                if loop is None or self._closed:
+                    return
+                with contextlib.suppress(RuntimeError):  # loop closed during shutdown
+                    loop.call_soon_threadsafe(handler, data, t_rx)
+
+            handle = getattr(plugin, f"subscribe_{name}")(*args, cb)
+            self._subs.append((plugin, f"unsubscribe_{name}", handle))
+
+        sub(tel, "attitude_quaternion", self._on_attitude)
+        sub(tel, "attitude_angular_velocity_body", self._on_rates)
+        sub(tel, "imu", self._on_imu)
+        sub(tel, "battery", self._on_battery)
+        sub(tel, "landed_state", self._on_landed)
+        sub(tel, "status_text", self._on_statustext)
+        for name in ("HEARTBEAT", "TIMESYNC", "LOCAL_POSITION_NED"):
+            sub(direct, "message", self._on_direct, name)
+
+    async def _close(self) -> None:
+        self._closed = True
+        self._vision_throttle.cancel()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._tasks = []
+        for plugin, unsub, handle in self._subs:
+            with contextlib.suppress(Exception):
+                getattr(plugin, unsub)(handle)
+        self._subs = []
+        if self._tx is not None:
+            self._tx.shutdown(wait=True)
+            self._tx = None
+        for p in self._plugins.values():
+            with contextlib.suppress(Exception):
+                p.destroy()
+        self._plugins = {}
+        if self._mavsdk is not None:
+            with contextlib.suppress(Exception):
+                self._mavsdk.destroy()
+            self._mavsdk = None
+        self._system = None
+
+    @property
+    def link_up(self) -> bool:
+        return self._link_up
+
+    # ------------------------------------------------------------------------------ helpers --
+    async def _every(self, period: float, fn: Callable[[], None]) -> None:
+        t_next = self.clock.now()
+        while True:
+            try:
+                fn()
+            except Exception:
+                log.exception("periodic %s failed", getattr(fn, "__name__", fn))
+            t_next += period
+            now = self.clock.now()
+            if t_next < now - period:
+                t_next = now
+            await self.clock.sleep_until(t_next)
+
+    def _fire(self, fn: Callable[[], Any]) -> None:
+        """Run a MAVSDK send off the loop, in order; errors are logged, never raised here."""
+        if self._tx is None or self._closed:
+            return
+
+        def run() -> None:
+            try:
+                fn()
+            except Exception as e:
+                log.debug("mavsdk send failed: %s", e)
+
+        self._tx.submit(run)
+
+    def _send_direct(self, name: str, fields: dict[str, Any]) -> None:
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        direct = self._plugins.get("direct")
+        if direct is None:
+            return
+        msg = MavlinkMessage(name, 0, 0, self.target_system, self.target_component,
+                             json.dumps(fields))
+        self._fire(lambda: direct.send_message(msg))
+
+    def _boot_ms(self, t: float) -> int:
+        return int((t - self._t_boot) * 1000.0) & 0xFFFFFFFF
+
+    def _stamp(self, t_fc: float, t_rx: float) -> Stamp:
+        if self.timesync.synced and math.isfinite(t_fc):
+            return Stamp(t_fc, min(self.timesync.to_local(t_fc), t_rx))
+        return Stamp(t_fc, t_rx)
+
+    def _stamp_arrival(self, t_rx: float) -> Stamp:
+        t_fc = self.timesync.to_remote(t_rx) if self.timesync.synced else math.nan
+        return Stamp(t_fc, t_rx)
+
+    def fc_time(self, t_local: float) -> float:
+        return self.timesync.to_remote(t_local) if self.timesync.synced else math.nan
+
+    # ------------------------------------------------------------------------------ receive --
+    def _on_direct(self, data: Any, t_rx: float) -> None:
+        try:
+            f = json.loads(data.fields_json)
+        except (ValueError, TypeError):
+            return
+        msg = SimpleNamespace(**f)
+        name = data.message_name
+        if name == "HEARTBEAT":
+            self._on_heartbeat(msg, int(data.system_id), int(data.component_id), t_rx)
+        elif name == "TIMESYNC":
+            if int(msg.tc1) == 0:
+                self._send_direct("TIMESYNC", {"tc1": int(t_rx * 1e9), "ts1": int(msg.ts1)})
+                self.counters.timesync_answered += 1
+                return
+            t_tx = self._ts_outstanding.pop(int(msg.ts1), None)
+            if t_tx is not None:
+                self.timesync.update(t_tx, int(msg.tc1) * 1e-9, t_rx)
+        elif name == "LOCAL_POSITION_NED":
+            lp = ml.local_position_from_msg(msg, self._stamp(msg.time_boot_ms * 1e-3, t_rx))
+            if lp is not None:
+                self.telemetry.local_position = lp
+
+    def _on_heartbeat(self, msg: Any, sysid: int, compid: int, t_rx: float) -> None:
+        if not ml.heartbeat_is_autopilot(msg):
+            return
+        self.target_system, self.target_component = sysid, compid
+        self.counters.heartbeats_rx += 1
+        prev = self.telemetry.status
+        st = ml.status_from_heartbeat(msg, self._stamp_arrival(t_rx), self._landed)
+        self.telemetry.status = st
+        self.telemetry.last_heartbeat_local = t_rx
+        if not self._link_up:
+            self._link_up = True
+            self._emit(VehicleEvent(VehicleEventKind.LINK_UP, t_rx, f"sys {sysid} comp {compid}"))
+        for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._last_statustext):
+            if ev.kind is VehicleEventKind.LEFT_OFFBOARD:
+                self._expected_mode = None
+            self._emit(ev)
+        for pred, fut in list(self._status_waiters):
+            if not fut.done() and pred():
+                fut.set_result(None)
+
+    def _on_attitude(self, q: Any, t_rx: float) -> None:
+        ts = getattr(q, "timestamp_us", 0)
+        t_fc = ts * 1e-6 if ts else math.nan
+        qa = np.array([q.w, q.x, q.y, q.z], dtype=float)
+        n = float(np.linalg.norm(qa))
+        if not np.all(np.isfinite(qa)) or n < 0.5:
+            return
+        self.telemetry.attitude = AttitudeSample(self._stamp(t_fc, t_rx), qa / n,
+                                                 self._omega_B.copy())
+
+    def _on_rates(self, w: Any, t_rx: float) -> None:
+        self._omega_B = np.array([w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s], dtype=float)
+
+    def _on_imu(self, imu: Any, t_rx: float) -> None:
+        a, g = imu.acceleration_frd, imu.angular_velocity_frd
+        acc = np.array([a.forward_m_s2, a.right_m_s2, a.down_m_s2], dtype=float)
+        gyro = np.array([g.forward_rad_s, g.right_rad_s, g.down_rad_s], dtype=float)
+        if np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro)):
+            ts = getattr(imu, "timestamp_us", 0)
+            t_fc = ts * 1e-6 if ts else math.nan
+            self.telemetry.imu = ImuSample(self._stamp(t_fc, t_rx), acc, gyro)
+
+    def _on_battery(self, b: Any, t_rx: float) -> None:
+        rem = b.remaining_percent / 100.0 if math.isfinite(b.remaining_percent) else math.nan
+        self.telemetry.battery = BatterySample(self._stamp_arrival(t_rx), float(b.voltage_v),
+                                               float(b.current_battery_a), rem)
+
+    def _on_landed(self, ls: Any, t_rx: float) -> None:
+        try:
+            self._landed = LandedState(int(ls))
+        except ValueError:
+            self._landed = LandedState.UNDEFINED
+        st = self.telemetry.status
+        if st is not None and st.landed is not self._landed:
+            self.telemetry.status = VehicleStatus(st.stamp, st.armed, st.mode, self._landed,
+                                                  st.system_status)
+
+    def _on_statustext(self, s: Any, t_rx: float) -> None:
+        self._last_statustext = str(s.text)
+        self._emit(VehicleEvent(VehicleEventKind.STATUSTEXT, t_rx,
+                                f"[{getattr(s.type, 'name', s.type)}] {s.text}"))
+
+    # ----------------------------------------------------------------------------- periodic --
+    def _check_link(self) -> None:
+        if self._link_up and self.clock.now() - self.telemetry.last_heartbeat_local > \
+                self.heartbeat_timeout_s:
+            self._link_up = False
+            self.counters.link_losses += 1
+            self._emit(VehicleEvent(VehicleEventKind.LINK_LOST, self.clock.now(),
+                                    f"no HEARTBEAT for {self.heartbeat_timeout_s} s"))
+
+    def _send_timesync(self) -> None:
+        t = self.clock.now()
+        ts1 = int(t * 1e9)
+        self._ts_outstanding[ts1] = t
+        if len(self._ts_outstanding) > 32:
+            for k in sorted(self._ts_outstanding)[:-16]:
+                del self._ts_outstanding[k]
+        self._send_direct("TIMESYNC", {"tc1": 0, "ts1": ts1})
+        self.counters.timesync_sent += 1
+
+    def _setpoint_tick(self) -> None:
+        if self._sp is None and self._sp_plugin is None:
+            return
+        now = self.clock.now()
+        if self._sp_pending:
+            self._tx_setpoint(now)
+        elif now - self._sp_t <= self.setpoint_hold_s and \
+                now - self._sp_last_tx >= 0.5 * self.setpoint_period:
+            self._tx_setpoint(now)
+            self.counters.setpoints_repeated += 1
+
+    def _tx_setpoint(self, now: float) -> None:
+        self._sp_pending = False
+        self._sp_last_tx = now
+        self.counters.setpoints_sent += 1
+        if self.offboard_via == "plugin" and self._sp_plugin is not None:
+            from mavsdk.plugins.offboard import Attitude
+
+            off = self._plugins.get("offboard")
+            if off is not None:
+                att = Attitude(*self._sp_plugin)
+                self._fire(lambda: off._plugin.set_attitude(att))
+            return
+        if self._sp is not None:
+            sp = dict(self._sp)
+            sp["time_boot_ms"] = self._boot_ms(now)
+            self._send_direct("SET_ATTITUDE_TARGET", sp)
+
+    async def _request_intervals(self) -> None:
+        for name, hz in self.message_rates_hz.items():
+            msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}", None)
+            if msg_id is None:
+                continue
+            try:
+                await self.set_message_interval(int(msg_id), hz)
+            except (CommandRejected, DeviceTimeout, LinkError) as e:
+                log.info("SET_MESSAGE_INTERVAL %s: %s", name, e)
+
+    # ----------------------------------------------------------------------------- commands --
+    async def command_long(self, command: int, *params: float) -> Any:
+        """COMMAND_LONG through MavlinkDirect.send_command (MAVSDK retransmits and waits for the
+        final ACK). Returns the ack fields; raises CommandRejected / DeviceTimeout."""
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        direct = self._plugins.get("direct")
+        if direct is None:
+            raise LinkError("vehicle not connected")
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        fields: dict[str, Any] = {"target_system": self.target_system,
+                                  "target_component": self.target_component,
+                                  "command": int(command), "confirmation": 0}
+        fields.update({f"param{i + 1}": (v if math.isfinite(v) else None)
+                       for i, v in enumerate(p)})
+        # JSON has no NaN: MAVLink's "unset" NaN params are sent as null → libmav's default
+        fields = {k: v for k, v in fields.items() if v is not None}
+        msg = MavlinkMessage("COMMAND_LONG", 0, 0, self.target_system, self.target_component,
+                             json.dumps(fields))
+        self.counters.commands_sent += 1
+        try:
+            ack = await asyncio.wait_for(asyncio.to_thread(direct.send_command, msg),
+                                         self.command_timeout_s)
+        except TimeoutError:
+            self.counters.commands_timed_out += 1
+            raise DeviceTimeout(f"{ml.command_name(command)}: no COMMAND_ACK") from None
+        except Exception as e:  # MavlinkDirectError: no final ack (timeout) or link gone
+            self.counters.commands_timed_out += 1
+            raise DeviceTimeout(f"{ml.command_name(command)}: {e}") from e
+        try:
+            f = json.loads(ack.fields_json) if ack.fields_json else {}
+        except ValueError:
+            f = {}
+        if "result" not in f:
+            self.counters.commands_timed_out += 1
+            raise DeviceTimeout(f"{ml.command_name(command)}: no COMMAND_ACK")
+        res = int(f["result"])
+        if res != 0:
+            self.counters.commands_rejected += 1
+            raise CommandRejected(f"{ml.command_name(command)} {_MAV_RESULT_NAMES.get(res, res)}"
+                                  + (f" ({self._last_statustext})" if self._last_statustext
+                                     else ""))
+        return f
+
+    async def _action(self, name: str, *args: Any) -> None:
+        from mavsdk.plugins.action import ActionError, ActionResult
+
+        act = self._plugins.get("action")
+        if act is None:
+            raise LinkError("vehicle not connected")
+        self.counters.commands_sent += 1
+        try:
+            await getattr(act, name)(*args)
+        except ActionError as e:
+            if e.result in (ActionResult.TIMEOUT, ActionResult.CONNECTION_ERROR,
+                            ActionResult.NO_SYSTEM):
+                self.counters.commands_timed_out += 1
+                raise DeviceTimeout(f"action {name}: {e.result.name}") from None
+            self.counters.commands_rejected += 1
+            raise CommandRejected(f"action {name}: {e.result.name}"
+                                  + (f" ({self._last_statustext})" if self._last_statustext
+                                     else "")) from None
+
+    async def _wait_status(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
+        if pred():
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        entry = (pred, fut)
+        self._status_waiters.append(entry)
+        try:
+            await asyncio.wait_for(fut, timeout)
+        except TimeoutError:
+            raise DeviceTimeout(f"{what} not confirmed by HEARTBEAT within {timeout} s") from None
+        finally:
+            self._status_waiters.remove(entry)
+
+    async def _arm(self, arm: bool, force: bool = False) -> None:
+        if arm:
+            await self._action("arm_force" if force else "arm")
+        elif force:
+            await self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0)
+        else:
+            await self._action("disarm")
+        await self._wait_status(lambda: self.telemetry.status is not None
+                                and self.telemetry.status.armed == arm,
+                                self.mode_confirm_timeout_s, "armed" if arm else "disarmed")
+
+    async def _set_mode(self, mode: FlightMode) -> None:
+        try:
+            main, sub = px4_modes.encode(mode)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        prev_expected = self._expected_mode
+        self._expected_mode = mode
+        try:
+            if mode is FlightMode.OFFBOARD and self.offboard_via == "plugin":
+                await self._offboard_start()
+            elif mode is FlightMode.AUTO_LOITER:
+                await self._action("hold")
+            elif mode is FlightMode.AUTO_RTL:
+                await self._action("return_to_launch")
+            elif mode is FlightMode.AUTO_LAND:
+                await self._action("land")
+            elif mode is FlightMode.AUTO_TAKEOFF:
+                await self._action("takeoff")
+            else:
+                st = self.telemetry.status
+                base = px4_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                if st is not None and st.armed:
+                    base |= px4_modes.MAV_MODE_FLAG_SAFETY_ARMED
+                await self.command_long(M.MAV_CMD_DO_SET_MODE, float(base), float(main),
+                                        float(sub))
+        except BaseException:
+            self._expected_mode = prev_expected
+            raise
+        await self._wait_status(lambda: self.telemetry.status is not None
+                                and self.telemetry.status.mode is mode,
+                                self.mode_confirm_timeout_s, f"mode {mode.value}")
+
+    async def _offboard_start(self) -> None:
+        from mavsdk.plugins.offboard import OffboardError
+
+        off = self._plugins["offboard"]
+        try:
+            await off.start()
+        except OffboardError as e:
+            self.counters.commands_rejected += 1
+            raise CommandRejected(f"offboard start: {e._result.result.name}"
+                                  if hasattr(e, "_result") else f"offboard start: {e}") from None
+
+    async def _land(self) -> None:
+        await self._set_mode(FlightMode.AUTO_LAND)
+
+    async def takeoff(self) -> None:
+        await self._set_mode(FlightMode.AUTO_TAKEOFF)
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
+        interval = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+        await self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval)
+
+    async def get_param(self, name: str, integer: bool = False) -> float | int:
+        p = self._plugins["param"]
+        try:
+            if integer:
+                return int(await p.get_param_int(name))
+            return float(await p.get_param_float(name))
+        except Exception as e:
+            raise DeviceTimeout(f"parameter {name}: {e}") from e
+
+    async def set_param(self, name: str, value: float | int) -> float | int:
+        p = self._plugins["param"]
+        try:
+            if isinstance(value, int):
+                await p.set_param_int(name, int(value))
+            else:
+                await p.set_param_float(name, float(value))
+        except Exception as e:
+            raise DeviceTimeout(f"parameter {name}: {e}") from e
+        return value
+
+    # ---------------------------------------------------------------------------- setpoints --
+    def _send_attitude_target(self, q: F64, thrust_N: float, yaw_rate: float | None) -> None:
+        u = float(self.thrust_map(thrust_N))
+        if not math.isfinite(u):
+            raise ConfigError(f"thrust curve returned {u} for {thrust_N} N")
+        if u < 0.0 or u > 1.0:
+            self.counters.thrust_saturated += 1
+            u = min(max(u, 0.0), 1.0)
+        mask = ml.IGNORE_ROLL_RATE | ml.IGNORE_PITCH_RATE
+        yr = 0.0
+        if yaw_rate is None or not math.isfinite(yaw_rate):
+            mask |= ml.IGNORE_YAW_RATE
+        else:
+            yr = float(yaw_rate)
+        now = self.clock.now()
+        if self.offboard_via == "plugin":
+            r, p, y = ml.quat_to_euler_zyx(q)
+            self._sp_plugin = (math.degrees(r), math.degrees(p), math.degrees(y), u)
+        self._sp = {"target_system": self.target_system,
+                    "target_component": self.target_component, "type_mask": mask,
+                    "q": [float(v) for v in q], "body_roll_rate": 0.0, "body_pitch_rate": 0.0,
+                    "body_yaw_rate": yr, "thrust": u}
+        if self._sp_pending:
+            self.counters.setpoints_superseded += 1
+        self._sp_t = now
+        self._sp_pending = True
+        if now - self._sp_last_tx >= 0.9 * self.setpoint_period:
+            self._tx_setpoint(now)
+
+    def _send_com_offset(self, r_oc_B: F64) -> None:
+        self._send_direct("DEBUG_VECT", {"name": "COM_OFS",
+                                         "time_usec": int(self.clock.now() * 1e6),
+                                         "x": float(r_oc_B[0]), "y": float(r_oc_B[1]),
+                                         "z": float(r_oc_B[2])})
+        self.counters.com_sent += 1
+
+    def vision_reset(self) -> None:
+        self._vision_reset_counter = (self._vision_reset_counter + 1) & 0xFF
+
+    def _send_vision_pose(self, t_local: float, p_I: F64, q_IB: F64, pos_var: float,
+                          ang_var: float) -> None:
+        p = p_I.copy()
+        q = q_IB / float(np.linalg.norm(q_IB))
+        self._vision_throttle.offer(lambda: self._tx_vision(t_local, p, q, pos_var, ang_var))
+        self.counters.vision_superseded = self._vision_throttle.superseded
+
+    def _tx_vision(self, t_local: float, p: F64, q: F64, pos_var: float, ang_var: float) -> None:
+        from mavsdk.plugins.mocap import (
+            AngleBody,
+            AngularVelocityBody,
+            Covariance,
+            Odometry,
+            PositionBody,
+            Quaternion,
+            SpeedBody,
+            VisionPositionEstimate,
+        )
+
+        mocap = self._plugins.get("mocap")
+        if mocap is None:
+            return
+        if self.vision_time_base == "fc":
+            if self.timesync.synced:
+                t_us = int(max(self.timesync.to_remote(t_local), 0.0) * 1e6)
+            else:
+                t_us = 0
+                self.counters.vision_unsynced += 1
+        else:
+            t_us = int(t_local * 1e6)
+        cov = Covariance(ml.vision_covariance_ut21(pos_var, ang_var))
+        pos = PositionBody(float(p[0]), float(p[1]), float(p[2]))
+        if self.vision_message == "odometry":
+            nan = math.nan
+            od = Odometry(t_us, Odometry.MavFrame.LOCAL_FRD, pos,
+                          Quaternion(*(float(v) for v in q)), SpeedBody(nan, nan, nan),
+                          AngularVelocityBody(nan, nan, nan), cov, Covariance([nan]),
+                          self._vision_reset_counter, Odometry.MavEstimatorType.VISION, 0)
+            self._fire(lambda: mocap.set_odometry(od))
+        else:
+            r, pi, y = ml.quat_to_euler_zyx(q)
+            vpe = VisionPositionEstimate(t_us, pos, AngleBody(r, pi, y), cov,
+                                         self._vision_reset_counter)
+            self._fire(lambda: mocap.set_vision_position_estimate(vpe))
+        self.counters.vision_sent += 1
