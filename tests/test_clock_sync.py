@@ -158,3 +158,23 @@ def test_mocap_mapping_never_after_arrival(offset, drift, jitter):
     for k in np.argsort(t_arr):
         t = m.map(remote(t_tx[k]), 0.003, t_arr[k])
         assert t <= t_arr[k] - 0.003
+
+
+def test_timesync_driver_interface_matches_on_response():
+    """``update(t_tx, t_remote, t_rx)`` (the vehicle drivers' timesync interface) is the same
+    filter as the wire-level ``on_response``."""
+    rng = np.random.default_rng(9)
+    remote = RemoteClock(offset=-20.0, drift=10e-6)
+    a, b = TimesyncEstimator(), TimesyncEstimator()
+    assert not b.synced
+    for k in range(200):
+        t0 = 10.0 + 0.1 * k
+        t_r = remote(t0 + 3e-4 + rng.exponential(2e-4))
+        t1 = t0 + 1e-3 + rng.exponential(4e-4)
+        _, ts1 = a.request(t0)
+        ra = a.on_response(round(t_r * 1e9), ts1, t1)
+        rb = b.update(ts1 * 1e-9, round(t_r * 1e9) * 1e-9, t1)
+        assert ra.accepted == rb
+    assert b.synced and a.offset_s == pytest.approx(b.offset_s, abs=1e-9)
+    assert b.to_local(remote(25.0)) == pytest.approx(25.0, abs=3e-4)
+    assert not b.update(math.nan, 1.0, 2.0)

@@ -127,7 +127,17 @@ class TimesyncEstimator:
         if ts1 not in self._pending:
             return self._reject(SyncReject.NOT_OURS)
         self._pending.remove(ts1)
-        t_sent = ts1 * NS
+        return self._fuse(ts1 * NS, tc1, t_local_s)
+
+    def update(self, t_tx_local_s: float, t_remote_s: float, t_rx_local_s: float) -> bool:
+        """Fuse one round trip already matched by the caller: request sent at ``t_tx_local_s``,
+        remote stamp ``t_remote_s``, answer received at ``t_rx_local_s`` (all [s]). Same filter as
+        :meth:`on_response`; the interface of the vehicle drivers' ``timesync`` object."""
+        if not _fin(t_tx_local_s, t_remote_s, t_rx_local_s):
+            return self._reject(SyncReject.NON_FINITE).accepted
+        return self._fuse(t_tx_local_s, round(t_remote_s / NS), t_rx_local_s).accepted
+
+    def _fuse(self, t_sent: float, tc1: int, t_local_s: float) -> SyncResult:
         rtt = t_local_s - t_sent
         self.rtt_s = rtt
         if rtt < 0:
@@ -170,6 +180,8 @@ class TimesyncEstimator:
     @property
     def synchronised(self) -> bool:
         return self._n > 0
+
+    synced = synchronised  # the vehicle drivers' name
 
     @property
     def converged(self) -> bool:
