@@ -63,13 +63,13 @@ def att_err(q, R):
 
 
 def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, ba=None,
-        bg=None, use_imu=True, seed=1, t_eval_from=3.0):
+        bg=None, use_imu=True, seed=1, t_eval_from=3.0, imu_delay=0.0):
     """Feed events in arrival order; return the estimator and per-sample errors at 'now'."""
     rng = np.random.default_rng(seed)
     est = VehicleEstimator()
     events = []
     if use_imu:
-        events += [(k / imu_hz, 0, k / imu_hz) for k in range(int(duration * imu_hz))]
+        events += [(k / imu_hz + imu_delay, 0, k / imu_hz) for k in range(int(duration * imu_hz))]
     events += [(k / mocap_hz + delay, 1, k / mocap_hz) for k in range(int(duration * mocap_hz))]
     events.sort()
     errs = []
@@ -123,6 +123,19 @@ def test_latency_compensation_beats_naive_fusion():
           f"naive p {rn[0]*1e3:.2f} mm att {math.degrees(rn[2]):.3f} deg")
     assert rc[0] < 2e-3 and rc[0] < 0.5 * rn[0]
     assert rc[2] < 0.5 * rn[2]
+
+
+def test_imu_arriving_after_the_mocap_is_replayed():
+    # The FC's IMU reaches the NUC 20 ms after capture, the mocap 5 ms: poses are fused before
+    # the IMU covering their capture time arrives; the late IMU rewinds and replays them.
+    est, late = run(6.0, delay=0.005, imu_delay=0.02)
+    _, prompt = run(6.0, delay=0.005)
+    rl = np.sqrt((late**2).mean(axis=0))
+    rp = np.sqrt((prompt**2).mean(axis=0))
+    print(f"IMU 20 ms late: p {rl[0]*1e3:.2f} mm att {math.degrees(rl[2]):.3f} deg "
+          f"(prompt IMU: p {rp[0]*1e3:.2f} mm att {math.degrees(rp[2]):.3f} deg)")
+    assert est.inertial and sum(est.rejections.values()) == 0
+    assert rl[0] < 2e-3 and rl[2] < math.radians(0.1)
 
 
 def test_bias_estimation_converges():

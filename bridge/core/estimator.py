@@ -322,8 +322,6 @@ class VehicleEstimator:
         imu_log = self._imu
         if imu_log.t and t <= imu_log.t[-1]:
             return self._reject(Reject.DUPLICATE if t == imu_log.t[-1] else Reject.TIME_BACKWARDS)
-        if self._log and t < self._log[0].t:
-            return self._reject(Reject.TOO_OLD)
         t_prev = imu_log.t[-1] if imu_log.t else -math.inf
         imu_log.t.append(t)
         imu_log.acc.append(acc)
@@ -336,7 +334,12 @@ class VehicleEstimator:
             return FusionResult(True)
         # The interval after the previous IMU sample is recomputed with the interpolated value.
         k = self._last_index_at_or_before(max(t_prev, self._log[0].t))
-        self._replay(k, _Entry(t, _IMU, None, self._log[k].s))
+        if t <= self._log[0].t:
+            # Older than the log (the IMU lags the mocap by more than the log holds): it still
+            # shapes the interpolation after log[0], so replay everything after log[0].
+            self._replay(0, None)
+        else:
+            self._replay(k, _Entry(t, _IMU, None, self._log[k].s))
         self._prune()
         return FusionResult(True)
 
@@ -493,16 +496,18 @@ class VehicleEstimator:
             s = _State(t, last.p, last.v, last.q, last.ba, last.bg, w, P)
         self._log = [_Entry(t, _IMU if inertial else _POSE, None, s)]
 
-    def _replay(self, k: int, new: _Entry, s_at_new: _State | None = None) -> None:
+    def _replay(self, k: int, new: _Entry | None, s_at_new: _State | None = None) -> None:
         """Keep log[:k+1], insert ``new`` in time order, recompute every state after log[k].
 
         ``s_at_new``: log[k]'s state already propagated to ``new.t`` (saves one propagation)."""
         tail = self._log[k + 1:]
         del self._log[k + 1:]
-        i = 0
-        while i < len(tail) and tail[i].t <= new.t:
-            i += 1
-        tail.insert(i, new)
+        i = -1
+        if new is not None:
+            i = 0
+            while i < len(tail) and tail[i].t <= new.t:
+                i += 1
+            tail.insert(i, new)
         s = self._log[k].s.copy()
         for j, e in enumerate(tail):
             if j == 0 and i == 0 and s_at_new is not None:
