@@ -76,6 +76,28 @@ _MAV_RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "
                      4: "failed", 5: "in progress", 6: "cancelled"}
 
 
+_logs_routed = False
+
+
+def route_mavsdk_logs() -> None:
+    """Send MAVSDK's own log lines to the ``mavsdk`` Python logger instead of stdout (global)."""
+    global _logs_routed
+    if _logs_routed:
+        return
+    from mavsdk import LogLevel, log_subscribe
+
+    lg = logging.getLogger("mavsdk")
+    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO,
+              LogLevel.WARN: logging.WARNING, LogLevel.ERROR: logging.ERROR}
+
+    def handler(level: Any, message: str, file: str | None, line: int) -> bool:
+        lg.log(levels.get(level, logging.INFO), "%s (%s:%s)", message, file, line)
+        return True  # suppress MAVSDK's default printing
+
+    log_subscribe(handler)
+    _logs_routed = True
+
+
 def mavsdk_url(url: str, baud: int = 921600) -> str:
     """pymavlink-style URLs → MAVSDK's (``udpin:H:P`` → ``udpin://H:P``, ``/dev/x`` → serial)."""
     u = url.strip()
@@ -113,6 +135,7 @@ class MavsdkVehicle(Vehicle):
         offboard_via: str = "direct",
         message_rates_hz: dict[str, float] | None = None,
         signing_key: bytes | str | None = None,
+        route_logs: bool = True,
     ) -> None:
         super().__init__()
         if not 1.0 <= setpoint_rate_hz <= 1000.0:
@@ -129,6 +152,7 @@ class MavsdkVehicle(Vehicle):
             raise ConfigError("MAVLink signing is not available with the mavsdk backend "
                               "(use backend 'pymavlink')")
         self.url = mavsdk_url(url, baud)
+        self.route_logs = route_logs
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.thrust_map = as_thrust_map(thrust_curve, hover_thrust)
         self.setpoint_period = 1.0 / setpoint_rate_hz
@@ -177,6 +201,8 @@ class MavsdkVehicle(Vehicle):
 
         self._loop = asyncio.get_running_loop()
         self._closed = False
+        if self.route_logs:
+            route_mavsdk_logs()
         self._tx = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-tx")
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(cfg)

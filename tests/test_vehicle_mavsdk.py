@@ -1,0 +1,188 @@
+"""MAVSDK 4.x backend: what the contract does not cover, against the fake PX4 over real UDP."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections.abc import AsyncIterator
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as M
+from test_vehicle_contract import (
+    FakeAutopilot,
+    free_udp_port,
+    level_q,
+    run_async,
+    stream_setpoints,
+    wait_event,
+)
+
+from bridge.errors import CommandRejected, ConfigError
+from bridge.types import FlightMode, VehicleEventKind, VehicleStatus
+from drivers import registry
+
+mavsdk_backend = pytest.importorskip("drivers.vehicle.mavsdk_backend")
+MavsdkVehicle = mavsdk_backend.MavsdkVehicle
+
+
+@contextlib.asynccontextmanager
+async def connected(fake: FakeAutopilot | None = None, **kw: Any) -> AsyncIterator[
+        tuple[Any, FakeAutopilot]]:
+    fake = fake or FakeAutopilot()
+    port = free_udp_port()
+    veh = MavsdkVehicle(url=f"udpin://127.0.0.1:{port}", **kw)
+    task = asyncio.create_task(veh.connect(timeout=5.0))
+    await asyncio.sleep(0.05)
+    await fake.start_udp(("127.0.0.1", port))
+    try:
+        await task
+        yield veh, fake
+    finally:
+        await veh.close()
+        await fake.stop()
+
+
+def _st(veh: Any) -> VehicleStatus:
+    st: VehicleStatus | None = veh.telemetry.status
+    assert st is not None
+    return st
+
+
+def test_url_and_config() -> None:
+    assert mavsdk_backend.mavsdk_url("udpin:127.0.0.1:14540") == "udpin://127.0.0.1:14540"
+    assert mavsdk_backend.mavsdk_url("udpout:127.0.0.1:14580") == "udpout://127.0.0.1:14580"
+    assert mavsdk_backend.mavsdk_url("/dev/ttyACM0", 57600) == "serial:///dev/ttyACM0:57600"
+    assert mavsdk_backend.mavsdk_url("udpin://0.0.0.0:1") == "udpin://0.0.0.0:1"
+    assert registry.lookup("vehicle", "mavsdk") is MavsdkVehicle
+    with pytest.raises(ConfigError):
+        MavsdkVehicle(signing_key=bytes(32))
+    with pytest.raises(ConfigError):
+        MavsdkVehicle(offboard_via="grpc")
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_timesync_and_stamps() -> None:
+    fake = FakeAutopilot(fc_offset=4321.0, fc_drift=30e-6)
+    async with connected(fake) as (veh, _):
+        await asyncio.sleep(1.5)
+        errs = []
+        for _ in range(20):
+            t = time.monotonic()
+            errs.append(veh.fc_time(t) - fake.fc_time(t))
+            await asyncio.sleep(0.01)
+        err = max(abs(e) for e in errs)
+        print(f"\nmavsdk TIMESYNC offset error vs fake FC clock: max |err| = {err * 1e6:.0f} us")
+        assert err < 3e-3
+        att, imu, lp = veh.telemetry.attitude, veh.telemetry.imu, veh.telemetry.local_position
+        assert att is not None and imu is not None and lp is not None
+        for s in (att.stamp, imu.stamp, lp.stamp):
+            assert s.t_local == pytest.approx(fake.fc_to_local(s.t_source), abs=3e-3)
+        assert att.omega_B == pytest.approx([0.01, -0.02, 0.03], abs=1e-6)
+        assert lp.p_I == pytest.approx([1.0, 2.0, -3.0])
+        assert veh.telemetry.battery is not None
+        assert veh.telemetry.battery.remaining == pytest.approx(0.86)
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_direct_setpoints_rate_yawrate_and_hold() -> None:
+    async with connected(setpoint_rate_hz=100.0, setpoint_hold_s=0.2) as (veh, fake):
+        t0 = time.monotonic()
+        await stream_setpoints(veh, 1.0, rate=250.0)
+        await asyncio.sleep(0.05)
+        n = fake.count("SET_ATTITUDE_TARGET", since=t0)
+        print(f"\nmavsdk direct setpoints at the FC: {n} in ~1 s (offered 250/s, configured 100/s)")
+        assert 75 <= n <= 120
+        veh.send_attitude_target(level_q(0.5), 30.0, yaw_rate=-0.2)
+        await asyncio.sleep(0.05)
+        m = fake.received["SET_ATTITUDE_TARGET"][-1][1]
+        assert m.type_mask == 3 and m.body_yaw_rate == pytest.approx(-0.2)
+        assert list(m.q) == pytest.approx(list(level_q(0.5)), abs=1e-6)
+        await asyncio.sleep(0.5)
+        t_last = fake.received["SET_ATTITUDE_TARGET"][-1][0]
+        assert time.monotonic() - t_last > 0.2  # hold expired: silence
+
+
+@pytest.mark.timeout(25)
+@run_async
+async def test_offboard_plugin_path() -> None:
+    async with connected(offboard_via="plugin") as (veh, fake):
+        await veh.arm()
+        q = np.array([math.cos(0.1), math.sin(0.1), 0.0, 0.0])  # 0.2 rad roll
+        stream = asyncio.create_task(stream_setpoints(veh, 0.1))
+        await stream
+        veh.send_attitude_target(q, 30.0)
+        await veh.set_mode(FlightMode.OFFBOARD)
+        assert fake.mode is FlightMode.OFFBOARD
+        await asyncio.sleep(0.2)
+        m = fake.received["SET_ATTITUDE_TARGET"][-1][1]
+        assert list(m.q) == pytest.approx(list(q), abs=1e-4)
+        assert m.type_mask == 7  # MAVSDK always masks the yaw rate
+        await veh.set_mode(FlightMode.AUTO_LOITER)
+
+
+@pytest.mark.timeout(25)
+@run_async
+async def test_actions_modes_rejections_params() -> None:
+    async with connected() as (veh, fake):
+        await veh.arm()
+        assert _st(veh).armed
+        await veh.set_mode(FlightMode.POSCTL)
+        await veh.takeoff()
+        assert _st(veh).mode is FlightMode.AUTO_TAKEOFF
+        await veh.land()
+        assert _st(veh).mode is FlightMode.AUTO_LAND
+        fake.reject_commands[M.MAV_CMD_DO_SET_MODE] = M.MAV_RESULT_DENIED
+        with pytest.raises(CommandRejected, match="denied"):
+            await veh.set_mode(FlightMode.ALTCTL)
+        del fake.reject_commands[M.MAV_CMD_DO_SET_MODE]
+        fake.reject_commands[M.MAV_CMD_COMPONENT_ARM_DISARM] = M.MAV_RESULT_DENIED
+        with pytest.raises(CommandRejected):
+            await veh.disarm()
+        del fake.reject_commands[M.MAV_CMD_COMPONENT_ARM_DISARM]
+        await veh.disarm(force=True)
+        assert not _st(veh).armed
+        assert await veh.get_param("MPC_THR_HOVER") == pytest.approx(0.37)
+        assert await veh.get_param("COM_RC_IN_MODE", integer=True) == 4
+        await veh.set_param("MPC_THR_HOVER", 0.45)
+        assert fake.params["MPC_THR_HOVER"][0] == pytest.approx(0.45)
+        assert M.MAVLINK_MSG_ID_HIGHRES_IMU in fake.message_intervals
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_vision_through_mocap_plugin() -> None:
+    async with connected(vision_rate_hz=30.0) as (veh, fake):
+        await asyncio.sleep(0.3)
+        t0 = time.monotonic()
+        stamps = []
+        while time.monotonic() - t0 < 1.0:
+            stamps.append(time.monotonic())
+            veh.send_vision_pose(stamps[-1], np.array([0.5, 0.25, -1.0]), level_q(-1.0))
+            await asyncio.sleep(1 / 240)
+        await asyncio.sleep(0.1)
+        vis = [m for t, m in fake.received.get("VISION_POSITION_ESTIMATE", []) if t >= t0]
+        print(f"\nmavsdk VISION_POSITION_ESTIMATE at the FC: {len(vis)} in 1 s")
+        assert 25 <= len(vis) <= 33
+        m = vis[-1]
+        assert (m.x, m.y, m.z, m.yaw) == pytest.approx((0.5, 0.25, -1.0, -1.0), abs=1e-6)
+        # usec is the pose's time on the FC clock (through our TIMESYNC)
+        assert min(abs(m.usec * 1e-6 - fake.fc_time(t)) for t in stamps) < 3e-3
+
+
+@pytest.mark.timeout(25)
+@run_async
+async def test_left_offboard_on_fc_timeout() -> None:
+    async with connected() as (veh, _fake):
+        await veh.arm()
+        stream = asyncio.create_task(stream_setpoints(veh, 1.0))
+        await asyncio.sleep(0.2)
+        await veh.set_mode(FlightMode.OFFBOARD)
+        await stream  # the controller stops; the FC's offboard timeout fires
+        ev = await wait_event(veh, VehicleEventKind.LEFT_OFFBOARD, 3.0)
+        assert "Offboard signal lost" in ev.detail
