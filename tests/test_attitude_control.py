@@ -115,8 +115,11 @@ def test_rate_limits():
 
 
 def test_max_torque_of_default_hex():
+    # closed form for hex-X: Σy² = Σx² = 3L², 6 and 4 rotors carry roll and pitch; the common
+    # roll/pitch scale is the pitch one (fewer rotors): sqrt(2·3L²)·T; yaw 6·k·T.
     m = ac.max_torque_B()
-    assert m == pytest.approx([1.6 * 10.3, 4 * 0.4 * math.cos(math.radians(30)) * 10.3, 0.618])
+    L, T = 0.40, 20.6
+    assert m == pytest.approx([math.sqrt(6) * L * T, math.sqrt(6) * L * T, 6 * 0.01 * T])
 
 
 def test_px4_rate_pid_integrator_limit_and_units():

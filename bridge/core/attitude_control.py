@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bridge.core.dynamics import cross3
 from bridge.core.frames import E3, Mat3, Vec3, exp_so3, quat_mul, rot_to_quat, vee
 from bridge.core.params import HexParams
 from bridge.errors import InvalidInputError
@@ -104,7 +105,7 @@ def yaw_weighted_setpoint(R_IB: Mat3, R_d: Mat3, yaw_weight: float) -> Mat3:
         return R_d
     z = R_IB[:, 2]
     z_d = R_d[:, 2]
-    axis = np.cross(z, z_d)
+    axis = cross3(z, z_d)
     s = float(np.linalg.norm(axis))
     c = float(z @ z_d)
     if s < 1e-9:
@@ -128,24 +129,32 @@ def _yaw_scaled_gain(k: Tuple3, yaw_weight: float) -> Vec3:
 
 
 def max_torque_B(hex_params: HexParams | None = None) -> Vec3:
-    """Full-scale body torque [N·m] of one unit of PX4 normalised torque, per axis (Σ_B).
+    """Body torque [N·m, Σ_B] of one unit of PX4 normalised torque, per axis.
 
-    Convention (documented, used for both directions of the conversion): around mid-thrust, a unit
-    roll (pitch) command drives every rotor ±T_max/2 in proportion to its lever arm sign, so
-    M_max,x = Σ|y_i|·T_max/2, M_max,y = Σ|x_i|·T_max/2, and M_max,z = n·k_yaw·T_max/2 (k_yaw =
-    yaw moment per thrust). For the default hex-X (L = 0.40 m, 20.6 N): (16.5, 14.3, 0.62) N·m.
-    PX4's allocator scales its effectiveness columns in a similar way; identify the real factor
-    (e.g. from a step response) before trusting stock gains in N·m."""
+    Follows PX4's control-allocation normalisation (pseudo-inverse allocator): with the
+    effectiveness B (torque per unit actuator command, each rotor 0…T_max along −z_B) and its
+    pseudo-inverse P, the roll and pitch columns of P are scaled by one common factor
+    s_rp = max over roll/pitch of sqrt(‖P_col‖² / (n_nonzero/2)), the yaw column by its largest
+    entry s_y; a unit normalised command then yields 1/s torque. Default hex-X (L = 0.40 m,
+    20.6 N, k_yaw = 0.01 m): (20.2, 20.2, 1.24) N·m. Identify the real factor (step response)
+    before trusting stock gains in N·m."""
     hp = hex_params or HexParams()
     pos = hp.rotor_positions_B()
-    half = 0.5 * hp.max_thrust_per_rotor_N
-    return np.array(
-        [
-            float(np.abs(pos[:, 1]).sum()) * half,
-            float(np.abs(pos[:, 0]).sum()) * half,
-            hp.n_rotors * hp.yaw_moment_per_thrust_m * half,
-        ]
+    T = hp.max_thrust_per_rotor_N
+    spin = hp.rotor_spin_dirs()
+    # rotor i pushes −T e₃ at (x_i, y_i, 0): torque (−y_i T, x_i T, ±k T)
+    B = np.vstack(
+        (-pos[:, 1] * T, pos[:, 0] * T, spin * hp.yaw_moment_per_thrust_m * T, -np.ones(len(pos)) * T)
     )
+    P = np.linalg.pinv(B)
+    scales = []
+    for j in (0, 1):
+        col = P[:, j]
+        nz = int(np.count_nonzero(np.abs(col) > 1e-3 * np.abs(col).max()))
+        scales.append(math.sqrt(float(col @ col) / (nz / 2.0)))
+    s_rp = max(scales)
+    s_y = float(np.abs(P[:, 2]).max())
+    return np.array([1.0 / s_rp, 1.0 / s_rp, 1.0 / s_y])
 
 
 # --- the paper's controller ---------------------------------------------------------------------
@@ -219,7 +228,7 @@ class GeometricAttitudeController:
         M = self._k_p * e_w - self._k_d * self._omega_dot_f
         if self.params.compensation:
             # eq. (25): ΔM = r_OC × F_d e₃, subtracted to cancel +r_OC × F e₃ of eq. (5).
-            self.delta_M_B = np.cross(r_oc_B, F_d * E3)
+            self.delta_M_B = cross3(r_oc_B, F_d * E3)
             M -= self.delta_M_B
         else:
             self.delta_M_B = np.zeros(3)

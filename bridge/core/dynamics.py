@@ -55,6 +55,13 @@ class RigidBodyStateDot:
     omega_dot_B: Vec3
 
 
+def cross3(a: Vec3, b: Vec3) -> Vec3:
+    """a × b for 3-vectors; ~10× cheaper than ``np.cross`` on single vectors (hot loops)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def _finite(name: str, a: object, shape: tuple[int, ...]) -> np.ndarray:
     x = np.asarray(a, dtype=float)
     if x.shape != shape:
@@ -99,9 +106,9 @@ def _derivative(
 ) -> RigidBodyStateDot:
     Fe3 = np.array([0.0, 0.0, F])
     # eq. (5): ω̇ = I⁻¹ (M − ω × Iω + r_OC × F e₃)
-    w_dot = np.asarray(np.linalg.solve(J, M - np.cross(w, J @ w) + np.cross(r, Fe3)), dtype=np.float64)
+    w_dot = np.asarray(np.linalg.solve(J, M - cross3(w, J @ w) + cross3(r, Fe3)), dtype=np.float64)
     # eq. (3): v̇ = g e₃ − (F/m) R e₃ − R (ω̇ × r_OC + ω × (ω × r_OC))
-    delta = np.cross(w_dot, r) + np.cross(w, np.cross(w, r))
+    delta = cross3(w_dot, r) + cross3(w, cross3(w, r))
     v_dot = g * E3 - (F / m) * R[:, 2] - R @ delta
     # eq. (4): Ṙ = R S(ω); eq. (2): ṗ = v
     R_dot: Mat3 = R @ skew(w)

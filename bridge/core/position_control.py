@@ -9,7 +9,7 @@ errata for (17)–(19), derived from eq. (3):
   when that does not push further into a thrust or tilt saturation (anti-windup). ė_v is taken on
   the measurement (−v̇, low-pass), so setpoint steps of the path generator do not kick it;
 * Δ_B = ω̇ × r_OC + ω × (ω × r_OC) (eq. (3)'s CoM term, the paper's ΔF of eq. (18) plus the ω̇
-  term it dropped), f = g e₃ − a_cmd − R_b Δ_B with compensation on, f = g e₃ − a_cmd without;
+  term it dropped; ω̇ is low-passed, see ``omega_dot_cutoff_hz``), f = g e₃ − a_cmd − R_b Δ_B with compensation on, f = g e₃ − a_cmd without;
   eq. (3) then asks for F R_b e₃ = m f, hence (19) b_z,d = f/‖f‖ and F_d = m‖f‖ (‖·‖ of the whole
   vector, not PX4's projection onto the current body axis: the attitude loop follows R_d);
 * (20) b_y = (b_z × [cψ_d, sψ_d, 0]ᵀ)/‖…‖ (erratum: normalised), (21) b_x = b_y × b_z.
@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bridge.core.dynamics import cross3
 from bridge.core.frames import E3, Mat3, Quat, Vec3, rot_to_quat
 from bridge.core.params import G0, HexParams
 from bridge.errors import InvalidInputError
@@ -70,7 +71,7 @@ def _scalar(name: str, x: float) -> float:
 
 def com_acceleration_B(omega_B: Vec3, omega_dot_B: Vec3, r_oc_B: Vec3) -> Vec3:
     """Δ_B = ω̇ × r_OC + ω × (ω × r_OC) [m/s², Σ_B]: acceleration of C relative to O (eq. (3))."""
-    return np.cross(omega_dot_B, r_oc_B) + np.cross(omega_B, np.cross(omega_B, r_oc_B))
+    return cross3(omega_dot_B, r_oc_B) + cross3(omega_B, cross3(omega_B, r_oc_B))
 
 
 def desired_rotation(b_z: Vec3, psi_d: float, heading: str = "paper") -> Mat3:
@@ -82,20 +83,20 @@ def desired_rotation(b_z: Vec3, psi_d: float, heading: str = "paper") -> Mat3:
     exactly ψ_d. Both share b_z. Raises if b_z is (nearly) horizontal (R_d undefined)."""
     if heading == "paper":
         c = np.array([math.cos(psi_d), math.sin(psi_d), 0.0])
-        b_y = np.cross(b_z, c)
+        b_y = cross3(b_z, c)
         n = float(np.linalg.norm(b_y))
         if n < 1e-6:
             raise InvalidInputError("desired thrust axis is parallel to the heading: R_d undefined")
         b_y /= n  # erratum (20): normalised
-        b_x = np.cross(b_y, b_z)  # (21)
+        b_x = cross3(b_y, b_z)  # (21)
     elif heading == "euler":
         y_c = np.array([-math.sin(psi_d), math.cos(psi_d), 0.0])
-        b_x = np.cross(y_c, b_z)
+        b_x = cross3(y_c, b_z)
         n = float(np.linalg.norm(b_x))
         if n < 1e-6:
             raise InvalidInputError("desired thrust axis is horizontal: R_d undefined")
         b_x /= n
-        b_y = np.cross(b_z, b_x)
+        b_y = cross3(b_z, b_x)
     else:
         raise InvalidInputError(f"heading must be 'paper' or 'euler', got {heading!r}")
     return np.column_stack((b_x, b_y, b_z))
@@ -120,6 +121,11 @@ class PositionControlParams:
     d_cutoff_hz: float = 5.0  # low-pass on the velocity derivative
     g: float = G0  # [m/s²]
     compensation: bool = True  # apply R_b Δ_B (experiment A compares on/off)
+    # The ω̇ × r_OC part of Δ closes an acceleration loop (tilting needs ω̇, ω̇ changes Δ) of gain
+    # ≈ ω_att² r_OC,z / g (≈ 1.2 for the Table I vehicle with the arm hanging 0.14 m below O): fed
+    # raw at 100 Hz it oscillates (measured in tests/test_closed_loop.py), so ω̇ is low-passed.
+    omega_dot_compensation: bool = True  # include ω̇ × r_OC (False: eq. (18) as printed)
+    omega_dot_cutoff_hz: float = 10.0  # low-pass on the ω̇ input [Hz]
     velocity_feedforward: bool = True  # add v_t in eq. (16)
     heading: str = "paper"  # "paper" = eq. (20) as printed; "euler" = ZYX yaw exactly ψ_d
 
@@ -192,6 +198,7 @@ class PositionController:
         self.integrator_I: Vec3 = np.zeros(3)
         self._v_prev: Vec3 | None = None
         self._v_dot_f: Vec3 = np.zeros(3)
+        self._w_dot_f: Vec3 | None = None
         if integrator_I is not None:
             self.seed_integrator(integrator_I)
 
@@ -242,7 +249,15 @@ class PositionController:
         a_cmd = self._kpv * e_v + self.integrator_I - self._kdv * self._v_dot_f
 
         # eq. (3) inverted: F R_b e₃ = m (g e₃ − a_cmd − R_b Δ)
-        delta_I = R @ com_acceleration_B(w, w_dot, r_oc) if p.compensation else np.zeros(3)
+        if self._w_dot_f is None:
+            self._w_dot_f = w_dot.copy()
+        else:
+            self._w_dot_f += _lpf_alpha(p.omega_dot_cutoff_hz, dt) * (w_dot - self._w_dot_f)
+        if p.compensation:
+            w_dot_c = self._w_dot_f if p.omega_dot_compensation else np.zeros(3)
+            delta_I = R @ com_acceleration_B(w, w_dot_c, r_oc)
+        else:
+            delta_I = np.zeros(3)
         f = p.g * E3 - a_cmd - delta_I
 
         # saturations (see module docstring for the order)
