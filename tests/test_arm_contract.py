@@ -1,0 +1,115 @@
+"""One contract, every arm backend: the same ``Arm`` calls against the Dynamixel chain on a pty
+and against MIT-mode CAN actuators on a virtual bus."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bridge.errors import InvalidInputError, LinkError
+from bridge.types import ArmState
+from drivers.arm.base import Arm
+from drivers.registry import create
+from sim.servos import ServoChain, ServoChainThread
+from sim.servos.can_actuators import CanActuatorThread
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@dataclass
+class Rig:
+    name: str
+    arm: Arm
+    sim: Any  # ServoChain or CanActuatorSet (same world-facing API)
+    lock: Any
+
+
+@pytest.fixture(params=["dynamixel", "can"])
+def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
+    if request.param == "dynamixel":
+        r = ServoChainThread(ServoChain()).start()
+        arm = create("arm", "dynamixel", port=r.port)
+        yield Rig("dynamixel", arm, r.chain, r.lock)
+        r.stop()
+    else:
+        ch = f"contract-{uuid.uuid4().hex}"
+        c = CanActuatorThread(ch).start()
+        arm = create("arm", "can", channel=ch, interface="virtual")
+        yield Rig("can", arm, c.set, c.lock)
+        c.stop()
+
+
+async def drive(arm: Arm, dq: np.ndarray, seconds: float) -> ArmState:
+    st = await arm.cycle(dq)
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        await asyncio.sleep(0.005)
+        st = await arm.cycle(dq)
+    return st
+
+
+def test_contract(rig: Rig) -> None:
+    arm = rig.arm
+
+    async def main() -> None:
+        await arm.connect()
+        try:
+            with rig.lock:
+                assert all(rig.sim.torque_enabled())
+            st0 = await arm.cycle(np.zeros(7))
+            assert isinstance(st0, ArmState)
+            assert st0.q.shape == st0.dq.shape == st0.current_A.shape == (7,)
+            assert len(st0.hardware_errors) == 8 and not any(st0.hardware_errors)
+            # cycle moves every joint in the commanded direction
+            dq = np.array([0.3, -0.3, 0.2, -0.2, 0.25, -0.25, 0.3])
+            st = await drive(arm, dq, 0.4)
+            assert np.all(np.sign(st.q - st0.q) == np.sign(dq))
+            with rig.lock:
+                q_sim = rig.sim.joint_positions()
+            assert np.allclose(q_sim, st.q, atol=0.03)
+            # stop: rates go to zero and the arm holds
+            await arm.stop()
+            st = await drive(arm, np.zeros(7), 0.3)
+            assert np.allclose(st.dq, 0.0, atol=0.03)
+            q_hold = st.q
+            st = await drive(arm, np.zeros(7), 0.2)
+            assert np.allclose(st.q, q_hold, atol=0.01)
+            # gripper: open to a width, then close on an object and stall there
+            await arm.set_gripper(0.10)
+            st = await drive(arm, np.zeros(7), 1.0)
+            assert st.gripper_pos == pytest.approx(0.10, abs=3e-3)
+            with rig.lock:
+                rig.sim.set_obstacle_width(0.06)
+            await arm.set_gripper(0.0, 0.4)
+            st = await drive(arm, np.zeros(7), 1.5)
+            assert st.gripper_pos == pytest.approx(0.06, abs=3e-3)
+            assert abs(st.gripper_current_A) == pytest.approx(0.4, abs=0.03)
+            # bad input: clear errors, nothing sent
+            n = arm.cycles
+            for bad in (np.full(7, math.nan), np.zeros(3), np.array([0, 0, 0, math.inf, 0, 0, 0])):
+                with pytest.raises(InvalidInputError):
+                    await arm.cycle(bad)
+            with pytest.raises(InvalidInputError):
+                await arm.set_gripper(-0.01)
+            with pytest.raises(InvalidInputError):
+                await arm.set_gripper(0.5)
+            with pytest.raises(InvalidInputError):
+                await arm.reboot(99)
+            assert arm.cycles == n
+            await arm.cycle(np.zeros(7))  # still healthy
+        finally:
+            await arm.close()
+        with rig.lock:
+            assert not any(rig.sim.torque_enabled())
+        with pytest.raises(LinkError):
+            await arm.cycle(np.zeros(7))
+
+    asyncio.run(main())
