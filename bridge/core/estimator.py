@@ -134,6 +134,16 @@ def quat_log(q: F64) -> F64:
     return (2.0 * math.atan2(s, float(q[0])) / s) * np.asarray(v, dtype=float)
 
 
+def _q2R(q: F64) -> F64:
+    """Rotation matrix of a quaternion already known to be unit (internal states)."""
+    w, x, y, z = q.tolist()
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
 def _cross(a: F64, b: F64) -> F64:
     """a × b without np.cross's generality (it costs ~10 µs per call)."""
     a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
@@ -539,27 +549,26 @@ class VehicleEstimator:
             s.t += dt
 
     def _step_inertial(self, s: _State, dt: float, acc: F64, gyro: F64, with_cov: bool) -> None:
-        R = quat_to_rot(s.q)
+        R = _q2R(s.q)
         a_B = acc - s.ba
-        w = gyro - s.bg
-        th = w * dt
+        th = (gyro - s.bg) * dt
         dq = quat_exp(th)
         # Velocity increment with the attitude at mid-step: R Exp(θ/2) a_B ≈ R (a_B + ½ θ × a_B).
-        a_I = R @ (a_B + 0.5 * _cross(th, a_B)) + _G_I
-        s.p = s.p + s.v * dt + (0.5 * dt * dt) * a_I
-        s.v = s.v + a_I * dt
+        dv = R @ ((a_B + 0.5 * _cross(th, a_B)) * dt) + _G_I * dt
+        s.p = s.p + (s.v + 0.5 * dv) * dt
+        s.v = s.v + dv
         s.q = _normalise(quat_mul(s.q, dq))
         if not with_cov:
             return
         F = self._F15.copy()
         F[0:3, 3:6] = _I3 * dt
-        F[3:6, 6:9] = -(R @ skew(a_B)) * dt
-        F[3:6, 9:12] = -R * dt
-        F[6:9, 6:9] = quat_to_rot(dq).T
-        F[6:9, 12:15] = -_I3 * dt
+        F[3:6, 6:9] = (R @ skew(a_B)) * -dt
+        F[3:6, 9:12] = R * -dt
+        F[6:9, 6:9] = _q2R(dq).T
+        F[6:9, 12:15] = _I3 * -dt
         P = F @ s.P @ F.T
         P[_DIAG15] += self._q15 * dt
-        s.P = 0.5 * (P + P.T)
+        s.P = P
 
     def _step_cv(self, s: _State, dt: float, with_cov: bool) -> None:
         c = self.cfg
@@ -614,7 +623,8 @@ class VehicleEstimator:
             s.bg = s.bg + dx[12:15]
         else:
             s.w = s.w + dx[9:12]
-        G = np.eye(n)
-        G[6:9, 6:9] -= 0.5 * skew(dth)
-        P = G @ P @ G.T
+        # G = I except its attitude block: apply it to those rows and columns only.
+        Gb = _I3 - 0.5 * skew(dth)
+        P[6:9, :] = Gb @ P[6:9, :]
+        P[:, 6:9] = P[:, 6:9] @ Gb.T
         s.P = 0.5 * (P + P.T)
