@@ -1,0 +1,93 @@
+"""Relative kinematics, eqs. (6)–(9): finite differences of (6) along random smooth trajectories."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bridge.core import relkin as rk
+from bridge.core.frames import rot_zyx, vee
+from bridge.errors import InvalidInputError
+
+coef = st.lists(st.floats(-1.0, 1.0, allow_nan=False), min_size=24, max_size=24).map(np.array)
+H = 1e-5
+
+
+def _traj(c):
+    """Smooth random trajectories of the vehicle and of the target (positions and ZYX angles)."""
+
+    def p(t, k):
+        a = c[k : k + 3]
+        b = c[k + 3 : k + 6]
+        return a * np.sin(1.3 * t + b) + 0.5 * b * t
+
+    def ang(t, k):
+        a = c[k : k + 3]
+        b = c[k + 3 : k + 6]
+        e = 0.6 * a * np.sin(0.9 * t + 2 * b)
+        return rot_zyx(e[0], e[1], e[2] + b[0] * t)
+
+    return (lambda t: p(t, 0)), (lambda t: ang(t, 6)), (lambda t: p(t, 12)), (lambda t: ang(t, 18))
+
+
+def _d(f, t):
+    return (f(t + H) - f(t - H)) / (2 * H)
+
+
+def _omega_body(R, t):
+    return vee(R(t).T @ _d(R, t))  # R ω^ = Ṙ
+
+
+def _omega_inertial(R, t):
+    return vee(_d(R, t) @ R(t).T)  # ω^ R = Ṙ
+
+
+@settings(max_examples=60)
+@given(coef, st.floats(0.0, 5.0))
+def test_velocity_is_the_derivative_of_eq6(c, t):
+    p_b, R_b, p_t, _ = _traj(c)
+    v_fd = _d(lambda s: rk.relative_position_B(p_b(s), p_t(s), R_b(s)), t)
+    v = rk.relative_velocity_B(p_b(t), _d(p_b, t), p_t(t), _d(p_t, t), R_b(t), _omega_body(R_b, t))
+    assert np.allclose(v, v_fd, atol=1e-6)
+
+
+@settings(max_examples=60)
+@given(coef, st.floats(0.0, 5.0))
+def test_angular_velocity_is_the_derivative_of_the_relative_rotation(c, t):
+    _, R_b, _, R_t = _traj(c)
+    R_bt = rk.relative_rotation(R_b(t), R_t(t))
+    dR = _d(lambda s: rk.relative_rotation(R_b(s), R_t(s)), t)
+    w = rk.relative_angular_velocity_B(R_b(t), _omega_body(R_b, t), _omega_inertial(R_t, t))
+    assert np.allclose(vee(dR @ R_bt.T), w, atol=1e-6)
+
+
+def test_printed_eq8_differs_from_the_derivative():
+    """The erratum is real: (8) as printed disagrees with d/dt (6) for a rotating vehicle."""
+    R = np.eye(3)
+    w = np.array([0.0, 0.0, 1.0])
+    p_t = np.array([1.0, 0.0, 0.0])
+    correct = rk.relative_velocity_B(np.zeros(3), np.zeros(3), p_t, np.zeros(3), R, w)
+    printed = R.T @ (np.zeros(3) + np.cross(w, p_t))
+    # yawing right (+z, FRD) makes a target dead ahead drift to the left in Σ_B (−y)
+    assert correct[1] == pytest.approx(-1.0)
+    assert not np.allclose(correct, printed)
+
+
+def test_eq6_closed_form_and_bundle():
+    R = rot_zyx(0.0, 0.0, math.pi / 2)  # facing east
+    p = rk.relative_position_B(np.zeros(3), np.array([0.0, 2.0, 0.5]), R)
+    assert np.allclose(p, [2.0, 0.0, 0.5])  # target dead ahead, below
+    s = rk.relative_state(np.zeros(3), np.zeros(3), R, np.zeros(3), np.array([0.0, 2.0, 0.5]),
+                          np.zeros(3), np.eye(3), np.zeros(3))
+    assert np.allclose(s.p_bt_B, p) and np.allclose(s.R_BT, R.T)
+
+
+def test_rejects_bad_input():
+    with pytest.raises(InvalidInputError):
+        rk.relative_position_B(np.array([np.nan, 0, 0]), np.zeros(3), np.eye(3))
+    with pytest.raises(InvalidInputError):
+        rk.relative_position_B(np.zeros(3), np.zeros(3), 2 * np.eye(3))
+    with pytest.raises(InvalidInputError):
+        rk.relative_angular_velocity_B(np.eye(3), np.zeros(2), np.zeros(3))
