@@ -157,7 +157,7 @@ async def test_actions_modes_rejections_params() -> None:
 @pytest.mark.timeout(20)
 @run_async
 async def test_vision_through_mocap_plugin() -> None:
-    async with connected(vision_rate_hz=30.0) as (veh, fake):
+    async with connected(vision_rate_hz=30.0, vision_time_base="fc") as (veh, fake):
         await asyncio.sleep(0.3)
         t0 = time.monotonic()
         stamps = []

@@ -210,7 +210,7 @@ async def test_setpoint_input_validation() -> None:
 @run_async
 async def test_vision_rate_limited_fc_time_and_odometry_option() -> None:
     fake = FakeAutopilot(fc_offset=321.0)
-    async with connected(fake, vision_rate_hz=30.0) as (veh, _):
+    async with connected(fake, vision_rate_hz=30.0, vision_time_base="fc") as (veh, _):
         await asyncio.sleep(0.3)
         t0 = time.monotonic()
         stamps = []
@@ -242,6 +242,12 @@ async def test_vision_rate_limited_fc_time_and_odometry_option() -> None:
         assert od.estimator_type == M.MAV_ESTIMATOR_TYPE_VISION
         assert list(od.q) == pytest.approx(list(level_q(0.2)))
         assert od.reset_counter == 1
+        # default time base: the NUC clock (PX4 maps it through its own TIMESYNC)
+        t = time.monotonic()
+        await asyncio.sleep(0.05)
+        veh.send_vision_pose(t, np.zeros(3), level_q())
+        await asyncio.sleep(0.05)
+        assert fake.received["ODOMETRY"][-1][1].time_usec == int(t * 1e6)
 
 
 @pytest.mark.timeout(20)

@@ -127,7 +127,7 @@ class MavsdkVehicle(Vehicle):
         setpoint_hold_s: float = 0.25,
         vision_rate_hz: float = 30.0,
         vision_message: str = "vision_position_estimate",
-        vision_time_base: str = "fc",
+        vision_time_base: str = "local",
         heartbeat_timeout_s: float = 1.5,
         timesync_rate_hz: float = 10.0,
         mode_confirm_timeout_s: float = 2.5,

@@ -23,8 +23,11 @@ What it does on the wire (MAVLink common, v2 framing):
 * CoM offset → ``DEBUG_VECT`` "COM_OFS" (x, y, z = r_OC^B [m] FRD, time_usec = NUC time [µs]).
 * Mocap → VISION_POSITION_ESTIMATE (or ODOMETRY, LOCAL_FRD / estimator VISION), at most
   ``vision_rate_hz``: calls in between only replace the pending pose (newest wins).
-  ``vision_time_base="fc"`` stamps ``usec`` in FC time through the TIMESYNC offset;
-  ``"local"`` sends NUC time, which stock PX4 converts itself when *its* TIMESYNC to us converged.
+  ``usec`` is the pose's measurement time. ``vision_time_base="local"`` (default) sends it on
+  the NUC clock: PX4 (``mavlink_receiver``: ``_mavlink_timesync.sync_stamp(usec)``) and the SITL
+  FC map it through *their* TIMESYNC with us, which is why we answer the FC's TIMESYNC requests.
+  ``"fc"`` sends it already mapped to FC time through our own offset (for firmware that does not
+  convert; stock PX4 would then reject the stamp as off and fall back to arrival time).
 * Parameters: PARAM_REQUEST_READ / PARAM_SET → PARAM_VALUE with retries (PX4 bytewise int32).
 * SET_MESSAGE_INTERVAL for the streams in ``message_rates_hz`` right after connecting.
 * Optional MAVLink 2 signing (32-byte key, hex string accepted).
@@ -129,7 +132,7 @@ class PymavlinkVehicle(Vehicle):
         setpoint_hold_s: float = 0.25,
         vision_rate_hz: float = 30.0,
         vision_message: str = "vision_position_estimate",
-        vision_time_base: str = "fc",
+        vision_time_base: str = "local",
         heartbeat_timeout_s: float = 1.5,
         heartbeat_rate_hz: float = 1.0,
         timesync_rate_hz: float = 10.0,
