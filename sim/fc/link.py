@@ -1,0 +1,117 @@
+"""MAVLink 2 over a plain non-blocking UDP socket (pymavlink's MAVLink class, no mavutil).
+
+Like PX4 SITL's offboard link: bind one local port, send to a configured peer, and also answer
+every address that talks to us (so a second client, e.g. ``mavutil`` on ``udpout:``, works).
+"""
+
+from __future__ import annotations
+
+import errno
+import socket
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+Addr = tuple[str, int]
+
+
+class _Fanout:
+    """File-like sink pymavlink writes packed frames into."""
+
+    def __init__(self, link: UdpMavlink) -> None:
+        self.link = link
+
+    def write(self, buf: bytes) -> None:
+        self.link._send_raw(bytes(buf))
+
+
+class UdpMavlink:
+    """One UDP endpoint speaking MAVLink 2 as (sysid, compid)."""
+
+    def __init__(
+        self,
+        bind: Addr = ("127.0.0.1", 14580),
+        peer: Addr | None = ("127.0.0.1", 14540),
+        sysid: int = 1,
+        compid: int = 1,
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        signing_timestamp: int = 0,
+        max_peers: int = 4,
+    ) -> None:
+        if any(
+            h not in ("127.0.0.1", "localhost", "::1")
+            for h in [bind[0]] + ([peer[0]] if peer else [])
+        ):
+            # The SITL world stays on loopback (no traffic leaves the machine).
+            raise ValueError(f"SITL MAVLink must use loopback addresses, got {bind} / {peer}")
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(bind)
+        self.sock.setblocking(False)
+        self.local_addr: Addr = self.sock.getsockname()
+        self.peer = peer
+        self.peers: list[Addr] = []
+        self.max_peers = max_peers
+        self.mav = mavlink2.MAVLink(_Fanout(self), srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError("MAVLink 2 signing key must be 32 bytes")
+            s = self.mav.signing
+            s.secret_key = signing_key
+            s.link_id = signing_link_id
+            s.timestamp = signing_timestamp
+            s.sign_outgoing = True
+            s.allow_unsigned_callback = None  # unsigned frames are rejected
+        self.rx_count = 0
+        self.tx_count = 0
+        self.tx_errors = 0
+
+    def _targets(self) -> list[Addr]:
+        out = list(self.peers)
+        if self.peer is not None and self.peer not in out:
+            out.append(self.peer)
+        return out
+
+    def _send_raw(self, buf: bytes) -> None:
+        for addr in self._targets():
+            try:
+                self.sock.sendto(buf, addr)
+                self.tx_count += 1
+            except OSError as e:
+                # ECONNREFUSED on loopback (nobody listening yet) and full buffers are normal.
+                if e.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
+                    raise
+                self.tx_errors += 1
+
+    def send(self, msg: Any) -> None:
+        self.mav.send(msg)
+
+    def receive(self, max_datagrams: int = 256) -> list[tuple[Any, Addr]]:
+        """All messages waiting on the socket (non-blocking), with their sender address."""
+        out: list[tuple[Any, Addr]] = []
+        for _ in range(max_datagrams):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:
+                continue
+            if addr not in self.peers:
+                self.peers.append(addr)
+                if len(self.peers) > self.max_peers:
+                    self.peers.pop(0)
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except mavlink2.MAVError:
+                continue  # garbage: pymavlink resynchronises on the next frame
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                self.rx_count += 1
+                out.append((m, addr))
+        return out
+
+    def close(self) -> None:
+        self.sock.close()

@@ -1,0 +1,157 @@
+"""A small world for exercising the FC alone: stand-in dynamics + a mocap forwarder.
+
+The forwarder plays the bridge's part that the FC needs to fly indoors: it sends
+``VISION_POSITION_ESTIMATE`` (from the stand-in's truth, as a mocap would see it) over its own
+UDP socket at ``vision_hz``. Everything crosses real loopback sockets; nothing reads the FC's
+memory except tests asserting on it. ``run(T)`` advances lockstep (as fast as the CPU allows);
+``run_realtime(T)`` paces the loop to the wall clock (for clients like MAVSDK).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import common as mavlink2
+
+from bridge.core.frames import euler_zyx
+from bridge.core.params import HexParams
+from sim.fc.clock import DeviceClock
+from sim.fc.fc import FlightController
+from sim.fc.standin import RigidHex
+
+F64 = NDArray[np.float64]
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = int(s.getsockname()[1])
+    s.close()
+    return port
+
+
+class _Sink:
+    def __init__(self, sock: socket.socket, addr: tuple[str, int]) -> None:
+        self.sock, self.addr = sock, addr
+
+    def write(self, buf: bytes) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.sendto(bytes(buf), self.addr)
+
+
+class VisionForwarder:
+    """Sends VISION_POSITION_ESTIMATE (sysid 1, compid 197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
+    to the FC; drains (and ignores) whatever the FC sends back."""
+
+    def __init__(self, fc_port: int, noise_m: float = 0.0005, seed: int = 1) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.mav = mavlink2.MAVLink(_Sink(self.sock, ("127.0.0.1", fc_port)), 1, 197)
+        self.rng = np.random.default_rng(seed)
+        self.noise = noise_m
+        self.enabled = True
+
+    def send(self, t_local: float, p_I: F64, yaw: float) -> None:
+        if not self.enabled:
+            return
+        p = p_I + self.rng.normal(0.0, self.noise, 3)
+        self.mav.vision_position_estimate_send(int(t_local * 1e6), p[0], p[1], p[2], 0.0, 0.0, yaw)
+        try:
+            while True:
+                self.sock.recv(65535)
+        except BlockingIOError:
+            pass
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class FcRig:
+    """FC + stand-in hex (500 Hz physics, FC at 250 Hz) + vision forwarder at ``vision_hz``."""
+
+    def __init__(
+        self,
+        client_port: int | None = None,
+        profile: str = "px4",
+        r_oc_B: F64 | None = None,
+        mass_kg: float | None = None,
+        vision_hz: float = 50.0,
+        clock: DeviceClock | None = None,
+        seed: int = 0,
+        **fc_kwargs: object,
+    ) -> None:
+        self.hp = HexParams()
+        self.world = RigidHex(self.hp, mass_kg=mass_kg, r_oc_B=r_oc_B)
+        self.fc = FlightController(
+            profile=profile,
+            params=self.hp,
+            mav_port=0,
+            peer=("127.0.0.1", client_port) if client_port else None,
+            clock=clock or DeviceClock(),
+            seed=seed,
+            **fc_kwargs,  # type: ignore[arg-type]
+        )
+        self.vision = VisionForwarder(self.fc.port, seed=seed + 1)
+        self.vision_period = 1.0 / vision_hz
+        self.dt = 0.002
+        self.t = 0.0
+        self._next_vision = 0.0
+        self._i = 0
+        self.u = np.zeros(self.hp.n_rotors)
+        self.lock = threading.Lock()
+        self.log: list[tuple[float, F64, F64]] = []  # (t, p_I, euler)
+        self.log_every = 0
+
+    def tick(self) -> None:
+        with self.lock:
+            if self._i % 2 == 0:
+                self.fc.poll_io(self.t)
+                self.u = self.fc.step(self.t, self.world.state())
+            self.world.step(self.u, self.dt)
+            self.t += self.dt
+            self._i += 1
+            if self.t >= self._next_vision:
+                self._next_vision += self.vision_period
+                s = self.world.state()
+                self.vision.send(self.t, s.p_I, euler_zyx(s.R_IB)[2])
+            if self.log_every and self._i % self.log_every == 0:
+                s = self.world.state()
+                self.log.append((self.t, s.p_I.copy(), np.array(euler_zyx(s.R_IB))))
+
+    def run(
+        self,
+        T: float,
+        until: Callable[[], bool] | None = None,
+        on_tick: Callable[[], None] | None = None,
+    ) -> bool:
+        """Advance T seconds of world time as fast as possible; True if ``until`` fired."""
+        n = round(T / self.dt)
+        for _ in range(n):
+            self.tick()
+            if on_tick is not None:
+                on_tick()
+            if until is not None and until():
+                return True
+        return False
+
+    def run_realtime(self, T: float, stop: threading.Event | None = None) -> None:
+        t0 = time.monotonic() - self.t
+        n = round(T / self.dt)
+        for _ in range(n):
+            if stop is not None and stop.is_set():
+                return
+            self.tick()
+            lag = (t0 + self.t) - time.monotonic()
+            if lag > 0:
+                time.sleep(lag)
+
+    def close(self) -> None:
+        self.vision.close()
+        self.fc.close()
