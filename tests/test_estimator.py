@@ -63,7 +63,7 @@ def att_err(q, R):
 
 
 def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, ba=None,
-        bg=None, use_imu=True, seed=1, t_eval_from=3.0, imu_delay=0.0):
+        bg=None, use_imu=True, seed=1, t_eval_from=3.0, imu_delay=0.0, fc_rates_hz=0.0):
     """Feed events in arrival order; return the estimator and per-sample errors at 'now'."""
     rng = np.random.default_rng(seed)
     est = VehicleEstimator()
@@ -71,10 +71,16 @@ def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, b
     if use_imu:
         events += [(k / imu_hz + imu_delay, 0, k / imu_hz) for k in range(int(duration * imu_hz))]
     events += [(k / mocap_hz + delay, 1, k / mocap_hz) for k in range(int(duration * mocap_hz))]
+    if fc_rates_hz:  # the FC's ATTITUDE body rates, 8 ms old on arrival
+        events += [(k / fc_rates_hz + 0.008, 2, k / fc_rates_hz)
+                   for k in range(int(duration * fc_rates_hz))]
     events.sort()
     errs = []
     for t_arr, kind, t_cap in events:
-        if kind == 0:
+        if kind == 2:
+            if est.initialised:
+                assert est.update_rates(truth(t_cap)[4] + rng.normal(0, 0.01, 3), t_cap)
+        elif kind == 0:
             assert est.predict(imu_at(t_cap, rng, ba, bg))
         else:
             p, q = pose_at(t_cap, rng)
@@ -154,6 +160,18 @@ def test_mocap_only_constant_velocity_mode():
     print(f"mocap-only rms p {rms[0]*1e3:.2f} mm v {rms[1]*1e3:.1f} mm/s omega {rms[3]:.3f}")
     assert not est.inertial
     assert rms[0] < 3e-3 and rms[1] < 0.07 and rms[3] < 0.15
+
+
+def test_mocap_only_with_fc_body_rates():
+    _, plain = run(6.0, use_imu=False, delay=0.01)
+    est, e = run(6.0, use_imu=False, delay=0.01, fc_rates_hz=100.0)
+    rp = np.sqrt((plain**2).mean(axis=0))
+    rms = np.sqrt((e**2).mean(axis=0))
+    print(f"mocap-only + FC rates at 100 Hz: omega rms {rms[3]:.4f} rad/s (without {rp[3]:.4f}), "
+          f"att {math.degrees(rms[2]):.3f} deg (without {math.degrees(rp[2]):.3f})")
+    assert not est.inertial
+    assert rms[3] < 0.5 * rp[3] and rms[3] < 0.04
+    assert rms[2] <= rp[2] * 1.05
 
 
 def test_switches_to_imu_and_back_on_timeout():

@@ -11,7 +11,8 @@ IMU model: ``acc_B = R_IBᵀ (a_I − g e₃) + b_a + n_a`` (specific force, ≈
 Without IMU (the first end-to-end path may only have mocap), the estimator runs a constant-velocity
 / constant-body-rate model, error state ``[δp, δv, δθ, δω_B]`` (12), driven by white acceleration
 and angular acceleration noise. It switches to the inertial model on the first IMU sample and back
-when the IMU goes silent for ``imu_timeout_s``.
+when the IMU goes silent for ``imu_timeout_s``. In that model the flight controller's body rates
+(MAVLink ATTITUDE) can be fused as a direct measurement of ω_B (:meth:`VehicleEstimator.update_rates`).
 
 Latency compensation: every sample carries its capture time on the NUC clock. The estimator keeps
 a short log (``horizon_s``) of events (IMU samples and poses) with the filter state after each;
@@ -39,7 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 from bridge.core.frames import quat_mul, quat_to_rot, skew
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
-from bridge.types import ImuSample, RigidBodyPose
+from bridge.types import AttitudeSample, ImuSample, RigidBodyPose
 
 F64 = NDArray[np.float64]
 
@@ -229,13 +230,15 @@ class _Entry:
     """One log event and the state right after it."""
 
     t: float
-    kind: int  # _IMU or _POSE
-    z: tuple[F64, F64, F64] | None  # pose: (p, q, R diag)
+    kind: int  # _IMU, _POSE or _RATE
+    z: tuple[F64, F64, F64] | None  # pose: (p, q, R diag); rate: (ω_B, unused, R diag)
     s: _State
 
 
 _IMU = 0
 _POSE = 1
+_RATE = 2
+_RATE_IDX = np.array([9, 10, 11])  # ω_B in the CV model's error state
 _ATT = np.array([6, 7, 8])
 _POSE_IDX = np.array([0, 1, 2, 6, 7, 8])
 _DIAG15 = np.diag_indices(15)
@@ -413,6 +416,47 @@ class VehicleEstimator:
             return self._reject(Reject.TRACKING_LOST)
         return self.update_pose(pose.p_I, pose.q_IB, pose.stamp.t_local)
 
+    def update_rates(self, omega_B: ArrayLike, t_local: float, *,
+                     std_rad_s: float = 0.02) -> FusionResult:
+        """Fuse the flight controller's body rates [rad/s, FRD] (ATTITUDE's rollspeed… or
+        ATTITUDE_QUATERNION's), captured at ``t_local``, in the mocap-only model, where they are
+        the only direct measurement of ω_B. With IMU they add nothing to the gyro: ignored (the
+        result is accepted, ``nis`` NaN). The FC's attitude itself is not fused: its EKF2 already
+        fuses our mocap (external vision), so it is not an independent measurement."""
+        t = float(t_local)
+        w = _vec(omega_B, 3)
+        if isinstance(w, Reject):
+            return self._reject(w)
+        if not math.isfinite(t) or not (math.isfinite(std_rad_s) and std_rad_s > 0):
+            return self._reject(Reject.NON_FINITE)
+        if not self._log:
+            return self._reject(Reject.NOT_INITIALISED)
+        if self._log[-1].s.inertial:
+            return FusionResult(True)
+        if t < self._log[0].t:
+            return self._reject(Reject.TOO_OLD)
+        k = self._last_index_at_or_before(t)
+        j = k
+        while j >= 0 and self._log[j].t == t:
+            if self._log[j].kind == _RATE:
+                return self._reject(Reject.DUPLICATE)
+            j -= 1
+        rdiag = np.full(3, std_rad_s * std_rad_s)
+        s = self._log[k].s.copy()
+        self._propagate(s, t)
+        r = w - s.w
+        S = s.P[np.ix_(_RATE_IDX, _RATE_IDX)] + np.diag(rdiag)
+        nis = float(r @ np.linalg.solve(S, r))
+        if nis > self.cfg.gate_nis:
+            return self._reject(Reject.INNOVATION_GATE, nis)
+        self._replay(k, _Entry(t, _RATE, (w, w, rdiag), s), s_at_new=s)
+        self._prune()
+        return FusionResult(True, nis=nis)
+
+    def update_attitude_sample(self, sample: AttitudeSample) -> FusionResult:
+        """:meth:`update_rates` from a driver sample (its ``omega_B``, at ``stamp.t_local``)."""
+        return self.update_rates(sample.omega_B, sample.stamp.t_local)
+
     def state_at(self, t: float) -> VehicleState:
         """Estimate at NUC time ``t`` [s]: propagated (nominal only) from the last event before it.
 
@@ -526,6 +570,8 @@ class VehicleEstimator:
                 self._propagate(s, e.t)
             if e.kind == _POSE and e.z is not None:
                 self._update(s, *e.z)
+            elif e.kind == _RATE and e.z is not None and not s.inertial:
+                self._update_rate(s, e.z[0], e.z[2])
             e.s = s.copy()
             self._log.append(e)
 
@@ -624,6 +670,27 @@ class VehicleEstimator:
         else:
             s.w = s.w + dx[9:12]
         # G = I except its attitude block: apply it to those rows and columns only.
+        Gb = _I3 - 0.5 * skew(dth)
+        P[6:9, :] = Gb @ P[6:9, :]
+        P[:, 6:9] = P[:, 6:9] @ Gb.T
+        s.P = 0.5 * (P + P.T)
+
+    @staticmethod
+    def _update_rate(s: _State, w: F64, rdiag: F64) -> None:
+        """CV model: direct measurement of ω_B (H selects δω), Joseph form."""
+        r = w - s.w
+        PHt = s.P[:, _RATE_IDX]
+        S = PHt[_RATE_IDX, :] + np.diag(rdiag)
+        K = np.linalg.solve(S, PHt.T).T
+        dx = K @ r
+        IKH = np.eye(12)
+        IKH[:, _RATE_IDX] -= K
+        P = IKH @ s.P @ IKH.T + (K * rdiag) @ K.T
+        s.p = s.p + dx[0:3]
+        s.v = s.v + dx[3:6]
+        dth = dx[6:9]
+        s.q = _normalise(quat_mul(s.q, quat_exp(dth)))
+        s.w = s.w + dx[9:12]
         Gb = _I3 - 0.5 * skew(dth)
         P[6:9, :] = Gb @ P[6:9, :]
         P[:, 6:9] = P[:, 6:9] @ Gb.T
