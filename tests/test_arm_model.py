@@ -125,6 +125,9 @@ def test_jacobian_with_rotated_mount() -> None:
         assert np.allclose(pin.log3(R_p @ R_m2.T) / (2 * h), J[3:, k], atol=1e-7)
     p, _ = arm.fk(np.zeros(7))
     assert np.allclose(p, np.array([0.05, -0.02, 0.1]) + R_m @ [0, 0, 0.534])
+    # fast CoM path agrees with the per-link sum for a tilted, offset mount
+    s = sum(m * p for m, p in arm.link_masses_and_positions(q))
+    assert np.allclose(arm.com_offset(q), s / arm.total_mass(), atol=1e-14)
     p2, R2, J2 = arm.fk_and_jacobian(q)
     assert np.allclose(J2, J) and np.allclose((p2, R2)[0], arm.fk(q)[0])
 
@@ -140,6 +143,19 @@ def test_com_offset_closed_form(q: np.ndarray, mp: float, r_t: tuple[float, ...]
     mt = HP.mass_kg + 1.5 + mp
     assert math.isclose(ARM.total_mass(mp), mt)
     assert np.allclose(ARM.com_offset(q, mp, r_E), num / mt, atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(q_strategy(0.0), st.floats(0.0, 0.5))
+def test_com_offset_jacobian_vs_finite_differences(q: np.ndarray, mp: float) -> None:
+    r_E = np.array([0.01, -0.02, 0.03])
+    Jc = ARM.com_offset_jacobian(q, mp, r_E)
+    h = 1e-6
+    for k in range(7):
+        e = np.zeros(7)
+        e[k] = h
+        fd = (ARM.com_offset(q + e, mp, r_E) - ARM.com_offset(q - e, mp, r_E)) / (2 * h)
+        assert np.allclose(Jc[:, k], fd, atol=1e-8)
 
 
 def test_com_offset_against_pinocchio_and_known_value() -> None:
@@ -268,6 +284,7 @@ def test_benchmark_print() -> None:
         ("fk", lambda: ARM.fk(q)),
         ("jacobian", lambda: ARM.jacobian(q)),
         ("com_offset", lambda: ARM.com_offset(q)),
+        ("link_masses_and_positions", lambda: ARM.link_masses_and_positions(q)),
         ("rnea_mount_wrench", lambda: ARM.rnea_mount_wrench(q, q, q)),
     ):
         n = 2000

@@ -93,21 +93,24 @@ def jacobian_derivatives(J: F64) -> F64:
     k proximal to j (k < j) rotates that column rigidly: ∂J_j/∂q_k = [z_k × J_v,j; z_k × z_j];
     for k ≥ j only p_e moves: ∂J_v,j/∂q_k = z_j × J_v,k, ∂z_j/∂q_k = 0. Valid in any fixed frame.
     """
-    Jv = J[:3].T  # (n, 3)
-    Jw = J[3:].T
+    Jv, Jw = J[:3], J[3:]  # (3, n) columns
     n = J.shape[1]
-    # [k, j] entries
-    zk_x_vj = np.cross(Jw[:, None, :], Jv[None, :, :])
-    zk_x_zj = np.cross(Jw[:, None, :], Jw[None, :, :])
-    zj_x_vk = np.cross(Jw[None, :, :], Jv[:, None, :])
-    k_idx, j_idx = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    prox = (k_idx < j_idx)[:, :, None]
-    dv = np.where(prox, zk_x_vj, zj_x_vk)
-    dw = np.where(prox, zk_x_zj, 0.0)
+    # [·, k, j] entries, cross products written out (np.cross is slow on small broadcasts)
+    zk_x_vj = _cross(Jw[:, :, None], Jv[:, None, :])
+    zk_x_zj = _cross(Jw[:, :, None], Jw[:, None, :])
+    zj_x_vk = _cross(Jw[:, None, :], Jv[:, :, None])
+    prox = np.triu(np.ones((n, n), dtype=bool), 1)  # k < j
     H = np.empty((n, 6, n))
-    H[:, :3, :] = np.transpose(dv, (0, 2, 1))
-    H[:, 3:, :] = np.transpose(dw, (0, 2, 1))
+    H[:, :3, :] = np.transpose(np.where(prox, zk_x_vj, zj_x_vk), (1, 0, 2))
+    H[:, 3:, :] = np.transpose(np.where(prox, zk_x_zj, 0.0), (1, 0, 2))
     return H
+
+
+def _cross(a: F64, b: F64) -> F64:
+    """Cross product along axis 0 with broadcasting over the other axes."""
+    return np.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 def objective(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, float]:
@@ -116,19 +119,30 @@ def objective(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, float]:
     return 1.0 / (float(np.prod(s[:6])) + eps), float(s[5])
 
 
-def objective_and_gradient(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float]:
-    """(f, ∇f (7,), σ_min) of eq. (28), ∇f analytic (module docstring)."""
+def _analyse(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float, F64]:
+    """(f, ∇f, σ_min, n): eq. (28) and its analytic gradient from one full SVD of J_W; n is a
+    unit vector of null(J) (= D_J · null(J_W), unsigned)."""
     Jw = D_T[:, None] * J * D_J[None, :]
-    U, s, Vt = np.linalg.svd(Jw, full_matrices=False)  # U 6×6, s 6, Vt 6×7
+    U, s, Vt = np.linalg.svd(Jw, full_matrices=True)  # U 6×6, s 6, Vt 7×7
     P = float(np.prod(s))
-    # ∏_{j≠i} σ_j without dividing by σ_i
-    others = np.array([np.prod(np.delete(s, i)) for i in range(6)])
-    H = jacobian_derivatives(J)
-    dA = D_T[None, :, None] * H * D_J[None, None, :]
-    G = np.einsum("ri,krc,ic->ki", U, dA, Vt)  # G[k, i] = u_iᵀ dA_k v_i
+    # ∏_{j≠i} σ_j without dividing by σ_i: prefix × suffix products
+    pre = np.concatenate([[1.0], np.cumprod(s[:-1])])
+    suf = np.concatenate([np.cumprod(s[::-1][:-1])[::-1], [1.0]])
+    others = pre * suf
+    dA = D_T[None, :, None] * jacobian_derivatives(J) * D_J[None, None, :]
+    # G[k, i] = u_iᵀ dA_k v_i
+    G = np.einsum("kii->ki", U.T[None, :, :] @ dA @ Vt[:6].T[None, :, :])
     dP = G @ others
     f = 1.0 / (P + eps)
-    return f, -dP * f * f, float(s[-1])
+    n = D_J * Vt[6]
+    n /= np.linalg.norm(n)
+    return f, -dP * f * f, float(s[-1]), n
+
+
+def objective_and_gradient(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float]:
+    """(f, ∇f (7,), σ_min) of eq. (28), ∇f analytic (module docstring)."""
+    f, g, smin, _ = _analyse(J, D_T, D_J, eps)
+    return f, g, smin
 
 
 def null_space_vector(J: F64, prev: F64 | None = None) -> F64:
@@ -201,8 +215,7 @@ class ArmIk:
         if not math.isfinite(a) or a < 0.0:
             raise InvalidInputError(f"alpha must be finite and >= 0, got {alpha!r}")
 
-        f, grad, smin = objective_and_gradient(J, self.D_T, self.D_J, p.eps)
-        n = null_space_vector(J)
+        f, grad, smin, n = _analyse(J, self.D_T, self.D_J, p.eps)
         Wn = self.W_diag * n
         A = np.vstack([J, Wn[None, :]])
         # self-motion rhs, capped so a steep ∇f near a singularity cannot demand huge rates

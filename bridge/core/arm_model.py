@@ -158,6 +158,17 @@ class ArmModel:
         self._model_rnea.gravity = pin.Motion.Zero()
         self._data_rnea = self._model_rnea.createData()
         self._root_children = [j for j in range(1, model.njoints) if model.parents[j] == 0]
+        # Fast CoM: links on the root are a constant moment; the rest is pinocchio's fixed-base
+        # CoM (which covers exactly the moving joints' inertias) — checked here, else loop.
+        fixed = [li for li in links if model.frames[li.frame_id].parentJoint == 0]
+        self._m_fixed = float(sum(li.mass for li in fixed))
+        self._mc_fixed_A = np.zeros(3)  # Σ m (placement · com) in arm_base, constant
+        for li in fixed:
+            M0 = model.frames[li.frame_id].placement
+            self._mc_fixed_A += li.mass * (M0.translation + M0.rotation @ li.com_L)
+        self._m_moving = self.arm_mass_kg - self._m_fixed
+        m_pin = float(sum(model.inertias[j].mass for j in range(1, model.njoints)))
+        self._fast_com = abs(m_pin - self._m_moving) < 1e-9
         self._I_hex = hex_params.inertia_matrix()
 
     # ----------------------------------------------------------------------------- loading
@@ -284,23 +295,50 @@ class ArmModel:
         p_e, R_BE = self._frame_B(self.ee_id)
         return p_e + R_BE @ r_E
 
-    def arm_com_B(self, q: object) -> F64:
-        """CoM of the arm alone (with gripper) in Σ_B [m]."""
+    def _arm_first_moment_B(self, q: F64) -> F64:
+        """Σ m_i p_i over the arm's links [kg m, Σ_B]; leaves ``self._data`` with the joint
+        placements for q (frame placements only on the slow path)."""
+        if self._fast_com:
+            c_A = pin.centerOfMass(self.model, self._data, q, False)
+            mc_A = self._mc_fixed_A + self._m_moving * c_A
+            return np.asarray(self.R_BA @ mc_A + self.arm_mass_kg * self.mount_B, dtype=float)
         s = np.zeros(3)
         for m, p in self.link_masses_and_positions(q):
             s += m * p
-        return s / self.arm_mass_kg
+        return s
+
+    def arm_com_B(self, q: object) -> F64:
+        """CoM of the arm alone (with gripper) in Σ_B [m]."""
+        return self._arm_first_moment_B(_as_q(q)) / self.arm_mass_kg
 
     def com_offset(self, q: object, payload_kg: float = 0.0, payload_r_E: object = None) -> F64:
         """r_OC^B of eqs. (3), (5) [m]: system CoM C (hex-rotor at O + arm links + an optional
         payload of ``payload_kg`` whose CoM is ``payload_r_E`` in Σ_E, default Σ_E's origin)."""
+        a = _as_q(q)
         mp = self._payload_mass(payload_kg)
-        s = np.zeros(3)
-        for m, p in self.link_masses_and_positions(q):  # also refreshes the frame placements
-            s += m * p
+        s = self._arm_first_moment_B(a)
         if mp > 0.0:
-            s += mp * self._payload_point_B(payload_r_E)
+            pin.updateFramePlacement(self.model, self._data, self.ee_id)
+            s = s + mp * self._payload_point_B(payload_r_E)
         return s / (self.hex.mass_kg + self.arm_mass_kg + mp)
+
+    def com_offset_jacobian(
+        self, q: object, payload_kg: float = 0.0, payload_r_E: object = None
+    ) -> F64:
+        """∂r_OC^B/∂q (3×7) [m/rad]: ṙ_OC^B = this @ q̇ (hex-rotor held fixed)."""
+        a = _as_q(q)
+        mp = self._payload_mass(payload_kg)
+        Jc_A = pin.jacobianCenterOfMass(self.model, self._data, a, False)
+        m_pin = float(self._data.mass[0])
+        Jm = m_pin * (self.R_BA @ Jc_A)
+        if mp > 0.0:
+            J = self.jacobian(a)
+            pin.updateFramePlacement(self.model, self._data, self.ee_id)
+            r_E = np.zeros(3) if payload_r_E is None else _as_vec3(payload_r_E, "payload_r_E")
+            r_B = self.R_BA @ self._data.oMf[self.ee_id].rotation @ r_E
+            # point fixed in Σ_E: v = v_e + ω × r
+            Jm = Jm + mp * (J[:3] - np.cross(r_B[:, None], J[3:], axis=0))
+        return np.asarray(Jm / (self.hex.mass_kg + self.arm_mass_kg + mp), dtype=float)
 
     def inertia_O(self, q: object, payload_kg: float = 0.0, payload_r_E: object = None) -> F64:
         """I of eq. (5): system inertia about O in Σ_B [kg m²] — hex-rotor inertia plus every arm
