@@ -239,3 +239,29 @@ def test_sync_write_goal_bytes_on_the_wire(runner: ServoChainThread) -> None:
         assert raw == [round(v / ct.RAD_S_PER_VEL_COUNT) for v in dq]
 
     run(arm, body)
+
+
+def test_retries_on_lost_and_corrupted_replies(runner: ServoChainThread) -> None:
+    arm = DynamixelArm(runner.port, timeout_s=0.01, retries=2)
+
+    async def body(arm: DynamixelArm) -> None:
+        c = arm.counters
+        await arm.cycle(np.zeros(7))
+        r0, t0, b0 = c.retries, c.timeouts, c.bad_frames
+        with runner.lock:
+            runner.chain.inject_reply_faults(corrupt=1)
+        await arm.cycle(np.zeros(7))  # garbled reply → immediate retry
+        assert (c.retries, c.timeouts) == (r0 + 1, t0) and c.bad_frames > b0
+        with runner.lock:
+            runner.chain.inject_reply_faults(drop=1)
+        await arm.cycle(np.zeros(7))  # lost reply → timeout, retry
+        assert (c.retries, c.timeouts) == (r0 + 2, t0 + 1)
+        with runner.lock:
+            runner.chain.inject_reply_faults(drop=8 * 3)  # every attempt of one cycle
+        with pytest.raises(DeviceTimeout):
+            await arm.cycle(np.zeros(7))
+        assert arm.errors == 1
+        st = await arm.cycle(np.full(7, 0.1))  # the bus recovers
+        assert st.q.shape == (7,)
+
+    run(arm, body)

@@ -10,6 +10,8 @@ import tty
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel import protocol as dxl
@@ -347,3 +349,22 @@ def test_units() -> None:
     addr = {it.name: (it.address, it.size) for it in ct.ITEMS}
     assert addr["goal_position"] == (116, 4) and addr["present_current"] == (126, 2)
     assert addr["hardware_error_status"] == (70, 1) and addr["present_temperature"] == (146, 1)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.binary(max_size=40) | st.builds(
+    dxl.encode_instruction, st.sampled_from([1, 2, 8, 9, dxl.BROADCAST_ID]),
+    st.sampled_from([*list(dxl.Instruction), 0x00, 0x42]),
+    st.binary(max_size=30)), max_size=8))
+def test_chain_survives_fuzz(host: Host, chunks: list[bytes]) -> None:
+    """Random bytes and random (well-framed) instructions: the chain never raises and keeps
+    answering afterwards."""
+    for c in chunks:
+        if len(c) > 7 and c[7] == dxl.Instruction.FACTORY_RESET:
+            continue  # a reset may renumber servos (ID 1), which is legal but breaks the ping
+        host.xfer(c)
+        host.chain.step(host.chain.t + 1e-3, 1e-3)
+    host.xfer(b"\x00" * 1100)  # flush any frame a false header left half-open
+    # (a fuzzed WRITE may legally renumber a servo: ask everyone)
+    assert len(host.xfer(dxl.ping(dxl.BROADCAST_ID))) >= 1
+    assert host.chain.rx_packets > 0

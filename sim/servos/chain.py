@@ -92,6 +92,8 @@ class ServoChain:
         self.rx_errors = 0  # every dropped frame or garbage run
         self.rx_crc_errors = 0
         self.tx_dropped = 0
+        self._drop_replies = 0  # fault injection: swallow the next n replies
+        self._corrupt_replies = 0  # fault injection: flip a CRC byte of the next n replies
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         attrs = termios.tcgetattr(self._slave)
@@ -148,8 +150,20 @@ class ServoChain:
             except (BlockingIOError, OSError):
                 self.tx_dropped += 1
 
+    def inject_reply_faults(self, drop: int = 0, corrupt: int = 0) -> None:
+        """Fault injection: lose the next ``drop`` replies, garble the CRC of the next
+        ``corrupt`` ones (noise on the bus)."""
+        self._drop_replies += drop
+        self._corrupt_replies += corrupt
+
     def _send(self, servo: SimServo, pkt: bytes, t_ready: float) -> float:
         """Queue a reply after the servo's return delay; → when the bus is free again."""
+        if self._drop_replies:
+            self._drop_replies -= 1
+            return t_ready
+        if self._corrupt_replies:
+            self._corrupt_replies -= 1
+            pkt = pkt[:-1] + bytes((pkt[-1] ^ 0xA5,))
         if self.honour_return_delay:
             t_ready += servo.mem[ct.RETURN_DELAY_TIME] * ct.RETURN_DELAY_S_PER_COUNT
         self._out.append((t_ready, pkt))

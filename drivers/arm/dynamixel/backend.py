@@ -42,7 +42,7 @@ from drivers.arm.base import N_JOINTS, Arm
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel import protocol as dxl
 from drivers.arm.dynamixel.protocol import DxlStatusError, Packet
-from drivers.arm.dynamixel.transport import SerialTransport
+from drivers.arm.dynamixel.transport import CorruptReply, LinkCounters, SerialTransport
 from drivers.registry import register
 
 log = logging.getLogger(__name__)
@@ -123,7 +123,7 @@ class DynamixelArm(Arm):
 
     # --- plumbing -------------------------------------------------------------------------------
     @property
-    def counters(self) -> Any:
+    def counters(self) -> LinkCounters:
         return self.transport.counters
 
     async def _io(self, fn: Callable[..., T], *args: Any) -> T:
@@ -142,7 +142,7 @@ class DynamixelArm(Arm):
                 pk = self.transport.transact(tx, ids, self.timeout_s)
                 self._last_tx = time.monotonic()
                 return pk
-            except DeviceTimeout as e:
+            except (DeviceTimeout, CorruptReply) as e:
                 last = e
         raise DeviceTimeout(f"{what}: {last} (after {self.retries} retries)")
 
@@ -201,6 +201,7 @@ class DynamixelArm(Arm):
                     "<I", self._read(i, ct.VELOCITY_LIMIT, 4, "velocity limit"))[0]
             self._arm_ram(self.all_ids)
             self._refresh_hw_errors()
+            self.last_state = self._read_state()  # joint limits apply from the first cycle
         except BaseException:
             self.transport.close()
             raise
@@ -281,7 +282,13 @@ class DynamixelArm(Arm):
         goals = self._goal_raw(dq_goal)
         tx = dxl.sync_write(ct.GOAL_VELOCITY, 4, {
             i: struct.pack("<i", g) for i, g in zip(self.joint_ids, goals, strict=True)})
-        tx += dxl.sync_read(ct.STATE_BLOCK_ADDRESS, ct.STATE_BLOCK_LENGTH, self.all_ids)
+        st = self._read_state(tx)
+        self.last_state = st
+        return st
+
+    def _read_state(self, prefix: bytes = b"") -> ArmState:
+        """``prefix`` (the goal sync write) + one sync read of 126..135 from every servo."""
+        tx = prefix + dxl.sync_read(ct.STATE_BLOCK_ADDRESS, ct.STATE_BLOCK_LENGTH, self.all_ids)
         pks = self._txn(tx, self.all_ids, "cycle")
         t = self.clock.now()
         raw = []
@@ -294,9 +301,7 @@ class DynamixelArm(Arm):
                 self._hw_errors[pk.id] = 0
         if any(v == -1 for v in self._hw_errors.values()):
             self._refresh_hw_errors()
-        st = self._state(raw, t)
-        self.last_state = st
-        return st
+        return self._state(raw, t)
 
     def _state(self, raw: list[tuple[int, int, int]], t: float) -> ArmState:
         n = N_JOINTS

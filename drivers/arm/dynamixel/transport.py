@@ -21,6 +21,10 @@ from drivers.arm.dynamixel.protocol import FrameError, Packet, PacketParser
 log = logging.getLogger(__name__)
 
 
+class CorruptReply(LinkError):
+    """A reply arrived with a bad CRC (noise on the bus); the transaction may be retried."""
+
+
 @dataclass
 class LinkCounters:
     transactions: int = 0
@@ -96,8 +100,9 @@ class SerialTransport:
             return []
         want = list(reply_ids)
         got: dict[int, Packet] = {}
+        garbled: set[int] = set()
         deadline = time.monotonic() + timeout_s
-        while len(got) < len(want):
+        while len(got) + len(garbled) < len(want):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
@@ -114,8 +119,12 @@ class SerialTransport:
             for ev in self._parser.feed(data):
                 if isinstance(ev, FrameError):
                     self.counters.bad_frames += 1
+                    if ev.reason == "CRC mismatch" and ev.id in want and ev.id not in got:
+                        garbled.add(ev.id)
                 elif ev.is_status and ev.id in want and ev.id not in got:
                     got[ev.id] = ev
+        if garbled and len(got) + len(garbled) == len(want):
+            raise CorruptReply(f"{self.port}: corrupted status from id(s) {sorted(garbled)}")
         if len(got) < len(want):
             self.counters.timeouts += 1
             missing = [i for i in want if i not in got]
