@@ -1,0 +1,182 @@
+"""The SITL world's one clock, its pacing (real time or lockstep) and per-device clocks.
+
+:class:`SimClock` owns sim time ``t`` (an integer count of physics steps × ``dt``, so it never
+accumulates rounding). After each step the world calls :meth:`SimClock.tick`, which
+
+- publishes ``t`` on Zenoh (``aerograsp/sim/clock``, 8-byte LE float64 seconds, see
+  :mod:`drivers.simclock`) every ``publish_period_s`` of sim time, if a session was given;
+- in ``realtime`` mode sleeps so that sim time tracks the wall clock × ``rate``;
+- in ``lockstep`` mode runs as fast as the CPU allows but blocks while ``t`` is more than
+  ``lead_s`` ahead of the bridge's last acknowledgement (``aerograsp/sim/clock/ack``), re-sending
+  the current time every ``resend_s`` of wall time while it waits (a lost sample cannot deadlock).
+  With ``wait_for_follower`` the world holds at its first step until a follower has acked; a
+  follower silent for ``ack_timeout_s`` of wall time is considered gone (the world free-runs until
+  it acks again). This is PX4 SITL's lockstep, with the bridge in the autopilot's role.
+
+:class:`DeviceClock` maps sim time to a device's own clock with an offset and a drift, so a bug
+that mixes clocks shows up in tests (the FC and the mocap PC each get one).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from bridge.errors import ConfigError, ProtocolError
+from drivers.simclock import ACK_KEY, CLOCK_KEY, decode_time, encode_time
+
+Mode = Literal["realtime", "lockstep"]
+
+
+@dataclass(frozen=True)
+class DeviceClock:
+    """A device's clock: ``t_dev = offset_s + (1 + drift_ppm·1e-6) · t_sim`` [s]."""
+
+    offset_s: float = 0.0
+    drift_ppm: float = 0.0
+
+    def from_sim(self, t_sim: float) -> float:
+        return self.offset_s + (1.0 + self.drift_ppm * 1e-6) * t_sim
+
+    def to_sim(self, t_dev: float) -> float:
+        return (t_dev - self.offset_s) / (1.0 + self.drift_ppm * 1e-6)
+
+    # Aliases matching sim.fc.clock.DeviceClock.
+    device_time = from_sim
+    world_time = to_sim
+
+
+class SimClock:
+    """Sim time, its publication and its pacing. Not thread-safe except for the ack callback."""
+
+    def __init__(
+        self,
+        dt: float = 0.001,
+        mode: Mode = "realtime",
+        *,
+        rate: float = 1.0,
+        session: Any = None,
+        key: str = CLOCK_KEY,
+        ack_key: str = ACK_KEY,
+        publish_period_s: float = 0.002,
+        lead_s: float = 0.010,
+        wait_for_follower: bool = False,
+        ack_timeout_s: float | None = 5.0,
+        resend_s: float = 0.02,
+    ) -> None:
+        if mode not in ("realtime", "lockstep"):
+            raise ConfigError(f"clock mode {mode!r} is not 'realtime' or 'lockstep'")
+        if not (dt > 0.0 and math.isfinite(dt)):
+            raise ConfigError(f"clock dt must be > 0, got {dt!r}")
+        if rate <= 0.0:
+            raise ConfigError(f"clock rate must be > 0, got {rate!r}")
+        if lead_s < dt:
+            raise ConfigError(f"lockstep lead {lead_s} s is shorter than one step {dt} s")
+        self.dt = float(dt)
+        self.mode: Mode = mode
+        self.rate = float(rate)
+        self.lead_s = float(lead_s)
+        self.wait_for_follower = wait_for_follower
+        self.ack_timeout_s = ack_timeout_s
+        self.resend_s = resend_s
+        self._steps = 0
+        self._publish_every = max(1, round(publish_period_s / dt))
+        self._wall0: float | None = None
+        self._cond = threading.Condition()
+        self._ack_t = -math.inf
+        self._ack_wall = -math.inf
+        self._follower_seen = False
+        self.follower_gone = False
+        self.waited_s = 0.0  # wall time spent waiting for acks
+        self.bad_acks = 0
+        self._pub: Any = None
+        self._sub: Any = None
+        if session is not None:
+            self._pub = session.declare_publisher(key)
+            self._sub = session.declare_subscriber(ack_key, self._on_ack)
+
+    # -------------------------------------------------------------- time
+    @property
+    def t(self) -> float:
+        return self._steps * self.dt
+
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    @property
+    def ack_t(self) -> float:
+        return self._ack_t
+
+    def _on_ack(self, sample: Any) -> None:  # Zenoh thread
+        try:
+            t = decode_time(bytes(sample.payload.to_bytes()))
+        except ProtocolError:
+            self.bad_acks += 1
+            return
+        with self._cond:
+            if t > self._ack_t:
+                self._ack_t = t
+            self._ack_wall = time.monotonic()
+            self._follower_seen = True
+            self.follower_gone = False
+            self._cond.notify_all()
+
+    def publish(self) -> None:
+        if self._pub is not None:
+            self._pub.put(encode_time(self.t))
+
+    def tick(self) -> float:
+        """Advance one ``dt`` (after the world stepped its physics), publish, pace. Returns t."""
+        if self._wall0 is None:
+            self._wall0 = time.monotonic()
+            if self.mode == "lockstep" and self.wait_for_follower:
+                self.publish()
+                self._wait(lambda: self._follower_seen, forever=True)
+        self._steps += 1
+        if self._steps % self._publish_every == 0:
+            self.publish()
+        if self.mode == "realtime":
+            ahead = self.t / self.rate - (time.monotonic() - self._wall0)
+            if ahead > 0.001:  # sleep in ≥ 1 ms chunks; the OS cannot do finer reliably
+                time.sleep(ahead)
+        elif self._follower_seen and self.t - self._ack_t > self.lead_s:
+            self._wait(lambda: self.t - self._ack_t <= self.lead_s, forever=False)
+        return self.t
+
+    def _wait(self, ready: Any, forever: bool) -> None:
+        w0 = time.monotonic()
+        with self._cond:
+            while not ready():
+                self._cond.wait(self.resend_s)
+                if ready():
+                    break
+                self.publish()  # a lost sample must not deadlock the pair
+                now = time.monotonic()
+                if (
+                    not forever
+                    and self.ack_timeout_s is not None
+                    and now - self._ack_wall > self.ack_timeout_s
+                ):
+                    self._follower_seen = False
+                    self.follower_gone = True
+                    break
+        self.waited_s += time.monotonic() - w0
+
+    def real_time_factor(self) -> float:
+        """Sim seconds per wall second since the first tick."""
+        if self._wall0 is None:
+            return 0.0
+        wall = time.monotonic() - self._wall0
+        return self.t / wall if wall > 0 else math.inf
+
+    def close(self) -> None:
+        for h in (self._sub, self._pub):
+            if h is not None:
+                with contextlib.suppress(Exception):  # the session may be closed already
+                    h.undeclare()
+        self._sub = self._pub = None
