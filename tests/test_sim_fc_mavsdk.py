@@ -134,7 +134,7 @@ def test_mavsdk_connects_arms_and_flies_offboard(world: Any) -> None:
 
 @pytest.mark.timeout(60)
 def test_mavsdk_takeoff_and_land(world: Any) -> None:
-    rig, system, _sdk = world
+    _rig, system, _sdk = world
     tel, act = Telemetry(system), Action(system)
     assert _wait(lambda: not math.isnan(tel.position_velocity_ned().position.down_m), 5.0)
     act.set_takeoff_altitude(1.5)  # MIS_TAKEOFF_ALT through the param protocol
