@@ -89,14 +89,31 @@ def _load_optional(name: str) -> Any | None:
         return None
 
 
-def _make_pathgen(missing: list[str]) -> Callable[[Any, Any], tuple[Any, float]] | None:
-    """An adapter ``(vehicle_state, target_state) -> (p_bd_I, psi_d)`` over ``PathGenerator``."""
+def _make_pathgen(
+    missing: list[str], dt: float
+) -> Callable[[Any, Any, Any], tuple[Any, float]] | None:
+    """``(vehicle_state, target_state, R_IB) -> (p_bd_I, psi_d)`` over ``PathGenerator``, with the
+    service's default Ω (``bridge.app.config.SafeSpaceConfig``)."""
     mod = _load_optional("bridge.core.pathgen")
     if mod is None or not hasattr(mod, "PathGenerator"):
         missing.append("pathgen")
         return None
-    missing.append("pathgen")  # API not integrated yet
-    return None
+    try:
+        from bridge.app.config import SafeSpaceConfig
+
+        c = SafeSpaceConfig()
+        space = mod.SafeSpace(c.l_min_m, c.l_max_m, math.radians(c.beta_min_deg),
+                              math.radians(c.beta_max_deg))
+    except ImportError:
+        space = mod.SafeSpace(0.45, 0.75, math.radians(10.0), math.radians(40.0))
+    gen = mod.PathGenerator(space)
+
+    def step(xv: Any, xt: Any, R_IB: Any) -> tuple[Any, float]:
+        psi = fr.euler_zyx(R_IB)[2]
+        sp = gen.update(xv.p_I, xt.p_I, fr.quat_to_rot(xt.q_IT), psi, dt)
+        return sp.p_bd_I, float(sp.psi_d)
+
+    return step
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -111,7 +128,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     est.update_pose(sc.p_b[0], sc.q_b[0], sc.t[0])
     tgt.update_pose(sc.p_t[0], sc.q_t[0], sc.t[0])
 
-    pathgen = _make_pathgen(missing)
+    pathgen = _make_pathgen(missing, sc.dt)
 
     pc_mod = _load_optional("bridge.core.position_control")
     ac_mod = _load_optional("bridge.core.attitude_control")
@@ -161,13 +178,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         tgt.update_pose(sc.p_t[i], sc.q_t[i], t_cap)
         xt = tgt.state_at(t_now)
         c2 = clock()
-        # 3. Ω path generator
-        if pathgen is not None:
-            p_bd, psi_d = pathgen(xv, xt)
-        else:
-            p_bd, psi_d = xt.p_I + np.array([0.0, 0.0, -1.2]), 0.0
-        c3 = clock()
+        # 3. Ω path generator (eqs. 10-15 and ψ_d)
         R_IB = fr.quat_to_rot(xv.q_IB)
+        if pathgen is not None:
+            p_bd, psi_d = pathgen(xv, xt, R_IB)
+        else:
+            p_bd, psi_d = xt.p_I + np.array([0.0, 0.0, -0.6]), 0.0
+        c3 = clock()
         # 4. outer loop
         if outer is not None and pc_mod is not None:
             out = outer.update(pc_mod.PositionControlInput(
