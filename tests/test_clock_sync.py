@@ -178,3 +178,17 @@ def test_timesync_driver_interface_matches_on_response():
     assert b.synced and a.offset_s == pytest.approx(b.offset_s, abs=1e-9)
     assert b.to_local(remote(25.0)) == pytest.approx(25.0, abs=3e-4)
     assert not b.update(math.nan, 1.0, 2.0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-1e6, 1e6), st.floats(-2e-4, 2e-4), st.floats(0.0, 1e4))
+def test_timesync_maps_are_inverse(offset, drift, t):
+    est = TimesyncEstimator()
+    remote = RemoteClock(offset, drift)
+    for k in range(60):
+        t0 = 1.0 + 0.1 * k
+        _, ts1 = est.request(t0)
+        est.on_response(round(remote(t0 + 5e-4) * 1e9), ts1, t0 + 1e-3)
+    assert est.converged
+    assert est.to_remote(est.to_local(t)) == pytest.approx(t, abs=1e-6)
+    assert est.to_local(remote(5.0)) == pytest.approx(5.0, abs=2e-4)

@@ -233,6 +233,9 @@ def test_rejections_are_typed_and_counted():
         assert np.array_equal(a, b)  # nothing was touched
     with pytest.raises(SampleRejected):
         est.state_at(0.0)
+    est.reset()
+    assert not est.initialised
+    assert est.update_rates(np.zeros(3), 1.0).reason is Reject.NOT_INITIALISED
 
 
 def test_gated_outliers_then_reset_on_persistent_jump():
@@ -253,7 +256,7 @@ finite = st.floats(-20, 20, allow_nan=False, allow_infinity=False)
 
 @settings(max_examples=40, deadline=None)
 @given(
-    st.lists(st.tuples(st.integers(0, 2), st.lists(finite, min_size=6, max_size=6),
+    st.lists(st.tuples(st.integers(0, 3), st.lists(finite, min_size=6, max_size=6),
                        st.floats(0.0005, 0.02), st.floats(0.0, 0.03)), min_size=5, max_size=60),
     st.booleans(),
 )
@@ -267,6 +270,8 @@ def test_covariance_stays_symmetric_psd(ops, with_imu):
         if kind == 0 and with_imu:
             est.predict(ImuSample(Stamp(t, t), np.array(xs[:3]) + np.array([0, 0, -G0]),
                                   0.2 * np.array(xs[3:])))
+        elif kind == 3:
+            est.update_rates(0.05 * np.array(xs[3:]), t - lag)
         else:
             q = fr.quat_mul(np.array([1.0, 0, 0, 0]), quat_exp(rng.normal(0, 0.01, 3)))
             est.update_pose(0.01 * np.array(xs[:3]), q, t - lag)
