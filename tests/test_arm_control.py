@@ -22,6 +22,7 @@ from bridge.core.arm_control import (
     gripper_close,
     gripper_open,
     gripper_pregrasp,
+    periodic_swing,
     stow_trajectory,
     track_trajectory,
     unstow_trajectory,
@@ -168,6 +169,47 @@ def test_speed_caps_and_bad_inputs() -> None:
         ctrl.reference([0.3, 0.0, 0.5], np.eye(3), standoff_m=-1.0)
     with pytest.raises(ConfigError):
         ArmTaskGains(kp_pos=-1.0)
+
+
+@pytest.mark.parametrize(
+    ("p_t", "ok"),
+    [
+        ((0.28, 0.0, 0.46), True),
+        ((0.22, -0.12, 0.46), True),
+        ((0.15, 0.10, 0.30), True),
+        ((0.40, -0.15, 0.45), False),  # wrist centre beyond the stretched elbow
+        ((0.30, 0.0, 0.75), False),
+    ],
+)
+def test_reachable_predicts_convergence(p_t: tuple[float, float, float], ok: bool) -> None:
+    ctrl = ArmTaskController(ARM)
+    p = np.array(p_t)
+    assert ctrl.reachable(p, np.eye(3)) is ok
+    q, ep, eR, _ = _run(ctrl, p, np.zeros(3), 3.0)
+    assert np.all(np.isfinite(q))
+    if ok:
+        assert ep[-1] < 2e-3 and eR[-1] < 5e-3
+    else:
+        assert ep[-1] > 5e-3  # cannot get there: ends stretched, flagged singular or limited
+        r = ctrl.update(q, p, np.zeros(3), np.eye(3), 0.01).ik
+        assert r.singular or r.saturated or r.sigma_min < 0.05
+
+
+def test_periodic_swing_of_fig6() -> None:
+    q_base = Q_READY.copy()
+    T = 6.0
+    h = 1e-6
+    for t in np.linspace(0.0, 12.0, 97):
+        q, dq, ddq = periodic_swing(float(t), q_base, period_s=T)
+        assert q[0] == pytest.approx(math.pi / 4)
+        assert abs(q[1]) <= math.pi / 2 + 1e-12
+        assert np.allclose(np.delete(q, [0, 1]), np.delete(q_base, [0, 1]))
+        qp, dqp, _ = periodic_swing(float(t) + h, q_base, period_s=T)
+        qm, dqm, _ = periodic_swing(float(t) - h, q_base, period_s=T)
+        assert np.allclose((qp - qm) / (2 * h), dq, atol=1e-6)
+        assert np.allclose((dqp - dqm) / (2 * h), ddq, atol=1e-5)
+        assert np.all(np.abs(dq) <= ARM.dq_max)
+        assert ARM.within_limits(q)
 
 
 # ------------------------------------------------------------------------------ trajectories

@@ -56,6 +56,12 @@ def test_urdf_matches_table2_and_servo_limits() -> None:
     assert ARM.within_limits([math.pi / 4, -math.pi / 2, 0, 0, 0, 0, 0])
 
 
+def test_segment_lengths_sum_to_the_reach() -> None:
+    l1, l2, l3 = ARM.segment_lengths()
+    assert math.isclose(l1 + l2 + l3, AC.arm_reach_m, abs_tol=1e-12)
+    assert (l1, l2, l3) == pytest.approx((0.22, 0.19, 0.124))
+
+
 def test_axis_sign_conventions() -> None:
     # positive shoulder pitch swings the hanging arm forward (+x_B), positive roll to the left
     p0, _ = ARM.fk(np.zeros(7))

@@ -186,6 +186,25 @@ class ArmTaskController:
         R_d = grasp_orientation(p_g, R, self.arm.mount_B, self.gains.approach_tilt, R_BE_now)
         return p_g - d * R_d[:, 2], R_d
 
+    def reachable(
+        self,
+        p_t_B: object,
+        R_BT: object,
+        grasp_offset_T: object = None,
+        standoff_m: float = 0.0,
+        margin: float = 0.03,
+    ) -> bool:
+        """True if the side-grasp pose for this target can be reached: the wrist centre (one hand
+        length behind Σ_E along the approach axis) lies within ``margin`` [m] of neither the
+        stretched nor the folded elbow (S-R-S arm: the elbow alone sets that distance)."""
+        p_ref, R_d = self.reference(p_t_B, R_BT, grasp_offset_T, standoff_m)
+        l1, l2, l3 = self.arm.segment_lengths()
+        d = float(np.linalg.norm(p_ref - l3 * R_d[:, 2] - self.arm.mount_B))
+        # folded limit: elbow at its upper stop
+        q4 = float(self.arm.q_upper[self.arm.joint_names.index("elbow_pitch")])
+        d_min = math.sqrt(l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * math.cos(q4))
+        return d_min + margin <= d <= l1 + l2 - margin
+
     def update(
         self,
         q: object,
@@ -291,6 +310,32 @@ class JointTrajectory:
         dds = 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / (T * T)
         d = self.q1 - self.q0
         return self.q0 + s * d, ds * d, dds * d
+
+
+def periodic_swing(
+    t: float,
+    q_base: object,
+    period_s: float = 6.0,
+    amplitude: float = math.pi / 2,
+    roll: float = math.pi / 4,
+) -> tuple[F64, F64, F64]:
+    """(q, q̇, q̈) of the paper's disturbance experiment (Sec. V-A, Fig. 6): shoulder roll held at
+    ``roll``, shoulder pitch q₂(t) = A sin(2π t / T), the other joints at ``q_base``. Start it
+    from q_base with roll set and q₂ = 0 (e.g. via :class:`JointTrajectory`): q̇₂(0) = 2πA/T.
+    Mind the rate limit: 2πA/T must stay below the shoulder's q̇_max (1.9 rad/s), so T ≥ 5.2 s
+    for A = π/2."""
+    qb = _finite(q_base, (N_JOINTS,), "q_base")
+    if not (math.isfinite(t) and math.isfinite(period_s) and period_s > 0.0):
+        raise InvalidInputError("t and period_s must be finite, period_s > 0")
+    w = 2.0 * math.pi / period_s
+    q = qb.copy()
+    dq = np.zeros(N_JOINTS)
+    ddq = np.zeros(N_JOINTS)
+    q[0] = roll
+    q[1] = amplitude * math.sin(w * t)
+    dq[1] = amplitude * w * math.cos(w * t)
+    ddq[1] = -amplitude * w * w * math.sin(w * t)
+    return q, dq, ddq
 
 
 def stow_trajectory(arm: ArmModel, q_now: object, t0: float) -> JointTrajectory:

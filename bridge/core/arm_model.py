@@ -265,6 +265,24 @@ class ArmModel:
                 )
         return out
 
+    def segment_lengths(self) -> tuple[float, float, float]:
+        """(shoulder→elbow, elbow→wrist centre, wrist centre→ee) [m] of the S-R-S chain, from the
+        placements of the elbow-pitch and wrist-pitch joints at q = 0; sum = reach (0.534 m)."""
+        d = self.model.createData()
+        q0 = np.zeros(N_JOINTS)
+        pin.forwardKinematics(self.model, d, q0)
+        pin.updateFramePlacements(self.model, d)
+        names = self.joint_names
+        p_s = d.oMi[1].translation
+        p_el = d.oMi[names.index("elbow_pitch") + 1].translation
+        p_wr = d.oMi[names.index("wrist_pitch") + 1].translation
+        p_ee = d.oMf[self.ee_id].translation
+        return (
+            float(np.linalg.norm(p_el - p_s)),
+            float(np.linalg.norm(p_wr - p_el)),
+            float(np.linalg.norm(p_ee - p_wr)),
+        )
+
     # ----------------------------------------------------------------------------- inertia
     def link_masses_and_positions(self, q: object) -> list[tuple[float, F64]]:
         """(mass [kg], CoM p_B [m]) of every massive link, root included; Σ m = 1.5 kg."""
