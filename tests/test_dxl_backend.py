@@ -65,7 +65,10 @@ def test_connect_configures_the_chain(runner: ServoChainThread) -> None:
         assert c.gripper.mode == ct.OperatingMode.CURRENT_BASED_POSITION
         assert c.gripper.torque_enabled
         assert arm.models[1].name == "XM540-W270" and arm.models[3].name == "XM430-W350"
+        a = time.monotonic()
         st = await arm.cycle(np.zeros(7))
+        b = time.monotonic()
+        assert a < st.stamp.t_local < b  # mid round trip, on the arm's clock
         assert st.q.shape == (7,) and np.allclose(st.q, 0.0)
         assert st.gripper_pos == pytest.approx(0.12, abs=1e-3)
         assert st.hardware_errors == (0,) * 8

@@ -11,7 +11,9 @@ watchdog (``watchdog_s``, so the servos stop by themselves when the bridge dies)
 Present Current/Velocity/Position (126–135, 10 bytes) from all eight servos, sent back to back
 in one write. A status with the alert bit set triggers a read of Hardware Error Status (70).
 After a pause longer than half the watchdog period, the watchdog is cleared and re-armed first.
-All serial work runs in one dedicated I/O thread; the event loop never blocks.
+All serial work runs in one dedicated I/O thread; the event loop never blocks. The state's stamp
+is the middle of the sync read's round trip on ``clock``. Each transaction has a timeout
+(``timeout_s``) and ``retries`` (garbled replies are retried at once); ``counters`` counts them.
 
 Real hardware: the USB adapter (FTDI, U2D2) buffers replies for its ``latency_timer``, 16 ms by
 default, which caps a cycle at ~30 Hz. Set it to 1 ms, e.g. with a udev rule::
@@ -290,7 +292,10 @@ class DynamixelArm(Arm):
         """``prefix`` (the goal sync write) + one sync read of 126..135 from every servo."""
         tx = prefix + dxl.sync_read(ct.STATE_BLOCK_ADDRESS, ct.STATE_BLOCK_LENGTH, self.all_ids)
         pks = self._txn(tx, self.all_ids, "cycle")
-        t = self.clock.now()
+        # The servos sample while answering: take the middle of the round trip as the
+        # measurement time (on hardware the USB latency timer dominates the trip).
+        tr = self.transport
+        t = self.clock.now() - 0.5 * (tr.t_done - tr.t_sent)
         raw = []
         for pk in pks:
             self._check(pk, "sync read")

@@ -55,6 +55,8 @@ class SerialTransport:
         self._ser: serial.Serial | None = None
         self._fd = -1
         self._parser = PacketParser()
+        self.t_sent = 0.0  # time.monotonic() of the last transaction's write ...
+        self.t_done = 0.0  # ... and of its last reply
 
     def open(self) -> None:
         try:
@@ -96,7 +98,9 @@ class SerialTransport:
         self.counters.transactions += 1
         self._parser.reset()
         self.send(tx)
+        self.t_sent = time.monotonic()
         if not reply_ids:
+            self.t_done = self.t_sent
             return []
         want = list(reply_ids)
         got: dict[int, Packet] = {}
@@ -130,4 +134,5 @@ class SerialTransport:
             missing = [i for i in want if i not in got]
             raise DeviceTimeout(f"{self.port}: no status from id(s) {missing} in "
                                 f"{timeout_s * 1e3:.1f} ms")
+        self.t_done = time.monotonic()
         return [got[i] for i in want]
