@@ -210,3 +210,60 @@ def test_zenoh_output_real_session() -> None:
         sub.undeclare()
         sub_session.close()
         emu_session.close()
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("version", [(4, 1), (3, 1)])
+def test_third_party_natnet_sdk_client(version: tuple[int, int]) -> None:
+    """OptiTrack's own Python sample client (PyPI ``natnetsdk``) decodes the emulator's stream,
+    so a bug shared by our encoder and decoder cannot hide."""
+    sdk = pytest.importorskip("natnetsdk.NatNetClient")
+    errors: list[BaseException] = []
+    old_hook = threading.excepthook
+    threading.excepthook = lambda a: errors.append(a.exc_value)  # type: ignore[assignment,misc]
+    got: list[tuple[int, tuple[float, ...], tuple[float, ...]]] = []
+    frames_seen: list[int] = []
+    with OptiTrackEmulator([HEX, TGT], natnet_version=version, seed=8) as emu:
+        host, port = emu.natnet_address
+        c = sdk.NatNetClient()
+        c.set_client_address("127.0.0.1")
+        c.set_server_address(host)
+        c.command_port = port
+        c.set_use_multicast(False)
+        c.multicast_address = "255.255.255.255"  # the sample would otherwise join a group
+        c.set_print_level(0)
+        c.rigid_body_listener = lambda i, pos, rot: got.append((i, tuple(pos), tuple(rot)))
+        c.new_frame_listener = lambda d: frames_seen.append(d["frame_number"])
+        try:
+            assert c.run()
+            t0 = time.monotonic()
+            asked = False
+            while (t := time.monotonic() - t0) < 1.0:
+                emu.step(t, TRUTH)
+                if not asked and t > 0.2:
+                    c.send_request(c.command_socket, c.NAT_REQUEST_MODELDEF, "", (host, port))
+                    asked = True
+                time.sleep(5e-4)
+        finally:
+            # the sample's data thread blocks in recvfrom without a timeout: wake it up to stop
+            c.stop_threads = True
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as w:
+                for s in (c.data_socket, c.command_socket):
+                    if s is not None:
+                        w.sendto(b"\x0a\x00\x00\x00", ("127.0.0.1", s.getsockname()[1]))
+            c.shutdown()
+            threading.excepthook = old_hook
+    assert not errors, errors
+    assert c.get_application_name() == "Motive"
+    assert tuple(c.get_nat_net_version_server()[:2]) == version
+    assert len(frames_seen) > 100 and emu.counters.natnet_modeldef_requests == 1
+    sent = {f.frame_number: f for f in emu.emitted}
+    n = 0
+    for fn in frames_seen[-40:]:
+        assert fn in sent  # the SDK read the same frame numbers …
+    for i, pos, rot in got[-40:]:
+        assert i in (1, 2)
+        ref = [f for f in emu.emitted if any(rb.position == pytest.approx(pos) for rb in f.rigid_bodies)]
+        n += bool(ref)
+        assert len(rot) == 4 and abs(sum(x * x for x in rot) - 1) < 1e-5  # … and unit (x, y, z, w)
+    assert n >= 38  # … and the same poses (float32 on the wire)
