@@ -120,6 +120,33 @@ def test_converges_on_circle_with_rotation():
     assert rms[0] < 2e-3 and rms[1] < 0.03 and rms[2] < math.radians(0.2) and rms[3] < 0.02
 
 
+def test_filter_is_consistent_nees():
+    """With the filter's noise model equal to the simulated noise, the normalised estimation error
+    squared of (δp, δv, δθ) averages to its 9 degrees of freedom: Jacobians, noise scaling and
+    the error-state reset are right (an optimistic or pessimistic filter lands far off)."""
+    cfg = EstimatorConfig(acc_noise=0.05, gyro_noise=0.003, imu_dt_nominal_s=1 / 250,
+                          mocap_pos_std_m=5e-4, mocap_att_std_rad=8.7e-4, acc_bias_rw=1e-4,
+                          gyro_bias_rw=1e-5)
+    rng = np.random.default_rng(3)
+    est = VehicleEstimator(cfg)
+    nees = []
+    events = sorted([(k / 250, 0) for k in range(2000)] + [(k / 120 + 1e-5, 1) for k in range(960)])
+    for t, kind in events:
+        if kind == 0:
+            est.predict(imu_at(t, rng))
+            continue
+        est.update_pose(*pose_at(t, rng), t)
+        if t > 2.0:
+            s = est._log[-1].s  # the state right after this update, at time s.t
+            p, v, _, R, _ = truth(s.t)
+            dth = quat_log(fr.quat_mul(fr.quat_conj(s.q), fr.rot_to_quat(R)))
+            e = np.concatenate([p - s.p, v - s.v, dth])
+            nees.append(float(e @ np.linalg.solve(s.P[:9, :9], e)))
+    m = float(np.mean(nees))
+    print(f"NEES (9 dof) mean {m:.2f} over {len(nees)} updates")
+    assert 5.0 < m < 14.0
+
+
 def test_latency_compensation_beats_naive_fusion():
     _, comp = run(6.0, delay=0.015, compensate=True)
     _, naive = run(6.0, delay=0.015, compensate=False)
