@@ -37,6 +37,7 @@ from bridge.core.params import HexParams
 from bridge.errors import InvalidInputError
 
 Tuple3 = tuple[float, float, float]
+_EYE3 = np.eye(3)
 
 
 # --- input checks (cheap: these run at the FC rate) -----------------------------------------
@@ -46,7 +47,7 @@ def _vec3(name: str, v: object) -> Vec3:
     a = np.asarray(v, dtype=float)
     if a.shape != (3,):
         raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}")
-    if not np.isfinite(a).all():
+    if not math.isfinite(float(a[0]) + float(a[1]) + float(a[2])):
         raise InvalidInputError(f"{name} is not finite: {a!r}")
     return a
 
@@ -55,10 +56,13 @@ def _rot(name: str, R: object) -> Mat3:
     a = np.asarray(R, dtype=float)
     if a.shape != (3, 3):
         raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise InvalidInputError(f"{name} is not finite")
-    # Loose check: catches a transposed-by-mistake non-rotation or garbage, not float drift.
-    if abs(np.linalg.det(a) - 1.0) > 1e-3 or not np.allclose(a.T @ a, np.eye(3), atol=1e-3):
+    # Loose orthonormality check (catches garbage or a non-rotation, not float drift); written
+    # without np.allclose/det, which dominate the cost of a 250 Hz update otherwise. NaN fails too.
+    err = float(np.abs(a.T @ a - _EYE3).max())
+    det = float(cross3(a[:, 0], a[:, 1]) @ a[:, 2])
+    if not (err <= 1e-3 and abs(det - 1.0) <= 1e-3):
+        if not np.isfinite(a).all():
+            raise InvalidInputError(f"{name} is not finite")
         raise InvalidInputError(f"{name} is not a rotation matrix")
     return a
 
