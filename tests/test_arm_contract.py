@@ -86,12 +86,14 @@ def test_contract(rig: Rig) -> None:
             await arm.set_gripper(0.10)
             st = await drive(arm, np.zeros(7), 1.0)
             assert st.gripper_pos == pytest.approx(0.10, abs=3e-3)
+            assert not arm.grasp_detected()  # type: ignore[attr-defined]
             with rig.lock:
                 rig.sim.set_obstacle_width(0.06)
             await arm.set_gripper(0.0, 0.4)
             st = await drive(arm, np.zeros(7), 1.5)
             assert st.gripper_pos == pytest.approx(0.06, abs=3e-3)
             assert abs(st.gripper_current_A) == pytest.approx(0.4, abs=0.03)
+            assert arm.grasp_detected()  # type: ignore[attr-defined]
             # bad input: clear errors, nothing sent
             n = arm.cycles
             for bad in (np.full(7, math.nan), np.zeros(3), np.array([0, 0, 0, math.inf, 0, 0, 0])):

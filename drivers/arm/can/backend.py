@@ -260,6 +260,13 @@ class CanArm(Arm):
     def gripper_current_A(self) -> float:
         return self.last_state.gripper_current_A if self.last_state else math.nan
 
+    def grasp_detected(self, fraction: float = 0.8, still_rad_s: float = 0.05) -> bool:
+        """The gripper stalled on something: |torque| ≥ fraction × its limit, not moving."""
+        if self.gripper_id is None or self.gripper_id not in self._fb:
+            return False
+        fb = self._fb[self.gripper_id]
+        return abs(fb.t) >= fraction * self.gripper_torque_limit and abs(fb.v) < still_rad_s
+
     async def _reboot(self, servo_index: int) -> None:
         """Exit and re-enter motor mode (clears latched faults on MIT firmwares)."""
         if not 0 <= servo_index < len(self.all_ids):

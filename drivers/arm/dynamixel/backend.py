@@ -113,6 +113,7 @@ class DynamixelArm(Arm):
         self.retries = retries
         self.gripper_geometry = gripper or ct.GripperGeometry()
         self.gripper_current_limit_A = gripper_current_limit_A
+        self._gripper_rate = 0.0  # [rad/s] of the gripper servo, last cycle
         self.torque_after_reboot = torque_after_reboot
         self.clock: Clock = clock or MonotonicClock()
         self.models: dict[int, ct.ModelSpec] = {}
@@ -319,7 +320,8 @@ class DynamixelArm(Arm):
         i_a = self.directions * cur
         g_pos, g_cur = 0.0, 0.0
         if self.gripper_id is not None:
-            gc, _, gp = raw[n]
+            gc, gv, gp = raw[n]
+            self._gripper_rate = gv * ct.RAD_S_PER_VEL_COUNT
             g_pos = self.gripper_geometry.opening_m(ct.position_to_rad(gp))
             g_cur = gc * self.models[self.gripper_id].current_unit_A
         return ArmState(stamp=Stamp(t, t), q=q, dq=dq, current_A=i_a, gripper_pos=g_pos,
@@ -348,6 +350,7 @@ class DynamixelArm(Arm):
                 raise InvalidInputError(f"gripper current {current_limit_A} A exceeds the "
                                         f"{model.name} limit")
             self._write(i, ct.GOAL_CURRENT, struct.pack("<h", cur), "gripper current")
+            self.gripper_current_limit_A = current_limit_A
         pos = ct.rad_to_position(self.gripper_geometry.angle_rad(opening_m))
         self._write(i, ct.GOAL_POSITION, struct.pack("<i", pos), "gripper position")
 
@@ -358,6 +361,13 @@ class DynamixelArm(Arm):
     @property
     def gripper_current_A(self) -> float:
         return self.last_state.gripper_current_A if self.last_state else math.nan
+
+    def grasp_detected(self, fraction: float = 0.8, still_rad_s: float = 0.05) -> bool:
+        """The gripper stalled on something: |current| ≥ fraction × its limit, not moving
+        (from the last cycle)."""
+        st = self.last_state
+        return st is not None and abs(st.gripper_current_A) >= fraction * \
+            self.gripper_current_limit_A and abs(self._gripper_rate) < still_rad_s
 
     async def _reboot(self, servo_index: int) -> None:
         if not 0 <= servo_index < len(self.all_ids):
