@@ -136,6 +136,41 @@ def test_tracks_moving_target_with_velocity_feedforward() -> None:
     assert ep_noff[-1] > 0.6 * lag > 5 * ep[-1]
 
 
+def test_grasp_sequence_with_standoff_ramp_and_detector() -> None:
+    """Unstow → approach from a standoff behind the cylinder → ramp the standoff to 0 → the
+    detector fires → close; the target drifts in Σ_B all along (imperfect vehicle tracking)."""
+    ctrl = ArmTaskController(ARM)
+    det = GraspDetector(capture_tol_m=0.01, dwell_s=0.2)
+    dt = 0.01
+    tr = unstow_trajectory(ARM, Q_STOW, t0=0.0)
+    q = Q_STOW.copy()
+    t = 0.0
+    while not tr.done(t):
+        q = q + track_trajectory(tr, q, t, dq_max=ARM.dq_max) * dt
+        t += dt
+    p_t = np.array([0.27, 0.04, 0.47])
+    v_t = np.array([0.01, -0.03, 0.005])
+    t_reach = t
+    fired_at = None
+    overshoot = -np.inf
+    while t < t_reach + 6.0:
+        standoff = max(0.0, 0.08 * (1.0 - (t - t_reach - 1.5) / 1.5)) if t > t_reach + 1.5 else 0.08
+        out = ctrl.update(q, p_t, v_t, np.eye(3), dt, standoff_m=standoff)
+        q = q + out.dq_d * dt
+        p_t = p_t + v_t * dt
+        t += dt
+        p_e, _ = ARM.fk(q)
+        # along the approach axis the gripper centre never passes the cylinder's axis
+        overshoot = max(overshoot, float((p_e - p_t) @ out.R_d[:, 2]))
+        err = float(np.linalg.norm(p_t - p_e)) if standoff == 0.0 else math.inf
+        if det.update(err, dt) and fired_at is None:
+            fired_at = t
+            break
+    assert fired_at is not None and fired_at < t_reach + 5.0
+    assert overshoot < 0.005
+    assert gripper_close().opening_m == 0.0
+
+
 def test_static_target_converges_exponentially() -> None:
     ctrl = ArmTaskController(ARM, gains=ArmTaskGains(kp_pos=3.0, kp_rot=3.0))
     p_t = np.array([0.25, -0.05, 0.48])
@@ -167,6 +202,8 @@ def test_speed_caps_and_bad_inputs() -> None:
         ctrl.update(Q_READY, [0.3, 0.0, 0.5], np.zeros(3), np.eye(3), 0.0)
     with pytest.raises(InvalidInputError):
         ctrl.reference([0.3, 0.0, 0.5], np.eye(3), standoff_m=-1.0)
+    with pytest.raises(InvalidInputError):
+        ctrl.update(Q_READY, [0.3, 0.0, 0.5], np.zeros(3), np.zeros((3, 3)), 0.01)
     with pytest.raises(ConfigError):
         ArmTaskGains(kp_pos=-1.0)
 

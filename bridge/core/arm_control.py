@@ -51,6 +51,14 @@ def _finite(a: object, shape: tuple[int, ...], what: str) -> F64:
     return x
 
 
+def _unit_axis(R_BT: F64) -> F64:
+    """z_T (third column of R_BT), normalised; R_BT must be (close to) a rotation."""
+    if not np.allclose(R_BT.T @ R_BT, np.eye(3), atol=1e-3):
+        raise InvalidInputError(f"R_BT is not a rotation matrix: {R_BT!r}")
+    z = R_BT[:, 2]
+    return np.asarray(z / np.linalg.norm(z), dtype=float)
+
+
 # ------------------------------------------------------------------------------ orientation
 def grasp_orientation(
     p_g_B: object,
@@ -71,7 +79,7 @@ def grasp_orientation(
     tau = float(approach_tilt)
     if not math.isfinite(tau) or abs(tau) > 1.2:
         raise InvalidInputError(f"approach_tilt must be within ±1.2 rad, got {approach_tilt!r}")
-    z_t = R[:, 2] / np.linalg.norm(R[:, 2])
+    z_t = _unit_axis(R)
     h = None
     for cand in (p_g - s, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
         hp = cand - float(cand @ z_t) * z_t
@@ -102,7 +110,7 @@ def grasp_orientation_rate(
     v = _finite(v_g_B, (3,), "v_g_B")
     R = _finite(R_BT, (3, 3), "R_BT")
     s = _finite(shoulder_B, (3,), "shoulder_B")
-    z_t = R[:, 2] / np.linalg.norm(R[:, 2])
+    z_t = _unit_axis(R)
     d = p_g - s
     hp = d - float(d @ z_t) * z_t
     rho = float(np.linalg.norm(hp))
@@ -230,7 +238,10 @@ class ArmTaskController:
         g = self.gains
         e_p = p_ref - p_e
         e_R = np.asarray(pin.log3(R_d @ R_e.T), dtype=float)
-        w_ref = grasp_orientation_rate(p_ref, v_t, R_BT, self.arm.mount_B)
+        # R_d is defined by the grasp point (before the standoff); its rate from v_bt (a grasp
+        # offset along z_T does not move with the target's yaw)
+        p_g = p_ref + float(standoff_m) * R_d[:, 2]
+        w_ref = grasp_orientation_rate(p_g, v_t, R_BT, self.arm.mount_B)
         v_d = _clip_norm(g.kp_pos * e_p + v_t, g.v_max)
         w_d = _clip_norm(g.kp_rot * e_R + w_ref + w_ff, g.w_max)
         V_d = np.concatenate([v_d, w_d])

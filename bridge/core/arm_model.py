@@ -380,7 +380,12 @@ class ArmModel:
     def rnea_mount_wrench(self, q: object, dq: object, ddq: object) -> tuple[F64, F64]:
         """(f_B [N], tau_B [N m] about O): the wrench the moving arm exerts on the hex-rotor at
         the mount, gravity excluded, for a base held fixed (fixed-base RNEA). It is the negative
-        rate of the arm's momentum: f_B = −m_arm a_c, tau_B = −dh_O/dt."""
+        rate of the arm's momentum: f_B = −m_arm a_c, tau_B = −dh_O/dt.
+
+        Meant to be added to a rigid-body FDM that already carries the arm's links as point
+        masses (weight, CoM shift, inertia): this is the part caused by the joint motion itself.
+        The cross terms between the hex-rotor's own rotation and the joint rates (Coriolis of the
+        base motion) are not in it."""
         a = _as_q(q)
         v = _as_q(dq, what="dq")
         acc = _as_q(ddq, what="ddq")
