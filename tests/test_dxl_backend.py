@@ -268,3 +268,16 @@ def test_retries_on_lost_and_corrupted_replies(runner: ServoChainThread) -> None
         assert st.q.shape == (7,)
 
     run(arm, body)
+
+
+def test_old_firmware_rejected(runner: ServoChainThread) -> None:
+    with runner.lock:
+        runner.chain.servo(4).mem[ct.FIRMWARE_VERSION] = 37
+    arm = DynamixelArm(runner.port)
+
+    async def main() -> None:
+        with pytest.raises(ConfigError, match="servo 4: firmware v37"):
+            await arm.connect()
+        await arm.close()
+
+    asyncio.run(main())

@@ -53,6 +53,7 @@ T = TypeVar("T")
 DEFAULT_JOINT_MODELS = ("XM540-W270", "XM540-W270", "XM430-W350", "XM430-W350", "XM430-W350",
                         "XM430-W350", "XM430-W350")
 DEFAULT_Q_LIMIT = math.pi - 0.1  # [rad] when the config gives none
+MIN_FIRMWARE = 38  # Bus Watchdog (98) exists from firmware v38 (e-Manual)
 
 
 def _vec(v: Sequence[float] | float | None, default: float, name: str) -> F64:
@@ -194,6 +195,10 @@ class DynamixelArm(Arm):
                 if model is None or (want is not None and model.name != want):
                     raise ConfigError(f"servo {i}: model number {number} "
                                       f"({model.name if model else 'unknown'}), expected {want}")
+                fw = pk.params[2] if len(pk.params) >= 3 else 0
+                if fw < MIN_FIRMWARE:
+                    raise ConfigError(f"servo {i}: firmware v{fw} has no bus watchdog "
+                                      f"(needs v{MIN_FIRMWARE}+): update it with DYNAMIXEL Wizard")
                 self.models[i] = model
             for i in self.all_ids:
                 mode = (ct.OperatingMode.CURRENT_BASED_POSITION if i == self.gripper_id
