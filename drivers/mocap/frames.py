@@ -75,16 +75,18 @@ class MotiveAlignment:
     up: UpAxis = UpAxis.Y
     yaw_align: float = 0.0  # [rad] heading of Motive +X from north, towards east
     origin_I: F64 = field(default_factory=lambda: np.zeros(3))  # [m] Motive origin in NED
+    _R_IM: F64 = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.yaw_align):
             raise InvalidInputError("yaw_align must be finite")
         object.__setattr__(self, "origin_I", _vec3(self.origin_I, "origin_I"))
+        object.__setattr__(self, "_R_IM", rot_zyx(0.0, 0.0, self.yaw_align) @ r_canon(self.up))
 
     @property
     def R_IM(self) -> F64:
         """Σ_M → Σ_I (NED)."""
-        return rot_zyx(0.0, 0.0, self.yaw_align) @ r_canon(self.up)
+        return self._R_IM.copy()
 
 
 @dataclass(frozen=True)
@@ -93,27 +95,35 @@ class RigidBodyMount:
 
     r_po_B: F64 = field(default_factory=lambda: np.zeros(3))  # [m] pivot → O (or T), in Σ_B
     q_RB: F64 | None = None  # Σ_B → Σ_R (w, x, y, z); None = created level, facing Motive +X
+    _R_RB: dict[UpAxis, F64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "r_po_B", _vec3(self.r_po_B, "r_po_B"))
         if self.q_RB is not None:
             object.__setattr__(self, "q_RB", _quat(self.q_RB, "q_RB"))
+        object.__setattr__(
+            self,
+            "_R_RB",
+            {up: r_canon(up).T if self.q_RB is None else quat_to_rot(self.q_RB) for up in UpAxis},
+        )
 
     def R_RB(self, up: UpAxis) -> F64:
-        if self.q_RB is None:
-            return r_canon(up).T
-        return quat_to_rot(self.q_RB)
+        """Σ_B → Σ_R."""
+        return self._R_RB[up].copy()
+
+
+_NO_MOUNT = RigidBodyMount()
 
 
 def motive_to_ned(
     p_P_M: object, q_MR: object, align: MotiveAlignment, mount: RigidBodyMount | None = None
 ) -> tuple[F64, F64]:
     """Pivot pose in Motive's frame → reference-point pose ``(p_I, q_IB)`` in NED."""
-    mount = mount or RigidBodyMount()
+    mount = mount or _NO_MOUNT
     p = _vec3(p_P_M, "p_P_M")
     R_MR = quat_to_rot(_quat(q_MR, "q_MR"))
-    R_IM = align.R_IM
-    R_IB = R_IM @ R_MR @ mount.R_RB(align.up)
+    R_IM = align._R_IM
+    R_IB = R_IM @ R_MR @ mount._R_RB[align.up]
     p_I = align.origin_I + R_IM @ p + R_IB @ mount.r_po_B
     return p_I, rot_to_quat(R_IB)
 
@@ -123,11 +133,11 @@ def ned_to_motive(
 ) -> tuple[F64, F64]:
     """Inverse of :func:`motive_to_ned`: reference-point pose in NED → pivot pose in Motive's frame
     ``(p_P_M, q_MR)`` (the emulator's view of the world)."""
-    mount = mount or RigidBodyMount()
+    mount = mount or _NO_MOUNT
     p = _vec3(p_I, "p_I")
     R_IB = quat_to_rot(_quat(q_IB, "q_IB"))
-    R_IM = align.R_IM
+    R_IM = align._R_IM
     p_P_I = p - R_IB @ mount.r_po_B
     p_P_M = R_IM.T @ (p_P_I - align.origin_I)
-    R_MR = R_IM.T @ R_IB @ mount.R_RB(align.up).T
+    R_MR = R_IM.T @ R_IB @ mount._R_RB[align.up].T
     return p_P_M, rot_to_quat(R_MR)
