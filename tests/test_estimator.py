@@ -63,14 +63,17 @@ def att_err(q, R):
 
 
 def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, ba=None,
-        bg=None, use_imu=True, seed=1, t_eval_from=3.0, imu_delay=0.0, fc_rates_hz=0.0):
+        bg=None, use_imu=True, seed=1, t_eval_from=3.0, imu_delay=0.0, fc_rates_hz=0.0,
+        delay_jitter=0.0):
     """Feed events in arrival order; return the estimator and per-sample errors at 'now'."""
     rng = np.random.default_rng(seed)
     est = VehicleEstimator()
     events = []
     if use_imu:
         events += [(k / imu_hz + imu_delay, 0, k / imu_hz) for k in range(int(duration * imu_hz))]
-    events += [(k / mocap_hz + delay, 1, k / mocap_hz) for k in range(int(duration * mocap_hz))]
+    jit = np.random.default_rng(seed + 100).uniform(0.0, delay_jitter, int(duration * mocap_hz))
+    events += [(k / mocap_hz + delay + jit[k], 1, k / mocap_hz)
+               for k in range(int(duration * mocap_hz))]
     if fc_rates_hz:  # the FC's ATTITUDE body rates, 8 ms old on arrival
         events += [(k / fc_rates_hz + 0.008, 2, k / fc_rates_hz)
                    for k in range(int(duration * fc_rates_hz))]
@@ -85,7 +88,8 @@ def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, b
         else:
             p, q = pose_at(t_cap, rng)
             res = est.update_pose(p, q, t_cap if compensate else t_arr)
-            assert res.accepted, res
+            # Only at start-up may a pose predate the first one fused (shuffled arrivals).
+            assert res.accepted or (res.reason is Reject.TOO_OLD and t_cap < 0.05), res
         if t_arr >= t_eval_from and est.initialised:
             s = est.state_at(t_arr)
             p_t, v_t, _, R_t, w_t = truth(t_arr)
@@ -156,6 +160,16 @@ def test_latency_compensation_beats_naive_fusion():
           f"naive p {rn[0]*1e3:.2f} mm att {math.degrees(rn[2]):.3f} deg")
     assert rc[0] < 2e-3 and rc[0] < 0.5 * rn[0]
     assert rc[2] < 0.5 * rn[2]
+
+
+def test_poses_arriving_out_of_order_are_fused_at_their_capture_time():
+    # Mocap latency 5-25 ms, uniformly random: at 120 Hz consecutive poses swap order often.
+    est, e = run(5.0, delay=0.005, delay_jitter=0.02)
+    rms = np.sqrt((e**2).mean(axis=0))
+    print(f"shuffled poses: p {rms[0]*1e3:.2f} mm att {math.degrees(rms[2]):.3f} deg")
+    n_rej = sum(est.rejections.values())
+    assert n_rej <= 3 and est.fused_poses == int(5.0 * 120) - 1 - n_rej
+    assert rms[0] < 2e-3 and rms[2] < math.radians(0.1)
 
 
 def test_imu_arriving_after_the_mocap_is_replayed():
