@@ -176,6 +176,12 @@ def test_rejections_invalid_tracking_stale_and_newest_wins() -> None:
             assert mocap.dropped == 6
             got = [(await mocap.next_pose()).frame_number for _ in range(4)]
             assert got == [16, 17, 18, 19]
+            # Motive restarted: frame numbers far behind are a new stream, not a replay
+            await put(_sample(5000))
+            await put(_sample(3))
+            assert mocap.counters["stream_restarts"] == 1
+            assert (await mocap.next_pose()).frame_number == 5000
+            assert (await mocap.next_pose()).frame_number == 3
         finally:
             await mocap.close()
             pub.undeclare()

@@ -12,7 +12,8 @@ Per sample, on the loop:
 
 1. decode strictly (bad length/magic/version/reserved bits, NaN/Inf, non-unit quaternion → counted
    in ``rejected[reason]`` and logged, rate-limited); a frame number not newer than the last one of
-   that body is rejected as ``"out_of_order"`` (duplicates, reordering);
+   that body is rejected as ``"out_of_order"`` (duplicates, reordering), unless it fell by more
+   than ``restart_gap_frames`` (Motive restarted: counted in ``counters["stream_restarts"]``);
 2. map the capture time: ``LatencyMapper.map(t_transmit, latency, t_arrival)`` (bridge.core.
    clock_sync) gives the mid-exposure instant on the NUC clock — the sample's ``stamp.t_local``;
    ``stamp.t_source`` is the mid-exposure time on the mocap clock;
@@ -91,6 +92,7 @@ class ZenohMocap(Mocap):
         origin_I: Sequence[float] = (0.0, 0.0, 0.0),
         queue_size: int = 32,
         stale_after_s: float = 0.05,
+        restart_gap_frames: int = 1000,
         clock: Clock | None = None,
         mapper: LatencyMapper | None = None,
         mapper_config: LatencyMapperConfig | None = None,
@@ -125,6 +127,7 @@ class ZenohMocap(Mocap):
         self._clock: Clock = clock or MonotonicClock()
         self._mapper = mapper or LatencyMapper(mapper_config)
         self.stale_after_s = stale_after_s
+        self.restart_gap_frames = restart_gap_frames
         self._queue_size = queue_size
         self._queue: asyncio.Queue[RigidBodyPose] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -218,8 +221,12 @@ class ZenohMocap(Mocap):
             return
         last = self._last_frame.get(name)
         if last is not None and s.frame_number <= last:
-            self._reject("out_of_order", name, f"frame {s.frame_number} after {last}")
-            return
+            if last - s.frame_number <= self.restart_gap_frames:
+                self._reject("out_of_order", name, f"frame {s.frame_number} after {last}")
+                return
+            # far behind: Motive (or the relay) restarted and numbers frames from scratch
+            self.counters["stream_restarts"] += 1
+            log.warning("mocap %s: frame number fell %d → %d: stream restarted", name, last, s.frame_number)
         self._last_frame[name] = s.frame_number
         try:
             t_local = self._mapper.map(s.t_transmit, s.latency, t_arrival)
