@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from bridge.core import hover_thrust as ht
+from bridge.core import position_control as pc
+from bridge.core import thrust_curve as tc
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
 
@@ -86,3 +88,28 @@ def test_rejects_bad_input():
             est.update(*args, airborne=True)
     with pytest.raises(InvalidInputError):
         est.reset(1.2)
+
+
+def test_closed_loop_with_thrust_curve_learns_the_true_hover_thrust():
+    """Vertical loop: the bridge's hover-scaled thrust curve starts at 0.5, the vehicle really hovers
+    at 0.42; the estimator (fed a_z and the commanded thrust) corrects the curve in flight."""
+    m, u_h_true, dt = 4.5, 0.42, 0.02
+    rng = np.random.default_rng(7)
+    curve = tc.HoverThrustCurve(m, 0.5)
+    est = ht.HoverThrustEstimator()
+    ctrl = pc.PositionController()
+    z, vz = 0.0, 0.0
+    for k in range(1500):  # 30 s at 50 Hz
+        p_d = np.array([0.0, 0.0, -0.3 * math.sin(0.4 * k * dt)])  # gentle altitude changes
+        out = ctrl.update(
+            pc.PositionControlInput(np.array([0, 0, z]), np.array([0, 0, vz]), np.eye(3),
+                                    np.zeros(3), p_d, 0.0, m), dt)
+        u = curve.to_normalized(out.F_d).thrust_norm
+        a_z = G0 - G0 * u / u_h_true  # truth (NED)
+        vz += a_z * dt
+        z += vz * dt
+        e = est.update(a_z + 0.3 * rng.standard_normal(), u, dt, airborne=True)
+        curve.hover_thrust = e.hover_thrust
+    assert est.estimate.hover_thrust == pytest.approx(u_h_true, abs=0.005)
+    # with the curve right, the velocity integrator no longer has to carry a thrust bias
+    assert abs(ctrl.integrator_I[2]) < 0.1

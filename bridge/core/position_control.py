@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -79,7 +80,7 @@ def com_acceleration_B(omega_B: Vec3, omega_dot_B: Vec3, r_oc_B: Vec3) -> Vec3:
     return cross3(omega_dot_B, r_oc_B) + cross3(omega_B, cross3(omega_B, r_oc_B))
 
 
-def desired_rotation(b_z: Vec3, psi_d: float, heading: str = "paper") -> Mat3:
+def desired_rotation(b_z: Vec3, psi_d: float, heading: Literal["paper", "euler"] = "paper") -> Mat3:
     """R_d = [b_x b_y b_z] from the unit thrust axis b_z (Σ_I, pointing down) and ψ_d [rad].
 
     ``heading="paper"``: eqs. (20)–(21), b_y ⊥ [cψ_d, sψ_d, 0] — the Z-Y-X yaw of R_d equals ψ_d
@@ -132,7 +133,7 @@ class PositionControlParams:
     omega_dot_compensation: bool = True  # include ω̇ × r_OC (False: eq. (18) as printed)
     omega_dot_cutoff_hz: float = 10.0  # low-pass on the ω̇ input [Hz]
     velocity_feedforward: bool = True  # add v_t in eq. (16)
-    heading: str = "paper"  # "paper" = eq. (20) as printed; "euler" = ZYX yaw exactly ψ_d
+    heading: Literal["paper", "euler"] = "paper"  # "paper" = eq. (20) as printed; "euler" = ZYX yaw exactly ψ_d
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tilt_max < math.pi / 2:
