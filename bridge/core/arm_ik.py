@@ -233,7 +233,7 @@ class ArmIk:
             dq, _, _ = _damped_solve(A, b, np.inf, lam)
             singular = True
 
-        dq, scale, sat = self._apply_limits(qa, J, V, dq, singular)
+        dq, scale, sat = self._apply_limits(qa, J, V, dq)
         res = float(np.linalg.norm(J @ dq - V))
         return IkResult(dq, singular, smin, f, scale, sat, res)
 
@@ -247,9 +247,7 @@ class ArmIk:
         dn = np.clip((q - arm.q_lower) / m, 0.0, 1.0)
         return -arm.dq_max * dn, arm.dq_max * up
 
-    def _apply_limits(
-        self, q: F64, J: F64, V: F64, dq: F64, singular: bool
-    ) -> tuple[F64, float, tuple[int, ...]]:
+    def _apply_limits(self, q: F64, J: F64, V: F64, dq: F64) -> tuple[F64, float, tuple[int, ...]]:
         arm = self.arm
         lb, ub = self.joint_rate_bounds(q)
         sat: list[int] = []
