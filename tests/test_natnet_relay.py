@@ -215,3 +215,31 @@ def test_cli_main_against_emulator() -> None:
         assert all(pl.decode(b).rigid_body_id == 1 for b in got)
 
     asyncio.run(main_())
+
+
+def test_relay_counts_lost_datagrams() -> None:
+    async def main_() -> None:
+        emu = _emu(natnet_loss_prob=0.3)
+        emu.start()
+        host, port = emu.natnet_address
+        relay = NatNetRelay(RelayConfig(server=host, command_port=port), publish=lambda k, b: None)
+        stop = asyncio.Event()
+        world = World(emu)
+        wtask = asyncio.create_task(world.run(1.5))
+        rtask = asyncio.create_task(relay.run(stop))
+        try:
+            await wtask
+            await asyncio.sleep(0.05)
+        finally:
+            stop.set()
+            await rtask
+            emu.close()
+        c = relay.counters
+        lost = emu.counters.natnet_datagrams_lost
+        total = c["frames"] + lost
+        assert 0.2 < lost / total < 0.4
+        # every lost datagram shows up as a gap in frame numbers (so do frames the world's loop
+        # skipped; a loss before the relay's first frame cannot)
+        assert lost - 2 <= c["frames_missed"] <= lost + emu.counters.frames_skipped
+
+    asyncio.run(main_())

@@ -35,7 +35,8 @@ What it emulates:
 * **Latency** (PARAMS.md): mid-exposure → transmit ≈ 8 / 5 / 4 ms at 120 / 240 / 360 Hz, plus a
   small non-negative jitter; the frame is emitted on the first step at or after its transmit time.
 * **Dropouts**: each body of each frame loses tracking with ``dropout_prob`` (params bit 0 cleared,
-  zero pose — as Motive streams an untracked rigid body).
+  zero pose — as Motive streams an untracked rigid body). Separately, each NatNet frame datagram
+  is lost with ``natnet_loss_prob`` (UDP on a busy network; Zenoh runs over TCP and loses nothing).
 * **NatNet unicast** (``natnet_port``): a UDP command socket on loopback that answers NAT_CONNECT
   (NAT_SERVERINFO), NAT_REQUEST_MODELDEF (NAT_MODELDEF: a marker set and a rigid body per body),
   NAT_REQUEST_FRAMEOFDATA (the newest frame), NAT_KEEPALIVE, NAT_DISCONNECT and string requests
@@ -91,6 +92,7 @@ class EmulatorCounters:
     frames_emitted: int = 0
     natnet_datagrams_sent: int = 0
     natnet_send_errors: int = 0
+    natnet_datagrams_lost: int = 0  # emulated UDP loss (natnet_loss_prob)
     natnet_bad_commands: int = 0
     natnet_connects: int = 0
     natnet_modeldef_requests: int = 0
@@ -118,6 +120,7 @@ class OptiTrackEmulator:
         latency_s: float | None = None,
         latency_jitter_s: float = 3e-4,
         dropout_prob: float = 0.0,
+        natnet_loss_prob: float = 0.0,
         seed: int = 0,
         clock_offset_s: float = 1234.5,
         clock_drift_ppm: float = 30.0,
@@ -135,8 +138,8 @@ class OptiTrackEmulator:
     ) -> None:
         if rate_hz <= 0 or not math.isfinite(rate_hz):
             raise ValueError("rate_hz must be positive")
-        if not 0.0 <= dropout_prob <= 1.0:
-            raise ValueError("dropout_prob must be in [0, 1]")
+        if not (0.0 <= dropout_prob <= 1.0 and 0.0 <= natnet_loss_prob <= 1.0):
+            raise ValueError("dropout_prob and natnet_loss_prob must be in [0, 1]")
         names = [b.name for b in bodies]
         ids = [b.streaming_id for b in bodies]
         if len(set(names)) != len(names) or len(set(ids)) != len(ids):
@@ -151,6 +154,7 @@ class OptiTrackEmulator:
         )
         self.latency_jitter_s = latency_jitter_s
         self.dropout_prob = dropout_prob
+        self.natnet_loss_prob = natnet_loss_prob
         self.clock_offset_s = clock_offset_s
         self.clock_drift = clock_drift_ppm * 1e-6
         self.clock_frequency = int(clock_frequency)
@@ -162,6 +166,7 @@ class OptiTrackEmulator:
         self.app_name = app_name
         self.counters = EmulatorCounters()
         self._rng = np.random.default_rng(seed)
+        self._loss_rng = np.random.default_rng([seed, 1])  # separate: loss leaves the noise alone
         self._zenoh = zenoh_session
         self._zenoh_owned = False
         self._zenoh_args = (zenoh_mode, tuple(zenoh_listen), tuple(zenoh_connect))
@@ -310,6 +315,9 @@ class OptiTrackEmulator:
             packet = nn.encode_frame(frame, self.natnet_version)
             self._last_packet = packet
             for addr in list(self._clients):
+                if self.natnet_loss_prob > 0 and self._loss_rng.random() < self.natnet_loss_prob:
+                    self.counters.natnet_datagrams_lost += 1
+                    continue
                 self._send(packet, addr)
         if self._publishers:
             freq = float(self.clock_frequency)
