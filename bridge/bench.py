@@ -19,6 +19,7 @@ import argparse
 import importlib
 import json
 import math
+import os
 import platform
 import sys
 import time
@@ -234,6 +235,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "cpu_share_one_core_p99": tot["p99_us"] / period_us,
         "cpu_share_process_time": (cpu / args.cycles) * 1e6 / period_us,
         "missing": missing,
+        # Wall-clock p99 on a loaded machine measures the scheduler; process time does not.
+        "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan,
         "python": platform.python_version(),
         "numpy": np.__version__,
         "machine": platform.machine(),
@@ -250,7 +253,7 @@ def _print_table(r: dict[str, Any]) -> None:
               f"{s['max_us']:>10.0f}")
     print(f"CPU share of one core at {r['rate_hz']:g} Hz: {100 * r['cpu_share_one_core']:.1f} % "
           f"(p99 cycle: {100 * r['cpu_share_one_core_p99']:.1f} %, process time: "
-          f"{100 * r['cpu_share_process_time']:.1f} %)")
+          f"{100 * r['cpu_share_process_time']:.1f} %; load average {r['loadavg_1min']:.2f})")
     if r["missing"]:
         print("not benchmarked (module not available): " + ", ".join(r["missing"]))
 
