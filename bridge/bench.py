@@ -236,7 +236,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "cpu_share_process_time": (cpu / args.cycles) * 1e6 / period_us,
         "missing": missing,
         # Wall-clock p99 on a loaded machine measures the scheduler; process time does not.
-        "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan,
+        "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else -1.0,
         "python": platform.python_version(),
         "numpy": np.__version__,
         "machine": platform.machine(),
