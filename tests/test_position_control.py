@@ -189,6 +189,10 @@ def test_seeded_integrator():
     assert out.F_d == pytest.approx(M * (G0 + 0.5))
     c.reset()
     assert c.update(_inp(), 0.01).F_d == pytest.approx(M * G0)
+    # a vehicle that really hovers at 0.44 while the thrust curve assumes 0.40 needs 10 % more
+    # force than m g in the curve's units: the seeded controller asks for exactly that
+    c.seed_hover(0.44, 0.40)
+    assert c.update(_inp(), 0.01).F_d == pytest.approx(1.1 * M * G0)
 
 
 def test_tilted_vehicle_still_commands_level_hover():

@@ -215,6 +215,16 @@ class PositionController:
         """
         self.integrator_I = np.clip(_vec3("integrator_I", integrator_I), -self._imax, self._imax)
 
+    def seed_hover(self, hover_thrust_true: float, hover_thrust_model: float) -> None:
+        """Seed the vertical I term from a hover-thrust estimate (e.g. the FC's or
+        :mod:`bridge.core.hover_thrust`) when the thrust curve still uses another value:
+        I_z = −g (T_h,true / T_h,model − 1); the horizontal terms are zeroed."""
+        t = _scalar("hover_thrust_true", hover_thrust_true)
+        mdl = _scalar("hover_thrust_model", hover_thrust_model)
+        if not (0.0 < t < 1.0 and 0.0 < mdl < 1.0):
+            raise InvalidInputError("hover thrusts must lie in (0, 1)")
+        self.seed_integrator(np.array([0.0, 0.0, -self.params.g * (t / mdl - 1.0)]))
+
     def update(self, inp: PositionControlInput, dt: float) -> PositionControlOutput:
         p = self.params
         dt = _scalar("dt", dt)
