@@ -279,7 +279,8 @@ def test_parameter_protocol(rig_client: Any) -> None:
     _run(rig, cl, 0.05)
     got = {m.param_id: m.param_value for m in cl.msgs["PARAM_VALUE"]}
     assert got["MC_ROLLRATE_P"] == pytest.approx(0.21)
-    assert rig.fc.rate_gains.p[0] == pytest.approx(0.21)
+    assert rig.fc.rate_gains[0][0] == pytest.approx(0.21)
+    assert rig.fc.inner.params.rate_p[0] == pytest.approx(0.21)
     assert rig.fc.p("COM_OBL_RC_ACT") == 4
     assert "NO_SUCH_PARAM" not in got
     assert got["MC_ROLL_P"] == pytest.approx(6.5)  # NaN rejected, value unchanged
@@ -504,6 +505,31 @@ def test_profiles_differ_under_static_com_offset() -> None:
     assert com_early < 0.2 * px4_early
     assert com_late < 0.002
     assert com_drift < 0.3 * px4_drift
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("profile", ["px4", "px4-com"])
+def test_attitude_setpoint_step_response(profile: str) -> None:
+    """SET_ATTITUDE_TARGET roll 10°, yaw 30° from hover: the inner loop tracks it."""
+    cl = Client()
+    rig = FcRig(client_port=cl.port, profile=profile)
+    try:
+        _run(rig, cl, 0.05)
+        thr = _enter_offboard_hover(rig, cl)
+        t0, trace = rig.t, []
+        while rig.t - t0 < 3.0:
+            _stream_attitude(cl, thr, (math.radians(10.0), 0.0, math.radians(30.0)))
+            _run(rig, cl, 0.02)
+            trace.append((rig.t - t0, *np.degrees(euler_zyx(rig.world.R))))
+        tr = np.array(trace)
+        after = lambda t: tr[tr[:, 0] >= t]  # noqa: E731
+        assert np.all(np.abs(after(0.6)[:, 1] - 10.0) < 1.0)  # roll settled
+        assert tr[:, 1].max() < 12.0
+        assert np.all(np.abs(after(2.0)[:, 3] - 30.0) < 3.0)  # yaw (weighted, slower)
+        assert tr[:, 3].max() < 30.0 * 1.25
+    finally:
+        rig.close()
+        cl.close()
 
 
 @pytest.mark.timeout(60)

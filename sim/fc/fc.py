@@ -13,20 +13,22 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
+from bridge.core.attitude_control import (
+    GeometricAttitudeController,
+    GeometricAttitudeParams,
+    Px4AttitudeController,
+    Px4AttitudeParams,
+    max_torque_B,
+)
 from bridge.core.frames import E3, euler_zyx, quat_to_rot
 from bridge.core.params import G0, HexParams
 from bridge.types import FlightMode, LandedState
 from drivers.vehicle import px4_modes
 from sim.fc.clock import DeviceClock
 from sim.fc.control import (
-    AttitudeGains,
     PosGains,
     PositionController,
-    RateGains,
-    RatePDCom,
-    RatePID,
     attitude_from_thrust,
-    attitude_rate_sp,
 )
 from sim.fc.estimator import AttitudeFilter, ImuModel, VisionPositionEstimator
 from sim.fc.link import Addr, UdpMavlink
@@ -113,6 +115,9 @@ def _default_params(p: HexParams) -> dict[str, tuple[float, int]]:
         "MC_YAWRATE_D": (0.0, _REAL),
         "MC_YR_INT_LIM": (0.3, _REAL),
         "MC_DTERM_CUTOFF": (30.0, _REAL),
+        "MC_ROLLRATE_MAX": (220.0, _REAL),
+        "MC_PITCHRATE_MAX": (220.0, _REAL),
+        "MC_YAWRATE_MAX": (200.0, _REAL),
         "MPC_XY_P": (0.95, _REAL),
         "MPC_Z_P": (1.0, _REAL),
         "MPC_XY_VEL_P_ACC": (1.8, _REAL),
@@ -177,6 +182,47 @@ class _Setpoint:
     yaw: float = math.nan
     yaw_rate: float = 0.0
     type_mask: int = 0
+
+
+COM_OFS_TIMEOUT_S = 1.0  # px4-com: a CoM offset older than this is dropped (ΔM → 0)
+
+
+def _t3(v: Any) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+class _RateSetpointMixin:
+    """Offboard body-rate setpoints bypass the attitude P; yaw-rate feed-forward is added in
+    Σ_B as PX4's mc_att_control does (world z seen in the body)."""
+
+    rate_override: F64 | None = None
+    yaw_ff: float = 0.0
+    _rmax: F64
+
+    def _shape(self, R_IB: F64, w_d: F64) -> F64:
+        if self.rate_override is not None:
+            w_d = np.clip(self.rate_override, -self._rmax, self._rmax)
+        elif self.yaw_ff != 0.0:
+            w_d = np.clip(w_d + R_IB.T @ E3 * self.yaw_ff, -self._rmax, self._rmax)
+        return np.asarray(w_d, dtype=float)
+
+
+class _Px4Inner(_RateSetpointMixin, Px4AttitudeController):
+    def __init__(self, params: Px4AttitudeParams | None = None) -> None:
+        super().__init__(params)
+        self._rmax = np.array(self.params.rate_max, dtype=float)
+
+    def rate_setpoint(self, R_IB: F64, R_d: F64) -> F64:
+        return self._shape(R_IB, super().rate_setpoint(R_IB, R_d))
+
+
+class _ComInner(_RateSetpointMixin, GeometricAttitudeController):
+    def __init__(self, params: GeometricAttitudeParams | None = None) -> None:
+        super().__init__(params)
+        self._rmax = np.array(self.params.rate_max, dtype=float)
+
+    def rate_setpoint(self, R_IB: F64, R_d: F64) -> F64:
+        return self._shape(R_IB, super().rate_setpoint(R_IB, R_d))
 
 
 class Battery:
@@ -254,12 +300,10 @@ class FlightController:
                 raise KeyError(f"unknown FC parameter {k}")
             self.params[k] = (float(v), self.params[k][1])
         self.mixer = HexMixer(self.hex, self.p("THR_MDL_FAC"))
-        scale = self.mixer.torque_scale()
-        self.att_gains = AttitudeGains()
-        self.rate_gains = RateGains()
+        # PX4 normalised torque → N m, as PX4's allocator normalises its effectiveness matrix.
+        self.torque_scale_B = max_torque_B(self.hex)
         self.pos = PositionController(PosGains())
-        self.rate_pid = RatePID(self.rate_gains, scale)
-        self.rate_pd = RatePDCom(self.rate_gains, scale)
+        self.inner: _Px4Inner | _ComInner = _ComInner()
         self._apply_params()
 
         # Sensors / estimate
@@ -338,19 +382,7 @@ class FlightController:
 
     def _apply_params(self) -> None:
         p = self.p
-        a = self.att_gains
-        a.roll_p, a.pitch_p, a.yaw_p, a.yaw_weight = (
-            p("MC_ROLL_P"),
-            p("MC_PITCH_P"),
-            p("MC_YAW_P"),
-            p("MC_YAW_WEIGHT"),
-        )
-        r = self.rate_gains
-        r.p = (p("MC_ROLLRATE_P"), p("MC_PITCHRATE_P"), p("MC_YAWRATE_P"))
-        r.i = (p("MC_ROLLRATE_I"), p("MC_PITCHRATE_I"), p("MC_YAWRATE_I"))
-        r.d = (p("MC_ROLLRATE_D"), p("MC_PITCHRATE_D"), p("MC_YAWRATE_D"))
-        r.i_lim = (p("MC_RR_INT_LIM"), p("MC_PR_INT_LIM"), p("MC_YR_INT_LIM"))
-        r.d_cutoff_hz = max(1.0, p("MC_DTERM_CUTOFF"))
+        self._build_inner()
         g = self.pos.g
         g.xy_p, g.z_p = p("MPC_XY_P"), p("MPC_Z_P")
         g.xy_vel_p, g.xy_vel_i, g.xy_vel_d = (
@@ -371,6 +403,61 @@ class FlightController:
             self.ekf.noaid_timeout_s = p("EKF2_NOAID_TOUT") * 1e-6
         if not p("MPC_USE_HTE") and hasattr(self, "hover_thr"):
             self.hover_thr = p("MPC_THR_HOVER")
+
+    def _build_inner(self) -> None:
+        """(Re)build the inner loop from the MC_* parameters (keeps the rate integrator)."""
+        p = self.p
+        att_p = (p("MC_ROLL_P"), p("MC_PITCH_P"), p("MC_YAW_P"))
+        rate_max = tuple(
+            math.radians(p(n)) for n in ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")
+        )
+        kp = np.array([p("MC_ROLLRATE_P"), p("MC_PITCHRATE_P"), p("MC_YAWRATE_P")])
+        ki = (p("MC_ROLLRATE_I"), p("MC_PITCHRATE_I"), p("MC_YAWRATE_I"))
+        kd = np.array([p("MC_ROLLRATE_D"), p("MC_PITCHRATE_D"), p("MC_YAWRATE_D")])
+        ilim = (p("MC_RR_INT_LIM"), p("MC_PR_INT_LIM"), p("MC_YR_INT_LIM"))
+        cutoff = max(1.0, p("MC_DTERM_CUTOFF"))
+        yw = p("MC_YAW_WEIGHT")
+        sc = self.torque_scale_B
+        old = getattr(self, "inner", None)
+        if self.profile == "px4":
+            px = _Px4Inner(
+                Px4AttitudeParams(
+                    att_p=att_p,
+                    yaw_weight=yw,
+                    rate_max=rate_max,  # type: ignore[arg-type]
+                    rate_p=_t3(kp),
+                    rate_i=ki,
+                    rate_d=_t3(kd),
+                    int_lim=ilim,
+                    d_cutoff_hz=cutoff,
+                    torque_scale_B=_t3(sc),
+                )
+            )
+            if isinstance(old, _Px4Inner):
+                px.integrator = old.integrator.copy()
+            inner: _Px4Inner | _ComInner = px
+        else:
+            # The paper's rate PD in N m: the same MC_*RATE_P/D, scaled like PX4's torque.
+            inner = _ComInner(
+                GeometricAttitudeParams(
+                    k_R=att_p,
+                    k_p_omega=_t3(kp * sc),
+                    k_d_omega=_t3(kd * sc),
+                    rate_max=rate_max,  # type: ignore[arg-type]
+                    yaw_weight=yw,
+                    d_cutoff_hz=cutoff,
+                    compensation=True,
+                )
+            )
+        self.inner = inner
+
+    @property
+    def rate_gains(self) -> tuple[tuple[float, float, float], ...]:
+        """(P, I, D) rate gains in use (normalised-torque units)."""
+        p = self.p
+        return tuple(
+            (p(f"MC_ROLLRATE_{k}"), p(f"MC_PITCHRATE_{k}"), p(f"MC_YAWRATE_{k}")) for k in "PID"
+        )
 
     # ---------------------------------------------------------------- time
     def fc_time(self, t_world: float | None = None) -> float:
@@ -677,8 +764,7 @@ class FlightController:
         self._t_armed = self.t_world
         self._t_landed_since = self.t_world
         self._was_in_air = False
-        self.rate_pid.reset()
-        self.rate_pd.reset()
+        self.inner.reset()
         self.pos.reset()
         if self.position_valid():
             self.home_I = self.ekf.p.copy()
@@ -1136,8 +1222,7 @@ class FlightController:
             self.u = np.zeros(self.hex.n_rotors)
             self.t_rotor = np.zeros(self.hex.n_rotors)
             self.thrust_cmd = 0.0
-            self.rate_pid.reset()
-            self.rate_pd.reset()
+            self.inner.reset()
             self.pos.reset()
             return
         if mode == FlightMode.OFFBOARD:
@@ -1227,24 +1312,18 @@ class FlightController:
 
         self.q_sp = q_sp
         self.thrust_cmd = float(thr)
-        if rate_direct is not None:
-            rate_sp = np.clip(
-                rate_direct,
-                -np.asarray(self.att_gains.max_rate),
-                np.asarray(self.att_gains.max_rate),
-            )
-        else:
-            rate_sp = attitude_rate_sp(q, q_sp, self.att_gains, yaw_ff)
-        self.rate_sp = rate_sp
         F_d = self.thrust_cmd * self.hex.n_rotors * self.hex.max_thrust_per_rotor_N
-        on_ground = self.landed == LandedState.ON_GROUND
-        if self.profile == "px4":
-            if on_ground:
-                self.rate_pid.integral[:] = 0.0  # PX4 resets the rate integrator when landed
-            M_B = self.rate_pid.update(rate_sp, self.gyro, dt, integrate=not on_ground)
+        if self.landed == LandedState.ON_GROUND:
+            self.inner.reset()  # PX4 resets the rate integrator while landed
+        self.inner.rate_override = rate_direct
+        self.inner.yaw_ff = yaw_ff
+        R = self.att.R
+        if self.profile == "px4-com" and fct - self.t_com_ofs < COM_OFS_TIMEOUT_S:
+            r_oc = self.r_oc_B
         else:
-            r_oc = self.r_oc_B if fct - self.t_com_ofs < 1.0 else np.zeros(3)
-            M_B = self.rate_pd.update(rate_sp, self.gyro, dt, r_oc, F_d)
+            r_oc = np.zeros(3)  # px4 ignores it; px4-com drops a stale offset
+        M_B = self.inner.update(R, quat_to_rot(q_sp), self.gyro, dt, r_oc, F_d)
+        self.rate_sp = self.inner.omega_d_B
         self.M_B = M_B
         self.t_rotor = self.mixer.allocation(M_B, F_d)
         self.u = thrust_to_command(self.t_rotor, self.mixer.fac)

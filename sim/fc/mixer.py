@@ -17,17 +17,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.core.params import HexParams
+from sim.fdm.rotors import RotorTable
 
 F64 = NDArray[np.float64]
 
 
 def thrust_to_command(t: F64, fac: float) -> F64:
-    """Invert t = f u² + (1 − f) u for u ∈ [0, 1] (t clipped to [0, 1])."""
+    """Invert t = f u² + (1 − f) u for u ∈ [0, 1] (t clipped to [0, 1]); the rationalised root
+    2t / (b + √(b² + 4ft)) stays exact as f → 0."""
     t = np.clip(t, 0.0, 1.0)
-    if fac < 1e-6:
-        return t
-    a, b = fac, 1.0 - fac
-    return np.asarray((-b + np.sqrt(b * b + 4.0 * a * t)) / (2.0 * a), dtype=float)
+    a, b = float(fac), 1.0 - float(fac)
+    den = b + np.sqrt(b * b + 4.0 * a * t)
+    return np.asarray(np.where(den > 0, 2.0 * t / np.where(den > 0, den, 1.0), 1.0), dtype=float)
 
 
 def command_to_thrust(u: F64, fac: float) -> F64:
@@ -42,8 +43,9 @@ class HexMixer:
     def __init__(self, params: HexParams, thr_mdl_fac: float | None = None) -> None:
         self.params = params
         self.fac = params.thrust_model_factor if thr_mdl_fac is None else float(thr_mdl_fac)
-        r = params.rotor_positions_B()
-        d = params.rotor_spin_dirs()
+        # The FDM's rotor table is the one place geometry and spin directions are defined.
+        rt = RotorTable.from_params(params)
+        r, d = rt.positions_B, rt.spin_dirs
         tmax = params.max_thrust_per_rotor_N
         # Effectiveness B: normalised rotor thrusts t (6,) → [Mx, My, Mz, F] (F = thrust magnitude).
         # r × (−T e₃) = T (−y, x, 0).
@@ -51,7 +53,7 @@ class HexMixer:
             [
                 -r[:, 1] * tmax,
                 r[:, 0] * tmax,
-                d * params.yaw_moment_per_thrust_m * tmax,
+                d * rt.k_yaw_m * tmax,
                 np.full(params.n_rotors, tmax),
             ]
         )
@@ -90,21 +92,6 @@ class HexMixer:
     def wrench(self, t: F64) -> F64:
         """[Mx, My, Mz, F] produced by normalised rotor thrusts t."""
         return np.asarray(self.B @ t, dtype=float)
-
-    def torque_scale(self) -> F64:
-        """Torque [N m] that PX4's normalised torque 1.0 stands for on each axis: half of the
-        rotor range used differentially about mid thrust (used to carry PX4's unitless rate
-        gains over to this airframe)."""
-        r = self.params.rotor_positions_B()
-        half = 0.5 * self.tmax
-        km = self.params.yaw_moment_per_thrust_m
-        return np.array(
-            [
-                half * float(np.abs(r[:, 1]).sum()),
-                half * float(np.abs(r[:, 0]).sum()),
-                half * km * self.n,
-            ]
-        )
 
 
 def hover_thrust(params: HexParams, mass_kg: float, g: float = 9.80665) -> float:
