@@ -272,6 +272,9 @@ def test_rejections_are_typed_and_counted():
     after = est.state_at(est.t_latest)
     for a, b in zip(before, after, strict=True):
         assert np.array_equal(a, b)  # nothing was touched
+        a += 1.0  # the caller owns what it got: the estimator's log must not change
+    for a, b in zip(after, est.state_at(est.t_latest), strict=True):
+        assert np.array_equal(a, b)
     with pytest.raises(SampleRejected):
         est.state_at(0.0)
     est.reset()

@@ -87,7 +87,7 @@ class SampleRejected(InvalidInputError):
 
 
 def _vec(x: ArrayLike, n: int) -> F64 | Reject:
-    a = np.asarray(x, dtype=float)
+    a = np.array(x, dtype=float)  # a copy: the caller may reuse its buffer
     if a.shape != (n,):
         return Reject.BAD_SHAPE
     if not np.all(np.isfinite(a)):
@@ -217,8 +217,9 @@ class _State:
     P: F64  # 15×15 (inertial) or 12×12 (CV)
 
     def copy(self) -> _State:
-        return _State(self.t, self.p.copy(), self.v.copy(), self.q.copy(), self.ba.copy(),
-                      self.bg.copy(), self.w.copy(), self.P.copy())
+        # Shallow on purpose: every step and update rebinds new arrays, none is changed in place
+        # (what leaves the estimator is copied), so the log's states can share them.
+        return _State(self.t, self.p, self.v, self.q, self.ba, self.bg, self.w, self.P)
 
     @property
     def inertial(self) -> bool:
@@ -475,7 +476,7 @@ class VehicleEstimator:
             w = (u[1] - s.bg) if u is not None else np.zeros(3)
         else:
             w = s.w.copy()
-        return VehicleState(s.p, s.v, s.q, w)
+        return VehicleState(s.p.copy(), s.v.copy(), s.q.copy(), np.array(w, dtype=float))
 
     def covariance(self) -> F64:
         """Error-state covariance after the newest event (15×15 inertial, 12×12 CV)."""
