@@ -14,6 +14,7 @@ import pytest
 from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel.backend import DynamixelArm
+from drivers.arm.dynamixel.limits import limit_rates
 from drivers.registry import lookup
 from sim.servos import ServoChain, ServoChainThread
 
@@ -46,6 +47,15 @@ async def drive(arm: DynamixelArm, dq: np.ndarray, seconds: float, rate: float =
         await asyncio.sleep(1.0 / rate)
         st = await arm.cycle(dq)
     return st
+
+
+def test_limit_rates() -> None:
+    lo, hi = np.full(7, -1.0), np.full(7, 1.0)
+    q = np.array([0.99, 0.99, -0.99, -0.99, 0.0, 1.2, 0.5])
+    dq_m = np.array([0.5, 0.5, -0.5, -0.5, 0.0, 0.0, 0.0])
+    cmd = np.array([0.5, -0.5, -0.5, 0.5, 3.0, 0.1, 0.1])
+    out = limit_rates(q, dq_m, cmd, lo, hi, 0.01)
+    assert list(out) == [0.0, -0.5, 0.0, 0.5, 3.0, 0.0, 0.1]
 
 
 def test_registered() -> None:
@@ -114,8 +124,8 @@ def test_directions_offsets_limits(runner: ServoChainThread) -> None:
         with runner.lock:
             servo_rates = runner.chain.joint_velocities()
         assert np.all(np.abs(servo_rates) < 1e-6)
-        assert np.all(st.q >= 0.05)
-        assert np.all(st.q <= 0.05 + 0.5 * 0.03)  # at most a cycle's overshoot
+        # stopped at the limit: short of it by at most a cycle's travel, past it by the lag
+        assert np.allclose(st.q, 0.05, atol=0.02)
         st = await drive(arm, np.full(7, -0.5), 0.1)  # away from the limit is allowed
         assert np.all(st.dq < 0)
 

@@ -28,6 +28,7 @@ from bridge.types import F64, ArmState, Stamp
 from drivers.arm.base import N_JOINTS, Arm
 from drivers.arm.can import protocol as mit
 from drivers.arm.dynamixel.control_table import GripperGeometry
+from drivers.arm.dynamixel.limits import limit_rates
 from drivers.registry import register
 
 DEFAULT_Q_LIMIT = math.pi - 0.1
@@ -209,8 +210,7 @@ class CanArm(Arm):
             dq = np.clip(dq_goal, -self.dq_max, self.dq_max)
             st = self.last_state
             if st is not None:
-                out = ((st.q >= self.q_max) & (dq > 0)) | ((st.q <= self.q_min) & (dq < 0))
-                dq = np.where(out, 0.0, dq)
+                dq = limit_rates(st.q, st.dq, dq, self.q_min, self.q_max, dt)
             dq_act = self.directions * dq
             if self.motor_ids[0] in self._fb:
                 p_meas = np.array([self._fb[i].p for i in self.motor_ids])

@@ -43,6 +43,7 @@ from bridge.types import F64, ArmState, Stamp
 from drivers.arm.base import N_JOINTS, Arm
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel import protocol as dxl
+from drivers.arm.dynamixel.limits import limit_rates
 from drivers.arm.dynamixel.protocol import DxlStatusError, Packet
 from drivers.arm.dynamixel.transport import CorruptReply, LinkCounters, SerialTransport
 from drivers.registry import register
@@ -273,9 +274,8 @@ class DynamixelArm(Arm):
         dq = np.clip(dq_goal, -self.dq_max, self.dq_max)
         st = self.last_state
         if st is not None:
-            # never drive further into a joint limit
-            out = ((st.q >= self.q_max) & (dq > 0)) | ((st.q <= self.q_min) & (dq < 0))
-            dq = np.where(out, 0.0, dq)
+            h = min(0.05, max(0.0, time.monotonic() - self._last_tx))
+            dq = limit_rates(st.q, st.dq, dq, self.q_min, self.q_max, h)
         raw = np.rint(self.directions * dq / ct.RAD_S_PER_VEL_COUNT).astype(np.int64)
         return [int(v) for v in np.clip(raw, -self._vel_limit_raw, self._vel_limit_raw)]
 
