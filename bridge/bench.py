@@ -154,6 +154,42 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         q_arm = np.zeros(7)
     mass = 3.0 + (arm.arm_mass_kg if arm is not None else 1.5)
 
+    # One trial call per stage: a stage whose API moved under us is reported, not benchmarked.
+    errors: dict[str, str] = {}
+    xv0, xt0 = est.state_at(sc.t[0]), tgt.state_at(sc.t[0])
+    R0 = fr.quat_to_rot(xv0.q_IB)
+
+    def probe(name: str, fn: Callable[[], object]) -> bool:
+        try:
+            fn()
+            return True
+        except (TypeError, AttributeError, ValueError, KeyError, IndexError) as e:
+            errors[name] = f"{type(e).__name__}: {e}"
+            return False
+
+    if pathgen is not None:
+        pg = pathgen
+        if not probe("pathgen", lambda: pg(xv0, xt0, R0)):
+            pathgen = None
+    if outer is not None and pc_mod is not None:
+        oc, pcm = outer, pc_mod
+        if probe("outer_loop", lambda: oc.update(pcm.PositionControlInput(
+                p_b_I=xv0.p_I, v_b_I=xv0.v_I, R_IB=R0, omega_B=xv0.omega_B,
+                p_bd_I=xt0.p_I + np.array([0.0, 0.0, -0.6]), psi_d=0.0, m=mass), sc.dt)):
+            oc.reset()
+        else:
+            outer = None
+    if inner is not None:
+        ic = inner
+        if probe("inner_loop", lambda: ic.update(R0, R0, xv0.omega_B, sc.dt, np.zeros(3), 40.0)):
+            ic.reset()
+        else:
+            inner = None
+    if arm is not None and ik is not None:
+        am, ikm = arm, ik
+        if not probe("arm", lambda: (am.com_offset(q_arm), ikm.solve(q_arm, np.zeros(6)))):
+            arm = ik = None
+
     ns = {k: np.zeros(args.cycles, dtype=np.int64) for k in STAGES}
     total = np.zeros(args.cycles, dtype=np.int64)
     clock = time.perf_counter_ns
@@ -229,12 +265,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "imu_per_cycle": args.imu_per_cycle,
         "mocap_delay_ms": args.mocap_delay_ms,
         "inner": args.inner,
-        "stages": {k: stats(ns[k]) for k in STAGES if k not in missing},
+        "stages": {k: stats(ns[k]) for k in STAGES if k not in missing and k not in errors},
         "total": tot,
         "cpu_share_one_core": tot["mean_us"] / period_us,
         "cpu_share_one_core_p99": tot["p99_us"] / period_us,
         "cpu_share_process_time": (cpu / args.cycles) * 1e6 / period_us,
         "missing": missing,
+        "errors": errors,  # stage → why its trial call failed (API mismatch)
         # Wall-clock p99 on a loaded machine measures the scheduler; process time does not.
         "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else -1.0,
         "python": platform.python_version(),
@@ -256,6 +293,8 @@ def _print_table(r: dict[str, Any]) -> None:
           f"{100 * r['cpu_share_process_time']:.1f} %; load average {r['loadavg_1min']:.2f})")
     if r["missing"]:
         print("not benchmarked (module not available): " + ", ".join(r["missing"]))
+    for name, why in r["errors"].items():
+        print(f"not benchmarked ({name}: trial call failed): {why}")
 
 
 def main(argv: list[str] | None = None) -> int:

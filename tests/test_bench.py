@@ -16,12 +16,12 @@ def test_bench_json_keys(capsys, extra):
     out = capsys.readouterr().out
     r = json.loads(out)
     for k in ("cycles", "rate_hz", "stages", "total", "cpu_share_one_core",
-              "cpu_share_one_core_p99", "cpu_share_process_time", "missing"):
+              "cpu_share_one_core_p99", "cpu_share_process_time", "missing", "errors"):
         assert k in r
     assert r["cycles"] == 30
     for k in ("median_us", "p99_us", "mean_us", "max_us"):
         assert r["total"][k] > 0
-    assert set(r["stages"]) | set(r["missing"]) == set(bench.STAGES)
+    assert set(r["stages"]) | set(r["missing"]) | set(r["errors"]) == set(bench.STAGES)
     assert "estimator" in r["stages"] and "target_estimator" in r["stages"]
 
 
