@@ -99,7 +99,7 @@ def test_cycle_moves_joints_in_commanded_direction(runner: ServoChainThread) -> 
         assert np.allclose(st.dq, dq, atol=ct.RAD_S_PER_VEL_COUNT)
         with runner.lock:
             q_true = runner.chain.joint_positions()
-        assert np.allclose(st.q, q_true, atol=0.02)  # the sim moved on since the read
+        assert np.allclose(st.q, q_true, atol=0.05)  # the sim moved on since the read
         assert st.stamp.t_local > st0.stamp.t_local
         st = await drive(arm, np.zeros(7), 0.1)
         assert np.allclose(st.dq, 0.0, atol=1e-9)

@@ -55,7 +55,7 @@ class CanArm(Arm):
                  q_max: Sequence[float] | float | None = None,
                  dq_max: float = 3.0, kp: float = 20.0, kd: float = 1.0,
                  max_lead_rad: float = 0.2, gripper: GripperGeometry | None = None,
-                 gripper_kp: float = 5.0, gripper_kd: float = 0.2,
+                 gripper_kp: float = 5.0, gripper_kd: float = 0.05,
                  gripper_torque_limit_Nm: float = 0.6, torque_constant_Nm_per_A: float = 1.0,
                  timeout_s: float = 0.02, retries: int = 1, clock: Clock | None = None) -> None:
         super().__init__()
