@@ -290,6 +290,11 @@ def test_gripper_closes_and_stalls_on_the_object(host: Host) -> None:
     assert abs(chain.gripper_current_A()) == pytest.approx(200 * 2.69e-3)
     raw_c, raw_v, _ = ct.decode_state_block(host.read(8, 126, 10))
     assert abs(raw_c) == 200 and raw_v == 0
+    # declared while the fingers already passed its width (within a step): back on its surface
+    chain.set_obstacle_width(0.075)
+    assert chain.gripper_opening_m() == pytest.approx(0.075)
+    run(chain, 0.2)
+    assert chain.gripper_opening_m() == pytest.approx(0.075)
     # object gone: it closes
     chain.set_obstacle_width(None)
     run(chain, 1.0)

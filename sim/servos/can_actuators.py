@@ -69,8 +69,7 @@ class MitActuator:
         p = self.p + v * dt
         if p < self.angle_min or p > self.angle_max:
             p, v = min(self.angle_max, max(self.angle_min, p)), 0.0
-        if self.stop_angle is not None and (p - self.stop_angle) * self.stop_sign > 0.0 \
-                and (self.p - self.stop_angle) * self.stop_sign <= 1e-9:
+        if self.stop_angle is not None and (p - self.stop_angle) * self.stop_sign > 0.0:
             p, v = self.stop_angle, 0.0
         self.a = (v - self.v) / dt if dt > 0 else 0.0
         self.p, self.v = p, v
@@ -174,9 +173,12 @@ class CanActuatorSet:
         self.joints[index].v = float(dq)
 
     def set_obstacle_width(self, width_m: float | None) -> None:
-        if self.gripper is not None:
-            self.gripper.stop_angle = (None if width_m is None
-                                       else self.gripper_geometry.angle_rad(width_m))
+        g = self.gripper
+        if g is None:
+            return
+        g.stop_angle = None if width_m is None else self.gripper_geometry.angle_rad(width_m)
+        if g.stop_angle is not None and (g.p - g.stop_angle) * g.stop_sign > 0.0:
+            g.p, g.v = g.stop_angle, 0.0  # the object is between the fingers: they rest on it
 
 
 class CanActuatorThread:

@@ -357,8 +357,14 @@ class ServoChain:
         s.rate = float(dq)
 
     def set_obstacle_width(self, width_m: float | None) -> None:
-        self.gripper.stop_angle = (None if width_m is None
-                                   else self.gripper_geometry.angle_rad(width_m))
+        """The object of width ``width_m`` [m] is between the fingers (None: it is gone). If the
+        fingers are already closer than that (they moved within the last step), they are put
+        back on the object's surface."""
+        g = self.gripper
+        g.stop_angle = None if width_m is None else self.gripper_geometry.angle_rad(width_m)
+        if g.stop_angle is not None and (g.angle - g.stop_angle) * g.stop_sign > 0.0:
+            g.angle = g.stop_angle
+            g.rate = 0.0
 
     def inject_hardware_error(self, index: int, bits: int) -> None:
         """Raise Hardware Error Status bits on servo ``index`` (0..7); torque drops."""

@@ -240,8 +240,7 @@ class SimServo:
             new_angle = min(self.angle_max, max(self.angle_min, new_angle))
             new_rate = 0.0
             self.stalled = True
-        if self.stop_angle is not None and (new_angle - self.stop_angle) * self.stop_sign > 0.0 \
-                and (self.angle - self.stop_angle) * self.stop_sign <= 1e-9:
+        if self.stop_angle is not None and (new_angle - self.stop_angle) * self.stop_sign > 0.0:
             new_angle = self.stop_angle
             new_rate = 0.0
             self.stalled = True
