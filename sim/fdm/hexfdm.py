@@ -136,11 +136,18 @@ def _R_NE(lat: float, lon: float) -> F64:
     return np.array([[-sf * cl, -sf * sl, cf], [-sl, cl, 0.0], [-cf * cl, -cf * sl, -sf]])
 
 
+def _cross(a: F64, b: F64) -> F64:
+    """3-vector cross product (np.cross costs ~10 µs of argument handling per call)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def _finite(name: str, x: Any, shape: tuple[int, ...]) -> F64:
     a = np.asarray(x, dtype=float)
     if a.shape != shape:
         raise InvalidInputError(f"{name}: expected shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise InvalidInputError(f"{name}: NaN/Inf rejected: {a!r}")
     return a
 
@@ -246,6 +253,8 @@ class HexFDM:
         self._recoil_tau_B = np.zeros(3)
         self._applied: tuple[F64, F64] | None = None  # (f_I, at_B)
         self._r_oc_B = np.zeros(3)
+        self._ext_last: tuple[float, ...] = (0.0,) * 6
+        self._pm_last: list[tuple[float, ...] | None] = [None] * aircraft_xml.N_POINT_MASSES
         self._m_total = self.params.mass_kg
         self._steps = 0
         a_up = 1.0 - math.exp(-self.dt / self.params.motor_tau_up_s)
@@ -378,7 +387,7 @@ class HexFDM:
 
     def _apply_ext(self) -> None:
         f_B = np.zeros(3)
-        tau_O = self._recoil_tau_B - np.cross(self._r_oc_B, self._recoil_f_B)
+        tau_O = self._recoil_tau_B - _cross(self._r_oc_B, self._recoil_f_B)
         if self._applied is not None or self.wind is not None:
             R = self._R_IB()
             f_I = np.zeros(3)
@@ -389,10 +398,14 @@ class HexFDM:
             if self._applied is not None:
                 fa_B = R.T @ self._applied[0]
                 f_B += fa_B
-                tau_O = tau_O + np.cross(self._applied[1], fa_B)
+                tau_O = tau_O + _cross(self._applied[1], fa_B)
+        key = (*f_B.tolist(), *tau_O.tolist())
+        if key == self._ext_last:
+            return  # unchanged: skip six property writes
+        self._ext_last = key
         for i in range(3):
-            self._n_ext[i].set_double_value(f_B[i] / LBF)
-            self._n_ext_m[i].set_double_value(tau_O[i] / (LBF * FT))
+            self._n_ext[i].set_double_value(key[i] / LBF)
+            self._n_ext_m[i].set_double_value(key[3 + i] / (LBF * FT))
 
     def set_point_masses(self, masses: Sequence[tuple[float, VecLike]]) -> None:
         """Arm link point masses: (mass [kg], CoM position [m] in Σ_B), at most ``N_ARM_SLOTS``."""
@@ -401,16 +414,19 @@ class HexFDM:
                 f"at most {aircraft_xml.N_ARM_SLOTS} arm point masses, got {len(masses)}"
             )
         ms = []
-        for i, (m, p) in enumerate(masses):
-            if not (math.isfinite(m) and m >= 0.0):
-                raise InvalidInputError(f"point mass {i}: bad mass {m!r}")
-            ms.append((float(m), _finite(f"point mass {i} position", p, (3,))))
+        for m, p in masses:
+            pa = np.asarray(p, dtype=float)
+            ms.append((float(m), pa))
+        flat = np.array([[m, *pa] for m, pa in ms]) if ms else np.zeros((0, 4))
+        if flat.shape[1:] != (4,) or not np.isfinite(flat).all() or (flat[:, 0] < 0).any():
+            raise InvalidInputError(f"point masses must be finite (m >= 0, p_B (3,)): {masses!r}")
         self._masses = ms
+        mount = np.asarray(self.params.arm_mount_B, dtype=float)
         for i in range(aircraft_xml.N_ARM_SLOTS):
             if i < len(ms):
                 self._write_pm(i, *ms[i])
             else:
-                self._write_pm(i, 0.0, np.asarray(self.params.arm_mount_B, dtype=float))
+                self._write_pm(i, 0.0, mount)
         self._update_com()
 
     def set_recoil_wrench(self, f_B: VecLike, tau_B: VecLike) -> None:
@@ -459,10 +475,15 @@ class HexFDM:
         self._applied = None
 
     def _write_pm(self, i: int, m: float, p_B: F64) -> None:
+        key = (m, float(p_B[0]), float(p_B[1]), float(p_B[2]))
+        if self._pm_last[i] == key:
+            return  # unchanged: skip four property writes
+        self._pm_last[i] = key
         self._n_pm_w[i].set_double_value(m / KG_PER_LB)
-        s = aircraft_xml.body_to_structural_m(p_B)
-        for k in range(3):
-            self._n_pm_xyz[i][k].set_double_value(s[k] / IN)
+        # Σ_B (FRD) → structural (X aft, Y right, Z up), inches
+        self._n_pm_xyz[i][0].set_double_value(-key[1] / IN)
+        self._n_pm_xyz[i][1].set_double_value(key[2] / IN)
+        self._n_pm_xyz[i][2].set_double_value(-key[3] / IN)
 
     def _update_com(self) -> None:
         m_tot = self.params.mass_kg
@@ -507,7 +528,7 @@ class HexFDM:
             * FT
         )
         w = np.array([n[9].get_double_value(), n[10].get_double_value(), n[11].get_double_value()])
-        return v_c - R @ np.cross(w, self._r_oc_B)
+        return v_c - R @ _cross(w, self._r_oc_B)
 
     def com_I(self) -> F64:
         """System CoM (JSBSim's CG) [m, NED]."""
@@ -527,11 +548,11 @@ class HexFDM:
         m = v[18] * SLUG
         a_c = np.array(v[12:15]) * LBF / m  # specific force at the CG (no weight in 'total')
         # Rigid-body transfer CG → O (r_CO = −r_OC).
-        a_o = a_c - np.cross(wd, r) - np.cross(w, np.cross(w, r))
+        a_o = a_c - _cross(wd, r) - _cross(w, _cross(w, r))
         return TruthState(
             t=self.t,
             p_I=p_c - R @ r,
-            v_I=v_c - R @ np.cross(w, r),
+            v_I=v_c - R @ _cross(w, r),
             q_IB=rot_to_quat(R),
             omega_B=w,
             acc_B=a_o,

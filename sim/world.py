@@ -1,0 +1,568 @@
+"""The SITL world: one clock, one loop, every simulated device (``aerograsp world``).
+
+Per physics step (``dt`` = 1 ms of sim time), in this order::
+
+    servos   (servo_rate_hz)  poll the pty, integrate the servo models; arm q, q̇, q̈ → FDM point
+                              masses and recoil; gripper capture / release; joint load torques
+    FC       (fc_rate_hz)     poll MAVLink, step the FC on the FDM truth → motor commands
+    FDM      (1/dt)           JSBSim step with the motor commands (+ pull-out force, wind)
+    target   (1/dt)           carrier path, or carried by the gripper once grasped
+    mocap    (1/dt)           the OptiTrack emulator samples at its own rate and latency
+    clock                     sim time published on Zenoh; real-time pacing or lockstep wait
+
+Parts that are disabled in the config or whose package is missing are left out (``parts`` says
+which ran); the world still runs with the rest.
+
+Grasp: while the gripper closes, the world checks with the true joint angles (arm FK) and the true
+FDM pose whether the cylinder is inside the closing gap (:meth:`sim.target.GroundTarget.
+gripper_encloses` at the current opening) and, when the fingers reach its diameter, still within
+``CENTERING_SLACK_M`` of the gap's middle (the fingers centre it). Then the fingers stall on it, the cylinder joins
+the FDM as a payload point mass riding with Σ_E, and the holder resists the pull-out
+(:class:`sim.target.PullOutModel`, along z_T, plus a saturated lateral spring) until it is free.
+Opening the gripper wider than the cylinder releases it (it stays where it was let go).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.core.frames import quat_to_rot, rot_to_quat
+from bridge.core.params import HexParams
+from sim.clock import SimClock
+from sim.fdm import HexFDM, TruthState, WindModel
+from sim.scenario import SCENARIOS, ClockConfig, WorldConfig, scenario_path
+
+F64 = NDArray[np.float64]
+
+# How far off the gap's middle the closing fingers still pull the cylinder in [m, on the opening].
+CENTERING_SLACK_M = 0.02
+
+
+class World:
+    """In-process world: ``World(config).start()``, then :meth:`step` / :meth:`run_for`, then
+    :meth:`stop`. Not thread-safe: one thread drives it."""
+
+    def __init__(self, config: WorldConfig | None = None) -> None:
+        self.config = config or WorldConfig()
+        self.config.validate()
+        self.parts: dict[str, bool] = {}
+        self.missing: dict[str, str] = {}  # part → why it is left out
+        self.session: Any = None
+        self.fdm: HexFDM | None = None
+        self.fc: Any = None
+        self.chain: Any = None
+        self.arm: Any = None
+        self.emu: Any = None
+        self.target: Any = None
+        self.clock: SimClock | None = None
+        self.u = np.zeros(6)
+        self.truth: TruthState | None = None
+        # grasp state
+        self.captured = False
+        self.pulled_out = False
+        self.released = False
+        self.capture_t: float | None = None
+        self._r_T_E: F64 | None = None  # cylinder centre in Σ_E at capture
+        self._R_ET: F64 | None = None  # Σ_T → Σ_E at capture
+        self._holder_p_I: F64 | None = None
+        self._s_prev = 0.0
+        self._opening_prev = math.inf
+        self._inside = False
+        self._pull_out = dataclasses.replace(self.config.pull_out)  # it keeps state
+        self._started = False
+        self._k = 0
+        c = self.config
+        self._every_fc = max(1, round(1.0 / (c.fc_rate_hz * c.dt)))
+        self._every_servo = max(1, round(1.0 / (c.servo_rate_hz * c.dt)))
+        self._every_arm = max(1, round(1.0 / (c.arm_rate_hz * c.dt)))
+        self._v_full = c.hex.battery_cells * 4.2
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> World:
+        if self._started:
+            return self
+        c = self.config
+        if c.with_zenoh:
+            from drivers.zenoh_session import open_session
+
+            self.session = open_session(
+                "peer", listen=list(c.zenoh_listen), connect=list(c.zenoh_connect)
+            )
+        self.parts["zenoh"] = self.session is not None
+        self.clock = SimClock(
+            dt=c.dt,
+            mode="lockstep" if c.clock.lockstep else "realtime",
+            rate=c.clock.rate,
+            session=self.session,
+            publish_period_s=c.clock.publish_period_s,
+            lead_s=c.clock.lead_s,
+            wait_for_follower=c.clock.wait_for_follower,
+            ack_timeout_s=c.clock.ack_timeout_s,
+        )
+        if c.with_arm:
+            try:
+                from bridge.core.arm_model import ArmModel
+
+                self.arm = ArmModel.load(hex_params=c.hex)
+            except ImportError as e:
+                self.missing["arm"] = f"bridge.core.arm_model not importable: {e}"
+        self.parts["arm"] = self.arm is not None
+        self.fdm = HexFDM(
+            params=c.hex,
+            dt=c.dt,
+            seed=c.seed,
+            p0_I=c.p0_I,
+            yaw0_rad=c.yaw0_rad,
+            arm=self.arm,
+            wind=WindModel(c.wind, seed=c.seed + 101) if c.wind is not None else None,
+        )
+        self._start_servos()
+        self._start_fc()
+        self._start_target()
+        self._start_mocap()
+        if self.arm is not None:
+            q = self._arm_q()
+            self.fdm.set_arm(q, np.zeros_like(q), np.zeros_like(q))
+        self.truth = self.fdm.state()
+        self._started = True
+        return self
+
+    def _arm_q(self) -> F64:
+        if self.chain is not None:
+            return np.asarray(self.chain.joint_positions(), dtype=float)
+        from bridge.core.arm_model import Q_STOW
+
+        return np.asarray(Q_STOW, dtype=float).copy()
+
+    def _start_servos(self) -> None:
+        c = self.config
+        if not c.with_servos:
+            return
+        try:
+            from sim.servos import ServoChain
+        except ImportError as e:
+            self.missing["servos"] = f"sim.servos not importable: {e}"
+            return
+        kw: dict[str, Any] = {}
+        if self.arm is not None:
+            from bridge.core.arm_model import Q_STOW
+
+            kw = {"q_min": self.arm.q_lower, "q_max": self.arm.q_upper, "initial_q": Q_STOW}
+        self.chain = ServoChain(**kw)
+        self.parts["servos"] = True
+
+    def _start_fc(self) -> None:
+        c = self.config
+        if not c.with_fc:
+            return
+        try:
+            from sim.fc import DeviceClock as FcClock
+            from sim.fc import FlightController
+        except ImportError as e:
+            self.missing["fc"] = f"sim.fc not importable: {e}"
+            return
+        assert self.fdm is not None
+        self.fc = FlightController(
+            profile=c.profile,
+            params=c.hex,
+            mav_port=c.mav_port,
+            peer=c.mav_peer,
+            clock=FcClock(c.fc_clock.offset_s, c.fc_clock.drift_ppm),
+            seed=c.seed,
+            bind_host=c.mav_host,
+            g=self.fdm.gravity_mps2,
+        )
+        self.parts["fc"] = True
+
+    def _start_target(self) -> None:
+        c = self.config
+        if not c.with_target:
+            return
+        try:
+            from sim.target import GroundTarget
+        except ImportError as e:
+            self.missing["target"] = f"sim.target not importable: {e}"
+            return
+        path = c.target_path or scenario_path(c.scenario, c.seed, c.target_speed_mps)
+        self.target = GroundTarget(path, params=c.target)
+        self.parts["target"] = True
+
+    def _start_mocap(self) -> None:
+        c = self.config
+        if not c.with_mocap:
+            return
+        try:
+            from drivers.mocap.frames import RigidBodyMount
+            from sim.mocap import EmulatedBody, OptiTrackEmulator
+        except ImportError as e:
+            self.missing["mocap"] = f"sim.mocap not importable: {e}"
+            return
+        bodies = [EmulatedBody("hex", 1, RigidBodyMount(r_po_B=np.array(c.vehicle_pivot_B)))]
+        if self.target is not None:
+            bodies.append(EmulatedBody("target", 2))
+        self.emu = OptiTrackEmulator(
+            bodies,
+            rate_hz=c.mocap_rate_hz,
+            seed=c.seed + 7,
+            clock_offset_s=c.mocap_clock.offset_s,
+            clock_drift_ppm=c.mocap_clock.drift_ppm,
+            natnet_port=c.natnet_port,
+            zenoh_session=self.session,
+        )
+        self.emu.start()
+        self.parts["mocap"] = True
+
+    def stop(self) -> None:
+        for obj, meth in (
+            (self.emu, "close"),
+            (self.fc, "close"),
+            (self.chain, "close"),
+            (self.clock, "close"),
+            (self.fdm, "close"),
+        ):
+            if obj is not None:
+                try:
+                    getattr(obj, meth)()
+                except Exception as e:  # keep closing the rest
+                    print(f"world: closing {type(obj).__name__} failed: {e}", file=sys.stderr)
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception as e:
+                print(f"world: closing the Zenoh session failed: {e}", file=sys.stderr)
+            self.session = None
+        self._started = False
+
+    def __enter__(self) -> World:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ endpoints
+    def endpoints(self) -> dict[str, Any]:
+        """Where the world's devices can be reached (all loopback)."""
+        from drivers.simclock import ACK_KEY, CLOCK_KEY
+
+        c = self.config
+        ep: dict[str, Any] = {
+            "mavlink": None,
+            "arm_pty": self.chain.port if self.chain is not None else None,
+            "natnet": None,
+            "zenoh_listen": list(c.zenoh_listen) if self.session is not None else [],
+            "zenoh_connect": list(c.zenoh_connect) if self.session is not None else [],
+            "clock_key": CLOCK_KEY if self.session is not None else None,
+            "clock_ack_key": ACK_KEY if self.session is not None else None,
+            "mocap_keys": [],
+            "lockstep": c.clock.lockstep,
+            "profile": c.profile,
+            "scenario": c.scenario,
+            "seed": c.seed,
+            "parts": {k: v for k, v in self.parts.items() if v},
+            "missing": dict(self.missing),
+        }
+        if self.fc is not None:
+            ep["mavlink"] = {
+                "fc_udp": f"{c.mav_host}:{self.fc.port}",
+                "sends_to": f"{c.mav_peer[0]}:{c.mav_peer[1]}" if c.mav_peer else None,
+                "bridge_url": f"udpin:{c.mav_peer[0]}:{c.mav_peer[1]}" if c.mav_peer else None,
+            }
+        if self.emu is not None:
+            if c.natnet_port is not None:
+                host, port = self.emu.natnet_address
+                ep["natnet"] = f"{host}:{port}"
+            if self.session is not None:
+                from drivers.mocap.payload import key_for
+
+                ep["mocap_keys"] = [key_for(b.name) for b in self.emu.bodies]
+        return ep
+
+    # ------------------------------------------------------------------ the loop
+    @property
+    def t(self) -> float:
+        assert self.clock is not None
+        return self.clock.t
+
+    def step(self) -> None:
+        """One physics step of ``dt`` (and whatever runs at this step)."""
+        if not self._started:
+            raise RuntimeError("World.start() first")
+        fdm, clock = self.fdm, self.clock
+        assert fdm is not None and clock is not None
+        c = self.config
+        t = clock.t
+        k = self._k
+        truth = self.truth if self.truth is not None else fdm.state()
+        if self.chain is not None and k % self._every_servo == 0:
+            self.chain.poll_io()
+            self.chain.step(t + self._every_servo * c.dt, self._every_servo * c.dt)
+        if self.chain is not None and k % self._every_arm == 0:
+            self._arm_tick(truth)
+        if self.fc is not None and k % self._every_fc == 0:
+            self.fc.poll_io()
+            self.u = np.asarray(self.fc.step(t, truth), dtype=float)
+            v = float(self.fc.battery.voltage_V)
+            fdm.battery_factor = min(1.0, max(0.5, v / self._v_full))  # sag (estimate: ∝ V)
+        if self.captured and not self.pulled_out:
+            self._apply_holder(truth)
+        fdm.step(self.u)
+        self.truth = truth = fdm.state()
+        t1 = t + c.dt
+        if self.target is not None:
+            self.target.step(t1, c.dt)
+            if self.captured and not self.released:
+                self._carry_target(truth)
+        if self.emu is not None:
+            poses: dict[str, tuple[Any, Any]] = {"hex": (truth.p_I, truth.q_IB)}
+            if self.target is not None:
+                poses["target"] = self.target.pose()
+            self.emu.step(t1, poses)
+        self._k += 1
+        clock.tick()
+
+    def run_for(self, seconds: float) -> None:
+        n = round(seconds / self.config.dt)
+        for _ in range(n):
+            self.step()
+
+    # ------------------------------------------------------------------ arm and grasp
+    def _arm_tick(self, truth: TruthState) -> None:
+        ch = self.chain
+        if self.arm is None or self.fdm is None:
+            return
+        q = np.asarray(ch.joint_positions(), dtype=float)
+        dq = np.asarray(ch.joint_velocities(), dtype=float)
+        ddq = np.asarray(ch.joint_accelerations(), dtype=float)
+        self.fdm.set_arm(q, dq, ddq)
+        g_B = quat_to_rot(truth.q_IB).T @ np.array([0.0, 0.0, self.fdm.gravity_mps2])
+        # Load torques for the servo current model: gravity + the arm's own inertia, in Σ_B
+        # (the hex's acceleration is left out: small at hover).
+        ch.set_load_torques(self.arm.joint_torques(q, dq, ddq, g_B))
+        self._grasp_logic(q, truth)
+
+    def _ee_I(self, q: F64, truth: TruthState) -> tuple[F64, F64, F64, F64]:
+        p_E_B, R_BE = self.arm.fk(q)
+        R_IB = quat_to_rot(truth.q_IB)
+        return truth.p_I + R_IB @ p_E_B, R_IB @ R_BE, p_E_B, R_BE
+
+    def _grasp_logic(self, q: F64, truth: TruthState) -> None:
+        if self.target is None or self.fdm is None:
+            return
+        opening = float(self.chain.gripper_opening_m())
+        d = self.config.target.diameter_m
+        if not self.captured:
+            closing = opening < self._opening_prev - 1e-6
+            if closing:
+                p_ee_I, R_IE, p_E_B, R_BE = self._ee_I(q, truth)
+                if opening > d and self.target.gripper_encloses(p_ee_I, R_IE, opening):
+                    self._inside = True  # the cylinder is in the closing gap
+                if self._inside and opening <= d + 0.002:
+                    # The closing fingers centre the cylinder (as the real under-actuated
+                    # gripper does): it must still be within a centimetre of the gap's middle.
+                    if self.target.gripper_encloses(p_ee_I, R_IE, d + CENTERING_SLACK_M):
+                        self._capture(p_ee_I, R_IE, p_E_B, R_BE)
+                    self._inside = False
+            elif opening > self._opening_prev + 1e-6:
+                self._inside = False
+        elif not self.released and opening > d + 0.01:
+            self._release()
+        self._opening_prev = opening
+        if self.captured and not self.released:
+            assert self._r_T_E is not None
+            p_E_B, R_BE = self.arm.fk(q)
+            self.fdm.attach_payload(self.config.target.mass_kg, p_E_B + R_BE @ self._r_T_E)
+
+    def _capture(self, p_ee_I: F64, R_IE: F64, p_E_B: F64, R_BE: F64) -> None:
+        assert self.fdm is not None and self.clock is not None
+        p_T, q_IT = self.target.pose()
+        self._r_T_E = R_IE.T @ (p_T - p_ee_I)
+        self._R_ET = R_IE.T @ quat_to_rot(q_IT)
+        self._holder_p_I = np.asarray(p_T, dtype=float).copy()
+        self.chain.set_obstacle_width(self.config.target.diameter_m)
+        self.fdm.attach_payload(self.config.target.mass_kg, p_E_B + R_BE @ self._r_T_E)
+        self.captured = True
+        self.capture_t = self.clock.t
+        self._s_prev = 0.0
+
+    def _release(self) -> None:
+        assert self.fdm is not None
+        self.released = True
+        self.chain.set_obstacle_width(None)
+        self.fdm.detach_payload()
+        self.fdm.clear_applied_force()
+
+    def _gripped_pose_I(self, truth: TruthState) -> tuple[F64, F64]:
+        assert self._r_T_E is not None and self._R_ET is not None
+        q = self._arm_q()
+        p_ee_I, R_IE, _, _ = self._ee_I(q, truth)
+        return p_ee_I + R_IE @ self._r_T_E, R_IE @ self._R_ET
+
+    def _carry_target(self, truth: TruthState) -> None:
+        p_T, R_IT = self._gripped_pose_I(truth)
+        self.target.hold(p_T, rot_to_quat(R_IT))
+
+    def _apply_holder(self, truth: TruthState) -> None:
+        """While the cylinder is still in its holder on the carrier: pull-out resistance along
+        z_T (+D), the holder carrying its weight while pushed in, and a saturated side spring."""
+        assert self.fdm is not None and self._r_T_E is not None
+        c = self.config
+        # The holder moves with the carrier (its path keeps running underneath).
+        self.target.held = None
+        p_h, _ = self.target.pose()
+        p_T, _ = self._gripped_pose_I(truth)
+        s = float(p_h[2] - p_T[2])  # upward displacement out of the holder [m]
+        s_dot = (s - self._s_prev) / c.dt
+        self._s_prev = s
+        f_I = self._pull_out.force_I(s, s_dot)
+        if self._pull_out.released:
+            self.pulled_out = True
+            self.fdm.clear_applied_force()
+            return
+        if s < 0.0:  # pushed down into the holder: it carries the weight and resists
+            # (−D is up; s < 0 here, so the spring term is upward too)
+            w = c.target.mass_kg * self.fdm.gravity_mps2
+            f_I = f_I + np.array([0.0, 0.0, -w + c.pull_out.stiffness_N_per_m * s])
+        lat = (p_h - p_T)[:2] * c.holder_lateral_N_per_m
+        n = float(np.linalg.norm(lat))
+        if n > c.holder_lateral_max_N:
+            lat *= c.holder_lateral_max_N / n
+        f_I[:2] += lat
+        p_E_B, R_BE = self.arm.fk(self._arm_q())
+        self.fdm.apply_force_I(f_I, p_E_B + R_BE @ self._r_T_E)
+
+
+# ---------------------------------------------------------------------- CLI
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(
+        prog="aerograsp world",
+        description="Start the SITL world (FDM, flight controller, servo chain, mocap, target) "
+        "and print its endpoints; runs until Ctrl-C or --duration.",
+    )
+    ap.add_argument("--lockstep", action="store_true", help="run as fast as the bridge acks")
+    ap.add_argument("--rate", type=float, default=1.0, help="real-time factor (default 1)")
+    ap.add_argument("--profile", choices=("px4", "px4-com"), default="px4")
+    ap.add_argument("--scenario", choices=SCENARIOS, default="circle")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")
+    ap.add_argument("--mav-port", type=int, default=14580, help="FC's UDP port (0 = any)")
+    ap.add_argument("--mav-peer", default="127.0.0.1:14540", help="where the FC sends")
+    ap.add_argument("--zenoh-listen", action="append", default=None, help="tcp/127.0.0.1:7447")
+    ap.add_argument("--zenoh-connect", action="append", default=None)
+    ap.add_argument("--natnet-port", type=int, default=0, help="NatNet command port (0 = any)")
+    ap.add_argument("--no-natnet", action="store_true")
+    ap.add_argument("--mocap-rate", type=float, default=240.0)
+    ap.add_argument("--duration", type=float, default=math.inf, help="sim seconds")
+    ap.add_argument(
+        "--no-wait-for-bridge",
+        action="store_true",
+        help="lockstep: start without waiting for the first clock ack",
+    )
+    for part in ("fc", "servos", "mocap", "target", "arm"):
+        ap.add_argument(f"--no-{part}", action="store_true", help=f"leave the {part} out")
+    return ap.parse_args(list(argv) if argv is not None else None)
+
+
+def config_from_args(a: argparse.Namespace) -> WorldConfig:
+    host, _, port = a.mav_peer.rpartition(":")
+    return WorldConfig(
+        seed=a.seed,
+        profile=a.profile,
+        scenario=a.scenario,
+        target_speed_mps=a.target_speed,
+        clock=ClockConfig(
+            lockstep=a.lockstep, rate=a.rate, wait_for_follower=not a.no_wait_for_bridge
+        ),
+        hex=HexParams(),
+        with_fc=not a.no_fc,
+        with_servos=not a.no_servos,
+        with_mocap=not a.no_mocap,
+        with_target=not a.no_target,
+        with_arm=not a.no_arm,
+        mav_port=a.mav_port,
+        mav_peer=(host or "127.0.0.1", int(port)),
+        mocap_rate_hz=a.mocap_rate,
+        natnet_port=None if a.no_natnet else a.natnet_port,
+        zenoh_listen=tuple(a.zenoh_listen) if a.zenoh_listen else ("tcp/127.0.0.1:7447",),
+        zenoh_connect=tuple(a.zenoh_connect or ()),
+    )
+
+
+def describe(ep: dict[str, Any]) -> str:
+    lines = ["aerograsp SITL world"]
+    if ep["mavlink"]:
+        m = ep["mavlink"]
+        lines.append(
+            f"  MAVLink 2 (UDP): FC at {m['fc_udp']}, sending to {m['sends_to']} "
+            f"(bridge vehicle url: {m['bridge_url']})"
+        )
+    if ep["arm_pty"]:
+        lines.append(f"  Dynamixel chain (Protocol 2.0, IDs 1-7 + gripper 8): {ep['arm_pty']}")
+    if ep["natnet"]:
+        lines.append(f"  NatNet command port (unicast): {ep['natnet']}")
+    if ep["zenoh_listen"] or ep["zenoh_connect"]:
+        lines.append(
+            f"  Zenoh peer listening on {', '.join(ep['zenoh_listen']) or '-'}"
+            + (f", connecting to {', '.join(ep['zenoh_connect'])}" if ep["zenoh_connect"] else "")
+        )
+        lines.append(
+            f"    sim clock: {ep['clock_key']} (8-byte LE float64 s), acks on {ep['clock_ack_key']}"
+        )
+        for key in ep["mocap_keys"]:
+            lines.append(f"    mocap: {key}")
+    lines.append(
+        f"  clock: {'lockstep' if ep['lockstep'] else 'real time'}; FC profile "
+        f"{ep['profile']}; scenario {ep['scenario']}; seed {ep['seed']}"
+    )
+    for part, why in ep["missing"].items():
+        lines.append(f"  left out: {part} ({why})")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    a = _parse(argv)
+    try:
+        world = World(config_from_args(a))
+        world.start()
+    except Exception as e:
+        print(f"aerograsp world: cannot start: {e}", file=sys.stderr)
+        return 2
+    stop = False
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        nonlocal stop
+        stop = True
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        ep = world.endpoints()
+        print(describe(ep))
+        print(json.dumps(ep, sort_keys=True), flush=True)
+        w0 = time.monotonic()
+        while not stop and world.t < a.duration:
+            world.step()
+        wall = time.monotonic() - w0
+        print(
+            f"world: stopped at t = {world.t:.3f} s (real-time factor "
+            f"{world.t / wall if wall > 0 else math.inf:.2f})",
+            flush=True,
+        )
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        world.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
