@@ -15,7 +15,9 @@ import math
 import os
 import socket
 import struct
+import threading
 import time
+from collections import deque
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -335,15 +337,18 @@ async def stream_setpoints(veh: Any, duration: float, rate: float = 100.0, thrus
 
 
 class Target:
-    """A flight controller to test against: the fake or the SITL FC."""
+    """A flight controller to test against: the fake PX4 on UDP."""
 
     name = "fake"
+    heartbeat_timeout_s = 1.0  # the fake beats at 10 Hz
+    failsafe_reason = "test-induced"
+    timesync_tolerance_s = 2e-3
 
     def __init__(self) -> None:
         self.fake: FakeAutopilot | None = None
 
     async def start(self, vehicle_port: int) -> None:
-        self.fake = FakeAutopilot()
+        self.fake = FakeAutopilot(fc_offset=777.0, fc_drift=60e-6)
         await self.fake.start_udp(("127.0.0.1", vehicle_port))
 
     async def stop(self) -> None:
@@ -358,13 +363,9 @@ class Target:
         assert self.fake is not None
         self.fake.silent = False
 
-    def setpoints_received(self) -> list[Any]:
+    def received(self, name: str, since: float = -math.inf) -> list[Any]:
         assert self.fake is not None
-        return [m for _, m in self.fake.received.get("SET_ATTITUDE_TARGET", [])]
-
-    def com_offsets_received(self) -> list[Any]:
-        assert self.fake is not None
-        return [m for _, m in self.fake.received.get("DEBUG_VECT", [])]
+        return [m for t, m in self.fake.received.get(name, []) if t >= since]
 
     def force_failsafe(self) -> None:
         assert self.fake is not None
@@ -374,19 +375,114 @@ class Target:
         assert self.fake is not None
         return self.fake.fc_time(t_local)
 
+    def fc_to_local(self, t_fc: float) -> float:
+        assert self.fake is not None
+        return self.fake.fc_to_local(t_fc)
+
+    def clock_pairs(self, since: float) -> list[tuple[float, float]]:
+        """(NUC time, FC time) truth pairs observed since ``since``."""
+        t = time.monotonic()
+        return [(x, self.fc_time(x)) for x in np.linspace(since, t, 50)]
+
+
+class SimTarget(Target):
+    """The SITL flight controller (``sim.fc``) with its stand-in airframe, paced to the wall clock
+    in a thread, its clock offset and drift known (``DeviceClock``)."""
+
+    name = "sim"
+    heartbeat_timeout_s = 2.5  # PX4 beats at 1 Hz; the rig thread shares 2 cores with the test
+    failsafe_reason = "RC override"
+    # The FC answers at its 250 Hz tick (≤ 4 ms quantisation) and the paced rig lags the wall
+    # clock by a varying few ms when the 2 cores are busy: its clock is not smooth against ours.
+    timesync_tolerance_s = 5e-3
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rig: Any = None
+        self._stop: threading.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._rx: list[tuple[float, Any]] = []
+        self._pairs: deque[tuple[float, float]] = deque(maxlen=20000)
+        self.t0 = 0.0
+
+    async def start(self, vehicle_port: int) -> None:
+        from sim.fc.clock import DeviceClock
+        from sim.fc.rig import FcRig
+
+        self.rig = FcRig(client_port=vehicle_port, clock=DeviceClock(offset_s=1234.5,
+                                                                     drift_ppm=40.0))
+        self.rig.fc._listeners.append(self._record)  # test-side tap on what the FC parsed
+        self._run()
+
+    def _record(self, msg: Any) -> None:  # rig thread, inside poll_io of the current tick
+        t = time.monotonic()
+        self._rx.append((t, msg))
+        # The FC's clock only exists at its ticks, and the paced loop lags the wall clock by a
+        # varying amount: keep (wall, FC) pairs taken right here as the truth to compare with.
+        self._pairs.append((t, float(self.rig.fc.fc_time())))
+
+    def _run(self) -> None:
+        self._stop = threading.Event()
+        self.t0 = time.monotonic() - self.rig.t  # run_realtime keeps t_world = now − t0
+        self._thread = threading.Thread(target=self.rig.run_realtime, args=(600.0, self._stop),
+                                        daemon=True)
+        self._thread.start()
+
+    def _halt(self) -> None:
+        if self._stop is not None and self._thread is not None:
+            self._stop.set()
+            self._thread.join(5.0)
+            self._thread = None
+
+    async def stop(self) -> None:
+        self._halt()
+        if self.rig is not None:
+            self.rig.close()
+
+    def go_silent(self) -> None:
+        self._halt()  # the FC stops: no heartbeat, no streams
+
+    def resume(self) -> None:
+        self._run()
+
+    def received(self, name: str, since: float = -math.inf) -> list[Any]:
+        return [m for t, m in list(self._rx) if t >= since and m.get_type() == name]
+
+    def force_failsafe(self) -> None:
+        self.rig.fc.rc_override(True)  # the pilot takes over: PX4 leaves OFFBOARD
+
+    def clock_pairs(self, since: float) -> list[tuple[float, float]]:
+        return [(t, f) for t, f in list(self._pairs) if t >= since]
+
+    def fc_time(self, t_local: float) -> float:
+        t, f = min(list(self._pairs), key=lambda pr: abs(pr[0] - t_local))
+        return f + (t_local - t)
+
+    def fc_to_local(self, t_fc: float) -> float:
+        t, f = min(list(self._pairs), key=lambda pr: abs(pr[1] - t_fc))
+        return t + (t_fc - f)
+
 
 TARGETS: dict[str, Callable[[], Target]] = {"fake": Target}
+try:
+    import sim.fc.rig  # noqa: F401
+
+    TARGETS["sim"] = SimTarget
+except ImportError:  # the SITL FC is optional for this suite
+    pass
 
 
-def make_vehicle(backend: str, port: int) -> Any:
+def make_vehicle(backend: str, port: int, heartbeat_timeout_s: float = 1.0) -> Any:
     if backend == "pymavlink":
         from drivers.vehicle.pymavlink_backend import PymavlinkVehicle
 
-        return PymavlinkVehicle(url=f"udpin:127.0.0.1:{port}", heartbeat_timeout_s=1.0)
+        return PymavlinkVehicle(url=f"udpin:127.0.0.1:{port}",
+                                heartbeat_timeout_s=heartbeat_timeout_s)
     if backend == "mavsdk":
         from drivers.vehicle.mavsdk_backend import MavsdkVehicle
 
-        return MavsdkVehicle(url=f"udpin://127.0.0.1:{port}", heartbeat_timeout_s=1.0)
+        return MavsdkVehicle(url=f"udpin://127.0.0.1:{port}",
+                             heartbeat_timeout_s=heartbeat_timeout_s)
     raise ValueError(backend)
 
 
@@ -404,7 +500,7 @@ if os.environ.get("AEROGRASP_SKIP_MAVSDK") != "1":
 async def session(backend: str, target_name: str) -> AsyncIterator[tuple[Any, Target]]:
     port = free_udp_port()
     target = TARGETS[target_name]()
-    veh = make_vehicle(backend, port)
+    veh = make_vehicle(backend, port, target.heartbeat_timeout_s)
     # The vehicle listens first (udpin), then the FC starts sending to it.
     connect = asyncio.create_task(veh.connect(timeout=8.0))
     await asyncio.sleep(0.05)
@@ -426,30 +522,52 @@ params = pytest.mark.parametrize(
 
 
 @params
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(30)
 @run_async
 async def test_connect_and_telemetry(backend: str, target: str) -> None:
-    async with session(backend, target) as (veh, _tgt):
+    async with session(backend, target) as (veh, tgt):
         ev = await wait_event(veh, VehicleEventKind.LINK_UP, 3.0)
         assert ev.kind is VehicleEventKind.LINK_UP
         await wait_until(lambda: veh.telemetry.attitude is not None
-                         and veh.telemetry.local_position is not None, 5.0, "telemetry")
-        await asyncio.sleep(0.5)  # let the clock offset converge
+                         and veh.telemetry.local_position is not None
+                         and veh.telemetry.imu is not None, 5.0, "telemetry")
+        await asyncio.sleep(1.0)  # let the clock offset converge
         now = time.monotonic()
         st = veh.telemetry.status
         assert st is not None and st.armed is False
         att = veh.telemetry.attitude
         assert np.isclose(np.linalg.norm(att.q_IB), 1.0)
-        # stamped in the past, not far in the past, not in the future
-        for s in (att.stamp, veh.telemetry.local_position.stamp):
+        for s in (att.stamp, veh.telemetry.local_position.stamp, veh.telemetry.imu.stamp):
+            # measured in the past, recently, on the FC clock mapped onto ours
             assert now - 0.5 < s.t_local <= now + 1e-6
-            assert math.isfinite(s.t_source)
+            assert s.t_local == pytest.approx(tgt.fc_to_local(s.t_source),
+                                              abs=2 * tgt.timesync_tolerance_s)
         lp = veh.telemetry.local_position
         assert lp.p_I.shape == (3,) and np.all(np.isfinite(lp.p_I))
 
 
 @params
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(30)
+@run_async
+async def test_timesync_offset_error(backend: str, target: str) -> None:
+    async with session(backend, target) as (veh, tgt):
+        await asyncio.sleep(2.0)
+        t0 = time.monotonic()
+        await asyncio.sleep(1.0)
+        errs = [veh.fc_time(t) - f for t, f in tgt.clock_pairs(t0)]
+        assert len(errs) >= 20
+        e = np.abs(np.asarray(errs))
+        pairs = np.asarray(tgt.clock_pairs(t0))
+        jitter = float(np.std(pairs[:, 1] - pairs[:, 0]))  # the truth's own wobble vs the wall
+        print(f"\n[{backend}/{target}] TIMESYNC offset error vs the FC's known clock: "
+              f"mean {np.mean(errs) * 1e6:+.0f} us, median |err| {np.median(e) * 1e6:.0f} us, "
+              f"max {e.max() * 1e6:.0f} us (FC clock vs wall jitter {jitter * 1e6:.0f} us)")
+        # no worse than the FC clock's own wobble against the wall (the paced sim lags under load)
+        assert float(np.median(e)) < tgt.timesync_tolerance_s + 3.0 * jitter
+
+
+@params
+@pytest.mark.timeout(30)
 @run_async
 async def test_arm_and_offboard_needs_setpoints(backend: str, target: str) -> None:
     async with session(backend, target) as (veh, _tgt):
@@ -457,76 +575,81 @@ async def test_arm_and_offboard_needs_setpoints(backend: str, target: str) -> No
         await wait_until(lambda: veh.telemetry.status.armed, 3.0, "armed")
         with pytest.raises(CommandRejected):
             await veh.set_mode(FlightMode.OFFBOARD)
-        stream = asyncio.create_task(stream_setpoints(veh, 3.0))
+        stream = asyncio.create_task(stream_setpoints(veh, 4.0, thrust_N=10.0))
         await asyncio.sleep(0.3)
         await veh.set_mode(FlightMode.OFFBOARD)
-        await wait_until(lambda: veh.telemetry.status.mode is FlightMode.OFFBOARD, 3.0, "offboard")
+        assert veh.telemetry.status.mode is FlightMode.OFFBOARD
         stream.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await stream
+        await veh.disarm(force=True)
 
 
 @params
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(30)
 @run_async
 async def test_attitude_setpoints_and_com_offset_reach_fc(backend: str, target: str) -> None:
     async with session(backend, target) as (veh, tgt):
         q = np.array([math.cos(0.2), 0.0, math.sin(0.2), 0.0])  # 0.4 rad pitch
-        for _ in range(20):
+        t0 = time.monotonic()
+        t_end = t0 + 1.0
+        while time.monotonic() < t_end:
             veh.send_attitude_target(q, 40.0)
             veh.send_com_offset(np.array([0.01, -0.02, 0.05]))
             await asyncio.sleep(0.01)
-        await asyncio.sleep(0.2)
-        sps = tgt.setpoints_received()
-        assert len(sps) >= 5
+        await asyncio.sleep(0.1)
+        sps = tgt.received("SET_ATTITUDE_TARGET", since=t0)
+        print(f"\n[{backend}/{target}] setpoints at the FC: {len(sps)} in 1 s (100 Hz offered)")
+        assert len(sps) >= 50
         last = sps[-1]
         assert np.allclose(list(last.q), q, atol=1e-4)
-        assert last.type_mask & 0b11 == 0b11  # roll/pitch rates masked
-        assert 0.0 < last.thrust < 1.0
-        coms = [m for m in tgt.com_offsets_received() if m.name.rstrip("\0") == "COM_OFS"]
+        assert last.type_mask & 0b111 == 0b111  # roll/pitch (and, not given, yaw) rates masked
+        assert last.thrust == pytest.approx(veh.thrust_map(40.0), abs=1e-6)
+        coms = [m for m in tgt.received("DEBUG_VECT", since=t0)
+                if str(m.name).rstrip("\0") == "COM_OFS"]
         assert coms, "no DEBUG_VECT COM_OFS"
         c = coms[-1]
         assert (c.x, c.y, c.z) == pytest.approx((0.01, -0.02, 0.05), abs=1e-6)
 
 
 @params
-@pytest.mark.timeout(25)
+@pytest.mark.timeout(30)
 @run_async
 async def test_mode_change_detection(backend: str, target: str) -> None:
     async with session(backend, target) as (veh, tgt):
         await veh.arm()
-        stream = asyncio.create_task(stream_setpoints(veh, 6.0))
+        stream = asyncio.create_task(stream_setpoints(veh, 8.0, thrust_N=10.0))
         await asyncio.sleep(0.3)
         await veh.set_mode(FlightMode.OFFBOARD)
-        await wait_until(lambda: veh.telemetry.status.mode is FlightMode.OFFBOARD, 3.0, "offboard")
         while not veh._events.empty():
             veh._events.get_nowait()
         tgt.force_failsafe()
-        ev = await wait_event(veh, VehicleEventKind.LEFT_OFFBOARD, 3.0)
-        assert "test-induced" in ev.detail
+        ev = await wait_event(veh, VehicleEventKind.LEFT_OFFBOARD, 4.0)
+        assert tgt.failsafe_reason in ev.detail
+        assert veh.telemetry.status.mode is not FlightMode.OFFBOARD
         stream.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await stream
 
 
 @params
-@pytest.mark.timeout(20)
+@pytest.mark.timeout(30)
 @run_async
 async def test_link_loss_and_recovery(backend: str, target: str) -> None:
     async with session(backend, target) as (veh, tgt):
         await wait_event(veh, VehicleEventKind.LINK_UP, 3.0)
         tgt.go_silent()
         t0 = time.monotonic()
-        await wait_event(veh, VehicleEventKind.LINK_LOST, 6.0)
+        await wait_event(veh, VehicleEventKind.LINK_LOST, tgt.heartbeat_timeout_s + 3.0)
         assert time.monotonic() - t0 >= 0.5
         tgt.resume()
         await wait_event(veh, VehicleEventKind.LINK_UP, 5.0)
 
 
-@params
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.timeout(15)
 @run_async
-async def test_connect_times_out_without_fc(backend: str, target: str) -> None:
+async def test_connect_times_out_without_fc(backend: str) -> None:
     veh = make_vehicle(backend, free_udp_port())
     with pytest.raises(DeviceTimeout):
         await veh.connect(timeout=0.5)

@@ -8,8 +8,8 @@ Three pieces, each usable alone:
   ``write``. It counts everything (sent, received, bad CRC, bad signature, sequence gaps).
 * Pure parsers ``*_from_msg`` from decoded messages (anything with the MAVLink field names as
   attributes) to the typed samples of :mod:`bridge.types`.
-* :class:`RttTimesync` — a small TIMESYNC offset/drift estimator used until/unless
-  ``bridge.core.clock_sync.TimesyncEstimator`` is available.
+* :class:`RttTimesync` — a small least-squares TIMESYNC offset/drift fit, an alternative to the
+  default ``bridge.core.clock_sync.TimesyncEstimator`` (pass ``timesync=RttTimesync()``).
 
 URL formats (``parse_url``):
 ``udpin:HOST:PORT`` (listen; replies go to the last sender), ``udpout:HOST:PORT`` (send first),

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from bridge.clock import Clock, MonotonicClock
+from bridge.core.clock_sync import TimesyncEstimator
 from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, LinkError
 from bridge.types import (
     F64,
@@ -136,6 +137,7 @@ class MavsdkVehicle(Vehicle):
         message_rates_hz: dict[str, float] | None = None,
         signing_key: bytes | str | None = None,
         route_logs: bool = True,
+        timesync: Any = None,
     ) -> None:
         super().__init__()
         if not 1.0 <= setpoint_rate_hz <= 1000.0:
@@ -166,7 +168,7 @@ class MavsdkVehicle(Vehicle):
         self.offboard_via = offboard_via
         self.message_rates_hz = (dict(DEFAULT_MESSAGE_RATES_HZ) if message_rates_hz is None
                                  else dict(message_rates_hz))
-        self.timesync = ml.RttTimesync()
+        self.timesync = timesync if timesync is not None else TimesyncEstimator()
         self.counters = VehicleCounters()
         self.target_system = 1
         self.target_component = 1

@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from bridge.clock import Clock, MonotonicClock
+from bridge.core.clock_sync import TimesyncEstimator
 from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, LinkError
 from bridge.types import (
     F64,
@@ -178,7 +179,7 @@ class PymavlinkVehicle(Vehicle):
         self.mode_confirm_timeout_s = mode_confirm_timeout_s
         self.message_rates_hz = (dict(DEFAULT_MESSAGE_RATES_HZ) if message_rates_hz is None
                                  else dict(message_rates_hz))
-        self.timesync = timesync if timesync is not None else ml.RttTimesync()
+        self.timesync = timesync if timesync is not None else TimesyncEstimator()
         self.counters = VehicleCounters()
 
         self._vision_throttle = ml.Throttle(1.0 / vision_rate_hz, self.clock.now)
