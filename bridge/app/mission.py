@@ -46,6 +46,8 @@ class Phase(enum.Enum):
     BLIND_DESCENT = "blind_descent"
     HOLD = "hold"
     FC_CONTROL = "fc_control"
+    # the paper's experiment A (hover while the arm swings), instead of TRACK…STOW
+    EXPERIMENT = "experiment"
 
 
 SAFE_PHASES = frozenset(
@@ -86,6 +88,7 @@ class ArmIntent(enum.Enum):
     REACH = "reach"  # servo the end effector onto the target (eqs. 26–28)
     HOLD = "hold"  # zero joint rates
     LIMP = "limp"  # nothing sent (arm faulted)
+    SWING = "swing"  # experiment A: shoulder roll π/4, shoulder pitch swinging (Fig. 6)
 
 
 class Command(enum.Enum):
@@ -149,6 +152,9 @@ class MissionParams:
     arming_timeout_s: float = 10.0
     preflight_timeout_s: float = 30.0
     min_battery_fraction: float = 0.3
+    # experiment A (hover-swing): after take-off, hold and swing the arm for this long, then land
+    experiment_s: float = 0.0  # 0 = the grasp mission
+    needs_target: bool = True  # preflight requires the target's pose
 
 
 @dataclass
@@ -229,7 +235,7 @@ class Mission:
                 for name, ok in (
                     ("fc link", o.fc_link_ok),
                     ("mocap", o.mocap_ok),
-                    ("target", o.target_ok),
+                    ("target", o.target_ok or not prm.needs_target),
                     ("arm", o.arm_ok),
                     ("yaw agreement", o.yaw_agrees),
                     ("battery", o.battery_fraction >= prm.min_battery_fraction),
@@ -248,8 +254,14 @@ class Mission:
                 self.outcome = "aborted: could not arm / enter offboard"
                 self._go(o.t, Phase.DONE, self.outcome)
         elif p is Phase.TAKEOFF:
-            if o.at_takeoff_altitude:
+            if o.at_takeoff_altitude and prm.experiment_s > 0.0:
+                self._go(o.t, Phase.EXPERIMENT, "take-off altitude reached: experiment")
+            elif o.at_takeoff_altitude:
                 self._go(o.t, Phase.APPROACH, "take-off altitude reached")
+        elif p is Phase.EXPERIMENT:
+            if dt_phase >= prm.experiment_s:
+                self.outcome = self.outcome or "experiment complete"
+                self._go(o.t, Phase.LAND, "experiment complete")
         elif p is Phase.APPROACH:
             if o.in_omega:
                 self._go(o.t, Phase.TRACK, "inside Ω")
@@ -312,6 +324,7 @@ class Mission:
             Phase.BLIND_DESCENT: (V.BLIND_DESCENT, A.STOW),
             Phase.HOLD: (V.HOLD, A.STOW),
             Phase.FC_CONTROL: (V.NONE, A.STOW),
+            Phase.EXPERIMENT: (V.HOLD, A.SWING),
         }
         veh, arm = table[p]
         if self._paused and p in (Phase.APPROACH, Phase.TRACK, Phase.REACH):

@@ -98,7 +98,8 @@ def rot_to_quat(R: Mat3) -> Quat:
             [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
         )
     q = q / np.linalg.norm(q)
-    return q if q[0] >= 0.0 else -q
+    out: Quat = q if q[0] >= 0.0 else -q
+    return out
 
 
 def quat_mul(a: Quat, b: Quat) -> Quat:

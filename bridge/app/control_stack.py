@@ -1,0 +1,408 @@
+"""The control stack: the core's laws wired for the mission's intents. Pure (no I/O, no clock).
+
+The service calls :meth:`ControlStack.vehicle_step` at the vehicle loop rate and
+:meth:`ControlStack.arm_step` at the arm loop rate with the current estimate and the mission's
+:class:`~bridge.app.mission.Intent`; each returns what to send and what to log. Time ``t`` [s] is
+the NUC clock, passed in.
+
+Vehicle setpoints by intent (all in Σ_I NED):
+``TAKEOFF`` a vertical ramp over the take-off point; ``FOLLOW`` the path generator (eqs. 10–15)
+with the target velocity as feed-forward (eq. 16); ``HOLD`` the position at entry; ``RETREAT`` a
+climb ramp over the position at entry; ``LAND`` a descent ramp to touchdown; ``BLIND_DESCENT``
+a level attitude with a thrust ramp below hover (no position feedback left).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.app.config import Config
+from bridge.app.mission import ArmIntent, Intent, VehicleIntent
+from bridge.core.arm_control import (
+    ArmTaskController,
+    GraspDetector,
+    JointTrajectory,
+    periodic_swing,
+    stow_trajectory,
+    track_trajectory,
+    unstow_trajectory,
+)
+from bridge.core.arm_model import Q_READY, Q_STOW, ArmModel
+from bridge.core.frames import E3, euler_zyx, quat_from_euler_zyx, quat_to_rot, rot_zyx
+from bridge.core.hover_thrust import HoverThrustEstimator, HoverThrustParams
+from bridge.core.params import G0, AircraftParams
+from bridge.core.pathgen import PathGenerator, PathGeneratorParams, SafeSpace
+from bridge.core.position_control import (
+    PositionControlInput,
+    PositionController,
+    PositionControlParams,
+)
+from bridge.core.relkin import relative_state
+from bridge.core.thrust_curve import HoverThrustCurve
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class VehicleCommand:
+    """What the vehicle loop sends and logs."""
+
+    send: bool  # False: send nothing (FC in charge)
+    q_d: F64  # (w, x, y, z)
+    F_d: float  # [N]
+    thrust_norm: float
+    r_oc_B: F64
+    p_bd_I: F64
+    psi_d: float
+    euler_d: tuple[float, float, float]
+    in_omega: bool
+    omega_dist_m: float  # signed distance to Ω's boundary, > 0 inside [m]
+    tracking_error_m: float
+    at_takeoff_altitude: bool
+
+
+@dataclass
+class ArmCommand:
+    dq: F64  # [rad/s] goal joint rates
+    arm_at_goal: bool
+    grasp_aligned: bool
+    ee_err_m: float  # ‖p_e − p_t‖ (grasp point) [m]
+    p_e_B: F64
+
+
+@dataclass
+class TargetView:
+    """The target's estimate at the control time."""
+
+    p_I: F64
+    v_I: F64
+    q_IT: F64
+    yaw_rate: float
+
+
+@dataclass
+class VehicleView:
+    p_I: F64
+    v_I: F64
+    q_IB: F64
+    omega_B: F64
+
+
+def omega_signed_distance(space: SafeSpace, p_I: F64, p_t_I: F64, R_IT: F64) -> float:
+    """Approximate signed distance [m] of ``p_I`` to Ω's boundary (> 0 inside): the smallest
+    margin of the four constraints (10)–(11), angles converted to arc length at the radius."""
+    r = p_I - p_t_I
+    n = float(np.linalg.norm(r))
+    if n < 1e-9:
+        return -space.l_min
+    u = -R_IT[:, 2]  # upward vertical of the target (z_T points down)
+    beta = math.acos(max(-1.0, min(1.0, float(r @ u) / n)))
+    return min(
+        n - space.l_min, space.l_max - n, (beta - space.beta_min) * n, (space.beta_max - beta) * n
+    )
+
+
+@dataclass
+class ControlStack:
+    cfg: Config
+    arm: ArmModel = field(default_factory=ArmModel.load)
+    aircraft: AircraftParams = field(default_factory=AircraftParams)
+
+    def __post_init__(self) -> None:
+        c = self.cfg
+        s = c.safe_space
+        self.space = SafeSpace(
+            s.l_min_m, s.l_max_m, math.radians(s.beta_min_deg), math.radians(s.beta_max_deg)
+        )
+        self.path = PathGenerator(
+            self.space, PathGeneratorParams(yaw_rate_max=math.radians(c.control.yaw_rate_max_deg_s))
+        )
+        self.compensation = c.control.compensation
+        self.pos = PositionController(self._pos_params(self.compensation))
+        self.hover = HoverThrustEstimator(
+            HoverThrustParams(hover_thrust_init=c.vehicle.hover_thrust)
+        )
+        self.payload_kg = 0.0
+        self.thrust = HoverThrustCurve(self.arm.total_mass(), c.vehicle.hover_thrust)
+        self.task = ArmTaskController(self.arm)
+        self.grasp = GraspDetector(c.mission.capture_tolerance_m, c.mission.capture_dwell_s)
+        self._veh_mode: VehicleIntent | None = None
+        self._t_mode = 0.0
+        self._p_entry = np.zeros(3)
+        self._psi_entry = 0.0
+        self._z_sp = 0.0
+        self._arm_mode: ArmIntent | None = None
+        self._traj: JointTrajectory | None = None
+        self._traj_goal: F64 | None = None
+        self._t_reach = 0.0
+        self._last_F = 0.0
+        self._last_u = 0.0
+        self._v_prev: F64 | None = None
+        self.q_arm: F64 = Q_STOW.copy()
+        self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
+        self.swing_t0: float | None = None  # when the swing proper started (experiment A)
+
+    def _pos_params(self, compensation: bool) -> PositionControlParams:
+        c = self.cfg.control
+        return PositionControlParams(
+            k_p=c.pos_kp,
+            k_pv=c.vel_kp,
+            k_iv=c.vel_ki,
+            k_dv=c.vel_kd,
+            tilt_max=math.radians(c.max_tilt_deg),
+            v_max_xy=c.max_speed_mps,
+            compensation=compensation,
+        )
+
+    # -- model updates ----------------------------------------------------------------------
+    def set_compensation(self, on: bool) -> None:
+        """ΔF on/off (experiment A); keeps the integrator so the switch is bumpless."""
+        if on == self.compensation:
+            return
+        integ = self.pos.integrator_I.copy()
+        self.compensation = on
+        self.pos = PositionController(self._pos_params(on))
+        self.pos.seed_integrator(integ)
+
+    def set_payload(self, attached: bool) -> None:
+        self.payload_kg = self.aircraft.target.mass_kg if attached else 0.0
+        self.thrust.mass_kg = self.arm.total_mass(self.payload_kg)
+
+    def r_oc_B(self) -> F64:
+        return self.arm.com_offset(self.q_arm, self.payload_kg)
+
+    def mass(self) -> float:
+        return self.arm.total_mass(self.payload_kg)
+
+    # -- vehicle ------------------------------------------------------------------------------
+    def vehicle_step(
+        self,
+        t: float,
+        dt: float,
+        intent: Intent,
+        veh: VehicleView,
+        tgt: TargetView | None,
+        landed: bool,
+        acc_z_I: float | None = None,
+    ) -> VehicleCommand:
+        m = self.mass()
+        R = quat_to_rot(veh.q_IB)
+        _, _, psi = euler_zyx(R)
+        r_oc = self.r_oc_B()
+        mode = intent.vehicle
+        if mode is not self._veh_mode:
+            self._veh_mode = mode
+            self._t_mode = t
+            self._p_entry = veh.p_I.copy()
+            self._psi_entry = psi
+            self._z_sp = float(veh.p_I[2])
+            if mode in (VehicleIntent.IDLE, VehicleIntent.TAKEOFF):
+                self.pos.reset()
+                self.path.reset()
+        # hover-thrust estimation: kinematic vertical acceleration vs the thrust we commanded
+        if (
+            acc_z_I is not None
+            and math.isfinite(acc_z_I)
+            and mode in (VehicleIntent.HOLD, VehicleIntent.FOLLOW, VehicleIntent.RETREAT)
+            and not landed
+        ):
+            est = self.hover.update(acc_z_I, min(1.0, max(0.0, self._last_u)), dt, airborne=True)
+            if est.valid:
+                self.thrust.hover_thrust = est.hover_thrust
+        level_q = quat_from_euler_zyx(0.0, 0.0, self._psi_entry)
+        nan3 = np.full(3, math.nan)
+
+        def simple(
+            send: bool, q_d: F64, F: float, u: float, p_bd: F64, psi_d: float
+        ) -> VehicleCommand:
+            eul = (0.0, 0.0, psi_d)
+            return VehicleCommand(
+                send, q_d, F, u, r_oc, p_bd, psi_d, eul, False, math.nan, 0.0, False
+            )
+
+        if mode is VehicleIntent.NONE:
+            return simple(False, level_q, 0.0, 0.0, nan3, math.nan)
+        if mode is VehicleIntent.IDLE or (mode is VehicleIntent.LAND and landed):
+            # level, zero thrust: keeps the offboard stream alive (PX4 needs it before OFFBOARD)
+            self._last_u = 0.0
+            return simple(True, level_q, 0.0, 0.0, veh.p_I.copy(), self._psi_entry)
+        if mode is VehicleIntent.BLIND_DESCENT:
+            # No position feedback: level attitude, 4 % below hover for 1 s (≈ 0.4 m/s down),
+            # then hover thrust (constant descent) until touchdown; the FC's landed flag ends it.
+            k = 0.96 if t - self._t_mode < 1.0 else 1.0
+            F = k * m * G0
+            if landed:
+                F = 0.0
+            u = self.thrust.to_normalized(F).thrust_norm
+            self._last_u = u
+            return simple(True, level_q, F, u, nan3, self._psi_entry)
+
+        mc = self.cfg.mission
+        v_ff = np.zeros(3)
+        psi_d = self._psi_entry
+        at_alt = False
+        if mode is VehicleIntent.TAKEOFF:
+            z_goal = -mc.takeoff_altitude_m
+            self._z_sp = max(z_goal, self._p_entry[2] - 0.5 * (t - self._t_mode))
+            p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
+            at_alt = abs(float(veh.p_I[2]) - z_goal) < 0.1
+        elif mode is VehicleIntent.FOLLOW and tgt is not None:
+            R_IT = quat_to_rot(tgt.q_IT)
+            sp = self.path.update(veh.p_I, tgt.p_I, R_IT, psi, dt)
+            p_d, psi_d = sp.p_bd_I, sp.psi_d
+            v_ff = tgt.v_I.copy()
+            v_ff[2] = 0.0
+        elif mode is VehicleIntent.RETREAT:
+            z_goal = self._p_entry[2] - mc.retreat_climb_m
+            self._z_sp = max(z_goal, self._p_entry[2] - 0.4 * (t - self._t_mode))
+            p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
+        elif mode is VehicleIntent.LAND:
+            self._z_sp = self._p_entry[2] + self.cfg.failsafe.descent_rate_mps * (t - self._t_mode)
+            self._z_sp = min(self._z_sp, 0.5)  # through the floor: keep pressing down gently
+            p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
+        else:  # HOLD (and FOLLOW without a target estimate)
+            p_d = self._p_entry.copy()
+        out = self.pos.update(
+            PositionControlInput(
+                p_b_I=veh.p_I,
+                v_b_I=veh.v_I,
+                R_IB=R,
+                omega_B=veh.omega_B,
+                p_bd_I=p_d,
+                psi_d=psi_d,
+                m=m,
+                r_oc_B=r_oc,
+                v_t_I=v_ff,
+            ),
+            dt,
+        )
+        F = out.F_d
+        u = self.thrust.to_normalized(F).thrust_norm
+        self._last_F, self._last_u = F, u
+        dist = math.nan
+        inside = False
+        if tgt is not None:
+            R_IT = quat_to_rot(tgt.q_IT)
+            dist = omega_signed_distance(self.space, veh.p_I, tgt.p_I, R_IT)
+            inside = dist >= -0.02
+        return VehicleCommand(
+            send=True,
+            q_d=out.q_d,
+            F_d=F,
+            thrust_norm=u,
+            r_oc_B=r_oc,
+            p_bd_I=p_d,
+            psi_d=psi_d,
+            euler_d=euler_zyx(out.R_d),
+            in_omega=inside,
+            omega_dist_m=dist,
+            tracking_error_m=float(np.linalg.norm(veh.p_I - p_d)),
+            at_takeoff_altitude=at_alt,
+        )
+
+    # -- arm ------------------------------------------------------------------------------------
+    def _plan(self, goal: F64, q: F64, t: float) -> None:
+        if self._traj_goal is not None and np.array_equal(goal, self._traj_goal):
+            return
+        self._traj_goal = goal.copy()
+        if goal is Q_STOW or np.array_equal(goal, Q_STOW):
+            self._traj = stow_trajectory(self.arm, q, t)
+        else:
+            self._traj = unstow_trajectory(self.arm, q, t, goal)
+
+    def arm_step(
+        self, t: float, dt: float, intent: Intent, q: F64, veh: VehicleView, tgt: TargetView | None
+    ) -> ArmCommand:
+        self.q_arm = np.asarray(q, dtype=float).copy()
+        mode = intent.arm
+        if mode is not self._arm_mode:
+            self._arm_mode = mode
+            self._traj_goal = None
+            if mode is ArmIntent.REACH:
+                self._t_reach = t
+                self.grasp.reset()
+        p_e_B, _ = self.arm.fk(self.q_arm)
+        ee_err = math.nan
+        rel = None
+        if tgt is not None:
+            R = quat_to_rot(veh.q_IB)
+            rel = relative_state(
+                veh.p_I,
+                veh.v_I,
+                R,
+                veh.omega_B,
+                tgt.p_I,
+                tgt.v_I,
+                quat_to_rot(tgt.q_IT),
+                tgt.yaw_rate * (quat_to_rot(tgt.q_IT) @ -E3),
+            )
+            ee_err = float(np.linalg.norm(p_e_B - rel.p_bt_B))
+        zero = np.zeros(7)
+        if mode in (ArmIntent.HOLD, ArmIntent.LIMP):
+            return ArmCommand(zero, True, False, ee_err, p_e_B)
+        if mode is ArmIntent.SWING:
+            # experiment A (Fig. 6): move to roll π/4, pitch −π/2 (the swing's rest point), then
+            # q₂ = (π/2) sin(2π (t − T/4) / T): starts at −π/2 with zero rate, no velocity jump
+            T = self.swing_period_s
+            start = np.zeros(7)
+            start[0], start[1] = math.pi / 4, -math.pi / 2
+            if self._traj_goal is None or not np.array_equal(self._traj_goal, start):
+                self._traj_goal = start.copy()
+                self._traj = JointTrajectory.plan(self.q_arm, start, t, self.arm.dq_max)
+            assert self._traj is not None
+            if not self._traj.done(t):
+                dq = track_trajectory(self._traj, self.q_arm, t, dq_max=self.arm.dq_max)
+                return ArmCommand(dq, False, False, ee_err, p_e_B)
+            if self.swing_t0 is None:
+                self.swing_t0 = t
+            q_ref, dq_ref, _ = periodic_swing(t - self.swing_t0 - T / 4, np.zeros(7), period_s=T)
+            dq = dq_ref + 4.0 * (q_ref - self.q_arm)
+            return ArmCommand(dq, True, False, ee_err, p_e_B)
+        if mode in (ArmIntent.STOW, ArmIntent.READY):
+            goal = Q_STOW if mode is ArmIntent.STOW else Q_READY
+            self._plan(goal, self.q_arm, t)
+            assert self._traj is not None
+            dq = track_trajectory(self._traj, self.q_arm, t, dq_max=self.arm.dq_max)
+            done = self._traj.done(t) and float(np.max(np.abs(self.q_arm - goal))) < 0.08
+            return ArmCommand(dq, done, False, ee_err, p_e_B)
+        # REACH: unstow to the ready pose first, then servo the end effector (Sec. IV-C)
+        self._plan(Q_READY, self.q_arm, self._t_reach)
+        assert self._traj is not None
+        if not self._traj.done(t) or rel is None:
+            dq = track_trajectory(self._traj, self.q_arm, t, dq_max=self.arm.dq_max)
+            return ArmCommand(dq, False, False, ee_err, p_e_B)
+        # standoff along the approach axis shrinks to zero so the open fingers arrive sideways
+        t_servo = t - self._traj.t_end
+        standoff = max(0.0, 0.08 - 0.04 * t_servo)
+        out = self.task.update(
+            self.q_arm,
+            rel.p_bt_B,
+            rel.v_bt_B,
+            rel.R_BT,
+            dt,
+            w_ff_B=-veh.omega_B,
+            standoff_m=standoff,
+        )
+        err = float(np.linalg.norm(out.e_p_B)) if standoff == 0.0 else math.inf
+        aligned = self.grasp.update(err, dt)
+        return ArmCommand(out.dq_d, False, aligned, ee_err, p_e_B)
+
+
+def level_attitude(psi: float) -> F64:
+    return quat_from_euler_zyx(0.0, 0.0, psi)
+
+
+__all__ = [
+    "ArmCommand",
+    "ControlStack",
+    "TargetView",
+    "VehicleCommand",
+    "VehicleView",
+    "level_attitude",
+    "omega_signed_distance",
+    "rot_zyx",
+]

@@ -1,0 +1,74 @@
+"""Periodic loops on an injected clock, with deadline accounting.
+
+A loop that overruns its period does not try to catch up with a burst (that would hammer the FC
+with stale setpoints): it counts a deadline miss and re-phases onto the next period boundary.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+
+from bridge.clock import Clock
+
+log = logging.getLogger("aerograsp.loops")
+
+
+@dataclass
+class LoopStats:
+    name: str
+    rate_hz: float
+    cycles: int = 0
+    misses: int = 0  # a cycle started more than one period late, or ran longer than one period
+    errors: int = 0
+    max_late_s: float = 0.0
+    max_run_s: float = 0.0
+    last_error: str = ""
+    _late: list[float] = field(default_factory=list, repr=False)
+
+    def as_dict(self) -> dict[str, float | int | str]:
+        return {"cycles": self.cycles, "misses": self.misses, "errors": self.errors,
+                "max_late_ms": self.max_late_s * 1e3, "max_run_ms": self.max_run_s * 1e3}
+
+
+async def run_periodic(clock: Clock, rate_hz: float, body: Callable[[float], Awaitable[None]],
+                       stats: LoopStats, stop: asyncio.Event, max_errors: int = 50) -> None:
+    """Call ``await body(t)`` every ``1/rate_hz`` s of ``clock`` until ``stop`` is set.
+
+    Exceptions in ``body`` are logged and counted; more than ``max_errors`` in a row re-raise
+    (the supervisor then decides), so a persistent fault is never silent."""
+    period = 1.0 / rate_hz
+    t_next = clock.now()
+    in_a_row = 0
+    while not stop.is_set():
+        await clock.sleep_until(t_next)
+        t0 = clock.now()
+        late = t0 - t_next
+        stats.max_late_s = max(stats.max_late_s, late)
+        if late > period:
+            stats.misses += 1
+            t_next = t0  # re-phase: no burst of catch-up cycles
+        try:
+            await body(t0)
+            in_a_row = 0
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:
+            stats.errors += 1
+            in_a_row += 1
+            stats.last_error = f"{type(e).__name__}: {e}"
+            if in_a_row == 1 or stats.errors % 100 == 0:
+                log.warning("%s loop: %s", stats.name, stats.last_error)
+            if in_a_row > max_errors:
+                raise
+        run = clock.now() - t0
+        stats.max_run_s = max(stats.max_run_s, run)
+        if run > period:
+            stats.misses += 1
+        stats.cycles += 1
+        t_next += period
+        if not math.isfinite(t_next):
+            raise RuntimeError("loop clock is not finite")

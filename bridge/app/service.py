@@ -1,0 +1,728 @@
+"""The bridge service: supervised asyncio tasks around the control stack.
+
+Tasks (all on one event loop, driven by the injected :class:`~bridge.clock.Clock`):
+
+* **mocap** — every pose → vehicle/target estimators; vehicle poses forwarded to the FC as
+  ``VISION_POSITION_ESTIMATE`` (the backend rate-limits to 30–50 Hz);
+* **vehicle** (100 Hz default) — observation → failsafe checks → mission → path generator + outer
+  loop → ``SET_ATTITUDE_TARGET`` and the CoM offset (``COM_OFS``);
+* **arm** (100 Hz default) — IK / joint trajectories → one Dynamixel cycle (sync-write goal rates,
+  sync-read state); gripper commands on change;
+* **events** — vehicle events (link lost, FC left OFFBOARD…) into the log;
+* **commands** — operator commands (start / pause / resume / abort) from Zenoh;
+* **telemetry** (20 Hz) — one log record + Zenoh publication;
+* **watchdog** — sd_notify ``WATCHDOG=1`` while the control loops make progress.
+
+A loop that raises is logged; a task that dies ends the run with the mission in a safe state
+(the FC's own offboard-loss failsafe takes over within COM_OF_LOSS_T). Every mission transition
+and failsafe is logged with its reason.
+
+``aerograsp run --config FILE [--start] [--duration S]`` builds the drivers named in the config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridge import __version__
+from bridge.app import config as cfgmod
+from bridge.app.config import Config
+from bridge.app.control_stack import (
+    ArmCommand,
+    ControlStack,
+    TargetView,
+    VehicleCommand,
+    VehicleView,
+)
+from bridge.app.failsafe import FailsafeThresholds, Health, check
+from bridge.app.loops import LoopStats, run_periodic
+from bridge.app.mission import (
+    AIRBORNE_PHASES,
+    ArmIntent,
+    Command,
+    Intent,
+    Mission,
+    MissionParams,
+    Observation,
+    Phase,
+)
+from bridge.app.sdnotify import SdNotifier
+from bridge.app.telemetry import RunLog
+from bridge.clock import Clock, MonotonicClock
+from bridge.core.arm_control import gripper_close, gripper_open
+from bridge.core.estimator import VehicleEstimator
+from bridge.core.frames import euler_zyx, quat_to_rot
+from bridge.core.target_estimator import TargetEstimator
+from bridge.errors import AerograspError, ConfigError
+from bridge.types import ArmState, FlightMode, LandedState, RigidBodyPose
+from drivers.arm.base import Arm
+from drivers.mocap.base import Mocap
+from drivers.vehicle.base import Vehicle
+
+log = logging.getLogger("aerograsp.service")
+
+
+@dataclass
+class ServiceState:
+    """What the loops share (all on the event loop: no locks needed)."""
+
+    intent: Intent | None = None
+    vcmd: VehicleCommand | None = None
+    acmd: ArmCommand | None = None
+    arm_state: ArmState | None = None
+    arm_state_t: float = math.nan
+    vehicle_pose_t: float = math.nan
+    target_pose_t: float = math.nan
+    mocap_yaw: float = math.nan
+    veh: VehicleView | None = None
+    tgt: TargetView | None = None
+    arming: bool = False
+    disarming: bool = False
+    gripper_closed: bool | None = None
+    gripper_closed_since: float = math.nan
+    seen_offboard: bool = False
+    compensation: bool = True
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+
+class Service:
+    """One run of the bridge against a vehicle, an arm and a mocap (real or SITL)."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        vehicle: Vehicle,
+        arm: Arm,
+        mocap: Mocap,
+        stack: ControlStack | None = None,
+        clock: Clock | None = None,
+        run_log: RunLog | None = None,
+        notifier: SdNotifier | None = None,
+        zenoh_session: Any = None,
+        mission_params: MissionParams | None = None,
+        experiment: str | None = None,
+        experiment_switch_s: float = math.inf,
+    ) -> None:
+        self.cfg = cfg
+        self.vehicle = vehicle
+        self.arm = arm
+        self.mocap = mocap
+        self.clock = clock or MonotonicClock()
+        self.stack = stack or ControlStack(cfg)
+        self.log = run_log
+        self.notifier = notifier or SdNotifier()
+        self.session = zenoh_session
+        mc = cfg.mission
+        mp = mission_params or MissionParams(
+            track_settle_s=mc.track_settle_s,
+            reach_timeout_s=mc.reach_timeout_s,
+            pull_out_s=mc.pull_out_s,
+            min_battery_fraction=mc.min_battery_fraction,
+        )
+        self.mission = Mission(mp)
+        self.experiment = experiment
+        self.experiment_switch_s = experiment_switch_s
+        fs = cfg.failsafe
+        self.thresholds = FailsafeThresholds(
+            mocap_stale_s=fs.mocap_stale_s,
+            fc_link_timeout_s=fs.fc_link_timeout_s,
+            arm_silent_s=fs.arm_silent_s,
+            target_lost_s=fs.target_lost_s,
+            geofence_min_I=fs.geofence_min_I,
+            geofence_max_I=fs.geofence_max_I,
+            max_tilt_rad=math.radians(fs.max_tilt_deg),
+            max_tracking_error_m=fs.max_tracking_error_m,
+            low_battery_fraction=fs.low_battery_fraction,
+        )
+        self.est = VehicleEstimator()
+        self.tgt_est = TargetEstimator()
+        self.s = ServiceState(compensation=cfg.control.compensation)
+        self.stats = {
+            "vehicle": LoopStats("vehicle", cfg.vehicle.setpoint_rate_hz),
+            "arm": LoopStats("arm", cfg.arm.rate_hz),
+            "telemetry": LoopStats("telemetry", cfg.telemetry.rate_hz),
+        }
+        self._stop = asyncio.Event()
+        self._t0 = math.nan
+        self._last_v_t = math.nan
+        self._last_a_t = math.nan
+        self._n_transitions = 0
+        self._failsafes_seen: set[str] = set()
+        self._bg: set[asyncio.Task[Any]] = set()
+        self._v_prev: tuple[float, np.ndarray] | None = None
+        self._acc_z_f = 0.0
+
+    # ------------------------------------------------------------------ helpers
+    def _event(self, what: str, **fields: Any) -> None:
+        t = self.clock.now() - self._t0 if math.isfinite(self._t0) else 0.0
+        rec = {"t": t, "what": what, **fields}
+        self.s.events.append(rec)
+        log.info("%s %s", what, " ".join(f"{k}={v}" for k, v in fields.items()))
+        if self.log is not None:
+            self.log.event(t, what, **fields)
+
+    def _spawn(self, coro: Any, name: str) -> None:
+        task = asyncio.get_running_loop().create_task(coro, name=name)
+        self._bg.add(task)
+        task.add_done_callback(self._bg.discard)
+
+    def command(self, cmd: Command) -> None:
+        """Operator command (CLI, Zenoh key, tests)."""
+        self._event("command", command=cmd.value)
+        self.mission.command(cmd)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # ------------------------------------------------------------------ mocap
+    async def _mocap_task(self) -> None:
+        veh_name = self.cfg.mocap.vehicle_body
+        tgt_name = self.cfg.mocap.target_body
+        while not self._stop.is_set():
+            pose: RigidBodyPose = await self.mocap.next_pose()
+            if pose.name == veh_name:
+                res = self.est.update_rigid_body(pose)
+                if res:
+                    self.s.vehicle_pose_t = pose.stamp.t_local
+                    self.s.mocap_yaw = euler_zyx(quat_to_rot(pose.q_IB))[2]
+                    with contextlib.suppress(AerograspError):
+                        self.vehicle.send_vision_pose(pose.stamp.t_local, pose.p_I, pose.q_IB)
+            elif pose.name == tgt_name and self.tgt_est.update_rigid_body(pose):
+                self.s.target_pose_t = pose.stamp.t_local
+
+    # ------------------------------------------------------------------ views
+    def _vehicle_view(self, t: float) -> VehicleView | None:
+        if not self.est.initialised:
+            return None
+        att = self.vehicle.telemetry.attitude
+        if att is not None and t - att.stamp.t_local < 0.1:
+            with contextlib.suppress(AerograspError):
+                self.est.update_attitude_sample(att)
+        try:
+            st = self.est.state_at(max(t, self.est.t_latest))
+        except AerograspError:
+            return None
+        omega = st.omega_B
+        if att is not None and t - att.stamp.t_local < 0.05:
+            omega = np.asarray(att.omega_B, dtype=float)  # the FC's gyro: fresher than mocap
+        return VehicleView(np.asarray(st.p_I), np.asarray(st.v_I), np.asarray(st.q_IB), omega)
+
+    def _target_view(self, t: float) -> TargetView | None:
+        if not self.tgt_est.initialised:
+            return None
+        try:
+            ts = self.tgt_est.state_at(max(t, self.tgt_est.t_last))
+        except AerograspError:
+            return None
+        return TargetView(np.asarray(ts.p_I), np.asarray(ts.v_I), np.asarray(ts.q_IT), ts.yaw_rate)
+
+    def _age(self, t: float, t_sample: float) -> float:
+        return t - t_sample if math.isfinite(t_sample) else math.nan
+
+    def _observe(self, t: float, veh: VehicleView | None) -> Observation:
+        tel = self.vehicle.telemetry
+        st = tel.status
+        fs = self.cfg.failsafe
+        link_ok = math.isfinite(tel.last_heartbeat_local) and (
+            t - tel.last_heartbeat_local < fs.fc_link_timeout_s
+        )
+        armed = bool(st.armed) if st else False
+        offboard = bool(st and st.mode is FlightMode.OFFBOARD)
+        if offboard:
+            self.s.seen_offboard = True
+        landed_state = st.landed if st else LandedState.UNDEFINED
+        alt = -float(veh.p_I[2]) if veh is not None else 0.0
+        if landed_state in (LandedState.ON_GROUND,):
+            landed = True
+        elif landed_state in (LandedState.IN_AIR, LandedState.TAKEOFF, LandedState.LANDING):
+            landed = False
+        else:
+            landed = alt < 0.45  # no landed state from the FC: gear height (0.30 m) + margin
+        mocap_age = self._age(t, self.s.vehicle_pose_t)
+        tgt_age = self._age(t, self.s.target_pose_t)
+        arm_age = self._age(t, self.s.arm_state_t)
+        arm_err = bool(self.s.arm_state and any(self.s.arm_state.hardware_errors))
+        arm_ok = math.isfinite(arm_age) and arm_age < fs.arm_silent_s and not arm_err
+        yaw_ok = False
+        if st is not None and tel.attitude is not None and math.isfinite(self.s.mocap_yaw):
+            fc_yaw = euler_zyx(quat_to_rot(tel.attitude.q_IB))[2]
+            d = math.atan2(math.sin(fc_yaw - self.s.mocap_yaw), math.cos(fc_yaw - self.s.mocap_yaw))
+            yaw_ok = abs(d) < math.radians(self.cfg.mission.yaw_agreement_deg)
+        batt = tel.battery.remaining if tel.battery is not None else math.nan
+        batt = batt if math.isfinite(batt) else 1.0
+        v = self.s.vcmd
+        a = self.s.acmd
+        phase = self.mission.phase
+        airborne = phase in AIRBORNE_PHASES and not landed
+        commanding = airborne and self.s.seen_offboard and phase is not Phase.FC_CONTROL
+        tilt = 0.0
+        if veh is not None:
+            R = quat_to_rot(veh.q_IB)
+            tilt = math.acos(max(-1.0, min(1.0, float(R[2, 2]))))
+        track_err = v.tracking_error_m if v is not None else 0.0
+        if phase is Phase.TAKEOFF or phase is Phase.APPROACH:
+            track_err = 0.0  # ramps and the approach legitimately start far from the setpoint
+        health = Health(
+            airborne=airborne,
+            commanding=commanding,
+            fc_link_age_s=self._age(t, tel.last_heartbeat_local),
+            offboard=offboard,
+            mocap_age_s=mocap_age,
+            target_age_s=tgt_age,
+            grasping=phase in (Phase.REACH, Phase.GRASP),
+            arm_age_s=arm_age,
+            arm_hw_error=arm_err,
+            tilt_rad=tilt,
+            tracking_error_m=track_err,
+            p_b_I=veh.p_I if veh is not None else np.full(3, math.nan),
+            battery_fraction=batt,
+        )
+        failsafes = check(health, self.thresholds)
+        for f in failsafes:
+            if f.kind.value not in self._failsafes_seen:
+                self._failsafes_seen.add(f.kind.value)
+                self._event("failsafe", kind=f.kind.value, detail=f.detail, phase=phase.value)
+        closed_on_object = False
+        grasp_fn = getattr(self.arm, "grasp_detected", None)
+        if (
+            self.s.gripper_closed
+            and math.isfinite(self.s.gripper_closed_since)
+            and t - self.s.gripper_closed_since > 0.3
+        ):
+            if callable(grasp_fn):
+                closed_on_object = bool(grasp_fn())
+            elif self.s.arm_state is not None:
+                closed_on_object = self.s.arm_state.gripper_pos > 0.03
+        return Observation(
+            t=t,
+            fc_link_ok=link_ok,
+            armed=armed,
+            offboard=offboard,
+            landed=landed,
+            mocap_ok=math.isfinite(mocap_age) and mocap_age < fs.mocap_stale_s,
+            target_ok=math.isfinite(tgt_age) and tgt_age < fs.target_lost_s,
+            arm_ok=arm_ok,
+            yaw_agrees=yaw_ok,
+            battery_fraction=batt,
+            altitude_m=alt,
+            at_takeoff_altitude=bool(v and v.at_takeoff_altitude),
+            in_omega=bool(v and v.in_omega),
+            tracking_error_m=track_err,
+            arm_at_goal=bool(a and a.arm_at_goal),
+            grasp_aligned=bool(a and a.grasp_aligned),
+            gripper_closed_on_object=closed_on_object,
+            failsafes=failsafes,
+        )
+
+    # ------------------------------------------------------------------ vehicle
+    async def _arm_and_offboard(self) -> None:
+        self.s.arming = True
+        try:
+            # PX4 refuses OFFBOARD unless setpoints stream: the vehicle loop is sending them.
+            await asyncio.sleep(0.3)
+            await self.vehicle.arm()
+            await self.vehicle.set_mode(FlightMode.OFFBOARD)
+            self._event("vehicle", detail="armed, offboard")
+        except AerograspError as e:
+            self._event("vehicle", detail=f"arming failed: {e}")
+            await asyncio.sleep(1.0)
+        finally:
+            self.s.arming = False
+
+    async def _disarm(self) -> None:
+        self.s.disarming = True
+        try:
+            await self.vehicle.disarm()
+            self._event("vehicle", detail="disarmed")
+        except AerograspError as e:
+            self._event("vehicle", detail=f"disarm failed: {e}")
+            await asyncio.sleep(0.5)
+        finally:
+            self.s.disarming = False
+
+    def _vertical_acc(self, t: float, veh: VehicleView) -> float | None:
+        """Kinematic a_z [m/s², NED] from the estimate's velocity, low-passed (hover-thrust EKF)."""
+        prev, self._v_prev = self._v_prev, (t, veh.v_I.copy())
+        if prev is None or t - prev[0] <= 1e-4:
+            return None
+        a = (float(veh.v_I[2]) - float(prev[1][2])) / (t - prev[0])
+        self._acc_z_f += 0.1 * (a - self._acc_z_f)
+        return self._acc_z_f
+
+    async def _vehicle_body(self, t: float) -> None:
+        dt = (
+            t - self._last_v_t
+            if math.isfinite(self._last_v_t)
+            else 1.0 / self.cfg.vehicle.setpoint_rate_hz
+        )
+        dt = min(max(dt, 1e-3), 0.1)
+        self._last_v_t = t
+        veh = self._vehicle_view(t)
+        tgt = self._target_view(t)
+        self.s.veh, self.s.tgt = veh, tgt
+        obs = self._observe(t, veh)
+        intent = self.mission.update(obs)
+        self.s.intent = intent
+        for tr in self.mission.transitions[self._n_transitions :]:
+            self._event("transition", src=tr.src.value, dst=tr.dst.value, reason=tr.reason)
+            self.notifier.status(f"phase {tr.dst.value}: {tr.reason}")
+        self._n_transitions = len(self.mission.transitions)
+        if (self.stack.payload_kg > 0.0) != intent.payload_attached:
+            self.stack.set_payload(intent.payload_attached)
+            self._event(
+                "model",
+                detail=f"payload {'attached' if intent.payload_attached else 'released'}",
+                mass_kg=self.stack.mass(),
+            )
+        if intent.request_arm and not self.s.arming:
+            self._spawn(self._arm_and_offboard(), "arming")
+        if intent.request_disarm and not self.s.disarming:
+            self._spawn(self._disarm(), "disarm")
+        # experiment A: compensation off for the first part, on after the switch time
+        if self.experiment == "hover-swing" and self.mission.phase is Phase.EXPERIMENT:
+            on = (t - self.mission.transitions[-1].t) >= self.experiment_switch_s
+            if on != self.s.compensation:
+                self.s.compensation = on
+                self.stack.set_compensation(on)
+                self._event("compensation", on=on)
+        if veh is None:
+            return  # no estimate: nothing sensible to send; the failsafes handle the rest
+        acc_z = self._vertical_acc(t, veh)
+        cmd = self.stack.vehicle_step(t, dt, intent, veh, tgt, obs.landed, acc_z)
+        self.s.vcmd = cmd
+        if not cmd.send:
+            return
+        self.vehicle.send_attitude_target(cmd.q_d, cmd.F_d)
+        # ΔM: the px4-com FC applies r_OC × F_d e₃; with compensation off it gets zero
+        self.vehicle.send_com_offset(cmd.r_oc_B if self.s.compensation else np.zeros(3))
+
+    # ------------------------------------------------------------------ arm
+    async def _arm_body(self, t: float) -> None:
+        dt = t - self._last_a_t if math.isfinite(self._last_a_t) else 1.0 / self.cfg.arm.rate_hz
+        dt = min(max(dt, 1e-3), 0.1)
+        self._last_a_t = t
+        intent = self.s.intent
+        st = self.s.arm_state
+        if intent is None or st is None or self.s.veh is None:
+            dq = np.zeros(7)
+        else:
+            acmd = self.stack.arm_step(t, dt, intent, st.q, self.s.veh, self.s.tgt)
+            self.s.acmd = acmd
+            dq = acmd.dq if intent.arm is not ArmIntent.LIMP else np.zeros(7)
+            want_closed = intent.gripper_closed
+            if want_closed != self.s.gripper_closed:
+                mc = self.cfg.mission
+                g = gripper_close() if want_closed else gripper_open(mc.gripper_open_m)
+                await self.arm.set_gripper(g.opening_m, g.current_limit_A)
+                self.s.gripper_closed = want_closed
+                self.s.gripper_closed_since = t
+                self._event("gripper", closed=want_closed)
+        state = await asyncio.wait_for(self.arm.cycle(dq), timeout=0.1)
+        self.s.arm_state = state
+        self.s.arm_state_t = self.clock.now()
+
+    # ------------------------------------------------------------------ events, commands
+    async def _events_task(self) -> None:
+        while not self._stop.is_set():
+            ev = await self.vehicle.next_event()
+            self._event("vehicle_event", kind=ev.kind.value, detail=ev.detail)
+
+    def _on_command_sample(self, loop: asyncio.AbstractEventLoop, payload: bytes) -> None:
+        text = payload.decode("utf-8", "replace").strip().lower()
+        try:
+            cmd = Command(text)
+        except ValueError:
+            log.warning("ignored unknown operator command %r", text)
+            return
+        loop.call_soon_threadsafe(self.command, cmd)
+
+    # ------------------------------------------------------------------ telemetry
+    async def _telemetry_body(self, t: float) -> None:
+        if self.log is None:
+            return
+        v, a, veh, tgt = self.s.vcmd, self.s.acmd, self.s.veh, self.s.tgt
+        rec: dict[str, Any] = {
+            "t": t - self._t0,
+            "phase": self.mission.phase.value,
+            "compensation": self.s.compensation,
+            "misses": {k: s.misses for k, s in self.stats.items()},
+        }
+        if veh is not None:
+            rec["p_b_I"] = veh.p_I
+            rec["v_b_I"] = veh.v_I
+            rec["euler"] = euler_zyx(quat_to_rot(veh.q_IB))
+        if v is not None:
+            rec.update(
+                p_bd_I=v.p_bd_I,
+                euler_d=v.euler_d,
+                thrust_N=v.F_d,
+                thrust_norm=v.thrust_norm,
+                r_oc_B=v.r_oc_B,
+                omega_dist_m=v.omega_dist_m,
+                in_omega=v.in_omega,
+                hover_thrust=self.stack.thrust.hover_thrust,
+            )
+        if tgt is not None:
+            rec["p_t_I"] = tgt.p_I
+            rec["v_t_I"] = tgt.v_I
+        if a is not None:
+            rec["ee_err_m"] = a.ee_err_m
+            if veh is not None:
+                rec["p_e_I"] = veh.p_I + quat_to_rot(veh.q_IB) @ a.p_e_B
+        if self.s.arm_state is not None:
+            rec["q"] = self.s.arm_state.q
+            rec["gripper_m"] = self.s.arm_state.gripper_pos
+        self.log.tick(**rec)
+
+    async def _watchdog_task(self) -> None:
+        interval = self.notifier.watchdog_interval_s()
+        if interval is None:
+            return
+        last = -1
+        while not self._stop.is_set():
+            await asyncio.sleep(interval)
+            n = self.stats["vehicle"].cycles
+            if n != last:  # only while the control loop makes progress
+                self.notifier.watchdog()
+                last = n
+
+    # ------------------------------------------------------------------ run
+    async def run(self, *, start: bool = True, max_duration_s: float = math.inf) -> str:
+        """Connect, run the mission (``start``: without waiting for an operator command) until it
+        is DONE, ``stop()`` is called or ``max_duration_s`` passes; returns the outcome."""
+        self._t0 = self.clock.now()
+        self._event("start", version=__version__)
+        await self.vehicle.connect()
+        await self.mocap.connect()
+        await self.arm.connect()
+        self.s.arm_state = await self.arm.cycle(np.zeros(7))
+        self.s.arm_state_t = self.clock.now()
+        self.notifier.ready("links up")
+        self._event("links_up")
+        sub = None
+        if self.session is not None:
+            loop = asyncio.get_running_loop()
+            sub = self.session.declare_subscriber(
+                self.cfg.telemetry.command_key,
+                lambda sample: self._on_command_sample(loop, bytes(sample.payload.to_bytes())),
+            )
+        if start:
+            self.command(Command.START)
+        tasks = [
+            asyncio.create_task(self._mocap_task(), name="mocap"),
+            asyncio.create_task(self._events_task(), name="events"),
+            asyncio.create_task(
+                run_periodic(
+                    self.clock,
+                    self.cfg.vehicle.setpoint_rate_hz,
+                    self._vehicle_body,
+                    self.stats["vehicle"],
+                    self._stop,
+                ),
+                name="vehicle",
+            ),
+            asyncio.create_task(
+                run_periodic(
+                    self.clock,
+                    self.cfg.arm.rate_hz,
+                    self._arm_body,
+                    self.stats["arm"],
+                    self._stop,
+                    max_errors=1000,
+                ),
+                name="arm",
+            ),
+            asyncio.create_task(
+                run_periodic(
+                    self.clock,
+                    self.cfg.telemetry.rate_hz,
+                    self._telemetry_body,
+                    self.stats["telemetry"],
+                    self._stop,
+                ),
+                name="telemetry",
+            ),
+            asyncio.create_task(self._watchdog_task(), name="watchdog"),
+        ]
+        t_end = self._t0 + max_duration_s
+        try:
+            while not self._stop.is_set():
+                await asyncio.sleep(0.05)
+                if self.mission.phase is Phase.DONE:
+                    break
+                if self.clock.now() > t_end:
+                    self._event("timeout", detail=f"run exceeded {max_duration_s:.0f} s")
+                    break
+                dead = [tk for tk in tasks if tk.done()]
+                for tk in dead:
+                    exc = tk.exception() if not tk.cancelled() else None
+                    if tk.get_name() == "watchdog" and exc is None:
+                        tasks.remove(tk)
+                        continue
+                    self._event("task_died", task=tk.get_name(), error=repr(exc))
+                    raise RuntimeError(f"task {tk.get_name()} died: {exc!r}")
+        finally:
+            self._stop.set()
+            for tk in tasks:
+                tk.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            for tk in list(self._bg):
+                tk.cancel()
+            await asyncio.gather(*self._bg, return_exceptions=True)
+            if sub is not None:
+                with contextlib.suppress(Exception):
+                    sub.undeclare()
+            self.notifier.stopping()
+            outcome = self.mission.outcome or f"stopped in {self.mission.phase.value}"
+            self._event(
+                "outcome", outcome=outcome, loops={k: s.as_dict() for k, s in self.stats.items()}
+            )
+            for closer in (self.arm.close, self.mocap.close, self.vehicle.close):
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(closer(), timeout=2.0)
+        return outcome
+
+
+# ---------------------------------------------------------------------- construction from config
+def build_drivers(
+    cfg: Config, clock: Clock, stack: ControlStack, zenoh_session: Any = None
+) -> tuple[Vehicle, Arm, Mocap]:
+    """Drivers named in the config, through the registry (no backend imported until named)."""
+    from drivers import registry
+
+    v, a, m = cfg.vehicle, cfg.arm, cfg.mocap
+    thrust = stack.thrust
+
+    def thrust_map(F_N: float) -> float:
+        return thrust.to_normalized(F_N).thrust_norm
+
+    vkw: dict[str, Any] = dict(
+        url=v.url,
+        clock=clock,
+        thrust_curve=thrust_map,
+        setpoint_rate_hz=v.setpoint_rate_hz,
+        vision_rate_hz=v.vision_rate_hz,
+        heartbeat_timeout_s=v.heartbeat_timeout_s,
+    )
+    if v.backend == "pymavlink":
+        vkw["baud"] = v.baud
+        if v.signing_key_hex:
+            vkw["signing_key"] = bytes.fromhex(v.signing_key_hex)
+    vehicle = registry.create("vehicle", v.backend, **vkw)
+    if a.backend == "dynamixel":
+        arm = registry.create(
+            "arm",
+            "dynamixel",
+            port=a.port,
+            baudrate=a.baud,
+            joint_ids=a.joint_ids,
+            gripper_id=a.gripper_id,
+            directions=a.directions,
+            zero_offsets=a.zero_offsets_rad,
+            watchdog_s=a.watchdog_ms / 1000.0,
+            q_min=stack.arm.q_lower,
+            q_max=stack.arm.q_upper,
+            dq_max=stack.arm.dq_max,
+            clock=clock,
+        )
+    else:
+        arm = registry.create(
+            "arm", "can", channel=a.can_channel, interface=a.can_interface, clock=clock
+        )
+    bodies = {
+        m.vehicle_body: {"r_po_B": list(m.vehicle_pivot_B)},
+        m.target_body: {"r_po_B": list(m.target_pivot_T)},
+    }
+    mocap = registry.create(
+        "mocap",
+        m.backend,
+        bodies=bodies,
+        mode=m.mode,
+        connect=m.connect,
+        listen=m.listen,
+        session=zenoh_session,
+        up_axis=m.up_axis,
+        yaw_align=math.radians(m.yaw_offset_deg),
+        clock=clock,
+        stale_after_s=cfg.failsafe.mocap_stale_s,
+    )
+    return vehicle, arm, mocap
+
+
+def open_run_log(cfg: Config, tag: str, header: dict[str, Any], publish: Any = None) -> RunLog:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path = Path(cfg.telemetry.log_dir) / f"{tag}-{stamp}.jsonl"
+    return RunLog(
+        path,
+        {"config": cfgmod.to_dict(cfg), "version": __version__, **header},
+        publish=publish,
+        key_prefix=cfg.telemetry.key_prefix,
+    )
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(
+        prog="aerograsp run", description="Run the bridge service with a config file."
+    )
+    ap.add_argument("--config", required=True, help="TOML config (see deploy/nuc.toml)")
+    ap.add_argument("--check", action="store_true", help="validate the config and exit")
+    ap.add_argument(
+        "--start",
+        action="store_true",
+        help="start the mission without waiting for an operator command",
+    )
+    ap.add_argument("--duration", type=float, default=math.inf, help="stop after this many seconds")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    a = ap.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if a.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    try:
+        cfg = cfgmod.load(a.config)
+    except ConfigError as e:
+        print(f"aerograsp run: {e}")
+        return 2
+    if a.check:
+        print(f"{a.config}: valid")
+        return 0
+    return asyncio.run(_run(cfg, start=a.start, duration=a.duration))
+
+
+async def _run(cfg: Config, start: bool, duration: float) -> int:
+    from drivers.zenoh_session import open_session
+
+    clock = MonotonicClock()
+    stack = ControlStack(cfg)
+    m = cfg.mocap
+    session = open_session(m.mode, m.listen, m.connect)
+    try:
+        vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
+        run_log = open_run_log(cfg, "run", {}, publish=lambda k, b: session.put(k, b))
+        svc = Service(
+            cfg,
+            vehicle=vehicle,
+            arm=arm,
+            mocap=mocap,
+            stack=stack,
+            clock=clock,
+            run_log=run_log,
+            zenoh_session=session,
+        )
+        outcome = await svc.run(start=start, max_duration_s=duration)
+        run_log.close()
+        print(f"outcome: {outcome}  log: {run_log.path}")
+        return 0 if not outcome.startswith(("failsafe", "aborted", "stopped")) else 1
+    finally:
+        session.close()  # type: ignore[no-untyped-call]

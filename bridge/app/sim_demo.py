@@ -1,0 +1,402 @@
+"""``aerograsp sim``: the SITL world and the bridge against it, over the real transports.
+
+The world runs in its own process (``aerograsp world``: JSBSim vehicle, PX4-like FC on MAVLink/UDP,
+Dynamixel chain on a pty, OptiTrack emulator on Zenoh, the target robot); the bridge runs here with
+the same service and drivers it uses on hardware, configured from the endpoints the world prints.
+Nothing but MAVLink datagrams, serial bytes and Zenoh samples passes between them.
+
+``aerograsp sim`` flies the grasp mission on a moving target and writes a report folder
+(``metrics.json``, ``metrics.md``, PNG figures, the run log). ``aerograsp sim --experiment
+hover-swing`` runs the paper's experiment A for both FC profiles and writes Table III and Fig. 7.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from bridge.app import config as cfgmod
+from bridge.app import report
+from bridge.app.config import Config
+from bridge.app.control_stack import ControlStack
+from bridge.app.mission import MissionParams
+from bridge.app.service import Service, build_drivers
+from bridge.app.telemetry import RunLog
+from bridge.clock import MonotonicClock
+from bridge.errors import AerograspError
+
+log = logging.getLogger("aerograsp.sim")
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class WorldProcess:
+    """``aerograsp world`` as a child process; :attr:`endpoints` from its JSON line."""
+
+    def __init__(self, args: list[str], echo: bool = False, timeout_s: float = 60.0) -> None:
+        self.cmd = [sys.executable, "-m", "bridge.cli", "world", *args]
+        self.echo = echo
+        self.timeout_s = timeout_s
+        self.proc: subprocess.Popen[str] | None = None
+        self.endpoints: dict[str, Any] = {}
+        self.lines: list[str] = []
+        self._q: queue.Queue[str | None] = queue.Queue()
+
+    def _pump(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self._q.put(line)
+        self._q.put(None)
+
+    def __enter__(self) -> WorldProcess:
+        env = dict(os.environ, JSBSIM_DEBUG="0", PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        )
+        threading.Thread(target=self._pump, daemon=True, name="world-stdout").start()
+        t_end = time.monotonic() + self.timeout_s
+        while time.monotonic() < t_end:
+            try:
+                line = self._q.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if line is None:
+                raise RuntimeError(
+                    "world exited before printing its endpoints:\n" + "".join(self.lines[-30:])
+                )
+            self.lines.append(line)
+            if self.echo:
+                print(f"[world] {line}", end="")
+            s = line.strip()
+            if s.startswith("{"):
+                with contextlib.suppress(json.JSONDecodeError):
+                    ep = json.loads(s)
+                    if isinstance(ep, dict) and "mavlink" in ep:
+                        self.endpoints = ep
+                        threading.Thread(target=self._drain, daemon=True).start()
+                        return self
+        self.__exit__(None, None, None)
+        raise RuntimeError(
+            "world did not print its endpoints in time:\n" + "".join(self.lines[-30:])
+        )
+
+    def _drain(self) -> None:
+        while True:
+            line = self._q.get()
+            if line is None:
+                return
+            self.lines.append(line)
+            if self.echo:
+                print(f"[world] {line}", end="")
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+
+
+def sitl_config(
+    ep: dict[str, Any], out_dir: Path, overrides: dict[str, Any] | None = None
+) -> Config:
+    """Bridge config for a running world's endpoints (everything on loopback)."""
+    table: dict[str, Any] = {
+        "vehicle": {"backend": "pymavlink", "url": ep["mavlink"]["bridge_url"]},
+        "arm": {"backend": "dynamixel", "port": ep["arm_pty"], "baud": 4_000_000},
+        "mocap": {
+            "backend": "zenoh",
+            "mode": "peer",
+            "connect": list(ep["zenoh_listen"]),
+            "up_axis": "y",
+        },
+        "telemetry": {"log_dir": str(out_dir)},
+    }
+    for section, values in (overrides or {}).items():
+        table.setdefault(section, {}).update(values)
+    return cfgmod.from_dict(table)
+
+
+def world_args(
+    profile: str,
+    scenario: str,
+    seed: int,
+    speed: float,
+    mav_peer_port: int,
+    zenoh_ep: str,
+    extra: list[str] | None = None,
+) -> list[str]:
+    return [
+        "--profile",
+        profile,
+        "--scenario",
+        scenario,
+        "--seed",
+        str(seed),
+        "--target-speed",
+        str(speed),
+        "--mav-port",
+        "0",
+        "--mav-peer",
+        f"127.0.0.1:{mav_peer_port}",
+        "--zenoh-listen",
+        zenoh_ep,
+        "--no-natnet",
+        *(extra or []),
+    ]
+
+
+async def fly(
+    cfg: Config,
+    ep: dict[str, Any],
+    out_dir: Path,
+    header: dict[str, Any],
+    mission_params: MissionParams | None = None,
+    experiment: str | None = None,
+    experiment_switch_s: float = math.inf,
+    max_duration_s: float = 120.0,
+    progress: bool = True,
+) -> tuple[str, Path]:
+    """One bridge run against a world's endpoints; returns (outcome, log path)."""
+    from drivers.zenoh_session import open_session
+
+    clock = MonotonicClock()
+    stack = ControlStack(cfg)
+    m = cfg.mocap
+    session = open_session(m.mode, m.listen, m.connect)
+    try:
+        vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        run_log = RunLog(
+            out_dir / "run.jsonl",
+            {"config": cfgmod.to_dict(cfg), "endpoints": ep, **header},
+            publish=lambda k, b: session.put(k, b),
+            key_prefix=cfg.telemetry.key_prefix,
+        )
+        svc = Service(
+            cfg,
+            vehicle=vehicle,
+            arm=arm,
+            mocap=mocap,
+            stack=stack,
+            clock=clock,
+            run_log=run_log,
+            zenoh_session=session,
+            mission_params=mission_params,
+            experiment=experiment,
+            experiment_switch_s=experiment_switch_s,
+        )
+        prog = asyncio.create_task(_progress(svc)) if progress else None
+        try:
+            outcome = await svc.run(start=True, max_duration_s=max_duration_s)
+        finally:
+            if prog is not None:
+                prog.cancel()
+            run_log.close()
+        return outcome, run_log.path
+    finally:
+        session.close()  # type: ignore[no-untyped-call]
+
+
+async def _progress(svc: Service) -> None:
+    last = None
+    while True:
+        await asyncio.sleep(0.5)
+        ph = svc.mission.phase.value
+        v = svc.s.vcmd
+        a = svc.s.acmd
+        veh = svc.s.veh
+        alt = -float(veh.p_I[2]) if veh is not None else math.nan
+        ee = a.ee_err_m if a is not None else math.nan
+        line = (
+            f"  t={svc.clock.now() - svc._t0:6.1f}s  phase={ph:<13} alt={alt:5.2f} m  "
+            f"|e_p|={v.tracking_error_m if v else math.nan:5.3f} m  |p_e-p_t|={ee:5.3f} m"
+        )
+        if ph != last:
+            print(f"--> {ph}", flush=True)
+            last = ph
+        print(line, flush=True)
+
+
+def _iter_runs(a: argparse.Namespace) -> Iterator[tuple[str, int]]:
+    for k in range(a.runs):
+        yield a.scenario, a.seed + k
+
+
+def run_mission(a: argparse.Namespace) -> int:
+    out_root = Path(a.out)
+    results = []
+    for scenario, seed in _iter_runs(a):
+        out = out_root if a.runs == 1 else out_root / f"{scenario}-seed{seed}"
+        peer = _free_port(socket.SOCK_DGRAM)
+        zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+        args = world_args(a.profile, scenario, seed, a.target_speed, peer, zep)
+        print(
+            f"SITL world: profile {a.profile}, target on a {scenario} at {a.target_speed} m/s, seed {seed}"
+        )
+        with WorldProcess(args, echo=a.verbose) as world:
+            cfg = sitl_config(world.endpoints, out)
+            header = {"scenario": scenario, "profile": a.profile, "seed": seed, "kind": "mission"}
+            outcome, log_path = asyncio.run(
+                fly(
+                    cfg,
+                    world.endpoints,
+                    out,
+                    header,
+                    max_duration_s=a.max_duration,
+                    progress=not a.quiet,
+                )
+            )
+        m = report.make_report(log_path, out)
+        results.append(m)
+        print(f"outcome: {outcome}")
+        print(report.metrics_table_markdown(m))
+        print(f"report: {out}")
+    ok = sum(1 for m in results if m["grasped"])
+    if a.runs > 1:
+        summary = {"runs": a.runs, "grasped": ok, "results": results}
+        (out_root / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        print(f"grasped {ok}/{a.runs}")
+    return 0 if ok == len(results) else 1
+
+
+def run_hover_swing(a: argparse.Namespace) -> int:
+    out_root = Path(a.out)
+    profiles = [a.profile] if a.profile_given else ["px4", "px4-com"]
+    table: dict[str, Any] = {}
+    half = a.swing_half_s
+    for prof in profiles:
+        out = out_root / prof
+        peer = _free_port(socket.SOCK_DGRAM)
+        zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+        args = world_args(prof, "line", a.seed, 0.0, peer, zep, ["--no-target"])
+        print(
+            f"hover-swing, profile {prof}: {half:.0f} s uncompensated, then {half:.0f} s compensated"
+        )
+        with WorldProcess(args, echo=a.verbose) as world:
+            cfg = sitl_config(
+                world.endpoints,
+                out,
+                {"control": {"compensation": False}, "mission": {"takeoff_altitude_m": 1.5}},
+            )
+            mp = MissionParams(experiment_s=2 * half + 4.0, needs_target=False)
+            header = {
+                "scenario": "hover-swing",
+                "profile": prof,
+                "seed": a.seed,
+                "kind": "hover-swing",
+                "t_switch_rel": half + 2.0,
+            }
+            outcome, log_path = asyncio.run(
+                fly(
+                    cfg,
+                    world.endpoints,
+                    out,
+                    header,
+                    mission_params=mp,
+                    experiment="hover-swing",
+                    experiment_switch_s=half + 2.0,
+                    max_duration_s=a.max_duration,
+                    progress=not a.quiet,
+                )
+            )
+        _hdr, ticks, events = report.load(log_path)
+        t_exp = next(
+            (
+                e["t"]
+                for e in events
+                if e.get("what") == "transition" and e.get("dst") == "experiment"
+            ),
+            None,
+        )
+        if t_exp is None:
+            print(f"profile {prof}: the experiment did not start ({outcome})")
+            table[prof] = {}
+            continue
+        t_sw = t_exp + half + 2.0
+        # the swing proper starts after the arm reached its start pose (~2 s): skip that part
+        exp_ticks = [
+            r
+            for r in ticks
+            if t_exp + 2.0 <= r["t"] <= t_exp + 2 * half + 4.0 and r.get("phase") == "experiment"
+        ]
+        table[prof] = report.hover_swing_metrics(exp_ticks, t_sw)
+        report.plot_hover_swing(exp_ticks, t_sw, out_root, prof)
+        print(f"profile {prof}: {outcome}")
+    md = report.table_iii_markdown(table)
+    (out_root / "table_iii.md").write_text(md + "\n")
+    (out_root / "metrics.json").write_text(
+        json.dumps(
+            {"experiment": "hover-swing", "table_iii": table, "paper": report.PAPER_TABLE_III},
+            indent=2,
+        )
+    )
+    print(md)
+    print(f"report: {out_root}")
+    return 0 if all(table.values()) else 1
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(
+        prog="aerograsp sim",
+        description="Start the SITL world and the bridge against it over real transports; grasp a "
+        "moving target (default) or run the paper's hover-swing experiment; write a report.",
+    )
+    ap.add_argument("--experiment", choices=("grasp", "hover-swing"), default="grasp")
+    ap.add_argument(
+        "--profile",
+        choices=("px4", "px4-com"),
+        default=None,
+        help="FC profile (grasp default px4-com; hover-swing runs both unless given)",
+    )
+    ap.add_argument("--scenario", choices=("line", "circle", "figure8", "random"), default="line")
+    ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--runs", type=int, default=1, help="seeds seed..seed+runs-1")
+    ap.add_argument("--out", default="report", help="report folder (default ./report)")
+    ap.add_argument("--max-duration", type=float, default=120.0, help="[s] per run")
+    ap.add_argument(
+        "--swing-half-s", type=float, default=12.0, help="hover-swing: seconds per half"
+    )
+    ap.add_argument("--quiet", action="store_true", help="no progress lines")
+    ap.add_argument(
+        "-v", "--verbose", action="store_true", help="echo the world's output and log INFO"
+    )
+    a = ap.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if a.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    a.profile_given = a.profile is not None
+    if a.profile is None:
+        a.profile = "px4-com"
+    try:
+        if a.experiment == "hover-swing":
+            return run_hover_swing(a)
+        return run_mission(a)
+    except (AerograspError, RuntimeError) as e:
+        print(f"aerograsp sim: {e}", file=sys.stderr)
+        return 2
