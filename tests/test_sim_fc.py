@@ -151,7 +151,7 @@ def _takeoff(rig: FcRig, cl: Client) -> None:
         8.0,
         until=lambda: rig.fc.mode is FlightMode.AUTO_LOITER and rig.fc.landed is LandedState.IN_AIR,
     )
-    assert rig.world.p[2] < -2.0
+    assert rig.world.state().p_I[2] < -2.0
 
 
 def _stream_attitude(
@@ -522,10 +522,9 @@ def test_attitude_setpoint_step_response(profile: str) -> None:
             _run(rig, cl, 0.02)
             trace.append((rig.t - t0, *np.degrees(euler_zyx(rig.world.R))))
         tr = np.array(trace)
-        after = lambda t: tr[tr[:, 0] >= t]  # noqa: E731
-        assert np.all(np.abs(after(0.6)[:, 1] - 10.0) < 1.0)  # roll settled
+        assert np.all(np.abs(tr[tr[:, 0] >= 0.6][:, 1] - 10.0) < 1.0)  # roll settled
         assert tr[:, 1].max() < 12.0
-        assert np.all(np.abs(after(2.0)[:, 3] - 30.0) < 3.0)  # yaw (weighted, slower)
+        assert np.all(np.abs(tr[tr[:, 0] >= 2.0][:, 3] - 30.0) < 3.0)  # yaw (weighted, slower)
         assert tr[:, 3].max() < 30.0 * 1.25
     finally:
         rig.close()
@@ -538,6 +537,44 @@ def test_px4_com_without_com_ofs_keeps_pd_offset() -> None:
     # ≈ τ / (K_att · K_rate) = 1.47 / (6.5 · 0.15 · 14.3) ≈ 0.1 rad.
     _, late, _ = _hover_with_com_offset("px4-com", send_com=False)
     assert 0.05 < late < 0.2
+
+
+def _jsbsim_com_hover(profile: str) -> tuple[float, float]:
+    """On the JSBSim FDM: hover in offboard, then a 0.3 kg payload 0.5 m forward moves the CoM
+    (r_OC ≈ 4.5 cm); the test plays the bridge and sends r_OC as COM_OFS and the thrust for
+    the new mass. Mean |pitch| over the first 1 s and over 4–6 s."""
+    fdm_mod = pytest.importorskip("sim.fdm")
+    fdm = fdm_mod.HexFDM(dt=0.002)
+    cl = Client()
+    rig = FcRig(client_port=cl.port, profile=profile, world=fdm)
+    try:
+        _run(rig, cl, 0.05)
+        thr = _enter_offboard_hover(rig, cl)
+        fdm.attach_payload(0.3, np.array([0.5, 0.0, 0.1]))
+        r_oc = fdm.r_oc_B
+        thr *= fdm.mass_kg / rig.hp.mass_kg
+        t0 = rig.t
+        early: list[float] = []
+        late: list[float] = []
+        while rig.t - t0 < 6.0:
+            _stream_attitude(cl, thr)
+            cl.mav.debug_vect_send(b"COM_OFS", 0, *r_oc)
+            _run(rig, cl, 0.02)
+            th = abs(euler_zyx(fdm.state().R_IB)[1])
+            (early if rig.t - t0 < 1.0 else late if rig.t - t0 > 4.0 else []).append(th)
+        return float(np.mean(early)), float(np.mean(late))
+    finally:
+        rig.close()
+        cl.close()
+
+
+@pytest.mark.timeout(120)
+def test_profiles_on_jsbsim_fdm() -> None:
+    px4_early, px4_late = _jsbsim_com_hover("px4")
+    com_early, com_late = _jsbsim_com_hover("px4-com")
+    assert px4_early > 0.01 and px4_late < 0.2 * px4_early
+    assert com_early < 0.2 * px4_early
+    assert com_late < 0.005
 
 
 @pytest.mark.timeout(30)

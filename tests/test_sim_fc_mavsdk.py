@@ -62,7 +62,8 @@ def world() -> Iterator[tuple[FcRig, Any, Mavsdk]]:
 
 def _command_long(direct: MavlinkDirect, command: int, *params: float) -> int:
     p = [*params, *[0.0] * (7 - len(params))]
-    fields = {"target_system": 1, "target_component": 1, "command": command, "confirmation": 0}
+    fields: dict[str, float] = {"target_system": 1, "target_component": 1, "command": command}
+    fields["confirmation"] = 0
     fields.update({f"param{i + 1}": float(v) for i, v in enumerate(p)})
     ack = direct.send_command(MavlinkMessage("COMMAND_LONG", 245, 190, 1, 1, json.dumps(fields)))
     return int(json.loads(ack.fields_json)["result"])

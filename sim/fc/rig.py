@@ -14,6 +14,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,8 +74,19 @@ class VisionForwarder:
         self.sock.close()
 
 
+class World(Protocol):
+    """What the rig needs of a physics model (RigidHex, or the JSBSim HexFDM)."""
+
+    dt: float
+
+    def step(self, u_motors: F64) -> None: ...
+
+    def state(self) -> Any: ...
+
+
 class FcRig:
-    """FC + stand-in hex (500 Hz physics, FC at 250 Hz) + vision forwarder at ``vision_hz``."""
+    """FC + physics (stand-in hex at 500 Hz unless ``world`` is given, e.g. the JSBSim
+    ``HexFDM``) with the FC stepped at 250 Hz, + a vision forwarder at ``vision_hz``."""
 
     def __init__(
         self,
@@ -85,10 +97,11 @@ class FcRig:
         vision_hz: float = 50.0,
         clock: DeviceClock | None = None,
         seed: int = 0,
+        world: World | None = None,
         **fc_kwargs: object,
     ) -> None:
         self.hp = HexParams()
-        self.world = RigidHex(self.hp, mass_kg=mass_kg, r_oc_B=r_oc_B)
+        self.world: Any = world or RigidHex(self.hp, mass_kg=mass_kg, r_oc_B=r_oc_B)
         self.fc = FlightController(
             profile=profile,
             params=self.hp,
@@ -100,30 +113,26 @@ class FcRig:
         )
         self.vision = VisionForwarder(self.fc.port, seed=seed + 1)
         self.vision_period = 1.0 / vision_hz
-        self.dt = 0.002
+        self.dt = float(self.world.dt)
+        self.fc_every = max(1, round(0.004 / self.dt))  # FC at 250 Hz
         self.t = 0.0
         self._next_vision = 0.0
         self._i = 0
         self.u = np.zeros(self.hp.n_rotors)
         self.lock = threading.Lock()
-        self.log: list[tuple[float, F64, F64]] = []  # (t, p_I, euler)
-        self.log_every = 0
 
     def tick(self) -> None:
         with self.lock:
-            if self._i % 2 == 0:
+            if self._i % self.fc_every == 0:
                 self.fc.poll_io(self.t)
                 self.u = self.fc.step(self.t, self.world.state())
-            self.world.step(self.u, self.dt)
+            self.world.step(self.u)
             self.t += self.dt
             self._i += 1
             if self.t >= self._next_vision:
                 self._next_vision += self.vision_period
                 s = self.world.state()
                 self.vision.send(self.t, s.p_I, euler_zyx(s.R_IB)[2])
-            if self.log_every and self._i % self.log_every == 0:
-                s = self.world.state()
-                self.log.append((self.t, s.p_I.copy(), np.array(euler_zyx(s.R_IB))))
 
     def run(
         self,

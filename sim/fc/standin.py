@@ -41,7 +41,9 @@ class RigidHex:
         r_oc_B: F64 | None = None,
         g: float = G0,
         p0_I: F64 | None = None,
+        dt: float = 0.002,
     ) -> None:
+        self.dt = dt
         self.hp = params or HexParams()
         self.m = self.hp.mass_kg if mass_kg is None else mass_kg
         self.J = self.hp.inertia_matrix()
@@ -59,7 +61,8 @@ class RigidHex:
         self.acc_B = -g * E3
         self.t = 0.0
 
-    def step(self, u: F64, dt: float) -> None:
+    def step(self, u: F64, dt: float | None = None) -> None:
+        dt = self.dt if dt is None else dt
         hp = self.hp
         t_cmd = command_to_thrust(np.asarray(u, float), hp.thrust_model_factor)
         tau = np.where(t_cmd > self.t_rotor, hp.motor_tau_up_s, hp.motor_tau_down_s)
@@ -95,6 +98,10 @@ class RigidHex:
         self.R = u_ @ vt
         self.acc_B = self.R.T @ (a_I - self.g * E3)
         self.t += dt
+
+    @property
+    def r_oc_B(self) -> F64:
+        return self.r_oc.copy()
 
     def state(self) -> TruthState:
         return TruthState(
