@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 from bridge.core.frames import quat_to_rot, rot_to_quat
 from bridge.core.params import HexParams
 from sim.clock import SimClock
-from sim.fdm import HexFDM, TruthState, WindModel
+from sim.fdm import HexFDM, TruthState, WindConfig, WindModel
 from sim.scenario import SCENARIOS, ClockConfig, WorldConfig, scenario_path
 
 F64 = NDArray[np.float64]
@@ -59,6 +59,7 @@ class World:
         self.parts: dict[str, bool] = {}
         self.missing: dict[str, str] = {}  # part → why it is left out
         self.session: Any = None
+        self.zenoh_listen: tuple[str, ...] = ()
         self.fdm: HexFDM | None = None
         self.fc: Any = None
         self.chain: Any = None
@@ -94,11 +95,17 @@ class World:
             return self
         c = self.config
         if c.with_zenoh:
-            from drivers.zenoh_session import open_session
+            from drivers.zenoh_session import free_tcp_endpoint, open_session
 
-            self.session = open_session(
-                "peer", listen=list(c.zenoh_listen), connect=list(c.zenoh_connect)
-            )
+            # "tcp/HOST:0" → a concrete free port, so the printed endpoint is usable.
+            listen = [
+                free_tcp_endpoint(ep[4:].rsplit(":", 1)[0])
+                if ep.startswith("tcp/") and ep.endswith(":0")
+                else ep
+                for ep in c.zenoh_listen
+            ]
+            self.zenoh_listen = tuple(listen)
+            self.session = open_session("peer", listen=listen, connect=list(c.zenoh_connect))
         self.parts["zenoh"] = self.session is not None
         self.clock = SimClock(
             dt=c.dt,
@@ -260,12 +267,13 @@ class World:
             "mavlink": None,
             "arm_pty": self.chain.port if self.chain is not None else None,
             "natnet": None,
-            "zenoh_listen": list(c.zenoh_listen) if self.session is not None else [],
+            "zenoh_listen": list(self.zenoh_listen) if self.session is not None else [],
             "zenoh_connect": list(c.zenoh_connect) if self.session is not None else [],
             "clock_key": CLOCK_KEY if self.session is not None else None,
             "clock_ack_key": ACK_KEY if self.session is not None else None,
             "mocap_keys": [],
             "lockstep": c.clock.lockstep,
+            "waits_for_follower": c.clock.lockstep and c.clock.wait_for_follower,
             "profile": c.profile,
             "scenario": c.scenario,
             "seed": c.seed,
@@ -463,6 +471,8 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--no-natnet", action="store_true")
     ap.add_argument("--mocap-rate", type=float, default=240.0)
     ap.add_argument("--duration", type=float, default=math.inf, help="sim seconds")
+    ap.add_argument("--wind", action="store_true", help="seeded gusts (sim.fdm.wind defaults)")
+    ap.add_argument("--wind-mean", default="0,0", help="mean wind N,E [m/s] (with --wind)")
     ap.add_argument(
         "--no-wait-for-bridge",
         action="store_true",
@@ -495,7 +505,13 @@ def config_from_args(a: argparse.Namespace) -> WorldConfig:
         natnet_port=None if a.no_natnet else a.natnet_port,
         zenoh_listen=tuple(a.zenoh_listen) if a.zenoh_listen else ("tcp/127.0.0.1:7447",),
         zenoh_connect=tuple(a.zenoh_connect or ()),
+        wind=_wind(a) if a.wind else None,
     )
+
+
+def _wind(a: argparse.Namespace) -> WindConfig:
+    n, e = (float(x) for x in a.wind_mean.split(","))
+    return WindConfig(mean_I=(n, e, 0.0))
 
 
 def describe(ep: dict[str, Any]) -> str:
@@ -524,6 +540,8 @@ def describe(ep: dict[str, Any]) -> str:
         f"  clock: {'lockstep' if ep['lockstep'] else 'real time'}; FC profile "
         f"{ep['profile']}; scenario {ep['scenario']}; seed {ep['seed']}"
     )
+    if ep["lockstep"] and ep.get("waits_for_follower"):
+        lines.append("  lockstep: holding at t = 0 until a clock follower acks")
     for part, why in ep["missing"].items():
         lines.append(f"  left out: {part} ({why})")
     return "\n".join(lines)
