@@ -88,6 +88,8 @@ class WorldConfig:
     # Servos
     servo_rate_hz: float = 500.0  # servo models and the pty
     arm_rate_hz: float = 250.0  # arm point masses, recoil, load torques and the grasp check
+    arm_sag: bool = True  # in the air, joints without torque sag under gravity
+    backdrive_damping_Nms: float = 2.0  # estimate: back-driving a geared Dynamixel [N m s/rad]
     # Mocap
     mocap_rate_hz: float = 240.0
     mocap_clock: DeviceClockConfig = field(

@@ -80,6 +80,7 @@ class World:
         self._s_prev = 0.0
         self._opening_prev = math.inf
         self._inside = False
+        self._tau_load = np.zeros(7)
         self._pull_out = dataclasses.replace(self.config.pull_out)  # it keeps state
         self._started = False
         self._k = 0
@@ -349,6 +350,8 @@ class World:
         ch = self.chain
         if self.arm is None or self.fdm is None:
             return
+        if self.config.arm_sag and not truth.on_ground:
+            self._sag_limp_joints()
         q = np.asarray(ch.joint_positions(), dtype=float)
         dq = np.asarray(ch.joint_velocities(), dtype=float)
         ddq = np.asarray(ch.joint_accelerations(), dtype=float)
@@ -356,8 +359,24 @@ class World:
         g_B = quat_to_rot(truth.q_IB).T @ np.array([0.0, 0.0, self.fdm.gravity_mps2])
         # Load torques for the servo current model: gravity + the arm's own inertia, in Σ_B
         # (the hex's acceleration is left out: small at hover).
-        ch.set_load_torques(self.arm.joint_torques(q, dq, ddq, g_B))
+        self._tau_load = np.asarray(self.arm.joint_torques(q, dq, ddq, g_B), dtype=float)
+        ch.set_load_torques(self._tau_load)
         self._grasp_logic(q, truth)
+
+    def _sag_limp_joints(self) -> None:
+        """Joints without holding torque (after REBOOT, a hardware error) sag under gravity,
+        back-driven through their gearbox: q̇ = −τ_hold / b (viscous, b estimated). On the ground
+        the stowed arm rests on its bracket, so this runs only in the air."""
+        ch = self.chain
+        limp = ~np.asarray(ch.torque_enabled(), dtype=bool)[: len(self._tau_load)]
+        if not limp.any():
+            return
+        dt = self._every_arm * self.config.dt
+        q = ch.joint_positions()
+        for i in np.flatnonzero(limp):
+            rate = -float(self._tau_load[i]) / self.config.backdrive_damping_Nms
+            qi = min(max(float(q[i]) + rate * dt, self.arm.q_lower[i]), self.arm.q_upper[i])
+            ch.set_joint_state(int(i), qi, rate)
 
     def _ee_I(self, q: F64, truth: TruthState) -> tuple[F64, F64, F64, F64]:
         p_E_B, R_BE = self.arm.fk(q)

@@ -119,6 +119,7 @@ def test_grasp_captures_the_cylinder_and_pulls_it_out() -> None:
     with World(cfg) as w:
         for i, q in enumerate(Q_READY):
             w.chain.set_joint_state(i, float(q))
+            assert w.chain.joints[i].write(ct.TORQUE_ENABLE, b"\x01") == 0  # holds q
         assert w.fdm is not None
         h_T = w.target.height_T
         p_ee_z = p0[2] + p_E_B[2]
@@ -202,3 +203,28 @@ def test_cli_prints_one_json_line_and_stops() -> None:
     assert info["zenoh_listen"] == [ep]
     assert "stopped at t = 0.300" in out.stdout
     assert math.isfinite(float(out.stdout.split("real-time factor")[1].strip(" )\n")))
+
+
+@pytest.mark.timeout(60)
+def test_limp_joints_sag_in_the_air_only() -> None:
+    from bridge.core.arm_model import Q_READY
+
+    cfg = _cfg(with_fc=False, with_mocap=False, with_target=False, p0_I=(0.0, 0.0, -3.0))
+    with World(cfg) as w:
+        assert w.fdm is not None
+        for i, q in enumerate(Q_READY):
+            w.chain.set_joint_state(i, float(q))
+        w.u = np.full(6, w.fdm.hover_command())
+        w.fdm.prime_motors(w.u)
+        w.run_for(0.02)
+        q0 = w.chain.joint_positions()
+        w.run_for(0.2)  # falling slowly; the torque-less arm swings down
+        dq = w.chain.joint_positions() - q0
+        assert np.abs(dq).max() > 0.02
+        # gravity did it: the arm's CoM went down (+z_B, the hex stays level)
+        z0 = w.arm.arm_com_B(q0)[2]
+        assert w.arm.arm_com_B(w.chain.joint_positions())[2] > z0 + 1e-3
+    with World(_cfg(with_fc=False, with_mocap=False, with_target=False)) as w:
+        q0 = w.chain.joint_positions()
+        w.run_for(0.2)  # on the ground: rests on its bracket
+        np.testing.assert_array_equal(w.chain.joint_positions(), q0)
