@@ -350,6 +350,43 @@ def _enter_offboard_hover(rig: FcRig, cl: Client) -> float:
 
 
 @pytest.mark.timeout(60)
+def test_offboard_position_and_body_rate_setpoints(rig_client: Any) -> None:
+    rig, cl = rig_client
+    thr = _enter_offboard_hover(rig, cl)
+    # Body rates only (attitude ignored, bit 128): yaw at 0.5 rad/s.
+    yaw_rates = []
+    for _ in range(150):
+        cl.mav.set_attitude_target_send(0, 1, 1, 128, [1, 0, 0, 0], 0.0, 0.0, 0.5, thr)
+        _run(rig, cl, 0.02)
+        yaw_rates.append(rig.world.w[2])
+    assert np.mean(yaw_rates[-20:]) == pytest.approx(0.5, abs=0.05)
+    # Position setpoint (SET_POSITION_TARGET_LOCAL_NED, velocity/accel ignored): go 1 m north.
+    p0 = rig.world.p.copy()
+    target = p0 + np.array([1.0, 0.0, 0.0])
+    mask = 0b110111111000  # use x, y, z; ignore vel, acc, yaw, yaw rate
+    for _ in range(300):
+        cl.mav.set_position_target_local_ned_send(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, mask, *target, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+        _run(rig, cl, 0.02)
+    assert rig.fc.mode is FlightMode.OFFBOARD
+    np.testing.assert_allclose(rig.world.p, target, atol=0.1)
+
+
+@pytest.mark.timeout(60)
+def test_disarm_in_air_needs_force(rig_client: Any) -> None:
+    rig, cl = rig_client
+    _takeoff(rig, cl)
+    _cmd(cl, M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    _run(rig, cl, 0.1)
+    assert cl.acks(400)[-1] == M.MAV_RESULT_DENIED and rig.fc.armed
+    _cmd(cl, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)
+    _run(rig, cl, 0.1)
+    assert cl.acks(400)[-1] == M.MAV_RESULT_ACCEPTED and not rig.fc.armed
+    assert np.all(rig.fc.u == 0.0)
+
+
+@pytest.mark.timeout(60)
 def test_offboard_loss_failsafe_after_com_of_loss_t(rig_client: Any) -> None:
     rig, cl = rig_client
     _enter_offboard_hover(rig, cl)

@@ -8,6 +8,13 @@ A positive offset means the FC booted before the world's t = 0.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
+
+
+class ClockLike(Protocol):
+    """Anything mapping world time to device time (also ``sim.clock.DeviceClock``)."""
+
+    def device_time(self, t_world: float) -> float: ...
 
 
 @dataclass(frozen=True)

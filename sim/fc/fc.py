@@ -24,7 +24,7 @@ from bridge.core.frames import E3, euler_zyx, quat_to_rot
 from bridge.core.params import G0, HexParams
 from bridge.types import FlightMode, LandedState
 from drivers.vehicle import px4_modes
-from sim.fc.clock import DeviceClock
+from sim.fc.clock import ClockLike, DeviceClock
 from sim.fc.control import (
     PosGains,
     PositionController,
@@ -261,7 +261,7 @@ class FlightController:
         params: HexParams | None = None,
         mav_port: int = 14580,
         peer: Addr | None = ("127.0.0.1", 14540),
-        clock: DeviceClock | None = None,
+        clock: ClockLike | None = None,
         seed: int = 0,
         *,
         bind_host: str = "127.0.0.1",
@@ -277,7 +277,7 @@ class FlightController:
             raise ValueError(f"profile must be one of {PROFILES}, got {profile!r}")
         self.profile = profile
         self.hex = params or HexParams()
-        self.clock = clock or DeviceClock()
+        self.clock: ClockLike = clock or DeviceClock()
         self.g = g
         self.rng = np.random.default_rng(seed)
         self.link = UdpMavlink(
