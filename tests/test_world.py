@@ -228,3 +228,68 @@ def test_limp_joints_sag_in_the_air_only() -> None:
         q0 = w.chain.joint_positions()
         w.run_for(0.2)  # on the ground: rests on its bracket
         np.testing.assert_array_equal(w.chain.joint_positions(), q0)
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_world_with_a_clock_follower_and_mocap_subscriber() -> None:
+    """The world in its own thread, lockstep; a bridge-side event loop follows its clock over a
+    real Zenoh session and receives mocap samples: 0.5 s of sim time ≈ 120 frames at 240 Hz."""
+    import asyncio
+    import threading
+
+    from drivers.simclock import SimClockFollower
+    from drivers.zenoh_session import open_session
+
+    ep = free_tcp_endpoint()
+    cfg = _cfg(
+        clock=ClockConfig(lockstep=True, wait_for_follower=True, lead_s=0.010),
+        zenoh_listen=(ep,),
+        with_fc=False,
+        with_servos=False,
+        natnet_port=None,
+    )
+    lags: list[float] = []
+    with World(cfg) as w:
+        assert w.clock is not None
+        clock = w.clock
+
+        def run_world() -> None:
+            for _ in range(500):
+                w.step()
+                lags.append(clock.t - clock.ack_t)
+
+        th = threading.Thread(target=run_world, daemon=True)
+        session = open_session("peer", connect=[ep])
+        got: list[float] = []
+        try:
+
+            async def bridge() -> float:
+                fol = SimClockFollower(session)
+                await fol.start()
+                loop = asyncio.get_running_loop()
+                session.declare_subscriber(
+                    "aerograsp/mocap/v1/rigid_body/hex",
+                    lambda s: loop.call_soon_threadsafe(got.append, fol.now()),
+                )
+                th.start()
+                await fol.wait_started(timeout=10.0)
+
+                async def cycle() -> None:
+                    for k in range(1, 51):  # a 100 Hz task on sim time
+                        await fol.sleep_until(0.01 * k)
+
+                await asyncio.create_task(cycle())
+                while th.is_alive():
+                    await asyncio.sleep(0.01)
+                fol.close()
+                return fol.now()
+
+            t_end = asyncio.run(bridge())
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
+        th.join(timeout=10)
+        assert w.t == pytest.approx(0.5)
+        assert t_end == pytest.approx(0.5, abs=0.002)
+        assert max(lags) <= 0.010 + 1e-9  # never ran away from the bridge
+        assert 110 <= len(got) <= 121  # 240 Hz mocap, latency ~5 ms, on sim time
+        assert got == sorted(got)
