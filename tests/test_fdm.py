@@ -316,3 +316,31 @@ def test_arm_model_swing_conserves_com_in_free_fall() -> None:
         ref.step(np.zeros(6))
     assert np.linalg.norm(f.com_I() - ref.com_I()) < 1e-3
     assert np.linalg.norm(f.state().omega_B) > 1e-2  # the recoil moment did act
+
+
+def test_truth_derivatives_match_finite_differences() -> None:
+    """acc_B (specific force at O) and omega_dot_B agree with finite differences of v_I and
+    omega_B while the vehicle tumbles with a CoM offset (so O ≠ CG)."""
+    f = _air()
+    f.set_point_masses([(0.8, np.array([0.25, -0.1, 0.15]))])
+    u = f.hover_command()
+    cmd = np.array([u * (1.0 + 0.15 * math.sin(i)) for i in range(6)])
+    f.prime_motors(cmd)
+    f.run(300, cmd)
+    g = f.gravity_mps2
+    dt = f.dt
+    errs_a, errs_w = [], []
+    for _ in range(50):
+        s0 = f.state()
+        f.step(cmd)
+        s1 = f.state()
+        f.step(cmd)
+        s2 = f.state()
+        a_fd = (s2.v_I - s0.v_I) / (2 * dt)
+        a_model = s1.R_IB @ s1.acc_B + np.array([0.0, 0.0, g])
+        errs_a.append(np.linalg.norm(a_fd - a_model) / max(1.0, np.linalg.norm(a_fd)))
+        wd_fd = (s2.omega_B - s0.omega_B) / (2 * dt)
+        errs_w.append(np.linalg.norm(wd_fd - s1.omega_dot_B) / max(1.0, np.linalg.norm(wd_fd)))
+    assert np.linalg.norm(f.state().omega_B) > 0.5  # it really tumbles
+    assert max(errs_a) < 3e-3
+    assert max(errs_w) < 3e-3
