@@ -338,9 +338,11 @@ def test_truth_derivatives_match_finite_differences() -> None:
         s2 = f.state()
         a_fd = (s2.v_I - s0.v_I) / (2 * dt)
         a_model = s1.R_IB @ s1.acc_B + np.array([0.0, 0.0, g])
-        errs_a.append(np.linalg.norm(a_fd - a_model) / max(1.0, np.linalg.norm(a_fd)))
+        errs_a.append(float(np.linalg.norm(a_fd - a_model)) / max(1.0, float(np.linalg.norm(a_fd))))
         wd_fd = (s2.omega_B - s0.omega_B) / (2 * dt)
-        errs_w.append(np.linalg.norm(wd_fd - s1.omega_dot_B) / max(1.0, np.linalg.norm(wd_fd)))
+        errs_w.append(
+            float(np.linalg.norm(wd_fd - s1.omega_dot_B)) / max(1.0, float(np.linalg.norm(wd_fd)))
+        )
     assert np.linalg.norm(f.state().omega_B) > 0.5  # it really tumbles
     assert max(errs_a) < 3e-3
     assert max(errs_w) < 3e-3
