@@ -73,7 +73,7 @@ def _follower(endpoint: str) -> None:
     try:
         asyncio.run(run())
     finally:
-        session.close()
+        session.close()  # type: ignore[no-untyped-call]
 
 
 def bench_world(seconds: float, follower: bool, lead_s: float = 0.010) -> dict[str, float]:
