@@ -22,6 +22,9 @@ from sim.servos import ServoChain, ServoChainThread
 from sim.servos.can_actuators import CanActuatorThread
 
 pytestmark = pytest.mark.timeout(60)
+# Generous reply timeout: CI machines get descheduled for tens of ms; these tests are about
+# behaviour, not latency (the benchmark measures that).
+SLACK_S = 0.25
 
 
 @dataclass
@@ -36,13 +39,13 @@ class Rig:
 def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
     if request.param == "dynamixel":
         r = ServoChainThread(ServoChain()).start()
-        arm = create("arm", "dynamixel", port=r.port)
+        arm = create("arm", "dynamixel", port=r.port, timeout_s=SLACK_S)
         yield Rig("dynamixel", arm, r.chain, r.lock)
         r.stop()
     else:
         ch = f"contract-{uuid.uuid4().hex}"
         c = CanActuatorThread(ch).start()
-        arm = create("arm", "can", channel=ch, interface="virtual")
+        arm = create("arm", "can", channel=ch, interface="virtual", timeout_s=SLACK_S)
         yield Rig("can", arm, c.set, c.lock)
         c.stop()
 

@@ -130,7 +130,7 @@ def test_registered() -> None:
 
 def test_backend_velocity_gripper_reboot(can_sim: tuple[CanActuatorThread, str]) -> None:
     r, ch = can_sim
-    arm = CanArm(ch, "virtual", directions=[1, -1, 1, 1, 1, 1, 1])
+    arm = CanArm(ch, "virtual", directions=[1, -1, 1, 1, 1, 1, 1], timeout_s=0.25)
 
     async def main() -> None:
         await arm.connect()

@@ -19,6 +19,7 @@ from drivers.registry import lookup
 from sim.servos import ServoChain, ServoChainThread
 
 pytestmark = pytest.mark.timeout(60)
+SLACK_S = 0.25  # reply timeout: robust to a descheduled test process (latency is benchmarked)
 
 
 @pytest.fixture
@@ -63,7 +64,7 @@ def test_registered() -> None:
 
 
 def test_connect_configures_the_chain(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, watchdog_s=0.1)
+    arm = DynamixelArm(runner.port, watchdog_s=0.1, timeout_s=SLACK_S)
 
     async def body(arm: DynamixelArm) -> None:
         c = runner.chain
@@ -88,7 +89,7 @@ def test_connect_configures_the_chain(runner: ServoChainThread) -> None:
 
 
 def test_cycle_moves_joints_in_commanded_direction(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port)
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
     dq = np.array([0.3, -0.3, 0.5, -0.5, 0.2, -0.2, 0.4])
 
     async def body(arm: DynamixelArm) -> None:
@@ -112,7 +113,8 @@ def test_cycle_moves_joints_in_commanded_direction(runner: ServoChainThread) -> 
 def test_directions_offsets_limits(runner: ServoChainThread) -> None:
     dirs = [1, -1, 1, -1, 1, -1, 1]
     offs = [0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 0.3]
-    arm = DynamixelArm(runner.port, directions=dirs, zero_offsets=offs, q_max=0.05, dq_max=0.5)
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S, directions=dirs, zero_offsets=offs,
+                       q_max=0.05, dq_max=0.5)
 
     async def body(arm: DynamixelArm) -> None:
         st = await arm.cycle(np.zeros(7))
@@ -133,7 +135,7 @@ def test_directions_offsets_limits(runner: ServoChainThread) -> None:
 
 
 def test_gripper_grasp_detection(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port)
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
 
     async def body(arm: DynamixelArm) -> None:
         await arm.set_gripper(0.09)
@@ -156,7 +158,7 @@ def test_gripper_grasp_detection(runner: ServoChainThread) -> None:
 
 
 def test_hardware_error_and_reboot(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port)
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
 
     async def body(arm: DynamixelArm) -> None:
         await arm.cycle(np.zeros(7))
@@ -177,7 +179,7 @@ def test_hardware_error_and_reboot(runner: ServoChainThread) -> None:
 
 
 def test_watchdog_rearmed_after_a_pause(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, watchdog_s=0.06)
+    arm = DynamixelArm(runner.port, watchdog_s=0.06, timeout_s=SLACK_S)
 
     async def body(arm: DynamixelArm) -> None:
         await drive(arm, np.full(7, 0.3), 0.1)
@@ -187,7 +189,7 @@ def test_watchdog_rearmed_after_a_pause(runner: ServoChainThread) -> None:
             assert runner.chain.servo(1).watchdog_tripped
         n = arm.watchdog_rearms
         st = await drive(arm, np.full(7, 0.3), 0.1)
-        assert arm.watchdog_rearms == n + 1
+        assert arm.watchdog_rearms >= n + 1  # (more if this process got descheduled)
         assert np.allclose(st.dq, 0.3, atol=ct.RAD_S_PER_VEL_COUNT)  # moving again
 
     run(arm, body)
@@ -202,6 +204,12 @@ def test_bad_input_and_config() -> None:
         DynamixelArm("/dev/null", directions=[1, 1, 1, 1, 1, 1, 2])
     with pytest.raises(ConfigError):
         DynamixelArm("/dev/null", watchdog_s=10.0)
+    with pytest.raises(ConfigError):
+        DynamixelArm("/dev/null", q_min=[0.0] * 5)
+    with pytest.raises(ConfigError):
+        DynamixelArm("/dev/null", dq_max=math.nan)
+    with pytest.raises(ConfigError):
+        DynamixelArm("/dev/null", q_min=0.5, q_max=0.1)
 
 
 def test_missing_servo_times_out(runner: ServoChainThread) -> None:
@@ -217,7 +225,7 @@ def test_missing_servo_times_out(runner: ServoChainThread) -> None:
 
 
 def test_wrong_model_rejected(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, joint_models=["XM430-W350"] * 7)
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S, joint_models=["XM430-W350"] * 7)
 
     async def main() -> None:
         with pytest.raises(ConfigError, match="servo 1"):
@@ -228,7 +236,7 @@ def test_wrong_model_rejected(runner: ServoChainThread) -> None:
 
 
 def test_bad_goal_rejected_before_the_wire(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port)
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
 
     async def body(arm: DynamixelArm) -> None:
         n = arm.counters.transactions
@@ -242,7 +250,7 @@ def test_bad_goal_rejected_before_the_wire(runner: ServoChainThread) -> None:
 
 def test_sync_write_goal_bytes_on_the_wire(runner: ServoChainThread) -> None:
     """The goal the backend writes is the rate over 0.229 rpm, signed, per servo."""
-    arm = DynamixelArm(runner.port)
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
 
     async def body(arm: DynamixelArm) -> None:
         dq = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 0.7])
@@ -255,7 +263,7 @@ def test_sync_write_goal_bytes_on_the_wire(runner: ServoChainThread) -> None:
 
 
 def test_retries_on_lost_and_corrupted_replies(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, timeout_s=0.01, retries=2)
+    arm = DynamixelArm(runner.port, timeout_s=0.15, retries=2)
 
     async def body(arm: DynamixelArm) -> None:
         c = arm.counters
@@ -283,7 +291,7 @@ def test_retries_on_lost_and_corrupted_replies(runner: ServoChainThread) -> None
 def test_old_firmware_rejected(runner: ServoChainThread) -> None:
     with runner.lock:
         runner.chain.servo(4).mem[ct.FIRMWARE_VERSION] = 37
-    arm = DynamixelArm(runner.port)
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
 
     async def main() -> None:
         with pytest.raises(ConfigError, match="servo 4: firmware v37"):

@@ -37,7 +37,10 @@ DEFAULT_Q_LIMIT = math.pi - 0.1
 def _vec(v: Sequence[float] | float | None, default: float, name: str) -> F64:
     if v is None:
         return np.full(N_JOINTS, default)
-    a = np.broadcast_to(np.asarray(v, dtype=float), (N_JOINTS,)).copy()
+    try:
+        a = np.broadcast_to(np.asarray(v, dtype=float), (N_JOINTS,)).copy()
+    except ValueError as e:
+        raise ConfigError(f"{name} must be {N_JOINTS} values, got {v!r}") from e
     if not np.all(np.isfinite(a)):
         raise ConfigError(f"{name} must be {N_JOINTS} finite values, got {v!r}")
     return a

@@ -14,6 +14,14 @@ After a pause longer than half the watchdog period, the watchdog is cleared and 
 All serial work runs in one dedicated I/O thread; the event loop never blocks. The state's stamp
 is the middle of the sync read's round trip on ``clock``. Each transaction has a timeout
 (``timeout_s``) and ``retries`` (garbled replies are retried at once); ``counters`` counts them.
+Goal rates are clamped to ``dq_max`` and the servos' Velocity Limit, and zeroed when the next
+cycle would carry a joint past ``q_min``/``q_max`` [rad, model convention].
+
+Gripper: ``set_gripper(opening, current_limit_A)`` writes Goal Current then Goal Position (the
+opening maps linearly onto the servo angle, :class:`GripperGeometry`); ``grasp_detected()`` is
+true when it stalls at its current limit. ``reboot(k)`` (k = 0..6 joints, 7 gripper) reboots one
+servo, waits until it answers again and, with ``torque_after_reboot``, re-arms its watchdog and
+torque (its goal is 0 rad/s, so it holds).
 
 Real hardware: the USB adapter (FTDI, U2D2) buffers replies for its ``latency_timer``, 16 ms by
 default, which caps a cycle at ~30 Hz. Set it to 1 ms, e.g. with a udev rule::
@@ -58,9 +66,13 @@ MIN_FIRMWARE = 38  # Bus Watchdog (98) exists from firmware v38 (e-Manual)
 
 
 def _vec(v: Sequence[float] | float | None, default: float, name: str) -> F64:
-    a = np.full(N_JOINTS, default) if v is None else np.broadcast_to(
-        np.asarray(v, dtype=float), (N_JOINTS,)).copy()
-    if a.shape != (N_JOINTS,) or not np.all(np.isfinite(a)):
+    if v is None:
+        return np.full(N_JOINTS, default)
+    try:
+        a = np.broadcast_to(np.asarray(v, dtype=float), (N_JOINTS,)).copy()
+    except ValueError as e:
+        raise ConfigError(f"{name} must be {N_JOINTS} values, got {v!r}") from e
+    if not np.all(np.isfinite(a)):
         raise ConfigError(f"{name} must be {N_JOINTS} finite values, got {v!r}")
     return a
 
@@ -107,9 +119,7 @@ class DynamixelArm(Arm):
         self.q_max = _vec(q_max, DEFAULT_Q_LIMIT, "q_max")
         if np.any(self.q_min >= self.q_max):
             raise ConfigError("q_min must be below q_max")
-        self._dq_max_cfg = dq_max
-        self.dq_max = _vec(dq_max, math.inf, "dq_max") if dq_max is not None else \
-            np.full(N_JOINTS, math.inf)
+        self.dq_max = _vec(dq_max, math.inf, "dq_max")  # [rad/s]; the servos' limit applies too
         self.watchdog_counts = max(1, round(watchdog_s / ct.WATCHDOG_S_PER_COUNT))
         self.timeout_s = timeout_s
         self.retries = retries
