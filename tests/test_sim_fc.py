@@ -420,8 +420,8 @@ def test_offboard_loss_action_land_when_configured(rig_client: Any) -> None:
 def test_low_battery_leaves_offboard(rig_client: Any) -> None:
     rig, cl = rig_client
     thr = _enter_offboard_hover(rig, cl)
-    # PX4 SITL's SIM_BAT_DRAIN: full → empty in 20 s from now on.
-    cl.mav.param_set_send(1, 1, b"SIM_BAT_DRAIN", 20.0, M.MAV_PARAM_TYPE_REAL32)
+    # PX4 SITL's SIM_BAT_DRAIN: full → empty in 8 s from now on.
+    cl.mav.param_set_send(1, 1, b"SIM_BAT_DRAIN", 8.0, M.MAV_PARAM_TYPE_REAL32)
     # ... and stop at 6 %: critical (7 %) but not emergency (5 %).
     cl.mav.param_set_send(1, 1, b"SIM_BAT_MIN_PCT", 6.0, M.MAV_PARAM_TYPE_REAL32)
     left = False
@@ -436,8 +436,12 @@ def test_low_battery_leaves_offboard(rig_client: Any) -> None:
     assert rig.fc.battery.remaining < 0.07
     texts = cl.texts()
     assert any("Low battery" in t for t in texts) and any("Critical battery" in t for t in texts)
+    cl.msgs["BATTERY_STATUS"].clear()
+    _cmd(cl, M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_BATTERY_STATUS)
+    _run(rig, cl, 0.05)
     bs = cl.msgs["BATTERY_STATUS"][-1]
-    assert bs.battery_remaining <= 15
+    assert bs.battery_remaining <= 7
+    assert bs.charge_state == M.MAV_BATTERY_CHARGE_STATE_CRITICAL
     # The FC left by itself and says so in HEARTBEAT.
     _run(rig, cl, 1.1)
     assert px4_modes.decode(cl.msgs["HEARTBEAT"][-1].custom_mode) is FlightMode.AUTO_RTL
@@ -500,8 +504,8 @@ def test_highres_imu_noise_and_bias(rig_client: Any) -> None:
 
 def _hover_with_com_offset(profile: str, send_com: bool) -> tuple[float, float, float]:
     """Offboard level hover; at t0 the CoM moves 5 cm forward (the world's truth). Returns the
-    mean |pitch| [rad] over t0..t0+1 s and t0+6..t0+8 s, and the horizontal speed [m/s] at
-    t0+8 s that the transient tilt left behind (attitude setpoints have no position loop)."""
+    mean |pitch| [rad] over t0..t0+1 s and t0+4..t0+5 s, and the horizontal speed [m/s] at
+    t0+5 s that the transient tilt left behind (attitude setpoints have no position loop)."""
     cl = Client()
     rig = FcRig(client_port=cl.port, profile=profile)
     try:
@@ -512,7 +516,7 @@ def _hover_with_com_offset(profile: str, send_com: bool) -> tuple[float, float, 
         early, late = [], []
         v0 = rig.world.v.copy()
         t0 = rig.t
-        while rig.t - t0 < 8.0:
+        while rig.t - t0 < 5.0:
             _stream_attitude(cl, thr)
             if send_com:
                 cl.mav.debug_vect_send(b"COM_OFS", 0, *r_oc)
@@ -520,7 +524,7 @@ def _hover_with_com_offset(profile: str, send_com: bool) -> tuple[float, float, 
             th = euler_zyx(rig.world.R)[1]
             if rig.t - t0 < 1.0:
                 early.append(abs(th))
-            elif rig.t - t0 > 6.0:
+            elif rig.t - t0 > 4.0:
                 late.append(abs(th))
         drift = float(np.linalg.norm((rig.world.v - v0)[:2]))
         return float(np.mean(early)), float(np.mean(late)), drift
