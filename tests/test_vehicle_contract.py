@@ -514,8 +514,11 @@ async def session(backend: str, target_name: str) -> AsyncIterator[tuple[Any, Ta
         await target.stop()
 
 
+# The SITL FC runs its physics in a paced thread (1 Hz heartbeat like PX4): a few s per test.
 params = pytest.mark.parametrize(
-    ("backend", "target"), [(b, t) for b in BACKENDS for t in TARGETS])
+    ("backend", "target"),
+    [pytest.param(b, t, marks=[pytest.mark.slow] if t == "sim" else [])
+     for b in BACKENDS for t in TARGETS])
 
 
 # ------------------------------------------------------------------------------- suite --
@@ -551,7 +554,7 @@ async def test_connect_and_telemetry(backend: str, target: str) -> None:
 @run_async
 async def test_timesync_offset_error(backend: str, target: str) -> None:
     async with session(backend, target) as (veh, tgt):
-        await asyncio.sleep(2.0)
+        await asyncio.sleep(1.0)
         t0 = time.monotonic()
         await asyncio.sleep(1.0)
         errs = [veh.fc_time(t) - f for t, f in tgt.clock_pairs(t0)]

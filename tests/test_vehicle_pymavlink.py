@@ -34,11 +34,11 @@ from drivers.vehicle.thrust import LinearThrustCurve
 
 
 @contextlib.asynccontextmanager
-async def connected(fake: FakeAutopilot | None = None, **kw: Any) -> AsyncIterator[
-        tuple[PymavlinkVehicle, FakeAutopilot]]:
+async def connected(fake: FakeAutopilot | None = None, timeout: float = 3.0,
+                    **kw: Any) -> AsyncIterator[tuple[PymavlinkVehicle, FakeAutopilot]]:
     fake = fake or FakeAutopilot()
     veh = PymavlinkVehicle(url="udpin:127.0.0.1:0", **kw)  # ephemeral port, read back below
-    task = asyncio.create_task(veh.connect(timeout=3.0))
+    task = asyncio.create_task(veh.connect(timeout=timeout))
     while veh.link.local_address is None and not task.done():
         await asyncio.sleep(0.005)
     if veh.link.local_address is not None:
@@ -392,7 +392,7 @@ async def test_signing() -> None:
         assert veh.link.mav.signing.goodsig_count > 0
     # unsigned FC, signing vehicle: nothing gets in
     with pytest.raises(DeviceTimeout):
-        async with connected(FakeAutopilot(), signing_key=key):
+        async with connected(FakeAutopilot(), timeout=0.7, signing_key=key):
             pass
 
 
