@@ -445,8 +445,8 @@ class World:
         assert self.fdm is not None and self._r_T_E is not None
         c = self.config
         # The holder moves with the carrier (its path keeps running underneath).
-        self.target.held = None
-        p_h, _ = self.target.pose()
+        tg = self.target
+        p_h = np.array([tg.x, tg.y, tg.height_T])
         p_T, _ = self._gripped_pose_I(truth)
         s = float(p_h[2] - p_T[2])  # upward displacement out of the holder [m]
         s_dot = (s - self._s_prev) / c.dt
