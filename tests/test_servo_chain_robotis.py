@@ -23,7 +23,10 @@ Bus = tuple[ServoChainThread, sdk.PortHandler, sdk.Protocol2PacketHandler]
 
 
 @pytest.fixture
-def bus() -> Iterator[tuple[ServoChainThread, sdk.PortHandler, sdk.Protocol2PacketHandler]]:
+def bus(monkeypatch: pytest.MonkeyPatch) -> Iterator[Bus]:
+    # The SDK's reply timeout is 2 × LATENCY_TIMER + 2 ms (34 ms); give a loaded CI machine
+    # more slack (the chain answers within a millisecond when it gets the CPU).
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 60)
     runner = ServoChainThread(ServoChain()).start()
     port = sdk.PortHandler(runner.port)
     assert port.openPort()
