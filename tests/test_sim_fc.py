@@ -246,6 +246,43 @@ def test_timesync_answers_in_fc_time_and_sends_requests(rig_client: Any) -> None
 
 
 @pytest.mark.timeout(30)
+def test_vision_stamps_mapped_through_fc_timesync() -> None:
+    """The companion stamps vision with its own clock (world + 100 s) at measurement time; the
+    FC maps it through its TIMESYNC with the companion (PX4 sync_stamp) and so knows the age."""
+    cl = Client()
+    rig = FcRig(client_port=cl.port)
+    rig.vision.enabled = False
+    off = 100.0
+    answered: set[int] = set()
+
+    def companion() -> None:
+        cl.pump()
+        for m in cl.msgs["TIMESYNC"]:
+            if m.tc1 == 0 and m.ts1 not in answered:
+                answered.add(m.ts1)
+                cl.mav.timesync_send(int((rig.t + off) * 1e9), m.ts1)
+
+    try:
+        rig.run(1.0, on_tick=companion)
+        assert rig.fc.ts_offset_ns is not None
+        # remote − local = (t + 100) − (37.5 + t·(1 + 20e-6)) ≈ 62.5 s
+        assert rig.fc.ts_offset_ns * 1e-9 == pytest.approx(off - DeviceClock().offset_s, abs=0.01)
+        lags = []
+        for _ in range(20):
+            t_meas = rig.t - 0.05  # 50 ms old when it leaves
+            cl.mav.vision_position_estimate_send(
+                int((t_meas + off) * 1e6), 0.0, 0.0, -0.3, 0.0, 0.0, 0.0
+            )
+            rig.run(0.02, on_tick=companion)
+            lags.append(rig.fc.ev_lag_s)
+        assert np.median(lags) == pytest.approx(0.05, abs=0.01)
+        assert rig.fc.position_valid()
+    finally:
+        rig.close()
+        cl.close()
+
+
+@pytest.mark.timeout(30)
 def test_parameter_protocol(rig_client: Any) -> None:
     rig, cl = rig_client
     cl.mav.param_request_list_send(1, 1)

@@ -364,6 +364,7 @@ class FlightController:
         self.ts_rtt_ns: float | None = None
         self.ts_answered = 0
         self.ev_count = 0
+        self.ev_lag_s = 0.0  # age of the last vision sample at arrival (via TIMESYNC) [s]
         self.ev_rejected = 0
         self._listeners: list[Callable[[Any], None]] = []
 
@@ -613,6 +614,7 @@ class FlightController:
         sigma = max(0.01, self.p("EKF2_EVP_NOISE"))
         # Fuse as of t_meas: the estimator looks its state up EKF2_EV_DELAY earlier still.
         lag = fct - t_meas
+        self.ev_lag_s = lag
         self.ekf.ev_delay_s = self.p("EKF2_EV_DELAY") * 1e-3 + lag
         self.ekf.fuse_position(fct, p, sigma, v, self.p("EKF2_EVV_NOISE"))
         if self.att is not None and math.isfinite(yaw):
