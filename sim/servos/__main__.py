@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import signal
 import time
 
 from sim.servos import ServoChain, ServoChainThread
@@ -19,6 +20,7 @@ def main() -> None:
     ap.add_argument("--link", help="symlink to create to the pty slave")
     ap.add_argument("--rate", type=float, default=1000.0, help="physics rate [Hz]")
     args = ap.parse_args()
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # clean up on kill, too
     with ServoChainThread(ServoChain(), step_hz=args.rate) as r:
         if args.link:
             with contextlib.suppress(FileNotFoundError):
