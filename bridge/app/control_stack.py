@@ -32,7 +32,7 @@ from bridge.core.arm_control import (
     unstow_trajectory,
 )
 from bridge.core.arm_model import Q_READY, Q_STOW, ArmModel
-from bridge.core.frames import E3, euler_zyx, quat_from_euler_zyx, quat_to_rot, rot_zyx
+from bridge.core.frames import E3, euler_zyx, quat_from_euler_zyx, quat_to_rot, rot_to_quat, rot_zyx
 from bridge.core.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from bridge.core.params import G0, AircraftParams
 from bridge.core.pathgen import PathGenerator, PathGeneratorParams, SafeSpace
@@ -40,6 +40,7 @@ from bridge.core.position_control import (
     PositionControlInput,
     PositionController,
     PositionControlParams,
+    desired_rotation,
 )
 from bridge.core.relkin import relative_state
 from bridge.core.thrust_curve import HoverThrustCurve
@@ -142,9 +143,22 @@ class ControlStack:
         self._last_F = 0.0
         self._last_u = 0.0
         self._v_prev: F64 | None = None
+        self._vz_int = 0.0
+        self._t_still = math.nan
+        self.touchdown = False  # ground contact detected in LAND / BLIND_DESCENT
         self.q_arm: F64 = Q_STOW.copy()
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
         self.swing_t0: float | None = None  # when the swing proper started (experiment A)
+
+    def _detect_touchdown(self, t: float, still_while_descending: bool) -> None:
+        """Ground contact: commanded down, not moving, for 1 s (the FC's land detector wants low
+        thrust, which only comes after this says so)."""
+        if not still_while_descending:
+            self._t_still = math.nan
+        elif not math.isfinite(self._t_still):
+            self._t_still = t
+        elif t - self._t_still > 1.0:
+            self.touchdown = True
 
     def _pos_params(self, compensation: bool) -> PositionControlParams:
         c = self.cfg.control
@@ -188,6 +202,7 @@ class ControlStack:
         tgt: TargetView | None,
         landed: bool,
         acc_z_I: float | None = None,
+        v_blind: F64 | None = None,
     ) -> VehicleCommand:
         m = self.mass()
         R = quat_to_rot(veh.q_IB)
@@ -200,6 +215,9 @@ class ControlStack:
             self._p_entry = veh.p_I.copy()
             self._psi_entry = psi
             self._z_sp = float(veh.p_I[2])
+            self._vz_int = 0.0
+            self._t_still = math.nan
+            self.touchdown = False
             if mode in (VehicleIntent.IDLE, VehicleIntent.TAKEOFF):
                 self.pos.reset()
                 self.path.reset()
@@ -226,20 +244,39 @@ class ControlStack:
 
         if mode is VehicleIntent.NONE:
             return simple(False, level_q, 0.0, 0.0, nan3, math.nan)
-        if mode is VehicleIntent.IDLE or (mode is VehicleIntent.LAND and landed):
+        if mode is VehicleIntent.IDLE or (
+            mode is VehicleIntent.LAND and (landed or self.touchdown)
+        ):
             # level, zero thrust: keeps the offboard stream alive (PX4 needs it before OFFBOARD)
             self._last_u = 0.0
             return simple(True, level_q, 0.0, 0.0, veh.p_I.copy(), self._psi_entry)
         if mode is VehicleIntent.BLIND_DESCENT:
-            # No position feedback: level attitude, 4 % below hover for 1 s (≈ 0.4 m/s down),
-            # then hover thrust (constant descent) until touchdown; the FC's landed flag ends it.
-            k = 0.96 if t - self._t_mode < 1.0 else 1.0
-            F = k * m * G0
-            if landed:
+            # No mocap, so no position: a vertical-speed loop on whatever velocity is left (the
+            # FC's dead-reckoning, else the IMU integrated by the service) descending at
+            # failsafe.descent_rate_mps, horizontal speed damped while the FC still has a
+            # velocity, else level. Open loop (no velocity at all) it ramps 4 % below hover for
+            # 1 s, then holds hover. Thrust from the hover-thrust estimate.
+            vz_des = self.cfg.failsafe.descent_rate_mps
+            a = np.zeros(3)
+            if v_blind is not None and np.all(np.isfinite(v_blind)):
+                e = vz_des - float(v_blind[2])
+                self._vz_int = max(-2.0, min(2.0, self._vz_int + 0.5 * e * dt))
+                a[2] = 2.0 * e + self._vz_int  # desired NED vertical acceleration
+                a[:2] = np.clip(-1.0 * v_blind[:2], -1.5, 1.5)
+                self._detect_touchdown(t, abs(float(v_blind[2])) < 0.1 and e > 0.2)
+            else:
+                a[2] = 0.04 * G0 if t - self._t_mode < 1.0 else 0.0
+            f = G0 * E3 - a
+            f[2] = min(1.2 * G0, max(0.6 * G0, float(f[2])))
+            q_d = quat_from_euler_zyx(0.0, 0.0, self._psi_entry)
+            if np.linalg.norm(f[:2]) > 1e-6:
+                q_d = rot_to_quat(desired_rotation(f / np.linalg.norm(f), self._psi_entry))
+            F = m * float(np.linalg.norm(f))
+            if landed or self.touchdown:
                 F = 0.0
             u = self.thrust.to_normalized(F).thrust_norm
             self._last_u = u
-            return simple(True, level_q, F, u, nan3, self._psi_entry)
+            return simple(True, q_d, F, u, nan3, self._psi_entry)
 
         mc = self.cfg.mission
         v_ff = np.zeros(3)
@@ -263,6 +300,9 @@ class ControlStack:
         elif mode is VehicleIntent.LAND:
             self._z_sp = self._p_entry[2] + self.cfg.failsafe.descent_rate_mps * (t - self._t_mode)
             self._z_sp = min(self._z_sp, 0.5)  # through the floor: keep pressing down gently
+            self._detect_touchdown(
+                t, self._z_sp > float(veh.p_I[2]) + 0.15 and abs(float(veh.v_I[2])) < 0.1
+            )
             p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
         else:  # HOLD (and FOLLOW without a target estimate)
             p_d = self._p_entry.copy()

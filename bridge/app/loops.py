@@ -30,12 +30,23 @@ class LoopStats:
     _late: list[float] = field(default_factory=list, repr=False)
 
     def as_dict(self) -> dict[str, float | int | str]:
-        return {"cycles": self.cycles, "misses": self.misses, "errors": self.errors,
-                "max_late_ms": self.max_late_s * 1e3, "max_run_ms": self.max_run_s * 1e3}
+        return {
+            "cycles": self.cycles,
+            "misses": self.misses,
+            "errors": self.errors,
+            "max_late_ms": self.max_late_s * 1e3,
+            "max_run_ms": self.max_run_s * 1e3,
+        }
 
 
-async def run_periodic(clock: Clock, rate_hz: float, body: Callable[[float], Awaitable[None]],
-                       stats: LoopStats, stop: asyncio.Event, max_errors: int = 50) -> None:
+async def run_periodic(
+    clock: Clock,
+    rate_hz: float,
+    body: Callable[[float], Awaitable[None]],
+    stats: LoopStats,
+    stop: asyncio.Event,
+    max_errors: int = 50,
+) -> None:
     """Call ``await body(t)`` every ``1/rate_hz`` s of ``clock`` until ``stop`` is set.
 
     Exceptions in ``body`` are logged and counted; more than ``max_errors`` in a row re-raise

@@ -55,6 +55,7 @@ from bridge.app.mission import (
     MissionParams,
     Observation,
     Phase,
+    VehicleIntent,
 )
 from bridge.app.sdnotify import SdNotifier
 from bridge.app.telemetry import RunLog
@@ -162,6 +163,7 @@ class Service:
         self._bg: set[asyncio.Task[Any]] = set()
         self._v_prev: tuple[float, np.ndarray] | None = None
         self._acc_z_f = 0.0
+        self._v_dr: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
     def _event(self, what: str, **fields: Any) -> None:
@@ -227,6 +229,12 @@ class Service:
             return None
         return TargetView(np.asarray(ts.p_I), np.asarray(ts.v_I), np.asarray(ts.q_IT), ts.yaw_rate)
 
+    def _newest(self, name: str, t_fallback: float) -> float:
+        p = self.mocap.latest(name)
+        if p is None or not p.tracking_valid:
+            return t_fallback
+        return max(p.stamp.t_local, t_fallback) if math.isfinite(t_fallback) else p.stamp.t_local
+
     def _age(self, t: float, t_sample: float) -> float:
         return t - t_sample if math.isfinite(t_sample) else math.nan
 
@@ -249,8 +257,11 @@ class Service:
             landed = False
         else:
             landed = alt < 0.45  # no landed state from the FC: gear height (0.30 m) + margin
-        mocap_age = self._age(t, self.s.vehicle_pose_t)
-        tgt_age = self._age(t, self.s.target_pose_t)
+        landed = landed or self.stack.touchdown
+        # ages from the backend's newest pose: the estimator may not have consumed it yet when
+        # this loop wakes first after a stall of the event loop
+        mocap_age = self._age(t, self._newest(self.cfg.mocap.vehicle_body, self.s.vehicle_pose_t))
+        tgt_age = self._age(t, self._newest(self.cfg.mocap.target_body, self.s.target_pose_t))
         arm_age = self._age(t, self.s.arm_state_t)
         arm_err = bool(self.s.arm_state and any(self.s.arm_state.hardware_errors))
         arm_ok = math.isfinite(arm_age) and arm_age < fs.arm_silent_s and not arm_err
@@ -360,6 +371,24 @@ class Service:
         self._acc_z_f += 0.1 * (a - self._acc_z_f)
         return self._acc_z_f
 
+    def _blind_v(self, t: float, dt: float, veh: VehicleView) -> np.ndarray | None:
+        """Velocity [m/s, NED] without mocap: the FC's own (dead-reckoned) estimate while it is
+        fresh, else the IMU's specific force integrated from the last good velocity."""
+        tel = self.vehicle.telemetry
+        lp = tel.local_position
+        if lp is not None and t - lp.stamp.t_local < 0.2 and np.all(np.isfinite(lp.v_I)):
+            self._v_dr = np.asarray(lp.v_I, dtype=float).copy()
+            return self._v_dr
+        if self._v_dr is None:
+            self._v_dr = np.asarray(veh.v_I, dtype=float).copy()  # last mocap-backed velocity
+        imu, att = tel.imu, tel.attitude
+        if imu is None or att is None or t - imu.stamp.t_local > 0.2:
+            return None
+        R = quat_to_rot(att.q_IB)
+        a_I = R @ np.asarray(imu.acc_B, dtype=float) + np.array([0.0, 0.0, 9.80665])
+        self._v_dr = self._v_dr + a_I * dt
+        return self._v_dr
+
     async def _vehicle_body(self, t: float) -> None:
         dt = (
             t - self._last_v_t
@@ -399,7 +428,11 @@ class Service:
         if veh is None:
             return  # no estimate: nothing sensible to send; the failsafes handle the rest
         acc_z = self._vertical_acc(t, veh)
-        cmd = self.stack.vehicle_step(t, dt, intent, veh, tgt, obs.landed, acc_z)
+        blind = intent.vehicle is VehicleIntent.BLIND_DESCENT
+        v_blind = self._blind_v(t, dt, veh) if blind else None
+        if intent.vehicle is not VehicleIntent.BLIND_DESCENT:
+            self._v_dr = None
+        cmd = self.stack.vehicle_step(t, dt, intent, veh, tgt, obs.landed, acc_z, v_blind)
         self.s.vcmd = cmd
         if not cmd.send:
             return
