@@ -28,6 +28,7 @@ from pymavlink.dialects.v20 import common as M
 from bridge.errors import CommandRejected, DeviceTimeout
 from bridge.types import FlightMode, VehicleEvent, VehicleEventKind
 from drivers.vehicle import px4_modes
+from drivers.vehicle.thrust import normalized
 
 # ----------------------------------------------------------------------------- fake autopilot --
 
@@ -607,7 +608,7 @@ async def test_attitude_setpoints_and_com_offset_reach_fc(backend: str, target: 
         last = sps[-1]
         assert np.allclose(list(last.q), q, atol=1e-4)
         assert last.type_mask & 0b111 == 0b111  # roll/pitch (and, not given, yaw) rates masked
-        assert last.thrust == pytest.approx(veh.thrust_map(40.0), abs=1e-6)
+        assert last.thrust == pytest.approx(normalized(veh.thrust_map, 40.0)[0], abs=1e-6)
         coms = [m for m in tgt.received("DEBUG_VECT", since=t0)
                 if str(m.name).rstrip("\0") == "COM_OFS"]
         assert coms, "no DEBUG_VECT COM_OFS"

@@ -25,12 +25,13 @@ from test_vehicle_contract import (
     wait_until,
 )
 
+from bridge.core.thrust_curve import HoverThrustCurve
 from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, InvalidInputError
 from bridge.types import FlightMode, VehicleEventKind, VehicleStatus
 from drivers import registry
 from drivers.vehicle import mavlink_link as ml
 from drivers.vehicle.pymavlink_backend import PymavlinkVehicle
-from drivers.vehicle.thrust import LinearThrustCurve
+from drivers.vehicle.thrust import as_thrust_map, normalized
 
 
 @contextlib.asynccontextmanager
@@ -114,13 +115,22 @@ def test_rtt_timesync_recovers_offset_and_drift() -> None:
     assert ts.n_rejected > 0
 
 
-def test_thrust_curve_linear_through_hover() -> None:
-    c = LinearThrustCurve(hover_thrust=0.4, hover_force_N=40.0)
-    assert c(40.0) == pytest.approx(0.4)
-    assert c(0.0) == 0.0
-    assert c.inverse(c(25.0)) == pytest.approx(25.0)
+def test_thrust_map_adapts_curves() -> None:
+    c = HoverThrustCurve(mass_kg=5.0, hover_thrust=0.4, g=10.0)
+    m = as_thrust_map(c)
+    u, sat = normalized(m, 50.0)
+    assert u == pytest.approx(0.4) and not sat
+    assert normalized(m, 500.0) == (1.0, True)
+    c.hover_thrust = 0.5  # the estimator's update reaches the backend (same object)
+    assert normalized(m, 50.0)[0] == pytest.approx(0.5)
+    assert normalized(lambda f: f / 100.0, 50.0) == (0.5, False)
+    assert normalized(lambda f: -1.0, 0.0) == (0.0, True)
     with pytest.raises(ConfigError):
-        LinearThrustCurve(hover_thrust=1.5)
+        normalized(lambda f: math.nan, 1.0)
+    with pytest.raises(ConfigError):
+        as_thrust_map(3.0)
+    default = as_thrust_map(None, hover_thrust=0.37)
+    assert normalized(default, (3.0 + 1.5) * 9.80665)[0] == pytest.approx(0.37)
 
 
 # --------------------------------------------------------------------------------- timing --
@@ -152,7 +162,7 @@ async def test_timesync_maps_fc_stamps_onto_nuc_clock() -> None:
 @pytest.mark.timeout(20)
 @run_async
 async def test_setpoint_stream_rate_mask_thrust_and_hold() -> None:
-    curve = LinearThrustCurve(hover_thrust=0.5, hover_force_N=50.0)
+    curve = HoverThrustCurve(mass_kg=5.0, hover_thrust=0.5, g=10.0)
     async with connected(thrust_curve=curve, setpoint_rate_hz=100.0, setpoint_hold_s=0.2) as (
             veh, fake):
         # the controller calls at 250 Hz: the link carries 100 Hz, newest wins

@@ -61,7 +61,7 @@ from drivers.registry import register
 from drivers.vehicle import mavlink_link as ml
 from drivers.vehicle import px4_modes
 from drivers.vehicle.base import Vehicle
-from drivers.vehicle.thrust import as_thrust_map
+from drivers.vehicle.thrust import as_thrust_map, normalized
 
 log = logging.getLogger(__name__)
 
@@ -640,12 +640,9 @@ class PymavlinkVehicle(Vehicle):
 
     # ----------------------------------------------------------------------------- setpoints --
     def _send_attitude_target(self, q: F64, thrust_N: float, yaw_rate: float | None) -> None:
-        u = float(self.thrust_map(thrust_N))
-        if not math.isfinite(u):
-            raise ConfigError(f"thrust curve returned {u} for {thrust_N} N")
-        if u < 0.0 or u > 1.0:
+        u, saturated = normalized(self.thrust_map, thrust_N)
+        if saturated:
             self.counters.thrust_saturated += 1
-            u = min(max(u, 0.0), 1.0)
         mask = ml.IGNORE_ROLL_RATE | ml.IGNORE_PITCH_RATE
         yr = 0.0
         if yaw_rate is None or not math.isfinite(yaw_rate):
