@@ -411,6 +411,33 @@ def test_offboard_position_and_body_rate_setpoints(rig_client: Any) -> None:
 
 
 @pytest.mark.timeout(60)
+def test_rtl_returns_home_and_lands(rig_client: Any) -> None:
+    rig, cl = rig_client
+    _enter_offboard_hover(rig, cl)
+    home = rig.world.p.copy()
+    target = home + np.array([2.0, 1.0, 0.0])
+    for _ in range(200):
+        cl.mav.set_position_target_local_ned_send(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0b110111111000, *target, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+        _run(rig, cl, 0.02)
+    _cmd(cl, M.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+    max_dev = 0.0
+
+    def watch() -> None:
+        nonlocal max_dev
+        cl.pump()
+        if rig.fc.rtl_phase == "land":
+            max_dev = max(max_dev, float(np.hypot(*rig.world.p[:2])))
+
+    assert rig.run(20.0, until=lambda: not rig.fc.armed, on_tick=watch)
+    assert cl.acks(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == [M.MAV_RESULT_ACCEPTED]
+    assert rig.fc.mode is FlightMode.AUTO_RTL
+    assert float(np.hypot(*rig.world.p[:2])) < 0.2 and max_dev < 0.3  # home: takeoff point
+    assert rig.world.p[2] == pytest.approx(-0.3, abs=0.01)
+
+
+@pytest.mark.timeout(60)
 def test_disarm_in_air_needs_force(rig_client: Any) -> None:
     rig, cl = rig_client
     _takeoff(rig, cl)

@@ -1280,7 +1280,9 @@ class FlightController:
                 q_sp, thr = self.pos.update(
                     p_est, v_est, p_sp, np.zeros(3), self.hold_yaw, ht, dt, self.g
                 )
-                if float(np.hypot(*(p_est[:2] - home[:2]))) < 0.3:
+                # Descend once over home and (nearly) stopped, as PX4's RTL does.
+                near = float(np.hypot(*(p_est[:2] - home[:2]))) < 0.2
+                if near and float(np.linalg.norm(v_est[:2])) < 0.2:
                     self.rtl_phase = "land"
             else:
                 p_sp = np.array([home[0], home[1], math.nan])
