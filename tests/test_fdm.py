@@ -346,3 +346,50 @@ def test_truth_derivatives_match_finite_differences() -> None:
     assert np.linalg.norm(f.state().omega_B) > 0.5  # it really tumbles
     assert max(errs_a) < 3e-3
     assert max(errs_w) < 3e-3
+
+
+def test_arm_model_swing_conserves_angular_momentum() -> None:
+    """Free fall, real arm swinging: the system's angular momentum about its CoM,
+    H = R_IB (J_C ω + Σ m_k (r_k − c) × (ṙ_k − ċ)) (point masses, relative motion in Σ_B), is
+    conserved. A recoil moment of the wrong sign (or none) would not conserve it."""
+    from bridge.core.arm_model import Q_READY, ArmModel
+
+    arm = ArmModel.load()
+    f = _air((0.0, 0.0, -50.0), arm=arm)
+    w = 2 * math.pi * 1.5
+    amp = np.array([0.6, 0.4, 0.5, 0.5, 0.4, 0.3, 0.3])
+
+    def q_of(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s, c = math.sin(w * t), math.cos(w * t)
+        return Q_READY + amp * s, amp * w * c, -amp * w * w * s
+
+    def masses(t: float) -> list[tuple[float, np.ndarray]]:
+        return [(P.mass_kg, np.zeros(3)), *arm.link_masses_and_positions(q_of(t)[0])]
+
+    def h_rel(t: float, eps: float = 1e-5) -> np.ndarray:
+        m0, m1 = masses(t - eps), masses(t + eps)
+        M = sum(m for m, _ in m0)
+        c0 = sum((m * p for m, p in m0), np.zeros(3)) / M
+        c1 = sum((m * p for m, p in m1), np.zeros(3)) / M
+        c, cd = (c0 + c1) / 2, (c1 - c0) / (2 * eps)
+        h = np.zeros(3)
+        for (m, p0), (_, p1) in zip(m0, m1, strict=True):
+            h += m * np.cross((p0 + p1) / 2 - c, (p1 - p0) / (2 * eps) - cd)
+        return h
+
+    H0 = h_rel(0.0)  # the arm starts already moving, the hex at rest
+    h_max, dH_max = 0.0, 0.0
+    for k in range(800):
+        t = k * f.dt
+        f.set_arm(*q_of(t))
+        f.step(np.zeros(6))
+        if k % 20 == 19:
+            t1 = (k + 1) * f.dt
+            J = _inertia_about_com([(m, p) for m, p in masses(t1)[1:]])
+            h = h_rel(t1)
+            s = f.state()
+            H_I = s.R_IB @ (J @ s.omega_B + h)  # conserved in Σ_I
+            h_max = max(h_max, float(np.linalg.norm(h)))
+            dH_max = max(dH_max, float(np.linalg.norm(H_I - H0)))
+    assert h_max > 0.05  # the arm carried real angular momentum
+    assert dH_max < 0.08 * h_max  # 4 % measured: link spin inertia is not in the point masses

@@ -24,8 +24,13 @@ Arm and payload ("counted once"): each arm link is a JSBSim point mass at its Co
 CG shift come from the mass model. JSBSim keeps the *system CG's* position and velocity when a
 point mass moves in flight (measured; on the ground it holds the structure instead), which already
 conserves linear momentum — so the arm's RNEA mount reaction (f_O, τ_O) is NOT applied as a force
-(it would be counted twice); only its moment about the system CG, ``τ_C = τ_O − r_OC × f_O``,
-is applied. Neglected: the links' own rotational inertia (point masses) and the J̇ω term.
+(it would be counted twice); only its moment about the system CG, ``τ_O − r_OC × f_O`` (= −ḣ_rel,
+the rate of the arm's relative angular momentum about the CoM), is applied, plus the coupling
+with the body's rotation that JSBSim does not know of (it keeps ω when J changes):
+``− J̇_C ω − ω × h_rel``, from the link velocities (directional derivative of the link positions
+along q̇). Then d/dt (J_C ω + h_rel) = τ_ext: tests/test_fdm.py checks linear and angular
+momentum conservation with the real arm. Neglected: the links' own rotational inertia in J_C
+(point masses; RNEA does include it in the reaction) — a few % of the arm's angular momentum.
 
 Gravity: JSBSim's WGS84 gravitation plus Earth rotation; ``gravity_mps2`` is the effective local
 free-fall acceleration measured at start-up (≈ 9.809 at 48° N), use it instead of 9.80665.
@@ -254,6 +259,9 @@ class HexFDM:
         self._applied: tuple[F64, F64] | None = None  # (f_I, at_B)
         self._r_oc_B = np.zeros(3)
         self._ext_last: tuple[float, ...] = (0.0,) * 6
+        self._vels: list[F64] | None = None
+        self._h_rel_B = np.zeros(3)
+        self._J_dot_B = np.zeros((3, 3))
         self._pm_last: list[tuple[float, ...] | None] = [None] * aircraft_xml.N_POINT_MASSES
         self._m_total = self.params.mass_kg
         self._steps = 0
@@ -387,7 +395,16 @@ class HexFDM:
 
     def _apply_ext(self) -> None:
         f_B = np.zeros(3)
+        # Arm reaction about the system CoM: −ḣ_rel = τ_O − r_OC × f_O (RNEA, base fixed) …
         tau_O = self._recoil_tau_B - _cross(self._r_oc_B, self._recoil_f_B)
+        if self._vels is not None:
+            # … plus the coupling with the body's rotation JSBSim does not know of (it keeps ω
+            # when J changes): − J̇ ω − ω × h_rel, so that d/dt (J ω + h_rel) = τ_ext.
+            n = self._n_state
+            w = np.array(
+                [n[9].get_double_value(), n[10].get_double_value(), n[11].get_double_value()]
+            )
+            tau_O = tau_O - self._J_dot_B @ w - _cross(w, self._h_rel_B)
         if self._applied is not None or self.wind is not None:
             R = self._R_IB()
             f_I = np.zeros(3)
@@ -407,8 +424,13 @@ class HexFDM:
             self._n_ext[i].set_double_value(key[i] / LBF)
             self._n_ext_m[i].set_double_value(key[3 + i] / (LBF * FT))
 
-    def set_point_masses(self, masses: Sequence[tuple[float, VecLike]]) -> None:
-        """Arm link point masses: (mass [kg], CoM position [m] in Σ_B), at most ``N_ARM_SLOTS``."""
+    def set_point_masses(
+        self,
+        masses: Sequence[tuple[float, VecLike]],
+        velocities_B: Sequence[VecLike] | None = None,
+    ) -> None:
+        """Arm link point masses: (mass [kg], CoM position [m] in Σ_B), at most ``N_ARM_SLOTS``;
+        optionally their velocities relative to Σ_B [m/s] (for the ω-coupling terms)."""
         if len(masses) > aircraft_xml.N_ARM_SLOTS:
             raise InvalidInputError(
                 f"at most {aircraft_xml.N_ARM_SLOTS} arm point masses, got {len(masses)}"
@@ -421,6 +443,12 @@ class HexFDM:
         if flat.shape[1:] != (4,) or not np.isfinite(flat).all() or (flat[:, 0] < 0).any():
             raise InvalidInputError(f"point masses must be finite (m >= 0, p_B (3,)): {masses!r}")
         self._masses = ms
+        if velocities_B is None:
+            self._vels = None
+        else:
+            if len(velocities_B) != len(ms):
+                raise InvalidInputError("one velocity per point mass")
+            self._vels = [_finite(f"velocity {i}", v, (3,)) for i, v in enumerate(velocities_B)]
         mount = np.asarray(self.params.arm_mount_B, dtype=float)
         for i in range(aircraft_xml.N_ARM_SLOTS):
             if i < len(ms):
@@ -443,12 +471,21 @@ class HexFDM:
         qa = _finite("q", qa, n)
         dqa = _finite("dq", dq, n)
         ddqa = _finite("ddq", ddq, n)
-        self.set_point_masses(
-            [
-                (float(m), np.asarray(p, dtype=float))
-                for m, p in self.arm.link_masses_and_positions(qa)
+        links = [
+            (float(m), np.asarray(p, dtype=float))
+            for m, p in self.arm.link_masses_and_positions(qa)
+        ]
+        vels = None
+        nd = float(np.abs(dqa).max()) if dqa.size else 0.0
+        if nd > 0.0:
+            # Link CoM velocities in Σ_B: directional derivative of the positions along q̇.
+            eps = 1e-6 / nd
+            ahead = self.arm.link_masses_and_positions(qa + eps * dqa)
+            vels = [
+                (np.asarray(p1, dtype=float) - p0) / eps
+                for (_, p0), (_, p1) in zip(links, ahead, strict=True)
             ]
-        )
+        self.set_point_masses(links, vels)
         f_B, tau_B = self.arm.rnea_mount_wrench(qa, dqa, ddqa)
         self.set_recoil_wrench(f_B, tau_B)
 
@@ -495,7 +532,25 @@ class HexFDM:
             m_tot += m
             s += m * p
         self._m_total = m_tot
-        self._r_oc_B = s / m_tot
+        self._r_oc_B = c = s / m_tot
+        # Relative angular momentum about the CoM and the rate of the CoM inertia (Σ_B), from
+        # the link velocities; the hex (at O) and the payload ride along (zero relative speed).
+        self._h_rel_B = np.zeros(3)
+        self._J_dot_B = np.zeros((3, 3))
+        vels = getattr(self, "_vels", None)
+        if vels is not None:
+            c_dot = (
+                sum((m * v for (m, _), v in zip(self._masses, vels, strict=True)), np.zeros(3))
+                / m_tot
+            )
+            eye = np.eye(3)
+            pts = [(self.params.mass_kg, -c, -c_dot)]
+            pts += [(m, p - c, v - c_dot) for (m, p), v in zip(self._masses, vels, strict=True)]
+            if self._payload is not None:
+                pts.append((self._payload[0], self._payload[1] - c, -c_dot))
+            for m, r, rd in pts:
+                self._h_rel_B += m * _cross(r, rd)
+                self._J_dot_B += m * (2.0 * float(r @ rd) * eye - np.outer(rd, r) - np.outer(r, rd))
         if getattr(self, "_pending_ic", None) is not None:
             self._place_ic()
 
