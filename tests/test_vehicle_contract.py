@@ -380,6 +380,9 @@ class Target:
         assert self.fake is not None
         return self.fake.fc_to_local(t_fc)
 
+    def fc_offset_to_us(self) -> float | None:
+        return None  # the fake does not run its own TIMESYNC
+
     def clock_pairs(self, since: float) -> list[tuple[float, float]]:
         """(NUC time, FC time) truth pairs observed since ``since``."""
         t = time.monotonic()
@@ -454,6 +457,11 @@ class SimTarget(Target):
 
     def clock_pairs(self, since: float) -> list[tuple[float, float]]:
         return [(t, f) for t, f in list(self._pairs) if t >= since]
+
+    def fc_offset_to_us(self) -> float | None:
+        """The FC's own TIMESYNC estimate of (our clock − its clock) [s] (it maps vision usec)."""
+        off = self.rig.fc.ts_offset_ns
+        return None if off is None else float(off) * 1e-9
 
     def fc_time(self, t_local: float) -> float:
         t, f = min(list(self._pairs), key=lambda pr: abs(pr[0] - t_local))
@@ -625,8 +633,13 @@ async def test_mode_change_detection(backend: str, target: str) -> None:
         stream = asyncio.create_task(stream_setpoints(veh, 8.0, thrust_N=10.0))
         await asyncio.sleep(0.3)
         await veh.set_mode(FlightMode.OFFBOARD)
+        await veh.set_mode(FlightMode.AUTO_LOITER)  # we leave OFFBOARD ourselves: not a failsafe
+        await veh.set_mode(FlightMode.OFFBOARD)
+        kinds = []
         while not veh._events.empty():
-            veh._events.get_nowait()
+            kinds.append(veh._events.get_nowait().kind)
+        assert VehicleEventKind.MODE_CHANGED in kinds
+        assert VehicleEventKind.LEFT_OFFBOARD not in kinds
         tgt.force_failsafe()
         ev = await wait_event(veh, VehicleEventKind.LEFT_OFFBOARD, 4.0)
         assert tgt.failsafe_reason in ev.detail
@@ -634,6 +647,31 @@ async def test_mode_change_detection(backend: str, target: str) -> None:
         stream.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await stream
+
+
+@params
+@pytest.mark.timeout(30)
+@run_async
+async def test_vision_pose_reaches_fc_rate_limited(backend: str, target: str) -> None:
+    async with session(backend, target) as (veh, tgt):
+        await asyncio.sleep(0.5)  # TIMESYNC both ways
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.0:  # mocap at ~200 Hz
+            veh.send_vision_pose(time.monotonic(), np.array([0.1, -0.2, -0.3]), level_q(0.25))
+            await asyncio.sleep(0.005)
+        await asyncio.sleep(0.1)
+        ours = [m for m in tgt.received("VISION_POSITION_ESTIMATE", since=t0)
+                if m.get_srcComponent() != 197]  # the SITL rig's own forwarder is comp 197
+        print(f"\n[{backend}/{target}] VISION_POSITION_ESTIMATE at the FC: {len(ours)} in 1 s "
+              f"(30 Hz configured, ~200 Hz offered)")
+        assert 24 <= len(ours) <= 34
+        m = ours[-1]
+        assert (m.x, m.y, m.z) == pytest.approx((0.1, -0.2, -0.3), abs=1e-6)
+        assert m.yaw == pytest.approx(0.25, abs=1e-6)
+        off = tgt.fc_offset_to_us()
+        if off is not None:  # the FC synced to us (we answer its TIMESYNC): usec maps to its clock
+            t = m.usec * 1e-6
+            assert tgt.fc_to_local(t - off) == pytest.approx(t, abs=10e-3)
 
 
 @params
