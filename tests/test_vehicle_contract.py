@@ -71,6 +71,7 @@ class FakeAutopilot:
         self.drop_commands: dict[int, int] = {}  # command → how many to ignore first
         self.reject_commands: dict[int, int] = {}  # command → MAV_RESULT to answer
         self.in_progress_commands: set[int] = set()
+        self.foreign_ack_first: set[int] = set()  # answer another GCS (255/190) first, DENIED
         self.params: dict[str, tuple[float, int]] = {"MPC_THR_HOVER": (0.37, M.MAV_PARAM_TYPE_REAL32),
                                                      "COM_RC_IN_MODE": (struct.unpack("<f", struct.pack("<i", 4))[0], M.MAV_PARAM_TYPE_INT32)}
         self.received: dict[str, list[tuple[float, Any]]] = {}
@@ -165,6 +166,8 @@ class FakeAutopilot:
 
     def _handle_command(self, m: Any, t: float) -> None:
         cmd = int(m.command)
+        if cmd in self.foreign_ack_first:
+            self.send(M.MAVLink_command_ack_message(cmd, M.MAV_RESULT_DENIED, 0, 0, 255, 190))
         if self.drop_commands.get(cmd, 0) > 0:
             self.drop_commands[cmd] -= 1
             return

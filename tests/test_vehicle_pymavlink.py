@@ -196,7 +196,9 @@ async def test_setpoint_stream_250hz_capable() -> None:
         t0 = time.monotonic()
         await stream_setpoints(veh, 1.0, rate=250.0)
         n = fake.count("SET_ATTITUDE_TARGET", since=t0)
-        print(f"\nsetpoints at the FC with setpoint_rate_hz=250: {n} in 1 s")
+        ts = np.diff([t for t, _ in fake.received["SET_ATTITUDE_TARGET"] if t >= t0])
+        print(f"\nsetpoints at the FC with setpoint_rate_hz=250: {n} in 1 s; inter-arrival "
+              f"median {np.median(ts) * 1e3:.2f} ms, p99 {np.percentile(ts, 99) * 1e3:.2f} ms")
         assert n >= 150  # generous: 2 shared cores, asyncio sleep granularity
 
 
@@ -293,6 +295,9 @@ async def test_command_retry_timeout_rejection_in_progress() -> None:
             await veh.land()
         assert 0.55 < time.monotonic() - t0 < 1.5  # 3 tries of 0.2 s
 
+        # a DENIED addressed to another GCS (shared link) is not our answer
+        fake.foreign_ack_first.add(M.MAV_CMD_DO_SET_MODE)
+        await veh.set_mode(FlightMode.AUTO_LOITER)
         fake.reject_commands[M.MAV_CMD_COMPONENT_ARM_DISARM] = M.MAV_RESULT_DENIED
         with pytest.raises(CommandRejected, match="denied"):
             await veh.disarm()
@@ -305,7 +310,6 @@ async def test_command_retry_timeout_rejection_in_progress() -> None:
         assert len(fake.commands) - n0 == 1
         assert not _st(veh).armed
 
-        await veh.set_mode(FlightMode.AUTO_LOITER)
         await veh.takeoff()
         assert _st(veh).mode is FlightMode.AUTO_TAKEOFF
         # message intervals were requested on connect

@@ -430,6 +430,13 @@ class PymavlinkVehicle(Vehicle):
 
     # ------------------------------------------------------------------------------ commands --
     def _on_command_ack(self, msg: Any) -> None:
+        # MAVLink 2 acks name their requester; skip those meant for another GCS on a shared link
+        tgt = int(getattr(msg, "target_system", 0) or 0)
+        if tgt not in (0, self.link.mav.srcSystem):
+            return
+        tgt_c = int(getattr(msg, "target_component", 0) or 0)
+        if tgt_c not in (0, self.link.mav.srcComponent):
+            return
         fut = self._cmd_waiters.get(int(msg.command))
         if fut is None or fut.done():
             return
