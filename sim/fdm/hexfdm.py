@@ -252,14 +252,15 @@ class HexFDM:
         # State of the wrapper's own models.
         self._thrust = np.zeros(6)
         self._u = np.zeros(6)
-        self._masses: list[tuple[float, F64]] = []  # arm point masses (kg, p_B)
+        self._pm_m = np.zeros(0)  # arm point masses [kg] …
+        self._pm_p = np.zeros((0, 3))  # … at [m, Σ_B] …
+        self._pm_v: F64 | None = None  # … moving at [m/s, relative to Σ_B]
         self._payload: tuple[float, F64] | None = None
         self._recoil_f_B = np.zeros(3)
         self._recoil_tau_B = np.zeros(3)
         self._applied: tuple[F64, F64] | None = None  # (f_I, at_B)
         self._r_oc_B = np.zeros(3)
         self._ext_last: tuple[float, ...] = (0.0,) * 6
-        self._vels: list[F64] | None = None
         self._h_rel_B = np.zeros(3)
         self._J_dot_B = np.zeros((3, 3))
         self._pm_last: list[tuple[float, ...] | None] = [None] * aircraft_xml.N_POINT_MASSES
@@ -397,7 +398,7 @@ class HexFDM:
         f_B = np.zeros(3)
         # Arm reaction about the system CoM: −ḣ_rel = τ_O − r_OC × f_O (RNEA, base fixed) …
         tau_O = self._recoil_tau_B - _cross(self._r_oc_B, self._recoil_f_B)
-        if self._vels is not None:
+        if self._pm_v is not None:
             # … plus the coupling with the body's rotation JSBSim does not know of (it keeps ω
             # when J changes): − J̇ ω − ω × h_rel, so that d/dt (J ω + h_rel) = τ_ext.
             n = self._n_state
@@ -431,30 +432,29 @@ class HexFDM:
     ) -> None:
         """Arm link point masses: (mass [kg], CoM position [m] in Σ_B), at most ``N_ARM_SLOTS``;
         optionally their velocities relative to Σ_B [m/s] (for the ω-coupling terms)."""
-        if len(masses) > aircraft_xml.N_ARM_SLOTS:
-            raise InvalidInputError(
-                f"at most {aircraft_xml.N_ARM_SLOTS} arm point masses, got {len(masses)}"
+        n = len(masses)
+        if n > aircraft_xml.N_ARM_SLOTS:
+            raise InvalidInputError(f"at most {aircraft_xml.N_ARM_SLOTS} arm point masses, got {n}")
+        try:
+            m_arr = np.array([float(m) for m, _ in masses], dtype=float)
+            p_arr = np.array([p for _, p in masses], dtype=float).reshape(n, 3)
+            v_arr = (
+                None if velocities_B is None else np.array(velocities_B, dtype=float).reshape(n, 3)
             )
-        ms = []
-        for m, p in masses:
-            pa = np.asarray(p, dtype=float)
-            ms.append((float(m), pa))
-        flat = np.array([[m, *pa] for m, pa in ms]) if ms else np.zeros((0, 4))
-        if flat.shape[1:] != (4,) or not np.isfinite(flat).all() or (flat[:, 0] < 0).any():
-            raise InvalidInputError(f"point masses must be finite (m >= 0, p_B (3,)): {masses!r}")
-        self._masses = ms
-        if velocities_B is None:
-            self._vels = None
-        else:
-            if len(velocities_B) != len(ms):
-                raise InvalidInputError("one velocity per point mass")
-            self._vels = [_finite(f"velocity {i}", v, (3,)) for i, v in enumerate(velocities_B)]
-        mount = np.asarray(self.params.arm_mount_B, dtype=float)
-        for i in range(aircraft_xml.N_ARM_SLOTS):
-            if i < len(ms):
-                self._write_pm(i, *ms[i])
+        except (TypeError, ValueError) as e:
+            raise InvalidInputError(f"point masses: (m, p_B (3,)) and velocities (3,): {e}") from e
+        if not (np.isfinite(m_arr).all() and np.isfinite(p_arr).all()) or (m_arr < 0).any():
+            raise InvalidInputError(f"point masses must be finite with m >= 0: {masses!r}")
+        if v_arr is not None and not np.isfinite(v_arr).all():
+            raise InvalidInputError("point-mass velocities: NaN/Inf rejected")
+        self._pm_m, self._pm_p, self._pm_v = m_arr, p_arr, v_arr
+        ml, pl = m_arr.tolist(), p_arr.tolist()
+        mount = self.params.arm_mount_B
+        for k in range(aircraft_xml.N_ARM_SLOTS):
+            if k < n:
+                self._write_pm(k, ml[k], pl[k])
             else:
-                self._write_pm(i, 0.0, mount)
+                self._write_pm(k, 0.0, mount)
         self._update_com()
 
     def set_recoil_wrench(self, f_B: VecLike, tau_B: VecLike) -> None:
@@ -511,7 +511,7 @@ class HexFDM:
     def clear_applied_force(self) -> None:
         self._applied = None
 
-    def _write_pm(self, i: int, m: float, p_B: F64) -> None:
+    def _write_pm(self, i: int, m: float, p_B: Sequence[float] | F64) -> None:
         key = (m, float(p_B[0]), float(p_B[1]), float(p_B[2]))
         if self._pm_last[i] == key:
             return  # unchanged: skip four property writes
@@ -523,34 +523,40 @@ class HexFDM:
         self._n_pm_xyz[i][2].set_double_value(-key[3] / IN)
 
     def _update_com(self) -> None:
-        m_tot = self.params.mass_kg
-        s = np.zeros(3)
-        items = list(self._masses)
+        """System CoM; with link velocities also h_rel (relative angular momentum about the CoM)
+        and J̇_C, all in Σ_B. The hex (at O) and the payload ride with Σ_B."""
+        m = self._pm_m
+        p = self._pm_p
         if self._payload is not None:
-            items.append(self._payload)
-        for m, p in items:
-            m_tot += m
-            s += m * p
+            m = np.append(m, self._payload[0])
+            p = np.vstack([p, self._payload[1]])
+        m_tot = self.params.mass_kg + float(m.sum())
+        c = (m @ p) / m_tot
         self._m_total = m_tot
-        self._r_oc_B = c = s / m_tot
-        # Relative angular momentum about the CoM and the rate of the CoM inertia (Σ_B), from
-        # the link velocities; the hex (at O) and the payload ride along (zero relative speed).
+        self._r_oc_B = c
         self._h_rel_B = np.zeros(3)
         self._J_dot_B = np.zeros((3, 3))
-        vels = getattr(self, "_vels", None)
-        if vels is not None:
-            c_dot = (
-                sum((m * v for (m, _), v in zip(self._masses, vels, strict=True)), np.zeros(3))
-                / m_tot
+        if self._pm_v is not None:
+            v = self._pm_v
+            mv = self._pm_m
+            c_dot = (mv @ v) / m_tot  # the payload rides with Σ_B: no relative speed
+            r = p - c
+            rd = np.zeros_like(r)
+            rd[: len(mv)] = v
+            rd -= c_dot
+            mh = self.params.mass_kg
+            mr = m[:, None] * r
+            # Σ m r × ṙ, plus the hex at r = −c moving at −ċ
+            h = np.array(
+                [
+                    float(mr[:, 1] @ rd[:, 2] - mr[:, 2] @ rd[:, 1]),
+                    float(mr[:, 2] @ rd[:, 0] - mr[:, 0] @ rd[:, 2]),
+                    float(mr[:, 0] @ rd[:, 1] - mr[:, 1] @ rd[:, 0]),
+                ]
             )
-            eye = np.eye(3)
-            pts = [(self.params.mass_kg, -c, -c_dot)]
-            pts += [(m, p - c, v - c_dot) for (m, p), v in zip(self._masses, vels, strict=True)]
-            if self._payload is not None:
-                pts.append((self._payload[0], self._payload[1] - c, -c_dot))
-            for m, r, rd in pts:
-                self._h_rel_B += m * _cross(r, rd)
-                self._J_dot_B += m * (2.0 * float(r @ rd) * eye - np.outer(rd, r) - np.outer(r, rd))
+            self._h_rel_B = h + mh * _cross(c, c_dot)
+            A = rd.T @ mr + mh * np.outer(c_dot, c)  # Σ m ṙ rᵀ
+            self._J_dot_B = 2.0 * float(np.trace(A)) * np.eye(3) - A - A.T
         if getattr(self, "_pending_ic", None) is not None:
             self._place_ic()
 
