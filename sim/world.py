@@ -126,7 +126,15 @@ class World:
             except ImportError as e:
                 self.missing["arm"] = f"bridge.core.arm_model not importable: {e}"
         self.parts["arm"] = self.arm is not None
+        try:  # one local origin for everyone: the FC reports it as HOME_POSITION
+            from sim.fc.fc import ORIGIN_LAT_DEG, ORIGIN_LON_DEG
+
+            origin = (float(ORIGIN_LAT_DEG), float(ORIGIN_LON_DEG))
+        except ImportError:
+            origin = (47.397742, 8.545594)  # PX4 SITL's default home
         self.fdm = HexFDM(
+            origin_lat_deg=origin[0],
+            origin_lon_deg=origin[1],
             params=c.hex,
             dt=c.dt,
             seed=c.seed,
