@@ -5,10 +5,14 @@ Interface (what the flight controller, the mocap emulator and the world use)::
     fdm = HexFDM(params=HexParams(), dt=0.001, seed=0)      # sits on the ground at the origin
     fdm.step(u)              # u: (6,) motor commands in [0, 1], rotor order of rotors.RotorTable
     s = fdm.state()          # TruthState (below), SI units
-    fdm.set_arm(q, dq, ddq)  # arm joint state → point masses + recoil (needs an arm model)
+    fdm.set_arm(q, dq, ddq)  # arm joint state → point masses + recoil (needs arm=ArmModel)
+    fdm.set_point_masses([(m, p_B), ...], velocities_B=None)  # low level: masses without a model
+    fdm.set_recoil_wrench(f_B, tau_B)                          #   … and their reaction about O
     fdm.attach_payload(m, p_B) / fdm.detach_payload()
     fdm.apply_force_I(f_I, at_B) / fdm.clear_applied_force()
     fdm.battery_factor = 0.95   # T_max scale for voltage sag (the world sets it)
+    fdm.gravity_mps2, fdm.mass_kg, fdm.r_oc_B, fdm.thrusts_N, fdm.com_I(), fdm.t
+    fdm.hover_command(), fdm.command_for_thrust(T), fdm.prime_motors(u)   # helpers
 
 Frames and conventions: Σ_I is a local NED frame whose origin is the point on the WGS84 ellipsoid
 at ``origin_lat_deg``/``origin_lon_deg`` (the floor, z_I = 0; the ground is flat to < 1e-5 m over
