@@ -771,6 +771,34 @@ def _odometry_checks(rig: FcRig, cl: Client) -> None:
 
 
 @pytest.mark.timeout(30)
+def test_ping_answered(rig_client: Any) -> None:
+    rig, cl = rig_client
+    cl.mav.ping_send(42, 7, 0, 0)
+    _run(rig, cl, 0.02)
+    p = cl.msgs["PING"][-1]
+    assert (p.seq, p.target_system, p.target_component) == (7, 255, 190)
+    assert p.time_usec * 1e-6 == pytest.approx(rig.fc.fc_time(), abs=0.02)
+
+
+@pytest.mark.timeout(60)
+def test_non_finite_setpoints_are_ignored(rig_client: Any) -> None:
+    rig, cl = rig_client
+    thr = _enter_offboard_hover(rig, cl)
+    nan = float("nan")
+    for _ in range(30):
+        _stream_attitude(cl, thr)
+        cl.mav.set_attitude_target_send(0, 1, 1, 7, [nan, 0, 0, 0], 0, 0, 0, thr)
+        cl.mav.set_attitude_target_send(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, float("inf"))
+        cl.mav.set_attitude_target_send(0, 1, 1, 7, [0, 0, 0, 0], 0, 0, 0, thr)
+        cl.mav.debug_vect_send(b"COM_OFS", 0, nan, 0.0, 0.0)
+        _run(rig, cl, 0.02)
+    assert rig.fc.mode is FlightMode.OFFBOARD
+    assert rig.fc.sp.thrust == pytest.approx(thr) and np.all(np.isfinite(rig.fc.u))
+    assert np.all(rig.fc.r_oc_B == 0.0)
+    assert abs(euler_zyx(rig.world.R)[0]) < 0.02
+
+
+@pytest.mark.timeout(30)
 def test_garbage_on_the_link_is_survived(rig_client: Any) -> None:
     rig, cl = rig_client
     import socket

@@ -576,6 +576,14 @@ class FlightController:
                 if np.all(np.isfinite(r)) and float(np.linalg.norm(r)) < 1.0:
                     self.r_oc_B = r
                     self.t_com_ofs = fct
+        elif t == "PING":
+            # MAVLink ping protocol: answer requests (target 0) addressed back to the sender.
+            if msg.target_system == 0 and msg.target_component == 0:
+                self._send(
+                    M.MAVLink_ping_message(
+                        self._usec(), msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+                    )
+                )
         elif t == "TIMESYNC":
             self._on_timesync(msg)
         elif t in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
