@@ -5,7 +5,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import os
 import time
+import tty
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -186,3 +188,35 @@ async def test_left_offboard_on_fc_timeout() -> None:
         await stream  # the controller stops; the FC's offboard timeout fires
         ev = await wait_event(veh, VehicleEventKind.LEFT_OFFBOARD, 3.0)
         assert "Offboard signal lost" in ev.detail
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_serial_over_pty() -> None:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    fake = FakeAutopilot()
+    loop = asyncio.get_running_loop()
+
+    def on_master() -> None:
+        with contextlib.suppress(BlockingIOError):
+            fake.feed(os.read(master, 4096))
+
+    loop.add_reader(master, on_master)
+    fake.start_pipe(lambda b: os.write(master, b))
+    veh = MavsdkVehicle(url=os.ttyname(slave), baud=921600)
+    assert veh.url.startswith("serial:///dev/")
+    try:
+        await veh.connect(timeout=4.0)
+        await veh.arm()
+        assert _st(veh).armed
+        veh.send_com_offset(np.array([0.0, 0.0, 0.01]))
+        await asyncio.sleep(0.1)
+        assert fake.count("DEBUG_VECT") >= 1
+    finally:
+        await veh.close()
+        await fake.stop()
+        loop.remove_reader(master)
+        os.close(master)
+        os.close(slave)

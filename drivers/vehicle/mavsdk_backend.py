@@ -42,6 +42,7 @@ import contextlib
 import json
 import logging
 import math
+import threading
 from collections.abc import Callable
 from types import SimpleNamespace
 from typing import Any
@@ -178,6 +179,9 @@ class MavsdkVehicle(Vehicle):
         self._plugins: dict[str, Any] = {}
         self._subs: list[tuple[Any, str, Any]] = []  # (plugin, unsubscribe name, handle)
         self._tx: concurrent.futures.ThreadPoolExecutor | None = None
+        self._tx_backlog = 0
+        self._tx_lock = threading.Lock()
+        self.tx_backlog_max = 64
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._link_up = False
@@ -331,12 +335,21 @@ class MavsdkVehicle(Vehicle):
         """Run a MAVSDK send off the loop, in order; errors are logged, never raised here."""
         if self._tx is None or self._closed:
             return
+        if self._tx_backlog >= self.tx_backlog_max:
+            # MAVSDK is not keeping up: drop rather than queue stale setpoints behind the loop
+            self.counters.tx_dropped += 1
+            return
+        with self._tx_lock:
+            self._tx_backlog += 1
 
         def run() -> None:
             try:
                 fn()
             except Exception as e:
                 log.debug("mavsdk send failed: %s", e)
+            finally:
+                with self._tx_lock:
+                    self._tx_backlog -= 1
 
         self._tx.submit(run)
 

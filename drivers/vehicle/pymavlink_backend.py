@@ -105,6 +105,7 @@ class VehicleCounters:
     heartbeats_rx: int = 0
     link_losses: int = 0
     param_retries: int = 0
+    tx_dropped: int = 0  # mavsdk backend: sends dropped while its sender thread lagged
 
 
 @register("vehicle", "pymavlink")
