@@ -195,6 +195,7 @@ def test_command_acks_and_offboard_needs_setpoints(rig_client: Any) -> None:
     _set_mode(cl, FlightMode.OFFBOARD)
     _run(rig, cl, 0.2)
     assert cl.acks(176) == [M.MAV_RESULT_TEMPORARILY_REJECTED]
+    assert any("Offboard is currently not available" in t for t in cl.texts())
     assert rig.fc.mode is FlightMode.AUTO_LOITER
     # Setpoints older than 0.5 s do not count either.
     _stream_attitude(cl, 0.1)
@@ -768,6 +769,25 @@ def _odometry_checks(rig: FcRig, cl: Client) -> None:
         _run(rig, cl, 0.02)
     assert rig.fc.position_valid()
     np.testing.assert_allclose(rig.fc.ekf.p, [1.0, 2.0, -0.3], atol=0.05)
+
+
+@pytest.mark.timeout(30)
+def test_arming_in_hold_needs_a_position_unless_forced() -> None:
+    cl = Client()
+    rig = FcRig(client_port=cl.port)
+    rig.vision.enabled = False
+    try:
+        _run(rig, cl, 0.1)
+        _cmd(cl, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        _run(rig, cl, 0.1)
+        assert cl.acks(400) == [M.MAV_RESULT_DENIED] and not rig.fc.armed
+        assert any("no position" in t for t in cl.texts())
+        _cmd(cl, M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)
+        _run(rig, cl, 0.1)
+        assert cl.acks(400)[-1] == M.MAV_RESULT_ACCEPTED and rig.fc.armed
+    finally:
+        rig.close()
+        cl.close()
 
 
 @pytest.mark.timeout(30)

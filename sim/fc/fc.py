@@ -767,7 +767,7 @@ class FlightController:
                 FlightMode.AUTO_TAKEOFF,
                 FlightMode.AUTO_RTL,
             )
-            if needs_pos and not self.position_valid() and self.mode != FlightMode.AUTO_LOITER:
+            if needs_pos and not self.position_valid():
                 self.statustext("Arming denied: no position estimate")
                 return int(M.MAV_RESULT_DENIED)
         self.armed = True

@@ -50,11 +50,17 @@ class VisionForwarder:
     """Sends VISION_POSITION_ESTIMATE (sysid 1, compid 197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
     to the FC; drains (and ignores) whatever the FC sends back."""
 
-    def __init__(self, fc_port: int, noise_m: float = 0.0005, seed: int = 1) -> None:
+    def __init__(
+        self, fc_port: int, noise_m: float = 0.0005, seed: int = 1, signing_key: bytes | None = None
+    ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
         self.mav = mavlink2.MAVLink(_Sink(self.sock, ("127.0.0.1", fc_port)), 1, 197)
+        if signing_key is not None:
+            sg = self.mav.signing
+            sg.secret_key, sg.link_id, sg.sign_outgoing = signing_key, 2, True
+            sg.timestamp = int((time.time() - 1420070400.0) * 1e5)
         self.rng = np.random.default_rng(seed)
         self.noise = noise_m
         self.enabled = True
@@ -111,7 +117,10 @@ class FcRig:
             seed=seed,
             **fc_kwargs,  # type: ignore[arg-type]
         )
-        self.vision = VisionForwarder(self.fc.port, seed=seed + 1)
+        key = fc_kwargs.get("signing_key")
+        self.vision = VisionForwarder(
+            self.fc.port, seed=seed + 1, signing_key=key if isinstance(key, bytes) else None
+        )
         self.vision_period = 1.0 / vision_hz
         self.dt = float(self.world.dt)
         self.fc_every = max(1, round(0.004 / self.dt))  # FC at 250 Hz
