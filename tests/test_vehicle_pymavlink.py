@@ -8,6 +8,7 @@ import math
 import os
 import socket
 import struct
+import threading
 import time
 import tty
 from collections.abc import AsyncIterator
@@ -18,6 +19,7 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 from test_vehicle_contract import (
     FakeAutopilot,
+    free_udp_port,
     level_q,
     run_async,
     stream_setpoints,
@@ -472,3 +474,39 @@ def test_int_param_bytewise_roundtrip() -> None:
         param_value = struct.unpack("<f", struct.pack("<i", -12345))[0]
 
     assert PymavlinkVehicle._decode_param(Msg()) == -12345
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(30)
+@run_async
+async def test_signing_against_sitl_fc() -> None:
+    """Signed both ways with the SITL FC (its own MAVLink stack); a wrong key gets nowhere."""
+    rig_mod = pytest.importorskip("sim.fc.rig")
+    key = bytes(range(100, 132))
+    for veh_key, ok in ((key, True), (bytes(32), False)):
+        port = free_udp_port()
+        veh = PymavlinkVehicle(url=f"udpin:127.0.0.1:{port}", signing_key=veh_key,
+                               heartbeat_timeout_s=2.5)
+        task = asyncio.create_task(veh.connect(timeout=2.0))
+        await asyncio.sleep(0.05)
+        rig = rig_mod.FcRig(client_port=port, signing_key=key)
+        stop = threading.Event()
+        th = threading.Thread(target=rig.run_realtime, args=(30.0, stop), daemon=True)
+        th.start()
+        try:
+            if ok:
+                await task
+                # (no arming: the rig's vision forwarder is unsigned, so the FC has no position)
+                assert 0.0 < float(await veh.get_param("MPC_THR_HOVER")) < 1.0
+                await veh.set_message_interval(M.MAVLINK_MSG_ID_HIGHRES_IMU, 20.0)
+                assert veh.link.mav.signing.goodsig_count > 10
+                assert rig.fc.link.mav.signing.goodsig_count > 0
+            else:
+                with pytest.raises(DeviceTimeout):
+                    await task
+                assert veh.link.counters.rx_bad_signature > 0
+        finally:
+            stop.set()
+            th.join(5.0)
+            await veh.close()
+            rig.close()

@@ -188,6 +188,7 @@ class MavsdkVehicle(Vehicle):
         self._landed = LandedState.UNDEFINED
         self._expected_mode: FlightMode | None = None
         self._last_statustext = ""
+        self._last_statustext_t = -math.inf
         self._status_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
         self._ts_outstanding: dict[int, float] = {}
         self._omega_B = np.zeros(3)
@@ -413,7 +414,7 @@ class MavsdkVehicle(Vehicle):
         if not self._link_up:
             self._link_up = True
             self._emit(VehicleEvent(VehicleEventKind.LINK_UP, t_rx, f"sys {sysid} comp {compid}"))
-        for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._last_statustext):
+        for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._recent_text()):
             if ev.kind is VehicleEventKind.LEFT_OFFBOARD:
                 self._expected_mode = None
             self._emit(ev)
@@ -460,6 +461,7 @@ class MavsdkVehicle(Vehicle):
 
     def _on_statustext(self, s: Any, t_rx: float) -> None:
         self._last_statustext = str(s.text)
+        self._last_statustext_t = t_rx
         self._emit(VehicleEvent(VehicleEventKind.STATUSTEXT, t_rx,
                                 f"[{getattr(s.type, 'name', s.type)}] {s.text}"))
 
@@ -560,8 +562,7 @@ class MavsdkVehicle(Vehicle):
         if res != 0:
             self.counters.commands_rejected += 1
             raise CommandRejected(f"{ml.command_name(command)} {_MAV_RESULT_NAMES.get(res, res)}"
-                                  + (f" ({self._last_statustext})" if self._last_statustext
-                                     else ""))
+                                  + (f" ({txt})" if (txt := self._recent_text()) else ""))
         return f
 
     async def _action(self, name: str, *args: Any) -> None:
@@ -580,8 +581,13 @@ class MavsdkVehicle(Vehicle):
                 raise DeviceTimeout(f"action {name}: {e.result.name}") from None
             self.counters.commands_rejected += 1
             raise CommandRejected(f"action {name}: {e.result.name}"
-                                  + (f" ({self._last_statustext})" if self._last_statustext
-                                     else "")) from None
+                                  + (f" ({txt})" if (txt := self._recent_text()) else "")) from None
+
+    def _recent_text(self, window_s: float = 3.0) -> str:
+        """The FC's last STATUSTEXT if recent enough to explain what just happened."""
+        if self.clock.now() - self._last_statustext_t <= window_s:
+            return self._last_statustext
+        return ""
 
     async def _wait_status(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
         if pred():

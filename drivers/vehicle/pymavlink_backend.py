@@ -190,8 +190,10 @@ class PymavlinkVehicle(Vehicle):
         self._landed = LandedState.UNDEFINED
         self._expected_mode: FlightMode | None = None  # what we asked for last (None: not ours)
         self._last_statustext = ""
+        self._last_statustext_t = -math.inf
         self._cmd_waiters: dict[int, asyncio.Future[Any]] = {}
         self._cmd_in_progress: set[int] = set()
+        self._cmd_locks: dict[int, asyncio.Lock] = {}
         self._param_waiters: dict[str, list[asyncio.Future[Any]]] = {}
         self._status_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
         self._ts_outstanding: dict[int, float] = {}  # our ts1 [ns] → send time [s]
@@ -384,6 +386,7 @@ class PymavlinkVehicle(Vehicle):
         elif kind == "STATUSTEXT":
             text = ml.statustext_str(msg)
             self._last_statustext = text
+            self._last_statustext_t = t_rx
             self._emit(VehicleEvent(VehicleEventKind.STATUSTEXT, t_rx,
                                     f"[{int(msg.severity)}] {text}"))
         elif kind == "COMMAND_ACK":
@@ -411,7 +414,7 @@ class PymavlinkVehicle(Vehicle):
                                     f"sys {self.target_system} comp {self.target_component}"))
         if self._first_hb is not None:
             self._first_hb.set()
-        for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._last_statustext):
+        for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._recent_text()):
             if ev.kind is VehicleEventKind.LEFT_OFFBOARD:
                 self._expected_mode = None
             self._emit(ev)
@@ -451,7 +454,15 @@ class PymavlinkVehicle(Vehicle):
                            retries: int | None = None) -> Any:
         """Send COMMAND_LONG and await its final COMMAND_ACK (returns it when ACCEPTED).
 
-        Raises CommandRejected (any other result) or DeviceTimeout (no ack after retries)."""
+        Raises CommandRejected (any other result) or DeviceTimeout (no ack after retries).
+        Two calls with the same command id run one after the other (acks carry no request id)."""
+        lock = self._cmd_locks.setdefault(command, asyncio.Lock())
+        async with lock:
+            return await self._command_long_once(command, *params, timeout=timeout,
+                                                 retries=retries)
+
+    async def _command_long_once(self, command: int, *params: float,
+                                 timeout: float | None = None, retries: int | None = None) -> Any:
         if not self.link.is_open:
             raise LinkError("vehicle link is not open")
         if len(params) > 7:
@@ -459,8 +470,6 @@ class PymavlinkVehicle(Vehicle):
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         timeout = self.command_timeout_s if timeout is None else timeout
         retries = self.command_retries if retries is None else retries
-        if command in self._cmd_waiters and not self._cmd_waiters[command].done():
-            raise CommandRejected(f"{ml.command_name(command)} already in flight")
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[Any] = loop.create_future()
         self._cmd_waiters[command] = fut
@@ -499,8 +508,14 @@ class PymavlinkVehicle(Vehicle):
             self.counters.commands_rejected += 1
             why = _REJECT_RESULTS.get(res, ml.result_name(res))
             raise CommandRejected(f"{ml.command_name(command)} {why}"
-                                  + (f" ({self._last_statustext})" if self._last_statustext else ""))
+                                  + (f" ({txt})" if (txt := self._recent_text()) else ""))
         return ack
+
+    def _recent_text(self, window_s: float = 3.0) -> str:
+        """The FC's last STATUSTEXT if recent enough to explain what just happened."""
+        if self.clock.now() - self._last_statustext_t <= window_s:
+            return self._last_statustext
+        return ""
 
     async def _wait_status(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
         if pred():
