@@ -842,3 +842,9 @@ def test_rejects_non_loopback_and_bad_profile() -> None:
         FlightController(profile="ardupilot", mav_port=0)
     with pytest.raises(ValueError):
         FlightController(mav_port=0, peer=("10.0.0.1", 14540))
+    fc = FlightController(mav_port=0, peer=None)
+    try:
+        with pytest.raises(OSError):
+            FlightController(mav_port=fc.port, peer=None)
+    finally:
+        fc.close()

@@ -40,13 +40,13 @@ class UdpMavlink:
         max_peers: int = 4,
     ) -> None:
         if any(
-            h not in ("127.0.0.1", "localhost", "::1")
+            h not in ("127.0.0.1", "localhost")
             for h in [bind[0]] + ([peer[0]] if peer else [])
         ):
             # The SITL world stays on loopback (no traffic leaves the machine).
             raise ValueError(f"SITL MAVLink must use loopback addresses, got {bind} / {peer}")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # No SO_REUSEADDR: a second FC on a taken port must fail, not share its datagrams.
         self.sock.bind(bind)
         self.sock.setblocking(False)
         self.local_addr: Addr = self.sock.getsockname()
