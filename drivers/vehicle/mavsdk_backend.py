@@ -22,16 +22,23 @@ Which MAVSDK part does what:
 
 What it cannot do that the pymavlink backend can:
 
-* No MAVLink 2 signing setup and no link counters (bad CRC, sequence gaps): MAVSDK hides them.
-* TIMESYNC precision is lower: replies cross MAVSDK's thread and a JSON decode before we see
-  them (measured in the tests: still ≪ 1 ms RTT on loopback).
+* No MAVLink 2 signing (MAVSDK 4.1's Python API has no signing setup): ``signing_key`` is a
+  ConfigError.
+* TIMESYNC precision is a little lower: replies cross MAVSDK's thread and a JSON decode before
+  we see them (loopback, fake FC: 30–120 µs offset error vs 20–40 µs with pymavlink).
+* Link counters (bad CRC, sequence gaps, bytes) are MAVSDK's and not exposed; ours count only
+  what we send (``counters``), and sends are dropped (``counters.tx_dropped``) if MAVSDK's
+  sender lags by more than ``tx_backlog_max`` messages.
 * With ``offboard_via="plugin"``: attitude goes as Euler degrees (MAVSDK rebuilds the quaternion),
   the yaw rate is always masked (type_mask 7), and MAVSDK repeats the last setpoint at 20 Hz
   forever — a dead controller does not trigger PX4's offboard-loss failsafe. The default
   ``"direct"`` path has the pymavlink semantics (hold the last setpoint ``setpoint_hold_s``).
 * Command retries/timeouts are MAVSDK's (not configurable here); TEMPORARILY_REJECTED and DENIED
   both surface as ``COMMAND_DENIED`` from Action.
-* Parameter types are chosen by the caller (int vs float); no bytewise-encoding choice.
+* Parameter types are chosen by the caller (``get_param(name, integer=True)``); MAVSDK decides
+  the encoding (bytewise for PX4).
+* Timeouts of commands are on the wall clock (as in the pymavlink backend): with a lockstep
+  clock running faster than real time they are longer in simulated time.
 """
 
 from __future__ import annotations
