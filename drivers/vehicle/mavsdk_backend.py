@@ -498,7 +498,7 @@ class MavsdkVehicle(Vehicle):
         if self._sp_pending:
             self._tx_setpoint(now)
         elif now - self._sp_t <= self.setpoint_hold_s and \
-                now - self._sp_last_tx >= 0.5 * self.setpoint_period:
+                now - self._sp_last_tx >= 1.5 * self.setpoint_period:
             self._tx_setpoint(now)
             self.counters.setpoints_repeated += 1
 

@@ -17,9 +17,10 @@ What it does on the wire (MAVLink common, v2 framing):
   DO_SET_MODE (PX4 custom modes) and are confirmed by the next HEARTBEAT.
 * The FC leaving OFFBOARD while we expect OFFBOARD → ``LEFT_OFFBOARD`` with the last STATUSTEXT.
 * SET_ATTITUDE_TARGET: q (w, x, y, z — MAVLink's order too), thrust in [0, 1] through the thrust
-  curve, roll/pitch rates masked (yaw rate too unless given). Streamed at ``setpoint_rate_hz``:
-  a new setpoint goes out at once if the slot is free, else at the next tick; the latest one is
-  repeated for at most ``setpoint_hold_s`` (then the FC's offboard-loss failsafe must see silence).
+  curve, roll/pitch rates masked (yaw rate too unless given). At most ``setpoint_rate_hz``: a new
+  setpoint goes out at once if its slot is free, else at the next tick (newest wins); when the
+  controller misses slots the latest one is repeated, for at most ``setpoint_hold_s`` (then the
+  FC's offboard-loss failsafe must see silence).
 * CoM offset → ``DEBUG_VECT`` "COM_OFS" (x, y, z = r_OC^B [m] FRD, time_usec = NUC time [µs]).
 * Mocap → VISION_POSITION_ESTIMATE (or ODOMETRY, LOCAL_FRD / estimator VISION), at most
   ``vision_rate_hz``: calls in between only replace the pending pose (newest wins).
@@ -304,7 +305,10 @@ class PymavlinkVehicle(Vehicle):
         now = self.clock.now()
         if self._sp_pending:
             self._tx_setpoint(now)
-        elif now - self._sp_t <= self.setpoint_hold_s and now - self._sp_last_tx >= 0.5 * self.setpoint_period:
+        elif (now - self._sp_t <= self.setpoint_hold_s
+              and now - self._sp_last_tx >= 1.5 * self.setpoint_period):
+            # the controller missed a slot: repeat the last setpoint (only to fill gaps, so a
+            # controller slightly slower than the stream rate does not get doubled)
             self._tx_setpoint(now)
             self.counters.setpoints_repeated += 1
 
