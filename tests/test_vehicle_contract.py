@@ -386,6 +386,14 @@ class Target:
     def fc_offset_to_us(self) -> float | None:
         return None  # the fake does not run its own TIMESYNC
 
+    def clock_jitter(self, since: float) -> float:
+        """Std of (FC − wall) over the truth pairs since ``since`` [s]: how smooth the FC's clock
+        is against ours (0 for the fake; the paced SITL rig wobbles under CPU load)."""
+        pairs = np.asarray(self.clock_pairs(since))
+        if len(pairs) < 2:
+            return 0.0
+        return float(np.std(pairs[:, 1] - pairs[:, 0]))
+
     def clock_pairs(self, since: float) -> list[tuple[float, float]]:
         """(NUC time, FC time) truth pairs observed since ``since``."""
         t = time.monotonic()
@@ -541,6 +549,7 @@ params = pytest.mark.parametrize(
 @run_async
 async def test_connect_and_telemetry(backend: str, target: str) -> None:
     async with session(backend, target) as (veh, tgt):
+        t_start = time.monotonic()
         ev = await wait_event(veh, VehicleEventKind.LINK_UP, 3.0)
         assert ev.kind is VehicleEventKind.LINK_UP
         await wait_until(lambda: veh.telemetry.attitude is not None
@@ -552,11 +561,11 @@ async def test_connect_and_telemetry(backend: str, target: str) -> None:
         assert st is not None and st.armed is False
         att = veh.telemetry.attitude
         assert np.isclose(np.linalg.norm(att.q_IB), 1.0)
+        tol = 2 * tgt.timesync_tolerance_s + 4 * tgt.clock_jitter(t_start)
         for s in (att.stamp, veh.telemetry.local_position.stamp, veh.telemetry.imu.stamp):
             # measured in the past, recently, on the FC clock mapped onto ours
             assert now - 0.5 < s.t_local <= now + 1e-6
-            assert s.t_local == pytest.approx(tgt.fc_to_local(s.t_source),
-                                              abs=2 * tgt.timesync_tolerance_s)
+            assert s.t_local == pytest.approx(tgt.fc_to_local(s.t_source), abs=tol)
         lp = veh.telemetry.local_position
         assert lp.p_I.shape == (3,) and np.all(np.isfinite(lp.p_I))
 
@@ -572,8 +581,7 @@ async def test_timesync_offset_error(backend: str, target: str) -> None:
         errs = [veh.fc_time(t) - f for t, f in tgt.clock_pairs(t0)]
         assert len(errs) >= 20
         e = np.abs(np.asarray(errs))
-        pairs = np.asarray(tgt.clock_pairs(t0))
-        jitter = float(np.std(pairs[:, 1] - pairs[:, 0]))  # the truth's own wobble vs the wall
+        jitter = tgt.clock_jitter(t0)  # the truth's own wobble vs the wall
         print(f"\n[{backend}/{target}] TIMESYNC offset error vs the FC's known clock: "
               f"mean {np.mean(errs) * 1e6:+.0f} us, median |err| {np.median(e) * 1e6:.0f} us, "
               f"max {e.max() * 1e6:.0f} us (FC clock vs wall jitter {jitter * 1e6:.0f} us)")
@@ -657,6 +665,7 @@ async def test_mode_change_detection(backend: str, target: str) -> None:
 @run_async
 async def test_vision_pose_reaches_fc_rate_limited(backend: str, target: str) -> None:
     async with session(backend, target) as (veh, tgt):
+        t_start = time.monotonic()
         await asyncio.sleep(0.5)  # TIMESYNC both ways
         t0 = time.monotonic()
         while time.monotonic() - t0 < 1.0:  # mocap at ~200 Hz
@@ -674,7 +683,8 @@ async def test_vision_pose_reaches_fc_rate_limited(backend: str, target: str) ->
         off = tgt.fc_offset_to_us()
         if off is not None:  # the FC synced to us (we answer its TIMESYNC): usec maps to its clock
             t = m.usec * 1e-6
-            assert tgt.fc_to_local(t - off) == pytest.approx(t, abs=10e-3)
+            tol = 10e-3 + 4 * tgt.clock_jitter(t_start)
+            assert tgt.fc_to_local(t - off) == pytest.approx(t, abs=tol)
 
 
 @params
