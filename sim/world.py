@@ -71,6 +71,7 @@ class World:
         self.truth: TruthState | None = None
         # grasp state
         self.captured = False
+        self._attempt_logged = False
         self.pulled_out = False
         self.released = False
         self.capture_t: float | None = None
@@ -288,6 +289,9 @@ class World:
             "seed": c.seed,
             "parts": {k: v for k, v in self.parts.items() if v},
             "missing": dict(self.missing),
+            # what a lab measures once and writes into the bridge's config: the rigid-body pivot
+            # of the vehicle relative to O (Σ_B), and Motive's up axis
+            "calibration": {"vehicle_pivot_B": list(c.vehicle_pivot_B), "up_axis": "y"},
         }
         if self.fc is not None:
             ep["mavlink"] = {
@@ -381,8 +385,13 @@ class World:
             return
         dt = self._every_arm * self.config.dt
         q = ch.joint_positions()
+        # Quasi-static back-drive: gravity torque only. The full load torque contains the
+        # inertia term (ddq), and ddq comes from this very rate: that algebraic loop diverged.
+        assert self.arm is not None and self.fdm is not None
+        g_B = quat_to_rot(self.fdm.state().q_IB).T @ np.array([0.0, 0.0, self.fdm.gravity_mps2])
+        tau_g = np.asarray(self.arm.joint_torques(q, np.zeros(len(q)), np.zeros(len(q)), g_B))
         for i in np.flatnonzero(limp):
-            rate = -float(self._tau_load[i]) / self.config.backdrive_damping_Nms
+            rate = -float(tau_g[i]) / self.config.backdrive_damping_Nms
             qi = min(max(float(q[i]) + rate * dt, self.arm.q_lower[i]), self.arm.q_upper[i])
             ch.set_joint_state(int(i), qi, rate)
 
@@ -402,6 +411,21 @@ class World:
                 p_ee_I, R_IE, p_E_B, R_BE = self._ee_I(q, truth)
                 if opening > d and self.target.gripper_encloses(p_ee_I, R_IE, opening):
                     self._inside = True  # the cylinder is in the closing gap
+                if opening <= d + 0.002 and not self._attempt_logged:
+                    # one line per closing: where the fingers met the cylinder (observability)
+                    self._attempt_logged = True
+                    p_T, q_IT = self.target.pose()
+                    a_I = quat_to_rot(q_IT)[:, 2]
+                    rel = p_ee_I - p_T
+                    h = float(rel @ a_I)
+                    r = float(np.linalg.norm(rel - h * a_I))
+                    tilt = float((R_IE @ np.array([0.0, 1.0, 0.0])) @ a_I)
+                    print(
+                        f"world: grasp attempt at t = {self.clock.t:.2f} s: radial {r * 1e3:.1f} mm, "
+                        f"axial {h * 1e3:.1f} mm, closing axis · cylinder axis {tilt:.3f}, "
+                        f"{'in' if self._inside else 'not in'} the gap",
+                        flush=True,
+                    )
                 if self._inside and opening <= d + 0.002:
                     # The closing fingers centre the cylinder (as the real under-actuated
                     # gripper does): it must still be within a centimetre of the gap's middle.
@@ -410,6 +434,7 @@ class World:
                     self._inside = False
             elif opening > self._opening_prev + 1e-6:
                 self._inside = False
+                self._attempt_logged = False
         elif not self.released and opening > d + 0.01:
             self._release()
         self._opening_prev = opening

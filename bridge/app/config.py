@@ -86,10 +86,13 @@ class ControlConfig:
 class SafeSpaceConfig:
     """Ω of eqs. (10)–(11): shell l_min…l_max around T, cone β_min…β_max from the upward vertical."""
 
-    l_min_m: float = 0.45
-    l_max_m: float = 0.75
-    beta_min_deg: float = 10.0
-    beta_max_deg: float = 40.0
+    # Defaults keep the whole of Ω inside the arm's side-grasp workspace (bridge.core.arm_control
+    # .ArmTaskController.reachable: wrist centre 0.03–0.38 m from the shoulder, 0.12 m below O):
+    # target 0.14–0.28 m ahead of and 0.35–0.49 m below O.
+    l_min_m: float = 0.42
+    l_max_m: float = 0.52
+    beta_min_deg: float = 20.0
+    beta_max_deg: float = 33.0
 
 
 @dataclass(frozen=True)

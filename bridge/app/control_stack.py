@@ -24,6 +24,7 @@ from bridge.app.config import Config
 from bridge.app.mission import ArmIntent, Intent, VehicleIntent
 from bridge.core.arm_control import (
     ArmTaskController,
+    ArmTaskGains,
     GraspDetector,
     JointTrajectory,
     periodic_swing,
@@ -129,7 +130,10 @@ class ControlStack:
         )
         self.payload_kg = 0.0
         self.thrust = HoverThrustCurve(self.arm.total_mass(), c.vehicle.hover_thrust)
-        self.task = ArmTaskController(self.arm)
+        # slower than the defaults (2 /s, 0.4 m/s): the arm moves slowly against the vehicle
+        self.task = ArmTaskController(
+            self.arm, gains=ArmTaskGains(kp_pos=1.5, kp_rot=1.5, v_max=0.25)
+        )
         self.grasp = GraspDetector(c.mission.capture_tolerance_m, c.mission.capture_dwell_s)
         self._veh_mode: VehicleIntent | None = None
         self._t_mode = 0.0
@@ -148,7 +152,12 @@ class ControlStack:
         self.touchdown = False  # ground contact detected in LAND / BLIND_DESCENT
         self.q_arm: F64 = Q_STOW.copy()
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
-        self.swing_t0: float | None = None  # when the swing proper started (experiment A)
+        self.swing_t0: float | None = None
+        self.ff_cutoff_hz = 1.0  # low-pass of the arm's target view and feed-forward [Hz]
+        self._v_ff: F64 | None = None
+        self._p_ref: F64 | None = None
+        self._gripper_was_closed = False
+        self._t_reopen = -math.inf  # when the swing proper started (experiment A)
 
     def _detect_touchdown(self, t: float, still_while_descending: bool) -> None:
         """Ground contact: commanded down, not moving, for 1 s (the FC's land detector wants low
@@ -359,12 +368,17 @@ class ControlStack:
     ) -> ArmCommand:
         self.q_arm = np.asarray(q, dtype=float).copy()
         mode = intent.arm
+        if self._gripper_was_closed and not intent.gripper_closed:
+            self.grasp.reset()  # a missed grasp: the dwell starts again once the fingers reopen
+            self._t_reopen = t
+        self._gripper_was_closed = intent.gripper_closed
         if mode is not self._arm_mode:
             self._arm_mode = mode
             self._traj_goal = None
             if mode is ArmIntent.REACH:
                 self._t_reach = t
                 self.grasp.reset()
+                self._v_ff = self._p_ref = None
         p_e_B, _ = self.arm.fk(self.q_arm)
         ee_err = math.nan
         rel = None
@@ -418,16 +432,31 @@ class ControlStack:
         # standoff along the approach axis shrinks to zero so the open fingers arrive sideways
         t_servo = t - self._traj.t_end
         standoff = max(0.0, 0.08 - 0.04 * t_servo)
+        # The arm servoes on a low-passed (1 Hz) view of the target in Σ_B, with the translational
+        # relative velocity R_bᵀ(v_t − v_b) as feed-forward and no rotational feed-forward. It must
+        # not chase the vehicle's fast attitude motion (ω × p_bt, −ω): the arm's recoil would feed
+        # it — a reaction-wheel loop through eq. (5) that the SITL showed growing at ~1.3 Hz. The
+        # paper's premise is the same: relative arm motion slow against the vehicle's dynamics.
+        R_IB = quat_to_rot(veh.q_IB)
+        v_rel_B = R_IB.T @ (tgt.v_I - veh.v_I) if tgt is not None else np.zeros(3)
+        a = 1.0 - math.exp(-2.0 * math.pi * self.ff_cutoff_hz * dt)
+        if self._v_ff is None or self._p_ref is None:
+            self._v_ff, self._p_ref = v_rel_B.copy(), rel.p_bt_B.copy()
+        else:
+            self._v_ff = self._v_ff + a * (v_rel_B - self._v_ff)
+            self._p_ref = self._p_ref + a * (rel.p_bt_B - self._p_ref)
         out = self.task.update(
             self.q_arm,
-            rel.p_bt_B,
-            rel.v_bt_B,
+            self._p_ref,
+            self._v_ff,
             rel.R_BT,
             dt,
-            w_ff_B=-veh.omega_B,
             standoff_m=standoff,
         )
-        err = float(np.linalg.norm(out.e_p_B)) if standoff == 0.0 else math.inf
+        # the grasp decision looks at the unfiltered error: close only when really there
+        out_err = rel.p_bt_B - p_e_B
+        reopening = t - self._t_reopen < 0.6  # fingers need ~0.4 s to open again
+        err = float(np.linalg.norm(out_err)) if standoff == 0.0 and not reopening else math.inf
         aligned = self.grasp.update(err, dt)
         return ArmCommand(out.dq_d, False, aligned, ee_err, p_e_B)
 

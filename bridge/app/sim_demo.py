@@ -131,7 +131,8 @@ def sitl_config(
             "backend": "zenoh",
             "mode": "peer",
             "connect": list(ep["zenoh_listen"]),
-            "up_axis": "y",
+            "up_axis": ep.get("calibration", {}).get("up_axis", "y"),
+            "vehicle_pivot_B": ep.get("calibration", {}).get("vehicle_pivot_B", [0.0, 0.0, 0.0]),
         },
         "telemetry": {"log_dir": str(out_dir)},
     }
@@ -246,6 +247,24 @@ def _iter_runs(a: argparse.Namespace) -> Iterator[tuple[str, int]]:
         yield a.scenario, a.seed + k
 
 
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["failsafe.mocap_stale_s=0.2", ...]`` → ``{"failsafe": {"mocap_stale_s": 0.2}}``."""
+    import tomllib
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or not name:
+            raise AerograspError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            v = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            v = value  # a bare word: take it as a string
+        out.setdefault(section, {})[name] = v
+    return out
+
+
 def run_mission(a: argparse.Namespace) -> int:
     out_root = Path(a.out)
     results = []
@@ -258,7 +277,7 @@ def run_mission(a: argparse.Namespace) -> int:
             f"SITL world: profile {a.profile}, target on a {scenario} at {a.target_speed} m/s, seed {seed}"
         )
         with WorldProcess(args, echo=a.verbose) as world:
-            cfg = sitl_config(world.endpoints, out)
+            cfg = sitl_config(world.endpoints, out, parse_overrides(a.set))
             header = {"scenario": scenario, "profile": a.profile, "seed": seed, "kind": "mission"}
             outcome, log_path = asyncio.run(
                 fly(
@@ -297,11 +316,9 @@ def run_hover_swing(a: argparse.Namespace) -> int:
             f"hover-swing, profile {prof}: {half:.0f} s uncompensated, then {half:.0f} s compensated"
         )
         with WorldProcess(args, echo=a.verbose) as world:
-            cfg = sitl_config(
-                world.endpoints,
-                out,
-                {"control": {"compensation": False}, "mission": {"takeoff_altitude_m": 1.5}},
-            )
+            over = parse_overrides(a.set)
+            over.setdefault("control", {})["compensation"] = False
+            cfg = sitl_config(world.endpoints, out, over)
             mp = MissionParams(experiment_s=2 * half + 4.0, needs_target=False)
             header = {
                 "scenario": "hover-swing",
@@ -380,6 +397,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--max-duration", type=float, default=120.0, help="[s] per run")
     ap.add_argument(
         "--swing-half-s", type=float, default=12.0, help="hover-swing: seconds per half"
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a bridge config value (TOML syntax), e.g. --set failsafe.mocap_stale_s=0.2",
     )
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     ap.add_argument(

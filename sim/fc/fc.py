@@ -96,15 +96,19 @@ OFFBOARD_SETPOINT_FRESH_S = 0.5  # PX4 offboard_control_mode timeout for enterin
 def _default_params(p: HexParams) -> dict[str, tuple[float, int]]:
     ht = round(hover_thrust(p, p.mass_kg), 3)
     return {
-        "MC_ROLL_P": (6.5, _REAL),
-        "MC_PITCH_P": (6.5, _REAL),
+        # Roll/pitch: PX4's current attitude P (4.0; older releases 6.5) and a rate P raised from
+        # 0.15 to 0.2 — the airframe tuning this aerial manipulator needs: with the arm unstowed
+        # the roll/pitch inertia is ~0.35 kg m² (about 3× the bare hex), and at 6.5 / 0.15 the
+        # attitude loop is nearly as fast as the rate loop: the SITL rolled at ~3 Hz.
+        "MC_ROLL_P": (4.0, _REAL),
+        "MC_PITCH_P": (4.0, _REAL),
         "MC_YAW_P": (2.8, _REAL),
         "MC_YAW_WEIGHT": (0.4, _REAL),
-        "MC_ROLLRATE_P": (0.15, _REAL),
+        "MC_ROLLRATE_P": (0.2, _REAL),
         "MC_ROLLRATE_I": (0.2, _REAL),
         "MC_ROLLRATE_D": (0.003, _REAL),
         "MC_RR_INT_LIM": (0.3, _REAL),
-        "MC_PITCHRATE_P": (0.15, _REAL),
+        "MC_PITCHRATE_P": (0.2, _REAL),
         "MC_PITCHRATE_I": (0.2, _REAL),
         "MC_PITCHRATE_D": (0.003, _REAL),
         "MC_PR_INT_LIM": (0.3, _REAL),
