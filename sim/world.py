@@ -421,7 +421,7 @@ class World:
                     r = float(np.linalg.norm(rel - h * a_I))
                     tilt = float((R_IE @ np.array([0.0, 1.0, 0.0])) @ a_I)
                     print(
-                        f"world: grasp attempt at t = {self.clock.t:.2f} s: radial {r * 1e3:.1f} mm, "
+                        f"world: grasp attempt at t = {self.t:.2f} s: radial {r * 1e3:.1f} mm, "
                         f"axial {h * 1e3:.1f} mm, closing axis · cylinder axis {tilt:.3f}, "
                         f"{'in' if self._inside else 'not in'} the gap",
                         flush=True,
