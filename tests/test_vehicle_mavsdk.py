@@ -220,3 +220,21 @@ async def test_serial_over_pty() -> None:
         loop.remove_reader(master)
         os.close(master)
         os.close(slave)
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_odometry_through_mocap_plugin() -> None:
+    async with connected(vision_message="odometry") as (veh, fake):
+        await asyncio.sleep(0.3)
+        t = time.monotonic()
+        veh.send_vision_pose(t, np.array([1.0, 2.0, -0.5]), level_q(0.3), 2e-4, 3e-4)
+        await asyncio.sleep(0.2)
+        od = fake.received["ODOMETRY"][-1][1]
+        assert od.frame_id == M.MAV_FRAME_LOCAL_FRD
+        assert od.estimator_type == M.MAV_ESTIMATOR_TYPE_VISION
+        assert (od.x, od.y, od.z) == pytest.approx((1.0, 2.0, -0.5))
+        assert list(od.q) == pytest.approx(list(level_q(0.3)), abs=1e-6)
+        assert od.pose_covariance[0] == pytest.approx(2e-4)
+        assert od.pose_covariance[15] == pytest.approx(3e-4)
+        assert od.time_usec == int(t * 1e6)  # default time base: NUC clock

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as M
 from test_vehicle_contract import (
     FakeAutopilot,
@@ -510,3 +512,39 @@ async def test_signing_against_sitl_fc() -> None:
             th.join(5.0)
             await veh.close()
             rig.close()
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.binary(min_size=0, max_size=40), min_size=1, max_size=6),
+       st.integers(1, 40))
+def test_link_parser_resynchronises_after_garbage(garbage: list[bytes], chunk: int) -> None:
+    """A byte stream (serial-like: arbitrary chunking) of garbage and good frames: never raises,
+    counts the garbage, and every good frame comes through (late by at most one bogus length)."""
+    got: list[Any] = []
+    link = ml.MavlinkLink("udpin:127.0.0.1:0", lambda m, t: got.append(m), time.monotonic,
+                          source_system=42, source_component=42)
+    fc = M.MAVLink(None, 1, 1)
+    stream = bytearray()
+    for g in garbage:
+        stream += g
+        stream += M.MAVLink_heartbeat_message(13, 12, 0, 0, 4, 3).pack(fc)
+    tail = [M.MAVLink_statustext_message(6, f"ok {i}".encode()) for i in range(5)]
+    for m in tail:
+        stream += m.pack(fc)
+    # Traffic goes on (a stray start byte's bogus length, ≤ 280 bytes, must arrive before its
+    # CRC can be refuted): 15 more heartbeats.
+    for _ in range(15):
+        stream += M.MAVLink_heartbeat_message(13, 12, 0, 0, 4, 3).pack(fc)
+    for i in range(0, len(stream), chunk):
+        link._on_bytes(bytes(stream[i:i + chunk]), None)
+    texts = [ml.statustext_str(m) for m in got if m.get_type() == "STATUSTEXT"]
+    # a stray start byte in the garbage costs nothing but itself: every good frame survives
+    # (up to a CRC-16 collision of a bogus frame, 2^-16 per stray start byte)
+    assert texts == [f"ok {i}" for i in range(5)]
+    assert sum(m.get_type() == "HEARTBEAT" for m in got) >= len(garbage)
+    c = link.counters
+    assert c.rx_msgs == len(got)
+    if not any(garbage):
+        assert c.rx_bad_crc == c.rx_bad_data == 0
+    else:
+        assert c.rx_bad_data + c.rx_bad_crc > 0

@@ -5,7 +5,9 @@ Three pieces, each usable alone:
 * :class:`MavlinkLink` — an asyncio transport (UDP in/out, or a serial port) around pymavlink's
   ``MAVLink`` codec. Reading is callback-driven (``loop.create_datagram_endpoint`` /
   ``loop.add_reader``), so the event loop never blocks; writes are non-blocking ``sendto`` /
-  ``write``. It counts everything (sent, received, bad CRC, bad signature, sequence gaps).
+  ``write``. Its own framer rescans from the byte after a refuted start byte (bad CRC/signature,
+  unknown id), so line noise costs only itself. It counts everything (sent, received, bad CRC,
+  bad signature, garbage, sequence gaps).
 * Pure parsers ``*_from_msg`` from decoded messages (anything with the MAVLink field names as
   attributes) to the typed samples of :mod:`bridge.types`.
 * :class:`RttTimesync` — a small least-squares TIMESYNC offset/drift fit, an alternative to the
@@ -177,7 +179,6 @@ class MavlinkLink:
         self.counters = LinkCounters()
         self.mav = mavlink2.MAVLink(_Writer(self), srcSystem=source_system,
                                     srcComponent=source_component)
-        self.mav.robust_parsing = True  # bad frames come back as MAVLink_bad_data: count, resync
         if signing_key is not None:
             self._setup_signing(signing_key, signing_link_id, allow_unsigned)
         self._transport: asyncio.DatagramTransport | None = None
@@ -185,6 +186,7 @@ class MavlinkLink:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._peer: tuple[str, int] | None = None
         self._last_seq: dict[tuple[int, int], int] = {}
+        self._buf = bytearray()
         self.local_address: tuple[str, int] | None = None
 
     # -- signing ---------------------------------------------------------------------------
@@ -301,45 +303,116 @@ class MavlinkLink:
     # -- rx ----------------------------------------------------------------------------------
     def _on_bytes(self, data: bytes, addr: tuple[str | Any, int] | None) -> None:
         t_rx = self._now()
-        c = self.counters
-        c.rx_bytes += len(data)
-        try:
-            msgs = self.mav.parse_buffer(data)
-        except mavlink2.MAVError as e:  # robust parsing should not raise; be safe anyway
-            c.rx_bad_data += 1
-            log.debug("mavlink parse error: %s", e)
-            return
-        if not msgs:
-            return
+        self.counters.rx_bytes += len(data)
+        self._buf += data
+        # A datagram holds whole frames: what is left at its end can never complete.
+        msgs = self._frames(final=addr is not None)
         for m in msgs:
-            if isinstance(m, mavlink2.MAVLink_bad_data):
-                reason = str(getattr(m, "reason", "")).lower()
+            self._deliver(m, addr, t_rx)
+
+    def _frames(self, final: bool) -> list[Any]:
+        """Cut frames out of the receive buffer. On a bad CRC or signature only the start byte is
+        dropped and the rest rescanned, so a stray 0xFD/0xFE in line noise cannot swallow the good
+        frames behind it (pymavlink's own parser skips the whole bogus length)."""
+        c = self.counters
+        out: list[Any] = []
+        buf = self._buf
+        garbage = False
+        while buf:
+            i = _next_magic(buf)
+            if i < 0:
+                garbage = True
+                buf.clear()
+                break
+            if i > 0:
+                garbage = True
+                del buf[:i]
+            v2 = buf[0] == _MAGIC_V2
+            hlen = 10 if v2 else 6
+            if len(buf) < 3:
+                if final:
+                    garbage = True
+                    buf.clear()
+                break
+            total = hlen + buf[1] + 2
+            if v2:
+                if buf[2] & ~1:  # unknown incompat flags: not a frame start
+                    garbage = True
+                    del buf[:1]
+                    continue
+                if buf[2] & 1:
+                    total += 13  # signature
+            if len(buf) < total:
+                if final:
+                    garbage = True
+                    del buf[:1]
+                    continue
+                break
+            frame = bytes(buf[:total])
+            try:
+                m = self.mav.decode(bytearray(frame))
+            except mavlink2.MAVError as e:
+                reason = str(e).lower()
                 if "crc" in reason:
                     c.rx_bad_crc += 1
                 elif "signature" in reason:
                     c.rx_bad_signature += 1
                 else:
-                    c.rx_bad_data += 1
+                    c.rx_bad_data += 1  # e.g. a message id this dialect does not know
+                del buf[:1]
                 continue
-            src = (m.get_srcSystem(), m.get_srcComponent())
-            if src == (self.mav.srcSystem, self.mav.srcComponent):
-                continue  # our own echo (e.g. a router)
-            if addr is not None and self.url.kind == "udpin":
-                self._peer = (str(addr[0]), int(addr[1]))
-            seq = m.get_seq()
-            last = self._last_seq.get(src)
-            if last is not None:
-                gap = (seq - last - 1) & 0xFF
-                if gap < 128:  # a large jump is a restarted sender, not 200 lost frames
-                    c.rx_seq_lost += gap
-            self._last_seq[src] = seq
-            c.rx_msgs += 1
-            name = m.get_type()
-            c.rx_by_type[name] = c.rx_by_type.get(name, 0) + 1
-            try:
-                self._on_message(m, t_rx)
-            except Exception:  # a consumer bug must not kill the reader
-                log.exception("handler failed on %s", name)
+            except Exception:  # a malformed payload pymavlink cannot unpack
+                c.rx_bad_data += 1
+                del buf[:1]
+                continue
+            if isinstance(m, mavlink2.MAVLink_unknown):
+                # an id this dialect lacks has no CRC_EXTRA to verify it: as likely a stray
+                # start byte as a real frame, and of no use to us either way
+                c.rx_bad_data += 1
+                del buf[:1]
+                continue
+            del buf[:total]
+            out.append(m)
+        if garbage:
+            c.rx_bad_data += 1
+        return out
+
+    def _deliver(self, m: Any, addr: tuple[str | Any, int] | None, t_rx: float) -> None:
+        c = self.counters
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if src == (self.mav.srcSystem, self.mav.srcComponent):
+            return  # our own echo (e.g. a router)
+        if addr is not None and self.url.kind == "udpin":
+            self._peer = (str(addr[0]), int(addr[1]))
+        seq = m.get_seq()
+        last = self._last_seq.get(src)
+        if last is not None:
+            gap = (seq - last - 1) & 0xFF
+            if gap < 128:  # a large jump is a restarted sender, not 200 lost frames
+                c.rx_seq_lost += gap
+        self._last_seq[src] = seq
+        c.rx_msgs += 1
+        self.mav.total_packets_received += 1
+        name = m.get_type()
+        c.rx_by_type[name] = c.rx_by_type.get(name, 0) + 1
+        try:
+            self._on_message(m, t_rx)
+        except Exception:  # a consumer bug must not kill the reader
+            log.exception("handler failed on %s", name)
+
+
+_MAGIC_V1 = 0xFE
+_MAGIC_V2 = 0xFD
+
+
+def _next_magic(buf: bytearray) -> int:
+    a = buf.find(_MAGIC_V2)
+    b = buf.find(_MAGIC_V1)
+    if a < 0:
+        return b
+    if b < 0:
+        return a
+    return min(a, b)
 
 
 class Throttle:
