@@ -709,3 +709,30 @@ async def test_connect_times_out_without_fc(backend: str) -> None:
     with pytest.raises(DeviceTimeout):
         await veh.connect(timeout=0.5)
     await veh.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.timeout(20)
+@run_async
+async def test_setpoint_latency_to_fc(backend: str) -> None:
+    """Prints call → arrival latency of SET_ATTITUDE_TARGET at the fake FC (same host clock)."""
+    async with session(backend, "fake") as (veh, tgt):
+        assert tgt.fake is not None
+        sent: dict[int, float] = {}
+        for k in range(200):
+            yaw = 1e-3 * (k + 1)  # tag each setpoint by its yaw
+            sent[k] = time.monotonic()
+            veh.send_attitude_target(level_q(yaw), 30.0)
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.1)
+        lat = []
+        for t_rx, m in tgt.fake.received.get("SET_ATTITUDE_TARGET", []):
+            yaw = 2.0 * math.atan2(m.q[3], m.q[0])
+            k = round(yaw / 1e-3) - 1
+            if k in sent and abs(yaw - 1e-3 * (k + 1)) < 2e-4:
+                lat.append(t_rx - sent.pop(k))  # first arrival of each
+        assert len(lat) >= 150
+        a = np.asarray(lat) * 1e3
+        print(f"\n[{backend}] setpoint call→FC latency: median {np.median(a):.2f} ms, "
+              f"p99 {np.percentile(a, 99):.2f} ms over {len(a)}")
+        assert np.median(a) < 20.0
