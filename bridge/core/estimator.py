@@ -30,6 +30,7 @@ from __future__ import annotations
 import bisect
 import enum
 import math
+import operator
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -77,6 +78,9 @@ class FusionResult:
         return self.accepted
 
 
+_ACCEPTED = FusionResult(True)  # immutable: one shared instance for the common outcome
+
+
 class SampleRejected(InvalidInputError):
     """Raised (by the ``*_or_raise`` helpers and :meth:`VehicleEstimator.state_at`) for a sample
     or a query the estimator cannot use; ``reason`` says why."""
@@ -90,9 +94,22 @@ def _vec(x: ArrayLike, n: int) -> F64 | Reject:
     a = np.array(x, dtype=float)  # a copy: the caller may reuse its buffer
     if a.shape != (n,):
         return Reject.BAD_SHAPE
-    if not np.all(np.isfinite(a)):
+    # One float sum is finite iff every element is (barring overflow, checked exactly then).
+    if not math.isfinite(sum(a.tolist())) and not np.all(np.isfinite(a)):
         return Reject.NON_FINITE
     return a
+
+
+def _floats3(x: ArrayLike) -> tuple[float, float, float] | Reject:
+    """A finite 3-vector as plain floats (no copy of the caller's buffer is kept)."""
+    a = np.asarray(x, dtype=float)
+    if a.shape != (3,):
+        return Reject.BAD_SHAPE
+    v0, v1, v2 = a.tolist()
+    if not math.isfinite(v0 + v1 + v2) and not (
+            math.isfinite(v0) and math.isfinite(v1) and math.isfinite(v2)):
+        return Reject.NON_FINITE
+    return v0, v1, v2
 
 
 def check_pose(p_I: ArrayLike, q_IB: ArrayLike, t: float) -> tuple[F64, F64] | Reject:
@@ -105,11 +122,12 @@ def check_pose(p_I: ArrayLike, q_IB: ArrayLike, t: float) -> tuple[F64, F64] | R
     q = _vec(q_IB, 4)
     if isinstance(q, Reject):
         return q
-    n = float(np.linalg.norm(q))
+    w, x, y, z = q.tolist()
+    n = math.sqrt(w * w + x * x + y * y + z * z)
     if abs(n - 1.0) > 1e-2:  # a wire or frame bug, not rounding
         return Reject.BAD_QUATERNION
-    q = q / n
-    return p, (q if q[0] >= 0.0 else -q)
+    n = n if w >= 0.0 else -n
+    return p, np.array([w / n, x / n, y / n, z / n])
 
 
 # --- small SO(3) helpers ----------------------------------------------------------------------
@@ -150,6 +168,25 @@ def _cross(a: F64, b: F64) -> F64:
     a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
     b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _qmul_exp(q: F64, t0: float, t1: float, t2: float) -> F64:
+    """normalise(q ⊗ quat_exp(θ)) with w ≥ 0, in floats."""
+    ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    if ang < 1e-12:
+        dw, dx, dy, dz = 1.0, 0.5 * t0, 0.5 * t1, 0.5 * t2
+    else:
+        sa = math.sin(0.5 * ang) / ang
+        dw, dx, dy, dz = math.cos(0.5 * ang), sa * t0, sa * t1, sa * t2
+    qw, qx, qy, qz = q.tolist()
+    nw = qw * dw - qx * dx - qy * dy - qz * dz
+    nx = qw * dx + qx * dw + qy * dz - qz * dy
+    ny = qw * dy - qx * dz + qy * dw + qz * dx
+    nz = qw * dz + qx * dy - qy * dx + qz * dw
+    n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    if nw < 0.0:
+        n = -n
+    return np.array([nw / n, nx / n, ny / n, nz / n])
 
 
 def _normalise(q: F64) -> F64:
@@ -243,36 +280,59 @@ _RATE_IDX = np.array([9, 10, 11])  # ω_B in the CV model's error state
 _ATT = np.array([6, 7, 8])
 _POSE_IDX = np.array([0, 1, 2, 6, 7, 8])
 _DIAG15 = np.diag_indices(15)
+# Flat indices (np.take is one C call, fancy indexing several) of P[:, _POSE_IDX] (15×15 P) and
+# of P[_POSE_IDX][:, _POSE_IDX].
+_TAKE_PHT15 = np.arange(15)[:, None] * 15 + _POSE_IDX[None, :]
+_TAKE_HPHT = _POSE_IDX[:, None] * 15 + _POSE_IDX[None, :]
+_TAKE_PHT12 = np.arange(12)[:, None] * 12 + _POSE_IDX[None, :]
+_TAKE_HPHT12 = _POSE_IDX[:, None] * 12 + _POSE_IDX[None, :]
 
 
 @dataclass
 class _ImuLog:
     t: list[float] = field(default_factory=list)
-    acc: list[F64] = field(default_factory=list)
-    gyro: list[F64] = field(default_factory=list)
+    u: list[tuple[float, float, float, float, float, float]] = field(default_factory=list)
 
-    def at(self, t: float) -> tuple[F64, F64] | None:
-        """IMU value at ``t``: linear between samples, held after the last one."""
-        n = len(self.t)
+    def at_f(self, t: float) -> tuple[float, float, float, float, float, float] | None:
+        """IMU value (acc, gyro as six floats) at ``t``: linear between samples, held after the
+        last one."""
+        ts = self.t
+        n = len(ts)
         if n == 0:
             return None
-        i = bisect.bisect_right(self.t, t)
+        i = bisect.bisect_right(ts, t)
         if i >= n:
-            return self.acc[-1], self.gyro[-1]
+            return self.u[-1]
         if i == 0:
-            return self.acc[0], self.gyro[0]
-        t0, t1 = self.t[i - 1], self.t[i]
-        a = (t - t0) / (t1 - t0)
-        return (
-            self.acc[i - 1] + a * (self.acc[i] - self.acc[i - 1]),
-            self.gyro[i - 1] + a * (self.gyro[i] - self.gyro[i - 1]),
-        )
+            return self.u[0]
+        t0 = ts[i - 1]
+        a = (t - t0) / (ts[i] - t0)
+        u0, u1 = self.u[i - 1], self.u[i]
+        return (u0[0] + a * (u1[0] - u0[0]), u0[1] + a * (u1[1] - u0[1]),
+                u0[2] + a * (u1[2] - u0[2]), u0[3] + a * (u1[3] - u0[3]),
+                u0[4] + a * (u1[4] - u0[4]), u0[5] + a * (u1[5] - u0[5]))
+
+    def at(self, t: float) -> tuple[F64, F64] | None:
+        """IMU value (acc, gyro arrays) at ``t``: linear between samples, held after the last."""
+        u = self.at_f(t)
+        if u is None:
+            return None
+        return np.array(u[0:3]), np.array(u[3:6])
 
     def prune_before(self, t: float) -> None:
         """Drop samples older than the last one at or before ``t`` (it is still needed)."""
         i = bisect.bisect_right(self.t, t) - 1
         if i > 0:
-            del self.t[:i], self.acc[:i], self.gyro[:i]
+            del self.t[:i], self.u[:i]
+
+
+_ENTRY_T = operator.attrgetter("t")
+
+# Where the inertial model's transition matrix F differs from I (row, column), in the order the
+# values are written by _step_inertial: δp/δv, δv/δθ, δv/δb_a, δθ/δθ, δθ/δb_g.
+_F_ROWS = np.array([0, 1, 2] + [3 + i for i in range(3) for _ in range(3)] * 2
+                   + [6 + i for i in range(3) for _ in range(3)] + [6, 7, 8])
+_F_COLS = np.array([3, 4, 5] + [6, 7, 8] * 3 + [9, 10, 11] * 3 + [6, 7, 8] * 3 + [12, 13, 14])
 
 
 class VehicleEstimator:
@@ -292,7 +352,8 @@ class VehicleEstimator:
         self._ba_keep = np.zeros(3)
         self._bg_keep = np.zeros(3)
         c = self.cfg
-        self._F15 = np.eye(15)
+        self._F15 = np.eye(15)  # work buffer of _step_inertial (its off-identity entries)
+        self._innov_cache: tuple[tuple[F64, ...], tuple[F64, F64, F64, float]] | None = None
         # Process noise per second of propagation (every term is linear in dt, see the config).
         self._q15 = np.array([0.0] * 3 + [c.acc_noise**2 * c.imu_dt_nominal_s] * 3
                              + [c.gyro_noise**2 * c.imu_dt_nominal_s] * 3
@@ -326,8 +387,8 @@ class VehicleEstimator:
     def predict(self, imu: ImuSample) -> FusionResult:
         """Offer one IMU sample (``imu.stamp.t_local`` is its capture time on the NUC clock)."""
         t = float(imu.stamp.t_local)
-        acc = _vec(imu.acc_B, 3)
-        gyro = _vec(imu.gyro_B, 3)
+        acc = _floats3(imu.acc_B)
+        gyro = _floats3(imu.gyro_B)
         bad = (Reject.NON_FINITE if not math.isfinite(t) else
                acc if isinstance(acc, Reject) else gyro if isinstance(gyro, Reject) else None)
         if bad is not None:
@@ -338,14 +399,13 @@ class VehicleEstimator:
             return self._reject(Reject.DUPLICATE if t == imu_log.t[-1] else Reject.TIME_BACKWARDS)
         t_prev = imu_log.t[-1] if imu_log.t else -math.inf
         imu_log.t.append(t)
-        imu_log.acc.append(acc)
-        imu_log.gyro.append(gyro)
+        imu_log.u.append(acc + gyro)
         if not self._log:
             imu_log.prune_before(t)
-            return FusionResult(True)
+            return _ACCEPTED
         if not self._log[-1].s.inertial:
             self._switch_model(inertial=True, t=t)
-            return FusionResult(True)
+            return _ACCEPTED
         # The interval after the previous IMU sample is recomputed with the interpolated value.
         k = self._last_index_at_or_before(max(t_prev, self._log[0].t))
         if t <= self._log[0].t:
@@ -355,7 +415,7 @@ class VehicleEstimator:
         else:
             self._replay(k, _Entry(t, _IMU, None, self._log[k].s))
         self._prune()
-        return FusionResult(True)
+        return _ACCEPTED
 
     def update_pose(
         self,
@@ -383,7 +443,7 @@ class VehicleEstimator:
         rdiag = np.array([sp * sp] * 3 + [sa * sa] * 3)
         if not self._log:
             self._initialise(t, p, q, rdiag)
-            return FusionResult(True)
+            return _ACCEPTED
         if t < self._log[0].t:
             return self._reject(Reject.TOO_OLD)
         use_imu = bool(self._imu.t) and t - self._imu.t[-1] <= self.cfg.imu_timeout_s
@@ -433,7 +493,7 @@ class VehicleEstimator:
         if not self._log:
             return self._reject(Reject.NOT_INITIALISED)
         if self._log[-1].s.inertial:
-            return FusionResult(True)
+            return _ACCEPTED
         if t < self._log[0].t:
             return self._reject(Reject.TOO_OLD)
         k = self._last_index_at_or_before(t)
@@ -498,14 +558,7 @@ class VehicleEstimator:
         return FusionResult(False, reason, nis)
 
     def _last_index_at_or_before(self, t: float) -> int:
-        lo, hi = 0, len(self._log)
-        while lo < hi:  # bisect on entry times
-            mid = (lo + hi) // 2
-            if self._log[mid].t <= t:
-                lo = mid + 1
-            else:
-                hi = mid
-        return max(lo - 1, 0)
+        return max(bisect.bisect_right(self._log, t, key=_ENTRY_T) - 1, 0)
 
     def _initialise(self, t: float, p: F64, q: F64, rdiag: F64) -> None:
         c = self.cfg
@@ -588,33 +641,77 @@ class VehicleEstimator:
         while t - s.t > 1e-12:
             dt = min(t - s.t, self.cfg.max_step_s)
             if s.inertial:
-                u = self._imu.at(s.t + 0.5 * dt)
+                u = self._imu.at_f(s.t + 0.5 * dt)
                 assert u is not None
-                self._step_inertial(s, dt, u[0], u[1], with_cov)
+                self._step_inertial(s, dt, u, with_cov)
             else:
                 self._step_cv(s, dt, with_cov)
             s.t += dt
 
-    def _step_inertial(self, s: _State, dt: float, acc: F64, gyro: F64, with_cov: bool) -> None:
-        R = _q2R(s.q)
-        a_B = acc - s.ba
-        th = (gyro - s.bg) * dt
-        dq = quat_exp(th)
+    def _step_inertial(self, s: _State, dt: float,
+                       u: tuple[float, float, float, float, float, float],
+                       with_cov: bool) -> None:
+        # Written out in floats: numpy's per-call cost dominates 3-vector and 3×3 algebra.
+        ax, ay, az, gx, gy, gz = u
+        bax, bay, baz = s.ba.tolist()
+        bgx, bgy, bgz = s.bg.tolist()
+        qw, qx, qy, qz = s.q.tolist()
+        # R = R(q), q unit
+        r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+        r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+        r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+        a0, a1, a2 = ax - bax, ay - bay, az - baz  # a_B
+        t0, t1, t2 = (gx - bgx) * dt, (gy - bgy) * dt, (gz - bgz) * dt  # θ
+        # dq = Exp(θ) (quat_exp)
+        ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        if ang < 1e-12:
+            dw, dx, dy, dz = 1.0, 0.5 * t0, 0.5 * t1, 0.5 * t2
+        else:
+            sa = math.sin(0.5 * ang) / ang
+            dw, dx, dy, dz = math.cos(0.5 * ang), sa * t0, sa * t1, sa * t2
         # Velocity increment with the attitude at mid-step: R Exp(θ/2) a_B ≈ R (a_B + ½ θ × a_B).
-        dv = R @ ((a_B + 0.5 * _cross(th, a_B)) * dt) + _G_I * dt
-        s.p = s.p + (s.v + 0.5 * dv) * dt
-        s.v = s.v + dv
-        s.q = _normalise(quat_mul(s.q, dq))
+        m0 = (a0 + 0.5 * (t1 * a2 - t2 * a1)) * dt
+        m1 = (a1 + 0.5 * (t2 * a0 - t0 * a2)) * dt
+        m2 = (a2 + 0.5 * (t0 * a1 - t1 * a0)) * dt
+        dv0 = r00 * m0 + r01 * m1 + r02 * m2
+        dv1 = r10 * m0 + r11 * m1 + r12 * m2
+        dv2 = r20 * m0 + r21 * m1 + r22 * m2 + G0 * dt
+        vx, vy, vz = s.v.tolist()
+        px, py, pz = s.p.tolist()
+        s.p = np.array([px + (vx + 0.5 * dv0) * dt, py + (vy + 0.5 * dv1) * dt,
+                        pz + (vz + 0.5 * dv2) * dt])
+        s.v = np.array([vx + dv0, vy + dv1, vz + dv2])
+        # q ⊗ dq, normalised, w ≥ 0
+        nw = qw * dw - qx * dx - qy * dy - qz * dz
+        nx = qw * dx + qx * dw + qy * dz - qz * dy
+        ny = qw * dy - qx * dz + qy * dw + qz * dx
+        nz = qw * dz + qx * dy - qy * dx + qz * dw
+        n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        if nw < 0.0:
+            n = -n
+        s.q = np.array([nw / n, nx / n, ny / n, nz / n])
         if not with_cov:
             return
-        F = self._F15.copy()
-        F[0:3, 3:6] = _I3 * dt
-        F[3:6, 6:9] = (R @ skew(a_B)) * -dt
-        F[3:6, 9:12] = R * -dt
-        F[6:9, 6:9] = _q2R(dq).T
-        F[6:9, 12:15] = _I3 * -dt
+        md = -dt
+        # R(dq)ᵀ
+        e00, e01, e02 = 1 - 2 * (dy * dy + dz * dz), 2 * (dx * dy + dw * dz), 2 * (dx * dz - dw * dy)
+        e10, e11, e12 = 2 * (dx * dy - dw * dz), 1 - 2 * (dx * dx + dz * dz), 2 * (dy * dz + dw * dx)
+        e20, e21, e22 = 2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy)
+        F = self._F15
+        F[_F_ROWS, _F_COLS] = (
+            dt, dt, dt,
+            # −dt R S(a_B)
+            md * (r01 * a2 - r02 * a1), md * (r02 * a0 - r00 * a2), md * (r00 * a1 - r01 * a0),
+            md * (r11 * a2 - r12 * a1), md * (r12 * a0 - r10 * a2), md * (r10 * a1 - r11 * a0),
+            md * (r21 * a2 - r22 * a1), md * (r22 * a0 - r20 * a2), md * (r20 * a1 - r21 * a0),
+            # −dt R
+            md * r00, md * r01, md * r02, md * r10, md * r11, md * r12,
+            md * r20, md * r21, md * r22,
+            e00, e01, e02, e10, e11, e12, e20, e21, e22,
+            md, md, md,
+        )
         P = F @ s.P @ F.T
-        P[_DIAG15] += self._q15 * dt
+        P.ravel()[::16] += self._q15 * dt  # the diagonal (P is C-contiguous: a view)
         s.P = P
 
     def _step_cv(self, s: _State, dt: float, with_cov: bool) -> None:
@@ -641,37 +738,74 @@ class VehicleEstimator:
 
     @staticmethod
     def _residual(s: _State, p: F64, q: F64) -> F64:
-        return np.concatenate([p - s.p, quat_log(quat_mul(np.array([s.q[0], -s.q[1], -s.q[2],
-                                                                    -s.q[3]]), q))])
+        """[p − p̂; Log(q̂⁻¹ ⊗ q)] (quat_log of the conjugate product, in floats)."""
+        pw, px, py, pz = s.q.tolist()
+        mw, mx, my, mz = q.tolist()
+        # conj(q̂) ⊗ q
+        w = pw * mw + px * mx + py * my + pz * mz
+        x = pw * mx - px * mw - py * mz + pz * my
+        y = pw * my + px * mz - py * mw - pz * mx
+        z = pw * mz - px * my + py * mx - pz * mw
+        if w < 0.0:
+            w, x, y, z = -w, -x, -y, -z
+        sn = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 if sn < 1e-12 else 2.0 * math.atan2(sn, w) / sn
+        a0, a1, a2 = p.tolist()
+        b0, b1, b2 = s.p.tolist()
+        return np.array([a0 - b0, a1 - b1, a2 - b2, k * x, k * y, k * z])
+
+    def _innovation(self, s: _State, p: F64, q: F64,
+                    rdiag: F64) -> tuple[F64, F64, F64, float]:
+        """(r, P Hᵀ, S⁻¹, NIS) of a pose measurement. The gate and the update of one pose see the
+        same state and covariance (``update_pose`` gates on the state it then fuses into): the
+        last result is kept and reused when ``s.P`` is the same array (never changed in place)."""
+        key = (s.P, s.p, s.q, p, q, rdiag)
+        c = self._innov_cache
+        if c is not None and all(a is b for a, b in zip(c[0], key, strict=True)):
+            return c[1]
+        r = self._residual(s, p, q)
+        P0 = s.P
+        if P0.shape[0] == 15:
+            PHt, S = P0.take(_TAKE_PHT15), P0.take(_TAKE_HPHT)
+        else:
+            PHt, S = P0.take(_TAKE_PHT12), P0.take(_TAKE_HPHT12)
+        S.ravel()[::7] += rdiag
+        S_inv = np.linalg.inv(S)
+        out = (r, PHt, S_inv, float(r @ S_inv @ r))
+        self._innov_cache = (key, out)
+        return out
 
     def _nis(self, s: _State, p: F64, q: F64, rdiag: F64) -> float:
-        r = self._residual(s, p, q)
-        S = s.P[np.ix_(_POSE_IDX, _POSE_IDX)] + np.diag(rdiag)
-        return float(r @ np.linalg.solve(S, r))
+        return self._innovation(s, p, q, rdiag)[3]
 
     def _update(self, s: _State, p: F64, q: F64, rdiag: F64) -> None:
         """Pose update: H selects δp and δθ; Joseph form keeps P symmetric PSD."""
         n = s.P.shape[0]
-        r = self._residual(s, p, q)
-        PHt = s.P[:, _POSE_IDX]
-        S = PHt[_POSE_IDX, :] + np.diag(rdiag)
-        K = np.linalg.solve(S, PHt.T).T  # S is symmetric
-        dx = K @ r
-        IKH = np.eye(n)
-        IKH[:, _POSE_IDX] -= K
-        P = IKH @ s.P @ IKH.T + (K * rdiag) @ K.T
+        r, PHt, S_inv, _ = self._innovation(s, p, q, rdiag)
+        self._innov_cache = None
+        K = PHt @ S_inv  # S symmetric: K = P Hᵀ S⁻¹
+        dx = (K @ r).tolist()
+        # Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, with (I − KH) P = P − K (P Hᵀ)ᵀ.
+        A = s.P - K @ PHt.T
+        P = A - A.take(_TAKE_PHT15 if n == 15 else _TAKE_PHT12) @ K.T + (K * rdiag) @ K.T
         # Inject the error into the nominal state and reset (attitude block of the reset Jacobian).
-        s.p = s.p + dx[0:3]
-        s.v = s.v + dx[3:6]
-        dth = dx[6:9]
-        s.q = _normalise(quat_mul(s.q, quat_exp(dth)))
+        p0, p1, p2 = s.p.tolist()
+        s.p = np.array([p0 + dx[0], p1 + dx[1], p2 + dx[2]])
+        v0, v1, v2 = s.v.tolist()
+        s.v = np.array([v0 + dx[3], v1 + dx[4], v2 + dx[5]])
+        d0, d1, d2 = dx[6], dx[7], dx[8]
+        s.q = _qmul_exp(s.q, d0, d1, d2)
         if n == 15:
-            s.ba = s.ba + dx[9:12]
-            s.bg = s.bg + dx[12:15]
+            b0, b1, b2 = s.ba.tolist()
+            s.ba = np.array([b0 + dx[9], b1 + dx[10], b2 + dx[11]])
+            g0, g1, g2 = s.bg.tolist()
+            s.bg = np.array([g0 + dx[12], g1 + dx[13], g2 + dx[14]])
         else:
-            s.w = s.w + dx[9:12]
-        # G = I except its attitude block: apply it to those rows and columns only.
-        Gb = _I3 - 0.5 * skew(dth)
+            w0, w1, w2 = s.w.tolist()
+            s.w = np.array([w0 + dx[9], w1 + dx[10], w2 + dx[11]])
+        # G = I except its attitude block I − ½ S(δθ): apply it to those rows and columns only.
+        Gb = np.array([[1.0, 0.5 * d2, -0.5 * d1], [-0.5 * d2, 1.0, 0.5 * d0],
+                       [0.5 * d1, -0.5 * d0, 1.0]])
         P[6:9, :] = Gb @ P[6:9, :]
         P[:, 6:9] = P[:, 6:9] @ Gb.T
         s.P = 0.5 * (P + P.T)
