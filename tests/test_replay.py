@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bridge.app import replay as rp
 from bridge.app.telemetry import RunLog
@@ -222,3 +224,37 @@ def test_status_line_handles_missing_fields() -> None:
     buf = io.StringIO()
     res = rp.replay(iter(()), buf, rp.Filter())
     assert res.ticks == 0 and buf.getvalue() == ""
+
+
+_GARBAGE = st.text(
+    alphabet=st.characters(codec="utf-8", exclude_characters="{\n\r"),
+    min_size=1,
+    max_size=40,
+).filter(lambda s: s.strip() != "")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.floats(0, 100, allow_nan=False).map(lambda t: ("tick", t)),
+            st.floats(0, 100, allow_nan=False).map(lambda t: ("event", t)),
+            _GARBAGE.map(lambda g: ("bad", g)),
+        ),
+        max_size=40,
+    )
+)
+def test_parser_resynchronises_after_garbage(items: list[tuple[str, Any]]) -> None:
+    """Every valid record survives any garbage around it; every garbage line is counted."""
+    lines = [json.dumps({"kind": "header", "config": {}})]
+    for kind, v in items:
+        if kind == "tick":
+            lines.append(json.dumps({"kind": "tick", "t": v, "phase": "track"}))
+        elif kind == "event":
+            lines.append(json.dumps({"kind": "event", "t": v, "what": "gripper", "closed": True}))
+        else:
+            lines.append(v)
+    stats = rp.ReadStats()
+    recs = list(rp.parse_lines(lines, stats))
+    assert [r.kind for r in recs] == ["header"] + [k for k, _ in items if k != "bad"]
+    assert stats.bad == sum(1 for k, _ in items if k == "bad")

@@ -22,7 +22,8 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -255,7 +256,7 @@ def replay(
     return res
 
 
-def read_records(path: str | Path, stats: ReadStats) -> Iterator[Record]:
+def read_records(path: str | Path, stats: ReadStats) -> Generator[Record, None, None]:
     with Path(path).open(encoding="utf-8", errors="replace") as f:
         yield from parse_lines(f, stats)
 
@@ -397,7 +398,8 @@ def main(argv: list[str]) -> int:
     # the key prefix comes from the header, which is needed before the publishers are declared
     prefix = a.key_prefix
     if prefix is None:
-        first = next((r for r in read_records(path, ReadStats()) if r.kind == "header"), None)
+        with closing(read_records(path, ReadStats())) as recs:
+            first = next((r for r in recs if r.kind == "header"), None)
         prefix = key_prefix_of(first.rec if first else None)
     session: Any = None
     pub: ZenohPublisher | None = None
