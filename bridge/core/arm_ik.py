@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -119,18 +120,54 @@ def objective(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, float]:
     return 1.0 / (float(np.prod(s[:6])) + eps), float(s[5])
 
 
+# Levi-Civita rows: S(a) = Σ_l a_l E_l, so (a.T @ _EPS).reshape(-1, 3, 3) stacks S(a_i).
+_EPS = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0],
+                 [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                 [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=float)
+_J_GT_K = np.tril(np.ones((N_JOINTS, N_JOINTS)), -1)  # [j, k] = 1 where j > k
+_J_LE_K = np.triu(np.ones((N_JOINTS, N_JOINTS)))  # [j, k] = 1 where j ≤ k
+
+
 def _analyse(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float, F64]:
     """(f, ∇f, σ_min, n): eq. (28) and its analytic gradient from one full SVD of J_W; n is a
-    unit vector of null(J) (= D_J · null(J_W), unsigned)."""
-    Jw = D_T[:, None] * J * D_J[None, :]
+    unit vector of null(J) (= D_J · null(J_W), unsigned).
+
+    ∂P/∂q_k = Σ_i (∏_{j≠i} σ_j) ũ_iᵀ (∂J/∂q_k) w̃_i with ũ_i = D_T u_i = (a_i, b_i), w̃_i = D_J v_i.
+    With :func:`jacobian_derivatives`' columns and the triple product, ũ_iᵀ ∂J/∂q_k w̃_i =
+    (Σ_{j>k} w̃_ij J_v,j)·(a_i × z_k) + (Σ_{j>k} w̃_ij z_j)·(b_i × z_k)
+    − (Σ_{j≤k} w̃_ij z_j)·(a_i × J_v,k): a few batched 3×7 products instead of the 7×6×7 tensor."""
+    Jw = J * (D_T[:, None] * D_J[None, :])
     U, s, Vt = np.linalg.svd(Jw, full_matrices=True)  # U 6×6, s 6, Vt 7×7
-    P = float(np.prod(s))
+    sl = s.tolist()
+    P = math.prod(sl)
     # ∏_{j≠i} σ_j without dividing by σ_i: prefix × suffix products
+    others = [math.prod(sl[:i]) * math.prod(sl[i + 1:]) for i in range(len(sl))]
+    Ut = U.T * D_T[None, :]  # rows ũ_i
+    W = Vt[:6] * (D_J[None, :] * np.array(others)[:, None])  # rows w̃_i, times ∏_{j≠i} σ_j
+    S = (Ut.reshape(12, 3) @ _EPS).reshape(6, 2, 3, 3)  # S(a_i), S(b_i)
+    Jv, Jz = J[:3], J[3:]
+    axz = S[:, 0] @ Jz  # (6, 3, 7): a_i × z_k
+    bxz = S[:, 1] @ Jz
+    axv = S[:, 0] @ Jv
+    WJv = Jv[None, :, :] * W[:, None, :]
+    WJz = Jz[None, :, :] * W[:, None, :]
+    g = (WJv @ _J_GT_K) * axz + (WJz @ _J_GT_K) * bxz - (WJz @ _J_LE_K) * axv
+    dP = g.sum(axis=(0, 1))
+    f = 1.0 / (P + eps)
+    n = D_J * Vt[6]
+    n /= math.sqrt(float(n @ n))
+    return f, -dP * (f * f), sl[-1], n
+
+
+def _analyse_reference(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float, F64]:
+    """:func:`_analyse` through the full ∂J/∂q tensor (slower; kept to check the fast form)."""
+    Jw = D_T[:, None] * J * D_J[None, :]
+    U, s, Vt = np.linalg.svd(Jw, full_matrices=True)
+    P = float(np.prod(s))
     pre = np.concatenate([[1.0], np.cumprod(s[:-1])])
     suf = np.concatenate([np.cumprod(s[::-1][:-1])[::-1], [1.0]])
     others = pre * suf
     dA = D_T[None, :, None] * jacobian_derivatives(J) * D_J[None, None, :]
-    # G[k, i] = u_iᵀ dA_k v_i
     G = np.einsum("kii->ki", U.T[None, :, :] @ dA @ Vt[:6].T[None, :, :])
     dP = G @ others
     f = 1.0 / (P + eps)
@@ -172,7 +209,7 @@ def _damped_solve(A: F64, b: F64, sigma_damp: float, lambda_max: float) -> tuple
 
 def _scale_to_rates(dq: F64, dq_max: F64) -> tuple[F64, float]:
     """dq scaled by one factor s ≤ 1 so that |dq_i| ≤ dq_max_i; (dq, s)."""
-    rmax = float(np.max(np.abs(dq) / dq_max))
+    rmax = max((abs(dq) / dq_max).tolist())
     if rmax <= 1.0:
         return dq.copy(), 1.0
     return dq / rmax, 1.0 / rmax
@@ -208,7 +245,9 @@ class ArmIk:
         J = self.arm.jacobian(q)  # validates q
         qa = np.asarray(q, dtype=float)
         V = np.asarray(V_d, dtype=float)
-        if V.shape != (6,) or not np.all(np.isfinite(V)):
+        # one float sum is finite iff every entry is (overflow aside, then checked exactly)
+        if V.shape != (6,) or (not math.isfinite(sum(V.tolist()))
+                               and not np.all(np.isfinite(V))):
             raise InvalidInputError(f"V_d must be a finite (6,) twist, got {V_d!r}")
         p = self.params
         a = p.alpha if alpha is None else float(alpha)
@@ -217,16 +256,21 @@ class ArmIk:
 
         f, grad, smin, n = _analyse(J, self.D_T, self.D_J, p.eps)
         Wn = self.W_diag * n
-        A = np.vstack([J, Wn[None, :]])
+        A: F64 = np.empty((N_JOINTS, N_JOINTS))
+        A[:6] = J
+        A[6] = Wn
         # self-motion rhs, capped so a steep ∇f near a singularity cannot demand huge rates
         c = -a * float(n @ grad)
         nWn = float(n @ Wn)
-        c_max = p.max_null_rate * nWn / max(float(np.max(np.abs(n))), 1e-12)
+        c_max = p.max_null_rate * nWn / max(max(map(abs, n.tolist())), 1e-12)
         c = max(-c_max, min(c_max, c))
-        b = np.concatenate([V, [c]])
+        b: F64 = np.empty(N_JOINTS)
+        b[:6] = V
+        b[6] = c
         # damping is decided on J_W's σ_min (the physical rank measure), applied to A's SVD
+        dq: F64
         if smin >= p.sigma_damp:
-            dq = np.linalg.solve(A, b)
+            dq = cast(F64, np.linalg.solve(A, b))
             singular = False
         else:
             lam = p.lambda_max * math.sqrt(1.0 - (smin / p.sigma_damp) ** 2)
@@ -234,7 +278,8 @@ class ArmIk:
             singular = True
 
         dq, scale, sat = self._apply_limits(qa, J, V, dq)
-        res = float(np.linalg.norm(J @ dq - V))
+        e = J @ dq - V
+        res = math.sqrt(float(e @ e))
         return IkResult(dq, singular, smin, f, scale, sat, res)
 
     # ---------------------------------------------------------------- limits
@@ -243,8 +288,9 @@ class ArmIk:
         ``limit_margin`` towards a position stop; a joint past a stop may only move back."""
         arm = self.arm
         m = self.params.limit_margin
-        up = np.clip((arm.q_upper - q) / m, 0.0, 1.0)
-        dn = np.clip((q - arm.q_lower) / m, 0.0, 1.0)
+        # np.minimum/np.maximum: same as np.clip, a fraction of its call cost
+        up = np.minimum(np.maximum((arm.q_upper - q) / m, 0.0), 1.0)
+        dn = np.minimum(np.maximum((q - arm.q_lower) / m, 0.0), 1.0)
         return -arm.dq_max * dn, arm.dq_max * up
 
     def _apply_limits(self, q: F64, J: F64, V: F64, dq: F64) -> tuple[F64, float, tuple[int, ...]]:
@@ -258,7 +304,8 @@ class ArmIk:
         # repeat; then the rate limits once more (bounds contain 0, so scaling keeps them).
         for _ in range(N_JOINTS):
             over = np.maximum(dq - ub, lb - dq)
-            over[sat] = -np.inf
+            if sat:
+                over[sat] = -np.inf
             k = int(np.argmax(over))
             if over[k] <= 1e-12:
                 break

@@ -101,7 +101,8 @@ def _as_q(q: object, n: int = N_JOINTS, what: str = "q") -> F64:
     a = np.asarray(q, dtype=float)
     if a.shape != (n,):
         raise InvalidInputError(f"{what} must have shape ({n},), got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    # One float sum is finite iff every entry is (overflow aside: then checked exactly).
+    if not math.isfinite(sum(a.tolist())) and not np.all(np.isfinite(a)):
         raise InvalidInputError(f"{what} contains NaN/Inf: {a!r}")
     return a
 
@@ -133,6 +134,8 @@ class ArmModel:
         self.urdf_path = urdf_path
         self.mount_B = mount_B.copy()
         self.R_BA = R_mount.copy()  # arm_base → Σ_B
+        # The default mount is axis-aligned: then the arm_base → Σ_B rotations are skipped.
+        self._R_is_identity = bool(np.array_equal(self.R_BA, np.eye(3)))
         self.hex = hex_params
         self._data = model.createData()
         if not model.existFrame(EE_FRAME):
@@ -203,11 +206,15 @@ class ArmModel:
     # ----------------------------------------------------------------------------- limits
     def clip_to_limits(self, q: object) -> F64:
         """q clipped into the URDF position limits [rad]."""
-        return np.clip(_as_q(q), self.q_lower, self.q_upper)
+        # = np.clip (q is finite), without its call overhead
+        return np.minimum(np.maximum(_as_q(q), self.q_lower), self.q_upper)
 
     def within_limits(self, q: object, margin: float = 0.0) -> bool:
-        a = _as_q(q)
-        return bool(np.all(a >= self.q_lower + margin) and np.all(a <= self.q_upper - margin))
+        a = _as_q(q).tolist()
+        m = float(margin)
+        return all(lo + m <= x <= hi - m
+                   for x, lo, hi in zip(a, self.q_lower.tolist(), self.q_upper.tolist(),
+                                        strict=True))
 
     # ----------------------------------------------------------------------------- kinematics
     def _fk_frames(self, q: F64) -> None:
@@ -233,6 +240,8 @@ class ArmModel:
             self.model, self._data, a, self.ee_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
         # LOCAL_WORLD_ALIGNED = axes of the root (arm_base), origin at ee: only rotate into Σ_B.
+        if self._R_is_identity:
+            return np.asarray(J_A, dtype=float)  # a fresh array per call (pinocchio copies out)
         J = np.empty((6, N_JOINTS))
         J[:3] = self.R_BA @ J_A[:3]
         J[3:] = self.R_BA @ J_A[3:]
@@ -319,6 +328,9 @@ class ArmModel:
         if self._fast_com:
             c_A = pin.centerOfMass(self.model, self._data, q, False)
             mc_A = self._mc_fixed_A + self._m_moving * c_A
+            if self._R_is_identity:
+                out: F64 = mc_A + self.arm_mass_kg * self.mount_B
+                return out
             return np.asarray(self.R_BA @ mc_A + self.arm_mass_kg * self.mount_B, dtype=float)
         s = np.zeros(3)
         for m, p in self.link_masses_and_positions(q):
