@@ -164,6 +164,7 @@ def test_bad_arguments(log_path: Path, tmp_path: Path) -> None:
     assert rp.main([str(log_path), "--speed", "-1"]) == 2
     assert rp.main([str(log_path), "--from", "5", "--to", "1"]) == 2
     assert rp.main([str(log_path), "--publish"]) == 2  # no endpoint: no scouting to fall back on
+    assert rp.main([str(log_path), "--phase", "tracking"]) == 2  # not a mission phase
 
 
 @pytest.mark.timeout(30)

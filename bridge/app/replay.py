@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Generator, Iterable, Iterator
@@ -394,6 +395,16 @@ def main(argv: list[str]) -> int:
     if a.t_from > a.t_to:
         print("aerograsp replay: --from is after --to", file=sys.stderr)
         return 2
+    if a.phase is not None:
+        from bridge.app.mission import Phase
+
+        names = [p.value for p in Phase]
+        if a.phase not in names:
+            print(
+                f"aerograsp replay: unknown phase {a.phase!r} (phases: {', '.join(names)})",
+                file=sys.stderr,
+            )
+            return 2
     stats = ReadStats()
     # the key prefix comes from the header, which is needed before the publishers are declared
     prefix = a.key_prefix
@@ -440,6 +451,10 @@ def main(argv: list[str]) -> int:
         )
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `aerograsp replay LOG | head`: the reader is gone, not an error
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     finally:
         if pub is not None:
             pub.close()
