@@ -20,6 +20,21 @@ gripper_encloses` at the current opening) and, when the fingers reach its diamet
 the FDM as a payload point mass riding with Σ_E, and the holder resists the pull-out
 (:class:`sim.target.PullOutModel`, along z_T, plus a saturated lateral spring) until it is free.
 Opening the gripper wider than the cylinder releases it (it stays where it was let go).
+
+Fault injection (:mod:`sim.faults`): the world subscribes to ``aerograsp/sim/fault`` (endpoints
+``"fault_key"``) for small UTF-8 JSON commands and takes scripted ones from ``--fault T:NAME[=ARG]``
+(repeatable, ``T`` in sim seconds); each is applied at the start of the next step and announced on
+``aerograsp/sim/fault/applied`` (``"fault_applied_key"``) and on stdout::
+
+    {"fault": "mocap_off"} / "mocap_on"        the mocap emulator stops / resumes sampling
+    {"fault": "fc_link_off"} / "fc_link_on"    the FC neither reads nor sends MAVLink; it keeps
+                                               flying on its own failsafes (offboard loss, …)
+    {"fault": "battery_low"[, "remaining": x]} the FC's battery drops to x (default: between
+                                               BAT_EMERGEN_THR and BAT_CRIT_THR, so COM_LOW_BAT_ACT
+                                               makes the FC leave OFFBOARD)
+    {"fault": "rc_override"} / "rc_release"    the pilot flips the RC mode switch
+    {"fault": "servo_silent", "id": i}         Dynamixel i stops answering (still obeys writes)
+    {"fault": "servo_ok"[, "id": i]}           muted servos answer again
 """
 
 from __future__ import annotations
@@ -40,6 +55,15 @@ from numpy.typing import NDArray
 from bridge.core.frames import quat_to_rot, rot_to_quat
 from bridge.core.params import HexParams
 from sim.clock import SimClock
+from sim.faults import (
+    FAULT_APPLIED_KEY,
+    FAULT_KEY,
+    FAULTS,
+    Fault,
+    FaultError,
+    FaultInbox,
+    parse_scripted,
+)
 from sim.fdm import HexFDM, TruthState, WindConfig, WindModel
 from sim.scenario import SCENARIOS, ClockConfig, WorldConfig, scenario_path
 
@@ -53,7 +77,11 @@ class World:
     """In-process world: ``World(config).start()``, then :meth:`step` / :meth:`run_for`, then
     :meth:`stop`. Not thread-safe: one thread drives it."""
 
-    def __init__(self, config: WorldConfig | None = None) -> None:
+    def __init__(
+        self,
+        config: WorldConfig | None = None,
+        faults: Sequence[tuple[float, Fault]] = (),
+    ) -> None:
         self.config = config or WorldConfig()
         self.config.validate()
         self.parts: dict[str, bool] = {}
@@ -90,6 +118,16 @@ class World:
         self._every_servo = max(1, round(1.0 / (c.servo_rate_hz * c.dt)))
         self._every_arm = max(1, round(1.0 / (c.arm_rate_hz * c.dt)))
         self._v_full = c.hex.battery_cells * 4.2
+        # fault injection (sim.faults): scripted (sim time) and live (Zenoh, any thread)
+        self.faults = FaultInbox(
+            list(faults), on_reject=lambda why: print(f"world: fault rejected: {why}", flush=True)
+        )
+        self.faults_applied: list[tuple[float, Fault]] = []
+        self.mocap_off = False
+        self.fc_link_off = False
+        self.muted_servos: set[int] = set()
+        self._fault_sub: Any = None
+        self._mute_installed = False
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> World:
@@ -108,6 +146,10 @@ class World:
             ]
             self.zenoh_listen = tuple(listen)
             self.session = open_session("peer", listen=listen, connect=list(c.zenoh_connect))
+            inbox = self.faults
+            self._fault_sub = self.session.declare_subscriber(
+                FAULT_KEY, lambda sample: inbox.put_payload(bytes(sample.payload.to_bytes()))
+            )
         self.parts["zenoh"] = self.session is not None
         self.clock = SimClock(
             dt=c.dt,
@@ -241,6 +283,12 @@ class World:
         self.parts["mocap"] = True
 
     def stop(self) -> None:
+        if self._fault_sub is not None:
+            try:
+                self._fault_sub.undeclare()
+            except Exception as e:
+                print(f"world: undeclaring the fault subscriber failed: {e}", file=sys.stderr)
+            self._fault_sub = None
         for obj, meth in (
             (self.emu, "close"),
             (self.fc, "close"),
@@ -282,6 +330,9 @@ class World:
             "clock_key": CLOCK_KEY if self.session is not None else None,
             "clock_ack_key": ACK_KEY if self.session is not None else None,
             "mocap_keys": [],
+            "fault_key": FAULT_KEY if self.session is not None else None,
+            "fault_applied_key": FAULT_APPLIED_KEY if self.session is not None else None,
+            "faults": list(FAULTS),
             "lockstep": c.clock.lockstep,
             "waits_for_follower": c.clock.lockstep and c.clock.wait_for_follower,
             "profile": c.profile,
@@ -324,6 +375,8 @@ class World:
         c = self.config
         t = clock.t
         k = self._k
+        for f in self.faults.due(t):
+            self._apply_fault(f, t)
         truth = self.truth if self.truth is not None else fdm.state()
         if self.chain is not None and k % self._every_servo == 0:
             self.chain.poll_io()
@@ -331,7 +384,10 @@ class World:
         if self.chain is not None and k % self._every_arm == 0:
             self._arm_tick(truth)
         if self.fc is not None and k % self._every_fc == 0:
-            self.fc.poll_io()
+            if self.fc_link_off:
+                self._drop_fc_datagrams()
+            else:
+                self.fc.poll_io()
             self.u = np.asarray(self.fc.step(t, truth), dtype=float)
             v = float(self.fc.battery.voltage_V)
             fdm.battery_factor = min(1.0, max(0.5, v / self._v_full))  # sag (estimate: ∝ V)
@@ -344,7 +400,7 @@ class World:
             self.target.step(t1, c.dt)
             if self.captured and not self.released:
                 self._carry_target(truth)
-        if self.emu is not None:
+        if self.emu is not None and not self.mocap_off:
             poses: dict[str, tuple[Any, Any]] = {"hex": (truth.p_I, truth.q_IB)}
             if self.target is not None:
                 poses["target"] = self.target.pose()
@@ -356,6 +412,115 @@ class World:
         n = round(seconds / self.config.dt)
         for _ in range(n):
             self.step()
+
+    # ------------------------------------------------------------------ fault injection
+    def inject_fault(self, fault: Fault) -> None:
+        """Apply ``fault`` at the next step (thread-safe)."""
+        self.faults.put(fault)
+
+    def _apply_fault(self, f: Fault, t: float) -> None:
+        try:
+            self._apply_fault_now(f)
+        except FaultError as e:
+            print(f"world: fault {f.name} not applied at t = {t:.3f} s: {e}", flush=True)
+            return
+        self.faults_applied.append((t, f))
+        arg = "" if f.arg is None else f"={f.arg}"
+        print(f"world: fault {f.name}{arg} at t = {t:.3f} s ({self._where()})", flush=True)
+        if self.session is not None:
+            try:
+                self.session.put(FAULT_APPLIED_KEY, json.dumps({**f.as_dict(), "t": t}).encode())
+            except Exception as e:  # the announcement is best effort; the fault is applied
+                print(f"world: publishing the applied fault failed: {e}", file=sys.stderr)
+
+    def _apply_fault_now(self, f: Fault) -> None:
+        n = f.name
+        if n in ("mocap_off", "mocap_on"):
+            if self.emu is None:
+                raise FaultError("no mocap in this world")
+            self.mocap_off = n == "mocap_off"
+        elif n in ("fc_link_off", "fc_link_on", "battery_low", "rc_override", "rc_release"):
+            if self.fc is None:
+                raise FaultError("no flight controller in this world")
+            fc = self.fc
+            if n == "fc_link_off":
+                self._set_fc_link(False)
+            elif n == "fc_link_on":
+                self._set_fc_link(True)
+            elif n == "battery_low":
+                frac = (
+                    float(f.arg)
+                    if f.arg is not None
+                    else 0.5 * (fc.p("BAT_CRIT_THR") + fc.p("BAT_EMERGEN_THR"))
+                )
+                b = fc.battery
+                b.remaining = frac  # both: the drain model (SIM_BAT_DRAIN) and the current one
+                b.consumed_mAh = (1.0 - frac) * b.capacity_Ah * 1000.0
+                b.voltage_V = b.ocv() - b.r_int * b.current_A
+            else:
+                fc.rc_override(n == "rc_override")
+        elif n in ("servo_silent", "servo_ok"):
+            if self.chain is None:
+                raise FaultError("no servo chain in this world")
+            if f.arg is not None and all(s.id != f.arg for s in self.chain.servos):
+                raise FaultError(f"no servo with id {f.arg} on the chain")
+            if n == "servo_silent":
+                self._install_servo_mute()
+                self.muted_servos.add(int(f.arg))  # type: ignore[arg-type]
+            elif f.arg is None:
+                self.muted_servos.clear()
+            else:
+                self.muted_servos.discard(int(f.arg))
+        else:  # pragma: no cover - parse_command only makes known names
+            raise FaultError(f"unknown fault {n!r}")
+
+    def _where(self) -> str:
+        """The vehicle's truth, for the log lines a tester reads."""
+        tr = self.truth
+        if tr is None:
+            return "vehicle: no state"
+        p = tr.p_I
+        ground = ", on the ground" if tr.on_ground else ""
+        armed = ""
+        if self.fc is not None:
+            armed = f", FC {'armed' if self.fc.armed else 'disarmed'} in {self.fc.mode.value}"
+        return f"vehicle at N {p[0]:.2f} E {p[1]:.2f} D {p[2]:.2f} m{ground}{armed}"
+
+    def _set_fc_link(self, up: bool) -> None:
+        link = self.fc.link
+        if up and self.fc_link_off:
+            del link.send  # back to the class's method
+        elif not up and not self.fc_link_off:
+            link.send = lambda msg: None  # the FC's own sends (streams, STATUSTEXT) are lost
+        self.fc_link_off = not up
+
+    def _drop_fc_datagrams(self) -> None:
+        """Link down: whatever the bridge sends is lost (read and discard, so nothing stale
+        arrives when the link comes back)."""
+        sock = self.fc.link.sock
+        for _ in range(1024):
+            try:
+                sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                continue
+
+    def _install_servo_mute(self) -> None:
+        """Filter the chain's reply queue by servo id (the muted servo still obeys writes)."""
+        if self._mute_installed:
+            return
+        ch = self.chain
+        send = ch._send
+        muted = self.muted_servos
+
+        def _send(servo: Any, pkt: bytes, t_ready: float) -> float:
+            if servo.id in muted:
+                return float(t_ready)  # no reply: the bus stays free
+            return float(send(servo, pkt, t_ready))
+
+        ch._send = _send
+        self._mute_installed = True
 
     # ------------------------------------------------------------------ arm and grasp
     def _arm_tick(self, truth: TruthState) -> None:
@@ -530,6 +695,14 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         action="store_true",
         help="lockstep: start without waiting for the first clock ack",
     )
+    ap.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="T:NAME[=ARG]",
+        help="scripted fault at sim time T [s], repeatable: e.g. 12:mocap_off, 8:servo_silent=4, "
+        f"20:battery_low (names: {', '.join(FAULTS)}); live ones on Zenoh key {FAULT_KEY}",
+    )
     for part in ("fc", "servos", "mocap", "target", "arm"):
         ap.add_argument(f"--no-{part}", action="store_true", help=f"leave the {part} out")
     return ap.parse_args(list(argv) if argv is not None else None)
@@ -588,6 +761,11 @@ def describe(ep: dict[str, Any]) -> str:
         )
         for key in ep["mocap_keys"]:
             lines.append(f"    mocap: {key}")
+        if ep.get("fault_key"):
+            lines.append(
+                f'    faults: {ep["fault_key"]} (JSON, e.g. {{"fault": "mocap_off"}}), '
+                f"applied ones on {ep['fault_applied_key']}"
+            )
     lines.append(
         f"  clock: {'lockstep' if ep['lockstep'] else 'real time'}; FC profile "
         f"{ep['profile']}; scenario {ep['scenario']}; seed {ep['seed']}"
@@ -602,7 +780,12 @@ def describe(ep: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     a = _parse(argv)
     try:
-        world = World(config_from_args(a))
+        faults = [parse_scripted(spec) for spec in a.fault]
+    except FaultError as e:
+        print(f"aerograsp world: {e}", file=sys.stderr)
+        return 2
+    try:
+        world = World(config_from_args(a), faults=faults)
         world.start()
     except Exception as e:
         print(f"aerograsp world: cannot start: {e}", file=sys.stderr)
@@ -627,6 +810,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{world.t / wall if wall > 0 else math.inf:.2f})",
             flush=True,
         )
+        print(f"world: at the end, {world._where()}", flush=True)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
