@@ -28,30 +28,47 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bridge.core.dynamics import cross3
-from bridge.core.frames import Mat3, Vec3, exp_so3, wrap_pi
+from bridge.core.frames import Mat3, Vec3, wrap_pi
 from bridge.errors import InvalidInputError
 
 
 def _v(name: str, x: object) -> Vec3:
     a = np.asarray(x, dtype=float)
-    if a.shape != (3,) or not np.isfinite(a).all():
+    # a float sum is finite iff every entry is (overflow aside: then checked exactly)
+    if a.shape != (3,) or (not math.isfinite(sum(a.tolist())) and not np.isfinite(a).all()):
         raise InvalidInputError(f"{name} must be a finite 3-vector, got {x!r}")
     return a
 
 
 def _R(name: str, x: object) -> Mat3:
     a = np.asarray(x, dtype=float)
-    if a.shape != (3, 3) or not np.isfinite(a).all():
+    if a.shape != (3, 3):
         raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
-    if not np.allclose(a.T @ a, np.eye(3), atol=1e-3) or abs(np.linalg.det(a) - 1.0) > 1e-3:
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
+    if not math.isfinite(a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22) and not (
+            np.isfinite(a).all()):
+        raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
+    # RᵀR ≈ I (entry-wise, as np.allclose(atol=1e-3) with rtol 1e-5) and det ≈ +1, in floats
+    g = (a00 * a00 + a10 * a10 + a20 * a20 - 1.0, a01 * a01 + a11 * a11 + a21 * a21 - 1.0,
+         a02 * a02 + a12 * a12 + a22 * a22 - 1.0, a00 * a01 + a10 * a11 + a20 * a21,
+         a00 * a02 + a10 * a12 + a20 * a22, a01 * a02 + a11 * a12 + a21 * a22)
+    det = (a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20)
+           + a02 * (a10 * a21 - a11 * a20))
+    ok_diag = all(abs(e) <= 1e-3 + 1e-5 for e in g[:3])
+    ok_off = all(abs(e) <= 1e-3 for e in g[3:])
+    if not (ok_diag and ok_off) or abs(det - 1.0) > 1e-3:
         raise InvalidInputError(f"{name} is not a rotation matrix")
     return a
 
 
 def _angle(u: Vec3, r: Vec3) -> float:
     """∠(u, r) ∈ [0, π], robust near 0 and π (atan2 of the cross and dot products)."""
-    return math.atan2(float(np.linalg.norm(cross3(u, r))), float(u @ r))
+    return _angle_f(*u.tolist(), *r.tolist())
+
+
+def _angle_f(u0: float, u1: float, u2: float, r0: float, r1: float, r2: float) -> float:
+    c0, c1, c2 = u1 * r2 - u2 * r1, u2 * r0 - u0 * r2, u0 * r1 - u1 * r0
+    return math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), u0 * r0 + u1 * r1 + u2 * r2)
 
 
 @dataclass(frozen=True)
@@ -86,29 +103,51 @@ class SafeSpace:
         """Eqs. (12)–(15): the desired position p_b,d [m, Σ_I] for a vehicle at p_I."""
         p_t = _v("p_t_I", p_t_I)
         R_IT = _R("R_IT", R_IT)
-        r = _v("p_I", p_I) - p_t
-        u = -R_IT[:, 2]
-        n = float(np.linalg.norm(r))
+        p = _v("p_I", p_I)
+        # plain floats from here: numpy's per-call cost dominates 3-vector algebra
+        t0, t1, t2 = p_t.tolist()
+        p0, p1, p2 = p.tolist()
+        (x0, _, z0), (x1, _, z1), (x2, _, z2) = R_IT.tolist()
+        r0, r1, r2 = p0 - t0, p1 - t1, p2 - t2
+        u0, u1, u2 = -z0, -z1, -z2
+        n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
         if n < 1e-9:
             # At the target itself no direction exists: go straight up (β = 0), then (13)–(14).
-            r = u * self.l_min
+            r0, r1, r2 = u0 * self.l_min, u1 * self.l_min, u2 * self.l_min
             n = self.l_min
-        beta = _angle(u, r)
+        beta = _angle_f(u0, u1, u2, r0, r1, r2)
         # (13): rotate into the cone band about the (unit, erratum (12)) axis r_k
         if beta < self.beta_min or beta > self.beta_max:
             target_beta = self.beta_min if beta < self.beta_min else self.beta_max
-            k = cross3(u, r)
-            kn = float(np.linalg.norm(k))
+            k0, k1, k2 = u1 * r2 - u2 * r1, u2 * r0 - u0 * r2, u0 * r1 - u1 * r0
+            kn = math.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
             if kn < 1e-9 * n:
-                k = cross3(u, R_IT[:, 0])  # fallback: above/below the target, use u × x_T
-                kn = float(np.linalg.norm(k))
-            r = exp_so3(k * ((target_beta - beta) / kn)) @ r
+                # fallback: above/below the target, use u × x_T
+                k0, k1, k2 = u1 * x2 - u2 * x1, u2 * x0 - u0 * x2, u0 * x1 - u1 * x0
+                kn = math.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+            s = (target_beta - beta) / kn
+            r0, r1, r2 = _rotate(k0 * s, k1 * s, k2 * s, r0, r1, r2)
         # (14): clamp the length
         if n < self.l_min:
-            r = r * (self.l_min / n)
+            c = self.l_min / n
+            r0, r1, r2 = r0 * c, r1 * c, r2 * c
         elif n > self.l_max:
-            r = r * (self.l_max / n)
-        return p_t + r  # (15)
+            c = self.l_max / n
+            r0, r1, r2 = r0 * c, r1 * c, r2 * c
+        return np.array([t0 + r0, t1 + r1, t2 + r2])  # (15)
+
+
+def _rotate(w0: float, w1: float, w2: float, r0: float, r1: float,
+            r2: float) -> tuple[float, float, float]:
+    """exp_so3(w) @ r (Rodrigues, the same series as :func:`bridge.core.frames.exp_so3`)."""
+    th = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    if th < 1e-9:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    c0, c1, c2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0  # w × r
+    d0, d1, d2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0  # w × (w × r)
+    return r0 + a * c0 + b * d0, r1 + a * c1 + b * d1, r2 + a * c2 + b * d2
 
 
 class PathSetpoint(NamedTuple):
@@ -145,12 +184,16 @@ class PathGenerator:
         p_b = _v("p_b_I", p_b_I)
         p_t = _v("p_t_I", p_t_I)
         p_d = self.space.project(p_b, p_t, R_IT)
-        self.inside = bool(np.allclose(p_d, p_b, atol=1e-9, rtol=0.0))
+        b0, b1, b2 = p_b.tolist()
+        d0, d1, d2 = p_d.tolist()
+        # = np.allclose(p_d, p_b, atol=1e-9, rtol=0.0)
+        self.inside = abs(d0 - b0) <= 1e-9 and abs(d1 - b1) <= 1e-9 and abs(d2 - b2) <= 1e-9
         if self.inside:
             p_d = p_b.copy()
 
         prev = wrap_pi(psi_current) if self._psi_d is None else self._psi_d
-        dx, dy = float(p_t[0] - p_b[0]), float(p_t[1] - p_b[1])
+        q0, q1, _ = p_t.tolist()
+        dx, dy = q0 - b0, q1 - b1
         # atan2 is singular above the target: hold inside the deadband
         goal = prev if math.hypot(dx, dy) < self.params.yaw_deadband_m else math.atan2(dy, dx)
         step = self.params.yaw_rate_max * dt
