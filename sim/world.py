@@ -805,12 +805,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         while not stop and world.t < a.duration:
             world.step()
         wall = time.monotonic() - w0
+        print(f"world: at the end, {world._where()}", flush=True)
         print(
             f"world: stopped at t = {world.t:.3f} s (real-time factor "
             f"{world.t / wall if wall > 0 else math.inf:.2f})",
             flush=True,
         )
-        print(f"world: at the end, {world._where()}", flush=True)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
