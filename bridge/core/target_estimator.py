@@ -24,13 +24,47 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bridge.core.estimator import FusionResult, Reject, SampleRejected, check_pose
-from bridge.core.frames import euler_zyx, quat_from_euler_zyx, quat_to_rot, wrap_pi
+from bridge.core.frames import wrap_pi
 from bridge.errors import InvalidInputError
 from bridge.types import RigidBodyPose
 
 F64 = NDArray[np.float64]
 
 _H_IDX = np.array([0, 1, 2, 6])
+_TAKE_PHT = np.arange(8)[:, None] * 8 + _H_IDX[None, :]  # flat indices of P[:, _H_IDX]
+_TAKE_HPHT = _H_IDX[:, None] * 8 + _H_IDX[None, :]  # of P[_H_IDX][:, _H_IDX]
+# Entries of F that differ from I (row, col), in the order _predict writes them.
+_F_ROWS = np.array([0, 0, 1, 1, 3, 3, 4, 4, 3, 4, 0, 1, 2, 6])
+_F_COLS = np.array([3, 4, 3, 4, 3, 4, 3, 4, 7, 7, 7, 7, 5, 7])
+# Process-noise entries (a, a), (a, b), (b, a), (b, b) of the four white-noise pairs, flat.
+_Q_PAIRS = ((0, 3), (1, 4), (2, 5), (6, 7))
+_Q_FLAT = np.array([i * 8 + j for a, b in _Q_PAIRS for i, j in ((a, a), (a, b), (b, a), (b, b))])
+
+
+def _euler_of_quat(q: F64) -> tuple[float, float, float]:
+    """euler_zyx(quat_to_rot(q)) from the (unit) quaternion directly, in floats."""
+    w, x, y, z = q.tolist()
+    n = w * w + x * x + y * y + z * z
+    w, x, y, z = (c / math.sqrt(n) for c in (w, x, y, z))
+    theta = -math.asin(max(-1.0, min(1.0, 2 * (x * z - w * y))))
+    phi = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    psi = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+    return phi, theta, psi
+
+
+def _quat_of_euler(phi: float, theta: float, psi: float) -> F64:
+    """quat_from_euler_zyx (w ≥ 0) as the product of the three half-angle quaternions."""
+    cf, sf = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cp, sp = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    w = cp * ct * cf + sp * st * sf
+    x = cp * ct * sf - sp * st * cf
+    y = cp * st * cf + sp * ct * sf
+    z = sp * ct * cf - cp * st * sf
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return np.array([w / n, x / n, y / n, z / n])
 
 
 @dataclass(frozen=True)
@@ -81,6 +115,10 @@ class TargetEstimator:
         self._t = math.nan
         self._roll_pitch = (0.0, 0.0)
         self._gated_in_row = 0
+        c = self.cfg
+        self._F = np.eye(8)  # work buffer of _predict (only its off-identity entries change)
+        self._qd = (c.acc_density_xy**2, c.acc_density_xy**2, c.acc_density_z**2,
+                    c.yaw_acc_density**2)
 
     @property
     def initialised(self) -> bool:
@@ -127,7 +165,7 @@ class TargetEstimator:
         sy = self.cfg.mocap_yaw_std_rad if yaw_std_rad is None else float(yaw_std_rad)
         if not (math.isfinite(sp) and math.isfinite(sy) and sp > 0 and sy > 0):
             return self._reject(Reject.NON_FINITE)
-        phi, theta, psi = euler_zyx(quat_to_rot(q))
+        phi, theta, psi = _euler_of_quat(q)
         rdiag = np.array([sp * sp, sp * sp, sp * sp, sy * sy])
         if self._x is None:
             self._initialise(t, p, psi, rdiag, (phi, theta))
@@ -137,10 +175,14 @@ class TargetEstimator:
         if t < self._t:
             return self._reject(Reject.TIME_BACKWARDS)
         x, P = self._predict(self._x, self._P, t - self._t, with_cov=True)
-        r = np.array([p[0] - x[0], p[1] - x[1], p[2] - x[2], wrap_pi(psi - x[6])])
-        PHt = P[:, _H_IDX]
-        S = PHt[_H_IDX, :] + np.diag(rdiag)
-        nis = float(r @ np.linalg.solve(S, r))
+        xl = x.tolist()
+        p0, p1, p2 = p.tolist()
+        r = np.array([p0 - xl[0], p1 - xl[1], p2 - xl[2], wrap_pi(psi - xl[6])])
+        PHt = P.take(_TAKE_PHT)
+        S = P.take(_TAKE_HPHT)
+        S.ravel()[::5] += rdiag
+        S_inv = np.linalg.inv(S)
+        nis = float(r @ S_inv @ r)
         if nis > self.cfg.gate_nis:
             self._gated_in_row += 1
             if self._gated_in_row >= self.cfg.reset_after_gated:
@@ -149,10 +191,10 @@ class TargetEstimator:
                 return FusionResult(True, nis=nis)
             return self._reject(Reject.INNOVATION_GATE, nis)
         self._gated_in_row = 0
-        K = np.linalg.solve(S, PHt.T).T
-        IKH = np.eye(8)
-        IKH[:, _H_IDX] -= K
-        P = IKH @ P @ IKH.T + (K * rdiag) @ K.T  # Joseph form: stays symmetric PSD
+        K = PHt @ S_inv  # S symmetric: K = P Hᵀ S⁻¹
+        # Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ (stays symmetric PSD), (I − KH) P = P − K (P Hᵀ)ᵀ
+        A = P - K @ PHt.T
+        P = A - A.take(_TAKE_PHT) @ K.T + (K * rdiag) @ K.T
         x = x + K @ r
         x[6] = wrap_pi(float(x[6]))
         self._x, self._P, self._t = x, 0.5 * (P + P.T), t
@@ -171,8 +213,8 @@ class TargetEstimator:
             raise SampleRejected(Reject.TOO_OLD, f"t = {t} < {self._t}")
         x, _ = self._predict(self._x, self._P, t - self._t, with_cov=False)
         yaw = wrap_pi(float(x[6]))
-        q = quat_from_euler_zyx(self._roll_pitch[0], self._roll_pitch[1], yaw)
-        return TargetState(x[0:3].copy(), x[3:6].copy(), yaw, float(x[7]), q)
+        q = _quat_of_euler(self._roll_pitch[0], self._roll_pitch[1], yaw)
+        return TargetState(x[0:3], x[3:6], yaw, float(x[7]), q)  # x is _predict's own copy
 
     def covariance(self) -> F64:
         if self._x is None:
@@ -197,34 +239,26 @@ class TargetEstimator:
 
     def _predict(self, x: F64, P: F64, dt_total: float, *, with_cov: bool) -> tuple[F64, F64]:
         c = self.cfg
-        x = x.copy()
+        px, py, pz, vx, vy, vz, yaw, r = x.tolist()
         while dt_total > 1e-12:
             dt = min(dt_total, c.max_step_s)
             dt_total -= dt
-            r = float(x[7])
             cs, sn = math.cos(r * dt), math.sin(r * dt)
-            vx, vy = float(x[3]), float(x[4])
             vx1, vy1 = cs * vx - sn * vy, sn * vx + cs * vy
             if with_cov:
-                F = np.eye(8)
                 # p' = p + dt (v + v')/2, v' = Rot(r dt) v; ∂v'/∂r = dt J v'.
-                F[0, 3], F[0, 4] = 0.5 * dt * (1 + cs), -0.5 * dt * sn
-                F[1, 3], F[1, 4] = 0.5 * dt * sn, 0.5 * dt * (1 + cs)
-                F[3, 3], F[3, 4], F[4, 3], F[4, 4] = cs, -sn, sn, cs
-                F[3, 7], F[4, 7] = -dt * vy1, dt * vx1
-                F[0, 7], F[1, 7] = -0.5 * dt * dt * vy1, 0.5 * dt * dt * vx1
-                F[2, 5] = dt
-                F[6, 7] = dt
+                F = self._F
+                F[_F_ROWS, _F_COLS] = (
+                    0.5 * dt * (1 + cs), -0.5 * dt * sn, 0.5 * dt * sn, 0.5 * dt * (1 + cs),
+                    cs, -sn, sn, cs, -dt * vy1, dt * vx1,
+                    -0.5 * dt * dt * vy1, 0.5 * dt * dt * vx1, dt, dt)
                 P = F @ P @ F.T
-                for a, b, qd in ((0, 3, c.acc_density_xy**2), (1, 4, c.acc_density_xy**2),
-                                 (2, 5, c.acc_density_z**2), (6, 7, c.yaw_acc_density**2)):
-                    P[a, a] += qd * dt**3 / 3.0
-                    P[a, b] += qd * dt**2 / 2.0
-                    P[b, a] += qd * dt**2 / 2.0
-                    P[b, b] += qd * dt
-            x[0] += 0.5 * dt * (vx + vx1)
-            x[1] += 0.5 * dt * (vy + vy1)
-            x[2] += dt * x[5]
-            x[3], x[4] = vx1, vy1
-            x[6] += r * dt
-        return x, P
+                d3, d2 = dt**3 / 3.0, dt**2 / 2.0
+                P.ravel()[_Q_FLAT] += [v for qd in self._qd for v in (qd * d3, qd * d2, qd * d2,
+                                                                       qd * dt)]
+            px += 0.5 * dt * (vx + vx1)
+            py += 0.5 * dt * (vy + vy1)
+            pz += dt * vz
+            vx, vy = vx1, vy1
+            yaw += r * dt
+        return np.array([px, py, pz, vx, vy, vz, yaw, r]), P
