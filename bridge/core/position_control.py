@@ -34,11 +34,12 @@ from typing import Literal
 import numpy as np
 
 from bridge.core.dynamics import cross3
-from bridge.core.frames import E3, Mat3, Quat, Vec3, rot_to_quat
+from bridge.core.frames import Mat3, Quat, Vec3, rot_to_quat
 from bridge.core.params import G0, HexParams
 from bridge.errors import InvalidInputError
 
 Tuple3 = tuple[float, float, float]
+F9 = tuple[float, float, float, float, float, float, float, float, float]
 _EYE3 = np.eye(3)
 
 _HEX = HexParams()
@@ -66,6 +67,36 @@ def _rot(name: str, R: object) -> Mat3:
             raise InvalidInputError(f"{name} is not finite")
         raise InvalidInputError(f"{name} is not a rotation matrix")
     return a
+
+
+def _vec3_f(name: str, v: object) -> tuple[float, float, float]:
+    """:func:`_vec3` as plain floats (same checks, same errors)."""
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,):
+        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}")
+    x, y, z = a.tolist()
+    if not math.isfinite(x + y + z):
+        raise InvalidInputError(f"{name} is not finite: {a!r}")
+    return x, y, z
+
+
+def _rot_f(name: str, R: object) -> tuple[F9, Mat3]:
+    """:func:`_rot` in floats: (row-major entries, the array)."""
+    a = np.asarray(R, dtype=float)
+    if a.shape != (3, 3):
+        raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = m = a.tolist()
+    # AᵀA − I entry-wise and det(A) = (a₀ × a₁)·a₂ over columns; NaN fails every comparison
+    e = (a00 * a00 + a10 * a10 + a20 * a20 - 1.0, a01 * a01 + a11 * a11 + a21 * a21 - 1.0,
+         a02 * a02 + a12 * a12 + a22 * a22 - 1.0, a00 * a01 + a10 * a11 + a20 * a21,
+         a00 * a02 + a10 * a12 + a20 * a22, a01 * a02 + a11 * a12 + a21 * a22)
+    det = ((a10 * a21 - a20 * a11) * a02 + (a20 * a01 - a00 * a21) * a12
+           + (a00 * a11 - a10 * a01) * a22)
+    if not (all(abs(x) <= 1e-3 for x in e) and abs(det - 1.0) <= 1e-3):
+        if not np.isfinite(a).all():
+            raise InvalidInputError(f"{name} is not finite")
+        raise InvalidInputError(f"{name} is not a rotation matrix")
+    return (*m[0], *m[1], *m[2]), a
 
 
 def _scalar(name: str, x: float) -> float:
@@ -197,6 +228,8 @@ class PositionController:
         self._kdv = np.array(p.k_dv, dtype=float)
         self._imax = np.array(p.integrator_max, dtype=float)
         self._tan_tilt = math.tan(p.tilt_max)
+        self._kp_f, self._kpv_f, self._kiv_f, self._kdv_f, self._imax_f = (
+            tuple(float(x) for x in k) for k in (p.k_p, p.k_pv, p.k_iv, p.k_dv, p.integrator_max))
         self.reset()
 
     def reset(self, integrator_I: Vec3 | None = None) -> None:
@@ -226,108 +259,163 @@ class PositionController:
         self.seed_integrator(np.array([0.0, 0.0, -self.params.g * (t / mdl - 1.0)]))
 
     def update(self, inp: PositionControlInput, dt: float) -> PositionControlOutput:
+        # Written out in plain floats: numpy's per-call cost dominates 3-vector algebra.
         p = self.params
         dt = _scalar("dt", dt)
         if dt <= 0.0:
             raise InvalidInputError(f"dt must be > 0, got {dt}")
-        p_b = _vec3("p_b_I", inp.p_b_I)
-        v_b = _vec3("v_b_I", inp.v_b_I)
-        R = _rot("R_IB", inp.R_IB)
-        w = _vec3("omega_B", inp.omega_B)
-        p_d = _vec3("p_bd_I", inp.p_bd_I)
+        p0, p1, p2 = _vec3_f("p_b_I", inp.p_b_I)
+        v0, v1, v2 = _vec3_f("v_b_I", inp.v_b_I)
+        (r00, r01, r02, r10, r11, r12, r20, r21, r22), _ = _rot_f("R_IB", inp.R_IB)
+        w0, w1, w2 = _vec3_f("omega_B", inp.omega_B)
+        d0, d1, d2 = _vec3_f("p_bd_I", inp.p_bd_I)
         psi_d = _scalar("psi_d", inp.psi_d)
         m = _scalar("m", inp.m)
         if m <= 0.0:
             raise InvalidInputError(f"mass must be > 0, got {m}")
-        r_oc = _vec3("r_oc_B", inp.r_oc_B)
-        v_t = _vec3("v_t_I", inp.v_t_I)
-        w_dot = _vec3("omega_dot_B", inp.omega_dot_B)
+        c0, c1, c2 = _vec3_f("r_oc_B", inp.r_oc_B)
+        t0, t1, t2 = _vec3_f("v_t_I", inp.v_t_I)
+        wd0, wd1, wd2 = _vec3_f("omega_dot_B", inp.omega_dot_B)
+        kp0, kp1, kp2 = self._kp_f
+        kv0, kv1, kv2 = self._kpv_f
+        ki0, ki1, ki2 = self._kiv_f
+        kd0, kd1, kd2 = self._kdv_f
+        im0, im1, im2 = self._imax_f
 
         # (16) position P + target-velocity feed-forward, then velocity limits
-        v_d = self._kp * (p_d - p_b)
+        vd0, vd1, vd2 = kp0 * (d0 - p0), kp1 * (d1 - p1), kp2 * (d2 - p2)
         if p.velocity_feedforward:
-            v_d = v_d + v_t
+            vd0, vd1, vd2 = vd0 + t0, vd1 + t1, vd2 + t2
         sat_v = False
-        h = math.hypot(float(v_d[0]), float(v_d[1]))
+        h = math.hypot(vd0, vd1)
         if h > p.v_max_xy:
-            v_d[:2] *= p.v_max_xy / h
+            s = p.v_max_xy / h
+            vd0, vd1 = vd0 * s, vd1 * s
             sat_v = True
-        if v_d[2] < -p.v_max_up or v_d[2] > p.v_max_down:
-            v_d[2] = min(max(float(v_d[2]), -p.v_max_up), p.v_max_down)
+        if vd2 < -p.v_max_up or vd2 > p.v_max_down:
+            vd2 = min(max(vd2, -p.v_max_up), p.v_max_down)
             sat_v = True
 
         # velocity PID → desired acceleration of O (NED)
-        e_v = v_d - v_b
+        e0, e1, e2 = vd0 - v0, vd1 - v1, vd2 - v2
+        f0_, f1_, f2_ = self._v_dot_f.tolist()
         if self._v_prev is not None:
             a = _lpf_alpha(p.d_cutoff_hz, dt)
-            self._v_dot_f += a * ((v_b - self._v_prev) / dt - self._v_dot_f)
-        self._v_prev = v_b.copy()
-        a_cmd = self._kpv * e_v + self.integrator_I - self._kdv * self._v_dot_f
+            q0, q1, q2 = self._v_prev.tolist()
+            f0_ += a * ((v0 - q0) / dt - f0_)
+            f1_ += a * ((v1 - q1) / dt - f1_)
+            f2_ += a * ((v2 - q2) / dt - f2_)
+            self._v_dot_f = np.array([f0_, f1_, f2_])
+        self._v_prev = np.array([v0, v1, v2])
+        i0, i1, i2 = self.integrator_I.tolist()
+        ac0 = kv0 * e0 + i0 - kd0 * f0_
+        ac1 = kv1 * e1 + i1 - kd1 * f1_
+        ac2 = kv2 * e2 + i2 - kd2 * f2_
 
         # eq. (3) inverted: F R_b e₃ = m (g e₃ − a_cmd − R_b Δ)
         if self._w_dot_f is None:
-            self._w_dot_f = w_dot.copy()
+            g0, g1, g2 = wd0, wd1, wd2
         else:
-            self._w_dot_f += _lpf_alpha(p.omega_dot_cutoff_hz, dt) * (w_dot - self._w_dot_f)
+            g0, g1, g2 = self._w_dot_f.tolist()
+            b = _lpf_alpha(p.omega_dot_cutoff_hz, dt)
+            g0, g1, g2 = g0 + b * (wd0 - g0), g1 + b * (wd1 - g1), g2 + b * (wd2 - g2)
+        self._w_dot_f = np.array([g0, g1, g2])
         if p.compensation:
-            w_dot_c = self._w_dot_f if p.omega_dot_compensation else np.zeros(3)
-            delta_I = R @ com_acceleration_B(w, w_dot_c, r_oc)
+            if not p.omega_dot_compensation:
+                g0 = g1 = g2 = 0.0
+            # Δ_B = ω̇ × r_OC + ω × (ω × r_OC), then R_b Δ_B
+            x0, x1, x2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0
+            D0 = (g1 * c2 - g2 * c1) + (w1 * x2 - w2 * x1)
+            D1 = (g2 * c0 - g0 * c2) + (w2 * x0 - w0 * x2)
+            D2 = (g0 * c1 - g1 * c0) + (w0 * x1 - w1 * x0)
+            di0 = r00 * D0 + r01 * D1 + r02 * D2
+            di1 = r10 * D0 + r11 * D1 + r12 * D2
+            di2 = r20 * D0 + r21 * D1 + r22 * D2
         else:
-            delta_I = np.zeros(3)
-        f = p.g * E3 - a_cmd - delta_I
+            di0 = di1 = di2 = 0.0
+        fx, fy, fz = -ac0 - di0, -ac1 - di1, p.g - ac2 - di2
 
         # saturations (see module docstring for the order)
         sat_min = sat_max = sat_tilt = False
         fz_floor = (p.thrust_min_N / m) * math.cos(p.tilt_max) if p.thrust_min_N > 0 else 1e-3
-        if f[2] < fz_floor:
-            f[2] = fz_floor
+        if fz < fz_floor:
+            fz = fz_floor
             sat_min = True
-        h = math.hypot(float(f[0]), float(f[1]))
-        h_max = float(f[2]) * self._tan_tilt
+        h = math.hypot(fx, fy)
+        h_max = fz * self._tan_tilt
         if h > h_max:
-            f[:2] *= h_max / h
+            s = h_max / h
+            fx, fy = fx * s, fy * s
             h = h_max
             sat_tilt = True
         f_max = p.thrust_max_N / m
-        if float(np.linalg.norm(f)) > f_max:
+        if math.sqrt(fx * fx + fy * fy + fz * fz) > f_max:
             sat_max = True
-            if f[2] >= f_max:
-                f[:] = (0.0, 0.0, f_max)
+            if fz >= f_max:
+                fx, fy, fz = 0.0, 0.0, f_max
             else:
-                h_allowed = math.sqrt(f_max * f_max - float(f[2]) ** 2)
-                f[:2] *= h_allowed / h
+                s = math.sqrt(f_max * f_max - fz * fz) / h
+                fx, fy = fx * s, fy * s
         f_min = p.thrust_min_N / m
-        n = float(np.linalg.norm(f))
+        n = math.sqrt(fx * fx + fy * fy + fz * fz)
         if n < f_min:
-            f *= f_min / n
+            s = f_min / n
+            fx, fy, fz = fx * s, fy * s, fz * s
             n = f_min
             sat_min = True
 
-        b_z = f / n  # (19)
-        R_d = desired_rotation(b_z, psi_d, p.heading)  # (20)–(21)
+        # (19)–(21)
+        R_d = _desired_rotation_f(fx / n, fy / n, fz / n, psi_d, p.heading)
         F_d = m * n
 
         # anti-windup: integrate after the output, only away from the active saturation
-        inc = self._kiv * e_v * dt
-        if sat_max and inc[2] < 0.0:  # wants more thrust (more negative a_z) but is at max
-            inc[2] = 0.0
-        if sat_min and inc[2] > 0.0:
-            inc[2] = 0.0
-        if (sat_tilt or sat_max) and float(a_cmd[:2] @ inc[:2]) > 0.0:
-            inc[:2] = 0.0
-        self.integrator_I = np.clip(self.integrator_I + inc, -self._imax, self._imax)
-        sat_i = bool(np.any(np.abs(self.integrator_I) >= self._imax))
+        n0, n1, n2 = ki0 * e0 * dt, ki1 * e1 * dt, ki2 * e2 * dt
+        if sat_max and n2 < 0.0:  # wants more thrust (more negative a_z) but is at max
+            n2 = 0.0
+        if sat_min and n2 > 0.0:
+            n2 = 0.0
+        if (sat_tilt or sat_max) and ac0 * n0 + ac1 * n1 > 0.0:
+            n0 = n1 = 0.0
+        i0 = min(max(i0 + n0, -im0), im0)
+        i1 = min(max(i1 + n1, -im1), im1)
+        i2 = min(max(i2 + n2, -im2), im2)
+        self.integrator_I = np.array([i0, i1, i2])
+        sat_i = abs(i0) >= im0 or abs(i1) >= im1 or abs(i2) >= im2
 
         return PositionControlOutput(
             R_d=R_d,
             q_d=rot_to_quat(R_d),
             F_d=F_d,
-            a_cmd_I=a_cmd,
-            v_d_I=v_d,
-            f_I=f,
-            delta_I=delta_I,
+            a_cmd_I=np.array([ac0, ac1, ac2]),
+            v_d_I=np.array([vd0, vd1, vd2]),
+            f_I=np.array([fx, fy, fz]),
+            delta_I=np.array([di0, di1, di2]),
             saturation=Saturation(sat_v, sat_tilt, sat_max, sat_min, sat_i),
         )
+
+
+def _desired_rotation_f(z0: float, z1: float, z2: float, psi_d: float,
+                        heading: str) -> Mat3:
+    """:func:`desired_rotation` for a unit b_z given as floats (same construction and errors)."""
+    if heading == "paper":
+        cp, sp = math.cos(psi_d), math.sin(psi_d)
+        y0, y1, y2 = -z2 * sp, z2 * cp, z0 * sp - z1 * cp  # b_z × [cψ, sψ, 0]
+        n = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+        if n < 1e-6:
+            raise InvalidInputError("desired thrust axis is parallel to the heading: R_d undefined")
+        y0, y1, y2 = y0 / n, y1 / n, y2 / n  # erratum (20): normalised
+        x0, x1, x2 = y1 * z2 - y2 * z1, y2 * z0 - y0 * z2, y0 * z1 - y1 * z0  # (21)
+    elif heading == "euler":
+        yc0, yc1 = -math.sin(psi_d), math.cos(psi_d)
+        x0, x1, x2 = yc1 * z2, -yc0 * z2, yc0 * z1 - yc1 * z0  # [−sψ, cψ, 0] × b_z
+        n = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        if n < 1e-6:
+            raise InvalidInputError("desired thrust axis is horizontal: R_d undefined")
+        x0, x1, x2 = x0 / n, x1 / n, x2 / n
+        y0, y1, y2 = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+    else:
+        raise InvalidInputError(f"heading must be 'paper' or 'euler', got {heading!r}")
+    return np.array([[x0, y0, z0], [x1, y1, z1], [x2, y2, z2]])
 
 
 def _lpf_alpha(cutoff_hz: float, dt: float) -> float:
