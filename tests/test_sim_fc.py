@@ -302,7 +302,7 @@ def test_parameter_protocol(rig_client: Any) -> None:
         "EKF2_EV_DELAY",
     ):
         assert name in vals
-    assert vals["MC_ROLLRATE_P"].param_value == pytest.approx(0.15)
+    assert vals["MC_ROLLRATE_P"].param_value == pytest.approx(0.2)  # airframe tuning (sim/fc/fc.py defaults)
     assert vals["COM_OF_LOSS_T"].param_value == pytest.approx(1.0)
     # Integers are encoded bytewise (PX4, MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
     raw = struct.unpack("<i", struct.pack("<f", vals["COM_OBL_RC_ACT"].param_value))[0]
@@ -321,8 +321,8 @@ def test_parameter_protocol(rig_client: Any) -> None:
     assert rig.fc.inner.params.rate_p[0] == pytest.approx(0.21)
     assert rig.fc.p("COM_OBL_RC_ACT") == 4
     assert "NO_SUCH_PARAM" not in got
-    assert got["MC_ROLL_P"] == pytest.approx(6.5)  # NaN rejected, value unchanged
-    assert got["MC_PITCH_P"] == pytest.approx(6.5)
+    assert got["MC_ROLL_P"] == pytest.approx(4.0)  # NaN rejected, value unchanged
+    assert got["MC_PITCH_P"] == pytest.approx(4.0)
 
 
 @pytest.mark.timeout(30)
@@ -628,7 +628,7 @@ def test_attitude_setpoint_step_response(profile: str) -> None:
             _run(rig, cl, 0.02)
             trace.append((rig.t - t0, *np.degrees(euler_zyx(rig.world.R))))
         tr = np.array(trace)
-        assert np.all(np.abs(tr[tr[:, 0] >= 0.6][:, 1] - 10.0) < 1.0)  # roll settled
+        assert np.all(np.abs(tr[tr[:, 0] >= 0.9][:, 1] - 10.0) < 1.0)  # roll settled (MC_ROLL_P 4.0: τ ≈ 0.25 s)
         assert tr[:, 1].max() < 12.0
         assert np.all(np.abs(tr[tr[:, 0] >= 2.0][:, 3] - 30.0) < 3.0)  # yaw (weighted, slower)
         assert tr[:, 3].max() < 30.0 * 1.25
