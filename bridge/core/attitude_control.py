@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bridge.core.dynamics import cross3
-from bridge.core.frames import E3, Mat3, Vec3, exp_so3, quat_mul, rot_to_quat, vee
+from bridge.core.frames import Mat3, Vec3, exp_so3, quat_mul, rot_to_quat, vee
 from bridge.core.params import HexParams
 from bridge.errors import InvalidInputError
 
@@ -65,6 +65,103 @@ def _rot(name: str, R: object) -> Mat3:
             raise InvalidInputError(f"{name} is not finite")
         raise InvalidInputError(f"{name} is not a rotation matrix")
     return a
+
+
+F9 = tuple[float, float, float, float, float, float, float, float, float]
+
+
+def _rot_f(name: str, R: object) -> F9:
+    """:func:`_rot` in floats (same checks and errors): the row-major entries."""
+    a = np.asarray(R, dtype=float)
+    if a.shape != (3, 3):
+        raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
+    # AᵀA − I entry-wise and det(A) = (a₀ × a₁)·a₂ over columns; NaN fails every comparison
+    e = (a00 * a00 + a10 * a10 + a20 * a20 - 1.0, a01 * a01 + a11 * a11 + a21 * a21 - 1.0,
+         a02 * a02 + a12 * a12 + a22 * a22 - 1.0, a00 * a01 + a10 * a11 + a20 * a21,
+         a00 * a02 + a10 * a12 + a20 * a22, a01 * a02 + a11 * a12 + a21 * a22)
+    det = ((a10 * a21 - a20 * a11) * a02 + (a20 * a01 - a00 * a21) * a12
+           + (a00 * a11 - a10 * a01) * a22)
+    if not (all(abs(x) <= 1e-3 for x in e) and abs(det - 1.0) <= 1e-3):
+        if not np.isfinite(a).all():
+            raise InvalidInputError(f"{name} is not finite")
+        raise InvalidInputError(f"{name} is not a rotation matrix")
+    return a00, a01, a02, a10, a11, a12, a20, a21, a22
+
+
+def _vec3_f(name: str, v: object) -> tuple[float, float, float]:
+    """:func:`_vec3` as plain floats (same checks, same errors)."""
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,):
+        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}")
+    x, y, z = a.tolist()
+    if not math.isfinite(x + y + z):
+        raise InvalidInputError(f"{name} is not finite: {a!r}")
+    return x, y, z
+
+
+def _mul9(a: F9, b: F9) -> F9:
+    """Product of two row-major 3×3 matrices."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = a
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = b
+    return (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21,
+            a00 * b02 + a01 * b12 + a02 * b22, a10 * b00 + a11 * b10 + a12 * b20,
+            a10 * b01 + a11 * b11 + a12 * b21, a10 * b02 + a11 * b12 + a12 * b22,
+            a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21,
+            a20 * b02 + a21 * b12 + a22 * b22)
+
+
+def _exp9(v0: float, v1: float, v2: float) -> F9:
+    """:func:`bridge.core.frames.exp_so3` (same series) as a row-major tuple."""
+    th = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if th < 1e-9:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    t2 = th * th
+    # I + a S(v) + b S(v)², S(v)² = v vᵀ − ‖v‖² I
+    return (1.0 + b * (v0 * v0 - t2), -a * v2 + b * v0 * v1, a * v1 + b * v0 * v2,
+            a * v2 + b * v0 * v1, 1.0 + b * (v1 * v1 - t2), -a * v0 + b * v1 * v2,
+            -a * v1 + b * v0 * v2, a * v0 + b * v1 * v2, 1.0 + b * (v2 * v2 - t2))
+
+
+def _yaw_weighted_setpoint_f(R: F9, Rd: F9, yaw_weight: float) -> F9:
+    """:func:`yaw_weighted_setpoint` on row-major tuples."""
+    w = min(1.0, max(0.0, yaw_weight))
+    if w >= 1.0:
+        return Rd
+    _, _, z0, _, _, z1, _, _, z2 = R
+    _, _, d0, _, _, d1, _, _, d2 = Rd
+    a0, a1, a2 = z1 * d2 - z2 * d1, z2 * d0 - z0 * d2, z0 * d1 - z1 * d0
+    s = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    c = z0 * d0 + z1 * d1 + z2 * d2
+    if s < 1e-9:
+        # Upside down: any axis ⊥ z works; take the body x axis.
+        R_red = R if c > 0.0 else _mul9(_exp9(R[0] * math.pi, R[3] * math.pi, R[6] * math.pi), R)
+    else:
+        k = math.atan2(s, c) / s
+        R_red = _mul9(_exp9(a0 * k, a1 * k, a2 * k), R)
+    x0, y0, q0, x1, y1, q1, x2, y2, q2 = R_red
+    # α: yaw of R_redᵀ R_d (its entries [1, 0] and [0, 0])
+    alpha = math.atan2(y0 * Rd[0] + y1 * Rd[3] + y2 * Rd[6], x0 * Rd[0] + x1 * Rd[3] + x2 * Rd[6])
+    ca, sa = math.cos(w * alpha), math.sin(w * alpha)
+    # R_red Rz(w α)
+    return (ca * x0 + sa * y0, -sa * x0 + ca * y0, q0,
+            ca * x1 + sa * y1, -sa * x1 + ca * y1, q1,
+            ca * x2 + sa * y2, -sa * x2 + ca * y2, q2)
+
+
+def _attitude_error_f(R: F9, Rsp: F9) -> tuple[float, float, float]:
+    """Eq. (22) on row-major tuples: vee(R_spᵀ R), E_ij = col_i(R_sp) · col_j(R)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    s00, s01, s02, s10, s11, s12, s20, s21, s22 = Rsp
+    e21 = s02 * r01 + s12 * r11 + s22 * r21
+    e12 = s01 * r02 + s11 * r12 + s21 * r22
+    e02 = s00 * r02 + s10 * r12 + s20 * r22
+    e20 = s02 * r00 + s12 * r10 + s22 * r20
+    e10 = s01 * r00 + s11 * r10 + s21 * r20
+    e01 = s00 * r01 + s10 * r11 + s20 * r21
+    return 0.5 * (e21 - e12), 0.5 * (e02 - e20), 0.5 * (e10 - e01)
 
 
 def _scalar(name: str, x: float, *, positive: bool = False, nonneg: bool = False) -> float:
@@ -192,6 +289,10 @@ class GeometricAttitudeController:
         self._k_d = np.array(p.k_d_omega, dtype=float)
         self._rate_max = np.array(p.rate_max, dtype=float)
         self._m_max = None if p.torque_max_B is None else np.array(p.torque_max_B, dtype=float)
+        self._k_R_f = tuple(self._k_R.tolist())
+        self._rate_max_f = tuple(self._rate_max.tolist())
+        self._k_p_f = tuple(self._k_p.tolist())
+        self._k_d_f = tuple(self._k_d.tolist())
         self.omega_d_B: Vec3 = np.zeros(3)
         self.e_R: Vec3 = np.zeros(3)
         self.delta_M_B: Vec3 = np.zeros(3)
@@ -204,38 +305,56 @@ class GeometricAttitudeController:
 
     def rate_setpoint(self, R_IB: Mat3, R_d: Mat3) -> Vec3:
         """Eqs. (22)–(23) with yaw weighting and per-axis rate limits → ω_d [rad/s], Σ_B."""
-        R_sp = yaw_weighted_setpoint(R_IB, R_d, self.params.yaw_weight)
-        self.e_R = attitude_error(R_IB, R_sp)
-        w_d = -self._k_R * self.e_R  # eq. (23), erratum sign
-        np.clip(w_d, -self._rate_max, self._rate_max, out=w_d)
-        return w_d
+        Rf = tuple(np.asarray(R_IB, dtype=float).ravel().tolist())
+        Rdf = tuple(np.asarray(R_d, dtype=float).ravel().tolist())
+        return np.array(self._rate_setpoint_f(Rf, Rdf))
+
+    def _rate_setpoint_f(self, R: F9, Rd: F9) -> tuple[float, float, float]:
+        e0, e1, e2 = _attitude_error_f(R, _yaw_weighted_setpoint_f(R, Rd, self.params.yaw_weight))
+        self.e_R = np.array([e0, e1, e2])
+        k0, k1, k2 = self._k_R_f
+        m0, m1, m2 = self._rate_max_f
+        # eq. (23), erratum sign, then the per-axis rate limits
+        return (min(max(-k0 * e0, -m0), m0), min(max(-k1 * e1, -m1), m1),
+                min(max(-k2 * e2, -m2), m2))
 
     def update(
         self, R_IB: Mat3, R_d: Mat3, omega_B: Vec3, dt: float, r_oc_B: Vec3, F_d: float
     ) -> Vec3:
         """One inner-loop step → M_B [N·m] about O in Σ_B."""
-        R_IB = _rot("R_IB", R_IB)
-        R_d = _rot("R_d", R_d)
-        omega_B = _vec3("omega_B", omega_B)
-        r_oc_B = _vec3("r_oc_B", r_oc_B)
+        # Written out in plain floats: numpy's per-call cost dominates 3-vector algebra.
+        R = _rot_f("R_IB", R_IB)
+        Rd = _rot_f("R_d", R_d)
+        o0, o1, o2 = _vec3_f("omega_B", omega_B)
+        c0, c1, _ = _vec3_f("r_oc_B", r_oc_B)
         dt = _scalar("dt", dt, positive=True)
         F_d = _scalar("F_d", F_d, nonneg=True)
 
-        w_d = self.rate_setpoint(R_IB, R_d)
-        self.omega_d_B = w_d
-        e_w = w_d - omega_B
+        w0, w1, w2 = self._rate_setpoint_f(R, Rd)
+        self.omega_d_B = np.array([w0, w1, w2])
+        f0, f1, f2 = self._omega_dot_f.tolist()
         if self._omega_prev is not None:
             a = _lpf_alpha(self.params.d_cutoff_hz, dt)
-            self._omega_dot_f += a * ((omega_B - self._omega_prev) / dt - self._omega_dot_f)
-        self._omega_prev = omega_B.copy()
+            q0, q1, q2 = self._omega_prev.tolist()
+            f0 += a * ((o0 - q0) / dt - f0)
+            f1 += a * ((o1 - q1) / dt - f1)
+            f2 += a * ((o2 - q2) / dt - f2)
+            self._omega_dot_f = np.array([f0, f1, f2])
+        self._omega_prev = np.array([o0, o1, o2])
         # eq. (24), D on measurement: ė_ω = ω̇_d − ω̇ ≈ −ω̇ between outer-loop updates.
-        M = self._k_p * e_w - self._k_d * self._omega_dot_f
+        kp0, kp1, kp2 = self._k_p_f
+        kd0, kd1, kd2 = self._k_d_f
+        M0 = kp0 * (w0 - o0) - kd0 * f0
+        M1 = kp1 * (w1 - o1) - kd1 * f1
+        M2 = kp2 * (w2 - o2) - kd2 * f2
         if self.params.compensation:
             # eq. (25): ΔM = r_OC × F_d e₃, subtracted to cancel +r_OC × F e₃ of eq. (5).
-            self.delta_M_B = cross3(r_oc_B, F_d * E3)
-            M -= self.delta_M_B
+            d0, d1 = c1 * F_d, -c0 * F_d
+            self.delta_M_B = np.array([d0, d1, 0.0])
+            M0, M1, M2 = M0 - d0, M1 - d1, M2 - 0.0
         else:
             self.delta_M_B = np.zeros(3)
+        M = np.array([M0, M1, M2])
         if self._m_max is not None:
             np.clip(M, -self._m_max, self._m_max, out=M)
         return M
