@@ -36,11 +36,22 @@ def rot_zyx(phi: float, theta: float, psi: float) -> Mat3:
     )
 
 
+def _fast(a: object, shape: tuple[int, ...]) -> bool:
+    """True for a float64 ndarray of ``shape``: its ``tolist()`` gives the plain floats (the cheap
+    path; anything else goes the general way)."""
+    return type(a) is np.ndarray and a.shape == shape and a.dtype == np.float64
+
+
 def euler_zyx(R: Mat3) -> tuple[float, float, float]:
     """Inverse of :func:`rot_zyx`: (φ, θ, ψ) [rad], θ in [-π/2, π/2]."""
-    theta = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
-    phi = math.atan2(float(R[2, 1]), float(R[2, 2]))
-    psi = math.atan2(float(R[1, 0]), float(R[0, 0]))
+    if _fast(R, (3, 3)):
+        (r00, _, _), (r10, _, _), (r20, r21, r22) = R.tolist()
+    else:
+        r00, r10 = float(R[0, 0]), float(R[1, 0])
+        r20, r21, r22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    theta = -math.asin(max(-1.0, min(1.0, r20)))
+    phi = math.atan2(r21, r22)
+    psi = math.atan2(r10, r00)
     return phi, theta, psi
 
 
@@ -59,7 +70,7 @@ def vee(M: Mat3) -> Vec3:
 
 def quat_to_rot(q: Quat) -> Mat3:
     """Rotation matrix of a unit quaternion (w, x, y, z). Normalises defensively."""
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = q.tolist() if _fast(q, (4,)) else (float(c) for c in q)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-9:
         raise ValueError(f"quaternion is not a rotation: {q!r}")
@@ -75,37 +86,36 @@ def quat_to_rot(q: Quat) -> Mat3:
 
 def rot_to_quat(R: Mat3) -> Quat:
     """Unit quaternion (w, x, y, z) with w >= 0 of a rotation matrix (Shepperd's method)."""
-    m = R
-    tr = float(m[0, 0] + m[1, 1] + m[2, 2])
+    if _fast(R, (3, 3)):
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    else:
+        m00, m01, m02 = float(R[0, 0]), float(R[0, 1]), float(R[0, 2])
+        m10, m11, m12 = float(R[1, 0]), float(R[1, 1]), float(R[1, 2])
+        m20, m21, m22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    tr = m00 + m11 + m22
     if tr > 0.0:
         s = 2.0 * math.sqrt(tr + 1.0)
-        q = np.array(
-            [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-        )
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = np.array(
-            [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-        )
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = np.array(
-            [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-        )
+        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
     else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = np.array(
-            [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-        )
-    q = q / np.linalg.norm(q)
-    out: Quat = q if q[0] >= 0.0 else -q
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    out: Quat = np.array([w / n, x / n, y / n, z / n])
     return out
 
 
 def quat_mul(a: Quat, b: Quat) -> Quat:
     """Hamilton product a ⊗ b, (w, x, y, z)."""
-    aw, ax, ay, az = (float(c) for c in a)
-    bw, bx, by, bz = (float(c) for c in b)
+    aw, ax, ay, az = a.tolist() if _fast(a, (4,)) else (float(c) for c in a)
+    bw, bx, by, bz = b.tolist() if _fast(b, (4,)) else (float(c) for c in b)
     return np.array(
         [
             aw * bw - ax * bx - ay * by - az * bz,
