@@ -27,7 +27,7 @@ def _write_log(path: Path) -> Path:
     log = RunLog(
         path,
         {
-            "kind": "mission",
+            "run_kind": "mission",
             "scenario": "line",
             "profile": "px4",
             "seed": 7,
@@ -46,8 +46,8 @@ def _write_log(path: Path) -> Path:
             phase = "reach"
         if k == 150:
             # a field named "kind" (as the service logs failsafes) replaces the record kind
-            log.event(t, "failsafe", kind="target_lost", detail="target 0.6 s old", phase=phase)
-            log.event(t, "vehicle_event", kind="statustext", detail="[4] hello")
+            log.event(t, "failsafe", failsafe="target_lost", detail="target 0.6 s old", phase=phase)
+            log.event(t, "vehicle_event", event="statustext", detail="[4] hello")
         p_b = np.array([0.1 * t, 0.0, -1.5])
         log.tick(
             t=t,

@@ -61,7 +61,6 @@ class MocapConfig:
     mode: str = "peer"  # "peer" | "client"
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     listen: tuple[str, ...] = ()
-    key_prefix: str = "aerograsp/mocap/v1/rigid_body"
     vehicle_body: str = "hex"
     target_body: str = "target"
     up_axis: str = "y"  # Motive default is Y-up
@@ -105,7 +104,6 @@ class MissionConfig:
     retreat_climb_m: float = 0.6
     reach_timeout_s: float = 15.0
     gripper_open_m: float = 0.12
-    gripper_closed_m: float = 0.0
     yaw_agreement_deg: float = 10.0  # preflight: FC heading vs mocap yaw
     min_battery_fraction: float = 0.3
 

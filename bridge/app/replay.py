@@ -134,7 +134,7 @@ def event_line(rec: dict[str, Any]) -> str:
     """A readable line for one event record."""
     t = _fmt_num(rec.get("t"), "8.2f")
     what = str(rec.get("what"))
-    sub = rec.get("kind")
+    sub = rec.get("failsafe") or rec.get("event") or rec.get("kind")  # old logs used "kind"
     sub = sub if isinstance(sub, str) and sub != "event" else None
     if what == "transition":
         body = f"PHASE     {rec.get('src')} -> {rec.get('dst')}  ({rec.get('reason', '')})"
@@ -155,7 +155,7 @@ def event_line(rec: dict[str, Any]) -> str:
 def header_lines(rec: dict[str, Any]) -> list[str]:
     keys = ("scenario", "profile", "seed", "version")
     parts = [f"{k}={rec[k]}" for k in keys if k in rec]
-    kind = rec.get("kind")
+    kind = rec.get("run_kind") or rec.get("kind")
     if isinstance(kind, str) and kind != "header":
         parts.insert(0, f"experiment={kind}")
     return ["run log: " + (" ".join(parts) if parts else "(no run info)")]

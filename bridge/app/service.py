@@ -303,7 +303,7 @@ class Service:
         for f in failsafes:
             if f.kind.value not in self._failsafes_seen:
                 self._failsafes_seen.add(f.kind.value)
-                self._event("failsafe", kind=f.kind.value, detail=f.detail, phase=phase.value)
+                self._event("failsafe", failsafe=f.kind.value, detail=f.detail, phase=phase.value)
         closed_on_object = False
         grasp_fn = getattr(self.arm, "grasp_detected", None)
         if (
@@ -469,7 +469,7 @@ class Service:
     async def _events_task(self) -> None:
         while not self._stop.is_set():
             ev = await self.vehicle.next_event()
-            self._event("vehicle_event", kind=ev.kind.value, detail=ev.detail)
+            self._event("vehicle_event", event=ev.kind.value, detail=ev.detail)
 
     def _on_command_sample(self, loop: asyncio.AbstractEventLoop, payload: bytes) -> None:
         text = payload.decode("utf-8", "replace").strip().lower()

@@ -278,7 +278,7 @@ def run_mission(a: argparse.Namespace) -> int:
         )
         with WorldProcess(args, echo=a.verbose) as world:
             cfg = sitl_config(world.endpoints, out, parse_overrides(a.set))
-            header = {"scenario": scenario, "profile": a.profile, "seed": seed, "kind": "mission"}
+            header = {"scenario": scenario, "profile": a.profile, "seed": seed, "run_kind": "mission"}
             outcome, log_path = asyncio.run(
                 fly(
                     cfg,
@@ -324,7 +324,7 @@ def run_hover_swing(a: argparse.Namespace) -> int:
                 "scenario": "hover-swing",
                 "profile": prof,
                 "seed": a.seed,
-                "kind": "hover-swing",
+                "run_kind": "hover-swing",
                 "t_switch_rel": half + 2.0,
             }
             outcome, log_path = asyncio.run(

@@ -59,7 +59,7 @@ class RunLog:
         self._publish = publish
         self._prefix = key_prefix
         self.publish_errors = 0
-        self._write({"kind": "header", **header})
+        self._write({**header, "kind": "header"})
 
     def _write(self, rec: dict[str, Any]) -> None:
         if self._f is None:
@@ -76,10 +76,10 @@ class RunLog:
                 self.publish_errors += 1
 
     def tick(self, **fields: Any) -> None:
-        self._write({"kind": "tick", **fields})
+        self._write({**fields, "kind": "tick"})  # "kind" is the record type: never a field's
 
     def event(self, t: float, what: str, **fields: Any) -> None:
-        self._write({"kind": "event", "t": t, "what": what, **fields})
+        self._write({**fields, "kind": "event", "t": t, "what": what})
 
     def close(self) -> None:
         if self._f is not None:

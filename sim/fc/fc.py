@@ -188,7 +188,7 @@ class _Setpoint:
     type_mask: int = 0
 
 
-COM_OFS_TIMEOUT_S = 1.0  # px4-com: a CoM offset older than this is dropped (ΔM → 0)
+COM_OFS_TIMEOUT_S = 0.2  # px4-com: a CoM offset older than this is dropped (ΔM → 0)
 
 
 def _t3(v: Any) -> tuple[float, float, float]:
