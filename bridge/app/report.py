@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge.app.telemetry import read_log
+from bridge.app.telemetry import json_safe, read_log
 
 AIRBORNE = {"approach", "track", "reach", "grasp", "pull_out", "retreat", "stow"}
 PHASE_COLORS = {
@@ -338,7 +338,7 @@ def make_report(log_path: str | Path, out_dir: str | Path) -> dict[str, Any]:
     m = mission_metrics(header, ticks, events)
     if ticks:
         plot_mission(ticks, out)
-    (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str))
+    (out / "metrics.json").write_text(json.dumps(json_safe(m), indent=2, default=str))  # NaN → null
     (out / "metrics.md").write_text(metrics_table_markdown(m) + "\n")
     return m
 

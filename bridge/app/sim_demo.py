@@ -36,7 +36,7 @@ from bridge.app.config import Config
 from bridge.app.control_stack import ControlStack
 from bridge.app.mission import MissionParams
 from bridge.app.service import Service, build_drivers
-from bridge.app.telemetry import RunLog
+from bridge.app.telemetry import RunLog, json_safe
 from bridge.clock import MonotonicClock
 from bridge.errors import AerograspError
 
@@ -278,7 +278,12 @@ def run_mission(a: argparse.Namespace) -> int:
         )
         with WorldProcess(args, echo=a.verbose) as world:
             cfg = sitl_config(world.endpoints, out, parse_overrides(a.set))
-            header = {"scenario": scenario, "profile": a.profile, "seed": seed, "run_kind": "mission"}
+            header = {
+                "scenario": scenario,
+                "profile": a.profile,
+                "seed": seed,
+                "run_kind": "mission",
+            }
             outcome, log_path = asyncio.run(
                 fly(
                     cfg,
@@ -297,7 +302,9 @@ def run_mission(a: argparse.Namespace) -> int:
     ok = sum(1 for m in results if m["grasped"])
     if a.runs > 1:
         summary = {"runs": a.runs, "grasped": ok, "results": results}
-        (out_root / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        (out_root / "summary.json").write_text(
+            json.dumps(json_safe(summary), indent=2, default=str)
+        )
         print(f"grasped {ok}/{a.runs}")
     return 0 if ok == len(results) else 1
 
@@ -367,7 +374,9 @@ def run_hover_swing(a: argparse.Namespace) -> int:
     (out_root / "table_iii.md").write_text(md + "\n")
     (out_root / "metrics.json").write_text(
         json.dumps(
-            {"experiment": "hover-swing", "table_iii": table, "paper": report.PAPER_TABLE_III},
+            json_safe(
+                {"experiment": "hover-swing", "table_iii": table, "paper": report.PAPER_TABLE_III}
+            ),
             indent=2,
         )
     )

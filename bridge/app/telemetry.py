@@ -22,14 +22,14 @@ import numpy as np
 Publisher = Callable[[str, bytes], None]
 
 
-def _clean(v: Any) -> Any:
+def json_safe(v: Any) -> Any:
     """JSON-safe copy: arrays to lists, non-finite floats to None (JSON has no NaN)."""
     if isinstance(v, np.ndarray):
-        return [_clean(x) for x in v.tolist()]
+        return [json_safe(x) for x in v.tolist()]
     if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
+        return {str(k): json_safe(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
+        return [json_safe(x) for x in v]
     if isinstance(v, np.floating | float):
         f = float(v)
         return f if math.isfinite(f) else None
@@ -64,7 +64,7 @@ class RunLog:
     def _write(self, rec: dict[str, Any]) -> None:
         if self._f is None:
             return
-        line = json.dumps(_clean(rec), separators=(",", ":"))
+        line = json.dumps(json_safe(rec), separators=(",", ":"))
         self._f.write(line + "\n")
         self._n += 1
         if self._n % self._flush_every == 0:
