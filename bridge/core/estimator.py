@@ -242,6 +242,61 @@ class VehicleState(NamedTuple):
     omega_B: F64
 
 
+_EYE15 = np.eye(15)
+_MAX_PENDING = 16  # propagation steps a covariance may defer before it is computed anyway
+
+
+class _Cov:
+    """An error-state covariance, or the propagation steps still to apply to a parent's.
+
+    Most propagated covariances are never looked at: each IMU sample's interval is propagated
+    once on arrival and again when the delayed pose is fused before it (latency compensation
+    replays it). So the inertial step stores its transition (F's off-identity entries, Q) and the
+    products F P Fᵀ + Q run on first use, once for every state sharing this object. Results are
+    the same as computing them eagerly, step by step."""
+
+    __slots__ = ("_P", "_parent", "_step", "depth", "n")
+
+    def __init__(self, P: F64 | None, n: int, parent: _Cov | None = None,
+                 step: tuple[tuple[float, ...], F64, float] | None = None, depth: int = 0) -> None:
+        self._P = P
+        self.n = n
+        self._parent = parent
+        self._step = step
+        self.depth = depth
+
+    @staticmethod
+    def of(P: F64) -> _Cov:
+        return _Cov(P, int(P.shape[0]))
+
+    def then(self, f_vals: tuple[float, ...], q_rate: F64, dt: float) -> _Cov:
+        """This covariance propagated by one inertial step (deferred)."""
+        c = _Cov(None, self.n, self, (f_vals, q_rate, dt), self.depth + 1)
+        if c.depth >= _MAX_PENDING:  # bound the chain (memory, one long catch-up)
+            c.get()
+        return c
+
+    def get(self) -> F64:
+        if self._P is not None:
+            return self._P
+        chain: list[_Cov] = []
+        c: _Cov = self
+        while c._P is None:
+            chain.append(c)
+            assert c._parent is not None
+            c = c._parent
+        P = c._P
+        for c in reversed(chain):
+            assert c._step is not None
+            f_vals, q_rate, dt = c._step
+            F = _EYE15.copy()
+            F[_F_ROWS, _F_COLS] = f_vals
+            P = F @ P @ F.T
+            P.ravel()[::16] += q_rate * dt  # the diagonal (P is C-contiguous: a view)
+            c._P, c._parent, c._step, c.depth = P, None, None, 0
+        return P
+
+
 @dataclass(slots=True)
 class _State:
     t: float
@@ -251,16 +306,24 @@ class _State:
     ba: F64  # inertial model
     bg: F64  # inertial model
     w: F64  # CV model: body rate [rad/s]
-    P: F64  # 15×15 (inertial) or 12×12 (CV)
+    cov: _Cov  # P: 15×15 (inertial) or 12×12 (CV)
 
     def copy(self) -> _State:
         # Shallow on purpose: every step and update rebinds new arrays, none is changed in place
         # (what leaves the estimator is copied), so the log's states can share them.
-        return _State(self.t, self.p, self.v, self.q, self.ba, self.bg, self.w, self.P)
+        return _State(self.t, self.p, self.v, self.q, self.ba, self.bg, self.w, self.cov)
+
+    @property
+    def P(self) -> F64:
+        return self.cov.get()
+
+    @P.setter
+    def P(self, value: F64) -> None:
+        self.cov = _Cov.of(value)
 
     @property
     def inertial(self) -> bool:
-        return bool(self.P.shape[0] == 15)
+        return self.cov.n == 15
 
 
 @dataclass(slots=True)
@@ -352,7 +415,6 @@ class VehicleEstimator:
         self._ba_keep = np.zeros(3)
         self._bg_keep = np.zeros(3)
         c = self.cfg
-        self._F15 = np.eye(15)  # work buffer of _step_inertial (its off-identity entries)
         self._innov_cache: tuple[tuple[F64, ...], tuple[F64, F64, F64, float]] | None = None
         # Process noise per second of propagation (every term is linear in dt, see the config).
         self._q15 = np.array([0.0] * 3 + [c.acc_noise**2 * c.imu_dt_nominal_s] * 3
@@ -571,7 +633,7 @@ class VehicleEstimator:
             P = np.diag(np.concatenate([rdiag[:3], [c.init_vel_std**2] * 3, rdiag[3:],
                                         [c.init_rate_std**2] * 3]))
         s = _State(t, p.copy(), np.zeros(3), q.copy(), self._ba_keep.copy(),
-                   self._bg_keep.copy(), np.zeros(3), P)
+                   self._bg_keep.copy(), np.zeros(3), _Cov.of(P))
         self._log = [_Entry(t, _POSE, None, s)]
         self._gated_in_row = 0
 
@@ -593,7 +655,7 @@ class VehicleEstimator:
             P[9:12, 9:12] = np.eye(3) * c.init_acc_bias_std**2
             P[12:15, 12:15] = np.eye(3) * c.init_gyro_bias_std**2
             s = _State(t, last.p, last.v, last.q, self._ba_keep.copy(), self._bg_keep.copy(),
-                       np.zeros(3), P)
+                       np.zeros(3), _Cov.of(P))
         else:
             self._ba_keep, self._bg_keep = last.ba.copy(), last.bg.copy()
             u = self._imu.at(t)
@@ -601,7 +663,7 @@ class VehicleEstimator:
             P = np.zeros((12, 12))
             P[:9, :9] = P9
             P[9:12, 9:12] = np.eye(3) * c.init_rate_std**2
-            s = _State(t, last.p, last.v, last.q, last.ba, last.bg, w, P)
+            s = _State(t, last.p, last.v, last.q, last.ba, last.bg, w, _Cov.of(P))
         self._log = [_Entry(t, _IMU if inertial else _POSE, None, s)]
 
     def _replay(self, k: int, new: _Entry | None, s_at_new: _State | None = None) -> None:
@@ -697,8 +759,7 @@ class VehicleEstimator:
         e00, e01, e02 = 1 - 2 * (dy * dy + dz * dz), 2 * (dx * dy + dw * dz), 2 * (dx * dz - dw * dy)
         e10, e11, e12 = 2 * (dx * dy - dw * dz), 1 - 2 * (dx * dx + dz * dz), 2 * (dy * dz + dw * dx)
         e20, e21, e22 = 2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy)
-        F = self._F15
-        F[_F_ROWS, _F_COLS] = (
+        s.cov = s.cov.then((
             dt, dt, dt,
             # −dt R S(a_B)
             md * (r01 * a2 - r02 * a1), md * (r02 * a0 - r00 * a2), md * (r00 * a1 - r01 * a0),
@@ -709,10 +770,7 @@ class VehicleEstimator:
             md * r20, md * r21, md * r22,
             e00, e01, e02, e10, e11, e12, e20, e21, e22,
             md, md, md,
-        )
-        P = F @ s.P @ F.T
-        P.ravel()[::16] += self._q15 * dt  # the diagonal (P is C-contiguous: a view)
-        s.P = P
+        ), self._q15, dt)  # F P Fᵀ + Q dt, computed when first needed (see _Cov)
 
     def _step_cv(self, s: _State, dt: float, with_cov: bool) -> None:
         c = self.cfg
