@@ -35,6 +35,11 @@ from bridge.core.target_estimator import TargetEstimator
 from bridge.types import ImuSample, Stamp
 
 STAGES = ("estimator", "target_estimator", "pathgen", "outer_loop", "inner_loop", "arm")
+# The goal one cycle is held to (2 cores shared with the rest of the service) and the sample size
+# its p99 is quoted over.
+GOAL_MEDIAN_US = 200.0
+GOAL_P99_US = 2000.0
+MIN_CYCLES_FOR_P99 = 10_000
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -192,7 +197,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     ns = {k: np.zeros(args.cycles, dtype=np.int64) for k in STAGES}
     total = np.zeros(args.cycles, dtype=np.int64)
+    total_cpu = np.zeros(args.cycles, dtype=np.int64)
     clock = time.perf_counter_ns
+    # This thread's CPU time per cycle: what the cycle costs without the time it spent preempted
+    # (wall-clock p99 on a loaded machine mostly measures the scheduler).
+    cpu_clock = time.thread_time_ns
     r_oc = np.zeros(3)
     F_d = mass * G0
     R_d = np.eye(3)
@@ -203,6 +212,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if i == args.warmup + 1:
             cpu0 = time.process_time()
         t_now = sc.t[i]
+        u0 = cpu_clock()
         c0 = clock()
         # 1. vehicle estimator: IMU since the last cycle, the pose captured `delay` ago, now.
         for s in sc.imu[i]:
@@ -241,6 +251,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if not arm.within_limits(q_arm, 0.3):
                 V_d = -V_d  # sweep back and forth inside the workspace
         c6 = clock()
+        u1 = cpu_clock()
         if timed:
             j = i - args.warmup - 1
             ns["estimator"][j] = c1 - c0
@@ -250,6 +261,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             ns["inner_loop"][j] = c5 - c4
             ns["arm"][j] = c6 - c5
             total[j] = c6 - c0
+            total_cpu[j] = u1 - u0
     cpu = time.process_time() - cpu0
 
     def stats(a: np.ndarray) -> dict[str, float]:
@@ -258,7 +270,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "mean_us": float(us.mean()), "max_us": float(us.max())}
 
     tot = stats(total)
+    tot_cpu = stats(total_cpu)
     period_us = 1e6 / args.rate
+    try:
+        n_cpu = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on every platform
+        n_cpu = os.cpu_count() or 0
     return {
         "cycles": args.cycles,
         "rate_hz": args.rate,
@@ -267,6 +284,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "inner": args.inner,
         "stages": {k: stats(ns[k]) for k in STAGES if k not in missing and k not in errors},
         "total": tot,
+        # Same cycles on this thread's CPU clock (µs): preemption by other processes excluded.
+        "total_cpu": tot_cpu,
+        "goal": {
+            "median_us": GOAL_MEDIAN_US,
+            "p99_us": GOAL_P99_US,
+            "median_met": tot["median_us"] <= GOAL_MEDIAN_US,
+            "p99_met": tot["p99_us"] <= GOAL_P99_US,
+            # a p99 from fewer cycles than this is not the figure the goal is quoted over
+            "enough_cycles": args.cycles >= MIN_CYCLES_FOR_P99,
+        },
         "cpu_share_one_core": tot["mean_us"] / period_us,
         "cpu_share_one_core_p99": tot["p99_us"] / period_us,
         "cpu_share_process_time": (cpu / args.cycles) * 1e6 / period_us,
@@ -274,6 +301,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "errors": errors,  # stage → why its trial call failed (API mismatch)
         # Wall-clock p99 on a loaded machine measures the scheduler; process time does not.
         "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else -1.0,
+        "cpus_available": n_cpu,
         "python": platform.python_version(),
         "numpy": np.__version__,
         "machine": platform.machine(),
@@ -285,12 +313,18 @@ def _print_table(r: dict[str, Any]) -> None:
           f"(IMU {r['imu_per_cycle']}/cycle, mocap {r['mocap_delay_ms']:g} ms old, "
           f"inner loop {r['inner']})")
     print(f"{'stage':<18}{'median µs':>11}{'p99 µs':>10}{'mean µs':>10}{'max µs':>10}")
-    for name, s in [*r["stages"].items(), ("TOTAL", r["total"])]:
+    rows = [*r["stages"].items(), ("TOTAL", r["total"]), ("TOTAL (CPU time)", r["total_cpu"])]
+    for name, s in rows:
         print(f"{name:<18}{s['median_us']:>11.1f}{s['p99_us']:>10.1f}{s['mean_us']:>10.1f}"
               f"{s['max_us']:>10.0f}")
     print(f"CPU share of one core at {r['rate_hz']:g} Hz: {100 * r['cpu_share_one_core']:.1f} % "
           f"(p99 cycle: {100 * r['cpu_share_one_core_p99']:.1f} %, process time: "
           f"{100 * r['cpu_share_process_time']:.1f} %; load average {r['loadavg_1min']:.2f})")
+    g = r["goal"]
+    print(f"goal: median <= {g['median_us']:g} µs ({'met' if g['median_met'] else 'NOT met'}), "
+          f"p99 <= {g['p99_us']:g} µs ({'met' if g['p99_met'] else 'NOT met'})"
+          + ("" if g["enough_cycles"] else
+             f"; fewer than {MIN_CYCLES_FOR_P99} cycles: the p99 is not the goal's figure"))
     if r["missing"]:
         print("not benchmarked (module not available): " + ", ".join(r["missing"]))
     for name, why in r["errors"].items():
