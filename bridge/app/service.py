@@ -242,9 +242,16 @@ class Service:
         tel = self.vehicle.telemetry
         st = tel.status
         fs = self.cfg.failsafe
-        link_ok = math.isfinite(tel.last_heartbeat_local) and (
-            t - tel.last_heartbeat_local < fs.fc_link_timeout_s
-        )
+        # The link is alive while anything arrives: HEARTBEAT is only 1 Hz, the attitude stream
+        # 50–100 Hz, so a single late heartbeat does not look like a dead link.
+        t_link = tel.last_heartbeat_local
+        if tel.attitude is not None and math.isfinite(tel.attitude.stamp.t_local):
+            t_link = (
+                max(t_link, tel.attitude.stamp.t_local)
+                if math.isfinite(t_link)
+                else tel.attitude.stamp.t_local
+            )
+        link_ok = math.isfinite(t_link) and t - t_link < fs.fc_link_timeout_s
         armed = bool(st.armed) if st else False
         offboard = bool(st and st.mode is FlightMode.OFFBOARD)
         if offboard:
@@ -287,7 +294,7 @@ class Service:
         health = Health(
             airborne=airborne,
             commanding=commanding,
-            fc_link_age_s=self._age(t, tel.last_heartbeat_local),
+            fc_link_age_s=self._age(t, t_link),
             offboard=offboard,
             mocap_age_s=mocap_age,
             target_age_s=tgt_age,
