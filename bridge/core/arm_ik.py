@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -130,7 +129,15 @@ _J_LE_K = np.triu(np.ones((N_JOINTS, N_JOINTS)))  # [j, k] = 1 where j ≤ k
 
 def _analyse(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float, F64]:
     """(f, ∇f, σ_min, n): eq. (28) and its analytic gradient from one full SVD of J_W; n is a
-    unit vector of null(J) (= D_J · null(J_W), unsigned).
+    unit vector of null(J) (= D_J · null(J_W), unsigned)."""
+    f, g, smin, n, _, _, _ = _analyse_svd(J, D_T, D_J, eps)
+    return f, g, smin, n
+
+
+def _analyse_svd(
+    J: F64, D_T: F64, D_J: F64, eps: float
+) -> tuple[float, F64, float, F64, F64, F64, F64]:
+    """:func:`_analyse` plus the SVD it used, (U, s, Vt) of J_W.
 
     ∂P/∂q_k = Σ_i (∏_{j≠i} σ_j) ũ_iᵀ (∂J/∂q_k) w̃_i with ũ_i = D_T u_i = (a_i, b_i), w̃_i = D_J v_i.
     With :func:`jacobian_derivatives`' columns and the triple product, ũ_iᵀ ∂J/∂q_k w̃_i =
@@ -146,17 +153,15 @@ def _analyse(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float,
     W = Vt[:6] * (D_J[None, :] * np.array(others)[:, None])  # rows w̃_i, times ∏_{j≠i} σ_j
     S = (Ut.reshape(12, 3) @ _EPS).reshape(6, 2, 3, 3)  # S(a_i), S(b_i)
     Jv, Jz = J[:3], J[3:]
-    axz = S[:, 0] @ Jz  # (6, 3, 7): a_i × z_k
-    bxz = S[:, 1] @ Jz
-    axv = S[:, 0] @ Jv
-    WJv = Jv[None, :, :] * W[:, None, :]
-    WJz = Jz[None, :, :] * W[:, None, :]
-    g = (WJv @ _J_GT_K) * axz + (WJz @ _J_GT_K) * bxz - (WJz @ _J_LE_K) * axv
-    dP = g.sum(axis=(0, 1))
+    abxz = (S.reshape(12, 3, 3) @ Jz).reshape(6, 6, 7)  # [i, :3] a_i × z_k, [i, 3:] b_i × z_k
+    axv = S[:, 0] @ Jv  # (6, 3, 7): a_i × J_v,k
+    WJ = J[None, :, :] * W[:, None, :]  # (6, 6, 7): [i, :, j] = w̃_ij J_j
+    g = (WJ @ _J_GT_K) * abxz  # (Σ_{j>k} w̃_ij J_v,j)·(a_i × z_k) + (Σ_{j>k} w̃_ij z_j)·(b_i × z_k)
+    dP = g.sum(axis=(0, 1)) - ((WJ[:, 3:] @ _J_LE_K) * axv).sum(axis=(0, 1))
     f = 1.0 / (P + eps)
     n = D_J * Vt[6]
     n /= math.sqrt(float(n @ n))
-    return f, -dP * (f * f), sl[-1], n
+    return f, -dP * (f * f), sl[-1], n, U, s, Vt
 
 
 def _analyse_reference(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float, F64]:
@@ -254,25 +259,31 @@ class ArmIk:
         if not math.isfinite(a) or a < 0.0:
             raise InvalidInputError(f"alpha must be finite and >= 0, got {alpha!r}")
 
-        f, grad, smin, n = _analyse(J, self.D_T, self.D_J, p.eps)
+        f, grad, smin, n, U, s, Vt = _analyse_svd(J, self.D_T, self.D_J, p.eps)
         Wn = self.W_diag * n
-        A: F64 = np.empty((N_JOINTS, N_JOINTS))
-        A[:6] = J
-        A[6] = Wn
         # self-motion rhs, capped so a steep ∇f near a singularity cannot demand huge rates
         c = -a * float(n @ grad)
         nWn = float(n @ Wn)
         c_max = p.max_null_rate * nWn / max(max(map(abs, n.tolist())), 1e-12)
         c = max(-c_max, min(c_max, c))
-        b: F64 = np.empty(N_JOINTS)
-        b[:6] = V
-        b[6] = c
-        # damping is decided on J_W's σ_min (the physical rank measure), applied to A's SVD
+        # eq. (27): [J; (W n)ᵀ] q̇ = [V_d; c]. Damping is decided on J_W's σ_min (the physical
+        # rank measure), applied to that 7×7 system's SVD.
         dq: F64
         if smin >= p.sigma_damp:
-            dq = cast(F64, np.linalg.solve(A, b))
+            # A q̇ = b from the SVD already at hand: with J = D_T⁻¹ U Σ V₆ᵀ D_J⁻¹ (J_W's SVD),
+            # x = D_J V₆ Σ⁻¹ Uᵀ D_T V solves J x = V, null(J) is n, and the last row fixes the
+            # multiple of n: q̇ = x + λ n, λ = (c − (W n)·x) / (W n)·n. Equal to solving A (J has
+            # full rank here: σ_min ≥ sigma_damp).
+            x = self.D_J * ((U.T @ (self.D_T * V)) / s @ Vt[:6])
+            dq = x + ((c - float(Wn @ x)) / nWn) * n
             singular = False
         else:
+            A: F64 = np.empty((N_JOINTS, N_JOINTS))
+            A[:6] = J
+            A[6] = Wn
+            b: F64 = np.empty(N_JOINTS)
+            b[:6] = V
+            b[6] = c
             lam = p.lambda_max * math.sqrt(1.0 - (smin / p.sigma_damp) ** 2)
             dq, _, _ = _damped_solve(A, b, np.inf, lam)
             singular = True
