@@ -7,7 +7,7 @@ is flown.
 
 | kind | threshold (default) | safe phase | why |
 |---|---|---|---|
-| fc_link_lost | no HEARTBEAT for 1.5 s | fc_control | we cannot command; PX4's own offboard-loss failsafe flies |
+| fc_link_lost | no MAVLink traffic (heartbeat or attitude) for 1.5 s | fc_control | we cannot command; PX4's own offboard-loss failsafe flies |
 | left_offboard | FC mode ≠ OFFBOARD while we fly it | fc_control | battery/RC/FC failsafe took over: stop commanding, stow |
 | mocap_stale | vehicle pose older than 100 ms | blind_descent | indoors the FC's position *is* mocap: descend level on a thrust ramp, disarm on touchdown |
 | tilt | tilt > 45° | abort_land | the attitude loop is failing |
@@ -105,7 +105,7 @@ def _stale(age: float, limit: float) -> bool:
 def check(h: Health, th: FailsafeThresholds) -> tuple[Failsafe, ...]:
     out: list[Failsafe] = []
     if h.commanding and _stale(h.fc_link_age_s, th.fc_link_timeout_s):
-        out.append(Failsafe(FailsafeKind.FC_LINK_LOST, f"no heartbeat for {h.fc_link_age_s:.2f} s"))
+        out.append(Failsafe(FailsafeKind.FC_LINK_LOST, f"nothing from the FC for {h.fc_link_age_s:.2f} s"))
     if h.commanding and not h.offboard:
         out.append(Failsafe(FailsafeKind.LEFT_OFFBOARD, "flight controller left OFFBOARD"))
     if h.airborne:

@@ -1,0 +1,102 @@
+"""The control stack wires the core laws per mission intent: closed forms and sign checks."""
+
+import math
+
+import numpy as np
+import pytest
+
+from bridge.app.config import from_dict
+from bridge.app.control_stack import ControlStack, TargetView, VehicleView, omega_signed_distance
+from bridge.app.mission import ArmIntent, Intent, Phase, VehicleIntent
+from bridge.core.arm_model import Q_STOW
+from bridge.core.frames import quat_from_euler_zyx, quat_to_rot
+from bridge.core.params import G0
+
+
+@pytest.fixture(scope="module")
+def stack() -> ControlStack:
+    return ControlStack(from_dict({}))
+
+
+def _intent(v: VehicleIntent, a: ArmIntent = ArmIntent.STOW) -> Intent:
+    return Intent(phase=Phase.TRACK, vehicle=v, arm=a)
+
+
+def _veh(p=(0.0, 0.0, -1.5), v=(0.0, 0.0, 0.0), yaw=0.0) -> VehicleView:
+    return VehicleView(np.array(p), np.array(v), quat_from_euler_zyx(0.0, 0.0, yaw), np.zeros(3))
+
+
+def test_hold_at_setpoint_asks_for_weight_and_level(stack):
+    s = ControlStack(from_dict({}))
+    veh = _veh()
+    cmd = None
+    for k in range(5):
+        cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.HOLD), veh, None, landed=False)
+    assert cmd is not None and cmd.send
+    assert cmd.F_d == pytest.approx(s.mass() * G0, rel=0.02)  # hover: F_d = m g (eqs. 17–19)
+    assert np.allclose(quat_to_rot(cmd.q_d)[:, 2], [0, 0, 1], atol=1e-2)  # level
+    assert 0.0 < cmd.thrust_norm < 1.0
+
+
+def test_follow_puts_the_setpoint_in_omega_and_yaws_at_the_target(stack):
+    s = ControlStack(from_dict({}))
+    tgt = TargetView(np.array([2.0, 1.0, -0.52]), np.array([0.3, 0.0, 0.0]),
+                     quat_from_euler_zyx(0.0, 0.0, 0.0), 0.0)
+    veh = _veh(p=(0.0, 0.0, -1.5))
+    cmd = None
+    for k in range(400):  # ψ_d slews at 60 °/s
+        cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), veh, tgt, landed=False)
+    assert cmd is not None
+    R_IT = quat_to_rot(tgt.q_IT)
+    assert s.space.contains(cmd.p_bd_I, tgt.p_I, R_IT, tol=1e-6)
+    assert omega_signed_distance(s.space, cmd.p_bd_I, tgt.p_I, R_IT) >= -1e-6
+    assert not cmd.in_omega and cmd.omega_dist_m < 0  # the vehicle itself is still outside
+    assert cmd.psi_d == pytest.approx(math.atan2(1.0, 2.0), abs=0.05)
+
+
+def test_omega_distance_sign():
+    s = ControlStack(from_dict({}))
+    R_IT = np.eye(3)
+    p_t = np.zeros(3)
+    beta = math.radians(26.0)
+    inside = p_t + 0.47 * np.array([math.sin(beta), 0.0, -math.cos(beta)])  # above the target
+    assert omega_signed_distance(s.space, inside, p_t, R_IT) > 0
+    below = p_t + 0.47 * np.array([math.sin(beta), 0.0, math.cos(beta)])
+    assert omega_signed_distance(s.space, below, p_t, R_IT) < 0
+
+
+def test_blind_descent_descends_level_and_cuts_thrust_on_touchdown():
+    s = ControlStack(from_dict({}))
+    veh = _veh()
+    i = _intent(VehicleIntent.BLIND_DESCENT)
+    hover = s.mass() * G0
+    # falling too slowly (at rest): less than hover thrust; level attitude
+    cmd = s.vehicle_step(0.0, 0.01, i, veh, None, landed=False, v_blind=np.zeros(3))
+    assert cmd.F_d < hover and np.allclose(quat_to_rot(cmd.q_d)[:, 2], [0, 0, 1], atol=1e-6)
+    # descending too fast: more than hover thrust
+    cmd = s.vehicle_step(0.01, 0.01, i, veh, None, landed=False, v_blind=np.array([0, 0, 2.0]))
+    assert cmd.F_d > hover
+    # drifting north: tilts to brake (thrust axis leans south: −z_B has a −x component... b_z x > 0)
+    cmd = s.vehicle_step(0.02, 0.01, i, veh, None, landed=False, v_blind=np.array([1.0, 0, 0.4]))
+    assert quat_to_rot(cmd.q_d)[0, 2] > 0.0  # b_z (down axis) tilted north ⇒ thrust points south
+    # not moving while commanded down for > 1 s: touchdown, thrust cut
+    for k in range(150):
+        cmd = s.vehicle_step(0.1 + 0.01 * k, 0.01, i, veh, None, landed=False, v_blind=np.zeros(3))
+    assert s.touchdown and cmd.F_d == 0.0
+
+
+def test_stow_trajectory_ends_at_q_stow():
+    s = ControlStack(from_dict({}))
+    q = Q_STOW + np.array([0.3, -0.2, 0.1, -0.4, 0.2, 0.1, -0.1])
+    veh = _veh()
+    i = _intent(VehicleIntent.HOLD, ArmIntent.STOW)
+    t, dt = 0.0, 0.01
+    cmd = s.arm_step(t, dt, i, q, veh, None)
+    for _ in range(2000):
+        q = q + cmd.dq * dt
+        t += dt
+        cmd = s.arm_step(t, dt, i, q, veh, None)
+        if cmd.arm_at_goal:
+            break
+    assert cmd.arm_at_goal
+    assert np.max(np.abs(q - Q_STOW)) < 0.08
