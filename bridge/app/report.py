@@ -206,8 +206,14 @@ def plot_mission(ticks: list[dict[str, Any]], out: Path) -> list[Path]:
     return files
 
 
-def hover_swing_metrics(ticks: list[dict[str, Any]], t_switch: float) -> dict[str, Any]:
-    """Table III: mean and variance of |error| in x, y, z, φ, θ, ψ before/after the switch."""
+def hover_swing_metrics(
+    ticks: list[dict[str, Any]], t_switch: float, settle_s: float = 3.0
+) -> dict[str, Any]:
+    """Table III: mean and variance of |error| in x, y, z, φ, θ, ψ before/after the switch.
+
+    Each half leaves out its first ``settle_s`` [s]: the position loop's integrator, wound up
+    against the uncompensated CoM torque, needs that long to unwind once ΔM takes the torque
+    over (half a swing period); both halves are treated alike."""
     t = _arr(ticks, "t")
     e_p = _arr(ticks, "p_b_I", 3) - _arr(ticks, "p_bd_I", 3)
     eul, eul_d = _arr(ticks, "euler", 3), _arr(ticks, "euler_d", 3)
@@ -215,7 +221,10 @@ def hover_swing_metrics(ticks: list[dict[str, Any]], t_switch: float) -> dict[st
     err = np.concatenate([e_p, e_a], axis=1)
     names = ["x", "y", "z", "phi", "theta", "psi"]
     t0 = float(t[0]) if t.size else 0.0
-    halves = {"uncompensated": (t >= t0 + 1.0) & (t < t_switch), "compensated": t >= t_switch + 1.0}
+    halves = {
+        "uncompensated": (t >= t0 + settle_s) & (t < t_switch),
+        "compensated": t >= t_switch + settle_s,
+    }
     out: dict[str, Any] = {}
     for h, m in halves.items():
         out[h] = (

@@ -405,7 +405,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", default="report", help="report folder (default ./report)")
     ap.add_argument("--max-duration", type=float, default=120.0, help="[s] per run")
     ap.add_argument(
-        "--swing-half-s", type=float, default=12.0, help="hover-swing: seconds per half"
+        "--swing-half-s", type=float, default=15.0, help="hover-swing: seconds per half"
     )
     ap.add_argument(
         "--set",
