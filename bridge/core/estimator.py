@@ -269,9 +269,9 @@ class _Cov:
     def of(P: F64) -> _Cov:
         return _Cov(P, int(P.shape[0]))
 
-    def then(self, f_vals: tuple[float, ...], q_rate: F64, dt: float) -> _Cov:
-        """This covariance propagated by one inertial step (deferred)."""
-        c = _Cov(None, self.n, self, (f_vals, q_rate, dt), self.depth + 1)
+    def then(self, u: tuple[float, ...], q_rate: F64, dt: float) -> _Cov:
+        """This covariance propagated by one inertial step (deferred; ``u`` as _inertial_F)."""
+        c = _Cov(None, self.n, self, (u, q_rate, dt), self.depth + 1)
         if c.depth >= _MAX_PENDING:  # bound the chain (memory, one long catch-up)
             c.get()
         return c
@@ -288,9 +288,9 @@ class _Cov:
         P = c._P
         for c in reversed(chain):
             assert c._step is not None
-            f_vals, q_rate, dt = c._step
+            u, q_rate, dt = c._step
             F = _EYE15.copy()
-            F[_F_ROWS, _F_COLS] = f_vals
+            F[_F_ROWS, _F_COLS] = _inertial_F(u, dt)
             P = F @ P @ F.T
             P.ravel()[::16] += q_rate * dt  # the diagonal (P is C-contiguous: a view)
             c._P, c._parent, c._step, c.depth = P, None, None, 0
@@ -398,6 +398,27 @@ _F_ROWS = np.array([0, 1, 2] + [3 + i for i in range(3) for _ in range(3)] * 2
 _F_COLS = np.array([3, 4, 5] + [6, 7, 8] * 3 + [9, 10, 11] * 3 + [6, 7, 8] * 3 + [12, 13, 14])
 
 
+def _inertial_F(u: tuple[float, ...], dt: float) -> tuple[float, ...]:
+    """The off-identity entries of the inertial step's F (order of _F_ROWS, _F_COLS) from
+    (R row-major, a_B, dq) of that step."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22, a0, a1, a2, dw, dx, dy, dz = u
+    md = -dt
+    # R(dq)ᵀ
+    e00, e01, e02 = 1 - 2 * (dy * dy + dz * dz), 2 * (dx * dy + dw * dz), 2 * (dx * dz - dw * dy)
+    e10, e11, e12 = 2 * (dx * dy - dw * dz), 1 - 2 * (dx * dx + dz * dz), 2 * (dy * dz + dw * dx)
+    e20, e21, e22 = 2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy)
+    return (dt, dt, dt,
+            # −dt R S(a_B)
+            md * (r01 * a2 - r02 * a1), md * (r02 * a0 - r00 * a2), md * (r00 * a1 - r01 * a0),
+            md * (r11 * a2 - r12 * a1), md * (r12 * a0 - r10 * a2), md * (r10 * a1 - r11 * a0),
+            md * (r21 * a2 - r22 * a1), md * (r22 * a0 - r20 * a2), md * (r20 * a1 - r21 * a0),
+            # −dt R
+            md * r00, md * r01, md * r02, md * r10, md * r11, md * r12,
+            md * r20, md * r21, md * r22,
+            e00, e01, e02, e10, e11, e12, e20, e21, e22,
+            md, md, md)
+
+
 class VehicleEstimator:
     """ESKF over IMU + mocap pose with latency compensation (see the module docstring).
 
@@ -415,6 +436,7 @@ class VehicleEstimator:
         self._ba_keep = np.zeros(3)
         self._bg_keep = np.zeros(3)
         c = self.cfg
+        self._rdiag_mocap = np.array([c.mocap_pos_std_m**2] * 3 + [c.mocap_att_std_rad**2] * 3)
         self._innov_cache: tuple[tuple[F64, ...], tuple[F64, F64, F64, float]] | None = None
         # Process noise per second of propagation (every term is linear in dt, see the config).
         self._q15 = np.array([0.0] * 3 + [c.acc_noise**2 * c.imu_dt_nominal_s] * 3
@@ -502,7 +524,10 @@ class VehicleEstimator:
         sa = self.cfg.mocap_att_std_rad if att_std_rad is None else float(att_std_rad)
         if not (math.isfinite(sp) and math.isfinite(sa) and sp > 0 and sa > 0):
             return self._reject(Reject.NON_FINITE)
-        rdiag = np.array([sp * sp] * 3 + [sa * sa] * 3)
+        if pos_std_m is None and att_std_rad is None:
+            rdiag = self._rdiag_mocap  # never changed in place
+        else:
+            rdiag = np.array([sp * sp] * 3 + [sa * sa] * 3)
         if not self._log:
             self._initialise(t, p, q, rdiag)
             return _ACCEPTED
@@ -754,23 +779,11 @@ class VehicleEstimator:
         s.q = np.array([nw / n, nx / n, ny / n, nz / n])
         if not with_cov:
             return
-        md = -dt
-        # R(dq)ᵀ
-        e00, e01, e02 = 1 - 2 * (dy * dy + dz * dz), 2 * (dx * dy + dw * dz), 2 * (dx * dz - dw * dy)
-        e10, e11, e12 = 2 * (dx * dy - dw * dz), 1 - 2 * (dx * dx + dz * dz), 2 * (dy * dz + dw * dx)
-        e20, e21, e22 = 2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy)
-        s.cov = s.cov.then((
-            dt, dt, dt,
-            # −dt R S(a_B)
-            md * (r01 * a2 - r02 * a1), md * (r02 * a0 - r00 * a2), md * (r00 * a1 - r01 * a0),
-            md * (r11 * a2 - r12 * a1), md * (r12 * a0 - r10 * a2), md * (r10 * a1 - r11 * a0),
-            md * (r21 * a2 - r22 * a1), md * (r22 * a0 - r20 * a2), md * (r20 * a1 - r21 * a0),
-            # −dt R
-            md * r00, md * r01, md * r02, md * r10, md * r11, md * r12,
-            md * r20, md * r21, md * r22,
-            e00, e01, e02, e10, e11, e12, e20, e21, e22,
-            md, md, md,
-        ), self._q15, dt)  # F P Fᵀ + Q dt, computed when first needed (see _Cov)
+        # F P Fᵀ + Q dt, computed when first needed (see _Cov) from R, a_B and dq
+        s.cov = s.cov.then((r00, r01, r02, r10, r11, r12, r20, r21, r22, a0, a1, a2,
+                            dw, dx, dy, dz), self._q15, dt)
+
+
 
     def _step_cv(self, s: _State, dt: float, with_cov: bool) -> None:
         c = self.cfg
