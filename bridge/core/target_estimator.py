@@ -119,6 +119,8 @@ class TargetEstimator:
         self._F = np.eye(8)  # work buffer of _predict (only its off-identity entries change)
         self._qd = (c.acc_density_xy**2, c.acc_density_xy**2, c.acc_density_z**2,
                     c.yaw_acc_density**2)
+        self._q_dt = math.nan
+        self._q_mat = np.zeros((8, 8))
 
     @property
     def initialised(self) -> bool:
@@ -237,6 +239,16 @@ class TargetEstimator:
         self._roll_pitch = rp
         self._gated_in_row = 0
 
+    def _q_of(self, dt: float) -> F64:
+        """Discretised white-noise process covariance of one step of ``dt`` (8×8; the last one
+        is kept, the step is nearly always the same)."""
+        if dt != self._q_dt:
+            d3, d2 = dt**3 / 3.0, dt**2 / 2.0
+            Q = np.zeros(64)
+            Q[_Q_FLAT] = [v for qd in self._qd for v in (qd * d3, qd * d2, qd * d2, qd * dt)]
+            self._q_dt, self._q_mat = dt, Q.reshape(8, 8)
+        return self._q_mat
+
     def _predict(self, x: F64, P: F64, dt_total: float, *, with_cov: bool) -> tuple[F64, F64]:
         c = self.cfg
         px, py, pz, vx, vy, vz, yaw, r = x.tolist()
@@ -253,9 +265,7 @@ class TargetEstimator:
                     cs, -sn, sn, cs, -dt * vy1, dt * vx1,
                     -0.5 * dt * dt * vy1, 0.5 * dt * dt * vx1, dt, dt)
                 P = F @ P @ F.T
-                d3, d2 = dt**3 / 3.0, dt**2 / 2.0
-                P.ravel()[_Q_FLAT] += [v for qd in self._qd for v in (qd * d3, qd * d2, qd * d2,
-                                                                       qd * dt)]
+                P += self._q_of(dt)
             px += 0.5 * dt * (vx + vx1)
             py += 0.5 * dt * (vy + vy1)
             pz += dt * vz
