@@ -856,9 +856,10 @@ class VehicleEstimator:
         self._innov_cache = None
         K = PHt @ S_inv  # S symmetric: K = P Hᵀ S⁻¹
         dx = (K @ r).tolist()
-        # Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, with (I − KH) P = P − K (P Hᵀ)ᵀ.
+        # Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, with (I − KH) P = P − K (P Hᵀ)ᵀ =: A and
+        # A (I − KH)ᵀ + K R Kᵀ = A − (A Hᵀ − K R) Kᵀ.
         A = s.P - K @ PHt.T
-        P = A - A.take(_TAKE_PHT15 if n == 15 else _TAKE_PHT12) @ K.T + (K * rdiag) @ K.T
+        P = A - (A.take(_TAKE_PHT15 if n == 15 else _TAKE_PHT12) - K * rdiag) @ K.T
         # Inject the error into the nominal state and reset (attitude block of the reset Jacobian).
         p0, p1, p2 = s.p.tolist()
         s.p = np.array([p0 + dx[0], p1 + dx[1], p2 + dx[2]])
@@ -874,11 +875,11 @@ class VehicleEstimator:
         else:
             w0, w1, w2 = s.w.tolist()
             s.w = np.array([w0 + dx[9], w1 + dx[10], w2 + dx[11]])
-        # G = I except its attitude block I − ½ S(δθ): apply it to those rows and columns only.
-        Gb = np.array([[1.0, 0.5 * d2, -0.5 * d1], [-0.5 * d2, 1.0, 0.5 * d0],
-                       [0.5 * d1, -0.5 * d0, 1.0]])
-        P[6:9, :] = Gb @ P[6:9, :]
-        P[:, 6:9] = P[:, 6:9] @ Gb.T
+        # G = I except its attitude block I − ½ S(δθ): P ← G P Gᵀ, then symmetrised.
+        G = _EYE15.copy() if n == 15 else np.eye(n)
+        G[6:9, 6:9] = ((1.0, 0.5 * d2, -0.5 * d1), (-0.5 * d2, 1.0, 0.5 * d0),
+                       (0.5 * d1, -0.5 * d0, 1.0))
+        P = G @ P @ G.T
         s.P = 0.5 * (P + P.T)
 
     @staticmethod
