@@ -13,6 +13,7 @@ printed, read with ω_t in Σ_I. All outputs are in Σ_B (FRD); inputs name thei
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +25,8 @@ from bridge.errors import InvalidInputError
 
 def _v(name: str, x: object) -> Vec3:
     a = np.asarray(x, dtype=float)
-    if a.shape != (3,) or not np.isfinite(a).all():
+    # a float sum is finite iff every entry is (overflow aside: then checked exactly)
+    if a.shape != (3,) or (not math.isfinite(sum(a.tolist())) and not np.isfinite(a).all()):
         raise InvalidInputError(f"{name} must be a finite 3-vector, got {x!r}")
     return a
 
