@@ -431,6 +431,9 @@ class VehicleEstimator:
         self.fused_poses = 0
         self.resets = 0
         self._log: list[_Entry] = []
+        # log[:_stale + 1] holds up-to-date states, the states after it are to be recomputed
+        # (None: all up to date).
+        self._stale: int | None = None
         self._imu = _ImuLog()
         self._gated_in_row = 0
         self._ba_keep = np.zeros(3)
@@ -448,6 +451,7 @@ class VehicleEstimator:
     def reset(self) -> None:
         """Forget everything (state, logs); rejection counters are kept."""
         self._log.clear()
+        self._stale = None
         self._imu = _ImuLog()
         self._gated_in_row = 0
         self._ba_keep = np.zeros(3)
@@ -490,14 +494,17 @@ class VehicleEstimator:
         if not self._log[-1].s.inertial:
             self._switch_model(inertial=True, t=t)
             return _ACCEPTED
-        # The interval after the previous IMU sample is recomputed with the interpolated value.
+        # The interval after the previous IMU sample is recomputed with the interpolated value —
+        # when a state after it is next needed (_fresh): a delayed pose usually arrives first
+        # and replays that interval anyway.
         k = self._last_index_at_or_before(max(t_prev, self._log[0].t))
         if t <= self._log[0].t:
             # Older than the log (the IMU lags the mocap by more than the log holds): it still
             # shapes the interpolation after log[0], so replay everything after log[0].
-            self._replay(0, None)
+            self._mark_stale(0)
         else:
-            self._replay(k, _Entry(t, _IMU, None, self._log[k].s))
+            self._insert_after(k, _Entry(t, _IMU, None, self._log[k].s))
+            self._mark_stale(k)
         self._prune()
         return _ACCEPTED
 
@@ -515,6 +522,13 @@ class VehicleEstimator:
         ``t_local`` may lie in the past (up to ``horizon_s``): the pose is fused at that time and
         the estimate brought back to the newest event.
         """
+        res = self._update_pose(p_I, q_IB, t_local, pos_std_m, att_std_rad)
+        if self._stale is not None:  # e.g. rejected: the log is left up to date all the same
+            self._fresh()
+        return res
+
+    def _update_pose(self, p_I: ArrayLike, q_IB: ArrayLike, t_local: float,
+                     pos_std_m: float | None, att_std_rad: float | None) -> FusionResult:
         t = float(t_local)
         chk = check_pose(p_I, q_IB, t)
         if isinstance(chk, Reject):
@@ -543,6 +557,8 @@ class VehicleEstimator:
                 return self._reject(Reject.DUPLICATE)
             j -= 1
         # Gate against the state propagated to the capture time, before touching the log.
+        if self._stale is not None and k > self._stale:
+            self._fresh()
         s = self._log[k].s.copy()
         self._propagate(s, t)
         nis = self._nis(s, p, q, rdiag)
@@ -590,6 +606,8 @@ class VehicleEstimator:
                 return self._reject(Reject.DUPLICATE)
             j -= 1
         rdiag = np.full(3, std_rad_s * std_rad_s)
+        if self._stale is not None and k > self._stale:
+            self._fresh()
         s = self._log[k].s.copy()
         self._propagate(s, t)
         r = w - s.w
@@ -616,6 +634,7 @@ class VehicleEstimator:
             raise SampleRejected(Reject.NON_FINITE, f"t = {t!r}")
         if t < self._log[0].t:
             raise SampleRejected(Reject.TOO_OLD, f"t = {t} < {self._log[0].t}")
+        self._fresh()
         s = self._log[self._last_index_at_or_before(t)].s.copy()
         self._propagate(s, t, with_cov=False)
         if s.inertial:
@@ -629,12 +648,14 @@ class VehicleEstimator:
         """Error-state covariance after the newest event (15×15 inertial, 12×12 CV)."""
         if not self._log:
             raise SampleRejected(Reject.NOT_INITIALISED)
+        self._fresh()
         return self._log[-1].s.P.copy()
 
     def biases(self) -> tuple[F64, F64]:
         """(accelerometer bias [m/s²], gyro bias [rad/s]) in Σ_B (zeros in the CV model)."""
         if not self._log:
             raise SampleRejected(Reject.NOT_INITIALISED)
+        self._fresh()
         s = self._log[-1].s
         return s.ba.copy(), s.bg.copy()
 
@@ -660,6 +681,7 @@ class VehicleEstimator:
         s = _State(t, p.copy(), np.zeros(3), q.copy(), self._ba_keep.copy(),
                    self._bg_keep.copy(), np.zeros(3), _Cov.of(P))
         self._log = [_Entry(t, _POSE, None, s)]
+        self._stale = None
         self._gated_in_row = 0
 
     def _reinitialise_at(self, t: float, p: F64, q: F64, rdiag: F64) -> None:
@@ -670,6 +692,7 @@ class VehicleEstimator:
     def _switch_model(self, *, inertial: bool, t: float) -> None:
         """Restart the log with the other model, seeded from the current estimate at ``t``."""
         c = self.cfg
+        self._fresh()
         last = self._log[-1].s.copy()
         t = max(t, last.t)
         self._propagate(last, t)
@@ -690,6 +713,24 @@ class VehicleEstimator:
             P[9:12, 9:12] = np.eye(3) * c.init_rate_std**2
             s = _State(t, last.p, last.v, last.q, last.ba, last.bg, w, _Cov.of(P))
         self._log = [_Entry(t, _IMU if inertial else _POSE, None, s)]
+        self._stale = None
+
+    def _insert_after(self, k: int, new: _Entry) -> None:
+        """Put ``new`` into the log after log[k], in time order (its state to be recomputed)."""
+        i = k + 1
+        n = len(self._log)
+        while i < n and self._log[i].t <= new.t:
+            i += 1
+        self._log.insert(i, new)
+
+    def _mark_stale(self, k: int) -> None:
+        """The states after log[k] need recomputing (by :meth:`_fresh`)."""
+        self._stale = k if self._stale is None else min(self._stale, k)
+
+    def _fresh(self) -> None:
+        """Recompute the states the log holds as stale (see :meth:`predict`)."""
+        if self._stale is not None:
+            self._replay(self._stale, None)
 
     def _replay(self, k: int, new: _Entry | None, s_at_new: _State | None = None) -> None:
         """Keep log[:k+1], insert ``new`` in time order, recompute every state after log[k].
@@ -715,11 +756,18 @@ class VehicleEstimator:
                 self._update_rate(s, e.z[0], e.z[2])
             e.s = s.copy()
             self._log.append(e)
+        if self._stale is not None and self._stale >= k:
+            self._stale = None  # every state after log[k] is recomputed
 
     def _prune(self) -> None:
         t_keep = self._log[-1].t - self.cfg.horizon_s
         i = self._last_index_at_or_before(t_keep)
         if i > 0:
+            if self._stale is not None:
+                if self._stale < i:  # the base of the stale states would go: recompute first
+                    self._fresh()
+                else:
+                    self._stale -= i
             del self._log[:i]
         self._imu.prune_before(self._log[0].t)
 
