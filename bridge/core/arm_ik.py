@@ -212,6 +212,23 @@ def _damped_solve(A: F64, b: F64, sigma_damp: float, lambda_max: float) -> tuple
     return Vt.T @ ((s / (s * s + lam2)) * (U.T @ b)), True, smin
 
 
+def _solve_limited(A: F64, b: F64, sigma_damp: float, lambda_max: float) -> F64:
+    """:func:`_damped_solve`'s x, without its SVD when A is square and clearly well conditioned:
+    σ_min(A) = 1/‖A⁻¹‖₂ ≥ 1/‖A⁻¹‖_F, so 1/‖A⁻¹‖_F ≥ sigma_damp means the undamped branch, whose
+    solution is then A⁻¹ b. Otherwise (or if A is singular) the SVD decides as before."""
+    if A.shape[0] == A.shape[1]:
+        try:
+            A_inv = np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            A_inv = None
+        if A_inv is not None:
+            fro2 = float(A_inv.ravel() @ A_inv.ravel())
+            if fro2 * sigma_damp * sigma_damp <= 1.0:
+                x: F64 = A_inv @ b
+                return x
+    return _damped_solve(A, b, sigma_damp, lambda_max)[0]
+
+
 def _scale_to_rates(dq: F64, dq_max: F64) -> tuple[F64, float]:
     """dq scaled by one factor s ≤ 1 so that |dq_i| ≤ dq_max_i; (dq, s)."""
     rmax = max((abs(dq) / dq_max).tolist())
@@ -327,7 +344,7 @@ class ArmIk:
                 break
             r = scale * V - J[:, sat] @ dq[sat]
             wi = 1.0 / np.sqrt(self.W_diag[free])  # q̇_f = W^-1/2 x
-            x, _, _ = _damped_solve(
+            x = _solve_limited(
                 J[:, free] * wi[None, :], r, self.params.sigma_damp, self.params.lambda_max
             )
             dq[free] = wi * x
