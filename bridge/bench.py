@@ -7,10 +7,13 @@ to 'now'), the Ω path generator (eqs. 10–15), the outer loop (eqs. 16–21), 
 the arm (CoM offset r_OC for the outer loop, eq. (27) IK). Inputs are precomputed (a vehicle
 hovering on a slow circle next to a target driving a line) so that only the core is timed.
 
-Prints median / p99 / mean per stage and for the whole cycle, and the share of one CPU core that
-the cycle takes at the control rate (mean cycle time × rate; also from process CPU time).
-``--json`` prints one JSON object instead. Stages whose module is not available are skipped and
-listed under ``missing``.
+Prints median / p99 / mean per stage and for the whole cycle (wall clock, and the cycle again on
+this thread's CPU clock, which leaves out the time the process sat preempted on a loaded machine),
+the share of one CPU core that the cycle takes at the control rate (mean cycle time × rate; also
+from process CPU time), and the goal (median ≤ 200 µs, p99 ≤ 2 ms, p99 quoted over ≥ 10 000
+cycles) with whether it is met. Cycles run back to back, so caches stay warmer than at a paced
+100 Hz. ``--json`` prints one JSON object instead. Stages whose module is not available are
+skipped and listed under ``missing``.
 """
 
 from __future__ import annotations
