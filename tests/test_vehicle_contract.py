@@ -736,3 +736,14 @@ async def test_setpoint_latency_to_fc(backend: str) -> None:
         print(f"\n[{backend}] setpoint call→FC latency: median {np.median(a):.2f} ms, "
               f"p99 {np.percentile(a, 99):.2f} ms over {len(a)}")
         assert np.median(a) < 20.0
+
+
+@params
+@pytest.mark.timeout(30)
+@run_async
+async def test_params_roundtrip(backend: str, target: str) -> None:
+    async with session(backend, target) as (veh, _tgt):
+        u0 = float(await veh.get_param("MPC_THR_HOVER"))
+        assert 0.05 < u0 < 0.9
+        await veh.set_param("MPC_THR_HOVER", 0.41)
+        assert float(await veh.get_param("MPC_THR_HOVER")) == pytest.approx(0.41, abs=1e-6)

@@ -188,6 +188,7 @@ class MavsdkVehicle(Vehicle):
         self._tx: concurrent.futures.ThreadPoolExecutor | None = None
         self._tx_backlog = 0
         self._tx_lock = threading.Lock()
+        self._inflight = 0  # blocking MAVSDK calls running on our threads
         self.tx_backlog_max = 64
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: list[asyncio.Task[None]] = []
@@ -252,18 +253,18 @@ class MavsdkVehicle(Vehicle):
         self._tasks.append(asyncio.create_task(self._request_intervals(), name="mavsdk-intervals"))
 
     def _make_plugins(self) -> None:
-        from mavsdk.asyncio.plugins.action import ActionAsync
-        from mavsdk.asyncio.plugins.offboard import OffboardAsync
-        from mavsdk.asyncio.plugins.param import ParamAsync
+        from mavsdk.plugins.action import Action
         from mavsdk.plugins.mavlink_direct import MavlinkDirect
         from mavsdk.plugins.mocap import Mocap
+        from mavsdk.plugins.offboard import Offboard
+        from mavsdk.plugins.param import Param
         from mavsdk.plugins.telemetry import Telemetry
 
         raw = self._system._system
         self._plugins = {
-            "action": ActionAsync(self._system),
-            "offboard": OffboardAsync(self._system),
-            "param": ParamAsync(self._system),
+            "action": Action(raw),
+            "offboard": Offboard(raw),
+            "param": Param(raw),
             "direct": MavlinkDirect(raw),
             "mocap": Mocap(raw),
             "telemetry": Telemetry(raw),
@@ -311,6 +312,9 @@ class MavsdkVehicle(Vehicle):
         if self._tx is not None:
             self._tx.shutdown(wait=True)
             self._tx = None
+        t_end = self.clock.now() + 3.0  # let blocking calls return before their instance goes
+        while self._inflight > 0 and self.clock.now() < t_end:
+            await asyncio.sleep(0.01)
         for p in self._plugins.values():
             with contextlib.suppress(Exception):
                 p.destroy()
@@ -512,7 +516,7 @@ class MavsdkVehicle(Vehicle):
             off = self._plugins.get("offboard")
             if off is not None:
                 att = Attitude(*self._sp_plugin)
-                self._fire(lambda: off._plugin.set_attitude(att))
+                self._fire(lambda: off.set_attitude(att))
             return
         if self._sp is not None:
             sp = dict(self._sp)
@@ -550,14 +554,14 @@ class MavsdkVehicle(Vehicle):
                              json.dumps(fields))
         self.counters.commands_sent += 1
         try:
-            ack = await asyncio.wait_for(asyncio.to_thread(direct.send_command, msg),
-                                         self.command_timeout_s)
+            result, ack = await self._callback_call(
+                lambda cb: direct.send_command_async(msg, cb), self.command_timeout_s)
         except TimeoutError:
             self.counters.commands_timed_out += 1
             raise DeviceTimeout(f"{ml.command_name(command)}: no COMMAND_ACK") from None
-        except Exception as e:  # MavlinkDirectError: no final ack (timeout) or link gone
+        if getattr(result, "name", "") != "SUCCESS":  # no final ack (MAVSDK's retries ran out)
             self.counters.commands_timed_out += 1
-            raise DeviceTimeout(f"{ml.command_name(command)}: {e}") from e
+            raise DeviceTimeout(f"{ml.command_name(command)}: {getattr(result, 'name', result)}")
         try:
             f = json.loads(ack.fields_json) if ack.fields_json else {}
         except ValueError:
@@ -572,23 +576,77 @@ class MavsdkVehicle(Vehicle):
                                   + (f" ({txt})" if (txt := self._recent_text()) else ""))
         return f
 
-    async def _action(self, name: str, *args: Any) -> None:
-        from mavsdk.plugins.action import ActionError, ActionResult
+    async def _action(self, name: str) -> None:
+        from mavsdk.plugins.action import ActionResult
 
         act = self._plugins.get("action")
         if act is None:
             raise LinkError("vehicle not connected")
         self.counters.commands_sent += 1
         try:
-            await getattr(act, name)(*args)
-        except ActionError as e:
-            if e.result in (ActionResult.TIMEOUT, ActionResult.CONNECTION_ERROR,
-                            ActionResult.NO_SYSTEM):
-                self.counters.commands_timed_out += 1
-                raise DeviceTimeout(f"action {name}: {e.result.name}") from None
-            self.counters.commands_rejected += 1
-            raise CommandRejected(f"action {name}: {e.result.name}"
-                                  + (f" ({txt})" if (txt := self._recent_text()) else "")) from None
+            (result,) = await self._callback_call(getattr(act, f"{name}_async"),
+                                                  self.command_timeout_s)
+        except TimeoutError:
+            self.counters.commands_timed_out += 1
+            raise DeviceTimeout(f"action {name}: no answer within {self.command_timeout_s} s"
+                                ) from None
+        if result == ActionResult.SUCCESS:
+            return
+        if result in (ActionResult.TIMEOUT, ActionResult.CONNECTION_ERROR,
+                      ActionResult.NO_SYSTEM):
+            self.counters.commands_timed_out += 1
+            raise DeviceTimeout(f"action {name}: {result.name}")
+        self.counters.commands_rejected += 1
+        raise CommandRejected(f"action {name}: {result.name}"
+                              + (f" ({txt})" if (txt := self._recent_text()) else ""))
+
+    async def _callback_call(self, start: Callable[[Callable[..., None]], None],
+                             timeout: float) -> tuple[Any, ...]:
+        """Run one of MAVSDK's ``*_async(callback)`` requests: no thread of ours blocks on it,
+        and a request MAVSDK never answers (link gone, instance destroyed) just times out."""
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[tuple[Any, ...]] = loop.create_future()
+
+        def done(f: asyncio.Future[tuple[Any, ...]], args: tuple[Any, ...]) -> None:
+            if not f.done():
+                f.set_result(args)
+
+        def cb(*args: Any) -> None:  # MAVSDK thread; the last arg is MAVSDK's user_data
+            with contextlib.suppress(RuntimeError):  # loop already closed
+                loop.call_soon_threadsafe(done, fut, args[:-1])
+
+        start(cb)
+        return await asyncio.wait_for(fut, timeout)
+
+    async def _blocking(self, fn: Callable[[], Any], timeout: float) -> Any:
+        """A MAVSDK call that only exists blocking (Param): on a daemon thread, counted so that
+        close() lets it finish before destroying the instance it runs in."""
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[Any] = loop.create_future()
+
+        def settle(ok: bool, v: Any) -> None:
+            if fut.done():
+                return
+            if ok:
+                fut.set_result(v)
+            else:
+                fut.set_exception(v)
+
+        def run() -> None:
+            try:
+                r, ok = fn(), True
+            except Exception as e:
+                r, ok = e, False
+            finally:
+                with self._tx_lock:
+                    self._inflight -= 1
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(settle, ok, r)
+
+        with self._tx_lock:
+            self._inflight += 1
+        threading.Thread(target=run, name="mavsdk-call", daemon=True).start()
+        return await asyncio.wait_for(fut, timeout)
 
     def _recent_text(self, window_s: float = 3.0) -> str:
         """The FC's last STATUSTEXT if recent enough to explain what just happened."""
@@ -653,15 +711,23 @@ class MavsdkVehicle(Vehicle):
                                 self.mode_confirm_timeout_s, f"mode {mode.value}")
 
     async def _offboard_start(self) -> None:
-        from mavsdk.plugins.offboard import OffboardError
+        from mavsdk.plugins.offboard import OffboardResult
 
         off = self._plugins["offboard"]
         try:
-            await off.start()
-        except OffboardError as e:
-            self.counters.commands_rejected += 1
-            raise CommandRejected(f"offboard start: {e._result.result.name}"
-                                  if hasattr(e, "_result") else f"offboard start: {e}") from None
+            (result,) = await self._callback_call(off.start_async, self.command_timeout_s)
+        except TimeoutError:
+            self.counters.commands_timed_out += 1
+            raise DeviceTimeout("offboard start: no answer") from None
+        if result == OffboardResult.SUCCESS:
+            return
+        if result in (OffboardResult.TIMEOUT, OffboardResult.CONNECTION_ERROR,
+                      OffboardResult.NO_SYSTEM):
+            self.counters.commands_timed_out += 1
+            raise DeviceTimeout(f"offboard start: {result.name}")
+        self.counters.commands_rejected += 1
+        raise CommandRejected(f"offboard start: {result.name}"
+                              + (f" ({txt})" if (txt := self._recent_text()) else ""))
 
     async def _land(self) -> None:
         await self._set_mode(FlightMode.AUTO_LAND)
@@ -675,20 +741,25 @@ class MavsdkVehicle(Vehicle):
 
     async def get_param(self, name: str, integer: bool = False) -> float | int:
         p = self._plugins["param"]
+        fn = (lambda: int(p.get_param_int(name))) if integer else (
+            lambda: float(p.get_param_float(name)))
         try:
-            if integer:
-                return int(await p.get_param_int(name))
-            return float(await p.get_param_float(name))
+            return await self._blocking(fn, self.command_timeout_s)  # type: ignore[no-any-return]
+        except TimeoutError:
+            raise DeviceTimeout(f"parameter {name}: no answer") from None
         except Exception as e:
             raise DeviceTimeout(f"parameter {name}: {e}") from e
 
     async def set_param(self, name: str, value: float | int) -> float | int:
         p = self._plugins["param"]
+        if isinstance(value, int):
+            fn: Callable[[], Any] = lambda: p.set_param_int(name, int(value))  # noqa: E731
+        else:
+            fn = lambda: p.set_param_float(name, float(value))  # noqa: E731
         try:
-            if isinstance(value, int):
-                await p.set_param_int(name, int(value))
-            else:
-                await p.set_param_float(name, float(value))
+            await self._blocking(fn, self.command_timeout_s)
+        except TimeoutError:
+            raise DeviceTimeout(f"parameter {name}: no answer") from None
         except Exception as e:
             raise DeviceTimeout(f"parameter {name}: {e}") from e
         return value
