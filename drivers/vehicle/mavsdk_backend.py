@@ -2,8 +2,10 @@
 
 Same :class:`~drivers.vehicle.base.Vehicle` contract as the pymavlink backend. MAVSDK owns the
 link (its own threads); its callbacks are handed to the event loop with
-``call_soon_threadsafe``, its blocking calls run in executors, and fire-and-forget sends go
-through one single-thread executor so they keep their order and never block the loop.
+``call_soon_threadsafe``. Requests use MAVSDK's ``*_async(callback)`` forms (Action, Offboard,
+MavlinkDirect.send_command), so no thread waits on them; Param, which only blocks, runs on
+counted daemon threads that ``close()`` lets finish. Fire-and-forget sends go through one
+single-thread executor so they keep their order and never block the loop.
 
 Which MAVSDK part does what:
 
