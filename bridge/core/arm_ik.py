@@ -302,7 +302,12 @@ class ArmIk:
             b[:6] = V
             b[6] = c
             lam = p.lambda_max * math.sqrt(1.0 - (smin / p.sigma_damp) ** 2)
-            dq, _, _ = _damped_solve(A, b, np.inf, lam)
+            # Damped least squares V diag(σ/(σ² + λ²)) Uᵀ b = (AᵀA + λ²I)⁻¹ Aᵀ b: the normal
+            # equations give the same x as the SVD for a fraction of its cost (λ > 0 here, and
+            # λ ≥ λ_max√(1 − (σ/σ_damp)²) keeps them well conditioned while σ_min(A) is small).
+            AtA = A.T @ A
+            AtA.ravel()[:: N_JOINTS + 1] += lam * lam
+            dq = np.asarray(np.linalg.solve(AtA, A.T @ b), dtype=np.float64)
             singular = True
 
         dq, scale, sat = self._apply_limits(qa, J, V, dq)
