@@ -34,7 +34,7 @@ class VehicleConfig:
     baud: int = 921600
     setpoint_rate_hz: float = 100.0
     vision_rate_hz: float = 30.0
-    heartbeat_timeout_s: float = 1.5
+    heartbeat_timeout_s: float = 2.5  # PX4 beats at 1 Hz: one lost heartbeat is not a dead link
     signing_key_hex: str = ""
     # Normalised hover thrust first guess (PX4 MPC_THR_HOVER); the estimator refines it online.
     hover_thrust: float = 0.37
