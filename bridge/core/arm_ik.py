@@ -328,6 +328,29 @@ class ArmIk:
 
     def _apply_limits(self, q: F64, J: F64, V: F64, dq: F64) -> tuple[F64, float, tuple[int, ...]]:
         arm = self.arm
+        # Common case first, in floats: after the uniform rate scaling no joint violates its
+        # (tapered) bounds, so nothing is saturated. Same arithmetic as below.
+        m = self.params.limit_margin
+        d = dq.tolist()
+        dm = arm.dq_max.tolist()
+        rmax = max(abs(x) / y for x, y in zip(d, dm, strict=True))
+        sc = 1.0 if rmax <= 1.0 else 1.0 / rmax
+        if rmax > 1.0:
+            d = [x / rmax for x in d]
+        for x, qi, lo, hi, y in zip(d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(),
+                                    dm, strict=True):
+            ub = y * min(max((hi - qi) / m, 0.0), 1.0)
+            lb = -y * min(max((qi - lo) / m, 0.0), 1.0)
+            if max(x - ub, lb - x) > 1e-12:
+                break
+        else:
+            return np.array(d), sc, ()
+        return self._apply_limits_saturating(q, J, V, dq)
+
+    def _apply_limits_saturating(
+        self, q: F64, J: F64, V: F64, dq: F64
+    ) -> tuple[F64, float, tuple[int, ...]]:
+        arm = self.arm
         lb, ub = self.joint_rate_bounds(q)
         sat: list[int] = []
         # Rate limits first: one uniform factor keeps the direction of q̇.
