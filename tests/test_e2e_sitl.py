@@ -1,0 +1,222 @@
+"""The whole grasp mission end to end in SITL, over the real transports.
+
+``aerograsp world`` runs as a child process (JSBSim vehicle, PX4-like FC on MAVLink/UDP, the
+Dynamixel chain on a pty, the OptiTrack emulator on Zenoh, the target robot); the bridge runs here
+through ``bridge.app.sim_demo.fly`` with the drivers it uses on hardware. One seed per path
+(``line``, ``circle``, ``figure8``) at 0.3 m/s; every assertion reads the run log.
+
+Each run takes ~35 s of real time (``slow``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import re
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+NORMAL_PATH = [
+    "preflight",
+    "arming",
+    "takeoff",
+    "approach",
+    "track",
+    "reach",
+    "grasp",
+    "pull_out",
+    "retreat",
+    "stow",
+    "land",
+    "done",
+]
+SAFE = {"abort_land", "blind_descent", "hold", "fc_control"}
+# Vehicle position error ‖p_b − p_b,d‖ while tracking the moving target (TRACK, REACH, GRASP)
+# [m]. Measured on this rig: mean 0.02–0.04, max 0.07–0.12 m; the bound leaves room for
+# a loaded runner while staying well inside the capture geometry (Ω shell 0.10 m thick).
+MAX_TRACK_ERR_M = 0.25
+MEAN_TRACK_ERR_M = 0.10
+
+
+# Shared 2-core runners stall the world or the bridge now and then: with the default 100 ms
+# mocap staleness the mission ended in blind_descent in 3 of 3 runs here (poses 102–109 ms old,
+# mocap frames 100+ ms apart on the wire). These tests are about the grasp; the mocap-loss
+# failsafe itself is tested in test_failsafe_sitl with a real outage.
+RIG_OVERRIDES = {"failsafe": {"mocap_stale_s": 0.3, "arm_silent_s": 0.5}}
+
+
+class WireGaps:
+    """Largest gap between the vehicle's mocap samples as they arrive over Zenoh [s]."""
+
+    def __init__(self, ep: dict[str, Any]) -> None:
+        from drivers.mocap.payload import key_for
+        from drivers.zenoh_session import open_session
+
+        self.max_gap_s = 0.0
+        self.n = 0
+        self._last = float("nan")
+        self._ses = open_session("peer", connect=ep["zenoh_listen"])
+        self._sub = self._ses.declare_subscriber(key_for("hex"), self._on)
+
+    def _on(self, _sample: Any) -> None:
+        now = time.monotonic()
+        if self.n:
+            self.max_gap_s = max(self.max_gap_s, now - self._last)
+        self._last = now
+        self.n += 1
+
+    def close(self) -> None:
+        self._sub.undeclare()  # type: ignore[no-untyped-call]
+        self._ses.close()  # type: ignore[no-untyped-call]
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _load_log(path: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(ticks, events) of a run log; events are told by their ``what``."""
+    from bridge.app.telemetry import read_log
+
+    ticks: list[dict[str, Any]] = []
+    events: list[dict[str, Any]] = []
+    for i, rec in enumerate(read_log(path)):
+        if i == 0:
+            continue  # header
+        if "what" in rec:
+            events.append(rec)
+        elif rec.get("kind") == "tick":
+            ticks.append(rec)
+    return ticks, events
+
+
+def _fly(tmp_path: Path, scenario: str, seed: int = 0, speed: float = 0.3) -> dict[str, Any]:
+    from bridge.app.sim_demo import WorldProcess, fly, sitl_config, world_args
+
+    peer = _free_port(socket.SOCK_DGRAM)
+    zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    args = world_args("px4-com", scenario, seed, speed, peer, zep)
+    w0 = time.monotonic()
+    with WorldProcess(args) as world:
+        cfg = sitl_config(world.endpoints, tmp_path, RIG_OVERRIDES)
+        header = {"scenario": scenario, "profile": "px4-com", "seed": seed, "run": "e2e"}
+        gaps = WireGaps(world.endpoints)
+        try:
+            outcome, log_path = asyncio.run(
+                fly(cfg, world.endpoints, tmp_path, header, max_duration_s=90.0, progress=False)
+            )
+        finally:
+            gaps.close()
+    wall = time.monotonic() - w0
+    for _ in range(100):  # the world's last lines come after SIGINT
+        if any(ln.startswith("world: stopped at") for ln in world.lines):
+            break
+        time.sleep(0.02)
+    ticks, events = _load_log(log_path)
+    return {
+        "outcome": outcome,
+        "wall_s": wall,
+        "ticks": ticks,
+        "events": events,
+        "cfg": cfg,
+        "world": [ln for ln in world.lines if ln.startswith("world:")],
+        "mocap_max_gap_s": gaps.max_gap_s,
+    }
+
+
+def _describe(r: dict[str, Any]) -> str:
+    tr = "\n".join(
+        f"  {e['t']:6.2f} s {e['src']} → {e['dst']}: {e['reason']}"
+        for e in r["events"]
+        if e["what"] == "transition"
+    )
+    fs = [
+        (e.get("failsafe", e.get("kind")), round(e["t"], 2))
+        for e in r["events"]
+        if e["what"] == "failsafe"
+    ]
+    return f"outcome {r['outcome']!r} ({r['wall_s']:.1f} s)\n{tr}\nfailsafes {fs}\n" + "".join(
+        r["world"]
+    )
+
+
+def _collapse_retries(phases: list[str]) -> list[str]:
+    """reach → grasp → reach (a missed closing, retried) counts as one reach → grasp."""
+    out: list[str] = []
+    for p in phases:
+        if p == "reach" and out[-2:] == ["reach", "grasp"]:
+            out.pop()  # drop the missed grasp; the reach continues
+            continue
+        out.append(p)
+    return out
+
+
+def _check_grasp_run(r: dict[str, Any]) -> dict[str, float]:
+    why = _describe(r)
+    assert r["outcome"] == "grasped", why
+    events, ticks = r["events"], r["ticks"]
+    trans = [e for e in events if e["what"] == "transition"]
+    phases = [e["dst"] for e in trans]
+    assert not SAFE & set(phases), why
+    assert _collapse_retries(phases) == NORMAL_PATH, why
+    assert trans[-1]["reason"] == "landed and disarmed"
+    assert [e for e in events if e["what"] == "failsafe"] == [], why
+
+    # the end effector at the grasp: the last closing (the one that held) started within the
+    # capture tolerance, after the dwell inside it
+    tol = r["cfg"].mission.capture_tolerance_m
+    dwell = r["cfg"].mission.capture_dwell_s
+    t_close = [e["t"] for e in trans if e["dst"] == "grasp"][-1]
+    t_pull = next(e["t"] for e in trans if e["dst"] == "pull_out")
+    at = [x for x in ticks if x["t"] <= t_close and "ee_err_m" in x]
+    ee_at_grasp = float(at[-1]["ee_err_m"])
+    assert ee_at_grasp < tol, why
+    window = [float(x["ee_err_m"]) for x in at if x["t"] >= t_close - dwell + 0.06]
+    assert window and max(window) < tol, (window, why)
+    # the world agrees: its grasp check (true joint angles, true pose) captured the cylinder
+    attempts = [ln for ln in r["world"] if "grasp attempt" in ln]
+    assert attempts and "in the gap" in attempts[-1] and "not in" not in attempts[-1], why
+    radial_mm = float(re.search(r"radial ([\d.]+) mm", attempts[-1])[1])  # type: ignore[index]
+    assert radial_mm < 1e3 * tol
+
+    # vehicle tracking error while following the moving target
+    trk = [x for x in ticks if x["phase"] in ("track", "reach", "grasp") and "p_bd_I" in x]
+    assert len(trk) > 40, why
+    e = np.array([np.subtract(x["p_b_I"], x["p_bd_I"]) for x in trk])
+    en = np.linalg.norm(e, axis=1)
+    assert np.all(np.isfinite(en))
+    assert float(np.max(en)) < MAX_TRACK_ERR_M, (float(np.max(en)), why)
+    assert float(np.mean(en)) < MEAN_TRACK_ERR_M, (float(np.mean(en)), why)
+    # the target was moving at the commanded speed while we tracked it
+    v_t = np.array([x["v_t_I"] for x in trk if "v_t_I" in x])
+    assert 0.2 < float(np.median(np.linalg.norm(v_t[:, :2], axis=1))) < 0.4
+
+    # landed with the payload: the last poses on the floor, gripper closed on the cylinder
+    last = [x for x in ticks if "p_b_I" in x][-5:]
+    assert all(-0.4 < x["p_b_I"][2] < -0.2 for x in last), last[-1]["p_b_I"]
+    assert t_pull > t_close
+    return {
+        "ee_at_grasp_m": ee_at_grasp,
+        "track_err_max_m": float(np.max(en)),
+        "track_err_mean_m": float(np.mean(en)),
+        "t_grasp_s": t_pull,
+        "attempts": float(len(attempts)),
+    }
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("scenario", ["line", "circle", "figure8"])
+def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
+    r = _fly(tmp_path, scenario)
+    m = _check_grasp_run(r)
+    print(
+        f"{scenario}: {m}, wall {r['wall_s']:.1f} s, "
+        f"largest mocap gap {r['mocap_max_gap_s'] * 1e3:.0f} ms"
+    )
