@@ -290,7 +290,7 @@ class _Cov:
             assert c._step is not None
             u, q_rate, dt = c._step
             F = _EYE15.copy()
-            F[_F_ROWS, _F_COLS] = _inertial_F(u, dt)
+            F.put(_F_FLAT, _inertial_F(u, dt))
             P = F @ P @ F.T
             P.ravel()[::16] += q_rate * dt  # the diagonal (P is C-contiguous: a view)
             c._P, c._parent, c._step, c.depth = P, None, None, 0
@@ -396,6 +396,7 @@ _ENTRY_T = operator.attrgetter("t")
 _F_ROWS = np.array([0, 1, 2] + [3 + i for i in range(3) for _ in range(3)] * 2
                    + [6 + i for i in range(3) for _ in range(3)] + [6, 7, 8])
 _F_COLS = np.array([3, 4, 5] + [6, 7, 8] * 3 + [9, 10, 11] * 3 + [6, 7, 8] * 3 + [12, 13, 14])
+_F_FLAT = _F_ROWS * 15 + _F_COLS  # flat indices: F.put is one cheap call
 
 
 def _inertial_F(u: tuple[float, ...], dt: float) -> tuple[float, ...]:

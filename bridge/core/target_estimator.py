@@ -36,6 +36,7 @@ _TAKE_HPHT = _H_IDX[:, None] * 8 + _H_IDX[None, :]  # of P[_H_IDX][:, _H_IDX]
 # Entries of F that differ from I (row, col), in the order _predict writes them.
 _F_ROWS = np.array([0, 0, 1, 1, 3, 3, 4, 4, 3, 4, 0, 1, 2, 6])
 _F_COLS = np.array([3, 4, 3, 4, 3, 4, 3, 4, 7, 7, 7, 7, 5, 7])
+_F_FLAT = _F_ROWS * 8 + _F_COLS  # flat indices: F.put is one cheap call
 # Process-noise entries (a, a), (a, b), (b, a), (b, b) of the four white-noise pairs, flat.
 _Q_PAIRS = ((0, 3), (1, 4), (2, 5), (6, 7))
 _Q_FLAT = np.array([i * 8 + j for a, b in _Q_PAIRS for i, j in ((a, a), (a, b), (b, a), (b, b))])
@@ -260,10 +261,10 @@ class TargetEstimator:
             if with_cov:
                 # p' = p + dt (v + v')/2, v' = Rot(r dt) v; ∂v'/∂r = dt J v'.
                 F = self._F
-                F[_F_ROWS, _F_COLS] = (
+                F.put(_F_FLAT, (
                     0.5 * dt * (1 + cs), -0.5 * dt * sn, 0.5 * dt * sn, 0.5 * dt * (1 + cs),
                     cs, -sn, sn, cs, -dt * vy1, dt * vx1,
-                    -0.5 * dt * dt * vy1, 0.5 * dt * dt * vx1, dt, dt)
+                    -0.5 * dt * dt * vy1, 0.5 * dt * dt * vx1, dt, dt))
                 P = F @ P @ F.T
                 P += self._q_of(dt)
             px += 0.5 * dt * (vx + vx1)
