@@ -242,8 +242,9 @@ class TargetEstimator:
 
     def _q_of(self, dt: float) -> F64:
         """Discretised white-noise process covariance of one step of ``dt`` (8×8; the last one
-        is kept, the step is nearly always the same)."""
-        if dt != self._q_dt:
+        is kept, the step is nearly always the same: capture-time differences agree to rounding,
+        so a step within 1e-12 relative reuses it)."""
+        if abs(dt - self._q_dt) > 1e-12 * dt or not math.isfinite(self._q_dt):
             d3, d2 = dt**3 / 3.0, dt**2 / 2.0
             Q = np.zeros(64)
             Q[_Q_FLAT] = [v for qd in self._qd for v in (qd * d3, qd * d2, qd * d2, qd * dt)]
