@@ -639,11 +639,15 @@ class VehicleEstimator:
         s = self._log[self._last_index_at_or_before(t)].s.copy()
         self._propagate(s, t, with_cov=False)
         if s.inertial:
-            u = self._imu.at(t)
-            w = (u[1] - s.bg) if u is not None else np.zeros(3)
+            u = self._imu.at_f(t)
+            if u is None:
+                w = np.zeros(3)
+            else:
+                b0, b1, b2 = s.bg.tolist()
+                w = np.array([u[3] - b0, u[4] - b1, u[5] - b2])
         else:
-            w = s.w.copy()
-        return VehicleState(s.p.copy(), s.v.copy(), s.q.copy(), np.array(w, dtype=float))
+            w = np.array(s.w, dtype=float)
+        return VehicleState(s.p.copy(), s.v.copy(), s.q.copy(), w)
 
     def covariance(self) -> F64:
         """Error-state covariance after the newest event (15×15 inertial, 12×12 CV)."""
