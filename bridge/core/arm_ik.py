@@ -148,7 +148,15 @@ def _analyse_svd(
     sl = s.tolist()
     P = math.prod(sl)
     # ∏_{j≠i} σ_j without dividing by σ_i: prefix × suffix products
-    others = [math.prod(sl[:i]) * math.prod(sl[i + 1:]) for i in range(len(sl))]
+    n_s = len(sl)
+    pre = [1.0] * n_s  # ∏_{j<i} σ_j
+    for i in range(1, n_s):
+        pre[i] = pre[i - 1] * sl[i - 1]
+    others = pre[:]
+    acc = 1.0  # ∏_{j>i} σ_j
+    for i in range(n_s - 1, -1, -1):
+        others[i] *= acc
+        acc *= sl[i]
     Ut = U.T * D_T[None, :]  # rows ũ_i
     W = Vt[:6] * (D_J[None, :] * np.array(others)[:, None])  # rows w̃_i, times ∏_{j≠i} σ_j
     S = (Ut.reshape(12, 3) @ _EPS).reshape(6, 2, 3, 3)  # S(a_i), S(b_i)
