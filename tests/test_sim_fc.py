@@ -719,54 +719,38 @@ def test_odometry_mocap_type_is_not_fused() -> None:
         cl.close()
 
 
+def _send_odometry(rig: FcRig, cl: Client, estimator_type: int, n: int = 20) -> None:
+    """``n`` ODOMETRY poses at (1, 2, -0.3) m LOCAL_FRD, 50 Hz, from the given estimator type."""
+    nan_cov = [float("nan")] + [0.0] * 20
+    for _ in range(n):
+        cl.mav.odometry_send(
+            0,
+            M.MAV_FRAME_LOCAL_FRD,
+            M.MAV_FRAME_BODY_FRD,
+            1.0,
+            2.0,
+            -0.3,
+            [1, 0, 0, 0],
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            nan_cov,
+            nan_cov,
+            0,
+            estimator_type,
+            100,
+        )
+        _run(rig, cl, 0.02)
+
+
 def _odometry_checks(rig: FcRig, cl: Client) -> None:
     _run(rig, cl, 0.05)
-    nan_cov = [float("nan")] + [0.0] * 20
-    for _ in range(20):
-        cl.mav.odometry_send(
-            0,
-            M.MAV_FRAME_LOCAL_FRD,
-            M.MAV_FRAME_BODY_FRD,
-            1.0,
-            2.0,
-            -0.3,
-            [1, 0, 0, 0],
-            0,
-            0,
-            0,
-            0,
-            0,
-            0,
-            nan_cov,
-            nan_cov,
-            0,
-            M.MAV_ESTIMATOR_TYPE_MOCAP,
-            100,
-        )
-        _run(rig, cl, 0.02)
+    _send_odometry(rig, cl, M.MAV_ESTIMATOR_TYPE_MOCAP)
     assert not rig.fc.position_valid() and rig.fc.ev_rejected == 20
-    for _ in range(20):
-        cl.mav.odometry_send(
-            0,
-            M.MAV_FRAME_LOCAL_FRD,
-            M.MAV_FRAME_BODY_FRD,
-            1.0,
-            2.0,
-            -0.3,
-            [1, 0, 0, 0],
-            0,
-            0,
-            0,
-            0,
-            0,
-            0,
-            nan_cov,
-            nan_cov,
-            0,
-            M.MAV_ESTIMATOR_TYPE_VISION,
-            100,
-        )
-        _run(rig, cl, 0.02)
+    _send_odometry(rig, cl, M.MAV_ESTIMATOR_TYPE_VISION)
     assert rig.fc.position_valid()
     np.testing.assert_allclose(rig.fc.ekf.p, [1.0, 2.0, -0.3], atol=0.05)
 
