@@ -14,7 +14,7 @@ import pytest
 from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel.backend import DynamixelArm
-from drivers.arm.dynamixel.limits import limit_rates
+from drivers.arm.limits import limit_rates
 from drivers.registry import lookup
 from sim.servos import ServoChain, ServoChainThread
 

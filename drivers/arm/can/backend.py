@@ -28,22 +28,8 @@ from bridge.types import F64, ArmState, Stamp
 from drivers.arm.base import N_JOINTS, Arm
 from drivers.arm.can import protocol as mit
 from drivers.arm.dynamixel.control_table import GripperGeometry
-from drivers.arm.dynamixel.limits import limit_rates
+from drivers.arm.limits import joint_calibration, limit_rates
 from drivers.registry import register
-
-DEFAULT_Q_LIMIT = math.pi - 0.1
-
-
-def _vec(v: Sequence[float] | float | None, default: float, name: str) -> F64:
-    if v is None:
-        return np.full(N_JOINTS, default)
-    try:
-        a = np.broadcast_to(np.asarray(v, dtype=float), (N_JOINTS,)).copy()
-    except ValueError as e:
-        raise ConfigError(f"{name} must be {N_JOINTS} values, got {v!r}") from e
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{name} must be {N_JOINTS} finite values, got {v!r}")
-    return a
 
 
 @register("arm", "can")
@@ -70,14 +56,8 @@ class CanArm(Arm):
         self.all_ids = self.motor_ids + ((gripper_id,) if gripper_id is not None else ())
         self.master_id = master_id
         self.lim = limits or mit.MitLimits()
-        self.directions = _vec(directions, 1.0, "directions")
-        if not np.all(np.abs(self.directions) == 1.0):
-            raise ConfigError("directions must be +1 or -1")
-        self.zero_offsets = _vec(zero_offsets, 0.0, "zero_offsets")
-        self.q_min = _vec(q_min, -DEFAULT_Q_LIMIT, "q_min")
-        self.q_max = _vec(q_max, DEFAULT_Q_LIMIT, "q_max")
-        if np.any(self.q_min >= self.q_max):
-            raise ConfigError("q_min must be below q_max")
+        self.directions, self.zero_offsets, self.q_min, self.q_max = joint_calibration(
+            directions, zero_offsets, q_min, q_max)
         self.dq_max = dq_max
         self.kp, self.kd = kp, kd
         self.max_lead = max_lead_rad

@@ -51,9 +51,9 @@ from bridge.types import F64, ArmState, Stamp
 from drivers.arm.base import N_JOINTS, Arm
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel import protocol as dxl
-from drivers.arm.dynamixel.limits import limit_rates
 from drivers.arm.dynamixel.protocol import DxlStatusError, Packet
 from drivers.arm.dynamixel.transport import CorruptReply, LinkCounters, SerialTransport
+from drivers.arm.limits import joint_calibration, joint_vector, limit_rates
 from drivers.registry import register
 
 log = logging.getLogger(__name__)
@@ -61,20 +61,7 @@ T = TypeVar("T")
 
 DEFAULT_JOINT_MODELS = ("XM540-W270", "XM540-W270", "XM430-W350", "XM430-W350", "XM430-W350",
                         "XM430-W350", "XM430-W350")
-DEFAULT_Q_LIMIT = math.pi - 0.1  # [rad] when the config gives none
 MIN_FIRMWARE = 38  # Bus Watchdog (98) exists from firmware v38 (e-Manual)
-
-
-def _vec(v: Sequence[float] | float | None, default: float, name: str) -> F64:
-    if v is None:
-        return np.full(N_JOINTS, default)
-    try:
-        a = np.broadcast_to(np.asarray(v, dtype=float), (N_JOINTS,)).copy()
-    except ValueError as e:
-        raise ConfigError(f"{name} must be {N_JOINTS} values, got {v!r}") from e
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{name} must be {N_JOINTS} finite values, got {v!r}")
-    return a
 
 
 @register("arm", "dynamixel")
@@ -111,15 +98,9 @@ class DynamixelArm(Arm):
         self.all_ids = self.joint_ids + ((gripper_id,) if gripper_id is not None else ())
         self.joint_models = tuple(joint_models) if joint_models is not None else None
         self.gripper_model = gripper_model
-        self.directions = _vec(directions, 1.0, "directions")
-        if not np.all(np.abs(self.directions) == 1.0):
-            raise ConfigError("directions must be +1 or -1")
-        self.zero_offsets = _vec(zero_offsets, 0.0, "zero_offsets")
-        self.q_min = _vec(q_min, -DEFAULT_Q_LIMIT, "q_min")
-        self.q_max = _vec(q_max, DEFAULT_Q_LIMIT, "q_max")
-        if np.any(self.q_min >= self.q_max):
-            raise ConfigError("q_min must be below q_max")
-        self.dq_max = _vec(dq_max, math.inf, "dq_max")  # [rad/s]; the servos' limit applies too
+        self.directions, self.zero_offsets, self.q_min, self.q_max = joint_calibration(
+            directions, zero_offsets, q_min, q_max)
+        self.dq_max = joint_vector(dq_max, math.inf, "dq_max")  # [rad/s]; the servos' limit applies too
         self.watchdog_counts = max(1, round(watchdog_s / ct.WATCHDOG_S_PER_COUNT))
         self.timeout_s = timeout_s
         self.retries = retries
