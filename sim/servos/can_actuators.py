@@ -16,7 +16,6 @@ channel is shared between bus objects of one process).
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from bridge.errors import ProtocolError
 from bridge.types import F64
 from drivers.arm.can import protocol as mit
 from drivers.arm.dynamixel.control_table import GripperGeometry
+from sim.servos.runner import RealtimeRunner, run_due_steps
 
 JOINT_IDS = (1, 2, 3, 4, 5, 6, 7)
 GRIPPER_ID = 8
@@ -181,34 +181,19 @@ class CanActuatorSet:
             g.p, g.v = g.stop_angle, 0.0  # the object is between the fingers: they rest on it
 
 
-class CanActuatorThread:
+class CanActuatorThread(RealtimeRunner):
     """Real-time runner: its own bus on ``channel`` (``interface``), steps at ``step_hz``."""
+
+    thread_name = "can-actuators"
 
     def __init__(self, channel: str, interface: str = "virtual", step_hz: float = 1000.0,
                  **kwargs: object) -> None:
+        super().__init__(step_hz)
         self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
         self.set = CanActuatorSet(self.bus, **kwargs)  # type: ignore[arg-type]
-        self.step_hz = step_hz
-        self.lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
-    def start(self) -> CanActuatorThread:
-        self._thread = threading.Thread(target=self._run, name="can-actuators", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
+    def _shutdown(self) -> None:
         self.bus.shutdown()
-
-    def __enter__(self) -> CanActuatorThread:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def _run(self) -> None:
         dt = 1.0 / self.step_hz
@@ -221,10 +206,4 @@ class CanActuatorThread:
                 if msg is not None:
                     self.set.handle(msg)
                     self.set.poll_io()
-                n = int((time.monotonic() - t0) / dt) - k
-                if n > 50:
-                    k += n - 1
-                    n = 1
-                for _ in range(max(0, n)):
-                    k += 1
-                    self.set.step(k * dt, dt)
+                k = run_due_steps(k, t0, dt, self.set.step)

@@ -31,7 +31,6 @@ import math
 import os
 import select
 import termios
-import threading
 import time
 import tty
 from collections.abc import Sequence
@@ -43,6 +42,7 @@ from bridge.types import F64
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel import protocol as dxl
 from drivers.arm.dynamixel.protocol import ErrorCode, FrameError, Instruction, Packet
+from sim.servos.runner import RealtimeRunner, run_due_steps
 from sim.servos.servo import SimServo
 
 JOINT_IDS = (1, 2, 3, 4, 5, 6, 7)
@@ -379,69 +379,42 @@ class ServoChain:
         return s
 
 
-class ServoChainThread:
+class ServoChainThread(RealtimeRunner):
     """Runs a :class:`ServoChain` in real time in a background thread (standalone use, tests).
 
     ``step_hz`` = 0 freezes the physics (only the bus answers). Use :attr:`lock` around
     several accessor calls that must see one consistent step.
     """
 
+    thread_name = "servo-chain"
+
     def __init__(self, chain: ServoChain | None = None, step_hz: float = 1000.0) -> None:
+        super().__init__(step_hz)
         self.chain = chain if chain is not None else ServoChain()
-        self.step_hz = step_hz
-        self.lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.error: BaseException | None = None
 
     @property
     def port(self) -> str:
         return self.chain.port
 
-    def start(self) -> ServoChainThread:
-        self._thread = threading.Thread(target=self._run, name="servo-chain", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
+    def _shutdown(self) -> None:
         self.chain.close()
-
-    def __enter__(self) -> ServoChainThread:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def _run(self) -> None:
         c = self.chain
         dt = 1.0 / self.step_hz if self.step_hz > 0 else 0.0
         t0 = time.monotonic()
         k = 0
-        try:
-            while not self._stop.is_set():
-                now = time.monotonic()
-                wait = (t0 + (k + 1) * dt - now) if dt else 0.05
-                due = c.next_due()
-                if due is not None:
-                    wait = min(wait, due - now)
-                if wait > 0:
-                    select.select([c.fileno()], [], [], wait)
-                with self.lock:
-                    c.poll_io()
-                    if dt:
-                        now = time.monotonic()
-                        n = int((now - t0) / dt) - k
-                        if n > 50:  # fell far behind (suspended): skip ahead
-                            k += n - 1
-                            n = 1
-                        for _ in range(max(0, n)):
-                            k += 1
-                            c.step(k * dt, dt)
-                    else:
-                        c.t = time.monotonic() - t0
-        except BaseException as e:  # surfaced to the test that owns the thread
-            self.error = e
-            raise
+        while not self._stop.is_set():
+            now = time.monotonic()
+            wait = (t0 + (k + 1) * dt - now) if dt else 0.05
+            due = c.next_due()
+            if due is not None:
+                wait = min(wait, due - now)
+            if wait > 0:
+                select.select([c.fileno()], [], [], wait)
+            with self.lock:
+                c.poll_io()
+                if dt:
+                    k = run_due_steps(k, t0, dt, c.step)
+                else:
+                    c.t = time.monotonic() - t0
