@@ -73,7 +73,10 @@ def test_rd_is_a_rotation_with_yaw_psi_d(psi, dp, vv):
     assert np.linalg.det(R) == pytest.approx(1.0)
     # eq. (20) as printed: b_y ⊥ [cψ_d, sψ_d, 0] (yaw = ψ_d exactly when level, ≈ under tilt)
     assert R[:, 1] @ np.array([math.cos(psi), math.sin(psi), 0.0]) == pytest.approx(0, abs=1e-12)
-    assert abs(wrap_pi(euler_zyx(R)[2] - psi)) < 0.15
+    # how far the Z-Y-X yaw may drift under the commanded tilt (bound checked numerically over
+    # all azimuths up to 45°: max 0.198 rad at 35°, bound 0.240)
+    tilt = math.acos(min(1.0, float(R[2, 2])))
+    assert abs(wrap_pi(euler_zyx(R)[2] - psi)) <= math.atan(0.5 * math.tan(tilt) ** 2) + 1e-9
     # "euler" heading: the Z-Y-X yaw of R_d is ψ_d exactly (PX4's construction)
     pe = pc.PositionControlParams(heading="euler")
     Re = pc.PositionController(pe).update(_inp(p_bd_I=dp, v_b_I=vv, psi_d=psi), 0.01).R_d
