@@ -126,6 +126,7 @@ def _fly(tmp_path: Path, scenario: str, seed: int = 0, speed: float = 0.3) -> di
         "events": events,
         "cfg": cfg,
         "world": [ln for ln in world.lines if ln.startswith("world:")],
+        "world_tail": list(world.lines[-12:]),
         "mocap_max_gap_s": gaps.max_gap_s,
     }
 
@@ -141,8 +142,13 @@ def _describe(r: dict[str, Any]) -> str:
         for e in r["events"]
         if e["what"] == "failsafe"
     ]
-    return f"outcome {r['outcome']!r} ({r['wall_s']:.1f} s)\n{tr}\nfailsafes {fs}\n" + "".join(
-        r["world"]
+    loops: Any = next((e.get("loops") for e in r["events"] if e["what"] == "outcome"), {})
+    return (
+        f"outcome {r['outcome']!r} ({r['wall_s']:.1f} s)\n{tr}\nfailsafes {fs}\n"
+        f"largest mocap gap on the wire {r['mocap_max_gap_s'] * 1e3:.0f} ms; loops {loops}\n"
+        + "".join(r["world"])
+        + "world's last lines:\n"
+        + "".join(r["world_tail"])
     )
 
 
