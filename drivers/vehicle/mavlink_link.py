@@ -35,6 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.errors import ConfigError, LinkError
 from bridge.types import (
+    F64,
     AttitudeSample,
     BatterySample,
     FlightMode,
@@ -561,29 +562,47 @@ def status_from_heartbeat(msg: Any, stamp: Stamp, landed: LandedState) -> Vehicl
                          landed=landed, system_status=int(msg.system_status))
 
 
-def landed_from_extended_sys_state(msg: Any) -> LandedState:
+def landed_state(value: Any) -> LandedState:
+    """MAV_LANDED_STATE value (or an enum of it) → LandedState; unknown → UNDEFINED."""
     try:
-        return LandedState(int(msg.landed_state))
+        return LandedState(int(value))
     except ValueError:
         return LandedState.UNDEFINED
+
+
+def landed_from_extended_sys_state(msg: Any) -> LandedState:
+    return landed_state(msg.landed_state)
+
+
+def attitude_sample(q: F64, omega_B: F64, stamp: Stamp) -> AttitudeSample | None:
+    """(w, x, y, z) quaternion → AttitudeSample with q normalised; None if q is not finite or
+    too far from unit to be a rotation (norm < 0.5)."""
+    n = float(np.linalg.norm(q))
+    if not np.all(np.isfinite(q)) or n < 0.5:
+        return None
+    return AttitudeSample(stamp=stamp, q_IB=q / n, omega_B=omega_B)
 
 
 def attitude_from_msg(msg: Any, stamp: Stamp) -> AttitudeSample | None:
     """ATTITUDE_QUATERNION → AttitudeSample. q is (w, x, y, z) on the wire too (q1 = w)."""
     q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
     w = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-    n = float(np.linalg.norm(q))
-    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(w))) or n < 0.5:
+    if not np.all(np.isfinite(w)):
         return None
-    return AttitudeSample(stamp=stamp, q_IB=q / n, omega_B=w)
+    return attitude_sample(q, w, stamp)
+
+
+def imu_sample(acc_B: F64, gyro_B: F64, stamp: Stamp) -> ImuSample | None:
+    """Specific force [m/s²] and rate [rad/s], both FRD → ImuSample; None if not finite."""
+    if not (np.all(np.isfinite(acc_B)) and np.all(np.isfinite(gyro_B))):
+        return None
+    return ImuSample(stamp=stamp, acc_B=acc_B, gyro_B=gyro_B)
 
 
 def imu_from_msg(msg: Any, stamp: Stamp) -> ImuSample | None:
     acc = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float)
     gyro = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=float)
-    if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro))):
-        return None
-    return ImuSample(stamp=stamp, acc_B=acc, gyro_B=gyro)
+    return imu_sample(acc, gyro, stamp)
 
 
 def local_position_from_msg(msg: Any, stamp: Stamp) -> LocalPositionSample | None:

@@ -58,27 +58,12 @@ from typing import Any
 
 import numpy as np
 
-from bridge.clock import Clock, MonotonicClock
-from bridge.core.clock_sync import TimesyncEstimator
+from bridge.clock import Clock
 from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, LinkError
-from bridge.types import (
-    F64,
-    AttitudeSample,
-    BatterySample,
-    FlightMode,
-    ImuSample,
-    LandedState,
-    Stamp,
-    VehicleEvent,
-    VehicleEventKind,
-    VehicleStatus,
-)
+from bridge.types import F64, BatterySample, FlightMode
 from drivers.registry import register
 from drivers.vehicle import mavlink_link as ml
-from drivers.vehicle import px4_modes
-from drivers.vehicle.base import Vehicle
-from drivers.vehicle.pymavlink_backend import DEFAULT_MESSAGE_RATES_HZ, VehicleCounters
-from drivers.vehicle.thrust import as_thrust_map, normalized
+from drivers.vehicle.common import Px4Vehicle
 
 log = logging.getLogger(__name__)
 M = ml.MAV
@@ -123,9 +108,11 @@ def mavsdk_url(url: str, baud: int = 921600) -> str:
 
 
 @register("vehicle", "mavsdk")
-class MavsdkVehicle(Vehicle):
+class MavsdkVehicle(Px4Vehicle):
     """PX4 via MAVSDK 4.x. ``url``: ``udpin://127.0.0.1:14540`` (or pymavlink-style
     ``udpin:127.0.0.1:14540``, ``udpout://HOST:PORT``, ``serial:///dev/ttyACM0:921600``)."""
+
+    _interval_errors = (CommandRejected, DeviceTimeout, LinkError)
 
     def __init__(
         self,
@@ -149,37 +136,22 @@ class MavsdkVehicle(Vehicle):
         route_logs: bool = True,
         timesync: Any = None,
     ) -> None:
-        super().__init__()
-        if not 1.0 <= setpoint_rate_hz <= 1000.0:
-            raise ConfigError(f"setpoint_rate_hz {setpoint_rate_hz} must be in [1, 1000]")
-        if not 1.0 <= vision_rate_hz <= 100.0:
-            raise ConfigError(f"vision_rate_hz {vision_rate_hz} must be in [1, 100]")
         if offboard_via not in ("direct", "plugin"):
             raise ConfigError("offboard_via must be 'direct' or 'plugin'")
-        if vision_message not in ("vision_position_estimate", "odometry"):
-            raise ConfigError("vision_message must be 'vision_position_estimate' or 'odometry'")
-        if vision_time_base not in ("fc", "local"):
-            raise ConfigError("vision_time_base must be 'fc' or 'local'")
+        super().__init__(
+            clock=clock, thrust_curve=thrust_curve, hover_thrust=hover_thrust,
+            setpoint_rate_hz=setpoint_rate_hz, setpoint_hold_s=setpoint_hold_s,
+            vision_rate_hz=vision_rate_hz, vision_message=vision_message,
+            vision_time_base=vision_time_base, heartbeat_timeout_s=heartbeat_timeout_s,
+            timesync_rate_hz=timesync_rate_hz, mode_confirm_timeout_s=mode_confirm_timeout_s,
+            command_timeout_s=command_timeout_s, message_rates_hz=message_rates_hz,
+            timesync=timesync)
         if signing_key:
             raise ConfigError("MAVLink signing is not available with the mavsdk backend "
                               "(use backend 'pymavlink')")
         self.url = mavsdk_url(url, baud)
         self.route_logs = route_logs
-        self.clock: Clock = clock if clock is not None else MonotonicClock()
-        self.thrust_map = as_thrust_map(thrust_curve, hover_thrust)
-        self.setpoint_period = 1.0 / setpoint_rate_hz
-        self.setpoint_hold_s = setpoint_hold_s
-        self.vision_message = vision_message
-        self.vision_time_base = vision_time_base
-        self.heartbeat_timeout_s = heartbeat_timeout_s
-        self.timesync_period = 1.0 / timesync_rate_hz
-        self.mode_confirm_timeout_s = mode_confirm_timeout_s
-        self.command_timeout_s = command_timeout_s
         self.offboard_via = offboard_via
-        self.message_rates_hz = (dict(DEFAULT_MESSAGE_RATES_HZ) if message_rates_hz is None
-                                 else dict(message_rates_hz))
-        self.timesync = timesync if timesync is not None else TimesyncEstimator()
-        self.counters = VehicleCounters()
         self.target_system = 1
         self.target_component = 1
 
@@ -193,23 +165,9 @@ class MavsdkVehicle(Vehicle):
         self._inflight = 0  # blocking MAVSDK calls running on our threads
         self.tx_backlog_max = 64
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._tasks: list[asyncio.Task[None]] = []
-        self._link_up = False
-        self._landed = LandedState.UNDEFINED
-        self._expected_mode: FlightMode | None = None
-        self._last_statustext = ""
-        self._last_statustext_t = -math.inf
-        self._status_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
-        self._ts_outstanding: dict[int, float] = {}
         self._omega_B = np.zeros(3)
         self._sp: dict[str, Any] | None = None
         self._sp_plugin: tuple[float, float, float, float] | None = None
-        self._sp_t = -math.inf
-        self._sp_pending = False
-        self._sp_last_tx = -math.inf
-        self._vision_throttle = ml.Throttle(1.0 / vision_rate_hz, self.clock.now)
-        self._vision_reset_counter = 0
-        self._t_boot = self.clock.now()
         self._closed = True
 
     # ---------------------------------------------------------------------------- lifecycle --
@@ -249,9 +207,7 @@ class MavsdkVehicle(Vehicle):
             asyncio.create_task(self._every(self.setpoint_period, self._setpoint_tick),
                                 name="mavsdk-setpoints"),
         ]
-        t_end = self.clock.now() + min(0.5, timeout)
-        while not self.timesync.synced and self.clock.now() < t_end:
-            await asyncio.sleep(0.02)
+        await self._await_timesync(timeout)
         self._tasks.append(asyncio.create_task(self._request_intervals(), name="mavsdk-intervals"))
 
     def _make_plugins(self) -> None:
@@ -299,14 +255,7 @@ class MavsdkVehicle(Vehicle):
             sub(direct, "message", self._on_direct, name)
 
     async def _close(self) -> None:
-        self._closed = True
-        self._vision_throttle.cancel()
-        for t in self._tasks:
-            t.cancel()
-        for t in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await t
-        self._tasks = []
+        await self._cancel_tasks()
         for plugin, unsub, handle in self._subs:
             with contextlib.suppress(Exception):
                 getattr(plugin, unsub)(handle)
@@ -327,24 +276,7 @@ class MavsdkVehicle(Vehicle):
             self._mavsdk = None
         self._system = None
 
-    @property
-    def link_up(self) -> bool:
-        return self._link_up
-
     # ------------------------------------------------------------------------------ helpers --
-    async def _every(self, period: float, fn: Callable[[], None]) -> None:
-        t_next = self.clock.now()
-        while True:
-            try:
-                fn()
-            except Exception:
-                log.exception("periodic %s failed", getattr(fn, "__name__", fn))
-            t_next += period
-            now = self.clock.now()
-            if t_next < now - period:
-                t_next = now
-            await self.clock.sleep_until(t_next)
-
     def _fire(self, fn: Callable[[], Any]) -> None:
         """Run a MAVSDK send off the loop, in order; errors are logged, never raised here."""
         if self._tx is None or self._closed:
@@ -377,21 +309,6 @@ class MavsdkVehicle(Vehicle):
                              json.dumps(fields))
         self._fire(lambda: direct.send_message(msg))
 
-    def _boot_ms(self, t: float) -> int:
-        return int((t - self._t_boot) * 1000.0) & 0xFFFFFFFF
-
-    def _stamp(self, t_fc: float, t_rx: float) -> Stamp:
-        if self.timesync.synced and math.isfinite(t_fc):
-            return Stamp(t_fc, min(self.timesync.to_local(t_fc), t_rx))
-        return Stamp(t_fc, t_rx)
-
-    def _stamp_arrival(self, t_rx: float) -> Stamp:
-        t_fc = self.timesync.to_remote(t_rx) if self.timesync.synced else math.nan
-        return Stamp(t_fc, t_rx)
-
-    def fc_time(self, t_local: float) -> float:
-        return self.timesync.to_remote(t_local) if self.timesync.synced else math.nan
-
     # ------------------------------------------------------------------------------ receive --
     def _on_direct(self, data: Any, t_rx: float) -> None:
         try:
@@ -403,13 +320,7 @@ class MavsdkVehicle(Vehicle):
         if name == "HEARTBEAT":
             self._on_heartbeat(msg, int(data.system_id), int(data.component_id), t_rx)
         elif name == "TIMESYNC":
-            if int(msg.tc1) == 0:
-                self._send_direct("TIMESYNC", {"tc1": int(t_rx * 1e9), "ts1": int(msg.ts1)})
-                self.counters.timesync_answered += 1
-                return
-            t_tx = self._ts_outstanding.pop(int(msg.ts1), None)
-            if t_tx is not None:
-                self.timesync.update(t_tx, int(msg.tc1) * 1e-9, t_rx)
+            self._handle_timesync(int(msg.tc1), int(msg.ts1), t_rx)
         elif name == "LOCAL_POSITION_NED":
             lp = ml.local_position_from_msg(msg, self._stamp(msg.time_boot_ms * 1e-3, t_rx))
             if lp is not None:
@@ -419,31 +330,15 @@ class MavsdkVehicle(Vehicle):
         if not ml.heartbeat_is_autopilot(msg):
             return
         self.target_system, self.target_component = sysid, compid
-        self.counters.heartbeats_rx += 1
-        prev = self.telemetry.status
-        st = ml.status_from_heartbeat(msg, self._stamp_arrival(t_rx), self._landed)
-        self.telemetry.status = st
-        self.telemetry.last_heartbeat_local = t_rx
-        if not self._link_up:
-            self._link_up = True
-            self._emit(VehicleEvent(VehicleEventKind.LINK_UP, t_rx, f"sys {sysid} comp {compid}"))
-        for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._recent_text()):
-            if ev.kind is VehicleEventKind.LEFT_OFFBOARD:
-                self._expected_mode = None
-            self._emit(ev)
-        for pred, fut in list(self._status_waiters):
-            if not fut.done() and pred():
-                fut.set_result(None)
+        self._on_autopilot_heartbeat(msg, t_rx)
 
     def _on_attitude(self, q: Any, t_rx: float) -> None:
         ts = getattr(q, "timestamp_us", 0)
         t_fc = ts * 1e-6 if ts else math.nan
         qa = np.array([q.w, q.x, q.y, q.z], dtype=float)
-        n = float(np.linalg.norm(qa))
-        if not np.all(np.isfinite(qa)) or n < 0.5:
-            return
-        self.telemetry.attitude = AttitudeSample(self._stamp(t_fc, t_rx), qa / n,
-                                                 self._omega_B.copy())
+        a = ml.attitude_sample(qa, self._omega_B.copy(), self._stamp(t_fc, t_rx))
+        if a is not None:
+            self.telemetry.attitude = a
 
     def _on_rates(self, w: Any, t_rx: float) -> None:
         self._omega_B = np.array([w.roll_rad_s, w.pitch_rad_s, w.yaw_rad_s], dtype=float)
@@ -452,10 +347,11 @@ class MavsdkVehicle(Vehicle):
         a, g = imu.acceleration_frd, imu.angular_velocity_frd
         acc = np.array([a.forward_m_s2, a.right_m_s2, a.down_m_s2], dtype=float)
         gyro = np.array([g.forward_rad_s, g.right_rad_s, g.down_rad_s], dtype=float)
-        if np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro)):
-            ts = getattr(imu, "timestamp_us", 0)
-            t_fc = ts * 1e-6 if ts else math.nan
-            self.telemetry.imu = ImuSample(self._stamp(t_fc, t_rx), acc, gyro)
+        ts = getattr(imu, "timestamp_us", 0)
+        t_fc = ts * 1e-6 if ts else math.nan
+        sample = ml.imu_sample(acc, gyro, self._stamp(t_fc, t_rx))
+        if sample is not None:
+            self.telemetry.imu = sample
 
     def _on_battery(self, b: Any, t_rx: float) -> None:
         rem = b.remaining_percent / 100.0 if math.isfinite(b.remaining_percent) else math.nan
@@ -463,50 +359,17 @@ class MavsdkVehicle(Vehicle):
                                                float(b.current_battery_a), rem)
 
     def _on_landed(self, ls: Any, t_rx: float) -> None:
-        try:
-            self._landed = LandedState(int(ls))
-        except ValueError:
-            self._landed = LandedState.UNDEFINED
-        st = self.telemetry.status
-        if st is not None and st.landed is not self._landed:
-            self.telemetry.status = VehicleStatus(st.stamp, st.armed, st.mode, self._landed,
-                                                  st.system_status)
+        self._set_landed(ml.landed_state(ls))
 
     def _on_statustext(self, s: Any, t_rx: float) -> None:
-        self._last_statustext = str(s.text)
-        self._last_statustext_t = t_rx
-        self._emit(VehicleEvent(VehicleEventKind.STATUSTEXT, t_rx,
-                                f"[{getattr(s.type, 'name', s.type)}] {s.text}"))
+        self._note_statustext(str(s.text), str(getattr(s.type, "name", s.type)), t_rx)
 
     # ----------------------------------------------------------------------------- periodic --
-    def _check_link(self) -> None:
-        if self._link_up and self.clock.now() - self.telemetry.last_heartbeat_local > \
-                self.heartbeat_timeout_s:
-            self._link_up = False
-            self.counters.link_losses += 1
-            self._emit(VehicleEvent(VehicleEventKind.LINK_LOST, self.clock.now(),
-                                    f"no HEARTBEAT for {self.heartbeat_timeout_s} s"))
+    def _tx_timesync(self, tc1: int, ts1: int) -> None:
+        self._send_direct("TIMESYNC", {"tc1": tc1, "ts1": ts1})
 
-    def _send_timesync(self) -> None:
-        t = self.clock.now()
-        ts1 = int(t * 1e9)
-        self._ts_outstanding[ts1] = t
-        if len(self._ts_outstanding) > 32:
-            for k in sorted(self._ts_outstanding)[:-16]:
-                del self._ts_outstanding[k]
-        self._send_direct("TIMESYNC", {"tc1": 0, "ts1": ts1})
-        self.counters.timesync_sent += 1
-
-    def _setpoint_tick(self) -> None:
-        if self._sp is None and self._sp_plugin is None:
-            return
-        now = self.clock.now()
-        if self._sp_pending:
-            self._tx_setpoint(now)
-        elif now - self._sp_t <= self.setpoint_hold_s and \
-                now - self._sp_last_tx >= 1.5 * self.setpoint_period:
-            self._tx_setpoint(now)
-            self.counters.setpoints_repeated += 1
+    def _has_setpoint(self) -> bool:
+        return self._sp is not None or self._sp_plugin is not None
 
     def _tx_setpoint(self, now: float) -> None:
         self._sp_pending = False
@@ -524,16 +387,6 @@ class MavsdkVehicle(Vehicle):
             sp = dict(self._sp)
             sp["time_boot_ms"] = self._boot_ms(now)
             self._send_direct("SET_ATTITUDE_TARGET", sp)
-
-    async def _request_intervals(self) -> None:
-        for name, hz in self.message_rates_hz.items():
-            msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}", None)
-            if msg_id is None:
-                continue
-            try:
-                await self.set_message_interval(int(msg_id), hz)
-            except (CommandRejected, DeviceTimeout, LinkError) as e:
-                log.info("SET_MESSAGE_INTERVAL %s: %s", name, e)
 
     # ----------------------------------------------------------------------------- commands --
     async def command_long(self, command: int, *params: float) -> Any:
@@ -573,9 +426,7 @@ class MavsdkVehicle(Vehicle):
             raise DeviceTimeout(f"{ml.command_name(command)}: no COMMAND_ACK")
         res = int(f["result"])
         if res != 0:
-            self.counters.commands_rejected += 1
-            raise CommandRejected(f"{ml.command_name(command)} {_MAV_RESULT_NAMES.get(res, res)}"
-                                  + (f" ({txt})" if (txt := self._recent_text()) else ""))
+            raise self._rejection(f"{ml.command_name(command)} {_MAV_RESULT_NAMES.get(res, res)}")
         return f
 
     async def _action(self, name: str) -> None:
@@ -592,15 +443,17 @@ class MavsdkVehicle(Vehicle):
             self.counters.commands_timed_out += 1
             raise DeviceTimeout(f"action {name}: no answer within {self.command_timeout_s} s"
                                 ) from None
-        if result == ActionResult.SUCCESS:
+        self._check_result(f"action {name}", result, ActionResult)
+
+    def _check_result(self, what: str, result: Any, kind: Any) -> None:
+        """A MAVSDK plugin result (``kind``: ActionResult, OffboardResult): SUCCESS passes, no
+        answer from the vehicle → DeviceTimeout, anything else → CommandRejected."""
+        if result == kind.SUCCESS:
             return
-        if result in (ActionResult.TIMEOUT, ActionResult.CONNECTION_ERROR,
-                      ActionResult.NO_SYSTEM):
+        if result in (kind.TIMEOUT, kind.CONNECTION_ERROR, kind.NO_SYSTEM):
             self.counters.commands_timed_out += 1
-            raise DeviceTimeout(f"action {name}: {result.name}")
-        self.counters.commands_rejected += 1
-        raise CommandRejected(f"action {name}: {result.name}"
-                              + (f" ({txt})" if (txt := self._recent_text()) else ""))
+            raise DeviceTimeout(f"{what}: {result.name}")
+        raise self._rejection(f"{what}: {result.name}")
 
     async def _callback_call(self, start: Callable[[Callable[..., None]], None],
                              timeout: float) -> tuple[Any, ...]:
@@ -650,25 +503,6 @@ class MavsdkVehicle(Vehicle):
         threading.Thread(target=run, name="mavsdk-call", daemon=True).start()
         return await asyncio.wait_for(fut, timeout)
 
-    def _recent_text(self, window_s: float = 3.0) -> str:
-        """The FC's last STATUSTEXT if recent enough to explain what just happened."""
-        if self.clock.now() - self._last_statustext_t <= window_s:
-            return self._last_statustext
-        return ""
-
-    async def _wait_status(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
-        if pred():
-            return
-        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        entry = (pred, fut)
-        self._status_waiters.append(entry)
-        try:
-            await asyncio.wait_for(fut, timeout)
-        except TimeoutError:
-            raise DeviceTimeout(f"{what} not confirmed by HEARTBEAT within {timeout} s") from None
-        finally:
-            self._status_waiters.remove(entry)
-
     async def _arm(self, arm: bool, force: bool = False) -> None:
         if arm:
             await self._action("arm_force" if force else "arm")
@@ -676,18 +510,12 @@ class MavsdkVehicle(Vehicle):
             await self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0)
         else:
             await self._action("disarm")
-        await self._wait_status(lambda: self.telemetry.status is not None
-                                and self.telemetry.status.armed == arm,
-                                self.mode_confirm_timeout_s, "armed" if arm else "disarmed")
+        await self._wait_armed(arm)
 
     async def _set_mode(self, mode: FlightMode) -> None:
-        try:
-            main, sub = px4_modes.encode(mode)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        prev_expected = self._expected_mode
-        self._expected_mode = mode
-        try:
+        main, sub = self._encode_mode(mode)
+
+        async def request() -> None:
             if mode is FlightMode.OFFBOARD and self.offboard_via == "plugin":
                 await self._offboard_start()
             elif mode is FlightMode.AUTO_LOITER:
@@ -699,18 +527,10 @@ class MavsdkVehicle(Vehicle):
             elif mode is FlightMode.AUTO_TAKEOFF:
                 await self._action("takeoff")
             else:
-                st = self.telemetry.status
-                base = px4_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                if st is not None and st.armed:
-                    base |= px4_modes.MAV_MODE_FLAG_SAFETY_ARMED
-                await self.command_long(M.MAV_CMD_DO_SET_MODE, float(base), float(main),
-                                        float(sub))
-        except BaseException:
-            self._expected_mode = prev_expected
-            raise
-        await self._wait_status(lambda: self.telemetry.status is not None
-                                and self.telemetry.status.mode is mode,
-                                self.mode_confirm_timeout_s, f"mode {mode.value}")
+                await self.command_long(M.MAV_CMD_DO_SET_MODE,
+                                        *self._do_set_mode_params(main, sub))
+
+        await self._change_mode(mode, request)
 
     async def _offboard_start(self) -> None:
         from mavsdk.plugins.offboard import OffboardResult
@@ -721,25 +541,13 @@ class MavsdkVehicle(Vehicle):
         except TimeoutError:
             self.counters.commands_timed_out += 1
             raise DeviceTimeout("offboard start: no answer") from None
-        if result == OffboardResult.SUCCESS:
-            return
-        if result in (OffboardResult.TIMEOUT, OffboardResult.CONNECTION_ERROR,
-                      OffboardResult.NO_SYSTEM):
-            self.counters.commands_timed_out += 1
-            raise DeviceTimeout(f"offboard start: {result.name}")
-        self.counters.commands_rejected += 1
-        raise CommandRejected(f"offboard start: {result.name}"
-                              + (f" ({txt})" if (txt := self._recent_text()) else ""))
+        self._check_result("offboard start", result, OffboardResult)
 
     async def _land(self) -> None:
         await self._set_mode(FlightMode.AUTO_LAND)
 
     async def takeoff(self) -> None:
         await self._set_mode(FlightMode.AUTO_TAKEOFF)
-
-    async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
-        interval = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
-        await self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval)
 
     async def get_param(self, name: str, integer: bool = False) -> float | int:
         p = self._plugins["param"]
@@ -768,15 +576,7 @@ class MavsdkVehicle(Vehicle):
 
     # ---------------------------------------------------------------------------- setpoints --
     def _send_attitude_target(self, q: F64, thrust_N: float, yaw_rate: float | None) -> None:
-        u, saturated = normalized(self.thrust_map, thrust_N)
-        if saturated:
-            self.counters.thrust_saturated += 1
-        mask = ml.IGNORE_ROLL_RATE | ml.IGNORE_PITCH_RATE
-        yr = 0.0
-        if yaw_rate is None or not math.isfinite(yaw_rate):
-            mask |= ml.IGNORE_YAW_RATE
-        else:
-            yr = float(yaw_rate)
+        u, mask, yr = self._attitude_setpoint(thrust_N, yaw_rate)
         now = self.clock.now()
         if self.offboard_via == "plugin":
             r, p, y = ml.quat_to_euler_zyx(q)
@@ -785,12 +585,7 @@ class MavsdkVehicle(Vehicle):
                     "target_component": self.target_component, "type_mask": mask,
                     "q": [float(v) for v in q], "body_roll_rate": 0.0, "body_pitch_rate": 0.0,
                     "body_yaw_rate": yr, "thrust": u}
-        if self._sp_pending:
-            self.counters.setpoints_superseded += 1
-        self._sp_t = now
-        self._sp_pending = True
-        if now - self._sp_last_tx >= 0.9 * self.setpoint_period:
-            self._tx_setpoint(now)
+        self._offer_setpoint(now)
 
     def _send_com_offset(self, r_oc_B: F64) -> None:
         self._send_direct("DEBUG_VECT", {"name": "COM_OFS",
@@ -798,16 +593,6 @@ class MavsdkVehicle(Vehicle):
                                          "x": float(r_oc_B[0]), "y": float(r_oc_B[1]),
                                          "z": float(r_oc_B[2])})
         self.counters.com_sent += 1
-
-    def vision_reset(self) -> None:
-        self._vision_reset_counter = (self._vision_reset_counter + 1) & 0xFF
-
-    def _send_vision_pose(self, t_local: float, p_I: F64, q_IB: F64, pos_var: float,
-                          ang_var: float) -> None:
-        p = p_I.copy()
-        q = q_IB / float(np.linalg.norm(q_IB))
-        self._vision_throttle.offer(lambda: self._tx_vision(t_local, p, q, pos_var, ang_var))
-        self.counters.vision_superseded = self._vision_throttle.superseded
 
     def _tx_vision(self, t_local: float, p: F64, q: F64, pos_var: float, ang_var: float) -> None:
         from mavsdk.plugins.mocap import (
@@ -824,14 +609,7 @@ class MavsdkVehicle(Vehicle):
         mocap = self._plugins.get("mocap")
         if mocap is None:
             return
-        if self.vision_time_base == "fc":
-            if self.timesync.synced:
-                t_us = int(max(self.timesync.to_remote(t_local), 0.0) * 1e6)
-            else:
-                t_us = 0
-                self.counters.vision_unsynced += 1
-        else:
-            t_us = int(t_local * 1e6)
+        t_us = self._vision_time_us(t_local)
         cov = Covariance(ml.vision_covariance_ut21(pos_var, ang_var))
         pos = PositionBody(float(p[0]), float(p[1]), float(p[2]))
         if self.vision_message == "odometry":

@@ -37,45 +37,24 @@ What it does on the wire (MAVLink common, v2 framing):
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import math
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
-from bridge.clock import Clock, MonotonicClock
-from bridge.core.clock_sync import TimesyncEstimator
-from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, LinkError
-from bridge.types import (
-    F64,
-    FlightMode,
-    LandedState,
-    Stamp,
-    VehicleEvent,
-    VehicleEventKind,
-)
+from bridge.clock import Clock
+from bridge.errors import ConfigError, DeviceTimeout, LinkError
+from bridge.types import F64, FlightMode
 from drivers.registry import register
 from drivers.vehicle import mavlink_link as ml
-from drivers.vehicle import px4_modes
-from drivers.vehicle.base import Vehicle
-from drivers.vehicle.thrust import as_thrust_map, normalized
+from drivers.vehicle.common import DEFAULT_MESSAGE_RATES_HZ as DEFAULT_MESSAGE_RATES_HZ
+from drivers.vehicle.common import Px4Vehicle
+from drivers.vehicle.common import VehicleCounters as VehicleCounters
 
 log = logging.getLogger(__name__)
 
 M = ml.MAV
-
-DEFAULT_MESSAGE_RATES_HZ: dict[str, float] = {
-    "ATTITUDE_QUATERNION": 100.0,
-    "HIGHRES_IMU": 100.0,
-    "LOCAL_POSITION_NED": 50.0,
-    "EXTENDED_SYS_STATE": 5.0,
-    "SYS_STATUS": 2.0,
-    "BATTERY_STATUS": 2.0,
-}
 
 _REJECT_RESULTS = {
     M.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected",
@@ -85,32 +64,8 @@ _REJECT_RESULTS = {
 }
 
 
-@dataclass
-class VehicleCounters:
-    """Backend-level counters (the link's own are in ``link.counters``)."""
-
-    setpoints_sent: int = 0
-    setpoints_repeated: int = 0  # hold-last re-sends
-    setpoints_superseded: int = 0  # replaced before their slot came
-    thrust_saturated: int = 0
-    com_sent: int = 0
-    vision_sent: int = 0
-    vision_superseded: int = 0  # rate-limited away (newest wins)
-    vision_unsynced: int = 0  # sent before TIMESYNC converged
-    commands_sent: int = 0
-    command_retries: int = 0
-    commands_rejected: int = 0
-    commands_timed_out: int = 0
-    timesync_sent: int = 0
-    timesync_answered: int = 0  # FC's requests we answered
-    heartbeats_rx: int = 0
-    link_losses: int = 0
-    param_retries: int = 0
-    tx_dropped: int = 0  # mavsdk backend: sends dropped while its sender thread lagged
-
-
 @register("vehicle", "pymavlink")
-class PymavlinkVehicle(Vehicle):
+class PymavlinkVehicle(Px4Vehicle):
     """PX4 over MAVLink 2 (UDP or serial) with pymavlink.
 
     ``url``: ``udpin:HOST:PORT`` (listen, answer the last sender; the FC/SITL sends to us),
@@ -146,15 +101,14 @@ class PymavlinkVehicle(Vehicle):
         hover_thrust: float = 0.37,
         timesync: Any = None,
     ) -> None:
-        super().__init__()
-        if not 1.0 <= setpoint_rate_hz <= 1000.0:
-            raise ConfigError(f"setpoint_rate_hz {setpoint_rate_hz} must be in [1, 1000]")
-        if not 1.0 <= vision_rate_hz <= 100.0:
-            raise ConfigError(f"vision_rate_hz {vision_rate_hz} must be in [1, 100]")
-        if vision_message not in ("vision_position_estimate", "odometry"):
-            raise ConfigError("vision_message must be 'vision_position_estimate' or 'odometry'")
-        if vision_time_base not in ("fc", "local"):
-            raise ConfigError("vision_time_base must be 'fc' or 'local'")
+        super().__init__(
+            clock=clock, thrust_curve=thrust_curve, hover_thrust=hover_thrust,
+            setpoint_rate_hz=setpoint_rate_hz, setpoint_hold_s=setpoint_hold_s,
+            vision_rate_hz=vision_rate_hz, vision_message=vision_message,
+            vision_time_base=vision_time_base, heartbeat_timeout_s=heartbeat_timeout_s,
+            timesync_rate_hz=timesync_rate_hz, mode_confirm_timeout_s=mode_confirm_timeout_s,
+            command_timeout_s=command_timeout_s, message_rates_hz=message_rates_hz,
+            timesync=timesync)
         if heartbeat_timeout_s <= 0 or command_timeout_s <= 0 or command_retries < 0:
             raise ConfigError("timeouts must be > 0 and retries >= 0")
         key: bytes | None
@@ -162,50 +116,20 @@ class PymavlinkVehicle(Vehicle):
             key = bytes.fromhex(signing_key) if signing_key else None
         else:
             key = signing_key
-        self.clock: Clock = clock if clock is not None else MonotonicClock()
-        self.thrust_map = as_thrust_map(thrust_curve, hover_thrust)
         self.link = ml.MavlinkLink(url, self._on_message, self.clock.now, baud=baud,
                                    source_system=source_system, source_component=source_component,
                                    signing_key=key, signing_link_id=signing_link_id)
         self.target_system = target_system
         self.target_component = target_component
-        self.setpoint_period = 1.0 / setpoint_rate_hz
-        self.setpoint_hold_s = setpoint_hold_s
-        self.vision_message = vision_message
-        self.vision_time_base = vision_time_base
-        self.heartbeat_timeout_s = heartbeat_timeout_s
         self.heartbeat_period = 1.0 / heartbeat_rate_hz
-        self.timesync_period = 1.0 / timesync_rate_hz
-        self.command_timeout_s = command_timeout_s
         self.command_retries = command_retries
-        self.mode_confirm_timeout_s = mode_confirm_timeout_s
-        self.message_rates_hz = (dict(DEFAULT_MESSAGE_RATES_HZ) if message_rates_hz is None
-                                 else dict(message_rates_hz))
-        self.timesync = timesync if timesync is not None else TimesyncEstimator()
-        self.counters = VehicleCounters()
 
-        self._vision_throttle = ml.Throttle(1.0 / vision_rate_hz, self.clock.now)
-        self._tasks: list[asyncio.Task[None]] = []
         self._first_hb: asyncio.Event | None = None
-        self._link_up = False
-        self._landed = LandedState.UNDEFINED
-        self._expected_mode: FlightMode | None = None  # what we asked for last (None: not ours)
-        self._last_statustext = ""
-        self._last_statustext_t = -math.inf
         self._cmd_waiters: dict[int, asyncio.Future[Any]] = {}
         self._cmd_in_progress: set[int] = set()
         self._cmd_locks: dict[int, asyncio.Lock] = {}
         self._param_waiters: dict[str, list[asyncio.Future[Any]]] = {}
-        self._status_waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
-        self._ts_outstanding: dict[int, float] = {}  # our ts1 [ns] → send time [s]
-        # setpoint streaming state
-        self._sp_msg: Any = None
-        self._sp_t = -math.inf  # when the newest setpoint was given
-        self._sp_pending = False
-        self._sp_last_tx = -math.inf
-        self._vision_reset_counter = 0
-        self._t_boot = self.clock.now()
-        self._closed = False
+        self._sp_msg: Any = None  # the newest SET_ATTITUDE_TARGET
 
     # ---------------------------------------------------------------------------- lifecycle --
     async def _connect(self, timeout: float) -> None:
@@ -224,45 +148,18 @@ class PymavlinkVehicle(Vehicle):
             await self._close()
             raise DeviceTimeout(f"no autopilot HEARTBEAT on {self.link.url} within {timeout} s"
                                 ) from None
-        # Give TIMESYNC a moment so the first samples are already mapped (not required).
-        t_end = self.clock.now() + min(0.5, timeout)
-        while not self.timesync.synced and self.clock.now() < t_end:
-            await asyncio.sleep(0.02)
+        await self._await_timesync(timeout)
         self._tasks.append(asyncio.create_task(self._request_intervals(), name="mav-intervals"))
 
     async def _close(self) -> None:
-        self._closed = True
-        self._vision_throttle.cancel()
-        for t in self._tasks:
-            t.cancel()
-        for t in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await t
-        self._tasks = []
+        await self._cancel_tasks()
         for fut in self._cmd_waiters.values():
             if not fut.done():
                 fut.set_exception(LinkError("vehicle link closed"))
         self._cmd_waiters.clear()
         await self.link.close()
 
-    @property
-    def link_up(self) -> bool:
-        return self._link_up
-
     # ------------------------------------------------------------------------- periodic loops --
-    async def _every(self, period: float, fn: Callable[[], None]) -> None:
-        t_next = self.clock.now()
-        while True:
-            try:
-                fn()
-            except Exception:
-                log.exception("periodic %s failed", getattr(fn, "__name__", fn))
-            t_next += period
-            now = self.clock.now()
-            if t_next < now - period:  # fell behind (loop stalled): don't burst
-                t_next = now
-            await self.clock.sleep_until(t_next)
-
     async def _heartbeat_loop(self) -> None:
         await self._every(self.heartbeat_period, self._send_heartbeat)
 
@@ -273,44 +170,20 @@ class PymavlinkVehicle(Vehicle):
     async def _watchdog_loop(self) -> None:
         await self._every(0.05, self._check_link)
 
-    def _check_link(self) -> None:
-        t_hb = self.telemetry.last_heartbeat_local
-        if self._link_up and self.clock.now() - t_hb > self.heartbeat_timeout_s:
-            self._link_up = False
-            self.counters.link_losses += 1
-            self._emit(VehicleEvent(VehicleEventKind.LINK_LOST, self.clock.now(),
-                                    f"no HEARTBEAT for {self.heartbeat_timeout_s} s"))
-
     async def _timesync_loop(self) -> None:
         await self._every(self.timesync_period, self._send_timesync)
 
-    def _send_timesync(self) -> None:
-        if self.link.peer is None:
-            return
-        t = self.clock.now()
-        ts1 = int(t * 1e9)
-        self._ts_outstanding[ts1] = t
-        if len(self._ts_outstanding) > 32:  # unanswered ones
-            for k in sorted(self._ts_outstanding)[:-16]:
-                del self._ts_outstanding[k]
-        self.link.send(M.MAVLink_timesync_message(0, ts1))
-        self.counters.timesync_sent += 1
+    def _timesync_ready(self) -> bool:
+        return self.link.peer is not None
+
+    def _tx_timesync(self, tc1: int, ts1: int) -> None:
+        self.link.send(M.MAVLink_timesync_message(tc1, ts1))
 
     async def _setpoint_loop(self) -> None:
         await self._every(self.setpoint_period, self._setpoint_tick)
 
-    def _setpoint_tick(self) -> None:
-        if self._sp_msg is None:
-            return
-        now = self.clock.now()
-        if self._sp_pending:
-            self._tx_setpoint(now)
-        elif (now - self._sp_t <= self.setpoint_hold_s
-              and now - self._sp_last_tx >= 1.5 * self.setpoint_period):
-            # the controller missed a slot: repeat the last setpoint (only to fill gaps, so a
-            # controller slightly slower than the stream rate does not get doubled)
-            self._tx_setpoint(now)
-            self.counters.setpoints_repeated += 1
+    def _has_setpoint(self) -> bool:
+        return self._sp_msg is not None
 
     def _tx_setpoint(self, now: float) -> None:
         self._sp_msg.time_boot_ms = self._boot_ms(now)
@@ -318,36 +191,6 @@ class PymavlinkVehicle(Vehicle):
             self.counters.setpoints_sent += 1
         self._sp_pending = False
         self._sp_last_tx = now
-
-    async def _request_intervals(self) -> None:
-        for name, hz in self.message_rates_hz.items():
-            msg_id = getattr(M, f"MAVLINK_MSG_ID_{name}", None)
-            if msg_id is None:
-                log.warning("unknown message %s in message_rates_hz", name)
-                continue
-            try:
-                await self.set_message_interval(int(msg_id), hz)
-            except (CommandRejected, DeviceTimeout) as e:
-                log.info("SET_MESSAGE_INTERVAL %s: %s", name, e)
-
-    # -------------------------------------------------------------------------------- time --
-    def _boot_ms(self, t: float) -> int:
-        return int((t - self._t_boot) * 1000.0) & 0xFFFFFFFF
-
-    def _stamp(self, t_fc: float, t_rx: float) -> Stamp:
-        """FC time [s] → Stamp on the NUC clock; arrival time until TIMESYNC converged."""
-        if self.timesync.synced and math.isfinite(t_fc):
-            return Stamp(t_fc, min(self.timesync.to_local(t_fc), t_rx))
-        return Stamp(t_fc, t_rx)
-
-    def _stamp_arrival(self, t_rx: float) -> Stamp:
-        """For messages without a timestamp: FC time estimated at arrival."""
-        t_fc = self.timesync.to_remote(t_rx) if self.timesync.synced else math.nan
-        return Stamp(t_fc, t_rx)
-
-    def fc_time(self, t_local: float) -> float:
-        """NUC time → FC time [s] (NaN until TIMESYNC converged)."""
-        return self.timesync.to_remote(t_local) if self.timesync.synced else math.nan
 
     # ------------------------------------------------------------------------------- receive --
     def _from_target(self, msg: Any) -> bool:
@@ -362,7 +205,7 @@ class PymavlinkVehicle(Vehicle):
             return
         tel = self.telemetry
         if kind == "TIMESYNC":
-            self._on_timesync(msg, t_rx)
+            self._handle_timesync(int(msg.tc1), int(msg.ts1), t_rx)
         elif kind == "ATTITUDE_QUATERNION":
             a = ml.attitude_from_msg(msg, self._stamp(msg.time_boot_ms * 1e-3, t_rx))
             if a is not None:
@@ -382,17 +225,9 @@ class PymavlinkVehicle(Vehicle):
             if tel.battery is None or self.link.counters.rx_by_type.get("BATTERY_STATUS", 0) == 0:
                 tel.battery = ml.battery_from_sys_status(msg, self._stamp_arrival(t_rx))
         elif kind == "EXTENDED_SYS_STATE":
-            self._landed = ml.landed_from_extended_sys_state(msg)
-            st = tel.status
-            if st is not None and st.landed is not self._landed:
-                tel.status = type(st)(stamp=st.stamp, armed=st.armed, mode=st.mode,
-                                      landed=self._landed, system_status=st.system_status)
+            self._set_landed(ml.landed_from_extended_sys_state(msg))
         elif kind == "STATUSTEXT":
-            text = ml.statustext_str(msg)
-            self._last_statustext = text
-            self._last_statustext_t = t_rx
-            self._emit(VehicleEvent(VehicleEventKind.STATUSTEXT, t_rx,
-                                    f"[{int(msg.severity)}] {text}"))
+            self._note_statustext(ml.statustext_str(msg), str(int(msg.severity)), t_rx)
         elif kind == "COMMAND_ACK":
             self._on_command_ack(msg)
         elif kind == "PARAM_VALUE":
@@ -407,34 +242,11 @@ class PymavlinkVehicle(Vehicle):
         elif (msg.get_srcSystem(), msg.get_srcComponent()) != (self.target_system,
                                                                self.target_component):
             return
-        self.counters.heartbeats_rx += 1
-        prev = self.telemetry.status
-        st = ml.status_from_heartbeat(msg, self._stamp_arrival(t_rx), self._landed)
-        self.telemetry.status = st
-        self.telemetry.last_heartbeat_local = t_rx
-        if not self._link_up:
-            self._link_up = True
-            self._emit(VehicleEvent(VehicleEventKind.LINK_UP, t_rx,
-                                    f"sys {self.target_system} comp {self.target_component}"))
+        self._on_autopilot_heartbeat(msg, t_rx)
+
+    def _heartbeat_seen(self) -> None:
         if self._first_hb is not None:
             self._first_hb.set()
-        for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._recent_text()):
-            if ev.kind is VehicleEventKind.LEFT_OFFBOARD:
-                self._expected_mode = None
-            self._emit(ev)
-        for pred, fut in list(self._status_waiters):
-            if not fut.done() and pred():
-                fut.set_result(None)
-
-    def _on_timesync(self, msg: Any, t_rx: float) -> None:
-        if msg.tc1 == 0:  # the FC asks: answer with our time, echo its ts1
-            self.link.send(M.MAVLink_timesync_message(int(t_rx * 1e9), msg.ts1))
-            self.counters.timesync_answered += 1
-            return
-        t_tx = self._ts_outstanding.pop(int(msg.ts1), None)
-        if t_tx is None:
-            return  # not ours (another client's exchange on a shared link) or too old
-        self.timesync.update(t_tx, msg.tc1 * 1e-9, t_rx)
 
     # ------------------------------------------------------------------------------ commands --
     def _on_command_ack(self, msg: Any) -> None:
@@ -509,62 +321,22 @@ class PymavlinkVehicle(Vehicle):
                 fut.cancel()
         res = int(ack.result)
         if res != M.MAV_RESULT_ACCEPTED:
-            self.counters.commands_rejected += 1
             why = _REJECT_RESULTS.get(res, ml.result_name(res))
-            raise CommandRejected(f"{ml.command_name(command)} {why}"
-                                  + (f" ({txt})" if (txt := self._recent_text()) else ""))
+            raise self._rejection(f"{ml.command_name(command)} {why}")
         return ack
-
-    def _recent_text(self, window_s: float = 3.0) -> str:
-        """The FC's last STATUSTEXT if recent enough to explain what just happened."""
-        if self.clock.now() - self._last_statustext_t <= window_s:
-            return self._last_statustext
-        return ""
-
-    async def _wait_status(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
-        if pred():
-            return
-        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        entry = (pred, fut)
-        self._status_waiters.append(entry)
-        try:
-            await asyncio.wait_for(fut, timeout)
-        except TimeoutError:
-            raise DeviceTimeout(f"{what} not confirmed by HEARTBEAT within {timeout} s") from None
-        finally:
-            self._status_waiters.remove(entry)
 
     async def _arm(self, arm: bool, force: bool = False) -> None:
         await self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
                                 21196.0 if force else 0.0)
-        await self._wait_status(lambda: self.telemetry.status is not None
-                                and self.telemetry.status.armed == arm,
-                                self.mode_confirm_timeout_s, "armed" if arm else "disarmed")
+        await self._wait_armed(arm)
 
     async def _set_mode(self, mode: FlightMode) -> None:
-        try:
-            main, sub = px4_modes.encode(mode)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        st = self.telemetry.status
-        base = px4_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if st is not None and st.armed:
-            base |= px4_modes.MAV_MODE_FLAG_SAFETY_ARMED
-        await self._mode_command(mode, M.MAV_CMD_DO_SET_MODE, float(base), float(main), float(sub))
+        main, sub = self._encode_mode(mode)
+        await self._mode_command(mode, M.MAV_CMD_DO_SET_MODE, *self._do_set_mode_params(main, sub))
 
     async def _mode_command(self, mode: FlightMode, command: int, *params: float) -> None:
-        """Send a command that changes the mode; record the intent first so the heartbeat that
-        may beat the ACK is not taken for the FC acting on its own."""
-        prev_expected = self._expected_mode
-        self._expected_mode = mode
-        try:
-            await self.command_long(command, *params)
-        except BaseException:
-            self._expected_mode = prev_expected
-            raise
-        await self._wait_status(lambda: self.telemetry.status is not None
-                                and self.telemetry.status.mode is mode,
-                                self.mode_confirm_timeout_s, f"mode {mode.value}")
+        """Send a command that changes the mode and await its HEARTBEAT confirmation."""
+        await self._change_mode(mode, lambda: self.command_long(command, *params))
 
     async def _land(self) -> None:
         nan = math.nan
@@ -576,11 +348,6 @@ class PymavlinkVehicle(Vehicle):
         nan = math.nan
         await self._mode_command(FlightMode.AUTO_TAKEOFF, M.MAV_CMD_NAV_TAKEOFF, nan, nan, nan,
                                  nan, nan, nan, altitude_amsl_m)
-
-    async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
-        """MAV_CMD_SET_MESSAGE_INTERVAL (rate 0 → stop the stream)."""
-        interval = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
-        await self.command_long(M.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval)
 
     # ---------------------------------------------------------------------------- parameters --
     def _on_param_value(self, msg: Any) -> None:
@@ -667,27 +434,14 @@ class PymavlinkVehicle(Vehicle):
 
     # ----------------------------------------------------------------------------- setpoints --
     def _send_attitude_target(self, q: F64, thrust_N: float, yaw_rate: float | None) -> None:
-        u, saturated = normalized(self.thrust_map, thrust_N)
-        if saturated:
-            self.counters.thrust_saturated += 1
-        mask = ml.IGNORE_ROLL_RATE | ml.IGNORE_PITCH_RATE
-        yr = 0.0
-        if yaw_rate is None or not math.isfinite(yaw_rate):
-            mask |= ml.IGNORE_YAW_RATE
-        else:
-            yr = float(yaw_rate)
+        u, mask, yr = self._attitude_setpoint(thrust_N, yaw_rate)
         tgt = self.target_system if self.target_system is not None else 1
         now = self.clock.now()
         msg = M.MAVLink_set_attitude_target_message(
             self._boot_ms(now), tgt, self.target_component, mask,
             [float(q[0]), float(q[1]), float(q[2]), float(q[3])], 0.0, 0.0, yr, u)
-        if self._sp_pending:
-            self.counters.setpoints_superseded += 1
         self._sp_msg = msg
-        self._sp_t = now
-        self._sp_pending = True
-        if now - self._sp_last_tx >= 0.9 * self.setpoint_period:
-            self._tx_setpoint(now)  # slot free: no added latency
+        self._offer_setpoint(now)
 
     def _send_com_offset(self, r_oc_B: F64) -> None:
         t_us = int(self.clock.now() * 1e6)
@@ -695,30 +449,8 @@ class PymavlinkVehicle(Vehicle):
             b"COM_OFS", t_us, float(r_oc_B[0]), float(r_oc_B[1]), float(r_oc_B[2])))
         self.counters.com_sent += 1
 
-    def vision_reset(self) -> None:
-        """Tell the FC's estimator the vision frame jumped (bumps reset_counter)."""
-        self._vision_reset_counter = (self._vision_reset_counter + 1) & 0xFF
-
-    def _send_vision_pose(self, t_local: float, p_I: F64, q_IB: F64, pos_var: float,
-                          ang_var: float) -> None:
-        p = p_I.copy()
-        q = q_IB / float(np.linalg.norm(q_IB))
-
-        def send() -> None:
-            self._tx_vision(t_local, p, q, pos_var, ang_var)
-
-        self._vision_throttle.offer(send)
-        self.counters.vision_superseded = self._vision_throttle.superseded
-
     def _tx_vision(self, t_local: float, p: F64, q: F64, pos_var: float, ang_var: float) -> None:
-        if self.vision_time_base == "fc":
-            if self.timesync.synced:
-                t_us = int(max(self.timesync.to_remote(t_local), 0.0) * 1e6)
-            else:
-                t_us = 0  # "unknown": PX4 then stamps it on arrival
-                self.counters.vision_unsynced += 1
-        else:
-            t_us = int(t_local * 1e6)
+        t_us = self._vision_time_us(t_local)
         cov = ml.vision_covariance_ut21(pos_var, ang_var)
         if self.vision_message == "odometry":
             nan21 = [math.nan] + [0.0] * 20
