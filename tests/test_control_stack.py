@@ -79,8 +79,8 @@ def test_blind_descent_descends_level_and_cuts_thrust_on_touchdown():
     # drifting north: tilts to brake (thrust axis leans south: −z_B has a −x component... b_z x > 0)
     cmd = s.vehicle_step(0.02, 0.01, i, veh, None, landed=False, v_blind=np.array([1.0, 0, 0.4]))
     assert quat_to_rot(cmd.q_d)[0, 2] > 0.0  # b_z (down axis) tilted north ⇒ thrust points south
-    # not moving while commanded down for > 1 s: touchdown, thrust cut
-    for k in range(150):
+    # not moving while commanded down for > 1 s (counted after the first second): touchdown
+    for k in range(250):
         cmd = s.vehicle_step(0.1 + 0.01 * k, 0.01, i, veh, None, landed=False, v_blind=np.zeros(3))
     assert s.touchdown and cmd.F_d == 0.0
 

@@ -48,6 +48,8 @@ from bridge.core.thrust_curve import HoverThrustCurve
 
 F64 = NDArray[np.float64]
 
+BLIND_BRAKE_S = 1.5  # [s] horizontal braking on dead-reckoned velocity after mocap loss
+
 
 @dataclass
 class VehicleCommand:
@@ -260,23 +262,27 @@ class ControlStack:
             self._last_u = 0.0
             return simple(True, level_q, 0.0, 0.0, veh.p_I.copy(), self._psi_entry)
         if mode is VehicleIntent.BLIND_DESCENT:
-            # No mocap, so no position: a vertical-speed loop on whatever velocity is left (the
-            # FC's dead-reckoning, else the IMU integrated by the service) descending at
-            # failsafe.descent_rate_mps, horizontal speed damped while the FC still has a
-            # velocity, else level. Open loop (no velocity at all) it ramps 4 % below hover for
-            # 1 s, then holds hover. Thrust from the hover-thrust estimate.
+            # No mocap, so no position. A vertical-speed loop on whatever velocity is left (the
+            # FC's dead-reckoning, else the IMU integrated by the service) descends at
+            # failsafe.descent_rate_mps; the horizontal speed is braked only in the first
+            # BLIND_BRAKE_S, while dead-reckoning is still good, then the vehicle is held level
+            # (a drifting velocity must never steer it). Thrust stays within [0.90, 1.02] of the
+            # hover-thrust estimate: whatever the velocity source says, it cannot climb away.
+            # Without any velocity: 4 % below hover for 1 s, then 1 % below.
             vz_des = self.cfg.failsafe.descent_rate_mps
+            t_in = t - self._t_mode
             a = np.zeros(3)
             if v_blind is not None and np.all(np.isfinite(v_blind)):
                 e = vz_des - float(v_blind[2])
-                self._vz_int = max(-2.0, min(2.0, self._vz_int + 0.5 * e * dt))
-                a[2] = 2.0 * e + self._vz_int  # desired NED vertical acceleration
-                a[:2] = np.clip(-1.0 * v_blind[:2], -1.5, 1.5)
-                self._detect_touchdown(t, abs(float(v_blind[2])) < 0.1 and e > 0.2)
+                self._vz_int = max(-1.0, min(1.0, self._vz_int + 0.3 * e * dt))
+                a[2] = 1.5 * e + self._vz_int  # desired NED vertical acceleration
+                if t_in < BLIND_BRAKE_S:
+                    a[:2] = np.clip(-1.0 * v_blind[:2], -1.0, 1.0)
+                self._detect_touchdown(t, abs(float(v_blind[2])) < 0.1 and e > 0.2 and t_in > 1.0)
             else:
-                a[2] = 0.04 * G0 if t - self._t_mode < 1.0 else 0.0
+                a[2] = 0.04 * G0 if t_in < 1.0 else 0.01 * G0
             f = G0 * E3 - a
-            f[2] = min(1.2 * G0, max(0.6 * G0, float(f[2])))
+            f[2] = min(1.02 * G0, max(0.90 * G0, float(f[2])))
             q_d = quat_from_euler_zyx(0.0, 0.0, self._psi_entry)
             if np.linalg.norm(f[:2]) > 1e-6:
                 q_d = rot_to_quat(desired_rotation(f / np.linalg.norm(f), self._psi_entry))
