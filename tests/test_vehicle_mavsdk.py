@@ -5,9 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import os
 import time
-import tty
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -22,9 +20,10 @@ from test_vehicle_contract import (
     stream_setpoints,
     wait_event,
 )
+from vehicle_helpers import fake_on_pty, fc_time_error, running, status_of, stream_vision
 
 from bridge.errors import CommandRejected, ConfigError
-from bridge.types import FlightMode, VehicleEventKind, VehicleStatus
+from bridge.types import FlightMode, VehicleEventKind
 from drivers import registry
 
 mavsdk_backend = pytest.importorskip("drivers.vehicle.mavsdk_backend")
@@ -40,18 +39,8 @@ async def connected(fake: FakeAutopilot | None = None, **kw: Any) -> AsyncIterat
     task = asyncio.create_task(veh.connect(timeout=5.0))
     await asyncio.sleep(0.05)
     await fake.start_udp(("127.0.0.1", port))
-    try:
-        await task
+    async with running(veh, fake, task):
         yield veh, fake
-    finally:
-        await veh.close()
-        await fake.stop()
-
-
-def _st(veh: Any) -> VehicleStatus:
-    st: VehicleStatus | None = veh.telemetry.status
-    assert st is not None
-    return st
 
 
 def test_url_and_config() -> None:
@@ -71,13 +60,7 @@ def test_url_and_config() -> None:
 async def test_timesync_and_stamps() -> None:
     fake = FakeAutopilot(fc_offset=4321.0, fc_drift=30e-6)
     async with connected(fake) as (veh, _):
-        await asyncio.sleep(1.5)
-        errs = []
-        for _ in range(20):
-            t = time.monotonic()
-            errs.append(veh.fc_time(t) - fake.fc_time(t))
-            await asyncio.sleep(0.01)
-        err = max(abs(e) for e in errs)
+        err = await fc_time_error(veh, fake)
         print(f"\nmavsdk TIMESYNC offset error vs fake FC clock: max |err| = {err * 1e6:.0f} us")
         assert err < 3e-3
         att, imu, lp = veh.telemetry.attitude, veh.telemetry.imu, veh.telemetry.local_position
@@ -133,12 +116,12 @@ async def test_offboard_plugin_path() -> None:
 async def test_actions_modes_rejections_params() -> None:
     async with connected() as (veh, fake):
         await veh.arm()
-        assert _st(veh).armed
+        assert status_of(veh).armed
         await veh.set_mode(FlightMode.POSCTL)
         await veh.takeoff()
-        assert _st(veh).mode is FlightMode.AUTO_TAKEOFF
+        assert status_of(veh).mode is FlightMode.AUTO_TAKEOFF
         await veh.land()
-        assert _st(veh).mode is FlightMode.AUTO_LAND
+        assert status_of(veh).mode is FlightMode.AUTO_LAND
         fake.reject_commands[M.MAV_CMD_DO_SET_MODE] = M.MAV_RESULT_DENIED
         with pytest.raises(CommandRejected, match="denied"):
             await veh.set_mode(FlightMode.ALTCTL)
@@ -148,7 +131,7 @@ async def test_actions_modes_rejections_params() -> None:
             await veh.disarm()
         del fake.reject_commands[M.MAV_CMD_COMPONENT_ARM_DISARM]
         await veh.disarm(force=True)
-        assert not _st(veh).armed
+        assert not status_of(veh).armed
         assert await veh.get_param("MPC_THR_HOVER") == pytest.approx(0.37)
         assert await veh.get_param("COM_RC_IN_MODE", integer=True) == 4
         await veh.set_param("MPC_THR_HOVER", 0.45)
@@ -161,13 +144,7 @@ async def test_actions_modes_rejections_params() -> None:
 async def test_vision_through_mocap_plugin() -> None:
     async with connected(vision_rate_hz=30.0, vision_time_base="fc") as (veh, fake):
         await asyncio.sleep(0.3)
-        t0 = time.monotonic()
-        stamps = []
-        while time.monotonic() - t0 < 1.0:
-            stamps.append(time.monotonic())
-            veh.send_vision_pose(stamps[-1], np.array([0.5, 0.25, -1.0]), level_q(-1.0))
-            await asyncio.sleep(1 / 240)
-        await asyncio.sleep(0.1)
+        t0, stamps = await stream_vision(veh, np.array([0.5, 0.25, -1.0]), level_q(-1.0))
         vis = [m for t, m in fake.received.get("VISION_POSITION_ESTIMATE", []) if t >= t0]
         print(f"\nmavsdk VISION_POSITION_ESTIMATE at the FC: {len(vis)} in 1 s")
         assert 25 <= len(vis) <= 33
@@ -193,33 +170,18 @@ async def test_left_offboard_on_fc_timeout() -> None:
 @pytest.mark.timeout(20)
 @run_async
 async def test_serial_over_pty() -> None:
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    fake = FakeAutopilot()
-    loop = asyncio.get_running_loop()
-
-    def on_master() -> None:
-        with contextlib.suppress(BlockingIOError):
-            fake.feed(os.read(master, 4096))
-
-    loop.add_reader(master, on_master)
-    fake.start_pipe(lambda b: os.write(master, b))
-    veh = MavsdkVehicle(url=os.ttyname(slave), baud=921600)
-    assert veh.url.startswith("serial:///dev/")
-    try:
-        await veh.connect(timeout=4.0)
-        await veh.arm()
-        assert _st(veh).armed
-        veh.send_com_offset(np.array([0.0, 0.0, 0.01]))
-        await asyncio.sleep(0.1)
-        assert fake.count("DEBUG_VECT") >= 1
-    finally:
-        await veh.close()
-        await fake.stop()
-        loop.remove_reader(master)
-        os.close(master)
-        os.close(slave)
+    async with fake_on_pty() as (fake, device):
+        veh = MavsdkVehicle(url=device, baud=921600)
+        assert veh.url.startswith("serial:///dev/")
+        try:
+            await veh.connect(timeout=4.0)
+            await veh.arm()
+            assert status_of(veh).armed
+            veh.send_com_offset(np.array([0.0, 0.0, 0.01]))
+            await asyncio.sleep(0.1)
+            assert fake.count("DEBUG_VECT") >= 1
+        finally:
+            await veh.close()
 
 
 @pytest.mark.timeout(20)

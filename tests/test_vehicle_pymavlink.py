@@ -5,12 +5,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import os
 import socket
 import struct
 import threading
 import time
-import tty
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -28,10 +26,11 @@ from test_vehicle_contract import (
     wait_event,
     wait_until,
 )
+from vehicle_helpers import fake_on_pty, fc_time_error, running, status_of, stream_vision
 
 from bridge.core.thrust_curve import HoverThrustCurve
 from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, InvalidInputError
-from bridge.types import FlightMode, VehicleEventKind, VehicleStatus
+from bridge.types import FlightMode, VehicleEventKind
 from drivers import registry
 from drivers.vehicle import mavlink_link as ml
 from drivers.vehicle.pymavlink_backend import PymavlinkVehicle
@@ -48,18 +47,8 @@ async def connected(fake: FakeAutopilot | None = None, timeout: float = 3.0,
         await asyncio.sleep(0.005)
     if veh.link.local_address is not None:
         await fake.start_udp(("127.0.0.1", veh.link.local_address[1]))
-    try:
-        await task
+    async with running(veh, fake, task):
         yield veh, fake
-    finally:
-        await veh.close()
-        await fake.stop()
-
-
-def _st(veh: PymavlinkVehicle) -> VehicleStatus:
-    st = veh.telemetry.status
-    assert st is not None
-    return st
 
 
 # ------------------------------------------------------------------------------ pure parts --
@@ -145,13 +134,7 @@ def test_thrust_map_adapts_curves() -> None:
 async def test_timesync_maps_fc_stamps_onto_nuc_clock() -> None:
     fake = FakeAutopilot(fc_offset=8123.25, fc_drift=80e-6, telemetry_latency=0.004)
     async with connected(fake) as (veh, _):
-        await asyncio.sleep(1.5)
-        errs = []
-        for _ in range(20):
-            t = time.monotonic()
-            errs.append(veh.fc_time(t) - fake.fc_time(t))
-            await asyncio.sleep(0.01)
-        err = max(abs(e) for e in errs)
+        err = await fc_time_error(veh, fake)
         print(f"\nTIMESYNC offset error vs fake FC clock: max |err| = {err * 1e6:.0f} us")
         assert err < 2e-3
         # A sample measured 4 ms before it was sent is stamped ~4 ms before its arrival.
@@ -228,14 +211,9 @@ async def test_vision_rate_limited_fc_time_and_odometry_option() -> None:
     fake = FakeAutopilot(fc_offset=321.0)
     async with connected(fake, vision_rate_hz=30.0, vision_time_base="fc") as (veh, _):
         await asyncio.sleep(0.3)
-        t0 = time.monotonic()
-        stamps = []
-        while time.monotonic() - t0 < 1.0:  # mocap at ~240 Hz
-            t = time.monotonic() - 0.01
-            stamps.append(t)
-            veh.send_vision_pose(t, np.array([1.0, -2.0, -1.5]), level_q(0.7), 1e-4, 4e-4)
-            await asyncio.sleep(1 / 240)
-        await asyncio.sleep(0.1)
+        # mocap at ~240 Hz, each pose measured 10 ms before it is sent
+        t0, stamps = await stream_vision(veh, np.array([1.0, -2.0, -1.5]), level_q(0.7),
+                                         age_s=0.01, pos_var=1e-4, ang_var=4e-4)
         vis = [m for t, m in fake.received.get("VISION_POSITION_ESTIMATE", []) if t >= t0]
         print(f"\nVISION_POSITION_ESTIMATE at the FC: {len(vis)}/s from {len(stamps)} poses")
         assert 25 <= len(vis) <= 33
@@ -288,7 +266,7 @@ async def test_command_retry_timeout_rejection_in_progress() -> None:
     async with connected(command_timeout_s=0.2, command_retries=2) as (veh, fake):
         fake.drop_commands[M.MAV_CMD_COMPONENT_ARM_DISARM] = 2  # two lost, the third gets through
         await veh.arm()
-        assert _st(veh).armed
+        assert status_of(veh).armed
         assert veh.counters.command_retries == 2
         arms = [c for c in fake.commands if c.command == M.MAV_CMD_COMPONENT_ARM_DISARM]
         assert [c.confirmation for c in arms] == [0, 1, 2]
@@ -305,17 +283,17 @@ async def test_command_retry_timeout_rejection_in_progress() -> None:
         fake.reject_commands[M.MAV_CMD_COMPONENT_ARM_DISARM] = M.MAV_RESULT_DENIED
         with pytest.raises(CommandRejected, match="denied"):
             await veh.disarm()
-        assert _st(veh).armed  # nothing changed
+        assert status_of(veh).armed  # nothing changed
 
         del fake.reject_commands[M.MAV_CMD_COMPONENT_ARM_DISARM]
         fake.in_progress_commands.add(M.MAV_CMD_COMPONENT_ARM_DISARM)
         n0 = len(fake.commands)
         await veh.disarm()  # IN_PROGRESS then ACCEPTED after 0.8 s: no resend meanwhile
         assert len(fake.commands) - n0 == 1
-        assert not _st(veh).armed
+        assert not status_of(veh).armed
 
         await veh.takeoff()
-        assert _st(veh).mode is FlightMode.AUTO_TAKEOFF
+        assert status_of(veh).mode is FlightMode.AUTO_TAKEOFF
         # message intervals were requested on connect
         await wait_until(lambda: M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION in fake.message_intervals,
                          2.0, "SET_MESSAGE_INTERVAL")
@@ -339,7 +317,7 @@ async def test_left_offboard_only_when_not_asked() -> None:
         while not veh._events.empty():
             kinds.append(veh._events.get_nowait().kind)
         assert VehicleEventKind.LEFT_OFFBOARD not in kinds  # exactly one
-        assert _st(veh).mode is FlightMode.AUTO_LOITER
+        assert status_of(veh).mode is FlightMode.AUTO_LOITER
 
 
 @pytest.mark.timeout(20)
@@ -417,32 +395,17 @@ async def test_signing() -> None:
 @pytest.mark.timeout(20)
 @run_async
 async def test_serial_over_pty() -> None:
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    fake = FakeAutopilot()
-    loop = asyncio.get_running_loop()
-
-    def on_master() -> None:
-        with contextlib.suppress(BlockingIOError):
-            fake.feed(os.read(master, 4096))
-
-    loop.add_reader(master, on_master)
-    fake.start_pipe(lambda b: os.write(master, b))
-    veh = PymavlinkVehicle(url=os.ttyname(slave), baud=921600)
-    try:
-        await veh.connect(timeout=3.0)
-        await veh.arm()
-        veh.send_attitude_target(level_q(), 20.0)
-        await asyncio.sleep(0.1)
-        assert fake.count("SET_ATTITUDE_TARGET") >= 1
-        assert veh.telemetry.attitude is not None
-    finally:
-        await veh.close()
-        await fake.stop()
-        loop.remove_reader(master)
-        os.close(master)
-        os.close(slave)
+    async with fake_on_pty() as (fake, device):
+        veh = PymavlinkVehicle(url=device, baud=921600)
+        try:
+            await veh.connect(timeout=3.0)
+            await veh.arm()
+            veh.send_attitude_target(level_q(), 20.0)
+            await asyncio.sleep(0.1)
+            assert fake.count("SET_ATTITUDE_TARGET") >= 1
+            assert veh.telemetry.attitude is not None
+        finally:
+            await veh.close()
 
 
 @pytest.mark.timeout(20)
