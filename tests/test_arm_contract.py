@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -13,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from arm_helpers import drive
 
 from bridge.errors import InvalidInputError, LinkError
 from bridge.types import ArmState
@@ -48,15 +48,6 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
         arm = create("arm", "can", channel=ch, interface="virtual", timeout_s=SLACK_S)
         yield Rig("can", arm, c.set, c.lock)
         c.stop()
-
-
-async def drive(arm: Arm, dq: np.ndarray, seconds: float) -> ArmState:
-    st = await arm.cycle(dq)
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
-        await asyncio.sleep(0.005)
-        st = await arm.cycle(dq)
-    return st
 
 
 def test_contract(rig: Rig) -> None:

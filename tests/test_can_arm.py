@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import asyncio
 import math
-import time
 import uuid
 from collections.abc import Iterator
 
 import can
 import numpy as np
 import pytest
+from arm_helpers import drive
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -113,15 +113,6 @@ def can_sim() -> Iterator[tuple[CanActuatorThread, str]]:
     r = CanActuatorThread(ch).start()
     yield r, ch
     r.stop()
-
-
-async def drive(arm: CanArm, dq: np.ndarray, seconds: float):  # type: ignore[no-untyped-def]
-    st = await arm.cycle(dq)
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
-        await asyncio.sleep(0.005)
-        st = await arm.cycle(dq)
-    return st
 
 
 def test_registered() -> None:

@@ -10,6 +10,7 @@ from collections.abc import Awaitable, Callable, Iterator
 
 import numpy as np
 import pytest
+from arm_helpers import drive
 
 from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError
 from drivers.arm.dynamixel import control_table as ct
@@ -39,15 +40,6 @@ def run(arm: DynamixelArm, body: Callable[[DynamixelArm], Awaitable[None]]) -> N
             await arm.close()
 
     asyncio.run(main())
-
-
-async def drive(arm: DynamixelArm, dq: np.ndarray, seconds: float, rate: float = 200.0):  # type: ignore[no-untyped-def]
-    st = await arm.cycle(dq)
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
-        await asyncio.sleep(1.0 / rate)
-        st = await arm.cycle(dq)
-    return st
 
 
 def test_limit_rates() -> None:
