@@ -544,12 +544,12 @@ def _ticks_between(res: Result, t0: float, t1: float) -> list[dict[str, Any]]:
 @pytest.mark.xfail(
     strict=False,
     reason="known bug (reported): the blind descent closes its loops on dead-reckoned velocity "
-    "(the FC's no-vision EKF, then the integrated IMU); in 3 of 6 runs the true vehicle ran away "
-    "(17–44 m) and barely descended. Remove this mark once it is fixed.",
+    "(the FC's no-vision EKF, then the integrated IMU); in 4 of 7 runs the true vehicle ran away "
+    "(17–44 m sideways, once climbing to 19 m) instead of landing. Remove this mark once fixed.",
 )
 def test_mocap_lost_mid_track_descends_blind_lands_and_disarms(tmp_path: Path) -> None:
     trig = Trigger("mocap_off", _in_track(0.5), {"fault": "mocap_off"})
-    res = _run(tmp_path, [trig], max_duration_s=35.0)
+    res = _run(tmp_path, [trig], max_duration_s=30.0)
     _assert_fault_applied(res, "mocap_off")
     assert trig.sent_t is not None
     tr = res.transitions()
