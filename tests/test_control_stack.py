@@ -67,22 +67,40 @@ def test_omega_distance_sign():
 
 def test_blind_descent_descends_level_and_cuts_thrust_on_touchdown():
     s = ControlStack(from_dict({}))
-    veh = _veh()
+    veh = _veh()  # 1.5 m up
     i = _intent(VehicleIntent.BLIND_DESCENT)
     hover = s.mass() * G0
     # falling too slowly (at rest): less than hover thrust; level attitude
     cmd = s.vehicle_step(0.0, 0.01, i, veh, None, landed=False, v_blind=np.zeros(3))
     assert cmd.F_d < hover and np.allclose(quat_to_rot(cmd.q_d)[:, 2], [0, 0, 1], atol=1e-6)
-    # descending too fast: more than hover thrust
-    cmd = s.vehicle_step(0.01, 0.01, i, veh, None, landed=False, v_blind=np.array([0, 0, 2.0]))
-    assert cmd.F_d > hover
-    # drifting north: tilts to brake (thrust axis leans south: −z_B has a −x component... b_z x > 0)
-    cmd = s.vehicle_step(0.02, 0.01, i, veh, None, landed=False, v_blind=np.array([1.0, 0, 0.4]))
-    assert quat_to_rot(cmd.q_d)[0, 2] > 0.0  # b_z (down axis) tilted north ⇒ thrust points south
-    # not moving while commanded down for > 1 s (counted after the first second): touchdown
-    for k in range(250):
-        cmd = s.vehicle_step(0.1 + 0.01 * k, 0.01, i, veh, None, landed=False, v_blind=np.zeros(3))
+    # descending too fast: more thrust, but never above hover (a wrong velocity cannot climb)
+    cmd2 = s.vehicle_step(0.01, 0.01, i, veh, None, landed=False, v_blind=np.array([0, 0, 2.0]))
+    assert cmd.F_d < cmd2.F_d <= hover * (1 + 1e-9)
+    cmd = s.vehicle_step(0.02, 0.01, i, veh, None, landed=False, v_blind=np.array([0, 0, -3.0]))
+    assert cmd.F_d <= hover * 0.9 + 1e-9  # "climbing fast": the loop cuts down to 0.90 hover
+    # drifting north: tilts to brake (the down axis b_z leans north ⇒ thrust points south)
+    cmd = s.vehicle_step(0.03, 0.01, i, veh, None, landed=False, v_blind=np.array([1.0, 0, 0.4]))
+    assert quat_to_rot(cmd.q_d)[0, 2] > 0.0
+    # after the trust window: level and 2 % below hover, whatever the dead-reckoning says
+    cmd = s.vehicle_step(2.5, 0.01, i, veh, None, landed=False, v_blind=np.array([3.0, 0, -3.0]))
+    assert cmd.F_d == pytest.approx(0.98 * hover, rel=1e-6)
+    assert np.allclose(quat_to_rot(cmd.q_d)[:, 2], [0, 0, 1], atol=1e-9)
+    assert not s.touchdown
+    # the fall time from 1.5 m at 0.02 g has run out: touchdown assumed, thrust cut
+    cmd = s.vehicle_step(30.0, 0.01, i, veh, None, landed=False)
     assert s.touchdown and cmd.F_d == 0.0
+
+
+def test_blind_descent_touchdown_on_impact_or_standstill():
+    s = ControlStack(from_dict({}))
+    i = _intent(VehicleIntent.BLIND_DESCENT)
+    s.vehicle_step(0.0, 0.01, i, _veh(), None, landed=False)
+    cmd = s.vehicle_step(0.5, 0.01, i, _veh(), None, landed=False, impact=True)
+    assert s.touchdown and cmd.F_d == 0.0
+    s2 = ControlStack(from_dict({}))
+    for k in range(190):  # commanded down, not moving for > 1 s within the trust window
+        cmd = s2.vehicle_step(0.01 * k, 0.01, i, _veh(), None, landed=False, v_blind=np.zeros(3))
+    assert s2.touchdown and cmd.F_d == 0.0
 
 
 def test_stow_trajectory_ends_at_q_stow():

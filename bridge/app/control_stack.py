@@ -49,6 +49,8 @@ from bridge.core.thrust_curve import HoverThrustCurve
 F64 = NDArray[np.float64]
 
 BLIND_BRAKE_S = 1.5  # [s] horizontal braking on dead-reckoned velocity after mocap loss
+BLIND_TRUST_S = 2.0  # [s] dead-reckoned velocity trusted for the vertical loop after mocap loss
+GEAR_HEIGHT_M = 0.30  # [m] O above the floor when landed (HexParams.gear_contacts_B z)
 
 
 @dataclass
@@ -151,6 +153,7 @@ class ControlStack:
         self._v_prev: F64 | None = None
         self._vz_int = 0.0
         self._t_still = math.nan
+        self._t_blind_max = math.inf
         self.touchdown = False  # ground contact detected in LAND / BLIND_DESCENT
         self.q_arm: F64 = Q_STOW.copy()
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
@@ -214,6 +217,7 @@ class ControlStack:
         landed: bool,
         acc_z_I: float | None = None,
         v_blind: F64 | None = None,
+        impact: bool = False,
     ) -> VehicleCommand:
         m = self.mass()
         R = quat_to_rot(veh.q_IB)
@@ -262,27 +266,31 @@ class ControlStack:
             self._last_u = 0.0
             return simple(True, level_q, 0.0, 0.0, veh.p_I.copy(), self._psi_entry)
         if mode is VehicleIntent.BLIND_DESCENT:
-            # No mocap, so no position. A vertical-speed loop on whatever velocity is left (the
-            # FC's dead-reckoning, else the IMU integrated by the service) descends at
-            # failsafe.descent_rate_mps; the horizontal speed is braked only in the first
-            # BLIND_BRAKE_S, while dead-reckoning is still good, then the vehicle is held level
-            # (a drifting velocity must never steer it). Thrust stays within [0.90, 1.02] of the
-            # hover-thrust estimate: whatever the velocity source says, it cannot climb away.
-            # Without any velocity: 4 % below hover for 1 s, then 1 % below.
-            vz_des = self.cfg.failsafe.descent_rate_mps
+            # No mocap, so no position. Dead-reckoned velocity (the FC's, else the integrated
+            # IMU) drifts within seconds, so it is trusted only briefly: for BLIND_TRUST_S a
+            # vertical-speed loop on it (and horizontal braking for BLIND_BRAKE_S), thrust capped
+            # at hover so no velocity error can make it climb; after that, level attitude and an
+            # open-loop 2 % below the hover-thrust estimate until touchdown. Touchdown: the
+            # vehicle stops while commanded down (while velocity is trusted), an impact seen by
+            # the accelerometer, or the fall time from the last known height has run out.
             t_in = t - self._t_mode
+            if t_in == 0.0:
+                h = max(0.0, -float(veh.p_I[2]) - GEAR_HEIGHT_M)
+                self._t_blind_max = BLIND_TRUST_S + 1.3 * math.sqrt(2.0 * h / (0.02 * G0)) + 1.0
             a = np.zeros(3)
-            if v_blind is not None and np.all(np.isfinite(v_blind)):
-                e = vz_des - float(v_blind[2])
+            if t_in < BLIND_TRUST_S and v_blind is not None and np.all(np.isfinite(v_blind)):
+                e = self.cfg.failsafe.descent_rate_mps - float(v_blind[2])
                 self._vz_int = max(-1.0, min(1.0, self._vz_int + 0.3 * e * dt))
                 a[2] = 1.5 * e + self._vz_int  # desired NED vertical acceleration
                 if t_in < BLIND_BRAKE_S:
                     a[:2] = np.clip(-1.0 * v_blind[:2], -1.0, 1.0)
-                self._detect_touchdown(t, abs(float(v_blind[2])) < 0.1 and e > 0.2 and t_in > 1.0)
+                self._detect_touchdown(t, abs(float(v_blind[2])) < 0.1 and e > 0.2 and t_in > 0.5)
             else:
-                a[2] = 0.04 * G0 if t_in < 1.0 else 0.01 * G0
+                a[2] = 0.02 * G0
+            if impact or t_in > self._t_blind_max:
+                self.touchdown = True
             f = G0 * E3 - a
-            f[2] = min(1.02 * G0, max(0.90 * G0, float(f[2])))
+            f[2] = min(1.0 * G0, max(0.90 * G0, float(f[2])))
             q_d = quat_from_euler_zyx(0.0, 0.0, self._psi_entry)
             if np.linalg.norm(f[:2]) > 1e-6:
                 q_d = rot_to_quat(desired_rotation(f / np.linalg.norm(f), self._psi_entry))

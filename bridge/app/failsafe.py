@@ -105,7 +105,9 @@ def _stale(age: float, limit: float) -> bool:
 def check(h: Health, th: FailsafeThresholds) -> tuple[Failsafe, ...]:
     out: list[Failsafe] = []
     if h.commanding and _stale(h.fc_link_age_s, th.fc_link_timeout_s):
-        out.append(Failsafe(FailsafeKind.FC_LINK_LOST, f"nothing from the FC for {h.fc_link_age_s:.2f} s"))
+        out.append(
+            Failsafe(FailsafeKind.FC_LINK_LOST, f"nothing from the FC for {h.fc_link_age_s:.2f} s")
+        )
     if h.commanding and not h.offboard:
         out.append(Failsafe(FailsafeKind.LEFT_OFFBOARD, "flight controller left OFFBOARD"))
     if h.airborne:

@@ -164,6 +164,7 @@ class Service:
         self._v_prev: tuple[float, np.ndarray] | None = None
         self._acc_z_f = 0.0
         self._v_dr: np.ndarray | None = None
+        self._impact = False
 
     # ------------------------------------------------------------------ helpers
     def _event(self, what: str, **fields: Any) -> None:
@@ -393,6 +394,9 @@ class Service:
             return None
         R = quat_to_rot(att.q_IB)
         a_I = R @ np.asarray(imu.acc_B, dtype=float) + np.array([0.0, 0.0, 9.80665])
+        # touchdown shows as a hard upward deceleration (at ~0.5–1 m/s onto the gear)
+        if float(a_I[2]) < -4.0:
+            self._impact = True
         self._v_dr = self._v_dr + a_I * dt
         return self._v_dr
 
@@ -437,9 +441,12 @@ class Service:
         acc_z = self._vertical_acc(t, veh)
         blind = intent.vehicle is VehicleIntent.BLIND_DESCENT
         v_blind = self._blind_v(t, dt, veh) if blind else None
-        if intent.vehicle is not VehicleIntent.BLIND_DESCENT:
+        if not blind:
             self._v_dr = None
-        cmd = self.stack.vehicle_step(t, dt, intent, veh, tgt, obs.landed, acc_z, v_blind)
+            self._impact = False
+        cmd = self.stack.vehicle_step(
+            t, dt, intent, veh, tgt, obs.landed, acc_z, v_blind, self._impact
+        )
         self.s.vcmd = cmd
         if not cmd.send:
             return
@@ -599,6 +606,8 @@ class Service:
         try:
             while not self._stop.is_set():
                 await asyncio.sleep(0.05)
+                if self._stop.is_set():
+                    break  # stop() was called: tasks ending now are not failures
                 if self.mission.phase is Phase.DONE:
                     break
                 if self.clock.now() > t_end:
