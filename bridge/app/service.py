@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import time
@@ -555,6 +556,10 @@ class Service:
         await self.arm.connect()
         self.s.arm_state = await self.arm.cycle(np.zeros(7))
         self.s.arm_state_t = self.clock.now()
+        # Everything built so far lives for the whole run: keep it out of the collector's scans
+        # (a full collection over it cost ~25 ms in SITL, a quarter of the mocap-stale budget).
+        gc.collect()
+        gc.freeze()
         self.notifier.ready("links up")
         self._event("links_up")
         sub = None
