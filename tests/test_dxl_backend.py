@@ -187,6 +187,25 @@ def test_watchdog_rearmed_after_a_pause(runner: ServoChainThread) -> None:
     run(arm, body)
 
 
+def test_watchdog_fired_unseen_by_the_bridge_is_found_and_rearmed(runner: ServoChainThread) -> None:
+    """A servo whose watchdog fired while the bridge saw no pause of its own (the bytes were held
+    up between host and servo) refuses goals silently: the periodic read of item 98 finds it."""
+    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
+
+    async def body(arm: DynamixelArm) -> None:
+        await drive(arm, np.full(7, 0.3), 0.1)
+        with runner.lock:
+            s3 = runner.chain.servo(3)
+            s3.mem[ct.BUS_WATCHDOG] = ct.BUS_WATCHDOG_ERROR  # fired, as after a held-up bus
+        st = await drive(arm, np.full(7, 0.3), 0.3)  # ≥ WATCHDOG_CHECK_EVERY cycles
+        assert arm.watchdog_trips >= 1
+        with runner.lock:
+            assert not runner.chain.servo(3).watchdog_tripped
+        assert np.allclose(st.dq, 0.3, atol=ct.RAD_S_PER_VEL_COUNT)  # servo 3 moves again
+
+    run(arm, body)
+
+
 def test_bad_input_and_config() -> None:
     with pytest.raises(ConfigError):
         DynamixelArm("/dev/null", joint_ids=(1, 2, 3))

@@ -64,6 +64,9 @@ DEFAULT_JOINT_MODELS = ("XM540-W270", "XM540-W270", "XM430-W350", "XM430-W350", 
 MIN_FIRMWARE = 38  # Bus Watchdog (98) exists from firmware v38 (e-Manual)
 
 
+WATCHDOG_CHECK_EVERY = 10  # cycles between reads of the Bus Watchdog items (10 Hz at 100 Hz)
+
+
 @register("arm", "dynamixel")
 class DynamixelArm(Arm):
     def __init__(self, port: str, baudrate: int = 4_000_000, *,
@@ -116,6 +119,8 @@ class DynamixelArm(Arm):
         self._last_tx = -math.inf
         self.last_state: ArmState | None = None
         self.watchdog_rearms = 0
+        self.watchdog_trips = 0  # servos found with a fired watchdog (and re-armed)
+        self._cycles_since_wd_check = 0
 
     # --- plumbing -------------------------------------------------------------------------------
     @property
@@ -278,12 +283,30 @@ class DynamixelArm(Arm):
                                                dict.fromkeys(self.joint_ids, b"\x00")) +
                                 dxl.sync_write(ct.BUS_WATCHDOG, 1, dict.fromkeys(
                                     self.joint_ids, bytes((self.watchdog_counts,)))))
+        self._cycles_since_wd_check += 1
+        if self._cycles_since_wd_check >= WATCHDOG_CHECK_EVERY:
+            self._cycles_since_wd_check = 0
+            self._check_watchdogs()
         goals = self._goal_raw(dq_goal)
         tx = dxl.sync_write(ct.GOAL_VELOCITY, 4, {
             i: struct.pack("<i", g) for i, g in zip(self.joint_ids, goals, strict=True)})
         st = self._read_state(tx)
         self.last_state = st
         return st
+
+    def _check_watchdogs(self) -> None:
+        """Read every joint's Bus Watchdog (98): a servo whose watchdog fired (value −1) refuses
+        goals until it is cleared, and says so only there (sync writes get no status). A pause
+        seen by the servo but not by us (a stalled USB adapter, a busy bus) trips it silently."""
+        pks = self._txn(dxl.sync_read(ct.BUS_WATCHDOG, 1, self.joint_ids), self.joint_ids,
+                        "watchdog check")
+        tripped = [pk.id for pk in pks if len(pk.params) == 1 and pk.params[0] == ct.BUS_WATCHDOG_ERROR]
+        if tripped:
+            self.watchdog_trips += len(tripped)
+            log.warning("bus watchdog fired on servo(s) %s: clearing and re-arming", tripped)
+            self.transport.send(dxl.sync_write(ct.BUS_WATCHDOG, 1, dict.fromkeys(tripped, b"\x00")) +
+                                dxl.sync_write(ct.BUS_WATCHDOG, 1, dict.fromkeys(
+                                    tripped, bytes((self.watchdog_counts,)))))
 
     def _read_state(self, prefix: bytes = b"") -> ArmState:
         """``prefix`` (the goal sync write) + one sync read of 126..135 from every servo."""
