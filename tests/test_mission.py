@@ -160,3 +160,17 @@ def test_failsafe_thresholds():
     assert kinds(_health(target_age_s=1.0, grasping=True)) == {FailsafeKind.TARGET_LOST}
     # on the ground nothing but the link checks apply
     assert kinds(_health(airborne=False, commanding=False, mocap_age_s=5.0)) == set()
+
+
+def test_reach_timeout_retries_once_then_aborts():
+    m = Mission(MissionParams(track_settle_s=0.5, reach_timeout_s=2.0, max_reach_attempts=2))
+    t = fly_to(m, Phase.REACH)
+    air = dict(**GOOD, armed=True, offboard=True, landed=False, in_omega=True)
+    m.update(Observation(t=t + 2.5, **air))
+    assert m.phase is Phase.TRACK and "retry 2 of 2" in m.transitions[-1].reason
+    i = m.update(Observation(t=t + 2.6, **air))
+    assert i.arm is ArmIntent.STOW  # back to step I: arm still
+    m.update(Observation(t=t + 3.2, **air))
+    assert m.phase is Phase.REACH
+    m.update(Observation(t=t + 5.5, **air))
+    assert m.phase is Phase.ABORT_LAND and m.outcome == "aborted: reach timeout"

@@ -145,6 +145,7 @@ class Transition:
 class MissionParams:
     track_settle_s: float = 3.0
     reach_timeout_s: float = 15.0
+    max_reach_attempts: int = 2
     grasp_close_timeout_s: float = 2.0
     pull_out_s: float = 1.5
     retreat_s: float = 2.0
@@ -167,6 +168,7 @@ class Mission:
     _paused: bool = False
     _payload: bool = False
     _gripper_closed: bool = False
+    _reach_failures: int = 0
     outcome: str = ""  # "grasped", "aborted: ...", "failsafe: ..."
 
     # -- operator --------------------------------------------------------------------------
@@ -275,8 +277,14 @@ class Mission:
                 self._gripper_closed = True
                 self._go(o.t, Phase.GRASP, "end effector within tolerance for the dwell")
             elif dt_phase > prm.reach_timeout_s:
-                self.outcome = "aborted: reach timeout"
-                self._go(o.t, Phase.ABORT_LAND, self.outcome)
+                self._reach_failures += 1
+                if self._reach_failures < prm.max_reach_attempts:
+                    # stow, settle inside Ω again and retry (the arm re-plans from scratch)
+                    self._go(o.t, Phase.TRACK, f"reach timeout: retry {self._reach_failures + 1}"
+                             f" of {prm.max_reach_attempts}")
+                else:
+                    self.outcome = "aborted: reach timeout"
+                    self._go(o.t, Phase.ABORT_LAND, self.outcome)
         elif p is Phase.GRASP:
             if o.gripper_closed_on_object:
                 self._payload = True
