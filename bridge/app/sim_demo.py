@@ -111,7 +111,15 @@ class WorldProcess:
     def __exit__(self, *exc: object) -> None:
         if self.proc is None:
             return
-        if self.proc.poll() is None:
+        rc = self.proc.poll()
+        if rc is not None and rc != 0:
+            # the world died under the bridge: say how, or the bridge's errors make no sense
+            time.sleep(0.2)  # let the reader thread collect the last lines
+            tail = "".join(self.lines[-40:])
+            print(
+                f"aerograsp world exited with code {rc}; its last lines:\n{tail}", file=sys.stderr
+            )
+        if rc is None:
             self.proc.send_signal(signal.SIGINT)
             try:
                 self.proc.wait(timeout=10)
