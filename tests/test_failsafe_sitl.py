@@ -541,12 +541,6 @@ def _ticks_between(res: Result, t0: float, t1: float) -> list[dict[str, Any]]:
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-@pytest.mark.xfail(
-    strict=False,
-    reason="known bug (reported): the blind descent closes its loops on dead-reckoned velocity "
-    "(the FC's no-vision EKF, then the integrated IMU); in 4 of 7 runs the true vehicle ran away "
-    "(17–44 m sideways, once climbing to 19 m) instead of landing. Remove this mark once fixed.",
-)
 def test_mocap_lost_mid_track_descends_blind_lands_and_disarms(tmp_path: Path) -> None:
     trig = Trigger("mocap_off", _in_track(0.5), {"fault": "mocap_off"})
     res = _run(tmp_path, [trig], max_duration_s=30.0)
@@ -566,8 +560,11 @@ def test_mocap_lost_mid_track_descends_blind_lands_and_disarms(tmp_path: Path) -
     assert [e for e in res.events if e["what"] == "vehicle" and e["detail"] == "disarmed"]
     assert res.ctx.armed() is False
     # truth (the bridge's own estimate is blind by now): on the floor, disarmed
-    _n, _e, d, fc_state = _world_end(res)
+    n, e, d, fc_state = _world_end(res)
     assert -0.35 < d < -0.25 and "on the ground" in fc_state and "disarmed" in fc_state
+    # it came down near where it lost the mocap, not tens of metres away (the flight area is
+    # the ±6 m geofence box; the target drives within ±2 m)
+    assert math.hypot(n, e) < 6.0, res.describe()
     # the blind descent takes a while: it did not fall (and the log is honest about not knowing)
     t_bd, t_done = res.t_entered("blind_descent"), res.t_entered("done")
     assert t_done - t_bd > 1.5
