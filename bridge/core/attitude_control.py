@@ -31,73 +31,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bridge.core.checks import F9
+from bridge.core.checks import rot as _rot
+from bridge.core.checks import rot_f as _rot_pair
+from bridge.core.checks import scalar as _scalar
+from bridge.core.checks import vec3 as _vec3
+from bridge.core.checks import vec3_f as _vec3_f
 from bridge.core.dynamics import cross3
 from bridge.core.frames import Mat3, Vec3, exp_so3, quat_mul, rot_to_quat, vee
 from bridge.core.params import HexParams
-from bridge.errors import InvalidInputError
 
 Tuple3 = tuple[float, float, float]
-_EYE3 = np.eye(3)
 
 
 # --- input checks (cheap: these run at the FC rate) -----------------------------------------
 
 
-def _vec3(name: str, v: object) -> Vec3:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,):
-        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}")
-    if not math.isfinite(float(a[0]) + float(a[1]) + float(a[2])):
-        raise InvalidInputError(f"{name} is not finite: {a!r}")
-    return a
-
-
-def _rot(name: str, R: object) -> Mat3:
-    a = np.asarray(R, dtype=float)
-    if a.shape != (3, 3):
-        raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
-    # Loose orthonormality check (catches garbage or a non-rotation, not float drift); written
-    # without np.allclose/det, which dominate the cost of a 250 Hz update otherwise. NaN fails too.
-    err = float(np.abs(a.T @ a - _EYE3).max())
-    det = float(cross3(a[:, 0], a[:, 1]) @ a[:, 2])
-    if not (err <= 1e-3 and abs(det - 1.0) <= 1e-3):
-        if not np.isfinite(a).all():
-            raise InvalidInputError(f"{name} is not finite")
-        raise InvalidInputError(f"{name} is not a rotation matrix")
-    return a
-
-
-F9 = tuple[float, float, float, float, float, float, float, float, float]
-
-
-def _rot_f(name: str, R: object) -> F9:
-    """:func:`_rot` in floats (same checks and errors): the row-major entries."""
-    a = np.asarray(R, dtype=float)
-    if a.shape != (3, 3):
-        raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
-    # AᵀA − I entry-wise and det(A) = (a₀ × a₁)·a₂ over columns; NaN fails every comparison
-    e = (a00 * a00 + a10 * a10 + a20 * a20 - 1.0, a01 * a01 + a11 * a11 + a21 * a21 - 1.0,
-         a02 * a02 + a12 * a12 + a22 * a22 - 1.0, a00 * a01 + a10 * a11 + a20 * a21,
-         a00 * a02 + a10 * a12 + a20 * a22, a01 * a02 + a11 * a12 + a21 * a22)
-    det = ((a10 * a21 - a20 * a11) * a02 + (a20 * a01 - a00 * a21) * a12
-           + (a00 * a11 - a10 * a01) * a22)
-    if not (all(abs(x) <= 1e-3 for x in e) and abs(det - 1.0) <= 1e-3):
-        if not np.isfinite(a).all():
-            raise InvalidInputError(f"{name} is not finite")
-        raise InvalidInputError(f"{name} is not a rotation matrix")
-    return a00, a01, a02, a10, a11, a12, a20, a21, a22
-
-
-def _vec3_f(name: str, v: object) -> tuple[float, float, float]:
-    """:func:`_vec3` as plain floats (same checks, same errors)."""
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,):
-        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}")
-    x, y, z = a.tolist()
-    if not math.isfinite(x + y + z):
-        raise InvalidInputError(f"{name} is not finite: {a!r}")
-    return x, y, z
 
 
 def _mul9(a: F9, b: F9) -> F9:
@@ -164,15 +113,6 @@ def _attitude_error_f(R: F9, Rsp: F9) -> tuple[float, float, float]:
     return 0.5 * (e21 - e12), 0.5 * (e02 - e20), 0.5 * (e10 - e01)
 
 
-def _scalar(name: str, x: float, *, positive: bool = False, nonneg: bool = False) -> float:
-    v = float(x)
-    if not math.isfinite(v):
-        raise InvalidInputError(f"{name} is not finite: {x!r}")
-    if positive and v <= 0.0:
-        raise InvalidInputError(f"{name} must be > 0, got {v}")
-    if nonneg and v < 0.0:
-        raise InvalidInputError(f"{name} must be >= 0, got {v}")
-    return v
 
 
 def _lpf_alpha(cutoff_hz: float, dt: float) -> float:
@@ -323,8 +263,8 @@ class GeometricAttitudeController:
     ) -> Vec3:
         """One inner-loop step → M_B [N·m] about O in Σ_B."""
         # Written out in plain floats: numpy's per-call cost dominates 3-vector algebra.
-        R = _rot_f("R_IB", R_IB)
-        Rd = _rot_f("R_d", R_d)
+        R = _rot_pair("R_IB", R_IB)[0]
+        Rd = _rot_pair("R_d", R_d)[0]
         o0, o1, o2 = _vec3_f("omega_B", omega_B)
         c0, c1, _ = _vec3_f("r_oc_B", r_oc_B)
         dt = _scalar("dt", dt, positive=True)

@@ -33,77 +33,22 @@ from typing import Literal
 
 import numpy as np
 
+from bridge.core.checks import rot_f as _rot_f
+from bridge.core.checks import scalar as _scalar
+from bridge.core.checks import vec3 as _vec3
+from bridge.core.checks import vec3_f as _vec3_f
 from bridge.core.dynamics import cross3
 from bridge.core.frames import Mat3, Quat, Vec3, rot_to_quat
 from bridge.core.params import G0, HexParams
 from bridge.errors import InvalidInputError
 
 Tuple3 = tuple[float, float, float]
-F9 = tuple[float, float, float, float, float, float, float, float, float]
-_EYE3 = np.eye(3)
 
 _HEX = HexParams()
 
 
-def _vec3(name: str, v: object) -> Vec3:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,):
-        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}")
-    if not math.isfinite(float(a[0]) + float(a[1]) + float(a[2])):
-        raise InvalidInputError(f"{name} is not finite: {a!r}")
-    return a
 
 
-def _rot(name: str, R: object) -> Mat3:
-    a = np.asarray(R, dtype=float)
-    if a.shape != (3, 3):
-        raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
-    # Loose orthonormality check (catches garbage or a non-rotation, not float drift); written
-    # without np.allclose/det, which dominate the cost of a 250 Hz update otherwise. NaN fails too.
-    err = float(np.abs(a.T @ a - _EYE3).max())
-    det = float(cross3(a[:, 0], a[:, 1]) @ a[:, 2])
-    if not (err <= 1e-3 and abs(det - 1.0) <= 1e-3):
-        if not np.isfinite(a).all():
-            raise InvalidInputError(f"{name} is not finite")
-        raise InvalidInputError(f"{name} is not a rotation matrix")
-    return a
-
-
-def _vec3_f(name: str, v: object) -> tuple[float, float, float]:
-    """:func:`_vec3` as plain floats (same checks, same errors)."""
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,):
-        raise InvalidInputError(f"{name} must have shape (3,), got {a.shape}")
-    x, y, z = a.tolist()
-    if not math.isfinite(x + y + z):
-        raise InvalidInputError(f"{name} is not finite: {a!r}")
-    return x, y, z
-
-
-def _rot_f(name: str, R: object) -> tuple[F9, Mat3]:
-    """:func:`_rot` in floats: (row-major entries, the array)."""
-    a = np.asarray(R, dtype=float)
-    if a.shape != (3, 3):
-        raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = m = a.tolist()
-    # AᵀA − I entry-wise and det(A) = (a₀ × a₁)·a₂ over columns; NaN fails every comparison
-    e = (a00 * a00 + a10 * a10 + a20 * a20 - 1.0, a01 * a01 + a11 * a11 + a21 * a21 - 1.0,
-         a02 * a02 + a12 * a12 + a22 * a22 - 1.0, a00 * a01 + a10 * a11 + a20 * a21,
-         a00 * a02 + a10 * a12 + a20 * a22, a01 * a02 + a11 * a12 + a21 * a22)
-    det = ((a10 * a21 - a20 * a11) * a02 + (a20 * a01 - a00 * a21) * a12
-           + (a00 * a11 - a10 * a01) * a22)
-    if not (all(abs(x) <= 1e-3 for x in e) and abs(det - 1.0) <= 1e-3):
-        if not np.isfinite(a).all():
-            raise InvalidInputError(f"{name} is not finite")
-        raise InvalidInputError(f"{name} is not a rotation matrix")
-    return (*m[0], *m[1], *m[2]), a
-
-
-def _scalar(name: str, x: float) -> float:
-    v = float(x)
-    if not math.isfinite(v):
-        raise InvalidInputError(f"{name} is not finite: {x!r}")
-    return v
 
 
 def com_acceleration_B(omega_B: Vec3, omega_dot_B: Vec3, r_oc_B: Vec3) -> Vec3:
