@@ -48,3 +48,14 @@ def test_load_file_and_errors(tmp_path):
 def test_to_dict_round_trip():
     cfg = C.from_dict({"mission": {"takeoff_altitude_m": 2.0}})
     assert C.from_dict(C.to_dict(cfg)) == cfg
+
+
+def test_shipped_configs_are_valid():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent / "deploy"
+    nuc = C.load(root / "nuc.toml")
+    assert nuc.vehicle.url == "/dev/pixhawk" and nuc.mocap.mode == "client"
+    sitl = C.load(root / "sitl.toml")
+    assert sitl.vehicle.url.startswith("udpin:127.0.0.1")
+    assert all("127.0.0.1" in ep for ep in sitl.mocap.connect)
