@@ -393,3 +393,18 @@ def test_arm_model_swing_conserves_angular_momentum() -> None:
             dH_max = max(dH_max, float(np.linalg.norm(H_I - H0)))
     assert h_max > 0.05  # the arm carried real angular momentum
     assert dH_max < 0.08 * h_max  # 4 % measured: link spin inertia is not in the point masses
+
+
+def test_set_arm_with_a_vanishing_joint_rate_stays_finite():
+    """A denormal joint rate (a servo coming to rest) must not blow up the link-velocity
+    finite difference (it once overflowed eps = 1e-6/|q̇| to inf and crashed the world)."""
+    from bridge.core.arm_model import Q_STOW, ArmModel
+    from sim.fdm.hexfdm import HexFDM
+
+    fdm = HexFDM(arm=ArmModel.load())
+    dq = np.zeros(7)
+    dq[2] = 5e-324  # the smallest denormal
+    fdm.set_arm(Q_STOW, dq, np.zeros(7))
+    fdm.step(np.full(6, 0.3))
+    st = fdm.state()
+    assert np.all(np.isfinite(st.p_I)) and np.all(np.isfinite(st.omega_B))

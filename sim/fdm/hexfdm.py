@@ -481,8 +481,10 @@ class HexFDM:
         ]
         vels = None
         nd = float(np.abs(dqa).max()) if dqa.size else 0.0
-        if nd > 0.0:
+        if nd > 1e-9:
             # Link CoM velocities in Σ_B: directional derivative of the positions along q̇.
+            # (A threshold, not > 0: a denormal rate made eps = 1e-6 / nd overflow to inf and
+            # crashed the world after a grasp, when the stalled gripper left rates of ~1e-300.)
             eps = 1e-6 / nd
             ahead = self.arm.link_masses_and_positions(qa + eps * dqa)
             vels = [
