@@ -368,38 +368,15 @@ async def _fly_with_faults(
     max_duration_s: float,
 ) -> tuple[str, Path, Ctx]:
     """``bridge.app.sim_demo.fly`` with the Service in reach: a watcher publishes the faults."""
-    from bridge.app import config as cfgmod
-    from bridge.app.control_stack import ControlStack
-    from bridge.app.service import Service, build_drivers
-    from bridge.app.telemetry import RunLog
-    from bridge.clock import MonotonicClock
+    from bridge.app.sim_demo import build_service
 
-    clock = MonotonicClock()
-    stack = ControlStack(cfg)
     m = cfg.mocap
     session = open_session(m.mode, m.listen, m.connect)
     # the lab's fault tool: its own session, connected to the world's listen endpoint
     lab = open_session("peer", connect=ep["zenoh_listen"])
     try:
-        vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        run_log = RunLog(
-            out_dir / "run.jsonl",
-            {"config": cfgmod.to_dict(cfg), "endpoints": ep, "run": "failsafe"},
-            publish=lambda k, b: session.put(k, b),
-            key_prefix=cfg.telemetry.key_prefix,
-        )
-        svc = Service(
-            cfg,
-            vehicle=vehicle,
-            arm=arm,
-            mocap=mocap,
-            stack=stack,
-            clock=clock,
-            run_log=run_log,
-            zenoh_session=session,
-            mission_params=mission_params,
-        )
+        svc, run_log = build_service(cfg, ep, out_dir, {"run": "failsafe"}, session, mission_params)
+        clock = svc.clock
         ctx = Ctx(svc)
 
         def on_mocap(sample: Any) -> None:

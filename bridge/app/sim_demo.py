@@ -178,6 +178,44 @@ def world_args(
     ]
 
 
+def build_service(
+    cfg: Config,
+    ep: dict[str, Any],
+    out_dir: Path,
+    header: dict[str, Any],
+    session: Any,
+    mission_params: MissionParams | None = None,
+    experiment: str | None = None,
+    experiment_switch_s: float = math.inf,
+) -> tuple[Service, RunLog]:
+    """The bridge as ``aerograsp sim`` runs it against a world's endpoints: drivers from the
+    config, a run log in ``out_dir`` published on ``session``, the service (not started)."""
+    clock = MonotonicClock()
+    stack = ControlStack(cfg)
+    vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run_log = RunLog(
+        out_dir / "run.jsonl",
+        {"config": cfgmod.to_dict(cfg), "endpoints": ep, **header},
+        publish=lambda k, b: session.put(k, b),
+        key_prefix=cfg.telemetry.key_prefix,
+    )
+    svc = Service(
+        cfg,
+        vehicle=vehicle,
+        arm=arm,
+        mocap=mocap,
+        stack=stack,
+        clock=clock,
+        run_log=run_log,
+        zenoh_session=session,
+        mission_params=mission_params,
+        experiment=experiment,
+        experiment_switch_s=experiment_switch_s,
+    )
+    return svc, run_log
+
+
 async def fly(
     cfg: Config,
     ep: dict[str, Any],
@@ -192,31 +230,11 @@ async def fly(
     """One bridge run against a world's endpoints; returns (outcome, log path)."""
     from drivers.zenoh_session import open_session
 
-    clock = MonotonicClock()
-    stack = ControlStack(cfg)
     m = cfg.mocap
     session = open_session(m.mode, m.listen, m.connect)
     try:
-        vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        run_log = RunLog(
-            out_dir / "run.jsonl",
-            {"config": cfgmod.to_dict(cfg), "endpoints": ep, **header},
-            publish=lambda k, b: session.put(k, b),
-            key_prefix=cfg.telemetry.key_prefix,
-        )
-        svc = Service(
-            cfg,
-            vehicle=vehicle,
-            arm=arm,
-            mocap=mocap,
-            stack=stack,
-            clock=clock,
-            run_log=run_log,
-            zenoh_session=session,
-            mission_params=mission_params,
-            experiment=experiment,
-            experiment_switch_s=experiment_switch_s,
+        svc, run_log = build_service(
+            cfg, ep, out_dir, header, session, mission_params, experiment, experiment_switch_s
         )
         prog = asyncio.create_task(_progress(svc)) if progress else None
         try:
