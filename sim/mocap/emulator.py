@@ -49,7 +49,6 @@ What it emulates:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import socket
 from collections import deque
@@ -60,11 +59,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.core.frames import exp_so3, quat_to_rot, rot_to_quat
-from bridge.errors import ProtocolError
+from bridge.core.frames import quat_to_rot, rot_to_quat
+from bridge.errors import InvalidInputError, ProtocolError
 from drivers.mocap import natnet as nn
 from drivers.mocap import payload as pl
-from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis, ned_to_motive
+from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis
 
 F64 = NDArray[np.float64]
 
@@ -102,8 +101,48 @@ class EmulatorCounters:
 
 @dataclass
 class _Pending:
-    frame: nn.FrameOfData
+    # (frame number, marker sets, rigid bodies, labeled markers, timestamp, mid-exposure and
+    # data-received stamps): the frame's content; its transmit stamp is set when it is sent
+    parts: tuple[Any, ...]
     t_tx_m: float  # planned transmit time, mocap clock [s]
+
+
+def _finite3(v: Any) -> F64:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,) or not math.isfinite(float(a.sum())):
+        raise InvalidInputError(f"p_I must be 3 finite numbers, got {v!r}")
+    return a
+
+
+def _unit_quat_rot(q: Any) -> F64:
+    """R of a (w, x, y, z) quaternion that must be finite and of unit norm (within 1e-3), as
+    :func:`drivers.mocap.frames.ned_to_motive` requires."""
+    a = np.asarray(q, dtype=float)
+    if a.shape != (4,):
+        raise InvalidInputError(f"q_IB must be 4 finite numbers (w, x, y, z), got {q!r}")
+    w, x, y, z = a.tolist()
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(n) or abs(n - 1.0) > 1e-3:
+        raise InvalidInputError(f"q_IB is not a finite unit quaternion (norm {n})")
+    return quat_to_rot(a)
+
+
+def _exp_so3(w: F64) -> F64:
+    """Rodrigues (as :func:`bridge.core.frames.exp_so3`), on plain floats."""
+    x, y, z = w.tolist()
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-18:
+        a, b = 1.0, 0.5
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
 
 
 class OptiTrackEmulator:
@@ -176,6 +215,8 @@ class OptiTrackEmulator:
         self._pending: deque[_Pending] = deque()
         self._next_frame: int | None = None
         self._last_packet: bytes | None = None
+        self._last_frame: nn.FrameOfData | None = None
+        self._geo: list[tuple[F64, F64, F64, F64, F64]] | None = None
         self._t_sim = 0.0
         self.emitted: deque[nn.FrameOfData] = deque(maxlen=64)  # newest frames sent (tests/logs)
 
@@ -254,7 +295,7 @@ class OptiTrackEmulator:
             self._next_frame = k + 1
         out: list[nn.FrameOfData] = []
         while self._pending and self._pending[0].t_tx_m <= t_m:
-            out.append(self._emit(self._pending.popleft().frame, t_m))
+            out.append(self._emit(self._pending.popleft().parts, t_m))
         return out
 
     # --- capture ----------------------------------------------------------------------------
@@ -263,55 +304,92 @@ class OptiTrackEmulator:
         rbs: list[nn.RigidBodyData] = []
         msets: list[nn.MarkerSetData] = []
         lms: list[nn.LabeledMarker] = []
-        for b in self.bodies:
+        rng = self._rng
+        for b, geo in zip(self.bodies, self._geometry(), strict=True):
             pose = truth.get(b.name)
-            lost = pose is None or (self.dropout_prob > 0 and self._rng.random() < self.dropout_prob)
+            lost = pose is None or (self.dropout_prob > 0 and rng.random() < self.dropout_prob)
             if lost or pose is None:
                 self.counters.dropouts += 1
                 rbs.append(nn.RigidBodyData(b.streaming_id, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.0, 0))
                 msets.append(nn.MarkerSetData(b.name, tuple((0.0, 0.0, 0.0) for _ in b.markers_R)))
                 continue
-            p_M, q_MR = ned_to_motive(pose[0], pose[1], self.alignment, b.mount)
-            p_M = p_M + self._rng.normal(0.0, self.pos_noise_std_m, 3)
-            R = quat_to_rot(q_MR) @ exp_so3(self._rng.normal(0.0, self.rot_noise_std_rad, 3))
+            M, N, off_M, r_po_B, markers_R = geo
+            R_IB = _unit_quat_rot(pose[1])
+            # ned_to_motive, with the constant matrices folded: A = R_MI R_IB
+            A = M @ R_IB
+            # One draw of 7 standard normals = the three normal() calls it replaces, in order.
+            z = rng.standard_normal(7)
+            p_M = M @ _finite3(pose[0]) - off_M - A @ r_po_B + self.pos_noise_std_m * z[0:3]
+            R = (A @ N) @ _exp_so3(self.rot_noise_std_rad * z[3:6])
             q = rot_to_quat(R)
-            err = abs(float(self._rng.normal(self.marker_error_m, 0.25 * self.marker_error_m)))
-            rbs.append(
-                nn.RigidBodyData(
-                    b.streaming_id,
-                    (float(p_M[0]), float(p_M[1]), float(p_M[2])),
-                    (float(q[1]), float(q[2]), float(q[3]), float(q[0])),  # NatNet order: x,y,z,w
-                    err,
-                    1,
-                )
+            err = abs(self.marker_error_m + 0.25 * self.marker_error_m * float(z[6]))
+            px, py, pz = p_M.tolist()
+            qw, qx, qy, qz = q.tolist()
+            # NatNet order: x, y, z, w
+            rbs.append(nn.RigidBodyData(b.streaming_id, (px, py, pz), (qx, qy, qz, qw), err, 1))
+            marks: tuple[tuple[float, float, float], ...] = tuple(
+                (m[0], m[1], m[2]) for m in (markers_R @ R.T + p_M).tolist()
             )
-            marks = tuple(tuple(float(c) for c in p_M + R @ np.asarray(m)) for m in b.markers_R)
-            msets.append(nn.MarkerSetData(b.name, marks))  # type: ignore[arg-type]
+            msets.append(nn.MarkerSetData(b.name, marks))
+            sid = b.streaming_id << 16
             for i, m in enumerate(marks):
-                lms.append(nn.LabeledMarker((b.streaming_id << 16) | (i + 1), m, 0.014, 0x04, err))  # type: ignore[arg-type]
-        lat = self.latency_s + abs(float(self._rng.normal(0.0, self.latency_jitter_s)))
-        t_mid = self._ticks(t_m)
-        frame = nn.FrameOfData(
-            frame_number=k & 0x7FFFFFFF,
-            marker_sets=tuple(msets),
-            rigid_bodies=tuple(rbs),
-            labeled_markers=tuple(lms),
-            timestamp=t_m - self.clock_offset_s,
-            stamp_mid_exposure=t_mid,
-            stamp_data_received=self._ticks(t_m + 0.5 * lat),
-            stamp_transmit=0,  # set at emission
-        )
+                lms.append(nn.LabeledMarker(sid | (i + 1), m, 0.014, 0x04, err))
+        lat = self.latency_s + abs(float(rng.normal(0.0, self.latency_jitter_s)))
         self.counters.frames_captured += 1
-        self._pending.append(_Pending(frame, t_m + lat))
+        # The frame is built when it is sent (its transmit stamp is known then).
+        self._pending.append(
+            _Pending(
+                (
+                    k & 0x7FFFFFFF,
+                    tuple(msets),
+                    tuple(rbs),
+                    tuple(lms),
+                    t_m - self.clock_offset_s,
+                    self._ticks(t_m),
+                    self._ticks(t_m + 0.5 * lat),
+                ),
+                t_m + lat,
+            )
+        )
+
+    def _geometry(self) -> list[tuple[F64, F64, F64, F64, F64]]:
+        """Per body, the constants of :func:`ned_to_motive`: (R_MI, R_RB^T, R_MI origin_I,
+        r_po_B, markers in Σ_R as an (n, 3) array)."""
+        if self._geo is None:
+            al = self.alignment
+            M = al.R_IM.T
+            self._geo = [
+                (
+                    M,
+                    b.mount.R_RB(al.up).T,
+                    M @ al.origin_I,
+                    np.asarray(b.mount.r_po_B, dtype=float),
+                    np.asarray(b.markers_R, dtype=float).reshape(-1, 3),
+                )
+                for b in self.bodies
+            ]
+        return self._geo
 
     # --- emission ---------------------------------------------------------------------------
 
-    def _emit(self, f: nn.FrameOfData, t_m: float) -> nn.FrameOfData:
-        tx = max(self._ticks(t_m), f.stamp_data_received)
-        frame = dataclasses.replace(f, stamp_transmit=tx)
+    def _emit(self, parts: tuple[Any, ...], t_m: float) -> nn.FrameOfData:
+        fn, msets, rbs, lms, ts, t_mid, t_rx = parts
+        tx = max(self._ticks(t_m), t_rx)
+        frame = nn.FrameOfData(
+            frame_number=fn,
+            marker_sets=msets,
+            rigid_bodies=rbs,
+            labeled_markers=lms,
+            timestamp=ts,
+            stamp_mid_exposure=t_mid,
+            stamp_data_received=t_rx,
+            stamp_transmit=tx,
+        )
         self.counters.frames_emitted += 1
         self.emitted.append(frame)
-        if self._sock is not None:
+        self._last_frame = frame
+        self._last_packet = None  # encoded when someone needs it
+        if self._sock is not None and self._clients:
             packet = nn.encode_frame(frame, self.natnet_version)
             self._last_packet = packet
             for addr in list(self._clients):
@@ -322,14 +400,14 @@ class OptiTrackEmulator:
         if self._publishers:
             freq = float(self.clock_frequency)
             t_tx = tx / freq
-            latency = (tx - frame.stamp_mid_exposure) / freq
-            latency_rx = (tx - frame.stamp_data_received) / freq
+            latency = (tx - t_mid) / freq
+            latency_rx = (tx - t_rx) / freq
             z_up = self.alignment.up is UpAxis.Z
-            for b, rb in zip(self.bodies, frame.rigid_bodies, strict=True):
+            for b, rb in zip(self.bodies, rbs, strict=True):
                 qx, qy, qz, qw = rb.quaternion
                 sample = pl.MocapSample(
                     rigid_body_id=rb.id,
-                    frame_number=frame.frame_number,
+                    frame_number=fn,
                     t_transmit=t_tx,
                     latency=latency,
                     latency_received=latency_rx,
@@ -342,6 +420,12 @@ class OptiTrackEmulator:
                 self._publishers[b.name].put(pl.encode(sample))
                 self.counters.zenoh_samples_published += 1
         return frame
+
+    def _frame_packet(self) -> bytes | None:
+        """The newest frame as a NatNet packet (encoded once, on first use)."""
+        if self._last_packet is None and self._last_frame is not None:
+            self._last_packet = nn.encode_frame(self._last_frame, self.natnet_version)
+        return self._last_packet
 
     def _send(self, packet: bytes, addr: tuple[str, int]) -> None:
         assert self._sock is not None
@@ -402,8 +486,9 @@ class OptiTrackEmulator:
             self._clients.setdefault(addr, t_sim)
             self._send(nn.encode_model_def(self.model_definitions(), self.natnet_version), addr)
         elif mid == nn.MessageId.REQUEST_FRAMEOFDATA:
-            if self._last_packet is not None:
-                self._send(self._last_packet, addr)
+            packet = self._frame_packet()
+            if packet is not None:
+                self._send(packet, addr)
         elif mid == nn.MessageId.KEEPALIVE:
             if addr in self._clients:
                 self._clients[addr] = t_sim
