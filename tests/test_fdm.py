@@ -408,3 +408,57 @@ def test_set_arm_with_a_vanishing_joint_rate_stays_finite():
     fdm.step(np.full(6, 0.3))
     st = fdm.state()
     assert np.all(np.isfinite(st.p_I)) and np.all(np.isfinite(st.omega_B))
+
+
+def test_fast_link_positions_match_the_arm_model() -> None:
+    """The FDM's vectorised link-CoM positions are the arm model's, for random joint angles."""
+    from bridge.core.arm_model import ArmModel
+    from sim.fdm.hexfdm import _ArmKinematics
+
+    arm = ArmModel.load()
+    kin = _ArmKinematics.of(arm)
+    assert kin is not None
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        q = rng.uniform(arm.q_lower, arm.q_upper)
+        ref = arm.link_masses_and_positions(q)
+        m, p = kin.masses_positions(q)
+        np.testing.assert_array_equal(m, [mi for mi, _ in ref])
+        np.testing.assert_allclose(p, np.array([pi for _, pi in ref]), atol=1e-14)
+
+
+def test_set_arm_after_set_point_masses_puts_the_arm_back() -> None:
+    """set_arm skips a repeated joint state; a low-level change in between must not be kept."""
+    from bridge.core.arm_model import Q_READY, ArmModel
+
+    arm = ArmModel.load()
+    f = _air(arm=arm)
+    q, dq = Q_READY, np.full(7, 0.2)
+    f.set_arm(q, dq, np.zeros(7))
+    m_arm, c_arm = f.mass_kg, f.r_oc_B
+    f.set_point_masses([])
+    f.set_recoil_wrench(np.zeros(3), np.zeros(3))
+    assert f.mass_kg == pytest.approx(P.mass_kg)
+    f.set_arm(q, dq, np.zeros(7))
+    assert f.mass_kg == pytest.approx(m_arm)
+    np.testing.assert_allclose(f.r_oc_B, c_arm, atol=1e-15)
+    with pytest.raises(InvalidInputError):
+        f.set_arm(q, np.full(7, math.nan), np.zeros(7))
+
+
+def test_fast_mount_wrench_matches_the_arm_model() -> None:
+    from bridge.core.arm_model import ArmModel
+    from sim.fdm.hexfdm import _ArmKinematics
+
+    arm = ArmModel.load()
+    kin = _ArmKinematics.of(arm)
+    assert kin is not None
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        q = rng.uniform(arm.q_lower, arm.q_upper)
+        dq, ddq = rng.normal(0.0, 2.0, 7), rng.normal(0.0, 10.0, 7)
+        f_ref, tau_ref = arm.rnea_mount_wrench(q, dq, ddq)
+        f, tau = kin.mount_wrench(q, dq, ddq)
+        assert float(np.linalg.norm(f_ref)) > 0.1
+        np.testing.assert_allclose(f, f_ref, atol=1e-12)
+        np.testing.assert_allclose(tau, tau_ref, atol=1e-12)

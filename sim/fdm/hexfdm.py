@@ -53,7 +53,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.core.frames import quat_to_rot, rot_to_quat, rot_zyx
+from bridge.core.frames import quat_to_rot, rot_zyx
 from bridge.core.params import HexParams
 from bridge.errors import InvalidInputError
 
@@ -152,6 +152,20 @@ def _cross(a: F64, b: F64) -> F64:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
+def _quat_zyx(phi: float, theta: float, psi: float) -> F64:
+    """(w, x, y, z) of rot_zyx(φ, θ, ψ), w ≥ 0 (as ``rot_to_quat`` returns it)."""
+    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    w = cr * cp * cy + sr * sp * sy
+    x = sr * cp * cy - cr * sp * sy
+    y = cr * sp * cy + sr * cp * sy
+    z = cr * cp * sy - sr * sp * cy
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    return np.array([w, x, y, z])
+
+
 def _finite(name: str, x: Any, shape: tuple[int, ...]) -> F64:
     a = np.asarray(x, dtype=float)
     if a.shape != shape:
@@ -159,6 +173,71 @@ def _finite(name: str, x: Any, shape: tuple[int, ...]) -> F64:
     if not np.isfinite(a).all():
         raise InvalidInputError(f"{name}: NaN/Inf rejected: {a!r}")
     return a
+
+
+class _ArmKinematics:
+    """Link CoM positions in Σ_B of a pinocchio arm (``bridge.core.arm_model.ArmModel``) in one
+    vectorised pass: ``p_i = mount_B + R_BA (R_j c_i + t_j)`` with ``c_i`` the link's CoM in its
+    parent joint's frame — the same as ``ArmModel.link_masses_and_positions`` (a test checks),
+    without a Python loop over the links. Own pinocchio ``Data`` (the model's is left alone)."""
+
+    def __init__(self, arm: Any) -> None:
+        import pinocchio as pin
+
+        model = arm.model
+        self._pin = pin
+        self._model = model
+        self._data = model.createData()
+        joints = []
+        c = []
+        for li in arm.links:
+            fr = model.frames[li.frame_id]
+            joints.append(int(fr.parentJoint))
+            pl = fr.placement
+            c.append([*(pl.translation + pl.rotation @ np.asarray(li.com_L, dtype=float)), 1.0])
+        self._joints = sorted(set(joints))
+        self._idx = np.array([self._joints.index(j) for j in joints])
+        self._c = np.array(c)[:, :, None]  # (n, 4, 1) homogeneous points in the joint frames
+        self._m = np.array([float(li.mass) for li in arm.links])
+        self._R = np.asarray(arm.R_BA, dtype=float).copy()
+        self._R_T = self._R.T.copy()
+        self._mount = np.asarray(arm.mount_B, dtype=float).copy()
+        # Fixed-base RNEA without gravity (the weight is in the point masses)
+        self._model_rnea = model.copy()
+        self._model_rnea.gravity = pin.Motion.Zero()
+        self._data_rnea = self._model_rnea.createData()
+        self._root_children = [j for j in range(1, model.njoints) if model.parents[j] == 0]
+
+    @classmethod
+    def of(cls, arm: Any) -> _ArmKinematics | None:
+        """The fast path for an ArmModel; None (use its method) for anything else."""
+        if arm is None or not all(hasattr(arm, a) for a in ("model", "links", "R_BA", "mount_B")):
+            return None
+        try:
+            return cls(arm)
+        except (AttributeError, TypeError, ValueError):
+            return None
+
+    def masses_positions(self, q: F64) -> tuple[F64, F64]:
+        self._pin.forwardKinematics(self._model, self._data, q)
+        oMi = self._data.oMi
+        H = np.array([oMi[j].homogeneous for j in self._joints])
+        p_A = (H[self._idx] @ self._c)[:, :3, 0]
+        return self._m, p_A @ self._R_T + self._mount
+
+    def mount_wrench(self, q: F64, dq: F64, ddq: F64) -> tuple[F64, F64]:
+        """= ``ArmModel.rnea_mount_wrench`` (f_B [N], τ_B about O [N m], Σ_B): the reaction of
+        the moving arm on the hex, base fixed, gravity excluded (a test checks the two agree)."""
+        d = self._data_rnea
+        self._pin.rnea(self._model_rnea, d, q, dq, ddq)
+        f_A = np.zeros(3)
+        tau_A = np.zeros(3)
+        for j in self._root_children:
+            fj = d.liMi[j].act(d.f[j])  # the parent's force on joint j's subtree, in arm_base
+            f_A += fj.linear
+            tau_A += fj.angular
+        f_B = -(self._R @ f_A)
+        return f_B, _cross(self._mount, f_B) - self._R @ tau_A
 
 
 class HexFDM:
@@ -262,17 +341,27 @@ class HexFDM:
         self._payload: tuple[float, F64] | None = None
         self._recoil_f_B = np.zeros(3)
         self._recoil_tau_B = np.zeros(3)
+        self._recoil_f_l = [0.0, 0.0, 0.0]  # the same as floats (_apply_ext, every step)
+        self._recoil_tau_l = [0.0, 0.0, 0.0]
+        # set_arm: last (q, dq, ddq) as lists, and the link geometry for the fast path
+        self._arm_key: tuple[list[float], list[float], list[float]] | None = None
+        self._arm_kin = _ArmKinematics.of(arm)
         self._applied: tuple[F64, F64] | None = None  # (f_I, at_B)
         self._r_oc_B = np.zeros(3)
+        self._r_oc_l = [0.0, 0.0, 0.0]  # the same, as floats (state())
         self._ext_last: tuple[float, ...] = (0.0,) * 6
         self._h_rel_B = np.zeros(3)
         self._J_dot_B = np.zeros((3, 3))
+        self._h_rel_l = [0.0, 0.0, 0.0]
+        self._J_dot_l = [0.0] * 9
         self._pm_last: list[tuple[float, ...] | None] = [None] * aircraft_xml.N_POINT_MASSES
         self._m_total = self.params.mass_kg
         self._steps = 0
         a_up = 1.0 - math.exp(-self.dt / self.params.motor_tau_up_s)
         a_dn = 1.0 - math.exp(-self.dt / self.params.motor_tau_down_s)
         self._alpha_up, self._alpha_dn = a_up, a_dn
+        self._spin = [float(x) for x in self.rotors.spin_dirs]
+        self._R_NE_l = self._R_NE.tolist()
 
         for nd in (*self._n_ext, *self._n_ext_m):
             nd.set_double_value(0.0)
@@ -281,6 +370,7 @@ class HexFDM:
         # The origin is where JSBSim puts (lat0, lon0, 0 ft): the floor is z_I = 0 exactly.
         self._run_ic_at(np.zeros(3), 0.0)
         self._ecef0_ft = np.array([n.get_double_value() for n in self._n_state[0:3]])
+        self._ecef0 = self._ecef0_ft.tolist()
         self.gravity_mps2 = self._calibrate_gravity()
         if p0_I is None:
             # Pads 1 mm into the floor so the contacts are loaded from the first step.
@@ -347,18 +437,29 @@ class HexFDM:
     # ------------------------------------------------------------------ inputs
     def step(self, u_motors: VecLike) -> None:
         """Advance one ``dt`` with motor commands ``u_motors`` (6,) in [0, 1]."""
-        u = np.clip(_finite("u_motors", u_motors, (6,)), 0.0, 1.0)
-        self._u = u
+        # Six rotors on plain floats: numpy's per-call overhead on (6,) arrays was most of the
+        # step (JSBSim itself takes a few µs). Same arithmetic, element by element.
+        if type(u_motors) is np.ndarray and u_motors.shape == (6,):
+            ul = u_motors.tolist()
+        else:
+            ul = _finite("u_motors", u_motors, (6,)).tolist()
+        if not math.isfinite(sum(ul)):
+            _finite("u_motors", u_motors, (6,))  # raises on NaN/Inf (else: a huge finite sum)
+        uc = [0.0 if x < 0.0 else 1.0 if x > 1.0 else x for x in ul]
+        self._u = np.array(uc)
         f = self.params.thrust_model_factor
-        t_ss = self.battery_factor * self.params.max_thrust_per_rotor_N * (f * u * u + (1 - f) * u)
-        alpha = np.where(t_ss > self._thrust, self._alpha_up, self._alpha_dn)
-        self._thrust += alpha * (t_ss - self._thrust)
-        T = self._thrust
-        for i in range(6):
-            self._n_rotor[i].set_double_value(T[i] / LBF)
-        self._n_yaw.set_double_value(
-            self.rotors.k_yaw_m * float(self.rotors.spin_dirs @ T) / (LBF * FT)
-        )
+        k = self.battery_factor * self.params.max_thrust_per_rotor_N
+        a_up, a_dn = self._alpha_up, self._alpha_dn
+        T = []
+        for x, t in zip(uc, self._thrust.tolist(), strict=True):
+            t_ss = k * (f * x * x + (1 - f) * x)
+            T.append(t + (a_up if t_ss > t else a_dn) * (t_ss - t))
+        self._thrust = np.array(T)
+        yaw = 0.0
+        for nd, t, sd in zip(self._n_rotor, T, self._spin, strict=True):
+            nd.set_double_value(t / LBF)
+            yaw += sd * t
+        self._n_yaw.set_double_value(self.rotors.k_yaw_m * yaw / (LBF * FT))
         self._apply_ext()
         if self._pending_ic is not None:
             self._place_ic()
@@ -399,18 +500,26 @@ class HexFDM:
         return self.command_for_thrust(self._m_total * self.gravity_mps2 / 6.0)
 
     def _apply_ext(self) -> None:
-        f_B = np.zeros(3)
+        # Plain floats on the common path (the arm's terms); numpy only with wind or a force.
+        fx, fy, fz = self._recoil_f_l
+        tx, ty, tz = self._recoil_tau_l
+        ox, oy, oz = self._r_oc_l
         # Arm reaction about the system CoM: −ḣ_rel = τ_O − r_OC × f_O (RNEA, base fixed) …
-        tau_O = self._recoil_tau_B - _cross(self._r_oc_B, self._recoil_f_B)
+        tx, ty, tz = tx - (oy * fz - oz * fy), ty - (oz * fx - ox * fz), tz - (ox * fy - oy * fx)
         if self._pm_v is not None:
             # … plus the coupling with the body's rotation JSBSim does not know of (it keeps ω
             # when J changes): − J̇ ω − ω × h_rel, so that d/dt (J ω + h_rel) = τ_ext.
             n = self._n_state
-            w = np.array(
-                [n[9].get_double_value(), n[10].get_double_value(), n[11].get_double_value()]
-            )
-            tau_O = tau_O - self._J_dot_B @ w - _cross(w, self._h_rel_B)
+            p, q, r = n[9].get_double_value(), n[10].get_double_value(), n[11].get_double_value()
+            j00, j01, j02, j10, j11, j12, j20, j21, j22 = self._J_dot_l
+            hx, hy, hz = self._h_rel_l
+            tx -= j00 * p + j01 * q + j02 * r + (q * hz - r * hy)
+            ty -= j10 * p + j11 * q + j12 * r + (r * hx - p * hz)
+            tz -= j20 * p + j21 * q + j22 * r + (p * hy - q * hx)
+        key: tuple[float, ...]
         if self._applied is not None or self.wind is not None:
+            f_B = np.zeros(3)
+            tau_O = np.array([tx, ty, tz])
             R = self._R_IB()
             f_I = np.zeros(3)
             if self.wind is not None:
@@ -421,7 +530,9 @@ class HexFDM:
                 fa_B = R.T @ self._applied[0]
                 f_B += fa_B
                 tau_O = tau_O + _cross(self._applied[1], fa_B)
-        key = (*f_B.tolist(), *tau_O.tolist())
+            key = (*f_B.tolist(), *tau_O.tolist())
+        else:
+            key = (0.0, 0.0, 0.0, tx, ty, tz)
         if key == self._ext_last:
             return  # unchanged: skip six property writes
         self._ext_last = key
@@ -451,8 +562,14 @@ class HexFDM:
             raise InvalidInputError(f"point masses must be finite with m >= 0: {masses!r}")
         if v_arr is not None and not np.isfinite(v_arr).all():
             raise InvalidInputError("point-mass velocities: NaN/Inf rejected")
+        self._arm_key = None
+        self._put_point_masses(m_arr, p_arr, v_arr)
+
+    def _put_point_masses(self, m_arr: F64, p_arr: F64, v_arr: F64 | None) -> None:
+        """:meth:`set_point_masses` after validation: (n,) masses, (n, 3) positions, velocities."""
         self._pm_m, self._pm_p, self._pm_v = m_arr, p_arr, v_arr
         ml, pl = m_arr.tolist(), p_arr.tolist()
+        n = len(ml)
         mount = self.params.arm_mount_B
         for k in range(aircraft_xml.N_ARM_SLOTS):
             if k < n:
@@ -463,8 +580,12 @@ class HexFDM:
 
     def set_recoil_wrench(self, f_B: VecLike, tau_B: VecLike) -> None:
         """The arm's motion reaction on the hex: force [N] and moment about O [N m], Σ_B."""
-        self._recoil_f_B = _finite("f_B", f_B, (3,))
-        self._recoil_tau_B = _finite("tau_B", tau_B, (3,))
+        self._arm_key = None
+        self._put_recoil(_finite("f_B", f_B, (3,)), _finite("tau_B", tau_B, (3,)))
+
+    def _put_recoil(self, f_B: F64, tau_B: F64) -> None:
+        self._recoil_f_B, self._recoil_tau_B = f_B, tau_B
+        self._recoil_f_l, self._recoil_tau_l = f_B.tolist(), tau_B.tolist()
 
     def set_arm(self, q: VecLike, dq: VecLike, ddq: VecLike) -> None:
         """True arm joint angles/rates/accelerations [rad, rad/s, rad/s²] → masses and recoil."""
@@ -472,28 +593,55 @@ class HexFDM:
             raise InvalidInputError("HexFDM has no arm model (pass arm=ArmModel.load())")
         qa = np.asarray(q, dtype=float)
         n = qa.shape
-        qa = _finite("q", qa, n)
-        dqa = _finite("dq", dq, n)
-        ddqa = _finite("ddq", ddq, n)
-        links = [
-            (float(m), np.asarray(p, dtype=float))
-            for m, p in self.arm.link_masses_and_positions(qa)
-        ]
-        vels = None
-        nd = float(np.abs(dqa).max()) if dqa.size else 0.0
+        dqa = np.asarray(dq, dtype=float)
+        ddqa = np.asarray(ddq, dtype=float)
+        key = (qa.tolist(), dqa.tolist(), ddqa.tolist())
+        # One float sum is finite iff every entry is (else, or on overflow: the exact checks).
+        if not (
+            len(n) == 1
+            and dqa.shape == n
+            and ddqa.shape == n
+            and math.isfinite(sum(key[0]) + sum(key[1]) + sum(key[2]))
+        ):
+            qa = _finite("q", qa, n)
+            dqa = _finite("dq", dqa, n)
+            ddqa = _finite("ddq", ddqa, n)
+        if key == self._arm_key:
+            return  # the same joint state: the same masses, velocities and recoil
+        kin = self._arm_kin
+        m_arr, p_arr = kin.masses_positions(qa) if kin is not None else self._arm_links(qa)
+        v_arr = None
+        nd = max(abs(x) for x in key[1]) if key[1] else 0.0
         if nd > 1e-9:
             # Link CoM velocities in Σ_B: directional derivative of the positions along q̇.
             # (A threshold, not > 0: a denormal rate made eps = 1e-6 / nd overflow to inf and
             # crashed the world after a grasp, when the stalled gripper left rates of ~1e-300.)
             eps = 1e-6 / nd
-            ahead = self.arm.link_masses_and_positions(qa + eps * dqa)
-            vels = [
-                (np.asarray(p1, dtype=float) - p0) / eps
-                for (_, p0), (_, p1) in zip(links, ahead, strict=True)
-            ]
-        self.set_point_masses(links, vels)
-        f_B, tau_B = self.arm.rnea_mount_wrench(qa, dqa, ddqa)
-        self.set_recoil_wrench(f_B, tau_B)
+            qe = qa + eps * dqa
+            p1 = kin.masses_positions(qe)[1] if kin is not None else self._arm_links(qe)[1]
+            v_arr = (p1 - p_arr) / eps
+        n_links = len(m_arr)
+        if n_links > aircraft_xml.N_ARM_SLOTS:
+            raise InvalidInputError(
+                f"at most {aircraft_xml.N_ARM_SLOTS} arm point masses, got {n_links}"
+            )
+        if not math.isfinite(float(p_arr.sum()) + (0.0 if v_arr is None else float(v_arr.sum()))):
+            raise InvalidInputError("arm model gave non-finite link positions or velocities")
+        self._put_point_masses(m_arr, p_arr, v_arr)
+        if kin is not None:
+            f_B, tau_B = kin.mount_wrench(qa, dqa, ddqa)
+        else:
+            f0, t0 = self.arm.rnea_mount_wrench(qa, dqa, ddqa)
+            f_B, tau_B = _finite("f_B", f0, (3,)), _finite("tau_B", t0, (3,))
+        self._put_recoil(f_B, tau_B)
+        self._arm_key = key
+
+    def _arm_links(self, q: F64) -> tuple[F64, F64]:
+        """(masses (n,), CoM positions (n, 3) in Σ_B) from the arm model's own method."""
+        links = self.arm.link_masses_and_positions(q)  # type: ignore[union-attr]
+        m = np.array([float(m) for m, _ in links], dtype=float)
+        p = np.array([np.asarray(p, dtype=float) for _, p in links], dtype=float).reshape(-1, 3)
+        return m, p
 
     def attach_payload(self, mass_kg: float, p_B: VecLike) -> None:
         """The gripped target joins the vehicle: point mass [kg] at ``p_B`` [m, Σ_B]."""
@@ -533,36 +681,40 @@ class HexFDM:
         and J̇_C, all in Σ_B. The hex (at O) and the payload ride with Σ_B."""
         m = self._pm_m
         p = self._pm_p
+        mh = self.params.mass_kg
+        S = m @ p  # Σ m p (the hex sits at O: no term)
+        m_tot = mh + float(m.sum())
         if self._payload is not None:
-            m = np.append(m, self._payload[0])
-            p = np.vstack([p, self._payload[1]])
-        m_tot = self.params.mass_kg + float(m.sum())
-        c = (m @ p) / m_tot
+            m_tot += self._payload[0]
+            S = S + self._payload[0] * self._payload[1]
+        c = S / m_tot
         self._m_total = m_tot
         self._r_oc_B = c
-        self._h_rel_B = np.zeros(3)
-        self._J_dot_B = np.zeros((3, 3))
-        if self._pm_v is not None:
+        self._r_oc_l = c.tolist()
+        if self._pm_v is None:
+            self._h_rel_B = np.zeros(3)
+            self._J_dot_B = np.zeros((3, 3))
+            self._h_rel_l = [0.0, 0.0, 0.0]
+            self._J_dot_l = [0.0] * 9
+        else:
             v = self._pm_v
-            mv = self._pm_m
-            c_dot = (mv @ v) / m_tot  # the payload rides with Σ_B: no relative speed
-            r = p - c
-            rd = np.zeros_like(r)
-            rd[: len(mv)] = v
-            rd -= c_dot
-            mh = self.params.mass_kg
-            mr = m[:, None] * r
-            # Σ m r × ṙ, plus the hex at r = −c moving at −ċ
-            h = np.array(
-                [
-                    float(mr[:, 1] @ rd[:, 2] - mr[:, 2] @ rd[:, 1]),
-                    float(mr[:, 2] @ rd[:, 0] - mr[:, 0] @ rd[:, 2]),
-                    float(mr[:, 0] @ rd[:, 1] - mr[:, 1] @ rd[:, 0]),
-                ]
-            )
-            self._h_rel_B = h + mh * _cross(c, c_dot)
-            A = rd.T @ mr + mh * np.outer(c_dot, c)  # Σ m ṙ rᵀ
-            self._J_dot_B = 2.0 * float(np.trace(A)) * np.eye(3) - A - A.T
+            c_dot = (m @ v) / m_tot  # the payload rides with Σ_B: no relative speed
+            # A = Σ m ṙ rᵀ over every mass (hex at r = −c moving at −ċ, links, payload), with
+            # r = p − c, ṙ = v − ċ; since Σ m r = 0 this is Σ_links m v pᵀ − m_tot ċ cᵀ.
+            A = (v.T * m) @ p - m_tot * np.outer(c_dot, c)
+            (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A.tolist()
+            h = [a21 - a12, a02 - a20, a10 - a01]  # Σ m r × ṙ
+            tr2 = 2.0 * (a00 + a11 + a22)
+            # J̇ = Σ m (2 rᵀṙ I − ṙ rᵀ − r ṙᵀ) = 2 tr(A) I − A − Aᵀ
+            J = [
+                tr2 - 2.0 * a00, -a01 - a10, -a02 - a20,
+                -a10 - a01, tr2 - 2.0 * a11, -a12 - a21,
+                -a20 - a02, -a21 - a12, tr2 - 2.0 * a22,
+            ]  # fmt: skip
+            self._h_rel_l = h
+            self._J_dot_l = J
+            self._h_rel_B = np.array(h)
+            self._J_dot_B = np.array(J).reshape(3, 3)
         if getattr(self, "_pending_ic", None) is not None:
             self._place_ic()
 
@@ -605,29 +757,54 @@ class HexFDM:
 
     def state(self) -> TruthState:
         """True state of O at the current sim time."""
-        v = [n.get_double_value() for n in self._n_state]
-        R = rot_zyx(v[6], v[7], v[8])
-        p_c = self._R_NE @ (np.array(v[0:3]) - self._ecef0_ft) * FT
-        v_c = np.array(v[3:6]) * FT
-        w = np.array(v[9:12])
-        wd = np.array(v[15:18])
-        r = self._r_oc_B
-        m = v[18] * SLUG
-        a_c = np.array(v[12:15]) * LBF / m  # specific force at the CG (no weight in 'total')
-        # Rigid-body transfer CG → O (r_CO = −r_OC).
-        a_o = a_c - _cross(wd, r) - _cross(w, _cross(w, r))
+        # Plain floats throughout (numpy's overhead on 3-vectors was ~30 µs per call).
+        (x, y, z, vn, ve, vd, phi, theta, psi, p, q, r, fx, fy, fz, pd, qd, rd, m_sl, gear) = [
+            n.get_double_value() for n in self._n_state
+        ]
+        cf, sf = math.cos(phi), math.sin(phi)
+        ct, st = math.cos(theta), math.sin(theta)
+        cp, sp = math.cos(psi), math.sin(psi)
+        # R_IB = rot_zyx(φ, θ, ψ), eq. (1)
+        r00, r01, r02 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+        r10, r11, r12 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+        r20, r21, r22 = -st, sf * ct, cf * ct
+        (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = self._R_NE_l
+        e0 = self._ecef0
+        dx, dy, dz = x - e0[0], y - e0[1], z - e0[2]
+        ox, oy, oz = self._r_oc_l  # r_OC [m, Σ_B]; r_CO = −r_OC
+        # ω × r and ω × (ω × r), ω̇ × r
+        wx, wy, wz = q * oz - r * oy, r * ox - p * oz, p * oy - q * ox
+        wwx, wwy, wwz = q * wz - r * wy, r * wx - p * wz, p * wy - q * wx
+        dwx, dwy, dwz = qd * oz - rd * oy, rd * ox - pd * oz, pd * oy - qd * ox
+        m = m_sl * SLUG
+        s_ = LBF / m  # specific force at the CG (no weight in 'total'), then CG → O
+        p_I = np.array(
+            [
+                (n00 * dx + n01 * dy + n02 * dz) * FT - (r00 * ox + r01 * oy + r02 * oz),
+                (n10 * dx + n11 * dy + n12 * dz) * FT - (r10 * ox + r11 * oy + r12 * oz),
+                (n20 * dx + n21 * dy + n22 * dz) * FT - (r20 * ox + r21 * oy + r22 * oz),
+            ]
+        )
+        v_I = np.array(
+            [
+                vn * FT - (r00 * wx + r01 * wy + r02 * wz),
+                ve * FT - (r10 * wx + r11 * wy + r12 * wz),
+                vd * FT - (r20 * wx + r21 * wy + r22 * wz),
+            ]
+        )
+        acc_B = np.array([fx * s_ - dwx - wwx, fy * s_ - dwy - wwy, fz * s_ - dwz - wwz])
         return TruthState(
-            t=self.t,
-            p_I=p_c - R @ r,
-            v_I=v_c - R @ _cross(w, r),
-            q_IB=rot_to_quat(R),
-            omega_B=w,
-            acc_B=a_o,
-            omega_dot_B=wd,
-            r_oc_B=r.copy(),
+            t=self._steps * self.dt,
+            p_I=p_I,
+            v_I=v_I,
+            q_IB=_quat_zyx(phi, theta, psi),
+            omega_B=np.array([p, q, r]),
+            acc_B=acc_B,
+            omega_dot_B=np.array([pd, qd, rd]),
+            r_oc_B=np.array([ox, oy, oz]),
             mass_kg=m,
             thrusts_N=self._thrust.copy(),
-            on_ground=abs(v[19]) > 1e-6,  # any load on the pads
+            on_ground=abs(gear) > 1e-6,  # any load on the pads
         )
 
     def close(self) -> None:
