@@ -8,7 +8,9 @@ accumulates rounding). After each step the world calls :meth:`SimClock.tick`, wh
 - in ``realtime`` mode sleeps so that sim time tracks the wall clock × ``rate``;
 - in ``lockstep`` mode runs as fast as the CPU allows but blocks while ``t`` is more than
   ``lead_s`` ahead of the bridge's last acknowledgement (``aerograsp/sim/clock/ack``), re-sending
-  the current time every ``resend_s`` of wall time while it waits (a lost sample cannot deadlock).
+  the current time every ``resend_s`` of wall time while it waits (a lost sample cannot deadlock)
+  and calling ``on_wait`` every ``wait_poll_s`` (the servo bus keeps answering: the bridge's arm
+  loop holds its ack while it waits for a reply, so a bus that fell silent would deadlock the pair).
   With ``wait_for_follower`` the world holds at its first step until a follower has acked; a
   follower silent for ``ack_timeout_s`` of wall time is considered gone (the world free-runs until
   it acks again). This is PX4 SITL's lockstep, with the bridge in the autopilot's role.
@@ -23,6 +25,7 @@ import contextlib
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -92,6 +95,11 @@ class SimClock:
         self._follower_seen = False
         self.follower_gone = False
         self.waited_s = 0.0  # wall time spent waiting for acks
+        # Called every ``wait_poll_s`` while waiting for an ack: devices the bridge talks to
+        # request/response (the servo bus) must answer while time stands still, or the bridge
+        # waits for the world while the world waits for the bridge.
+        self.on_wait: Callable[[], Any] | None = None
+        self.wait_poll_s = 0.0002
         self.bad_acks = 0
         self._pub: Any = None
         self._sub: Any = None
@@ -149,14 +157,21 @@ class SimClock:
         return self.t
 
     def _wait(self, ready: Any, forever: bool) -> None:
-        w0 = time.monotonic()
+        w0 = t_pub = time.monotonic()
+        poll = self.on_wait
+        nap = self.resend_s if poll is None else min(self.resend_s, self.wait_poll_s)
         with self._cond:
             while not ready():
-                self._cond.wait(self.resend_s)
+                self._cond.wait(nap)
+                if poll is not None:
+                    poll()
                 if ready():
                     break
-                self.publish()  # a lost sample must not deadlock the pair
                 now = time.monotonic()
+                if now - t_pub < self.resend_s:
+                    continue
+                t_pub = now
+                self.publish()  # a lost sample must not deadlock the pair
                 if (
                     not forever
                     and self.ack_timeout_s is not None

@@ -220,6 +220,9 @@ class World:
             kw = {"q_min": self.arm.q_lower, "q_max": self.arm.q_upper, "initial_q": Q_STOW}
         self.chain = ServoChain(**kw)
         self.parts["servos"] = True
+        if self.clock is not None:
+            # the bus answers while the world waits for the bridge (its timing is wall time)
+            self.clock.on_wait = self.chain.poll_io
 
     def _start_fc(self) -> None:
         c = self.config

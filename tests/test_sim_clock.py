@@ -155,3 +155,69 @@ def test_lockstep_free_runs_when_the_follower_goes_silent(zenoh_pair: tuple[Any,
     assert clock.follower_gone and clock.t == pytest.approx(0.105)
     pub.undeclare()
     clock.close()
+
+
+@pytest.mark.timeout(30)
+def test_lockstep_servo_bus_answers_while_the_world_waits(zenoh_pair: tuple[Any, Any]) -> None:
+    """The bridge's arm loop holds its ack while it waits for the bus; the world, waiting for that
+    ack, must still answer the bus (``on_wait``) or the pair deadlocks until the ack timeout."""
+    from drivers.arm.dynamixel import protocol as dxl
+    from drivers.arm.dynamixel.transport import SerialTransport
+    from sim.servos import ServoChain
+
+    world_s, bridge_s = zenoh_pair
+    chain = ServoChain()
+    clock = SimClock(
+        dt=0.001, mode="lockstep", session=world_s, lead_s=0.010, wait_for_follower=True
+    )
+    clock.on_wait = chain.poll_io
+    lags: list[float] = []
+    done = threading.Event()
+
+    def world() -> None:
+        while not done.is_set() and clock.t < 2.0:
+            chain.poll_io()
+            chain.step(clock.t, 0.001)
+            clock.tick()
+            lags.append(clock.t - clock.ack_t)
+
+    bus = SerialTransport(chain.port)
+    bus.open()
+    replies: list[float] = []
+
+    async def bridge() -> None:
+        follower = SimClockFollower(bridge_s)
+        await follower.start()
+        await follower.wait_started(timeout=10.0)
+        loop = asyncio.get_running_loop()
+
+        async def arm_loop() -> None:
+            for k in range(1, 11):
+                await follower.sleep_until(0.01 * k)
+                # work for the woken deadline: the world reaches its lead and waits for us …
+                await asyncio.sleep(0.02)
+                w0 = time.monotonic()
+                # … then a bus transaction, still holding the ack
+                await loop.run_in_executor(None, bus.transact, dxl.ping(1), [1], 0.5)
+                replies.append(time.monotonic() - w0)
+
+        await asyncio.create_task(arm_loop())
+        done.set()
+        while th.is_alive():  # the finished task released its ack; let the world end
+            await asyncio.sleep(0.01)
+        follower.close()
+
+    th = threading.Thread(target=world, daemon=True)
+    th.start()
+    try:
+        asyncio.run(bridge())
+    finally:
+        done.set()
+        th.join(timeout=10)
+        bus.close()
+        chain.close()
+        clock.close()
+    assert len(replies) == 10
+    assert not clock.follower_gone  # no 5 s ack timeout was needed to break a deadlock
+    assert max(replies) < 0.25  # each answered while the world stood still
+    assert max(lags) <= 0.010 + 1e-9

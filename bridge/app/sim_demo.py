@@ -37,7 +37,7 @@ from bridge.app.control_stack import ControlStack
 from bridge.app.mission import MissionParams
 from bridge.app.service import Service, build_drivers
 from bridge.app.telemetry import RunLog, json_safe
-from bridge.clock import MonotonicClock
+from bridge.clock import Clock, MonotonicClock
 from bridge.errors import AerograspError
 
 log = logging.getLogger("aerograsp.sim")
@@ -187,10 +187,12 @@ def build_service(
     mission_params: MissionParams | None = None,
     experiment: str | None = None,
     experiment_switch_s: float = math.inf,
+    clock: Clock | None = None,
 ) -> tuple[Service, RunLog]:
     """The bridge as ``aerograsp sim`` runs it against a world's endpoints: drivers from the
-    config, a run log in ``out_dir`` published on ``session``, the service (not started)."""
-    clock = MonotonicClock()
+    config, a run log in ``out_dir`` published on ``session``, the service (not started).
+    ``clock``: the wall clock by default; a started :class:`SimClockFollower` in lockstep."""
+    clock = clock if clock is not None else MonotonicClock()
     stack = ControlStack(cfg)
     vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -227,14 +229,34 @@ async def fly(
     max_duration_s: float = 120.0,
     progress: bool = True,
 ) -> tuple[str, Path]:
-    """One bridge run against a world's endpoints; returns (outcome, log path)."""
+    """One bridge run against a world's endpoints; returns (outcome, log path).
+
+    A lockstep world (``ep["lockstep"]``) is followed: the bridge's clock is the sim clock
+    (:class:`SimClockFollower`), and the world never runs more than its lead ahead of the
+    bridge's acknowledged work, as PX4 SITL waits for the autopilot."""
+    from drivers.simclock import SimClockFollower
     from drivers.zenoh_session import open_session
 
     m = cfg.mocap
     session = open_session(m.mode, m.listen, m.connect)
+    follower: SimClockFollower | None = None
     try:
+        clock: Clock | None = None
+        if ep.get("lockstep"):
+            follower = SimClockFollower(session)
+            await follower.start()
+            await follower.wait_started(timeout=30.0)
+            clock = follower
         svc, run_log = build_service(
-            cfg, ep, out_dir, header, session, mission_params, experiment, experiment_switch_s
+            cfg,
+            ep,
+            out_dir,
+            header,
+            session,
+            mission_params,
+            experiment,
+            experiment_switch_s,
+            clock=clock,
         )
         prog = asyncio.create_task(_progress(svc)) if progress else None
         try:
@@ -245,6 +267,8 @@ async def fly(
             run_log.close()
         return outcome, run_log.path
     finally:
+        if follower is not None:
+            follower.close()
         session.close()  # type: ignore[no-untyped-call]
 
 
@@ -266,6 +290,10 @@ async def _progress(svc: Service) -> None:
             print(f"--> {ph}", flush=True)
             last = ph
         print(line, flush=True)
+
+
+def _clock_args(a: argparse.Namespace) -> list[str]:
+    return [] if a.realtime else ["--lockstep"]
 
 
 def _iter_runs(a: argparse.Namespace) -> Iterator[tuple[str, int]]:
@@ -298,7 +326,7 @@ def run_mission(a: argparse.Namespace) -> int:
         out = out_root if a.runs == 1 else out_root / f"{scenario}-seed{seed}"
         peer = _free_port(socket.SOCK_DGRAM)
         zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-        args = world_args(a.profile, scenario, seed, a.target_speed, peer, zep)
+        args = world_args(a.profile, scenario, seed, a.target_speed, peer, zep, _clock_args(a))
         print(
             f"SITL world: profile {a.profile}, target on a {scenario} at {a.target_speed} m/s, seed {seed}"
         )
@@ -344,7 +372,7 @@ def run_hover_swing(a: argparse.Namespace) -> int:
         out = out_root / prof
         peer = _free_port(socket.SOCK_DGRAM)
         zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-        args = world_args(prof, "line", a.seed, 0.0, peer, zep, ["--no-target"])
+        args = world_args(prof, "line", a.seed, 0.0, peer, zep, ["--no-target", *_clock_args(a)])
         print(
             f"hover-swing, profile {prof}: {half:.0f} s uncompensated, then {half:.0f} s compensated"
         )
@@ -439,6 +467,13 @@ def main(argv: list[str]) -> int:
         default=[],
         metavar="SECTION.KEY=VALUE",
         help="override a bridge config value (TOML syntax), e.g. --set failsafe.mocap_stale_s=0.2",
+    )
+    ap.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run the world on the wall clock instead of in lockstep with the bridge "
+        "(lockstep, the default, is PX4 SITL's: the world waits for the bridge, so a busy "
+        "machine slows the run down instead of starving the bridge)",
     )
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     ap.add_argument(

@@ -141,7 +141,7 @@ class DynamixelArm(Arm):
                 self.transport.counters.retries += 1
             try:
                 pk = self.transport.transact(tx, ids, self.timeout_s)
-                self._last_tx = time.monotonic()
+                self._last_tx = self.clock.now()
                 return pk
             except (DeviceTimeout, CorruptReply) as e:
                 last = e
@@ -270,13 +270,13 @@ class DynamixelArm(Arm):
         dq = np.clip(dq_goal, -self.dq_max, self.dq_max)
         st = self.last_state
         if st is not None:
-            h = min(0.05, max(0.0, time.monotonic() - self._last_tx))
+            h = min(0.05, max(0.0, self.clock.now() - self._last_tx))
             dq = limit_rates(st.q, st.dq, dq, self.q_min, self.q_max, h)
         raw = np.rint(self.directions * dq / ct.RAD_S_PER_VEL_COUNT).astype(np.int64)
         return [int(v) for v in np.clip(raw, -self._vel_limit_raw, self._vel_limit_raw)]
 
     def _cycle_sync(self, dq_goal: F64) -> ArmState:
-        if time.monotonic() - self._last_tx > 0.5 * self.watchdog_counts * ct.WATCHDOG_S_PER_COUNT:
+        if self.clock.now() - self._last_tx > 0.5 * self.watchdog_counts * ct.WATCHDOG_S_PER_COUNT:
             # the watchdog may have fired during the pause: clear it (0) and re-arm
             self.watchdog_rearms += 1
             self.transport.send(dxl.sync_write(ct.BUS_WATCHDOG, 1,
