@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.core.frames import E3, euler_zyx, exp_so3, quat_to_rot, rot_to_quat, rot_zyx, wrap_pi
+from bridge.core.frames import euler_zyx, quat_to_rot, rot_to_quat, rot_zyx, wrap_pi
 
 F64 = NDArray[np.float64]
 
@@ -32,6 +32,27 @@ class ImuNoise:
     accel_bias0: float = 0.05  # [m/s²] turn-on bias σ (estimate)
 
 
+_EYE = np.eye(3)
+
+
+def _exp_so3(w: tuple[float, float, float]) -> F64:
+    """Rodrigues (as :func:`bridge.core.frames.exp_so3`), on plain floats."""
+    x, y, z = w
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-18:
+        a, b = 1.0, 0.5
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
+
+
 class ImuModel:
     """Gyro/accel = truth + bias (random walk) + white noise, sampled every step."""
 
@@ -44,10 +65,14 @@ class ImuModel:
     def sample(self, omega_B: F64, acc_B: F64, dt: float) -> tuple[F64, F64]:
         dt = max(dt, 1e-4)
         sq = math.sqrt(dt)
-        self.gyro_bias += self.rng.normal(0.0, self.n.gyro_rw * sq, 3)
-        self.accel_bias += self.rng.normal(0.0, self.n.accel_rw * sq, 3)
-        gyro = omega_B + self.gyro_bias + self.rng.normal(0.0, self.n.gyro_nd / sq, 3)
-        acc = acc_B + self.accel_bias + self.rng.normal(0.0, self.n.accel_nd / sq, 3)
+        n = self.n
+        # One draw of 12 standard normals: the same stream (and values) as four normal() calls
+        # of 3 (random walks, then white noise), at a quarter of the call overhead.
+        z = self.rng.standard_normal(12)
+        self.gyro_bias += (n.gyro_rw * sq) * z[0:3]
+        self.accel_bias += (n.accel_rw * sq) * z[3:6]
+        gyro = omega_B + self.gyro_bias + (n.gyro_nd / sq) * z[6:9]
+        acc = acc_B + self.accel_bias + (n.accel_nd / sq) * z[9:12]
         return gyro, acc
 
 
@@ -76,19 +101,29 @@ class AttitudeFilter:
     def update(
         self, gyro_B: F64, acc_B: F64, dt: float, g: float = 9.80665, up_ref_B: F64 | None = None
     ) -> None:
-        corr = np.zeros(3)
-        up_pred = self.R.T @ (-E3)
+        R = self.R
+        # up_pred = Rᵀ (−e3): minus the last row of R
+        _, _, (r20, r21, r22) = R.tolist()
+        ux, uy, uz = -r20, -r21, -r22
+        cx = cy = cz = 0.0
+        a: list[float] | None = None
         if up_ref_B is not None:
-            corr += self.k_tilt * np.cross(up_ref_B, up_pred)
+            a = [float(c) for c in up_ref_B]
         else:
             na = float(np.linalg.norm(acc_B))
             if abs(na - g) < 0.15 * g:
                 # The accelerometer measures specific force: "up" when not accelerating.
-                corr += self.k_tilt * np.cross(acc_B / na, up_pred)
-        w = gyro_B - self.gyro_bias + corr
-        self.R = self.R @ exp_so3(w * dt)
-        u, _, vt = np.linalg.svd(self.R)
-        self.R = u @ vt
+                a = [float(c) / na for c in acc_B]
+        if a is not None:  # k · (a × up_pred)
+            k = self.k_tilt
+            cx = k * (a[1] * uz - a[2] * uy)
+            cy = k * (a[2] * ux - a[0] * uz)
+            cz = k * (a[0] * uy - a[1] * ux)
+        wx, wy, wz = (gyro_B - self.gyro_bias).tolist()
+        R1 = R @ _exp_so3(((wx + cx) * dt, (wy + cy) * dt, (wz + cz) * dt))
+        # Back onto SO(3): one Newton step of the polar decomposition, R (3 I − RᵀR) / 2 — the
+        # nearest rotation (what u vᵀ of the SVD gives) to rounding, for R this close to one.
+        self.R = R1 @ (1.5 * _EYE - 0.5 * (R1.T @ R1))
 
     def correct_yaw(self, yaw_meas: float, dt_gain: float) -> None:
         phi, theta, psi = euler_zyx(self.R)
