@@ -42,11 +42,13 @@ MAX_TRACK_ERR_M = 0.25
 MEAN_TRACK_ERR_M = 0.10
 
 
-# Shared 2-core runners stall the world or the bridge now and then: with the default 100 ms
-# mocap staleness the mission ended in blind_descent in 3 of 3 runs here (poses 102–109 ms old,
-# mocap frames 100+ ms apart on the wire). These tests are about the grasp; the mocap-loss
-# failsafe itself is tested in test_failsafe_sitl with a real outage.
-RIG_OVERRIDES = {"failsafe": {"mocap_stale_s": 0.3, "arm_silent_s": 0.5}}
+# In lockstep (the default of ``aerograsp sim``, as in PX4 SITL) the world waits for the bridge,
+# so the default thresholds hold on a loaded runner. In real time a shared 2-core runner stalls
+# the world now and then: with the default 100 ms mocap staleness a real-time mission ended in
+# blind_descent in 3 of 3 runs here (poses 102–109 ms old, mocap frames 100+ ms apart on the
+# wire), so the real-time run widens them; the mocap-loss failsafe itself is tested in
+# test_failsafe_sitl with a real outage.
+REALTIME_RIG_OVERRIDES = {"failsafe": {"mocap_stale_s": 0.3, "arm_silent_s": 0.5}}
 
 
 class WireGaps:
@@ -96,15 +98,18 @@ def _load_log(path: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     return ticks, events
 
 
-def _fly(tmp_path: Path, scenario: str, seed: int = 0, speed: float = 0.3) -> dict[str, Any]:
+def _fly(
+    tmp_path: Path, scenario: str, seed: int = 0, speed: float = 0.3, lockstep: bool = True
+) -> dict[str, Any]:
     from bridge.app.sim_demo import WorldProcess, fly, sitl_config, world_args
 
     peer = _free_port(socket.SOCK_DGRAM)
     zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-    args = world_args("px4-com", scenario, seed, speed, peer, zep)
+    args = world_args("px4-com", scenario, seed, speed, peer, zep, ["--lockstep"] * lockstep)
     w0 = time.monotonic()
     with WorldProcess(args) as world:
-        cfg = sitl_config(world.endpoints, tmp_path, RIG_OVERRIDES)
+        assert world.endpoints["lockstep"] is lockstep
+        cfg = sitl_config(world.endpoints, tmp_path, None if lockstep else REALTIME_RIG_OVERRIDES)
         header = {"scenario": scenario, "profile": "px4-com", "seed": seed, "run": "e2e"}
         gaps = WireGaps(world.endpoints)
         try:
@@ -226,3 +231,15 @@ def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
         f"{scenario}: {m}, wall {r['wall_s']:.1f} s, "
         f"largest mocap gap {r['mocap_max_gap_s'] * 1e3:.0f} ms"
     )
+    # lockstep: the bridge's loops kept their deadlines on the sim clock, however busy the rig
+    loops = next(e["loops"] for e in r["events"] if e["what"] == "outcome")
+    assert loops["vehicle"]["misses"] <= 2 and loops["arm"]["misses"] <= 5, loops
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_grasps_a_moving_target_in_real_time(tmp_path: Path) -> None:
+    """The same mission with the world on the wall clock, as on hardware: nothing waits."""
+    r = _fly(tmp_path, "line", seed=1, lockstep=False)
+    m = _check_grasp_run(r)
+    print(f"real time: {m}, wall {r['wall_s']:.1f} s")
