@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.core.frames import quat_to_rot, rot_to_quat
+from bridge.core.frames import rot_to_quat
 from bridge.errors import InvalidInputError, ProtocolError
 from drivers.mocap import natnet as nn
 from drivers.mocap import payload as pl
@@ -107,16 +107,34 @@ class _Pending:
     t_tx_m: float  # planned transmit time, mocap clock [s]
 
 
-def _finite3(v: Any) -> F64:
+Vec3 = tuple[float, float, float]
+Mat9 = tuple[float, float, float, float, float, float, float, float, float]  # 3×3, row-major
+_Geometry = tuple[Mat9, Mat9, Vec3, Vec3, tuple[Vec3, ...]]
+
+
+def _vec3(v: Any) -> Vec3:
+    x, y, z = (float(c) for c in v)
+    return x, y, z
+
+
+def _mat9(m: F64) -> Mat9:
+    r = [float(c) for c in np.asarray(m, dtype=float).ravel()]
+    return r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
+
+
+def _finite3(v: Any) -> Vec3:
     a = np.asarray(v, dtype=float)
-    if a.shape != (3,) or not math.isfinite(float(a.sum())):
+    if a.shape != (3,):
         raise InvalidInputError(f"p_I must be 3 finite numbers, got {v!r}")
-    return a
+    x, y, z = a.tolist()
+    if not math.isfinite(x + y + z):
+        raise InvalidInputError(f"p_I must be 3 finite numbers, got {v!r}")
+    return x, y, z
 
 
-def _unit_quat_rot(q: Any) -> F64:
-    """R of a (w, x, y, z) quaternion that must be finite and of unit norm (within 1e-3), as
-    :func:`drivers.mocap.frames.ned_to_motive` requires."""
+def _unit_quat_rot(q: Any) -> Mat9:
+    """R (row-major) of a (w, x, y, z) quaternion that must be finite and of unit norm (within
+    1e-3), as :func:`drivers.mocap.frames.ned_to_motive` requires; normalised."""
     a = np.asarray(q, dtype=float)
     if a.shape != (4,):
         raise InvalidInputError(f"q_IB must be 4 finite numbers (w, x, y, z), got {q!r}")
@@ -124,25 +142,38 @@ def _unit_quat_rot(q: Any) -> F64:
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or abs(n - 1.0) > 1e-3:
         raise InvalidInputError(f"q_IB is not a finite unit quaternion (norm {n})")
-    return quat_to_rot(a)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )  # fmt: skip
 
 
-def _exp_so3(w: F64) -> F64:
-    """Rodrigues (as :func:`bridge.core.frames.exp_so3`), on plain floats."""
-    x, y, z = w.tolist()
+def _mm(a: Mat9, b: Mat9) -> Mat9:
+    """3×3 product of row-major 9-tuples."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (
+        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
+    )  # fmt: skip
+
+
+def _exp_so3(x: float, y: float, z: float) -> Mat9:
+    """Rodrigues (as :func:`bridge.core.frames.exp_so3`), row-major."""
     th2 = x * x + y * y + z * z
     if th2 < 1e-18:
         a, b = 1.0, 0.5
     else:
         th = math.sqrt(th2)
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    return np.array(
-        [
-            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
-            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
-            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
-        ]
-    )
+    return (
+        1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y,
+        b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x,
+        b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y),
+    )  # fmt: skip
 
 
 class OptiTrackEmulator:
@@ -216,7 +247,7 @@ class OptiTrackEmulator:
         self._next_frame: int | None = None
         self._last_packet: bytes | None = None
         self._last_frame: nn.FrameOfData | None = None
-        self._geo: list[tuple[F64, F64, F64, F64, F64]] | None = None
+        self._geo: list[_Geometry] | None = None
         self._t_sim = 0.0
         self.emitted: deque[nn.FrameOfData] = deque(maxlen=64)  # newest frames sent (tests/logs)
 
@@ -314,21 +345,31 @@ class OptiTrackEmulator:
                 msets.append(nn.MarkerSetData(b.name, tuple((0.0, 0.0, 0.0) for _ in b.markers_R)))
                 continue
             M, N, off_M, r_po_B, markers_R = geo
-            R_IB = _unit_quat_rot(pose[1])
-            # ned_to_motive, with the constant matrices folded: A = R_MI R_IB
-            A = M @ R_IB
+            # ned_to_motive with the constant matrices folded (A = R_MI R_IB), on plain floats
+            # (numpy's per-call overhead on 3-vectors was most of the capture).
+            A = _mm(M, _unit_quat_rot(pose[1]))
+            x, y, z = _finite3(pose[0])
             # One draw of 7 standard normals = the three normal() calls it replaces, in order.
-            z = rng.standard_normal(7)
-            p_M = M @ _finite3(pose[0]) - off_M - A @ r_po_B + self.pos_noise_std_m * z[0:3]
-            R = (A @ N) @ _exp_so3(self.rot_noise_std_rad * z[3:6])
-            q = rot_to_quat(R)
-            err = abs(self.marker_error_m + 0.25 * self.marker_error_m * float(z[6]))
-            px, py, pz = p_M.tolist()
-            qw, qx, qy, qz = q.tolist()
+            n0, n1, n2, w0, w1, w2, n6 = rng.standard_normal(7).tolist()
+            sp, sr = self.pos_noise_std_m, self.rot_noise_std_rad
+            a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+            rx, ry, rz = r_po_B
+            px = M[0] * x + M[1] * y + M[2] * z - off_M[0] - (a0 * rx + a1 * ry + a2 * rz) + sp * n0
+            py = M[3] * x + M[4] * y + M[5] * z - off_M[1] - (a3 * rx + a4 * ry + a5 * rz) + sp * n1
+            pz = M[6] * x + M[7] * y + M[8] * z - off_M[2] - (a6 * rx + a7 * ry + a8 * rz) + sp * n2
+            R = _mm(_mm(A, N), _exp_so3(sr * w0, sr * w1, sr * w2))
+            qw, qx, qy, qz = rot_to_quat(np.array(R).reshape(3, 3)).tolist()
+            err = abs(self.marker_error_m + 0.25 * self.marker_error_m * n6)
             # NatNet order: x, y, z, w
             rbs.append(nn.RigidBodyData(b.streaming_id, (px, py, pz), (qx, qy, qz, qw), err, 1))
-            marks: tuple[tuple[float, float, float], ...] = tuple(
-                (m[0], m[1], m[2]) for m in (markers_R @ R.T + p_M).tolist()
+            r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
+            marks = tuple(
+                (
+                    px + r0 * mx + r1 * my + r2 * mz,
+                    py + r3 * mx + r4 * my + r5 * mz,
+                    pz + r6 * mx + r7 * my + r8 * mz,
+                )
+                for mx, my, mz in markers_R
             )
             msets.append(nn.MarkerSetData(b.name, marks))
             sid = b.streaming_id << 16
@@ -352,19 +393,19 @@ class OptiTrackEmulator:
             )
         )
 
-    def _geometry(self) -> list[tuple[F64, F64, F64, F64, F64]]:
-        """Per body, the constants of :func:`ned_to_motive`: (R_MI, R_RB^T, R_MI origin_I,
-        r_po_B, markers in Σ_R as an (n, 3) array)."""
+    def _geometry(self) -> list[_Geometry]:
+        """Per body, the constants of :func:`drivers.mocap.frames.ned_to_motive`: R_MI and
+        R_RB^T (row-major, 9 floats), R_MI origin_I, r_po_B, the markers in Σ_R."""
         if self._geo is None:
             al = self.alignment
             M = al.R_IM.T
             self._geo = [
                 (
-                    M,
-                    b.mount.R_RB(al.up).T,
-                    M @ al.origin_I,
-                    np.asarray(b.mount.r_po_B, dtype=float),
-                    np.asarray(b.markers_R, dtype=float).reshape(-1, 3),
+                    _mat9(M),
+                    _mat9(b.mount.R_RB(al.up).T),
+                    _vec3(M @ al.origin_I),
+                    _vec3(b.mount.r_po_B),
+                    tuple(_vec3(m) for m in b.markers_R),
                 )
                 for b in self.bodies
             ]
