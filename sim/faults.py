@@ -186,11 +186,13 @@ class FaultInbox:
     def due(self, t: float) -> list[Fault]:
         """Every fault due at sim time ``t`` [s]: scripted ones (in time order) then live ones."""
         out: list[Fault] = []
-        with self._lock:
-            while self.scripted and self.scripted[0][0] <= t + 1e-9:
-                out.append(self.scripted.pop(0)[1])
-        while True:
+        if self.scripted and self.scripted[0][0] <= t + 1e-9:  # (cheap test first: every step)
+            with self._lock:
+                while self.scripted and self.scripted[0][0] <= t + 1e-9:
+                    out.append(self.scripted.pop(0)[1])
+        while not self._live.empty():
             try:
                 out.append(self._live.get_nowait())
             except queue.Empty:
-                return out
+                break
+        return out

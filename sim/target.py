@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.core.frames import quat_from_euler_zyx, quat_to_rot, wrap_pi
+from bridge.core.frames import quat_to_rot, wrap_pi
 from bridge.core.params import TargetParams
 from bridge.errors import ConfigError
 
@@ -230,7 +230,11 @@ class GroundTarget:
         """``(p_T_I [m] NED, q_IT (w, x, y, z))``."""
         if self.held is not None:
             return self.held[0].copy(), self.held[1].copy()
-        return np.array([self.x, self.y, self.height_T]), quat_from_euler_zyx(0.0, 0.0, self.psi)
+        # A pure yaw: q = (cos ψ/2, 0, 0, sin ψ/2), w ≥ 0 for ψ in [−π, π] (= quat_from_euler_zyx)
+        h = 0.5 * self.psi
+        c, s = math.cos(h), math.sin(h)
+        q = np.array([c, 0.0, 0.0, s]) if c >= 0.0 else np.array([-c, 0.0, 0.0, -s])
+        return np.array([self.x, self.y, self.height_T]), q
 
     def velocity(self) -> tuple[F64, F64]:
         """``(v_T_I [m/s] NED, ω_T_I [rad/s])`` of the carrier (zero once held)."""
