@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.core.frames import E3, rot_to_quat
+from bridge.core.frames import rot_to_quat
 
 F64 = NDArray[np.float64]
 
@@ -38,17 +38,21 @@ class PosGains:
 def attitude_from_thrust(thr_I: F64, yaw: float) -> tuple[F64, float]:
     """PX4 bodyzToAttitude: (q_sp, collective thrust) from the NED thrust vector (pointing up,
     i.e. negative z) and yaw ψ [rad]."""
-    mag = float(np.linalg.norm(thr_I))
-    body_z = -thr_I / mag if mag > 1e-6 else E3.copy()
-    y_c = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
-    body_x = np.cross(y_c, body_z)
-    if body_z[2] < 0:
-        body_x = -body_x
-    if abs(body_z[2]) < 1e-6:
-        body_x = np.array([0.0, 0.0, 1.0])
-    body_x /= np.linalg.norm(body_x)
-    body_y = np.cross(body_z, body_x)
-    R = np.column_stack([body_x, body_y, body_z])
+    tx, ty, tz = (float(c) for c in thr_I)
+    mag = math.sqrt(tx * tx + ty * ty + tz * tz)
+    zx, zy, zz = (-tx / mag, -ty / mag, -tz / mag) if mag > 1e-6 else (0.0, 0.0, 1.0)
+    # (plain floats: np.cross costs ~15 µs of argument handling per call)
+    yx, yy = -math.sin(yaw), math.cos(yaw)  # y_c = (−sin ψ, cos ψ, 0)
+    xx, xy, xz = yy * zz, -yx * zz, yx * zy - yy * zx  # y_c × body_z
+    if zz < 0:
+        xx, xy, xz = -xx, -xy, -xz
+    if abs(zz) < 1e-6:
+        xx, xy, xz = 0.0, 0.0, 1.0
+    n = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / n, xy / n, xz / n
+    # body_y = body_z × body_x
+    bx, by, bz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    R = np.array([[xx, bx, zx], [xy, by, zy], [xz, bz, zz]])
     return rot_to_quat(R), mag
 
 
@@ -78,41 +82,51 @@ class PositionController:
     ) -> tuple[F64, float]:
         """(q_sp, normalised collective thrust). ``p_sp`` None → velocity control on ``v_ff``;
         NaN components of p_sp mean "velocity only" on that axis."""
+        # Plain floats per axis (the numpy version spent its time in call overhead).
         G = self.g
-        v_sp = np.array(v_ff, dtype=float)
+        v_sp = [float(c) for c in v_ff]
+        v = [float(c) for c in v_I]
         if p_sp is not None:
-            e_p = p_sp - p_I
-            kp = np.array([G.xy_p, G.xy_p, G.z_p])
-            mask = np.isfinite(e_p)
-            v_sp = np.where(mask, v_sp + kp * np.where(mask, e_p, 0.0), v_sp)
-        vxy = float(np.hypot(v_sp[0], v_sp[1]))
+            for i, (ps, pi, kp) in enumerate(zip(p_sp, p_I, (G.xy_p, G.xy_p, G.z_p), strict=True)):
+                e = float(ps) - float(pi)
+                if math.isfinite(e):
+                    v_sp[i] += kp * e
+        vxy = math.hypot(v_sp[0], v_sp[1])
         if vxy > G.xy_vel_max:
-            v_sp[:2] *= G.xy_vel_max / vxy
+            k = G.xy_vel_max / vxy
+            v_sp[0] *= k
+            v_sp[1] *= k
         v_sp[2] = min(max(v_sp[2], -G.z_vel_max_up), G.z_vel_max_dn)
-        e_v = v_sp - v_I
-        dv = np.zeros(3) if self._v_prev is None or dt <= 0 else (v_I - self._v_prev) / dt
-        self._v_prev = v_I.copy()
-        kp = np.array([G.xy_vel_p, G.xy_vel_p, G.z_vel_p])
-        ki = np.array([G.xy_vel_i, G.xy_vel_i, G.z_vel_i])
-        kd = np.array([G.xy_vel_d, G.xy_vel_d, G.z_vel_d])
-        acc = kp * e_v + self.vel_int - kd * dv
+        e_v = [a - b for a, b in zip(v_sp, v, strict=True)]
+        vp = self._v_prev
+        if vp is None or dt <= 0:
+            dv = [0.0, 0.0, 0.0]
+        else:
+            dv = [(a - b) / dt for a, b in zip(v, vp.tolist(), strict=True)]
+        self._v_prev = np.array(v)
+        kp3 = (G.xy_vel_p, G.xy_vel_p, G.z_vel_p)
+        ki3 = (G.xy_vel_i, G.xy_vel_i, G.z_vel_i)
+        kd3 = (G.xy_vel_d, G.xy_vel_d, G.z_vel_d)
+        vi = self.vel_int.tolist()
+        acc = [kp3[i] * e_v[i] + vi[i] - kd3[i] * dv[i] for i in range(3)]
         # Thrust vector in units of normalised thrust (PX4: hover thrust ↔ g).
-        thr = hover_thr * (acc / g - E3)
+        h = hover_thr
+        tx, ty, tz = h * (acc[0] / g), h * (acc[1] / g), h * (acc[2] / g - 1.0)
         # Tilt limit, then thrust limits.
-        up = -thr[2]
-        up = min(max(up, G.thr_min), G.thr_max)
-        horiz = thr[:2]
+        up = min(max(-tz, G.thr_min), G.thr_max)
         hmax = up * math.tan(G.tilt_max)
-        hn = float(np.linalg.norm(horiz))
+        hn = math.hypot(tx, ty)
         saturated = hn > hmax
         if saturated:
-            horiz = horiz * (hmax / hn)
-        thr = np.array([horiz[0], horiz[1], -up])
-        mag = float(np.linalg.norm(thr))
+            tx, ty = tx * (hmax / hn), ty * (hmax / hn)
+        tz = -up
+        mag = math.sqrt(tx * tx + ty * ty + tz * tz)
         if mag > G.thr_max:
-            thr *= G.thr_max / mag
+            k = G.thr_max / mag
+            tx, ty, tz = tx * k, ty * k, tz * k
         # Anti-windup: integrate only when not saturated.
         if not saturated:
-            self.vel_int += ki * e_v * dt
-            self.vel_int = np.clip(self.vel_int, -3.0, 3.0)
-        return attitude_from_thrust(thr, yaw_sp)
+            self.vel_int = np.array(
+                [min(max(vi[i] + ki3[i] * e_v[i] * dt, -3.0), 3.0) for i in range(3)]
+            )
+        return attitude_from_thrust(np.array([tx, ty, tz]), yaw_sp)

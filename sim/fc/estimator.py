@@ -161,6 +161,7 @@ class VisionPositionEstimator:
         self.initialised = False
         self.reset_counter = 0
         self.hist: deque[tuple[float, F64, F64]] = deque(maxlen=400)
+        self._FQ: tuple[float, F64, F64, F64] | None = None
         self.t = 0.0
 
     def predict(self, t: float, a_I: F64, dt: float) -> None:
@@ -170,13 +171,15 @@ class VisionPositionEstimator:
         a = a_I - self.b
         self.p = self.p + self.v * dt + 0.5 * a * dt * dt
         self.v = self.v + a * dt
-        F = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
-        q = self.acc_noise**2
-        Q = np.zeros((3, 3))
-        Q[:2, :2] = q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt * dt]])
-        Q[2, 2] = self.bias_noise**2 * dt
-        for i in range(3):
-            self.P[i] = F @ self.P[i] @ F.T + Q
+        if self._FQ is None or self._FQ[0] != dt:  # the FC steps at a fixed rate: cache F, Q
+            F = np.array([[1.0, dt, -0.5 * dt * dt], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
+            q = self.acc_noise**2
+            Q = np.zeros((3, 3))
+            Q[:2, :2] = q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt * dt]])
+            Q[2, 2] = self.bias_noise**2 * dt
+            self._FQ = (dt, F, F.T.copy(), Q)
+        _, F, Ft, Q = self._FQ
+        self.P = F @ self.P @ Ft + Q  # the three axes at once (P is (3, 3, 3))
         self.hist.append((t, self.p.copy(), self.v.copy()))
 
     def _state_at(self, t: float) -> tuple[F64, F64]:

@@ -13,6 +13,8 @@ thrust (shifted only as much as roll/pitch need), then yaw (scaled down to fit).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -25,10 +27,14 @@ F64 = NDArray[np.float64]
 def thrust_to_command(t: F64, fac: float) -> F64:
     """Invert t = f u² + (1 − f) u for u ∈ [0, 1] (t clipped to [0, 1]); the rationalised root
     2t / (b + √(b² + 4ft)) stays exact as f → 0."""
-    t = np.clip(t, 0.0, 1.0)
     a, b = float(fac), 1.0 - float(fac)
-    den = b + np.sqrt(b * b + 4.0 * a * t)
-    return np.asarray(np.where(den > 0, 2.0 * t / np.where(den > 0, den, 1.0), 1.0), dtype=float)
+    arr = np.asarray(t, dtype=float)
+    out = []
+    for x in arr.ravel().tolist():  # (plain floats: six rotors)
+        x = min(max(x, 0.0), 1.0)
+        den = b + math.sqrt(b * b + 4.0 * a * x) if x == x else math.nan  # NaN → 1 below
+        out.append(2.0 * x / den if den > 0 else 1.0)
+    return np.array(out).reshape(arr.shape)
 
 
 def command_to_thrust(u: F64, fac: float) -> F64:
@@ -60,21 +66,27 @@ class HexMixer:
         self.B_pinv = np.linalg.pinv(self.B)
         self.n = params.n_rotors
         self.tmax = tmax
+        self._cols: tuple[list[float], list[float], list[float]] | None = None
 
     def allocation(self, M_B: F64, F: float) -> F64:
         """Normalised rotor thrusts t (6,) in [0, 1] after desaturation."""
-        P = self.B_pinv
-        t_rp = P[:, 0] * M_B[0] + P[:, 1] * M_B[1]
-        t_y = P[:, 2] * M_B[2]
+        # Plain floats over the six rotors (numpy's call overhead dominated at this size).
+        if self._cols is None:
+            P = self.B_pinv
+            self._cols = (P[:, 0].tolist(), P[:, 1].tolist(), P[:, 2].tolist())
+        p0, p1, p2 = self._cols
+        mx, my, mz = float(M_B[0]), float(M_B[1]), float(M_B[2])
+        t_rp = [a * mx + b * my for a, b in zip(p0, p1, strict=True)]
+        t_y = [c * mz for c in p2]
         thr = max(0.0, float(F)) / (self.n * self.tmax)
         # 1) roll/pitch: if their spread exceeds the range, scale them down (keep the ratio).
-        spread = float(t_rp.max() - t_rp.min())
+        spread = max(t_rp) - min(t_rp)
         if spread > 1.0:
-            t_rp = t_rp / spread
+            t_rp = [x / spread for x in t_rp]
         # 2) thrust: shift it only as far as roll/pitch need to fit into [0, 1].
-        lo, hi = -float(t_rp.min()), 1.0 - float(t_rp.max())
+        lo, hi = -min(t_rp), 1.0 - max(t_rp)
         thr = min(max(thr, lo), hi)
-        t = thr + t_rp
+        t = [thr + x for x in t_rp]
         # 3) yaw: largest scale s in [0, 1] that keeps every rotor in range, thrust untouched.
         s = 1.0
         for ti, yi in zip(t, t_y, strict=True):
@@ -83,7 +95,7 @@ class HexMixer:
             elif yi < -1e-12:
                 s = min(s, -ti / yi)
         s = max(0.0, s)
-        return np.asarray(np.clip(t + s * t_y, 0.0, 1.0), dtype=float)
+        return np.array([min(max(ti + s * yi, 0.0), 1.0) for ti, yi in zip(t, t_y, strict=True)])
 
     def mix(self, M_B: F64, F: float) -> F64:
         """Motor commands u (6,) in [0, 1] for the wrench (THR_MDL_FAC applied)."""
