@@ -65,7 +65,7 @@ from bridge.core.arm_control import gripper_close, gripper_open
 from bridge.core.estimator import VehicleEstimator
 from bridge.core.frames import euler_zyx, quat_to_rot
 from bridge.core.target_estimator import TargetEstimator
-from bridge.errors import AerograspError, ConfigError
+from bridge.errors import AerograspError, ConfigError, DeviceTimeout
 from bridge.types import ArmState, FlightMode, LandedState, RigidBodyPose
 from drivers.arm.base import Arm
 from drivers.mocap.base import Mocap
@@ -737,6 +737,12 @@ def main(argv: list[str]) -> int:
         help="start the mission without waiting for an operator command",
     )
     ap.add_argument("--duration", type=float, default=math.inf, help="stop after this many seconds")
+    ap.add_argument(
+        "--sim-clock",
+        action="store_true",
+        help="SITL only: run on the world's sim clock, followed over the mocap Zenoh session "
+        "(start the world with `aerograsp world --lockstep`); never on hardware",
+    )
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(
@@ -751,17 +757,28 @@ def main(argv: list[str]) -> int:
     if a.check:
         print(f"{a.config}: valid")
         return 0
-    return asyncio.run(_run(cfg, start=a.start, duration=a.duration))
+    return asyncio.run(_run(cfg, start=a.start, duration=a.duration, sim_clock=a.sim_clock))
 
 
-async def _run(cfg: Config, start: bool, duration: float) -> int:
+async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = False) -> int:
+    from drivers.simclock import SimClockFollower
     from drivers.zenoh_session import open_session
 
-    clock = MonotonicClock()
     stack = ControlStack(cfg)
     m = cfg.mocap
     session = open_session(m.mode, m.listen, m.connect)
+    follower: SimClockFollower | None = None
     try:
+        clock: Clock = MonotonicClock()
+        if sim_clock:
+            follower = SimClockFollower(session)
+            await follower.start()
+            try:
+                await follower.wait_started(timeout=30.0)
+            except DeviceTimeout as e:
+                print(f"aerograsp run: --sim-clock: {e} (is the world running, on this Zenoh?)")
+                return 2
+            clock = follower
         vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
         run_log = open_run_log(cfg, "run", {}, publish=lambda k, b: session.put(k, b))
         svc = Service(
@@ -779,4 +796,6 @@ async def _run(cfg: Config, start: bool, duration: float) -> int:
         print(f"outcome: {outcome}  log: {run_log.path}")
         return 0 if not outcome.startswith(("failsafe", "aborted", "stopped")) else 1
     finally:
+        if follower is not None:
+            follower.close()
         session.close()  # type: ignore[no-untyped-call]

@@ -1,0 +1,81 @@
+"""``aerograsp run --sim-clock`` against a lockstep world: the service follows the sim clock.
+
+The world (``aerograsp world --lockstep``) holds at t = 0 until a clock follower acks, then never
+runs more than its lead ahead of the bridge. The service here is the console script itself, with a
+TOML config written for the world's endpoints, as a lab would run it by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _config(ep: dict[str, Any], log_dir: Path) -> str:
+    cal = ep["calibration"]
+    return f"""
+[vehicle]
+backend = "pymavlink"
+url = "{ep["mavlink"]["bridge_url"]}"
+
+[arm]
+backend = "dynamixel"
+port = "{ep["arm_pty"]}"
+baud = 4000000
+
+[mocap]
+backend = "zenoh"
+mode = "peer"
+connect = {json.dumps(ep["zenoh_listen"])}
+up_axis = "{cal["up_axis"]}"
+vehicle_pivot_B = {json.dumps(cal["vehicle_pivot_B"])}
+
+[telemetry]
+log_dir = "{log_dir}"
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
+    from bridge.app.sim_demo import WorldProcess, world_args
+    from bridge.app.telemetry import read_log
+
+    peer = _free_port(socket.SOCK_DGRAM)
+    zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    args = world_args("px4-com", "line", 0, 0.3, peer, zep, ["--lockstep"])
+    with WorldProcess(args) as world:
+        ep = world.endpoints
+        assert ep["lockstep"] and ep["waits_for_follower"]
+        cfg = tmp_path / "sitl.toml"
+        cfg.write_text(_config(ep, tmp_path / "runs"))
+        out = subprocess.run(
+            [sys.executable, "-m", "bridge.cli", "run", "--config", str(cfg), "--sim-clock",
+             "--duration", "4"],
+            capture_output=True, text=True, timeout=90,
+        )
+    # not started (no --start): the mission idles until --duration ends it, which is rc 1
+    assert "outcome: stopped in idle" in out.stdout, out.stdout + out.stderr
+    assert out.returncode == 1
+    logs = list((tmp_path / "runs").glob("run-*.jsonl"))
+    assert len(logs) == 1, out.stdout
+    recs = list(read_log(logs[0]))
+    ticks = [r for r in recs if r.get("kind") == "tick"]
+    # --duration is sim time: the run covered 4 s of the world's clock, at the telemetry rate
+    assert ticks and 3.5 < ticks[-1]["t"] <= 4.2, ticks[-1]["t"] if ticks else None
+    assert any(r.get("what") == "links_up" for r in recs), recs[:5]
+    # the world's clock followed the bridge: it stopped within its lead of the bridge's end
+    stopped = [ln for ln in world.lines if ln.startswith("world: stopped at")]
+    assert stopped, world.lines[-10:]
