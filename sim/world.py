@@ -73,6 +73,12 @@ F64 = NDArray[np.float64]
 CENTERING_SLACK_M = 0.02
 
 
+def _gravity_B(q_IB: F64, g: float) -> F64:
+    """R_IBᵀ (0, 0, g): gravity in Σ_B [m/s²] for a unit (w, x, y, z) quaternion."""
+    w, x, y, z = (float(c) for c in q_IB)
+    return g * np.array([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)])
+
+
 class World:
     """In-process world: ``World(config).start()``, then :meth:`step` / :meth:`run_for`, then
     :meth:`stop`. Not thread-safe: one thread drives it."""
@@ -536,7 +542,7 @@ class World:
         dq = np.asarray(ch.joint_velocities(), dtype=float)
         ddq = np.asarray(ch.joint_accelerations(), dtype=float)
         self.fdm.set_arm(q, dq, ddq)
-        g_B = quat_to_rot(truth.q_IB).T @ np.array([0.0, 0.0, self.fdm.gravity_mps2])
+        g_B = _gravity_B(truth.q_IB, self.fdm.gravity_mps2)
         # Load torques for the servo current model: gravity + the arm's own inertia, in Σ_B
         # (the hex's acceleration is left out: small at hover).
         self._tau_load = np.asarray(self.arm.joint_torques(q, dq, ddq, g_B), dtype=float)
@@ -556,7 +562,7 @@ class World:
         # Quasi-static back-drive: gravity torque only. The full load torque contains the
         # inertia term (ddq), and ddq comes from this very rate: that algebraic loop diverged.
         assert self.arm is not None and self.fdm is not None
-        g_B = quat_to_rot(self.fdm.state().q_IB).T @ np.array([0.0, 0.0, self.fdm.gravity_mps2])
+        g_B = _gravity_B(self.fdm.state().q_IB, self.fdm.gravity_mps2)
         tau_g = np.asarray(self.arm.joint_torques(q, np.zeros(len(q)), np.zeros(len(q)), g_B))
         for i in np.flatnonzero(limp):
             rate = -float(tau_g[i]) / self.config.backdrive_damping_Nms
