@@ -105,7 +105,8 @@ def _fly(
 
     peer = _free_port(socket.SOCK_DGRAM)
     zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-    args = world_args("px4-com", scenario, seed, speed, peer, zep, ["--lockstep"] * lockstep)
+    extra = ["--wind"] + ["--lockstep"] * lockstep  # seeded gusts, as aerograsp sim
+    args = world_args("px4-com", scenario, seed, speed, peer, zep, extra)
     w0 = time.monotonic()
     with WorldProcess(args) as world:
         assert world.endpoints["lockstep"] is lockstep

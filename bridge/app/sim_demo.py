@@ -292,8 +292,10 @@ async def _progress(svc: Service) -> None:
         print(line, flush=True)
 
 
-def _clock_args(a: argparse.Namespace) -> list[str]:
-    return [] if a.realtime else ["--lockstep"]
+def _world_extra(a: argparse.Namespace) -> list[str]:
+    """World flags from ``aerograsp sim``'s: lockstep unless --realtime, seeded gusts unless
+    --no-wind."""
+    return ([] if a.realtime else ["--lockstep"]) + ([] if a.no_wind else ["--wind"])
 
 
 def _iter_runs(a: argparse.Namespace) -> Iterator[tuple[str, int]]:
@@ -326,7 +328,7 @@ def run_mission(a: argparse.Namespace) -> int:
         out = out_root if a.runs == 1 else out_root / f"{scenario}-seed{seed}"
         peer = _free_port(socket.SOCK_DGRAM)
         zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-        args = world_args(a.profile, scenario, seed, a.target_speed, peer, zep, _clock_args(a))
+        args = world_args(a.profile, scenario, seed, a.target_speed, peer, zep, _world_extra(a))
         print(
             f"SITL world: profile {a.profile}, target on a {scenario} at {a.target_speed} m/s, seed {seed}"
         )
@@ -337,6 +339,8 @@ def run_mission(a: argparse.Namespace) -> int:
                 "profile": a.profile,
                 "seed": seed,
                 "run_kind": "mission",
+                "clock": "realtime" if a.realtime else "lockstep",
+                "wind": not a.no_wind,
             }
             outcome, log_path = asyncio.run(
                 fly(
@@ -372,7 +376,7 @@ def run_hover_swing(a: argparse.Namespace) -> int:
         out = out_root / prof
         peer = _free_port(socket.SOCK_DGRAM)
         zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-        args = world_args(prof, "line", a.seed, 0.0, peer, zep, ["--no-target", *_clock_args(a)])
+        args = world_args(prof, "line", a.seed, 0.0, peer, zep, ["--no-target", *_world_extra(a)])
         print(
             f"hover-swing, profile {prof}: {half:.0f} s uncompensated, then {half:.0f} s compensated"
         )
@@ -386,6 +390,8 @@ def run_hover_swing(a: argparse.Namespace) -> int:
                 "profile": prof,
                 "seed": a.seed,
                 "run_kind": "hover-swing",
+                "clock": "realtime" if a.realtime else "lockstep",
+                "wind": not a.no_wind,
                 "t_switch_rel": half + 2.0,
             }
             outcome, log_path = asyncio.run(
@@ -474,6 +480,11 @@ def main(argv: list[str]) -> int:
         help="run the world on the wall clock instead of in lockstep with the bridge "
         "(lockstep, the default, is PX4 SITL's: the world waits for the bridge, so a busy "
         "machine slows the run down instead of starving the bridge)",
+    )
+    ap.add_argument(
+        "--no-wind",
+        action="store_true",
+        help="no seeded gusts in the world (default: gusts of sim.fdm.wind, seeded by --seed)",
     )
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     ap.add_argument(
