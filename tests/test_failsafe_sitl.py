@@ -6,8 +6,15 @@ on the Zenoh key ``aerograsp/sim/fault`` (sim.faults), published from a separate
 when the mission reaches the phase under test. Each test asserts, from the run log, that the
 mission ends in the safe state documented in ``bridge.app.failsafe`` / ``bridge.app.mission``.
 
+The world runs in lockstep (the default of ``aerograsp sim``): the bridge's clock is the world's
+sim time (``drivers.simclock.SimClockFollower``) and the world never runs more than 10 ms ahead of
+the bridge's acknowledged work, so a busy runner slows a run down instead of making its streams
+look stale. Every failsafe is therefore tested at its documented default threshold
+(``bridge.app.failsafe``), and every time below (fault triggers, the instants faults were applied,
+detection latencies) is sim time, on the one clock both processes share.
+
 The first tests check the fault channel itself on an in-process world (fast); the SITL tests are
-``slow`` (~15–30 s each).
+``slow`` (~20–35 s each on 2 cores; the silent-servo one ~85 s, see there).
 """
 
 from __future__ import annotations
@@ -266,21 +273,23 @@ def test_scripted_faults_apply_at_their_sim_time() -> None:
 
 @dataclass
 class Trigger:
-    """Publish ``command`` once ``when(ctx)`` holds; ``sent_t`` = run time [s] it went out."""
+    """Publish ``command`` once ``when(ctx)`` holds; ``sent_t`` = run time [s] it went out,
+    ``applied_t`` = run time [s] the world applied it (its announcement on the applied key)."""
 
     name: str
     when: Callable[[Ctx], bool]
     command: dict[str, Any]
     sent_t: float | None = None
+    applied_t: float | None = None
 
 
 @dataclass
 class Ctx:
     svc: Any
-    t: float = 0.0  # run time [s]
+    t: float = 0.0  # run time [s]: sim time since the service started
     entered: dict[str, float] = field(default_factory=dict)  # phase → first entry [run s]
     mocap_h: float = math.nan  # the vehicle's pivot height [m] straight off the mocap wire
-    mocap_rx_t: float = math.nan  # time.monotonic() of the last vehicle sample
+    mocap_rx_t: float = math.nan  # sim time [s] (svc.clock) the last vehicle sample arrived
     notes: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -300,12 +309,19 @@ class Ctx:
 @dataclass
 class Result:
     outcome: str
-    wall_s: float
+    wall_s: float  # diagnostics only
     ticks: list[dict[str, Any]]
     events: list[dict[str, Any]]
     triggers: list[Trigger]
     ctx: Ctx
     world_lines: list[str]
+    cfg: Any  # the bridge's Config of the run
+
+    def applied(self, tg: Trigger) -> float:
+        """Run time [s] the world applied ``tg``'s fault."""
+        assert tg.sent_t is not None and tg.applied_t is not None, self.describe()
+        assert 0.0 <= tg.applied_t - tg.sent_t < 0.05, self.describe()  # one Zenoh hop
+        return tg.applied_t
 
     def transitions(self) -> list[tuple[str, str, str]]:
         return [(e["src"], e["dst"], e["reason"]) for e in self.events if e["what"] == "transition"]
@@ -338,18 +354,39 @@ class Result:
             next(e["t"] for e in self.events if e["what"] == "transition" and e["dst"] == phase)
         )
 
+    def loops(self) -> dict[str, Any]:
+        """Per-loop statistics of the run (the outcome event's ``loops``)."""
+        return dict(next((e.get("loops") or {} for e in self.events if e["what"] == "outcome"), {}))
+
     def describe(self) -> str:
-        tr = "\n".join(f"  {s} → {d}: {r}" for s, d, r in self.transitions())
-        fs = ", ".join(f"{f['failsafe']}@{f['t']:.1f}s in {f['phase']}" for f in self.failsafes())
+        tr = "\n".join(
+            f"  {e['t']:7.3f} s {e['src']} → {e['dst']}: {e['reason']}"
+            for e in self.events
+            if e["what"] == "transition"
+        )
+        fs = ", ".join(f"{f['failsafe']}@{f['t']:.3f}s in {f['phase']}" for f in self.failsafes())
         wl = "".join(ln for ln in self.world_lines if ln.startswith("world:") or "Traceback" in ln)
+        trig = [(tg.name, tg.sent_t, tg.applied_t) for tg in self.triggers]
+        loops = {
+            k: {m: round(x, 1) if isinstance(x, float) else x for m, x in v.items()}
+            for k, v in self.loops().items()
+            if isinstance(v, dict)
+        }
         return (
-            f"outcome {self.outcome!r} after {self.wall_s:.1f} s\n{tr}\nfailsafes: {fs}\n"
-            f"triggers: {[(tg.name, tg.sent_t) for tg in self.triggers]}\nworld:\n{wl}"
+            f"outcome {self.outcome!r} after {self.ctx.t:.1f} s of sim time "
+            f"({self.wall_s:.1f} s wall)\n{tr}\nfailsafes: {fs}\n"
+            f"triggers (name, sent, applied) [run s]: {trig}\nloops: {loops}\n"
+            f"world:\n{wl}"
         )
 
 
-MOCAP_STALE_S = 0.3
-ARM_SILENT_S = 0.5  # same reason: a 219 ms arm-loop stall was measured during take-off
+# One vehicle-loop period (100 Hz) and one mission/failsafe evaluation after a threshold is
+# crossed, plus the mocap frame period (240 Hz) and the Zenoh hop: the bound on how late a
+# failsafe may fire after its threshold on the sim clock [s].
+DETECT_SLACK_S = 0.05
+# The FC announces its mode in its 1 Hz HEARTBEAT (PX4's rate too): a mode change it makes is
+# seen by the bridge within one heartbeat period, + the slack above [s].
+FC_MODE_SEEN_S = 1.0 + DETECT_SLACK_S
 
 
 def _free_port(kind: int) -> int:
@@ -367,31 +404,63 @@ async def _fly_with_faults(
     until: Callable[[Ctx], bool] | None,
     max_duration_s: float,
 ) -> tuple[str, Path, Ctx]:
-    """``bridge.app.sim_demo.fly`` with the Service in reach: a watcher publishes the faults."""
+    """``bridge.app.sim_demo.fly`` (lockstep: the bridge follows the world's sim clock) with the
+    Service in reach: a watcher on the sim clock publishes the faults."""
     from bridge.app.sim_demo import build_service
+    from drivers.simclock import SimClockFollower
 
+    assert ep["lockstep"] is True, ep.get("lockstep")
     m = cfg.mocap
     session = open_session(m.mode, m.listen, m.connect)
+    follower = SimClockFollower(session)
     # the lab's fault tool: its own session, connected to the world's listen endpoint
     lab = open_session("peer", connect=ep["zenoh_listen"])
     try:
-        svc, run_log = build_service(cfg, ep, out_dir, {"run": "failsafe"}, session, mission_params)
+        await follower.start()
+        await follower.wait_started(timeout=30.0)
+        svc, run_log = build_service(
+            cfg, ep, out_dir, {"run": "failsafe"}, session, mission_params, clock=follower
+        )
         clock = svc.clock
         ctx = Ctx(svc)
+        applied: list[tuple[str, float]] = []  # (fault, sim time [s]) as the world announced
 
-        def on_mocap(sample: Any) -> None:
+        def on_mocap(sample: Any) -> None:  # Zenoh thread: plain stores only
             with_frame = decode_mocap(bytes(sample.payload.to_bytes()))
             p = with_frame.position
             ctx.mocap_h = float(p[2] if with_frame.z_up else p[1])
-            ctx.mocap_rx_t = time.monotonic()
+            ctx.mocap_rx_t = clock.now()
+
+        def on_applied(sample: Any) -> None:  # Zenoh thread
+            a = json.loads(bytes(sample.payload.to_bytes()))
+            applied.append((str(a["fault"]), float(a["t"])))
 
         mocap_sub = lab.declare_subscriber(key_for(cfg.mocap.vehicle_body), on_mocap)
-        t0 = clock.now()
+        applied_sub = lab.declare_subscriber(FAULT_APPLIED_KEY, on_applied)
 
         async def watch() -> None:
+            # run time is the service's own (its log's "t"): sim time since Service.run started
+            while not math.isfinite(svc._t0):
+                await asyncio.sleep(0)
+            t0 = svc._t0
             while True:
-                await asyncio.sleep(0.02)
+                # 50 Hz of sim time: the trigger instants do not depend on the runner's load
+                await clock.sleep_until(clock.now() + 0.02)
                 ctx.t = clock.now() - t0
+                while applied:
+                    name, t_sim = applied.pop(0)  # atomic against the Zenoh thread's append
+                    tg_a = next(
+                        (
+                            tg
+                            for tg in triggers
+                            if tg.applied_t is None
+                            and tg.sent_t is not None
+                            and tg.command.get("fault") == name
+                        ),
+                        None,
+                    )
+                    if tg_a is not None:
+                        tg_a.applied_t = t_sim - t0
                 ctx.entered.setdefault(ctx.phase, ctx.t)
                 for tg in triggers:
                     if tg.sent_t is None and tg.when(ctx):
@@ -418,8 +487,10 @@ async def _fly_with_faults(
             watcher.cancel()
             run_log.close()
             mocap_sub.undeclare()  # type: ignore[no-untyped-call]
+            applied_sub.undeclare()  # type: ignore[no-untyped-call]
         return outcome, run_log.path, ctx
     finally:
+        follower.close()
         lab.close()  # type: ignore[no-untyped-call]
         session.close()  # type: ignore[no-untyped-call]
 
@@ -442,18 +513,14 @@ def _run(
 
     peer = _free_port(socket.SOCK_DGRAM)
     zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-    args = world_args(profile, scenario, seed, speed, peer, zep)
+    args = world_args(profile, scenario, seed, speed, peer, zep, ["--lockstep"])
     # Long settle: the fault lands while the mission is still in TRACK.
     mp = MissionParams(**{"track_settle_s": 60.0, **(mission or {})})
-    # Shared 2-core CI runners stall either process for ~0.1 s now and then (measured: the
-    # vehicle loop up to 95–410 ms late while other SITL runs share the cores), which trips the
-    # default 100 ms mocap staleness (and the 200 ms arm silence) before the fault under test.
-    over = {"failsafe": {"mocap_stale_s": MOCAP_STALE_S, "arm_silent_s": ARM_SILENT_S}}
-    for section, values in (overrides or {}).items():
-        over.setdefault(section, {}).update(values)
+    # Lockstep: the failsafe thresholds are the documented defaults; only the overrides a test
+    # needs for its scenario.
     w0 = time.monotonic()
     with WorldProcess(args) as world:
-        cfg = sitl_config(world.endpoints, tmp_path, over)
+        cfg = sitl_config(world.endpoints, tmp_path, overrides)
         outcome, log_path, ctx = asyncio.run(
             _fly_with_faults(cfg, world.endpoints, tmp_path, mp, triggers, until, max_duration_s)
         )
@@ -464,9 +531,34 @@ def _run(
         time.sleep(0.02)
     lines = list(world.lines)
     ticks, events = _load_log(log_path)
-    res = Result(outcome, wall, ticks, events, triggers, ctx, lines)
+    res = Result(outcome, wall, ticks, events, triggers, ctx, lines, cfg)
     print(res.describe())
+    # Lockstep held for the whole run, however busy the rig: the vehicle loop (where the
+    # failsafes are evaluated) and the telemetry loop never woke later on the sim clock than the
+    # world may run ahead of the bridge's last ack (10 ms lead + one 1 ms step + one 2 ms clock
+    # sample); a world that stopped waiting for the bridge (its ack timeout) would show here as
+    # loops hundreds of ms late. Not the miss count: a wake exactly one lead = one 10 ms period
+    # late counts as a miss. Not the arm loop: its first cycle (the gripper set-up) starts at
+    # once, not woken by the clock, so it does not hold the ack and the world runs on (seen:
+    # 24 ms late, 34 ms long, at start-up only).
+    loops = res.loops()
+    for name in ("vehicle", "telemetry"):
+        assert loops[name]["max_late_ms"] < 20.0, res.describe()
     return res
+
+
+def _default(name: str) -> float:
+    """A failsafe threshold's documented default (``bridge.app.failsafe``) [s]."""
+    from bridge.app.failsafe import FailsafeThresholds
+
+    return float(getattr(FailsafeThresholds(), name))
+
+
+def _assert_default(res: Result, name: str) -> float:
+    """The run used the documented default of failsafe threshold ``name``; returns it."""
+    v = float(getattr(res.cfg.failsafe, name))
+    assert v == _default(name), (name, v)
+    return v
 
 
 def _load_log(path: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
@@ -497,8 +589,8 @@ def _assert_fault_applied(res: Result, name: str) -> None:
 
 def _on_ground(c: Ctx, max_h: float = 0.5) -> bool:
     """The vehicle's pivot (0.12 m above O, O 0.30 m above the floor at rest) seen on the mocap
-    wire within the last 0.2 s, below ``max_h``."""
-    return time.monotonic() - c.mocap_rx_t < 0.2 and c.mocap_h < max_h
+    wire within the last 0.2 s of sim time, below ``max_h``."""
+    return c.svc.clock.now() - c.mocap_rx_t < 0.2 and c.mocap_h < max_h
 
 
 def _world_end(res: Result) -> tuple[float, float, float, str]:
@@ -522,14 +614,20 @@ def test_mocap_lost_mid_track_descends_blind_lands_and_disarms(tmp_path: Path) -
     trig = Trigger("mocap_off", _in_track(0.5), {"fault": "mocap_off"})
     res = _run(tmp_path, [trig], max_duration_s=30.0)
     _assert_fault_applied(res, "mocap_off")
-    assert trig.sent_t is not None
+    stale_s = _assert_default(res, "mocap_stale_s")
+    t_off = res.applied(trig)
     tr = res.transitions()
     src, why = res.entered_from("blind_descent")
     assert src == "track" and "mocap_stale" in why, res.describe()
     fs = [f for f in res.failsafes() if f["failsafe"] == "mocap_stale"]
-    assert fs and fs[0]["t"] >= trig.sent_t and fs[0]["phase"] == "track"
-    # within the staleness threshold + the loop period and the Zenoh hop
-    assert res.t_entered("blind_descent") - trig.sent_t < MOCAP_STALE_S + 0.5, res.describe()
+    assert fs and fs[0]["phase"] == "track", res.describe()
+    # the staleness threshold after the last frame's capture (one 240 Hz frame period and its
+    # ~5 ms latency before the outage; the world may run up to its 10 ms lockstep lead ahead of
+    # the bridge's clock), then a loop period: not before, not much later
+    lat = res.t_entered("blind_descent") - t_off
+    print(f"mocap_stale ({stale_s * 1e3:.0f} ms) detected {lat * 1e3:.1f} ms after the outage")
+    assert stale_s - 0.03 < lat < stale_s + DETECT_SLACK_S, res.describe()
+    assert fs[0]["t"] > t_off + stale_s - 0.03
     assert res.phases()[-1] == "done", res.describe()
     assert tr[-1][2] == "landed and disarmed"
     assert res.outcome == "failsafe: mocap_stale"
@@ -578,13 +676,16 @@ def test_fc_link_lost_goes_fc_control_and_the_fc_lands_on_its_own(tmp_path: Path
 
     res = _run(tmp_path, [off, on], until=until, max_duration_s=75.0)
     _assert_fault_applied(res, "fc_link_off")
-    assert off.sent_t is not None and on.sent_t is not None, res.describe()
+    link_s = _assert_default(res, "fc_link_timeout_s")
+    t_off = res.applied(off)
+    res.applied(on)
     src, why = res.entered_from("fc_control")
     assert src == "track" and "fc_link_lost" in why, res.describe()
-    # link timeout (1.5 s) after the last message that got through (up to one 1 Hz heartbeat
-    # before the fault when only heartbeats count), + a loop period
-    t_fc = res.t_entered("fc_control")
-    assert 0.4 < t_fc - off.sent_t < 2.5, res.describe()
+    # the link timeout after the last message that got through (the attitude stream counts:
+    # 50–100 Hz, so at most a few tens of ms before the outage), + a loop period
+    lat = res.t_entered("fc_control") - t_off
+    print(f"fc_link_lost ({link_s:.1f} s) detected {lat:.3f} s after the outage")
+    assert link_s - 0.05 < lat < link_s + DETECT_SLACK_S, res.describe()
     assert res.outcome == "failsafe: fc_link_lost"
     assert res.phases()[-1] == "fc_control"  # no way out of FC_CONTROL but the operator
     # While the link was down the FC's own failsafe (offboard loss → Hold; no vision → land
@@ -627,10 +728,13 @@ def test_low_battery_fc_leaves_offboard_goes_fc_control_and_the_fc_lands(tmp_pat
         overrides={"failsafe": {"low_battery_fraction": 0.05}},
     )
     _assert_fault_applied(res, "battery_low")
-    assert trig.sent_t is not None
+    t_bat = res.applied(trig)
     src, why = res.entered_from("fc_control")
     assert src == "track" and "left_offboard" in why, res.describe()
-    assert res.t_entered("fc_control") - trig.sent_t < 1.0
+    # the FC's battery check, its mode change, and the bridge seeing the new mode
+    lat = res.t_entered("fc_control") - t_bat
+    print(f"left_offboard {lat:.3f} s after the battery dropped")
+    assert 0.0 < lat < FC_MODE_SEEN_S, res.describe()
     assert res.outcome == "failsafe: left_offboard"
     assert res.phases()[-1] == "fc_control"
     texts = res.vehicle_texts()
@@ -646,25 +750,32 @@ def test_low_battery_fc_leaves_offboard_goes_fc_control_and_the_fc_lands(tmp_pat
     assert all(-0.4 < r["p_b_I"][2] < -0.2 for r in last), last[-1]["p_b_I"]
 
 
+# ~85 s on 2 cores: every arm cycle against the silent servo waits out its reply timeouts on the
+# wall clock (3 × 20 ms) while holding the lockstep ack, so the world runs at ~0.25× real time.
 @pytest.mark.slow
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(360)
 def test_servo_silent_holds_position_then_lands_after_hold_timeout(tmp_path: Path) -> None:
     hold_s = 3.0
     trig = Trigger("servo_silent", _in_track(0.5), {"fault": "servo_silent", "id": 4})
     res = _run(tmp_path, [trig], mission={"hold_timeout_s": hold_s}, max_duration_s=75.0)
     _assert_fault_applied(res, "servo_silent=4")
-    assert trig.sent_t is not None
+    silent_s = _assert_default(res, "arm_silent_s")
+    t_mute = res.applied(trig)
     tr = res.transitions()
     src, why = res.entered_from("hold")
     assert src == "track" and "arm_fault" in why, res.describe()
     t_hold = res.t_entered("hold")
-    assert t_hold - trig.sent_t < ARM_SILENT_S + 0.6
+    # the silence threshold after the last good cycle (≤ one 100 Hz arm period before the
+    # fault), + a loop period
+    lat = t_hold - t_mute
+    print(f"arm_fault ({silent_s * 1e3:.0f} ms) detected {lat * 1e3:.1f} ms after the mute")
+    assert silent_s - 0.02 < lat < silent_s + DETECT_SLACK_S, res.describe()
     # then hold → abort_land on the timeout → done, landed and disarmed
     i = res.phases().index("hold")
     assert res.phases()[i:] == ["hold", "abort_land", "done"], res.describe()
     assert tr[i + 1][2] == "hold timeout"
     t_abort = res.t_entered("abort_land")
-    assert t_abort - t_hold == pytest.approx(hold_s, abs=0.3)
+    assert t_abort - t_hold == pytest.approx(hold_s, abs=DETECT_SLACK_S), res.describe()
     assert tr[-1][2] == "landed and disarmed"
     assert res.outcome == "failsafe: arm_fault"
     # the vehicle kept its position while holding (mocap is fine: the log knows)
@@ -687,10 +798,12 @@ def test_rc_override_goes_fc_control_and_the_pilot_holds_it(tmp_path: Path) -> N
 
     res = _run(tmp_path, [trig], until=until, max_duration_s=60.0)
     _assert_fault_applied(res, "rc_override")
-    assert trig.sent_t is not None
+    t_rc = res.applied(trig)
     src, why = res.entered_from("fc_control")
     assert src == "track" and "left_offboard" in why, res.describe()
-    assert res.t_entered("fc_control") - trig.sent_t < 1.0
+    lat = res.t_entered("fc_control") - t_rc
+    print(f"left_offboard {lat:.3f} s after the RC switch")
+    assert 0.0 < lat < FC_MODE_SEEN_S, res.describe()
     assert res.outcome == "failsafe: left_offboard"
     assert res.phases()[-1] == "fc_control"
     texts = res.vehicle_texts()
