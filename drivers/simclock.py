@@ -117,7 +117,14 @@ class SimClockFollower:
             raise RuntimeError("SimClockFollower.start() was not called")
         task = asyncio.current_task()
         if self._t >= t:
-            return  # still busy with the current time: no change to the ack
+            # due already: the task works for this time now. A task this clock never woke (a
+            # loop's first cycle) must hold the ack too, or the world runs on under it.
+            if task is not None and task not in self._busy:
+                self._busy[task] = float(t)
+                if task not in self._watched:
+                    self._watched.add(task)
+                    task.add_done_callback(self._task_done)
+            return
         if task is not None and self._busy.pop(task, None) is not None:
             self._schedule_ack()  # this task has finished its work for the times so far
         fut: asyncio.Future[None] = self._loop.create_future()

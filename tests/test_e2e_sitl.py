@@ -232,9 +232,12 @@ def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
         f"{scenario}: {m}, wall {r['wall_s']:.1f} s, "
         f"largest mocap gap {r['mocap_max_gap_s'] * 1e3:.0f} ms"
     )
-    # lockstep: the bridge's loops kept their deadlines on the sim clock, however busy the rig
+    # lockstep: the bridge's loops woke on time on the sim clock, however busy the rig (a wake
+    # is at most the world's 10 ms lead late); the arm loop's runs include bus transactions
     loops = next(e["loops"] for e in r["events"] if e["what"] == "outcome")
-    assert loops["vehicle"]["misses"] <= 2 and loops["arm"]["misses"] <= 5, loops
+    for name in ("vehicle", "telemetry"):
+        assert loops[name]["max_late_ms"] < 20.0, loops
+    assert loops["arm"]["misses"] <= 0.02 * loops["arm"]["cycles"], loops
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import threading
 import time
@@ -221,3 +222,41 @@ def test_lockstep_servo_bus_answers_while_the_world_waits(zenoh_pair: tuple[Any,
     assert not clock.follower_gone  # no 5 s ack timeout was needed to break a deadlock
     assert max(replies) < 0.25  # each answered while the world stood still
     assert max(lags) <= 0.010 + 1e-9
+
+
+@pytest.mark.timeout(30)
+def test_lockstep_first_cycle_holds_the_ack(zenoh_pair: tuple[Any, Any]) -> None:
+    """A loop's first ``sleep_until`` is due at once (``t_next = now()``): the clock never woke
+    that task, but its first cycle's work must still hold the world back."""
+    world_s, bridge_s = zenoh_pair
+    clock = SimClock(
+        dt=0.001, mode="lockstep", session=world_s, lead_s=0.010, wait_for_follower=True
+    )
+    th = threading.Thread(target=_run_world, args=(clock, 300, []), daemon=True)
+    seen: list[float] = []
+
+    async def bridge() -> None:
+        follower = SimClockFollower(bridge_s)
+        await follower.start()
+        th.start()
+        await follower.wait_started(timeout=10.0)
+
+        async def loop_task() -> None:
+            t0 = follower.now()
+            await follower.sleep_until(t0)  # due: returns at once, the task is now busy
+            await asyncio.sleep(0.15)  # the first cycle's work (wall time)
+            seen.append(clock.t - t0)  # how far the world ran meanwhile
+            await follower.sleep_until(t0 + 0.5)  # never reached: the world stops at 0.3 s
+
+        task = asyncio.create_task(loop_task())
+        while th.is_alive():
+            await asyncio.sleep(0.01)
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        follower.close()
+
+    asyncio.run(bridge())
+    th.join(timeout=10)
+    clock.close()
+    assert seen and seen[0] <= 0.010 + 0.004 + 1e-9, seen  # lead + one publish period

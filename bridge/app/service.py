@@ -476,7 +476,11 @@ class Service:
                 self.s.gripper_closed = want_closed
                 self.s.gripper_closed_since = t
                 self._event("gripper", closed=want_closed)
-        state = await asyncio.wait_for(self.arm.cycle(dq), timeout=0.1)
+        # The drivers bound their own transactions (Dynamixel: 20 ms × retries); this is only a
+        # last resort against a hung driver, and long, because on timeout the I/O thread still
+        # runs the old transaction and the next cycle would queue behind it. The arm-silent
+        # failsafe (on the service clock) reacts long before.
+        state = await asyncio.wait_for(self.arm.cycle(dq), timeout=1.0)
         self.s.arm_state = state
         self.s.arm_state_t = self.clock.now()
 
