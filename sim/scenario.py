@@ -92,6 +92,9 @@ class WorldConfig:
     backdrive_damping_Nms: float = 2.0  # estimate: back-driving a geared Dynamixel [N m s/rad]
     # Mocap
     mocap_rate_hz: float = 240.0
+    # estimate: a rigid body briefly untracked in ~1 % of frames (a marker occluded by the arm or
+    # a blade); Motive then streams it with the tracking-valid bit cleared
+    mocap_dropout_prob: float = 0.01
     mocap_clock: DeviceClockConfig = field(
         default_factory=lambda: DeviceClockConfig(offset_s=1234.5, drift_ppm=30.0)
     )
@@ -118,5 +121,7 @@ class WorldConfig:
             hz = getattr(self, name)
             if not (0.0 < hz <= 1.0 / self.dt):
                 raise ConfigError(f"{name} = {hz} must be in (0, {1.0 / self.dt}] Hz")
+        if not (0.0 <= self.mocap_dropout_prob < 1.0):
+            raise ConfigError(f"mocap_dropout_prob = {self.mocap_dropout_prob} must be in [0, 1)")
         if not (0.0 < self.dt <= 0.004):
             raise ConfigError(f"dt = {self.dt} s must be in (0, 0.004]")

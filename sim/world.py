@@ -282,6 +282,7 @@ class World:
         self.emu = OptiTrackEmulator(
             bodies,
             rate_hz=c.mocap_rate_hz,
+            dropout_prob=c.mocap_dropout_prob,
             seed=c.seed + 7,
             clock_offset_s=c.mocap_clock.offset_s,
             clock_drift_ppm=c.mocap_clock.drift_ppm,
@@ -323,6 +324,32 @@ class World:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    def counters(self) -> dict[str, Any]:
+        """What the devices counted (mocap frames and dropouts, bus errors, lockstep waits): the
+        first place to look when a run ended in a failsafe."""
+        out: dict[str, Any] = {}
+        if self.emu is not None:
+            c = self.emu.counters
+            out["mocap"] = {
+                "frames_emitted": c.frames_emitted,
+                "frames_skipped": c.frames_skipped,
+                "dropouts": c.dropouts,
+                "zenoh_samples": c.zenoh_samples_published,
+            }
+        if self.chain is not None:
+            out["servo_bus"] = {
+                "rx_packets": self.chain.rx_packets,
+                "rx_errors": self.chain.rx_errors,
+                "tx_dropped": self.chain.tx_dropped,
+            }
+        if self.clock is not None:
+            out["clock"] = {
+                "waited_s": round(self.clock.waited_s, 3),
+                "bad_acks": self.clock.bad_acks,
+                "follower_gone": bool(getattr(self.clock, "follower_gone", False)),
+            }
+        return out
 
     # ------------------------------------------------------------------ endpoints
     def endpoints(self) -> dict[str, Any]:
@@ -696,6 +723,12 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--natnet-port", type=int, default=0, help="NatNet command port (0 = any)")
     ap.add_argument("--no-natnet", action="store_true")
     ap.add_argument("--mocap-rate", type=float, default=240.0)
+    ap.add_argument(
+        "--mocap-dropout",
+        type=float,
+        default=0.01,
+        help="probability that a body is untracked in a frame (default 0.01)",
+    )
     ap.add_argument("--duration", type=float, default=math.inf, help="sim seconds")
     ap.add_argument("--wind", action="store_true", help="seeded gusts (sim.fdm.wind defaults)")
     ap.add_argument("--wind-mean", default="0,0", help="mean wind N,E [m/s] (with --wind)")
@@ -736,6 +769,7 @@ def config_from_args(a: argparse.Namespace) -> WorldConfig:
         mav_port=a.mav_port,
         mav_peer=(host or "127.0.0.1", int(port)),
         mocap_rate_hz=a.mocap_rate,
+        mocap_dropout_prob=a.mocap_dropout,
         natnet_port=None if a.no_natnet else a.natnet_port,
         zenoh_listen=tuple(a.zenoh_listen) if a.zenoh_listen else ("tcp/127.0.0.1:7447",),
         zenoh_connect=tuple(a.zenoh_connect or ()),
@@ -815,6 +849,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             world.step()
         wall = time.monotonic() - w0
         print(f"world: at the end, {world._where()}", flush=True)
+        print(f"world: counters {json.dumps(world.counters(), sort_keys=True)}", flush=True)
         print(
             f"world: stopped at t = {world.t:.3f} s (real-time factor "
             f"{world.t / wall if wall > 0 else math.inf:.2f})",

@@ -108,6 +108,10 @@ class WorldProcess:
             if self.echo:
                 print(f"[world] {line}", end="")
 
+    def save_output(self, path: Path) -> None:
+        """The world's console output so far (its summary, grasp attempts, end state)."""
+        path.write_text("".join(self.lines), encoding="utf-8")
+
     def __exit__(self, *exc: object) -> None:
         if self.proc is None:
             return
@@ -292,6 +296,15 @@ async def _progress(svc: Service) -> None:
         print(line, flush=True)
 
 
+def _wait_for_stop_line(world: WorldProcess, timeout_s: float = 2.0) -> None:
+    """The world's last lines (its end state) come after SIGINT, from the reader thread."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if any(ln.startswith("world: stopped at") for ln in world.lines):
+            return
+        time.sleep(0.02)
+
+
 def _world_extra(a: argparse.Namespace) -> list[str]:
     """World flags from ``aerograsp sim``'s: lockstep unless --realtime, seeded gusts unless
     --no-wind."""
@@ -352,6 +365,8 @@ def run_mission(a: argparse.Namespace) -> int:
                     progress=not a.quiet,
                 )
             )
+        _wait_for_stop_line(world)
+        world.save_output(out / "world.log")
         m = report.make_report(log_path, out)
         results.append(m)
         print(f"outcome: {outcome}")
@@ -407,6 +422,8 @@ def run_hover_swing(a: argparse.Namespace) -> int:
                     progress=not a.quiet,
                 )
             )
+        _wait_for_stop_line(world)
+        world.save_output(out / "world.log")
         _hdr, ticks, events = report.load(log_path)
         t_exp = next(
             (
