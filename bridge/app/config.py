@@ -98,7 +98,10 @@ class SafeSpaceConfig:
 class MissionConfig:
     takeoff_altitude_m: float = 1.5
     track_settle_s: float = 3.0  # step I: track inside Ω with the arm still
-    capture_tolerance_m: float = 0.03
+    # The fingers centre the cylinder only if it is within ~15 mm of the gap's middle when they
+    # meet it (half of (open gap − diameter) minus what the cylinder moves while they close);
+    # with 30 mm, 2 of 3 closings on the SITL figure-eight met nothing and had to be retried.
+    capture_tolerance_m: float = 0.015
     capture_dwell_s: float = 0.3
     pull_out_s: float = 1.5
     retreat_climb_m: float = 0.6
