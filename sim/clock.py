@@ -9,8 +9,11 @@ accumulates rounding). After each step the world calls :meth:`SimClock.tick`, wh
 - in ``lockstep`` mode runs as fast as the CPU allows but blocks while ``t`` is more than
   ``lead_s`` ahead of the bridge's last acknowledgement (``aerograsp/sim/clock/ack``), re-sending
   the current time every ``resend_s`` of wall time while it waits (a lost sample cannot deadlock)
-  and calling ``on_wait`` every ``wait_poll_s`` (the servo bus keeps answering: the bridge's arm
-  loop holds its ack while it waits for a reply, so a bus that fell silent would deadlock the pair).
+  and calling ``on_wait`` every ``wait_poll_s`` or as soon as ``wait_fd`` has input (the servo bus
+  keeps answering: the bridge's arm loop holds its ack while it waits for a reply, so a bus that
+  fell silent would deadlock the pair). Acks are polled from a Zenoh ring buffer by the ticking
+  thread, never taken in a callback: a Zenoh thread that needs the GIL ~2000 times a second made
+  the physics thread ~20 % slower (GIL hand-overs).
   With ``wait_for_follower`` the world holds at its first step until a follower has acked; a
   follower silent for ``ack_timeout_s`` of wall time is considered gone (the world free-runs until
   it acks again). This is PX4 SITL's lockstep, with the bridge in the autopilot's role.
@@ -23,11 +26,13 @@ from __future__ import annotations
 
 import contextlib
 import math
-import threading
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
+
+import zenoh
 
 from bridge.errors import ConfigError, ProtocolError
 from drivers.simclock import ACK_KEY, CLOCK_KEY, decode_time, encode_time
@@ -54,7 +59,7 @@ class DeviceClock:
 
 
 class SimClock:
-    """Sim time, its publication and its pacing. Not thread-safe except for the ack callback."""
+    """Sim time, its publication and its pacing. Not thread-safe: one thread ticks it."""
 
     def __init__(
         self,
@@ -89,23 +94,27 @@ class SimClock:
         self._steps = 0
         self._publish_every = max(1, round(publish_period_s / dt))
         self._wall0: float | None = None
-        self._cond = threading.Condition()
         self._ack_t = -math.inf
         self._ack_wall = -math.inf
         self._follower_seen = False
         self.follower_gone = False
         self.waited_s = 0.0  # wall time spent waiting for acks
-        # Called every ``wait_poll_s`` while waiting for an ack: devices the bridge talks to
-        # request/response (the servo bus) must answer while time stands still, or the bridge
-        # waits for the world while the world waits for the bridge.
+        # Called every ``wait_poll_s`` while waiting for an ack (which is polled as often):
+        # devices the bridge talks to request/response (the servo bus) must answer while time
+        # stands still, or the bridge waits for the world while the world waits for the bridge.
         self.on_wait: Callable[[], Any] | None = None
-        self.wait_poll_s = 0.0002
+        self.wait_poll_s = 0.0001
+        # Optional file descriptor of that device (the servo pty): the wait then sleeps in
+        # select() on it and answers a request as soon as it arrives.
+        self.wait_fd: int | None = None
         self.bad_acks = 0
         self._pub: Any = None
         self._sub: Any = None
         if session is not None:
             self._pub = session.declare_publisher(key)
-            self._sub = session.declare_subscriber(ack_key, self._on_ack)
+            # Acks go into a ring buffer that the ticking thread drains (see the module
+            # docstring). They are monotone: only the newest matters, a full ring drops the oldest.
+            self._sub = session.declare_subscriber(ack_key, zenoh.handlers.RingChannel(64))
 
     # -------------------------------------------------------------- time
     @property
@@ -118,21 +127,28 @@ class SimClock:
 
     @property
     def ack_t(self) -> float:
+        """The newest acknowledged sim time [s] (as of the last tick or wait)."""
         return self._ack_t
 
-    def _on_ack(self, sample: Any) -> None:  # Zenoh thread
-        try:
-            t = decode_time(bytes(sample.payload.to_bytes()))
-        except ProtocolError:
-            self.bad_acks += 1
+    def _drain_acks(self) -> None:
+        """Take every ack that has arrived (never blocks)."""
+        sub = self._sub
+        if sub is None:
             return
-        with self._cond:
+        got = False
+        while (sample := sub.try_recv()) is not None:
+            try:
+                t = decode_time(bytes(sample.payload.to_bytes()))
+            except ProtocolError:
+                self.bad_acks += 1
+                continue
             if t > self._ack_t:
                 self._ack_t = t
+            got = True
+        if got:
             self._ack_wall = time.monotonic()
             self._follower_seen = True
             self.follower_gone = False
-            self._cond.notify_all()
 
     def publish(self) -> None:
         if self._pub is not None:
@@ -153,33 +169,42 @@ class SimClock:
             if ahead > 0.001:  # sleep in ≥ 1 ms chunks; the OS cannot do finer reliably
                 time.sleep(ahead)
         elif self._follower_seen and self.t - self._ack_t > self.lead_s:
-            self._wait(lambda: self.t - self._ack_t <= self.lead_s, forever=False)
+            self._drain_acks()
+            if self.t - self._ack_t > self.lead_s:
+                self._wait(lambda: self.t - self._ack_t <= self.lead_s, forever=False)
+        elif not self._follower_seen and self._steps % self._publish_every == 0:
+            self._drain_acks()  # a follower (back) after the start: lockstep from its first ack
         return self.t
 
     def _wait(self, ready: Any, forever: bool) -> None:
         w0 = t_pub = time.monotonic()
         poll = self.on_wait
-        nap = self.resend_s if poll is None else min(self.resend_s, self.wait_poll_s)
-        with self._cond:
-            while not ready():
-                self._cond.wait(nap)
-                if poll is not None:
-                    poll()
-                if ready():
-                    break
-                now = time.monotonic()
-                if now - t_pub < self.resend_s:
-                    continue
-                t_pub = now
-                self.publish()  # a lost sample must not deadlock the pair
-                if (
-                    not forever
-                    and self.ack_timeout_s is not None
-                    and now - self._ack_wall > self.ack_timeout_s
-                ):
-                    self._follower_seen = False
-                    self.follower_gone = True
-                    break
+        fd = self.wait_fd
+        readable = False
+        while True:
+            self._drain_acks()
+            if ready():
+                break
+            got = poll() if poll is not None else None
+            if fd is not None and not (readable and not got):
+                # Sleep until the bus has input (answered at once) or the next ack poll is due.
+                readable = bool(select.select([fd], [], [], self.wait_poll_s)[0])
+            else:  # no fd, or it was readable without input (a hang-up): do not spin
+                time.sleep(self.wait_poll_s)
+                readable = False
+            now = time.monotonic()
+            if now - t_pub < self.resend_s:
+                continue
+            t_pub = now
+            self.publish()  # a lost sample must not deadlock the pair
+            if (
+                not forever
+                and self.ack_timeout_s is not None
+                and now - self._ack_wall > self.ack_timeout_s
+            ):
+                self._follower_seen = False
+                self.follower_gone = True
+                break
         self.waited_s += time.monotonic() - w0
 
     def real_time_factor(self) -> float:

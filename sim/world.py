@@ -229,6 +229,7 @@ class World:
         if self.clock is not None:
             # the bus answers while the world waits for the bridge (its timing is wall time)
             self.clock.on_wait = self.chain.poll_io
+            self.clock.wait_fd = self.chain.fileno()
 
     def _start_fc(self) -> None:
         c = self.config
