@@ -246,7 +246,10 @@ class Battery:
 
     def update(self, t_rotor: F64, dt: float, drain_s: float, min_frac: float) -> None:
         # ≈ 5 A per E800 rotor at hover (7.4 N ≈ 0.36 of max), current ∝ thrust^1.5 (estimate).
-        self.current_A = 0.6 + float(np.sum(23.0 * np.clip(t_rotor, 0, 1) ** 1.5))
+        # (plain floats over the six rotors)
+        self.current_A = 0.6 + sum(
+            23.0 * min(max(x, 0.0), 1.0) ** 1.5 for x in np.asarray(t_rotor, dtype=float).tolist()
+        )
         if drain_s > 0:
             self.remaining = max(min_frac, self.remaining - dt / drain_s)
             self.consumed_mAh = (1.0 - self.remaining) * self.capacity_Ah * 1000.0
@@ -1144,7 +1147,16 @@ class FlightController:
             self.att = AttitudeFilter(np.asarray(truth.q_IB, dtype=float))
             self.att.gyro_bias = self.imu.gyro_bias.copy()  # gyro calibration at boot
         # Tilt reference: what the vision-aided EKF2 would converge to (see AttitudeFilter).
-        up_ref = quat_to_rot(np.asarray(truth.q_IB, dtype=float)).T @ (-E3)
+        # (= R_IBᵀ (−e3), the last row of R_IB negated, from the quaternion directly)
+        qw, qx, qy, qz = (float(c) for c in truth.q_IB)
+        n2 = qw * qw + qx * qx + qy * qy + qz * qz
+        up_ref = np.array(
+            [
+                -2.0 * (qx * qz - qw * qy) / n2,
+                -2.0 * (qy * qz + qw * qx) / n2,
+                -(1.0 - 2.0 * (qx * qx + qy * qy) / n2),
+            ]
+        )
         self.att.update(self.gyro, self.accel, dt, self.g, up_ref_B=up_ref)
         a_I = self.att.R @ self.accel + self.g * E3
         self.ekf.predict(fct, a_I, dt)
