@@ -46,7 +46,7 @@ import math
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -79,6 +79,32 @@ def _gravity_B(q_IB: F64, g: float) -> F64:
     return g * np.array([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)])
 
 
+class _Poses(Mapping[str, tuple[Any, Any]]):
+    """The true poses the mocap emulator samples (``"hex"``: O in Σ_I and q_IB; ``"target"``:
+    T and q_IT), read from the world when the emulator asks (it does only at an exposure)."""
+
+    def __init__(self, world: World) -> None:
+        self._w = world
+
+    def _names(self) -> list[str]:
+        return ["hex", "target"] if self._w.target is not None else ["hex"]
+
+    def __getitem__(self, name: str) -> tuple[Any, Any]:
+        w = self._w
+        if name == "hex":
+            tr = w.truth
+            return tr.p_I, tr.q_IB
+        if name == "target" and w.target is not None:
+            return tuple(w.target.pose())
+        raise KeyError(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names())
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+
 class World:
     """In-process world: ``World(config).start()``, then :meth:`step` / :meth:`run_for`, then
     :meth:`stop`. Not thread-safe: one thread drives it."""
@@ -102,7 +128,8 @@ class World:
         self.target: Any = None
         self.clock: SimClock | None = None
         self.u = np.zeros(6)
-        self.truth: TruthState | None = None
+        self._truth: TruthState | None = None
+        self._poses = _Poses(self)
         # grasp state
         self.captured = False
         self._attempt_logged = False
@@ -199,7 +226,7 @@ class World:
         if self.arm is not None:
             q = self._arm_q()
             self.fdm.set_arm(q, np.zeros_like(q), np.zeros_like(q))
-        self.truth = self.fdm.state()
+        self._truth = self.fdm.state()
         self._started = True
         return self
 
@@ -399,6 +426,15 @@ class World:
 
     # ------------------------------------------------------------------ the loop
     @property
+    def truth(self) -> TruthState:
+        """The FDM's true state after the last step (computed once per step, on first use)."""
+        if self._truth is None:
+            if self.fdm is None:
+                raise RuntimeError("World.start() first")
+            self._truth = self.fdm.state()
+        return self._truth
+
+    @property
     def t(self) -> float:
         assert self.clock is not None
         return self.clock.t
@@ -414,13 +450,20 @@ class World:
         k = self._k
         for f in self.faults.due(t):
             self._apply_fault(f, t)
-        truth = self.truth if self.truth is not None else fdm.state()
+        arm_due = self.chain is not None and k % self._every_arm == 0
+        fc_due = self.fc is not None and k % self._every_fc == 0
+        holder = self.captured and not self.pulled_out
+        # The truth after the last physics step, taken before anything here changes the FDM
+        # (set_arm moves the CoM). Computed only on steps that use it (see ``truth``).
+        truth = self.truth if arm_due or fc_due or holder else None
         if self.chain is not None and k % self._every_servo == 0:
             self.chain.poll_io()
             self.chain.step(t + self._every_servo * c.dt, self._every_servo * c.dt)
-        if self.chain is not None and k % self._every_arm == 0:
+        if arm_due:
+            assert truth is not None
             self._arm_tick(truth)
-        if self.fc is not None and k % self._every_fc == 0:
+        if fc_due:
+            assert truth is not None
             if self.fc_link_off:
                 self._drop_fc_datagrams()
             else:
@@ -428,20 +471,19 @@ class World:
             self.u = np.asarray(self.fc.step(t, truth), dtype=float)
             v = float(self.fc.battery.voltage_V)
             fdm.battery_factor = min(1.0, max(0.5, v / self._v_full))  # sag (estimate: ∝ V)
-        if self.captured and not self.pulled_out:
+        if holder:
+            assert truth is not None
             self._apply_holder(truth)
         fdm.step(self.u)
-        self.truth = truth = fdm.state()
+        self._truth = None  # stale: taken again when someone needs it
         t1 = t + c.dt
         if self.target is not None:
             self.target.step(t1, c.dt)
             if self.captured and not self.released:
-                self._carry_target(truth)
+                self._carry_target(self.truth)
         if self.emu is not None and not self.mocap_off:
-            poses: dict[str, tuple[Any, Any]] = {"hex": (truth.p_I, truth.q_IB)}
-            if self.target is not None:
-                poses["target"] = self.target.pose()
-            self.emu.step(t1, poses)
+            # The emulator reads the poses only when a camera exposure is due (~1 step in 4).
+            self.emu.step(t1, self._poses)
         self._k += 1
         clock.tick()
 
@@ -513,9 +555,9 @@ class World:
 
     def _where(self) -> str:
         """The vehicle's truth, for the log lines a tester reads."""
-        tr = self.truth
-        if tr is None:
+        if self.fdm is None:
             return "vehicle: no state"
+        tr = self.truth
         p = tr.p_I
         ground = ", on the ground" if tr.on_ground else ""
         armed = ""
