@@ -98,6 +98,7 @@ class SimClock:
         self._ack_wall = -math.inf
         self._follower_seen = False
         self.follower_gone = False
+        self._interrupted = False
         self.waited_s = 0.0  # wall time spent waiting for acks
         # Called every ``wait_poll_s`` while waiting for an ack (which is polled as often):
         # devices the bridge talks to request/response (the servo bus) must answer while time
@@ -176,12 +177,17 @@ class SimClock:
             self._drain_acks()  # a follower (back) after the start: lockstep from its first ack
         return self.t
 
+    def interrupt(self) -> None:
+        """Stop waiting for the follower, now and from now on (the world is shutting down: a
+        SIGINT must not sit out the ack timeout). Safe to call from a signal handler."""
+        self._interrupted = True
+
     def _wait(self, ready: Any, forever: bool) -> None:
         w0 = t_pub = time.monotonic()
         poll = self.on_wait
         fd = self.wait_fd
         readable = False
-        while True:
+        while not self._interrupted:
             self._drain_acks()
             if ready():
                 break

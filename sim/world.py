@@ -881,6 +881,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     def _on_signal(signum: int, frame: Any) -> None:
         nonlocal stop
         stop = True
+        if world.clock is not None:
+            world.clock.interrupt()  # a lockstep wait would otherwise sit out the ack timeout
 
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

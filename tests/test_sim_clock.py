@@ -260,3 +260,18 @@ def test_lockstep_first_cycle_holds_the_ack(zenoh_pair: tuple[Any, Any]) -> None
     th.join(timeout=10)
     clock.close()
     assert seen and seen[0] <= 0.010 + 0.004 + 1e-9, seen  # lead + one publish period
+
+
+@pytest.mark.timeout(30)
+def test_lockstep_wait_is_interruptible(zenoh_pair: tuple[Any, Any]) -> None:
+    """SIGINT to a world waiting for a follower must not sit out the ack timeout."""
+    world_s, _ = zenoh_pair
+    clock = SimClock(dt=0.001, mode="lockstep", session=world_s, wait_for_follower=True)
+    threading.Timer(0.1, clock.interrupt).start()
+    w0 = time.monotonic()
+    clock.tick()  # would wait forever for the first ack
+    for _ in range(20):
+        clock.tick()
+    assert time.monotonic() - w0 < 2.0
+    assert clock.t == pytest.approx(0.021)
+    clock.close()
