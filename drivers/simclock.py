@@ -23,6 +23,7 @@ import heapq
 import itertools
 import math
 import struct
+import threading
 from typing import Any
 
 from bridge.errors import DeviceTimeout, ProtocolError
@@ -82,6 +83,9 @@ class SimClockFollower:
         self._watched: set[asyncio.Task[Any]] = set()
         self._ack_scheduled = False
         self._acked = -math.inf
+        self._rx_lock = threading.Lock()
+        self._rx_t = -math.inf
+        self._rx_pending = False
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -95,9 +99,23 @@ class SimClockFollower:
             except ProtocolError:
                 self.bad_samples += 1
                 return
-            loop.call_soon_threadsafe(self._on_time, t)
+            # Coalesce: while a hand-over is pending, a newer time only replaces the pending one
+            # (one loop wake-up, not one per sample, when the loop is busy).
+            with self._rx_lock:
+                if t > self._rx_t:
+                    self._rx_t = t
+                if self._rx_pending:
+                    return
+                self._rx_pending = True
+            loop.call_soon_threadsafe(self._on_rx)
 
         self._sub = self._session.declare_subscriber(self._key, on_sample)
+
+    def _on_rx(self) -> None:
+        with self._rx_lock:
+            t = self._rx_t
+            self._rx_pending = False
+        self._on_time(t)
 
     async def wait_started(self, timeout: float = 5.0) -> float:
         """Wait (wall clock) for the first sim-time sample; returns it."""
