@@ -1,11 +1,13 @@
 """The whole grasp mission end to end in SITL, over the real transports.
 
 ``aerograsp world`` runs as a child process (JSBSim vehicle, PX4-like FC on MAVLink/UDP, the
-Dynamixel chain on a pty, the OptiTrack emulator on Zenoh, the target robot); the bridge runs here
-through ``bridge.app.sim_demo.fly`` with the drivers it uses on hardware. One seed per path
-(``line``, ``circle``, ``figure8``) at 0.3 m/s; every assertion reads the run log.
+Dynamixel chain on a pty, the OptiTrack emulator on Zenoh, the target robot; default noise,
+latency and dropouts, seeded gusts); the bridge runs here through ``bridge.app.sim_demo.fly`` with
+the drivers it uses on hardware, in lockstep on the world's clock as ``aerograsp sim`` runs it.
+One seed per path (``line``, ``circle``, ``figure8``) at 0.3 m/s, and one real-time run; every
+assertion reads the run log.
 
-Each run takes ~35 s of real time (``slow``).
+Each run takes ~20–40 s of wall time (``slow``).
 """
 
 from __future__ import annotations
