@@ -265,3 +265,66 @@ def test_benchmark_print() -> None:
     for _ in range(n):
         IK.solve(Q_READY, np.array([0.05, 0.0, 0.02, 0.0, 0.1, 0.0]))
     print(f"ArmIk.solve: {(time.perf_counter() - t0) / n * 1e6:.0f} us/call")
+
+
+# --- direct LAPACK gufuncs (SVD, solve) against numpy.linalg ------------------------------------
+
+
+def test_svd_full_and_solve_small_match_numpy() -> None:
+    from bridge.core.arm_ik import _solve_small, _svd_full
+
+    rng = np.random.default_rng(2)
+    for _ in range(100):
+        A = rng.normal(size=(6, 7))
+        for M in (A, A * 1e-9, np.vstack([A[:5], A[4:5] * (1 + 1e-13)])):  # incl. rank 5
+            for x, y in zip(_svd_full(M), np.linalg.svd(M, full_matrices=True), strict=True):
+                assert np.array_equal(x, y)
+        B = rng.normal(size=(7, 7))
+        AtA = B.T @ B
+        AtA.ravel()[::8] += rng.uniform(1e-6, 1e-2)
+        b = rng.normal(size=7)
+        assert np.array_equal(_solve_small(AtA, b), np.linalg.solve(AtA, b))
+    assert [x.shape for x in _svd_full(np.zeros((6, 7)))] == [(6, 6), (6,), (7, 7)]
+    with pytest.warns(RuntimeWarning), pytest.raises(np.linalg.LinAlgError):
+        _solve_small(np.zeros((7, 7)), np.ones(7))
+
+
+@settings(max_examples=40, deadline=None)
+@given(q_strategy(0.0), twist)
+def test_solve_same_as_with_numpy_linalg(q: np.ndarray, V: np.ndarray) -> None:
+    """IK through the direct gufuncs and through numpy.linalg: same result (both branches)."""
+    import bridge.core.arm_ik as ik_mod
+
+    new = IK.solve(q, V)
+    svd, sol = ik_mod._svd_full, ik_mod._solve_small
+    try:
+        ik_mod._svd_full = lambda A: np.linalg.svd(A, full_matrices=True)  # type: ignore[assignment]
+        ik_mod._solve_small = np.linalg.solve
+        ref = IK.solve(q, V)
+    finally:
+        ik_mod._svd_full, ik_mod._solve_small = svd, sol
+    assert new.singular == ref.singular and new.saturated == ref.saturated
+    assert np.allclose(new.dq, ref.dq, rtol=1e-12, atol=1e-15)
+    assert new.sigma_min == ref.sigma_min and new.f == ref.f
+
+
+def test_solve_same_as_numpy_near_singular() -> None:
+    """Singular branch (stretched arm, σ_min < sigma_damp) and a wrist singularity."""
+    import bridge.core.arm_ik as ik_mod
+
+    V = np.array([0.05, -0.02, 0.03, 0.1, 0.0, -0.1])
+    qs = [np.zeros(7), np.array([0.0, 0.3, 0.0, 1e-7, 0.0, 0.5, 0.0]),
+          np.array([0.2, 0.6, 0.0, 1.2, 0.0, 1e-9, 0.0])]
+    for q in qs:
+        q = ARM.clip_to_limits(q)
+        new = IK.solve(q, V)
+        svd, sol = ik_mod._svd_full, ik_mod._solve_small
+        try:
+            ik_mod._svd_full = lambda A: np.linalg.svd(A, full_matrices=True)  # type: ignore[assignment]
+            ik_mod._solve_small = np.linalg.solve
+            ref = IK.solve(q, V)
+        finally:
+            ik_mod._svd_full, ik_mod._solve_small = svd, sol
+        assert np.allclose(new.dq, ref.dq, rtol=1e-12, atol=1e-15)
+        assert new.singular == ref.singular
+    assert IK.solve(ARM.clip_to_limits(np.zeros(7)), V).singular

@@ -323,3 +323,58 @@ def test_covariance_stays_symmetric_psd(ops, with_imu):
         assert np.all(np.isfinite(P))
         assert np.allclose(P, P.T, atol=1e-12 * max(1.0, np.abs(P).max()))
         assert np.linalg.eigvalsh(P).min() > -1e-9 * max(1.0, np.abs(P).max())
+
+
+# --- fast small-matrix inverse (direct LAPACK gufunc) against np.linalg.inv ----------------------
+
+
+def test_inv_small_matches_numpy_bit_for_bit_and_raises_on_singular() -> None:
+    from bridge.core.estimator import inv_small
+
+    rng = np.random.default_rng(11)
+    for n in (4, 6):
+        for scale in (1e-8, 1e-3, 1.0, 1e4):
+            for _ in range(50):
+                A = rng.normal(size=(n, n)) * scale
+                S = A @ A.T + np.diag(rng.uniform(1e-9, 1.0, n)) * scale * scale
+                ref = np.linalg.inv(S)
+                got = inv_small(S)
+                assert got.shape == (n, n) and got.dtype == np.float64
+                assert np.array_equal(got, ref)
+                assert got is not S
+        # nearly singular (condition ~1e12) still equal to numpy
+        S = np.diag([1.0] * (n - 1) + [1e-12])
+        assert np.array_equal(inv_small(S), np.linalg.inv(S))
+    with pytest.warns(RuntimeWarning), pytest.raises(np.linalg.LinAlgError):
+        inv_small(np.zeros((6, 6)))
+
+
+def test_pose_fusion_same_as_with_numpy_inverse(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The estimator with the direct gufunc and with np.linalg.inv: same states and P."""
+    import bridge.core.estimator as est_mod
+
+    def run() -> tuple[list[np.ndarray], np.ndarray]:
+        rng = np.random.default_rng(5)
+        e = VehicleEstimator()
+        out: list[np.ndarray] = []
+        t = 0.0
+        for k in range(200):
+            t = k * 0.004
+            e.predict(ImuSample(Stamp(t, t), np.array([0.0, 0.0, -G0]) + rng.normal(0, 0.05, 3),
+                                np.array([0.0, 0.0, 0.1]) + rng.normal(0, 0.003, 3)))
+            if k % 3 == 2:
+                q = fr.quat_from_euler_zyx(0.01, -0.02, 0.1 * t)
+                if k % 2:
+                    q = -q  # the same rotation, other sign
+                e.update_pose(rng.normal(0, 1e-3, 3), q, t - 0.008)
+                s = e.state_at(t)
+                out += [s.p_I, s.v_I, s.q_IB, s.omega_B]
+        return out, e.covariance()
+
+    new, P_new = run()
+    monkeypatch.setattr(est_mod, "inv_small", np.linalg.inv)
+    ref, P_ref = run()
+    assert len(new) == len(ref) > 0
+    for a, b in zip(new, ref, strict=True):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-15)
+    assert np.allclose(P_new, P_ref, rtol=1e-12, atol=1e-18)

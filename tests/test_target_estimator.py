@@ -148,3 +148,29 @@ def test_covariance_symmetric_psd(samples):
         P = est.covariance()
         assert np.allclose(P, P.T, atol=1e-12)
         assert np.linalg.eigvalsh(P).min() > -1e-12
+
+
+def test_pose_fusion_same_as_with_numpy_inverse(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The direct LAPACK inverse (``inv_small``) against np.linalg.inv: same states and P."""
+    import bridge.core.target_estimator as te_mod
+
+    def run() -> list[np.ndarray]:
+        rng = np.random.default_rng(3)
+        e = TargetEstimator()
+        out: list[np.ndarray] = []
+        for k in range(150):
+            t = 0.01 * k
+            q = fr.quat_from_euler_zyx(0.0, 0.0, 3.1 + 0.02 * k)  # yaw across ±π
+            if k % 2:
+                q = -q
+            e.update_pose(np.array([0.3 * t, 0.0, -0.4]) + rng.normal(0, 5e-4, 3), q, t)
+            s = e.state_at(t + 0.005)
+            out += [s.p_I, s.v_I, np.array([s.yaw, s.yaw_rate]), s.q_IT]
+        out.append(e.covariance())
+        return out
+
+    new = run()
+    monkeypatch.setattr(te_mod, "inv_small", np.linalg.inv)
+    ref = run()
+    for a, b in zip(new, ref, strict=True):
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-15)

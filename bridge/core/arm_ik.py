@@ -20,6 +20,7 @@ the remaining joints (one joint fixed per pass).
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass, field
 
@@ -30,6 +31,33 @@ from bridge.core.arm_model import N_JOINTS, ArmModel
 from bridge.errors import ConfigError, InvalidInputError
 
 F64 = NDArray[np.float64]
+
+# numpy.linalg's LAPACK gufuncs, called directly: on a 6×7 SVD and a 7×7 solve the wrapper's
+# argument checks cost about as much as LAPACK itself (same call, bit-identical results).
+_LA = importlib.import_module("numpy.linalg._umath_linalg")
+_SVD_F = getattr(_LA, "svd_f", None)
+_SOLVE1 = getattr(_LA, "solve1", None)
+
+
+def _svd_full(A: F64) -> tuple[F64, F64, F64]:
+    """``np.linalg.svd(A, full_matrices=True)`` of a finite float64 m×n matrix, m ≤ n, bit for bit.
+    A non-finite result (LAPACK did not converge) falls back to numpy, which raises as before."""
+    if _SVD_F is not None and A.shape[0] <= A.shape[1]:
+        U, s, Vt = _SVD_F(A, signature="d->ddd")
+        if math.isfinite(float(s.sum())):
+            return U, s, Vt
+    U, s, Vt = np.linalg.svd(A, full_matrices=True)
+    return U, s, Vt
+
+
+def _solve_small(A: F64, b: F64) -> F64:
+    """``np.linalg.solve(A, b)`` for a float64 square A and vector b, bit for bit; a non-finite
+    result (singular A) falls back to numpy, which raises ``LinAlgError`` as before."""
+    if _SOLVE1 is not None:
+        x: F64 = _SOLVE1(A, b, signature="dd->d")
+        if math.isfinite(float(x.sum())):
+            return x
+    return np.asarray(np.linalg.solve(A, b), dtype=np.float64)
 
 
 def _default_D_T() -> tuple[float, ...]:
@@ -144,7 +172,7 @@ def _analyse_svd(
     (Σ_{j>k} w̃_ij J_v,j)·(a_i × z_k) + (Σ_{j>k} w̃_ij z_j)·(b_i × z_k)
     − (Σ_{j≤k} w̃_ij z_j)·(a_i × J_v,k): a few batched 3×7 products instead of the 7×6×7 tensor."""
     Jw = J * (D_T[:, None] * D_J[None, :])
-    U, s, Vt = np.linalg.svd(Jw, full_matrices=True)  # U 6×6, s 6, Vt 7×7
+    U, s, Vt = _svd_full(Jw)  # U 6×6, s 6, Vt 7×7
     sl = s.tolist()
     P = math.prod(sl)
     # ∏_{j≠i} σ_j without dividing by σ_i: prefix × suffix products
@@ -315,7 +343,7 @@ class ArmIk:
             # λ ≥ λ_max√(1 − (σ/σ_damp)²) keeps them well conditioned while σ_min(A) is small).
             AtA = A.T @ A
             AtA.ravel()[:: N_JOINTS + 1] += lam * lam
-            dq = np.asarray(np.linalg.solve(AtA, A.T @ b), dtype=np.float64)
+            dq = _solve_small(AtA, A.T @ b)
             singular = True
 
         dq, scale, sat = self._apply_limits(qa, J, V, dq)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import bisect
 import enum
+import importlib
 import math
 import operator
 from collections import Counter
@@ -47,6 +48,23 @@ F64 = NDArray[np.float64]
 
 _I3 = np.eye(3)
 _G_I = np.array([0.0, 0.0, G0])  # gravity in NED [m/s²]
+
+# numpy.linalg's LAPACK gufuncs, called directly: np.linalg.inv spends ~2/3 of its time on 4×4 and
+# 6×6 matrices checking and converting its argument (same LAPACK call, bit-identical result).
+_LA = importlib.import_module("numpy.linalg._umath_linalg")
+_INV_GUFUNC = getattr(_LA, "inv", None)
+
+
+def inv_small(S: F64) -> F64:
+    """``np.linalg.inv(S)`` for a float64 C-contiguous square matrix known to be invertible in
+    practice (an innovation covariance H P Hᵀ + R, R > 0), bit for bit, without the wrapper's
+    checks. A non-finite result (singular ``S``) falls back to ``np.linalg.inv``, which raises
+    ``LinAlgError`` as before."""
+    if _INV_GUFUNC is not None:
+        out: F64 = _INV_GUFUNC(S, signature="d->d")
+        if math.isfinite(float(out.sum())):
+            return out
+    return np.asarray(np.linalg.inv(S), dtype=np.float64)
 
 
 # --- shared result types (also used by the target estimator) ----------------------------------
@@ -894,7 +912,7 @@ class VehicleEstimator:
         else:
             PHt, S = P0.take(_TAKE_PHT12), P0.take(_TAKE_HPHT12)
         S.ravel()[::7] += rdiag
-        S_inv = np.linalg.inv(S)
+        S_inv = inv_small(S)
         out = (r, PHt, S_inv, float(r @ S_inv @ r))
         self._innov_cache = (key, out)
         return out

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bridge.core.estimator import FusionResult, Reject, SampleRejected, check_pose
+from bridge.core.estimator import FusionResult, Reject, SampleRejected, check_pose, inv_small
 from bridge.core.frames import wrap_pi
 from bridge.errors import InvalidInputError
 from bridge.types import RigidBodyPose
@@ -184,7 +184,7 @@ class TargetEstimator:
         PHt = P.take(_TAKE_PHT)
         S = P.take(_TAKE_HPHT)
         S.ravel()[::5] += rdiag
-        S_inv = np.linalg.inv(S)
+        S_inv = inv_small(S)
         nis = float(r @ S_inv @ r)
         if nis > self.cfg.gate_nis:
             self._gated_in_row += 1
