@@ -328,3 +328,66 @@ def test_solve_same_as_numpy_near_singular() -> None:
         assert np.allclose(new.dq, ref.dq, rtol=1e-12, atol=1e-15)
         assert new.singular == ref.singular
     assert IK.solve(ARM.clip_to_limits(np.zeros(7)), V).singular
+
+
+def _analyse_svd_batched(J: np.ndarray, D_T: np.ndarray, D_J: np.ndarray,
+                         eps: float) -> tuple[float, np.ndarray, float]:
+    """The previous batched form of ∇f (S(a_i) stacks and triangular masks), kept as a check."""
+    E = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                  [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=float)
+    gt = np.tril(np.ones((7, 7)), -1)
+    le = np.triu(np.ones((7, 7)))
+    U, s, Vt = np.linalg.svd(J * (D_T[:, None] * D_J[None, :]), full_matrices=True)
+    others = np.array([math.prod(np.delete(s, i).tolist()) for i in range(6)])
+    Ut = U.T * D_T[None, :]
+    W = Vt[:6] * (D_J[None, :] * others[:, None])
+    S = (Ut.reshape(12, 3) @ E).reshape(6, 2, 3, 3)
+    abxz = (S.reshape(12, 3, 3) @ J[3:]).reshape(6, 6, 7)
+    axv = S[:, 0] @ J[:3]
+    WJ = J[None, :, :] * W[:, None, :]
+    dP = ((WJ @ gt) * abxz).sum(axis=(0, 1)) - ((WJ[:, 3:] @ le) * axv).sum(axis=(0, 1))
+    f = 1.0 / (float(np.prod(s)) + eps)
+    return f, -dP * f * f, float(s[-1])
+
+
+def test_gradient_same_as_batched_and_tensor_forms() -> None:
+    """∇f of eq. (28) in floats against the batched form and the full ∂J/∂q tensor form, on
+    random q (half of them at or next to the elbow/wrist singularities) and random D_T, D_J."""
+    from bridge.core.arm_ik import _analyse_reference, _analyse_svd
+
+    rng = np.random.default_rng(8)
+    n_regular = 0
+    for trial in range(300):
+        q = ARM.clip_to_limits(rng.uniform(ARM.q_lower, ARM.q_upper))
+        if trial % 4 == 1:
+            q[3] = 1e-9 * rng.normal()  # elbow stretched
+        elif trial % 4 == 2:
+            q[5] = 0.0  # wrist aligned
+        J = ARM.jacobian(q)
+        D_T, D_J = IK.D_T, IK.D_J
+        if trial % 2:
+            D_T = D_T * rng.uniform(0.5, 2.0, 6)
+            D_J = rng.uniform(0.5, 2.0, 7)
+        f, g, smin, n, *_ = _analyse_svd(J, D_T, D_J, 1e-3)
+        assert g.shape == (7,) and g.dtype == np.float64 and n.shape == (7,)
+        fb, gb, sb = _analyse_svd_batched(J, D_T, D_J, 1e-3)
+        fr, gr, sr, nr = _analyse_reference(J, D_T, D_J, 1e-3)
+        scale = float(np.abs(gr).max())
+        assert scale > 0.0
+        # the same J_W as the batched form: 1e-12 everywhere, singularities included
+        assert np.abs(g - gb).max() <= 1e-12 * scale
+        assert smin == sb and math.isclose(f, fb, rel_tol=1e-12)
+        # the tensor form rounds D_T J D_J in another order: at a singularity its SVD sees a
+        # slightly different matrix (f, σ_min, null(J) move by ~1e-11 there), so 1e-12 away from
+        # them only
+        if smin > 0.05:
+            n_regular += 1
+            assert np.abs(g - gr).max() <= 1e-12 * scale
+            assert math.isclose(f, fr, rel_tol=1e-12) and abs(smin - sr) <= 1e-12
+            assert abs(abs(float(n @ nr)) - 1.0) < 1e-12
+        else:
+            assert np.abs(g - gr).max() <= 1e-9 * scale
+    assert n_regular >= 50
+    # J = 0 (no rank at all): P = 0, ∇P = 0 (products of ≥ 5 zero singular values)
+    f, g, smin, *_ = _analyse_svd(np.zeros((6, 7)), IK.D_T, IK.D_J, 1e-3)
+    assert f == 1e3 and smin == 0.0 and np.all(g == 0.0)

@@ -147,14 +147,6 @@ def objective(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, float]:
     return 1.0 / (float(np.prod(s[:6])) + eps), float(s[5])
 
 
-# Levi-Civita rows: S(a) = Σ_l a_l E_l, so (a.T @ _EPS).reshape(-1, 3, 3) stacks S(a_i).
-_EPS = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0],
-                 [0, 0, 1, 0, 0, 0, -1, 0, 0],
-                 [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=float)
-_J_GT_K = np.tril(np.ones((N_JOINTS, N_JOINTS)), -1)  # [j, k] = 1 where j > k
-_J_LE_K = np.triu(np.ones((N_JOINTS, N_JOINTS)))  # [j, k] = 1 where j ≤ k
-
-
 def _analyse(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float, F64]:
     """(f, ∇f, σ_min, n): eq. (28) and its analytic gradient from one full SVD of J_W; n is a
     unit vector of null(J) (= D_J · null(J_W), unsigned)."""
@@ -170,7 +162,10 @@ def _analyse_svd(
     ∂P/∂q_k = Σ_i (∏_{j≠i} σ_j) ũ_iᵀ (∂J/∂q_k) w̃_i with ũ_i = D_T u_i = (a_i, b_i), w̃_i = D_J v_i.
     With :func:`jacobian_derivatives`' columns and the triple product, ũ_iᵀ ∂J/∂q_k w̃_i =
     (Σ_{j>k} w̃_ij J_v,j)·(a_i × z_k) + (Σ_{j>k} w̃_ij z_j)·(b_i × z_k)
-    − (Σ_{j≤k} w̃_ij z_j)·(a_i × J_v,k): a few batched 3×7 products instead of the 7×6×7 tensor."""
+    − (Σ_{j≤k} w̃_ij z_j)·(a_i × J_v,k). The sum over i moves inside the cross products: with
+    (A_j, B_j) = Σ_i (∏_{l≠i} σ_l) w̃_ij ũ_i (one 7×6 product),
+    ∂P/∂q_k = z_k · Σ_{j>k} (J_v,j × A_j + z_j × B_j) − J_v,k · Σ_{j≤k} (z_j × A_j):
+    seven cross products and a running sum each way, in floats."""
     Jw = J * (D_T[:, None] * D_J[None, :])
     U, s, Vt = _svd_full(Jw)  # U 6×6, s 6, Vt 7×7
     sl = s.tolist()
@@ -185,19 +180,34 @@ def _analyse_svd(
     for i in range(n_s - 1, -1, -1):
         others[i] *= acc
         acc *= sl[i]
-    Ut = U.T * D_T[None, :]  # rows ũ_i
-    W = Vt[:6] * (D_J[None, :] * np.array(others)[:, None])  # rows w̃_i, times ∏_{j≠i} σ_j
-    S = (Ut.reshape(12, 3) @ _EPS).reshape(6, 2, 3, 3)  # S(a_i), S(b_i)
-    Jv, Jz = J[:3], J[3:]
-    abxz = (S.reshape(12, 3, 3) @ Jz).reshape(6, 6, 7)  # [i, :3] a_i × z_k, [i, 3:] b_i × z_k
-    axv = S[:, 0] @ Jv  # (6, 3, 7): a_i × J_v,k
-    WJ = J[None, :, :] * W[:, None, :]  # (6, 6, 7): [i, :, j] = w̃_ij J_j
-    g = (WJ @ _J_GT_K) * abxz  # (Σ_{j>k} w̃_ij J_v,j)·(a_i × z_k) + (Σ_{j>k} w̃_ij z_j)·(b_i × z_k)
-    dP = g.sum(axis=(0, 1)) - ((WJ[:, 3:] @ _J_LE_K) * axv).sum(axis=(0, 1))
+    # M[j] = (A_j, B_j) = Σ_i w̃_ij (∏_{l≠i} σ_l) ũ_i
+    M = (Vt[:6].T * (D_J[:, None] * np.array(others)[None, :])) @ (U.T * D_T[None, :])
+    jv0, jv1, jv2, z0, z1, z2 = J.tolist()
+    n_j = len(jv0)
+    t: list[tuple[float, float, float]] = []  # J_v,j × A_j + z_j × B_j
+    c: list[tuple[float, float, float]] = []  # z_j × A_j
+    for j, (a0, a1, a2, b0, b1, b2) in enumerate(M.tolist()):
+        v0, v1, v2, w0, w1, w2 = jv0[j], jv1[j], jv2[j], z0[j], z1[j], z2[j]
+        t.append((v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
+                  v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
+                  v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0))
+        c.append((w1 * a2 - w2 * a1, w2 * a0 - w0 * a2, w0 * a1 - w1 * a0))
+    dP = [0.0] * n_j
+    s0 = s1 = s2 = 0.0  # Σ_{j>k} t_j
+    for k in range(n_j - 1, -1, -1):
+        dP[k] = z0[k] * s0 + z1[k] * s1 + z2[k] * s2
+        t0, t1, t2 = t[k]
+        s0, s1, s2 = s0 + t0, s1 + t1, s2 + t2
+    s0 = s1 = s2 = 0.0  # Σ_{j≤k} c_j
+    for k in range(n_j):
+        c0, c1, c2 = c[k]
+        s0, s1, s2 = s0 + c0, s1 + c1, s2 + c2
+        dP[k] -= jv0[k] * s0 + jv1[k] * s1 + jv2[k] * s2
     f = 1.0 / (P + eps)
+    ff = f * f
     n = D_J * Vt[6]
     n /= math.sqrt(float(n @ n))
-    return f, -dP * (f * f), sl[-1], n, U, s, Vt
+    return f, np.array([-d * ff for d in dP]), sl[-1], n, U, s, Vt
 
 
 def _analyse_reference(J: F64, D_T: F64, D_J: F64, eps: float) -> tuple[float, F64, float, F64]:
