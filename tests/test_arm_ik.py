@@ -391,3 +391,47 @@ def test_gradient_same_as_batched_and_tensor_forms() -> None:
     # J = 0 (no rank at all): P = 0, ∇P = 0 (products of ≥ 5 zero singular values)
     f, g, smin, *_ = _analyse_svd(np.zeros((6, 7)), IK.D_T, IK.D_J, 1e-3)
     assert f == 1e3 and smin == 0.0 and np.all(g == 0.0)
+
+
+def _apply_limits_reference(ik: ArmIk, q: np.ndarray, J: np.ndarray, V: np.ndarray,
+                            dq: np.ndarray) -> tuple[np.ndarray, float, tuple[int, ...]]:
+    """The limit step's common case as written before (builtins min/max)."""
+    arm = ik.arm
+    m = ik.params.limit_margin
+    d = dq.tolist()
+    dm = arm.dq_max.tolist()
+    rmax = max(abs(x) / y for x, y in zip(d, dm, strict=True))
+    sc = 1.0 if rmax <= 1.0 else 1.0 / rmax
+    if rmax > 1.0:
+        d = [x / rmax for x in d]
+    for x, qi, lo, hi, y in zip(d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(),
+                                dm, strict=True):
+        ub = y * min(max((hi - qi) / m, 0.0), 1.0)
+        lb = -y * min(max((qi - lo) / m, 0.0), 1.0)
+        if max(x - ub, lb - x) > 1e-12:
+            break
+    else:
+        return np.array(d), sc, ()
+    return ik._apply_limits_saturating(q, J, V, dq)
+
+
+def test_apply_limits_same_as_builtin_min_max_form() -> None:
+    """Rate scaling and the taper near the stops: random q (inside, at and past the stops), random
+    q̇ (zero, within and over the rate limits), bit for bit against the previous form."""
+    rng = np.random.default_rng(4)
+    lo, hi = ARM.q_lower, ARM.q_upper
+    n_sat = n_free = 0
+    for trial in range(400):
+        q = rng.uniform(lo - 0.1, hi + 0.1)
+        if trial % 5 == 0:
+            k = int(rng.integers(7))
+            q[k] = hi[k] if trial % 2 else lo[k]  # at a stop
+        dq = rng.normal(size=7) * ARM.dq_max * rng.choice([0.0, 0.01, 0.5, 3.0])
+        J = ARM.jacobian(np.clip(q, lo, hi))
+        V = J @ dq
+        new = IK._apply_limits(q, J, V, dq.copy())
+        ref = _apply_limits_reference(IK, q, J, V, dq.copy())
+        assert np.array_equal(new[0], ref[0]) and new[1] == ref[1] and new[2] == ref[2]
+        n_sat += bool(ref[2])
+        n_free += not ref[2]
+    assert n_sat > 20 and n_free > 20

@@ -376,18 +376,29 @@ class ArmIk:
         arm = self.arm
         # Common case first, in floats: after the uniform rate scaling no joint violates its
         # (tapered) bounds, so nothing is saturated. Same arithmetic as below.
+        # min/max written as conditional expressions with the builtins' own comparisons (same
+        # result for every float, NaN and −0.0 included; the calls cost more than the arithmetic)
         m = self.params.limit_margin
         d = dq.tolist()
         dm = arm.dq_max.tolist()
-        rmax = max(abs(x) / y for x, y in zip(d, dm, strict=True))
+        rmax = abs(d[0]) / dm[0]
+        for x, y in zip(d[1:], dm[1:], strict=True):
+            r = abs(x) / y
+            if r > rmax:
+                rmax = r
         sc = 1.0 if rmax <= 1.0 else 1.0 / rmax
         if rmax > 1.0:
             d = [x / rmax for x in d]
         for x, qi, lo, hi, y in zip(d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(),
                                     dm, strict=True):
-            ub = y * min(max((hi - qi) / m, 0.0), 1.0)
-            lb = -y * min(max((qi - lo) / m, 0.0), 1.0)
-            if max(x - ub, lb - x) > 1e-12:
+            u = (hi - qi) / m
+            u = 0.0 if u < 0.0 else u
+            ub = y * (1.0 if u > 1.0 else u)
+            w = (qi - lo) / m
+            w = 0.0 if w < 0.0 else w
+            lb = -y * (1.0 if w > 1.0 else w)
+            o_hi, o_lo = x - ub, lb - x
+            if (o_lo if o_lo > o_hi else o_hi) > 1e-12:
                 break
         else:
             return np.array(d), sc, ()
