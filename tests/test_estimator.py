@@ -378,3 +378,72 @@ def test_pose_fusion_same_as_with_numpy_inverse(monkeypatch: pytest.MonkeyPatch)
     for a, b in zip(new, ref, strict=True):
         assert np.allclose(a, b, rtol=1e-12, atol=1e-15)
     assert np.allclose(P_new, P_ref, rtol=1e-12, atol=1e-18)
+
+
+def _update_reference(s: object, p: np.ndarray, q: np.ndarray, rdiag: np.ndarray) -> tuple:
+    """The pose update written out plainly with numpy: H, S = H P Hᵀ + R, K = P Hᵀ S⁻¹, Joseph
+    form, injection, reset Jacobian G = I − ½ S(δθ) on the attitude block, symmetrised."""
+    P = s.P  # type: ignore[attr-defined]
+    n = P.shape[0]
+    H = np.zeros((6, n))
+    H[[0, 1, 2, 3, 4, 5], [0, 1, 2, 6, 7, 8]] = 1.0
+    q_hat = s.q  # type: ignore[attr-defined]
+    dq = fr.quat_mul(np.array([q_hat[0], -q_hat[1], -q_hat[2], -q_hat[3]]), q)
+    if dq[0] < 0.0:
+        dq = -dq
+    sn = float(np.linalg.norm(dq[1:]))
+    rot = 2.0 * dq[1:] if sn < 1e-12 else 2.0 * math.atan2(sn, dq[0]) / sn * dq[1:]
+    r = np.concatenate([p - s.p, rot])  # type: ignore[attr-defined]
+    R = np.diag(rdiag)
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    IKH = np.eye(n) - K @ H
+    Pj = IKH @ P @ IKH.T + K @ R @ K.T
+    dx = K @ r
+    G = np.eye(n)
+    G[6:9, 6:9] = np.eye(3) - 0.5 * fr.skew(dx[6:9])
+    Pn = G @ Pj @ G.T
+    return dx, 0.5 * (Pn + Pn.T)
+
+
+@pytest.mark.parametrize("with_imu", [True, False])
+def test_update_same_as_plain_joseph_form(with_imu: bool) -> None:
+    """One pose update (15-state inertial and 12-state CV model) against the textbook form."""
+    rng = np.random.default_rng(21 if with_imu else 22)
+    for trial in range(40):
+        e = VehicleEstimator()
+        t = 0.0
+        for k in range(30):
+            t = 0.004 * k
+            if with_imu:
+                e.predict(ImuSample(Stamp(t, t), np.array([0.0, 0.0, -G0]) + rng.normal(0, 0.3, 3),
+                                    rng.normal(0, 0.2, 3)))
+            if k % 5 == 4:
+                e.update_pose(rng.normal(0, 1e-3, 3), fr.quat_from_euler_zyx(*rng.normal(0, 0.01, 3)),
+                              t)
+        s = e._log[-1].s.copy()
+        assert s.inertial == with_imu
+        z = rng.normal(0, 3e-3, 3)
+        qz = fr.quat_from_euler_zyx(*rng.normal(0, 0.02, 3))
+        if trial % 2:
+            qz = -qz  # the same rotation, other sign
+        if trial % 7 == 3:
+            z, qz = s.p.copy(), s.q.copy()  # zero innovation
+        rdiag = e._rdiag_mocap
+        dx_ref, P_ref = _update_reference(s, z, qz, rdiag)
+        p0, v0, q0 = s.p.copy(), s.v.copy(), s.q.copy()
+        e._innov_cache = None
+        e._update(s, z, qz, rdiag)
+        assert np.allclose(s.p, p0 + dx_ref[:3], rtol=1e-12, atol=1e-15)
+        assert np.allclose(s.v, v0 + dx_ref[3:6], rtol=1e-12, atol=1e-15)
+        q_ref = fr.quat_mul(q0, np.concatenate([[1.0], 0.5 * dx_ref[6:9]]) if
+                            np.linalg.norm(dx_ref[6:9]) < 1e-12 else
+                            np.concatenate([[math.cos(0.5 * np.linalg.norm(dx_ref[6:9]))],
+                                            math.sin(0.5 * np.linalg.norm(dx_ref[6:9]))
+                                            * dx_ref[6:9] / np.linalg.norm(dx_ref[6:9])]))
+        q_ref = q_ref / np.linalg.norm(q_ref)
+        q_ref = q_ref if q_ref[0] >= 0.0 else -q_ref
+        assert np.allclose(s.q, q_ref, rtol=1e-12, atol=1e-15)
+        scale = float(np.abs(P_ref).max())
+        assert np.abs(s.P - P_ref).max() <= 1e-12 * scale
+        assert np.array_equal(s.P, s.P.T)

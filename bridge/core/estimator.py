@@ -367,6 +367,9 @@ _TAKE_PHT15 = np.arange(15)[:, None] * 15 + _POSE_IDX[None, :]
 _TAKE_HPHT = _POSE_IDX[:, None] * 15 + _POSE_IDX[None, :]
 _TAKE_PHT12 = np.arange(12)[:, None] * 12 + _POSE_IDX[None, :]
 _TAKE_HPHT12 = _POSE_IDX[:, None] * 12 + _POSE_IDX[None, :]
+# Flat indices of the attitude block [6:9, 6:9] (row-major) of a 15×15 and a 12×12 matrix.
+_G_ATT15 = (_ATT[:, None] * 15 + _ATT[None, :]).ravel()
+_G_ATT12 = (_ATT[:, None] * 12 + _ATT[None, :]).ravel()
 
 
 @dataclass
@@ -948,8 +951,9 @@ class VehicleEstimator:
             s.w = np.array([w0 + dx[9], w1 + dx[10], w2 + dx[11]])
         # G = I except its attitude block I − ½ S(δθ): P ← G P Gᵀ, then symmetrised.
         G = _EYE15.copy() if n == 15 else np.eye(n)
-        G[6:9, 6:9] = ((1.0, 0.5 * d2, -0.5 * d1), (-0.5 * d2, 1.0, 0.5 * d0),
-                       (0.5 * d1, -0.5 * d0, 1.0))
+        # the attitude block by flat index (np.put: one C call, a slice assignment costs twice it)
+        G.put(_G_ATT15 if n == 15 else _G_ATT12, (1.0, 0.5 * d2, -0.5 * d1, -0.5 * d2, 1.0,
+                                                  0.5 * d0, 0.5 * d1, -0.5 * d0, 1.0))
         P = G @ P @ G.T
         s.P = 0.5 * (P + P.T)
 
