@@ -74,9 +74,8 @@ CENTERING_SLACK_M = 0.02
 
 
 def _gravity_B(q_IB: F64, g: float) -> F64:
-    """R_IBᵀ (0, 0, g): gravity in Σ_B [m/s²] for a unit (w, x, y, z) quaternion."""
-    w, x, y, z = (float(c) for c in q_IB)
-    return g * np.array([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)])
+    """R_IBᵀ (0, 0, g): gravity in Σ_B [m/s²] (the third row of R_IB, scaled)."""
+    return np.asarray(g * quat_to_rot(q_IB)[2], dtype=np.float64)
 
 
 class _Poses(Mapping[str, tuple[Any, Any]]):
@@ -375,7 +374,7 @@ class World:
             out["clock"] = {
                 "waited_s": round(self.clock.waited_s, 3),
                 "bad_acks": self.clock.bad_acks,
-                "follower_gone": bool(getattr(self.clock, "follower_gone", False)),
+                "follower_gone": self.clock.follower_gone,
             }
         return out
 
@@ -769,8 +768,9 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--mocap-dropout",
         type=float,
-        default=0.01,
-        help="probability that a body is untracked in a frame (default 0.01)",
+        default=WorldConfig.mocap_dropout_prob,
+        help=f"probability that a body is untracked in a frame (default "
+        f"{WorldConfig.mocap_dropout_prob})",
     )
     ap.add_argument("--duration", type=float, default=math.inf, help="sim seconds")
     ap.add_argument("--wind", action="store_true", help="seeded gusts (sim.fdm.wind defaults)")

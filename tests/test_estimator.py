@@ -329,7 +329,7 @@ def test_covariance_stays_symmetric_psd(ops, with_imu):
 
 
 def test_inv_small_matches_numpy_bit_for_bit_and_raises_on_singular() -> None:
-    from bridge.core.estimator import inv_small
+    from bridge.core.linalg import inv_small
 
     rng = np.random.default_rng(11)
     for n in (4, 6):

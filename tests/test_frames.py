@@ -57,3 +57,12 @@ def test_quat_mul_composes_rotations(a, b, c, d, e, f):
 @given(vec)
 def test_exp_so3_matches_pinocchio(w):
     assert np.allclose(fr.exp_so3(w), pin.exp3(w), atol=1e-9)
+
+
+@given(ang, st.floats(-math.pi / 2, math.pi / 2, allow_nan=False), ang)
+def test_quat_from_euler_is_eq1_rotation_with_w_nonnegative(phi: float, theta: float,
+                                                            psi: float) -> None:
+    q = fr.quat_from_euler_zyx(phi, theta, psi)
+    assert abs(float(np.linalg.norm(q)) - 1.0) < 1e-12
+    assert q[0] >= 0.0
+    np.testing.assert_allclose(fr.quat_to_rot(q), fr.rot_zyx(phi, theta, psi), atol=1e-12)

@@ -20,7 +20,6 @@ the remaining joints (one joint fixed per pass).
 
 from __future__ import annotations
 
-import importlib
 import math
 from dataclasses import dataclass, field
 
@@ -28,37 +27,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.core.arm_model import N_JOINTS, ArmModel
+from bridge.core.linalg import solve_small as _solve_small
+from bridge.core.linalg import svd_full as _svd_full
 from bridge.errors import ConfigError, InvalidInputError
 
 F64 = NDArray[np.float64]
-
-# numpy.linalg's LAPACK gufuncs, called directly: on a 6×7 SVD and a 7×7 solve the wrapper's
-# argument checks cost about as much as LAPACK itself (same call, bit-identical results).
-_LA = importlib.import_module("numpy.linalg._umath_linalg")
-_SVD_F = getattr(_LA, "svd_f", None)
-_SOLVE1 = getattr(_LA, "solve1", None)
-
-
-def _svd_full(A: F64) -> tuple[F64, F64, F64]:
-    """``np.linalg.svd(A, full_matrices=True)`` of a finite float64 m×n matrix, m ≤ n, bit for bit.
-    A non-finite result (LAPACK did not converge) falls back to numpy, which raises as before."""
-    if _SVD_F is not None and A.shape[0] <= A.shape[1]:
-        U, s, Vt = _SVD_F(A, signature="d->ddd")
-        if math.isfinite(float(s.sum())):
-            return U, s, Vt
-    U, s, Vt = np.linalg.svd(A, full_matrices=True)
-    return U, s, Vt
-
-
-def _solve_small(A: F64, b: F64) -> F64:
-    """``np.linalg.solve(A, b)`` for a float64 square A and vector b, bit for bit; a non-finite
-    result (singular A) falls back to numpy, which raises ``LinAlgError`` as before."""
-    if _SOLVE1 is not None:
-        x: F64 = _SOLVE1(A, b, signature="dd->d")
-        if math.isfinite(float(x.sum())):
-            return x
-    return np.asarray(np.linalg.solve(A, b), dtype=np.float64)
-
 
 def _default_D_T() -> tuple[float, ...]:
     # Linear rows divided by the reach (0.534 m, Table II) so that J_W is dimensionless.

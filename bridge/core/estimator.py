@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import bisect
 import enum
-import importlib
 import math
 import operator
 from collections import Counter
@@ -40,6 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bridge.core.frames import quat_mul, quat_to_rot, skew
+from bridge.core.linalg import inv_small
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
 from bridge.types import AttitudeSample, ImuSample, RigidBodyPose
@@ -48,24 +48,6 @@ F64 = NDArray[np.float64]
 
 _I3 = np.eye(3)
 _G_I = np.array([0.0, 0.0, G0])  # gravity in NED [m/s²]
-
-# numpy.linalg's LAPACK gufuncs, called directly: np.linalg.inv spends ~2/3 of its time on 4×4 and
-# 6×6 matrices checking and converting its argument (same LAPACK call, bit-identical result).
-_LA = importlib.import_module("numpy.linalg._umath_linalg")
-_INV_GUFUNC = getattr(_LA, "inv", None)
-
-
-def inv_small(S: F64) -> F64:
-    """``np.linalg.inv(S)`` for a float64 C-contiguous square matrix known to be invertible in
-    practice (an innovation covariance H P Hᵀ + R, R > 0), bit for bit, without the wrapper's
-    checks. A non-finite result (singular ``S``) falls back to ``np.linalg.inv``, which raises
-    ``LinAlgError`` as before."""
-    if _INV_GUFUNC is not None:
-        out: F64 = _INV_GUFUNC(S, signature="d->d")
-        if math.isfinite(float(out.sum())):
-            return out
-    return np.asarray(np.linalg.inv(S), dtype=np.float64)
-
 
 # --- shared result types (also used by the target estimator) ----------------------------------
 
@@ -181,11 +163,6 @@ def _q2R(q: F64) -> F64:
     ])
 
 
-def _cross(a: F64, b: F64) -> F64:
-    """a × b without np.cross's generality (it costs ~10 µs per call)."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _qmul_exp(q: F64, t0: float, t1: float, t2: float) -> F64:

@@ -132,8 +132,19 @@ def quat_conj(q: Quat) -> Quat:
 
 
 def quat_from_euler_zyx(phi: float, theta: float, psi: float) -> Quat:
-    """Quaternion (w, x, y, z) of eq. (1)'s rotation."""
-    return rot_to_quat(rot_zyx(phi, theta, psi))
+    """Quaternion (w, x, y, z), w ≥ 0, of eq. (1)'s rotation: the product of the three
+    half-angle quaternions q_z(ψ) q_y(θ) q_x(φ) (no matrix on the way)."""
+    cf, sf = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cp, sp = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    w = cp * ct * cf + sp * st * sf
+    x = cp * ct * sf - sp * st * cf
+    y = cp * st * cf + sp * ct * sf
+    z = sp * ct * cf - cp * st * sf
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return np.array([w / n, x / n, y / n, z / n])
 
 
 def exp_so3(w: Vec3) -> Mat3:

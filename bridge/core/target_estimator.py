@@ -23,8 +23,9 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bridge.core.estimator import FusionResult, Reject, SampleRejected, check_pose, inv_small
-from bridge.core.frames import wrap_pi
+from bridge.core.estimator import FusionResult, Reject, SampleRejected, check_pose
+from bridge.core.frames import quat_from_euler_zyx, wrap_pi
+from bridge.core.linalg import inv_small
 from bridge.errors import InvalidInputError
 from bridge.types import RigidBodyPose
 
@@ -51,21 +52,6 @@ def _euler_of_quat(q: F64) -> tuple[float, float, float]:
     phi = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
     psi = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
     return phi, theta, psi
-
-
-def _quat_of_euler(phi: float, theta: float, psi: float) -> F64:
-    """quat_from_euler_zyx (w ≥ 0) as the product of the three half-angle quaternions."""
-    cf, sf = math.cos(0.5 * phi), math.sin(0.5 * phi)
-    ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
-    cp, sp = math.cos(0.5 * psi), math.sin(0.5 * psi)
-    w = cp * ct * cf + sp * st * sf
-    x = cp * ct * sf - sp * st * cf
-    y = cp * st * cf + sp * ct * sf
-    z = sp * ct * cf - cp * st * sf
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if w < 0.0:
-        n = -n
-    return np.array([w / n, x / n, y / n, z / n])
 
 
 @dataclass(frozen=True)
@@ -216,7 +202,7 @@ class TargetEstimator:
             raise SampleRejected(Reject.TOO_OLD, f"t = {t} < {self._t}")
         x, _ = self._predict(self._x, self._P, t - self._t, with_cov=False)
         yaw = wrap_pi(float(x[6]))
-        q = _quat_of_euler(self._roll_pitch[0], self._roll_pitch[1], yaw)
+        q = quat_from_euler_zyx(self._roll_pitch[0], self._roll_pitch[1], yaw)
         return TargetState(x[0:3], x[3:6], yaw, float(x[7]), q)  # x is _predict's own copy
 
     def covariance(self) -> F64:

@@ -53,7 +53,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.core.frames import quat_to_rot, rot_zyx
+from bridge.core.dynamics import cross3
+from bridge.core.frames import quat_from_euler_zyx, quat_to_rot, rot_zyx
 from bridge.core.params import HexParams
 from bridge.errors import InvalidInputError
 
@@ -145,25 +146,6 @@ def _R_NE(lat: float, lon: float) -> F64:
     return np.array([[-sf * cl, -sf * sl, cf], [-sl, cl, 0.0], [-cf * cl, -cf * sl, -sf]])
 
 
-def _cross(a: F64, b: F64) -> F64:
-    """3-vector cross product (np.cross costs ~10 µs of argument handling per call)."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
-
-
-def _quat_zyx(phi: float, theta: float, psi: float) -> F64:
-    """(w, x, y, z) of rot_zyx(φ, θ, ψ), w ≥ 0 (as ``rot_to_quat`` returns it)."""
-    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
-    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
-    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
-    w = cr * cp * cy + sr * sp * sy
-    x = sr * cp * cy - cr * sp * sy
-    y = cr * sp * cy + sr * cp * sy
-    z = cr * cp * sy - sr * sp * cy
-    if w < 0.0:
-        w, x, y, z = -w, -x, -y, -z
-    return np.array([w, x, y, z])
 
 
 def _finite(name: str, x: Any, shape: tuple[int, ...]) -> F64:
@@ -237,7 +219,7 @@ class _ArmKinematics:
             f_A += fj.linear
             tau_A += fj.angular
         f_B = -(self._R @ f_A)
-        return f_B, _cross(self._mount, f_B) - self._R @ tau_A
+        return f_B, cross3(self._mount, f_B) - self._R @ tau_A
 
 
 class HexFDM:
@@ -529,7 +511,7 @@ class HexFDM:
             if self._applied is not None:
                 fa_B = R.T @ self._applied[0]
                 f_B += fa_B
-                tau_O = tau_O + _cross(self._applied[1], fa_B)
+                tau_O = tau_O + cross3(self._applied[1], fa_B)
             key = (*f_B.tolist(), *tau_O.tolist())
         else:
             key = (0.0, 0.0, 0.0, tx, ty, tz)
@@ -747,7 +729,7 @@ class HexFDM:
             * FT
         )
         w = np.array([n[9].get_double_value(), n[10].get_double_value(), n[11].get_double_value()])
-        return v_c - R @ _cross(w, self._r_oc_B)
+        return v_c - R @ cross3(w, self._r_oc_B)
 
     def com_I(self) -> F64:
         """System CoM (JSBSim's CG) [m, NED]."""
@@ -797,7 +779,7 @@ class HexFDM:
             t=self._steps * self.dt,
             p_I=p_I,
             v_I=v_I,
-            q_IB=_quat_zyx(phi, theta, psi),
+            q_IB=quat_from_euler_zyx(phi, theta, psi),
             omega_B=np.array([p, q, r]),
             acc_B=acc_B,
             omega_dot_B=np.array([pd, qd, rd]),

@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.core.checks import vec3_f
 from bridge.core.frames import rot_to_quat
 from bridge.errors import InvalidInputError, ProtocolError
 from drivers.mocap import natnet as nn
@@ -120,16 +121,6 @@ def _vec3(v: Any) -> Vec3:
 def _mat9(m: F64) -> Mat9:
     r = [float(c) for c in np.asarray(m, dtype=float).ravel()]
     return r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
-
-
-def _finite3(v: Any) -> Vec3:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,):
-        raise InvalidInputError(f"p_I must be 3 finite numbers, got {v!r}")
-    x, y, z = a.tolist()
-    if not math.isfinite(x + y + z):
-        raise InvalidInputError(f"p_I must be 3 finite numbers, got {v!r}")
-    return x, y, z
 
 
 def _unit_quat_rot(q: Any) -> Mat9:
@@ -348,7 +339,7 @@ class OptiTrackEmulator:
             # ned_to_motive with the constant matrices folded (A = R_MI R_IB), on plain floats
             # (numpy's per-call overhead on 3-vectors was most of the capture).
             A = _mm(M, _unit_quat_rot(pose[1]))
-            x, y, z = _finite3(pose[0])
+            x, y, z = vec3_f("p_I", pose[0])
             # One draw of 7 standard normals = the three normal() calls it replaces, in order.
             n0, n1, n2, w0, w1, w2, n6 = rng.standard_normal(7).tolist()
             sp, sr = self.pos_noise_std_m, self.rot_noise_std_rad
