@@ -204,3 +204,17 @@ class SimClockFollower:
                 with contextlib.suppress(Exception):  # the session may already be closed
                     h.undeclare()
         self._sub = self._pub = None
+
+
+async def follow_sim_clock(session: Any, timeout_s: float = 30.0) -> SimClockFollower:
+    """A started :class:`SimClockFollower` on ``session`` that has seen the world's first sim
+    time; raises :class:`DeviceTimeout` (follower closed) if none comes within ``timeout_s``
+    of wall time. Call from the event loop that will use the clock."""
+    follower = SimClockFollower(session)
+    await follower.start()
+    try:
+        await follower.wait_started(timeout=timeout_s)
+    except DeviceTimeout:
+        follower.close()
+        raise
+    return follower

@@ -122,10 +122,7 @@ def _fly(
         finally:
             gaps.close()
     wall = time.monotonic() - w0
-    for _ in range(100):  # the world's last lines come after SIGINT
-        if any(ln.startswith("world: stopped at") for ln in world.lines):
-            break
-        time.sleep(0.02)
+    world.wait_for_stop_line()
     ticks, events = _load_log(log_path)
     return {
         "outcome": outcome,

@@ -407,17 +407,16 @@ async def _fly_with_faults(
     """``bridge.app.sim_demo.fly`` (lockstep: the bridge follows the world's sim clock) with the
     Service in reach: a watcher on the sim clock publishes the faults."""
     from bridge.app.sim_demo import build_service
-    from drivers.simclock import SimClockFollower
+    from drivers.simclock import follow_sim_clock
 
     assert ep["lockstep"] is True, ep.get("lockstep")
     m = cfg.mocap
     session = open_session(m.mode, m.listen, m.connect)
-    follower = SimClockFollower(session)
     # the lab's fault tool: its own session, connected to the world's listen endpoint
     lab = open_session("peer", connect=ep["zenoh_listen"])
+    follower = None
     try:
-        await follower.start()
-        await follower.wait_started(timeout=30.0)
+        follower = await follow_sim_clock(session)
         svc, run_log = build_service(
             cfg, ep, out_dir, {"run": "failsafe"}, session, mission_params, clock=follower
         )
@@ -490,7 +489,8 @@ async def _fly_with_faults(
             applied_sub.undeclare()  # type: ignore[no-untyped-call]
         return outcome, run_log.path, ctx
     finally:
-        follower.close()
+        if follower is not None:
+            follower.close()
         lab.close()  # type: ignore[no-untyped-call]
         session.close()  # type: ignore[no-untyped-call]
 
@@ -525,10 +525,7 @@ def _run(
             _fly_with_faults(cfg, world.endpoints, tmp_path, mp, triggers, until, max_duration_s)
         )
     wall = time.monotonic() - w0
-    for _ in range(100):  # the world's last lines (its end state) come after SIGINT
-        if any(ln.startswith("world: stopped at") for ln in world.lines):
-            break
-        time.sleep(0.02)
+    world.wait_for_stop_line()
     lines = list(world.lines)
     ticks, events = _load_log(log_path)
     res = Result(outcome, wall, ticks, events, triggers, ctx, lines, cfg)

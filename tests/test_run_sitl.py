@@ -11,6 +11,7 @@ import json
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +67,7 @@ def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
              "--duration", "4"],
             capture_output=True, text=True, timeout=90,
         )
+        time.sleep(1.0)  # the bridge is gone: a lockstep world must hold, not run on
     # not started (no --start): the mission idles until --duration ends it, which is rc 1
     assert "outcome: stopped in idle" in out.stdout, out.stdout + out.stderr
     assert out.returncode == 1
@@ -76,6 +78,9 @@ def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
     # --duration is sim time: the run covered 4 s of the world's clock, at the telemetry rate
     assert ticks and 3.5 < ticks[-1]["t"] <= 4.2, ticks[-1]["t"] if ticks else None
     assert any(r.get("what") == "links_up" for r in recs), recs[:5]
-    # the world's clock followed the bridge: it stopped within its lead of the bridge's end
-    stopped = [ln for ln in world.lines if ln.startswith("world: stopped at")]
-    assert stopped, world.lines[-10:]
+    # the world followed the bridge: it held for the second after the bridge left (and SIGINT
+    # ended that wait, well before the 5 s ack timeout would have let it free-run)
+    world.wait_for_stop_line()
+    line = next(ln for ln in world.lines if ln.startswith("world: counters "))
+    clock = json.loads(line.removeprefix("world: counters "))["clock"]
+    assert clock["waited_s"] > 0.9 and clock["follower_gone"] is False, clock

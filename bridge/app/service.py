@@ -765,7 +765,7 @@ def main(argv: list[str]) -> int:
 
 
 async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = False) -> int:
-    from drivers.simclock import SimClockFollower
+    from drivers.simclock import SimClockFollower, follow_sim_clock
     from drivers.zenoh_session import open_session
 
     stack = ControlStack(cfg)
@@ -775,10 +775,8 @@ async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = Fals
     try:
         clock: Clock = MonotonicClock()
         if sim_clock:
-            follower = SimClockFollower(session)
-            await follower.start()
             try:
-                await follower.wait_started(timeout=30.0)
+                follower = await follow_sim_clock(session)
             except DeviceTimeout as e:
                 print(f"aerograsp run: --sim-clock: {e} (is the world running, on this Zenoh?)")
                 return 2

@@ -108,6 +108,15 @@ class WorldProcess:
             if self.echo:
                 print(f"[world] {line}", end="")
 
+    def wait_for_stop_line(self, timeout_s: float = 2.0) -> None:
+        """Wait (briefly) for the world's last lines, its end state: they come after SIGINT,
+        through the reader thread."""
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if any(ln.startswith("world: stopped at") for ln in self.lines):
+                return
+            time.sleep(0.02)
+
     def save_output(self, path: Path) -> None:
         """The world's console output so far (its summary, grasp attempts, end state)."""
         path.write_text("".join(self.lines), encoding="utf-8")
@@ -238,19 +247,15 @@ async def fly(
     A lockstep world (``ep["lockstep"]``) is followed: the bridge's clock is the sim clock
     (:class:`SimClockFollower`), and the world never runs more than its lead ahead of the
     bridge's acknowledged work, as PX4 SITL waits for the autopilot."""
-    from drivers.simclock import SimClockFollower
+    from drivers.simclock import SimClockFollower, follow_sim_clock
     from drivers.zenoh_session import open_session
 
     m = cfg.mocap
     session = open_session(m.mode, m.listen, m.connect)
     follower: SimClockFollower | None = None
     try:
-        clock: Clock | None = None
         if ep.get("lockstep"):
-            follower = SimClockFollower(session)
-            await follower.start()
-            await follower.wait_started(timeout=30.0)
-            clock = follower
+            follower = await follow_sim_clock(session)
         svc, run_log = build_service(
             cfg,
             ep,
@@ -260,7 +265,7 @@ async def fly(
             mission_params,
             experiment,
             experiment_switch_s,
-            clock=clock,
+            clock=follower,
         )
         prog = asyncio.create_task(_progress(svc)) if progress else None
         try:
@@ -294,15 +299,6 @@ async def _progress(svc: Service) -> None:
             print(f"--> {ph}", flush=True)
             last = ph
         print(line, flush=True)
-
-
-def _wait_for_stop_line(world: WorldProcess, timeout_s: float = 2.0) -> None:
-    """The world's last lines (its end state) come after SIGINT, from the reader thread."""
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if any(ln.startswith("world: stopped at") for ln in world.lines):
-            return
-        time.sleep(0.02)
 
 
 def _world_extra(a: argparse.Namespace) -> list[str]:
@@ -365,7 +361,7 @@ def run_mission(a: argparse.Namespace) -> int:
                     progress=not a.quiet,
                 )
             )
-        _wait_for_stop_line(world)
+        world.wait_for_stop_line()
         world.save_output(out / "world.log")
         m = report.make_report(log_path, out)
         results.append(m)
@@ -422,7 +418,7 @@ def run_hover_swing(a: argparse.Namespace) -> int:
                     progress=not a.quiet,
                 )
             )
-        _wait_for_stop_line(world)
+        world.wait_for_stop_line()
         world.save_output(out / "world.log")
         _hdr, ticks, events = report.load(log_path)
         t_exp = next(
