@@ -277,12 +277,9 @@ class DynamixelArm(Arm):
 
     def _cycle_sync(self, dq_goal: F64) -> ArmState:
         if self.clock.now() - self._last_tx > 0.5 * self.watchdog_counts * ct.WATCHDOG_S_PER_COUNT:
-            # the watchdog may have fired during the pause: clear it (0) and re-arm
+            # the watchdog may have fired during the pause: clear it and re-arm
             self.watchdog_rearms += 1
-            self.transport.send(dxl.sync_write(ct.BUS_WATCHDOG, 1,
-                                               dict.fromkeys(self.joint_ids, b"\x00")) +
-                                dxl.sync_write(ct.BUS_WATCHDOG, 1, dict.fromkeys(
-                                    self.joint_ids, bytes((self.watchdog_counts,)))))
+            self._rearm_watchdogs(self.joint_ids)
         self._cycles_since_wd_check += 1
         if self._cycles_since_wd_check >= WATCHDOG_CHECK_EVERY:
             self._cycles_since_wd_check = 0
@@ -304,9 +301,15 @@ class DynamixelArm(Arm):
         if tripped:
             self.watchdog_trips += len(tripped)
             log.warning("bus watchdog fired on servo(s) %s: clearing and re-arming", tripped)
-            self.transport.send(dxl.sync_write(ct.BUS_WATCHDOG, 1, dict.fromkeys(tripped, b"\x00")) +
-                                dxl.sync_write(ct.BUS_WATCHDOG, 1, dict.fromkeys(
-                                    tripped, bytes((self.watchdog_counts,)))))
+            self._rearm_watchdogs(tripped)
+
+    def _rearm_watchdogs(self, ids: Sequence[int]) -> None:
+        """Clear the Bus Watchdog of ``ids`` (0: off, which also clears a fired −1) and arm it
+        again, in one write (sync writes get no status)."""
+        self.transport.send(
+            dxl.sync_write(ct.BUS_WATCHDOG, 1, dict.fromkeys(ids, b"\x00"))
+            + dxl.sync_write(ct.BUS_WATCHDOG, 1, dict.fromkeys(ids, bytes((self.watchdog_counts,))))
+        )
 
     def _read_state(self, prefix: bytes = b"") -> ArmState:
         """``prefix`` (the goal sync write) + one sync read of 126..135 from every servo."""
