@@ -8,8 +8,13 @@ driven by the world's published time. The pure core never reads a clock: it is h
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
-from typing import Protocol, runtime_checkable
+from collections.abc import Awaitable, Callable
+from contextlib import AbstractContextManager
+from typing import Protocol, TypeVar, runtime_checkable
+
+T = TypeVar("T")
 
 
 @runtime_checkable
@@ -65,3 +70,99 @@ class ManualClock:
         cond = self._condition()
         async with cond:
             await cond.wait_for(lambda: self._t >= t)
+
+
+# --------------------------------------------------------------------------- lockstep hooks
+class Lockstep(Protocol):
+    """What a driver asks of a lockstep clock (SITL, :mod:`drivers.simclock`).
+
+    A sample the world sent for sim time t must be taken in before the bridge's clock passes t,
+    and what the bridge sent for t must be counted so the world reads all of it before it steps
+    past t. Drivers therefore route three things through this object:
+
+    - their receive path: ``deliver(channel, fn, *args)`` calls ``fn(*args)`` when the clock
+      reaches the sim time the sample was sent for (at once on hardware);
+    - what they send: ``sent(channel)`` counts one datagram/sample on ``channel``;
+    - blocking I/O handed to a thread: ``with hold():`` keeps sim time still until it returns.
+
+    ``open_channel``/``close_channel`` say which inbound channels the driver takes in (the world
+    counts only those). On hardware and in a real-time world the clock has no lockstep and
+    drivers get :data:`NO_LOCKSTEP`, which passes everything straight through.
+    """
+
+    @property
+    def active(self) -> bool: ...
+
+    def open_channel(self, name: str) -> None: ...
+
+    def close_channel(self, name: str) -> None: ...
+
+    def deliver(self, channel: str, fn: Callable[..., object], *args: object) -> None: ...
+
+    def sent(self, channel: str, n: int = 1) -> None: ...
+
+    def hold(self) -> AbstractContextManager[None]: ...
+
+
+class _NoLockstep:
+    """Hardware and wall-clock runs: deliver at once, count nothing, hold nothing."""
+
+    @property
+    def active(self) -> bool:
+        return False
+
+    def open_channel(self, name: str) -> None:
+        pass
+
+    def close_channel(self, name: str) -> None:
+        pass
+
+    def deliver(self, channel: str, fn: Callable[..., object], *args: object) -> None:
+        fn(*args)
+
+    def sent(self, channel: str, n: int = 1) -> None:
+        pass
+
+    def hold(self) -> AbstractContextManager[None]:
+        return contextlib.nullcontext()
+
+
+NO_LOCKSTEP: Lockstep = _NoLockstep()
+
+
+def lockstep_of(clock: object) -> Lockstep:
+    """The clock's lockstep hooks (its ``lockstep`` attribute), or :data:`NO_LOCKSTEP`."""
+    ls = getattr(clock, "lockstep", None)
+    return ls if ls is not None else NO_LOCKSTEP
+
+
+async def wait_for(clock: Clock, aw: Awaitable[T], timeout: float | None) -> T:
+    """``asyncio.wait_for`` with the timeout measured on ``clock`` [s].
+
+    On the NUC's monotonic clock this is ``asyncio.wait_for``; on a sim clock the timeout is a
+    sleeper like any other, so a lockstep world advances to it instead of the wall clock
+    deciding. Raises :class:`TimeoutError` (``aw`` cancelled) when ``timeout`` passes first."""
+    if timeout is None:
+        return await aw
+    if isinstance(clock, MonotonicClock):
+        return await asyncio.wait_for(aw, timeout)
+    fut = asyncio.ensure_future(aw)
+    timer = asyncio.ensure_future(clock.sleep_until(clock.now() + timeout))
+    try:
+        await asyncio.wait({fut, timer}, return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:
+        fut.cancel()
+        timer.cancel()
+        raise
+    if fut.done():
+        timer.cancel()
+        return fut.result()
+    fut.cancel()
+    with contextlib.suppress(asyncio.CancelledError, Exception):
+        await fut
+    raise TimeoutError(f"not done within {timeout} s on the injected clock")
+
+
+async def sleep(clock: Clock, seconds: float) -> None:
+    """Sleep ``seconds`` [s] on ``clock`` (never the wall clock behind a sim clock's back)."""
+    await clock.sleep_until(clock.now() + seconds)

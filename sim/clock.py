@@ -1,22 +1,30 @@
 """The SITL world's one clock, its pacing (real time or lockstep) and per-device clocks.
 
 :class:`SimClock` owns sim time ``t`` (an integer count of physics steps × ``dt``, so it never
-accumulates rounding). After each step the world calls :meth:`SimClock.tick`, which
+accumulates rounding). After each step the world calls :meth:`SimClock.tick`:
 
-- publishes ``t`` on Zenoh (``aerograsp/sim/clock``, 8-byte LE float64 seconds, see
-  :mod:`drivers.simclock`) every ``publish_period_s`` of sim time, if a session was given;
-- in ``realtime`` mode sleeps so that sim time tracks the wall clock × ``rate``;
-- in ``lockstep`` mode runs as fast as the CPU allows but blocks while ``t`` is more than
-  ``lead_s`` ahead of the bridge's last acknowledgement (``aerograsp/sim/clock/ack``), re-sending
-  the current time every ``resend_s`` of wall time while it waits (a lost sample cannot deadlock)
-  and calling ``on_wait`` every ``wait_poll_s`` or as soon as ``wait_fd`` has input (the servo bus
-  keeps answering: the bridge's arm loop holds its ack while it waits for a reply, so a bus that
-  fell silent would deadlock the pair). Acks are polled from a Zenoh ring buffer by the ticking
-  thread, never taken in a callback: a Zenoh thread that needs the GIL ~2000 times a second made
-  the physics thread ~20 % slower (GIL hand-overs).
-  With ``wait_for_follower`` the world holds at its first step until a follower has acked; a
-  follower silent for ``ack_timeout_s`` of wall time is considered gone (the world free-runs until
-  it acks again). This is PX4 SITL's lockstep, with the bridge in the autopilot's role.
+- ``realtime``: sim time tracks the wall clock × ``rate`` (sleeps); ``t`` is published on Zenoh
+  every ``publish_period_s`` of sim time (a follower then sees a hardware-like clock).
+- ``lockstep``: the world runs as fast as the CPU allows and hands over to the bridge, data-
+  causally (the protocol is in :mod:`drivers.simclock`). It steps freely up to the bridge's next
+  deadline (the ``next`` of its last ack; at most ``max_gap_s`` of sim time), then publishes a
+  clock sample with what it sent on each channel the follower takes in, and blocks until the
+  follower acks that time. While it waits it answers the servo bus (``on_wait``, or at once when
+  ``wait_fd`` is readable): the bridge's bus transactions hold the ack, so time stands still
+  while they run. On the ack it takes in everything the follower says it sent (``pump`` until
+  ``rx_counts`` has it) before it steps on. With ``wait_for_follower`` it holds at t = 0 until a
+  follower has acked; a follower is gone when its Zenoh liveliness token is (its process or
+  session ended), or, as a last resort, after ``ack_timeout_s`` of wall time without an ack;
+  then the world free-runs, publishing every ``publish_period_s``, until one acks again.
+  Acks are polled from a Zenoh ring buffer by the ticking thread, never taken in a callback: a
+  Zenoh thread that needs the GIL thousands of times a second slows the physics thread.
+
+The channel counts are the world's: ``tx_counts()`` (cumulative items sent per channel: MAVLink
+datagrams to the bridge, mocap samples per key) and ``rx_counts()`` (cumulative items received:
+MAVLink datagrams from the bridge); ``prepare(channel)`` says whether a channel the follower just
+opened can be counted yet (a Zenoh publisher must match the new subscriber first, or samples
+would be counted that never reach it). Counts are taken relative to the moment the follower's
+channel was registered, so a restarted bridge starts from zero.
 
 :class:`DeviceClock` maps sim time to a device's own clock with an offset and a drift, so a bug
 that mixes clocks shows up in tests (the FC and the mocap PC each get one).
@@ -27,15 +35,23 @@ from __future__ import annotations
 import contextlib
 import math
 import select
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import zenoh
 
 from bridge.errors import ConfigError, ProtocolError
-from drivers.simclock import ACK_KEY, CLOCK_KEY, decode_time, encode_time
+from drivers.simclock import (
+    ACK_KEY,
+    CLOCK_KEY,
+    DEADLINE_EPS_S,
+    FOLLOWER_TOKEN_PREFIX,
+    Ack,
+    ClockSample,
+)
 
 Mode = Literal["realtime", "lockstep"]
 
@@ -58,6 +74,8 @@ class DeviceClock:
     world_time = to_sim
 
 
+
+
 class SimClock:
     """Sim time, its publication and its pacing. Not thread-safe: one thread ticks it."""
 
@@ -71,51 +89,75 @@ class SimClock:
         key: str = CLOCK_KEY,
         ack_key: str = ACK_KEY,
         publish_period_s: float = 0.002,
-        lead_s: float = 0.010,
+        max_gap_s: float = 0.020,
         wait_for_follower: bool = False,
-        ack_timeout_s: float | None = 5.0,
+        ack_timeout_s: float | None = None,
         resend_s: float = 0.02,
+        data_timeout_s: float = 20.0,
     ) -> None:
         if mode not in ("realtime", "lockstep"):
             raise ConfigError(f"clock mode {mode!r} is not 'realtime' or 'lockstep'")
         if not (dt > 0.0 and math.isfinite(dt)):
             raise ConfigError(f"clock dt must be > 0, got {dt!r}")
-        if rate <= 0.0:
+        if not (rate > 0.0 and math.isfinite(rate)):
             raise ConfigError(f"clock rate must be > 0, got {rate!r}")
-        if lead_s < dt:
-            raise ConfigError(f"lockstep lead {lead_s} s is shorter than one step {dt} s")
+        if not (max_gap_s >= dt and math.isfinite(max_gap_s)):
+            raise ConfigError(f"lockstep max gap {max_gap_s} s is shorter than one step {dt} s")
+        if ack_timeout_s is not None and not ack_timeout_s > 0.0:
+            raise ConfigError(f"ack timeout must be > 0 s or None, got {ack_timeout_s!r}")
         self.dt = float(dt)
         self.mode: Mode = mode
         self.rate = float(rate)
-        self.lead_s = float(lead_s)
+        self.max_gap_s = float(max_gap_s)
         self.wait_for_follower = wait_for_follower
         self.ack_timeout_s = ack_timeout_s
         self.resend_s = resend_s
+        self.data_timeout_s = data_timeout_s
         self._steps = 0
         self._publish_every = max(1, round(publish_period_s / dt))
         self._wall0: float | None = None
-        self._ack_t = -math.inf
-        self._ack_wall = -math.inf
-        self._follower_seen = False
-        self.follower_gone = False
         self._interrupted = False
-        self.waited_s = 0.0  # wall time spent waiting for acks
-        # Called every ``wait_poll_s`` while waiting for an ack (which is polled as often):
-        # devices the bridge talks to request/response (the servo bus) must answer while time
-        # stands still, or the bridge waits for the world while the world waits for the bridge.
+        # The world's channel bookkeeping (set by the world; empty by default).
+        self.tx_counts: Callable[[], Mapping[str, int]] = dict
+        self.rx_counts: Callable[[], Mapping[str, int]] = dict
+        self.prepare: Callable[[str], bool] = lambda channel: True
+        self.pump: Callable[[str], None] = lambda channel: None
+        self.pump_fd: Callable[[str], int | None] = lambda channel: None
+        # Called while waiting for an ack (or as soon as ``wait_fd`` has input): devices the
+        # bridge talks to request/response (the servo bus) must answer while time stands still.
         self.on_wait: Callable[[], Any] | None = None
         self.wait_poll_s = 0.0001
-        # Optional file descriptor of that device (the servo pty): the wait then sleeps in
-        # select() on it and answers a request as soon as it arrives.
         self.wait_fd: int | None = None
+        # the follower
+        self._follower: str | None = None
+        self._ack: Ack | None = None  # its newest ack
+        self._ack_wall = -math.inf
+        self._registered: set[str] = set()
+        self._tx_base: dict[str, int] = {}
+        self._rx_base: dict[str, int] = {}
+        self._next_hs = math.inf
+        self._lv_lock = threading.Lock()
+        self._gone: set[str] = set()
+        self.follower_gone = False
+        self.followers = 0  # followers adopted so far
+        self.handshakes = 0
+        self.waited_s = 0.0  # wall time spent waiting for acks
         self.bad_acks = 0
+        self.foreign_acks = 0  # acks of a second follower while one is active
+        self.data_timeouts = 0
         self._pub: Any = None
         self._sub: Any = None
+        self._lv_sub: Any = None
         if session is not None:
-            self._pub = session.declare_publisher(key)
-            # Acks go into a ring buffer that the ticking thread drains (see the module
-            # docstring). They are monotone: only the newest matters, a full ring drops the oldest.
-            self._sub = session.declare_subscriber(ack_key, zenoh.handlers.RingChannel(64))
+            self._pub = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            # Acks go into a ring buffer that the ticking thread drains (see the module docstring).
+            self._sub = session.declare_subscriber(ack_key, zenoh.handlers.RingChannel(256))
+            with contextlib.suppress(Exception):
+                self._lv_sub = session.liveliness().declare_subscriber(
+                    f"{FOLLOWER_TOKEN_PREFIX}/*", self._on_liveliness, history=True
+                )
 
     # -------------------------------------------------------------- time
     @property
@@ -128,69 +170,87 @@ class SimClock:
 
     @property
     def ack_t(self) -> float:
-        """The newest acknowledged sim time [s] (as of the last tick or wait)."""
-        return self._ack_t
+        """The newest sim time the follower acknowledged [s] (-inf: none)."""
+        return self._ack.t if self._ack is not None else -math.inf
 
-    def _drain_acks(self) -> None:
-        """Take every ack that has arrived (never blocks)."""
-        sub = self._sub
-        if sub is None:
-            return
-        got = False
-        while (sample := sub.try_recv()) is not None:
-            try:
-                t = decode_time(bytes(sample.payload.to_bytes()))
-            except ProtocolError:
-                self.bad_acks += 1
-                continue
-            if t > self._ack_t:
-                self._ack_t = t
-            got = True
-        if got:
-            self._ack_wall = time.monotonic()
-            self._follower_seen = True
-            self.follower_gone = False
+    @property
+    def follower(self) -> str | None:
+        """The id of the follower the world is in lockstep with, if any."""
+        return self._follower
 
+    def _on_liveliness(self, sample: Any) -> None:  # Zenoh thread
+        fid = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.DELETE:
+            with self._lv_lock:
+                self._gone.add(fid)
+
+    def _is_gone(self, fid: str) -> bool:
+        with self._lv_lock:
+            return fid in self._gone
+
+    # -------------------------------------------------------------- publication
     def publish(self) -> None:
-        if self._pub is not None:
-            self._pub.put(encode_time(self.t))
+        if self._pub is None:
+            return
+        sent: dict[str, int] = {}
+        if self._follower is not None and self._registered:
+            now = self.tx_counts()
+            sent = {c: now.get(c, 0) - self._tx_base.get(c, 0) for c in self._registered}
+        self._pub.put(ClockSample(self.t, self._follower or "", sent).encode())
 
     def tick(self) -> float:
         """Advance one ``dt`` (after the world stepped its physics), publish, pace. Returns t."""
         if self._wall0 is None:
             self._wall0 = time.monotonic()
-            if self.mode == "lockstep" and self.wait_for_follower:
-                self.publish()
-                self._wait(lambda: self._follower_seen, forever=True)
+            if self.mode == "lockstep" and self.wait_for_follower and self._pub is not None:
+                self._handshake(first=True)
         self._steps += 1
-        if self._steps % self._publish_every == 0:
-            self.publish()
         if self.mode == "realtime":
+            if self._steps % self._publish_every == 0:
+                self.publish()
             ahead = self.t / self.rate - (time.monotonic() - self._wall0)
             if ahead > 0.001:  # sleep in ≥ 1 ms chunks; the OS cannot do finer reliably
                 time.sleep(ahead)
-        elif self._follower_seen and self.t - self._ack_t > self.lead_s:
-            self._drain_acks()
-            if self.t - self._ack_t > self.lead_s:
-                self._wait(lambda: self.t - self._ack_t <= self.lead_s, forever=False)
-        elif not self._follower_seen and self._steps % self._publish_every == 0:
-            self._drain_acks()  # a follower (back) after the start: lockstep from its first ack
+        elif self._follower is not None:
+            if self.t >= self._next_hs - DEADLINE_EPS_S:
+                self._handshake()
+        elif self._steps % self._publish_every == 0:
+            self.publish()  # no follower (yet, or any more): free-run, and look for one
+            if self._drain_acks(blocked=False) and self._follower is not None:
+                self._after_ack()
         return self.t
 
     def interrupt(self) -> None:
         """Stop waiting for the follower, now and from now on (the world is shutting down: a
-        SIGINT must not sit out the ack timeout). Safe to call from a signal handler."""
+        SIGINT must not wait for a bridge that is gone). Safe to call from a signal handler."""
         self._interrupted = True
 
-    def _wait(self, ready: Any, forever: bool) -> None:
+    # -------------------------------------------------------------- the handshake
+    def _acked_now(self) -> bool:
+        return self._ack is not None and self._ack.t >= self.t - DEADLINE_EPS_S
+
+    def _handshake(self, first: bool = False) -> None:
+        """Publish t, wait until the follower has acked it (serving the bus meanwhile), then take
+        in what it sent."""
+        self.handshakes += 1
+        self.publish()
         w0 = t_pub = time.monotonic()
-        poll = self.on_wait
-        fd = self.wait_fd
+        poll, fd = self.on_wait, self.wait_fd
         readable = False
+        done = False
         while not self._interrupted:
-            self._drain_acks()
-            if ready():
+            if self._drain_acks(blocked=True) and self._follower is not None and self._acked_now():
+                done = True
                 break
+            fol = self._follower
+            now = time.monotonic()
+            if fol is not None and (
+                self._is_gone(fol)
+                or (self.ack_timeout_s is not None and now - self._ack_wall > self.ack_timeout_s)
+            ):
+                self._drop_follower()
+                if not first:
+                    break
             got = poll() if poll is not None else None
             if fd is not None and not (readable and not got):
                 # Sleep until the bus has input (answered at once) or the next ack poll is due.
@@ -198,20 +258,97 @@ class SimClock:
             else:  # no fd, or it was readable without input (a hang-up): do not spin
                 time.sleep(self.wait_poll_s)
                 readable = False
-            now = time.monotonic()
-            if now - t_pub < self.resend_s:
-                continue
-            t_pub = now
-            self.publish()  # a lost sample must not deadlock the pair
-            if (
-                not forever
-                and self.ack_timeout_s is not None
-                and now - self._ack_wall > self.ack_timeout_s
-            ):
-                self._follower_seen = False
-                self.follower_gone = True
-                break
+            if now - t_pub >= self.resend_s:
+                t_pub = now
+                self.publish()  # a lost sample must not deadlock the pair
         self.waited_s += time.monotonic() - w0
+        if done:
+            self._after_ack()
+
+    def _drain_acks(self, blocked: bool) -> bool:
+        """Take every ack that has arrived (never blocks); → whether one came from the follower."""
+        sub = self._sub
+        if sub is None:
+            return False
+        got = False
+        while (sample := sub.try_recv()) is not None:
+            try:
+                ack = Ack.decode(bytes(sample.payload.to_bytes()))
+            except ProtocolError:
+                self.bad_acks += 1
+                continue
+            if self._is_gone(ack.follower):
+                continue  # a late ack of a follower that is gone
+            if ack.follower != self._follower:
+                if self._follower is not None:
+                    self.foreign_acks += 1
+                    continue
+                self._adopt(ack.follower)
+            self._register(ack, blocked)
+            if self._ack is None or ack.t >= self._ack.t:
+                self._ack = ack
+            self._ack_wall = time.monotonic()
+            got = True
+        return got
+
+    def _adopt(self, fid: str) -> None:
+        self._follower = fid
+        self._ack = None
+        self._registered.clear()
+        self._tx_base.clear()
+        self._rx_base.clear()
+        self.follower_gone = False
+        self.followers += 1
+
+    def _drop_follower(self) -> None:
+        self._follower = None
+        self._ack = None
+        self._registered.clear()
+        self.follower_gone = True
+        self._next_hs = math.inf
+
+    def _register(self, ack: Ack, blocked: bool) -> None:
+        """Count the channels the follower opened from now on; forget the ones it closed."""
+        listed = set(ack.channels)
+        for ch in sorted(listed - self._registered):
+            if not self.prepare(ch):
+                continue  # not countable yet (a subscriber not matched): try at the next ack
+            self._registered.add(ch)
+            self._tx_base[ch] = self.tx_counts().get(ch, 0)
+            rx = self.rx_counts().get(ch, 0)
+            # Blocked since the follower opened the channel, the world has read none of what it
+            # sent since; free-running, it may have read all of it already.
+            self._rx_base[ch] = rx if blocked else rx - ack.sent.get(ch, 0)
+        for ch in self._registered - listed:
+            self._registered.discard(ch)
+
+    def _after_ack(self) -> None:
+        """Take in what the follower sent up to its ack, then schedule the next handshake."""
+        ack = self._ack
+        assert ack is not None
+        for ch in sorted(self._registered):
+            n = ack.sent.get(ch)
+            if n is None or ch not in self._rx_base:
+                continue
+            want = self._rx_base[ch] + n
+            w0 = time.monotonic()
+            while self.rx_counts().get(ch, 0) < want and not self._interrupted:
+                self.pump(ch)
+                if self.rx_counts().get(ch, 0) >= want:
+                    break
+                if time.monotonic() - w0 > self.data_timeout_s:
+                    self.data_timeouts += 1
+                    print(f"world: lockstep: {ch}: {want - self.rx_counts().get(ch, 0)} item(s) "
+                          f"of the bridge never arrived; moving on", flush=True)
+                    self._rx_base[ch] -= want - self.rx_counts().get(ch, 0)
+                    break
+                fd = self.pump_fd(ch)
+                if fd is not None:
+                    select.select([fd], [], [], 0.005)
+                else:
+                    time.sleep(self.wait_poll_s)
+        t = self.t
+        self._next_hs = min(max(ack.next_t, t + self.dt), t + self.max_gap_s)
 
     def real_time_factor(self) -> float:
         """Sim seconds per wall second since the first tick."""
@@ -221,8 +358,8 @@ class SimClock:
         return self.t / wall if wall > 0 else math.inf
 
     def close(self) -> None:
-        for h in (self._sub, self._pub):
+        for h in (self._lv_sub, self._sub, self._pub):
             if h is not None:
                 with contextlib.suppress(Exception):  # the session may be closed already
                     h.undeclare()
-        self._sub = self._pub = None
+        self._lv_sub = self._sub = self._pub = None

@@ -45,10 +45,11 @@ def scenario_path(name: str, seed: int = 0, speed_mps: float = 0.3) -> TargetPat
 class ClockConfig:
     lockstep: bool = False
     rate: float = 1.0  # real-time mode: sim seconds per wall second
-    publish_period_s: float = 0.002
-    lead_s: float = 0.010
+    publish_period_s: float = 0.002  # real time (and lockstep without a follower)
+    max_gap_s: float = 0.020  # lockstep: longest free run between two hand-overs [s]
     wait_for_follower: bool = True  # lockstep: hold at t = 0 until the bridge acks
-    ack_timeout_s: float | None = 5.0
+    # lockstep: a follower is gone when its liveliness token is; this is only a last resort [s]
+    ack_timeout_s: float | None = None
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,7 @@ from numpy.typing import NDArray
 
 from bridge.core.frames import quat_to_rot, rot_to_quat
 from bridge.core.params import HexParams
+from drivers.vehicle.mavlink_link import LOCKSTEP_CHANNEL as MAVLINK_CHANNEL
 from sim.clock import SimClock
 from sim.faults import (
     FAULT_APPLIED_KEY,
@@ -189,7 +190,7 @@ class World:
             rate=c.clock.rate,
             session=self.session,
             publish_period_s=c.clock.publish_period_s,
-            lead_s=c.clock.lead_s,
+            max_gap_s=c.clock.max_gap_s,
             wait_for_follower=c.clock.wait_for_follower,
             ack_timeout_s=c.clock.ack_timeout_s,
         )
@@ -226,8 +227,64 @@ class World:
             q = self._arm_q()
             self.fdm.set_arm(q, np.zeros_like(q), np.zeros_like(q))
         self._truth = self.fdm.state()
+        self._wire_lockstep()
         self._started = True
         return self
+
+    # ------------------------------------------------------------------ lockstep channels
+    def _wire_lockstep(self) -> None:
+        """What the clock counts per channel (drivers.simclock): MAVLink datagrams to and from
+        the bridge, mocap samples per key; and how it takes in what the bridge sent."""
+        clock = self.clock
+        if clock is None or clock.mode != "lockstep":
+            return
+        peer = self.config.mav_peer
+
+        def tx_counts() -> dict[str, int]:
+            out: dict[str, int] = {}
+            if self.fc is not None:
+                out[MAVLINK_CHANNEL] = self.fc.link.datagrams_to(peer)
+            if self.emu is not None:
+                out.update(self.emu.published)
+            return out
+
+        def rx_counts() -> dict[str, int]:
+            if self.fc is None:
+                return {}
+            return {MAVLINK_CHANNEL: self.fc.link.datagrams_from(peer)}
+
+        def prepare(channel: str) -> bool:
+            if channel == MAVLINK_CHANNEL:
+                return self.fc is not None
+            if self.emu is None or channel not in self.emu.published:
+                return False
+            # The publisher must know the new subscriber, or samples would be counted that it
+            # never gets. The world is blocked here (the follower waits for us): a few ms.
+            t_end = time.monotonic() + 2.0
+            while not self.emu.has_subscriber(channel):
+                if time.monotonic() > t_end:
+                    return False
+                time.sleep(0.001)
+            return True
+
+        def pump(channel: str) -> None:
+            if channel != MAVLINK_CHANNEL or self.fc is None:
+                return
+            if self.fc_link_off:
+                self.fc.link.discard()
+            else:
+                self.fc.poll_io(clock.t)
+
+        def pump_fd(channel: str) -> int | None:
+            return self.fc.link.sock.fileno() if channel == MAVLINK_CHANNEL and self.fc else None
+
+        clock.tx_counts = tx_counts
+        clock.rx_counts = rx_counts
+        clock.prepare = prepare
+        clock.pump = pump
+        clock.pump_fd = pump_fd
+        if self.chain is not None:
+            self.chain.end_marker = True  # the bridge's transport waits for it (no wall timeout)
 
     def _arm_q(self) -> F64:
         if self.chain is not None:
@@ -315,6 +372,7 @@ class World:
             clock_drift_ppm=c.mocap_clock.drift_ppm,
             natnet_port=c.natnet_port,
             zenoh_session=self.session,
+            zenoh_block=c.clock.lockstep,
         )
         self.emu.start()
         self.parts["mocap"] = True
@@ -371,10 +429,15 @@ class World:
                 "tx_dropped": self.chain.tx_dropped,
             }
         if self.clock is not None:
+            ck = self.clock
             out["clock"] = {
-                "waited_s": round(self.clock.waited_s, 3),
-                "bad_acks": self.clock.bad_acks,
-                "follower_gone": self.clock.follower_gone,
+                "waited_s": round(ck.waited_s, 3),
+                "handshakes": ck.handshakes,
+                "followers": ck.followers,
+                "bad_acks": ck.bad_acks,
+                "foreign_acks": ck.foreign_acks,
+                "data_timeouts": ck.data_timeouts,
+                "follower_gone": ck.follower_gone,
             }
         return out
 
@@ -575,14 +638,7 @@ class World:
     def _drop_fc_datagrams(self) -> None:
         """Link down: whatever the bridge sends is lost (read and discard, so nothing stale
         arrives when the link comes back)."""
-        sock = self.fc.link.sock
-        for _ in range(1024):
-            try:
-                sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                continue
+        self.fc.link.discard()
 
     def _install_servo_mute(self) -> None:
         """Filter the chain's reply queue by servo id (the muted servo still obeys writes)."""

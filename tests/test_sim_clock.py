@@ -1,4 +1,5 @@
-"""Sim clock: device clocks, the clock codec, real-time pacing and lockstep over real Zenoh."""
+"""Sim clock: device clocks, the lockstep codec, real-time pacing, and the data-causal lockstep
+between the world's SimClock and the bridge's SimClockFollower over real Zenoh."""
 
 from __future__ import annotations
 
@@ -14,9 +15,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from bridge.clock import Clock
+from bridge.clock import Clock, Lockstep, lockstep_of
 from bridge.errors import ProtocolError
-from drivers.simclock import SimClockFollower, decode_time, encode_time
+from drivers.simclock import Ack, ClockSample, SimClockFollower
 from drivers.zenoh_session import free_tcp_endpoint, open_session
 from sim.clock import DeviceClock, SimClock
 
@@ -38,20 +39,51 @@ def test_device_clock_drift() -> None:
     assert c.from_sim(1000.0) - c.from_sim(0.0) == pytest.approx(1000.02, abs=1e-9)
 
 
-@given(st.floats(allow_nan=False, allow_infinity=False))
-def test_time_codec_round_trip(t: float) -> None:
-    b = encode_time(t)
-    assert len(b) == 8 and decode_time(b) == t
+_names = st.text("abcdefghijklmnopqrstuvwxyz/_", min_size=1, max_size=30)
+_counts = st.dictionaries(_names, st.integers(0, 2**62), max_size=5)
+_times = st.floats(allow_nan=False, allow_infinity=False)
 
 
-def test_time_codec_rejects_garbage() -> None:
+@given(_times, st.text("0123456789abcdef", max_size=12), _counts)
+def test_clock_sample_round_trip(t: float, fid: str, sent: dict[str, int]) -> None:
+    s = ClockSample(t, fid, sent)
+    assert ClockSample.decode(s.encode()) == s
+
+
+@given(_times, st.one_of(_times, st.just(math.inf)), st.lists(_names, max_size=5), _counts)
+def test_ack_round_trip(t: float, nxt: float, chans: list[str], sent: dict[str, int]) -> None:
+    a = Ack("abc123", t, nxt, tuple(chans), sent)
+    assert Ack.decode(a.encode()) == a
+
+
+@given(st.binary(max_size=300))
+def test_lockstep_codec_rejects_garbage_with_protocol_errors_only(data: bytes) -> None:
+    for cls in (ClockSample, Ack):
+        with contextlib.suppress(ProtocolError):
+            cls.decode(data)
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"\x00" * 8,  # the old 8-byte float protocol
+        b'{"v": 2, "t": NaN}',
+        b'{"v": 2, "t": 1.0, "sent": {"mavlink": -1}}',
+        b'{"v": 2, "t": 1.0, "sent": {"mavlink": true}}',
+        b'{"v": 1, "t": 1.0}',
+        b"[" * 5000,
+    ],
+)
+def test_lockstep_codec_rejects(payload: bytes) -> None:
+    for cls in (ClockSample, Ack):
+        with pytest.raises(ProtocolError):
+            cls.decode(payload)
+
+
+def test_ack_needs_a_follower_id() -> None:
+    assert ClockSample.decode(b'{"v": 2, "t": 0}') == ClockSample(0.0)
     with pytest.raises(ProtocolError):
-        decode_time(b"1234567")
-    with pytest.raises(ProtocolError):
-        decode_time(b"\x00\x00\x00\x00\x00\x00\xf8\x7f")  # NaN
-    with pytest.raises(ProtocolError):
-        encode_time(math.inf)
-    assert encode_time(1.0) == b"\x00\x00\x00\x00\x00\x00\xf0\x3f"  # little-endian
+        Ack.decode(b'{"v": 2, "id": "", "t": 0}')
 
 
 def test_sim_time_is_exact_step_count() -> None:
@@ -70,6 +102,17 @@ def test_realtime_mode_never_runs_ahead_of_the_wall_clock() -> None:
     assert time.monotonic() - w0 >= 0.05 - 0.0015
 
 
+def test_wall_clock_has_no_lockstep() -> None:
+    from bridge.clock import MonotonicClock
+
+    ls: Lockstep = lockstep_of(MonotonicClock())
+    got: list[int] = []
+    ls.deliver("mavlink", got.append, 1)  # straight through
+    with ls.hold():
+        pass
+    assert got == [1] and not ls.active
+
+
 @pytest.fixture
 def zenoh_pair() -> Iterator[tuple[Any, Any]]:
     ep = free_tcp_endpoint()
@@ -80,20 +123,19 @@ def zenoh_pair() -> Iterator[tuple[Any, Any]]:
     a.close()  # type: ignore[no-untyped-call]
 
 
-def _run_world(clock: SimClock, n: int, lags: list[float]) -> None:
+def _run_world(clock: SimClock, n: int, trace: list[float]) -> None:
     for _ in range(n):
         clock.tick()
-        lags.append(clock.t - clock.ack_t)
+        trace.append(clock.t)
 
 
-@pytest.mark.timeout(30)
-def test_lockstep_world_waits_for_the_bridge(zenoh_pair: tuple[Any, Any]) -> None:
+@pytest.mark.timeout(60)
+def test_lockstep_world_hands_over_exactly_at_each_deadline(zenoh_pair: tuple[Any, Any]) -> None:
+    """The world steps freely only up to the bridge's next deadline; the bridge wakes at the first
+    step at or after each deadline (never later), and work held in a thread keeps time still."""
     world_s, bridge_s = zenoh_pair
-    clock = SimClock(
-        dt=0.001, mode="lockstep", session=world_s, lead_s=0.010, wait_for_follower=True
-    )
-    lags: list[float] = []
-    wakes: list[tuple[float, float]] = []
+    clock = SimClock(dt=0.001, mode="lockstep", session=world_s, wait_for_follower=True)
+    wakes: list[tuple[float, float, float]] = []  # (deadline, bridge now, world t)
 
     async def bridge() -> None:
         follower = SimClockFollower(bridge_s)
@@ -103,76 +145,108 @@ def test_lockstep_world_waits_for_the_bridge(zenoh_pair: tuple[Any, Any]) -> Non
 
         async def cycle() -> None:
             for k in range(1, 126):  # the world stops at 0.5 s
-                deadline = 0.004 * k
+                deadline = 0.0037 * k  # not on the 1 ms grid
                 await follower.sleep_until(deadline)
-                wakes.append((deadline, follower.now()))
-                if len(wakes) % 10 == 0:
-                    await asyncio.sleep(0.02)  # a slow cycle (wall time): the world must wait
+                wakes.append((deadline, follower.now(), clock.t))
+                if k % 10 == 0:
+                    with follower.hold():  # slow work in a thread: the world must wait
+                        await asyncio.sleep(0.02)
+                    wakes.append((deadline, follower.now(), clock.t))
 
         await asyncio.create_task(cycle())
-        while th.is_alive():  # the finished task released its ack; let the world end
+        while th.is_alive():
             await asyncio.sleep(0.01)
         follower.close()
 
-    th = threading.Thread(target=_run_world, args=(clock, 500, lags), daemon=True)
+    th = threading.Thread(target=_run_world, args=(clock, 500, []), daemon=True)
     th.start()
     asyncio.run(bridge())
-    th.join(timeout=20)
+    th.join(timeout=30)
     assert not th.is_alive()
     clock.close()
-    # The world never ran more than the lead ahead of the bridge's acknowledged time …
-    assert max(lags) <= 0.010 + 1e-9
-    # … and the bridge woke at every deadline, in order, with now() >= deadline, never late by
-    # more than the lead.
-    assert len(wakes) == 125
-    for d, now in wakes:
-        assert d <= now <= d + 0.010 + 1e-9
+    assert len(wakes) == 125 + 12
+    for deadline, now, world_t in wakes:
+        # woken at the first 1 ms step at or after the deadline, with the world standing there
+        assert deadline - 1e-9 <= now < deadline + 0.001 + 1e-9
+        assert world_t == pytest.approx(now, abs=1e-12)
+    assert clock.handshakes >= 125
     assert clock.waited_s > 0.0
 
 
-@pytest.mark.timeout(30)
-def test_lockstep_free_runs_when_the_follower_goes_silent(zenoh_pair: tuple[Any, Any]) -> None:
+@pytest.mark.timeout(60)
+def test_lockstep_follower_gone_with_its_session() -> None:
+    """A follower is gone when its Zenoh liveliness token is (its session closed), not when the
+    machine is slow: the world then free-runs."""
+    ep = free_tcp_endpoint()
+    world_s2 = open_session(listen=[ep])
+    clock = SimClock(dt=0.001, mode="lockstep", session=world_s2, wait_for_follower=True)
+    bridge_s = open_session(connect=[ep])
+
+    async def bridge() -> None:
+        follower = SimClockFollower(bridge_s)
+        await follower.start()
+        await follower.wait_started(timeout=10.0)
+        await follower.sleep_until(0.010)  # then its loop ends: no more acks, session still up
+
+    th = threading.Thread(target=_run_world, args=(clock, 30, []), daemon=True)
+    th.start()
+    asyncio.run(bridge())
+    time.sleep(0.5)  # a slow follower is waited for, however long
+    assert th.is_alive() and not clock.follower_gone
+    assert clock.t == pytest.approx(0.010) or clock.t == pytest.approx(0.030)
+    bridge_s.close()  # type: ignore[no-untyped-call]
+    th.join(timeout=20)
+    assert not th.is_alive()
+    assert clock.follower_gone and clock.t == pytest.approx(0.030)
+    clock.close()
+    world_s2.close()  # type: ignore[no-untyped-call]
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_last_resort_ack_timeout(zenoh_pair: tuple[Any, Any]) -> None:
     world_s, bridge_s = zenoh_pair
     clock = SimClock(
         dt=0.001, mode="lockstep", session=world_s, wait_for_follower=True, ack_timeout_s=0.2
     )
-    # A bare ack publisher standing in for a bridge that acks once and then hangs.
+    # A bare ack publisher (no liveliness token) standing in for a bridge that acks t = 0 only.
     pub = bridge_s.declare_publisher("aerograsp/sim/clock/ack")
     stop = threading.Event()
 
     def ack_until_stopped() -> None:
         while not stop.is_set():
-            pub.put(encode_time(0.0))
+            pub.put(Ack("bare", 0.0, 0.005).encode())
             time.sleep(0.01)
 
     th = threading.Thread(target=ack_until_stopped, daemon=True)
     th.start()
-    for _ in range(5):
-        clock.tick()
+    clock.tick()  # first hand-over at t = 0
     stop.set()
     th.join()
+    w0 = time.monotonic()
     for _ in range(100):
-        clock.tick()  # blocks ~0.2 s, then free-runs
-    assert clock.follower_gone and clock.t == pytest.approx(0.105)
+        clock.tick()  # blocks ~0.2 s at 5 ms, then free-runs
+    assert time.monotonic() - w0 >= 0.15
+    assert clock.follower_gone and clock.t == pytest.approx(0.101)
     pub.undeclare()
     clock.close()
 
 
-@pytest.mark.timeout(30)
-def test_lockstep_servo_bus_answers_while_the_world_waits(zenoh_pair: tuple[Any, Any]) -> None:
-    """The bridge's arm loop holds its ack while it waits for the bus; the world, waiting for that
-    ack, must still answer the bus (``on_wait``) or the pair deadlocks until the ack timeout."""
+@pytest.mark.timeout(60)
+def test_lockstep_servo_bus_answers_while_time_stands_still(zenoh_pair: tuple[Any, Any]) -> None:
+    """A bus transaction under ``hold()`` runs while the world waits at the same sim time; the
+    world's chain ends each answer with the end marker, so a silent servo is known at once
+    (deterministically) instead of after a wall-clock timeout."""
+    from bridge.errors import DeviceTimeout
     from drivers.arm.dynamixel import protocol as dxl
     from drivers.arm.dynamixel.transport import SerialTransport
     from sim.servos import ServoChain
 
     world_s, bridge_s = zenoh_pair
     chain = ServoChain()
-    clock = SimClock(
-        dt=0.001, mode="lockstep", session=world_s, lead_s=0.010, wait_for_follower=True
-    )
+    chain.end_marker = True
+    clock = SimClock(dt=0.001, mode="lockstep", session=world_s, wait_for_follower=True)
     clock.on_wait = chain.poll_io
-    lags: list[float] = []
+    clock.wait_fd = chain.fileno()
     done = threading.Event()
 
     def world() -> None:
@@ -180,31 +254,32 @@ def test_lockstep_servo_bus_answers_while_the_world_waits(zenoh_pair: tuple[Any,
             chain.poll_io()
             chain.step(clock.t, 0.001)
             clock.tick()
-            lags.append(clock.t - clock.ack_t)
 
     bus = SerialTransport(chain.port)
+    bus.end_marker = True
     bus.open()
-    replies: list[float] = []
+    seen: list[tuple[float, float, float]] = []  # (bridge now, world t before, world t after)
+    muted: list[str] = []
 
     async def bridge() -> None:
         follower = SimClockFollower(bridge_s)
         await follower.start()
         await follower.wait_started(timeout=10.0)
         loop = asyncio.get_running_loop()
-
-        async def arm_loop() -> None:
-            for k in range(1, 11):
-                await follower.sleep_until(0.01 * k)
-                # work for the woken deadline: the world reaches its lead and waits for us …
-                await asyncio.sleep(0.02)
-                w0 = time.monotonic()
-                # … then a bus transaction, still holding the ack
-                await loop.run_in_executor(None, bus.transact, dxl.ping(1), [1], 0.5)
-                replies.append(time.monotonic() - w0)
-
-        await asyncio.create_task(arm_loop())
+        for k in range(1, 11):
+            await follower.sleep_until(0.01 * k)
+            before = clock.t
+            with follower.hold():
+                await loop.run_in_executor(None, bus.transact, dxl.ping(1), [1], 0.02)
+                if k == 5:
+                    try:  # nobody answers to id 99: the marker says so at once
+                        await loop.run_in_executor(None, bus.transact, dxl.ping(99), [99], 0.02)
+                    except DeviceTimeout as e:
+                        muted.append(str(e))
+                await asyncio.sleep(0.05)  # slow, in wall time: the world still waits
+            seen.append((follower.now(), before, clock.t))
         done.set()
-        while th.is_alive():  # the finished task released its ack; let the world end
+        while th.is_alive():
             await asyncio.sleep(0.01)
         follower.close()
 
@@ -218,60 +293,72 @@ def test_lockstep_servo_bus_answers_while_the_world_waits(zenoh_pair: tuple[Any,
         bus.close()
         chain.close()
         clock.close()
-    assert len(replies) == 10
-    assert not clock.follower_gone  # no 5 s ack timeout was needed to break a deadlock
-    assert max(replies) < 0.25  # each answered while the world stood still
-    assert max(lags) <= 0.010 + 1e-9
+    assert len(seen) == 10
+    for now, before, after in seen:
+        assert before == pytest.approx(now) and after == pytest.approx(now)  # time stood still
+    assert len(muted) == 1 and "answered without it" in muted[0]
+    assert not clock.follower_gone
 
 
-@pytest.mark.timeout(30)
-def test_lockstep_first_cycle_holds_the_ack(zenoh_pair: tuple[Any, Any]) -> None:
-    """A loop's first ``sleep_until`` is due at once (``t_next = now()``): the clock never woke
-    that task, but its first cycle's work must still hold the world back."""
+@pytest.mark.timeout(60)
+def test_lockstep_delayed_sample_is_taken_in_at_its_time(zenoh_pair: tuple[Any, Any]) -> None:
+    """A sample the world sent for t but that is held back on its way (here: 0.3 s of wall time)
+    is still handed to the driver at now() == t, never after the bridge's clock passed t; what
+    the bridge sends is counted in its ack."""
     world_s, bridge_s = zenoh_pair
-    clock = SimClock(
-        dt=0.001, mode="lockstep", session=world_s, lead_s=0.010, wait_for_follower=True
-    )
-    th = threading.Thread(target=_run_world, args=(clock, 300, []), daemon=True)
-    seen: list[float] = []
+    clock_pub = world_s.declare_publisher("aerograsp/sim/clock")
+    data_pub = world_s.declare_publisher("test/data")
+    acks = world_s.declare_subscriber("aerograsp/sim/clock/ack", lambda s: got_acks.append(s))
+    got_acks: list[Any] = []
 
-    async def bridge() -> None:
-        follower = SimClockFollower(bridge_s)
-        await follower.start()
+    def last_ack() -> Ack | None:
+        return Ack.decode(bytes(got_acks[-1].payload.to_bytes())) if got_acks else None
+
+    async def bridge(fol: SimClockFollower) -> None:
+        loop = asyncio.get_running_loop()
+        fol.open_channel("test/data")
+
+        def cb(sample: Any) -> None:  # a driver's receive path, as the mocap backend does it
+            raw = bytes(sample.payload.to_bytes())
+            loop.call_soon_threadsafe(
+                fol.deliver, "test/data", lambda b: events.append((b, fol.now())), raw
+            )
+
+        sub = bridge_s.declare_subscriber("test/data", cb)
+        fol.sent("mavlink", 3)  # three datagrams sent for t = 0
+        await fol.sleep_until(0.010)
+        events.append((b"woke", fol.now()))
+        sub.undeclare()
+
+    async def main() -> None:
+        fol = SimClockFollower(bridge_s)
+        await fol.start()
+        task = asyncio.create_task(bridge(fol))
+
+        def world() -> None:
+            clock_pub.put(ClockSample(0.0).encode())
+            t_end = time.monotonic() + 5
+            while (a := last_ack()) is None and time.monotonic() < t_end:
+                time.sleep(0.005)
+            assert a is not None
+            first.append(a)
+            # t = 0.010: one sample sent, but it reaches the bridge 0.3 s after the clock does
+            clock_pub.put(ClockSample(0.010, a.follower, {"test/data": 1}).encode())
+            time.sleep(0.3)
+            data_pub.put(b"pose@0.008")
+
+        th = threading.Thread(target=world, daemon=True)
         th.start()
-        await follower.wait_started(timeout=10.0)
+        await asyncio.wait_for(task, 10)
+        th.join(5)
+        fol.close()
 
-        async def loop_task() -> None:
-            t0 = follower.now()
-            await follower.sleep_until(t0)  # due: returns at once, the task is now busy
-            await asyncio.sleep(0.15)  # the first cycle's work (wall time)
-            seen.append(clock.t - t0)  # how far the world ran meanwhile
-            await follower.sleep_until(t0 + 0.5)  # never reached: the world stops at 0.3 s
-
-        task = asyncio.create_task(loop_task())
-        while th.is_alive():
-            await asyncio.sleep(0.01)
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        follower.close()
-
-    asyncio.run(bridge())
-    th.join(timeout=10)
-    clock.close()
-    assert seen and seen[0] <= 0.010 + 0.004 + 1e-9, seen  # lead + one publish period
-
-
-@pytest.mark.timeout(30)
-def test_lockstep_wait_is_interruptible(zenoh_pair: tuple[Any, Any]) -> None:
-    """SIGINT to a world waiting for a follower must not sit out the ack timeout."""
-    world_s, _ = zenoh_pair
-    clock = SimClock(dt=0.001, mode="lockstep", session=world_s, wait_for_follower=True)
-    threading.Timer(0.1, clock.interrupt).start()
-    w0 = time.monotonic()
-    clock.tick()  # would wait forever for the first ack
-    for _ in range(20):
-        clock.tick()
-    assert time.monotonic() - w0 < 2.0
-    assert clock.t == pytest.approx(0.021)
-    clock.close()
+    first: list[Ack] = []
+    events: list[tuple[bytes, float]] = []
+    asyncio.run(main())
+    acks.undeclare()
+    a = first[0]
+    assert a.t == 0.0 and a.next_t == pytest.approx(0.010)
+    assert a.channels == ("test/data",) and a.sent == {"mavlink": 3}
+    # handed over at its time, and before the task due at that time woke
+    assert events == [(b"pose@0.008", 0.010), (b"woke", 0.010)]

@@ -61,6 +61,8 @@ from bridge.app.mission import (
 from bridge.app.sdnotify import SdNotifier
 from bridge.app.telemetry import RunLog
 from bridge.clock import Clock, MonotonicClock
+from bridge.clock import sleep as clock_sleep
+from bridge.clock import wait_for as clock_wait_for
 from bridge.core.arm_control import gripper_close, gripper_open
 from bridge.core.estimator import VehicleEstimator
 from bridge.core.frames import euler_zyx, quat_to_rot
@@ -350,13 +352,13 @@ class Service:
         self.s.arming = True
         try:
             # PX4 refuses OFFBOARD unless setpoints stream: the vehicle loop is sending them.
-            await asyncio.sleep(0.3)
+            await clock_sleep(self.clock, 0.3)
             await self.vehicle.arm()
             await self.vehicle.set_mode(FlightMode.OFFBOARD)
             self._event("vehicle", detail="armed, offboard")
         except AerograspError as e:
             self._event("vehicle", detail=f"arming failed: {e}")
-            await asyncio.sleep(1.0)
+            await clock_sleep(self.clock, 1.0)
         finally:
             self.s.arming = False
 
@@ -367,7 +369,7 @@ class Service:
             self._event("vehicle", detail="disarmed")
         except AerograspError as e:
             self._event("vehicle", detail=f"disarm failed: {e}")
-            await asyncio.sleep(0.5)
+            await clock_sleep(self.clock, 0.5)
         finally:
             self.s.disarming = False
 
@@ -480,7 +482,7 @@ class Service:
         # last resort against a hung driver, and long, because on timeout the I/O thread still
         # runs the old transaction and the next cycle would queue behind it. The arm-silent
         # failsafe (on the service clock) reacts long before.
-        state = await asyncio.wait_for(self.arm.cycle(dq), timeout=1.0)
+        state = await clock_wait_for(self.clock, self.arm.cycle(dq), 1.0)
         self.s.arm_state = state
         self.s.arm_state_t = self.clock.now()
 
@@ -614,7 +616,7 @@ class Service:
         t_end = self._t0 + max_duration_s
         try:
             while not self._stop.is_set():
-                await asyncio.sleep(0.05)
+                await clock_sleep(self.clock, 0.05)
                 if self._stop.is_set():
                     break  # stop() was called: tasks ending now are not failures
                 if self.mission.phase is Phase.DONE:

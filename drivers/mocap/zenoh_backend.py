@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from bridge.clock import Clock, MonotonicClock
+from bridge.clock import Clock, MonotonicClock, lockstep_of
 from bridge.core.clock_sync import ClockSampleRejected, LatencyMapper, LatencyMapperConfig
 from bridge.errors import ConfigError, InvalidInputError
 from bridge.types import RigidBodyPose, Stamp
@@ -125,6 +125,7 @@ class ZenohMocap(Mocap):
         self._owns_session = session is None
         self._subs: list[Any] = []
         self._clock: Clock = clock or MonotonicClock()
+        self._lockstep = lockstep_of(self._clock)
         self._mapper = mapper or LatencyMapper(mapper_config)
         self.stale_after_s = stale_after_s
         self.restart_gap_frames = restart_gap_frames
@@ -155,8 +156,11 @@ class ZenohMocap(Mocap):
             self._owns_session = True
         for name in self._mounts:
             self._subs.append(self._session.declare_subscriber(pl.key_for(name), self._callback(name)))
+            self._lockstep.open_channel(pl.key_for(name))
 
     async def _close(self) -> None:
+        for name in self._mounts:
+            self._lockstep.close_channel(pl.key_for(name))
         for s in self._subs:
             try:
                 s.undeclare()
@@ -190,16 +194,27 @@ class ZenohMocap(Mocap):
     # --- Zenoh thread → loop ----------------------------------------------------------------
 
     def _callback(self, name: str) -> Any:
+        key = pl.key_for(name)
+        stamp_here = not self._lockstep.active
+
         def cb(sample: Any) -> None:
-            t_arrival = self._clock.now()
+            # Hardware: the arrival time is taken here, before the loop's latency. Lockstep: it
+            # is the sim time the sample is handed over at (drivers.simclock).
+            t_arrival = self._clock.now() if stamp_here else None
             raw = sample.payload.to_bytes()
             loop = self._loop
             if loop is None:
                 return
             with contextlib.suppress(RuntimeError):  # loop closed during shutdown
-                loop.call_soon_threadsafe(self._ingest, name, raw, t_arrival)
+                loop.call_soon_threadsafe(self._arrive, key, name, raw, t_arrival)
 
         return cb
+
+    def _arrive(self, key: str, name: str, raw: bytes, t_arrival: float | None) -> None:
+        self._lockstep.deliver(key, self._take, name, raw, t_arrival)
+
+    def _take(self, name: str, raw: bytes, t_arrival: float | None) -> None:
+        self._ingest(name, raw, self._clock.now() if t_arrival is None else t_arrival)
 
     def _reject(self, reason: str, name: str, detail: object = "") -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1

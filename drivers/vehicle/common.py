@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 
 from bridge.clock import Clock, MonotonicClock
+from bridge.clock import sleep as clock_sleep
+from bridge.clock import wait_for as clock_wait_for
 from bridge.core.clock_sync import TimesyncEstimator
 from bridge.errors import CommandRejected, ConfigError, DeviceTimeout
 from bridge.types import (
@@ -117,7 +119,7 @@ class Px4Vehicle(Vehicle):
         self.target_system: int | None = None
         self.target_component = 1
 
-        self._vision_throttle = ml.Throttle(1.0 / vision_rate_hz, self.clock.now)
+        self._vision_throttle = ml.Throttle(1.0 / vision_rate_hz, self.clock)
         self._vision_reset_counter = 0
         self._tasks: list[asyncio.Task[None]] = []
         self._link_up = False
@@ -166,7 +168,7 @@ class Px4Vehicle(Vehicle):
         """Give TIMESYNC a moment so the first samples are already mapped (not required)."""
         t_end = self.clock.now() + min(0.5, timeout)
         while not self.timesync.synced and self.clock.now() < t_end:
-            await asyncio.sleep(0.02)
+            await clock_sleep(self.clock, 0.02)
 
     async def _cancel_tasks(self) -> None:
         self._closed = True
@@ -311,7 +313,7 @@ class Px4Vehicle(Vehicle):
         entry = (pred, fut)
         self._status_waiters.append(entry)
         try:
-            await asyncio.wait_for(fut, timeout)
+            await clock_wait_for(self.clock, fut, timeout)
         except TimeoutError:
             raise DeviceTimeout(f"{what} not confirmed by HEARTBEAT within {timeout} s") from None
         finally:

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from bridge.clock import NO_LOCKSTEP, Clock, Lockstep
 from bridge.errors import ConfigError, LinkError
 from bridge.types import (
     F64,
@@ -147,11 +148,15 @@ class _Datagrams(asyncio.DatagramProtocol):
         self._link = link
 
     def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
-        self._link._on_bytes(data, addr)
+        link = self._link
+        link.lockstep.deliver(LOCKSTEP_CHANNEL, link._on_bytes, data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable while the peer is not up yet: expected, not fatal.
         log.debug("udp error: %s", exc)
+
+
+LOCKSTEP_CHANNEL = "mavlink"  # the UDP link's channel name in a lockstep SITL world
 
 
 class MavlinkLink:
@@ -159,6 +164,8 @@ class MavlinkLink:
 
     ``on_message(msg, t_rx)`` is called on the loop for every good frame, with ``t_rx`` the NUC
     time of reception (``clock_now()``). Frames from our own (system, component) are ignored.
+    ``lockstep`` (SITL, see :class:`bridge.clock.Lockstep`): received datagrams are handed over
+    when the sim clock reaches the time they were sent for, and sent ones are counted.
     """
 
     def __init__(
@@ -173,8 +180,10 @@ class MavlinkLink:
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
         allow_unsigned: bool = False,
+        lockstep: Lockstep = NO_LOCKSTEP,
     ) -> None:
         self.url = parse_url(url, baud)
+        self.lockstep = lockstep
         self._on_message = on_message
         self._now = clock_now
         self.counters = LinkCounters()
@@ -226,6 +235,7 @@ class MavlinkLink:
             raise LinkError(f"cannot open MAVLink link {u}: {e}") from e
         if self._transport is not None:
             self.local_address = self._transport.get_extra_info("sockname")[:2]
+            self.lockstep.open_channel(LOCKSTEP_CHANNEL)
 
     def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
         import serial  # pyserial
@@ -250,6 +260,7 @@ class MavlinkLink:
 
     async def close(self) -> None:
         if self._transport is not None:
+            self.lockstep.close_channel(LOCKSTEP_CHANNEL)
             self._transport.close()
             self._transport = None
         if self._serial is not None:
@@ -286,6 +297,7 @@ class MavlinkLink:
                 c.tx_dropped += 1  # udpin: nobody has talked to us yet
                 return
             self._transport.sendto(buf, self._peer)
+            self.lockstep.sent(LOCKSTEP_CHANNEL)
         elif self._serial is not None:
             try:
                 n = os.write(self._serial.fileno(), buf)
@@ -417,19 +429,20 @@ def _next_magic(buf: bytearray) -> int:
 
 
 class Throttle:
-    """At most one send per ``period``; calls in between replace a pending item, flushed when the
-    slot opens (newest wins). Runs on the loop; ``now`` is the injected clock."""
+    """At most one send per ``period`` [s] of ``clock``; calls in between replace a pending item,
+    flushed when the slot opens (newest wins). Runs on the loop; the slot is a sleep on the
+    injected clock, so a lockstep world advances to it (never a wall-clock timer)."""
 
-    def __init__(self, period: float, now: Callable[[], float]) -> None:
+    def __init__(self, period: float, clock: Clock) -> None:
         self.period = period
-        self._now = now
+        self._clock = clock
         self._last = -math.inf
         self._pending: Callable[[], None] | None = None
-        self._handle: asyncio.TimerHandle | None = None
+        self._waiter: asyncio.Task[None] | None = None
         self.superseded = 0
 
     def offer(self, send: Callable[[], None]) -> None:
-        t = self._now()
+        t = self._clock.now()
         if self._pending is None and t - self._last >= self.period:
             self._last = t
             send()
@@ -437,21 +450,23 @@ class Throttle:
         if self._pending is not None:
             self.superseded += 1
         self._pending = send
-        if self._handle is None:
-            delay = max(0.0, self._last + self.period - t)
-            self._handle = asyncio.get_running_loop().call_later(delay, self._flush)
+        if self._waiter is None:
+            self._waiter = asyncio.get_running_loop().create_task(
+                self._flush_at(self._last + self.period)
+            )
 
-    def _flush(self) -> None:
-        self._handle = None
+    async def _flush_at(self, t: float) -> None:
+        await self._clock.sleep_until(t)
+        self._waiter = None
         send, self._pending = self._pending, None
         if send is not None:
-            self._last = self._now()
+            self._last = self._clock.now()
             send()
 
     def cancel(self) -> None:
-        if self._handle is not None:
-            self._handle.cancel()
-            self._handle = None
+        if self._waiter is not None:
+            self._waiter.cancel()
+            self._waiter = None
         self._pending = None
 
 

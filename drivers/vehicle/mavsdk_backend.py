@@ -59,6 +59,8 @@ from typing import Any
 import numpy as np
 
 from bridge.clock import Clock
+from bridge.clock import sleep as clock_sleep
+from bridge.clock import wait_for as clock_wait_for
 from bridge.errors import CommandRejected, ConfigError, DeviceTimeout, LinkError
 from bridge.types import F64, BatterySample, FlightMode
 from drivers.registry import register
@@ -265,7 +267,7 @@ class MavsdkVehicle(Px4Vehicle):
             self._tx = None
         t_end = self.clock.now() + 3.0  # let blocking calls return before their instance goes
         while self._inflight > 0 and self.clock.now() < t_end:
-            await asyncio.sleep(0.01)
+            await clock_sleep(self.clock, 0.01)
         for p in self._plugins.values():
             with contextlib.suppress(Exception):
                 p.destroy()
@@ -471,7 +473,7 @@ class MavsdkVehicle(Px4Vehicle):
                 loop.call_soon_threadsafe(done, fut, args[:-1])
 
         start(cb)
-        return await asyncio.wait_for(fut, timeout)
+        return await clock_wait_for(self.clock, fut, timeout)
 
     async def _blocking(self, fn: Callable[[], Any], timeout: float) -> Any:
         """A MAVSDK call that only exists blocking (Param): on a daemon thread, counted so that
@@ -501,7 +503,7 @@ class MavsdkVehicle(Px4Vehicle):
         with self._tx_lock:
             self._inflight += 1
         threading.Thread(target=run, name="mavsdk-call", daemon=True).start()
-        return await asyncio.wait_for(fut, timeout)
+        return await clock_wait_for(self.clock, fut, timeout)
 
     async def _arm(self, arm: bool, force: bool = False) -> None:
         if arm:

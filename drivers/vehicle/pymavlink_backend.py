@@ -43,7 +43,8 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
-from bridge.clock import Clock
+from bridge.clock import Clock, lockstep_of
+from bridge.clock import wait_for as clock_wait_for
 from bridge.errors import ConfigError, DeviceTimeout, LinkError
 from bridge.types import F64, FlightMode
 from drivers.registry import register
@@ -118,7 +119,8 @@ class PymavlinkVehicle(Px4Vehicle):
             key = signing_key
         self.link = ml.MavlinkLink(url, self._on_message, self.clock.now, baud=baud,
                                    source_system=source_system, source_component=source_component,
-                                   signing_key=key, signing_link_id=signing_link_id)
+                                   signing_key=key, signing_link_id=signing_link_id,
+                                   lockstep=lockstep_of(self.clock))
         self.target_system = target_system
         self.target_component = target_component
         self.heartbeat_period = 1.0 / heartbeat_rate_hz
@@ -143,7 +145,7 @@ class PymavlinkVehicle(Px4Vehicle):
             asyncio.create_task(self._setpoint_loop(), name="mav-setpoints"),
         ]
         try:
-            await asyncio.wait_for(self._first_hb.wait(), timeout)
+            await clock_wait_for(self.clock, self._first_hb.wait(), timeout)
         except TimeoutError:
             await self._close()
             raise DeviceTimeout(f"no autopilot HEARTBEAT on {self.link.url} within {timeout} s"
@@ -298,13 +300,13 @@ class PymavlinkVehicle(Px4Vehicle):
                     tgt_s, self.target_component, command, min(attempt, 255), *p))
                 self.counters.commands_sent += 1
                 try:
-                    ack = await asyncio.wait_for(asyncio.shield(fut), timeout)
+                    ack = await clock_wait_for(self.clock, asyncio.shield(fut), timeout)
                     break
                 except TimeoutError:
                     if command in self._cmd_in_progress:
                         # FC is working on it: wait (longer) without resending
                         try:
-                            ack = await asyncio.wait_for(asyncio.shield(fut), 10 * timeout)
+                            ack = await clock_wait_for(self.clock, asyncio.shield(fut), 10 * timeout)
                             break
                         except TimeoutError:
                             pass
@@ -373,7 +375,7 @@ class PymavlinkVehicle(Px4Vehicle):
             self._param_waiters.setdefault(name, []).append(fut)
             send()
             try:
-                msg = await asyncio.wait_for(fut, timeout)
+                msg = await clock_wait_for(self.clock, fut, timeout)
             except TimeoutError:
                 continue
             finally:

@@ -67,6 +67,9 @@ class UdpMavlink:
         self.rx_count = 0
         self.tx_count = 0
         self.tx_errors = 0
+        # Datagrams per address (lockstep counts what went to and came from the bridge).
+        self.tx_datagrams: dict[Addr, int] = {}
+        self.rx_datagrams: dict[Addr, int] = {}
 
     def _targets(self) -> list[Addr]:
         out = list(self.peers)
@@ -79,6 +82,7 @@ class UdpMavlink:
             try:
                 self.sock.sendto(buf, addr)
                 self.tx_count += 1
+                self.tx_datagrams[addr] = self.tx_datagrams.get(addr, 0) + 1
             except OSError as e:
                 # ECONNREFUSED on loopback (nobody listening yet) and full buffers are normal.
                 if e.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
@@ -98,6 +102,7 @@ class UdpMavlink:
                 break
             except ConnectionRefusedError:
                 continue
+            self.rx_datagrams[addr] = self.rx_datagrams.get(addr, 0) + 1
             if addr not in self.peers:
                 self.peers.append(addr)
                 if len(self.peers) > self.max_peers:
@@ -112,6 +117,28 @@ class UdpMavlink:
                 self.rx_count += 1
                 out.append((m, addr))
         return out
+
+    def discard(self, max_datagrams: int = 1024) -> int:
+        """Read and drop whatever waits on the socket (a link that is down); → datagrams."""
+        n = 0
+        for _ in range(max_datagrams):
+            try:
+                _, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue
+            self.rx_datagrams[addr] = self.rx_datagrams.get(addr, 0) + 1
+            n += 1
+        return n
+
+    def datagrams_to(self, addr: Addr | None) -> int:
+        """Datagrams sent to ``addr`` (all, if None)."""
+        return sum(self.tx_datagrams.values()) if addr is None else self.tx_datagrams.get(addr, 0)
+
+    def datagrams_from(self, addr: Addr | None) -> int:
+        """Datagrams received from ``addr`` (all, if None)."""
+        return sum(self.rx_datagrams.values()) if addr is None else self.rx_datagrams.get(addr, 0)
 
     def close(self) -> None:
         self.sock.close()

@@ -196,6 +196,7 @@ class OptiTrackEmulator:
         zenoh_listen: Sequence[str] = (),
         zenoh_connect: Sequence[str] = (),
         app_name: str = "Motive",
+        zenoh_block: bool = False,
     ) -> None:
         if rate_hz <= 0 or not math.isfinite(rate_hz):
             raise ValueError("rate_hz must be positive")
@@ -232,6 +233,10 @@ class OptiTrackEmulator:
         self._zenoh_owned = False
         self._zenoh_args = (zenoh_mode, tuple(zenoh_listen), tuple(zenoh_connect))
         self._publishers: dict[str, Any] = {}
+        # Lockstep: a sample must never be dropped on the way (the bridge waits for each one),
+        # so the publishers block on congestion instead.
+        self._zenoh_block = zenoh_block
+        self.published: dict[str, int] = {}  # Zenoh samples per key expression
         self._sock: socket.socket | None = None
         self._clients: dict[tuple[str, int], float] = {}  # address -> t_sim last heard
         self._pending: deque[_Pending] = deque()
@@ -258,8 +263,20 @@ class OptiTrackEmulator:
             self._zenoh = open_session(mode, listen, connect)
             self._zenoh_owned = True
         if self._zenoh is not None and not self._publishers:
+            import zenoh
+
+            cc = zenoh.CongestionControl.BLOCK if self._zenoh_block else zenoh.CongestionControl.DROP
             for b in self.bodies:
-                self._publishers[b.name] = self._zenoh.declare_publisher(pl.key_for(b.name))
+                key = pl.key_for(b.name)
+                self._publishers[b.name] = self._zenoh.declare_publisher(key, congestion_control=cc)
+                self.published[key] = 0
+
+    def has_subscriber(self, key: str) -> bool:
+        """Whether a subscriber matches the publisher of ``key`` (False: unknown key)."""
+        for b in self.bodies:
+            if pl.key_for(b.name) == key and b.name in self._publishers:
+                return bool(self._publishers[b.name].matching_status.matching)
+        return False
 
     def close(self) -> None:
         if self._sock is not None:
@@ -451,6 +468,8 @@ class OptiTrackEmulator:
                 )
                 self._publishers[b.name].put(pl.encode(sample))
                 self.counters.zenoh_samples_published += 1
+                key = pl.key_for(b.name)
+                self.published[key] = self.published.get(key, 0) + 1
         return frame
 
     def _frame_packet(self) -> bytes | None:

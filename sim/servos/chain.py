@@ -85,6 +85,8 @@ class ServoChain:
         self.servos: list[SimServo] = [*self.joints, self.gripper]
         self.reply_crc_error = reply_crc_error
         self.honour_return_delay = honour_return_delay
+        # SITL lockstep: end each answer with dxl.end_marker (see drivers.arm.dynamixel.protocol)
+        self.end_marker = False
         self._parser = dxl.PacketParser()
         self._out: list[tuple[float, bytes]] = []  # (due time.monotonic(), bytes)
         self.t = 0.0
@@ -138,8 +140,15 @@ class ServoChain:
                 else:
                     self.rx_packets += 1
                     self._dispatch(ev, now)
+                    if self.end_marker and not ev.is_status:
+                        self._mark_end(ev, now)
         self._flush()
         return total
+
+    def _mark_end(self, p: Packet, now: float) -> None:
+        """Lockstep: close the answer to ``p`` (after its last reply) with the end marker."""
+        due = max(now, self._out[-1][0]) if self._out else now
+        self._out.append((due, dxl.end_marker(p.encode())))
 
     def _flush(self) -> None:
         now = time.monotonic()

@@ -45,7 +45,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from bridge.clock import Clock, MonotonicClock
+from bridge.clock import Clock, MonotonicClock, lockstep_of
 from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError, LinkError, ProtocolError
 from bridge.types import F64, ArmState, Stamp
 from drivers.arm.base import N_JOINTS, Arm
@@ -112,6 +112,10 @@ class DynamixelArm(Arm):
         self._gripper_rate = 0.0  # [rad/s] of the gripper servo, last cycle
         self.torque_after_reboot = torque_after_reboot
         self.clock: Clock = clock or MonotonicClock()
+        self._lockstep = lockstep_of(self.clock)
+        if self._lockstep.active:  # see drivers.simclock: the bus answers while time stands still
+            self.transport.end_marker = True
+            self.transport.write_timeout_s = self.transport.liveness_timeout_s
         self.models: dict[int, ct.ModelSpec] = {}
         self._vel_limit_raw = np.full(N_JOINTS, 1023, dtype=np.int64)
         self._hw_errors: dict[int, int] = dict.fromkeys(self.all_ids, 0)
@@ -131,7 +135,8 @@ class DynamixelArm(Arm):
         if self._executor is None:
             raise LinkError("arm is not connected")
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._executor, fn, *args)
+        with self._lockstep.hold():  # sim time stands still while the bus works
+            return await loop.run_in_executor(self._executor, fn, *args)
 
     def _txn(self, tx: bytes, ids: Sequence[int], what: str) -> list[Packet]:
         """One transaction with retries (I/O thread)."""

@@ -440,3 +440,20 @@ class PacketParser:
             else:
                 self.packets += 1
         return out
+
+
+# --- SITL lockstep: end of replies ------------------------------------------------------------
+# In a lockstep SITL world the bus answers while sim time stands still, so "no status within
+# 20 ms of wall time" says nothing about a servo. The simulated chain therefore closes its answer
+# to each instruction packet with a status from the broadcast id (which no real servo sends),
+# carrying that packet's CRC: what has not answered by then will not. Hardware never sends it.
+
+
+def end_marker(instruction: bytes) -> bytes:
+    """The end-of-replies marker for the instruction packet ``instruction`` (its full bytes)."""
+    return encode_status(BROADCAST_ID, 0, bytes(instruction[-2:]))
+
+
+def is_end_marker(p: Packet, instruction: bytes) -> bool:
+    """Whether ``p`` is the end-of-replies marker of ``instruction``."""
+    return p.is_status and p.id == BROADCAST_ID and bytes(p.params) == bytes(instruction[-2:])

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import serial
 
 from bridge.errors import DeviceTimeout, LinkError
-from drivers.arm.dynamixel.protocol import FrameError, Packet, PacketParser
+from drivers.arm.dynamixel.protocol import FrameError, Packet, PacketParser, is_end_marker
 
 log = logging.getLogger(__name__)
 
@@ -57,11 +57,17 @@ class SerialTransport:
         self._parser = PacketParser()
         self.t_sent = 0.0  # time.monotonic() of the last transaction's write ...
         self.t_done = 0.0  # ... and of its last reply
+        # SITL lockstep (drivers.simclock): the simulated bus closes every answer with an end
+        # marker, so a missing status is known when the marker comes, and the wall-clock bounds
+        # below only guard against a world that died.
+        self.end_marker = False
+        self.liveness_timeout_s = 5.0
+        self.write_timeout_s = 0.1
 
     def open(self) -> None:
         try:
-            self._ser = serial.Serial(self.port, self.baudrate, timeout=0, write_timeout=0.1,
-                                      exclusive=True)
+            self._ser = serial.Serial(self.port, self.baudrate, timeout=0,
+                                      write_timeout=self.write_timeout_s, exclusive=True)
         except (serial.SerialException, OSError) as e:
             raise LinkError(f"cannot open DYNAMIXEL port {self.port}: {e}") from e
         self._fd = self._ser.fileno()
@@ -105,8 +111,10 @@ class SerialTransport:
         want = list(reply_ids)
         got: dict[int, Packet] = {}
         garbled: set[int] = set()
-        deadline = time.monotonic() + timeout_s
-        while len(got) + len(garbled) < len(want):
+        marker = self.end_marker
+        ended = False
+        deadline = time.monotonic() + (self.liveness_timeout_s if marker else timeout_s)
+        while not ended and (marker or len(got) + len(garbled) < len(want)):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
@@ -127,12 +135,18 @@ class SerialTransport:
                         garbled.add(ev.id)
                 elif ev.is_status and ev.id in want and ev.id not in got:
                     got[ev.id] = ev
+                elif marker and is_end_marker(ev, tx):
+                    ended = True
+        if marker and not ended:
+            raise DeviceTimeout(f"{self.port}: the simulated bus did not answer in "
+                                f"{self.liveness_timeout_s:.1f} s (lockstep world gone?)")
         if garbled and len(got) + len(garbled) == len(want):
             raise CorruptReply(f"{self.port}: corrupted status from id(s) {sorted(garbled)}")
         if len(got) < len(want):
             self.counters.timeouts += 1
             missing = [i for i in want if i not in got]
-            raise DeviceTimeout(f"{self.port}: no status from id(s) {missing} in "
-                                f"{timeout_s * 1e3:.1f} ms")
+            within = "(the simulated bus answered without it)" if marker else (
+                f"in {timeout_s * 1e3:.1f} ms")
+            raise DeviceTimeout(f"{self.port}: no status from id(s) {missing} {within}")
         self.t_done = time.monotonic()
         return [got[i] for i in want]
