@@ -233,7 +233,8 @@ def test_limp_joints_sag_in_the_air_only() -> None:
 @pytest.mark.timeout(60)
 def test_lockstep_world_with_a_clock_follower_and_mocap_subscriber() -> None:
     """The world in its own thread, lockstep; a bridge-side event loop follows its clock over a
-    real Zenoh session and receives mocap samples: 0.5 s of sim time ≈ 120 frames at 240 Hz."""
+    real Zenoh session and receives mocap samples through its lockstep gate: 0.5 s of sim time ≈
+    120 frames at 240 Hz, every one handed over by the sim time it was sent for."""
     import asyncio
     import threading
 
@@ -242,21 +243,23 @@ def test_lockstep_world_with_a_clock_follower_and_mocap_subscriber() -> None:
 
     ep = free_tcp_endpoint()
     cfg = _cfg(
-        clock=ClockConfig(lockstep=True, wait_for_follower=True, lead_s=0.010),
+        clock=ClockConfig(lockstep=True, wait_for_follower=True),
         zenoh_listen=(ep,),
         with_fc=False,
         with_servos=False,
         natnet_port=None,
     )
-    lags: list[float] = []
     with World(cfg) as w:
         assert w.clock is not None
         clock = w.clock
+        sent_at: dict[int, float] = {}  # mocap samples published → world time
 
         def run_world() -> None:
+            key = "aerograsp/mocap/v1/rigid_body/hex"
             for _ in range(500):
                 w.step()
-                lags.append(clock.t - clock.ack_t)
+                n = w.emu.published.get(key, 0)
+                sent_at.setdefault(n, clock.t)
 
         th = threading.Thread(target=run_world, daemon=True)
         session = open_session("peer", connect=[ep])
@@ -267,9 +270,13 @@ def test_lockstep_world_with_a_clock_follower_and_mocap_subscriber() -> None:
                 fol = SimClockFollower(session)
                 await fol.start()
                 loop = asyncio.get_running_loop()
+                key = "aerograsp/mocap/v1/rigid_body/hex"
+                fol.open_channel(key)
                 session.declare_subscriber(
-                    "aerograsp/mocap/v1/rigid_body/hex",
-                    lambda s: loop.call_soon_threadsafe(got.append, fol.now()),
+                    key,
+                    lambda s: loop.call_soon_threadsafe(
+                        fol.deliver, key, lambda: got.append(fol.now())
+                    ),
                 )
                 th.start()
                 await fol.wait_started(timeout=10.0)
@@ -290,6 +297,10 @@ def test_lockstep_world_with_a_clock_follower_and_mocap_subscriber() -> None:
         th.join(timeout=10)
         assert w.t == pytest.approx(0.5)
         assert t_end == pytest.approx(0.5, abs=0.002)
-        assert max(lags) <= 0.010 + 1e-9  # never ran away from the bridge
         assert 110 <= len(got) <= 121  # 240 Hz mocap, latency ~5 ms, on sim time
         assert got == sorted(got)
+        assert clock.handshakes >= 50  # one per 10 ms deadline at least
+        # the k-th sample is handed over at the first hand-over after it was sent, within 20 ms
+        # (the longest free run): never before it existed, never lost on the way
+        for k, t_got in enumerate(got, start=1):
+            assert sent_at[k] - 1e-9 <= t_got <= sent_at[k] + 0.020 + 1e-9
