@@ -15,7 +15,8 @@ accumulates rounding). After each step the world calls :meth:`SimClock.tick`:
   ``rx_counts`` has it) before it steps on. With ``wait_for_follower`` it holds at t = 0 until a
   follower has acked; a follower is gone when its Zenoh liveliness token is (its process or
   session ended), or, as a last resort, after ``ack_timeout_s`` of wall time without an ack;
-  then the world free-runs, publishing every ``publish_period_s``, until one acks again.
+  then the world runs on at the wall clock's pace (a vehicle flies on when its companion computer
+  dies), publishing every ``publish_period_s``, until a follower acks again.
   Acks are polled from a Zenoh ring buffer by the ticking thread, never taken in a callback: a
   Zenoh thread that needs the GIL thousands of times a second slows the physics thread.
 
@@ -136,6 +137,7 @@ class SimClock:
         self._tx_base: dict[str, int] = {}
         self._rx_base: dict[str, int] = {}
         self._next_hs = math.inf
+        self._alone_since: tuple[float, float] | None = None  # (t, wall) when the follower left
         self._lv_lock = threading.Lock()
         self._gone: set[str] = set()
         self.follower_gone = False
@@ -214,10 +216,19 @@ class SimClock:
         elif self._follower is not None:
             if self.t >= self._next_hs - DEADLINE_EPS_S:
                 self._handshake()
-        elif self._steps % self._publish_every == 0:
-            self.publish()  # no follower (yet, or any more): free-run, and look for one
-            if self._drain_acks(blocked=False) and self._follower is not None:
-                self._after_ack()
+        else:
+            if self._steps % self._publish_every == 0:
+                self.publish()  # no follower (yet, or any more): look for one
+                if self._drain_acks(blocked=False) and self._follower is not None:
+                    self._after_ack()
+                    return self.t
+            if self._alone_since is not None:
+                # The follower is gone (its process died): physics goes on at the wall clock's
+                # pace, as a real vehicle's would, until a follower (re)attaches.
+                t0, w0 = self._alone_since
+                ahead = (self.t - t0) - (time.monotonic() - w0)
+                if ahead > 0.001:
+                    time.sleep(ahead)
         return self.t
 
     def interrupt(self) -> None:
@@ -292,6 +303,7 @@ class SimClock:
         return got
 
     def _adopt(self, fid: str) -> None:
+        self._alone_since = None
         self._follower = fid
         self._ack = None
         self._registered.clear()
@@ -301,6 +313,7 @@ class SimClock:
         self.followers += 1
 
     def _drop_follower(self) -> None:
+        self._alone_since = (self.t, time.monotonic())
         self._follower = None
         self._ack = None
         self._registered.clear()

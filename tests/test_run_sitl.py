@@ -67,7 +67,8 @@ def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
              "--duration", "4"],
             capture_output=True, text=True, timeout=90,
         )
-        time.sleep(1.0)  # the bridge is gone: a lockstep world must hold, not run on
+        w_gone = time.monotonic()
+        time.sleep(1.0)  # the bridge is gone: the world runs on at the wall clock's pace
     # not started (no --start): the mission idles until --duration ends it, which is rc 1
     assert "outcome: stopped in idle" in out.stdout, out.stdout + out.stderr
     assert out.returncode == 1
@@ -78,9 +79,14 @@ def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
     # --duration is sim time: the run covered 4 s of the world's clock, at the telemetry rate
     assert ticks and 3.5 < ticks[-1]["t"] <= 4.2, ticks[-1]["t"] if ticks else None
     assert any(r.get("what") == "links_up" for r in recs), recs[:5]
-    # the world followed the bridge: it held for the second after the bridge left (and SIGINT
-    # ended that wait, well before the 5 s ack timeout would have let it free-run)
+    # the world followed the bridge (it waited for its acks), saw it go with its session, and
+    # then ran at the wall clock's pace, not as fast as it could
     world.wait_for_stop_line()
+    w_stop = time.monotonic()
     line = next(ln for ln in world.lines if ln.startswith("world: counters "))
     clock = json.loads(line.removeprefix("world: counters "))["clock"]
-    assert clock["waited_s"] > 0.9 and clock["follower_gone"] is False, clock
+    assert clock["waited_s"] > 0.0 and clock["follower_gone"] is True, clock
+    assert clock["followers"] == 1 and clock["data_timeouts"] == 0, clock
+    stop = next(ln for ln in world.lines if ln.startswith("world: stopped at t = "))
+    t_stop = float(stop.removeprefix("world: stopped at t = ").split()[0])
+    assert t_stop <= ticks[-1]["t"] + 0.3 + (w_stop - w_gone), (t_stop, w_stop - w_gone)
