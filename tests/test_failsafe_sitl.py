@@ -213,13 +213,17 @@ def test_fault_channel_over_zenoh_in_process() -> None:
         try:
 
             def ping_reply(dxl_id: int) -> bytes:
-                os.write(fd, dxl.ping(dxl_id))
+                tx = dxl.ping(dxl_id)
+                os.write(fd, tx)
                 buf = b""
                 for _ in range(40):
                     w.run_for(0.002)
                     with contextlib.suppress(BlockingIOError):
                         buf += os.read(fd, 4096)
-                return buf
+                # a lockstep world closes each answer with its end-of-replies marker
+                marker = dxl.end_marker(tx)
+                assert buf.endswith(marker), buf
+                return buf[: -len(marker)]
 
             assert ping_reply(4)
             send({"servo_silent": 4})
