@@ -231,18 +231,41 @@ def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
         f"{scenario}: {m}, wall {r['wall_s']:.1f} s, "
         f"largest mocap gap {r['mocap_max_gap_s'] * 1e3:.0f} ms"
     )
-    # lockstep: the bridge's loops woke on time on the sim clock, however busy the rig (a wake
-    # is at most the world's 10 ms lead late); the arm loop's runs include bus transactions
+    # lockstep: the bridge's loops woke on time on the sim clock, however busy the rig (the
+    # world hands over at each deadline); the arm loop's runs include bus transactions
     loops = next(e["loops"] for e in r["events"] if e["what"] == "outcome")
-    for name in ("vehicle", "telemetry"):
-        assert loops[name]["max_late_ms"] < 20.0, loops
-    assert loops["arm"]["misses"] <= 0.02 * loops["arm"]["cycles"], loops
+    for name in ("vehicle", "arm", "telemetry"):
+        assert loops[name]["max_late_ms"] < 1.0 + 1e-6, loops  # the world's 1 ms step grid
+        assert loops[name]["misses"] == 0, loops
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_grasps_a_moving_target_in_real_time(tmp_path: Path) -> None:
-    """The same mission with the world on the wall clock, as on hardware: nothing waits."""
+    """The same mission with the world on the wall clock, as on hardware: nothing waits, so a
+    starved machine is a real fault. The run grasps, or — only when the machine measurably
+    starved the world or the bridge — ends in a named failsafe and a safe landing."""
     r = _fly(tmp_path, "line", seed=1, lockstep=False)
-    m = _check_grasp_run(r)
-    print(f"real time: {m}, wall {r['wall_s']:.1f} s")
+    if r["outcome"] == "grasped":
+        m = _check_grasp_run(r)
+        print(f"real time: {m}, wall {r['wall_s']:.1f} s")
+        return
+    why = _describe(r)
+    stop = next((ln for ln in r["world"] if ln.startswith("world: stopped at t = ")), "")
+    rtf = re.search(r"real-time factor ([\d.]+)", stop)
+    loops: Any = next((e.get("loops") for e in r["events"] if e["what"] == "outcome"), {})
+    misses = sum(v.get("misses", 0) for v in loops.values())
+    cycles = max(1, sum(v.get("cycles", 0) for v in loops.values()))
+    starved = (
+        (rtf is not None and float(rtf[1]) < 0.97)
+        or r["mocap_max_gap_s"] > 0.05
+        or misses > 0.02 * cycles
+    )
+    assert starved, "a real-time run failed on a machine that kept up:\n" + why
+    trans = [e for e in r["events"] if e["what"] == "transition"]
+    phases = [e["dst"] for e in trans]
+    assert r["outcome"].startswith(("failsafe", "aborted")), why
+    assert SAFE & set(phases) or "land" in phases, why  # it went to a safe phase …
+    last = [x for x in r["ticks"] if "p_b_I" in x][-5:]
+    assert all(-0.4 < x["p_b_I"][2] < -0.2 for x in last), why  # … and is on the ground
+    print(f"real time, starved machine: {r['outcome']} (rtf {rtf[1] if rtf else '?'})")
