@@ -29,3 +29,13 @@ class CommandRejected(AerograspError):
 
 class DeviceTimeout(LinkError, TimeoutError):
     """A request got no answer in time (after retries)."""
+
+
+class IdentificationError(AerograspError):
+    """System identification could not produce a trustworthy model (too little excitation, a
+    fit that explains too little of the data, inconsistent sample times)."""
+
+
+class TuningError(AerograspError):
+    """No controller meets the stated design rule on the identified model (e.g. a wrong-sign
+    plant, or a crossover the plant's lag and delay cannot support with the required margins)."""
