@@ -102,9 +102,9 @@ class RateAxisModel:
 
     ``*_std`` are nominal 1σ errors from the fit's Jacobian (white-residual assumption; the rate
     increments carry differenced gyro noise, so they are optimistic by up to ≈ √2).
-    ``vaf`` is the variance of the measured rate the model accounts for when it is simulated from
-    the input alone over windows of ``vaf_window_s`` (reset to the measurement at each window
-    start), 1 = perfect. ``at_bound`` names a parameter that ended on its search bound."""
+    ``vaf`` is the share of the measured rate's motion the model reproduces when it is simulated
+    from the input alone over windows of ``vaf_window_s`` (started from the measurement at each
+    window start), 1 = perfect, ≤ 0 = no better than a constant rate. ``at_bound`` names a parameter that ended on its search bound."""
 
     b: float  # [rad/s² per unit normalised torque]
     tau_m_s: float  # [s] first-order motor/rotor lag
@@ -164,37 +164,57 @@ def _lag_integrals(u: F64, T: float, taus: F64, delays: F64) -> F64:
     return out
 
 
-def _solve_bc(I: F64, y: F64, T: float) -> tuple[F64, F64, F64]:
-    """Per column of I: least-squares (b, c) of y ≈ b I + c T, and the residual sum of squares."""
-    n = y.shape[0]
-    s_ii = np.einsum("kg,kg->g", I, I)
-    s_i = I.sum(axis=0) * T
-    s_11 = n * T * T
-    s_iy = I.T @ y
-    s_1y = float(y.sum()) * T
-    det = s_ii * s_11 - s_i * s_i
-    det = np.where(np.abs(det) > 1e-300, det, np.inf)
-    b = (s_11 * s_iy - s_i * s_1y) / det
-    c = (s_ii * s_1y - s_i * s_iy) / det
-    rss = float(y @ y) - b * s_iy - c * s_1y
-    return b, c, rss
+def _regressors(I: F64, T: float, taus: F64) -> F64:
+    """(G, N−1, 3) regressors per candidate: the lag integrals, the bias (T) and the decay of an
+    unknown initial lag state, ∫_{kT}^{(k+1)T} e^{−t/τ} dt (the record may start mid-motion)."""
+    G, n = taus.shape[0], I.shape[0]
+    k = np.arange(n)[None, :]
+    decay = (taus[:, None] * np.exp(-k * T / taus[:, None])) * (1.0 - np.exp(-T / taus[:, None]))
+    return np.stack([I.T, np.full((G, n), T), decay], axis=2)
+
+
+def _leaky_sum(x: F64, rho: float) -> F64:
+    """out[k] = Σ_{j≤k} ρ^{k−j} x[j] along axis 0 (a leaky integrator, 1/(1 − ρ z⁻¹))."""
+    out = np.empty_like(x)
+    acc = np.zeros(x.shape[1:])
+    for k in range(x.shape[0]):
+        acc = rho * acc + x[k]
+        out[k] = acc
+    return out
+
+
+def _solve_bc(I: F64, y: F64, T: float, taus: F64, rho: float) -> tuple[F64, F64, F64]:
+    """Per candidate: least-squares (b, c) of y ≈ b I + c T + e₀ decay, and the residual sum of
+    squares (e₀, the initial-state term, is fitted and dropped). Both sides pass the leaky
+    integrator first: the increments' noise is differenced gyro noise, (1 − z⁻¹) n, and
+    1/(1 − ρ z⁻¹) whitens it (ρ → 1) — a fit on high-passed rates, as PX4's autotune does."""
+    X = _leaky_sum(np.moveaxis(_regressors(I, T, taus), 1, 0), rho)  # (N−1, G, 3)
+    yf = _leaky_sum(y, rho)
+    A = np.einsum("kgi,kgj->gij", X, X)
+    r = np.einsum("kgi,k->gi", X, yf)
+    A += np.eye(3)[None] * (1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None])
+    theta = np.linalg.solve(A, r[:, :, None])[:, :, 0]
+    rss = float(yf @ yf) - np.einsum("gi,gi->g", theta, r)
+    return theta[:, 0], theta[:, 1], rss
 
 
 def _windowed_vaf(omega: F64, inc: F64, window: int) -> float:
-    """VAF of the rate simulated from model increments ``inc`` (N−1,), reset every ``window``."""
+    """Share of the rate's motion within windows of ``window`` samples that the model, simulated
+    from the input alone from the measured rate at each window start, reproduces:
+    1 − Σ(ω − ω̂)² / Σ(ω − ω_start)²."""
     N = omega.shape[0]
     sim = np.empty(N)
+    ref = np.empty(N)
     for start in range(0, N, window):
         stop = min(start + window, N)
         sim[start] = omega[start]
+        ref[start:stop] = omega[start]
         if stop - start > 1:
             sim[start + 1 : stop] = omega[start] + np.cumsum(inc[start : stop - 1])
-    keep = np.ones(N, dtype=bool)
-    keep[::window] = False
-    var = float(np.var(omega[keep]))
-    if var <= 0.0:
+    den = float(np.sum((omega - ref) ** 2))
+    if den <= 0.0:
         return 0.0
-    return 1.0 - float(np.var(omega[keep] - sim[keep])) / var
+    return 1.0 - float(np.sum((omega - sim) ** 2)) / den
 
 
 def identify_rate_axis(
@@ -206,6 +226,7 @@ def identify_rate_axis(
     delay_bounds_s: tuple[float, float] = (0.0, 0.06),
     vaf_window_s: float = 0.5,
     min_vaf: float = 0.7,
+    highpass_tau_s: float = 0.5,
 ) -> RateAxisModel:
     """Fit b, τ_m, d (and the bias c) of one axis to uniformly sampled data.
 
@@ -231,6 +252,7 @@ def identify_rate_axis(
     if float(np.std(u)) < 1e-9:
         raise IdentificationError("the torque command is constant: nothing excites the plant")
     y = np.diff(w)
+    rho = math.exp(-dt / highpass_tau_s)
 
     # Successively finer grids over (log τ_m, d), centred on the best point so far.
     lt_lo, lt_hi = math.log(t_lo), math.log(t_hi)
@@ -243,7 +265,7 @@ def identify_rate_axis(
         ds = np.clip(np.linspace(d_c - d_half, d_c + d_half, n_grid), d_lo, d_hi)
         LT, D = np.meshgrid(lts, ds, indexing="ij")
         taus, delays = np.exp(LT.ravel()), D.ravel()
-        _, _, rss = _solve_bc(_lag_integrals(u, dt, taus, delays), y, dt)
+        _, _, rss = _solve_bc(_lag_integrals(u, dt, taus, delays), y, dt, taus, rho)
         g = int(np.argmin(rss))
         if rss[g] < best[0]:
             best = (float(rss[g]), float(taus[g]), float(delays[g]))
@@ -257,19 +279,21 @@ def identify_rate_axis(
     taus = np.array([tau, tau * math.exp(h_lt), tau * math.exp(-h_lt), tau, tau])
     delays = np.array([d, d, d, d + h_d, max(0.0, d - h_d)])
     I = _lag_integrals(u, dt, taus, delays)
-    b_arr, c_arr, rss_arr = _solve_bc(I[:, :1], y, dt)
+    b_arr, c_arr, rss_arr = _solve_bc(I[:, :1], y, dt, taus[:1], rho)
     b, c, rss = float(b_arr[0]), float(c_arr[0]), float(rss_arr[0])
     dI_dtau = (I[:, 1] - I[:, 2]) / (2.0 * h_lt * tau)
     dI_dd = (I[:, 3] - I[:, 4]) / (delays[3] - delays[4])
-    Jm = np.column_stack([I[:, 0], np.full(N - 1, dt), b * dI_dtau, b * dI_dd])
-    sigma2 = max(rss, 0.0) / max(N - 1 - 4, 1)
+    X0 = _regressors(I[:, :1], dt, taus[:1])[0]
+    e0 = float(np.linalg.lstsq(_leaky_sum(X0, rho), _leaky_sum(y, rho), rcond=None)[0][2])
+    Jm = _leaky_sum(np.column_stack([X0[:, 0], X0[:, 1], b * dI_dtau, b * dI_dd, X0[:, 2]]), rho)
+    sigma2 = max(rss, 0.0) / max(N - 1 - 5, 1)
     try:
         cov = sigma2 * np.linalg.inv(Jm.T @ Jm)
         std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     except np.linalg.LinAlgError:
-        std = np.full(4, math.nan)
+        std = np.full(5, math.nan)
 
-    inc = b * I[:, 0] + c * dt
+    inc = X0 @ np.array([b, c, e0])
     window = max(2, round(vaf_window_s / dt))
     vaf = _windowed_vaf(w, inc, window)
     tol = 1e-3
@@ -294,7 +318,7 @@ def identify_rate_axis(
     )
     if vaf < min_vaf:
         raise IdentificationError(
-            f"the model explains only {vaf:.2f} of the rate's variance (need {min_vaf}): "
+            f"the model explains only {vaf:.2f} of the rate's motion (need {min_vaf}): "
             f"b={b:.4g}, tau_m={tau:.4g} s, d={d:.4g} s; more excitation or less disturbance"
         )
     return model
