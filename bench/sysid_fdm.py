@@ -23,7 +23,6 @@ Only imports ``sim`` (FDM, mixer); nothing in the FC is used or changed.
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,9 +39,10 @@ from sim.fdm import HexFDM
 F64 = NDArray[np.float64]
 AXES = ("roll", "pitch", "yaw")
 POSES: dict[str, F64] = {"stowed": Q_STOW, "reaching": Q_READY}
-# Normalised-torque excitation per axis: ≈ 0.6 N·m roll/pitch, 0.25 N·m yaw (the yaw authority
-# is 1.24 N·m), small enough that the mixer never saturates.
-AMPLITUDE = {"roll": 0.03, "pitch": 0.03, "yaw": 0.2}
+# Normalised-torque excitation per axis: ≈ 0.6 N·m roll/pitch, 0.12 N·m yaw (the yaw authority
+# is 1.24 N·m): small enough that no rotor reaches zero thrust, also with the reaching pose's
+# pitch trim (at 0.2 the yaw excitation clipped rotors there and the fit lost 15 %).
+AMPLITUDE = {"roll": 0.03, "pitch": 0.03, "yaw": 0.1}
 FC_RATE_HZ = 250.0  # the SITL FC's loop rate (sim.scenario.WorldConfig.fc_rate_hz)
 GYRO_NOISE_RAD_S = 0.004  # white, per sample: BMI055 0.014 °/s/√Hz at 250 Hz
 
@@ -89,7 +89,8 @@ def excite(
     seconds: float = 20.0,
     seed: int = 0,
 ) -> tuple[F64, F64, float, HexFDM]:
-    """Hover, excite ``axis``; (u normalised torque (N,), gyro rate (N,), dt, the FDM)."""
+    """Hover, excite ``axis``; (normalised torque into the mixer (N, 3), the axis's gyro rate
+    (N,), dt, the FDM)."""
     i_ax = AXES.index(axis)
     fdm = HexFDM(params=params, dt=0.001, seed=seed, p0_I=(0.0, 0.0, -5.0), arm=arm)
     fdm.set_arm(q, np.zeros(7), np.zeros(7))
@@ -123,7 +124,7 @@ def excite(
     rng = np.random.default_rng(seed + 7)
     R_d = np.eye(3)
     z0 = s.p_I[2]
-    us, ws = np.empty(n_rec), np.empty(n_rec)
+    us, ws = np.empty((n_rec, 3)), np.empty(n_rec)
     for k in range(n_warm + n_rec):
         s = fdm.state()
         R = quat_to_rot(s.q_IB)
@@ -136,7 +137,7 @@ def excite(
         u[1] += -r_oc[0] * F / m_fs[1]
         if k >= n_warm:
             u[i_ax] += exc[k - n_warm]
-            us[k - n_warm] = u[i_ax]
+            us[k - n_warm] = u
             ws[k - n_warm] = gyro[i_ax]
         motors = mixer.mix(u * m_fs, F)
         for _ in range(every):
@@ -155,7 +156,9 @@ def identify_pose(
     jsb: dict[str, float] = {}
     for a in AXES:
         u, w, dt, fdm = excite(params, arm, q, a, seconds)
-        models[a] = identify_rate_axis(u, w, dt)
+        # One input per axis: the other loops' commands stay small (< 0.01 here) and, as extra
+        # inputs (``u_other``), are too weakly excited to be fitted reliably.
+        models[a] = identify_rate_axis(u[:, AXES.index(a)], w, dt)
         slug_ft2 = 14.59390294 * 0.3048**2
         jsb = {
             k: float(fdm._fdm[f"inertia/{k}-slugs_ft2"]) * slug_ft2  # independent witness

@@ -61,7 +61,7 @@ class Pid:
     """PX4 mc_rate_control's PID as a difference equation (D on the measurement, low-passed;
     integrator updated after the output), written independently of the library."""
 
-    def __init__(self, P: float, I: float, D: float, T: float, cutoff_hz: float) -> None:
+    def __init__(self, P: float, I: float, D: float, T: float, cutoff_hz: float) -> None:  # noqa: E741
         self.P, self.I, self.D, self.T = P, I, D, T
         self.a = T / (T + 1.0 / (2.0 * math.pi * cutoff_hz))
         self.i = 0.0

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sysid_helpers import simulate_plant
 
 from bridge.core.sysid import _LFSR_TAPS, identify_rate_axis, log_chirp, prbs
 from bridge.core.tuning import design_axis
 from bridge.errors import IdentificationError, InvalidInputError, TuningError
-from sysid_helpers import simulate_plant
 
 T = 0.004  # the SITL FC's 250 Hz
 M_FS = 20.18  # [N·m] the hex's full-scale roll torque (max_torque_B)

@@ -118,6 +118,7 @@ class RateAxisModel:
     delay_std_s: float = math.nan
     n_samples: int = 0
     at_bound: tuple[str, ...] = ()
+    cross_b: tuple[float, ...] = ()  # [rad/s² per unit] of each ``u_other`` input, if given
 
     def inertia_kgm2(self, torque_full_scale_Nm: float) -> float:
         """Effective inertia about the system CoM [kg m²]: J = M_fs / b."""
@@ -164,13 +165,14 @@ def _lag_integrals(u: F64, T: float, taus: F64, delays: F64) -> F64:
     return out
 
 
-def _regressors(I: F64, T: float, taus: F64) -> F64:
-    """(G, N−1, 3) regressors per candidate: the lag integrals, the bias (T) and the decay of an
-    unknown initial lag state, ∫_{kT}^{(k+1)T} e^{−t/τ} dt (the record may start mid-motion)."""
-    G, n = taus.shape[0], I.shape[0]
+def _regressors(Is: list[F64], T: float, taus: F64) -> F64:
+    """(G, N−1, p) regressors per candidate: the lag integrals of each input (the axis's own
+    first), the bias (T) and the decay of an unknown initial lag state,
+    ∫_{kT}^{(k+1)T} e^{−t/τ} dt (the record may start mid-motion)."""
+    G, n = taus.shape[0], Is[0].shape[0]
     k = np.arange(n)[None, :]
     decay = (taus[:, None] * np.exp(-k * T / taus[:, None])) * (1.0 - np.exp(-T / taus[:, None]))
-    return np.stack([I.T, np.full((G, n), T), decay], axis=2)
+    return np.stack([*(ik.T for ik in Is), np.full((G, n), T), decay], axis=2)
 
 
 def _leaky_sum(x: F64, rho: float) -> F64:
@@ -183,19 +185,20 @@ def _leaky_sum(x: F64, rho: float) -> F64:
     return out
 
 
-def _solve_bc(I: F64, y: F64, T: float, taus: F64, rho: float) -> tuple[F64, F64, F64]:
+def _solve_bc(Is: list[F64], y: F64, T: float, taus: F64, rho: float) -> tuple[F64, F64, F64]:
     """Per candidate: least-squares (b, c) of y ≈ b I + c T + e₀ decay, and the residual sum of
     squares (e₀, the initial-state term, is fitted and dropped). Both sides pass the leaky
     integrator first: the increments' noise is differenced gyro noise, (1 − z⁻¹) n, and
     1/(1 − ρ z⁻¹) whitens it (ρ → 1) — a fit on high-passed rates, as PX4's autotune does."""
-    X = _leaky_sum(np.moveaxis(_regressors(I, T, taus), 1, 0), rho)  # (N−1, G, 3)
+    X = _leaky_sum(np.moveaxis(_regressors(Is, T, taus), 1, 0), rho)  # (N−1, G, p)
     yf = _leaky_sum(y, rho)
     A = np.einsum("kgi,kgj->gij", X, X)
     r = np.einsum("kgi,k->gi", X, yf)
-    A += np.eye(3)[None] * (1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None])
+    p = A.shape[1]
+    A += np.eye(p)[None] * (1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None])
     theta = np.linalg.solve(A, r[:, :, None])[:, :, 0]
     rss = float(yf @ yf) - np.einsum("gi,gi->g", theta, r)
-    return theta[:, 0], theta[:, 1], rss
+    return theta[:, 0], theta[:, p - 2], rss
 
 
 def _windowed_vaf(omega: F64, inc: F64, window: int) -> float:
@@ -227,6 +230,7 @@ def identify_rate_axis(
     vaf_window_s: float = 0.5,
     min_vaf: float = 0.7,
     highpass_tau_s: float = 0.5,
+    u_other: F64 | None = None,
 ) -> RateAxisModel:
     """Fit b, τ_m, d (and the bias c) of one axis to uniformly sampled data.
 
@@ -234,7 +238,12 @@ def identify_rate_axis(
     measured body rate of the same axis at the same instants; ``dt`` [s]: the sample period.
     Raises :class:`IdentificationError` when the input is not excited or the fitted model
     explains less than ``min_vaf`` of the rate's variance; a negative ``b`` is returned as found
-    (a wrong-sign plant is a finding, and the tuning refuses it)."""
+    (a wrong-sign plant is a finding, and the tuning refuses it).
+
+    ``u_other`` (N, m): the other axes' torque commands, fitted as further inputs through the same
+    lag and delay. With products of inertia (an arm reaching forward couples roll and yaw) the
+    other loops' reactions otherwise leak into this axis's fit; with them, b is the direct term
+    (J⁻¹)_ii · M_fs and the inertia J = M_fs / b is the free-body 1/(J⁻¹)_ii."""
     u = np.asarray(u, dtype=float)
     w = np.asarray(omega_rad_s, dtype=float)
     if u.ndim != 1 or u.shape != w.shape:
@@ -251,6 +260,13 @@ def identify_rate_axis(
         raise IdentificationError(f"{N} samples: at least 200 are needed")
     if float(np.std(u)) < 1e-9:
         raise IdentificationError("the torque command is constant: nothing excites the plant")
+    inputs = [u]
+    if u_other is not None:
+        uo = np.asarray(u_other, dtype=float)
+        uo = uo[:, None] if uo.ndim == 1 else uo
+        if uo.ndim != 2 or uo.shape[0] != N or not np.isfinite(uo).all():
+            raise InvalidInputError(f"u_other must be finite (N, m) with N = {N}: {uo.shape}")
+        inputs += [uo[:, j] for j in range(uo.shape[1])]
     y = np.diff(w)
     rho = math.exp(-dt / highpass_tau_s)
 
@@ -265,10 +281,11 @@ def identify_rate_axis(
         ds = np.clip(np.linspace(d_c - d_half, d_c + d_half, n_grid), d_lo, d_hi)
         LT, D = np.meshgrid(lts, ds, indexing="ij")
         taus, delays = np.exp(LT.ravel()), D.ravel()
-        _, _, rss = _solve_bc(_lag_integrals(u, dt, taus, delays), y, dt, taus, rho)
-        g = int(np.argmin(rss))
-        if rss[g] < best[0]:
-            best = (float(rss[g]), float(taus[g]), float(delays[g]))
+        Is = [_lag_integrals(x, dt, taus, delays) for x in inputs]
+        _, _, rss_g = _solve_bc(Is, y, dt, taus, rho)
+        g = int(np.argmin(rss_g))
+        if rss_g[g] < best[0]:
+            best = (float(rss_g[g]), float(taus[g]), float(delays[g]))
         lt_c, d_c = math.log(best[1]), best[2]
         lt_half *= 3.0 / (n_grid - 1)
         d_half *= 3.0 / (n_grid - 1)
@@ -278,22 +295,24 @@ def identify_rate_axis(
     h_lt, h_d = 1e-4, max(1e-6, 1e-3 * dt)
     taus = np.array([tau, tau * math.exp(h_lt), tau * math.exp(-h_lt), tau, tau])
     delays = np.array([d, d, d, d + h_d, max(0.0, d - h_d)])
-    I = _lag_integrals(u, dt, taus, delays)
-    b_arr, c_arr, rss_arr = _solve_bc(I[:, :1], y, dt, taus[:1], rho)
+    I_own = _lag_integrals(u, dt, taus, delays)
+    I_other = [_lag_integrals(x, dt, taus[:1], delays[:1]) for x in inputs[1:]]
+    b_arr, c_arr, rss_arr = _solve_bc([I_own[:, :1], *I_other], y, dt, taus[:1], rho)
     b, c, rss = float(b_arr[0]), float(c_arr[0]), float(rss_arr[0])
-    dI_dtau = (I[:, 1] - I[:, 2]) / (2.0 * h_lt * tau)
-    dI_dd = (I[:, 3] - I[:, 4]) / (delays[3] - delays[4])
-    X0 = _regressors(I[:, :1], dt, taus[:1])[0]
-    e0 = float(np.linalg.lstsq(_leaky_sum(X0, rho), _leaky_sum(y, rho), rcond=None)[0][2])
-    Jm = _leaky_sum(np.column_stack([X0[:, 0], X0[:, 1], b * dI_dtau, b * dI_dd, X0[:, 2]]), rho)
-    sigma2 = max(rss, 0.0) / max(N - 1 - 5, 1)
+    dI_dtau = (I_own[:, 1] - I_own[:, 2]) / (2.0 * h_lt * tau)
+    dI_dd = (I_own[:, 3] - I_own[:, 4]) / (delays[3] - delays[4])
+    X0 = _regressors([I_own[:, :1], *I_other], dt, taus[:1])[0]
+    theta0 = np.linalg.lstsq(_leaky_sum(X0, rho), _leaky_sum(y, rho), rcond=None)[0]
+    Jm = _leaky_sum(np.column_stack([X0, b * dI_dtau, b * dI_dd]), rho)
+    n_par = Jm.shape[1]
+    sigma2 = max(rss, 0.0) / max(N - 1 - n_par, 1)
     try:
         cov = sigma2 * np.linalg.inv(Jm.T @ Jm)
         std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     except np.linalg.LinAlgError:
-        std = np.full(5, math.nan)
+        std = np.full(n_par, math.nan)
 
-    inc = X0 @ np.array([b, c, e0])
+    inc = X0 @ theta0
     window = max(2, round(vaf_window_s / dt))
     vaf = _windowed_vaf(w, inc, window)
     tol = 1e-3
@@ -311,8 +330,9 @@ def identify_rate_axis(
         vaf=vaf,
         vaf_window_s=window * dt,
         b_std=float(std[0]),
-        tau_m_std_s=float(std[2]),
-        delay_std_s=float(std[3]),
+        tau_m_std_s=float(std[-2]),
+        delay_std_s=float(std[-1]),
+        cross_b=tuple(float(x) for x in theta0[1 : len(inputs)]),
         n_samples=N,
         at_bound=tuple(bounds),
     )

@@ -98,7 +98,7 @@ class PidGains:
     """Rate PID in PX4's normalised units: P [1/(rad/s)], I [1/rad], D [1/(rad/s²)]."""
 
     P: float
-    I: float
+    I: float  # noqa: E741 (PX4's name)
     D: float
 
 
@@ -210,7 +210,7 @@ def _unwrapped_phase_deg(L: C128) -> F64:
     return np.asarray(ph)
 
 
-def margins_on_grid(w: F64, L: C128, Tcl: C128 | None = None) -> LoopMargins:
+def margins_on_grid(w: F64, L: C128, Tcl: C128 | F64 | None = None) -> LoopMargins:
     """Margins of loop L sampled on the increasing grid w (refined by linear interpolation in
     log ω). ``Tcl``: the closed loop setpoint → output, for bandwidth and peak."""
     lw = np.log(w)
@@ -335,7 +335,9 @@ def _attitude_p(f: _AxisFreq, g: PidGains, rate: LoopMargins, spec: RateLoopSpec
     return lo
 
 
-def design_axis(model: RateAxisModel, spec: RateLoopSpec | None = None, axis: str = "roll") -> AxisTune:
+def design_axis(
+    model: RateAxisModel, spec: RateLoopSpec | None = None, axis: str = "roll"
+) -> AxisTune:
     """Gains of one axis by the rule of the module docstring; :class:`TuningError` if the model
     has the wrong sign or no crossover meets the margins."""
     spec = spec or RateLoopSpec()
@@ -384,7 +386,10 @@ def design_axis(model: RateAxisModel, spec: RateLoopSpec | None = None, axis: st
 
 
 def evaluate_axis(
-    model: RateAxisModel, gains: PidGains, attitude_p: float, spec: RateLoopSpec | None = None,
+    model: RateAxisModel,
+    gains: PidGains,
+    attitude_p: float,
+    spec: RateLoopSpec | None = None,
     axis: str = "roll",
 ) -> AxisTune:
     """Margins of given gains (e.g. the current defaults) on the model, in the same form."""
@@ -401,7 +406,9 @@ def evaluate_axis(
     )
 
 
-def default_specs(sample_period_s: float = 0.004, d_cutoff_hz: float = 30.0) -> dict[str, RateLoopSpec]:
+def default_specs(
+    sample_period_s: float = 0.004, d_cutoff_hz: float = 30.0
+) -> dict[str, RateLoopSpec]:
     """The rule as applied to the SITL vehicle: roll/pitch PID at the fastest crossover meeting
     PM >= 45°, GM >= 6 dB (at most a third of the D-filter corner); yaw PI (PX4's yaw D is 0)
     with the same margins and full yaw torque at a 1 rad/s yaw-rate error."""
@@ -447,7 +454,7 @@ def simulate_closed_loop(
     b = model.b * gain_scale
     tau = model.tau_m_s
     d = model.delay_s + extra_delay_s
-    n_del = int(math.floor(d / T + 1e-12))
+    n_del = math.floor(d / T + 1e-12)
     delta = d - n_del * T
     e1, e2 = math.exp(-delta / tau), math.exp(-(T - delta) / tau)
     c1, c2 = tau * (1.0 - e1), tau * (1.0 - e2)
@@ -460,10 +467,7 @@ def simulate_closed_loop(
     w_prev: float | None = None
     ts, ws, us = np.empty(N), np.empty(N), np.empty(N)
     for k in range(N):
-        if attitude_p is not None:
-            w_sp = attitude_p * (rate_sp_rad_s - th)
-        else:
-            w_sp = rate_sp_rad_s
+        w_sp = rate_sp_rad_s if attitude_p is None else attitude_p * (rate_sp_rad_s - th)
         e = w_sp - w
         if w_prev is not None:
             dfilt += alpha * ((w - w_prev) / T - dfilt)
