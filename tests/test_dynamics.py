@@ -115,3 +115,56 @@ def test_rejects_bad_input():
     bad = dyn.RigidBodyState(np.array([np.nan, 0, 0]), np.zeros(3), np.eye(3), np.zeros(3))
     with pytest.raises(InvalidInputError):
         dyn.step(bad, 1.0, np.zeros(3), np.zeros(3), M, I_B, 0.01)
+
+
+def _free_flyer_aba(I_O: np.ndarray, r: np.ndarray, m: float, w: np.ndarray, F: float,
+                    Mb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Independent: pinocchio's articulated-body algorithm on one free-flyer body with its
+    reference point at O, CoM at r, inertia about O ``I_O``; thrust −F e₃ at O, couple Mb; no
+    gravity; at rest in translation, spinning at ω. → (a_O in Σ_B, ω̇)."""
+    import pinocchio as pin
+
+    model = pin.Model()
+    model.gravity.linear[:] = 0.0
+    jid = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "body")
+    I_C = I_O - m * (float(r @ r) * np.eye(3) - np.outer(r, r))
+    model.appendBodyToJoint(jid, pin.Inertia(m, r, I_C), pin.SE3.Identity())
+    data = model.createData()
+    q = pin.neutral(model)
+    v = np.concatenate([np.zeros(3), w])
+    fext = [pin.Force.Zero() for _ in range(model.njoints)]
+    fext[jid] = pin.Force(np.array([0.0, 0.0, -F]), Mb)
+    a = pin.aba(model, data, q, v, np.zeros(model.nv), fext)
+    # body-frame spatial acceleration; with zero linear velocity it is O's classical one
+    return np.asarray(a[:3]), np.asarray(a[3:])
+
+
+def test_eq5_is_euler_about_the_com_checked_by_pinocchio() -> None:
+    """Eq. (5) with the inertia about C reproduces pinocchio's free-flyer dynamics of the whole
+    vehicle + arm (a real pose, a spin, a thrust at O); with the inertia about O it does not."""
+    from bridge.core.arm_model import Q_READY, ArmModel
+
+    arm = ArmModel.load()
+    q = Q_READY + np.array([0.2, -0.3, 0.4, 0.1, -0.2, 0.3, 0.1])
+    m = arm.total_mass()
+    r = arm.com_offset(q)
+    I_O, I_C = arm.inertia_O(q), arm.inertia_C(q)
+    w = np.array([0.7, -0.4, 1.1])
+    F, Mb = 50.0, np.array([0.3, -0.2, 0.1])
+    a_ref, wd_ref = _free_flyer_aba(I_O, r, m, w, F, Mb)
+    s = dyn.RigidBodyState(np.zeros(3), np.zeros(3), np.eye(3), w)
+    d = dyn.derivative(s, F, Mb, r, m, I_C, g=0.0)
+    assert np.allclose(d.omega_dot_B, wd_ref, atol=1e-10)
+    assert np.allclose(d.v_dot_I, a_ref, atol=1e-10)  # R = 1: Σ_B = Σ_I
+    wrong = dyn.derivative(s, F, Mb, r, m, I_O, g=0.0)
+    assert np.linalg.norm(wrong.omega_dot_B - wd_ref) > 0.05 * np.linalg.norm(wd_ref)
+
+
+def test_inertia_about_c_is_the_parallel_axis_transport() -> None:
+    from bridge.core.arm_model import Q_READY, ArmModel
+
+    arm = ArmModel.load()
+    I_O, I_C = arm.inertia_O(Q_READY, 0.09), arm.inertia_C(Q_READY, 0.09)
+    r, m = arm.com_offset(Q_READY, 0.09), arm.total_mass(0.09)
+    assert np.allclose(I_O - I_C, m * (r @ r * np.eye(3) - np.outer(r, r)), atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(I_C) > 0) and np.trace(I_C) < np.trace(I_O)

@@ -371,8 +371,9 @@ class ArmModel:
         return np.asarray(Jm / (self.hex.mass_kg + self.arm_mass_kg + mp), dtype=float)
 
     def inertia_O(self, q: object, payload_kg: float = 0.0, payload_r_E: object = None) -> F64:
-        """I of eq. (5): system inertia about O in Σ_B [kg m²] — hex-rotor inertia plus every arm
-        link (own inertia rotated into Σ_B + parallel-axis term) plus the payload as a point mass."""
+        """System inertia about O in Σ_B [kg m²] — hex-rotor inertia plus every arm link (own
+        inertia rotated into Σ_B + parallel-axis term) plus the payload as a point mass. Eq. (5)
+        takes the inertia about C: :meth:`inertia_C`."""
         a = _as_q(q)
         mp = self._payload_mass(payload_kg)
         self._fk_frames(a)
@@ -387,6 +388,15 @@ class ArmModel:
             p = self._payload_point_B(payload_r_E)
             I_O += mp * (float(p @ p) * eye - np.outer(p, p))
         return I_O
+
+    def inertia_C(self, q: object, payload_kg: float = 0.0, payload_r_E: object = None) -> F64:
+        """I of eq. (5): system inertia about the system CoM C in Σ_B [kg m²], from
+        :meth:`inertia_O` by the parallel-axis theorem, I_C = I_O − m (|r|² 1 − r rᵀ) with
+        r = r_OC (:meth:`com_offset`) and m the total mass."""
+        I_O = self.inertia_O(q, payload_kg, payload_r_E)
+        r = self.com_offset(q, payload_kg, payload_r_E)
+        m = self.total_mass(payload_kg)
+        return np.asarray(I_O - m * (float(r @ r) * np.eye(3) - np.outer(r, r)), dtype=float)
 
     # ----------------------------------------------------------------------------- dynamics
     def rnea_mount_wrench(self, q: object, dq: object, ddq: object) -> tuple[F64, F64]:

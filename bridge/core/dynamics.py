@@ -2,13 +2,18 @@
 
 State (Σ_I NED, Σ_B FRD, origin O at the hex-rotor CoM):
 ``p_I`` [m] and ``v_I`` [m/s] of O, ``R_IB`` (Σ_B → Σ_I), ``omega_B`` [rad/s].
-Inputs: collective thrust ``F_N`` [N] acting along −z_B (the thrust force is −F R_IB e₃),
-torque ``M_B`` [N·m] about O in Σ_B, CoM offset ``r_oc_B`` [m] (O → C in Σ_B), total mass ``m``
-[kg], inertia ``I_B`` about O in Σ_B [kg m²], gravity ``g`` [m/s²].
+Inputs: collective thrust ``F_N`` [N] acting at O along −z_B (the thrust force is −F R_IB e₃),
+torque ``M_B`` [N·m] of the rotors in Σ_B (a couple: the same about O and C), CoM offset
+``r_oc_B`` [m] (O → C in Σ_B), total mass ``m`` [kg], gravity ``g`` [m/s²], and the inertia
+``I_C_B`` [kg m²] **about the system CoM C**, in Σ_B (``ArmModel.inertia_C``).
 
-As the paper assumes (slow arm), ṙ_OC terms are neglected: r_OC is held constant over a step.
-Eq. (5) contains no ω̇ on its right side, eq. (3) does: ω̇ is computed from (5) first and then
-substituted into (3).
+Eq. (5) is Euler's equation about C: the thrust acts at O, so about C it has the moment
+(O − C) × (−F e₃) = r_OC × F e₃, and gravity, acting at C, has none. It is exact with the inertia
+about C; with the inertia about O (``ArmModel.inertia_O`` = I_C + m (|r|² 1 − r rᵀ)) it would not
+be (the m r × a_O coupling of an off-CoM reference point is missing), which a pinocchio
+free-flyer test pins. As the paper assumes (slow arm), ṙ_OC terms are neglected: r_OC is held
+constant over a step. Eq. (5) contains no ω̇ on its right side, eq. (3) does: ω̇ is computed from
+(5) first and then substituted into (3).
 
 This model is what the closed-loop tests and the SITL's reference checks integrate; the SITL itself
 flies JSBSim.
@@ -72,7 +77,7 @@ def _finite(name: str, a: object, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _check_inputs(
-    state: RigidBodyState, F_N: float, M_B: Vec3, r_oc_B: Vec3, m: float, I_B: Mat3, g: float
+    state: RigidBodyState, F_N: float, M_B: Vec3, r_oc_B: Vec3, m: float, I_C_B: Mat3, g: float
 ) -> tuple[Vec3, Vec3, Mat3]:
     _finite("p_I", state.p_I, (3,))
     _finite("v_I", state.v_I, (3,))
@@ -83,7 +88,7 @@ def _check_inputs(
             raise InvalidInputError(f"{name} is not finite: {x!r}")
     if m <= 0.0:
         raise InvalidInputError(f"mass must be > 0, got {m}")
-    J = _finite("I_B", I_B, (3, 3))
+    J = _finite("I_C_B", I_C_B, (3, 3))
     return _finite("M_B", M_B, (3,)), _finite("r_oc_B", r_oc_B, (3,)), J
 
 
@@ -93,11 +98,11 @@ def derivative(
     M_B: Vec3,
     r_oc_B: Vec3,
     m: float,
-    I_B: Mat3,
+    I_C_B: Mat3,
     g: float = G0,
 ) -> RigidBodyStateDot:
-    """Eqs. (2)–(5) → state derivative."""
-    M, r, J = _check_inputs(state, F_N, M_B, r_oc_B, m, I_B, g)
+    """Eqs. (2)–(5) → state derivative (``I_C_B``: inertia about C, see the module docstring)."""
+    M, r, J = _check_inputs(state, F_N, M_B, r_oc_B, m, I_C_B, g)
     return _derivative(state.v_I, state.R_IB, state.omega_B, float(F_N), M, r, m, J, g)
 
 
@@ -105,7 +110,7 @@ def _derivative(
     v: Vec3, R: Mat3, w: Vec3, F: float, M: Vec3, r: Vec3, m: float, J: Mat3, g: float
 ) -> RigidBodyStateDot:
     Fe3 = np.array([0.0, 0.0, F])
-    # eq. (5): ω̇ = I⁻¹ (M − ω × Iω + r_OC × F e₃)
+    # eq. (5) about C: ω̇ = I_C⁻¹ (M − ω × I_C ω + r_OC × F e₃)
     w_dot = np.asarray(np.linalg.solve(J, M - cross3(w, J @ w) + cross3(r, Fe3)), dtype=np.float64)
     # eq. (3): v̇ = g e₃ − (F/m) R e₃ − R (ω̇ × r_OC + ω × (ω × r_OC))
     delta = cross3(w_dot, r) + cross3(w, cross3(w, r))
@@ -131,14 +136,14 @@ def step(
     M_B: Vec3,
     r_oc_B: Vec3,
     m: float,
-    I_B: Mat3,
+    I_C_B: Mat3,
     dt: float,
     g: float = G0,
 ) -> RigidBodyState:
     """One classical RK4 step of eqs. (2)–(5) with inputs held over ``dt`` [s]; R re-orthonormalised."""
     if not (math.isfinite(dt) and dt > 0.0):
         raise InvalidInputError(f"dt must be finite and > 0, got {dt!r}")
-    M, r, J = _check_inputs(state, F_N, M_B, r_oc_B, m, I_B, g)
+    M, r, J = _check_inputs(state, F_N, M_B, r_oc_B, m, I_C_B, g)
     F = float(F_N)
     p0, v0, R0, w0 = state.p_I, state.v_I, state.R_IB, state.omega_B
 
