@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pinocchio as pin
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -66,3 +67,53 @@ def test_quat_from_euler_is_eq1_rotation_with_w_nonnegative(phi: float, theta: f
     assert abs(float(np.linalg.norm(q)) - 1.0) < 1e-12
     assert q[0] >= 0.0
     np.testing.assert_allclose(fr.quat_to_rot(q), fr.rot_zyx(phi, theta, psi), atol=1e-12)
+
+
+# --- bad input: a typed error, never NaN or garbage out -------------------------------------
+_bad = st.sampled_from([math.nan, math.inf, -math.inf])
+
+
+@given(_bad, st.integers(0, 2))
+def test_euler_rotations_reject_non_finite_angles(bad: float, k: int) -> None:
+    from bridge.core.frames import quat_from_euler_zyx
+    from bridge.errors import InvalidInputError
+
+    a = [0.1, -0.2, 0.3]
+    a[k] = bad
+    with pytest.raises(InvalidInputError):
+        fr.rot_zyx(*a)
+    with pytest.raises(InvalidInputError):
+        quat_from_euler_zyx(*a)
+
+
+@given(st.floats(0.1, 3.0).filter(lambda s: abs(s - 1.0) > 0.01), st.integers(0, 8))
+def test_non_rotations_are_refused(scale: float, k: int) -> None:
+    from bridge.core.attitude_control import attitude_error
+    from bridge.errors import InvalidInputError
+
+    R = fr.rot_zyx(0.2, -0.1, 0.4)
+    for bad in (R * scale, np.where(np.arange(9).reshape(3, 3) == k, math.nan, R)):
+        with pytest.raises(InvalidInputError):
+            fr.rot_to_quat(bad)
+        with pytest.raises(InvalidInputError):
+            attitude_error(bad, R)
+    with pytest.raises(InvalidInputError):
+        fr.euler_zyx(R * scale)
+
+
+def test_other_maps_reject_bad_input() -> None:
+    from bridge.core.attitude_control import GeometricAttitudeController
+    from bridge.core.frames import exp_so3
+    from bridge.core.position_control import desired_rotation
+    from bridge.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError):
+        fr.quat_to_rot(np.zeros(4))
+    with pytest.raises(InvalidInputError):
+        exp_so3(np.array([0.0, math.nan, 0.0]))
+    with pytest.raises(InvalidInputError):
+        desired_rotation(np.array([0.0, 0.0, 2.0]), 0.0)  # not a unit vector
+    with pytest.raises(InvalidInputError):
+        desired_rotation(np.array([0.0, 0.0, 1.0]), math.nan)
+    with pytest.raises(InvalidInputError):
+        GeometricAttitudeController().rate_setpoint(np.eye(3) * 2.0, np.eye(3))

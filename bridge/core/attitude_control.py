@@ -129,8 +129,9 @@ def _lpf_alpha(cutoff_hz: float, dt: float) -> float:
 def attitude_error(R_IB: Mat3, R_d: Mat3) -> Vec3:
     """Eq. (22): e_R = ½ S⁻¹(R_dᵀR − RᵀR_d) [rad, ≈ angle·axis in Σ_B for small errors].
 
-    Sign: for R = R_d exp(S(θ)), e_R ≈ +θ (the body is rotated by +θ past the setpoint)."""
-    E = R_d.T @ R_IB
+    Sign: for R = R_d exp(S(θ)), e_R ≈ +θ (the body is rotated by +θ past the setpoint).
+    Both must be rotations (:class:`InvalidInputError` otherwise)."""
+    E = _rot("R_d", R_d).T @ _rot("R_IB", R_IB)
     # frames.vee already takes the antisymmetric part: vee(E) = ½ S⁻¹(E − Eᵀ).
     return vee(E)
 
@@ -245,8 +246,8 @@ class GeometricAttitudeController:
 
     def rate_setpoint(self, R_IB: Mat3, R_d: Mat3) -> Vec3:
         """Eqs. (22)–(23) with yaw weighting and per-axis rate limits → ω_d [rad/s], Σ_B."""
-        Rf = tuple(np.asarray(R_IB, dtype=float).ravel().tolist())
-        Rdf = tuple(np.asarray(R_d, dtype=float).ravel().tolist())
+        Rf = _rot_pair("R_IB", R_IB)[0]
+        Rdf = _rot_pair("R_d", R_d)[0]
         return np.array(self._rate_setpoint_f(Rf, Rdf))
 
     def _rate_setpoint_f(self, R: F9, Rd: F9) -> tuple[float, float, float]:
@@ -354,6 +355,7 @@ class Px4AttitudeController:
 
     def rate_setpoint(self, R_IB: Mat3, R_d: Mat3) -> Vec3:
         """mc_att_control: q_e = q⁻¹ ⊗ q_sp, ω_d = K ⊙ 2·sign(q_e,w)·vec(q_e), limited per axis."""
+        R_IB, R_d = _rot("R_IB", R_IB), _rot("R_d", R_d)
         R_sp = yaw_weighted_setpoint(R_IB, R_d, self.params.yaw_weight)
         q = rot_to_quat(R_IB)
         q_inv = np.array([q[0], -q[1], -q[2], -q[3]])

@@ -13,6 +13,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.errors import InvalidInputError
+
 Vec3 = NDArray[np.float64]
 Mat3 = NDArray[np.float64]
 Quat = NDArray[np.float64]
@@ -21,9 +23,20 @@ E1: Vec3 = np.array([1.0, 0.0, 0.0])
 E2: Vec3 = np.array([0.0, 1.0, 0.0])
 E3: Vec3 = np.array([0.0, 0.0, 1.0])
 
+# Loose unit-norm tolerance of the cheap rotation checks here (as bridge.core.checks.rot): it
+# catches garbage and non-rotations, not float drift. NaN fails every comparison.
+_ROT_TOL = 1e-3
+
+
+def _finite_angles(phi: float, theta: float, psi: float) -> None:
+    if not (math.isfinite(phi) and math.isfinite(theta) and math.isfinite(psi)):
+        raise InvalidInputError(f"Euler angles must be finite, got {(phi, theta, psi)!r}")
+
 
 def rot_zyx(phi: float, theta: float, psi: float) -> Mat3:
-    """Eq. (1): R_b = Rz(ψ) Ry(θ) Rx(φ), Σ_B → Σ_I. Angles [rad]."""
+    """Eq. (1): R_b = Rz(ψ) Ry(θ) Rx(φ), Σ_B → Σ_I. Angles [rad] (finite, else
+    :class:`InvalidInputError`)."""
+    _finite_angles(phi, theta, psi)
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
@@ -43,12 +56,19 @@ def _fast(a: object, shape: tuple[int, ...]) -> bool:
 
 
 def euler_zyx(R: Mat3) -> tuple[float, float, float]:
-    """Inverse of :func:`rot_zyx`: (φ, θ, ψ) [rad], θ in [-π/2, π/2]."""
+    """Inverse of :func:`rot_zyx`: (φ, θ, ψ) [rad], θ in [-π/2, π/2]. A matrix whose first
+    column or last row is not a unit vector (garbage, NaN, a scaled matrix) raises
+    :class:`InvalidInputError` instead of returning clamped angles."""
     if _fast(R, (3, 3)):
         (r00, _, _), (r10, _, _), (r20, r21, r22) = R.tolist()
     else:
         r00, r10 = float(R[0, 0]), float(R[1, 0])
         r20, r21, r22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    if not (
+        abs(r00 * r00 + r10 * r10 + r20 * r20 - 1.0) <= _ROT_TOL
+        and abs(r20 * r20 + r21 * r21 + r22 * r22 - 1.0) <= _ROT_TOL
+    ):
+        raise InvalidInputError(f"not a rotation matrix: {R!r}")
     theta = -math.asin(max(-1.0, min(1.0, r20)))
     phi = math.atan2(r21, r22)
     psi = math.atan2(r10, r00)
@@ -73,7 +93,7 @@ def quat_to_rot(q: Quat) -> Mat3:
     w, x, y, z = q.tolist() if _fast(q, (4,)) else (float(c) for c in q)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-9:
-        raise ValueError(f"quaternion is not a rotation: {q!r}")
+        raise InvalidInputError(f"quaternion is not a rotation: {q!r}")
     w, x, y, z = w / n, x / n, y / n, z / n
     return np.array(
         [
@@ -85,7 +105,8 @@ def quat_to_rot(q: Quat) -> Mat3:
 
 
 def rot_to_quat(R: Mat3) -> Quat:
-    """Unit quaternion (w, x, y, z) with w >= 0 of a rotation matrix (Shepperd's method)."""
+    """Unit quaternion (w, x, y, z) with w >= 0 of a rotation matrix (Shepperd's method).
+    A non-rotation (its quaternion's norm is not 1) or NaN raises :class:`InvalidInputError`."""
     if _fast(R, (3, 3)):
         (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
     else:
@@ -106,6 +127,8 @@ def rot_to_quat(R: Mat3) -> Quat:
         s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
         w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
     n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not abs(n - 1.0) <= _ROT_TOL:  # exactly 1 for a rotation; NaN fails too
+        raise InvalidInputError(f"not a rotation matrix: {R!r}")
     if w < 0.0:
         n = -n
     out: Quat = np.array([w / n, x / n, y / n, z / n])
@@ -134,6 +157,7 @@ def quat_conj(q: Quat) -> Quat:
 def quat_from_euler_zyx(phi: float, theta: float, psi: float) -> Quat:
     """Quaternion (w, x, y, z), w ≥ 0, of eq. (1)'s rotation: the product of the three
     half-angle quaternions q_z(ψ) q_y(θ) q_x(φ) (no matrix on the way)."""
+    _finite_angles(phi, theta, psi)
     cf, sf = math.cos(0.5 * phi), math.sin(0.5 * phi)
     ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
     cp, sp = math.cos(0.5 * psi), math.sin(0.5 * psi)
@@ -150,6 +174,8 @@ def quat_from_euler_zyx(phi: float, theta: float, psi: float) -> Quat:
 def exp_so3(w: Vec3) -> Mat3:
     """Rodrigues: rotation by angle ‖w‖ about w/‖w‖ (w in the frame being rotated)."""
     th = float(np.linalg.norm(w))
+    if not math.isfinite(th):
+        raise InvalidInputError(f"rotation vector is not finite: {w!r}")
     K = skew(w)
     if th < 1e-9:
         return np.eye(3) + K + 0.5 * (K @ K)

@@ -62,7 +62,11 @@ def desired_rotation(b_z: Vec3, psi_d: float, heading: Literal["paper", "euler"]
     ``heading="paper"``: eqs. (20)–(21), b_y ⊥ [cψ_d, sψ_d, 0] — the Z-Y-X yaw of R_d equals ψ_d
     when level and differs slightly under combined roll and pitch.
     ``heading="euler"``: b_x ⊥ [−sψ_d, cψ_d, 0] (PX4's construction), so the Z-Y-X yaw of R_d is
-    exactly ψ_d. Both share b_z. Raises if b_z is (nearly) horizontal (R_d undefined)."""
+    exactly ψ_d. Both share b_z. Raises :class:`InvalidInputError` if b_z is not a finite unit
+    vector, ψ_d is not finite, or b_z is (nearly) horizontal (R_d undefined)."""
+    z0, z1, z2 = (float(c) for c in b_z)
+    if not (abs(z0 * z0 + z1 * z1 + z2 * z2 - 1.0) <= 1e-6 and math.isfinite(psi_d)):
+        raise InvalidInputError(f"b_z must be a finite unit vector and ψ_d finite: {b_z!r}, {psi_d!r}")
     if heading == "paper":
         c = np.array([math.cos(psi_d), math.sin(psi_d), 0.0])
         b_y = cross3(b_z, c)
