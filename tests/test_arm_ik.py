@@ -4,6 +4,7 @@ finite differences, limits and singular configurations."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -435,3 +436,41 @@ def test_apply_limits_same_as_builtin_min_max_form() -> None:
         n_sat += bool(ref[2])
         n_free += not ref[2]
     assert n_sat > 20 and n_free > 20
+
+
+def test_damping_schedule_is_c1_at_the_switch() -> None:
+    from bridge.core.arm_ik import damping_sq
+
+    sd, lm = 0.02, 0.05
+    assert damping_sq(sd, sd, lm) == 0.0 and damping_sq(0.5, sd, lm) == 0.0
+    assert damping_sq(0.0, sd, lm) == pytest.approx(lm * lm)
+    h = 1e-7  # one-sided slope of λ² at the switch is zero
+    assert abs(damping_sq(sd - h, sd, lm) - 0.0) / h < 1e-4
+    s = np.linspace(0.0, sd, 50)
+    assert np.all(np.diff([damping_sq(x, sd, lm) for x in s]) <= 0.0)  # falls as σ rises
+
+
+def test_joint_rates_are_continuous_across_the_damping_switch() -> None:
+    """Along a path into the elbow singularity, ‖dq̇/dq‖ is the same just below and just above
+    σ_min = sigma_damp: no jump in the rates the servos get when the solve starts damping."""
+    ik = ArmIk(ARM)
+    V = np.array([0.05, 0.02, -0.03, 0.1, -0.05, 0.02])
+
+    def at(s: float) -> Any:
+        q = Q_READY.copy()
+        q[3] = s  # the elbow straightens towards s = 0 (rank loss)
+        return ik.solve(q, V, alpha=0.0)
+
+    lo, hi = 0.0, 0.3
+    assert at(lo).sigma_min < ik.params.sigma_damp < at(hi).sigma_min
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if at(mid).sigma_min < ik.params.sigma_damp else (lo, mid)
+    s0, h = 0.5 * (lo + hi), 1e-4
+
+    def slope(a: float, b: float) -> float:
+        return float(np.linalg.norm(at(b).dq - at(a).dq)) / (b - a)
+
+    below, above = slope(s0 - 2 * h, s0 - h), slope(s0 + h, s0 + 2 * h)
+    assert at(s0 - h).singular and not at(s0 + h).singular
+    assert max(below, above) / min(below, above) < 1.5, (below, above)

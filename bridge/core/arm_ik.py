@@ -221,13 +221,23 @@ def null_space_vector(J: F64, prev: F64 | None = None) -> F64:
     return n
 
 
+def damping_sq(sigma_min: float, sigma_damp: float, lambda_max: float) -> float:
+    """λ² of the damped least squares below ``sigma_damp``: λ_max² (1 − σ_min/σ_damp)², zero
+    with zero slope at σ_min = σ_damp (so q̇ and its derivative along q are continuous across the
+    switch), λ_max² at σ_min = 0 (Nakamura & Hanafusa's schedule)."""
+    if sigma_min >= sigma_damp:
+        return 0.0
+    u = 1.0 - max(0.0, sigma_min) / sigma_damp
+    return lambda_max * lambda_max * u * u
+
+
 def _damped_solve(A: F64, b: F64, sigma_damp: float, lambda_max: float) -> tuple[F64, bool, float]:
     """x ≈ A⁻¹ b by SVD; damped least squares when σ_min(A) < sigma_damp."""
     U, s, Vt = np.linalg.svd(A, full_matrices=False)
     smin = float(s[-1]) if s.size else 0.0
     if smin >= sigma_damp:
         return Vt.T @ ((U.T @ b) / s), False, smin
-    lam2 = lambda_max**2 * (1.0 - (smin / sigma_damp) ** 2)
+    lam2 = damping_sq(smin, sigma_damp, lambda_max)
     return Vt.T @ ((s / (s * s + lam2)) * (U.T @ b)), True, smin
 
 
@@ -320,12 +330,13 @@ class ArmIk:
             b: F64 = np.empty(N_JOINTS)
             b[:6] = V
             b[6] = c
-            lam = p.lambda_max * math.sqrt(1.0 - (smin / p.sigma_damp) ** 2)
+            lam2 = damping_sq(smin, p.sigma_damp, p.lambda_max)
             # Damped least squares V diag(σ/(σ² + λ²)) Uᵀ b = (AᵀA + λ²I)⁻¹ Aᵀ b: the normal
-            # equations give the same x as the SVD for a fraction of its cost (λ > 0 here, and
-            # λ ≥ λ_max√(1 − (σ/σ_damp)²) keeps them well conditioned while σ_min(A) is small).
+            # equations give the same x as the SVD for a fraction of its cost. Just below the
+            # switch λ² is tiny: the undamped system is still well conditioned there (σ_min of
+            # A is near sigma_damp), so the normal equations stay solvable.
             AtA = A.T @ A
-            AtA.ravel()[:: N_JOINTS + 1] += lam * lam
+            AtA.ravel()[:: N_JOINTS + 1] += lam2
             dq = _solve_small(AtA, A.T @ b)
             singular = True
 
