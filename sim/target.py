@@ -1,15 +1,24 @@
 """The target: the paper's cylinder (Sec. II-A; 6 cm × 24 cm, 90 g) on a TurtleBot-like carrier.
 
 The carrier is a unicycle (velocity along its heading, ``ψ̇ = ω``) limited to the carrier's
-maximum speed and yaw rate (TargetParams, PARAMS.md: Kobuki 0.7 m/s, 180 °/s). It drives one of
-four seeded paths at a configured speed (default 0.3 m/s), on the floor plane ``D = 0``:
+maximum speed, tangential acceleration and yaw rate (TargetParams, PARAMS.md: Kobuki 0.7 m/s,
+180 °/s). It starts at rest and drives one of four paths on the floor plane ``D = 0``:
 
-* ``line`` — shuttles along a segment, turning in place at each end;
-* ``circle`` — constant speed and curvature ``1/radius``;
-* ``figure_eight`` — a lemniscate of Gerono ``(a sin u, a sin u cos u)`` (``a = radius``), traced at
-  constant speed (curvature ≤ ``1/a``);
+* ``line`` — shuttles along a segment, braking to a stop at each end and turning in place;
+* ``circle`` — constant curvature ``1/radius``;
+* ``figure_eight`` — a lemniscate of Gerono ``(a sin u, a sin u cos u)`` (``a = radius``) from the
+  curve parameter ``phase_rad``, forwards or in ``reverse``;
 * ``random_walk`` — arcs of random curvature and length drawn from the seed, turning back towards
   the centre whenever it leaves ``arena_radius``.
+
+The speed it aims for is the path's ``speed_mps``, or, with a :class:`SpeedProfile`, a seeded
+schedule around it: cruise segments at a factor of it (capped at the carrier's maximum), and stops
+with a dwell before it restarts. The actual speed follows that aim at no more than the carrier's
+acceleration; the line brakes so as to stop exactly at its ends. Where a path's curvature would ask
+for more than the yaw-rate limit, the speed is cut to ``ω_max / |κ|`` at once (the scenarios in
+:mod:`sim.scenario` size their curves so that this never happens; a hand-made path may brake
+harder there than the acceleration limit). Yaw acceleration is not limited: the random walk's arcs
+and the line's in-place turns start their yaw rate in one step.
 
 Frames: Σ_T sits at the cylinder's centre, ``z_T`` along its axis pointing **down** (DESIGN.md
 Errata), ``x_T`` along the carrier's heading: ``R_IT = Rz(ψ)``. The cylinder stands upright in a
@@ -31,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.core.frames import quat_to_rot, wrap_pi
-from bridge.core.params import TargetParams
+from bridge.core.params import CARRIER_SPEED_CEILING_MPS, TargetParams
 from bridge.errors import ConfigError
 
 F64 = NDArray[np.float64]
@@ -45,10 +54,66 @@ class PathKind(enum.Enum):
 
 
 @dataclass(frozen=True)
+class SpeedProfile:
+    """A seeded schedule of the speed the carrier aims for, relative to the path's nominal speed.
+
+    Segments alternate: a cruise of ``cruise_s`` [s] (uniform in the range) at ``factor`` × nominal
+    (uniform in ``factor_range``, capped at the carrier's maximum), then with probability
+    ``stop_prob`` a stop of ``stop_s`` [s] (the carrier brakes, waits, and drives on)."""
+
+    seed: int = 0
+    factor_range: tuple[float, float] = (0.7, 1.15)
+    cruise_s: tuple[float, float] = (3.0, 8.0)
+    stop_prob: float = 0.25
+    stop_s: tuple[float, float] = (0.5, 2.0)
+
+    def validate(self) -> None:
+        lo, hi = self.factor_range
+        if not (0.0 < lo <= hi) or not (0.0 < self.cruise_s[0] <= self.cruise_s[1]):
+            raise ConfigError(f"speed profile ranges must be positive and ordered: {self}")
+        if not (0.0 <= self.stop_prob <= 1.0) or not (0.0 <= self.stop_s[0] <= self.stop_s[1]):
+            raise ConfigError(f"speed profile stop settings out of range: {self}")
+
+
+class _SpeedSchedule:
+    """The segments of a :class:`SpeedProfile`, drawn lazily; ``aim(t)`` [m/s] at sim time t."""
+
+    def __init__(self, profile: SpeedProfile, nominal_mps: float, max_mps: float) -> None:
+        self._p = profile
+        self._rng = np.random.default_rng([profile.seed % 2**63, 2])
+        self._nominal = nominal_mps
+        self._max = max_mps
+        self._t_end = 0.0
+        self._v = 0.0
+        self._stop_next = False
+
+    def aim(self, t: float) -> float:
+        p = self._p
+        while t >= self._t_end:
+            if self._stop_next:
+                self._v = 0.0
+                self._t_end += float(self._rng.uniform(*p.stop_s))
+                self._stop_next = False
+            else:
+                f = float(self._rng.uniform(*p.factor_range))
+                self._v = min(f * self._nominal, self._max)
+                self._t_end += float(self._rng.uniform(*p.cruise_s))
+                self._stop_next = bool(self._rng.uniform() < p.stop_prob)
+        return self._v
+
+    @property
+    def peak_mps(self) -> float:
+        return min(self._p.factor_range[1] * self._nominal, self._max)
+
+
+@dataclass(frozen=True)
 class TargetPath:
     """Which path and where. ``origin_I``: (N, E) [m] of the line's start, the circle's and
     figure-eight's centre, the random walk's start and arena centre. ``heading`` [rad] orients the
-    line and the figure-eight's long axis, and is the random walk's initial heading."""
+    line and the figure-eight's long axis, is the circle's initial heading (the tangent, so it
+    sets where on the circle the carrier starts) and the random walk's initial heading.
+    ``phase_rad``: the figure-eight's start parameter u; ``reverse``: trace it with u decreasing.
+    ``speed_profile``: None drives at ``speed_mps`` throughout."""
 
     kind: PathKind | str = PathKind.CIRCLE
     speed_mps: float = 0.3
@@ -58,6 +123,12 @@ class TargetPath:
     line_length_m: float = 3.0
     clockwise: bool = True  # circle: seen from above (NED: ω > 0 turns clockwise)
     arena_radius_m: float = 2.5
+    # random walk: a disc it turns away from (the vehicle's take-off point), (N, E) and radius [m]
+    keepout_I: tuple[float, float] | None = None
+    keepout_radius_m: float = 0.0
+    phase_rad: float = 0.0
+    reverse: bool = False
+    speed_profile: SpeedProfile | None = None
     seed: int = 0
 
 
@@ -73,9 +144,23 @@ class GroundTarget:
         except ValueError:
             raise ConfigError(f"target path {self.path.kind!r} is not one of {[k.value for k in PathKind]}") from None
         p = self.params
+        if not (0.0 < p.carrier_max_speed_mps <= CARRIER_SPEED_CEILING_MPS):
+            raise ConfigError(
+                f"carrier_max_speed_mps = {p.carrier_max_speed_mps} outside (0, "
+                f"{CARRIER_SPEED_CEILING_MPS}] m/s"
+            )
+        if not (p.carrier_max_accel_mps2 > 0.0 and p.carrier_max_yaw_rate > 0.0):
+            raise ConfigError("carrier_max_accel_mps2 and carrier_max_yaw_rate must be positive")
         sp = self.path.speed_mps
         if not (math.isfinite(sp) and 0.0 <= sp <= p.carrier_max_speed_mps):
             raise ConfigError(f"target speed {sp} m/s outside [0, {p.carrier_max_speed_mps}] (carrier limit)")
+        if self.path.speed_profile is not None:
+            self.path.speed_profile.validate()
+        self._schedule = (
+            _SpeedSchedule(self.path.speed_profile, sp, p.carrier_max_speed_mps)
+            if self.path.speed_profile is not None
+            else None
+        )
         if self.path.radius_m <= 0 or self.path.line_length_m <= 0 or self.path.arena_radius_m <= 0:
             raise ConfigError("target path sizes must be positive")
         self._rng = np.random.default_rng(self.path.seed)
@@ -83,7 +168,8 @@ class GroundTarget:
         self.t = 0.0
         self.v = 0.0
         self.omega = 0.0
-        self._u = 0.0  # curve parameter (figure-eight)
+        self._u = self.path.phase_rad  # curve parameter (figure-eight)
+        self._u_dir = -1.0 if self.path.reverse else 1.0
         self._seg_left = 0.0  # random walk: metres left on this arc
         self._kappa = 0.0  # random walk: curvature of this arc
         self._line_dir = 1  # line: +1 outbound, −1 back
@@ -99,8 +185,8 @@ class GroundTarget:
             self.y = oy - side * R * math.cos(h0)
             self.psi = h0
         elif self.kind is PathKind.FIGURE_EIGHT:
-            self.x, self.y = ox, oy
-            self.psi = self._fig8_heading(0.0)
+            self.x, self.y = self._fig8_point(self._u)
+            self.psi = self._fig8_heading(self._u)
         else:
             self.x, self.y = ox, oy
             self.psi = h0
@@ -120,18 +206,30 @@ class GroundTarget:
 
     def _fig8_heading(self, u: float) -> float:
         dx, dy, _, _ = self._fig8_deriv(u)
-        return wrap_pi(math.atan2(dy, dx) + self.path.heading)
+        d = self._u_dir
+        return wrap_pi(math.atan2(d * dy, d * dx) + self.path.heading)
 
     def _fig8_curvature(self, u: float) -> float:
         dx, dy, ddx, ddy = self._fig8_deriv(u)
         return float((dx * ddy - dy * ddx) / math.pow(dx * dx + dy * dy, 1.5))
 
-    def _speed_for(self, kappa: float) -> float:
-        """The configured speed, reduced where the curvature would exceed the yaw-rate limit."""
-        v = self.path.speed_mps
+    @property
+    def peak_speed_mps(self) -> float:
+        """The fastest speed the path ever aims for [m/s] (nominal, or the profile's peak)."""
+        return self._schedule.peak_mps if self._schedule is not None else self.path.speed_mps
+
+    def _aim(self) -> float:
+        return self._schedule.aim(self.t) if self._schedule is not None else self.path.speed_mps
+
+    def _speed_for(self, kappa: float, dt: float, v_goal: float | None = None) -> float:
+        """The speed after this step [m/s]: towards the aim (or ``v_goal``) at no more than the
+        carrier's acceleration, then cut where the curvature would exceed the yaw-rate limit."""
+        goal = self._aim() if v_goal is None else v_goal
+        dv = self.params.carrier_max_accel_mps2 * dt
+        v = self.v + max(-dv, min(dv, goal - self.v))
         if abs(kappa) > 1e-12:
             v = min(v, self.params.carrier_max_yaw_rate / abs(kappa))
-        return v
+        return max(0.0, v)
 
     # --- dynamics ---------------------------------------------------------------------------
 
@@ -155,7 +253,7 @@ class GroundTarget:
             return
         if self.kind is PathKind.CIRCLE:
             kappa = (1.0 if self.path.clockwise else -1.0) / self.path.radius_m
-            v = self._speed_for(kappa)
+            v = self._speed_for(kappa, dt)
             self._arc(v, v * kappa, dt)
         elif self.kind is PathKind.FIGURE_EIGHT:
             self._step_fig8(dt)
@@ -170,11 +268,11 @@ class GroundTarget:
         # the robot's velocity is the curve's tangent, so the unicycle constraint holds exactly.
         u0 = self._u
         kappa = self._fig8_curvature(u0)
-        v = self._speed_for(kappa)
+        v = self._speed_for(kappa, dt)
         dx, dy, _, _ = self._fig8_deriv(u0)
-        du = v * dt / math.hypot(dx, dy)
+        du = self._u_dir * v * dt / math.hypot(dx, dy)
         dxm, dym, _, _ = self._fig8_deriv(u0 + 0.5 * du)
-        du = v * dt / math.hypot(dxm, dym)
+        du = self._u_dir * v * dt / math.hypot(dxm, dym)
         self._u = u0 + du
         psi1 = self._fig8_heading(self._u)
         self.omega = wrap_pi(psi1 - self.psi) / dt
@@ -192,22 +290,35 @@ class GroundTarget:
             if abs(wrap_pi(want - self.psi)) < 1e-9:
                 self._turning = False
             return
-        v = self.path.speed_mps
         left = (L - self._line_s) if self._line_dir > 0 else self._line_s
+        # the fastest speed from which braking at a_max still stops by the end, with one step of
+        # margin so that the last steps never brake harder than a_max: left = v²/(2a) + v·dt
+        a = self.params.carrier_max_accel_mps2
+        v_stop = -a * dt + math.sqrt((a * dt) ** 2 + 2.0 * a * left)
+        v = self._speed_for(0.0, dt, min(self._aim(), v_stop))
         ds = min(v * dt, left)
         self._arc(ds / dt, 0.0, dt)
-        self.v = v if ds > 0 else 0.0
         self._line_s += self._line_dir * ds
-        if ds >= left - 1e-12:
+        if left - ds <= 1e-6:  # within a micrometre: the end (the approach converges quadratically)
             self._line_dir = -self._line_dir
             self._turning = True
 
     def _step_random(self, dt: float) -> None:
-        v = self.path.speed_mps
-        k_max = min(self.params.carrier_max_yaw_rate / max(v, 1e-6), 1.0 / 0.6)
+        v = self._speed_for(0.0, dt)
+        # curvatures the yaw-rate limit allows at the path's peak speed, so no arc needs a brake
+        k_max = min(self.params.carrier_max_yaw_rate / max(self.peak_speed_mps, 1e-6), 1.0 / 0.6)
         ox, oy = self.path.origin_I
         dxo, dyo = ox - self.x, oy - self.y
-        if math.hypot(dxo, dyo) > self.path.arena_radius_m:
+        ko = self.path.keepout_I
+        if ko is not None and math.hypot(self.x - ko[0], self.y - ko[1]) < (
+            self.path.keepout_radius_m + 1.0 / k_max
+        ):
+            # closing in on the keep-out disc: turn away from its centre as hard as allowed (a
+            # quarter turn at the tightest radius keeps it outside)
+            err = wrap_pi(math.atan2(self.y - ko[1], self.x - ko[0]) - self.psi)
+            self._kappa = math.copysign(k_max, err) if abs(err) > 0.5 * math.pi else 0.0
+            self._seg_left = 0.3
+        elif math.hypot(dxo, dyo) > self.path.arena_radius_m:
             # outside the arena: turn towards the centre as hard as allowed
             err = wrap_pi(math.atan2(dyo, dxo) - self.psi)
             self._kappa = math.copysign(k_max, err) if abs(err) > 0.2 else 0.0

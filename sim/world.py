@@ -53,7 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.core.frames import quat_to_rot, rot_to_quat
-from bridge.core.params import HexParams
+from bridge.core.params import CARRIER_SPEED_CEILING_MPS, CARRIERS, HexParams, TargetParams
 from sim.clock import SimClock
 from sim.faults import (
     FAULT_APPLIED_KEY,
@@ -65,7 +65,9 @@ from sim.faults import (
     parse_scripted,
 )
 from sim.fdm import HexFDM, TruthState, WindConfig, WindModel
-from sim.scenario import SCENARIOS, ClockConfig, WorldConfig, scenario_path
+from sim.fdm.hexfdm import floor_start_I
+from sim.scenario import SCENARIOS, ClockConfig, WorldConfig, scenario_path, vehicle_start_offset
+from sim.target import TargetPath
 
 F64 = NDArray[np.float64]
 
@@ -213,7 +215,7 @@ class World:
             params=c.hex,
             dt=c.dt,
             seed=c.seed,
-            p0_I=c.p0_I,
+            p0_I=self._p0_I(),
             yaw0_rad=c.yaw0_rad,
             arm=self.arm,
             wind=WindModel(c.wind, seed=c.seed + 101) if c.wind is not None else None,
@@ -289,9 +291,29 @@ class World:
         except ImportError as e:
             self.missing["target"] = f"sim.target not importable: {e}"
             return
-        path = c.target_path or scenario_path(c.scenario, c.seed, c.target_speed_mps)
-        self.target = GroundTarget(path, params=c.target)
+        self.target = GroundTarget(self._target_path(), params=c.target)
         self.parts["target"] = True
+
+    def _target_path(self) -> TargetPath:
+        c = self.config
+        return c.target_path or scenario_path(c.scenario, c.seed, c.target_speed_mps, c.target)
+
+    def _p0_I(self) -> tuple[float, float, float] | None:
+        """The vehicle's start: as configured, else on the floor at the scenario's seeded offset
+        (a hand-made target path or no target: at the origin)."""
+        c = self.config
+        if c.p0_I is not None or c.target_path is not None or not c.with_target:
+            return c.p0_I
+        n, e = vehicle_start_offset(c.seed)
+        return tuple(float(x) for x in floor_start_I(c.hex, n, e))  # type: ignore[return-value]
+
+    def _target_summary(self) -> dict[str, Any] | None:
+        """What the target drives (for the run's records): carrier limits and the path."""
+        if self.target is None:
+            return None
+        path = dataclasses.asdict(self.target.path)
+        path["kind"] = self.target.kind.value
+        return {"carrier": dataclasses.asdict(self.config.target), "path": path}
 
     def _start_mocap(self) -> None:
         c = self.config
@@ -401,6 +423,7 @@ class World:
             "profile": c.profile,
             "scenario": c.scenario,
             "seed": c.seed,
+            "target": self._target_summary(),
             "parts": {k: v for k, v in self.parts.items() if v},
             "missing": dict(self.missing),
             # what a lab measures once and writes into the bridge's config: the rigid-body pivot
@@ -758,6 +781,21 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--scenario", choices=SCENARIOS, default="circle")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")
+    ap.add_argument(
+        "--carrier",
+        choices=sorted(CARRIERS),
+        default="turtlebot2",
+        help="the target's carrier: its speed, acceleration and yaw-rate limits (PARAMS.md)",
+    )
+    ap.add_argument(
+        "--carrier-max-speed",
+        type=float,
+        default=None,
+        help=f"override the carrier's top speed [m/s], up to {CARRIER_SPEED_CEILING_MPS}",
+    )
+    ap.add_argument(
+        "--carrier-max-accel", type=float, default=None, help="override its acceleration [m/s²]"
+    )
     ap.add_argument("--mav-port", type=int, default=14580, help="FC's UDP port (0 = any)")
     ap.add_argument("--mav-peer", default="127.0.0.1:14540", help="where the FC sends")
     ap.add_argument("--zenoh-listen", action="append", default=None, help="tcp/127.0.0.1:7447")
@@ -800,6 +838,7 @@ def config_from_args(a: argparse.Namespace) -> WorldConfig:
         profile=a.profile,
         scenario=a.scenario,
         target_speed_mps=a.target_speed,
+        target=carrier_from_args(a),
         clock=ClockConfig(
             lockstep=a.lockstep, rate=a.rate, wait_for_follower=not a.no_wait_for_bridge
         ),
@@ -818,6 +857,16 @@ def config_from_args(a: argparse.Namespace) -> WorldConfig:
         zenoh_connect=tuple(a.zenoh_connect or ()),
         wind=_wind(a) if a.wind else None,
     )
+
+
+def carrier_from_args(a: argparse.Namespace) -> TargetParams:
+    """The carrier preset named by ``--carrier`` with the ``--carrier-max-*`` overrides."""
+    over: dict[str, float] = {}
+    if a.carrier_max_speed is not None:
+        over["carrier_max_speed_mps"] = a.carrier_max_speed
+    if a.carrier_max_accel is not None:
+        over["carrier_max_accel_mps2"] = a.carrier_max_accel
+    return dataclasses.replace(CARRIERS[a.carrier], **over)
 
 
 def _wind(a: argparse.Namespace) -> WindConfig:

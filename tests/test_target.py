@@ -38,7 +38,13 @@ def test_speed_yaw_rate_and_unicycle_constraint(kind: PathKind) -> None:
     xs, psis, oms = _run(g, 30.0)
     v = _speeds(xs)
     moving = v > 1e-6
-    assert np.allclose(v[moving], 0.3, rtol=0.01)  # at the configured speed whenever it drives
+    assert v.max() <= 0.3 * (1 + 1e-9)
+    # from rest at the carrier's acceleration, then at the configured speed (the line brakes)
+    assert np.abs(np.diff(v)).max() <= P.carrier_max_accel_mps2 * DT * (1 + 1e-6)
+    cruise = v[round(1.0 / DT) :] if kind is not PathKind.LINE else v[moving]
+    assert np.median(cruise) == pytest.approx(0.3, rel=1e-4)  # chords of arcs
+    if kind is not PathKind.LINE:
+        assert np.allclose(cruise, 0.3, rtol=0.01)
     assert np.all(np.abs(oms) <= P.carrier_max_yaw_rate + 1e-9)
     # velocity along the heading (no side slip): the chord direction lies between the headings
     d = np.diff(xs, axis=0)[moving]
@@ -56,7 +62,7 @@ def test_circle_geometry_and_direction() -> None:
         xs, _, oms = _run(g, 40.0)
         r = np.linalg.norm(xs - np.array([2.0, -1.0]), axis=1)
         assert np.allclose(r, 1.2, atol=1e-9)
-        assert np.allclose(oms, (1 if cw else -1) * 0.3 / 1.2)  # κ = 1/R
+        assert np.allclose(oms[100:], (1 if cw else -1) * 0.3 / 1.2)  # κ = 1/R, after the ramp
 
 
 def test_figure_eight_curvature_and_extent() -> None:
@@ -76,7 +82,7 @@ def test_yaw_rate_limit_slows_tight_curves() -> None:
     p = TargetParams(carrier_max_yaw_rate=0.2)
     g = GroundTarget(TargetPath(PathKind.CIRCLE, speed_mps=0.5, radius_m=1.0), p)
     _, _, oms = _run(g, 5.0)
-    assert np.allclose(oms, 0.2) and math.isclose(g.v, 0.2)
+    assert np.allclose(oms[50:], 0.2) and math.isclose(g.v, 0.2)
 
 
 def test_line_shuttles_and_turns_in_place() -> None:
@@ -107,7 +113,8 @@ def test_pose_frame_and_velocity() -> None:
     R = quat_to_rot(q)
     assert np.allclose(R @ [0, 0, 1], [0, 0, 1])  # z_T along the axis, pointing down
     assert np.allclose(R, rot_zyx(0, 0, 0.3))
-    g.step(0.0, 0.1)
+    for i in range(100):
+        g.step(i * DT, DT)
     v, w = g.velocity()
     assert math.isclose(np.linalg.norm(v), 0.3) and v[2] == 0 and w[2] > 0
 
@@ -115,6 +122,8 @@ def test_pose_frame_and_velocity() -> None:
 def test_bad_config() -> None:
     with pytest.raises(ConfigError):
         GroundTarget(TargetPath(speed_mps=0.8))  # > Kobuki's 0.7 m/s
+    with pytest.raises(ConfigError):
+        GroundTarget(TargetPath(), TargetParams(carrier_max_accel_mps2=0.0))
     with pytest.raises(ConfigError):
         GroundTarget(TargetPath(kind="spiral"))
 

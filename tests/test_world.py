@@ -58,7 +58,8 @@ def test_full_world_runs_and_reports_endpoints() -> None:
         np.testing.assert_allclose(
             w.fdm.r_oc_B, w.arm.com_offset(w.chain.joint_positions()), atol=1e-9
         )
-        assert np.linalg.norm(w.target.pose()[0] - p_T0) == pytest.approx(0.3, abs=0.05)
+        # it drives off from rest (a seeded speed around 0.3 m/s, reached at ≤ 0.5 m/s²)
+        assert 0.1 < np.linalg.norm(w.target.pose()[0] - p_T0) < 0.3 * 1.15
         assert w.emu.counters.frames_emitted >= 230  # 240 Hz
         assert w.fc.armed is False
 

@@ -68,16 +68,35 @@ class HexParams:
         return self.n_rotors * self.max_thrust_per_rotor_N
 
 
+# The fastest carrier the SITL world accepts [m/s]: a Husky-class base (PARAMS.md: Clearpath
+# Husky 1.0 m/s) with headroom for a speed profile that varies around its nominal speed.
+CARRIER_SPEED_CEILING_MPS = 1.2
+
+
 @dataclass(frozen=True)
 class TargetParams:
-    """The paper's cylinder (Sec. II-A) on a TurtleBot-like carrier (PARAMS.md)."""
+    """The paper's cylinder (Sec. II-A) on a TurtleBot-like carrier (PARAMS.md).
+
+    The carrier limits bound every path the world drives: speed [m/s], tangential acceleration
+    [m/s²] (speeding up and braking) and yaw rate [rad/s]."""
 
     diameter_m: float = 0.06
     height_m: float = 0.24
     mass_kg: float = 0.09
     carrier_max_speed_mps: float = 0.7  # TurtleBot2 / Kobuki
     carrier_max_yaw_rate: float = math.pi  # 180 °/s Kobuki
+    # estimate: no published Kobuki figure; a small indoor base ramps to full speed in ~1.5 s
+    carrier_max_accel_mps2: float = 0.5
     carrier_top_height_m: float = 0.40  # estimate: cylinder base height above the floor
+
+
+# Carrier presets for the world's ``--carrier`` (limits from PARAMS.md where it has them).
+CARRIERS: dict[str, TargetParams] = {
+    "turtlebot2": TargetParams(),
+    # Husky: 1.0 m/s (spec sheet); yaw rate and acceleration have no published figure, so they
+    # are estimates: the Kobuki's yaw rate, a heavier base's gentler 0.4 m/s² ramp
+    "husky": TargetParams(carrier_max_speed_mps=1.0, carrier_max_accel_mps2=0.4),
+}
 
 
 @dataclass(frozen=True)

@@ -222,6 +222,13 @@ class _ArmKinematics:
         return f_B, cross3(self._mount, f_B) - self._R @ tau_A
 
 
+def floor_start_I(params: HexParams, north_m: float = 0.0, east_m: float = 0.0) -> F64:
+    """O [m, NED] of the vehicle resting level on the floor at (north, east): its gear pads 1 mm
+    into the floor, so the contacts are loaded from the first step."""
+    zmax = max(c[2] for c in params.gear_contacts_B)
+    return np.array([float(north_m), float(east_m), -(zmax - 0.001)])
+
+
 class HexFDM:
     """The hex-rotor (plus arm point masses and payload) on JSBSim, stepped at ``dt``.
 
@@ -354,12 +361,7 @@ class HexFDM:
         self._ecef0_ft = np.array([n.get_double_value() for n in self._n_state[0:3]])
         self._ecef0 = self._ecef0_ft.tolist()
         self.gravity_mps2 = self._calibrate_gravity()
-        if p0_I is None:
-            # Pads 1 mm into the floor so the contacts are loaded from the first step.
-            zmax = max(c[2] for c in self.params.gear_contacts_B)
-            p0 = np.array([0.0, 0.0, -(zmax - 0.001)])
-        else:
-            p0 = _finite("p0_I", p0_I, (3,))
+        p0 = floor_start_I(self.params) if p0_I is None else _finite("p0_I", p0_I, (3,))
         # The IC places the system CG; O is what the caller gave. Re-placed whenever the mass
         # model changes before the first step, and once more at the first step with its forces
         # set (JSBSim's multistep integrator remembers the derivatives of the IC).
