@@ -14,6 +14,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "bridge.app.sim_demo",
         "start the SITL world and the bridge, grasp a moving target, write a report",
     ),
+    "campaign": (
+        "bridge.app.campaign",
+        "sweep sim missions over scenarios, speeds, profiles and seeds in parallel (or on Ray)",
+    ),
     "run": ("bridge.app.service", "run the bridge service with a config file (hardware or SITL)"),
     "world": ("sim.world", "start the SITL world standalone and print its endpoints"),
     "bench": (

@@ -124,6 +124,8 @@ def mission_metrics(
         "scenario": header.get("scenario"),
         "profile": header.get("profile"),
         "seed": header.get("seed"),
+        "target_speed_mps": header.get("target_speed_mps"),
+        "carrier": header.get("carrier"),
     }
 
 

@@ -303,8 +303,12 @@ async def _progress(svc: Service) -> None:
 
 def _world_extra(a: argparse.Namespace) -> list[str]:
     """World flags from ``aerograsp sim``'s: lockstep unless --realtime, seeded gusts unless
-    --no-wind."""
-    return ([] if a.realtime else ["--lockstep"]) + ([] if a.no_wind else ["--wind"])
+    --no-wind, the target's carrier."""
+    return (
+        ([] if a.realtime else ["--lockstep"])
+        + ([] if a.no_wind else ["--wind"])
+        + ["--carrier", a.carrier]
+    )
 
 
 def _iter_runs(a: argparse.Namespace) -> Iterator[tuple[str, int]]:
@@ -350,6 +354,8 @@ def run_mission(a: argparse.Namespace) -> int:
                 "run_kind": "mission",
                 "clock": "realtime" if a.realtime else "lockstep",
                 "wind": not a.no_wind,
+                "target_speed_mps": a.target_speed,
+                "carrier": a.carrier,
             }
             outcome, log_path = asyncio.run(
                 fly(
@@ -473,6 +479,13 @@ def main(argv: list[str]) -> int:
     )
     ap.add_argument("--scenario", choices=("line", "circle", "figure8", "random"), default="line")
     ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")
+    ap.add_argument(
+        "--carrier",
+        choices=("turtlebot2", "husky"),
+        default="turtlebot2",
+        help="the target's carrier (its speed, acceleration and yaw-rate limits; husky for "
+        "targets faster than 0.7 m/s)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--runs", type=int, default=1, help="seeds seed..seed+runs-1")
     ap.add_argument("--out", default="report", help="report folder (default ./report)")
