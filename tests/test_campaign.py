@@ -24,6 +24,7 @@ from bridge.app.campaign import (
     main,
     mission_success,
     run_campaign,
+    run_sim,
     wilson_interval,
 )
 from bridge.errors import ConfigError
@@ -182,6 +183,18 @@ def test_crashes_are_retried_once_counted_and_kept(
     lines: list[str] = []
     run_campaign(sweep, out, workers=2, run_fn=fake_run, echo=lines.append)
     assert any("4 finished before, 0 to run" in ln for ln in lines)
+
+
+@pytest.mark.timeout(120)
+def test_a_mission_whose_world_cannot_start_is_a_crash_with_its_cause(tmp_path: Path) -> None:
+    # a real aerograsp sim process: its world refuses a target faster than the carrier
+    res = run_sim(RunSpec("circle", 0.9, "px4-com", 0), str(tmp_path / "a1"), timeout_s=100)
+    assert res["status"] == "crashed" and res["metrics"] is None
+    assert res["cause"].startswith("exit 2") and "carrier limit" in res["cause"]
+    assert (tmp_path / "a1" / "console.log").exists()
+    with pytest.raises(ConfigError, match="limit"):
+        Sweep(speeds_mps=(0.9,)).runs()
+    Sweep(speeds_mps=(0.9,), carrier="husky").runs()
 
 
 def _ledger(path: Path) -> list[tuple[str, str]]:

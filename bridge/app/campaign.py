@@ -56,7 +56,7 @@ from bridge.errors import ConfigError
 
 SCENARIOS = ("line", "circle", "figure8", "random")
 PROFILES = ("px4", "px4-com")
-CARRIERS = ("turtlebot2", "husky")
+CARRIERS = ("turtlebot2", "husky")  # bridge.core.params.CARRIERS
 MAX_ATTEMPTS = 2  # the first try and one retry of a crash
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 
@@ -168,9 +168,15 @@ class Sweep:
                 raise ConfigError(f"profile {p!r} is not one of {PROFILES}")
         if self.carrier not in CARRIERS:
             raise ConfigError(f"carrier {self.carrier!r} is not one of {CARRIERS}")
+        from bridge.core.params import CARRIERS as CARRIER_PARAMS
+
+        vmax = CARRIER_PARAMS[self.carrier].carrier_max_speed_mps
         for v in self.speeds_mps:
-            if not (math.isfinite(v) and v >= 0.0):
-                raise ConfigError(f"target speed {v} m/s must be finite and >= 0")
+            if not (math.isfinite(v) and 0.0 <= v <= vmax):
+                raise ConfigError(
+                    f"target speed {v} m/s outside [0, {vmax}] (the {self.carrier}'s limit; "
+                    "--carrier husky goes to 1.0 m/s)"
+                )
         if self.seeds < 1:
             raise ConfigError(f"seeds = {self.seeds}: a campaign needs at least one seed")
         if not (self.scenarios and self.speeds_mps and self.profiles):
@@ -512,7 +518,8 @@ def run_sim(spec: RunSpec, out_dir: str, timeout_s: float = 900.0) -> dict[str, 
         except json.JSONDecodeError as e:
             cause = cause or f"unreadable metrics.json: {e}"
     elif cause is None:
-        cause = f"exit {rc} without a report"
+        last = [ln for ln in console.strip().splitlines() if ln.strip()]
+        cause = f"exit {rc} without a report" + (f": {last[-1][:300]}" if last else "")
     return {
         "status": "crashed" if cause else "ok",
         "cause": cause,
@@ -725,13 +732,14 @@ def run_campaign(
     out.mkdir(parents=True, exist_ok=True)
     code = code_version()
     fn: RunFn = run_fn if run_fn is not None else _default_run_fn(run_timeout_s)
+    n_workers = workers or default_workers()
     header = {
         "sweep": _sweep_dict(sweep),
         "code": code,
         "carrier": sweep.carrier,
         "wind": sweep.wind,
         "realtime": sweep.realtime,
-        "engine": f"ray {ray_address}" if ray_address else f"local, {workers} workers",
+        "engine": f"ray {ray_address}" if ray_address else f"local, {n_workers} workers",
         "run_function": _fn_name(fn),
         "runs_planned": len(plan),
     }
@@ -762,11 +770,9 @@ def run_campaign(
     )
     if todo:
         ledger = _Ledger(out, records)
-        engine: LocalEngine | RayEngine
-        if ray_address:
-            engine = RayEngine(ray_address)
-        else:
-            engine = LocalEngine(workers or default_workers())
+        engine: LocalEngine | RayEngine = (
+            RayEngine(ray_address) if ray_address else LocalEngine(n_workers)
+        )
         try:
             for spec in todo:
                 engine.submit(fn, spec, ledger.queue(spec), spec, ledger.started)
