@@ -416,14 +416,10 @@ def source_root() -> Path:
     return Path(__file__).resolve().parents[2]
 
 
-_code_cache: dict[str, Any] = {}
-
-
 def code_version() -> dict[str, Any]:
     """Package version, ``git describe`` of the tree (if it is a checkout) and a SHA-256 over the
-    source files, so that a run records exactly what it ran, uncommitted edits included."""
-    if _code_cache:
-        return dict(_code_cache)
+    source files, so that a run records exactly what it ran, uncommitted edits included (read
+    afresh each time, ~0.1 s: the tree may be edited while a campaign runs)."""
     from bridge import __version__
 
     root = source_root()
@@ -447,10 +443,7 @@ def code_version() -> dict[str, Any]:
         )
         if r.returncode == 0:
             describe = r.stdout.strip()
-    _code_cache.update(
-        {"package": __version__, "describe": describe, "source_sha256": h.hexdigest()}
-    )
-    return dict(_code_cache)
+    return {"package": __version__, "describe": describe, "source_sha256": h.hexdigest()}
 
 
 # ---------------------------------------------------------------------- the run function
@@ -491,6 +484,7 @@ def run_sim(spec: RunSpec, out_dir: str, timeout_s: float = 900.0) -> dict[str, 
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=_pythonpath())
     cmd = [sys.executable, "-m", "bridge.cli", *spec.sim_argv(str(out))]
+    code = code_version()  # what the child imports as it starts
     t0 = time.monotonic()
     rc: int | None = None
     cause: str | None = None
@@ -529,7 +523,7 @@ def run_sim(spec: RunSpec, out_dir: str, timeout_s: float = 900.0) -> dict[str, 
         "report_dir": str(out),
         "host": socket.gethostname(),
         "loadavg": list(os.getloadavg()),
-        "code": code_version(),
+        "code": code,
         "command": ["aerograsp", *spec.sim_argv(str(out))],
     }
 
