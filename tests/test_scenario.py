@@ -96,9 +96,15 @@ def test_paths_respect_the_carrier_limits_and_the_arena(
     assert r.max() <= ARENA_RADIUS_M
     assert r.min() >= TAKEOFF_KEEPOUT_M - 0.02  # the random walk turns away at its tightest turn
     if speed > 0.05:
-        # the nominal speed is the profile's centre: it cruises near it, and it does stop
+        # the nominal speed is the profile's centre: it cruises near it, and it does stop (a
+        # line also brakes to a stop at both ends, so it reaches at most √(a L) on length L;
+        # at a Husky's 0.4 m/s² the ramps take a good part of the time)
         moving = v_pos[v_pos > 1e-6]
-        assert 0.5 * speed < np.median(moving) < 1.15 * speed + 1e-9
+        reach = speed
+        if name == "line":
+            L = scenario_path(name, seed, speed, P).line_length_m
+            reach = min(speed, math.sqrt(P.carrier_max_accel_mps2 * L))
+        assert 0.4 * reach < np.median(moving) < 1.15 * speed + 1e-9
 
 
 def test_speed_profile_stops_and_restarts() -> None:
