@@ -306,10 +306,10 @@ def test_parameter_protocol(rig_client: Any) -> None:
     assert vals["COM_OF_LOSS_T"].param_value == pytest.approx(1.0)
     # Integers are encoded bytewise (PX4, MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
     raw = struct.unpack("<i", struct.pack("<f", vals["COM_OBL_RC_ACT"].param_value))[0]
-    assert vals["COM_OBL_RC_ACT"].param_type == M.MAV_PARAM_TYPE_INT32 and raw == 5
+    assert vals["COM_OBL_RC_ACT"].param_type == M.MAV_PARAM_TYPE_INT32 and raw == 4
     cl.msgs.clear()
     cl.mav.param_set_send(1, 1, b"MC_ROLLRATE_P", 0.21, M.MAV_PARAM_TYPE_REAL32)
-    as_float = struct.unpack("<f", struct.pack("<i", 4))[0]
+    as_float = struct.unpack("<f", struct.pack("<i", 5))[0]
     cl.mav.param_set_send(1, 1, b"COM_OBL_RC_ACT", as_float, M.MAV_PARAM_TYPE_INT32)
     cl.mav.param_set_send(1, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32)
     cl.mav.param_set_send(1, 1, b"MC_ROLL_P", float("nan"), M.MAV_PARAM_TYPE_REAL32)
@@ -319,7 +319,7 @@ def test_parameter_protocol(rig_client: Any) -> None:
     assert got["MC_ROLLRATE_P"] == pytest.approx(0.21)
     assert rig.fc.rate_gains[0][0] == pytest.approx(0.21)
     assert rig.fc.inner.params.rate_p[0] == pytest.approx(0.21)
-    assert rig.fc.p("COM_OBL_RC_ACT") == 4
+    assert rig.fc.p("COM_OBL_RC_ACT") == 5
     assert "NO_SUCH_PARAM" not in got
     assert got["MC_ROLL_P"] == pytest.approx(4.0)  # NaN rejected, value unchanged
     assert got["MC_PITCH_P"] == pytest.approx(4.0)
@@ -459,26 +459,27 @@ def test_offboard_loss_failsafe_after_com_of_loss_t(rig_client: Any) -> None:
     assert _run(rig, cl, 3.0, until=lambda: rig.fc.mode is not FlightMode.OFFBOARD)
     dt = rig.t - t_last_setpoint
     assert 1.0 <= dt <= 1.1  # COM_OF_LOSS_T = 1 s
-    assert rig.fc.mode is FlightMode.AUTO_LOITER  # COM_OBL_RC_ACT = 5 (Hold)
+    assert rig.fc.mode is FlightMode.AUTO_LAND  # COM_OBL_RC_ACT = 4 (Land, deploy/)
     _run(rig, cl, 1.5)
     assert any("no offboard" in t for t in cl.texts())
-    assert px4_modes.decode(cl.msgs["HEARTBEAT"][-1].custom_mode) is FlightMode.AUTO_LOITER
-    assert rig.fc.armed and rig.world.p[2] < -1.5  # still flying, holding
+    assert px4_modes.decode(cl.msgs["HEARTBEAT"][-1].custom_mode) is FlightMode.AUTO_LAND
 
 
 @pytest.mark.timeout(60)
-def test_offboard_loss_action_land_when_configured(rig_client: Any) -> None:
+def test_offboard_loss_action_hold_when_configured(rig_client: Any) -> None:
     rig, cl = rig_client
     cl.mav.param_set_send(
         1,
         1,
         b"COM_OBL_RC_ACT",
-        struct.unpack("<f", struct.pack("<i", 4))[0],
+        struct.unpack("<f", struct.pack("<i", 5))[0],
         M.MAV_PARAM_TYPE_INT32,
     )
     _enter_offboard_hover(rig, cl)
     assert _run(rig, cl, 3.0, until=lambda: rig.fc.mode is not FlightMode.OFFBOARD)
-    assert rig.fc.mode is FlightMode.AUTO_LAND
+    assert rig.fc.mode is FlightMode.AUTO_LOITER  # COM_OBL_RC_ACT = 5 (Hold)
+    _run(rig, cl, 1.5)
+    assert rig.fc.armed and rig.world.p[2] < -1.5  # still flying, holding
 
 
 @pytest.mark.timeout(60)

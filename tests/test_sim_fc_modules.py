@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as M
 
-from bridge.core.params import HexParams
+from bridge.core.params import AircraftParams, HexParams
 from bridge.types import FlightMode, LandedState
 from sim.fc.battery import Battery, BatteryLevel, battery_level
 from sim.fc.commander import (
@@ -28,6 +29,7 @@ from sim.fc.commander import (
 from sim.fc.fc import FlightController
 from sim.fc.land_detector import LandDetector, LandDetectorInput
 from sim.fc.mavlink_io import DEFAULT_RATES_HZ, STREAMS
+from sim.fc.mixer import hover_thrust
 from sim.fc.navigator import LevelSetpoint, Navigator, PositionSetpoint, RtlPhase, land_setpoint
 from sim.fc.offboard import OffboardSetpoint, SetpointKind
 from sim.fc.params import (
@@ -38,6 +40,17 @@ from sim.fc.params import (
     i2f_bytewise,
     param_table,
 )
+
+DEPLOY_PARAMS = Path(__file__).resolve().parents[1] / "deploy" / "px4-params.txt"
+# Where the FC's default differs from the deploy file, and why (each checked to still differ).
+NOT_DEPLOYED = {
+    # derived from the airframe the FC flies (the rig's stand-in is not the all-up vehicle);
+    # checked against the file's all-up value below
+    "MPC_THR_HOVER",
+    # the FC's estimator lacks EKF2's innovation-failure reset: a 0.02 m floor locks its gate
+    # at touchdown (landing never detected)
+    "EKF2_EVP_NOISE",
+}
 
 UNITS = {
     "", "1/s", "1/s^2", "1/(rad/s)", "1/rad", "s/rad", "Hz", "deg", "deg/s", "m", "m/s",
@@ -66,6 +79,39 @@ def test_param_table_has_default_unit_range_and_source_for_every_parameter() -> 
         assert isinstance(d.type, ParamType)
         if d.type == ParamType.INT32:
             assert float(d.default).is_integer(), d.name
+
+
+def _deploy_params() -> dict[str, float]:
+    out: dict[str, float] = {}
+    for line in DEPLOY_PARAMS.read_text().splitlines():
+        words = line.split("#", 1)[0].split()
+        if not words:
+            continue
+        assert len(words) == 2, line
+        assert words[0] not in out, f"{words[0]} twice in {DEPLOY_PARAMS.name}"
+        out[words[0]] = float(words[1])
+    return out
+
+
+def test_fc_defaults_equal_the_deployed_px4_parameters() -> None:
+    deployed = _deploy_params()
+    table = {d.name: d for d in param_table(HexParams())}
+    shared = sorted(set(table) & set(deployed))
+    assert {"COM_OBL_RC_ACT", "EKF2_EV_DELAY", "MC_ROLL_P", "MC_YAWRATE_P"} <= set(shared)
+    wrong = {
+        n: (table[n].default, deployed[n])
+        for n in shared
+        if (table[n].default != deployed[n]) != (n in NOT_DEPLOYED)
+    }
+    assert not wrong, f"FC default vs {DEPLOY_PARAMS.name} (FC, file): {wrong}"
+    for n in shared:
+        assert table[n].min <= deployed[n] <= table[n].max, n
+
+
+def test_deployed_hover_thrust_is_the_all_up_vehicles() -> None:
+    ac = AircraftParams()
+    all_up = hover_thrust(ac.hex, ac.hex.mass_kg + ac.arm_mass_kg)
+    assert _deploy_params()["MPC_THR_HOVER"] == pytest.approx(all_up, abs=0.02)
 
 
 def test_param_table_follows_the_airframe() -> None:

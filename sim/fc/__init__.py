@@ -43,12 +43,16 @@ Offboard: SET_ATTITUDE_TARGET (q + normalised collective thrust; bit 128 → bod
 keeps the last thrust; yaw-rate feed-forward when bit 4 is clear) and
 SET_POSITION_TARGET_LOCAL_NED (position and/or velocity). Profiles: ``px4`` = stock PX4
 (attitude P → rate PID, COM_OFS ignored); ``px4-com`` = the paper's rate PD + ΔM with the CoM
-offset from ``DEBUG_VECT`` "COM_OFS" (x, y, z = r_OC^B [m], FRD; dropped after 1 s of silence).
+offset from ``DEBUG_VECT`` "COM_OFS" (x, y, z = r_OC^B [m], FRD; dropped after 0.2 s of
+silence).
 Both are :mod:`bridge.core.attitude_control`, gains from the MC_* parameters.
 
 Failsafes (each with a STATUSTEXT): offboard loss after COM_OF_LOSS_T → COM_OBL_RC_ACT
-(default 5 = Hold); battery below BAT_LOW/CRIT/EMERGEN_THR → warning / COM_LOW_BAT_ACT (default
+(default 4 = Land); battery below BAT_LOW/CRIT/EMERGEN_THR → warning / COM_LOW_BAT_ACT (default
 3: RTL at critical, Land at emergency); :meth:`FlightController.rc_override` → POSCTL.
+Parameter defaults (:mod:`sim.fc.params`) equal ``deploy/px4-params.txt`` wherever both name
+a parameter, except MPC_THR_HOVER (derived from the simulated airframe) and EKF2_EVP_NOISE
+(see :mod:`sim.fc.params`).
 Battery: coulomb-counted from the rotor thrusts, or PX4 SITL's SIM_BAT_DRAIN / SIM_BAT_MIN_PCT;
 ``fc.battery.voltage_V`` is there for a world that wants thrust sag.
 

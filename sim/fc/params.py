@@ -59,8 +59,9 @@ _PX4_SIM = "PX4 SITL simulator_mavlink"
 # as fast as the rate loop (the SITL rolled at ~3 Hz).
 _TUNE_RP = "airframe tuning (arm inertia ~3x the bare hex); PX4 default 0.15"
 # Yaw: PX4's 0.2/0.1 assume a prop with k_m ≈ 0.05 m; the E800's 0.01 m needs about 5× the gain
-# for the same bandwidth.
+# for the same bandwidth (0.6/0.1 still overshoots a 30° step by 12 %).
 _TUNE_Y = "airframe tuning (E800 k_m 0.01 m vs PX4's 0.05 m)"
+_DEPLOY = "deploy/px4-params.txt"
 
 
 def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
@@ -81,7 +82,7 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
         ParamDef("MC_PITCHRATE_D", 0.003, _R, "s/rad", 0.0, 0.01, _PX4_RATE),
         ParamDef("MC_PR_INT_LIM", 0.3, _R, "", 0.0, 1.0, _PX4_RATE),
         ParamDef("MC_YAWRATE_P", 1.0, _R, "1/(rad/s)", 0.0, 2.0, _TUNE_Y),
-        ParamDef("MC_YAWRATE_I", 0.5, _R, "1/rad", 0.0, 2.0, _TUNE_Y),
+        ParamDef("MC_YAWRATE_I", 0.5, _R, "1/rad", 0.0, 10.0, _TUNE_Y),
         ParamDef("MC_YAWRATE_D", 0.0, _R, "s/rad", 0.0, 0.01, _PX4_RATE),
         ParamDef("MC_YR_INT_LIM", 0.3, _R, "", 0.0, 1.0, _PX4_RATE),
         ParamDef("MC_DTERM_CUTOFF", 30.0, _R, "Hz", 0.0, 1000.0, _PX4_RATE),
@@ -104,8 +105,9 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
         ParamDef("MPC_LAND_SPEED", 0.7, _R, "m/s", 0.6, 4.0, _PX4_POS),
         ParamDef("MIS_TAKEOFF_ALT", 2.5, _R, "m", 0.0, 80.0, "PX4 navigator"),
         ParamDef("COM_OF_LOSS_T", 1.0, _R, "s", 0.0, 60.0, _PX4_COM),
-        # 0 Position, 1 Altitude, 2 Manual, 3 RTL, 4 Land, 5 Hold
-        ParamDef("COM_OBL_RC_ACT", 5, _I, "enum", 0, 5, "PX4 commander default (Hold)"),
+        # 0 Position, 1 Altitude, 2 Manual, 3 RTL, 4 Land, 5 Hold. Land: indoors Hold needs the
+        # mocap that may be what is gone.
+        ParamDef("COM_OBL_RC_ACT", 4, _I, "enum", 0, 5, _DEPLOY + " (PX4 default 0)"),
         ParamDef("COM_DISARM_LAND", 2.0, _R, "s", -1.0, 20.0, _PX4_COM),
         ParamDef("COM_DISARM_PRFLT", 10.0, _R, "s", -1.0, 20.0, _PX4_COM),
         # 0 warn, 2 land, 3 RTL at critical / land at emergency
@@ -126,7 +128,9 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
         # >0: PX4 SITL linear drain time; 0: the current model
         ParamDef("SIM_BAT_DRAIN", 0.0, _R, "s", 0.0, 1e6, "0 = current model instead of PX4's"),
         ParamDef("SIM_BAT_MIN_PCT", 0.0, _R, "%", 0.0, 100.0, _PX4_SIM),
-        ParamDef("EKF2_EV_DELAY", 0.0, _R, "ms", 0.0, 300.0, _PX4_EKF),
+        ParamDef("EKF2_EV_DELAY", 10.0, _R, "ms", 0.0, 300.0, _DEPLOY + " (PX4 default 0)"),
+        # PX4's default, not deploy/'s 0.02: this estimator has no EKF2 innovation-failure reset,
+        # and with a 0.02 m floor the touchdown transient locks its 5σ gate.
         ParamDef("EKF2_EVP_NOISE", 0.1, _R, "m", 0.01, 10.0, _PX4_EKF),
         ParamDef("EKF2_EVV_NOISE", 0.1, _R, "m/s", 0.01, 10.0, _PX4_EKF),
         ParamDef("EKF2_NOAID_TOUT", 5000000, _I, "us", 500000, 10000000, _PX4_EKF),
