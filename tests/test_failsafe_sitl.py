@@ -685,8 +685,9 @@ def test_fc_link_lost_goes_fc_control_and_the_fc_lands_on_its_own(tmp_path: Path
     assert link_s - 0.05 < lat < link_s + DETECT_SLACK_S, res.describe()
     assert res.outcome == "failsafe: fc_link_lost"
     assert res.phases()[-1] == "fc_control"  # no way out of FC_CONTROL but the operator
-    # While the link was down the FC's own failsafe (offboard loss → Hold; no vision → land
-    # without position) put it down: the world's truth when the link came back, and mocap.
+    # While the link was down the FC's own failsafe (offboard loss → Land, COM_OBL_RC_ACT 4;
+    # without vision, Land without position) put it down: the world's truth when the link came
+    # back, and mocap.
     back = next(ln for ln in res.world_lines if "world: fault fc_link_on" in ln)
     assert "on the ground" in back and "auto.land" in back, back
     last = [r for r in res.ticks if "p_b_I" in r][-5:]
