@@ -1,5 +1,6 @@
 """One contract, every arm backend: the same ``Arm`` calls against the Dynamixel chain on a pty
-and against MIT-mode CAN actuators on a virtual bus."""
+and against MIT-mode CAN actuators on a virtual bus, on sim time the test advances
+(:mod:`arm_helpers`), so the run is the same on an idle or a loaded machine."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from arm_helpers import drive
+from arm_helpers import CAN_REPLY_SLACK_S, SimTime, drive, running, wait_until
 
 from bridge.errors import InvalidInputError, LinkError
 from bridge.types import ArmState
@@ -22,9 +23,6 @@ from sim.servos import ServoChain, ServoChainThread
 from sim.servos.can_actuators import CanActuatorThread
 
 pytestmark = pytest.mark.timeout(60)
-# Generous reply timeout: CI machines get descheduled for tens of ms; these tests are about
-# behaviour, not latency (the benchmark measures that).
-SLACK_S = 0.25
 
 
 @dataclass
@@ -33,25 +31,30 @@ class Rig:
     arm: Arm
     sim: Any  # ServoChain or CanActuatorSet (same world-facing API)
     lock: Any
+    time: SimTime[Any]
 
 
 @pytest.fixture(params=["dynamixel", "can"])
 def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
     if request.param == "dynamixel":
-        r = ServoChainThread(ServoChain()).start()
-        arm = create("arm", "dynamixel", port=r.port, timeout_s=SLACK_S)
-        yield Rig("dynamixel", arm, r.chain, r.lock)
-        r.stop()
+        chain = ServoChain()
+        chain.end_marker = True  # the transport waits for it: no wall-clock reply timeout
+        with running(ServoChainThread(chain, manual_time=True)) as r:
+            t = SimTime(r)
+            arm = create("arm", "dynamixel", port=r.port, clock=t.clock)
+            yield Rig("dynamixel", arm, r.chain, r.lock, t)
     else:
         ch = f"contract-{uuid.uuid4().hex}"
-        c = CanActuatorThread(ch).start()
-        arm = create("arm", "can", channel=ch, interface="virtual", timeout_s=SLACK_S)
-        yield Rig("can", arm, c.set, c.lock)
-        c.stop()
+        with running(CanActuatorThread(ch, manual_time=True)) as c:
+            tc = SimTime(c)
+            arm = create("arm", "can", channel=ch, interface="virtual",
+                         timeout_s=CAN_REPLY_SLACK_S, clock=tc.clock)
+            yield Rig("can", arm, c.set, c.lock, tc)
 
 
 def test_contract(rig: Rig) -> None:
     arm = rig.arm
+    sim = rig.time
 
     async def main() -> None:
         await arm.connect()
@@ -64,27 +67,27 @@ def test_contract(rig: Rig) -> None:
             assert len(st0.hardware_errors) == 8 and not any(st0.hardware_errors)
             # cycle moves every joint in the commanded direction
             dq = np.array([0.3, -0.3, 0.2, -0.2, 0.25, -0.25, 0.3])
-            st = await drive(arm, dq, 0.4)
+            st = await drive(arm, dq, 0.4, sim)
             assert np.all(np.sign(st.q - st0.q) == np.sign(dq))
             with rig.lock:
                 q_sim = rig.sim.joint_positions()
             assert np.allclose(q_sim, st.q, atol=0.03)
             # stop: rates go to zero and the arm holds
             await arm.stop()
-            st = await drive(arm, np.zeros(7), 0.3)
+            st = await drive(arm, np.zeros(7), 0.3, sim)
             assert np.allclose(st.dq, 0.0, atol=0.03)
             q_hold = st.q
-            st = await drive(arm, np.zeros(7), 0.2)
+            st = await drive(arm, np.zeros(7), 0.2, sim)
             assert np.allclose(st.q, q_hold, atol=0.01)
             # gripper: open to a width, then close on an object and stall there
             await arm.set_gripper(0.10)
-            st = await drive(arm, np.zeros(7), 1.0)
+            st = await drive(arm, np.zeros(7), 1.0, sim)
             assert st.gripper_pos == pytest.approx(0.10, abs=3e-3)
             assert not arm.grasp_detected()  # type: ignore[attr-defined]
             with rig.lock:
                 rig.sim.set_obstacle_width(0.06)
             await arm.set_gripper(0.0, 0.4)
-            st = await drive(arm, np.zeros(7), 1.5)
+            st = await drive(arm, np.zeros(7), 1.5, sim)
             assert st.gripper_pos == pytest.approx(0.06, abs=3e-3)
             assert abs(st.gripper_current_A) == pytest.approx(0.4, abs=0.03)
             assert arm.grasp_detected()  # type: ignore[attr-defined]
@@ -103,9 +106,14 @@ def test_contract(rig: Rig) -> None:
             await arm.cycle(np.zeros(7))  # still healthy
         finally:
             await arm.close()
-        with rig.lock:
-            assert not any(rig.sim.torque_enabled())
         with pytest.raises(LinkError):
             await arm.cycle(np.zeros(7))
 
     asyncio.run(main())
+
+    def torque_off() -> bool:  # torque off gets no answer: the bus takes it in on its own
+        with rig.lock:
+            return not any(rig.sim.torque_enabled())
+
+    rig.time.take_in()
+    assert wait_until(torque_off)

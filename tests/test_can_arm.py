@@ -1,4 +1,10 @@
-"""MIT-mode CAN codec and the CAN arm backend on python-can's virtual bus."""
+"""MIT-mode CAN codec and the CAN arm backend on python-can's virtual bus.
+
+The backend tests run on sim time (:mod:`arm_helpers`): the actuators' thread only answers
+frames, the physics and the arm's clock move when the test advances them. The missing-actuator
+test is the hardware path (real-time actuators, monotonic clock, wall-clock reply timeout) and
+asserts the outcome only.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +16,7 @@ from collections.abc import Iterator
 import can
 import numpy as np
 import pytest
-from arm_helpers import drive
+from arm_helpers import CAN_REPLY_SLACK_S, SimTime, drive, running, wait_until
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -107,29 +113,34 @@ def test_actuator_set_physics_on_virtual_bus() -> None:
         dev.shutdown()
 
 
+Sim = SimTime[CanActuatorThread]
+
+
 @pytest.fixture
-def can_sim() -> Iterator[tuple[CanActuatorThread, str]]:
+def can_sim() -> Iterator[tuple[Sim, str]]:
     ch = f"arm-{uuid.uuid4().hex}"
-    r = CanActuatorThread(ch).start()
-    yield r, ch
-    r.stop()
+    with running(CanActuatorThread(ch, manual_time=True)) as r:
+        yield SimTime(r), ch
 
 
 def test_registered() -> None:
     assert lookup("arm", "can") is CanArm
 
 
-def test_backend_velocity_gripper_reboot(can_sim: tuple[CanActuatorThread, str]) -> None:
-    r, ch = can_sim
-    arm = CanArm(ch, "virtual", directions=[1, -1, 1, 1, 1, 1, 1], timeout_s=0.25)
+def test_backend_velocity_gripper_reboot(can_sim: tuple[Sim, str]) -> None:
+    sim, ch = can_sim
+    r = sim.runner
+    arm = CanArm(ch, "virtual", directions=[1, -1, 1, 1, 1, 1, 1], timeout_s=CAN_REPLY_SLACK_S,
+                 clock=sim.clock)
 
     async def main() -> None:
         await arm.connect()
         try:
-            assert all(r.set.torque_enabled())
+            with r.lock:
+                assert all(r.set.torque_enabled())
             dq = np.array([0.4, 0.4, -0.3, 0.2, 0.0, -0.2, 0.1])
             st0 = await arm.cycle(np.zeros(7))
-            st = await drive(arm, dq, 0.5)
+            st = await drive(arm, dq, 0.5, sim)
             moved = st.q - st0.q
             assert np.all(np.sign(moved[dq != 0]) == np.sign(dq[dq != 0]))
             assert abs(moved[4]) < 0.01
@@ -137,34 +148,42 @@ def test_backend_velocity_gripper_reboot(can_sim: tuple[CanActuatorThread, str])
             # joint 2 runs opposite on the actuator
             with r.lock:
                 assert r.set.joint_positions()[1] < -0.1
-            r.set.set_obstacle_width(0.05)
+                r.set.set_obstacle_width(0.05)
             await arm.set_gripper(0.0, current_limit_A=0.3)
-            st = await drive(arm, np.zeros(7), 1.2)
+            st = await drive(arm, np.zeros(7), 1.2, sim)
             assert st.gripper_pos == pytest.approx(0.05, abs=2e-3)
             assert abs(st.gripper_current_A) == pytest.approx(0.3, abs=0.02)
+            assert arm.grasp_detected()
             await arm.reboot(3)
             st = await arm.cycle(np.zeros(7))
-            assert r.set.torque_enabled()[3]
+            with r.lock:
+                assert r.set.torque_enabled()[3]
             with pytest.raises(InvalidInputError):
                 await arm.reboot(9)
         finally:
             await arm.close()
-        assert not any(r.set.torque_enabled())
+        assert arm.timeouts == 0 and arm.retried == 0
 
     asyncio.run(main())
 
+    def torque_off() -> bool:  # EXIT frames get no answer: the thread takes them in on its own
+        with r.lock:
+            return not any(r.set.torque_enabled())
+
+    assert wait_until(torque_off)
+
 
 def test_backend_timeout_when_an_actuator_is_missing() -> None:
+    """Hardware path: real-time actuators, the monotonic clock. Actuator 8 never answers, so it
+    times out on every attempt whatever the load; the present ones answer well within the
+    timeout, which is waited out only for the missing one."""
     ch = f"arm-{uuid.uuid4().hex}"
-    r = CanActuatorThread(ch, joint_ids=(1, 2, 3, 4, 5, 6, 7), gripper_id=None).start()
-    try:
-        arm = CanArm(ch, "virtual", gripper_id=8, timeout_s=0.01, retries=1)
+    with running(CanActuatorThread(ch, joint_ids=(1, 2, 3, 4, 5, 6, 7), gripper_id=None)):
+        arm = CanArm(ch, "virtual", gripper_id=8, timeout_s=0.5, retries=1)
 
         async def main() -> None:
-            with pytest.raises(DeviceTimeout, match=r"\[8\]"):
+            with pytest.raises(DeviceTimeout, match=r"no feedback from \[8\] after 1 retries"):
                 await arm.connect()
 
         asyncio.run(main())
-        assert arm.timeouts == 2
-    finally:
-        r.stop()
+        assert arm.timeouts == 2 and arm.retried == 1

@@ -1,4 +1,12 @@
-"""The bridge's DYNAMIXEL backend against the simulated chain on a real pty."""
+"""The bridge's DYNAMIXEL backend against the simulated chain on a real pty.
+
+Most tests run on sim time (``sim`` fixture, :mod:`arm_helpers`): the chain's thread only
+answers the bus and ends each answer with the lockstep end marker, the physics and the arm's
+clock move only when the test advances them, so the same run happens on an idle or a loaded
+machine. The ``runner`` fixture is the hardware path (real-time chain, monotonic clock, no end
+marker, wall-clock reply timeouts); the tests on it assert outcomes (typed errors, counters,
+orderings), never durations.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +18,7 @@ from collections.abc import Awaitable, Callable, Iterator
 
 import numpy as np
 import pytest
-from arm_helpers import drive
+from arm_helpers import SimTime, drive, drive_wall_clock, running, wait_until
 
 from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError
 from drivers.arm.dynamixel import control_table as ct
@@ -20,15 +28,25 @@ from drivers.registry import lookup
 from sim.servos import ServoChain, ServoChainThread
 
 pytestmark = pytest.mark.timeout(60)
-SLACK_S = 0.25  # reply timeout: robust to a descheduled test process (latency is benchmarked)
+# Hardware-path reply timeout: long enough that a present servo answers within it however busy
+# the machine is (it is waited out only where a reply is really missing).
+WALL_SLACK_S = 0.5
+
+Sim = SimTime[ServoChainThread]
+
+
+@pytest.fixture
+def sim() -> Iterator[Sim]:
+    chain = ServoChain()
+    chain.end_marker = True
+    with running(ServoChainThread(chain, manual_time=True)) as r:
+        yield SimTime(r)
 
 
 @pytest.fixture
 def runner() -> Iterator[ServoChainThread]:
-    r = ServoChainThread(ServoChain()).start()
-    yield r
-    r.stop()
-    assert r.error is None
+    with running(ServoChainThread(ServoChain())) as r:
+        yield r
 
 
 def run(arm: DynamixelArm, body: Callable[[DynamixelArm], Awaitable[None]]) -> None:
@@ -55,46 +73,76 @@ def test_registered() -> None:
     assert lookup("arm", "dynamixel") is DynamixelArm
 
 
-def test_connect_configures_the_chain(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, watchdog_s=0.1, timeout_s=SLACK_S)
+def test_connect_configures_the_chain(sim: Sim) -> None:
+    arm = DynamixelArm(sim.runner.port, watchdog_s=0.1, clock=sim.clock)
+    c = sim.runner.chain
 
     async def body(arm: DynamixelArm) -> None:
-        c = runner.chain
-        for s in c.joints:
-            assert s.mem[ct.RETURN_DELAY_TIME] == 0
-            assert s.mode == ct.OperatingMode.VELOCITY
-            assert s.mem[ct.BUS_WATCHDOG] == 5
-            assert s.torque_enabled
-        assert c.gripper.mode == ct.OperatingMode.CURRENT_BASED_POSITION
-        assert c.gripper.torque_enabled
+        assert arm.transport.end_marker  # a silent servo is known from the marker, not a timeout
+        with sim.runner.lock:
+            for s in c.joints:
+                assert s.mem[ct.RETURN_DELAY_TIME] == 0
+                assert s.mode == ct.OperatingMode.VELOCITY
+                assert s.mem[ct.BUS_WATCHDOG] == 5
+                assert s.torque_enabled
+            assert c.gripper.mode == ct.OperatingMode.CURRENT_BASED_POSITION
+            assert c.gripper.torque_enabled
         assert arm.models[1].name == "XM540-W270" and arm.models[3].name == "XM430-W350"
-        a = time.monotonic()
         st = await arm.cycle(np.zeros(7))
-        b = time.monotonic()
-        assert a < st.stamp.t_local < b  # mid round trip, on the arm's clock
+        assert st.stamp.t_local == sim.clock.now()  # sim time stands still on the bus
         assert st.q.shape == (7,) and np.allclose(st.q, 0.0)
         assert st.gripper_pos == pytest.approx(0.12, abs=1e-3)
         assert st.hardware_errors == (0,) * 8
+        await sim.advance(0.01)
+        st = await arm.cycle(np.zeros(7))
+        assert st.stamp.t_local == pytest.approx(0.01, abs=1e-12)  # on the arm's clock
 
     run(arm, body)
-    assert not any(runner.chain.torque_enabled())  # close() drops torque
+    sim.take_in()
+    assert not any(c.torque_enabled())  # close() drops torque
 
 
-def test_cycle_moves_joints_in_commanded_direction(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
+def test_hardware_path_on_the_wall_clock(runner: ServoChainThread) -> None:
+    """Real-time chain, the monotonic clock, no end marker: the path a vehicle runs. Asserted:
+    what holds however late this process is scheduled (no rates, no durations)."""
+    arm = DynamixelArm(runner.port, timeout_s=WALL_SLACK_S)
+    dq = np.array([0.3, -0.3, 0.5, -0.5, 0.2, -0.2, 0.4])
+
+    async def body(arm: DynamixelArm) -> None:
+        assert not arm.transport.end_marker
+        a = time.monotonic()
+        st0 = await arm.cycle(np.zeros(7))
+        b = time.monotonic()
+        assert a < st0.stamp.t_local < b  # mid round trip, on the monotonic clock
+        st = await drive_wall_clock(arm, dq, 0.3)
+        assert np.all(np.sign(st.q - st0.q) == np.sign(dq))
+        assert st.stamp.t_local > b
+
+    run(arm, body)
+    assert arm.errors == 0
+
+    def torque_off() -> bool:
+        with runner.lock:
+            return not any(runner.chain.torque_enabled())
+
+    assert wait_until(torque_off)  # close() drops torque
+
+
+def test_cycle_moves_joints_in_commanded_direction(sim: Sim) -> None:
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock)
     dq = np.array([0.3, -0.3, 0.5, -0.5, 0.2, -0.2, 0.4])
 
     async def body(arm: DynamixelArm) -> None:
         st0 = await arm.cycle(np.zeros(7))
-        st = await drive(arm, dq, 0.4)
+        st = await drive(arm, dq, 0.4, sim)
         moved = st.q - st0.q
         assert np.all(np.sign(moved) == np.sign(dq))
         assert np.allclose(st.dq, dq, atol=ct.RAD_S_PER_VEL_COUNT)
-        with runner.lock:
-            q_true = runner.chain.joint_positions()
-        assert np.allclose(st.q, q_true, atol=0.05)  # the sim moved on since the read
-        assert st.stamp.t_local > st0.stamp.t_local
-        st = await drive(arm, np.zeros(7), 0.1)
+        with sim.runner.lock:
+            q_true = sim.runner.chain.joint_positions()
+        assert np.allclose(st.q, q_true, atol=ct.RAD_PER_COUNT)  # read at this sim time
+        assert st.stamp.t_local == pytest.approx(st0.stamp.t_local + 0.4)
+        st = await drive(arm, np.zeros(7), 0.1, sim)
         assert np.allclose(st.dq, 0.0, atol=1e-9)
 
     run(arm, body)
@@ -102,43 +150,45 @@ def test_cycle_moves_joints_in_commanded_direction(runner: ServoChainThread) -> 
     assert arm.counters.timeouts == 0
 
 
-def test_directions_offsets_limits(runner: ServoChainThread) -> None:
+def test_directions_offsets_limits(sim: Sim) -> None:
     dirs = [1, -1, 1, -1, 1, -1, 1]
     offs = [0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 0.3]
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S, directions=dirs, zero_offsets=offs,
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock, directions=dirs, zero_offsets=offs,
                        q_max=0.05, dq_max=0.5)
 
     async def body(arm: DynamixelArm) -> None:
         st = await arm.cycle(np.zeros(7))
         # q = direction · (servo angle − offset), servo angle 0 at start
         assert np.allclose(st.q, -np.array(dirs) * np.array(offs), atol=2e-3)
-        st = await drive(arm, np.full(7, 0.3), 0.1)
+        st = await drive(arm, np.full(7, 0.3), 0.1, sim)
         assert np.allclose(st.dq, 0.3, atol=ct.RAD_S_PER_VEL_COUNT)  # directions applied
-        st = await drive(arm, np.full(7, 2.0), 0.9)  # clamped to 0.5 rad/s, stops at q_max
-        with runner.lock:
-            servo_rates = runner.chain.joint_velocities()
+        st = await drive(arm, np.full(7, 2.0), 0.9, sim)  # clamped to 0.5 rad/s, stops at q_max
+        with sim.runner.lock:
+            servo_rates = sim.runner.chain.joint_velocities()
         assert np.all(np.abs(servo_rates) < 1e-6)
         # stopped at the limit: short of it by at most a cycle's travel, past it by the lag
         assert np.allclose(st.q, 0.05, atol=0.02)
-        st = await drive(arm, np.full(7, -0.5), 0.1)  # away from the limit is allowed
+        st = await drive(arm, np.full(7, -0.5), 0.1, sim)  # away from the limit is allowed
         assert np.all(st.dq < 0)
 
     run(arm, body)
 
 
-def test_gripper_grasp_detection(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
+def test_gripper_grasp_detection(sim: Sim) -> None:
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock)
 
     async def body(arm: DynamixelArm) -> None:
         await arm.set_gripper(0.09)
-        st = await drive(arm, np.zeros(7), 0.6)
+        st = await drive(arm, np.zeros(7), 0.6, sim)
         assert st.gripper_pos == pytest.approx(0.09, abs=1e-3)
-        runner.chain.set_obstacle_width(0.06)
+        with sim.runner.lock:
+            sim.runner.chain.set_obstacle_width(0.06)
         await arm.set_gripper(0.0, current_limit_A=0.4)
-        st = await drive(arm, np.zeros(7), 0.8)
+        st = await drive(arm, np.zeros(7), 0.8, sim)
         assert st.gripper_pos == pytest.approx(0.06, abs=1e-3)
         assert abs(st.gripper_current_A) == pytest.approx(0.4, abs=0.005)
         assert arm.gripper_opening_m == st.gripper_pos
+        assert arm.grasp_detected()
         with pytest.raises(InvalidInputError):
             await arm.set_gripper(0.5)
         with pytest.raises(InvalidInputError):
@@ -149,58 +199,64 @@ def test_gripper_grasp_detection(runner: ServoChainThread) -> None:
     run(arm, body)
 
 
-def test_hardware_error_and_reboot(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
+def test_hardware_error_and_reboot(sim: Sim) -> None:
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock)
+    c = sim.runner.chain
 
     async def body(arm: DynamixelArm) -> None:
         await arm.cycle(np.zeros(7))
-        with runner.lock:
-            runner.chain.inject_hardware_error(2, ct.HardwareError.OVERLOAD)
+        with sim.runner.lock:
+            c.inject_hardware_error(2, ct.HardwareError.OVERLOAD)
         st = await arm.cycle(np.zeros(7))
         assert st.hardware_errors[2] == ct.HardwareError.OVERLOAD
         assert sum(1 for e in st.hardware_errors if e) == 1
         await arm.reboot(2)
-        assert runner.chain.torque_enabled()[2]  # re-armed after the reboot
+        with sim.runner.lock:
+            assert c.torque_enabled()[2]  # re-armed after the reboot
         st = await arm.cycle(np.zeros(7))
         assert st.hardware_errors == (0,) * 8
-        assert runner.chain.servo(3).mem[ct.BUS_WATCHDOG] == arm.watchdog_counts
+        with sim.runner.lock:
+            assert c.servo(3).mem[ct.BUS_WATCHDOG] == arm.watchdog_counts
         with pytest.raises(InvalidInputError):
             await arm.reboot(8)
 
     run(arm, body)
 
 
-def test_watchdog_rearmed_after_a_pause(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, watchdog_s=0.06, timeout_s=SLACK_S)
+def test_watchdog_rearmed_after_a_pause(sim: Sim) -> None:
+    arm = DynamixelArm(sim.runner.port, watchdog_s=0.06, clock=sim.clock)
+    c = sim.runner.chain
 
     async def body(arm: DynamixelArm) -> None:
-        await drive(arm, np.full(7, 0.3), 0.1)
-        await asyncio.sleep(0.2)  # the bridge "hangs": the servos stop on their own
-        with runner.lock:
-            assert np.allclose(runner.chain.joint_velocities(), 0.0, atol=1e-6)
-            assert runner.chain.servo(1).watchdog_tripped
-        n = arm.watchdog_rearms
-        st = await drive(arm, np.full(7, 0.3), 0.1)
-        assert arm.watchdog_rearms >= n + 1  # (more if this process got descheduled)
+        await drive(arm, np.full(7, 0.3), 0.1, sim)
+        assert arm.watchdog_rearms == 0  # cycles 10 ms apart: no pause
+        await sim.advance(0.2)  # the bridge "hangs": the servos stop on their own
+        with sim.runner.lock:
+            assert np.allclose(c.joint_velocities(), 0.0, atol=1e-6)
+            assert c.servo(1).watchdog_tripped
+        st = await drive(arm, np.full(7, 0.3), 0.1, sim)
+        assert arm.watchdog_rearms == 1  # once, on the first cycle after the pause
         assert np.allclose(st.dq, 0.3, atol=ct.RAD_S_PER_VEL_COUNT)  # moving again
+        with sim.runner.lock:
+            assert not c.servo(1).watchdog_tripped
 
     run(arm, body)
 
 
-def test_watchdog_fired_unseen_by_the_bridge_is_found_and_rearmed(runner: ServoChainThread) -> None:
+def test_watchdog_fired_unseen_by_the_bridge_is_found_and_rearmed(sim: Sim) -> None:
     """A servo whose watchdog fired while the bridge saw no pause of its own (the bytes were held
     up between host and servo) refuses goals silently: the periodic read of item 98 finds it."""
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock)
+    c = sim.runner.chain
 
     async def body(arm: DynamixelArm) -> None:
-        await drive(arm, np.full(7, 0.3), 0.1)
-        with runner.lock:
-            s3 = runner.chain.servo(3)
-            s3.mem[ct.BUS_WATCHDOG] = ct.BUS_WATCHDOG_ERROR  # fired, as after a held-up bus
-        st = await drive(arm, np.full(7, 0.3), 0.3)  # ≥ WATCHDOG_CHECK_EVERY cycles
-        assert arm.watchdog_trips >= 1
-        with runner.lock:
-            assert not runner.chain.servo(3).watchdog_tripped
+        await drive(arm, np.full(7, 0.3), 0.1, sim)
+        with sim.runner.lock:
+            c.servo(3).mem[ct.BUS_WATCHDOG] = ct.BUS_WATCHDOG_ERROR  # fired, as after a held-up bus
+        st = await drive(arm, np.full(7, 0.3), 0.3, sim)  # ≥ WATCHDOG_CHECK_EVERY cycles
+        assert arm.watchdog_trips == 1 and arm.watchdog_rearms == 0
+        with sim.runner.lock:
+            assert not c.servo(3).watchdog_tripped
         assert np.allclose(st.dq, 0.3, atol=ct.RAD_S_PER_VEL_COUNT)  # servo 3 moves again
 
     run(arm, body)
@@ -224,10 +280,12 @@ def test_bad_input_and_config() -> None:
 
 
 def test_missing_servo_times_out(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, joint_ids=(1, 2, 3, 4, 5, 6, 9), timeout_s=0.01, retries=1)
+    """Hardware path: no end marker, the reply timeout on the wall clock. The missing servo is
+    the first one pinged, so no late reply of a present servo can be what times out."""
+    arm = DynamixelArm(runner.port, joint_ids=(9, 2, 3, 4, 5, 6, 7), timeout_s=0.01, retries=1)
 
     async def main() -> None:
-        with pytest.raises(DeviceTimeout, match=r"\[9\]"):
+        with pytest.raises(DeviceTimeout, match=r"no status from id\(s\) \[9\] in 10\.0 ms"):
             await arm.connect()
         await arm.close()
 
@@ -235,8 +293,23 @@ def test_missing_servo_times_out(runner: ServoChainThread) -> None:
     assert arm.counters.timeouts == 2 and arm.counters.retries == 1
 
 
-def test_wrong_model_rejected(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S, joint_models=["XM430-W350"] * 7)
+def test_missing_servo_known_from_the_end_marker(sim: Sim) -> None:
+    """Lockstep: the chain's end marker says the answer is complete, so the missing servo is
+    known without waiting out any timeout (the default 20 ms is never what decides)."""
+    arm = DynamixelArm(sim.runner.port, joint_ids=(1, 2, 3, 4, 5, 6, 9), retries=1,
+                       clock=sim.clock)
+
+    async def main() -> None:
+        with pytest.raises(DeviceTimeout, match=r"\[9\] \(the simulated bus answered without"):
+            await arm.connect()
+        await arm.close()
+
+    asyncio.run(main())
+    assert arm.counters.timeouts == 2 and arm.counters.retries == 1
+
+
+def test_wrong_model_rejected(sim: Sim) -> None:
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock, joint_models=["XM430-W350"] * 7)
 
     async def main() -> None:
         with pytest.raises(ConfigError, match="servo 1"):
@@ -246,8 +319,8 @@ def test_wrong_model_rejected(runner: ServoChainThread) -> None:
     asyncio.run(main())
 
 
-def test_bad_goal_rejected_before_the_wire(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
+def test_bad_goal_rejected_before_the_wire(sim: Sim) -> None:
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock)
 
     async def body(arm: DynamixelArm) -> None:
         n = arm.counters.transactions
@@ -259,50 +332,65 @@ def test_bad_goal_rejected_before_the_wire(runner: ServoChainThread) -> None:
     run(arm, body)
 
 
-def test_sync_write_goal_bytes_on_the_wire(runner: ServoChainThread) -> None:
+def test_sync_write_goal_bytes_on_the_wire(sim: Sim) -> None:
     """The goal the backend writes is the rate over 0.229 rpm, signed, per servo."""
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock)
 
     async def body(arm: DynamixelArm) -> None:
         dq = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 0.7])
         await arm.cycle(dq)
-        with runner.lock:
-            raw = [struct.unpack("<i", bytes(s.mem[104:108]))[0] for s in runner.chain.joints]
+        with sim.runner.lock:
+            raw = [struct.unpack("<i", bytes(s.mem[104:108]))[0] for s in sim.runner.chain.joints]
         assert raw == [round(v / ct.RAD_S_PER_VEL_COUNT) for v in dq]
 
     run(arm, body)
 
 
-def test_retries_on_lost_and_corrupted_replies(runner: ServoChainThread) -> None:
-    arm = DynamixelArm(runner.port, timeout_s=0.15, retries=2)
+def lost_and_corrupted_replies(arm: DynamixelArm, chain: ServoChainThread | Sim) -> None:
+    """One garbled reply is retried at once, one lost reply after a timeout; losing every
+    attempt of a cycle is a :class:`DeviceTimeout`, and the next cycle works again."""
+    r = chain.runner if isinstance(chain, SimTime) else chain
 
     async def body(arm: DynamixelArm) -> None:
         c = arm.counters
         await arm.cycle(np.zeros(7))
         r0, t0, b0 = c.retries, c.timeouts, c.bad_frames
-        with runner.lock:
-            runner.chain.inject_reply_faults(corrupt=1)
+        with r.lock:
+            r.chain.inject_reply_faults(corrupt=1)
         await arm.cycle(np.zeros(7))  # garbled reply → immediate retry
         assert (c.retries, c.timeouts) == (r0 + 1, t0) and c.bad_frames > b0
-        with runner.lock:
-            runner.chain.inject_reply_faults(drop=1)
+        with r.lock:
+            r.chain.inject_reply_faults(drop=1)
         await arm.cycle(np.zeros(7))  # lost reply → timeout, retry
         assert (c.retries, c.timeouts) == (r0 + 2, t0 + 1)
-        with runner.lock:
-            runner.chain.inject_reply_faults(drop=8 * 3)  # every attempt of one cycle
+        with r.lock:
+            r.chain.inject_reply_faults(drop=8 * 3)  # every attempt of one cycle
         with pytest.raises(DeviceTimeout):
             await arm.cycle(np.zeros(7))
         assert arm.errors == 1
+        assert (c.retries, c.timeouts) == (r0 + 4, t0 + 4)
         st = await arm.cycle(np.full(7, 0.1))  # the bus recovers
         assert st.q.shape == (7,)
 
     run(arm, body)
 
 
-def test_old_firmware_rejected(runner: ServoChainThread) -> None:
-    with runner.lock:
-        runner.chain.servo(4).mem[ct.FIRMWARE_VERSION] = 37
-    arm = DynamixelArm(runner.port, timeout_s=SLACK_S)
+def test_retries_on_lost_and_corrupted_replies(sim: Sim) -> None:
+    """On sim time: the end marker makes a lost reply a timeout at once."""
+    lost_and_corrupted_replies(DynamixelArm(sim.runner.port, retries=2, clock=sim.clock), sim)
+
+
+def test_retries_on_lost_replies_on_the_wall_clock(runner: ServoChainThread) -> None:
+    """Hardware path: the lost reply is waited out on the wall clock (``timeout_s``); the counts
+    are the same however busy the machine is, as present servos answer well within it."""
+    arm = DynamixelArm(runner.port, timeout_s=WALL_SLACK_S, retries=2)
+    lost_and_corrupted_replies(arm, runner)
+
+
+def test_old_firmware_rejected(sim: Sim) -> None:
+    with sim.runner.lock:
+        sim.runner.chain.servo(4).mem[ct.FIRMWARE_VERSION] = 37
+    arm = DynamixelArm(sim.runner.port, clock=sim.clock)
 
     async def main() -> None:
         with pytest.raises(ConfigError, match="servo 4: firmware v37"):

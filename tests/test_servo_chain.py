@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import struct
 import termios
 import tty
@@ -13,10 +14,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bridge.errors import InvalidInputError
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel import protocol as dxl
 from drivers.arm.dynamixel.protocol import ErrorCode, Packet, PacketParser
-from sim.servos import ServoChain
+from sim.servos import ServoChain, ServoChainThread
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -373,3 +375,42 @@ def test_chain_survives_fuzz(host: Host, chunks: list[bytes]) -> None:
     # (a fuzzed WRITE may legally renumber a servo: ask everyone)
     assert len(host.xfer(dxl.ping(dxl.BROADCAST_ID))) >= 1
     assert host.chain.rx_packets > 0
+
+
+def test_caller_paced_runner_moves_only_when_advanced() -> None:
+    """``manual_time``: the thread answers the bus at the current sim time; the physics and the
+    chain's time (the bus watchdog's) move only in whole steps of ``advance``."""
+    r = ServoChainThread(ServoChain(honour_return_delay=False), manual_time=True).start()
+    h = Host(r.chain)
+    try:
+        with r.lock:
+            assert h.write(1, ct.BUS_WATCHDOG, b"\x05") == 0  # 100 ms
+            assert h.write(1, ct.OPERATING_MODE, b"\x01") == 0
+            assert h.write(1, ct.TORQUE_ENABLE, b"\x01") == 0
+            assert h.write(1, ct.GOAL_VELOCITY, struct.pack("<i", 20)) == 0
+        os.write(h.fd, dxl.ping(1))  # answered by the thread, not by a step
+        assert wait_for_reply(h) and r.chain.t == 0.0 and r.chain.servo(1).angle == 0.0
+        assert r.advance(0.05) == 0.05 and r.chain.t == 0.05
+        rate = r.chain.servo(1).rate
+        assert rate == pytest.approx(20 * ct.RAD_S_PER_VEL_COUNT, rel=0.01)
+        assert not r.chain.servo(1).watchdog_tripped  # 50 ms of the 100 ms since the last write
+        r.advance(0.06)
+        assert r.chain.servo(1).watchdog_tripped and r.t == pytest.approx(0.11, abs=1e-12)
+        with pytest.raises(InvalidInputError, match="whole number"):
+            r.advance(0.0005)
+        with pytest.raises(InvalidInputError):
+            r.advance(-0.001)
+    finally:
+        h.close()
+        r.stop()
+    assert r.error is None
+    rt = ServoChainThread(ServoChain())
+    with pytest.raises(InvalidInputError, match="manual_time"):
+        rt.advance(0.001)
+    rt.chain.close()
+
+
+def wait_for_reply(h: Host, timeout_s: float = 10.0) -> bool:
+    """Wait (a liveness bound, not a speed test) for one status packet on the host's end."""
+    r, _, _ = select.select([h.fd], [], [], timeout_s)
+    return bool(r) and any(isinstance(e, Packet) for e in h.parser.feed(os.read(h.fd, 4096)))

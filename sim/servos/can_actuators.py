@@ -9,8 +9,8 @@ Same world-facing API as :class:`sim.servos.chain.ServoChain`: ``poll_io()``, ``
 ``joint_positions()``, ``joint_velocities()``, ``joint_accelerations()``, ``joint_currents()``,
 ``torque_enabled()``, ``gripper_opening_m()``, ``gripper_current_A()``, ``set_load_torques()``,
 ``set_joint_state()``, ``set_obstacle_width()``. Actuator angles are the model's joint angles.
-:class:`CanActuatorThread` runs it in real time on its own bus object (a python-can ``virtual``
-channel is shared between bus objects of one process).
+:class:`CanActuatorThread` runs it in real time, or on sim time the caller advances, on its own
+bus object (a python-can ``virtual`` channel is shared between bus objects of one process).
 """
 
 from __future__ import annotations
@@ -182,28 +182,38 @@ class CanActuatorSet:
 
 
 class CanActuatorThread(RealtimeRunner):
-    """Real-time runner: its own bus on ``channel`` (``interface``), steps at ``step_hz``."""
+    """Its own bus on ``channel`` (``interface``); steps at ``step_hz`` in real time, or, with
+    ``manual_time``, only answers frames while the physics move in :meth:`advance` (see
+    :mod:`sim.servos.runner`)."""
 
     thread_name = "can-actuators"
 
-    def __init__(self, channel: str, interface: str = "virtual", step_hz: float = 1000.0,
-                 **kwargs: object) -> None:
-        super().__init__(step_hz)
+    def __init__(self, channel: str, interface: str = "virtual", step_hz: float = 1000.0, *,
+                 manual_time: bool = False, **kwargs: object) -> None:
+        super().__init__(step_hz, manual_time=manual_time)
         self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
         self.set = CanActuatorSet(self.bus, **kwargs)  # type: ignore[arg-type]
 
     def _shutdown(self) -> None:
         self.bus.shutdown()
 
+    def _poll(self) -> None:
+        self.set.poll_io()
+
+    def _step(self, t: float, dt: float) -> None:
+        self.set.step(t, dt)
+
     def _run(self) -> None:
+        manual = self.manual_time
         dt = 1.0 / self.step_hz
         t0 = time.monotonic()
         k = 0
         while not self._stop.is_set():
-            wait = t0 + (k + 1) * dt - time.monotonic()
+            wait = 0.05 if manual else t0 + (k + 1) * dt - time.monotonic()
             msg = self.bus.recv(max(0.0, wait))
             with self.lock:
                 if msg is not None:
                     self.set.handle(msg)
                     self.set.poll_io()
-                k = run_due_steps(k, t0, dt, self.set.step)
+                if not manual:
+                    k = run_due_steps(k, t0, dt, self.set.step)

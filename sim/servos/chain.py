@@ -20,7 +20,8 @@ How the SITL world (``sim/world.py``) drives it, all non-blocking and from one t
 * ``set_obstacle_width(w)`` — the object between the fingers: the opening cannot go below
   ``w`` [m] (the gripper stalls and its current rises to Goal Current); ``None`` removes it.
 
-:class:`ServoChainThread` runs ``poll_io``/``step`` in a thread for standalone use and tests.
+:class:`ServoChainThread` runs ``poll_io``/``step`` in a thread for standalone use and tests, in
+real time or on sim time that the caller advances (``manual_time``).
 """
 
 from __future__ import annotations
@@ -389,16 +390,20 @@ class ServoChain:
 
 
 class ServoChainThread(RealtimeRunner):
-    """Runs a :class:`ServoChain` in real time in a background thread (standalone use, tests).
+    """Runs a :class:`ServoChain` in a background thread (standalone use, tests).
 
-    ``step_hz`` = 0 freezes the physics (only the bus answers). Use :attr:`lock` around
-    several accessor calls that must see one consistent step.
+    Real time by default: the thread steps the physics at ``step_hz`` on the monotonic clock;
+    ``step_hz`` = 0 freezes the physics (only the bus answers). With ``manual_time`` the thread
+    only answers the bus and the physics, with the chain's own time ``chain.t`` (the servos' bus
+    watchdogs), move only in :meth:`advance` (see :mod:`sim.servos.runner`). Use :attr:`lock`
+    around several accessor calls that must see one consistent step.
     """
 
     thread_name = "servo-chain"
 
-    def __init__(self, chain: ServoChain | None = None, step_hz: float = 1000.0) -> None:
-        super().__init__(step_hz)
+    def __init__(self, chain: ServoChain | None = None, step_hz: float = 1000.0, *,
+                 manual_time: bool = False) -> None:
+        super().__init__(step_hz, manual_time=manual_time)
         self.chain = chain if chain is not None else ServoChain()
 
     @property
@@ -408,9 +413,16 @@ class ServoChainThread(RealtimeRunner):
     def _shutdown(self) -> None:
         self.chain.close()
 
+    def _poll(self) -> None:
+        self.chain.poll_io()
+
+    def _step(self, t: float, dt: float) -> None:
+        self.chain.step(t, dt)
+
     def _run(self) -> None:
         c = self.chain
-        dt = 1.0 / self.step_hz if self.step_hz > 0 else 0.0
+        manual = self.manual_time
+        dt = 1.0 / self.step_hz if self.step_hz > 0 and not manual else 0.0
         t0 = time.monotonic()
         k = 0
         while not self._stop.is_set():
@@ -423,6 +435,8 @@ class ServoChainThread(RealtimeRunner):
                 select.select([c.fileno()], [], [], wait)
             with self.lock:
                 c.poll_io()
+                if manual:
+                    continue  # time moves in advance() only
                 if dt:
                     k = run_due_steps(k, t0, dt, c.step)
                 else:

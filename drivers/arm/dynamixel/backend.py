@@ -95,7 +95,6 @@ class DynamixelArm(Arm):
                     raise ConfigError(f"unknown servo model {m!r} (known: {sorted(ct.MODELS)})")
         if not 0.02 <= watchdog_s <= 127 * 0.02:
             raise ConfigError(f"watchdog_s must be in [0.02, 2.54] s, got {watchdog_s}")
-        self.transport = SerialTransport(port, baudrate)
         self.joint_ids = tuple(int(i) for i in joint_ids)
         self.gripper_id = gripper_id
         self.all_ids = self.joint_ids + ((gripper_id,) if gripper_id is not None else ())
@@ -112,6 +111,7 @@ class DynamixelArm(Arm):
         self._gripper_rate = 0.0  # [rad/s] of the gripper servo, last cycle
         self.torque_after_reboot = torque_after_reboot
         self.clock: Clock = clock or MonotonicClock()
+        self.transport = SerialTransport(port, baudrate, now=self.clock.now)
         self._lockstep = lockstep_of(self.clock)
         if self._lockstep.active:  # see drivers.simclock: the bus answers while time stands still
             self.transport.end_marker = True

@@ -10,7 +10,7 @@ import logging
 import os
 import select
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import serial
@@ -48,15 +48,20 @@ def usb_latency_timer_ms(port: str) -> int | None:
 
 
 class SerialTransport:
-    def __init__(self, port: str, baudrate: int = 4_000_000) -> None:
+    def __init__(self, port: str, baudrate: int = 4_000_000, *,
+                 now: Callable[[], float] = time.monotonic) -> None:
+        """``now``: the clock [s] that stamps :attr:`t_sent`/:attr:`t_done` (the owner's injected
+        clock, so a sim clock's stamps carry no wall time); reply deadlines are on the wall
+        clock, as the bus is."""
         self.port = port
         self.baudrate = baudrate
         self.counters = LinkCounters()
         self._ser: serial.Serial | None = None
         self._fd = -1
         self._parser = PacketParser()
-        self.t_sent = 0.0  # time.monotonic() of the last transaction's write ...
-        self.t_done = 0.0  # ... and of its last reply
+        self._now = now
+        self.t_sent = 0.0  # now() at the last transaction's write ...
+        self.t_done = 0.0  # ... and at its last reply
         # SITL lockstep (drivers.simclock): the simulated bus closes every answer with an end
         # marker, so a missing status is known when the marker comes, and the wall-clock bounds
         # below only guard against a world that died.
@@ -104,7 +109,7 @@ class SerialTransport:
         self.counters.transactions += 1
         self._parser.reset()
         self.send(tx)
-        self.t_sent = time.monotonic()
+        self.t_sent = self._now()
         if not reply_ids:
             self.t_done = self.t_sent
             return []
@@ -148,5 +153,5 @@ class SerialTransport:
             within = "(the simulated bus answered without it)" if marker else (
                 f"in {timeout_s * 1e3:.1f} ms")
             raise DeviceTimeout(f"{self.port}: no status from id(s) {missing} {within}")
-        self.t_done = time.monotonic()
+        self.t_done = self._now()
         return [got[i] for i in want]
