@@ -99,14 +99,19 @@ async def drive(
     return st
 
 
-async def drive_wall_clock(
-    arm: Arm, dq: np.ndarray, seconds: float, rate: float = DRIVE_HZ
+async def drive_wall_clock_until(
+    arm: Arm,
+    dq: np.ndarray,
+    done: Callable[[ArmState], bool],
+    timeout_s: float = 20.0,
+    rate: float = DRIVE_HZ,
 ) -> ArmState:
-    """Hardware pacing: cycles ``1 / rate`` [s] apart on the wall clock for ``seconds``. Only
-    for tests whose assertions hold however late the process runs."""
+    """Hardware pacing: cycles ``1 / rate`` [s] apart on the wall clock until ``done(state)`` or
+    ``timeout_s`` [s] (a liveness bound: a real-time sim on a loaded machine moves slowly, but
+    it moves); → the last state."""
     st = await arm.cycle(dq)
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
+    t_end = time.monotonic() + timeout_s
+    while not done(st) and time.monotonic() < t_end:
         await asyncio.sleep(1.0 / rate)
         st = await arm.cycle(dq)
     return st

@@ -18,11 +18,14 @@ from collections.abc import Awaitable, Callable, Iterator
 
 import numpy as np
 import pytest
-from arm_helpers import SimTime, drive, drive_wall_clock, running, wait_until
+from arm_helpers import SimTime, drive, drive_wall_clock_until, running, wait_until
 
-from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError
+from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError, LinkError
+from bridge.types import ArmState
 from drivers.arm.dynamixel import control_table as ct
+from drivers.arm.dynamixel import protocol as dxl
 from drivers.arm.dynamixel.backend import DynamixelArm
+from drivers.arm.dynamixel.transport import SerialTransport
 from drivers.arm.limits import limit_rates
 from drivers.registry import lookup
 from sim.servos import ServoChain, ServoChainThread
@@ -104,7 +107,8 @@ def test_connect_configures_the_chain(sim: Sim) -> None:
 
 def test_hardware_path_on_the_wall_clock(runner: ServoChainThread) -> None:
     """Real-time chain, the monotonic clock, no end marker: the path a vehicle runs. Asserted:
-    what holds however late this process is scheduled (no rates, no durations)."""
+    what holds however late this process is scheduled (orderings, the direction the joints
+    end up moving; no rates, no durations)."""
     arm = DynamixelArm(runner.port, timeout_s=WALL_SLACK_S)
     dq = np.array([0.3, -0.3, 0.5, -0.5, 0.2, -0.2, 0.4])
 
@@ -114,8 +118,12 @@ def test_hardware_path_on_the_wall_clock(runner: ServoChainThread) -> None:
         st0 = await arm.cycle(np.zeros(7))
         b = time.monotonic()
         assert a < st0.stamp.t_local < b  # mid round trip, on the monotonic clock
-        st = await drive_wall_clock(arm, dq, 0.3)
-        assert np.all(np.sign(st.q - st0.q) == np.sign(dq))
+
+        def moved(st: ArmState) -> bool:  # every joint ≥ 3 counts in the commanded direction
+            return bool(np.all(np.sign(dq) * (st.q - st0.q) >= 3 * ct.RAD_PER_COUNT))
+
+        st = await drive_wall_clock_until(arm, dq, moved)
+        assert moved(st)
         assert st.stamp.t_local > b
 
     run(arm, body)
@@ -398,3 +406,22 @@ def test_old_firmware_rejected(sim: Sim) -> None:
         await arm.close()
 
     asyncio.run(main())
+
+
+def test_transport_write_times_out_only_while_bytes_wait() -> None:
+    """A write whose bytes all left is done however late the writer runs (a write timeout that
+    has passed by the time the call returns cannot fail it); a write whose bytes cannot leave
+    (nobody reads the bus) times out."""
+    chain = ServoChain()  # no thread: nothing reads the other end
+    tr = SerialTransport(chain.port)
+    tr.write_timeout_s = 1e-9  # over before the write returns, as for a descheduled process
+    tr.open()
+    try:
+        tr.send(dxl.ping(1))
+        assert tr.counters.bytes_tx == len(dxl.ping(1))
+        tr.write_timeout_s = 0.05
+        with pytest.raises(LinkError, match="write timed out"):
+            tr.send(bytes(1 << 20))  # far more than the pty buffers
+    finally:
+        tr.close()
+        chain.close()

@@ -76,6 +76,7 @@ class SerialTransport:
         except (serial.SerialException, OSError) as e:
             raise LinkError(f"cannot open DYNAMIXEL port {self.port}: {e}") from e
         self._fd = self._ser.fileno()
+        os.set_blocking(self._fd, False)  # reads and writes wait in select, never in the call
         lat = usb_latency_timer_ms(self.port)
         if lat is not None and lat > 1:
             log.warning("%s: USB latency_timer is %d ms (set 1 ms, see the udev rule)", self.port,
@@ -95,10 +96,30 @@ class SerialTransport:
             raise LinkError("DYNAMIXEL port is not open")
         try:
             self._ser.reset_input_buffer()  # drop stale replies of a timed-out transaction
-            self._ser.write(tx)
         except (serial.SerialException, OSError) as e:
-            raise LinkError(f"{self.port}: write failed: {e}") from e
+            raise LinkError(f"{self.port}: flush failed: {e}") from e
+        self._write_all(tx)
         self.counters.bytes_tx += len(tx)
+
+    def _write_all(self, tx: bytes) -> None:
+        """Write ``tx`` on the (non-blocking) port; time out only while bytes are still waiting
+        to leave. pyserial's own write also raises once ``write_timeout`` has passed after every
+        byte was written (a descheduled process), which would fail a transaction that worked."""
+        left = memoryview(tx)
+        deadline = time.monotonic() + self.write_timeout_s
+        while left:
+            try:
+                left = left[os.write(self._fd, left) :]
+                continue
+            except BlockingIOError:
+                pass
+            except OSError as e:
+                raise LinkError(f"{self.port}: write failed: {e}") from e
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise LinkError(f"{self.port}: write timed out: {len(left)} of {len(tx)} bytes "
+                                f"not sent in {self.write_timeout_s * 1e3:.0f} ms")
+            select.select([], [self._fd], [], remaining)
 
     def transact(self, tx: bytes, reply_ids: Sequence[int], timeout_s: float) -> list[Packet]:
         """Write ``tx`` and collect one status packet per id in ``reply_ids`` (in that order).
