@@ -5,6 +5,7 @@ and against MIT-mode CAN actuators on a virtual bus, on sim time the test advanc
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import uuid
 from collections.abc import Iterator
@@ -34,9 +35,12 @@ class Rig:
     time: SimTime[Any]
 
 
-@pytest.fixture(params=["dynamixel", "can"])
-def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
-    if request.param == "dynamixel":
+BACKENDS = ("dynamixel", "can")
+
+
+@contextlib.contextmanager
+def make_rig(backend: str) -> Iterator[Rig]:
+    if backend == "dynamixel":
         chain = ServoChain()
         chain.end_marker = True  # the transport waits for it: no wall-clock reply timeout
         with running(ServoChainThread(chain, manual_time=True)) as r:
@@ -50,6 +54,12 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
             arm = create("arm", "can", channel=ch, interface="virtual",
                          timeout_s=CAN_REPLY_SLACK_S, clock=tc.clock)
             yield Rig("can", arm, c.set, c.lock, tc)
+
+
+@pytest.fixture(params=BACKENDS)
+def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
+    with make_rig(request.param) as r:
+        yield r
 
 
 def test_contract(rig: Rig) -> None:
@@ -117,3 +127,41 @@ def test_contract(rig: Rig) -> None:
 
     rig.time.take_in()
     assert wait_until(torque_off)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_run_on_sim_time_repeats_exactly(backend: str) -> None:
+    """On sim time a run is a function of its commands only: two runs read back the same
+    states, stamps included, bit for bit (no wall time leaks into the physics, the stamps or
+    the backend's integration), however the machine scheduled them."""
+
+    def one_run() -> list[tuple[float, ...]]:
+        out: list[tuple[float, ...]] = []
+        with make_rig(backend) as rig:
+            arm, sim = rig.arm, rig.time
+
+            def record(st: ArmState) -> None:
+                out.append((st.stamp.t_local, *st.q, *st.dq, *st.current_A, st.gripper_pos,
+                            st.gripper_current_A))
+
+            async def main() -> None:
+                await arm.connect()
+                try:
+                    dq = np.array([0.3, -0.3, 0.2, -0.2, 0.25, -0.25, 0.3])
+                    for k in range(40):
+                        record(await arm.cycle(dq * math.cos(0.1 * k)))
+                        await sim.advance(0.01)
+                    await arm.set_gripper(0.06, 0.3)
+                    for _ in range(20):
+                        record(await arm.cycle(np.zeros(7)))
+                        await sim.advance(0.01)
+                finally:
+                    await arm.close()
+
+            asyncio.run(main())
+        return out
+
+    first, second = one_run(), one_run()
+    assert len(first) == 60
+    assert first[20][1:8] != first[0][1:8] and first[-1][22] != first[0][22]  # it moved
+    assert first == second
