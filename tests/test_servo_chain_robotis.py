@@ -1,13 +1,14 @@
 """The official ROBOTIS SDK (dynamixel-sdk) against the simulated chain on a real pty.
 
 The SDK busy-polls the port while it waits for a reply (≈ one core per transaction), so these
-tests stay few and short; the chain runs in its own thread.
+tests stay few and short. The chain's thread answers the bus; its physics move only when the
+test advances them (``manual_time``), so what the tests read does not depend on how the
+machine scheduled the thread.
 """
 
 from __future__ import annotations
 
 import struct
-import time
 from collections.abc import Iterator
 
 import dynamixel_sdk as sdk
@@ -20,14 +21,16 @@ pytestmark = pytest.mark.timeout(60)
 
 
 Bus = tuple[ServoChainThread, sdk.PortHandler, sdk.Protocol2PacketHandler]
+REPLY_LATENCY_MS = 500
 
 
 @pytest.fixture
 def bus(monkeypatch: pytest.MonkeyPatch) -> Iterator[Bus]:
-    # The SDK's reply timeout is 2 × LATENCY_TIMER + 2 ms (34 ms); give a loaded CI machine
-    # more slack (the chain answers within a millisecond when it gets the CPU).
-    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 60)
-    runner = ServoChainThread(ServoChain()).start()
+    # The SDK's reply timeout is 2 × LATENCY_TIMER + 2 ms (34 ms) on the wall clock; a present
+    # servo must answer within it however busy the machine is, so give it a second (it is
+    # waited out only where nobody answers, and a broadcast ping always waits it out).
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", REPLY_LATENCY_MS)
+    runner = ServoChainThread(ServoChain(), manual_time=True).start()
     port = sdk.PortHandler(runner.port)
     assert port.openPort()
     assert port.setBaudRate(4_000_000)
@@ -37,14 +40,16 @@ def bus(monkeypatch: pytest.MonkeyPatch) -> Iterator[Bus]:
     assert runner.error is None
 
 
-def test_ping_read_write_errors(bus: Bus) -> None:
+def test_ping_read_write_errors(bus: Bus, monkeypatch: pytest.MonkeyPatch) -> None:
     _runner, port, ph = bus
     for i in range(1, 9):
         model, res, err = ph.ping(port, i)
         assert res == sdk.COMM_SUCCESS and err == 0
         assert model == (1120 if i <= 2 else 1020)
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", 16)  # nobody there: any load
     _, res, _ = ph.ping(port, 20)
     assert res == sdk.COMM_RX_TIMEOUT
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", REPLY_LATENCY_MS)
     pos, res, err = ph.read4ByteTxRx(port, 3, ct.PRESENT_POSITION)
     assert (pos, res, err) == (2048, sdk.COMM_SUCCESS, 0)
     res, err = ph.write1ByteTxRx(port, 3, ct.TORQUE_ENABLE, 1)
@@ -67,7 +72,7 @@ def test_group_sync_write_read_and_bulk_read(bus: Bus) -> None:
     for i in ids:
         assert gw.addParam(i, list(struct.pack("<i", 10 * i)))
     assert gw.txPacket() == sdk.COMM_SUCCESS
-    time.sleep(0.15)
+    runner.advance(0.15)  # 15 velocity-loop time constants
     gr = sdk.GroupSyncRead(port, ph, ct.PRESENT_CURRENT, 10)
     for i in [*ids, 8]:
         assert gr.addParam(i)
@@ -78,7 +83,7 @@ def test_group_sync_write_read_and_bulk_read(bus: Bus) -> None:
     pos = gr.getData(7, ct.PRESENT_POSITION, 4)
     with runner.lock:
         q7 = runner.chain.joint_positions()[6]
-    assert pos == pytest.approx(ct.rad_to_position(q7), abs=30)  # it keeps moving meanwhile
+    assert pos == ct.rad_to_position(q7)  # read at this sim time
     assert pos > 2048
     br = sdk.GroupBulkRead(port, ph)
     assert br.addParam(1, ct.MODEL_NUMBER, 2)
