@@ -72,8 +72,9 @@ class RealtimeRunner:
 
     @property
     def t(self) -> float:
-        """Sim time [s] of a caller-paced runner (``steps / step_hz``, no rounding drift)."""
-        return self.steps / self.step_hz
+        """Sim time [s] of a caller-paced runner (``steps / step_hz``, no rounding drift); 0 for
+        a real-time one (its bus keeps its own time)."""
+        return self.steps / self.step_hz if self.manual_time else 0.0
 
     def advance(self, dt_s: float) -> float:
         """Caller-paced only: take in what the host has sent so far, then run the physics for
