@@ -10,7 +10,7 @@ import logging
 import os
 import select
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import serial
@@ -48,15 +48,20 @@ def usb_latency_timer_ms(port: str) -> int | None:
 
 
 class SerialTransport:
-    def __init__(self, port: str, baudrate: int = 4_000_000) -> None:
+    def __init__(self, port: str, baudrate: int = 4_000_000, *,
+                 now: Callable[[], float] = time.monotonic) -> None:
+        """``now``: the clock [s] that stamps :attr:`t_sent`/:attr:`t_done` (the owner's injected
+        clock, so a sim clock's stamps carry no wall time); reply deadlines are on the wall
+        clock, as the bus is."""
         self.port = port
         self.baudrate = baudrate
         self.counters = LinkCounters()
         self._ser: serial.Serial | None = None
         self._fd = -1
         self._parser = PacketParser()
-        self.t_sent = 0.0  # time.monotonic() of the last transaction's write ...
-        self.t_done = 0.0  # ... and of its last reply
+        self._now = now
+        self.t_sent = 0.0  # now() at the last transaction's write ...
+        self.t_done = 0.0  # ... and at its last reply
         # SITL lockstep (drivers.simclock): the simulated bus closes every answer with an end
         # marker, so a missing status is known when the marker comes, and the wall-clock bounds
         # below only guard against a world that died.
@@ -71,6 +76,7 @@ class SerialTransport:
         except (serial.SerialException, OSError) as e:
             raise LinkError(f"cannot open DYNAMIXEL port {self.port}: {e}") from e
         self._fd = self._ser.fileno()
+        os.set_blocking(self._fd, False)  # reads and writes wait in select, never in the call
         lat = usb_latency_timer_ms(self.port)
         if lat is not None and lat > 1:
             log.warning("%s: USB latency_timer is %d ms (set 1 ms, see the udev rule)", self.port,
@@ -90,10 +96,30 @@ class SerialTransport:
             raise LinkError("DYNAMIXEL port is not open")
         try:
             self._ser.reset_input_buffer()  # drop stale replies of a timed-out transaction
-            self._ser.write(tx)
         except (serial.SerialException, OSError) as e:
-            raise LinkError(f"{self.port}: write failed: {e}") from e
+            raise LinkError(f"{self.port}: flush failed: {e}") from e
+        self._write_all(tx)
         self.counters.bytes_tx += len(tx)
+
+    def _write_all(self, tx: bytes) -> None:
+        """Write ``tx`` on the (non-blocking) port; time out only while bytes are still waiting
+        to leave. pyserial's own write also raises once ``write_timeout`` has passed after every
+        byte was written (a descheduled process), which would fail a transaction that worked."""
+        left = memoryview(tx)
+        deadline = time.monotonic() + self.write_timeout_s
+        while left:
+            try:
+                left = left[os.write(self._fd, left) :]
+                continue
+            except BlockingIOError:
+                pass
+            except OSError as e:
+                raise LinkError(f"{self.port}: write failed: {e}") from e
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise LinkError(f"{self.port}: write timed out: {len(left)} of {len(tx)} bytes "
+                                f"not sent in {self.write_timeout_s * 1e3:.0f} ms")
+            select.select([], [self._fd], [], remaining)
 
     def transact(self, tx: bytes, reply_ids: Sequence[int], timeout_s: float) -> list[Packet]:
         """Write ``tx`` and collect one status packet per id in ``reply_ids`` (in that order).
@@ -104,7 +130,7 @@ class SerialTransport:
         self.counters.transactions += 1
         self._parser.reset()
         self.send(tx)
-        self.t_sent = time.monotonic()
+        self.t_sent = self._now()
         if not reply_ids:
             self.t_done = self.t_sent
             return []
@@ -148,5 +174,5 @@ class SerialTransport:
             within = "(the simulated bus answered without it)" if marker else (
                 f"in {timeout_s * 1e3:.1f} ms")
             raise DeviceTimeout(f"{self.port}: no status from id(s) {missing} {within}")
-        self.t_done = time.monotonic()
+        self.t_done = self._now()
         return [got[i] for i in want]
