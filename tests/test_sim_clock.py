@@ -336,15 +336,17 @@ def test_lockstep_delayed_sample_is_taken_in_at_its_time(zenoh_pair: tuple[Any, 
         task = asyncio.create_task(bridge(fol))
 
         def world() -> None:
-            clock_pub.put(ClockSample(0.0).encode())
             t_end = time.monotonic() + 5
             while (a := last_ack()) is None and time.monotonic() < t_end:
-                time.sleep(0.005)
+                clock_pub.put(ClockSample(0.0).encode())  # re-sent, as the world does
+                time.sleep(0.02)
             assert a is not None
             first.append(a)
             # t = 0.010: one sample sent, but it reaches the bridge 0.3 s after the clock does
-            clock_pub.put(ClockSample(0.010, a.follower, {"test/data": 1}).encode())
-            time.sleep(0.3)
+            s10 = ClockSample(0.010, a.follower, {"test/data": 1}).encode()
+            for _ in range(15):
+                clock_pub.put(s10)
+                time.sleep(0.02)
             data_pub.put(b"pose@0.008")
 
         th = threading.Thread(target=world, daemon=True)
