@@ -327,6 +327,11 @@ class World:
             self.missing["fc"] = f"sim.fc not importable: {e}"
             return
         assert self.fdm is not None
+        from sim.fc.mixer import hover_thrust
+
+        # The airframe as flown carries the arm: its hover thrust is the all-up vehicle's (as a
+        # lab sets MPC_THR_HOVER for its vehicle), not the bare hex-rotor's.
+        all_up_kg = c.hex.mass_kg + (self.arm.arm_mass_kg if self.arm is not None else 0.0)
         self.fc = FlightController(
             profile=c.profile,
             params=c.hex,
@@ -336,6 +341,7 @@ class World:
             seed=c.seed,
             bind_host=c.mav_host,
             g=self.fdm.gravity_mps2,
+            param_overrides={"MPC_THR_HOVER": round(hover_thrust(c.hex, all_up_kg), 3)},
         )
         self.parts["fc"] = True
 
