@@ -26,6 +26,8 @@ def _fly(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert (out / "metrics.json").exists(), p.stdout + p.stderr
     metrics = json.loads((out / "metrics.json").read_text())
+    # what the run cost the machine (wall-clock CPU share, RSS) is the one machine-dependent key
+    assert metrics.pop("footprint")["bridge"]["rss_peak_mib"] > 0
     lines = (out / "run.jsonl").read_text().splitlines()
     records = [json.loads(ln) for ln in lines[1:]]  # the header holds ports and pty names
     return metrics, records

@@ -20,6 +20,7 @@ import logging
 import math
 import os
 import queue
+import resource
 import signal
 import socket
 import subprocess
@@ -162,6 +163,68 @@ def sitl_config(
     return cfgmod.from_dict(table)
 
 
+def _proc_usage(pid: int) -> tuple[float, float] | None:
+    """(CPU seconds, peak RSS [MiB]) of a live process from /proc (Linux), or None."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    tick = os.sysconf("SC_CLK_TCK")
+    cpu = (int(stat[11]) + int(stat[12])) / tick  # utime + stime
+    hwm = next((ln.split()[1] for ln in status.splitlines() if ln.startswith("VmHWM:")), "0")
+    return cpu, int(hwm) / 1024.0
+
+
+class Footprint:
+    """What a run cost this machine (wall-clock measurements, so not part of the lockstep
+    contract): CPU share of one core and peak RSS per process, start-up time to links up."""
+
+    def __init__(self) -> None:
+        self.w0 = time.monotonic()
+        self.cpu0 = _self_cpu()
+        self.t_ready: float | None = None
+        self.out: dict[str, Any] = {}
+
+    def ready(self) -> None:
+        self.t_ready = time.monotonic() - self.w0
+
+    def finish(self, world: WorldProcess) -> None:
+        wall = time.monotonic() - self.w0
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        self.out = {
+            "wall_s": round(wall, 2),
+            "ready_s": None if self.t_ready is None else round(self.t_ready, 2),
+            "bridge": {
+                "cpu_share": round((_self_cpu() - self.cpu0) / wall, 3) if wall > 0 else None,
+                "rss_peak_mib": round(ru.ru_maxrss / 1024.0, 1),
+            },
+            "load_average": round(os.getloadavg()[0], 2),
+        }
+        pid = world.proc.pid if world.proc is not None else None
+        u = _proc_usage(pid) if pid is not None else None
+        if u is not None:
+            self.out["world"] = {"cpu_share": round(u[0] / wall, 3), "rss_peak_mib": round(u[1], 1)}
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.out)
+
+    def line(self) -> str:
+        o = self.out
+        b, w = o.get("bridge", {}), o.get("world", {})
+        return (
+            f"footprint: bridge {100 * (b.get('cpu_share') or 0):.0f} % of a core, "
+            f"RSS {b.get('rss_peak_mib')} MiB; world {100 * (w.get('cpu_share') or 0):.0f} % "
+            f"of a core, RSS {w.get('rss_peak_mib')} MiB; ready in {o.get('ready_s')} s; "
+            f"{o.get('wall_s')} s wall, load {o.get('load_average')}"
+        )
+
+
+def _self_cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
 def world_args(
     profile: str,
     scenario: str,
@@ -241,12 +304,13 @@ async def fly(
     experiment_switch_s: float = math.inf,
     max_duration_s: float = 120.0,
     progress: bool = True,
+    on_ready: Any = None,
 ) -> tuple[str, Path]:
     """One bridge run against a world's endpoints; returns (outcome, log path).
 
     A lockstep world (``ep["lockstep"]``) is followed: the bridge's clock is the sim clock
-    (:class:`SimClockFollower`), and the world never runs more than its lead ahead of the
-    bridge's acknowledged work, as PX4 SITL waits for the autopilot."""
+    (:class:`SimClockFollower`) and the hand-over is data-causal (drivers.simclock), as PX4 SITL
+    waits for the autopilot. ``on_ready()`` is called when the service's links are up."""
     from drivers.simclock import SimClockFollower, follow_sim_clock
     from drivers.zenoh_session import open_session
 
@@ -267,6 +331,14 @@ async def fly(
             experiment_switch_s,
             clock=follower,
         )
+        if on_ready is not None:
+            notify_ready = svc.notifier.ready
+
+            def ready(msg: str) -> None:
+                on_ready()
+                notify_ready(msg)
+
+            setattr(svc.notifier, "ready", ready)  # noqa: B010 (wraps a bound method)
         prog = asyncio.create_task(_progress(svc)) if progress else None
         try:
             outcome = await svc.run(start=True, max_duration_s=max_duration_s)
@@ -357,6 +429,7 @@ def run_mission(a: argparse.Namespace) -> int:
                 "target_speed_mps": a.target_speed,
                 "carrier": a.carrier,
             }
+            fp = Footprint()
             outcome, log_path = asyncio.run(
                 fly(
                     cfg,
@@ -365,11 +438,16 @@ def run_mission(a: argparse.Namespace) -> int:
                     header,
                     max_duration_s=a.max_duration,
                     progress=not a.quiet,
+                    on_ready=fp.ready,
                 )
             )
+            fp.finish(world)
         world.wait_for_stop_line()
         world.save_output(out / "world.log")
         m = report.make_report(log_path, out)
+        m["footprint"] = fp.as_dict()
+        (out / "metrics.json").write_text(json.dumps(json_safe(m), indent=2, default=str))
+        print(fp.line())
         results.append(m)
         print(f"outcome: {outcome}")
         print(report.metrics_table_markdown(m))
