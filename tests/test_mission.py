@@ -174,3 +174,65 @@ def test_reach_timeout_retries_once_then_aborts():
     assert m.phase is Phase.REACH
     m.update(Observation(t=t + 5.5, **air))
     assert m.phase is Phase.ABORT_LAND and m.outcome == "aborted: reach timeout"
+
+
+# ---------------------------------------------------------------------- the phase table
+
+
+def test_every_phase_has_a_row_and_the_sets_come_from_it():
+    from bridge.app.phases import PHASES
+
+    assert set(PHASES) == set(Phase)
+    assert {p for p, r in PHASES.items() if r.safe} == SAFE_PHASES
+    # each safe state a failsafe can pick outranks the flying phases
+    for k in FailsafeKind:
+        dst = Failsafe(k, "").action_phase()
+        assert dst in SAFE_PHASES and PHASES[dst].rank > PHASES[Phase.TRACK].rank
+
+
+def test_experiment_is_airborne():
+    from bridge.app.mission import AIRBORNE_PHASES
+
+    assert Phase.EXPERIMENT in AIRBORNE_PHASES
+
+
+def _dead(pf):
+    """Every airborne failsafe condition at once, with the phase's own flags."""
+    return _health(airborne=pf.airborne, commanding=pf.commanding, grasping=pf.grasping,
+                   fc_link_age_s=5.0, mocap_age_s=5.0, tilt_rad=math.radians(69),
+                   p_b_I=np.array([20.0, 0.0, -1.0]), battery_fraction=0.01)
+
+
+def test_failsafes_fire_during_the_hover_swing_experiment():
+    from bridge.app.failsafe import phase_facts
+
+    pf = phase_facts(Phase.EXPERIMENT, landed=False, seen_offboard=True)
+    kinds = {f.kind for f in check(_dead(pf), FailsafeThresholds())}
+    assert {FailsafeKind.FC_LINK_LOST, FailsafeKind.MOCAP_STALE, FailsafeKind.TILT,
+            FailsafeKind.GEOFENCE, FailsafeKind.LOW_BATTERY} <= kinds
+    # and the mission acts on them from EXPERIMENT
+    m = Mission(MissionParams(experiment_s=30.0))
+    m.command(Command.START)
+    t = 0.0
+    for extra in (dict(), dict(armed=True, offboard=True),
+                  dict(armed=True, offboard=True, landed=False, at_takeoff_altitude=True)):
+        t += 0.01
+        m.update(Observation(t=t, **GOOD, **extra))
+    assert m.phase is Phase.EXPERIMENT
+    fs = check(_dead(pf), FailsafeThresholds())
+    m.update(Observation(t=t + 0.1, **GOOD, armed=True, offboard=True, landed=False, failsafes=fs))
+    assert m.phase is Phase.FC_CONTROL
+
+
+@pytest.mark.parametrize("phase", list(Phase))
+def test_airborne_rows_get_every_airborne_failsafe(phase):
+    from bridge.app.failsafe import phase_facts
+    from bridge.app.phases import PHASES
+
+    kinds = {f.kind for f in check(_dead(phase_facts(phase, False, True)), FailsafeThresholds())}
+    if PHASES[phase].airborne:
+        assert FailsafeKind.MOCAP_STALE in kinds and FailsafeKind.FC_LINK_LOST in kinds
+    else:
+        assert kinds == set()
+    # once the FC reports landed nothing airborne is checked
+    assert check(_dead(phase_facts(phase, True, True)), FailsafeThresholds()) == ()

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.app.phases import PHASES, Phase
+
 
 class FailsafeKind(enum.Enum):
     FC_LINK_LOST = "fc_link_lost"
@@ -40,16 +42,16 @@ class FailsafeKind(enum.Enum):
     TARGET_LOST = "target_lost"
 
 
-_ACTION: dict[FailsafeKind, tuple[int, str]] = {
-    FailsafeKind.FC_LINK_LOST: (9, "fc_control"),
-    FailsafeKind.LEFT_OFFBOARD: (8, "fc_control"),
-    FailsafeKind.MOCAP_STALE: (7, "blind_descent"),
-    FailsafeKind.TILT: (6, "abort_land"),
-    FailsafeKind.TRACKING_ERROR: (5, "abort_land"),
-    FailsafeKind.GEOFENCE: (5, "abort_land"),
-    FailsafeKind.LOW_BATTERY: (4, "abort_land"),
-    FailsafeKind.ARM_FAULT: (2, "hold"),
-    FailsafeKind.TARGET_LOST: (1, "hold"),
+_ACTION: dict[FailsafeKind, tuple[int, Phase]] = {
+    FailsafeKind.FC_LINK_LOST: (9, Phase.FC_CONTROL),
+    FailsafeKind.LEFT_OFFBOARD: (8, Phase.FC_CONTROL),
+    FailsafeKind.MOCAP_STALE: (7, Phase.BLIND_DESCENT),
+    FailsafeKind.TILT: (6, Phase.ABORT_LAND),
+    FailsafeKind.TRACKING_ERROR: (5, Phase.ABORT_LAND),
+    FailsafeKind.GEOFENCE: (5, Phase.ABORT_LAND),
+    FailsafeKind.LOW_BATTERY: (4, Phase.ABORT_LAND),
+    FailsafeKind.ARM_FAULT: (2, Phase.HOLD),
+    FailsafeKind.TARGET_LOST: (1, Phase.HOLD),
 }
 
 
@@ -62,7 +64,7 @@ class Failsafe:
     def severity(self) -> int:
         return _ACTION[self.kind][0]
 
-    def action_phase(self) -> str | None:
+    def action_phase(self) -> Phase:
         return _ACTION[self.kind][1]
 
 
@@ -96,6 +98,29 @@ class FailsafeThresholds:
     max_tilt_rad: float = math.radians(45.0)
     max_tracking_error_m: float = 1.5
     low_battery_fraction: float = 0.2
+
+
+@dataclass(frozen=True)
+class PhaseFacts:
+    """The phase-dependent flags of :class:`Health`, from the phase table."""
+
+    airborne: bool  # the airborne checks run
+    commanding: bool  # we fly the vehicle in OFFBOARD: losing the link or OFFBOARD is a failsafe
+    grasping: bool  # target loss is a failsafe
+    tracking_checked: bool  # the tracking error is a failsafe
+
+
+def phase_facts(phase: Phase, landed: bool, seen_offboard: bool) -> PhaseFacts:
+    """What the monitor checks in ``phase``: nothing airborne once the FC reports landed, and the
+    link and OFFBOARD checks only after OFFBOARD was first reached."""
+    r = PHASES[phase]
+    airborne = r.airborne and not landed
+    return PhaseFacts(
+        airborne=airborne,
+        commanding=airborne and seen_offboard,
+        grasping=r.grasping,
+        tracking_checked=r.tracking_checked,
+    )
 
 
 def _stale(age: float, limit: float) -> bool:

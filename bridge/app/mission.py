@@ -25,70 +25,29 @@ import enum
 from dataclasses import dataclass, field
 
 from bridge.app.failsafe import Failsafe
-
-
-class Phase(enum.Enum):
-    IDLE = "idle"
-    PREFLIGHT = "preflight"
-    ARMING = "arming"
-    TAKEOFF = "takeoff"
-    APPROACH = "approach"
-    TRACK = "track"
-    REACH = "reach"
-    GRASP = "grasp"
-    PULL_OUT = "pull_out"
-    RETREAT = "retreat"
-    STOW = "stow"
-    LAND = "land"
-    DONE = "done"
-    # safe states
-    ABORT_LAND = "abort_land"
-    BLIND_DESCENT = "blind_descent"
-    HOLD = "hold"
-    FC_CONTROL = "fc_control"
-    # the paper's experiment A (hover while the arm swings), instead of TRACK…STOW
-    EXPERIMENT = "experiment"
-
-
-SAFE_PHASES = frozenset(
-    {Phase.ABORT_LAND, Phase.BLIND_DESCENT, Phase.HOLD, Phase.FC_CONTROL, Phase.DONE}
-)
-AIRBORNE_PHASES = frozenset(
-    {
-        Phase.TAKEOFF,
-        Phase.APPROACH,
-        Phase.TRACK,
-        Phase.REACH,
-        Phase.GRASP,
-        Phase.PULL_OUT,
-        Phase.RETREAT,
-        Phase.STOW,
-        Phase.LAND,
-        Phase.ABORT_LAND,
-        Phase.BLIND_DESCENT,
-        Phase.HOLD,
-    }
+from bridge.app.phases import (
+    AIRBORNE_PHASES,
+    PHASES,
+    SAFE_PHASES,
+    ArmIntent,
+    Phase,
+    VehicleIntent,
 )
 
-
-class VehicleIntent(enum.Enum):
-    NONE = "none"  # send nothing (FC in charge, or on the ground disarmed)
-    IDLE = "idle"  # on the ground: stream minimum-thrust level setpoints (needed to enter OFFBOARD)
-    TAKEOFF = "takeoff"  # climb over the take-off point to the take-off altitude
-    HOLD = "hold"  # hold the recorded position
-    FOLLOW = "follow"  # path generator: stay in Ω around the target, yaw at the target (eqs. 10–15)
-    RETREAT = "retreat"  # climb above the current position
-    LAND = "land"  # descend on mocap to touchdown
-    BLIND_DESCENT = "blind_descent"  # level attitude, thrust ramp below hover: no position feedback
-
-
-class ArmIntent(enum.Enum):
-    STOW = "stow"  # go to / stay in the stowed pose
-    READY = "ready"  # unstow to the ready pose
-    REACH = "reach"  # servo the end effector onto the target (eqs. 26–28)
-    HOLD = "hold"  # zero joint rates
-    LIMP = "limp"  # nothing sent (arm faulted)
-    SWING = "swing"  # experiment A: shoulder roll π/4, shoulder pitch swinging (Fig. 6)
+__all__ = [
+    "AIRBORNE_PHASES",
+    "PHASES",
+    "SAFE_PHASES",
+    "ArmIntent",
+    "Command",
+    "Intent",
+    "Mission",
+    "MissionParams",
+    "Observation",
+    "Phase",
+    "Transition",
+    "VehicleIntent",
+]
 
 
 class Command(enum.Enum):
@@ -196,12 +155,11 @@ class Mission:
             if cmd is Command.START and self.phase is Phase.IDLE:
                 self._go(o.t, Phase.PREFLIGHT, "operator: start")
             elif cmd is Command.ABORT:
-                if self.phase in (Phase.IDLE, Phase.PREFLIGHT, Phase.DONE) or (
-                    self.phase is Phase.ARMING and o.landed
-                ):
+                row = PHASES[self.phase]
+                if row.grounded or (self.phase is Phase.ARMING and o.landed):
                     self.outcome = self.outcome or "aborted: operator (on ground)"
                     self._go(o.t, Phase.DONE, "operator: abort on the ground")
-                elif self.phase not in SAFE_PHASES:
+                elif not row.safe:
                     self.outcome = "aborted: operator"
                     self._go(o.t, Phase.ABORT_LAND, "operator: abort")
             elif cmd is Command.PAUSE:
@@ -210,17 +168,12 @@ class Mission:
                 self._paused = False
 
     def _handle_failsafes(self, o: Observation) -> None:
-        if not o.failsafes or self.phase in (Phase.IDLE, Phase.DONE):
+        if not o.failsafes:
             return
         worst = max(o.failsafes, key=lambda f: f.severity)
-        dst = worst.action_phase()
-        if dst is None:
-            return
-        target = Phase(dst)
+        target = worst.action_phase()
         # Never escalate *down*: a BLIND_DESCENT is not replaced by a HOLD, FC_CONTROL by nothing.
-        rank = {Phase.HOLD: 1, Phase.ABORT_LAND: 2, Phase.BLIND_DESCENT: 3, Phase.FC_CONTROL: 4}
-        cur = rank.get(self.phase, 0)
-        if rank.get(target, 0) > cur:
+        if PHASES[target].rank > PHASES[self.phase].rank:
             self.outcome = f"failsafe: {worst.kind.value}"
             self._go(o.t, target, f"failsafe {worst.kind.value}: {worst.detail}")
 
@@ -303,7 +256,7 @@ class Mission:
             if o.arm_at_goal:
                 self.outcome = self.outcome or "grasped"
                 self._go(o.t, Phase.LAND, "stowed with payload")
-        elif p in (Phase.LAND, Phase.ABORT_LAND, Phase.BLIND_DESCENT):
+        elif PHASES[p].lands:
             if o.landed and not o.armed:
                 self._go(o.t, Phase.DONE, "landed and disarmed")
         elif p is Phase.HOLD and dt_phase > prm.hold_timeout_s:
@@ -313,36 +266,17 @@ class Mission:
 
     def _intent(self, o: Observation) -> Intent:
         p = self.phase
+        row = PHASES[p]
         V, A = VehicleIntent, ArmIntent
-        table: dict[Phase, tuple[VehicleIntent, ArmIntent]] = {
-            Phase.IDLE: (V.NONE, A.STOW),
-            Phase.PREFLIGHT: (V.NONE, A.STOW),
-            Phase.ARMING: (V.IDLE, A.STOW),
-            Phase.TAKEOFF: (V.TAKEOFF, A.STOW),
-            Phase.APPROACH: (V.FOLLOW, A.STOW),
-            Phase.TRACK: (V.FOLLOW, A.STOW),
-            Phase.REACH: (V.FOLLOW, A.REACH),
-            Phase.GRASP: (V.FOLLOW, A.REACH),
-            Phase.PULL_OUT: (V.RETREAT, A.HOLD),
-            Phase.RETREAT: (V.RETREAT, A.HOLD),
-            Phase.STOW: (V.HOLD, A.STOW),
-            Phase.LAND: (V.LAND, A.STOW),
-            Phase.DONE: (V.NONE, A.STOW),
-            Phase.ABORT_LAND: (V.LAND, A.STOW),
-            Phase.BLIND_DESCENT: (V.BLIND_DESCENT, A.STOW),
-            Phase.HOLD: (V.HOLD, A.STOW),
-            Phase.FC_CONTROL: (V.NONE, A.STOW),
-            Phase.EXPERIMENT: (V.HOLD, A.SWING),
-        }
-        veh, arm = table[p]
-        if self._paused and p in (Phase.APPROACH, Phase.TRACK, Phase.REACH):
+        veh, arm = row.vehicle, row.arm
+        if self._paused and row.pausable:
             veh, arm = V.HOLD, A.HOLD
         if not o.arm_ok and arm is not A.LIMP:
             # a faulted arm gets no motion commands; the failsafe monitor decides the vehicle side
             arm = A.HOLD if o.arm_ok else A.LIMP
         # an aborted grasp opens the gripper unless we hold the payload
         closed = self._gripper_closed if (self._payload or p is Phase.GRASP) else False
-        if p in (Phase.PULL_OUT, Phase.RETREAT, Phase.STOW, Phase.LAND) and self._payload:
+        if row.keeps_payload and self._payload:
             closed = True
         return Intent(
             phase=p,
@@ -350,10 +284,6 @@ class Mission:
             arm=arm,
             gripper_closed=closed,
             request_arm=p is Phase.ARMING and not (o.armed and o.offboard),
-            request_disarm=(
-                p in (Phase.LAND, Phase.ABORT_LAND, Phase.BLIND_DESCENT, Phase.DONE)
-                and o.landed
-                and o.armed
-            ),
+            request_disarm=row.lands and o.landed and o.armed,
             payload_attached=self._payload,
         )

@@ -396,9 +396,9 @@ def main(argv: list[str]) -> int:
         print("aerograsp replay: --from is after --to", file=sys.stderr)
         return 2
     if a.phase is not None:
-        from bridge.app.mission import Phase
+        from bridge.app.phases import PHASES
 
-        names = [p.value for p in Phase]
+        names = [p.value for p in PHASES]
         if a.phase not in names:
             print(
                 f"aerograsp replay: unknown phase {a.phase!r} (phases: {', '.join(names)})",

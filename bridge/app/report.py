@@ -22,24 +22,13 @@ from typing import Any
 
 import numpy as np
 
+from bridge.app.phases import PHASES, Phase
 from bridge.app.telemetry import json_safe, read_log
 
-AIRBORNE = {"approach", "track", "reach", "grasp", "pull_out", "retreat", "stow"}
-PHASE_COLORS = {
-    "takeoff": "#dddddd",
-    "approach": "#cce5ff",
-    "track": "#b3ffb3",
-    "reach": "#ffe0b3",
-    "grasp": "#ffb3b3",
-    "pull_out": "#e0b3ff",
-    "retreat": "#ffffb3",
-    "stow": "#eeeeee",
-    "land": "#d9d9d9",
-    "abort_land": "#ff9999",
-    "blind_descent": "#ff6666",
-    "hold": "#ffcc99",
-    "fc_control": "#ff3333",
-}
+# the phase names as they appear in a log's ticks
+SCORED = frozenset(p.value for p, r in PHASES.items() if r.scored)
+_GRASPING = frozenset(p.value for p, r in PHASES.items() if r.grasping)
+PHASE_COLORS = {p.value: r.color for p, r in PHASES.items() if r.color is not None}
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:
@@ -87,22 +76,22 @@ def mission_metrics(
     phase = [r.get("phase", "") for r in ticks]
     p_b, p_bd = _arr(ticks, "p_b_I", 3), _arr(ticks, "p_bd_I", 3)
     ee = _arr(ticks, "ee_err_m")
-    air = np.array([ph in AIRBORNE for ph in phase], dtype=bool)
-    reach = np.array([ph in ("reach", "grasp") for ph in phase], dtype=bool)
+    air = np.array([ph in SCORED for ph in phase], dtype=bool)
+    reach = np.array([ph in _GRASPING for ph in phase], dtype=bool)
     err = p_b - p_bd
     trk: dict[str, Any] = {}
     for i, ax in enumerate("xyz"):
         trk[ax] = _stats(np.abs(err[air, i])) if air.any() else _stats(np.array([]))
     trk["norm"] = _stats(np.linalg.norm(err[air], axis=1)) if air.any() else _stats(np.array([]))
     transitions = [e for e in events if e.get("what") == "transition"]
-    grasp_t = next((e["t"] for e in transitions if e.get("dst") == "pull_out"), None)
+    grasp_t = next((e["t"] for e in transitions if e.get("dst") == Phase.PULL_OUT.value), None)
     ee_at_grasp = None
     if grasp_t is not None and t.size:
         k = int(np.searchsorted(t, grasp_t))
         before = [
             j
             for j in range(max(0, k - 50), min(k + 1, len(ticks)))
-            if phase[j] == "grasp" or phase[j] == "reach"
+            if phase[j] in _GRASPING
         ]
         if before:
             ee_at_grasp = float(ee[before[-1]])

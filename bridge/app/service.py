@@ -45,10 +45,9 @@ from bridge.app.control_stack import (
     VehicleCommand,
     VehicleView,
 )
-from bridge.app.failsafe import FailsafeThresholds, Health, check
+from bridge.app.failsafe import FailsafeThresholds, Health, check, phase_facts
 from bridge.app.loops import LoopStats, run_periodic
 from bridge.app.mission import (
-    AIRBORNE_PHASES,
     ArmIntent,
     Command,
     Intent,
@@ -284,23 +283,22 @@ class Service:
         v = self.s.vcmd
         a = self.s.acmd
         phase = self.mission.phase
-        airborne = phase in AIRBORNE_PHASES and not landed
-        commanding = airborne and self.s.seen_offboard and phase is not Phase.FC_CONTROL
+        pf = phase_facts(phase, landed, self.s.seen_offboard)
         tilt = 0.0
         if veh is not None:
             R = quat_to_rot(veh.q_IB)
             tilt = math.acos(max(-1.0, min(1.0, float(R[2, 2]))))
         track_err = v.tracking_error_m if v is not None else 0.0
-        if phase is Phase.TAKEOFF or phase is Phase.APPROACH:
-            track_err = 0.0  # ramps and the approach legitimately start far from the setpoint
+        if not pf.tracking_checked:
+            track_err = 0.0
         health = Health(
-            airborne=airborne,
-            commanding=commanding,
+            airborne=pf.airborne,
+            commanding=pf.commanding,
             fc_link_age_s=self._age(t, t_link),
             offboard=offboard,
             mocap_age_s=mocap_age,
             target_age_s=tgt_age,
-            grasping=phase in (Phase.REACH, Phase.GRASP),
+            grasping=pf.grasping,
             arm_age_s=arm_age,
             arm_hw_error=arm_err,
             tilt_rad=tilt,
