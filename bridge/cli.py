@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "start the SITL world and the bridge, grasp a moving target, write a report",
     ),
     "run": ("bridge.app.service", "run the bridge service with a config file (hardware or SITL)"),
+    "keys": ("bridge.app.keys", "MAVLink signing keys: create one, provision it to the FC"),
     "world": ("sim.world", "start the SITL world standalone and print its endpoints"),
     "bench": (
         "bridge.bench",

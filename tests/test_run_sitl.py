@@ -30,6 +30,7 @@ def _config(ep: dict[str, Any], log_dir: Path) -> str:
 [vehicle]
 backend = "pymavlink"
 url = "{ep["mavlink"]["bridge_url"]}"
+signing = false
 
 [arm]
 backend = "dynamixel"

@@ -216,6 +216,13 @@ class FakeAutopilot:
         else:
             self._ack(cmd, M.MAV_RESULT_UNSUPPORTED)
 
+    def _on_setup_signing(self, m: Any, t: float) -> None:
+        # as PX4: store the key, sign from its initial timestamp on, and drop unsigned input
+        # (a FC that already signs only decodes this message when it was signed with its key)
+        s = self.mav.signing
+        s.secret_key, s.sign_outgoing, s.link_id = bytes(m.secret_key), True, 1
+        s.timestamp, s.allow_unsigned_callback = int(m.initial_timestamp), None
+
     def _on_command_int(self, m: Any, t: float) -> None:
         self._on_command_long(m, t)
 

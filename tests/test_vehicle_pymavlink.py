@@ -511,3 +511,127 @@ def test_link_parser_resynchronises_after_garbage(garbage: list[bytes], chunk: i
         assert c.rx_bad_crc == c.rx_bad_data == 0
     else:
         assert c.rx_bad_data + c.rx_bad_crc > 0
+
+
+# ------------------------------------------------------------------- foreign senders, signing --
+
+
+class _Foreign:
+    """A second MAVLink sender on its own UDP socket (another GCS, or an attacker)."""
+
+    def __init__(self, sysid: int, compid: int = 1, key: bytes | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        if key is not None:
+            s = self.mav.signing
+            s.secret_key, s.sign_outgoing, s.link_id = key, True, 1
+            s.timestamp = (1 << 48) - 2  # far in the future: pymavlink keeps it as the stream's
+
+    def send(self, msg: Any, to: tuple[str, int]) -> None:
+        self.sock.sendto(msg.pack(self.mav), to)
+
+    def received(self) -> int:
+        n = 0
+        with contextlib.suppress(BlockingIOError):
+            while True:
+                self.sock.recv(4096)
+                n += 1
+        return n
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _autopilot_hb() -> Any:
+    return M.MAVLink_heartbeat_message(M.MAV_TYPE_HEXAROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
+                                       M.MAV_STATE_STANDBY, 3)
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_a_foreign_datagram_never_takes_the_link_over() -> None:
+    async with connected() as (veh, fake):
+        to = ("127.0.0.1", veh.link.local_address[1])
+        fc_addr = veh.link.peer
+        c = veh.link.counters
+
+        def seen() -> int:  # foreign frames the link has processed (delivered or dropped)
+            return c.rx_by_type.get("PING", 0) + getattr(c, "rx_foreign", 0)
+
+        # ten PINGs from system 200, each answered at once by a bridge message
+        intruder = _Foreign(200)
+        hb0 = fake.count("HEARTBEAT")
+        for k in range(10):
+            intruder.send(M.MAVLink_ping_message(int(time.time() * 1e6), k, 0, 0), to)
+            await wait_until(lambda k=k: seen() > k, 2.0, "the PING")
+            veh._send_heartbeat()
+        await asyncio.sleep(0.1)
+        assert intruder.received() == 0, "bridge messages went to the foreign sender"
+        assert fake.count("HEARTBEAT") - hb0 >= 10
+        assert veh.link.peer == fc_addr
+        # its autopilot HEARTBEAT, and one claiming to be system 1 from another address
+        spoof = _Foreign(1)
+        intruder.send(_autopilot_hb(), to)
+        spoof.send(_autopilot_hb(), to)
+        spoof.send(M.MAVLink_command_ack_message(M.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                 M.MAV_RESULT_DENIED, 0, 0, 0, 0), to)
+        await wait_until(lambda: c.rx_foreign >= 13, 2.0, "foreign frames")
+        n0 = fake.count("SET_ATTITUDE_TARGET")
+        for _ in range(10):
+            veh.send_attitude_target(level_q(), 20.0)
+            await asyncio.sleep(0.02)
+        await veh.arm()  # the forged DENIED ack was not taken for the FC's answer
+        await asyncio.sleep(0.1)
+        assert fake.count("SET_ATTITUDE_TARGET") - n0 >= 10
+        assert [f.received() for f in (intruder, spoof)] == [0, 0]
+        assert veh.link.peer == fc_addr and veh.link.pinned_system == 1
+        intruder.close()
+        spoof.close()
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_nothing_before_the_autopilot_heartbeat_picks_the_peer() -> None:
+    veh = PymavlinkVehicle(url="udpin:127.0.0.1:0")
+    task = asyncio.create_task(veh.connect(timeout=3.0))
+    while veh.link.local_address is None:
+        await asyncio.sleep(0.005)
+    to = ("127.0.0.1", veh.link.local_address[1])
+    early = _Foreign(200)
+    early.send(M.MAVLink_ping_message(1, 0, 0, 0), to)  # first to talk, but no autopilot
+    gcs = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    early.send(gcs, to)
+    await wait_until(lambda: veh.link.counters.rx_unpinned >= 2, 2.0, "unpinned frames")
+    assert veh.link.peer is None
+    fake = FakeAutopilot()
+    await fake.start_udp(to)
+    async with running(veh, fake, task):
+        assert veh.link.peer is not None and veh.link.peer != early.sock.getsockname()
+        veh.send_attitude_target(level_q(), 20.0)
+        await asyncio.sleep(0.1)
+        assert early.received() == 0 and fake.count("SET_ATTITUDE_TARGET") >= 1
+    early.close()
+
+
+@pytest.mark.timeout(20)
+@run_async
+async def test_signed_link_drops_unsigned_and_forged_frames_and_stays_up() -> None:
+    key = bytes(range(32))
+    async with connected(FakeAutopilot(signing_key=key), signing_key=key) as (veh, fake):
+        to = ("127.0.0.1", veh.link.local_address[1])
+        c = veh.link.counters
+        unsigned, forged = _Foreign(1), _Foreign(1, key=bytes(32))
+        forged.mav.signing.link_id = fake.mav.signing.link_id  # the FC's own signing stream
+        unsigned.send(_autopilot_hb(), to)
+        forged.send(_autopilot_hb(), to)
+        await wait_until(lambda: c.rx_unsigned >= 1 and c.rx_bad_signature >= 1, 2.0, "drops")
+        # the forged frame's far-future timestamp did not lock the FC's real stream out
+        st0 = status_of(veh).stamp.t_local
+        await asyncio.sleep(0.3)
+        assert status_of(veh).stamp.t_local > st0
+        await veh.arm()
+        assert c.rx_foreign == 0  # both were dropped before any system-id check
+        unsigned.close()
+        forged.close()

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.app.config import FailsafeConfig
 from bridge.app.phases import PHASES, Phase
 
 
@@ -87,17 +88,34 @@ class Health:
     battery_fraction: float
 
 
+_CFG = FailsafeConfig()  # the one source of the defaults (range, unit and source there)
+
+
 @dataclass(frozen=True)
 class FailsafeThresholds:
-    mocap_stale_s: float = 0.1
-    fc_link_timeout_s: float = 1.5
-    arm_silent_s: float = 0.2
-    target_lost_s: float = 0.5
-    geofence_min_I: tuple[float, float, float] = (-6.0, -6.0, -4.0)
-    geofence_max_I: tuple[float, float, float] = (6.0, 6.0, 0.5)
-    max_tilt_rad: float = math.radians(45.0)
-    max_tracking_error_m: float = 1.5
-    low_battery_fraction: float = 0.2
+    mocap_stale_s: float = _CFG.mocap_stale_s
+    fc_link_timeout_s: float = _CFG.fc_link_timeout_s
+    arm_silent_s: float = _CFG.arm_silent_s
+    target_lost_s: float = _CFG.target_lost_s
+    geofence_min_I: tuple[float, float, float] = _CFG.geofence_min_I
+    geofence_max_I: tuple[float, float, float] = _CFG.geofence_max_I
+    max_tilt_rad: float = math.radians(_CFG.max_tilt_deg)
+    max_tracking_error_m: float = _CFG.max_tracking_error_m
+    low_battery_fraction: float = _CFG.low_battery_fraction
+
+    @classmethod
+    def from_config(cls, fs: FailsafeConfig) -> FailsafeThresholds:
+        return cls(
+            mocap_stale_s=fs.mocap_stale_s,
+            fc_link_timeout_s=fs.fc_link_timeout_s,
+            arm_silent_s=fs.arm_silent_s,
+            target_lost_s=fs.target_lost_s,
+            geofence_min_I=fs.geofence_min_I,
+            geofence_max_I=fs.geofence_max_I,
+            max_tilt_rad=math.radians(fs.max_tilt_deg),
+            max_tracking_error_m=fs.max_tracking_error_m,
+            low_battery_fraction=fs.low_battery_fraction,
+        )
 
 
 @dataclass(frozen=True)

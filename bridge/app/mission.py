@@ -24,6 +24,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
+from bridge.app.config import MissionConfig
 from bridge.app.failsafe import Failsafe
 from bridge.app.phases import (
     AIRBORNE_PHASES,
@@ -100,21 +101,33 @@ class Transition:
     reason: str
 
 
+_CFG = MissionConfig()  # the one source of the configurable defaults
+
+
 @dataclass
 class MissionParams:
-    track_settle_s: float = 3.0
-    reach_timeout_s: float = 15.0
+    track_settle_s: float = _CFG.track_settle_s
+    reach_timeout_s: float = _CFG.reach_timeout_s
     max_reach_attempts: int = 2
     grasp_close_timeout_s: float = 2.0
-    pull_out_s: float = 1.5
+    pull_out_s: float = _CFG.pull_out_s
     retreat_s: float = 2.0
     hold_timeout_s: float = 20.0
     arming_timeout_s: float = 10.0
     preflight_timeout_s: float = 30.0
-    min_battery_fraction: float = 0.3
+    min_battery_fraction: float = _CFG.min_battery_fraction
     # experiment A (hover-swing): after take-off, hold and swing the arm for this long, then land
     experiment_s: float = 0.0  # 0 = the grasp mission
     needs_target: bool = True  # preflight requires the target's pose
+
+    @classmethod
+    def from_config(cls, mc: MissionConfig) -> MissionParams:
+        return cls(
+            track_settle_s=mc.track_settle_s,
+            reach_timeout_s=mc.reach_timeout_s,
+            pull_out_s=mc.pull_out_s,
+            min_battery_fraction=mc.min_battery_fraction,
+        )
 
 
 @dataclass

@@ -124,28 +124,11 @@ class Service:
         self.log = run_log
         self.notifier = notifier or SdNotifier()
         self.session = zenoh_session
-        mc = cfg.mission
-        mp = mission_params or MissionParams(
-            track_settle_s=mc.track_settle_s,
-            reach_timeout_s=mc.reach_timeout_s,
-            pull_out_s=mc.pull_out_s,
-            min_battery_fraction=mc.min_battery_fraction,
-        )
+        mp = mission_params or MissionParams.from_config(cfg.mission)
         self.mission = Mission(mp)
         self.experiment = experiment
         self.experiment_switch_s = experiment_switch_s
-        fs = cfg.failsafe
-        self.thresholds = FailsafeThresholds(
-            mocap_stale_s=fs.mocap_stale_s,
-            fc_link_timeout_s=fs.fc_link_timeout_s,
-            arm_silent_s=fs.arm_silent_s,
-            target_lost_s=fs.target_lost_s,
-            geofence_min_I=fs.geofence_min_I,
-            geofence_max_I=fs.geofence_max_I,
-            max_tilt_rad=math.radians(fs.max_tilt_deg),
-            max_tracking_error_m=fs.max_tracking_error_m,
-            low_battery_fraction=fs.low_battery_fraction,
-        )
+        self.thresholds = FailsafeThresholds.from_config(cfg.failsafe)
         self.est = VehicleEstimator()
         self.tgt_est = TargetEstimator()
         self.s = ServiceState(compensation=cfg.control.compensation)
@@ -673,8 +656,11 @@ def build_drivers(
     )
     if v.backend == "pymavlink":
         vkw["baud"] = v.baud
-        if v.signing_key_hex:
-            vkw["signing_key"] = bytes.fromhex(v.signing_key_hex)
+        if v.signing:
+            from drivers.vehicle.signing import read_key_file
+
+            vkw["signing_key"] = read_key_file(v.signing_key_file)
+            vkw["signing_link_id"] = v.signing_link_id
     vehicle = registry.create("vehicle", v.backend, **vkw)
     if a.backend == "dynamixel":
         arm = registry.create(
@@ -753,6 +739,10 @@ def main(argv: list[str]) -> int:
     )
     try:
         cfg = cfgmod.load(a.config)
+        if cfg.vehicle.signing:
+            from drivers.vehicle.signing import read_key_file
+
+            read_key_file(cfg.vehicle.signing_key_file)
     except ConfigError as e:
         print(f"aerograsp run: {e}")
         return 2

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -146,7 +147,8 @@ def sitl_config(
 ) -> Config:
     """Bridge config for a running world's endpoints (everything on loopback)."""
     table: dict[str, Any] = {
-        "vehicle": {"backend": "pymavlink", "url": ep["mavlink"]["bridge_url"]},
+        # The world's FC is started without a signing key (sim/fc cannot be provisioned yet).
+        "vehicle": {"backend": "pymavlink", "url": ep["mavlink"]["bridge_url"], "signing": False},
         "arm": {"backend": "dynamixel", "port": ep["arm_pty"], "baud": 4_000_000},
         "mocap": {
             "backend": "zenoh",
@@ -395,7 +397,11 @@ def run_hover_swing(a: argparse.Namespace) -> int:
             over = parse_overrides(a.set)
             over.setdefault("control", {})["compensation"] = False
             cfg = sitl_config(world.endpoints, out, over)
-            mp = MissionParams(experiment_s=2 * half + 4.0, needs_target=False)
+            mp = dataclasses.replace(
+                MissionParams.from_config(cfg.mission),
+                experiment_s=2 * half + 4.0,
+                needs_target=False,
+            )
             header = {
                 "scenario": "hover-swing",
                 "profile": prof,

@@ -14,7 +14,8 @@ Three pieces, each usable alone:
   default ``bridge.core.clock_sync.TimesyncEstimator`` (pass ``timesync=RttTimesync()``).
 
 URL formats (``parse_url``):
-``udpin:HOST:PORT`` (listen; replies go to the last sender), ``udpout:HOST:PORT`` (send first),
+``udpin:HOST:PORT`` (listen; replies go to the autopilot that pinned the link),
+``udpout:HOST:PORT`` (send first),
 ``serial:/dev/ttyACM0[:BAUD]`` or a bare device path ``/dev/ttyACM0`` (``baud`` argument).
 """
 
@@ -122,7 +123,10 @@ class LinkCounters:
     rx_msgs: int = 0
     rx_bytes: int = 0
     rx_bad_crc: int = 0
-    rx_bad_signature: int = 0
+    rx_bad_signature: int = 0  # signed with another key, or a replayed/old timestamp: dropped
+    rx_unsigned: int = 0  # unsigned while signing is required: dropped
+    rx_foreign: int = 0  # from another system id or address than the pinned autopilot: dropped
+    rx_unpinned: int = 0  # before the autopilot's first HEARTBEAT pinned the peer: dropped
     rx_bad_data: int = 0  # garbage between frames, bad length/flags
     rx_seq_lost: int = 0  # frames missing according to the sender's sequence numbers
     rx_by_type: dict[str, int] = field(default_factory=dict)
@@ -159,6 +163,12 @@ class MavlinkLink:
 
     ``on_message(msg, t_rx)`` is called on the loop for every good frame, with ``t_rx`` the NUC
     time of reception (``clock_now()``). Frames from our own (system, component) are ignored.
+
+    The peer is pinned by the first autopilot HEARTBEAT (from ``target_system`` when given): its
+    system id and, over UDP, its address. From then on only that system, from that address, gets
+    through; everything else is dropped and counted (``rx_foreign``) and never changes where the
+    link sends. Before the pin nothing but that HEARTBEAT is delivered (``rx_unpinned``). With
+    ``udpin`` the pinned address is also where replies go; the pin lasts as long as the link.
     """
 
     def __init__(
@@ -173,6 +183,7 @@ class MavlinkLink:
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
         allow_unsigned: bool = False,
+        target_system: int | None = None,
     ) -> None:
         self.url = parse_url(url, baud)
         self._on_message = on_message
@@ -186,11 +197,22 @@ class MavlinkLink:
         self._serial: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._peer: tuple[str, int] | None = None
+        self.target_system = target_system
+        self.pinned_system: int | None = None  # the autopilot's system id, once pinned
+        self.pinned_address: tuple[str, int] | None = None  # and the address it sends from
         self._last_seq: dict[tuple[int, int], int] = {}
         self._buf = bytearray()
         self.local_address: tuple[str, int] | None = None
 
     # -- signing ---------------------------------------------------------------------------
+    def set_signing(self, key: bytes | None, link_id: int = 0, allow_unsigned: bool = False) -> None:
+        """Sign with ``key`` from the next frame on (None: stop signing, accept anything)."""
+        if key is None:
+            s = self.mav.signing
+            s.secret_key, s.sign_outgoing, s.allow_unsigned_callback = None, False, None
+            return
+        self._setup_signing(key, link_id, allow_unsigned)
+
     def _setup_signing(self, key: bytes, link_id: int, allow_unsigned: bool) -> None:
         """MAVLink 2 signing, as pymavlink's ``mavfile.setup_signing`` does it."""
         if len(key) != 32:
@@ -350,6 +372,7 @@ class MavlinkLink:
                     continue
                 break
             frame = bytes(buf[:total])
+            stream = self._signed_stream(frame, v2)
             try:
                 m = self.mav.decode(bytearray(frame))
             except mavlink2.MAVError as e:
@@ -357,7 +380,11 @@ class MavlinkLink:
                 if "crc" in reason:
                     c.rx_bad_crc += 1
                 elif "signature" in reason:
-                    c.rx_bad_signature += 1
+                    if stream is None:
+                        c.rx_unsigned += 1
+                    else:
+                        c.rx_bad_signature += 1
+                        self._restore_stream(stream)
                 else:
                     c.rx_bad_data += 1  # e.g. a message id this dialect does not know
                 del buf[:1]
@@ -378,13 +405,53 @@ class MavlinkLink:
             c.rx_bad_data += 1
         return out
 
+    def _signed_stream(self, frame: bytes, v2: bool) -> tuple[tuple[int, int, int], int | None] | None:
+        """For a signed frame while signing is on: its signing stream (link id, system,
+        component) and that stream's last accepted timestamp."""
+        if self.mav.signing.secret_key is None or not v2 or not frame[2] & 1:
+            return None
+        key = (frame[-13], frame[5], frame[6])
+        return key, self.mav.signing.stream_timestamps.get(key)
+
+    def _restore_stream(self, stream: tuple[tuple[int, int, int], int | None]) -> None:
+        # pymavlink records a frame's timestamp before it checks the signature: a forged frame
+        # stamped far ahead would make every real frame of that stream "old" from then on.
+        key, last = stream
+        ts = self.mav.signing.stream_timestamps
+        if last is None:
+            ts.pop(key, None)
+        else:
+            ts[key] = last
+
+    def _admit(self, m: Any, addr: tuple[str | Any, int] | None) -> bool:
+        """Whether ``m`` comes from the pinned autopilot; pins it on its first HEARTBEAT."""
+        sysid = int(m.get_srcSystem())
+        a = None if addr is None else (str(addr[0]), int(addr[1]))
+        if self.pinned_system is None:
+            if (
+                m.get_type() != "HEARTBEAT"
+                or not heartbeat_is_autopilot(m)
+                or (self.target_system is not None and sysid != self.target_system)
+            ):
+                self.counters.rx_unpinned += 1
+                return False
+            self.pinned_system, self.pinned_address = sysid, a
+            if a is not None and self.url.kind == "udpin":
+                self._peer = a
+            log.info("MAVLink peer pinned: system %d at %s", sysid, a or self.url.device)
+            return True
+        if sysid != self.pinned_system or (a is not None and a != self.pinned_address):
+            self.counters.rx_foreign += 1
+            return False
+        return True
+
     def _deliver(self, m: Any, addr: tuple[str | Any, int] | None, t_rx: float) -> None:
         c = self.counters
         src = (m.get_srcSystem(), m.get_srcComponent())
         if src == (self.mav.srcSystem, self.mav.srcComponent):
             return  # our own echo (e.g. a router)
-        if addr is not None and self.url.kind == "udpin":
-            self._peer = (str(addr[0]), int(addr[1]))
+        if not self._admit(m, addr):
+            return
         seq = m.get_seq()
         last = self._last_seq.get(src)
         if last is not None:

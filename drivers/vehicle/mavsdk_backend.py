@@ -25,7 +25,9 @@ Which MAVSDK part does what:
 What it cannot do that the pymavlink backend can:
 
 * No MAVLink 2 signing (MAVSDK 4.1's Python API has no signing setup): ``signing_key`` is a
-  ConfigError.
+  ConfigError, and so is a bridge config with ``backend = "mavsdk"`` and ``signing = true``
+  (the default). Unsigned input is not dropped, and the link's peer is MAVSDK's choice (no
+  pinning to the first autopilot, no ``rx_foreign`` count): use it on a trusted link only.
 * TIMESYNC precision is a little lower: replies cross MAVSDK's thread and a JSON decode before
   we see them (loopback, fake FC: 30–120 µs offset error vs 20–40 µs with pymavlink).
 * Link counters (bad CRC, sequence gaps, bytes) are MAVSDK's and not exposed; ours count only
@@ -148,7 +150,8 @@ class MavsdkVehicle(Px4Vehicle):
             timesync=timesync)
         if signing_key:
             raise ConfigError("MAVLink signing is not available with the mavsdk backend "
-                              "(use backend 'pymavlink')")
+                              "(MAVSDK's Python API has no signing setup): use backend "
+                              "'pymavlink', or vehicle.signing = false on a trusted link")
         self.url = mavsdk_url(url, baud)
         self.route_logs = route_logs
         self.offboard_via = offboard_via

@@ -31,7 +31,12 @@ What it does on the wire (MAVLink common, v2 framing):
   convert; stock PX4 would then reject the stamp as off and fall back to arrival time).
 * Parameters: PARAM_REQUEST_READ / PARAM_SET → PARAM_VALUE with retries (PX4 bytewise int32).
 * SET_MESSAGE_INTERVAL for the streams in ``message_rates_hz`` right after connecting.
-* Optional MAVLink 2 signing (32-byte key, hex string accepted).
+* MAVLink 2 signing with ``signing_key`` (32 bytes, hex string accepted; the bridge config turns
+  it on by default, key from a 0600 file): unsigned and badly signed frames are dropped and
+  counted (``link.counters.rx_unsigned`` / ``rx_bad_signature``).
+* The link pins the autopilot on its first HEARTBEAT (``target_system`` if given): frames from
+  another system id or address are dropped (``link.counters.rx_foreign``) and never redirect
+  what we send.
 """
 
 from __future__ import annotations
@@ -118,7 +123,8 @@ class PymavlinkVehicle(Px4Vehicle):
             key = signing_key
         self.link = ml.MavlinkLink(url, self._on_message, self.clock.now, baud=baud,
                                    source_system=source_system, source_component=source_component,
-                                   signing_key=key, signing_link_id=signing_link_id)
+                                   signing_key=key, signing_link_id=signing_link_id,
+                                   target_system=target_system)
         self.target_system = target_system
         self.target_component = target_component
         self.heartbeat_period = 1.0 / heartbeat_rate_hz
