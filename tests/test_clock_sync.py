@@ -105,7 +105,10 @@ def run_mocap(remote, duration=30.0, hz=240.0, seed=0, latency=0.004):
     errs = []
     for k in np.argsort(t_arr, kind="stable"):  # frames are handled in arrival order
         t_tx = t_cap[k] + latency
-        got = m.map(remote(t_tx), latency * (1.0 + remote.drift), t_arr[k])
+        try:
+            got = m.map(remote(t_tx), latency * (1.0 + remote.drift), t_arr[k])
+        except ClockSampleRejected:
+            continue  # a large clock step is believed only once confirmed
         if t_cap[k] > 8.0:
             errs.append((t_cap[k], got - t_cap[k]))
     errs.sort()
@@ -192,3 +195,66 @@ def test_timesync_maps_are_inverse(offset, drift, t):
     assert est.converged
     assert est.to_remote(est.to_local(t)) == pytest.approx(t, abs=1e-6)
     assert est.to_local(remote(5.0)) == pytest.approx(5.0, abs=2e-4)
+
+
+def _steady(m, t0, n, offset=100.0, hz=240.0, delay=3e-4, refused=None):
+    """n frames of a steady mocap clock (t_mocap = t_local − offset) from NUC time t0; with a
+    list ``refused``, rejected frames are appended to it instead of raising."""
+    for k in range(n):
+        t = t0 + k / hz
+        try:
+            m.map(t - offset + delay - 0.004, 0.004, t + delay)
+        except ClockSampleRejected as e:
+            if refused is None:
+                raise
+            refused.append(e.reason)
+    return t0 + n / hz
+
+
+def test_mocap_one_future_stamp_is_refused_and_changes_nothing():
+    m = LatencyMapper()
+    t = _steady(m, 10.0, 720)  # past the mapper's start-up (startup_s)
+    resets, off = m.resets, m.offset_at(t)
+    with pytest.raises(ClockSampleRejected) as ei:
+        m.map(t - 100.0 + 10.0, 0.004, t)  # stamped 10 s ahead
+    assert ei.value.reason is SyncReject.FUTURE
+    assert m.resets == resets and m.offset_at(t) == pytest.approx(off, abs=1e-9)
+    got = m.map(t + 0.01 - 100.0 - 0.004, 0.004, t + 0.0103)
+    assert 0.0 < (t + 0.0103) - got < 0.01  # a real frame: a few ms old at arrival, not 10 s
+
+
+def test_mocap_past_stamps_beside_a_live_stream_never_confirm_a_step():
+    m = LatencyMapper()
+    t = _steady(m, 10.0, 720)
+    resets = m.resets
+    for k in range(480):  # a 4.5 s replay interleaved with the live frames for 2 s
+        tk = t + k / 240
+        with pytest.raises(ClockSampleRejected) as ei:
+            m.map(tk - 100.0 - 4.5, 0.004, tk)
+        assert ei.value.reason is SyncReject.PAST
+        m.map(tk - 100.0 - 0.004 + 3e-4, 0.004, tk + 3e-4)
+    assert m.resets == resets
+
+
+def test_mocap_a_large_step_needs_a_consistent_run():
+    m = LatencyMapper()
+    t = _steady(m, 10.0, 720)
+    # isolated future stamps, 10 s then 20 s ahead, never agree: no step however long
+    for k in range(200):
+        tk = t + k / 240
+        with pytest.raises(ClockSampleRejected):
+            m.map(tk - 100.0 + (10.0 if k % 2 else 20.0), 0.004, tk)
+    assert m.resets == 0 or m.offset_at(tk) == pytest.approx(100.0, abs=0.01)
+    # a real 2 s step (every frame agrees) is believed after jump_confirm_s / _samples
+    refused = []
+    _steady(m, tk + 0.01, 240, offset=98.0, refused=refused)
+    assert m.offset_at(tk + 1.0) == pytest.approx(98.0, abs=0.01)
+    assert 10 <= len(refused) <= 0.35 * 240 and set(refused) == {SyncReject.FUTURE}
+
+
+def test_mocap_start_up_learns_a_lower_delay_at_once():
+    """The first frame came late (a session starting): the next, 80 ms "earlier", re-seeds."""
+    m = LatencyMapper()
+    m.map(1.0 - 100.0, 0.004, 1.0 + 0.08)
+    got = m.map(1.09 - 100.0, 0.004, 1.09 + 3e-4)
+    assert got == pytest.approx(1.09 - 0.004, abs=1e-3)

@@ -26,6 +26,9 @@ from pathlib import Path
 from typing import Any, TypeVar, get_type_hints
 
 from bridge.errors import ConfigError
+from drivers.mocap.gate import GateConfig
+
+_GATE = GateConfig()  # the mocap backend's plausibility bounds; this config sets them
 
 T = TypeVar("T")
 
@@ -329,18 +332,18 @@ class MocapConfig:
         (0.0, 0.0, 0.0), "m", "rigid-body pivot → T, in Σ_T", "mocap calibration", ge=-1, le=1
     )
     workspace_min_I: tuple[float, float, float] = setting(
-        (-20.0, -20.0, -10.0), "m", "mocap samples outside this NED box are rejected as "
+        _GATE.workspace_min_I, "m", "mocap samples outside this NED box are rejected as "
         "implausible", _ROOM, ge=-500, le=500,
     )  # fmt: skip
     workspace_max_I: tuple[float, float, float] = setting(
-        (20.0, 20.0, 2.0), "m", "upper corner of the plausible NED box", _ROOM, ge=-500, le=500
+        _GATE.workspace_max_I, "m", "upper corner of the plausible NED box", _ROOM, ge=-500, le=500
     )
     max_latency_s: float = setting(
-        0.5, "s", "samples whose reported latency exceeds this are rejected",
+        _GATE.max_latency_s, "s", "samples whose reported latency exceeds this are rejected",
         "Motive reports tens of ms; a pose this old is useless for control", gt=0, le=1,
     )  # fmt: skip
     max_speed_mps: float = setting(
-        15.0, "m/s", "a body that jumps faster than this between samples is rejected",
+        _GATE.max_speed_mps, "m/s", "a body that jumps faster than this between samples is rejected",
         "a hex-rotor indoors flies < 5 m/s", gt=0, le=100,
     )  # fmt: skip
 

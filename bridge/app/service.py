@@ -68,6 +68,7 @@ from bridge.errors import AerograspError, ConfigError, DeviceTimeout
 from bridge.types import ArmState, FlightMode, LandedState, RigidBodyPose
 from drivers.arm.base import Arm
 from drivers.mocap.base import Mocap
+from drivers.mocap.gate import GateConfig
 from drivers.vehicle.base import Vehicle
 
 log = logging.getLogger("aerograsp.service")
@@ -698,6 +699,12 @@ def build_drivers(
         yaw_align=math.radians(m.yaw_offset_deg),
         clock=clock,
         stale_after_s=cfg.failsafe.mocap_stale_s,
+        gate=GateConfig(
+            workspace_min_I=m.workspace_min_I,
+            workspace_max_I=m.workspace_max_I,
+            max_latency_s=m.max_latency_s,
+            max_speed_mps=m.max_speed_mps,
+        ),
     )
     return vehicle, arm, mocap
 

@@ -38,6 +38,8 @@ class SyncReject(enum.Enum):
     RTT_TOO_HIGH = "rtt_too_high"
     OUTLIER = "outlier"  # far from the filtered offset, but not (yet) a confirmed jump
     TIME_BACKWARDS = "time_backwards"
+    FUTURE = "future"  # stamped far later than the clock model allows, not (yet) a confirmed step
+    PAST = "past"  # stamped far earlier than the clock model allows, not (yet) a confirmed step
 
 
 class ClockSampleRejected(InvalidInputError):
@@ -250,6 +252,17 @@ class LatencyMapperConfig:
     # Every sample above the envelope by more than this for jump_confirm_s: the offset rose.
     jump_up_tol_s: float = 0.005
     jump_confirm_s: float = 0.3
+    # A step larger than these is believed only after jump_confirm_s and jump_confirm_samples of
+    # samples that agree with each other within step_agree_s; until then each such sample is
+    # rejected (FUTURE / PAST) and leaves the envelope alone. Below them a step down re-seeds at
+    # once (the envelope learned a lower network delay) and one up is mapped on the old envelope.
+    future_tol_s: float = 0.05
+    past_tol_s: float = 0.5
+    # For this long after the first frame every step down re-seeds at once: the first frames'
+    # network delays (a session starting up) may sit far above the true envelope.
+    startup_s: float = 2.0
+    jump_confirm_samples: int = 10
+    step_agree_s: float = 0.05
     # The smallest network delay (subtracted: the envelope sits at θ + d_min). 0 on a LAN.
     min_network_delay_s: float = 0.0
 
@@ -261,6 +274,7 @@ class LatencyMapper:
         self.cfg = config or LatencyMapperConfig()
         self.rejections: Counter[SyncReject] = Counter()
         self.resets = 0
+        self._t_first = math.nan  # arrival of the first frame ever [s]
         self._restart()
 
     def _restart(self) -> None:
@@ -271,6 +285,7 @@ class LatencyMapper:
         self._last_arrival = -math.inf
         self._above_since = math.nan
         self._above: list[tuple[float, float]] = []  # samples of a streak above the envelope
+        self._below: list[tuple[float, float]] = []  # a streak of samples far below it
 
     @property
     def synchronised(self) -> bool:
@@ -304,8 +319,17 @@ class LatencyMapper:
         self._last_arrival = t_arrival_local_s
         t, y = t_arrival_local_s, t_arrival_local_s - t_transmit_remote_s
         c = self.cfg
+        if not math.isfinite(self._t_first):
+            self._t_first = t
         if self.synchronised:
             env = self._a + self._b * (t - self._t_ref)
+            if y < env - c.future_tol_s and t - self._t_first >= c.startup_s:
+                self._above.clear()
+                if self._confirmed(self._below, t, y):
+                    self._jump(*min(self._below, key=lambda s: s[1]))
+                    return True
+                return self._refuse(SyncReject.FUTURE, y - env)
+            self._below.clear()
             if y < env - c.jump_down_tol_s:
                 self._jump(t, y)
                 return True
@@ -313,17 +337,41 @@ class LatencyMapper:
                 if not self._above:
                     self._above_since = t
                 self._above.append((t, y))
-                if t - self._above_since >= c.jump_confirm_s:
+                if t - self._above_since >= c.jump_confirm_s and (
+                    y <= env + c.past_tol_s or self._agreeing(self._above)
+                ):
                     # Seed from the second half of the streak only: a frame sent before the step
                     # and delayed by about the step size would fake a too-low envelope.
                     t_half = self._above_since + 0.5 * c.jump_confirm_s
                     self._jump(*min((s for s in self._above if s[0] >= t_half),
                                     key=lambda s: s[1]))
                     return True
+                if y > env + c.past_tol_s:
+                    return self._refuse(SyncReject.PAST, y - env)
             else:
                 self._above.clear()
         self._add(t, y)
         return False
+
+    def _confirmed(self, streak: list[tuple[float, float]], t: float, y: float) -> bool:
+        """Add (t, y) to a streak of far-off samples that must agree with each other; True once
+        it is long enough, in time and in samples, to be a real clock step."""
+        c = self.cfg
+        if streak and abs(y - streak[0][1]) > c.step_agree_s:
+            streak.clear()  # not the same step: start over from this sample
+        streak.append((t, y))
+        return (
+            len(streak) >= c.jump_confirm_samples and t - streak[0][0] >= c.jump_confirm_s
+        )
+
+    def _agreeing(self, streak: list[tuple[float, float]]) -> bool:
+        c = self.cfg
+        ys = [y for _, y in streak]
+        return len(ys) >= c.jump_confirm_samples and max(ys) - min(ys) <= c.step_agree_s
+
+    def _refuse(self, reason: SyncReject, dy: float) -> bool:
+        self.rejections[reason] += 1
+        raise ClockSampleRejected(reason, f"{dy:+.3f} s off the clock model")
 
     def map(self, t_transmit_remote_s: float, latency_s: float, t_arrival_local_s: float) -> float:
         """Capture (mid-exposure) time of a frame on the NUC clock [s]: observe the frame, then map

@@ -11,16 +11,24 @@ service's clock), copies the bytes and hands them to the event loop with
 Per sample, on the loop:
 
 1. decode strictly (bad length/magic/version/reserved bits, NaN/Inf, non-unit quaternion → counted
-   in ``rejected[reason]`` and logged, rate-limited); a frame number not newer than the last one of
-   that body is rejected as ``"out_of_order"`` (duplicates, reordering), unless it fell by more
-   than ``restart_gap_frames`` (Motive restarted: counted in ``counters["stream_restarts"]``);
-2. map the capture time: ``LatencyMapper.map(t_transmit, latency, t_arrival)`` (bridge.core.
+   in ``rejected[reason]`` and logged, rate-limited); a reported latency above
+   ``gate.max_latency_s`` is ``"latency"``;
+2. follow one stream per body (:mod:`drivers.mocap.gate`): a frame number not newer than the last
+   accepted one is ``"out_of_order"``, one newer than Motive could have counted in the time its
+   stamps say passed is ``"frame_jump"``; such samples become a candidate stream, followed (``counters
+   ["stream_restarts"]``) only after a run of consistent samples while the old stream is silent;
+3. map the capture time: ``LatencyMapper.map(t_transmit, latency, t_arrival)`` (bridge.core.
    clock_sync) gives the mid-exposure instant on the NUC clock — the sample's ``stamp.t_local``;
-   ``stamp.t_source`` is the mid-exposure time on the mocap clock;
-3. convert Motive → NED with the configured alignment (up axis from the payload's flag, which must
+   ``stamp.t_source`` is the mid-exposure time on the mocap clock. Stamps far off the clock
+   model are ``"clock_future"`` / ``"clock_past"`` and leave the mapper alone until a run of
+   them confirms a real step; a capture older than ``max_latency_s`` at arrival is
+   ``"too_old"``;
+4. convert Motive → NED with the configured alignment (up axis from the payload's flag, which must
    match ``up_axis`` when that is configured) and move the pivot to O / T
-   (:mod:`drivers.mocap.frames`);
-4. store as ``latest(name)`` and push to a bounded newest-wins queue (oldest dropped and counted in
+   (:mod:`drivers.mocap.frames`); a position outside the NED workspace box is
+   ``"outside_workspace"``, a move faster than ``max_speed_mps`` from the last accepted pose
+   ``"too_fast"`` (a candidate too, as in 2);
+5. store as ``latest(name)`` and push to a bounded newest-wins queue (oldest dropped and counted in
    ``dropped``) that ``next_pose()`` reads.
 
 Tracking lost (flag bit 0 clear): counted in ``counters["invalid_tracking"]``; ``latest(name)``
@@ -49,6 +57,7 @@ from bridge.types import RigidBodyPose, Stamp
 from drivers.mocap import payload as pl
 from drivers.mocap.base import Mocap
 from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis, motive_to_ned
+from drivers.mocap.gate import BodyGate, GateConfig
 from drivers.registry import register
 
 log = logging.getLogger(__name__)
@@ -92,11 +101,11 @@ class ZenohMocap(Mocap):
         origin_I: Sequence[float] = (0.0, 0.0, 0.0),
         queue_size: int = 32,
         stale_after_s: float = 0.05,
-        restart_gap_frames: int = 1000,
         clock: Clock | None = None,
         mapper: LatencyMapper | None = None,
         mapper_config: LatencyMapperConfig | None = None,
         zenoh_extra: Mapping[str, Any] | None = None,
+        gate: GateConfig | None = None,
     ) -> None:
         super().__init__()
         items = bodies.items() if isinstance(bodies, Mapping) else ((n, None) for n in bodies)
@@ -127,17 +136,17 @@ class ZenohMocap(Mocap):
         self._clock: Clock = clock or MonotonicClock()
         self._mapper = mapper or LatencyMapper(mapper_config)
         self.stale_after_s = stale_after_s
-        self.restart_gap_frames = restart_gap_frames
         self._queue_size = queue_size
         self._queue: asyncio.Queue[RigidBodyPose] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._newest: dict[str, RigidBodyPose] = {}
         self._last_valid: dict[str, RigidBodyPose] = {}
-        self._last_frame: dict[str, int] = {}
         self.counters: Counter[str] = Counter()
         self.dropped = 0
         self.recent_age_s: deque[float] = deque(maxlen=1024)  # capture → arrival [s], newest last
         self._last_log = 0.0
+        self._gate_cfg = gate or GateConfig()
+        self._gates: dict[str, BodyGate] = {}
 
     # --- Mocap hooks ------------------------------------------------------------------------
 
@@ -201,6 +210,11 @@ class ZenohMocap(Mocap):
 
         return cb
 
+    def _count_restart(self, restart: bool, name: str, frame: int) -> None:
+        if restart:
+            self.counters["stream_restarts"] += 1
+            log.warning("mocap %s: followed a new stream from frame %d (restart)", name, frame)
+
     def _reject(self, reason: str, name: str, detail: object = "") -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         now = time.monotonic()
@@ -219,22 +233,29 @@ class ZenohMocap(Mocap):
         if self._up_cfg is not None and up is not self._up_cfg:
             self._reject("up_axis_mismatch", name, up)
             return
-        last = self._last_frame.get(name)
-        if last is not None and s.frame_number <= last:
-            if last - s.frame_number <= self.restart_gap_frames:
-                self._reject("out_of_order", name, f"frame {s.frame_number} after {last}")
+        gate = self._gates.setdefault(name, BodyGate(self._gate_cfg))
+        if s.latency > self._gate_cfg.max_latency_s:
+            self._reject("latency", name, f"{s.latency:.3f} s")
+            return
+        restart = False
+        why = gate.frame_problem(s.frame_number, s.t_transmit)
+        if why is not None:
+            restart = gate.offer(s.frame_number, s.t_transmit, t_arrival)
+            if not restart:
+                self._reject(why, name, f"frame {s.frame_number}")
                 return
-            # far behind: Motive (or the relay) restarted and numbers frames from scratch
-            self.counters["stream_restarts"] += 1
-            log.warning("mocap %s: frame number fell %d → %d: stream restarted", name, last, s.frame_number)
-        self._last_frame[name] = s.frame_number
         try:
             t_local = self._mapper.map(s.t_transmit, s.latency, t_arrival)
         except ClockSampleRejected as e:
             self._reject(f"clock_{e.reason.value if e.reason else 'unsynchronised'}", name, e)
             return
-        self.recent_age_s.append(t_arrival - t_local)
+        if t_arrival - t_local > self._gate_cfg.max_latency_s:
+            self._reject("too_old", name, f"captured {t_arrival - t_local:.3f} s before arrival")
+            return
         if not s.tracking_valid:
+            self._count_restart(restart, name, s.frame_number)
+            gate.accept(s.frame_number, s.t_transmit, t_arrival)
+            self.recent_age_s.append(t_arrival - t_local)
             self.counters["invalid_tracking"] += 1
             prev = self._last_valid.get(name)
             if prev is not None:
@@ -245,6 +266,18 @@ class ZenohMocap(Mocap):
         except InvalidInputError as e:
             self._reject("bad_pose", name, e)
             return
+        if not gate.in_workspace(p_I):
+            self._reject("outside_workspace", name, np.round(p_I, 2).tolist())
+            return
+        why = None if restart else gate.motion_problem(p_I, t_local)
+        if why is not None:
+            restart = gate.offer(s.frame_number, s.t_transmit, t_arrival, p_I, t_local)
+            if not restart:
+                self._reject(why, name, np.round(p_I, 2).tolist())
+                return
+        self._count_restart(restart, name, s.frame_number)
+        gate.accept(s.frame_number, s.t_transmit, t_arrival, p_I, t_local)
+        self.recent_age_s.append(t_arrival - t_local)
         pose = RigidBodyPose(
             name=name,
             stamp=Stamp(t_source=s.t_exposure, t_local=t_local),
