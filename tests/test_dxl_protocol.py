@@ -191,3 +191,45 @@ def test_status_error_decoding() -> None:
     assert dxl.StatusError(0x03).describe().startswith("CRC")
     err = dxl.DxlStatusError(4, 0x06, "goal velocity")
     assert err.dxl_id == 4 and "limit" in str(err)
+
+
+def test_a_false_long_header_does_not_hold_up_the_packet_behind_it() -> None:
+    """A header claiming LEN = 1024, then a real packet: the packet comes out at once, not
+    after 1 KiB more bytes."""
+    p = PacketParser()
+    false_hdr = dxl.HEADER + bytes((1, 0x00, 0x04))
+    evs = p.feed(false_hdr + b"\x02\x00" + dxl.ping(5))
+    assert packets(evs) == [Packet(5, Instruction.PING)]
+    assert any(isinstance(e, FrameError) and "header inside" in e.reason for e in evs)
+    assert p.pending == 0
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(3, 1024), st.integers(0, 60), st.integers(1, 64))
+def test_work_per_garbage_byte_is_bounded(length: int, gap: int, chunk: int) -> None:
+    """Bytes checksummed ≤ 2 × bytes fed, for false headers claiming ``length`` every
+    ``gap`` bytes of noise, fed ``chunk`` bytes at a time; a valid packet at the end is found."""
+    import random
+
+    r = random.Random(length * 1000 + gap)
+    false_hdr = dxl.HEADER + bytes((1, length & 0xFF, length >> 8))
+    data = b"".join(false_hdr + r.randbytes(gap) for _ in range(200)) + dxl.ping(9)
+    work = 0
+    real_crc = dxl.crc16
+
+    def counting_crc(buf: bytes, crc: int = 0) -> int:
+        nonlocal work
+        work += len(buf)
+        return real_crc(buf, crc)
+
+    p = PacketParser()
+    found = []
+    dxl.crc16, saved = counting_crc, dxl.crc16  # the parser looks crc16 up in its module
+    try:
+        for i in range(0, len(data), chunk):
+            found += packets(p.feed(data[i : i + chunk]))
+        found += packets(p.feed(bytes(length + 7)))  # flush a false frame that waits at the end
+    finally:
+        dxl.crc16 = saved
+    assert Packet(9, Instruction.PING) in found
+    assert work <= 2 * len(data) + 2 * (length + 7), (work, len(data))
