@@ -258,3 +258,19 @@ def test_mocap_start_up_learns_a_lower_delay_at_once():
     m.map(1.0 - 100.0, 0.004, 1.0 + 0.08)
     got = m.map(1.09 - 100.0, 0.004, 1.09 + 3e-4)
     assert got == pytest.approx(1.09 - 0.004, abs=1e-3)
+
+
+def test_mocap_returns_at_once_to_the_model_before_a_false_step_up():
+    """Delays of 80 ms for 0.4 s (a starved receiver) look like a clock step up; when they end,
+    the frames fit the model from before and are mapped at once, not refused as FUTURE."""
+    m = LatencyMapper()
+    t = _steady(m, 10.0, 720)
+    resets = m.resets
+    for k in range(96):  # sent on time, received 80 ms late for 0.4 s
+        tk = t + k / 240
+        m.map(tk - 100.0 - 0.004, 0.004, tk + 0.08)
+    assert m.resets > resets  # taken for a step up of the offset
+    refused = []
+    _steady(m, t + 0.4 + 0.081, 240, refused=refused)  # the delays are over
+    assert refused == []
+    assert m.offset_at(t + 2.0) == pytest.approx(100.0043, abs=2e-3)

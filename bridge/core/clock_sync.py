@@ -275,6 +275,7 @@ class LatencyMapper:
         self.rejections: Counter[SyncReject] = Counter()
         self.resets = 0
         self._t_first = math.nan  # arrival of the first frame ever [s]
+        self._prev_model: tuple[float, float, float] | None = None  # (a, b, t_ref) before a step
         self._restart()
 
     def _restart(self) -> None:
@@ -306,6 +307,18 @@ class LatencyMapper:
         guess = t_remote_s + self.offset_at(self._t_ref)
         return t_remote_s + self.offset_at(guess)
 
+    def agrees(self, t_transmit_remote_s: float, t_arrival_local_s: float) -> bool:
+        """Whether a frame's stamps fit the current clock model within ``future_tol_s`` /
+        ``past_tol_s`` (True before the first frame). Changes nothing."""
+        if not _fin(t_transmit_remote_s, t_arrival_local_s):
+            return False
+        if not self.synchronised:
+            return True
+        c = self.cfg
+        y = t_arrival_local_s - t_transmit_remote_s
+        env = self._a + self._b * (t_arrival_local_s - self._t_ref)
+        return env - c.future_tol_s <= y <= env + c.past_tol_s
+
     def observe(self, t_transmit_remote_s: float, t_arrival_local_s: float) -> bool:
         """Add one frame's (transmit time on the mocap clock, arrival on the NUC clock). Returns
         True if the envelope restarted (a clock step). Raises :class:`ClockSampleRejected`."""
@@ -325,6 +338,11 @@ class LatencyMapper:
             env = self._a + self._b * (t - self._t_ref)
             if y < env - c.future_tol_s and t - self._t_first >= c.startup_s:
                 self._above.clear()
+                if self._fits_previous(t, y):
+                    # back on the model before the last step up (delays that looked like a
+                    # step are over): known good, believed at once
+                    self._jump(t, y)
+                    return True
                 if self._confirmed(self._below, t, y):
                     self._jump(*min(self._below, key=lambda s: s[1]))
                     return True
@@ -352,6 +370,12 @@ class LatencyMapper:
                 self._above.clear()
         self._add(t, y)
         return False
+
+    def _fits_previous(self, t: float, y: float) -> bool:
+        if self._prev_model is None:
+            return False
+        a, b, t_ref = self._prev_model
+        return abs(y - (a + b * (t - t_ref))) <= self.cfg.future_tol_s
 
     def _confirmed(self, streak: list[tuple[float, float]], t: float, y: float) -> bool:
         """Add (t, y) to a streak of far-off samples that must agree with each other; True once
@@ -391,6 +415,8 @@ class LatencyMapper:
 
     def _jump(self, t: float, y: float) -> None:
         last = self._last_arrival
+        if self.synchronised:
+            self._prev_model = (self._a, self._b, self._t_ref)
         self.reset()
         self._last_arrival = last
         self._add(t, y)

@@ -8,8 +8,10 @@ is no farther from the last accepted one than ``max_speed_mps`` allows. Anything
 number that jumps ahead or falls behind (another publisher, a replay, or a restarted Motive), a
 position jump — is rejected and becomes a *candidate* stream. A candidate is believed (a stream
 restart) only once it has ``confirm_samples`` samples consistent with each other by the same
-rules, while the followed stream has been silent for ``silence_s``: a foreign or replayed
-stream interleaved with the live one never takes over, a real Motive restart does.
+rules, while the followed stream has been silent for ``silence_s`` — or, when the candidate's
+stamps do not fit the clock model (a replay, or a Motive that restarted its clock too), for
+``restart_silence_s``: a foreign or replayed stream interleaved with the live one never takes
+over, a real Motive restart does.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ class GateConfig:
     position_slack_m: float = 0.05  # marker noise and re-fits on top of the speed bound
     confirm_samples: int = 10
     silence_s: float = 0.25
+    restart_silence_s: float = 2.0
 
 
 @dataclass
@@ -52,6 +55,7 @@ class BodyGate:
         self._last: _Point | None = None  # the followed stream's newest accepted sample
         self._cand: _Point | None = None  # the newest sample of the candidate stream
         self._cand_n = 0
+        self._cand_clock_ok = True  # every sample of the candidate fit the clock model
         self._lo = np.asarray(self.cfg.workspace_min_I, dtype=float)
         self._hi = np.asarray(self.cfg.workspace_max_I, dtype=float)
 
@@ -64,9 +68,8 @@ class BodyGate:
     def _moves_plausibly(self, prev: _Point, p_I: F64, t_local: float) -> bool:
         if prev.p_I is None or not math.isfinite(prev.t_local):
             return True
-        dt = t_local - prev.t_local
-        if dt <= 0.0:
-            return False
+        # Equal capture times happen (arrivals on a stepped clock); ordering is the frame's job.
+        dt = max(t_local - prev.t_local, 0.0)
         c = self.cfg
         return float(np.linalg.norm(p_I - prev.p_I)) <= c.max_speed_mps * dt + c.position_slack_m
 
@@ -83,12 +86,11 @@ class BodyGate:
         return bool(np.all(p_I >= self._lo) and np.all(p_I <= self._hi))
 
     def motion_problem(self, p_I: F64, t_local: float) -> str | None:
-        """None if the move from the last accepted pose is plausible, else "time_backwards"
-        (not newer) or "too_fast"."""
+        """None if the move from the last accepted pose is plausible, else "too_fast"."""
         last = self._last
         if last is None or last.p_I is None or self._moves_plausibly(last, p_I, t_local):
             return None
-        return "time_backwards" if t_local <= last.t_local else "too_fast"
+        return "too_fast"
 
     def offer(
         self,
@@ -97,20 +99,25 @@ class BodyGate:
         t_arrival: float,
         p_I: F64 | None = None,
         t_local: float = math.nan,
+        clock_ok: bool = True,
     ) -> bool:
-        """Add a rejected sample to the candidate stream; True once the candidate is believed
-        (then the caller treats the sample as accepted, as a stream restart)."""
+        """Add a rejected sample to the candidate stream (``clock_ok``: its stamps fit the clock
+        model); True once the candidate is believed (then the caller treats the sample as
+        accepted, as a stream restart)."""
         pt = _Point(frame, t_tx, t_arrival, None if p_I is None else p_I.copy(), t_local)
         cand = self._cand
         follows = cand is not None and self._frame_follows(cand, frame, t_tx)
         if follows and cand is not None and p_I is not None and math.isfinite(t_local):
             follows = self._moves_plausibly(cand, p_I, t_local)
         self._cand_n = self._cand_n + 1 if follows else 1
+        self._cand_clock_ok = clock_ok and (self._cand_clock_ok if follows else True)
         if cand is not None and follows and pt.p_I is None:
             pt.p_I, pt.t_local = cand.p_I, cand.t_local  # keep the last position it showed
         self._cand = pt
-        silent = self._last is None or t_arrival - self._last.t_arrival >= self.cfg.silence_s
-        return self._cand_n >= self.cfg.confirm_samples and silent
+        c = self.cfg
+        need = c.silence_s if self._cand_clock_ok else c.restart_silence_s
+        silent = self._last is None or t_arrival - self._last.t_arrival >= need
+        return self._cand_n >= c.confirm_samples and silent
 
     def accept(
         self,

@@ -240,7 +240,8 @@ class ZenohMocap(Mocap):
         restart = False
         why = gate.frame_problem(s.frame_number, s.t_transmit)
         if why is not None:
-            restart = gate.offer(s.frame_number, s.t_transmit, t_arrival)
+            clock_ok = self._mapper.agrees(s.t_transmit, t_arrival)
+            restart = gate.offer(s.frame_number, s.t_transmit, t_arrival, clock_ok=clock_ok)
             if not restart:
                 self._reject(why, name, f"frame {s.frame_number}")
                 return
