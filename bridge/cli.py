@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "sweep sim missions over scenarios, speeds, profiles and seeds in parallel (or on Ray)",
     ),
     "run": ("bridge.app.service", "run the bridge service with a config file (hardware or SITL)"),
+    "keys": ("bridge.app.keys", "MAVLink signing keys: create one, provision it to the FC"),
     "world": ("sim.world", "start the SITL world standalone and print its endpoints"),
     "bench": (
         "bridge.bench",

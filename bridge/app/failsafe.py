@@ -27,6 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.app.config import FailsafeConfig
+from bridge.app.phases import PHASES, Phase
+
 
 class FailsafeKind(enum.Enum):
     FC_LINK_LOST = "fc_link_lost"
@@ -40,16 +43,16 @@ class FailsafeKind(enum.Enum):
     TARGET_LOST = "target_lost"
 
 
-_ACTION: dict[FailsafeKind, tuple[int, str]] = {
-    FailsafeKind.FC_LINK_LOST: (9, "fc_control"),
-    FailsafeKind.LEFT_OFFBOARD: (8, "fc_control"),
-    FailsafeKind.MOCAP_STALE: (7, "blind_descent"),
-    FailsafeKind.TILT: (6, "abort_land"),
-    FailsafeKind.TRACKING_ERROR: (5, "abort_land"),
-    FailsafeKind.GEOFENCE: (5, "abort_land"),
-    FailsafeKind.LOW_BATTERY: (4, "abort_land"),
-    FailsafeKind.ARM_FAULT: (2, "hold"),
-    FailsafeKind.TARGET_LOST: (1, "hold"),
+_ACTION: dict[FailsafeKind, tuple[int, Phase]] = {
+    FailsafeKind.FC_LINK_LOST: (9, Phase.FC_CONTROL),
+    FailsafeKind.LEFT_OFFBOARD: (8, Phase.FC_CONTROL),
+    FailsafeKind.MOCAP_STALE: (7, Phase.BLIND_DESCENT),
+    FailsafeKind.TILT: (6, Phase.ABORT_LAND),
+    FailsafeKind.TRACKING_ERROR: (5, Phase.ABORT_LAND),
+    FailsafeKind.GEOFENCE: (5, Phase.ABORT_LAND),
+    FailsafeKind.LOW_BATTERY: (4, Phase.ABORT_LAND),
+    FailsafeKind.ARM_FAULT: (2, Phase.HOLD),
+    FailsafeKind.TARGET_LOST: (1, Phase.HOLD),
 }
 
 
@@ -62,7 +65,7 @@ class Failsafe:
     def severity(self) -> int:
         return _ACTION[self.kind][0]
 
-    def action_phase(self) -> str | None:
+    def action_phase(self) -> Phase:
         return _ACTION[self.kind][1]
 
 
@@ -85,17 +88,57 @@ class Health:
     battery_fraction: float
 
 
+_CFG = FailsafeConfig()  # the one source of the defaults (range, unit and source there)
+
+
 @dataclass(frozen=True)
 class FailsafeThresholds:
-    mocap_stale_s: float = 0.1
-    fc_link_timeout_s: float = 1.5
-    arm_silent_s: float = 0.2
-    target_lost_s: float = 0.5
-    geofence_min_I: tuple[float, float, float] = (-6.0, -6.0, -4.0)
-    geofence_max_I: tuple[float, float, float] = (6.0, 6.0, 0.5)
-    max_tilt_rad: float = math.radians(45.0)
-    max_tracking_error_m: float = 1.5
-    low_battery_fraction: float = 0.2
+    mocap_stale_s: float = _CFG.mocap_stale_s
+    fc_link_timeout_s: float = _CFG.fc_link_timeout_s
+    arm_silent_s: float = _CFG.arm_silent_s
+    target_lost_s: float = _CFG.target_lost_s
+    geofence_min_I: tuple[float, float, float] = _CFG.geofence_min_I
+    geofence_max_I: tuple[float, float, float] = _CFG.geofence_max_I
+    max_tilt_rad: float = math.radians(_CFG.max_tilt_deg)
+    max_tracking_error_m: float = _CFG.max_tracking_error_m
+    low_battery_fraction: float = _CFG.low_battery_fraction
+
+    @classmethod
+    def from_config(cls, fs: FailsafeConfig) -> FailsafeThresholds:
+        return cls(
+            mocap_stale_s=fs.mocap_stale_s,
+            fc_link_timeout_s=fs.fc_link_timeout_s,
+            arm_silent_s=fs.arm_silent_s,
+            target_lost_s=fs.target_lost_s,
+            geofence_min_I=fs.geofence_min_I,
+            geofence_max_I=fs.geofence_max_I,
+            max_tilt_rad=math.radians(fs.max_tilt_deg),
+            max_tracking_error_m=fs.max_tracking_error_m,
+            low_battery_fraction=fs.low_battery_fraction,
+        )
+
+
+@dataclass(frozen=True)
+class PhaseFacts:
+    """The phase-dependent flags of :class:`Health`, from the phase table."""
+
+    airborne: bool  # the airborne checks run
+    commanding: bool  # we fly the vehicle in OFFBOARD: losing the link or OFFBOARD is a failsafe
+    grasping: bool  # target loss is a failsafe
+    tracking_checked: bool  # the tracking error is a failsafe
+
+
+def phase_facts(phase: Phase, landed: bool, seen_offboard: bool) -> PhaseFacts:
+    """What the monitor checks in ``phase``: nothing airborne once the FC reports landed, and the
+    link and OFFBOARD checks only after OFFBOARD was first reached."""
+    r = PHASES[phase]
+    airborne = r.airborne and not landed
+    return PhaseFacts(
+        airborne=airborne,
+        commanding=airborne and seen_offboard,
+        grasping=r.grasping,
+        tracking_checked=r.tracking_checked,
+    )
 
 
 def _stale(age: float, limit: float) -> bool:

@@ -45,10 +45,9 @@ from bridge.app.control_stack import (
     VehicleCommand,
     VehicleView,
 )
-from bridge.app.failsafe import FailsafeThresholds, Health, check
+from bridge.app.failsafe import FailsafeThresholds, Health, check, phase_facts
 from bridge.app.loops import LoopStats, run_periodic
 from bridge.app.mission import (
-    AIRBORNE_PHASES,
     ArmIntent,
     Command,
     Intent,
@@ -71,6 +70,7 @@ from bridge.errors import AerograspError, ConfigError, DeviceTimeout
 from bridge.types import ArmState, FlightMode, LandedState, RigidBodyPose
 from drivers.arm.base import Arm
 from drivers.mocap.base import Mocap
+from drivers.mocap.gate import GateConfig
 from drivers.vehicle.base import Vehicle
 
 log = logging.getLogger("aerograsp.service")
@@ -127,28 +127,11 @@ class Service:
         self.log = run_log
         self.notifier = notifier or SdNotifier()
         self.session = zenoh_session
-        mc = cfg.mission
-        mp = mission_params or MissionParams(
-            track_settle_s=mc.track_settle_s,
-            reach_timeout_s=mc.reach_timeout_s,
-            pull_out_s=mc.pull_out_s,
-            min_battery_fraction=mc.min_battery_fraction,
-        )
+        mp = mission_params or MissionParams.from_config(cfg.mission)
         self.mission = Mission(mp)
         self.experiment = experiment
         self.experiment_switch_s = experiment_switch_s
-        fs = cfg.failsafe
-        self.thresholds = FailsafeThresholds(
-            mocap_stale_s=fs.mocap_stale_s,
-            fc_link_timeout_s=fs.fc_link_timeout_s,
-            arm_silent_s=fs.arm_silent_s,
-            target_lost_s=fs.target_lost_s,
-            geofence_min_I=fs.geofence_min_I,
-            geofence_max_I=fs.geofence_max_I,
-            max_tilt_rad=math.radians(fs.max_tilt_deg),
-            max_tracking_error_m=fs.max_tracking_error_m,
-            low_battery_fraction=fs.low_battery_fraction,
-        )
+        self.thresholds = FailsafeThresholds.from_config(cfg.failsafe)
         self.est = VehicleEstimator()
         self.tgt_est = TargetEstimator()
         self.s = ServiceState(compensation=cfg.control.compensation)
@@ -286,23 +269,22 @@ class Service:
         v = self.s.vcmd
         a = self.s.acmd
         phase = self.mission.phase
-        airborne = phase in AIRBORNE_PHASES and not landed
-        commanding = airborne and self.s.seen_offboard and phase is not Phase.FC_CONTROL
+        pf = phase_facts(phase, landed, self.s.seen_offboard)
         tilt = 0.0
         if veh is not None:
             R = quat_to_rot(veh.q_IB)
             tilt = math.acos(max(-1.0, min(1.0, float(R[2, 2]))))
         track_err = v.tracking_error_m if v is not None else 0.0
-        if phase is Phase.TAKEOFF or phase is Phase.APPROACH:
-            track_err = 0.0  # ramps and the approach legitimately start far from the setpoint
+        if not pf.tracking_checked:
+            track_err = 0.0
         health = Health(
-            airborne=airborne,
-            commanding=commanding,
+            airborne=pf.airborne,
+            commanding=pf.commanding,
             fc_link_age_s=self._age(t, t_link),
             offboard=offboard,
             mocap_age_s=mocap_age,
             target_age_s=tgt_age,
-            grasping=phase in (Phase.REACH, Phase.GRASP),
+            grasping=pf.grasping,
             arm_age_s=arm_age,
             arm_hw_error=arm_err,
             tilt_rad=tilt,
@@ -677,8 +659,11 @@ def build_drivers(
     )
     if v.backend == "pymavlink":
         vkw["baud"] = v.baud
-        if v.signing_key_hex:
-            vkw["signing_key"] = bytes.fromhex(v.signing_key_hex)
+        if v.signing:
+            from drivers.vehicle.signing import read_key_file
+
+            vkw["signing_key"] = read_key_file(v.signing_key_file)
+            vkw["signing_link_id"] = v.signing_link_id
     vehicle = registry.create("vehicle", v.backend, **vkw)
     if a.backend == "dynamixel":
         arm = registry.create(
@@ -716,6 +701,12 @@ def build_drivers(
         yaw_align=math.radians(m.yaw_offset_deg),
         clock=clock,
         stale_after_s=cfg.failsafe.mocap_stale_s,
+        gate=GateConfig(
+            workspace_min_I=m.workspace_min_I,
+            workspace_max_I=m.workspace_max_I,
+            max_latency_s=m.max_latency_s,
+            max_speed_mps=m.max_speed_mps,
+        ),
     )
     return vehicle, arm, mocap
 
@@ -757,6 +748,10 @@ def main(argv: list[str]) -> int:
     )
     try:
         cfg = cfgmod.load(a.config)
+        if cfg.vehicle.signing:
+            from drivers.vehicle.signing import read_key_file
+
+            read_key_file(cfg.vehicle.signing_key_file)
     except ConfigError as e:
         print(f"aerograsp run: {e}")
         return 2
