@@ -75,7 +75,7 @@ class TargetParams:
     diameter_m: float = 0.06
     height_m: float = 0.24
     mass_kg: float = 0.09
-    carrier_max_speed_mps: float = 0.7  # TurtleBot2 / Kobuki
+    carrier_max_speed_mps: float = 1.2  # Husky-class carrier (TurtleBot2 / Kobuki: 0.7)
     carrier_max_yaw_rate: float = math.pi  # 180 °/s Kobuki
     carrier_top_height_m: float = 0.40  # estimate: cylinder base height above the floor
 
