@@ -114,7 +114,7 @@ def test_pose_frame_and_velocity() -> None:
 
 def test_bad_config() -> None:
     with pytest.raises(ConfigError):
-        GroundTarget(TargetPath(speed_mps=0.8))  # > Kobuki's 0.7 m/s
+        GroundTarget(TargetPath(speed_mps=1.3))  # > the carrier limit (1.2 m/s)
     with pytest.raises(ConfigError):
         GroundTarget(TargetPath(kind="spiral"))
 
