@@ -37,7 +37,7 @@ def test_inside_omega_desired_is_current(length, beta, az, p_t, R_IT):
     assume(OMEGA.contains(p, p_t, R_IT, tol=-1e-9))  # strictly inside (avoid boundary rounding)
     assert np.allclose(OMEGA.project(p, p_t, R_IT), p, atol=1e-12)
     gen = pg.PathGenerator(OMEGA)
-    p_d, _ = gen.update(p, p_t, R_IT, 0.0, 0.01)
+    p_d, _, _ = gen.update(p, p_t, R_IT, 0.0, 0.01)
     assert gen.inside and np.array_equal(p_d, p)
 
 
@@ -69,17 +69,17 @@ def test_fallback_axis_directly_above_and_at_the_target():
 def test_yaw_points_at_the_target_with_rate_limit_and_deadband():
     gen = pg.PathGenerator(OMEGA, pg.PathGeneratorParams(yaw_rate_max=1.0, yaw_deadband_m=0.15))
     p_t = np.array([0.0, 2.0, 0.0])  # east of the vehicle
-    _, psi = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.1)
+    _, psi, _ = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.1)
     assert psi == pytest.approx(0.1)  # rate limited from the current yaw
     for _ in range(30):
-        _, psi = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.1)
+        _, psi, _ = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.1)
     assert psi == pytest.approx(math.pi / 2)
     # directly above the target: hold ψ_d
-    _, psi2 = gen.update(np.array([0.05, 1.95, -0.5]), p_t, np.eye(3), 0.0, 0.1)
+    _, psi2, _ = gen.update(np.array([0.05, 1.95, -0.5]), p_t, np.eye(3), 0.0, 0.1)
     assert psi2 == pytest.approx(math.pi / 2)
     # wrap-around: from +170° towards −170° goes through 180°, not through 0
     gen = pg.PathGenerator(OMEGA, pg.PathGeneratorParams(yaw_rate_max=0.1))
-    _, psi = gen.update(np.zeros(3), np.array([-1.0, -0.18, 0.0]), np.eye(3),
+    _, psi, _ = gen.update(np.zeros(3), np.array([-1.0, -0.18, 0.0]), np.eye(3),
                         math.radians(170), 1.0)
     assert abs(wrap_pi(psi - math.radians(170))) == pytest.approx(0.1)
     assert abs(psi) > math.radians(170)

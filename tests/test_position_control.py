@@ -221,3 +221,63 @@ def test_rejects_bad_input():
         c.update(_inp(), 0.0)
     with pytest.raises(InvalidInputError):
         pc.PositionControlParams(tilt_max=2.0)
+
+
+def _follow_circle(params: pc.PositionControlParams, a_ff: bool, t_end: float = 20.0,
+                   radius: float = 1.0, omega: float = 1.0, dt: float = 0.002):
+    """Reference dynamics (p̈ = g e₃ − f_I, the attitude loop ideal) of O following a desired
+    position that moves on a circle (a target at 1 m/s on a 1 m circle, fixed offset in Ω):
+    v_t, a_t are the circle's. Returns the horizontal error ‖p_d − p‖ over the last period."""
+    c = pc.PositionController(params)
+
+    def ref(t):
+        s, co = math.sin(omega * t), math.cos(omega * t)
+        p = np.array([radius * co, radius * s, -1.5])
+        v = np.array([-radius * omega * s, radius * omega * co, 0.0])
+        return p, v, -omega * omega * np.array([p[0], p[1], 0.0])
+
+    p, v, _ = ref(0.0)
+    p, v = p.copy(), v.copy()
+    errs = []
+    for k in range(int(t_end / dt)):
+        t = k * dt
+        p_d, v_t, a_t = ref(t)
+        out = c.update(_inp(p_b_I=p, v_b_I=v, p_bd_I=p_d, v_t_I=v_t,
+                            a_t_I=a_t if a_ff else np.zeros(3)), dt)
+        if t > t_end - 2 * math.pi / omega:
+            errs.append(float(np.linalg.norm((p_d - p)[:2])))
+        a = G0 * E3 - out.f_I
+        p = p + v * dt + 0.5 * a * dt * dt
+        v = v + a * dt
+    return np.array(errs)
+
+
+def test_acceleration_feedforward_removes_the_steady_state_lag_on_a_circle():
+    # P–P cascade without I and D: e = p_d − p obeys ë + k_v ė + k_v k_p e = a_t without the
+    # feed-forward, and ë + k_v ė + k_v k_p e = 0 with it. On the circle a_t = −ω² r, so the
+    # steady-state lag is ω² R / |k_v k_p − ω² + j k_v ω| without it, and zero with it.
+    kp, kv, R, w = 1.0, 3.0, 1.0, 1.0
+    prm = pc.PositionControlParams(k_p=(kp, kp, 1.2), k_pv=(kv, kv, 4.0), k_iv=(0.0, 0.0, 0.0),
+                                   k_dv=(0.0, 0.0, 0.0))
+    lag = w * w * R / abs(complex(kv * kp - w * w, kv * w))
+    no_ff = _follow_circle(prm, a_ff=False)
+    assert np.mean(no_ff) == pytest.approx(lag, rel=0.03)  # ≈ 0.22 m
+    assert np.max(_follow_circle(prm, a_ff=True)) < 0.005 * lag  # Euler steps only
+    # the full law (I term, D on a_t − v̇): what remains is the 5 Hz low-pass of v̇ in the D term,
+    # K_d ω τ_f a_t / (K_v K_p) ≈ 3 mm
+    full = _follow_circle(pc.PositionControlParams(), a_ff=True)
+    assert np.max(full) < 4e-3
+    # turned off in the parameters: the lag is back
+    off = pc.PositionControlParams(acceleration_feedforward=False)
+    assert np.mean(_follow_circle(off, a_ff=True)) > 0.02
+
+
+def test_acceleration_feedforward_enters_a_cmd_and_tilts_towards_it():
+    a_t = np.array([1.0, 0.0, 0.0])  # target accelerating north
+    out = pc.PositionController().update(_inp(a_t_I=a_t), 0.01)
+    # at rest on the setpoint, nothing else acts on the first step: a_cmd = a_t (1 + K_d)
+    assert out.a_cmd_I == pytest.approx(a_t * (1.0 + 0.2))
+    _, theta, _ = euler_zyx(out.R_d)
+    assert theta < -0.05  # nose down to accelerate north
+    with pytest.raises(InvalidInputError):
+        pc.PositionController().update(_inp(a_t_I=np.array([np.nan, 0.0, 0.0])), 0.01)

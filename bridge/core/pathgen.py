@@ -16,8 +16,13 @@ Inside Ω the desired position is the current one; projecting twice changes noth
 keeps the length, the length clamp keeps the direction).
 
 The yaw setpoint points the vehicle's x axis at the target, from its current position; above the
-target atan2 is singular, so inside a horizontal deadband the previous ψ_d is held, and ψ_d moves
-at most ``yaw_rate_max`` per second.
+target atan2 is singular, so inside a horizontal deadband the previous ψ_d is held. ψ_d follows the
+bearing ψ_bt with its rate ψ̇_bt (relative kinematics, :func:`bridge.core.relkin.bearing_and_rate`)
+as feed-forward, within the vehicle's yaw-rate and yaw-acceleration limits: the rate that closes
+the remaining error is the braking curve √(2 a_max |e|) (deadbeat when a_max is infinite), added to
+ψ̇_bt, clamped to ±``yaw_rate_max`` and changed by at most ``yaw_accel_max`` dt per step. The
+shaped rate ψ̇_d goes to the flight controller as the attitude setpoint's yaw-rate feed-forward, so
+its yaw loop does not lag by ψ̇/K_ψ.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from bridge.core.frames import Mat3, Vec3, wrap_pi
+from bridge.core.relkin import bearing_and_rate
 from bridge.errors import InvalidInputError
 
 
@@ -153,12 +159,18 @@ def _rotate(w0: float, w1: float, w2: float, r0: float, r1: float,
 class PathSetpoint(NamedTuple):
     p_bd_I: Vec3  # [m] desired position of O, Σ_I
     psi_d: float  # [rad] desired yaw
+    yaw_rate_d: float = 0.0  # [rad/s] ψ̇_d, the yaw-rate feed-forward for the FC
 
 
 @dataclass(frozen=True)
 class PathGeneratorParams:
     yaw_deadband_m: float = 0.15  # hold ψ_d when the target is closer than this horizontally
-    yaw_rate_max: float = math.radians(45.0)  # [rad/s] slew limit of ψ_d
+    yaw_rate_max: float = math.radians(45.0)  # [rad/s] limit of ψ̇_d
+    yaw_accel_max: float = math.inf  # [rad/s²] limit of ψ̈_d (inf: rate-limited slew only)
+
+    def __post_init__(self) -> None:
+        if not (self.yaw_rate_max > 0.0 and self.yaw_accel_max > 0.0):
+            raise InvalidInputError("yaw_rate_max and yaw_accel_max must be > 0")
 
 
 class PathGenerator:
@@ -171,12 +183,21 @@ class PathGenerator:
 
     def reset(self) -> None:
         self._psi_d: float | None = None
+        self._yaw_rate = 0.0
         self.inside = False  # whether the last vehicle position was inside Ω
 
     def update(
-        self, p_b_I: Vec3, p_t_I: Vec3, R_IT: Mat3, psi_current: float, dt: float
+        self,
+        p_b_I: Vec3,
+        p_t_I: Vec3,
+        R_IT: Mat3,
+        psi_current: float,
+        dt: float,
+        v_b_I: Vec3 | None = None,
+        v_t_I: Vec3 | None = None,
     ) -> PathSetpoint:
-        """→ (p_bd_I, ψ_d). ``psi_current`` [rad] seeds ψ_d on the first call; ``dt`` [s] > 0."""
+        """→ (p_bd_I, ψ_d, ψ̇_d). ``psi_current`` [rad] seeds ψ_d on the first call; ``dt`` [s] > 0;
+        ``v_b_I``, ``v_t_I`` [m/s] (default zero) give the bearing rate for the feed-forward."""
         if not (math.isfinite(dt) and dt > 0.0):
             raise InvalidInputError(f"dt must be finite and > 0, got {dt!r}")
         if not math.isfinite(psi_current):
@@ -194,10 +215,24 @@ class PathGenerator:
         prev = wrap_pi(psi_current) if self._psi_d is None else self._psi_d
         q0, q1, _ = p_t.tolist()
         dx, dy = q0 - b0, q1 - b1
+        prm = self.params
         # atan2 is singular above the target: hold inside the deadband
-        goal = prev if math.hypot(dx, dy) < self.params.yaw_deadband_m else math.atan2(dy, dx)
-        step = self.params.yaw_rate_max * dt
+        if math.hypot(dx, dy) < prm.yaw_deadband_m:
+            goal, goal_rate = prev, 0.0
+        else:
+            zero = np.zeros(3)
+            goal, goal_rate = bearing_and_rate(
+                p_b, zero if v_b_I is None else v_b_I, p_t, zero if v_t_I is None else v_t_I
+            )
         err = wrap_pi(goal - prev)
-        psi_d = wrap_pi(prev + max(-step, min(step, err)))
-        self._psi_d = psi_d
-        return PathSetpoint(p_d, psi_d)
+        a_max = prm.yaw_accel_max
+        r_fb = err / dt  # deadbeat …
+        if math.isfinite(a_max):  # … or the braking curve that stops on the goal within a_max
+            r_fb = math.copysign(min(abs(r_fb), math.sqrt(2.0 * a_max * abs(err))), err)
+        rate = max(-prm.yaw_rate_max, min(prm.yaw_rate_max, goal_rate + r_fb))
+        if math.isfinite(a_max):
+            dr = a_max * dt
+            rate = max(self._yaw_rate - dr, min(self._yaw_rate + dr, rate))
+        psi_d = wrap_pi(prev + rate * dt)
+        self._psi_d, self._yaw_rate = psi_d, rate
+        return PathSetpoint(p_d, psi_d, rate)

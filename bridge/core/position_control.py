@@ -1,13 +1,18 @@
-"""Outer loop: position P + target-velocity feed-forward → velocity PID → (R_d, F_d), eqs. (16)–(21).
+"""Outer loop: position P + target-velocity feed-forward → velocity PID + target-acceleration
+feed-forward → (R_d, F_d), eqs. (16)–(21).
 
 Frames: Σ_I NED, Σ_B FRD (origin O). Implemented in the physically correct form of DESIGN.md's
 errata for (17)–(19), derived from eq. (3):
 
 * (16) v_d = K_p e_p + v_t, e_p = p_d − p (velocity-limited: horizontal norm, up, down);
-* a_cmd = K_p,v e_v + K_i ∫e_v + K_d ė_v, e_v = v_d − v (NED, [m/s²]) — the desired acceleration
-  of O. The I term is stored in m/s² (so it can be seeded), clamped per axis and integrated only
-  when that does not push further into a thrust or tilt saturation (anti-windup). ė_v is taken on
-  the measurement (−v̇, low-pass), so setpoint steps of the path generator do not kick it;
+* a_cmd = a_t + K_p,v e_v + K_i ∫e_v + K_d ė_v, e_v = v_d − v (NED, [m/s²]) — the desired
+  acceleration of O, with the target's acceleration a_t as feed-forward (the reference's own
+  acceleration: with it, following a target on a curve needs no tracking error to produce the
+  centripetal acceleration). The I term is stored in m/s² (so it can be seeded), clamped per axis
+  and integrated only when that does not push further into a thrust or tilt saturation
+  (anti-windup). ė_v is taken as a_t − v̇ (v̇ measured, low-pass): the derivative of the reference
+  velocity is a_t, not the path generator's setpoint steps, so steps do not kick it and the D term
+  does not oppose the feed-forward;
 * Δ_B = ω̇ × r_OC + ω × (ω × r_OC) (eq. (3)'s CoM term, the paper's ΔF of eq. (18) plus the ω̇
   term it dropped; ω̇ is low-passed, see ``omega_dot_cutoff_hz``), f = g e₃ − a_cmd − R_b Δ_B with compensation on, f = g e₃ − a_cmd without;
   eq. (3) then asks for F R_b e₃ = m f, hence (19) b_z,d = f/‖f‖ and F_d = m‖f‖ (‖·‖ of the whole
@@ -109,6 +114,7 @@ class PositionControlParams:
     omega_dot_compensation: bool = True  # include ω̇ × r_OC (False: eq. (18) as printed)
     omega_dot_cutoff_hz: float = 10.0  # low-pass on the ω̇ input [Hz]
     velocity_feedforward: bool = True  # add v_t in eq. (16)
+    acceleration_feedforward: bool = True  # add a_t to a_cmd (and take ė_v = a_t − v̇)
     heading: Literal["paper", "euler"] = "paper"  # "paper" = eq. (20) as printed; "euler" = ZYX yaw exactly ψ_d
 
     def __post_init__(self) -> None:
@@ -133,6 +139,7 @@ class PositionControlInput:
     m: float
     r_oc_B: Vec3 = field(default_factory=lambda: np.zeros(3))
     v_t_I: Vec3 = field(default_factory=lambda: np.zeros(3))  # target velocity, eq. (16) FF
+    a_t_I: Vec3 = field(default_factory=lambda: np.zeros(3))  # [m/s²] target acceleration FF
     omega_dot_B: Vec3 = field(default_factory=lambda: np.zeros(3))  # [rad/s²]
 
 
@@ -220,6 +227,9 @@ class PositionController:
             raise InvalidInputError(f"mass must be > 0, got {m}")
         c0, c1, c2 = _vec3_f("r_oc_B", inp.r_oc_B)
         t0, t1, t2 = _vec3_f("v_t_I", inp.v_t_I)
+        at0, at1, at2 = _vec3_f("a_t_I", inp.a_t_I)
+        if not p.acceleration_feedforward:
+            at0 = at1 = at2 = 0.0
         wd0, wd1, wd2 = _vec3_f("omega_dot_B", inp.omega_dot_B)
         kp0, kp1, kp2 = self._kp_f
         kv0, kv1, kv2 = self._kpv_f
@@ -253,9 +263,9 @@ class PositionController:
             self._v_dot_f = np.array([f0_, f1_, f2_])
         self._v_prev = np.array([v0, v1, v2])
         i0, i1, i2 = self.integrator_I.tolist()
-        ac0 = kv0 * e0 + i0 - kd0 * f0_
-        ac1 = kv1 * e1 + i1 - kd1 * f1_
-        ac2 = kv2 * e2 + i2 - kd2 * f2_
+        ac0 = at0 + kv0 * e0 + i0 + kd0 * (at0 - f0_)
+        ac1 = at1 + kv1 * e1 + i1 + kd1 * (at1 - f1_)
+        ac2 = at2 + kv2 * e2 + i2 + kd2 * (at2 - f2_)
 
         # eq. (3) inverted: F R_b e₃ = m (g e₃ − a_cmd − R_b Δ)
         if self._w_dot_f is None:

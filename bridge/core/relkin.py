@@ -96,3 +96,21 @@ def relative_state(
         relative_rotation(R_IB, R_IT),
         relative_angular_velocity_B(R_IB, omega_B, omega_t_I),
     )
+
+
+def bearing_and_rate(p_b_I: Vec3, v_b_I: Vec3, p_t_I: Vec3, v_t_I: Vec3) -> tuple[float, float]:
+    """Horizontal bearing ψ_bt = atan2(r_y, r_x) [rad] of the target seen from O, and its rate
+    [rad/s], from the relative position r = p_t − p_b and velocity ṙ = v_t − v_b (Σ_I; eq. (6)
+    rotated back by R_IB, so the vehicle's attitude drops out):
+
+        ψ̇_bt = (r_x ṙ_y − r_y ṙ_x) / (r_x² + r_y²).
+
+    The yaw that points x_B at the target is ψ_bt, and ψ̇_bt is its feed-forward. Directly above
+    the target (r_x = r_y = 0) the bearing is undefined: raises."""
+    r = _v("p_t_I", p_t_I) - _v("p_b_I", p_b_I)
+    rd = _v("v_t_I", v_t_I) - _v("v_b_I", v_b_I)
+    rx, ry = float(r[0]), float(r[1])
+    h2 = rx * rx + ry * ry
+    if h2 < 1e-12:
+        raise InvalidInputError("the target is directly above or below O: no bearing")
+    return math.atan2(ry, rx), (rx * float(rd[1]) - ry * float(rd[0])) / h2
