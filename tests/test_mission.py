@@ -174,3 +174,54 @@ def test_reach_timeout_retries_once_then_aborts():
     assert m.phase is Phase.REACH
     m.update(Observation(t=t + 5.5, **air))
     assert m.phase is Phase.ABORT_LAND and m.outcome == "aborted: reach timeout"
+
+
+def test_track_forgives_short_exits_from_omega():
+    m = Mission(MissionParams(track_settle_s=1.0, omega_exit_grace_s=0.3))
+    t = fly_to(m, Phase.TRACK)
+    air = dict(**GOOD, armed=True, offboard=True, landed=False)
+    k = 0
+    # in Ω for 0.5 s, out for 0.2 s (shorter than the grace), in again: the stay is unbroken
+    for dt, inside in ((0.5, True), (0.2, False), (0.31, True)):
+        for _ in range(round(dt / 0.01)):
+            k += 1
+            m.update(Observation(t=t + 0.01 * k, **air, in_omega=inside))
+    assert m.phase is Phase.REACH
+    # an exit longer than the grace starts the stay again
+    m = Mission(MissionParams(track_settle_s=1.0, omega_exit_grace_s=0.3))
+    t = fly_to(m, Phase.TRACK)
+    k = 0
+    for dt, inside in ((0.5, True), (0.4, False), (0.9, True)):
+        for _ in range(round(dt / 0.01)):
+            k += 1
+            m.update(Observation(t=t + 0.01 * k, **air, in_omega=inside))
+    assert m.phase is Phase.TRACK
+    for _ in range(15):
+        k += 1
+        m.update(Observation(t=t + 0.01 * k, **air, in_omega=True))
+    assert m.phase is Phase.REACH
+
+
+def test_track_timeout_retries_then_aborts_cleanly_with_the_reason():
+    m = Mission(MissionParams(track_settle_s=3.0, track_timeout_s=10.0, max_track_attempts=2))
+    t = fly_to(m, Phase.TRACK)
+    air = dict(**GOOD, armed=True, offboard=True, landed=False)
+    k = 0
+
+    def run(seconds: float) -> None:
+        nonlocal k
+        for _ in range(round(seconds / 0.1)):
+            k += 1
+            # 1.2 s in Ω, 0.8 s out: never the 3 s a reach needs
+            m.update(Observation(t=t + 0.1 * k, **air, in_omega=(k % 20) < 12))
+
+    run(10.2)
+    back = [tr for tr in m.transitions if tr.dst is Phase.APPROACH and tr.src is Phase.TRACK]
+    assert len(back) == 1 and "retry 2 of 2" in back[0].reason
+    assert "longest stay in Ω 1.2 s" in back[0].reason  # from the last sample outside
+    assert m.phase is Phase.TRACK  # re-entered at once: the settle time starts over
+    run(10.2)
+    assert m.phase is Phase.ABORT_LAND
+    assert m.outcome.startswith("aborted: cannot follow the target in Ω")
+    i = m.update(Observation(t=t + 0.1 * k + 0.1, **air))
+    assert i.vehicle is VehicleIntent.LAND and i.arm is ArmIntent.STOW

@@ -174,3 +174,24 @@ def test_pose_fusion_same_as_with_numpy_inverse(monkeypatch: pytest.MonkeyPatch)
     ref = run()
     for a, b in zip(new, ref, strict=True):
         assert np.allclose(a, b, rtol=1e-12, atol=1e-15)
+
+
+def test_coordinated_turn_acceleration_is_the_centripetal_one():
+    from bridge.core.target_estimator import coordinated_turn_acceleration
+    from bridge.errors import InvalidInputError
+
+    # clockwise seen from above in NED (r > 0): heading north, the centre lies east
+    v, r = np.array([1.0, 0.0, 0.0]), 1.0  # 1 m/s on a 1 m circle
+    a = coordinated_turn_acceleration(v, r)
+    assert np.allclose(a, [0.0, 1.0, 0.0])  # v²/R towards the centre
+    # finite differences of the turning velocity, and the lead turns it with v
+    dt = 1e-6
+    for lead in (0.0, 0.26):
+        def v_at(t):
+            c, s = math.cos(r * t), math.sin(r * t)
+            return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], 0.0])
+        fd = (v_at(lead + dt) - v_at(lead - dt)) / (2 * dt)
+        assert np.allclose(coordinated_turn_acceleration(v, r, lead), fd, atol=1e-6)
+    assert np.allclose(coordinated_turn_acceleration(np.array([0.5, 0.2, 0.1]), 0.0), 0.0)
+    with pytest.raises(InvalidInputError):
+        coordinated_turn_acceleration(np.array([np.nan, 0.0, 0.0]), 0.1)

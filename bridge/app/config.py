@@ -78,7 +78,25 @@ class ControlConfig:
     max_tilt_deg: float = 30.0
     max_speed_mps: float = 2.0
     compensation: bool = True  # ΔF/ΔM (the paper's experiment A compares on/off)
-    yaw_rate_max_deg_s: float = 60.0
+    # [deg/s] limit of ψ̇_d: the FC's own yaw-rate limit, PX4 MC_YAWRATE_MAX default (sim/fc too).
+    yaw_rate_max_deg_s: float = 200.0
+    # [deg/s²] limit of ψ̈_d, (0, 360]: half the yaw torque authority over the yaw inertia.
+    # Authority k_m·n·min(T_h, T_max − T_h) = 0.01 m · 6 · 7.35 N = 0.44 N m at 4.5 kg
+    # (bridge.core.params.HexParams, PARAMS.md), I_zz = 0.28 kg m² with the arm reaching
+    # (ArmModel.inertia_O): 1.58 rad/s² = 90 °/s²; half stays for disturbances and the mixer's
+    # roll/pitch priority (tests/test_control_stack.py derives it).
+    yaw_accel_max_deg_s2: float = 45.0
+    # [s] lead of the target-acceleration feed-forward, [0, 0.5]: the vehicle's acceleration
+    # follows the attitude setpoint after the transport (half the 100 Hz setpoint period, ~5 ms)
+    # and the FC's attitude response 1/MC_ROLL_P = 0.25 s (sim/fc and PX4 MC_ROLL_P 4.0).
+    accel_ff_lead_s: float = 0.26
+    # [Hz] low-pass of the vehicle-attitude part of the arm's target view, (0, 50]: the arm
+    # must not chase the vehicle's own attitude motion (recoil loop through eq. (5), ~1.3 Hz in the
+    # SITL); the translational part is compensated for the filter's lag.
+    arm_view_cutoff_hz: float = 1.0
+    # [s] lead of the arm's target view, [0, 0.2]: one arm cycle (10 ms at 100 Hz) plus the
+    # servo's velocity response (tau 10 ms, sim/servos/servo.py; a Dynamixel's profile is faster).
+    arm_lead_s: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -92,6 +110,12 @@ class SafeSpaceConfig:
     l_max_m: float = 0.52
     beta_min_deg: float = 20.0
     beta_max_deg: float = 33.0
+    # Ω membership with hysteresis [m] (signed distance to Ω's boundary): in once within
+    # enter_tolerance_m of Ω, out once more than exit_tolerance_m outside. The exit tolerance is
+    # the arm's reach margin (ArmTaskController.reachable, 0.03 m) plus the tracking noise the SITL
+    # shows around the boundary at 1 m/s (±0.02 m).
+    enter_tolerance_m: float = 0.02
+    exit_tolerance_m: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -106,6 +130,11 @@ class MissionConfig:
     pull_out_s: float = 1.5
     retreat_climb_m: float = 0.6
     reach_timeout_s: float = 15.0
+    # A stay in Ω counts as unbroken across exits shorter than this [s] (noise at the boundary).
+    omega_exit_grace_s: float = 0.3
+    # `track` without settling this long [s] → re-approach, then abort ("cannot follow").
+    track_timeout_s: float = 30.0
+    max_track_attempts: int = 2
     gripper_open_m: float = 0.12
     yaw_agreement_deg: float = 10.0  # preflight: FC heading vs mocap yaw
     min_battery_fraction: float = 0.3
@@ -166,6 +195,16 @@ _CHECKS: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "safe_space.beta_min_deg": (lambda v: 0 <= v < 90, "must be in [0, 90)"),
     "safe_space.beta_max_deg": (lambda v: 0 < v <= 90, "must be in (0, 90]"),
     "control.max_tilt_deg": (lambda v: 0 < v <= 60, "must be in (0, 60]"),
+    "control.yaw_rate_max_deg_s": (lambda v: 0 < v <= 400, "must be in (0, 400]"),
+    "control.yaw_accel_max_deg_s2": (lambda v: 0 < v <= 360, "must be in (0, 360]"),
+    "control.accel_ff_lead_s": (lambda v: 0 <= v <= 0.5, "must be in [0, 0.5]"),
+    "control.arm_view_cutoff_hz": (lambda v: 0 < v <= 50, "must be in (0, 50]"),
+    "control.arm_lead_s": (lambda v: 0 <= v <= 0.2, "must be in [0, 0.2]"),
+    "safe_space.enter_tolerance_m": (lambda v: 0 <= v <= 0.1, "must be in [0, 0.1]"),
+    "safe_space.exit_tolerance_m": (lambda v: 0 <= v <= 0.2, "must be in [0, 0.2]"),
+    "mission.omega_exit_grace_s": (lambda v: 0 <= v <= 2, "must be in [0, 2]"),
+    "mission.track_timeout_s": (lambda v: 5 <= v <= 600, "must be in [5, 600]"),
+    "mission.max_track_attempts": (lambda v: 1 <= v <= 10, "must be in [1, 10]"),
     "failsafe.mocap_stale_s": (_positive, "must be > 0"),
     "mission.takeoff_altitude_m": (lambda v: 0.3 <= v <= 10, "must be in [0.3, 10]"),
     "mission.capture_tolerance_m": (_positive, "must be > 0"),
@@ -238,6 +277,8 @@ def _validate_cross(cfg: Config) -> None:
         raise ConfigError(f"safe_space.l_max_m: must exceed l_min_m ({s.l_max_m} <= {s.l_min_m})")
     if not s.beta_min_deg < s.beta_max_deg:
         raise ConfigError("safe_space.beta_max_deg: must exceed beta_min_deg")
+    if not s.enter_tolerance_m <= s.exit_tolerance_m:
+        raise ConfigError("safe_space.exit_tolerance_m: must be >= enter_tolerance_m")
     lo, hi = cfg.failsafe.geofence_min_I, cfg.failsafe.geofence_max_I
     if not all(a < b for a, b in zip(lo, hi, strict=True)):
         raise ConfigError("failsafe.geofence_max_I: every axis must exceed geofence_min_I")

@@ -22,6 +22,7 @@ stop commanding, stow, report), ``DONE``.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 from bridge.app.failsafe import Failsafe
@@ -144,6 +145,9 @@ class Transition:
 @dataclass
 class MissionParams:
     track_settle_s: float = 3.0
+    omega_exit_grace_s: float = 0.3  # exits from Ω shorter than this do not break a stay
+    track_timeout_s: float = 30.0  # TRACK without settling this long → re-approach / abort
+    max_track_attempts: int = 2
     reach_timeout_s: float = 15.0
     max_reach_attempts: int = 2
     grasp_close_timeout_s: float = 2.0
@@ -169,6 +173,11 @@ class Mission:
     _payload: bool = False
     _gripper_closed: bool = False
     _reach_failures: int = 0
+    _track_failures: int = 0
+    _t_stay: float = math.nan  # start of the current stay in Ω (TRACK)
+    _t_out: float = math.nan  # start of the current exit from Ω (TRACK; NaN while inside)
+    _t_last_out: float = math.nan  # the last time seen outside Ω
+    _best_stay: float = 0.0  # longest stay in Ω in this TRACK [s]
     outcome: str = ""  # "grasped", "aborted: ...", "failsafe: ..."
 
     # -- operator --------------------------------------------------------------------------
@@ -186,6 +195,30 @@ class Mission:
         self.transitions.append(Transition(t, self.phase, dst, reason))
         self.phase = dst
         self._t_enter = t
+        if dst is Phase.TRACK:
+            self._t_stay = self._t_out = math.nan
+            self._best_stay = 0.0
+
+    def _omega_stay(self, o: Observation) -> float:
+        """Length [s] of the current stay in Ω; an exit shorter than ``omega_exit_grace_s`` does
+        not end it (the boundary is crossed back and forth by tracking noise)."""
+        grace = self.params.omega_exit_grace_s
+        if o.in_omega:
+            if not math.isnan(self._t_out) and o.t - self._t_out > grace:
+                self._t_stay = self._t_last_out  # back after a real exit: a new stay
+            self._t_out = math.nan
+            if math.isnan(self._t_stay):
+                self._t_stay = o.t
+        else:
+            if math.isnan(self._t_out):
+                self._t_out = o.t
+            self._t_last_out = o.t
+            if o.t - self._t_out > grace:
+                self._t_stay = math.nan
+        stay = 0.0 if math.isnan(self._t_stay) else o.t - self._t_stay
+        if o.in_omega:
+            self._best_stay = max(self._best_stay, stay)
+        return stay
 
     def _in_phase_for(self, t: float) -> float:
         return t - self._t_enter
@@ -268,10 +301,19 @@ class Mission:
             if o.in_omega:
                 self._go(o.t, Phase.TRACK, "inside Ω")
         elif p is Phase.TRACK:
-            if not o.in_omega:
-                self._t_enter = o.t  # settle time restarts whenever Ω is left
-            elif dt_phase >= prm.track_settle_s and not self._paused:
+            stay = self._omega_stay(o)
+            if o.in_omega and stay >= prm.track_settle_s and not self._paused:
                 self._go(o.t, Phase.REACH, f"tracked inside Ω for {prm.track_settle_s:.1f} s")
+            elif dt_phase > prm.track_timeout_s and not self._paused:
+                # the vehicle cannot stay in Ω around this target: say so instead of following
+                self._track_failures += 1
+                best = f"longest stay in Ω {self._best_stay:.1f} s of {prm.track_settle_s:.1f} s"
+                if self._track_failures < prm.max_track_attempts:
+                    self._go(o.t, Phase.APPROACH, f"track timeout ({best}): retry "
+                             f"{self._track_failures + 1} of {prm.max_track_attempts}")
+                else:
+                    self.outcome = f"aborted: cannot follow the target in Ω ({best})"
+                    self._go(o.t, Phase.ABORT_LAND, self.outcome)
         elif p is Phase.REACH:
             if o.grasp_aligned and not self._paused:
                 self._gripper_closed = True

@@ -260,3 +260,17 @@ class TargetEstimator:
             vx, vy = vx1, vy1
             yaw += r * dt
         return np.array([px, py, pz, vx, vy, vz, yaw, r]), P
+
+
+def coordinated_turn_acceleration(v_I: ArrayLike, yaw_rate: float, lead_s: float = 0.0) -> F64:
+    """a_t [m/s², Σ_I NED] of the coordinated-turn model, ``lead_s`` [s] ahead: the horizontal
+    velocity turns at the yaw rate r, so a_t = r J v_xy (J the +90° rotation about NED z, i.e.
+    a_t = ω × v_t with ω = r e₃), and ``lead_s`` later v_xy has turned by r·lead_s. v_z is constant
+    in the model: a_z = 0."""
+    v = np.asarray(v_I, dtype=float)
+    r, lead = float(yaw_rate), float(lead_s)
+    if v.shape != (3,) or not (np.isfinite(v).all() and math.isfinite(r) and math.isfinite(lead)):
+        raise InvalidInputError(f"v_I, yaw_rate and lead_s must be finite, got {v_I!r}, {r!r}")
+    c, s = math.cos(r * lead), math.sin(r * lead)
+    vx, vy = c * v[0] - s * v[1], s * v[0] + c * v[1]
+    return np.array([-r * vy, r * vx, 0.0])
