@@ -7,7 +7,9 @@ the NUC clock, passed in.
 
 Vehicle setpoints by intent (all in Σ_I NED):
 ``TAKEOFF`` a vertical ramp over the take-off point; ``FOLLOW`` the path generator (eqs. 10–15)
-with the target velocity as feed-forward (eq. 16); ``HOLD`` the position at entry; ``RETREAT`` a
+with the target velocity (eq. 16) and acceleration as feed-forward, the acceleration taken
+``accel_ff_lead_s`` ahead (the FC's attitude response), and the yaw at the target with its
+bearing rate sent as the FC's yaw-rate feed-forward; ``HOLD`` the position at entry; ``RETREAT`` a
 climb ramp over the position at entry; ``LAND`` a descent ramp to touchdown; ``BLIND_DESCENT``
 a level attitude with a thrust ramp below hover (no position feedback left).
 """
@@ -44,6 +46,7 @@ from bridge.core.position_control import (
     desired_rotation,
 )
 from bridge.core.relkin import relative_state
+from bridge.core.target_estimator import coordinated_turn_acceleration
 from bridge.core.thrust_curve import HoverThrustCurve
 
 F64 = NDArray[np.float64]
@@ -69,6 +72,7 @@ class VehicleCommand:
     omega_dist_m: float  # signed distance to Ω's boundary, > 0 inside [m]
     tracking_error_m: float
     at_takeoff_altitude: bool
+    yaw_rate_d: float = math.nan  # [rad/s] yaw-rate feed-forward for the FC (NaN: none)
 
 
 @dataclass
@@ -125,7 +129,11 @@ class ControlStack:
             s.l_min_m, s.l_max_m, math.radians(s.beta_min_deg), math.radians(s.beta_max_deg)
         )
         self.path = PathGenerator(
-            self.space, PathGeneratorParams(yaw_rate_max=math.radians(c.control.yaw_rate_max_deg_s))
+            self.space,
+            PathGeneratorParams(
+                yaw_rate_max=math.radians(c.control.yaw_rate_max_deg_s),
+                yaw_accel_max=math.radians(c.control.yaw_accel_max_deg_s2),
+            ),
         )
         self.compensation = c.control.compensation
         self.pos = PositionController(self._pos_params(self.compensation))
@@ -134,9 +142,12 @@ class ControlStack:
         )
         self.payload_kg = 0.0
         self.thrust = HoverThrustCurve(self.arm.total_mass(), c.vehicle.hover_thrust)
-        # slower than the defaults (2 /s, 0.4 m/s): the arm moves slowly against the vehicle
+        # gains slower than the defaults (2 /s): the arm moves slowly against the vehicle. No
+        # Cartesian speed cap: the IK scales q̇ to the servos' rate limits (URDF, from the
+        # XM540/XM430 no-load speeds), i.e. the end effector's speed limit in the commanded
+        # direction through the Jacobian.
         self.task = ArmTaskController(
-            self.arm, gains=ArmTaskGains(kp_pos=1.5, kp_rot=1.5, v_max=0.25)
+            self.arm, gains=ArmTaskGains(kp_pos=1.5, kp_rot=1.5, v_max=math.inf)
         )
         self.grasp = GraspDetector(c.mission.capture_tolerance_m, c.mission.capture_dwell_s)
         self._veh_mode: VehicleIntent | None = None
@@ -158,7 +169,9 @@ class ControlStack:
         self.q_arm: F64 = Q_STOW.copy()
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
         self.swing_t0: float | None = None
-        self.ff_cutoff_hz = 1.0  # low-pass of the arm's target view and feed-forward [Hz]
+        self.ff_cutoff_hz = c.control.arm_view_cutoff_hz  # low-pass of the arm's target view
+        self._in_omega = False
+        self._yaw_rate_d = 0.0  # [rad/s] the last ψ̇_d sent (the arm's view rotates with it)
         self._v_ff: F64 | None = None
         self._p_ref: F64 | None = None
         self._gripper_was_closed = False
@@ -303,7 +316,9 @@ class ControlStack:
 
         mc = self.cfg.mission
         v_ff = np.zeros(3)
+        a_ff = np.zeros(3)
         psi_d = self._psi_entry
+        yaw_rate_d = math.nan
         at_alt = False
         if mode is VehicleIntent.TAKEOFF:
             z_goal = -mc.takeoff_altitude_m
@@ -312,10 +327,13 @@ class ControlStack:
             at_alt = abs(float(veh.p_I[2]) - z_goal) < 0.1
         elif mode is VehicleIntent.FOLLOW and tgt is not None:
             R_IT = quat_to_rot(tgt.q_IT)
-            sp = self.path.update(veh.p_I, tgt.p_I, R_IT, psi, dt)
-            p_d, psi_d = sp.p_bd_I, sp.psi_d
+            sp = self.path.update(veh.p_I, tgt.p_I, R_IT, psi, dt, veh.v_I, tgt.v_I)
+            p_d, psi_d, yaw_rate_d = sp.p_bd_I, sp.psi_d, sp.yaw_rate_d
             v_ff = tgt.v_I.copy()
             v_ff[2] = 0.0
+            a_ff = coordinated_turn_acceleration(
+                v_ff, tgt.yaw_rate, self.cfg.control.accel_ff_lead_s
+            )
         elif mode is VehicleIntent.RETREAT:
             z_goal = self._p_entry[2] - mc.retreat_climb_m
             self._z_sp = max(z_goal, self._p_entry[2] - 0.4 * (t - self._t_mode))
@@ -340,6 +358,7 @@ class ControlStack:
                 m=m,
                 r_oc_B=r_oc,
                 v_t_I=v_ff,
+                a_t_I=a_ff,
             ),
             dt,
         )
@@ -351,7 +370,12 @@ class ControlStack:
         if tgt is not None:
             R_IT = quat_to_rot(tgt.q_IT)
             dist = omega_signed_distance(self.space, veh.p_I, tgt.p_I, R_IT)
-            inside = dist >= -0.02
+            ss = self.cfg.safe_space
+            # hysteresis: tracking noise around the boundary does not toggle membership
+            tol = ss.exit_tolerance_m if self._in_omega else ss.enter_tolerance_m
+            inside = dist >= -tol
+        self._in_omega = inside
+        self._yaw_rate_d = yaw_rate_d if math.isfinite(yaw_rate_d) else 0.0
         return VehicleCommand(
             send=True,
             q_d=out.q_d,
@@ -365,6 +389,7 @@ class ControlStack:
             omega_dist_m=dist,
             tracking_error_m=float(np.linalg.norm(veh.p_I - p_d)),
             at_takeoff_altitude=at_alt,
+            yaw_rate_d=yaw_rate_d,
         )
 
     # -- arm ------------------------------------------------------------------------------------
@@ -446,23 +471,33 @@ class ControlStack:
         # standoff along the approach axis shrinks to zero so the open fingers arrive sideways
         t_servo = t - self._traj.t_end
         standoff = max(0.0, 0.08 - 0.04 * t_servo)
-        # The arm servoes on a low-passed (1 Hz) view of the target in Σ_B, with the translational
-        # relative velocity R_bᵀ(v_t − v_b) as feed-forward and no rotational feed-forward. It must
-        # not chase the vehicle's fast attitude motion (ω × p_bt, −ω): the arm's recoil would feed
-        # it — a reaction-wheel loop through eq. (5) that the SITL showed growing at ~1.3 Hz. The
-        # paper's premise is the same: relative arm motion slow against the vehicle's dynamics.
+        # The arm must not chase the vehicle's fast attitude motion (ω × p_bt, −ω): the arm's
+        # recoil would feed it — a reaction-wheel loop through eq. (5) that the SITL showed growing
+        # at ~1.3 Hz. The paper's premise is the same: relative arm motion slow against the
+        # vehicle's dynamics. So its view of the target is split: the smooth part of p_bt's rate,
+        # v_view = R_bᵀ(v_t − v_b) − (ψ̇_d R_bᵀe₃) × p_bt (translation and the commanded yaw, no
+        # roll/pitch rates), is the feed-forward as it is; p_bt is low-passed at ff_cutoff_hz and
+        # its lag restored with the low-passed v_view, LPF(p) + τ LPF(v_view): that is exactly p
+        # for the smooth part (H (1 + τ s) = 1) and leaves only the attitude wobble filtered. Then
+        # the reference leads by arm_lead_s: it intercepts where the target will be when the
+        # servos have answered.
         R_IB = quat_to_rot(veh.q_IB)
-        v_rel_B = R_IB.T @ (tgt.v_I - veh.v_I) if tgt is not None else np.zeros(3)
+        v_view = np.zeros(3)
+        if tgt is not None:
+            w_yaw_B = self._yaw_rate_d * R_IB.T[:, 2]
+            v_view = R_IB.T @ (tgt.v_I - veh.v_I) - np.cross(w_yaw_B, rel.p_bt_B)
         a = 1.0 - math.exp(-2.0 * math.pi * self.ff_cutoff_hz * dt)
+        tau = dt * (1.0 - a) / a  # the discrete filter's lag on a ramp [s]
         if self._v_ff is None or self._p_ref is None:
-            self._v_ff, self._p_ref = v_rel_B.copy(), rel.p_bt_B.copy()
+            self._v_ff, self._p_ref = v_view.copy(), rel.p_bt_B - tau * v_view
         else:
-            self._v_ff = self._v_ff + a * (v_rel_B - self._v_ff)
+            self._v_ff = self._v_ff + a * (v_view - self._v_ff)
             self._p_ref = self._p_ref + a * (rel.p_bt_B - self._p_ref)
+        p_view = self._p_ref + tau * self._v_ff + self.cfg.control.arm_lead_s * v_view
         out = self.task.update(
             self.q_arm,
-            self._p_ref,
-            self._v_ff,
+            p_view,
+            v_view,
             rel.R_BT,
             dt,
             standoff_m=standoff,

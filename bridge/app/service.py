@@ -131,6 +131,9 @@ class Service:
         mp = mission_params or MissionParams(
             track_settle_s=mc.track_settle_s,
             reach_timeout_s=mc.reach_timeout_s,
+            omega_exit_grace_s=mc.omega_exit_grace_s,
+            track_timeout_s=mc.track_timeout_s,
+            max_track_attempts=mc.max_track_attempts,
             pull_out_s=mc.pull_out_s,
             min_battery_fraction=mc.min_battery_fraction,
         )
@@ -453,7 +456,7 @@ class Service:
         self.s.vcmd = cmd
         if not cmd.send:
             return
-        self.vehicle.send_attitude_target(cmd.q_d, cmd.F_d)
+        self.vehicle.send_attitude_target(cmd.q_d, cmd.F_d, cmd.yaw_rate_d)
         # ΔM: the px4-com FC applies r_OC × F_d e₃; with compensation off it gets zero
         self.vehicle.send_com_offset(cmd.r_oc_B if self.s.compensation else np.zeros(3))
 

@@ -128,15 +128,18 @@ class ArmTaskGains:
 
     kp_pos: float = 2.0  # [1/s]
     kp_rot: float = 2.0  # [1/s]
-    v_max: float = 0.4  # [m/s] cap on ‖v_e,d‖ (P term + feed-forward)
-    w_max: float = 1.5  # [rad/s] cap on ‖ω_e,d‖
+    # [m/s] cap on ‖v_e,d‖ (P term + feed-forward); inf: none, the IK's scaling to the joint-rate
+    # limits alone bounds the speed (the servos' limit through the Jacobian, in that direction)
+    v_max: float = 0.4
+    w_max: float = 1.5  # [rad/s] cap on ‖ω_e,d‖ (inf: none, as v_max)
     approach_tilt: float = 0.0  # τ [rad]
 
     def __post_init__(self) -> None:
         for k in ("kp_pos", "kp_rot", "v_max", "w_max"):
             v = getattr(self, k)
-            if not math.isfinite(v) or v < 0.0:
-                raise ConfigError(f"ArmTaskGains.{k} must be finite and >= 0, got {v!r}")
+            capped = k in ("v_max", "w_max")
+            if math.isnan(v) or v < 0.0 or (math.isinf(v) and not capped):
+                raise ConfigError(f"ArmTaskGains.{k} must be >= 0 (finite gains), got {v!r}")
         if not math.isfinite(self.approach_tilt) or abs(self.approach_tilt) > 1.2:
             raise ConfigError("ArmTaskGains.approach_tilt must be within ±1.2 rad")
 
