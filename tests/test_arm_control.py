@@ -359,3 +359,48 @@ def test_gripper_commands() -> None:
         GripperCommand(0.05, current_limit_A=0.0)
     with pytest.raises(InvalidInputError):
         gripper_pregrasp(0.2)
+
+
+def test_target_view_is_lag_free_for_smooth_motion_and_filters_the_wobble() -> None:
+    from bridge.core.arm_control import TargetViewFilter
+
+    dt, fc = 0.01, 1.0
+    # a target moving steadily in Σ_B (0.26 m/s, the figure-eight's): the view is the true
+    # position lead_s ahead at every step; a plain 1 Hz low-pass lags by v/(2π f_c) ≈ 41 mm
+    f = TargetViewFilter(fc, lead_s=0.02)
+    p0, v = np.array([0.25, 0.0, 0.45]), np.array([0.0, 0.26, 0.0])
+    lpf = p0.copy()
+    a = 1.0 - math.exp(-2.0 * math.pi * fc * dt)
+    for k in range(300):
+        p = p0 + v * k * dt
+        out = f.update(p, v, dt)
+        assert np.allclose(out, p + 0.02 * v, atol=1e-9)
+        lpf = lpf + a * (p - lpf)
+    assert float(np.linalg.norm(p - lpf)) == pytest.approx(0.26 / (2 * math.pi * fc), rel=0.05)
+    # the part of the motion not in v_smooth (attitude wobble at 1.3 Hz) is low-passed:
+    # |H| = 1/√(1 + (1.3/1)²) ≈ 0.61 at the recoil loop's frequency
+    f = TargetViewFilter(fc)
+    w, amp = 2 * math.pi * 1.3, 0.016  # 2° of pitch at 0.45 m
+    outs = []
+    for k in range(1000):
+        out = f.update(p0 + np.array([amp * math.sin(w * k * dt), 0.0, 0.0]), np.zeros(3), dt)
+        if k > 500:
+            outs.append(out[0] - p0[0])
+    assert max(np.abs(outs)) == pytest.approx(amp / math.sqrt(1 + 1.3**2), rel=0.05)
+    with pytest.raises(ConfigError):
+        TargetViewFilter(0.0)
+    with pytest.raises(InvalidInputError):
+        f.update(p0, np.zeros(3), 0.0)
+
+
+def test_no_cartesian_cap_the_joint_rate_limits_bound_the_speed() -> None:
+    # v_max = inf: a far reference asks for more than the servos give; the IK scales q̇ to their
+    # limits (URDF: 60 % of the XM540/XM430 no-load speed), keeping the direction
+    ctrl = ArmTaskController(ARM, gains=ArmTaskGains(kp_pos=1.5, kp_rot=1.5, v_max=math.inf))
+    out = ctrl.update(Q_READY, [0.28, 0.3, 0.46], [0.0, 1.5, 0.0], np.eye(3), 0.01)
+    assert np.max(np.abs(out.dq_d) / ARM.dq_max) == pytest.approx(1.0, abs=1e-9)
+    v_e = (ARM.jacobian(Q_READY) @ out.dq_d)[:3]
+    assert float(np.linalg.norm(v_e)) > 0.25  # faster than the former 0.25 m/s cap
+    assert float(v_e @ out.V_d[:3]) > 0.95 * np.linalg.norm(v_e) * np.linalg.norm(out.V_d[:3])
+    with pytest.raises(ConfigError):
+        ArmTaskGains(kp_pos=math.inf)

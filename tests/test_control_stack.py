@@ -118,3 +118,71 @@ def test_stow_trajectory_ends_at_q_stow():
             break
     assert cmd.arm_at_goal
     assert np.max(np.abs(q - Q_STOW)) < 0.08
+
+
+def test_yaw_accel_limit_default_is_half_the_yaw_torque_authority():
+    from bridge.app.config import ControlConfig
+    from bridge.core.arm_model import Q_READY
+    from bridge.core.params import HexParams
+
+    s = ControlStack(from_dict({}))
+    h = HexParams()
+    t_h = s.mass() * G0 / h.n_rotors  # hover thrust per rotor
+    torque = h.yaw_moment_per_thrust_m * h.n_rotors * min(t_h, h.max_thrust_per_rotor_N - t_h)
+    i_zz = float(s.arm.inertia_O(Q_READY)[2, 2])
+    assert math.radians(ControlConfig().yaw_accel_max_deg_s2) == pytest.approx(
+        0.5 * torque / i_zz, rel=0.03
+    )
+
+
+def test_follow_sends_the_bearing_rate_as_yaw_feed_forward():
+    s = ControlStack(from_dict({"control": {"yaw_accel_max_deg_s2": 360.0}}))
+    # the target 0.25 m north of O (Ω's band), driving east at 0.1 m/s; O hovering
+    p0, v = np.array([0.25, 0.0, -1.5 + 0.42]), np.array([0.0, 0.1, 0.0])
+    cmd = None
+    for k in range(101):
+        tgt = TargetView(p0 + v * 0.01 * k, v, quat_from_euler_zyx(0.0, 0.0, 0.0), 0.0)
+        cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt, False)
+    assert cmd is not None
+    # after 1 s, r = (0.25, 0.1): ψ_bt = atan2(0.1, 0.25), ψ̇_bt = (r_x ṙ_y − r_y ṙ_x)/|r|² =
+    # 0.025/0.0725 rad/s, clockwise seen from above (NED +z): > 0
+    assert cmd.yaw_rate_d == pytest.approx(0.025 / 0.0725, rel=0.03)
+    assert cmd.psi_d == pytest.approx(math.atan2(0.1, 0.25), abs=math.radians(1.0))
+    # other intents send no yaw rate (masked)
+    cmd = s.vehicle_step(3.0, 0.01, _intent(VehicleIntent.HOLD), _veh(), tgt, False)
+    assert math.isnan(cmd.yaw_rate_d)
+
+
+def test_yaw_reference_respects_the_rate_and_acceleration_limits():
+    s = ControlStack(from_dict({"control": {"yaw_accel_max_deg_s2": 45.0}}))
+    tgt = TargetView(np.array([0.0, 2.0, -0.52]), np.zeros(3), quat_from_euler_zyx(0, 0, 0), 0.0)
+    rates = []
+    for k in range(400):  # a 90° turn towards a target east of O
+        cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt, False)
+        rates.append(cmd.yaw_rate_d)
+    r = np.array(rates)
+    assert np.all(np.abs(np.diff(r)) <= math.radians(45.0) * 0.01 + 1e-12)
+    assert cmd.psi_d == pytest.approx(math.pi / 2, abs=0.02) and abs(r[-1]) < 0.05  # stopped on it
+
+
+def test_omega_membership_has_hysteresis():
+    s = ControlStack(from_dict({"safe_space": {"enter_tolerance_m": 0.0, "exit_tolerance_m": 0.05}}))
+    R_IT = np.eye(3)
+    beta = math.radians(26.0)
+    p_t = np.array([0.0, 0.0, -0.52])
+    u = np.array([math.sin(beta), 0.0, -math.cos(beta)])
+    tgt = TargetView(p_t, np.zeros(3), quat_from_euler_zyx(0, 0, 0), 0.0)
+
+    def step(length: float) -> bool:
+        veh = _veh(p=tuple(p_t + length * u))
+        cmd = s.vehicle_step(0.0, 0.01, _intent(VehicleIntent.FOLLOW), veh, tgt, False)
+        assert cmd.omega_dist_m == pytest.approx(
+            omega_signed_distance(s.space, veh.p_I, p_t, R_IT))
+        return cmd.in_omega
+
+    assert not step(0.55)  # 3 cm outside l_max, never entered
+    assert step(0.50)  # inside
+    assert step(0.55)  # 3 cm outside: still in (exit tolerance 5 cm)
+    assert not step(0.58)  # 6 cm outside: out
+    assert not step(0.53)  # 1 cm outside: not back in before it is really inside
+    assert step(0.51)

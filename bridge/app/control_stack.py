@@ -29,6 +29,7 @@ from bridge.core.arm_control import (
     ArmTaskGains,
     GraspDetector,
     JointTrajectory,
+    TargetViewFilter,
     periodic_swing,
     stow_trajectory,
     track_trajectory,
@@ -169,11 +170,9 @@ class ControlStack:
         self.q_arm: F64 = Q_STOW.copy()
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
         self.swing_t0: float | None = None
-        self.ff_cutoff_hz = c.control.arm_view_cutoff_hz  # low-pass of the arm's target view
+        self.view = TargetViewFilter(c.control.arm_view_cutoff_hz, c.control.arm_lead_s)
         self._in_omega = False
         self._yaw_rate_d = 0.0  # [rad/s] the last ψ̇_d sent (the arm's view rotates with it)
-        self._v_ff: F64 | None = None
-        self._p_ref: F64 | None = None
         self._gripper_was_closed = False
         self._t_reopen = -math.inf  # when the swing proper started (experiment A)
 
@@ -417,7 +416,7 @@ class ControlStack:
             if mode is ArmIntent.REACH:
                 self._t_reach = t
                 self.grasp.reset()
-                self._v_ff = self._p_ref = None
+                self.view.reset()
         p_e_B, _ = self.arm.fk(self.q_arm)
         ee_err = math.nan
         rel = None
@@ -476,24 +475,15 @@ class ControlStack:
         # at ~1.3 Hz. The paper's premise is the same: relative arm motion slow against the
         # vehicle's dynamics. So its view of the target is split: the smooth part of p_bt's rate,
         # v_view = R_bᵀ(v_t − v_b) − (ψ̇_d R_bᵀe₃) × p_bt (translation and the commanded yaw, no
-        # roll/pitch rates), is the feed-forward as it is; p_bt is low-passed at ff_cutoff_hz and
-        # its lag restored with the low-passed v_view, LPF(p) + τ LPF(v_view): that is exactly p
-        # for the smooth part (H (1 + τ s) = 1) and leaves only the attitude wobble filtered. Then
-        # the reference leads by arm_lead_s: it intercepts where the target will be when the
-        # servos have answered.
+        # roll/pitch rates), is the feed-forward as it is; the position goes through
+        # TargetViewFilter: the smooth part unfiltered and arm_lead_s ahead (it intercepts where
+        # the target will be when the servos have answered), the attitude wobble low-passed.
         R_IB = quat_to_rot(veh.q_IB)
         v_view = np.zeros(3)
         if tgt is not None:
             w_yaw_B = self._yaw_rate_d * R_IB.T[:, 2]
             v_view = R_IB.T @ (tgt.v_I - veh.v_I) - np.cross(w_yaw_B, rel.p_bt_B)
-        a = 1.0 - math.exp(-2.0 * math.pi * self.ff_cutoff_hz * dt)
-        tau = dt * (1.0 - a) / a  # the discrete filter's lag on a ramp [s]
-        if self._v_ff is None or self._p_ref is None:
-            self._v_ff, self._p_ref = v_view.copy(), rel.p_bt_B - tau * v_view
-        else:
-            self._v_ff = self._v_ff + a * (v_view - self._v_ff)
-            self._p_ref = self._p_ref + a * (rel.p_bt_B - self._p_ref)
-        p_view = self._p_ref + tau * self._v_ff + self.cfg.control.arm_lead_s * v_view
+        p_view = self.view.update(rel.p_bt_B, v_view, dt)
         out = self.task.update(
             self.q_arm,
             p_view,

@@ -253,6 +253,43 @@ class ArmTaskController:
         return ArmTaskOutput(res.dq, q_next, V_d, p_ref, R_d, e_p, e_R, res)
 
 
+class TargetViewFilter:
+    """The arm's view of the target [m, Σ_B]: lag-free for the smooth part of its motion, low-passed
+    for the rest (the vehicle's attitude wobble, which the arm must not chase).
+
+    ``update(p_bt_B, v_smooth_B, dt)`` takes the measured relative position and the part of its
+    rate that is smooth (e.g. translation and commanded yaw, no roll/pitch rates) and returns
+    LPF(p) + τ LPF(v_smooth) + lead · v_smooth, τ the discrete first-order filter's ramp lag. As
+    H (1 + τ s) = 1 for H = 1/(1 + τ s), the smooth part comes out unfiltered and ``lead_s`` [s]
+    ahead (interception), the rest low-passed at ``cutoff_hz`` [Hz]."""
+
+    def __init__(self, cutoff_hz: float, lead_s: float = 0.0) -> None:
+        if not (math.isfinite(cutoff_hz) and cutoff_hz > 0.0 and math.isfinite(lead_s)
+                and lead_s >= 0.0):
+            raise ConfigError("TargetViewFilter: need cutoff_hz > 0 and lead_s >= 0, finite")
+        self.cutoff_hz = float(cutoff_hz)
+        self.lead_s = float(lead_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._p: F64 | None = None
+        self._v = np.zeros(3)
+
+    def update(self, p_bt_B: object, v_smooth_B: object, dt: float) -> F64:
+        p = _finite(p_bt_B, (3,), "p_bt_B")
+        v = _finite(v_smooth_B, (3,), "v_smooth_B")
+        if not math.isfinite(dt) or dt <= 0.0:
+            raise InvalidInputError(f"dt must be finite and > 0, got {dt!r}")
+        a = 1.0 - math.exp(-2.0 * math.pi * self.cutoff_hz * dt)
+        tau = dt * (1.0 - a) / a  # ramp lag of p_k = p_{k-1} + a (x_k − p_{k-1}) [s]
+        if self._p is None:
+            self._p, self._v = p - tau * v, v.copy()
+        else:
+            self._p = self._p + a * (p - self._p)
+            self._v = self._v + a * (v - self._v)
+        return np.asarray(self._p + tau * self._v + self.lead_s * v, dtype=float)
+
+
 # ------------------------------------------------------------------------------ trajectories
 # Quintic with zero end velocities and accelerations: s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ on τ ∈ [0, 1];
 # peak ds/dτ = 15/8 at τ = ½, peak |d²s/dτ²| = 10/√3 at τ = ½ ∓ √3/6.
