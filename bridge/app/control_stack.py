@@ -474,15 +474,19 @@ class ControlStack:
         # recoil would feed it — a reaction-wheel loop through eq. (5) that the SITL showed growing
         # at ~1.3 Hz. The paper's premise is the same: relative arm motion slow against the
         # vehicle's dynamics. So its view of the target is split: the smooth part of p_bt's rate,
-        # v_view = R_bᵀ(v_t − v_b) − (ψ̇_d R_bᵀe₃) × p_bt (translation and the commanded yaw, no
-        # roll/pitch rates), is the feed-forward as it is; the position goes through
-        # TargetViewFilter: the smooth part unfiltered and arm_lead_s ahead (it intercepts where
-        # the target will be when the servos have answered), the attitude wobble low-passed.
+        # v_view = R_bᵀ(v_t − v_b) − ω_s × p_bt, is the feed-forward as it is, where ω_s is the
+        # rotation the vehicle makes on purpose (not its measured rate): the commanded yaw rate
+        # plus the tilt that follows the target's acceleration, ω_s,I = ψ̇_d e₃ − (e₃ × ȧ_t)/g
+        # (b_z ≈ (g e₃ − a_t)/g turns at −ȧ_t/g; coordinated turn: ȧ_t = −r² v_t). The position
+        # goes through TargetViewFilter: the smooth part unfiltered and arm_lead_s ahead (it
+        # intercepts where the target will be when the servos have answered), the rest low-passed.
         R_IB = quat_to_rot(veh.q_IB)
         v_view = np.zeros(3)
         if tgt is not None:
-            w_yaw_B = self._yaw_rate_d * R_IB.T[:, 2]
-            v_view = R_IB.T @ (tgt.v_I - veh.v_I) - np.cross(w_yaw_B, rel.p_bt_B)
+            v_h = np.array([tgt.v_I[0], tgt.v_I[1], 0.0])
+            a_dot = -(tgt.yaw_rate**2) * v_h
+            w_s_I = self._yaw_rate_d * E3 - np.cross(E3, a_dot) / G0
+            v_view = R_IB.T @ (tgt.v_I - veh.v_I) - np.cross(R_IB.T @ w_s_I, rel.p_bt_B)
         p_view = self.view.update(rel.p_bt_B, v_view, dt)
         out = self.task.update(
             self.q_arm,
