@@ -97,3 +97,17 @@ def test_rejects_bad_input():
         gen.update(np.zeros(3), np.zeros(3), np.eye(3), float("inf"), 0.01)
     with pytest.raises(InvalidInputError):
         gen.update(np.zeros(3), np.zeros(3), np.eye(3), 0.0, -0.01)
+
+
+@given(st.floats(-math.pi, math.pi), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3))
+def test_station_point_lies_in_omega_with_the_target_dead_ahead(psi, roll, pitch):
+    R_IT = rot_zyx(roll, pitch, 0.7)
+    p_t = np.array([1.0, -2.0, -0.52])
+    p = pg.station_point(OMEGA, p_t, R_IT, psi)
+    assert OMEGA.contains(p, p_t, R_IT, tol=-1e-6)  # strictly inside
+    # it is Ω's middle: the projection leaves it where it is
+    assert np.allclose(OMEGA.project(p, p_t, R_IT), p, atol=1e-12)
+    if abs(roll) < 1e-9 and abs(pitch) < 1e-9:
+        d = p_t - p
+        assert math.atan2(d[1], d[0]) == pytest.approx(psi, abs=1e-9)  # bearing = ψ
+        assert d[2] > 0  # the target below O (NED)

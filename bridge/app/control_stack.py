@@ -39,7 +39,7 @@ from bridge.core.arm_model import Q_READY, Q_STOW, ArmModel
 from bridge.core.frames import E3, euler_zyx, quat_from_euler_zyx, quat_to_rot, rot_to_quat, rot_zyx
 from bridge.core.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from bridge.core.params import G0, AircraftParams
-from bridge.core.pathgen import PathGenerator, PathGeneratorParams, SafeSpace
+from bridge.core.pathgen import PathGenerator, PathGeneratorParams, SafeSpace, station_point
 from bridge.core.position_control import (
     PositionControlInput,
     PositionController,
@@ -328,6 +328,8 @@ class ControlStack:
             R_IT = quat_to_rot(tgt.q_IT)
             sp = self.path.update(veh.p_I, tgt.p_I, R_IT, psi, dt, veh.v_I, tgt.v_I)
             p_d, psi_d, yaw_rate_d = sp.p_bd_I, sp.psi_d, sp.yaw_rate_d
+            if self.cfg.control.follow_station and self._in_omega:
+                p_d = station_point(self.space, tgt.p_I, R_IT, psi_d)
             v_ff = tgt.v_I.copy()
             v_ff[2] = 0.0
             a_ff = coordinated_turn_acceleration(

@@ -143,6 +143,26 @@ class SafeSpace:
         return np.array([t0 + r0, t1 + r1, t2 + r2])  # (15)
 
 
+def station_point(space: SafeSpace, p_t_I: Vec3, R_IT: Mat3, psi: float) -> Vec3:
+    """The middle of Ω seen along the heading ψ [rad]: p_t + l_s (cos β_s u − sin β_s h), with
+    l_s, β_s the middles of the shell and of the cone band, u = −z_T the upward vertical and h the
+    unit horizontal heading [cos ψ, sin ψ, 0] made ⊥ u. A vehicle there with yaw ψ has the target
+    dead ahead (bearing ψ) and is as far from every face of Ω as it can be."""
+    p_t = _v("p_t_I", p_t_I)
+    u = -_R("R_IT", R_IT)[:, 2]
+    if not math.isfinite(psi):
+        raise InvalidInputError("psi is not finite")
+    h = np.array([math.cos(psi), math.sin(psi), 0.0])
+    h = h - float(h @ u) * u
+    n = float(np.linalg.norm(h))
+    if n < 1e-6:
+        raise InvalidInputError("the target's axis is horizontal: no station along the heading")
+    h /= n
+    l_s = 0.5 * (space.l_min + space.l_max)
+    b_s = 0.5 * (space.beta_min + space.beta_max)
+    return np.asarray(p_t + l_s * (math.cos(b_s) * u - math.sin(b_s) * h), dtype=float)
+
+
 def _rotate(w0: float, w1: float, w2: float, r0: float, r1: float,
             r2: float) -> tuple[float, float, float]:
     """exp_so3(w) @ r (Rodrigues, the same series as :func:`bridge.core.frames.exp_so3`)."""
