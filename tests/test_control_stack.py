@@ -186,3 +186,19 @@ def test_omega_membership_has_hysteresis():
     assert not step(0.58)  # 6 cm outside: out
     assert not step(0.53)  # 1 cm outside: not back in before it is really inside
     assert step(0.51)
+
+
+def test_inside_omega_the_setpoint_is_the_station_behind_the_target():
+    from bridge.core.pathgen import station_point
+
+    p_t = np.array([0.25, 0.0, -1.5 + 0.42])  # Ω's band as seen from O at (0, 0, −1.5)
+    tgt = TargetView(p_t, np.zeros(3), quat_from_euler_zyx(0.0, 0.0, 0.0), 0.0)
+    for station in (True, False):
+        s = ControlStack(from_dict({"control": {"follow_station": station}}))
+        for k in range(3):
+            cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt, False)
+        assert cmd.in_omega
+        if station:
+            assert np.allclose(cmd.p_bd_I, station_point(s.space, p_t, np.eye(3), cmd.psi_d))
+        else:  # eq. (15) as printed: inside Ω the desired position is the current one
+            assert np.allclose(cmd.p_bd_I, _veh().p_I)
