@@ -200,5 +200,12 @@ def test_inside_omega_the_setpoint_is_the_station_behind_the_target():
         assert cmd.in_omega
         if station:
             assert np.allclose(cmd.p_bd_I, station_point(s.space, p_t, np.eye(3), cmd.psi_d))
+            # its heading stays latched while ψ_d turns: the target moved 0.1 m east
+            tgt2 = TargetView(p_t + np.array([0.0, 0.1, 0.0]), np.zeros(3), tgt.q_IT, 0.0)
+            for k in range(3, 50):
+                cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt2,
+                                     False)
+            assert cmd.psi_d > 0.05
+            assert np.allclose(cmd.p_bd_I, station_point(s.space, tgt2.p_I, np.eye(3), 0.0))
         else:  # eq. (15) as printed: inside Ω the desired position is the current one
             assert np.allclose(cmd.p_bd_I, _veh().p_I)

@@ -90,10 +90,11 @@ class ControlConfig:
     # follows the attitude setpoint after the transport (half the 100 Hz setpoint period, ~5 ms)
     # and the FC's attitude response 1/MC_ROLL_P = 0.25 s (sim/fc and PX4 MC_ROLL_P 4.0).
     accel_ff_lead_s: float = 0.26
-    # Inside Ω, hold the middle of Ω behind the target along ψ_d (pathgen.station_point) instead of
-    # the current position (eq. (15) as printed): position feedback keeps the vehicle in Ω and the
-    # target ahead at the arm's ready point, so neither the relative drift nor the yaw has to keep
-    # up with the bearing. Measured in the SITL: figure-eight at 1.0 m/s, see the commit message.
+    # Inside Ω, hold the middle of Ω behind the target along the yaw at entry into Ω
+    # (pathgen.station_point) instead of the current position (eq. (15) as printed): position
+    # feedback keeps the vehicle in Ω with the target ahead at the arm's ready point, so neither
+    # the relative drift nor the yaw has to keep up with the bearing (measured in the SITL on the
+    # figure-eight at 1.0 m/s; the commit message has the numbers).
     follow_station: bool = True
     # [Hz] low-pass of the vehicle-attitude part of the arm's target view, (0, 50]: the arm
     # must not chase the vehicle's own attitude motion (recoil loop through eq. (5), ~1.3 Hz in the

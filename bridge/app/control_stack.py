@@ -172,6 +172,7 @@ class ControlStack:
         self.swing_t0: float | None = None
         self.view = TargetViewFilter(c.control.arm_view_cutoff_hz, c.control.arm_lead_s)
         self._in_omega = False
+        self._psi_station = math.nan  # [rad] heading of the station in Ω (latched on entry)
         self._yaw_rate_d = 0.0  # [rad/s] the last ψ̇_d sent (the arm's view rotates with it)
         self._gripper_was_closed = False
         self._t_reopen = -math.inf  # when the swing proper started (experiment A)
@@ -329,7 +330,14 @@ class ControlStack:
             sp = self.path.update(veh.p_I, tgt.p_I, R_IT, psi, dt, veh.v_I, tgt.v_I)
             p_d, psi_d, yaw_rate_d = sp.p_bd_I, sp.psi_d, sp.yaw_rate_d
             if self.cfg.control.follow_station and self._in_omega:
-                p_d = station_point(self.space, tgt.p_I, R_IT, psi_d)
+                # the station's heading is latched on entering Ω: were it ψ_d, which follows the
+                # bearing from where the vehicle is, the station would chase the vehicle round
+                # the target and the yaw, not the position loop, would have to keep up
+                if not math.isfinite(self._psi_station):
+                    self._psi_station = psi_d
+                p_d = station_point(self.space, tgt.p_I, R_IT, self._psi_station)
+            else:
+                self._psi_station = math.nan
             v_ff = tgt.v_I.copy()
             v_ff[2] = 0.0
             a_ff = coordinated_turn_acceleration(
