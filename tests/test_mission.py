@@ -225,3 +225,14 @@ def test_track_timeout_retries_then_aborts_cleanly_with_the_reason():
     assert m.outcome.startswith("aborted: cannot follow the target in Ω")
     i = m.update(Observation(t=t + 0.1 * k + 0.1, **air))
     assert i.vehicle is VehicleIntent.LAND and i.arm is ArmIntent.STOW
+
+
+def test_approach_that_never_reaches_omega_aborts_cleanly():
+    m = Mission(MissionParams(track_timeout_s=10.0))
+    t = fly_to(m, Phase.APPROACH)
+    air = dict(**GOOD, armed=True, offboard=True, landed=False, in_omega=False)
+    m.update(Observation(t=t + 9.9, **air))
+    assert m.phase is Phase.APPROACH
+    i = m.update(Observation(t=t + 10.1, **air))
+    assert m.phase is Phase.ABORT_LAND and i.vehicle is VehicleIntent.LAND
+    assert m.outcome == "aborted: cannot follow the target in Ω (never reached Ω)"

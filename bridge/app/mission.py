@@ -300,6 +300,9 @@ class Mission:
         elif p is Phase.APPROACH:
             if o.in_omega:
                 self._go(o.t, Phase.TRACK, "inside Ω")
+            elif dt_phase > prm.track_timeout_s and not self._paused:
+                self.outcome = "aborted: cannot follow the target in Ω (never reached Ω)"
+                self._go(o.t, Phase.ABORT_LAND, self.outcome)
         elif p is Phase.TRACK:
             stay = self._omega_stay(o)
             if o.in_omega and stay >= prm.track_settle_s and not self._paused:
