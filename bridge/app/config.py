@@ -86,12 +86,14 @@ class ControlConfig:
     # (ArmModel.inertia_O): 1.58 rad/s² = 90 °/s²; half stays for disturbances and the mixer's
     # roll/pitch priority (tests/test_control_stack.py derives it).
     yaw_accel_max_deg_s2: float = 45.0
-    # [s] lead of the target-acceleration feed-forward, [0, 0.5]: the setpoint's transport delay
-    # (half the 100 Hz setpoint period plus the link, ~10 ms). The FC's attitude response
-    # (1/MC_ROLL_P = 0.25 s) is a lag, not a delay: predicting the coordinated turn across it
-    # over-rotates a_t on short tight turns (SITL figure-eight 0.7 m/s, seed 1: in Ω 100 % of the
-    # time with no lead, 55 % with 0.26 s, 45 % with 0.4 s).
-    accel_ff_lead_s: float = 0.01
+    # [s] lead of the target-acceleration feed-forward, [0, 0.5]: the vehicle's acceleration
+    # follows the attitude setpoint after the transport (half the 100 Hz setpoint period, ~5 ms)
+    # and the FC's attitude response 1/MC_ROLL_P = 0.25 s (sim/fc and PX4 MC_ROLL_P 4.0).
+    # Measured trade-off (SITL, seed 1): on sustained turns it pays (circle 1.0 m/s: EE error at
+    # the grasp 2.5 mm vs 14 mm with 0.01 s); on the figure-eight's short tight turns the
+    # constant-turn-rate prediction over-rotates a_t (0.7 m/s: in Ω 55 % of the time vs 100 %
+    # with 0.01 s, yet grasped, 9 mm vs 17 mm).
+    accel_ff_lead_s: float = 0.26
     # Inside Ω, hold the middle of Ω behind the target along the yaw at entry into Ω
     # (pathgen.station_point) instead of the current position (eq. (15) as printed): position
     # feedback keeps the vehicle in Ω with the target ahead at the arm's ready point, so neither

@@ -8,7 +8,7 @@ the NUC clock, passed in.
 Vehicle setpoints by intent (all in Σ_I NED):
 ``TAKEOFF`` a vertical ramp over the take-off point; ``FOLLOW`` the path generator (eqs. 10–15)
 with the target velocity (eq. 16) and acceleration as feed-forward, the acceleration taken
-``accel_ff_lead_s`` ahead (the setpoint's transport delay), and the yaw at the target with its
+``accel_ff_lead_s`` ahead (the FC's attitude response), and the yaw at the target with its
 bearing rate sent as the FC's yaw-rate feed-forward; ``HOLD`` the position at entry; ``RETREAT`` a
 climb ramp over the position at entry; ``LAND`` a descent ramp to touchdown; ``BLIND_DESCENT``
 a level attitude with a thrust ramp below hover (no position feedback left).
