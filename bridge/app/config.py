@@ -377,8 +377,35 @@ class ControlConfig:
         "experiment A switches it", "the paper, Sec. IV",
     )  # fmt: skip
     yaw_rate_max_deg_s: float = setting(
-        60.0, "deg/s", "rate limit of ψ_d", f"{_PX4} MPC_YAWRAUTO_MAX", gt=0, le=360
-    )
+        200.0, "deg/s", "limit of ψ̇_d: the FC's own yaw-rate limit (sim/fc too)",
+        f"{_PX4} MC_YAWRATE_MAX default", gt=0, le=400,
+    )  # fmt: skip
+    yaw_accel_max_deg_s2: float = setting(
+        45.0, "deg/s²", "limit of ψ̈_d: half the yaw torque authority over the yaw inertia "
+        "(k_m·n·min(T_h, T_max − T_h) = 0.01 m · 6 · 7.35 N = 0.44 N m at 4.5 kg, I_zz = 0.28 "
+        "kg m² with the arm reaching: 1.58 rad/s² = 90 °/s²; half stays for disturbances and "
+        "the mixer's roll/pitch priority)", "bridge.core.params.HexParams, PARAMS.md", gt=0, le=360,
+    )  # fmt: skip
+    accel_ff_lead_s: float = setting(
+        0.26, "s", "lead of the target-acceleration feed-forward: the transport (half the 100 Hz "
+        "setpoint period) plus the FC's attitude response 1/MC_ROLL_P; pays on sustained turns, "
+        "over-rotates a_t on a figure-eight's short turns (docs/control.md)",
+        "PX4 MC_ROLL_P 4.0", ge=0, le=0.5,
+    )  # fmt: skip
+    follow_station: bool = setting(
+        True, "", "inside Ω hold Ω's middle behind the target along the yaw at entry "
+        "(pathgen.station_point) instead of the current position (eq. (15) as printed)",
+        "SITL measurement, figure-eight 1.0 m/s",
+    )  # fmt: skip
+    arm_view_cutoff_hz: float = setting(
+        1.0, "Hz", "low-pass of the vehicle-attitude part of the arm's target view (the arm "
+        "must not chase the vehicle's own attitude motion); the translation is lag-compensated",
+        "recoil loop through eq. (5), ~1.3 Hz in the SITL", gt=0, le=50,
+    )  # fmt: skip
+    arm_lead_s: float = setting(
+        0.02, "s", "lead of the arm's target view: one arm cycle plus the servo's velocity "
+        "response", "sim/servos/servo.py (tau 10 ms)", ge=0, le=0.2,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -399,6 +426,15 @@ class SafeSpaceConfig:
         "eq. (11)", ge=0, lt=90,
     )  # fmt: skip
     beta_max_deg: float = setting(33.0, "deg", "upper bound", "eq. (11)", gt=0, le=90)
+    enter_tolerance_m: float = setting(
+        0.02, "m", "Ω membership hysteresis: in once within this of Ω (signed distance)",
+        "tracking noise at the boundary in the SITL at 1 m/s (±0.02 m)", ge=0, le=0.1,
+    )  # fmt: skip
+    exit_tolerance_m: float = setting(
+        0.05, "m", "out once more than this outside Ω (≥ enter_tolerance_m): the arm's reach "
+        "margin plus the tracking noise", "ArmTaskController.reachable (0.03 m) + 0.02 m",
+        ge=0, le=0.2,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -424,6 +460,15 @@ class MissionConfig:
     reach_timeout_s: float = setting(
         15.0, "s", "reach longer than this → retry or abort_land", _HERE, gt=0, le=120
     )
+    omega_exit_grace_s: float = setting(
+        0.3, "s", "a stay in Ω counts as unbroken across exits shorter than this", _HERE,
+        ge=0, le=2,
+    )  # fmt: skip
+    track_timeout_s: float = setting(
+        30.0, "s", "track (or approach) without settling this long → re-approach, then abort "
+        "('cannot follow')", _HERE, ge=5, le=600,
+    )  # fmt: skip
+    max_track_attempts: int = setting(2, "", "track attempts before the abort", _HERE, ge=1, le=10)
     gripper_open_m: float = setting(
         0.12, "m", "finger opening when open", "bridge.core.arm_control GRIPPER_MAX_OPENING_M",
         gt=0, le=0.12,
@@ -604,6 +649,8 @@ def _validate_cross(cfg: Config) -> None:
         raise ConfigError(f"safe_space.l_max_m: must exceed l_min_m ({s.l_max_m} <= {s.l_min_m})")
     if not s.beta_min_deg < s.beta_max_deg:
         raise ConfigError("safe_space.beta_max_deg: must exceed beta_min_deg")
+    if not s.enter_tolerance_m <= s.exit_tolerance_m:
+        raise ConfigError("safe_space.exit_tolerance_m: must be >= enter_tolerance_m")
     fs = cfg.failsafe
     for name, lo, hi in (
         ("failsafe.geofence_max_I", fs.geofence_min_I, fs.geofence_max_I),

@@ -7,7 +7,9 @@ the NUC clock, passed in.
 
 Vehicle setpoints by intent (all in Σ_I NED):
 ``TAKEOFF`` a vertical ramp over the take-off point; ``FOLLOW`` the path generator (eqs. 10–15)
-with the target velocity as feed-forward (eq. 16); ``HOLD`` the position at entry; ``RETREAT`` a
+with the target velocity (eq. 16) and acceleration as feed-forward, the acceleration taken
+``accel_ff_lead_s`` ahead (the FC's attitude response), and the yaw at the target with its
+bearing rate sent as the FC's yaw-rate feed-forward; ``HOLD`` the position at entry; ``RETREAT`` a
 climb ramp over the position at entry; ``LAND`` a descent ramp to touchdown; ``BLIND_DESCENT``
 a level attitude with a thrust ramp below hover (no position feedback left).
 """
@@ -27,6 +29,7 @@ from bridge.core.arm_control import (
     ArmTaskGains,
     GraspDetector,
     JointTrajectory,
+    TargetViewFilter,
     periodic_swing,
     stow_trajectory,
     track_trajectory,
@@ -36,7 +39,7 @@ from bridge.core.arm_model import Q_READY, Q_STOW, ArmModel
 from bridge.core.frames import E3, euler_zyx, quat_from_euler_zyx, quat_to_rot, rot_to_quat, rot_zyx
 from bridge.core.hover_thrust import HoverThrustEstimator, HoverThrustParams
 from bridge.core.params import G0, AircraftParams
-from bridge.core.pathgen import PathGenerator, PathGeneratorParams, SafeSpace
+from bridge.core.pathgen import PathGenerator, PathGeneratorParams, SafeSpace, station_point
 from bridge.core.position_control import (
     PositionControlInput,
     PositionController,
@@ -44,6 +47,7 @@ from bridge.core.position_control import (
     desired_rotation,
 )
 from bridge.core.relkin import relative_state
+from bridge.core.target_estimator import coordinated_turn_acceleration
 from bridge.core.thrust_curve import HoverThrustCurve
 
 F64 = NDArray[np.float64]
@@ -69,6 +73,7 @@ class VehicleCommand:
     omega_dist_m: float  # signed distance to Ω's boundary, > 0 inside [m]
     tracking_error_m: float
     at_takeoff_altitude: bool
+    yaw_rate_d: float = math.nan  # [rad/s] yaw-rate feed-forward for the FC (NaN: none)
 
 
 @dataclass
@@ -125,7 +130,11 @@ class ControlStack:
             s.l_min_m, s.l_max_m, math.radians(s.beta_min_deg), math.radians(s.beta_max_deg)
         )
         self.path = PathGenerator(
-            self.space, PathGeneratorParams(yaw_rate_max=math.radians(c.control.yaw_rate_max_deg_s))
+            self.space,
+            PathGeneratorParams(
+                yaw_rate_max=math.radians(c.control.yaw_rate_max_deg_s),
+                yaw_accel_max=math.radians(c.control.yaw_accel_max_deg_s2),
+            ),
         )
         self.compensation = c.control.compensation
         self.pos = PositionController(self._pos_params(self.compensation))
@@ -134,9 +143,12 @@ class ControlStack:
         )
         self.payload_kg = 0.0
         self.thrust = HoverThrustCurve(self.arm.total_mass(), c.vehicle.hover_thrust)
-        # slower than the defaults (2 /s, 0.4 m/s): the arm moves slowly against the vehicle
+        # gains slower than the defaults (2 /s): the arm moves slowly against the vehicle. No
+        # Cartesian speed cap: the IK scales q̇ to the servos' rate limits (URDF, from the
+        # XM540/XM430 no-load speeds), i.e. the end effector's speed limit in the commanded
+        # direction through the Jacobian.
         self.task = ArmTaskController(
-            self.arm, gains=ArmTaskGains(kp_pos=1.5, kp_rot=1.5, v_max=0.25)
+            self.arm, gains=ArmTaskGains(kp_pos=1.5, kp_rot=1.5, v_max=math.inf)
         )
         self.grasp = GraspDetector(c.mission.capture_tolerance_m, c.mission.capture_dwell_s)
         self._veh_mode: VehicleIntent | None = None
@@ -158,9 +170,10 @@ class ControlStack:
         self.q_arm: F64 = Q_STOW.copy()
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
         self.swing_t0: float | None = None
-        self.ff_cutoff_hz = 1.0  # low-pass of the arm's target view and feed-forward [Hz]
-        self._v_ff: F64 | None = None
-        self._p_ref: F64 | None = None
+        self.view = TargetViewFilter(c.control.arm_view_cutoff_hz, c.control.arm_lead_s)
+        self._in_omega = False
+        self._psi_station = math.nan  # [rad] heading of the station in Ω (latched on entry)
+        self._yaw_rate_d = 0.0  # [rad/s] the last ψ̇_d sent (the arm's view rotates with it)
         self._gripper_was_closed = False
         self._t_reopen = -math.inf  # when the swing proper started (experiment A)
 
@@ -303,7 +316,9 @@ class ControlStack:
 
         mc = self.cfg.mission
         v_ff = np.zeros(3)
+        a_ff = np.zeros(3)
         psi_d = self._psi_entry
+        yaw_rate_d = math.nan
         at_alt = False
         if mode is VehicleIntent.TAKEOFF:
             z_goal = -mc.takeoff_altitude_m
@@ -312,10 +327,22 @@ class ControlStack:
             at_alt = abs(float(veh.p_I[2]) - z_goal) < 0.1
         elif mode is VehicleIntent.FOLLOW and tgt is not None:
             R_IT = quat_to_rot(tgt.q_IT)
-            sp = self.path.update(veh.p_I, tgt.p_I, R_IT, psi, dt)
-            p_d, psi_d = sp.p_bd_I, sp.psi_d
+            sp = self.path.update(veh.p_I, tgt.p_I, R_IT, psi, dt, veh.v_I, tgt.v_I)
+            p_d, psi_d, yaw_rate_d = sp.p_bd_I, sp.psi_d, sp.yaw_rate_d
+            if self.cfg.control.follow_station and self._in_omega:
+                # the station's heading is latched on entering Ω: were it ψ_d, which follows the
+                # bearing from where the vehicle is, the station would chase the vehicle round
+                # the target and the yaw, not the position loop, would have to keep up
+                if not math.isfinite(self._psi_station):
+                    self._psi_station = psi_d
+                p_d = station_point(self.space, tgt.p_I, R_IT, self._psi_station)
+            else:
+                self._psi_station = math.nan
             v_ff = tgt.v_I.copy()
             v_ff[2] = 0.0
+            a_ff = coordinated_turn_acceleration(
+                v_ff, tgt.yaw_rate, self.cfg.control.accel_ff_lead_s
+            )
         elif mode is VehicleIntent.RETREAT:
             z_goal = self._p_entry[2] - mc.retreat_climb_m
             self._z_sp = max(z_goal, self._p_entry[2] - 0.4 * (t - self._t_mode))
@@ -340,6 +367,7 @@ class ControlStack:
                 m=m,
                 r_oc_B=r_oc,
                 v_t_I=v_ff,
+                a_t_I=a_ff,
             ),
             dt,
         )
@@ -351,7 +379,12 @@ class ControlStack:
         if tgt is not None:
             R_IT = quat_to_rot(tgt.q_IT)
             dist = omega_signed_distance(self.space, veh.p_I, tgt.p_I, R_IT)
-            inside = dist >= -0.02
+            ss = self.cfg.safe_space
+            # hysteresis: tracking noise around the boundary does not toggle membership
+            tol = ss.exit_tolerance_m if self._in_omega else ss.enter_tolerance_m
+            inside = dist >= -tol
+        self._in_omega = inside
+        self._yaw_rate_d = yaw_rate_d if math.isfinite(yaw_rate_d) else 0.0
         return VehicleCommand(
             send=True,
             q_d=out.q_d,
@@ -365,6 +398,7 @@ class ControlStack:
             omega_dist_m=dist,
             tracking_error_m=float(np.linalg.norm(veh.p_I - p_d)),
             at_takeoff_altitude=at_alt,
+            yaw_rate_d=yaw_rate_d,
         )
 
     # -- arm ------------------------------------------------------------------------------------
@@ -392,7 +426,7 @@ class ControlStack:
             if mode is ArmIntent.REACH:
                 self._t_reach = t
                 self.grasp.reset()
-                self._v_ff = self._p_ref = None
+                self.view.reset()
         p_e_B, _ = self.arm.fk(self.q_arm)
         ee_err = math.nan
         rel = None
@@ -446,23 +480,28 @@ class ControlStack:
         # standoff along the approach axis shrinks to zero so the open fingers arrive sideways
         t_servo = t - self._traj.t_end
         standoff = max(0.0, 0.08 - 0.04 * t_servo)
-        # The arm servoes on a low-passed (1 Hz) view of the target in Σ_B, with the translational
-        # relative velocity R_bᵀ(v_t − v_b) as feed-forward and no rotational feed-forward. It must
-        # not chase the vehicle's fast attitude motion (ω × p_bt, −ω): the arm's recoil would feed
-        # it — a reaction-wheel loop through eq. (5) that the SITL showed growing at ~1.3 Hz. The
-        # paper's premise is the same: relative arm motion slow against the vehicle's dynamics.
+        # The arm must not chase the vehicle's fast attitude motion (ω × p_bt, −ω): the arm's
+        # recoil would feed it — a reaction-wheel loop through eq. (5) that the SITL showed growing
+        # at ~1.3 Hz. The paper's premise is the same: relative arm motion slow against the
+        # vehicle's dynamics. So its view of the target is split: the smooth part of p_bt's rate,
+        # v_view = R_bᵀ(v_t − v_b) − ω_s × p_bt, is the feed-forward as it is, where ω_s is the
+        # rotation the vehicle makes on purpose (not its measured rate): the commanded yaw rate
+        # plus the tilt that follows the target's acceleration, ω_s,I = ψ̇_d e₃ − (e₃ × ȧ_t)/g
+        # (b_z ≈ (g e₃ − a_t)/g turns at −ȧ_t/g; coordinated turn: ȧ_t = −r² v_t). The position
+        # goes through TargetViewFilter: the smooth part unfiltered and arm_lead_s ahead (it
+        # intercepts where the target will be when the servos have answered), the rest low-passed.
         R_IB = quat_to_rot(veh.q_IB)
-        v_rel_B = R_IB.T @ (tgt.v_I - veh.v_I) if tgt is not None else np.zeros(3)
-        a = 1.0 - math.exp(-2.0 * math.pi * self.ff_cutoff_hz * dt)
-        if self._v_ff is None or self._p_ref is None:
-            self._v_ff, self._p_ref = v_rel_B.copy(), rel.p_bt_B.copy()
-        else:
-            self._v_ff = self._v_ff + a * (v_rel_B - self._v_ff)
-            self._p_ref = self._p_ref + a * (rel.p_bt_B - self._p_ref)
+        v_view = np.zeros(3)
+        if tgt is not None:
+            v_h = np.array([tgt.v_I[0], tgt.v_I[1], 0.0])
+            a_dot = -(tgt.yaw_rate**2) * v_h
+            w_s_I = self._yaw_rate_d * E3 - np.cross(E3, a_dot) / G0
+            v_view = R_IB.T @ (tgt.v_I - veh.v_I) - np.cross(R_IB.T @ w_s_I, rel.p_bt_B)
+        p_view = self.view.update(rel.p_bt_B, v_view, dt)
         out = self.task.update(
             self.q_arm,
-            self._p_ref,
-            self._v_ff,
+            p_view,
+            v_view,
             rel.R_BT,
             dt,
             standoff_m=standoff,

@@ -435,7 +435,7 @@ class Service:
         self.s.vcmd = cmd
         if not cmd.send:
             return
-        self.vehicle.send_attitude_target(cmd.q_d, cmd.F_d)
+        self.vehicle.send_attitude_target(cmd.q_d, cmd.F_d, cmd.yaw_rate_d)
         # ΔM: the px4-com FC applies r_OC × F_d e₃; with compensation off it gets zero
         self.vehicle.send_com_offset(cmd.r_oc_B if self.s.compensation else np.zeros(3))
 

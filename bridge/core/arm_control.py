@@ -128,15 +128,18 @@ class ArmTaskGains:
 
     kp_pos: float = 2.0  # [1/s]
     kp_rot: float = 2.0  # [1/s]
-    v_max: float = 0.4  # [m/s] cap on ‖v_e,d‖ (P term + feed-forward)
-    w_max: float = 1.5  # [rad/s] cap on ‖ω_e,d‖
+    # [m/s] cap on ‖v_e,d‖ (P term + feed-forward); inf: none, the IK's scaling to the joint-rate
+    # limits alone bounds the speed (the servos' limit through the Jacobian, in that direction)
+    v_max: float = 0.4
+    w_max: float = 1.5  # [rad/s] cap on ‖ω_e,d‖ (inf: none, as v_max)
     approach_tilt: float = 0.0  # τ [rad]
 
     def __post_init__(self) -> None:
         for k in ("kp_pos", "kp_rot", "v_max", "w_max"):
             v = getattr(self, k)
-            if not math.isfinite(v) or v < 0.0:
-                raise ConfigError(f"ArmTaskGains.{k} must be finite and >= 0, got {v!r}")
+            capped = k in ("v_max", "w_max")
+            if math.isnan(v) or v < 0.0 or (math.isinf(v) and not capped):
+                raise ConfigError(f"ArmTaskGains.{k} must be >= 0 (finite gains), got {v!r}")
         if not math.isfinite(self.approach_tilt) or abs(self.approach_tilt) > 1.2:
             raise ConfigError("ArmTaskGains.approach_tilt must be within ±1.2 rad")
 
@@ -248,6 +251,43 @@ class ArmTaskController:
         res = self.ik.solve(qa, V_d)
         q_next = np.clip(qa + res.dq * dt, self.arm.q_lower, self.arm.q_upper)
         return ArmTaskOutput(res.dq, q_next, V_d, p_ref, R_d, e_p, e_R, res)
+
+
+class TargetViewFilter:
+    """The arm's view of the target [m, Σ_B]: lag-free for the smooth part of its motion, low-passed
+    for the rest (the vehicle's attitude wobble, which the arm must not chase).
+
+    ``update(p_bt_B, v_smooth_B, dt)`` takes the measured relative position and the part of its
+    rate that is smooth (e.g. translation and commanded yaw, no roll/pitch rates) and returns
+    LPF(p) + τ LPF(v_smooth) + lead · v_smooth, τ the discrete first-order filter's ramp lag. As
+    H (1 + τ s) = 1 for H = 1/(1 + τ s), the smooth part comes out unfiltered and ``lead_s`` [s]
+    ahead (interception), the rest low-passed at ``cutoff_hz`` [Hz]."""
+
+    def __init__(self, cutoff_hz: float, lead_s: float = 0.0) -> None:
+        if not (math.isfinite(cutoff_hz) and cutoff_hz > 0.0 and math.isfinite(lead_s)
+                and lead_s >= 0.0):
+            raise ConfigError("TargetViewFilter: need cutoff_hz > 0 and lead_s >= 0, finite")
+        self.cutoff_hz = float(cutoff_hz)
+        self.lead_s = float(lead_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._p: F64 | None = None
+        self._v = np.zeros(3)
+
+    def update(self, p_bt_B: object, v_smooth_B: object, dt: float) -> F64:
+        p = _finite(p_bt_B, (3,), "p_bt_B")
+        v = _finite(v_smooth_B, (3,), "v_smooth_B")
+        if not math.isfinite(dt) or dt <= 0.0:
+            raise InvalidInputError(f"dt must be finite and > 0, got {dt!r}")
+        a = 1.0 - math.exp(-2.0 * math.pi * self.cutoff_hz * dt)
+        tau = dt * (1.0 - a) / a  # ramp lag of p_k = p_{k-1} + a (x_k − p_{k-1}) [s]
+        if self._p is None:
+            self._p, self._v = p - tau * v, v.copy()
+        else:
+            self._p = self._p + a * (p - self._p)
+            self._v = self._v + a * (v - self._v)
+        return np.asarray(self._p + tau * self._v + self.lead_s * v, dtype=float)
 
 
 # ------------------------------------------------------------------------------ trajectories
