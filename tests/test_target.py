@@ -121,7 +121,7 @@ def test_pose_frame_and_velocity() -> None:
 
 def test_bad_config() -> None:
     with pytest.raises(ConfigError):
-        GroundTarget(TargetPath(speed_mps=1.3))  # > the carrier limit (1.2 m/s)
+        GroundTarget(TargetPath(speed_mps=1.3))  # > the default carrier limit (TurtleBot2, 0.7 m/s)
     with pytest.raises(ConfigError):
         GroundTarget(TargetPath(), TargetParams(carrier_max_accel_mps2=0.0))
     with pytest.raises(ConfigError):
