@@ -5,11 +5,19 @@ The forwarder plays the bridge's part that the FC needs to fly indoors: it sends
 UDP socket at ``vision_hz``. Everything crosses real loopback sockets; nothing reads the FC's
 memory except tests asserting on it. ``run(T)`` advances lockstep (as fast as the CPU allows);
 ``run_realtime(T)`` paces the loop to the wall clock (for clients like MAVSDK).
+
+Data-causal stepping: a loopback datagram is not always in the receiving socket when ``sendto``
+returns (on a busy machine the kernel hands it over later, from ``ksoftirqd``), so "sent before
+the FC's poll" does not mean "read by it". The rig counts instead: each sender in
+:attr:`FcRig.senders` says how many datagrams it has sent, and the FC's poll at time t reads until
+it has all of them before it steps past t (the world's lockstep does the same with the bridge).
+The forwarder is always one; a test registers its own client with :meth:`FcRig.expect_from`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import select
 import socket
 import threading
 import time
@@ -22,11 +30,17 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.core.frames import euler_zyx
 from bridge.core.params import HexParams
+from bridge.errors import DeviceTimeout
 from sim.fc.clock import DeviceClock
 from sim.fc.fc import FlightController
+from sim.fc.link import Addr
 from sim.fc.standin import RigidHex
 
 F64 = NDArray[np.float64]
+
+# [s] of wall time a sent datagram may take to reach the FC's socket before the rig gives up: a
+# liveness bound (a lost datagram or a dead sender), never a measure of speed.
+TAKE_IN_LIVENESS_S = 20.0
 
 
 def free_udp_port() -> int:
@@ -40,10 +54,12 @@ def free_udp_port() -> int:
 class _Sink:
     def __init__(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         self.sock, self.addr = sock, addr
+        self.sent = 0  # datagrams that left
 
     def write(self, buf: bytes) -> None:
         with contextlib.suppress(OSError):
             self.sock.sendto(bytes(buf), self.addr)
+            self.sent += 1
 
 
 class VisionForwarder:
@@ -56,7 +72,9 @@ class VisionForwarder:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
-        self.mav = mavlink2.MAVLink(_Sink(self.sock, ("127.0.0.1", fc_port)), 1, 197)
+        self.addr: Addr = self.sock.getsockname()
+        self._sink = _Sink(self.sock, ("127.0.0.1", fc_port))
+        self.mav = mavlink2.MAVLink(self._sink, 1, 197)
         if signing_key is not None:
             sg = self.mav.signing
             sg.secret_key, sg.link_id, sg.sign_outgoing = signing_key, 2, True
@@ -75,6 +93,11 @@ class VisionForwarder:
                 self.sock.recv(65535)
         except BlockingIOError:
             pass
+
+    @property
+    def sent(self) -> int:
+        """Datagrams sent to the FC so far."""
+        return self._sink.sent
 
     def close(self) -> None:
         self.sock.close()
@@ -129,11 +152,38 @@ class FcRig:
         self._i = 0
         self.u = np.zeros(self.hp.n_rotors)
         self.lock = threading.Lock()
+        # Who sends to the FC, and how many datagrams each has sent so far (module doc).
+        self.senders: dict[Addr, Callable[[], int]] = {self.vision.addr: lambda: self.vision.sent}
+
+    def expect_from(self, addr: Addr, sent: Callable[[], int]) -> None:
+        """Register a client at ``addr`` whose ``sent()`` datagrams the FC reads at its next poll
+        before it steps on (data-causal stepping, see the module doc)."""
+        self.senders[(str(addr[0]), int(addr[1]))] = sent
+
+    def missing(self) -> dict[Addr, int]:
+        """Datagrams each registered sender has sent that the FC has not read yet."""
+        link = self.fc.link
+        out = {a: n() - link.datagrams_from(a) for a, n in self.senders.items()}
+        return {a: k for a, k in out.items() if k > 0}
+
+    def _poll_causal(self) -> None:
+        """The FC's poll at ``self.t``, repeated until it has read what every sender sent."""
+        self.fc.poll_io(self.t)
+        if not self.missing():
+            return
+        t_end = time.monotonic() + TAKE_IN_LIVENESS_S
+        while missing := self.missing():
+            if time.monotonic() > t_end:
+                raise DeviceTimeout(
+                    f"FC rig at t = {self.t:.3f} s: datagrams never arrived from {missing}"
+                )
+            select.select([self.fc.link.sock], [], [], 0.01)
+            self.fc.poll_io(self.t)
 
     def tick(self) -> None:
         with self.lock:
             if self._i % self.fc_every == 0:
-                self.fc.poll_io(self.t)
+                self._poll_causal()
                 self.u = self.fc.step(self.t, self.world.state())
             self.world.step(self.u)
             self.t += self.dt
