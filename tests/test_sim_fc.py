@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import struct
+import time
 from collections import defaultdict
 from typing import Any
 
@@ -22,7 +24,7 @@ from bridge.core.params import HexParams
 from bridge.types import FlightMode, LandedState
 from drivers.vehicle import px4_modes
 from sim.fc import DeviceClock, HexMixer, command_to_thrust, thrust_to_command
-from sim.fc.rig import FcRig, free_udp_port
+from sim.fc.rig import TAKE_IN_LIVENESS_S, FcRig, free_udp_port
 
 M = mavutil.mavlink
 
@@ -77,8 +79,34 @@ def test_thrust_linear_in_force_through_fac() -> None:
 # --------------------------------------------------------------------------- MAVLink rig
 
 
+class _CountingSocket:
+    """The client's UDP socket, counting the datagrams that crossed it each way."""
+
+    def __init__(self, sock: Any) -> None:
+        self._sock = sock
+        self.sent = 0
+        self.received = 0
+
+    def sendto(self, buf: bytes, addr: Any) -> int:
+        n = int(self._sock.sendto(buf, addr))
+        self.sent += 1
+        return n
+
+    def recvfrom(self, n: int) -> Any:
+        r = self._sock.recvfrom(n)
+        self.received += 1
+        return r
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._sock, name)
+
+
 class Client:
-    """A pymavlink GCS/companion on its own UDP port (the FC's configured peer)."""
+    """A pymavlink GCS/companion on its own UDP port (the FC's configured peer).
+
+    Data-causal with the rig it is attached to (the first ``_run``): the FC reads what the client
+    sent before it steps on (``FcRig.expect_from``), and :meth:`pump` reads every datagram the FC
+    sent it so far, however late the kernel hands them over on a busy machine."""
 
     def __init__(self, signing_key: bytes | None = None) -> None:
         self.port = free_udp_port()
@@ -90,13 +118,33 @@ class Client:
         )
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True, link_id=3)
+        self.sock = _CountingSocket(self.conn.port)
+        self.conn.port = self.sock
         self.msgs: dict[str, list[Any]] = defaultdict(list)
+        self.rig: FcRig | None = None
+
+    def attach(self, rig: FcRig) -> None:
+        """Step data-causally with ``rig`` (class doc)."""
+        if self.rig is not rig:
+            rig.expect_from(("127.0.0.1", self.port), lambda: self.sock.sent)
+            self.rig = rig
+
+    def _all_in(self) -> bool:
+        if self.rig is None:
+            return True
+        return self.sock.received >= self.rig.fc.link.datagrams_to(("127.0.0.1", self.port))
 
     def pump(self) -> None:
+        t_end = time.monotonic() + TAKE_IN_LIVENESS_S
         while True:
             m = self.conn.recv_match(blocking=False)
             if m is None:
-                return
+                if self._all_in():
+                    return
+                if time.monotonic() > t_end:
+                    raise TimeoutError("datagrams from the FC never arrived")
+                select.select([self.sock.fileno()], [], [], 0.01)
+                continue
             if m.get_type() != "BAD_DATA":
                 self.msgs[m.get_type()].append(m)
 
@@ -127,6 +175,7 @@ def rig_client(request: pytest.FixtureRequest) -> Any:
 
 
 def _run(rig: FcRig, cl: Client, T: float, until: Any = None) -> bool:
+    cl.attach(rig)
     return rig.run(T, until=until, on_tick=cl.pump)
 
 
@@ -263,6 +312,7 @@ def test_vision_stamps_mapped_through_fc_timesync() -> None:
                 answered.add(m.ts1)
                 cl.mav.timesync_send(int((rig.t + off) * 1e9), m.ts1)
 
+    cl.attach(rig)
     try:
         rig.run(1.0, on_tick=companion)
         assert rig.fc.ts_offset_ns is not None
