@@ -95,7 +95,9 @@ class Pace(Protocol):
     """What a test body needs of its time (module doc)."""
 
     sim: bool
-    clock: Clock
+
+    @property
+    def clock(self) -> Clock: ...
 
     def now(self) -> float: ...
 
