@@ -75,6 +75,7 @@ _MAV_RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "
 
 
 _logs_routed = False
+_KEEP_ALIVE: list[Any] = []  # MAVSDK callback trampolines of closed vehicles (see _close)
 
 
 def route_mavsdk_logs() -> None:
@@ -268,6 +269,12 @@ class MavsdkVehicle(Px4Vehicle):
         t_end = self.clock.now() + 3.0  # let blocking calls return before their instance goes
         while self._inflight > 0 and self.clock.now() < t_end:
             await clock_sleep(self.clock, 0.01)
+        # A plugin's destroy() drops its request callbacks' ctypes trampolines, but a request
+        # still in flight (a command awaiting its ACK) is answered later from a MAVSDK thread:
+        # that call would jump into freed memory (a segfault, seen on a loaded machine). Keep
+        # them for the life of the process (a few small objects per closed vehicle).
+        for p in self._plugins.values():
+            _KEEP_ALIVE.extend(list(getattr(p, "_callbacks", [])))
         for p in self._plugins.values():
             with contextlib.suppress(Exception):
                 p.destroy()
