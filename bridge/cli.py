@@ -18,6 +18,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "bridge.app.campaign",
         "sweep sim missions over scenarios, speeds, profiles and seeds in parallel (or on Ray)",
     ),
+    "tune": (
+        "bridge.app.tune",
+        "identify the rate-loop plant from an autotune flight, derive and apply FC gains",
+    ),
     "run": ("bridge.app.service", "run the bridge service with a config file (hardware or SITL)"),
     "world": ("sim.world", "start the SITL world standalone and print its endpoints"),
     "bench": (

@@ -12,6 +12,7 @@
 ``battery``                 pack model and warning level
 ``hover_thrust_estimator``  MPC_THR_HOVER in flight
 ``att_control``             attitude + rate control (px4 / px4-com)
+``autotune``                autotune excitation (MAV_CMD_DO_AUTOTUNE_ENABLE)
 ``control``                 position control
 ``estimator``               attitude filter, vision-aided position (EKF2 stand-in)
 ``mixer``                   control allocation
@@ -33,7 +34,9 @@ from bridge.core.attitude_control import max_torque_B
 from bridge.core.frames import E3, euler_zyx, quat_to_rot
 from bridge.core.params import G0, HexParams
 from bridge.types import FlightMode, LandedState
+from drivers.vehicle.atune import atune_message
 from sim.fc.att_control import PROFILES, Inner, build_inner, rate_gains
+from sim.fc.autotune import Autotune
 from sim.fc.battery import Battery, BatteryLevel
 from sim.fc.clock import ClockLike, DeviceClock
 from sim.fc.commander import Commander
@@ -136,6 +139,9 @@ class FlightController:
         self.commander = Commander(self, self.p, self.land_detector)
         self.navigator = Navigator()
         self.sp = OffboardSetpoint()
+        self.autotune = Autotune(self.p)
+        self.autotune.flying = lambda: self.armed and self.landed == LandedState.IN_AIR
+        self.autotune.statustext = lambda text: self.statustext(text, M.MAV_SEVERITY_INFO)
         self.r_oc_B = np.zeros(3)
         self.t_com_ofs = -math.inf
 
@@ -398,6 +404,7 @@ class FlightController:
     def _control(self, fct: float, dt: float) -> None:
         assert self.att is not None
         if not self.armed:
+            self.autotune.update()  # (aborts a running autotune)
             self.u = np.zeros(self.hex.n_rotors)
             self.t_rotor = np.zeros(self.hex.n_rotors)
             self.thrust_cmd = 0.0
@@ -442,6 +449,13 @@ class FlightController:
         else:
             r_oc = np.zeros(3)  # px4 ignores it; px4-com drops a stale offset
         M_B = self.inner.update(self.att.R, quat_to_rot(q_sp), self.gyro, dt, r_oc, F_d)
+        exc = self.autotune.update()
+        if self.autotune.exciting:
+            # added to the rate controller's output, as normalised torque (sim.fc.autotune)
+            M_B = M_B + exc * self.torque_scale_B
+            s = self.autotune.sample(int(fct * 1e6), M_B / self.torque_scale_B, self.gyro)
+            if s is not None:
+                self.io.send(atune_message(s))
         self.rate_sp = self.inner.omega_d_B
         self.M_B = M_B
         self.t_rotor = self.mixer.allocation(M_B, F_d)

@@ -281,7 +281,7 @@ class MavlinkIO:
             # (addressing checked inside: listeners see parameter traffic for any target)
             **{t: Handler(self._on_param) for t in PARAM_MESSAGES},
         }
-        # The mavlink module's own commands; the rest go to the commander.
+        # The mavlink module's own commands; the autotune's, then the commander's.
         self.commands: dict[int, Callable[[Any, int, list[float]], None]] = {
             M.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
             M.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
@@ -344,7 +344,8 @@ class MavlinkIO:
         if own is not None:
             own(msg, cmd, prm)
             return
-        result = self._fc.commander.handle_command(cmd, prm)
+        at = self._fc.autotune.commands.get(cmd)
+        result = at(prm) if at is not None else self._fc.commander.handle_command(cmd, prm)
         self._ack(cmd, int(M.MAV_RESULT_UNSUPPORTED) if result is None else result, msg)
 
     def _on_command_long(self, msg: Any, fct: float) -> None:

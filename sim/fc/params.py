@@ -62,6 +62,11 @@ _TUNE_RP = "airframe tuning (arm inertia ~3x the bare hex); PX4 default 0.15"
 # for the same bandwidth (0.6/0.1 still overshoots a 30° step by 12 %).
 _TUNE_Y = "airframe tuning (E800 k_m 0.01 m vs PX4's 0.05 m)"
 _DEPLOY = "deploy/px4-params.txt"
+_AT = "PX4 mc_autotune_attitude_control"
+# 15 s per axis: the identification test of bench/sysid_fdm.py recovers J and tau_m within 10 %
+_AT_SIG = "identification window (bench/sysid_fdm.py: 15 s recovers J, tau_m within 10 %)"
+# normalised torque: ≈ 0.6 N m roll/pitch, 0.12 N m yaw; no rotor clips in the reaching pose
+_AT_AMP = "no rotor saturates with the arm reaching (bench/sysid_fdm.py AMPLITUDE)"
 
 
 def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
@@ -89,6 +94,15 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
         ParamDef("MC_ROLLRATE_MAX", 220.0, _R, "deg/s", 0.0, 1800.0, _PX4_ATT),
         ParamDef("MC_PITCHRATE_MAX", 220.0, _R, "deg/s", 0.0, 1800.0, _PX4_ATT),
         ParamDef("MC_YAWRATE_MAX", 200.0, _R, "deg/s", 0.0, 1800.0, _PX4_ATT),
+        # Autotune excitation (sim.fc.autotune): PX4's switches and sweep, this FC's amplitudes
+        ParamDef("MC_AT_EN", 1, _I, "bool", 0, 1, _AT + " (PX4 default 0: off)"),
+        ParamDef("MC_AT_AXES", 7, _I, "bitmask", 1, 7, "roll 1, pitch 2, yaw 4 (PX4 default 3)"),
+        ParamDef("MC_AT_SYSID_TYPE", 3, _I, "enum", 2, 3, "2 log sweep (PX4), 3 PRBS (SITL)"),
+        ParamDef("MC_AT_SYSID_F0", 0.5, _R, "Hz", 0.1, 10.0, _AT_SIG),
+        ParamDef("MC_AT_SYSID_F1", 30.0, _R, "Hz", 1.0, 100.0, _AT_SIG),
+        ParamDef("MC_AT_SYSID_TIME", 15.0, _R, "s", 1.0, 60.0, _AT_SIG),
+        ParamDef("SIM_AT_AMP_RP", 0.03, _R, "", 0.0, 0.3, _AT_AMP),
+        ParamDef("SIM_AT_AMP_Y", 0.1, _R, "", 0.0, 0.5, _AT_AMP),
         ParamDef("MPC_XY_P", 0.95, _R, "1/s", 0.0, 2.0, _PX4_POS),
         ParamDef("MPC_Z_P", 1.0, _R, "1/s", 0.0, 1.5, _PX4_POS),
         ParamDef("MPC_XY_VEL_P_ACC", 1.8, _R, "1/s", 1.2, 5.0, _PX4_POS),
