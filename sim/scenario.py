@@ -15,10 +15,12 @@ from numpy.typing import NDArray
 
 from bridge.core.params import CARRIER_SPEED_CEILING_MPS, HexParams, TargetParams
 from bridge.errors import ConfigError
+from sim.fc.params import GAIN_SETS
 from sim.fdm.wind import WindConfig
 from sim.target import PathKind, PullOutModel, SpeedProfile, TargetPath
 
 SCENARIOS = ("line", "circle", "figure8", "random")
+FC_GAIN_SETS = tuple(GAIN_SETS)  # the FC's named gain sets (sim.fc.params)
 _KIND = {
     "line": PathKind.LINE,
     "circle": PathKind.CIRCLE,
@@ -202,6 +204,7 @@ class WorldConfig:
     with_zenoh: bool = True
     # Flight controller
     fc_rate_hz: float = 250.0
+    fc_gains: str = "tuned"  # a named gain set of sim.fc.params.GAIN_SETS
     mav_host: str = "127.0.0.1"
     mav_port: int = 14580  # 0 = ephemeral
     mav_peer: tuple[str, int] | None = ("127.0.0.1", 14540)
@@ -238,6 +241,8 @@ class WorldConfig:
     def validate(self) -> None:
         if self.profile not in ("px4", "px4-com"):
             raise ConfigError(f"profile {self.profile!r} is not 'px4' or 'px4-com'")
+        if self.fc_gains not in FC_GAIN_SETS:
+            raise ConfigError(f"fc_gains {self.fc_gains!r} is not one of {FC_GAIN_SETS}")
         if self.scenario not in SCENARIOS:
             raise ConfigError(f"scenario {self.scenario!r} is not one of {SCENARIOS}")
         for name in ("fc_rate_hz", "servo_rate_hz", "arm_rate_hz", "mocap_rate_hz"):

@@ -67,7 +67,14 @@ from sim.faults import (
 )
 from sim.fdm import HexFDM, TruthState, WindConfig, WindModel
 from sim.fdm.hexfdm import floor_start_I
-from sim.scenario import SCENARIOS, ClockConfig, WorldConfig, scenario_path, vehicle_start_offset
+from sim.scenario import (
+    FC_GAIN_SETS,
+    SCENARIOS,
+    ClockConfig,
+    WorldConfig,
+    scenario_path,
+    vehicle_start_offset,
+)
 from sim.target import TargetPath
 
 F64 = NDArray[np.float64]
@@ -323,6 +330,7 @@ class World:
         try:
             from sim.fc import DeviceClock as FcClock
             from sim.fc import FlightController
+            from sim.fc.params import GAIN_SETS
         except ImportError as e:
             self.missing["fc"] = f"sim.fc not importable: {e}"
             return
@@ -336,6 +344,7 @@ class World:
             seed=c.seed,
             bind_host=c.mav_host,
             g=self.fdm.gravity_mps2,
+            param_overrides=GAIN_SETS[c.fc_gains],
         )
         self.parts["fc"] = True
 
@@ -484,6 +493,7 @@ class World:
             "lockstep": c.clock.lockstep,
             "waits_for_follower": c.clock.lockstep and c.clock.wait_for_follower,
             "profile": c.profile,
+            "fc_gains": c.fc_gains,
             "scenario": c.scenario,
             "seed": c.seed,
             "target": self._target_summary(),
@@ -834,6 +844,12 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--lockstep", action="store_true", help="run as fast as the bridge acks")
     ap.add_argument("--rate", type=float, default=1.0, help="real-time factor (default 1)")
     ap.add_argument("--profile", choices=("px4", "px4-com"), default="px4")
+    ap.add_argument(
+        "--fc-gains",
+        choices=FC_GAIN_SETS,
+        default="tuned",
+        help="FC rate/attitude gains: the SITL vehicle's tune (default) or PX4's stock ones",
+    )
     ap.add_argument("--scenario", choices=SCENARIOS, default="circle")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")
@@ -892,6 +908,7 @@ def config_from_args(a: argparse.Namespace) -> WorldConfig:
     return WorldConfig(
         seed=a.seed,
         profile=a.profile,
+        fc_gains=a.fc_gains,
         scenario=a.scenario,
         target_speed_mps=a.target_speed,
         target=carrier_from_args(a),

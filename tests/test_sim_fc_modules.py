@@ -207,10 +207,10 @@ def test_handler_table_covers_every_message_type_the_fc_handles(fc: Any) -> None
     assert set(fc.io.handlers) == handled
     dialect = {cls.msgname for cls in M.mavlink_map.values()}
     assert set(fc.io.handlers) <= dialect
-    # Commands: the mavlink module's own plus the commander's, as documented.
-    cmds = set(fc.io.commands) | set(fc.commander.commands)
-    assert cmds == {400, 176, 22, 21, 20, 511, 512, 520}
-    assert not set(fc.io.commands) & set(fc.commander.commands)
+    # Commands: the mavlink module's own, the autotune's and the commander's, as documented.
+    own, at, com = set(fc.io.commands), set(fc.autotune.commands), set(fc.commander.commands)
+    assert own | at | com == {400, 176, 22, 21, 20, 212, 511, 512, 520}
+    assert not (own & at or own & com or at & com)
 
 
 def test_stream_table_ids_and_defaults() -> None:

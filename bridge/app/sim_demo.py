@@ -42,6 +42,9 @@ from bridge.errors import AerograspError
 
 log = logging.getLogger("aerograsp.sim")
 
+# The SITL FC's named gain sets (sim.fc.params.GAIN_SETS; the world checks the name).
+FC_GAIN_SETS = ("tuned", "px4-default")
+
 
 def _free_port(kind: int) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
@@ -308,6 +311,7 @@ def _world_extra(a: argparse.Namespace) -> list[str]:
         ([] if a.realtime else ["--lockstep"])
         + ([] if a.no_wind else ["--wind"])
         + ["--carrier", a.carrier]
+        + (["--fc-gains", a.fc_gains] if a.fc_gains else [])
     )
 
 
@@ -350,6 +354,7 @@ def run_mission(a: argparse.Namespace) -> int:
             header = {
                 "scenario": scenario,
                 "profile": a.profile,
+                "fc_gains": a.fc_gains or "tuned",
                 "seed": seed,
                 "run_kind": "mission",
                 "clock": "realtime" if a.realtime else "lockstep",
@@ -385,17 +390,23 @@ def run_mission(a: argparse.Namespace) -> int:
 
 
 def run_hover_swing(a: argparse.Namespace) -> int:
+    """Experiment A for each FC profile and gain set (the SITL vehicle's tune, then PX4's
+    stock gains as the comparison row, unless ``--profile`` / ``--fc-gains`` pick one)."""
     out_root = Path(a.out)
     profiles = [a.profile] if a.profile_given else ["px4", "px4-com"]
+    gain_sets = [a.fc_gains] if a.fc_gains else list(FC_GAIN_SETS)
     table: dict[str, Any] = {}
     half = a.swing_half_s
-    for prof in profiles:
-        out = out_root / prof
+    for gains, prof in ((g, p) for g in gain_sets for p in profiles):
+        label = f"{prof} ({gains})"
+        out = out_root / gains / prof
         peer = _free_port(socket.SOCK_DGRAM)
         zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-        args = world_args(prof, "line", a.seed, 0.0, peer, zep, ["--no-target", *_world_extra(a)])
+        extra = ["--no-target", *_world_extra(a), "--fc-gains", gains]
+        args = world_args(prof, "line", a.seed, 0.0, peer, zep, extra)
         print(
-            f"hover-swing, profile {prof}: {half:.0f} s uncompensated, then {half:.0f} s compensated"
+            f"hover-swing, profile {prof}, {gains} gains: {half:.0f} s uncompensated, then "
+            f"{half:.0f} s compensated"
         )
         with WorldProcess(args, echo=a.verbose) as world:
             over = parse_overrides(a.set)
@@ -405,6 +416,7 @@ def run_hover_swing(a: argparse.Namespace) -> int:
             header = {
                 "scenario": "hover-swing",
                 "profile": prof,
+                "fc_gains": gains,
                 "seed": a.seed,
                 "run_kind": "hover-swing",
                 "clock": "realtime" if a.realtime else "lockstep",
@@ -436,8 +448,8 @@ def run_hover_swing(a: argparse.Namespace) -> int:
             None,
         )
         if t_exp is None:
-            print(f"profile {prof}: the experiment did not start ({outcome})")
-            table[prof] = {}
+            print(f"{label}: the experiment did not start ({outcome})")
+            table[label] = {}
             continue
         t_sw = t_exp + half + 2.0
         # the swing proper starts after the arm reached its start pose (~2 s): skip that part
@@ -446,9 +458,9 @@ def run_hover_swing(a: argparse.Namespace) -> int:
             for r in ticks
             if t_exp + 2.0 <= r["t"] <= t_exp + 2 * half + 4.0 and r.get("phase") == "experiment"
         ]
-        table[prof] = report.hover_swing_metrics(exp_ticks, t_sw)
-        report.plot_hover_swing(exp_ticks, t_sw, out_root, prof)
-        print(f"profile {prof}: {outcome}")
+        table[label] = report.hover_swing_metrics(exp_ticks, t_sw)
+        report.plot_hover_swing(exp_ticks, t_sw, out_root, f"{prof}-{gains}")
+        print(f"{label}: {outcome}")
     md = report.table_iii_markdown(table)
     (out_root / "table_iii.md").write_text(md + "\n")
     (out_root / "metrics.json").write_text(
@@ -476,6 +488,13 @@ def main(argv: list[str]) -> int:
         choices=("px4", "px4-com"),
         default=None,
         help="FC profile (grasp default px4-com; hover-swing runs both unless given)",
+    )
+    ap.add_argument(
+        "--fc-gains",
+        choices=FC_GAIN_SETS,
+        default=None,
+        help="the FC's rate/attitude gains: 'tuned' (the SITL vehicle's tune, the FC's defaults) "
+        "or 'px4-default' (stock PX4); hover-swing runs both unless given",
     )
     ap.add_argument("--scenario", choices=("line", "circle", "figure8", "random"), default="line")
     ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")

@@ -53,14 +53,48 @@ _PX4_EKF = "PX4 ekf2 module.yaml"
 _PX4_COM = "PX4 commander"
 _PX4_BAT = "PX4 battery"
 _PX4_SIM = "PX4 SITL simulator_mavlink"
-# Roll/pitch: PX4's current attitude P (4.0; older releases 6.5) and a rate P raised from 0.15 to
-# 0.2 — the airframe tuning this aerial manipulator needs: with the arm unstowed the roll/pitch
-# inertia is ~0.35 kg m² (about 3× the bare hex), and at 6.5 / 0.15 the attitude loop is nearly
-# as fast as the rate loop (the SITL rolled at ~3 Hz).
-_TUNE_RP = "airframe tuning (arm inertia ~3x the bare hex); PX4 default 0.15"
-# Yaw: PX4's 0.2/0.1 assume a prop with k_m ≈ 0.05 m; the E800's 0.01 m needs about 5× the gain
-# for the same bandwidth (0.6/0.1 still overshoots a 30° step by 12 %).
-_TUNE_Y = "airframe tuning (E800 k_m 0.01 m vs PX4's 0.05 m)"
+# The rate and attitude gains come from the SITL vehicle's own tune (``aerograsp tune``: autotune
+# flight, arm stowed, profile px4, seed 0; bridge.core.tuning.default_specs). Identified:
+# J_roll 0.172, J_pitch 0.182, J_yaw 0.261 kg m², τ_m 36 ms, delay < 0.2 ms. Margins on that model:
+# roll/pitch rate PID ω_c 62.8 rad/s (PM 58.6°, GM 16.5 dB; the px4-com PD, no I: PM 59.7°,
+# GM 16.5 dB), attitude ω_c 8.9 rad/s (PM 79.7°, GM 17.5 dB); yaw rate PI ω_c 4.7 rad/s (PM 68.4°,
+# GM 39.9 dB), attitude ω_c 1.7 rad/s (PM 72.6°, GM 22.8 dB). The stowed pose has the smallest
+# inertia, so the highest crossover of any pose: reaching, the same gains keep more margin.
+_TUNE = "aerograsp tune of the SITL vehicle (sim/fc/params.py TUNED_GAINS)"
+TUNED_GAINS: dict[str, float] = {
+    "MC_ROLL_P": 6.97,
+    "MC_PITCH_P": 7.03,
+    "MC_YAW_P": 1.46,
+    "MC_ROLLRATE_P": 0.535,
+    "MC_ROLLRATE_I": 6.72,
+    "MC_ROLLRATE_D": 0.0193,
+    "MC_PITCHRATE_P": 0.564,
+    "MC_PITCHRATE_I": 7.09,
+    "MC_PITCHRATE_D": 0.0201,
+    "MC_YAWRATE_P": 0.996,
+    "MC_YAWRATE_I": 0.942,
+    "MC_YAWRATE_D": 0.0,
+}
+# Stock PX4 (PARAMS.md: mc_att_control, mc_rate_control): the comparison row of the experiments.
+PX4_DEFAULT_GAINS: dict[str, float] = {
+    "MC_ROLL_P": 4.0,
+    "MC_PITCH_P": 4.0,
+    "MC_YAW_P": 2.8,
+    "MC_ROLLRATE_P": 0.15,
+    "MC_ROLLRATE_I": 0.2,
+    "MC_ROLLRATE_D": 0.003,
+    "MC_PITCHRATE_P": 0.15,
+    "MC_PITCHRATE_I": 0.2,
+    "MC_PITCHRATE_D": 0.003,
+    "MC_YAWRATE_P": 0.2,
+    "MC_YAWRATE_I": 0.1,
+    "MC_YAWRATE_D": 0.0,
+}
+#: Named gain sets for ``FlightController(param_overrides=...)`` (``aerograsp world --fc-gains``).
+GAIN_SETS: dict[str, dict[str, float]] = {"tuned": {}, "px4-default": PX4_DEFAULT_GAINS}
+# PX4's metadata ranges (rate P ≤ 0.5/0.6, I ≤ 5, D ≤ 0.01) are a small quad's; the tune of this
+# airframe lies above them. Ranges are metadata, not clamps (see the module docstring).
+_WIDE = " (range wider than PX4's metadata for this airframe's tune)"
 _DEPLOY = "deploy/px4-params.txt"
 _AT = "PX4 mc_autotune_attitude_control"
 # 15 s per axis: the identification test of bench/sysid_fdm.py recovers J and tau_m within 10 %
@@ -74,21 +108,39 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
     come from ``hx``."""
     ht = round(hover_thrust(hx, hx.mass_kg), 3)
     return (
-        ParamDef("MC_ROLL_P", 4.0, _R, "1/s", 0.0, 12.0, _PX4_ATT + " (current default)"),
-        ParamDef("MC_PITCH_P", 4.0, _R, "1/s", 0.0, 12.0, _PX4_ATT + " (current default)"),
-        ParamDef("MC_YAW_P", 2.8, _R, "1/s", 0.0, 5.0, _PX4_ATT),
+        ParamDef("MC_ROLL_P", TUNED_GAINS["MC_ROLL_P"], _R, "1/s", 0.0, 12.0, _TUNE),
+        ParamDef("MC_PITCH_P", TUNED_GAINS["MC_PITCH_P"], _R, "1/s", 0.0, 12.0, _TUNE),
+        ParamDef("MC_YAW_P", TUNED_GAINS["MC_YAW_P"], _R, "1/s", 0.0, 5.0, _TUNE),
         ParamDef("MC_YAW_WEIGHT", 0.4, _R, "", 0.0, 1.0, _PX4_ATT),
-        ParamDef("MC_ROLLRATE_P", 0.2, _R, "1/(rad/s)", 0.01, 0.5, _TUNE_RP),
-        ParamDef("MC_ROLLRATE_I", 0.2, _R, "1/rad", 0.0, 5.0, _PX4_RATE),
-        ParamDef("MC_ROLLRATE_D", 0.003, _R, "s/rad", 0.0, 0.01, _PX4_RATE),
+        ParamDef(
+            "MC_ROLLRATE_P", TUNED_GAINS["MC_ROLLRATE_P"], _R, "1/(rad/s)", 0.01, 2.0, _TUNE + _WIDE
+        ),
+        ParamDef(
+            "MC_ROLLRATE_I", TUNED_GAINS["MC_ROLLRATE_I"], _R, "1/rad", 0.0, 20.0, _TUNE + _WIDE
+        ),
+        ParamDef(
+            "MC_ROLLRATE_D", TUNED_GAINS["MC_ROLLRATE_D"], _R, "s/rad", 0.0, 0.05, _TUNE + _WIDE
+        ),
         ParamDef("MC_RR_INT_LIM", 0.3, _R, "", 0.0, 1.0, _PX4_RATE),
-        ParamDef("MC_PITCHRATE_P", 0.2, _R, "1/(rad/s)", 0.01, 0.6, _TUNE_RP),
-        ParamDef("MC_PITCHRATE_I", 0.2, _R, "1/rad", 0.0, 5.0, _PX4_RATE),
-        ParamDef("MC_PITCHRATE_D", 0.003, _R, "s/rad", 0.0, 0.01, _PX4_RATE),
+        ParamDef(
+            "MC_PITCHRATE_P",
+            TUNED_GAINS["MC_PITCHRATE_P"],
+            _R,
+            "1/(rad/s)",
+            0.01,
+            2.0,
+            _TUNE + _WIDE,
+        ),
+        ParamDef(
+            "MC_PITCHRATE_I", TUNED_GAINS["MC_PITCHRATE_I"], _R, "1/rad", 0.0, 20.0, _TUNE + _WIDE
+        ),
+        ParamDef(
+            "MC_PITCHRATE_D", TUNED_GAINS["MC_PITCHRATE_D"], _R, "s/rad", 0.0, 0.05, _TUNE + _WIDE
+        ),
         ParamDef("MC_PR_INT_LIM", 0.3, _R, "", 0.0, 1.0, _PX4_RATE),
-        ParamDef("MC_YAWRATE_P", 1.0, _R, "1/(rad/s)", 0.0, 2.0, _TUNE_Y),
-        ParamDef("MC_YAWRATE_I", 0.5, _R, "1/rad", 0.0, 10.0, _TUNE_Y),
-        ParamDef("MC_YAWRATE_D", 0.0, _R, "s/rad", 0.0, 0.01, _PX4_RATE),
+        ParamDef("MC_YAWRATE_P", TUNED_GAINS["MC_YAWRATE_P"], _R, "1/(rad/s)", 0.0, 2.0, _TUNE),
+        ParamDef("MC_YAWRATE_I", TUNED_GAINS["MC_YAWRATE_I"], _R, "1/rad", 0.0, 10.0, _TUNE),
+        ParamDef("MC_YAWRATE_D", TUNED_GAINS["MC_YAWRATE_D"], _R, "s/rad", 0.0, 0.01, _TUNE),
         ParamDef("MC_YR_INT_LIM", 0.3, _R, "", 0.0, 1.0, _PX4_RATE),
         ParamDef("MC_DTERM_CUTOFF", 30.0, _R, "Hz", 0.0, 1000.0, _PX4_RATE),
         ParamDef("MC_ROLLRATE_MAX", 220.0, _R, "deg/s", 0.0, 1800.0, _PX4_ATT),
