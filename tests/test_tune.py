@@ -94,8 +94,8 @@ def test_sitl_autotune_recovers_the_worlds_inertia_and_motor_lag(stowed_flight: 
     m_fs = rec.header["torque_full_scale_Nm"]
     for i, axis in enumerate(("roll", "pitch", "yaw")):
         m = models[axis]
-        J = m.inertia_kgm2(m_fs[i])
-        assert J == pytest.approx(truth.effective_inertia(i), rel=0.10), axis
+        j_id = m.inertia_kgm2(m_fs[i])
+        assert j_id == pytest.approx(truth.effective_inertia(i), rel=0.10), axis
         if axis == "yaw":
             assert 0.9 * hp.motor_tau_up_s <= m.tau_m_s <= 1.1 * hp.motor_tau_down_s
         else:
@@ -119,7 +119,8 @@ def test_sitl_tune_gives_the_fc_defaults_and_meets_the_margins(stowed_flight: Pa
         assert t.rate_pd.phase_margin_deg >= 45.0 and t.rate_pd.gain_margin_db >= 6.0, a
         assert t.attitude.phase_margin_deg >= 45.0 and t.attitude.gain_margin_db >= 6.0, a
     # the gains at flight time were read from the FC over MAVLink
-    assert res.current["roll"].gains.P == pytest.approx(TUNED_GAINS["MC_ROLLRATE_P"], rel=1e-6)
+    p_flown = res.current["roll"].gains.P
+    assert p_flown == pytest.approx(TUNED_GAINS["MC_ROLLRATE_P"], rel=1e-6)
 
 
 def test_lost_samples_are_refused() -> None:
