@@ -100,7 +100,7 @@ def test_sitl_autotune_recovers_the_worlds_inertia_and_motor_lag(stowed_flight: 
             assert 0.9 * hp.motor_tau_up_s <= m.tau_m_s <= 1.1 * hp.motor_tau_down_s
         else:
             assert m.tau_m_s == pytest.approx(truth.tau_m_s, rel=0.10), axis
-        assert m.vaf > 0.85 and not m.at_bound, axis
+        assert m.vaf > 0.85 and "tau_m" not in m.at_bound, axis  # (a delay of 0 is true here)
     # the excitation windows are what the FC's parameters say: 15 s at 250 Hz per axis
     assert np.sum(rec.axis == 0) == 3750
     assert "Autotune: complete" in rec.header["statustexts"]

@@ -36,7 +36,9 @@ Commands (COMMAND_LONG and COMMAND_INT, always ACKed): ARM_DISARM 400 (force 211
 disarm needs force), NAV_TAKEOFF 22 (MIS_TAKEOFF_ALT above home), NAV_LAND 21, RTL 20,
 DO_SET_MODE 176 (OFFBOARD refused with TEMPORARILY_REJECTED unless a setpoint arrived within
 0.5 s and no RC override is active), SET_MESSAGE_INTERVAL 511, REQUEST_MESSAGE 512,
-REQUEST_AUTOPILOT_CAPABILITIES 520; others UNSUPPORTED. Parameters: PARAM_REQUEST_LIST / READ /
+REQUEST_AUTOPILOT_CAPABILITIES 520, DO_AUTOTUNE_ENABLE 212 (:mod:`sim.fc.autotune`: an
+excitation on the rate controller's torque output, each cycle streamed as DEBUG_FLOAT_ARRAY
+"ATUNE"); others UNSUPPORTED. Parameters: PARAM_REQUEST_LIST / READ /
 SET → PARAM_VALUE (PX4 bytewise int32), see ``fc.params``.
 
 Offboard: SET_ATTITUDE_TARGET (q + normalised collective thrust; bit 128 → body rates; bit 64
