@@ -158,6 +158,8 @@ class Autotune:
                 self._signal = self.signal(axis)
                 self._enter(_EXCITE[axis])
                 self.statustext(f"Autotune: {AXES[axis]}")
+                self._k = 1  # this cycle carries the signal's first sample
+                self.exc[axis] = float(self._signal[0])
             return self.exc
         axis = self._axes[self._i_axis]
         i = self._k - 1
