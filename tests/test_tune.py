@@ -108,13 +108,16 @@ def test_sitl_autotune_recovers_the_worlds_inertia_and_motor_lag(stowed_flight: 
 
 @pytest.mark.slow
 def test_sitl_tune_gives_the_fc_defaults_and_meets_the_margins(stowed_flight: Path) -> None:
-    """The FC's defaults (sim/fc/params.py TUNED_GAINS) are this tune, to the digits kept."""
+    """Flying its own defaults (sim/fc/params.py TUNED_GAINS, tuned on a flight with the
+    previous, softer gains), the SITL vehicle's tune gives them back within 5 % (the stiffer loop
+    takes a larger share of the excitation: J comes out 3–4 % higher), and the defaults meet
+    the rule's margins on this flight's model, for both profiles."""
     rec = load_record(stowed_flight)
     res = design(rec, identify(rec))
     got = res.tuned.px4_params()
     for name, v in TUNED_GAINS.items():
-        assert got[name] == pytest.approx(v, rel=0.03, abs=1e-9), name
-    for a, t in res.tuned.axes.items():
+        assert got[name] == pytest.approx(v, rel=0.05, abs=1e-9), name
+    for a, t in [*res.tuned.axes.items(), *res.current.items()]:
         assert t.rate.phase_margin_deg >= 45.0 and t.rate.gain_margin_db >= 6.0, a
         assert t.rate_pd.phase_margin_deg >= 45.0 and t.rate_pd.gain_margin_db >= 6.0, a
         assert t.attitude.phase_margin_deg >= 45.0 and t.attitude.gain_margin_db >= 6.0, a
