@@ -104,12 +104,17 @@ class Lockstep(Protocol):
     def hold(self) -> AbstractContextManager[None]: ...
 
 
-class _NoLockstep:
-    """Hardware and wall-clock runs: deliver at once, count nothing, hold nothing."""
+class PassThroughLockstep:
+    """Deliver at once, count nothing, hold nothing. ``active`` says whether the devices behind
+    it close their answers with the lockstep end markers (a test bus on sim time) or not
+    (hardware, wall-clock runs: :data:`NO_LOCKSTEP`)."""
+
+    def __init__(self, active: bool = False) -> None:
+        self._active = active
 
     @property
     def active(self) -> bool:
-        return False
+        return self._active
 
     def open_channel(self, name: str) -> None:
         pass
@@ -127,7 +132,7 @@ class _NoLockstep:
         return contextlib.nullcontext()
 
 
-NO_LOCKSTEP: Lockstep = _NoLockstep()
+NO_LOCKSTEP: Lockstep = PassThroughLockstep()
 
 
 def lockstep_of(clock: object) -> Lockstep:

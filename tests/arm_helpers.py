@@ -18,7 +18,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 
 from bridge.app.config import ArmConfig
-from bridge.clock import ManualClock
+from bridge.clock import ManualClock, PassThroughLockstep
 from bridge.types import ArmState
 from drivers.arm.base import Arm
 from sim.servos.runner import RealtimeRunner
@@ -30,30 +30,14 @@ CAN_REPLY_SLACK_S = 2.0
 R = TypeVar("R", bound=RealtimeRunner)
 
 
-class BusLockstep:
+class BusLockstep(PassThroughLockstep):
     """The lockstep hooks of a bus whose time stands still until the test advances it: the
     simulated DYNAMIXEL chain closes every answer with the end-of-replies marker (``active``),
     so the transport knows a silent servo when the marker comes, not from a wall-clock timeout.
     There is nothing to hold (time moves only in :meth:`SimTime.advance`) and nothing to count."""
 
-    @property
-    def active(self) -> bool:
-        return True
-
-    def open_channel(self, name: str) -> None:
-        pass
-
-    def close_channel(self, name: str) -> None:
-        pass
-
-    def deliver(self, channel: str, fn: Callable[..., object], *args: object) -> None:
-        fn(*args)
-
-    def sent(self, channel: str, n: int = 1) -> None:
-        pass
-
-    def hold(self) -> contextlib.AbstractContextManager[None]:
-        return contextlib.nullcontext()
+    def __init__(self) -> None:
+        super().__init__(active=True)
 
 
 class SimTimeClock(ManualClock):

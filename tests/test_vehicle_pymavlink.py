@@ -583,7 +583,7 @@ def _autopilot_hb() -> Any:
 @pytest.mark.timeout(20)
 @run_async
 async def test_a_foreign_datagram_never_takes_the_link_over() -> None:
-    async with connected() as (veh, fake):
+    async with connected() as (veh, fake, pace):
         to = ("127.0.0.1", veh.link.local_address[1])
         fc_addr = veh.link.peer
         c = veh.link.counters
@@ -598,7 +598,7 @@ async def test_a_foreign_datagram_never_takes_the_link_over() -> None:
             intruder.send(M.MAVLink_ping_message(int(time.time() * 1e6), k, 0, 0), to)
             await wait_until(lambda k=k: seen() > k, 2.0, "the PING")
             veh._send_heartbeat()
-        await asyncio.sleep(0.1)
+        await pace.sleep(0.1)
         assert intruder.received() == 0, "bridge messages went to the foreign sender"
         assert fake.count("HEARTBEAT") - hb0 >= 10
         assert veh.link.peer == fc_addr
@@ -612,9 +612,9 @@ async def test_a_foreign_datagram_never_takes_the_link_over() -> None:
         n0 = fake.count("SET_ATTITUDE_TARGET")
         for _ in range(10):
             veh.send_attitude_target(level_q(), 20.0)
-            await asyncio.sleep(0.02)
-        await veh.arm()  # the forged DENIED ack was not taken for the FC's answer
-        await asyncio.sleep(0.1)
+            await pace.sleep(0.02)
+        await pace.run(veh.arm(), 5.0)  # the forged DENIED ack was not taken for the FC's answer
+        await pace.sleep(0.1)
         assert fake.count("SET_ATTITUDE_TARGET") - n0 >= 10
         assert [f.received() for f in (intruder, spoof)] == [0, 0]
         assert veh.link.peer == fc_addr and veh.link.pinned_system == 1
@@ -650,7 +650,7 @@ async def test_nothing_before_the_autopilot_heartbeat_picks_the_peer() -> None:
 @run_async
 async def test_signed_link_drops_unsigned_and_forged_frames_and_stays_up() -> None:
     key = bytes(range(32))
-    async with connected(FakeAutopilot(signing_key=key), signing_key=key) as (veh, fake):
+    async with connected({"signing_key": key}, signing_key=key) as (veh, fake, pace):
         to = ("127.0.0.1", veh.link.local_address[1])
         c = veh.link.counters
         unsigned, forged = _Foreign(1), _Foreign(1, key=bytes(32))
@@ -660,9 +660,9 @@ async def test_signed_link_drops_unsigned_and_forged_frames_and_stays_up() -> No
         await wait_until(lambda: c.rx_unsigned >= 1 and c.rx_bad_signature >= 1, 2.0, "drops")
         # the forged frame's far-future timestamp did not lock the FC's real stream out
         st0 = status_of(veh).stamp.t_local
-        await asyncio.sleep(0.3)
+        await pace.sleep(0.3)
         assert status_of(veh).stamp.t_local > st0
-        await veh.arm()
+        await pace.run(veh.arm(), 5.0)
         assert c.rx_foreign == 0  # both were dropped before any system-id check
         unsigned.close()
         forged.close()

@@ -27,7 +27,7 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Any, Protocol, TypeVar
 
-from bridge.clock import Clock, ManualClock, MonotonicClock
+from bridge.clock import Clock, ManualClock, MonotonicClock, PassThroughLockstep
 from bridge.errors import DeviceTimeout
 from bridge.types import VehicleEvent, VehicleEventKind
 from drivers.simclock import DEADLINE_EPS_S
@@ -44,24 +44,15 @@ WALL_SLACK = 5.0
 WALL_MIN_S = 10.0
 
 
-class LinkLockstep:
+class LinkLockstep(PassThroughLockstep):
     """The lockstep hooks a vehicle's MAVLink link reports to (:class:`bridge.clock.Lockstep`):
     it hands each datagram over at once and counts what was handed over and what was sent, so
     :class:`SimPace` knows when the vehicle has taken in what its FC sent."""
 
     def __init__(self) -> None:
+        super().__init__(active=True)
         self.delivered = 0
         self.sent_count = 0
-
-    @property
-    def active(self) -> bool:
-        return True
-
-    def open_channel(self, name: str) -> None:
-        pass
-
-    def close_channel(self, name: str) -> None:
-        pass
 
     def deliver(self, channel: str, fn: Callable[..., object], *args: object) -> None:
         if channel == LOCKSTEP_CHANNEL:
@@ -71,9 +62,6 @@ class LinkLockstep:
     def sent(self, channel: str, n: int = 1) -> None:
         if channel == LOCKSTEP_CHANNEL:
             self.sent_count += n
-
-    def hold(self) -> contextlib.AbstractContextManager[None]:
-        return contextlib.nullcontext()
 
 
 class VehicleClock(ManualClock):
