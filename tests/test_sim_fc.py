@@ -17,11 +17,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink import mavutil
 
+from bridge.core.attitude_control import max_torque_B
 from bridge.core.frames import euler_zyx, quat_from_euler_zyx
 from bridge.core.params import HexParams
 from bridge.types import FlightMode, LandedState
 from drivers.vehicle import px4_modes
 from sim.fc import DeviceClock, HexMixer, command_to_thrust, thrust_to_command
+from sim.fc.params import PX4_DEFAULT_GAINS, TUNED_GAINS
 from sim.fc.rig import FcRig, free_udp_port
 
 M = mavutil.mavlink
@@ -302,7 +304,8 @@ def test_parameter_protocol(rig_client: Any) -> None:
         "EKF2_EV_DELAY",
     ):
         assert name in vals
-    assert vals["MC_ROLLRATE_P"].param_value == pytest.approx(0.2)  # airframe tuning (sim/fc/fc.py defaults)
+    # the SITL vehicle's tune (sim/fc/params.py TUNED_GAINS)
+    assert vals["MC_ROLLRATE_P"].param_value == pytest.approx(TUNED_GAINS["MC_ROLLRATE_P"])
     assert vals["COM_OF_LOSS_T"].param_value == pytest.approx(1.0)
     # Integers are encoded bytewise (PX4, MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE).
     raw = struct.unpack("<i", struct.pack("<f", vals["COM_OBL_RC_ACT"].param_value))[0]
@@ -321,8 +324,8 @@ def test_parameter_protocol(rig_client: Any) -> None:
     assert rig.fc.inner.params.rate_p[0] == pytest.approx(0.21)
     assert rig.fc.p("COM_OBL_RC_ACT") == 5
     assert "NO_SUCH_PARAM" not in got
-    assert got["MC_ROLL_P"] == pytest.approx(4.0)  # NaN rejected, value unchanged
-    assert got["MC_PITCH_P"] == pytest.approx(4.0)
+    assert got["MC_ROLL_P"] == pytest.approx(TUNED_GAINS["MC_ROLL_P"])  # NaN rejected
+    assert got["MC_PITCH_P"] == pytest.approx(TUNED_GAINS["MC_PITCH_P"])
 
 
 @pytest.mark.timeout(30)
@@ -571,9 +574,10 @@ def test_highres_imu_noise_and_bias(rig_client: Any) -> None:
 def _hover_with_com_offset(profile: str, send_com: bool) -> tuple[float, float, float]:
     """Offboard level hover; at t0 the CoM moves 5 cm forward (the world's truth). Returns the
     mean |pitch| [rad] over t0..t0+1 s and t0+4..t0+5 s, and the horizontal speed [m/s] at
-    t0+5 s that the transient tilt left behind (attitude setpoints have no position loop)."""
+    t0+5 s that the transient tilt left behind (attitude setpoints have no position loop).
+    PX4's stock gains: their slow rate integrator is what the px4 profile is compared on."""
     cl = Client()
-    rig = FcRig(client_port=cl.port, profile=profile)
+    rig = FcRig(client_port=cl.port, profile=profile, param_overrides=PX4_DEFAULT_GAINS)
     try:
         _run(rig, cl, 0.05)
         thr = _enter_offboard_hover(rig, cl)
@@ -629,7 +633,7 @@ def test_attitude_setpoint_step_response(profile: str) -> None:
             _run(rig, cl, 0.02)
             trace.append((rig.t - t0, *np.degrees(euler_zyx(rig.world.R))))
         tr = np.array(trace)
-        assert np.all(np.abs(tr[tr[:, 0] >= 0.9][:, 1] - 10.0) < 1.0)  # roll settled (MC_ROLL_P 4.0: τ ≈ 0.25 s)
+        assert np.all(np.abs(tr[tr[:, 0] >= 0.9][:, 1] - 10.0) < 1.0)  # roll settled
         assert tr[:, 1].max() < 12.0
         assert np.all(np.abs(tr[tr[:, 0] >= 2.0][:, 3] - 30.0) < 3.0)  # yaw (weighted, slower)
         assert tr[:, 3].max() < 30.0 * 1.25
@@ -641,19 +645,22 @@ def test_attitude_setpoint_step_response(profile: str) -> None:
 @pytest.mark.timeout(60)
 def test_px4_com_without_com_ofs_keeps_pd_offset() -> None:
     # Rate PD has no integrator: without the CoM message the torque leaves a standing error
-    # ≈ τ / (K_att · K_rate) = 1.47 / (6.5 · 0.15 · 14.3) ≈ 0.1 rad.
+    # ≈ τ / (K_att · K_rate · M_fs) (pitch: MC_PITCH_P, MC_PITCHRATE_P).
     _, late, _ = _hover_with_com_offset("px4-com", send_com=False)
-    assert 0.05 < late < 0.2
+    g = PX4_DEFAULT_GAINS
+    k = g["MC_PITCH_P"] * g["MC_PITCHRATE_P"] * float(max_torque_B()[1])
+    assert 0.5 * 1.47 / k < late < 2.0 * 1.47 / k
 
 
 def _jsbsim_com_hover(profile: str) -> tuple[float, float]:
     """On the JSBSim FDM: hover in offboard, then a 0.3 kg payload 0.5 m forward moves the CoM
     (r_OC ≈ 4.5 cm); the test plays the bridge and sends r_OC as COM_OFS and the thrust for
-    the new mass. Mean |pitch| over the first 1 s and over 4–6 s."""
+    the new mass. Mean |pitch| over the first 1 s and over 4–6 s. PX4's stock gains (a slow
+    rate integrator, as the profiles are compared on)."""
     fdm_mod = pytest.importorskip("sim.fdm")
     fdm = fdm_mod.HexFDM(dt=0.002)
     cl = Client()
-    rig = FcRig(client_port=cl.port, profile=profile, world=fdm)
+    rig = FcRig(client_port=cl.port, profile=profile, world=fdm, param_overrides=PX4_DEFAULT_GAINS)
     try:
         _run(rig, cl, 0.05)
         thr = _enter_offboard_hover(rig, cl)

@@ -28,6 +28,7 @@ from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa:
 
 from bridge.core.frames import quat_to_rot, rot_to_quat  # noqa: E402
 from bridge.types import FlightMode as FcMode  # noqa: E402
+from sim.fc.params import TUNED_GAINS  # noqa: E402
 from sim.fc.rig import FcRig, free_udp_port  # noqa: E402
 
 
@@ -93,7 +94,7 @@ def test_mavsdk_connects_arms_and_flies_offboard(world: Any) -> None:
 
     # Parameters through MAVSDK's param plugin (PX4 bytewise integers).
     prm = Param(system)
-    assert prm.get_param_float("MC_ROLLRATE_P") == pytest.approx(0.2)
+    assert prm.get_param_float("MC_ROLLRATE_P") == pytest.approx(TUNED_GAINS["MC_ROLLRATE_P"])
     assert prm.get_param_int("COM_OBL_RC_ACT") == 4
     prm.set_param_float("MPC_XY_P", 0.9)
     assert rig.fc.p("MPC_XY_P") == pytest.approx(0.9)

@@ -35,7 +35,7 @@ from bridge.core.frames import E3, euler_zyx, quat_to_rot
 from bridge.core.params import G0, HexParams
 from bridge.types import FlightMode, LandedState
 from drivers.vehicle.atune import atune_message
-from sim.fc.att_control import PROFILES, Inner, build_inner, rate_gains
+from sim.fc.att_control import PROFILES, Inner, Px4Inner, build_inner, rate_gains
 from sim.fc.autotune import Autotune
 from sim.fc.battery import Battery, BatteryLevel
 from sim.fc.clock import ClockLike, DeviceClock
@@ -442,6 +442,10 @@ class FlightController:
         F_d = self.thrust_cmd * self.hex.n_rotors * self.hex.max_thrust_per_rotor_N
         if self.landed == LandedState.ON_GROUND:
             self.inner.reset()  # PX4 resets the rate integrator while landed
+        elif self.land_detector.ground_contact and isinstance(self.inner, Px4Inner):
+            # ... and while maybe landed: the ground holds the attitude, an integrator would wind
+            # up against the residual attitude error and tip the vehicle on its gear
+            self.inner.integrator = np.zeros(3)
         self.inner.rate_override = rate_direct
         self.inner.yaw_ff = yaw_ff
         if self.profile == "px4-com" and fct - self.t_com_ofs < COM_OFS_TIMEOUT_S:

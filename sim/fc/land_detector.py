@@ -56,6 +56,9 @@ class LandDetector:
         self.t_landed_since = -math.inf  # [s] start of the current quiet (or landed) span
         self.was_in_air = False  # airborne since the last arming
         self._t_thrust_high = -math.inf
+        # PX4's maybe_landed stage: a landing descent stalled at low thrust (ground contact),
+        # before the quiet second that makes it ON_GROUND
+        self.ground_contact = False
 
     def on_arm(self, t: float) -> None:
         """The vehicle was armed at world time ``t`` [s]."""
@@ -65,6 +68,7 @@ class LandDetector:
 
     def update(self, t: float, i: LandDetectorInput) -> LandDetectorResult:
         """Advance to world time ``t`` [s]."""
+        self.ground_contact = False
         if not i.armed:
             self.landed = LandedState.ON_GROUND
             self._t_thrust_high = -math.inf
@@ -85,6 +89,9 @@ class LandDetector:
         # Landing modes command a descent: ground contact shows as less than ~hover thrust with
         # no vertical motion; elsewhere only a nearly idle thrust counts.
         low = LANDING_THRUST_FRAC if i.landing else IDLE_THRUST_FRAC
+        self.ground_contact = (
+            i.landing and i.thrust < low * i.hover_thrust and abs(i.vz_mps) < QUIET_VZ_MPS
+        )
         quiet = (
             i.thrust < low * i.hover_thrust
             and abs(i.vz_mps) < QUIET_VZ_MPS
