@@ -96,7 +96,7 @@ def excite(
     fdm.set_arm(q, np.zeros(7), np.zeros(7))
     mixer = HexMixer(params)
     m_fs = max_torque_B(params)
-    # The FC's current defaults (sim/fc/fc.py) as the stabiliser: it only keeps the vehicle level
+    # A soft stabiliser (the SITL FC's gains before its tune): it only keeps the vehicle level
     # while the excitation runs; the fit does not depend on it.
     inner = Px4AttitudeController(
         Px4AttitudeParams(

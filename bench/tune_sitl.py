@@ -15,7 +15,16 @@ import pathlib
 import sys
 
 from bridge.core.params import HexParams
-from bridge.core.tuning import AXES, AxisTune, PidGains, default_specs, design_axis, evaluate_axis
+from bridge.core.tuning import (
+    AXES,
+    PX4_NAMES,
+    AxisTune,
+    PidGains,
+    default_specs,
+    design_axis,
+    evaluate_axis,
+)
+from sim.fc.params import param_table
 
 _here = pathlib.Path(__file__).parent
 _spec = importlib.util.spec_from_file_location("sysid_fdm", _here / "sysid_fdm.py")
@@ -24,12 +33,9 @@ sysid_fdm = importlib.util.module_from_spec(_spec)
 sys.modules["sysid_fdm"] = sysid_fdm
 _spec.loader.exec_module(sysid_fdm)
 
-# The FC's current defaults (sim/fc/fc.py _default_params), per axis: (P, I, D, attitude P)
-DEFAULTS = {
-    "roll": (0.2, 0.2, 0.003, 4.0),
-    "pitch": (0.2, 0.2, 0.003, 4.0),
-    "yaw": (1.0, 0.5, 0.0, 2.8),
-}
+# The FC's defaults (sim/fc/params.py), per axis: (P, I, D, attitude P)
+_D = {d.name: d.default for d in param_table(HexParams())}
+DEFAULTS = {a: tuple(_D[n] for n in PX4_NAMES[a]) for a in AXES}
 
 
 def _row(label: str, a: AxisTune) -> str:
