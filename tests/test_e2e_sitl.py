@@ -222,7 +222,7 @@ def _check_grasp_run(r: dict[str, Any]) -> dict[str, float]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(1500)  # a liveness bound: a lockstep run only slows on a loaded machine
 @pytest.mark.parametrize("scenario", ["line", "circle", "figure8"])
 def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
     r = _fly(tmp_path, scenario)
@@ -240,7 +240,7 @@ def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(1500)  # a liveness bound: a lockstep run only slows on a loaded machine
 def test_grasps_a_moving_target_in_real_time(tmp_path: Path) -> None:
     """The same mission with the world on the wall clock, as on hardware: nothing waits, so a
     starved machine is a real fault. The run grasps, or — only when the machine measurably

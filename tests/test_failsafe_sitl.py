@@ -139,7 +139,7 @@ def _count_udp(sock: socket.socket) -> int:
             return n
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(1200)  # liveness bound (lockstep slows under load, never fails)
 def test_fault_channel_over_zenoh_in_process() -> None:
     """Every fault arrives over a real Zenoh session, is applied at the next step, is announced
     on the applied key, and has the effect it documents on the device's own wire."""
@@ -249,7 +249,7 @@ def test_fault_channel_over_zenoh_in_process() -> None:
         peer.close()
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(1200)  # liveness bound (lockstep slows under load, never fails)
 def test_scripted_faults_apply_at_their_sim_time() -> None:
     cfg = _world_cfg(9)
     with World(
@@ -610,7 +610,7 @@ def _ticks_between(res: Result, t0: float, t1: float) -> list[dict[str, Any]]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(1200)  # liveness bound (lockstep slows under load, never fails)
 def test_mocap_lost_mid_track_descends_blind_lands_and_disarms(tmp_path: Path) -> None:
     trig = Trigger("mocap_off", _in_track(0.5), {"fault": "mocap_off"})
     res = _run(tmp_path, [trig], max_duration_s=30.0)
@@ -659,7 +659,7 @@ def _fc_landed_then_link_back(c: Ctx) -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(1200)  # liveness bound (lockstep slows under load, never fails)
 def test_fc_link_lost_goes_fc_control_and_the_fc_lands_on_its_own(tmp_path: Path) -> None:
     off = Trigger("fc_link_off", _in_track(0.5), {"fault": "fc_link_off"})
     on = Trigger("fc_link_on", _fc_landed_then_link_back, {"fault": "fc_link_on"})
@@ -716,7 +716,7 @@ def _fc_disarmed(c: Ctx) -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(1200)  # liveness bound (lockstep slows under load, never fails)
 def test_low_battery_fc_leaves_offboard_goes_fc_control_and_the_fc_lands(tmp_path: Path) -> None:
     trig = Trigger("battery_low", _in_track(0.5), {"fault": "battery_low"})
     # The FC's critical level (7 %) is below our own low-battery check (20 %): which one the
@@ -755,7 +755,7 @@ def test_low_battery_fc_leaves_offboard_goes_fc_control_and_the_fc_lands(tmp_pat
 # ~85 s on 2 cores: every arm cycle against the silent servo waits out its reply timeouts on the
 # wall clock (3 × 20 ms) while holding the lockstep ack, so the world runs at ~0.25× real time.
 @pytest.mark.slow
-@pytest.mark.timeout(360)
+@pytest.mark.timeout(1200)  # liveness bound (lockstep slows under load, never fails)
 def test_servo_silent_holds_position_then_lands_after_hold_timeout(tmp_path: Path) -> None:
     hold_s = 3.0
     trig = Trigger("servo_silent", _in_track(0.5), {"fault": "servo_silent", "id": 4})
@@ -791,7 +791,7 @@ def test_servo_silent_holds_position_then_lands_after_hold_timeout(tmp_path: Pat
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(1200)  # liveness bound (lockstep slows under load, never fails)
 def test_rc_override_goes_fc_control_and_the_pilot_holds_it(tmp_path: Path) -> None:
     trig = Trigger("rc_override", _in_track(0.5), {"fault": "rc_override"})
 

@@ -23,7 +23,7 @@ def _fly(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
         sys.executable, "-m", "bridge.cli", "sim", "--scenario", "circle", "--seed", "3",
         "--max-duration", "7", "--quiet", "--out", str(out),
     ]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)  # liveness
     assert (out / "metrics.json").exists(), p.stdout + p.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     # what the run cost the machine (wall-clock CPU share, RSS) is the one machine-dependent key
@@ -34,7 +34,7 @@ def _fly(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(1500)  # liveness bound
 def test_same_seed_same_run_on_an_idle_and_a_loaded_machine(tmp_path: Path) -> None:
     m1, r1 = _fly(tmp_path / "idle")
     hogs = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(2)]

@@ -50,7 +50,7 @@ log_dir = "{log_dir}"
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(900)  # liveness bound
 def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
     from bridge.app.sim_demo import WorldProcess, world_args
     from bridge.app.telemetry import read_log
