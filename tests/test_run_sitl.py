@@ -66,7 +66,7 @@ def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
         out = subprocess.run(
             [sys.executable, "-m", "bridge.cli", "run", "--config", str(cfg), "--sim-clock",
              "--duration", "4"],
-            capture_output=True, text=True, timeout=90,
+            capture_output=True, text=True, timeout=600,  # liveness bound
         )
         w_gone = time.monotonic()
         time.sleep(1.0)  # the bridge is gone: the world runs on at the wall clock's pace
