@@ -369,13 +369,6 @@ class PacketParser:
     Garbage before a header, absurd lengths and bad CRCs yield a :class:`FrameError` and the
     parser resumes scanning one byte after the rejected header, so a real packet hidden inside a
     false frame is still found. It never raises on input bytes.
-
-    Work per input byte is bounded: a header whose claimed instruction and parameters contain
-    another full header (which byte stuffing rules out in a real packet) is rejected as soon as
-    that header arrives, without waiting for the claimed length or computing a CRC. A frame that
-    reaches the CRC therefore overlaps the next candidate by at most a few bytes, so garbage costs
-    O(1) amortised per byte whatever the lengths it claims. ``max_length`` (default 1 KiB, the
-    ROBOTIS SDK's cap) bounds how long a false header can hold up the bytes behind it.
     """
 
     def __init__(self, max_length: int = DEFAULT_MAX_LENGTH) -> None:
@@ -383,11 +376,9 @@ class PacketParser:
         self.max_length = max_length
         self.packets = 0
         self.errors = 0
-        self._scanned = 0  # the header at buf[0] has no header inside buf[7:_scanned + 3]
 
     def reset(self) -> None:
         self._buf.clear()
-        self._scanned = 0
 
     @property
     def pending(self) -> int:
@@ -411,12 +402,10 @@ class PacketParser:
                 if drop:
                     out.append(FrameError("no header", drop))
                     del buf[:drop]
-                    self._scanned = 0
                 break
             if h:
                 out.append(FrameError("garbage before header", h))
                 del buf[:h]
-                self._scanned = 0
             if len(buf) < 7:
                 break
             dxl_id = buf[4]
@@ -424,23 +413,12 @@ class PacketParser:
             if n < 3 or n > self.max_length or dxl_id == 0xFF or dxl_id == 0xFD:
                 out.append(FrameError(f"bad id {dxl_id} or length {n}", 1))
                 del buf[:1]
-                self._scanned = 0
                 continue
-            # instruction + parameters are stuffed: a full header inside them ends this frame
-            body_end = min(len(buf), 5 + n)
-            start = max(7, self._scanned)
-            if body_end - start >= len(HEADER) and buf.find(HEADER, start, body_end) >= 0:
-                out.append(FrameError(f"header inside the {n}-byte frame of id {dxl_id}", 1))
-                del buf[:1]
-                self._scanned = 0
-                continue
-            self._scanned = max(7, body_end - len(HEADER) + 1)
             if len(buf) < 7 + n:
                 break
             frame = bytes(buf[: 7 + n])
             inst = frame[7]
             c = frame[-2] | (frame[-1] << 8)
-            self._scanned = 0
             if crc16(frame[:-2]) != c:
                 out.append(FrameError("CRC mismatch", 1, dxl_id, inst))
                 del buf[:1]
