@@ -1,5 +1,6 @@
 """SITL flight controller: mixer maths, and the MAVLink behaviour seen by a pymavlink client over
-real UDP loopback (lockstep, faster than real time)."""
+real UDP loopback (lockstep, faster than real time). A test's timeout is a liveness bound: a
+lockstep flight takes as long as the CPU needs for it (20–60 s on a loaded 2-core machine)."""
 
 from __future__ import annotations
 
@@ -210,7 +211,7 @@ def _stream_attitude(
     cl.mav.set_attitude_target_send(0, 1, 1, 0b111, [float(c) for c in q], 0, 0, 0, thrust)
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_heartbeat_identifies_px4_hexarotor_and_modes(rig_client: Any) -> None:
     rig, cl = rig_client
     _run(rig, cl, 2.0)
@@ -229,7 +230,7 @@ def test_heartbeat_identifies_px4_hexarotor_and_modes(rig_client: Any) -> None:
     assert cl.msgs["HEARTBEAT"][-1].base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_command_acks_and_offboard_needs_setpoints(rig_client: Any) -> None:
     rig, cl = rig_client
     _run(rig, cl, 0.5)
@@ -268,7 +269,7 @@ def test_command_acks_and_offboard_needs_setpoints(rig_client: Any) -> None:
     assert cl.acks(400)[-1] == M.MAV_RESULT_ACCEPTED and not rig.fc.armed
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_timesync_answers_in_fc_time_and_sends_requests(rig_client: Any) -> None:
     rig, cl = rig_client
     _run(rig, cl, 1.0)
@@ -295,7 +296,7 @@ def test_timesync_answers_in_fc_time_and_sends_requests(rig_client: Any) -> None
     assert rig.fc.ts_offset_ns * 1e-9 == pytest.approx(-clk.offset_s, abs=0.2)
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_vision_stamps_mapped_through_fc_timesync() -> None:
     """The companion stamps vision with its own clock (world + 100 s) at measurement time; the
     FC maps it through its TIMESYNC with the companion (PX4 sync_stamp) and so knows the age."""
@@ -333,7 +334,7 @@ def test_vision_stamps_mapped_through_fc_timesync() -> None:
         cl.close()
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_parameter_protocol(rig_client: Any) -> None:
     rig, cl = rig_client
     cl.mav.param_request_list_send(1, 1)
@@ -375,7 +376,7 @@ def test_parameter_protocol(rig_client: Any) -> None:
     assert got["MC_PITCH_P"] == pytest.approx(4.0)
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_message_interval_and_request_message(rig_client: Any) -> None:
     rig, cl = rig_client
     _cmd(cl, M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 1e5)  # 10 Hz
@@ -400,7 +401,7 @@ def test_message_interval_and_request_message(rig_client: Any) -> None:
         assert cl.msgs[name], name
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_takeoff_hold_land_and_auto_disarm(rig_client: Any) -> None:
     rig, cl = rig_client
     _takeoff(rig, cl)
@@ -437,7 +438,7 @@ def _enter_offboard_hover(rig: FcRig, cl: Client) -> float:
     return float(thr)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_offboard_position_and_body_rate_setpoints(rig_client: Any) -> None:
     rig, cl = rig_client
     thr = _enter_offboard_hover(rig, cl)
@@ -461,7 +462,7 @@ def test_offboard_position_and_body_rate_setpoints(rig_client: Any) -> None:
     np.testing.assert_allclose(rig.world.p, target, atol=0.1)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_rtl_returns_home_and_lands(rig_client: Any) -> None:
     rig, cl = rig_client
     _enter_offboard_hover(rig, cl)
@@ -488,7 +489,7 @@ def test_rtl_returns_home_and_lands(rig_client: Any) -> None:
     assert rig.world.p[2] == pytest.approx(-0.3, abs=0.01)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_disarm_in_air_needs_force(rig_client: Any) -> None:
     rig, cl = rig_client
     _takeoff(rig, cl)
@@ -501,7 +502,7 @@ def test_disarm_in_air_needs_force(rig_client: Any) -> None:
     assert np.all(rig.fc.u == 0.0)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_offboard_loss_failsafe_after_com_of_loss_t(rig_client: Any) -> None:
     rig, cl = rig_client
     _enter_offboard_hover(rig, cl)
@@ -515,7 +516,7 @@ def test_offboard_loss_failsafe_after_com_of_loss_t(rig_client: Any) -> None:
     assert px4_modes.decode(cl.msgs["HEARTBEAT"][-1].custom_mode) is FlightMode.AUTO_LAND
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_offboard_loss_action_hold_when_configured(rig_client: Any) -> None:
     rig, cl = rig_client
     cl.mav.param_set_send(
@@ -532,7 +533,7 @@ def test_offboard_loss_action_hold_when_configured(rig_client: Any) -> None:
     assert rig.fc.armed and rig.world.p[2] < -1.5  # still flying, holding
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_low_battery_leaves_offboard(rig_client: Any) -> None:
     rig, cl = rig_client
     thr = _enter_offboard_hover(rig, cl)
@@ -563,7 +564,7 @@ def test_low_battery_leaves_offboard(rig_client: Any) -> None:
     assert px4_modes.decode(cl.msgs["HEARTBEAT"][-1].custom_mode) is FlightMode.AUTO_RTL
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_rc_override_leaves_offboard_to_posctl(rig_client: Any) -> None:
     rig, cl = rig_client
     thr = _enter_offboard_hover(rig, cl)
@@ -582,7 +583,7 @@ def test_rc_override_leaves_offboard_to_posctl(rig_client: Any) -> None:
     assert px4_modes.decode(cl.msgs["HEARTBEAT"][-1].custom_mode) is FlightMode.POSCTL
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_local_position_degrades_without_vision(rig_client: Any) -> None:
     rig, cl = rig_client
     _takeoff(rig, cl)
@@ -602,7 +603,7 @@ def test_local_position_degrades_without_vision(rig_client: Any) -> None:
     assert any("no local position" in t for t in cl.texts())
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_highres_imu_noise_and_bias(rig_client: Any) -> None:
     rig, cl = rig_client
     _run(rig, cl, 2.0)
@@ -649,7 +650,7 @@ def _hover_with_com_offset(profile: str, send_com: bool) -> tuple[float, float, 
         cl.close()
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_profiles_differ_under_static_com_offset() -> None:
     px4_early, px4_late, px4_drift = _hover_with_com_offset("px4", send_com=True)  # ignored
     com_early, com_late, com_drift = _hover_with_com_offset("px4-com", send_com=True)
@@ -664,7 +665,7 @@ def test_profiles_differ_under_static_com_offset() -> None:
     assert com_drift < 0.3 * px4_drift
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 @pytest.mark.parametrize("profile", ["px4", "px4-com"])
 def test_attitude_setpoint_step_response(profile: str) -> None:
     """SET_ATTITUDE_TARGET roll 10°, yaw 30° from hover: the inner loop tracks it."""
@@ -688,7 +689,7 @@ def test_attitude_setpoint_step_response(profile: str) -> None:
         cl.close()
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_px4_com_without_com_ofs_keeps_pd_offset() -> None:
     # Rate PD has no integrator: without the CoM message the torque leaves a standing error
     # ≈ τ / (K_att · K_rate) = 1.47 / (6.5 · 0.15 · 14.3) ≈ 0.1 rad.
@@ -725,7 +726,7 @@ def _jsbsim_com_hover(profile: str) -> tuple[float, float]:
         cl.close()
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_profiles_on_jsbsim_fdm() -> None:
     px4_early, px4_late = _jsbsim_com_hover("px4")
     com_early, com_late = _jsbsim_com_hover("px4-com")
@@ -734,7 +735,7 @@ def test_profiles_on_jsbsim_fdm() -> None:
     assert com_late < 0.005
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_signing_rejects_unsigned_commands() -> None:
     key = bytes(range(32))
     signed = Client(signing_key=key)
@@ -758,7 +759,7 @@ def test_signing_rejects_unsigned_commands() -> None:
         signed.close()
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_odometry_mocap_type_is_not_fused() -> None:
     cl = Client()
     rig = FcRig(client_port=cl.port)
@@ -806,7 +807,7 @@ def _odometry_checks(rig: FcRig, cl: Client) -> None:
     np.testing.assert_allclose(rig.fc.ekf.p, [1.0, 2.0, -0.3], atol=0.05)
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_arming_in_hold_needs_a_position_unless_forced() -> None:
     cl = Client()
     rig = FcRig(client_port=cl.port)
@@ -825,7 +826,7 @@ def test_arming_in_hold_needs_a_position_unless_forced() -> None:
         cl.close()
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_ping_answered(rig_client: Any) -> None:
     rig, cl = rig_client
     cl.mav.ping_send(42, 7, 0, 0)
@@ -835,7 +836,7 @@ def test_ping_answered(rig_client: Any) -> None:
     assert p.time_usec * 1e-6 == pytest.approx(rig.fc.fc_time(), abs=0.02)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(300)
 def test_non_finite_setpoints_are_ignored(rig_client: Any) -> None:
     rig, cl = rig_client
     thr = _enter_offboard_hover(rig, cl)
@@ -853,7 +854,7 @@ def test_non_finite_setpoints_are_ignored(rig_client: Any) -> None:
     assert abs(euler_zyx(rig.world.R)[0]) < 0.02
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(300)
 def test_garbage_on_the_link_is_survived(rig_client: Any) -> None:
     rig, cl = rig_client
     import socket
