@@ -101,3 +101,29 @@ def test_round_trip(up, yaw, phi, th, psi, off, org, mphi, mth, mpsi) -> None:  
         assert np.allclose(quat_to_rot(q2), quat_to_rot(q), atol=1e-9)
         R = quat_to_rot(q_MR)
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+
+
+@given(
+    bad=st.sampled_from(
+        [
+            ((math.nan, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+            ((0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+            ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)),
+            ((0.0, 0.0, 0.0), (1.0, math.inf, 0.0, 0.0)),
+            ((0.0, 0.0, 0.0), (0.9, 0.0, 0.0, 0.0)),
+            (("a", 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+            (None, (1.0, 0.0, 0.0, 0.0)),
+        ]
+    ),
+    as_array=st.booleans(),
+)
+def test_motive_to_ned_refuses_what_is_not_a_pose(bad, as_array) -> None:  # type: ignore[no-untyped-def]
+    import pytest
+
+    from bridge.errors import InvalidInputError
+
+    p, q = bad
+    if as_array and p is not None and all(isinstance(c, float) for c in p):
+        p = np.array(p)
+    with pytest.raises(InvalidInputError):
+        motive_to_ned(p, q, MotiveAlignment(UpAxis.Z))

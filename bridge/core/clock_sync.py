@@ -280,6 +280,7 @@ class LatencyMapper:
 
     def _restart(self) -> None:
         self._bins: deque[tuple[int, float, float]] = deque()  # (bin index, t_local, y_min)
+        self._slope_stale = True  # the completed bins changed: refit the drift
         self._a = math.nan  # envelope θ at t_ref
         self._b = 0.0  # drift [s/s]
         self._t_ref = 0.0
@@ -429,23 +430,29 @@ class LatencyMapper:
                 self._bins[-1] = (k, t, y)
         else:
             self._bins.append((k, t, y))
+            self._slope_stale = True
         while self._bins and self._bins[0][0] <= k - round(c.window_s / c.bin_s):
             self._bins.popleft()
+            self._slope_stale = True
         self._fit()
 
     def _fit(self) -> None:
         bins = self._bins
         t_ref = bins[-1][1]
-        done = list(bins)[:-1]  # the current bin's minimum is still poor: no vote on the slope
-        if len(done) < self.cfg.min_bins_for_drift:
-            b = 0.0
-        else:
-            # Least-squares slope through the completed bins' minima (the drift) …
-            n = len(done)
-            mt = sum(t for _, t, _ in done) / n
-            my = sum(y for _, _, y in done) / n
-            stt = sum((t - mt) ** 2 for _, t, _ in done)
-            b = sum((t - mt) * (y - my) for _, t, y in done) / stt if stt > 0 else 0.0
-        # … and the line shifted down until it supports every minimum (the lower envelope).
+        # The slope depends only on the completed bins: refit it when they change (once per
+        # bin), not on every frame.
+        b = self._b if not self._slope_stale and math.isfinite(self._b) else self._slope()
+        self._slope_stale = False
         a = min(y - b * (t - t_ref) for _, t, y in bins)
         self._a, self._b, self._t_ref = a, b, t_ref
+
+    def _slope(self) -> float:
+        """Least-squares slope (the drift) through the completed bins' minima; 0 with too few."""
+        done = list(self._bins)[:-1]  # the current bin's minimum is still poor: no vote
+        if len(done) < self.cfg.min_bins_for_drift:
+            return 0.0
+        n = len(done)
+        mt = sum(t for _, t, _ in done) / n
+        my = sum(y for _, _, y in done) / n
+        stt = sum((t - mt) ** 2 for _, t, _ in done)
+        return sum((t - mt) * (y - my) for _, t, y in done) / stt if stt > 0 else 0.0

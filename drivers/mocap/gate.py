@@ -19,8 +19,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 from bridge.types import F64
 
 
@@ -56,8 +54,8 @@ class BodyGate:
         self._cand: _Point | None = None  # the newest sample of the candidate stream
         self._cand_n = 0
         self._cand_clock_ok = True  # every sample of the candidate fit the clock model
-        self._lo = np.asarray(self.cfg.workspace_min_I, dtype=float)
-        self._hi = np.asarray(self.cfg.workspace_max_I, dtype=float)
+        self._lo = tuple(float(c) for c in self.cfg.workspace_min_I)
+        self._hi = tuple(float(c) for c in self.cfg.workspace_max_I)
 
     # -- the rules ---------------------------------------------------------------------------
     def _frame_follows(self, prev: _Point, frame: int, t_tx: float) -> bool:
@@ -71,7 +69,7 @@ class BodyGate:
         # Equal capture times happen (arrivals on a stepped clock); ordering is the frame's job.
         dt = max(t_local - prev.t_local, 0.0)
         c = self.cfg
-        return float(np.linalg.norm(p_I - prev.p_I)) <= c.max_speed_mps * dt + c.position_slack_m
+        return math.dist(p_I.tolist(), prev.p_I.tolist()) <= c.max_speed_mps * dt + c.position_slack_m
 
     # -- the checks, in the order the backend runs them --------------------------------------
     def frame_problem(self, frame: int, t_tx: float) -> str | None:
@@ -83,7 +81,9 @@ class BodyGate:
         return "out_of_order" if frame <= last.frame else "frame_jump"
 
     def in_workspace(self, p_I: F64) -> bool:
-        return bool(np.all(p_I >= self._lo) and np.all(p_I <= self._hi))
+        x, y, z = (float(c) for c in p_I.tolist())
+        (x0, y0, z0), (x1, y1, z1) = self._lo, self._hi
+        return x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1
 
     def motion_problem(self, p_I: F64, t_local: float) -> str | None:
         """None if the move from the last accepted pose is plausible, else "too_fast"."""

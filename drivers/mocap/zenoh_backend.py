@@ -248,7 +248,9 @@ class ZenohMocap(Mocap):
         if self._up_cfg is not None and up is not self._up_cfg:
             self._reject("up_axis_mismatch", name, up)
             return
-        gate = self._gates.setdefault(name, BodyGate(self._gate_cfg))
+        gate = self._gates.get(name)
+        if gate is None:
+            gate = self._gates[name] = BodyGate(self._gate_cfg)
         if s.latency > self._gate_cfg.max_latency_s:
             self._reject("latency", name, f"{s.latency:.3f} s")
             return
