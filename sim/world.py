@@ -596,10 +596,6 @@ class World:
             self.step()
 
     # ------------------------------------------------------------------ fault injection
-    def inject_fault(self, fault: Fault) -> None:
-        """Apply ``fault`` at the next step (thread-safe)."""
-        self.faults.put(fault)
-
     def _apply_fault(self, f: Fault, t: float) -> None:
         try:
             self._apply_fault_now(f)

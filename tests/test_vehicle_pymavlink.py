@@ -95,24 +95,6 @@ def test_euler_and_covariance() -> None:
     assert sum(cov) == pytest.approx(3 * 1e-4 + 3 * 4e-4)
 
 
-def test_rtt_timesync_recovers_offset_and_drift() -> None:
-    rng = np.random.default_rng(1)
-    ts = ml.RttTimesync(window=64)
-    off, drift = 123.456, 40e-6
-    for k in range(200):
-        t0 = 10.0 + 0.1 * k
-        up, down = rng.uniform(1e-4, 5e-4), rng.uniform(1e-4, 5e-4)
-        if k % 10 == 3:
-            down += 0.02  # queued reply: rejected by the RTT gate
-        remote = off + (1 + drift) * (t0 + up)
-        ts.update(t0, remote, t0 + up + down)
-    t = 30.0
-    assert ts.to_remote(t) == pytest.approx(off + (1 + drift) * t, abs=3e-4)
-    assert ts.to_local(ts.to_remote(t)) == pytest.approx(t, abs=1e-9)
-    assert ts.drift == pytest.approx(drift, abs=20e-6)
-    assert ts.n_rejected > 0
-
-
 def test_thrust_map_adapts_curves() -> None:
     c = HoverThrustCurve(mass_kg=5.0, hover_thrust=0.4, g=10.0)
     m = as_thrust_map(c)

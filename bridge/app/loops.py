@@ -10,7 +10,7 @@ import asyncio
 import logging
 import math
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from bridge.clock import Clock
 
@@ -27,7 +27,6 @@ class LoopStats:
     max_late_s: float = 0.0
     max_run_s: float = 0.0
     last_error: str = ""
-    _late: list[float] = field(default_factory=list, repr=False)
 
     def as_dict(self) -> dict[str, float | int | str]:
         return {

@@ -160,10 +160,6 @@ class Px4Vehicle(Vehicle):
         raise NotImplementedError
 
     # ---------------------------------------------------------------------------- lifecycle --
-    @property
-    def link_up(self) -> bool:
-        return self._link_up
-
     async def _await_timesync(self, timeout: float) -> None:
         """Give TIMESYNC a moment so the first samples are already mapped (not required)."""
         t_end = self.clock.now() + min(0.5, timeout)

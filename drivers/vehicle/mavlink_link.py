@@ -10,8 +10,6 @@ Three pieces, each usable alone:
   bad signature, garbage, sequence gaps).
 * Pure parsers ``*_from_msg`` from decoded messages (anything with the MAVLink field names as
   attributes) to the typed samples of :mod:`bridge.types`.
-* :class:`RttTimesync` — a small least-squares TIMESYNC offset/drift fit, an alternative to the
-  default ``bridge.core.clock_sync.TimesyncEstimator`` (pass ``timesync=RttTimesync()``).
 
 URL formats (``parse_url``):
 ``udpin:HOST:PORT`` (listen; replies go to the autopilot that pinned the link),
@@ -26,7 +24,6 @@ import contextlib
 import logging
 import math
 import os
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -535,80 +532,6 @@ class Throttle:
             self._waiter.cancel()
             self._waiter = None
         self._pending = None
-
-
-# --- time sync ------------------------------------------------------------------------------
-
-
-class RttTimesync:
-    """Offset (and drift) of a remote clock from TIMESYNC round trips.
-
-    Each exchange gives ``t_remote`` (the FC's ``tc1``) bracketed by our send and receive times;
-    assuming a symmetric path, ``t_remote ≈ t_fc((t_tx + t_rx)/2)``. We keep the last ``window``
-    samples, drop those whose round trip is well above the best recent one (queued behind other
-    traffic), and fit ``t_remote = a + (1 + d) t_local`` by least squares.
-    """
-
-    def __init__(self, window: int = 32, rtt_max: float = 0.05) -> None:
-        self._samples: deque[tuple[float, float, float]] = deque(maxlen=window)
-        self.rtt_max = rtt_max
-        self._a = math.nan
-        self._d = 0.0
-        self._t0 = 0.0
-        self.n_accepted = 0
-        self.n_rejected = 0
-        self.last_rtt = math.nan
-
-    @property
-    def synced(self) -> bool:
-        return math.isfinite(self._a)
-
-    def update(self, t_tx_local: float, t_remote: float, t_rx_local: float) -> bool:
-        rtt = t_rx_local - t_tx_local
-        self.last_rtt = rtt
-        if not (math.isfinite(rtt) and 0.0 <= rtt <= self.rtt_max and math.isfinite(t_remote)):
-            self.n_rejected += 1
-            return False
-        best = min((s[2] for s in self._samples), default=rtt)
-        if len(self._samples) >= 4 and rtt > 3.0 * best + 2e-3:
-            self.n_rejected += 1
-            return False
-        t_mid = 0.5 * (t_tx_local + t_rx_local)
-        # A jump of the remote clock (FC reboot) invalidates the history.
-        if self.synced and abs(self.to_remote(t_mid) - t_remote) > 0.5:
-            self._samples.clear()
-        self._samples.append((t_mid, t_remote, rtt))
-        self.n_accepted += 1
-        self._fit()
-        return True
-
-    def _fit(self) -> None:
-        arr = np.asarray(self._samples)
-        tl, tr = arr[:, 0], arr[:, 1]
-        self._t0 = float(tl[-1])
-        x = tl - self._t0
-        y = tr - tl
-        if len(arr) >= 8 and float(np.ptp(x)) > 1.0:
-            d, a = np.polyfit(x, y, 1)
-            self._d, self._a = float(d), float(a)
-        else:
-            self._d, self._a = 0.0, float(np.median(y))
-
-    @property
-    def offset(self) -> float:
-        """t_remote − t_local [s] now-ish (at the newest sample)."""
-        return self._a
-
-    @property
-    def drift(self) -> float:
-        return self._d
-
-    def to_remote(self, t_local: float) -> float:
-        return t_local + self._a + self._d * (t_local - self._t0)
-
-    def to_local(self, t_remote: float) -> float:
-        # invert t_r = t_l + a + d (t_l - t0)
-        return (t_remote - self._a + self._d * self._t0) / (1.0 + self._d)
 
 
 # --- parsers (sans-IO) ----------------------------------------------------------------------
