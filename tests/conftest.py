@@ -9,3 +9,5 @@ from hypothesis import settings
 
 settings.register_profile("aerograsp", deadline=None, derandomize=True)
 settings.load_profile("aerograsp")
+
+from progress import pytest_configure  # noqa: E402, F401  (per-file progress with -n)
