@@ -49,6 +49,7 @@ class FileProgress:
             counts = ", ".join(f"{n} {k}" for k, n in sorted(self._outcomes[f].items()))
             tr = self._config.pluginmanager.getplugin("terminalreporter")
             if tr is not None:
+                tr.ensure_newline()
                 tr.write_line(
                     f"[{self._files_done}/{len(self._total)} files] {f}: {counts} "
                     f"({self._seconds[f]:.1f} s)"
