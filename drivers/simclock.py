@@ -241,7 +241,8 @@ class SimClockFollower:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._started_evt = asyncio.Event()
-        self._pub = self._session.declare_publisher(self._ack_key)
+        # express: the world waits for this ack; Zenoh's batching would hold it back
+        self._pub = self._session.declare_publisher(self._ack_key, express=True)
         with contextlib.suppress(Exception):  # a session without liveliness: the world times out
             self._token = self._session.liveliness().declare_token(
                 f"{FOLLOWER_TOKEN_PREFIX}/{self.id}"

@@ -151,8 +151,9 @@ class SimClock:
         self._sub: Any = None
         self._lv_sub: Any = None
         if session is not None:
+            # express: the follower waits for this sample; it must not sit in a batch
             self._pub = session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
+                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
             )
             # Acks go into a ring buffer that the ticking thread drains (see the module docstring).
             self._sub = session.declare_subscriber(ack_key, zenoh.handlers.RingChannel(256))
