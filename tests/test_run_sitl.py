@@ -80,6 +80,8 @@ def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
     # --duration is sim time: the run covered 4 s of the world's clock, at the telemetry rate
     assert ticks and 3.5 < ticks[-1]["t"] <= 4.2, ticks[-1]["t"] if ticks else None
     assert any(r.get("what") == "links_up" for r in recs), recs[:5]
+    # the MCAP twin holds the same records (telemetry.mcap is on by default)
+    assert list(read_log(logs[0].with_suffix(".mcap"))) == recs
     # the world followed the bridge (it waited for its acks), saw it go with its session, and
     # then ran at the wall clock's pace, not as fast as it could
     world.wait_for_stop_line()

@@ -535,6 +535,10 @@ class TelemetryConfig:
         "runs", "", "folder of the run logs (aerograsp run writes "
         "LOG_DIR/run-YYYYmmdd-HHMMSS.jsonl)", "", text=_path,
     )  # fmt: skip
+    mcap: bool = setting(
+        True, "", "also write the run log as MCAP beside the JSONL file (same name, .mcap): "
+        "Foxglove's pose/transform/log schemas and the records as written", "the MCAP format",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,7 @@
 """``aerograsp replay LOG``: print a run log as a timeline, optionally re-publish it on Zenoh.
 
+``LOG`` is the JSON Lines file or its MCAP twin (told by content): both hold the same records.
+
 The timeline shows every phase transition (with its reason), failsafe, vehicle event and the other
 service events, plus one compact status line per second of log time (``--status-period``):
 phase, vehicle position p_b in Σ_I (NED, m), setpoint error ‖p_b − p_b,d‖ (m) and end-effector
@@ -258,8 +260,10 @@ def replay(
 
 
 def read_records(path: str | Path, stats: ReadStats) -> Generator[Record, None, None]:
-    with Path(path).open(encoding="utf-8", errors="replace") as f:
-        yield from parse_lines(f, stats)
+    """Records of a JSONL or MCAP run log (an MCAP file's records are its JSONL lines)."""
+    from bridge.app.telemetry import log_lines
+
+    yield from parse_lines(log_lines(path), stats)
 
 
 class ZenohPublisher:
@@ -309,7 +313,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Print a run log as a timeline; optionally re-publish its records on Zenoh.",
     )
     ap.add_argument(
-        "log", help="run log (JSON Lines) written by `aerograsp run` or `aerograsp sim`"
+        "log",
+        help="run log written by `aerograsp run` or `aerograsp sim` (run.jsonl or run.mcap)",
     )
     ap.add_argument(
         "--speed",
@@ -349,7 +354,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--quiet", action="store_true", help="do not print the timeline")
     ap.add_argument("--publish", action="store_true", help="re-publish tick/event records on Zenoh")
-    ap.add_argument("--zenoh-mode", default="peer", choices=("peer", "client"))
+    ap.add_argument(
+        "--zenoh-mode", default="peer", choices=("peer", "client"), help="Zenoh session mode"
+    )
     ap.add_argument(
         "--zenoh-connect",
         action="append",

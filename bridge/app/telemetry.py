@@ -1,9 +1,12 @@
-"""Run logs (JSON Lines) and live telemetry.
+"""Run logs (JSON Lines, and MCAP beside them) and live telemetry.
 
 One log file per run: a header line (``{"kind": "header", ...}`` with config and versions), then
 ``{"kind": "tick", ...}`` records at the telemetry rate and ``{"kind": "event", ...}`` records
 for every phase transition, failsafe and vehicle event. The file replays and plots
-(``aerograsp plot``/``replay``) and is what the report is computed from.
+(``aerograsp plot``/``replay``) and is what the report is computed from. With ``mcap_path`` the
+same writer also writes every record into an MCAP file (:mod:`bridge.app.mcap_log`: the records
+as written plus Foxglove's well-known schemas), which Foxglove and PlotJuggler open directly;
+:func:`read_log` reads either file.
 
 Live telemetry publishes the same records on Zenoh under ``<key_prefix>/<kind>`` as UTF-8 JSON
 (keys: ``aerograsp/telemetry/tick``, ``aerograsp/telemetry/event``).
@@ -41,7 +44,8 @@ def json_safe(v: Any) -> Any:
 
 
 class RunLog:
-    """Append-only JSONL writer; flushes every ``flush_every`` records so a crash loses little."""
+    """Append-only JSONL writer (and MCAP, given ``mcap_path``); flushes every ``flush_every``
+    records so a crash loses little."""
 
     def __init__(
         self,
@@ -50,10 +54,17 @@ class RunLog:
         flush_every: int = 20,
         publish: Publisher | None = None,
         key_prefix: str = "aerograsp/telemetry",
+        mcap_path: str | Path | None = None,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f: IO[str] | None = self.path.open("w", encoding="utf-8")
+        self._mcap: Any = None
+        if mcap_path is not None:
+            from bridge.app.mcap_log import McapSink
+
+            self._mcap = McapSink(mcap_path)
+        self.mcap_path = Path(mcap_path) if mcap_path is not None else None
         self._n = 0
         self._flush_every = flush_every
         self._publish = publish
@@ -64,11 +75,16 @@ class RunLog:
     def _write(self, rec: dict[str, Any]) -> None:
         if self._f is None:
             return
-        line = json.dumps(json_safe(rec), separators=(",", ":"))
+        safe = json_safe(rec)
+        line = json.dumps(safe, separators=(",", ":"))
         self._f.write(line + "\n")
+        if self._mcap is not None:
+            self._mcap.write(safe, line)
         self._n += 1
         if self._n % self._flush_every == 0:
             self._f.flush()
+            if self._mcap is not None:
+                self._mcap.flush()
         if self._publish is not None and rec.get("kind") in ("tick", "event"):
             try:
                 self._publish(f"{self._prefix}/{rec['kind']}", line.encode("utf-8"))
@@ -86,16 +102,30 @@ class RunLog:
             self._f.flush()
             self._f.close()
             self._f = None
+        if self._mcap is not None:
+            self._mcap.close()
+            self._mcap = None
+
+
+def log_lines(path: str | Path) -> Iterator[str]:
+    """The record texts of a run log, JSON Lines or MCAP (told by content)."""
+    from bridge.app.mcap_log import is_mcap, read_lines
+
+    if is_mcap(path):
+        yield from read_lines(path)
+        return
+    with Path(path).open(encoding="utf-8", errors="replace") as f:
+        yield from f
 
 
 def read_log(path: str | Path) -> Iterator[dict[str, Any]]:
-    """Records of a run log; a truncated last line (crash) is skipped, not fatal."""
-    with Path(path).open(encoding="utf-8") as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                yield json.loads(line)
-            except json.JSONDecodeError:
-                continue
+    """Records of a run log (JSONL or MCAP); a truncated last line (crash) is skipped, not
+    fatal."""
+    for line in log_lines(path):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            yield json.loads(line)
+        except json.JSONDecodeError:
+            continue
