@@ -16,6 +16,7 @@ from pymavlink.dialects.v20 import common as M
 
 from bridge.core.params import AircraftParams, HexParams
 from bridge.types import FlightMode, LandedState
+from drivers.vehicle.params_file import ParamEntry, parse_qgc_params
 from sim.fc.battery import Battery, BatteryLevel, battery_level
 from sim.fc.commander import (
     POSITION_MODES,
@@ -54,7 +55,7 @@ NOT_DEPLOYED = {
 
 UNITS = {
     "", "1/s", "1/s^2", "1/(rad/s)", "1/rad", "s/rad", "Hz", "deg", "deg/s", "m", "m/s",
-    "m/s^2", "rad/s", "s", "ms", "us", "%", "mAh", "bool", "enum", "bitmask",
+    "m/s^2", "rad", "rad/s", "s", "ms", "us", "%", "mAh", "bool", "enum", "bitmask",
 }  # fmt: skip
 
 
@@ -81,16 +82,23 @@ def test_param_table_has_default_unit_range_and_source_for_every_parameter() -> 
             assert float(d.default).is_integer(), d.name
 
 
+def _deploy_entries() -> list[ParamEntry]:
+    """The file through the QGroundControl ``.params`` parser (which refuses a name twice)."""
+    return parse_qgc_params(DEPLOY_PARAMS.read_text())
+
+
 def _deploy_params() -> dict[str, float]:
-    out: dict[str, float] = {}
-    for line in DEPLOY_PARAMS.read_text().splitlines():
-        words = line.split("#", 1)[0].split()
-        if not words:
-            continue
-        assert len(words) == 2, line
-        assert words[0] not in out, f"{words[0]} twice in {DEPLOY_PARAMS.name}"
-        out[words[0]] = float(words[1])
-    return out
+    return {e.name: float(e.value) for e in _deploy_entries()}
+
+
+def test_deployed_parameters_are_for_vehicle_1_with_the_fcs_types() -> None:
+    """QGroundControl loads a .params file only for its system id, and skips a parameter whose
+    type differs from the vehicle's."""
+    table = {d.name: d for d in param_table(HexParams())}
+    for e in _deploy_entries():
+        assert (e.vehicle_id, e.component_id) == (1, 1), e
+        if e.name in table:
+            assert e.type == int(table[e.name].type), e.name
 
 
 def test_fc_defaults_equal_the_deployed_px4_parameters() -> None:

@@ -228,36 +228,28 @@ def write_qgc_params(
     path: str | Path, params: dict[str, float], *, sysid: int = 1, compid: int = 1,
     comment: str = "",
 ) -> Path:  # fmt: skip
-    """QGroundControl's parameter file: ``#`` comment lines, then one tab-separated line per
-    parameter: vehicle id, component id, name, value, MAV_PARAM_TYPE (9 REAL32, 6 INT32)."""
+    """QGroundControl's parameter file (:mod:`drivers.vehicle.params_file`), every gain REAL32."""
+    from drivers.vehicle.params_file import REAL32, ParamEntry, format_qgc_params
+
     path = Path(path)
-    out = ["# Onboard parameters for Vehicle 1", "#"]
-    out += [f"# {ln}" for ln in comment.splitlines()] + ["#"] if comment else []
-    out.append("# Vehicle-Id Component-Id Name Value Type")
-    for name in sorted(params):
-        v = float(params[name])
-        f32 = struct.unpack("<f", struct.pack("<f", v))[0]
-        out.append(f"{sysid}\t{compid}\t{name}\t{f32:.9g}\t{MAV_PARAM_TYPE_REAL32}")
-    path.write_text("\n".join(out) + "\n", encoding="utf-8")
+    head = ["Onboard parameters for Vehicle 1", ""]
+    head += [*comment.splitlines(), ""] if comment else []
+    entries = [
+        ParamEntry(name, float(params[name]), REAL32, sysid, compid) for name in sorted(params)
+    ]
+    path.write_text(format_qgc_params(entries, head), encoding="utf-8")
     return path
 
 
 def read_qgc_params(path: str | Path) -> dict[str, float | int]:
     """Parameters of a QGroundControl ``.params`` file (ints for INT types)."""
-    out: dict[str, float | int] = {}
-    for n, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        cols = line.split("\t")
-        if len(cols) != 5:
-            raise ConfigError(f"{path}:{n}: expected 5 tab-separated columns, got {len(cols)}")
-        _sys, _comp, name, value, ptype = cols
-        try:
-            t = int(ptype)
-            out[name] = float(value) if t in (9, 10) else int(float(value))
-        except ValueError as e:
-            raise ConfigError(f"{path}:{n}: bad value or type ({e})") from None
-    return out
+    from drivers.vehicle.params_file import parse_qgc_params
+
+    try:
+        entries = parse_qgc_params(Path(path).read_text(encoding="utf-8"))
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    return {e.name: e.value for e in entries}
 
 
 # ---------------------------------------------------------------------------- applying
@@ -513,7 +505,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument(
         "--pose", choices=("stowed", "reaching"), default="stowed", help="SITL arm pose"
     )
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="SITL seed (default 0)")
     ap.add_argument("--out", default="tune", help="output folder (default ./tune)")
     ap.add_argument("--apply", action="store_true", help="set the gains over MAVLink")
     ap.add_argument("--url", default="udpin:127.0.0.1:14540", help="vehicle link for --apply")

@@ -137,6 +137,9 @@ class PymavlinkVehicle(Px4Vehicle):
         self._cmd_in_progress: set[int] = set()
         self._cmd_locks: dict[int, asyncio.Lock] = {}
         self._param_waiters: dict[str, list[asyncio.Future[Any]]] = {}
+        self._param_list: dict[int, Any] | None = None  # index → PARAM_VALUE while listing
+        self._param_types: dict[str, int] = {}  # name → MAV_PARAM_TYPE, as the FC reports it
+        self._param_list_seen: asyncio.Event | None = None
         self._sp_msg: Any = None  # the newest SET_ATTITUDE_TARGET
 
     # ---------------------------------------------------------------------------- lifecycle --
@@ -362,9 +365,14 @@ class PymavlinkVehicle(Px4Vehicle):
         pid = msg.param_id
         if isinstance(pid, bytes | bytearray):
             pid = bytes(pid).split(b"\0", 1)[0].decode("ascii", "replace")
+        self._param_types[str(pid).rstrip("\0")] = int(msg.param_type)
         for fut in self._param_waiters.pop(str(pid).rstrip("\0"), []):
             if not fut.done():
                 fut.set_result(msg)
+        if self._param_list is not None and 0 <= int(msg.param_index) < 0xFFFF:
+            self._param_list[int(msg.param_index)] = msg
+            if self._param_list_seen is not None:
+                self._param_list_seen.set()
 
     async def _param_exchange(self, name: str, send: Callable[[], None],
                               accept: Callable[[Any], bool], timeout: float | None,
@@ -415,6 +423,57 @@ class PymavlinkVehicle(Px4Vehicle):
 
         msg = await self._param_exchange(name, send, lambda _m: True, timeout, retries)
         return self._decode_param(msg)
+
+    async def list_params(self, idle_timeout: float = 1.0,
+                          retries: int = 3) -> dict[str, float | int]:
+        """Every parameter of the autopilot: PARAM_REQUEST_LIST, then PARAM_REQUEST_READ by
+        index for those the stream missed (``retries`` rounds, each ending after
+        ``idle_timeout`` [s] without a new PARAM_VALUE); DeviceTimeout if none answers or
+        indices stay missing."""
+        tgt = self.target_system if self.target_system is not None else 1
+        got: dict[int, Any] = {}
+        self._param_list = got
+        self._param_list_seen = seen = asyncio.Event()
+        try:
+            self.link.send(M.MAVLink_param_request_list_message(tgt, self.target_component))
+            for attempt in range(retries + 1):
+                while True:
+                    seen.clear()
+                    try:
+                        await clock_wait_for(self.clock, seen.wait(), idle_timeout)
+                    except TimeoutError:
+                        break
+                    count = int(next(iter(got.values())).param_count) if got else 0
+                    if got and len(got) >= count:
+                        break
+                count = int(next(iter(got.values())).param_count) if got else 0
+                missing = [i for i in range(count) if i not in got]
+                if got and not missing:
+                    break
+                if attempt == retries:
+                    what = f"{len(missing)} of {count} missing" if got else "no answer"
+                    raise DeviceTimeout(f"parameter list: {what} after {retries + 1} rounds")
+                self.counters.param_retries += 1
+                if not got:
+                    self.link.send(M.MAVLink_param_request_list_message(tgt,
+                                                                        self.target_component))
+                for i in missing:
+                    self.link.send(M.MAVLink_param_request_read_message(
+                        tgt, self.target_component, b"", i))
+            out: dict[str, float | int] = {}
+            for msg in got.values():
+                pid = msg.param_id
+                if isinstance(pid, bytes | bytearray):
+                    pid = bytes(pid).split(b"\0", 1)[0].decode("ascii", "replace")
+                out[str(pid).rstrip("\0")] = self._decode_param(msg)
+            return out
+        finally:
+            self._param_list = None
+            self._param_list_seen = None
+
+    def param_type_of(self, name: str) -> int | None:
+        """The MAV_PARAM_TYPE the autopilot reported for ``name`` (after a read or a list)."""
+        return self._param_types.get(name)
 
     async def set_param(self, name: str, value: float | int, timeout: float | None = None,
                         retries: int | None = None) -> float | int:

@@ -208,6 +208,21 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
         ParamDef("CA_ROTOR_COUNT", hx.n_rotors, _I, "", 1, 12, "HexParams.n_rotors"),
         ParamDef("MAV_SYS_ID", 1, _I, "", 1, 250, "PX4 mavlink"),
         ParamDef("SYS_AUTOSTART", 6001, _I, "", 0, 9999999, "generic hexa-X airframe"),
+        # Stored so a ground station can load deploy/px4-params.txt as on PX4; this FC has no
+        # GPS, baro, RC or TELEM2 port and always fuses vision height, so they change nothing.
+        ParamDef("EKF2_HGT_REF", 3, _I, "enum", 0, 3, _DEPLOY + " (PX4 default 1: GPS)"),
+        ParamDef("EKF2_GPS_CTRL", 0, _I, "bitmask", 0, 15, _DEPLOY + " (PX4 default 7)"),
+        ParamDef("EKF2_BARO_CTRL", 0, _I, "bool", 0, 1, _DEPLOY + " (PX4 default 1)"),
+        ParamDef("EKF2_EVA_NOISE", 0.05, _R, "rad", 0.05, 1.0, _PX4_EKF),
+        ParamDef("EKF2_EV_NOISE_MD", 0, _I, "enum", 0, 1, _PX4_EKF),
+        ParamDef("EKF2_EV_POS_X", 0.0, _R, "m", -10.0, 10.0, _PX4_EKF),
+        ParamDef("EKF2_EV_POS_Y", 0.0, _R, "m", -10.0, 10.0, _PX4_EKF),
+        ParamDef("EKF2_EV_POS_Z", 0.0, _R, "m", -10.0, 10.0, _PX4_EKF),
+        ParamDef("COM_RCL_EXCEPT", 4, _I, "bitmask", 0, 31, _DEPLOY + " (PX4 default 0)"),
+        ParamDef("COM_ARM_WO_GPS", 1, _I, "enum", 0, 2, _PX4_COM),
+        ParamDef("MAV_1_CONFIG", 102, _I, "enum", 0, 1000, _DEPLOY + " (PX4 default 0)"),
+        ParamDef("MAV_1_MODE", 2, _I, "enum", 0, 13, _DEPLOY + " (PX4 default 0)"),
+        ParamDef("SER_TEL2_BAUD", 921600, _I, "enum", 0, 3000000, _DEPLOY + " (PX4 57600)"),
     )
 
 
