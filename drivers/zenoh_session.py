@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from bridge.errors import ConfigError
+from bridge.errors import ConfigError, LinkError
 
 MODES = ("peer", "client", "router")
 
@@ -58,8 +58,20 @@ def open_session(
     connect: Iterable[str] = (),
     extra: Mapping[str, Any] | None = None,
 ) -> zenoh.Session:
-    """Open a session (blocking, a few ms on loopback). Close it with ``session.close()``."""
-    return zenoh.open(make_config(mode, listen, connect, extra))
+    """Open a session (blocking, a few ms on loopback). Close it with ``session.close()``.
+
+    LinkError (naming the endpoints) when Zenoh cannot: a client whose router does not answer,
+    a listen endpoint already taken."""
+    conf = make_config(mode, listen, connect, extra)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        # Zenoh's text ends with the Rust source location: keep the reason only
+        why = (str(e).strip().splitlines() or [repr(e)])[0].split("  at ")[0].strip(" '\"")
+        raise LinkError(
+            f"cannot open a Zenoh {mode} session (connect {list(connect)}, listen "
+            f"{list(listen)}): {why}"
+        ) from e
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

@@ -851,15 +851,22 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     ap.add_argument("--lockstep", action="store_true", help="run as fast as the bridge acks")
     ap.add_argument("--rate", type=float, default=1.0, help="real-time factor (default 1)")
-    ap.add_argument("--profile", choices=("px4", "px4-com"), default="px4")
+    ap.add_argument(
+        "--profile",
+        choices=("px4", "px4-com"),
+        default="px4",
+        help="FC profile: stock PX4 rate PID, or the paper's PD + CoM torque (default px4)",
+    )
     ap.add_argument(
         "--fc-gains",
         choices=FC_GAIN_SETS,
         default="tuned",
         help="FC rate/attitude gains: the SITL vehicle's tune (default) or PX4's stock ones",
     )
-    ap.add_argument("--scenario", choices=SCENARIOS, default="circle")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--scenario", choices=SCENARIOS, default="circle", help="the target's path"
+    )
+    ap.add_argument("--seed", type=int, default=0, help="scenario, noise and gust seed")
     ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")
     ap.add_argument(
         "--carrier",
@@ -879,10 +886,14 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--mav-port", type=int, default=14580, help="FC's UDP port (0 = any)")
     ap.add_argument("--mav-peer", default="127.0.0.1:14540", help="where the FC sends")
     ap.add_argument("--zenoh-listen", action="append", default=None, help="tcp/127.0.0.1:7447")
-    ap.add_argument("--zenoh-connect", action="append", default=None)
+    ap.add_argument(
+        "--zenoh-connect", action="append", default=None, help="Zenoh endpoint to connect to"
+    )
     ap.add_argument("--natnet-port", type=int, default=0, help="NatNet command port (0 = any)")
-    ap.add_argument("--no-natnet", action="store_true")
-    ap.add_argument("--mocap-rate", type=float, default=240.0)
+    ap.add_argument("--no-natnet", action="store_true", help="no NatNet server (Zenoh only)")
+    ap.add_argument(
+        "--mocap-rate", type=float, default=240.0, help="mocap frame rate [Hz] (default 240)"
+    )
     ap.add_argument(
         "--mocap-dropout",
         type=float,

@@ -1184,7 +1184,7 @@ def main(argv: list[str]) -> int:
         default="campaign",
         help="campaign folder (default ./campaign); re-use it to resume",
     )
-    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--no-plots", action="store_true", help="write metrics only, no figures")
     ap.add_argument("--dry-run", action="store_true", help="list the runs and what is left to do")
     ap.add_argument("--run-fn", default=None, help=argparse.SUPPRESS)  # MODULE:FUNCTION (tests)
     a = ap.parse_args(argv)

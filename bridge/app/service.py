@@ -28,6 +28,7 @@ import contextlib
 import gc
 import logging
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,7 @@ import numpy as np
 
 from bridge import __version__
 from bridge.app import config as cfgmod
+from bridge.app.cli_types import positive_float
 from bridge.app.config import Config
 from bridge.app.control_stack import (
     ArmCommand,
@@ -483,6 +485,16 @@ class Service:
             return
         loop.call_soon_threadsafe(self.command, cmd)
 
+    def listen_for_commands(self) -> Any:
+        """Subscribe to ``telemetry.command_key`` on the Zenoh session (call on the running
+        loop); each accepted command is logged as a ``command`` event, which the run log
+        publishes on ``<key_prefix>/event``: that is the operator's acknowledgement."""
+        loop = asyncio.get_running_loop()
+        return self.session.declare_subscriber(
+            self.cfg.telemetry.command_key,
+            lambda sample: self._on_command_sample(loop, bytes(sample.payload.to_bytes())),
+        )
+
     # ------------------------------------------------------------------ telemetry
     async def _telemetry_body(self, t: float) -> None:
         if self.log is None:
@@ -550,13 +562,7 @@ class Service:
         gc.freeze()
         self.notifier.ready("links up")
         self._event("links_up")
-        sub = None
-        if self.session is not None:
-            loop = asyncio.get_running_loop()
-            sub = self.session.declare_subscriber(
-                self.cfg.telemetry.command_key,
-                lambda sample: self._on_command_sample(loop, bytes(sample.payload.to_bytes())),
-            )
+        sub = self.listen_for_commands() if self.session is not None else None
         if start:
             self.command(Command.START)
         tasks = [
@@ -719,6 +725,7 @@ def open_run_log(cfg: Config, tag: str, header: dict[str, Any], publish: Any = N
         {"config": cfgmod.to_dict(cfg), "version": __version__, **header},
         publish=publish,
         key_prefix=cfg.telemetry.key_prefix,
+        mcap_path=path.with_suffix(".mcap") if cfg.telemetry.mcap else None,
     )
 
 
@@ -733,14 +740,17 @@ def main(argv: list[str]) -> int:
         action="store_true",
         help="start the mission without waiting for an operator command",
     )
-    ap.add_argument("--duration", type=float, default=math.inf, help="stop after this many seconds")
+    ap.add_argument(
+        "--duration", type=positive_float, default=math.inf,
+        help="stop after this many seconds (default: run until the mission ends)",
+    )  # fmt: skip
     ap.add_argument(
         "--sim-clock",
         action="store_true",
         help="SITL only: run on the world's sim clock, followed over the mocap Zenoh session "
         "(start the world with `aerograsp world --lockstep`); never on hardware",
     )
-    ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("-v", "--verbose", action="store_true", help="log INFO (default WARNING)")
     a = ap.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if a.verbose else logging.WARNING,
@@ -753,12 +763,20 @@ def main(argv: list[str]) -> int:
 
             read_key_file(cfg.vehicle.signing_key_file)
     except ConfigError as e:
-        print(f"aerograsp run: {e}")
+        print(f"aerograsp run: {e}", file=sys.stderr)
         return 2
     if a.check:
         print(f"{a.config}: valid")
         return 0
-    return asyncio.run(_run(cfg, start=a.start, duration=a.duration, sim_clock=a.sim_clock))
+    try:
+        return asyncio.run(_run(cfg, start=a.start, duration=a.duration, sim_clock=a.sim_clock))
+    except ConfigError as e:
+        print(f"aerograsp run: {e}", file=sys.stderr)
+        return 2
+    except AerograspError as e:
+        # a device or link that is not there (yet): non-zero, so systemd restarts the service
+        print(f"aerograsp run: {e}", file=sys.stderr)
+        return 1
 
 
 async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = False) -> int:

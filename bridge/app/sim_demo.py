@@ -34,6 +34,7 @@ from typing import Any
 
 from bridge.app import config as cfgmod
 from bridge.app import report
+from bridge.app.cli_types import nonneg_float, nonneg_int, positive_float, positive_int
 from bridge.app.config import Config
 from bridge.app.control_stack import ControlStack
 from bridge.app.mission import MissionParams
@@ -282,6 +283,7 @@ def build_service(
         {"config": cfgmod.to_dict(cfg), "endpoints": ep, **header},
         publish=lambda k, b: session.put(k, b),
         key_prefix=cfg.telemetry.key_prefix,
+        mcap_path=out_dir / "run.mcap" if cfg.telemetry.mcap else None,
     )
     svc = Service(
         cfg,
@@ -358,6 +360,12 @@ async def fly(
         session.close()  # type: ignore[no-untyped-call]
 
 
+def _q(v: float, fmt: str, unit: str = "m") -> str:
+    """A progress quantity: ``—`` while it is not known yet (no estimate, no arm command)."""
+    width = int(fmt.split(".")[0]) + len(unit) + 1
+    return f"{v:{fmt}} {unit}" if math.isfinite(v) else "—".rjust(width)
+
+
 async def _progress(svc: Service) -> None:
     last = None
     while True:
@@ -368,9 +376,10 @@ async def _progress(svc: Service) -> None:
         veh = svc.s.veh
         alt = -float(veh.p_I[2]) if veh is not None else math.nan
         ee = a.ee_err_m if a is not None else math.nan
+        e_p = v.tracking_error_m if v is not None else math.nan
         line = (
-            f"  t={svc.clock.now() - svc._t0:6.1f}s  phase={ph:<13} alt={alt:5.2f} m  "
-            f"|e_p|={v.tracking_error_m if v else math.nan:5.3f} m  |p_e-p_t|={ee:5.3f} m"
+            f"  t={svc.clock.now() - svc._t0:6.1f}s  phase={ph:<13} alt={_q(alt, '5.2f')}  "
+            f"|e_p|={_q(e_p, '5.3f')}  |p_e-p_t|={_q(ee, '5.3f')}"
         )
         if ph != last:
             print(f"--> {ph}", flush=True)
@@ -566,7 +575,12 @@ def main(argv: list[str]) -> int:
         description="Start the SITL world and the bridge against it over real transports; grasp a "
         "moving target (default) or run the paper's hover-swing experiment; write a report.",
     )
-    ap.add_argument("--experiment", choices=("grasp", "hover-swing"), default="grasp")
+    ap.add_argument(
+        "--experiment",
+        choices=("grasp", "hover-swing"),
+        default="grasp",
+        help="grasp a moving target (default) or the paper's hover-swing experiment A",
+    )
     ap.add_argument(
         "--profile",
         choices=("px4", "px4-com"),
@@ -580,8 +594,15 @@ def main(argv: list[str]) -> int:
         help="the FC's rate/attitude gains: 'tuned' (the SITL vehicle's tune, the FC's defaults) "
         "or 'px4-default' (stock PX4); hover-swing runs both unless given",
     )
-    ap.add_argument("--scenario", choices=("line", "circle", "figure8", "random"), default="line")
-    ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")
+    ap.add_argument(
+        "--scenario",
+        choices=("line", "circle", "figure8", "random"),
+        default="line",
+        help="the target's path (default line)",
+    )
+    ap.add_argument(
+        "--target-speed", type=nonneg_float, default=0.3, help="target speed [m/s] (default 0.3)"
+    )
     ap.add_argument(
         "--carrier",
         choices=("turtlebot2", "husky"),
@@ -589,12 +610,18 @@ def main(argv: list[str]) -> int:
         help="the target's carrier (its speed, acceleration and yaw-rate limits; husky for "
         "targets faster than 0.7 m/s)",
     )
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--runs", type=int, default=1, help="seeds seed..seed+runs-1")
-    ap.add_argument("--out", default="report", help="report folder (default ./report)")
-    ap.add_argument("--max-duration", type=float, default=120.0, help="[s] per run")
     ap.add_argument(
-        "--swing-half-s", type=float, default=15.0, help="hover-swing: seconds per half"
+        "--seed", type=nonneg_int, default=0, help="scenario and noise seed (default 0)"
+    )
+    ap.add_argument(
+        "--runs", type=positive_int, default=1, help="runs of seeds seed..seed+runs-1 (default 1)"
+    )
+    ap.add_argument("--out", default="report", help="report folder (default ./report)")
+    ap.add_argument(
+        "--max-duration", type=positive_float, default=120.0, help="[s] per run (default 120)"
+    )
+    ap.add_argument(
+        "--swing-half-s", type=positive_float, default=15.0, help="hover-swing: seconds per half"
     )
     ap.add_argument(
         "--set",
