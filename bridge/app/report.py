@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -118,16 +119,39 @@ def mission_metrics(
     }
 
 
-def _shade_phases(ax: Any, t: np.ndarray, phase: list[str]) -> None:
+def _shade_phases(ax: Any, t: np.ndarray, phase: list[str]) -> list[str]:
+    """Shade each phase's time span in its colour; returns the shaded phases in order."""
+    shown: list[str] = []
     if not phase:
-        return
+        return shown
     start = 0
     for k in range(1, len(phase) + 1):
         if k == len(phase) or phase[k] != phase[start]:
             c = PHASE_COLORS.get(phase[start])
             if c:
                 ax.axvspan(t[start], t[min(k, len(t) - 1)], color=c, alpha=0.5, lw=0)
+                if phase[start] not in shown:
+                    shown.append(phase[start])
             start = k
+    return shown
+
+
+def _phase_legend(fig: Any, shown: list[str]) -> None:
+    """A legend of the phase bands below the axes."""
+    if not shown:
+        return
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=PHASE_COLORS[p], alpha=0.5, label=p) for p in shown]
+    fig.legend(
+        handles=handles,
+        loc="lower center",
+        ncol=min(len(handles), 6),
+        title="mission phase (shaded)",
+        fontsize=8,
+        title_fontsize=8,
+        frameon=False,
+    )
 
 
 def plot_mission(ticks: list[dict[str, Any]], out: Path) -> list[Path]:
@@ -141,55 +165,80 @@ def plot_mission(ticks: list[dict[str, Any]], out: Path) -> list[Path]:
     t = _arr(ticks, "t")
     phase = [r.get("phase", "") for r in ticks]
     p_b, p_t, p_bd = _arr(ticks, "p_b_I", 3), _arr(ticks, "p_t_I", 3), _arr(ticks, "p_bd_I", 3)
-    # Fig. 8: trajectories (x north, y east; plotted east right, north up)
-    fig, ax = plt.subplots(figsize=(6, 5))
-    ax.plot(p_b[:, 1], p_b[:, 0], label="hex-rotor")
-    ax.plot(p_t[:, 1], p_t[:, 0], label="target")
-    for arr in (p_b, p_t):
+    # Fig. 8: trajectories (x north, y east; plotted east right, north up) and altitudes
+    fig, (ax, ax_h) = plt.subplots(
+        2, 1, figsize=(6.5, 8), gridspec_kw={"height_ratios": [3, 1.3]}
+    )
+    traces = (("hex-rotor", p_b, "C0", "^"), ("target", p_t, "C1", "o"))
+    for label, arr, color, marker in traces:
         ok = np.isfinite(arr[:, 0])
+        every = max(1, int(ok.sum()) // 12)
+        ax.plot(arr[:, 1], arr[:, 0], color=color, marker=marker, ms=5, markevery=every,
+                label=label)  # fmt: skip
         if ok.any():
             first, last = np.argmax(ok), len(ok) - 1 - np.argmax(ok[::-1])
-            ax.plot(arr[first, 1], arr[first, 0], "g*", ms=12)
-            ax.plot(arr[last, 1], arr[last, 0], "gx", ms=10)
+            ax.plot(arr[first, 1], arr[first, 0], "*", color=color, mec="k", ms=14)
+            ax.plot(arr[last, 1], arr[last, 0], "X", color=color, mec="k", ms=10)
     ax.set_xlabel("east y [m]")
     ax.set_ylabel("north x [m]")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.legend()
-    ax.set_title("Trajectories (Fig. 8): ★ start, × end")
+    ax.legend(title="★ start, ✖ end")
+    ax.set_title("Trajectories (Fig. 8)")
+    ax_h.plot(t, -p_b[:, 2], color="C0", label="hex-rotor")
+    ax_h.plot(t, -p_bd[:, 2], color="C0", ls=":", label="hex-rotor setpoint")
+    ax_h.plot(t, -p_t[:, 2], color="C1", label="target")
+    ax_h.set_xlabel("t [s]")
+    ax_h.set_ylabel("altitude −z [m]")
+    ax_h.legend(fontsize=8, loc="best")
+    fig.tight_layout()
     files.append(out / "fig8_trajectories.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
-    # Fig. 10: tracking error and distance to Ω's boundary
-    fig, ax = plt.subplots(figsize=(8, 4))
-    _shade_phases(ax, t, phase)
-    ax.plot(t, np.linalg.norm(p_b - p_bd, axis=1), label="‖p_b − p_b,d‖ [m]")
-    ax.plot(t, _arr(ticks, "omega_dist_m"), label="distance to Ω boundary [m] (>0 inside)")
-    ax.axhline(0, color="k", lw=0.5)
-    ax.set_xlabel("t [s]")
-    ax.legend()
-    ax.set_title("Vehicle position error (Fig. 10); phases shaded")
+    # Fig. 10: per-axis tracking error, its norm and the distance to Ω's boundary
+    e = p_b - p_bd
+    fig, (ax_e, ax_n) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
+    shown = _shade_phases(ax_e, t, phase)
+    _shade_phases(ax_n, t, phase)
+    for i, axis in enumerate(("x (north)", "y (east)", "z (down)")):
+        ax_e.plot(t, e[:, i], label=f"e_{axis[0]}  {axis[2:]}")
+    ax_e.axhline(0, color="k", lw=0.5)
+    ax_e.set_ylabel("p_b − p_b,d per axis [m]")
+    ax_e.legend(loc="upper right", fontsize=8)
+    ax_n.plot(t, np.linalg.norm(e, axis=1), label="‖p_b − p_b,d‖")
+    ax_n.plot(t, _arr(ticks, "omega_dist_m"), label="distance to Ω boundary (> 0 inside)")
+    ax_n.axhline(0, color="k", lw=0.5)
+    ax_n.set_ylabel("distance [m]")
+    ax_n.set_xlabel("t [s]")
+    ax_n.legend(loc="upper right", fontsize=8)
+    ax_e.set_title("Vehicle position error (Fig. 10)")
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    _phase_legend(fig, shown)
     files.append(out / "fig10_vehicle_error.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
     # Fig. 11: end-effector – target error
-    fig, ax = plt.subplots(figsize=(8, 4))
-    _shade_phases(ax, t, phase)
-    ax.plot(t, _arr(ticks, "ee_err_m"), label="‖p_e − p_t‖ [m]")
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    shown = _shade_phases(ax, t, phase)
+    ax.plot(t, _arr(ticks, "ee_err_m"), label="‖p_e − p_t‖")
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("[m]")
-    ax.legend()
+    ax.set_ylabel("end effector to target ‖p_e − p_t‖ [m]")
+    ax.legend(loc="upper right")
     ax.set_title("End effector to target (Fig. 11)")
+    fig.tight_layout(rect=(0, 0.16, 1, 1))
+    _phase_legend(fig, shown)
     files.append(out / "fig11_ee_error.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
     # phases timeline
-    fig, ax = plt.subplots(figsize=(8, 1.8))
     names = list(dict.fromkeys(phase))
+    fig, ax = plt.subplots(figsize=(9, 1.4 + 0.32 * max(len(names), 1)))
     idx = [names.index(p) for p in phase]
-    ax.step(t, idx, where="post")
-    ax.set_yticks(range(len(names)), names, fontsize=7)
-    ax.set_xlabel("t [s]")
-    ax.set_title("Mission phases")
+    ax.step(t, idx, where="post", lw=2)
+    ax.set_yticks(range(len(names)), names, fontsize=10)
+    ax.tick_params(axis="x", labelsize=10)
+    ax.set_xlabel("t [s]", fontsize=10)
+    ax.set_title("Mission phases", fontsize=11)
+    ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     files.append(out / "phases.png")
     fig.savefig(files[-1], dpi=110)
@@ -348,12 +397,25 @@ def main(argv: list[str]) -> int:
         prog="aerograsp plot", description="Plot a run log into a report folder."
     )
     ap.add_argument(
-        "log", help="run log (JSON Lines) written by `aerograsp run` or `aerograsp sim`"
+        "log",
+        help="run log written by `aerograsp run` or `aerograsp sim` (run.jsonl or run.mcap)",
     )
     ap.add_argument("--out", default=None, help="report folder (default: next to the log)")
     a = ap.parse_args(argv)
-    out = Path(a.out) if a.out else Path(a.log).with_suffix("")
-    m = make_report(a.log, out)
+    log = Path(a.log)
+    if not log.is_file():
+        print(f"aerograsp plot: {log}: no such file", file=sys.stderr)
+        return 2
+    out = Path(a.out) if a.out else log.with_suffix("")
+    try:
+        header, ticks, _events = load(log)
+    except OSError as e:
+        print(f"aerograsp plot: {log}: cannot read ({e.strerror or e})", file=sys.stderr)
+        return 2
+    if not header and not ticks:
+        print(f"aerograsp plot: {log}: not a run log (no header or tick records)", file=sys.stderr)
+        return 2
+    m = make_report(log, out)
     print(metrics_table_markdown(m))
     print(f"report: {out}")
     return 0
