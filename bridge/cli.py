@@ -23,7 +23,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "identify the rate-loop plant from an autotune flight, derive and apply FC gains",
     ),
     "run": ("bridge.app.service", "run the bridge service with a config file (hardware or SITL)"),
+    "doctor": (
+        "bridge.app.doctor",
+        "props-off bring-up checklist: servos, FC link/params/EV fusion, mocap bodies and rates",
+    ),
+    "cmd": (
+        "bridge.app.cmd",
+        "send start / pause / resume / abort to a running service and wait for its ack",
+    ),
     "keys": ("bridge.app.keys", "MAVLink signing keys: create one, provision it to the FC"),
+    "px4-params": (
+        "bridge.app.px4params",
+        "check or apply the PX4 parameter file (QGC .params) against the FC over MAVLink",
+    ),
     "world": ("sim.world", "start the SITL world standalone and print its endpoints"),
     "bench": (
         "bridge.bench",
