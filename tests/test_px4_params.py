@@ -187,3 +187,65 @@ def test_user_errors_are_one_line(tmp_path: Path) -> None:
     r = _cli("check", "--config", str(cfg), "--timeout", "0.5")
     assert r.returncode == 2 and "FC link" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _mavproxy() -> str | None:
+    import shutil
+
+    here = Path(sys.executable).parent / "mavproxy.py"
+    return str(here) if here.exists() else shutil.which("mavproxy.py")
+
+
+@pytest.mark.timeout(600)
+def test_mavproxy_loads_the_exported_file_into_the_sitl_fc(
+    sitl_fc: tuple[Any, Path], tmp_path: Path
+) -> None:
+    """MAVProxy as a second, independent client: it fetches the FC's parameters and its
+    ``param load`` sets the export of the deployed file (the QGC file itself it refuses line by
+    line)."""
+    import queue
+    import time
+
+    exe = _mavproxy()
+    if exe is None:
+        pytest.skip("MAVProxy is not installed (pip install mavproxy)")
+    rig, cfg = sitl_fc
+    port = cfg.read_text().split("udpin:127.0.0.1:")[1].split('"')[0]
+    parm = tmp_path / "px4.parm"
+    r = _cli("export", "--format", "mavproxy", "--params", str(DEPLOY), "--out", str(parm))
+    assert r.returncode == 0, r.stderr
+    proc = subprocess.Popen(
+        [exe, f"--master=udpin:127.0.0.1:{port}", "--nowait", f"--state-basedir={tmp_path}"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        cwd=tmp_path,
+    )  # fmt: skip
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(
+        target=lambda: [lines.put(ln) for ln in proc.stdout or []], daemon=True
+    ).start()
+
+    def wait_for(text: str, liveness_s: float = 120.0) -> str:
+        t_end = time.monotonic() + liveness_s
+        while time.monotonic() < t_end:
+            try:
+                ln = lines.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if text in ln:
+                return ln
+        raise AssertionError(f"MAVProxy never printed {text!r}")
+
+    try:
+        assert proc.stdin is not None
+        wait_for("Received")  # its parameter fetch: "Received N parameters"
+        proc.stdin.write(f"param load {DEPLOY}\n")
+        proc.stdin.flush()
+        assert "Loaded 0 parameters" in wait_for("Loaded")  # the QGC columns: "Invalid line"
+        proc.stdin.write(f"param load {parm}\n")
+        proc.stdin.flush()
+        n = len(parse_qgc_params(DEPLOY.read_text()))
+        assert f"Loaded {n} parameters" in wait_for("Loaded")
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    assert rig.fc.params.get("EKF2_EVP_NOISE") == pytest.approx(0.02, rel=1e-6)
