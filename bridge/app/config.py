@@ -165,6 +165,18 @@ def _zenoh_key(s: str) -> str | None:
     return None
 
 
+_LISTEN = re.compile(r"(\[[0-9A-Fa-f:]+\]|[A-Za-z0-9.\-]+):[0-9]{1,5}")
+
+
+def _listen_or_off(s: str) -> str | None:
+    """empty (off) or HOST:PORT"""
+    if s == "":
+        return None
+    if len(s) > 128 or not _LISTEN.fullmatch(s) or int(s.rsplit(":", 1)[1]) > 65535:
+        return "must be empty (off) or HOST:PORT, e.g. 127.0.0.1:8765"
+    return None
+
+
 def _body_name(s: str) -> str | None:
     """a Motive rigid-body name usable as one Zenoh key chunk"""
     if len(s) > 64 or not _KEY_CHUNK.fullmatch(s):
@@ -538,6 +550,10 @@ class TelemetryConfig:
     mcap: bool = setting(
         True, "", "also write the run log as MCAP beside the JSONL file (same name, .mcap): "
         "Foxglove's pose/transform/log schemas and the records as written", "the MCAP format",
+    )  # fmt: skip
+    foxglove_ws: str = setting(
+        "", "", "live Foxglove WebSocket view on HOST:PORT (e.g. 127.0.0.1:8765; empty: off; "
+        "needs the extra aerograsp[foxglove])", "Foxglove WebSocket protocol", text=_listen_or_off,
     )  # fmt: skip
 
 

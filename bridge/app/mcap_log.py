@@ -328,6 +328,28 @@ def event_log_message(rec: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _dump(msg: dict[str, Any]) -> bytes:
+    return json.dumps(msg, separators=(",", ":")).encode("utf-8")
+
+
+def record_messages(rec: dict[str, Any], line: str) -> list[tuple[str, int, bytes]]:
+    """(topic, log time [ns], JSON bytes) of every message one record becomes: the record as
+    written, then its Foxglove messages. The header's log time is 0."""
+    kind = rec.get("kind")
+    if kind == "header":
+        return [(RAW_TOPICS["header"], 0, line.encode("utf-8"))]
+    t_ns = time_ns(float(rec.get("t") or 0.0))
+    if kind == "tick":
+        out = [(RAW_TOPICS["tick"], t_ns, line.encode("utf-8"))]
+        return out + [(topic, t_ns, _dump(msg)) for topic, msg in tick_messages(rec)]
+    if kind == "event":
+        return [
+            (RAW_TOPICS["event"], t_ns, line.encode("utf-8")),
+            ("/events", t_ns, _dump(event_log_message(rec))),
+        ]
+    return []
+
+
 # --------------------------------------------------------------------------- writer
 class McapSink:
     """Writes records (as :class:`RunLog` hands them over) into an MCAP file.
@@ -368,20 +390,10 @@ class McapSink:
         """``rec``: the JSON-safe record; ``line``: its JSON text (the JSONL line)."""
         if self._f is None:
             return
-        kind = rec.get("kind")
-        if kind == "header":
+        if rec.get("kind") == "header":
             self._w.add_metadata("aerograsp", {"header": line})
-            self._put(RAW_TOPICS["header"], 0, line.encode("utf-8"))
-            return
-        t_ns = time_ns(float(rec.get("t") or 0.0))
-        if kind == "tick":
-            self._put(RAW_TOPICS["tick"], t_ns, line.encode("utf-8"))
-            for topic, msg in tick_messages(rec):
-                self._put(topic, t_ns, json.dumps(msg, separators=(",", ":")).encode("utf-8"))
-        elif kind == "event":
-            self._put(RAW_TOPICS["event"], t_ns, line.encode("utf-8"))
-            msg = event_log_message(rec)
-            self._put("/events", t_ns, json.dumps(msg, separators=(",", ":")).encode("utf-8"))
+        for topic, t_ns, data in record_messages(rec, line):
+            self._put(topic, t_ns, data)
 
     def flush(self) -> None:
         if self._f is not None:

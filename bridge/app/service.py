@@ -726,7 +726,17 @@ def open_run_log(cfg: Config, tag: str, header: dict[str, Any], publish: Any = N
         publish=publish,
         key_prefix=cfg.telemetry.key_prefix,
         mcap_path=path.with_suffix(".mcap") if cfg.telemetry.mcap else None,
+        live=live_view(cfg),
     )
+
+
+def live_view(cfg: Config) -> Any:
+    """The live Foxglove view the config asks for (``telemetry.foxglove_ws``), or None."""
+    if not cfg.telemetry.foxglove_ws:
+        return None
+    from bridge.app.foxglove_live import FoxgloveLive
+
+    return FoxgloveLive(cfg.telemetry.foxglove_ws)
 
 
 def main(argv: list[str]) -> int:

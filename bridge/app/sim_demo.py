@@ -38,7 +38,7 @@ from bridge.app.cli_types import nonneg_float, nonneg_int, positive_float, posit
 from bridge.app.config import Config
 from bridge.app.control_stack import ControlStack
 from bridge.app.mission import MissionParams
-from bridge.app.service import Service, build_drivers
+from bridge.app.service import Service, build_drivers, live_view
 from bridge.app.telemetry import RunLog, json_safe
 from bridge.clock import Clock, MonotonicClock
 from bridge.errors import AerograspError
@@ -284,6 +284,7 @@ def build_service(
         publish=lambda k, b: session.put(k, b),
         key_prefix=cfg.telemetry.key_prefix,
         mcap_path=out_dir / "run.mcap" if cfg.telemetry.mcap else None,
+        live=live_view(cfg),
     )
     svc = Service(
         cfg,

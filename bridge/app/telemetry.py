@@ -6,7 +6,8 @@ for every phase transition, failsafe and vehicle event. The file replays and plo
 (``aerograsp plot``/``replay``) and is what the report is computed from. With ``mcap_path`` the
 same writer also writes every record into an MCAP file (:mod:`bridge.app.mcap_log`: the records
 as written plus Foxglove's well-known schemas), which Foxglove and PlotJuggler open directly;
-:func:`read_log` reads either file.
+:func:`read_log` reads either file. ``live`` (a :class:`~bridge.app.foxglove_live.FoxgloveLive`)
+shows the same messages on a Foxglove WebSocket while the run goes on.
 
 Live telemetry publishes the same records on Zenoh under ``<key_prefix>/<kind>`` as UTF-8 JSON
 (keys: ``aerograsp/telemetry/tick``, ``aerograsp/telemetry/event``).
@@ -55,6 +56,7 @@ class RunLog:
         publish: Publisher | None = None,
         key_prefix: str = "aerograsp/telemetry",
         mcap_path: str | Path | None = None,
+        live: Any = None,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -65,6 +67,8 @@ class RunLog:
 
             self._mcap = McapSink(mcap_path)
         self.mcap_path = Path(mcap_path) if mcap_path is not None else None
+        self._live = live  # e.g. a FoxgloveLive: write(rec, line), close()
+        self.live_errors = 0
         self._n = 0
         self._flush_every = flush_every
         self._publish = publish
@@ -80,6 +84,11 @@ class RunLog:
         self._f.write(line + "\n")
         if self._mcap is not None:
             self._mcap.write(safe, line)
+        if self._live is not None:
+            try:
+                self._live.write(safe, line)
+            except Exception:  # a live view must never take the control loops down
+                self.live_errors += 1
         self._n += 1
         if self._n % self._flush_every == 0:
             self._f.flush()
@@ -105,6 +114,9 @@ class RunLog:
         if self._mcap is not None:
             self._mcap.close()
             self._mcap = None
+        if self._live is not None:
+            self._live.close()
+            self._live = None
 
 
 def log_lines(path: str | Path) -> Iterator[str]:
