@@ -45,11 +45,15 @@ def test_cmd_reaches_the_service_and_reads_its_ack(tmp_path: Path) -> None:
     # the service's command path only: no device is touched before run()
     svc = Service(cfg, vehicle=None, arm=None, mocap=None, run_log=log, zenoh_session=session)  # type: ignore[arg-type]
 
+    # the operator's copy of the service's config: cmd connects where the service listens
+    op_cfg = tmp_path / "service.toml"
+    op_cfg.write_text(f'[mocap]\nmode = "peer"\nlisten = ["{ep}"]\nconnect = []\n')
+
     async def body() -> list[tuple[int, str, str]]:
         sub = svc.listen_for_commands()
         try:
             return [
-                await _cli("abort", "--zenoh-connect", ep, "--timeout", "30"),
+                await _cli("abort", "--config", str(op_cfg), "--timeout", "30"),
                 await _cli("resume", "--zenoh-connect", ep, "--timeout", "30"),
             ]
         finally:
@@ -78,6 +82,14 @@ def test_cmd_without_a_service_says_so_and_exits_1() -> None:
     assert rc == 1, out + err
     assert "no acknowledgement" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_a_listen_endpoint_is_reached_on_loopback() -> None:
+    from bridge.app.cmd import reachable
+
+    assert reachable("tcp/0.0.0.0:7447") == "tcp/127.0.0.1:7447"
+    assert reachable("tcp/[::]:7447") == "tcp/[::1]:7447"
+    assert reachable("tcp/10.0.0.2:7447") == "tcp/10.0.0.2:7447"
 
 
 def test_cmd_usage_errors() -> None:

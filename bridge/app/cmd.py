@@ -6,8 +6,12 @@ publishes on ``<telemetry.key_prefix>/event``: that record is the acknowledgemen
 waits for (``--timeout``), then it prints the phase of the next telemetry tick. Exit 0 when
 acknowledged, 1 when no service answered, 2 on a usage or config error.
 
-The Zenoh session is the config's ``[mocap]`` one (mode, listen, connect), or the endpoints
-given with ``--zenoh-connect`` / ``--zenoh-listen``; multicast scouting is off, as everywhere.
+The Zenoh session reaches the service the way its config says: it connects to the service's
+``[mocap]`` listen endpoints (a wildcard address as loopback) and to its connect endpoints (a
+router, in client mode), or to the endpoints given with ``--zenoh-connect``. Zenoh peers do not
+forward for each other: in peer mode the service must listen on an endpoint for this to reach it
+(``mocap.listen``); two peers that only share a third one (the SITL world's session) do not hear
+each other. Multicast scouting is off, as everywhere.
 """
 
 from __future__ import annotations
@@ -61,6 +65,13 @@ def _parser() -> argparse.ArgumentParser:
         "--no-wait", action="store_true", help="send and exit without waiting for an ack"
     )
     return ap
+
+
+def reachable(endpoint: str) -> str:
+    """A listen endpoint as a client connects to it: a wildcard address becomes loopback."""
+    for wild, here in (("/0.0.0.0:", "/127.0.0.1:"), ("/[::]:", "/[::1]:")):
+        endpoint = endpoint.replace(wild, here)
+    return endpoint
 
 
 class _Watch:
@@ -134,8 +145,8 @@ def main(argv: list[str]) -> int:
     try:
         cfg = cfgmod.load(a.config) if a.config else cfgmod.from_dict({})
         m, tel = cfg.mocap, cfg.telemetry
-        connect = a.zenoh_connect or list(m.connect)
-        listen = a.zenoh_listen or ([] if a.zenoh_connect else list(m.listen))
+        connect = a.zenoh_connect or [reachable(e) for e in m.listen] + list(m.connect)
+        listen = list(a.zenoh_listen)
         if not connect and not listen:
             print(
                 f"{PROG}: no Zenoh endpoint: give --config or --zenoh-connect "
