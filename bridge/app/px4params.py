@@ -109,7 +109,10 @@ def load_file(path: str | Path) -> list[ParamEntry]:
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"{p}: no such parameter file") from None
+        raise ConfigError(
+            f"{p}: no such parameter file (give --params FILE; the repository's is "
+            f"{DEFAULT_FILE})"
+        ) from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: cannot read ({e})") from None
     try:
