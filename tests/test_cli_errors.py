@@ -74,6 +74,8 @@ def test_run_without_hardware_is_one_line(tmp_path: Path) -> None:
     """deploy/nuc.toml on a machine without the lab: the signing key, then the Zenoh router,
     then the FC's serial port are missing; each ends in one line."""
     text = (ROOT / "deploy" / "nuc.toml").read_text()
+    text = text.replace('log_dir = "/var/log/aerograsp"', f'log_dir = "{tmp_path / "runs"}"')
+    assert str(tmp_path) in text
     cfg = tmp_path / "nuc.toml"
     cfg.write_text(text)
     r = _cli("run", "--config", str(cfg))
@@ -93,6 +95,12 @@ def test_run_without_hardware_is_one_line(tmp_path: Path) -> None:
     r = _cli("run", "--config", str(cfg))
     _one_line_error(r, "/dev/pixhawk")
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    # the run log of the failed start is complete: its MCAP twin has its summary
+    from mcap.reader import make_reader
+
+    (mc,) = (tmp_path / "runs").glob("run-*.mcap")
+    with mc.open("rb") as f:
+        assert make_reader(f).get_summary() is not None
 
 
 def test_every_option_has_help_text(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -818,8 +818,10 @@ async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = Fals
             run_log=run_log,
             zenoh_session=session,
         )
-        outcome = await svc.run(start=start, max_duration_s=duration)
-        run_log.close()
+        try:
+            outcome = await svc.run(start=start, max_duration_s=duration)
+        finally:
+            run_log.close()  # also when a link fails: the MCAP file gets its summary
         print(f"outcome: {outcome}  log: {run_log.path}")
         return 0 if not outcome.startswith(("failsafe", "aborted", "stopped")) else 1
     finally:
