@@ -27,6 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "bridge.app.doctor",
         "props-off bring-up checklist: servos, FC link/params/EV fusion, mocap bodies and rates",
     ),
+    "calibrate": (
+        "bridge.app.calibrate",
+        "calibrate pivot: measure the mocap pivot → O offset from a rotation about O",
+    ),
     "cmd": (
         "bridge.app.cmd",
         "send start / pause / resume / abort to a running service and wait for its ack",
