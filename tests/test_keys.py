@@ -71,15 +71,15 @@ def test_check_reports_config_and_key_errors_in_one_line(tmp_path: Path) -> None
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[vehicle]\nsigning_key_file = "{key}"\n[failsafe]\ndescent_rate_mps = -5\n')
     r = _run_check(cfg)
-    assert r.returncode == 2 and r.stdout.count("\n") == 1, r.stdout + r.stderr
-    assert "failsafe.descent_rate_mps: must be in (0, 2], got -5.0" in r.stdout
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stdout + r.stderr
+    assert "failsafe.descent_rate_mps: must be in (0, 2], got -5.0" in r.stderr
     cfg.write_text(f'[vehicle]\nsigning_key_file = "{key}"\n')
     r = _run_check(cfg)  # the key file does not exist yet
-    assert r.returncode == 2 and r.stdout.count("\n") == 1 and "aerograsp keys new" in r.stdout
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "aerograsp keys new" in r.stderr
     signing.write_key_file(key, signing.new_key())
     os.chmod(key, 0o644)
     r = _run_check(cfg)
-    assert r.returncode == 2 and "chmod 600" in r.stdout, r.stdout
+    assert r.returncode == 2 and "chmod 600" in r.stderr, r.stderr
     os.chmod(key, 0o600)
     r = _run_check(cfg)
     assert r.returncode == 0 and "valid" in r.stdout, r.stdout + r.stderr
