@@ -208,25 +208,22 @@ def test_lockstep_last_resort_ack_timeout(zenoh_pair: tuple[Any, Any]) -> None:
     clock = SimClock(
         dt=0.001, mode="lockstep", session=world_s, wait_for_follower=True, ack_timeout_s=0.2
     )
-    # A bare ack publisher (no liveliness token) standing in for a bridge that acks t = 0 only.
+    # A bare ack publisher (no liveliness token) standing in for a bridge that answers the
+    # samples of t = 0 only (and then hangs): every ack it sends is for the first hand-over.
     pub = bridge_s.declare_publisher("aerograsp/sim/clock/ack")
-    stop = threading.Event()
 
-    def ack_until_stopped() -> None:
-        while not stop.is_set():
+    def answer(sample: Any) -> None:
+        if ClockSample.decode(bytes(sample.payload.to_bytes())).t == 0.0:
             pub.put(Ack("bare", 0.0, 0.005).encode())
-            time.sleep(0.01)
 
-    th = threading.Thread(target=ack_until_stopped, daemon=True)
-    th.start()
+    sub = bridge_s.declare_subscriber("aerograsp/sim/clock", answer)
     clock.tick()  # first hand-over at t = 0
-    stop.set()
-    th.join()
-    w0 = time.monotonic()
+    w0 = time.monotonic()  # the last ack came before this: the timeout runs from here at most
     for _ in range(100):
-        clock.tick()  # blocks ~0.2 s at 5 ms, then free-runs
+        clock.tick()  # blocks ~0.2 s at 5 ms, then runs on at the wall clock's pace
     assert time.monotonic() - w0 >= 0.15
     assert clock.follower_gone and clock.t == pytest.approx(0.101)
+    sub.undeclare()
     pub.undeclare()
     clock.close()
 
