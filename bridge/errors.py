@@ -39,3 +39,7 @@ class IdentificationError(AerograspError):
 class TuningError(AerograspError):
     """No controller meets the stated design rule on the identified model (e.g. a wrong-sign
     plant, or a crossover the plant's lag and delay cannot support with the required margins)."""
+
+
+class PhaseTransitionError(AerograspError):
+    """The mission tried a phase change its phase table does not list (a bug, never input)."""

@@ -251,6 +251,47 @@ def test_watchdog_rearmed_after_a_pause(sim: Sim) -> None:
     run(arm, body)
 
 
+def test_a_restarted_bridge_takes_over_the_chain_a_killed_one_left(sim: Sim) -> None:
+    """A bridge killed mid-motion (SIGKILL: no torque off, no close) leaves the joints with
+    torque on and their watchdog fired, which refuses goal writes with a data range error; the
+    next bridge's connect clears it first and takes the arm over (systemd restarts in 2 s)."""
+    c = sim.runner.chain
+
+    async def killed() -> None:
+        arm = DynamixelArm(sim.runner.port, watchdog_s=0.1, clock=sim.clock)
+        await arm.connect()
+        await drive(arm, np.full(7, 0.3), 0.2, sim)
+        assert arm._executor is not None
+        arm._executor.shutdown(wait=True)  # the process is gone: nothing more on the bus
+        arm.transport.close()
+
+    async def restarted() -> ArmState:
+        arm = DynamixelArm(sim.runner.port, watchdog_s=0.1, clock=sim.clock)
+        await arm.connect()
+        try:
+            return await drive(arm, np.full(7, -0.2), 0.2, sim)
+        finally:
+            await arm.close()
+
+    gripper_q = math.nan
+
+    async def main() -> ArmState:
+        nonlocal gripper_q
+        await killed()
+        await sim.advance(2.0)
+        with sim.runner.lock:
+            assert all(c.torque_enabled()) and all(s.watchdog_tripped for s in c.joints)
+            assert np.allclose(c.joint_velocities(), 0.0, atol=1e-6)  # the watchdog stopped it
+            gripper_q = c.gripper.angle
+        return await restarted()
+
+    st = asyncio.run(main())
+    assert np.allclose(st.dq, -0.2, atol=ct.RAD_S_PER_VEL_COUNT)  # the new bridge moves it
+    with sim.runner.lock:
+        assert not any(s.watchdog_tripped for s in c.joints)
+        assert c.gripper.angle == pytest.approx(gripper_q, abs=0.01)  # held where it was
+
+
 def test_watchdog_fired_unseen_by_the_bridge_is_found_and_rearmed(sim: Sim) -> None:
     """A servo whose watchdog fired while the bridge saw no pause of its own (the bytes were held
     up between host and servo) refuses goals silently: the periodic read of item 98 finds it."""

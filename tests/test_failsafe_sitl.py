@@ -688,7 +688,7 @@ def test_fc_link_lost_goes_fc_control_and_the_fc_lands_on_its_own(tmp_path: Path
     print(f"fc_link_lost ({link_s:.1f} s) detected {lat:.3f} s after the outage")
     assert link_s - 0.05 < lat < link_s + DETECT_SLACK_S, res.describe()
     assert res.outcome == "failsafe: fc_link_lost"
-    assert res.phases()[-1] == "fc_control"  # no way out of FC_CONTROL but the operator
+    _assert_ends_in_fc_control(res)
     # While the link was down the FC's own failsafe (offboard loss → Land, COM_OBL_RC_ACT 4;
     # without vision, Land without position) put it down: the world's truth when the link came
     # back, and mocap.
@@ -715,6 +715,17 @@ def _fc_disarmed(c: Ctx) -> bool:
     return c.phase == "fc_control" and c.armed() is False and _on_ground(c)
 
 
+def _assert_ends_in_fc_control(res: Result) -> None:
+    """FC_CONTROL ends only when the FC reports landed and disarmed (or on the operator's
+    release): the run either stopped in it or went on to DONE for that reason."""
+    tr = res.transitions()
+    if tr[-1][1] == "done":
+        assert tr[-1][0] == "fc_control", res.describe()
+        assert tr[-1][2] == "the FC reports landed and disarmed", res.describe()
+    else:
+        assert tr[-1][1] == "fc_control", res.describe()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1200)  # liveness bound (lockstep slows under load, never fails)
 def test_low_battery_fc_leaves_offboard_goes_fc_control_and_the_fc_lands(tmp_path: Path) -> None:
@@ -738,7 +749,7 @@ def test_low_battery_fc_leaves_offboard_goes_fc_control_and_the_fc_lands(tmp_pat
     print(f"left_offboard {lat:.3f} s after the battery dropped")
     assert 0.0 < lat < FC_MODE_SEEN_S, res.describe()
     assert res.outcome == "failsafe: left_offboard"
-    assert res.phases()[-1] == "fc_control"
+    _assert_ends_in_fc_control(res)
     texts = res.vehicle_texts()
     assert any("battery" in t.lower() for t in texts), texts
     kinds = [f["failsafe"] for f in res.failsafes()]

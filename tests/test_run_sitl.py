@@ -70,9 +70,9 @@ def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
         )
         w_gone = time.monotonic()
         time.sleep(1.0)  # the bridge is gone: the world runs on at the wall clock's pace
-    # not started (no --start): the mission idles until --duration ends it, which is rc 1
+    # not started (no --start): the mission idles until --duration ends it: exit 4 (stopped)
     assert "outcome: stopped in idle" in out.stdout, out.stdout + out.stderr
-    assert out.returncode == 1
+    assert out.returncode == 4
     logs = list((tmp_path / "runs").glob("run-*.jsonl"))
     assert len(logs) == 1, out.stdout
     recs = list(read_log(logs[0]))

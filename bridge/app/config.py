@@ -520,6 +520,31 @@ class FailsafeConfig:
     )  # fmt: skip
 
 
+_LIFE = "docs/lifecycle.md"
+
+
+@dataclass(frozen=True)
+class LifecycleConfig:
+    state_timeout_s: float = setting(
+        5.0, "s", "start: the FC's armed and landed state (HEARTBEAT, EXTENDED_SYS_STATE) must "
+        "be read within this, else the vehicle is taken as airborne",
+        "PX4 streams HEARTBEAT at 1 Hz, EXTENDED_SYS_STATE at 5 Hz", ge=0.5, le=60,
+    )  # fmt: skip
+    adopt_hold_s: float = setting(
+        5.0, "s", "a vehicle found armed in the air at start: hold this long in OFFBOARD, then "
+        "land (0: land at once)", _LIFE, ge=0, le=60,
+    )  # fmt: skip
+    takeover_timeout_s: float = setting(
+        3.0, "s", "an adopted vehicle not in OFFBOARD within this is handed to the FC's Land",
+        "PX4 accepts OFFBOARD once setpoints stream (COM_OF_LOSS_T 1 s)", gt=0, le=30,
+    )  # fmt: skip
+    stop_action: str = setting(
+        "land", "", "SIGTERM/SIGINT while the bridge flies the vehicle: the FC mode it is handed "
+        "to before the bridge exits (land: AUTO.LAND, hold: AUTO.LOITER, which needs a vision "
+        "source the bridge no longer forwards)", _LIFE, choices=("land", "hold"),
+    )  # fmt: skip
+
+
 @dataclass(frozen=True)
 class TelemetryConfig:
     key_prefix: str = setting(
@@ -527,7 +552,7 @@ class TelemetryConfig:
         "Zenoh key expressions", text=_zenoh_key,
     )  # fmt: skip
     command_key: str = setting(
-        "aerograsp/cmd", "", "operator commands (start, pause, resume, abort)",
+        "aerograsp/cmd", "", "operator commands (start, pause, resume, abort, release)",
         "Zenoh key expressions", text=_zenoh_key,
     )  # fmt: skip
     rate_hz: float = setting(20.0, "Hz", "tick records per second", _HERE, ge=1, le=100)
@@ -546,6 +571,7 @@ class Config:
     safe_space: SafeSpaceConfig = field(default_factory=SafeSpaceConfig)
     mission: MissionConfig = field(default_factory=MissionConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    lifecycle: LifecycleConfig = field(default_factory=LifecycleConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
 

@@ -16,7 +16,15 @@ Safe states (entered from any phase by a failsafe or an abort; see ``bridge.app.
 ``ABORT_LAND`` (stow, land on mocap, disarm), ``BLIND_DESCENT`` (mocap lost: stow, level thrust
 ramp down, disarm on touchdown), ``HOLD`` (arm fault or target lost: vehicle keeps position, arm
 stowed; lands after ``hold_timeout_s``), ``FC_CONTROL`` (the FC left OFFBOARD or the link is lost:
-stop commanding, stow, report), ``DONE``.
+stop commanding, stow, report; ends when the FC reports landed and disarmed, or on the
+operator's ``release``), ``DONE``.
+
+Start-up (``bridge.app.lifecycle``): a mission whose vehicle was found armed or airborne starts
+with :meth:`Mission.adopt` in ``ADOPT`` (take OFFBOARD, hold ``adopt_hold_s``, then
+``ABORT_LAND``; not in OFFBOARD within ``takeover_timeout_s``: the FC is asked to land and the
+phase is ``FC_CONTROL``), in ``FC_CONTROL`` or in ``ABORT_LAND``, never in IDLE. A ``start`` is
+taken only in IDLE with the vehicle landed and disarmed, and PREFLIGHT requires both: ARMING
+(level, zero thrust) is never reached with an airborne vehicle.
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ import enum
 import math
 from dataclasses import dataclass, field
 
-from bridge.app.config import MissionConfig
+from bridge.app.config import LifecycleConfig, MissionConfig
 from bridge.app.failsafe import Failsafe
 from bridge.app.phases import (
     AIRBORNE_PHASES,
@@ -34,7 +42,9 @@ from bridge.app.phases import (
     ArmIntent,
     Phase,
     VehicleIntent,
+    transition_allowed,
 )
+from bridge.errors import PhaseTransitionError
 
 __all__ = [
     "AIRBORNE_PHASES",
@@ -47,6 +57,7 @@ __all__ = [
     "MissionParams",
     "Observation",
     "Phase",
+    "Refusal",
     "Transition",
     "VehicleIntent",
 ]
@@ -57,6 +68,7 @@ class Command(enum.Enum):
     PAUSE = "pause"  # hold where you are (vehicle HOLD, arm HOLD)
     RESUME = "resume"
     ABORT = "abort"
+    RELEASE = "release"  # FC_CONTROL only: the bridge lets go of the vehicle, the run ends
 
 
 @dataclass(frozen=True)
@@ -91,6 +103,8 @@ class Intent:
     gripper_closed: bool = False
     request_arm: bool = False  # service: stream setpoints, arm, then OFFBOARD
     request_disarm: bool = False
+    request_offboard: bool = False  # ADOPT: stream setpoints, then OFFBOARD (never arm)
+    request_fc_land: bool = False  # FC_CONTROL after a failed takeover: ask the FC to land
     payload_attached: bool = False  # the model (ΔF/ΔM, thrust map) includes the payload
 
 
@@ -102,7 +116,17 @@ class Transition:
     reason: str
 
 
+@dataclass
+class Refusal:
+    """An operator command the mission did not take, and why (logged by the service)."""
+
+    t: float
+    command: Command
+    reason: str
+
+
 _CFG = MissionConfig()  # the one source of the configurable defaults
+_LC = LifecycleConfig()
 
 
 @dataclass
@@ -123,10 +147,15 @@ class MissionParams:
     # experiment A (hover-swing): after take-off, hold and swing the arm for this long, then land
     experiment_s: float = 0.0  # 0 = the grasp mission
     needs_target: bool = True  # preflight requires the target's pose
+    adopt_hold_s: float = _LC.adopt_hold_s
+    takeover_timeout_s: float = _LC.takeover_timeout_s
 
     @classmethod
-    def from_config(cls, mc: MissionConfig) -> MissionParams:
+    def from_config(cls, mc: MissionConfig, lc: LifecycleConfig | None = None) -> MissionParams:
+        lc = lc or LifecycleConfig()
         return cls(
+            adopt_hold_s=lc.adopt_hold_s,
+            takeover_timeout_s=lc.takeover_timeout_s,
             track_settle_s=mc.track_settle_s,
             omega_exit_grace_s=mc.omega_exit_grace_s,
             track_timeout_s=mc.track_timeout_s,
@@ -142,6 +171,7 @@ class Mission:
     params: MissionParams = field(default_factory=MissionParams)
     phase: Phase = Phase.IDLE
     transitions: list[Transition] = field(default_factory=list)
+    refusals: list[Refusal] = field(default_factory=list)
     _t_enter: float = 0.0
     _pending: list[Command] = field(default_factory=list)
     _paused: bool = False
@@ -153,6 +183,8 @@ class Mission:
     _t_out: float = math.nan  # start of the current exit from Ω (TRACK; NaN while inside)
     _t_last_out: float = math.nan  # the last time seen outside Ω
     _best_stay: float = 0.0  # longest stay in Ω in this TRACK [s]
+    _t_offboard: float = math.nan  # ADOPT: first seen in OFFBOARD
+    _fc_land: bool = False  # FC_CONTROL: the FC is to be asked to land (a takeover failed)
     outcome: str = ""  # "grasped", "aborted: ...", "failsafe: ..."
 
     # -- operator --------------------------------------------------------------------------
@@ -164,9 +196,28 @@ class Mission:
         return self._payload
 
     # -- the machine -----------------------------------------------------------------------
+    def adopt(self, t: float, phase: Phase, reason: str) -> None:
+        """Start in ``phase`` instead of IDLE: the vehicle was found armed or not known to be on
+        the ground (``bridge.app.lifecycle.start_phase``)."""
+        if self.phase is not Phase.IDLE:
+            raise PhaseTransitionError(f"adopt from {self.phase.value}: only from idle")
+        if phase is not Phase.IDLE:
+            self.outcome = "adopted: " + reason.removeprefix("start: ")
+            self._go(t, phase, reason)
+
+    def hand_over(self, t: float, reason: str) -> None:
+        """The service gave the vehicle back to the FC (a stop in the air): FC_CONTROL."""
+        if transition_allowed(self.phase, Phase.FC_CONTROL):
+            self.outcome = f"stopped: {reason}"
+            self._go(t, Phase.FC_CONTROL, reason)
+
     def _go(self, t: float, dst: Phase, reason: str) -> None:
         if dst is self.phase:
             return
+        if not transition_allowed(self.phase, dst):
+            raise PhaseTransitionError(
+                f"{self.phase.value} → {dst.value} is not in the phase table ({reason})"
+            )
         self.transitions.append(Transition(t, self.phase, dst, reason))
         self.phase = dst
         self._t_enter = t
@@ -201,8 +252,20 @@ class Mission:
     def _handle_commands(self, o: Observation) -> None:
         while self._pending:
             cmd = self._pending.pop(0)
-            if cmd is Command.START and self.phase is Phase.IDLE:
-                self._go(o.t, Phase.PREFLIGHT, "operator: start")
+            if cmd is Command.START:
+                why = self._start_refused(o)
+                if why is None:
+                    self._go(o.t, Phase.PREFLIGHT, "operator: start")
+                else:
+                    self.refusals.append(Refusal(o.t, cmd, why))
+            elif cmd is Command.RELEASE:
+                if self.phase is Phase.FC_CONTROL:
+                    air = "" if o.landed and not o.armed else " (in the air)"
+                    self.outcome = f"released to the FC{air}: {self.outcome or 'operator'}"
+                    self._go(o.t, Phase.DONE, f"operator: release{air}")
+                else:
+                    self.refusals.append(Refusal(o.t, cmd, f"only in fc_control, not in "
+                                                           f"{self.phase.value}"))
             elif cmd is Command.ABORT:
                 row = PHASES[self.phase]
                 if row.grounded or (self.phase is Phase.ARMING and o.landed):
@@ -215,6 +278,13 @@ class Mission:
                 self._paused = True
             elif cmd is Command.RESUME:
                 self._paused = False
+
+    def _start_refused(self, o: Observation) -> str | None:
+        if self.phase is not Phase.IDLE:
+            return f"not idle but {self.phase.value}"
+        if o.armed or not o.landed:
+            return "the vehicle is " + ("armed" if o.armed else "not landed")
+        return None
 
     def _handle_failsafes(self, o: Observation) -> None:
         if not o.failsafes:
@@ -243,6 +313,8 @@ class Mission:
                     ("arm", o.arm_ok),
                     ("yaw agreement", o.yaw_agrees),
                     ("battery", o.battery_fraction >= prm.min_battery_fraction),
+                    ("landed", o.landed),
+                    ("disarmed", not o.armed),
                 )
                 if not ok
             ]
@@ -252,7 +324,11 @@ class Mission:
                 self.outcome = f"aborted: preflight failed ({', '.join(missing)})"
                 self._go(o.t, Phase.DONE, self.outcome)
         elif p is Phase.ARMING:
-            if o.armed and o.offboard:
+            if not o.landed and not (o.armed and o.offboard):
+                # zero thrust is for a vehicle on the ground only: send nothing, the FC holds
+                self.outcome = "aborted: the vehicle left the ground while arming"
+                self._go(o.t, Phase.FC_CONTROL, self.outcome)
+            elif o.armed and o.offboard:
                 self._go(o.t, Phase.TAKEOFF, "armed, offboard")
             elif dt_phase > prm.arming_timeout_s:
                 self.outcome = "aborted: could not arm / enter offboard"
@@ -322,6 +398,19 @@ class Mission:
                 self._go(o.t, Phase.DONE, "landed and disarmed")
         elif p is Phase.HOLD and dt_phase > prm.hold_timeout_s:
             self._go(o.t, Phase.ABORT_LAND, "hold timeout")
+        elif p is Phase.ADOPT:
+            if o.offboard:
+                if math.isnan(self._t_offboard):
+                    self._t_offboard = o.t
+                if o.t - self._t_offboard >= prm.adopt_hold_s:
+                    self._go(o.t, Phase.ABORT_LAND, f"adopted: held {prm.adopt_hold_s:.1f} s "
+                             "in offboard, landing")
+            elif dt_phase > prm.takeover_timeout_s:
+                self._fc_land = True
+                self._go(o.t, Phase.FC_CONTROL, f"adopted: not in offboard after "
+                         f"{prm.takeover_timeout_s:.1f} s, the FC lands it")
+        elif p is Phase.FC_CONTROL and o.landed and not o.armed:
+            self._go(o.t, Phase.DONE, "the FC reports landed and disarmed")
 
         return self._intent(o)
 
@@ -346,5 +435,7 @@ class Mission:
             gripper_closed=closed,
             request_arm=p is Phase.ARMING and not (o.armed and o.offboard),
             request_disarm=row.lands and o.landed and o.armed,
+            request_offboard=p is Phase.ADOPT and o.armed and not o.offboard,
+            request_fc_land=p is Phase.FC_CONTROL and self._fc_land and o.armed,
             payload_attached=self._payload,
         )

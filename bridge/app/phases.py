@@ -2,9 +2,10 @@
 
 Every question about a phase — does the vehicle fly, do the airborne failsafes run, which
 setpoint generator and arm mode does it use, does a failsafe outrank it, is its tracking error
-scored in the report — is answered by its row here. The mission (``bridge.app.mission``), the
-failsafe monitor (``bridge.app.failsafe``), the service and the report read this table and list
-no phases of their own; ``tests/test_mission.py`` checks that every :class:`Phase` has a row.
+scored in the report, which phases may follow it — is answered by its row here. The mission
+(``bridge.app.mission``), the failsafe monitor (``bridge.app.failsafe``), the service and the
+report read this table and list no phases of their own; ``tests/test_mission.py`` checks that
+every :class:`Phase` has a row, and ``tests/test_lifecycle.py`` walks every transition.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ class Phase(enum.Enum):
     BLIND_DESCENT = "blind_descent"
     HOLD = "hold"
     FC_CONTROL = "fc_control"
+    # a bridge that (re)starts and finds the vehicle armed in the air: hold, then land
+    ADOPT = "adopt"
     # the paper's experiment A (hover while the arm swings), instead of TRACK…STOW
     EXPERIMENT = "experiment"
 
@@ -142,8 +145,47 @@ PHASES: MappingProxyType[Phase, PhaseRow] = MappingProxyType({
     Phase.ABORT_LAND:    _row(1, 1, 2,    _V.LAND,          _A.STOW,  0, 1, 0, 1, 0, 0, 0, "#ff9999"),
     Phase.BLIND_DESCENT: _row(1, 1, 3,    _V.BLIND_DESCENT, _A.STOW,  0, 1, 0, 1, 0, 0, 0, "#ff6666"),
     Phase.FC_CONTROL:    _row(0, 1, 4,    _V.NONE,          _A.STOW,  0, 0, 0, 0, 0, 0, 0, "#ff3333"),
+    Phase.ADOPT:         _row(1, 1, 1,    _V.HOLD,          _A.STOW,  0, 0, 0, 1, 0, 0, 0, "#ffd699"),
 })
 # fmt: on
+
+_P = Phase
+# The phases each phase may move to by its own logic or an operator command. A failsafe may
+# also move any phase to an ESCALATION phase of higher rank (:func:`transition_allowed`).
+# IDLE's ADOPT, FC_CONTROL and ABORT_LAND are the start-up adoption of a vehicle found armed or
+# airborne (``Mission.adopt``); ARMING is entered only from PREFLIGHT, PREFLIGHT only from IDLE.
+# fmt: off
+NEXT: MappingProxyType[Phase, frozenset[Phase]] = MappingProxyType({
+    _P.IDLE:          frozenset({_P.PREFLIGHT, _P.DONE, _P.ADOPT, _P.FC_CONTROL, _P.ABORT_LAND}),
+    _P.PREFLIGHT:     frozenset({_P.ARMING, _P.DONE}),
+    _P.ARMING:        frozenset({_P.TAKEOFF, _P.DONE, _P.ABORT_LAND, _P.FC_CONTROL}),
+    _P.TAKEOFF:       frozenset({_P.APPROACH, _P.EXPERIMENT, _P.ABORT_LAND}),
+    _P.EXPERIMENT:    frozenset({_P.LAND, _P.ABORT_LAND}),
+    _P.APPROACH:      frozenset({_P.TRACK, _P.ABORT_LAND}),
+    _P.TRACK:         frozenset({_P.REACH, _P.APPROACH, _P.ABORT_LAND}),
+    _P.REACH:         frozenset({_P.GRASP, _P.TRACK, _P.ABORT_LAND}),
+    _P.GRASP:         frozenset({_P.PULL_OUT, _P.REACH, _P.ABORT_LAND}),
+    _P.PULL_OUT:      frozenset({_P.RETREAT, _P.ABORT_LAND}),
+    _P.RETREAT:       frozenset({_P.STOW, _P.ABORT_LAND}),
+    _P.STOW:          frozenset({_P.LAND, _P.ABORT_LAND}),
+    _P.LAND:          frozenset({_P.DONE, _P.ABORT_LAND}),
+    _P.HOLD:          frozenset({_P.ABORT_LAND}),
+    _P.ABORT_LAND:    frozenset({_P.DONE}),
+    _P.BLIND_DESCENT: frozenset({_P.DONE}),
+    _P.FC_CONTROL:    frozenset({_P.DONE}),
+    _P.ADOPT:         frozenset({_P.ABORT_LAND, _P.FC_CONTROL}),
+    _P.DONE:          frozenset(),
+})
+# fmt: on
+
+#: The safe phases a failsafe escalates to (``bridge.app.failsafe``).
+ESCALATION = frozenset({Phase.HOLD, Phase.ABORT_LAND, Phase.BLIND_DESCENT, Phase.FC_CONTROL})
+
+
+def transition_allowed(src: Phase, dst: Phase) -> bool:
+    """Whether the mission may move from ``src`` to ``dst``: a listed successor, or a failsafe's
+    safe phase that outranks ``src``."""
+    return dst in NEXT[src] or (dst in ESCALATION and PHASES[dst].rank > PHASES[src].rank)
 
 
 def phases_where(column: str) -> frozenset[Phase]:

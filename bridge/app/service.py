@@ -17,6 +17,11 @@ A loop that raises is logged; a task that dies ends the run with the mission in 
 (the FC's own offboard-loss failsafe takes over within COM_OF_LOSS_T). Every mission transition
 and failsafe is logged with its reason.
 
+Lifecycle (``bridge.app.lifecycle``, docs/lifecycle.md): before anything else the service reads
+the FC's armed and landed state; a vehicle that is armed or not known to be on the ground is
+adopted (never armed again). SIGTERM and SIGINT hand a vehicle the bridge flies back to the FC
+(``lifecycle.stop_action``) and end the run; the exit code tells systemd whether to restart.
+
 ``aerograsp run --config FILE [--start] [--duration S]`` builds the drivers named in the config.
 """
 
@@ -28,6 +33,7 @@ import contextlib
 import gc
 import logging
 import math
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +52,13 @@ from bridge.app.control_stack import (
     VehicleView,
 )
 from bridge.app.failsafe import FailsafeThresholds, Health, check, phase_facts
+from bridge.app.lifecycle import (
+    LANDED_ALTITUDE_M,
+    ExitCode,
+    StartState,
+    exit_code,
+    start_phase,
+)
 from bridge.app.loops import LoopStats, run_periodic
 from bridge.app.mission import (
     ArmIntent,
@@ -90,8 +103,12 @@ class ServiceState:
     mocap_yaw: float = math.nan
     veh: VehicleView | None = None
     tgt: TargetView | None = None
+    obs: Observation | None = None
     arming: bool = False
     disarming: bool = False
+    taking_over: bool = False  # ADOPT: an OFFBOARD request is under way
+    fc_land_sent: bool = False
+    handing_over: bool = False  # a stop hands the vehicle to the FC: leaving OFFBOARD is expected
     gripper_closed: bool | None = None
     gripper_closed_since: float = math.nan
     seen_offboard: bool = False
@@ -127,7 +144,7 @@ class Service:
         self.log = run_log
         self.notifier = notifier or SdNotifier()
         self.session = zenoh_session
-        mp = mission_params or MissionParams.from_config(cfg.mission)
+        mp = mission_params or MissionParams.from_config(cfg.mission, cfg.lifecycle)
         self.mission = Mission(mp)
         self.experiment = experiment
         self.experiment_switch_s = experiment_switch_s
@@ -151,6 +168,12 @@ class Service:
         self._acc_z_f = 0.0
         self._v_dr: np.ndarray | None = None
         self._impact = False
+        self._n_refusals = 0
+        self._stop_why: str | None = None  # a stop was requested (signal, --duration)
+        self._handed_over = False
+        self._arm_up = False
+        self.start_state: StartState | None = None
+        self.exit_status: ExitCode | None = None
 
     # ------------------------------------------------------------------ helpers
     def _event(self, what: str, **fields: Any) -> None:
@@ -173,6 +196,13 @@ class Service:
 
     def stop(self) -> None:
         self._stop.set()
+
+    def request_stop(self, why: str) -> None:
+        """End the run (SIGTERM, SIGINT): a vehicle the bridge flies is handed to the FC first
+        (``lifecycle.stop_action``). Safe to call from a signal handler on the loop."""
+        if self._stop_why is None:
+            self._stop_why = why
+            self._event("stop_requested", reason=why, phase=self.mission.phase.value)
 
     # ------------------------------------------------------------------ mocap
     async def _mocap_task(self) -> None:
@@ -250,7 +280,7 @@ class Service:
         elif landed_state in (LandedState.IN_AIR, LandedState.TAKEOFF, LandedState.LANDING):
             landed = False
         else:
-            landed = alt < 0.45  # no landed state from the FC: gear height (0.30 m) + margin
+            landed = alt < LANDED_ALTITUDE_M  # no landed state from the FC
         landed = landed or self.stack.touchdown
         # ages from the backend's newest pose: the estimator may not have consumed it yet when
         # this loop wakes first after a stall of the event loop
@@ -269,7 +299,7 @@ class Service:
         v = self.s.vcmd
         a = self.s.acmd
         phase = self.mission.phase
-        pf = phase_facts(phase, landed, self.s.seen_offboard)
+        pf = phase_facts(phase, landed, self.s.seen_offboard and not self.s.handing_over)
         tilt = 0.0
         if veh is not None:
             R = quat_to_rot(veh.q_IB)
@@ -355,6 +385,71 @@ class Service:
         finally:
             self.s.disarming = False
 
+    async def _take_offboard(self) -> None:
+        """ADOPT: the vehicle is armed in the air; the vehicle loop streams the hold setpoints
+        that PX4 needs before it accepts OFFBOARD. Never arms."""
+        self.s.taking_over = True
+        try:
+            await clock_sleep(self.clock, 0.3)
+            await self.vehicle.set_mode(FlightMode.OFFBOARD)
+            self._event("vehicle", detail="adopted: offboard")
+        except AerograspError as e:
+            self._event("vehicle", detail=f"adopted: offboard refused: {e}")
+            await clock_sleep(self.clock, 0.5)
+        finally:
+            self.s.taking_over = False
+
+    async def _fc_land(self) -> None:
+        self.s.fc_land_sent = True
+        try:
+            await self.vehicle.land()
+            self._event("vehicle", detail="the FC lands the vehicle (auto.land)")
+        except AerograspError as e:
+            self._event("vehicle", detail=f"land request failed: {e}")
+            await clock_sleep(self.clock, 1.0)
+            self.s.fc_land_sent = False  # asked again while the mission still wants it
+
+    async def _hand_over(self, why: str) -> None:
+        """Give a vehicle the bridge flies (FC in OFFBOARD, armed) back to the FC before the run
+        ends: on the ground disarm it, in the air switch to ``lifecycle.stop_action``'s mode
+        while the vehicle loop still streams setpoints. Anything else is already the FC's."""
+        if self._handed_over:
+            return
+        self._handed_over = True
+        st = self.vehicle.telemetry.status
+        if st is None or not st.armed:
+            detail = "nothing to hand over: " + ("no FC state" if st is None else "disarmed")
+            self._event("handover", reason=why, detail=detail)
+            return
+        if st.mode is not FlightMode.OFFBOARD:
+            self._event("handover", reason=why, detail=f"the FC flies it ({st.mode.value})")
+            return
+        landed = self.s.obs.landed if self.s.obs is not None else False
+        self.s.handing_over = True
+        try:
+            if landed:
+                await clock_wait_for(self.clock, self.vehicle.disarm(), 5.0)
+                detail = "on the ground: disarmed"
+            else:
+                land = self.cfg.lifecycle.stop_action == "land"
+                mode = FlightMode.AUTO_LAND if land else FlightMode.AUTO_LOITER
+                await clock_wait_for(self.clock, self.vehicle.set_mode(mode), 5.0)
+                detail = f"handed to the FC in {mode.value}"
+                self.mission.hand_over(self.clock.now(), f"{why}: {detail}")
+        except (AerograspError, TimeoutError) as e:
+            detail = f"failed ({e!r}): the FC's offboard-loss failsafe takes over"
+        self._event("handover", reason=why, detail=detail)
+        self._flush_transitions()
+
+    def _flush_transitions(self) -> None:
+        for tr in self.mission.transitions[self._n_transitions :]:
+            self._event("transition", src=tr.src.value, dst=tr.dst.value, reason=tr.reason)
+            self.notifier.status(f"phase {tr.dst.value}: {tr.reason}")
+        self._n_transitions = len(self.mission.transitions)
+        for rf in self.mission.refusals[self._n_refusals :]:
+            self._event("command_refused", command=rf.command.value, reason=rf.reason)
+        self._n_refusals = len(self.mission.refusals)
+
     def _vertical_acc(self, t: float, veh: VehicleView) -> float | None:
         """Kinematic a_z [m/s², NED] from the estimate's velocity, low-passed (hover-thrust EKF)."""
         prev, self._v_prev = self._v_prev, (t, veh.v_I.copy())
@@ -397,12 +492,10 @@ class Service:
         tgt = self._target_view(t)
         self.s.veh, self.s.tgt = veh, tgt
         obs = self._observe(t, veh)
+        self.s.obs = obs
         intent = self.mission.update(obs)
         self.s.intent = intent
-        for tr in self.mission.transitions[self._n_transitions :]:
-            self._event("transition", src=tr.src.value, dst=tr.dst.value, reason=tr.reason)
-            self.notifier.status(f"phase {tr.dst.value}: {tr.reason}")
-        self._n_transitions = len(self.mission.transitions)
+        self._flush_transitions()
         if (self.stack.payload_kg > 0.0) != intent.payload_attached:
             self.stack.set_payload(intent.payload_attached)
             self._event(
@@ -414,6 +507,10 @@ class Service:
             self._spawn(self._arm_and_offboard(), "arming")
         if intent.request_disarm and not self.s.disarming:
             self._spawn(self._disarm(), "disarm")
+        if intent.request_offboard and not self.s.taking_over:
+            self._spawn(self._take_offboard(), "takeover")
+        if intent.request_fc_land and not self.s.fc_land_sent:
+            self._spawn(self._fc_land(), "fc_land")
         # experiment A: compensation off for the first part, on after the switch time
         if self.experiment == "hover-swing" and self.mission.phase is Phase.EXPERIMENT:
             on = (t - self.mission.transitions[-1].t) >= self.experiment_switch_s
@@ -440,6 +537,9 @@ class Service:
         self.vehicle.send_com_offset(cmd.r_oc_B if self.s.compensation else np.zeros(3))
 
     # ------------------------------------------------------------------ arm
+    async def _no_arm(self, t: float) -> None:
+        """The arm loop of a vehicle adopted without its arm: nothing to command."""
+
     async def _arm_body(self, t: float) -> None:
         dt = t - self._last_a_t if math.isfinite(self._last_a_t) else 1.0 / self.cfg.arm.rate_hz
         dt = min(max(dt, 1e-3), 0.1)
@@ -534,16 +634,55 @@ class Service:
                 last = n
 
     # ------------------------------------------------------------------ run
+    async def _read_start_state(self) -> StartState:
+        """The FC's armed flag and mode (HEARTBEAT), its landed state (EXTENDED_SYS_STATE) and
+        the mocap height, waiting at most ``lifecycle.state_timeout_s`` for the landed state;
+        what has not arrived by then stays unknown (and counts as airborne)."""
+        tel = self.vehicle.telemetry
+        t_end = self.clock.now() + self.cfg.lifecycle.state_timeout_s
+        while (tel.status is None or tel.status.landed is LandedState.UNDEFINED) and (
+            self.clock.now() < t_end
+        ):
+            await clock_sleep(self.clock, 0.05)
+        alt = math.nan
+        pose = self.mocap.latest(self.cfg.mocap.vehicle_body)
+        if pose is not None and pose.tracking_valid:
+            alt = -float(pose.p_I[2])
+        st = tel.status
+        if st is None:
+            return StartState(armed=None, altitude_m=alt)
+        return StartState(armed=st.armed, mode=st.mode, landed=st.landed, altitude_m=alt)
+
+    async def _connect_arm(self, adopted: bool) -> None:
+        """Connect the arm; with an adopted vehicle a failure is logged and the vehicle lands
+        without the arm (it must not keep the vehicle in the air)."""
+        try:
+            await self.arm.connect()
+            self.s.arm_state = await self.arm.cycle(np.zeros(7))
+            self.s.arm_state_t = self.clock.now()
+            self._arm_up = True
+        except AerograspError as e:
+            if not adopted:
+                raise
+            self._event("arm", detail=f"not taken over ({e}): landing without the arm")
+
     async def run(self, *, start: bool = True, max_duration_s: float = math.inf) -> str:
-        """Connect, run the mission (``start``: without waiting for an operator command) until it
-        is DONE, ``stop()`` is called or ``max_duration_s`` passes; returns the outcome."""
+        """Connect, read the vehicle's state (adopt it if it is armed or not known to be on the
+        ground), run the mission (``start``: without waiting for an operator command) until it
+        is DONE, a stop is requested or ``max_duration_s`` passes; returns the outcome and sets
+        :attr:`exit_status`."""
         self._t0 = self.clock.now()
         self._event("start", version=__version__)
         await self.vehicle.connect()
         await self.mocap.connect()
-        await self.arm.connect()
-        self.s.arm_state = await self.arm.cycle(np.zeros(7))
-        self.s.arm_state_t = self.clock.now()
+        self.start_state = await self._read_start_state()
+        phase, why = start_phase(self.start_state)
+        self._event("start_state", detail=self.start_state.describe(), phase=phase.value)
+        adopted = phase is not Phase.IDLE
+        if adopted:
+            self.mission.adopt(self.clock.now(), phase, why)
+            self.s.gripper_closed = False  # leave the gripper as found: it may hold a payload
+        await self._connect_arm(adopted)
         # Everything built so far lives for the whole run: keep it out of the collector's scans
         # (a full collection over it cost ~25 ms in SITL, a quarter of the mocap-stale budget).
         gc.collect()
@@ -576,7 +715,7 @@ class Service:
                 run_periodic(
                     self.clock,
                     self.cfg.arm.rate_hz,
-                    self._arm_body,
+                    self._arm_body if self._arm_up else self._no_arm,
                     self.stats["arm"],
                     self._stop,
                     max_errors=1000,
@@ -601,10 +740,15 @@ class Service:
                 await clock_sleep(self.clock, 0.05)
                 if self._stop.is_set():
                     break  # stop() was called: tasks ending now are not failures
+                if self._stop_why is not None:
+                    await self._hand_over(self._stop_why)
+                    break
                 if self.mission.phase is Phase.DONE:
                     break
                 if self.clock.now() > t_end:
                     self._event("timeout", detail=f"run exceeded {max_duration_s:.0f} s")
+                    self._stop_why = "duration"
+                    await self._hand_over(self._stop_why)
                     break
                 dead = [tk for tk in tasks if tk.done()]
                 for tk in dead:
@@ -626,9 +770,19 @@ class Service:
                 with contextlib.suppress(Exception):
                     sub.undeclare()
             self.notifier.stopping()
+            if not self._handed_over and self.mission.phase is not Phase.DONE:
+                # a crash or a cancelled run: the vehicle is not left in OFFBOARD without us
+                with contextlib.suppress(Exception):
+                    await self._hand_over(self._stop_why or "run ended")
+            self._flush_transitions()
             outcome = self.mission.outcome or f"stopped in {self.mission.phase.value}"
+            stopped = self._stop_why is not None or self.mission.phase is not Phase.DONE
+            self.exit_status = exit_code(self.mission.phase, outcome, stopped)
             self._event(
-                "outcome", outcome=outcome, loops={k: s.as_dict() for k, s in self.stats.items()}
+                "outcome",
+                outcome=outcome,
+                exit_code=int(self.exit_status),
+                loops={k: s.as_dict() for k, s in self.stats.items()},
             )
             for closer in (self.arm.close, self.mocap.close, self.vehicle.close):
                 with contextlib.suppress(Exception):
@@ -754,7 +908,7 @@ def main(argv: list[str]) -> int:
             read_key_file(cfg.vehicle.signing_key_file)
     except ConfigError as e:
         print(f"aerograsp run: {e}")
-        return 2
+        return int(ExitCode.USAGE)
     if a.check:
         print(f"{a.config}: valid")
         return 0
@@ -776,7 +930,7 @@ async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = Fals
                 follower = await follow_sim_clock(session)
             except DeviceTimeout as e:
                 print(f"aerograsp run: --sim-clock: {e} (is the world running, on this Zenoh?)")
-                return 2
+                return int(ExitCode.USAGE)
             clock = follower
         vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
         run_log = open_run_log(cfg, "run", {}, publish=lambda k, b: session.put(k, b))
@@ -790,10 +944,18 @@ async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = Fals
             run_log=run_log,
             zenoh_session=session,
         )
-        outcome = await svc.run(start=start, max_duration_s=duration)
-        run_log.close()
-        print(f"outcome: {outcome}  log: {run_log.path}")
-        return 0 if not outcome.startswith(("failsafe", "aborted", "stopped")) else 1
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, svc.request_stop, sig.name)
+        try:
+            outcome = await svc.run(start=start, max_duration_s=duration)
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.remove_signal_handler(sig)
+            run_log.close()
+        code = svc.exit_status if svc.exit_status is not None else ExitCode.CRASH
+        print(f"outcome: {outcome}  exit: {int(code)} ({code.name.lower()})  log: {run_log.path}")
+        return int(code)
     finally:
         if follower is not None:
             follower.close()

@@ -225,8 +225,11 @@ class DynamixelArm(Arm):
             self._write(i, ct.OPERATING_MODE, bytes((mode,)), "operating mode")
 
     def _arm_ram(self, ids: Sequence[int]) -> None:
-        """RAM settings (lost on reboot): goals, watchdog, torque on."""
+        """RAM settings (lost on reboot): goals, watchdog, torque on. The watchdog is cleared
+        first: a bridge that died (SIGKILL, crash) leaves it fired (−1) on servos whose torque is
+        still on, and such a servo refuses every goal write with a data range error."""
         for i in ids:
+            self._write(i, ct.BUS_WATCHDOG, b"\x00", "clear watchdog")
             if i == self.gripper_id:
                 model = self.models[i]
                 cur = min(ct.A_to_current(self.gripper_current_limit_A, model.current_unit_A),
@@ -236,7 +239,6 @@ class DynamixelArm(Arm):
                 self._write(i, ct.GOAL_POSITION, struct.pack("<i", pos), "goal position")
             else:
                 self._write(i, ct.GOAL_VELOCITY, b"\x00\x00\x00\x00", "goal velocity")
-                self._write(i, ct.BUS_WATCHDOG, b"\x00", "clear watchdog")
                 self._write(i, ct.BUS_WATCHDOG, bytes((self.watchdog_counts,)), "bus watchdog")
             self._write(i, ct.TORQUE_ENABLE, b"\x01", "torque on")
 
