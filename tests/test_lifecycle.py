@@ -165,13 +165,17 @@ _COMMANDS: list[Command | None] = [None, *Command]
 
 def test_walk_every_transition_never_arms_an_airborne_vehicle() -> None:
     """Every phase × every FC/vehicle state × every failsafe × every operator command, early in
-    the phase and after every timeout: each transition taken is in the table (``_go`` raises
-    otherwise), ARMING is never entered and zero thrust never commanded with the vehicle armed
-    or off the ground."""
-    prm = MissionParams(track_settle_s=0.5, experiment_s=5.0)
+    the phase and after every timeout, two cycles each: each transition taken is in the table
+    (``Mission._go`` raises otherwise), and with the vehicle armed or off the ground ARMING is
+    never entered and zero thrust (the IDLE intent) never commanded in the air."""
+    params = (
+        MissionParams(track_settle_s=0.5, adopt_hold_s=0.5),
+        MissionParams(track_settle_s=0.5, adopt_hold_s=0.5, experiment_s=5.0),
+    )
     taken: set[tuple[Phase, Phase]] = set()
     n = 0
-    for src, (armed, landed, offboard, progress), fs, cmd, dt in itertools.product(
+    for prm, src, (armed, landed, offboard, progress), fs, cmd, dt in itertools.product(
+        params,
         Phase,
         itertools.product((False, True), repeat=4),
         _FAILSAFES,
@@ -182,28 +186,27 @@ def test_walk_every_transition_never_arms_an_airborne_vehicle() -> None:
         m.phase, m._t_enter = src, 0.0
         if cmd is not None:
             m.command(cmd)
-        o = Observation(
-            t=dt, **GOOD, armed=armed, landed=landed, offboard=offboard,
-            at_takeoff_altitude=progress, in_omega=progress, arm_at_goal=progress,
-            grasp_aligned=progress, gripper_closed_on_object=progress, failsafes=fs,
-        )  # fmt: skip
-        i = m.update(o)
-        n += 1
-        for tr in m.transitions:
-            taken.add((tr.src, tr.dst))
-        airborne = armed or not landed
-        if airborne and src is not Phase.ARMING:
-            assert Phase.ARMING not in [tr.dst for tr in m.transitions], (src, o, cmd)
-            assert not i.request_arm, (src, o, cmd)
-        if not landed:
-            assert i.vehicle is not VehicleIntent.IDLE, (src, o, cmd, m.phase)
-    # the walk took the table's own transitions, start-up adoption aside
+        for t in (dt, dt + 1.0):
+            o = Observation(
+                t=t, **GOOD, armed=armed, landed=landed, offboard=offboard,
+                at_takeoff_altitude=progress, in_omega=progress, arm_at_goal=progress,
+                grasp_aligned=progress, gripper_closed_on_object=progress, failsafes=fs,
+            )  # fmt: skip
+            before = m.phase
+            i = m.update(o)
+            n += 1
+            if armed or not landed:
+                assert Phase.ARMING not in [tr.dst for tr in m.transitions], (src, o, cmd)
+                assert before is Phase.ARMING or not i.request_arm, (src, o, cmd)
+            if not landed:
+                assert i.vehicle is not VehicleIntent.IDLE, (src, o, cmd, m.phase)
+        taken |= {(tr.src, tr.dst) for tr in m.transitions}
+    # the walk took every transition of the table, start-up adoption aside
     listed = {(s, d) for s, ds in NEXT.items() for d in ds}
     adoption = {(Phase.IDLE, d) for d in (Phase.ADOPT, Phase.FC_CONTROL, Phase.ABORT_LAND)}
-    assert listed - adoption <= taken, sorted(
-        (a.value, b.value) for a, b in listed - adoption - taken
-    )
-    assert n > 10_000
+    missing = listed - adoption - taken
+    assert not missing, sorted((a.value, b.value) for a, b in missing)
+    assert n > 100_000
 
 
 def test_exit_codes() -> None:

@@ -84,6 +84,7 @@ class FcObserver:
 
     fc_udp: str
     beats: list[Beat] = field(default_factory=list)
+    params: dict[str, float] = field(default_factory=dict)  # PARAM_VALUE echoes (raw floats)
     _stop: threading.Event = field(default_factory=threading.Event)
 
     def __post_init__(self) -> None:
@@ -109,8 +110,13 @@ class FcObserver:
             if time.monotonic() - last_beat > 1.0:
                 self._beat()  # stay one of the FC's peers
                 last_beat = time.monotonic()
-            msg = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            msg = self.conn.recv_match(
+                type=["HEARTBEAT", "PARAM_VALUE"], blocking=True, timeout=0.2
+            )
             if msg is None or msg.get_srcSystem() != 1:
+                continue
+            if msg.get_type() == "PARAM_VALUE":
+                self.params[str(msg.param_id).rstrip("\0")] = float(msg.param_value)
                 continue
             armed = bool(msg.base_mode & 128)
             self.beats.append(Beat(time.monotonic(), armed, px4_modes.decode(msg.custom_mode)))
@@ -237,6 +243,7 @@ def test_killed_in_track_and_restarted_the_bridge_adopts_and_lands_never_rearms(
             b1 = _bridge(cfg1, tmp_path / "one.out", "--start")
             try:
                 _wait(_in_track_for(run1, 1.0), "TRACK", b1)
+                assert {"COM_OBL_RC_ACT", "EKF2_NOAID_TOUT"} <= set(obs.params), obs.params
             finally:
                 b1.send_signal(signal.SIGKILL)
                 b1.wait(timeout=30)

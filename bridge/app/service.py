@@ -503,7 +503,7 @@ class Service:
                 detail=f"payload {'attached' if intent.payload_attached else 'released'}",
                 mass_kg=self.stack.mass(),
             )
-        if intent.request_arm and not self.s.arming:
+        if intent.request_arm and not self.s.arming and self._stop_why is None:
             self._spawn(self._arm_and_offboard(), "arming")
         if intent.request_disarm and not self.s.disarming:
             self._spawn(self._disarm(), "disarm")
@@ -696,7 +696,7 @@ class Service:
                 self.cfg.telemetry.command_key,
                 lambda sample: self._on_command_sample(loop, bytes(sample.payload.to_bytes())),
             )
-        if start:
+        if start and self._stop_why is None:
             self.command(Command.START)
         tasks = [
             asyncio.create_task(self._mocap_task(), name="mocap"),
