@@ -96,6 +96,25 @@ def test_takeover_refused_hands_the_landing_to_the_fc() -> None:
     assert m.phase is Phase.DONE
 
 
+@pytest.mark.parametrize("kind", list(FailsafeKind))
+def test_a_failsafe_before_the_takeover_hands_the_landing_to_the_fc(kind: FailsafeKind) -> None:
+    """Before OFFBOARD the FC flies the adopted vehicle: a bridge-flown safe phase (blind
+    descent, abort land, hold) would stream setpoints nobody follows."""
+    m = Mission()
+    m.adopt(0.0, Phase.ADOPT, "start: test")
+    air = dict(**GOOD, armed=True, landed=False)
+    i = m.update(Observation(t=0.01, **air, failsafes=(Failsafe(kind, "x"),)))
+    assert m.phase is Phase.FC_CONTROL and i.request_fc_land, m.transitions
+    assert "before the takeover" in m.transitions[-1].reason
+    # after the takeover the failsafes escalate as in any flight
+    m2 = Mission()
+    m2.adopt(0.0, Phase.ADOPT, "start: test")
+    m2.update(Observation(t=0.5, **air, offboard=True))
+    m2.update(Observation(t=0.6, **air, offboard=True, failsafes=(Failsafe(kind, "x"),)))
+    want = Failsafe(kind, "x").action_phase()
+    assert m2.phase is (want if PHASES[want].rank > PHASES[Phase.ADOPT].rank else Phase.ADOPT)
+
+
 def test_fc_control_ends_on_landed_and_disarmed_or_on_release() -> None:
     m = Mission()
     m.adopt(0.0, Phase.FC_CONTROL, "start: test")

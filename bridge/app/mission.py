@@ -185,6 +185,8 @@ class Mission:
     _best_stay: float = 0.0  # longest stay in Ω in this TRACK [s]
     _t_offboard: float = math.nan  # ADOPT: first seen in OFFBOARD
     _fc_land: bool = False  # FC_CONTROL: the FC is to be asked to land (a takeover failed)
+    _adopted: bool = False  # started with the vehicle armed or airborne (``adopt``)
+    _seen_offboard: bool = False
     outcome: str = ""  # "grasped", "aborted: ...", "failsafe: ..."
 
     # -- operator --------------------------------------------------------------------------
@@ -202,6 +204,7 @@ class Mission:
         if self.phase is not Phase.IDLE:
             raise PhaseTransitionError(f"adopt from {self.phase.value}: only from idle")
         if phase is not Phase.IDLE:
+            self._adopted = True
             self.outcome = "adopted: " + reason.removeprefix("start: ")
             self._go(t, phase, reason)
 
@@ -291,12 +294,22 @@ class Mission:
             return
         worst = max(o.failsafes, key=lambda f: f.severity)
         target = worst.action_phase()
+        if self._adopted and not self._seen_offboard:
+            # the takeover has not happened: the FC flies the vehicle, and only the FC can land
+            # it (a bridge-flown safe phase would stream setpoints nobody follows)
+            if PHASES[Phase.FC_CONTROL].rank > PHASES[self.phase].rank:
+                self._fc_land = True
+                self.outcome = f"failsafe: {worst.kind.value}"
+                self._go(o.t, Phase.FC_CONTROL, f"failsafe {worst.kind.value} before the "
+                         f"takeover ({worst.detail}): the FC lands it")
+            return
         # Never escalate *down*: a BLIND_DESCENT is not replaced by a HOLD, FC_CONTROL by nothing.
         if PHASES[target].rank > PHASES[self.phase].rank:
             self.outcome = f"failsafe: {worst.kind.value}"
             self._go(o.t, target, f"failsafe {worst.kind.value}: {worst.detail}")
 
     def update(self, o: Observation) -> Intent:
+        self._seen_offboard = self._seen_offboard or o.offboard
         self._handle_commands(o)
         self._handle_failsafes(o)
         p = self.phase

@@ -636,16 +636,23 @@ class Service:
     # ------------------------------------------------------------------ run
     async def _read_start_state(self) -> StartState:
         """The FC's armed flag and mode (HEARTBEAT), its landed state (EXTENDED_SYS_STATE) and
-        the mocap height, waiting at most ``lifecycle.state_timeout_s`` for the landed state;
-        what has not arrived by then stays unknown (and counts as airborne)."""
+        the mocap height, waiting at most ``lifecycle.state_timeout_s`` for the landed state and
+        the first vehicle pose (an adopted vehicle is flown on it); what has not arrived by then
+        stays unknown (and counts as airborne)."""
         tel = self.vehicle.telemetry
+        body = self.cfg.mocap.vehicle_body
         t_end = self.clock.now() + self.cfg.lifecycle.state_timeout_s
-        while (tel.status is None or tel.status.landed is LandedState.UNDEFINED) and (
-            self.clock.now() < t_end
-        ):
+
+        def pose_ok() -> bool:
+            p = self.mocap.latest(body)
+            return p is not None and p.tracking_valid
+
+        while (
+            tel.status is None or tel.status.landed is LandedState.UNDEFINED or not pose_ok()
+        ) and self.clock.now() < t_end:
             await clock_sleep(self.clock, 0.05)
         alt = math.nan
-        pose = self.mocap.latest(self.cfg.mocap.vehicle_body)
+        pose = self.mocap.latest(body)
         if pose is not None and pose.tracking_valid:
             alt = -float(pose.p_I[2])
         st = tel.status
