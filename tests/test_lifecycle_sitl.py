@@ -233,6 +233,7 @@ def test_killed_in_track_and_restarted_the_bridge_adopts_and_lands_never_rearms(
     with WorldProcess(args) as world:
         ep = world.endpoints
         obs = FcObserver(ep["mavlink"]["fc_udp"])
+        heights = Heights(ep)
         try:
             obs.set_param("COM_OBL_RC_ACT", 5, integer=True)
             obs.set_param("EKF2_NOAID_TOUT", 10_000_000, integer=True)
@@ -245,6 +246,7 @@ def test_killed_in_track_and_restarted_the_bridge_adopts_and_lands_never_rearms(
                 _wait(_in_track_for(run1, 1.0), "TRACK", b1)
                 assert {"COM_OBL_RC_ACT", "EKF2_NOAID_TOUT"} <= set(obs.params), obs.params
             finally:
+                h_kill = heights.h
                 b1.send_signal(signal.SIGKILL)
                 b1.wait(timeout=30)
             t_kill = time.monotonic()
@@ -258,6 +260,7 @@ def test_killed_in_track_and_restarted_the_bridge_adopts_and_lands_never_rearms(
                     b2.kill()
             t_end = time.monotonic()
         finally:
+            heights.close()
             obs.close()
     world.wait_for_stop_line()
     out2 = (tmp_path / "two.out").read_text()
@@ -281,13 +284,20 @@ def test_killed_in_track_and_restarted_the_bridge_adopts_and_lands_never_rearms(
     # the FC, heard by the ground station: armed all along until the adopted landing
     # disarmed it, never armed again, and OFFBOARD again only after the restart
     after = [b for b in obs.beats if b.wall > t_kill]
-    assert after and after[0].armed and after[0].mode is FlightMode.AUTO_LOITER, after[:3]
     i_dis = next(i for i, b in enumerate(after) if not b.armed)
-    assert not any(b.armed for b in after[i_dis:]), "re-armed after the landing"
-    assert any(b.mode is FlightMode.OFFBOARD for b in after[:i_dis]), "never taken over"
+    assert i_dis > 0 and not any(b.armed for b in after[i_dis:]), "re-armed after the landing"
+    i_hold = next(i for i, b in enumerate(after) if b.mode is FlightMode.AUTO_LOITER)
+    i_back = next(i for i, b in enumerate(after) if i > i_hold and b.mode is FlightMode.OFFBOARD)
+    assert i_back < i_dis, "disarmed before the takeover"
     end = _world_end(world.lines)
     assert "on the ground" in end and "disarmed" in end, end
-    print(f"restart to landed and disarmed: {t_end - t_kill:.1f} s wall")
+    print(
+        f"killed at {h_kill:.2f} m (mocap pivot); FC in Hold "
+        f"{after[i_hold].wall - t_kill:.1f} s after the kill, back in OFFBOARD (adopted) "
+        f"{after[i_back].wall - t_kill:.1f} s, disarmed {after[i_dis].wall - t_kill:.1f} s "
+        f"(wall); the restarted bridge read the FC's state {start[0]['t']:.2f} s after its start "
+        f"(sim), ran {t_end - t_kill:.1f} s (wall)"
+    )
 
 
 @pytest.mark.slow
@@ -325,6 +335,7 @@ def test_sigterm_in_the_air_hands_the_vehicle_to_the_fc_land_and_exits_stopped(
                 return heights.h < 0.5  # the pivot: 0.42 m above the floor at rest
 
             _wait(down, "the vehicle on the ground")
+            t_down = time.monotonic()
             time.sleep(1.0)
         finally:
             heights.close()
@@ -351,3 +362,9 @@ def test_sigterm_in_the_air_hands_the_vehicle_to_the_fc_land_and_exits_stopped(
     assert after and after[0].mode is FlightMode.AUTO_LAND, after[:3]
     end = _world_end(world.lines)
     assert "on the ground" in end and "auto.land" in end, end
+    t_stop, t_hand = stop[0]["t"], hand[0]["t"]
+    print(
+        f"SIGTERM at {h_stop:.2f} m (mocap pivot) in track: handed over {t_hand - t_stop:.3f} s "
+        f"later (sim), exit {b.returncode}; on the ground {t_down - t_exit:.1f} s after the "
+        f"exit (wall); world: {end.strip()}"
+    )
