@@ -368,3 +368,40 @@ def test_sigterm_in_the_air_hands_the_vehicle_to_the_fc_land_and_exits_stopped(
         f"later (sim), exit {b.returncode}; on the ground {t_down - t_exit:.1f} s after the "
         f"exit (wall); world: {end.strip()}"
     )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)  # liveness bound
+def test_sigint_on_the_ground_ends_the_run_at_once(tmp_path: Path) -> None:
+    """Ctrl-C is taken like SIGTERM: on the ground and disarmed there is nothing to hand over,
+    the run ends with exit 4 (stopped) instead of the signal being swallowed."""
+    from bridge.app.sim_demo import WorldProcess
+
+    args, _ = _world(tmp_path)
+    with WorldProcess(args) as world:
+        run = tmp_path / "run"
+        cfg = tmp_path / "b.toml"
+        cfg.write_text(_config(world.endpoints, run))
+        b = _bridge(cfg, tmp_path / "b.out")  # no --start: it idles
+
+        def idle() -> bool:
+            return bool(_events(_records(run), "links_up"))
+
+        try:
+            _wait(idle, "links up", b)
+            t_sig = time.monotonic()
+            b.send_signal(signal.SIGINT)
+            b.wait(timeout=LIVENESS_S)
+            t_exit = time.monotonic()
+        finally:
+            if b.poll() is None:
+                b.kill()
+    out = (tmp_path / "b.out").read_text()
+    recs = _records(run)
+    assert b.returncode == ExitCode.STOPPED, out[-3000:]
+    assert "Traceback" not in out, out[-3000:]
+    stop = _events(recs, "stop_requested")
+    assert stop and stop[0]["reason"] == "SIGINT" and stop[0]["phase"] == "idle", stop
+    hand = _events(recs, "handover")
+    assert hand and hand[0]["detail"] == "nothing to hand over: disarmed", hand
+    print(f"SIGINT in idle: exit {b.returncode} {t_exit - t_sig:.2f} s later (wall)")
