@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -76,6 +77,7 @@ class Beat:
     wall: float
     armed: bool
     mode: FlightMode
+    h: float = math.nan  # the vehicle's mocap height when the beat arrived [m]
 
 
 @dataclass
@@ -83,6 +85,7 @@ class FcObserver:
     """A ground station on the FC's UDP port: every HEARTBEAT it hears, and PARAM_SET."""
 
     fc_udp: str
+    height: Callable[[], float] = lambda: math.nan
     beats: list[Beat] = field(default_factory=list)
     params: dict[str, float] = field(default_factory=dict)  # PARAM_VALUE echoes (raw floats)
     _stop: threading.Event = field(default_factory=threading.Event)
@@ -119,7 +122,8 @@ class FcObserver:
                 self.params[str(msg.param_id).rstrip("\0")] = float(msg.param_value)
                 continue
             armed = bool(msg.base_mode & 128)
-            self.beats.append(Beat(time.monotonic(), armed, px4_modes.decode(msg.custom_mode)))
+            mode = px4_modes.decode(msg.custom_mode)
+            self.beats.append(Beat(time.monotonic(), armed, mode, self.height()))
 
     def set_param(self, name: str, value: float, integer: bool) -> None:
         import struct
@@ -151,7 +155,8 @@ class Heights:
 
         def on_sample(sample: Any) -> None:  # Zenoh thread: a plain store
             s = decode(bytes(sample.payload.to_bytes()))
-            self.h = float(s.position[2] if s.z_up else s.position[1])
+            if s.tracking_valid:  # an untracked frame carries no position
+                self.h = float(s.position[2] if s.z_up else s.position[1])
 
         self.sub = self.session.declare_subscriber(key_for(body), on_sample)
 
@@ -302,23 +307,27 @@ def test_killed_in_track_and_restarted_the_bridge_adopts_and_lands_never_rearms(
 
 @pytest.mark.slow
 @pytest.mark.timeout(2400)  # liveness bound
-def test_sigterm_in_the_air_hands_the_vehicle_to_the_fc_land_and_exits_stopped(
-    tmp_path: Path,
+@pytest.mark.parametrize(
+    ("action", "mode"), [("land", FlightMode.AUTO_LAND), ("hold", FlightMode.AUTO_LOITER)]
+)
+def test_sigterm_in_the_air_hands_the_vehicle_to_the_fc_and_exits_stopped(
+    tmp_path: Path, action: str, mode: FlightMode
 ) -> None:
-    """``systemctl stop`` in TRACK: the bridge switches the FC to AUTO.LAND while it still
-    streams (lifecycle.stop_action = "land", the default), logs it, exits 4 (stopped), and the
-    FC puts the vehicle down."""
+    """``systemctl stop`` in TRACK: the bridge switches the FC to ``lifecycle.stop_action``'s
+    mode while it still streams, logs it, exits 4 (stopped). With "land" the FC puts the vehicle
+    down; with "hold" it holds in the air until its estimate times out without the vision the
+    bridge forwarded (EKF2_NOAID_TOUT), then its position-loss failsafe lands it."""
     from bridge.app.sim_demo import WorldProcess
 
     args, _ = _world(tmp_path)
     with WorldProcess(args) as world:
         ep = world.endpoints
-        obs = FcObserver(ep["mavlink"]["fc_udp"])
         heights = Heights(ep)
+        obs = FcObserver(ep["mavlink"]["fc_udp"], height=lambda: heights.h)
         try:
             run = tmp_path / "run"
             cfg = tmp_path / "b.toml"
-            cfg.write_text(_config(ep, run))
+            cfg.write_text(_config(ep, run, f'[lifecycle]\nstop_action = "{action}"\n'))
             b = _bridge(cfg, tmp_path / "b.out", "--start")
             try:
                 _wait(_in_track_for(run, 1.0), "TRACK", b)
@@ -336,10 +345,15 @@ def test_sigterm_in_the_air_hands_the_vehicle_to_the_fc_land_and_exits_stopped(
 
             _wait(down, "the vehicle on the ground")
             t_down = time.monotonic()
-            time.sleep(1.0)
+
+            def heard() -> bool:  # the FC's mode after the exit, from its 1 Hz HEARTBEAT
+                modes = [bt.mode for bt in obs.beats if bt.wall > t_exit]
+                return len(modes) >= 2 and (action != "hold" or FlightMode.AUTO_LAND in modes)
+
+            _wait(heard, "heartbeats after the exit")
         finally:
-            heights.close()
             obs.close()
+            heights.close()
     world.wait_for_stop_line()
     out = (tmp_path / "b.out").read_text()
     recs = _records(run)
@@ -350,23 +364,35 @@ def test_sigterm_in_the_air_hands_the_vehicle_to_the_fc_land_and_exits_stopped(
     stop = _events(recs, "stop_requested")
     assert stop and stop[0]["reason"] == "SIGTERM" and stop[0]["phase"] == "track", stop
     hand = _events(recs, "handover")
-    assert hand and hand[0]["detail"] == "handed to the FC in auto.land", hand
+    assert hand and hand[0]["detail"] == f"handed to the FC in {mode.value}", hand
     assert tr[-1][:2] == ("track", "fc_control") and "SIGTERM" in tr[-1][2], tr
     oc = _events(recs, "outcome")
-    assert oc and oc[0]["outcome"] == "stopped: SIGTERM: handed to the FC in auto.land", oc
+    assert oc and oc[0]["outcome"] == f"stopped: SIGTERM: handed to the FC in {mode.value}", oc
     assert oc[0]["exit_code"] == ExitCode.STOPPED
     # no failsafe mistook the hand-over for the FC leaving OFFBOARD on its own
     assert not _events(recs, "failsafe"), _events(recs, "failsafe")
     assert h_stop > 0.6, h_stop  # it was flying when stopped
     after = [bt for bt in obs.beats if bt.wall > t_exit]
-    assert after and after[0].mode is FlightMode.AUTO_LAND, after[:3]
+    assert after and after[0].mode is mode, after[:3]
+    held = [bt for bt in after if bt.mode is FlightMode.AUTO_LOITER]
+    if action == "hold":
+        assert len(held) >= 2 and all(bt.h > 0.6 for bt in held), held  # held in the air
+        assert any(bt.mode is FlightMode.AUTO_LAND for bt in after), after[-3:]  # then landed
+    else:
+        assert not held, held
     end = _world_end(world.lines)
-    assert "on the ground" in end and "auto.land" in end, end
+    assert "auto.land" in end, end
+    d = float(re.search(r" D (\S+) m", end)[1])  # type: ignore[index]
+    assert -0.4 < d < -0.25, end  # O at the gear height (0.30 m) over the floor
+    if action == "land":
+        # (after Hold the FC's position-loss descent ends light on its gear, not flagged as
+        # ground contact: the SITL FC's no-position landing, see test_failsafe_sitl)
+        assert "on the ground" in end, end
     t_stop, t_hand = stop[0]["t"], hand[0]["t"]
     print(
-        f"SIGTERM at {h_stop:.2f} m (mocap pivot) in track: handed over {t_hand - t_stop:.3f} s "
-        f"later (sim), exit {b.returncode}; on the ground {t_down - t_exit:.1f} s after the "
-        f"exit (wall); world: {end.strip()}"
+        f"SIGTERM at {h_stop:.2f} m (mocap pivot) in track, stop_action {action}: handed over "
+        f"{t_hand - t_stop:.3f} s later (sim), exit {b.returncode}; {len(held)} heartbeats in "
+        f"hold; on the ground {t_down - t_exit:.1f} s after the exit (wall); {end.strip()}"
     )
 
 
