@@ -1,4 +1,4 @@
-"""``aerograsp cmd start|pause|resume|abort``: an operator command to a running service.
+"""``aerograsp cmd start|pause|resume|abort|release``: an operator command to a running service.
 
 The command goes as UTF-8 text on the service's ``telemetry.command_key`` (default
 ``aerograsp/cmd``). The service logs every command it accepts as a ``command`` event, which it
@@ -38,7 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "command",
         choices=[c.value for c in Command],
-        help="start the mission, pause (hold where you are), resume, or abort (land)",
+        help="start the mission, pause (hold where you are), resume, abort (land), or release "
+        "(in fc_control: the bridge lets go of the vehicle)",
     )
     ap.add_argument(
         "--config",
