@@ -23,6 +23,17 @@ from bridge.errors import ConfigError, LinkError
 MODES = ("peer", "client", "router")
 
 
+# A lockstep SITL pair (the world and the bridge that follows its clock) only ever gets slower on
+# a loaded machine. Zenoh closes a link whose blocking publisher has waited 5 s for the peer to
+# read (transport/link/tx/queue/congestion_control/block/wait_before_close, in µs): on a starved
+# machine that dropped the bridge's session mid-run, the world took the follower for dead and
+# ran on at the wall clock's pace. In lockstep a slow peer is not a dead one (its liveliness
+# token, kept by Zenoh's lease, says when it is).
+LOCKSTEP_EXTRA: dict[str, Any] = {
+    "transport/link/tx/queue/congestion_control/block/wait_before_close": 24 * 3600 * 10**6,
+}
+
+
 def make_config(
     mode: str = "peer",
     listen: Iterable[str] = (),

@@ -183,9 +183,11 @@ class SimClock:
 
     def _on_liveliness(self, sample: Any) -> None:  # Zenoh thread
         fid = str(sample.key_expr).rsplit("/", 1)[-1]
-        if sample.kind == zenoh.SampleKind.DELETE:
-            with self._lv_lock:
+        with self._lv_lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
                 self._gone.add(fid)
+            else:  # back (its session re-connected): its next ack re-attaches it
+                self._gone.discard(fid)
 
     def _is_gone(self, fid: str) -> bool:
         with self._lv_lock:

@@ -177,7 +177,7 @@ class World:
             return self
         c = self.config
         if c.with_zenoh:
-            from drivers.zenoh_session import free_tcp_endpoint, open_session
+            from drivers.zenoh_session import LOCKSTEP_EXTRA, free_tcp_endpoint, open_session
 
             # "tcp/HOST:0" → a concrete free port, so the printed endpoint is usable.
             listen = [
@@ -187,7 +187,10 @@ class World:
                 for ep in c.zenoh_listen
             ]
             self.zenoh_listen = tuple(listen)
-            self.session = open_session("peer", listen=listen, connect=list(c.zenoh_connect))
+            self.session = open_session(
+                "peer", listen=listen, connect=list(c.zenoh_connect),
+                extra=LOCKSTEP_EXTRA if c.clock.lockstep else None,
+            )
             inbox = self.faults
             self._fault_sub = self.session.declare_subscriber(
                 FAULT_KEY, lambda sample: inbox.put_payload(bytes(sample.payload.to_bytes()))

@@ -952,11 +952,11 @@ def main(argv: list[str]) -> int:
 
 async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = False) -> int:
     from drivers.simclock import SimClockFollower, follow_sim_clock
-    from drivers.zenoh_session import open_session
+    from drivers.zenoh_session import LOCKSTEP_EXTRA, open_session
 
     stack = ControlStack(cfg)
     m = cfg.mocap
-    session = open_session(m.mode, m.listen, m.connect)
+    session = open_session(m.mode, m.listen, m.connect, LOCKSTEP_EXTRA if sim_clock else None)
     follower: SimClockFollower | None = None
     try:
         clock: Clock = MonotonicClock()

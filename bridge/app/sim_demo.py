@@ -320,10 +320,10 @@ async def fly(
     (:class:`SimClockFollower`) and the hand-over is data-causal (drivers.simclock), as PX4 SITL
     waits for the autopilot. ``on_ready()`` is called when the service's links are up."""
     from drivers.simclock import SimClockFollower, follow_sim_clock
-    from drivers.zenoh_session import open_session
+    from drivers.zenoh_session import LOCKSTEP_EXTRA, open_session
 
     m = cfg.mocap
-    session = open_session(m.mode, m.listen, m.connect)
+    session = open_session(m.mode, m.listen, m.connect, LOCKSTEP_EXTRA if ep.get("lockstep") else None)
     follower: SimClockFollower | None = None
     try:
         if ep.get("lockstep"):
