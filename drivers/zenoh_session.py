@@ -5,6 +5,11 @@ and connects to (``tcp/127.0.0.1:7447`` …), so the same configuration works on
 multicast disabled and on CI runners. Peer mode connects sessions directly; client mode goes
 through a router (a Zenoh session in ``"router"`` mode or ``zenohd``).
 
+A lab session also loads a Zenoh JSON5 config file (``config_file``, see ``deploy/zenoh-*.json5``):
+the TLS certificates of mutual TLS (``transport/link/tls``) and, on the router, the access
+control. Mode and endpoints given here go over the file's; multicast scouting is off either way.
+TLS files the config names must exist and be readable, or :class:`ConfigError` says which.
+
 Zenoh has no asyncio API: subscriber callbacks run on a Zenoh-owned thread (FACTS.md). Keep them
 tiny and hand the bytes to the event loop with ``loop.call_soon_threadsafe``.
 """
@@ -12,54 +17,126 @@ tiny and hand the bytes to the event loop with ``loop.call_soon_threadsafe``.
 from __future__ import annotations
 
 import json
+import os
 import socket
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from bridge.errors import ConfigError
+from bridge.errors import ConfigError, LinkError
 
 MODES = ("peer", "client", "router")
+# The certificate and key paths of transport/link/tls (Zenoh 1.x).
+TLS_FILE_KEYS = (
+    "root_ca_certificate",
+    "listen_private_key",
+    "listen_certificate",
+    "connect_private_key",
+    "connect_certificate",
+)
 
 
 def make_config(
-    mode: str = "peer",
-    listen: Iterable[str] = (),
-    connect: Iterable[str] = (),
+    mode: str | None = "peer",
+    listen: Iterable[str] | None = (),
+    connect: Iterable[str] | None = (),
     extra: Mapping[str, Any] | None = None,
+    config_file: str | Path | None = None,
 ) -> zenoh.Config:
     """A :class:`zenoh.Config` with multicast scouting off and the given endpoints.
 
-    ``extra`` maps config paths (``"transport/link/tx/queue/..."``) to JSON-able values.
+    ``config_file``: a Zenoh JSON5 config to start from; ``mode``, ``listen`` or ``connect``
+    given as None keep the file's. ``extra`` maps config paths (``"transport/link/tx/..."``) to
+    JSON-able values, applied last.
     """
-    if mode not in MODES:
+    if mode is not None and mode not in MODES:
         raise ConfigError(f"zenoh mode {mode!r} is not one of {MODES}")
-    listen = list(listen)
-    connect = list(connect)
-    for ep in [*listen, *connect]:
+    for ep in [*(listen or ()), *(connect or ())]:
         if not isinstance(ep, str) or "/" not in ep:
             raise ConfigError(f"zenoh endpoint {ep!r} is not like 'tcp/127.0.0.1:7447'")
-    if mode == "client" and not connect:
+    if config_file is not None:
+        conf = _from_file(Path(config_file))
+    else:
+        conf = zenoh.Config()
+        mode = mode or "peer"
+        listen, connect = listen or (), connect or ()
+    try:
+        if mode is not None:
+            conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect is not None:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        for key, value in (extra or {}).items():
+            conf.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as e:
+        raise ConfigError(f"zenoh config: {e}") from None
+    view = {k: json.loads(conf.get_json(k)) for k in ("mode", "listen", "connect")}
+    view["tls"] = json.loads(conf.get_json("transport/link/tls"))
+    if view["mode"] == "client" and not _endpoints(view, "connect"):
         raise ConfigError("zenoh client mode needs at least one connect endpoint")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    for key, value in (extra or {}).items():
-        conf.insert_json5(key, json.dumps(value))
+    for ep in _endpoints(view, "listen"):
+        if "/[::]:" in ep or "/0.0.0.0:" in ep:
+            # Zenoh's default when a file names no listener; lab sessions name their interface
+            raise ConfigError(
+                f"zenoh listen endpoint {ep}: listen on a named address (loopback or the lab "
+                "network), not on every interface"
+            )
+    _check_tls(view, config_file)
     return conf
 
 
+def _from_file(p: Path) -> zenoh.Config:
+    if not p.is_file():
+        raise ConfigError(f"zenoh config {p}: no such file")
+    try:
+        return zenoh.Config.from_file(str(p))
+    except zenoh.ZError as e:
+        raise ConfigError(f"zenoh config {p}: {e}") from None
+
+
+def _endpoints(view: dict[str, Any], which: str) -> list[str]:
+    eps = (view.get(which) or {}).get("endpoints") or []
+    if isinstance(eps, dict):  # per-mode form: {router: [...], peer: [...], client: [...]}
+        eps = eps.get(view.get("mode") or "peer", [])
+    return [str(e) for e in eps]
+
+
+def _check_tls(view: dict[str, Any], config_file: str | Path | None) -> None:
+    """TLS endpoints need the TLS files, and those must be there (Zenoh's own error does not
+    say which file is missing)."""
+    tls = view.get("tls") or {}
+    where = f"zenoh config {config_file}" if config_file is not None else "zenoh config"
+    for key in TLS_FILE_KEYS:
+        path = tls.get(key)
+        if path and not os.access(str(path), os.R_OK):
+            raise ConfigError(f"{where}: transport/link/tls/{key}: cannot read {path}")
+    uses_tls = any(
+        e.startswith("tls/") for e in _endpoints(view, "listen") + _endpoints(view, "connect")
+    )
+    if uses_tls and not tls.get("root_ca_certificate"):
+        raise ConfigError(f"{where}: tls/ endpoints need transport/link/tls/root_ca_certificate")
+
+
 def open_session(
-    mode: str = "peer",
-    listen: Iterable[str] = (),
-    connect: Iterable[str] = (),
+    mode: str | None = "peer",
+    listen: Iterable[str] | None = (),
+    connect: Iterable[str] | None = (),
     extra: Mapping[str, Any] | None = None,
+    config_file: str | Path | None = None,
 ) -> zenoh.Session:
-    """Open a session (blocking, a few ms on loopback). Close it with ``session.close()``."""
-    return zenoh.open(make_config(mode, listen, connect, extra))
+    """Open a session (blocking, a few ms on loopback). Close it with ``session.close()``.
+
+    Raises :class:`ConfigError` for a bad config, :class:`LinkError` when Zenoh cannot open it
+    (an endpoint already taken, a certificate it refuses)."""
+    conf = make_config(mode, listen, connect, extra, config_file)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        raise LinkError(f"cannot open the Zenoh session: {e}") from None
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

@@ -208,6 +208,8 @@ class WorldConfig:
     mav_host: str = "127.0.0.1"
     mav_port: int = 14580  # 0 = ephemeral
     mav_peer: tuple[str, int] | None = ("127.0.0.1", 14540)
+    # the FC's signing key storage (read at boot, written by SETUP_SIGNING); None: unsigned
+    fc_signing_key_file: str | None = None
     fc_clock: DeviceClockConfig = field(
         default_factory=lambda: DeviceClockConfig(offset_s=37.5, drift_ppm=20.0)
     )

@@ -348,6 +348,7 @@ class World:
             clock=FcClock(c.fc_clock.offset_s, c.fc_clock.drift_ppm),
             seed=c.seed,
             bind_host=c.mav_host,
+            signing_key_file=c.fc_signing_key_file,
             g=self.fdm.gravity_mps2,
             param_overrides={
                 **GAIN_SETS[c.fc_gains],
@@ -461,6 +462,8 @@ class World:
                 "dropouts": c.dropouts,
                 "zenoh_samples": c.zenoh_samples_published,
             }
+        if self.fc is not None:
+            out["mavlink"] = self.fc.io.link_counters()
         if self.chain is not None:
             out["servo_bus"] = {
                 "rx_packets": self.chain.rx_packets,
@@ -516,6 +519,7 @@ class World:
                 "fc_udp": f"{c.mav_host}:{self.fc.port}",
                 "sends_to": f"{c.mav_peer[0]}:{c.mav_peer[1]}" if c.mav_peer else None,
                 "bridge_url": f"udpin:{c.mav_peer[0]}:{c.mav_peer[1]}" if c.mav_peer else None,
+                "signing": self.fc.link.sign.active,
             }
         if self.emu is not None:
             if c.natnet_port is not None:
@@ -878,6 +882,13 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     ap.add_argument("--mav-port", type=int, default=14580, help="FC's UDP port (0 = any)")
     ap.add_argument("--mav-peer", default="127.0.0.1:14540", help="where the FC sends")
+    ap.add_argument(
+        "--signing-key-file",
+        default=None,
+        metavar="FILE",
+        help="the FC's signing key storage (PX4: on its SD card; 64 hex digits, mode 0600): read "
+        "at boot, written by SETUP_SIGNING. Without it the FC starts unsigned",
+    )
     ap.add_argument("--zenoh-listen", action="append", default=None, help="tcp/127.0.0.1:7447")
     ap.add_argument("--zenoh-connect", action="append", default=None)
     ap.add_argument("--natnet-port", type=int, default=0, help="NatNet command port (0 = any)")
@@ -931,6 +942,7 @@ def config_from_args(a: argparse.Namespace) -> WorldConfig:
         with_arm=not a.no_arm,
         mav_port=a.mav_port,
         mav_peer=(host or "127.0.0.1", int(port)),
+        fc_signing_key_file=a.signing_key_file,
         mocap_rate_hz=a.mocap_rate,
         mocap_dropout_prob=a.mocap_dropout,
         natnet_port=None if a.no_natnet else a.natnet_port,
@@ -961,7 +973,8 @@ def describe(ep: dict[str, Any]) -> str:
         m = ep["mavlink"]
         lines.append(
             f"  MAVLink 2 (UDP): FC at {m['fc_udp']}, sending to {m['sends_to']} "
-            f"(bridge vehicle url: {m['bridge_url']})"
+            f"(bridge vehicle url: {m['bridge_url']}); "
+            + ("signed" if m.get("signing") else "unsigned (no key)")
         )
     if ep["arm_pty"]:
         lines.append(f"  Dynamixel chain (Protocol 2.0, IDs 1-7 + gripper 8): {ep['arm_pty']}")

@@ -425,3 +425,24 @@ def test_transport_write_times_out_only_while_bytes_wait() -> None:
     finally:
         tr.close()
         chain.close()
+
+
+def test_transport_refuses_a_len_1024_header_before_a_real_status() -> None:
+    """On a real pty: the bus answers a read with a false header claiming LEN = 1024 and then
+    the servo's status. The transport refuses the header at once (longer than any answer to
+    that read) and returns the status, rather than waiting for a kilobyte until it times out."""
+    import os
+
+    master, slave = os.openpty()
+    tr = SerialTransport(os.ttyname(slave))
+    tr.open()
+    try:
+        good = dxl.encode_status(1, 0, struct.pack("<i", 2048))
+        os.write(master, dxl.HEADER + bytes((1, 0x00, 0x04, dxl.STATUS)) + good)
+        (pk,) = tr.transact(dxl.read(1, ct.PRESENT_POSITION, 4), [1], timeout_s=5.0)
+        assert struct.unpack("<i", pk.params)[0] == 2048
+        assert tr.counters.bad_frames >= 1
+    finally:
+        tr.close()
+        os.close(master)
+        os.close(slave)

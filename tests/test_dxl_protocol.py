@@ -191,3 +191,71 @@ def test_status_error_decoding() -> None:
     assert dxl.StatusError(0x03).describe().startswith("CRC")
     err = dxl.DxlStatusError(4, 0x06, "goal velocity")
     assert err.dxl_id == 4 and "limit" in str(err)
+
+
+# --- bounded work per byte --------------------------------------------------------------------
+
+
+@given(st.binary(max_size=300), st.binary(max_size=300))
+def test_crc_of_a_span_from_running_crcs(a: bytes, b: bytes) -> None:
+    """crc(b) = R(a‖b) ⊕ R(a)·x^(8|b|): the identity the parser checks frames with."""
+    assert dxl.crc16(b) == dxl.crc16(a + b) ^ dxl.crc16_shift(dxl.crc16(a), len(b))
+
+
+def _bogus_header(n: int) -> bytes:
+    return dxl.HEADER + bytes((1, n & 0xFF, n >> 8, dxl.STATUS))
+
+
+def test_reply_parser_refuses_a_len_1024_header_at_once_and_keeps_the_next_frame() -> None:
+    """A header claiming LEN = 1024 before a servo's real answer: with the length the request
+    allows (as the transport sets it), the header is refused from its 7 bytes and the status
+    behind it comes out in the same feed; nothing waits for the kilobyte."""
+    good = dxl.encode_status(1, 0, bytes(range(10)))
+    tx = dxl.sync_read(126, 10, [1, 2])
+    p = PacketParser(dxl.status_length(dxl.reply_params(tx)))
+    evs = p.feed(_bogus_header(1024) + b"\x01\x02" + good)
+    assert packets(evs) == [Packet(1, dxl.STATUS, bytes(range(10)), 0)]
+    assert any(isinstance(e, FrameError) and "length 1024" in e.reason for e in evs)
+    assert p.pending == 0
+
+
+def test_default_parser_finds_the_frame_inside_a_false_len_1024_span() -> None:
+    """Without a use bound the false frame is refuted once its claimed bytes are in (bad CRC),
+    and the real status inside that span is still found."""
+    good = dxl.encode_status(3, 0, b"\x10\x20")
+    p = PacketParser()
+    evs = p.feed(_bogus_header(1024) + good)
+    assert packets(evs) == []  # waiting for the claimed 1024 bytes
+    evs = p.feed(bytes(1100))
+    assert packets(evs) == [Packet(3, dxl.STATUS, b"\x10\x20", 0)]
+
+
+@pytest.mark.parametrize("n", [1024, 1017, 300])
+def test_false_headers_cost_one_crc_pass(n: int) -> None:
+    """A stream of false headers each claiming LEN = n, 16 bytes apart: the running CRC takes
+    in each byte at most once (a parser re-reading every claimed span would take in ~n/16
+    times the input), and a valid frame after them is found."""
+    unit = _bogus_header(n) + bytes(range(8))
+    data = unit * 4096 + dxl.ping(5)
+    p = PacketParser(dxl.MAX_INSTRUCTION_LENGTH if n <= dxl.MAX_INSTRUCTION_LENGTH else 1024)
+    evs: list[Packet | FrameError] = []
+    for k in range(0, len(data), 64):
+        evs += p.feed(data[k : k + 64])
+    evs += p.feed(bytes(1100))  # the tail lets the last false spans complete
+    assert p.crc_bytes <= len(data) + 1100
+    assert Packet(5, Instruction.PING) in evs
+
+
+def test_reply_params_per_instruction() -> None:
+    assert dxl.reply_params(dxl.ping(1)) == 3
+    assert dxl.reply_params(dxl.read(1, 132, 4)) == 4
+    assert dxl.reply_params(dxl.sync_read(126, 10, [1, 2, 3])) == 10
+    assert dxl.reply_params(dxl.bulk_read([(1, 132, 4), (8, 126, 2), (2, 0, 12)])) == 12
+    assert dxl.reply_params(dxl.write(1, 116, b"\x00\x00\x00\x00")) == 0
+    goals = dxl.sync_write(104, 4, {1: bytes(4), 2: bytes(4)})
+    assert dxl.reply_params(goals + dxl.sync_read(126, 10, [1, 2])) == 10  # as the cycle sends
+    assert dxl.reply_params(b"\x00garbage") == dxl.DEFAULT_MAX_LENGTH
+    # the longest legal status for the reply, stuffing included
+    worst = dxl.encode_status(1, 0xFF, b"\xff\xfd" * 5)  # every FF FF FD gets an extra FD
+    n = worst[5] | (worst[6] << 8)
+    assert n <= dxl.status_length(10)

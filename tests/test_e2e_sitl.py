@@ -13,6 +13,8 @@ Each run takes ~20–40 s of wall time (``slow``).
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
 import re
 import socket
 import time
@@ -103,16 +105,21 @@ def _load_log(path: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
 def _fly(
     tmp_path: Path, scenario: str, seed: int = 0, speed: float = 0.3, lockstep: bool = True
 ) -> dict[str, Any]:
-    from bridge.app.sim_demo import WorldProcess, fly, sitl_config, world_args
+    from bridge.app.sim_demo import WorldProcess, fly, run_signing, sitl_config, world_args
 
     peer = _free_port(socket.SOCK_DGRAM)
     zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-    extra = ["--wind"] + ["--lockstep"] * lockstep  # seeded gusts, as aerograsp sim
-    args = world_args("px4-com", scenario, seed, speed, peer, zep, extra)
     w0 = time.monotonic()
-    with WorldProcess(args) as world:
+    # signed with a fresh key, seeded gusts: as aerograsp sim runs
+    with run_signing() as sg, contextlib.ExitStack() as stack:
+        extra = ["--wind", *["--lockstep"] * lockstep, *sg.world_args]
+        args = world_args("px4-com", scenario, seed, speed, peer, zep, extra)
+        world = stack.enter_context(WorldProcess(args))
         assert world.endpoints["lockstep"] is lockstep
-        cfg = sitl_config(world.endpoints, tmp_path, None if lockstep else REALTIME_RIG_OVERRIDES)
+        assert world.endpoints["mavlink"]["signing"]
+        over = None if lockstep else REALTIME_RIG_OVERRIDES
+        cfg = sitl_config(world.endpoints, tmp_path, over, sg.bridge_key_file)
+        assert cfg.vehicle.signing
         header = {"scenario": scenario, "profile": "px4-com", "seed": seed, "run": "e2e"}
         gaps = WireGaps(world.endpoints)
         try:
@@ -133,6 +140,11 @@ def _fly(
         "world": [ln for ln in world.lines if ln.startswith("world:")],
         "world_tail": list(world.lines[-12:]),
         "mocap_max_gap_s": gaps.max_gap_s,
+        "world_counters": next(
+            (json.loads(ln.split("counters ", 1)[1]) for ln in world.lines
+             if ln.startswith("world: counters ")),
+            {},
+        ),
     }
 
 
@@ -231,6 +243,12 @@ def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
         f"{scenario}: {m}, wall {r['wall_s']:.1f} s, "
         f"largest mocap gap {r['mocap_max_gap_s'] * 1e3:.0f} ms"
     )
+    # signed both ways: the FC took every frame of the bridge as signed, and refused none
+    mav = r["world_counters"]["mavlink"]
+    assert mav["signing"] == 1 and mav["rx_signed_ok"] > 1000, mav
+    assert mav["rx_unsigned"] == mav["rx_bad_signature"] == mav["rx_replayed"] == 0, mav
+    assert mav["rx_foreign"] == 0, mav
+    assert r["cfg"].vehicle.signing
     # lockstep: the bridge's loops woke on time on the sim clock, however busy the rig (the
     # world hands over at each deadline); the arm loop's runs include bus transactions
     loops = next(e["loops"] for e in r["events"] if e["what"] == "outcome")

@@ -495,7 +495,7 @@ async def test_signing_against_sitl_fc() -> None:
                 assert 0.0 < float(await pace.run(veh.get_param("MPC_THR_HOVER"), 5.0)) < 1.0
                 await pace.run(veh.set_message_interval(M.MAVLINK_MSG_ID_HIGHRES_IMU, 20.0), 5.0)
                 assert veh.link.mav.signing.goodsig_count > 10
-                assert rig.fc.link.mav.signing.goodsig_count > 0
+                assert rig.fc.link.sign.counters.rx_signed_ok > 0
             else:
                 t0 = pace.now()
                 with pytest.raises(DeviceTimeout):

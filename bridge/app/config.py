@@ -155,6 +155,11 @@ def _path(s: str) -> str | None:
     return None
 
 
+def _path_or_empty(s: str) -> str | None:
+    """a file system path, or empty for none"""
+    return None if s == "" else _path(s)
+
+
 _KEY_CHUNK = re.compile(r"[A-Za-z0-9_.\-]+")
 
 
@@ -309,6 +314,11 @@ class MocapConfig:
     listen: tuple[str, ...] = setting(
         (), "", "Zenoh endpoints to listen on", "Zenoh configuration",
         text=_zenoh_endpoint, length=(0, 16),
+    )  # fmt: skip
+    zenoh_config: str = setting(
+        "", "", "Zenoh JSON5 session config loaded first: mutual-TLS certificates "
+        "(deploy/zenoh-bridge.json5); mode, connect and listen above go over it; empty: none",
+        "Zenoh configuration", text=_path_or_empty,
     )  # fmt: skip
     vehicle_body: str = setting(
         "hex", "", "Motive rigid-body name of the vehicle", "Motive", text=_body_name

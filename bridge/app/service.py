@@ -767,7 +767,7 @@ async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = Fals
 
     stack = ControlStack(cfg)
     m = cfg.mocap
-    session = open_session(m.mode, m.listen, m.connect)
+    session = open_session(m.mode, m.listen, m.connect, config_file=m.zenoh_config or None)
     follower: SimClockFollower | None = None
     try:
         clock: Clock = MonotonicClock()

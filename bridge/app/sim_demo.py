@@ -40,7 +40,7 @@ from bridge.app.mission import MissionParams
 from bridge.app.service import Service, build_drivers
 from bridge.app.telemetry import RunLog, json_safe
 from bridge.clock import Clock, MonotonicClock
-from bridge.errors import AerograspError
+from bridge.errors import AerograspError, ConfigError
 
 log = logging.getLogger("aerograsp.sim")
 
@@ -146,13 +146,58 @@ class WorldProcess:
                 self.proc.wait(timeout=5)
 
 
+@dataclasses.dataclass(frozen=True)
+class RunSigning:
+    """A run's MAVLink signing: the world's flags and the bridge's key file (None: unsigned)."""
+
+    world_args: list[str]
+    bridge_key_file: str | None
+
+
+@contextlib.contextmanager
+def run_signing(signed: bool = True) -> Iterator[RunSigning]:
+    """A fresh MAVLink 2 signing key for one run, removed afterwards.
+
+    As on a provisioned vehicle, the FC boots with the key already in its storage (PX4 keeps it
+    on the SD card, mode 0600, from a one-time ``aerograsp keys provision`` over USB) and the
+    bridge reads its own copy; both are files of a private directory (0700), 0600 each. The
+    world's FC signs from its first frame, so no unsigned SETUP_SIGNING window exists (which
+    provisioning at every start would open to anyone on the link)."""
+    import tempfile
+
+    from drivers.vehicle import signing
+
+    if not signed:
+        yield RunSigning([], None)
+        return
+    with tempfile.TemporaryDirectory(prefix="aerograsp-keys-") as d:
+        os.chmod(d, 0o700)
+        key = signing.new_key()
+        fc_key, bridge_key = Path(d) / "fc-storage.key", Path(d) / "bridge.key"
+        signing.write_key_file(fc_key, key)
+        signing.write_key_file(bridge_key, key)
+        yield RunSigning(["--signing-key-file", str(fc_key)], str(bridge_key))
+
+
 def sitl_config(
-    ep: dict[str, Any], out_dir: Path, overrides: dict[str, Any] | None = None
+    ep: dict[str, Any],
+    out_dir: Path,
+    overrides: dict[str, Any] | None = None,
+    signing_key_file: str | None = None,
 ) -> Config:
-    """Bridge config for a running world's endpoints (everything on loopback)."""
+    """Bridge config for a running world's endpoints (everything on loopback); signed with
+    ``signing_key_file`` (the world's FC must hold the same key), unsigned without."""
+    if ep["mavlink"].get("signing") and signing_key_file is None:
+        raise ConfigError("the world's FC signs MAVLink: the bridge needs its key file")
+    vehicle: dict[str, Any] = {
+        "backend": "pymavlink",
+        "url": ep["mavlink"]["bridge_url"],
+        "signing": signing_key_file is not None,
+    }
+    if signing_key_file is not None:
+        vehicle["signing_key_file"] = signing_key_file
     table: dict[str, Any] = {
-        # The world's FC is started without a signing key (sim/fc cannot be provisioned yet).
-        "vehicle": {"backend": "pymavlink", "url": ep["mavlink"]["bridge_url"], "signing": False},
+        "vehicle": vehicle,
         "arm": {"backend": "dynamixel", "port": ep["arm_pty"], "baud": 4_000_000},
         "mocap": {
             "backend": "zenoh",
@@ -320,7 +365,7 @@ async def fly(
     from drivers.zenoh_session import open_session
 
     m = cfg.mocap
-    session = open_session(m.mode, m.listen, m.connect)
+    session = open_session(m.mode, m.listen, m.connect, config_file=m.zenoh_config or None)
     follower: SimClockFollower | None = None
     try:
         if ep.get("lockstep"):
@@ -419,37 +464,41 @@ def run_mission(a: argparse.Namespace) -> int:
         out = out_root if a.runs == 1 else out_root / f"{scenario}-seed{seed}"
         peer = _free_port(socket.SOCK_DGRAM)
         zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-        args = world_args(a.profile, scenario, seed, a.target_speed, peer, zep, _world_extra(a))
         print(
-            f"SITL world: profile {a.profile}, target on a {scenario} at {a.target_speed} m/s, seed {seed}"
+            f"SITL world: profile {a.profile}, target on a {scenario} at {a.target_speed} m/s, "
+            f"seed {seed}, MAVLink {'unsigned' if a.unsigned else 'signed'}"
         )
-        with WorldProcess(args, echo=a.verbose) as world:
-            cfg = sitl_config(world.endpoints, out, parse_overrides(a.set))
-            header = {
-                "scenario": scenario,
-                "profile": a.profile,
-                "fc_gains": a.fc_gains or "tuned",
-                "seed": seed,
-                "run_kind": "mission",
-                "clock": "realtime" if a.realtime else "lockstep",
-                "wind": not a.no_wind,
-                "target_speed_mps": a.target_speed,
-                "carrier": a.carrier,
-            }
-            fp = Footprint()
-            outcome, log_path = asyncio.run(
-                fly(
-                    cfg,
-                    world.endpoints,
-                    out,
-                    header,
-                    max_duration_s=a.max_duration,
-                    progress=not a.quiet,
-                    on_ready=fp.ready,
+        with run_signing(not a.unsigned) as sg:
+            extra = _world_extra(a) + sg.world_args
+            args = world_args(a.profile, scenario, seed, a.target_speed, peer, zep, extra)
+            with WorldProcess(args, echo=a.verbose) as world:
+                cfg = sitl_config(world.endpoints, out, parse_overrides(a.set), sg.bridge_key_file)
+                header = {
+                    "scenario": scenario,
+                    "profile": a.profile,
+                    "fc_gains": a.fc_gains or "tuned",
+                    "seed": seed,
+                    "run_kind": "mission",
+                    "clock": "realtime" if a.realtime else "lockstep",
+                    "wind": not a.no_wind,
+                    "target_speed_mps": a.target_speed,
+                    "carrier": a.carrier,
+                    "mavlink_signing": sg.bridge_key_file is not None,
+                }
+                fp = Footprint()
+                outcome, log_path = asyncio.run(
+                    fly(
+                        cfg,
+                        world.endpoints,
+                        out,
+                        header,
+                        max_duration_s=a.max_duration,
+                        progress=not a.quiet,
+                        on_ready=fp.ready,
+                    )
                 )
-            )
-            fp.finish(world)
-        world.wait_for_stop_line()
+                fp.finish(world)
+            world.wait_for_stop_line()
         world.save_output(out / "world.log")
         m = report.make_report(log_path, out)
         m["footprint"] = fp.as_dict()
@@ -482,16 +531,17 @@ def run_hover_swing(a: argparse.Namespace) -> int:
         out = out_root / gains / prof
         peer = _free_port(socket.SOCK_DGRAM)
         zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-        extra = ["--no-target", *_world_extra(a), "--fc-gains", gains]
-        args = world_args(prof, "line", a.seed, 0.0, peer, zep, extra)
         print(
             f"hover-swing, profile {prof}, {gains} gains: {half:.0f} s uncompensated, then "
             f"{half:.0f} s compensated"
         )
-        with WorldProcess(args, echo=a.verbose) as world:
+        with run_signing(not a.unsigned) as sg, contextlib.ExitStack() as stack:
+            extra = ["--no-target", *_world_extra(a), "--fc-gains", gains, *sg.world_args]
+            args = world_args(prof, "line", a.seed, 0.0, peer, zep, extra)
+            world = stack.enter_context(WorldProcess(args, echo=a.verbose))
             over = parse_overrides(a.set)
             over.setdefault("control", {})["compensation"] = False
-            cfg = sitl_config(world.endpoints, out, over)
+            cfg = sitl_config(world.endpoints, out, over, sg.bridge_key_file)
             mp = dataclasses.replace(
                 MissionParams.from_config(cfg.mission),
                 experiment_s=2 * half + 4.0,
@@ -615,6 +665,12 @@ def main(argv: list[str]) -> int:
         action="store_true",
         help="no seeded gusts in the world (default: gusts of sim.fdm.wind, seeded by --seed)",
     )
+    ap.add_argument(
+        "--unsigned",
+        action="store_true",
+        help="MAVLink without signing (for third-party clients such as MAVSDK, which cannot "
+        "sign); by default each run signs with a fresh key that the world's FC boots with",
+    )
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     ap.add_argument(
         "-v", "--verbose", action="store_true", help="echo the world's output and log INFO"
@@ -625,6 +681,14 @@ def main(argv: list[str]) -> int:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     a.profile_given = a.profile is not None
+    try:
+        backend = parse_overrides(a.set).get("vehicle", {}).get("backend")
+    except AerograspError as e:
+        print(f"aerograsp sim: {e}", file=sys.stderr)
+        return 2
+    if backend == "mavsdk" and not a.unsigned:
+        print("aerograsp sim: the mavsdk backend cannot sign MAVLink: add --unsigned", file=sys.stderr)
+        return 2
     if a.profile is None:
         a.profile = "px4-com"
     try:

@@ -21,6 +21,10 @@ Example::
 
     aerograsp natnet-relay --server 192.168.1.10 --local 192.168.1.20 \\
         --zenoh-connect tcp/192.168.1.30:7447 --up-axis y
+
+In the lab the relay runs inside the Zenoh router, with mutual TLS and access control::
+
+    aerograsp natnet-relay --server 192.168.1.10 --zenoh-config /etc/aerograsp/zenoh-router.json5
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from bridge.errors import ProtocolError
+from bridge.errors import AerograspError, ProtocolError
 from drivers.mocap import natnet as nn
 from drivers.mocap import payload as pl
 
@@ -313,9 +317,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data-port", type=int, default=1511, help="multicast data port")
     p.add_argument("--up-axis", choices=("y", "z"), default="y", help="Motive's streaming up axis")
     p.add_argument("--bodies", default="", help="comma-separated Motive names to relay (default all)")
-    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
-    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument(
+        "--zenoh-config", metavar="FILE", default=None,
+        help="Zenoh JSON5 config (TLS certificates, access control; deploy/zenoh-router.json5 "
+        "runs the relay inside the lab's router); the flags below go over it",
+    )
+    p.add_argument("--zenoh-mode", choices=("peer", "client", "router"), default=None,
+                   help="session mode (default: the config file's, else peer)")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--stats-interval", type=float, default=5.0, help="print counters every S seconds (0 = never)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = run until signalled)")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -330,7 +340,14 @@ async def _amain(args: argparse.Namespace) -> int:
         multicast_group=args.multicast, data_port=args.data_port, up_axis=args.up_axis,
         bodies=tuple(b for b in args.bodies.split(",") if b),
     )
-    session: Any = open_session(args.zenoh_mode, args.zenoh_listen, args.zenoh_connect)
+    if args.zenoh_config is None:
+        session: Any = open_session(
+            args.zenoh_mode or "peer", args.zenoh_listen or (), args.zenoh_connect or ()
+        )
+    else:
+        session = open_session(
+            args.zenoh_mode, args.zenoh_listen, args.zenoh_connect, config_file=args.zenoh_config
+        )
     relay = NatNetRelay(cfg, zenoh_session=session)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -362,6 +379,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return asyncio.run(_amain(args))
     except KeyboardInterrupt:
         return 0
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, AerograspError) as e:
         print(f"natnet-relay: {e}")
         return 2

@@ -12,6 +12,9 @@ is what stops replays.
 
 from __future__ import annotations
 
+import enum
+import hashlib
+import hmac
 import os
 import secrets
 import stat
@@ -103,3 +106,72 @@ def setup_signing_message(
     return mavlink2.MAVLink_setup_signing_message(
         target_system, target_component, list(key), signing_timestamp(unix_s)
     )
+
+
+# --- verifying signed frames (sans-IO) --------------------------------------------------------
+
+SIGNATURE_BLOCK_LEN = 13  # link id (1) + timestamp (6) + signature (6)
+MAVLINK2_MAGIC = 0xFD
+IFLAG_SIGNED = 0x01
+# A stream not seen before is taken only if its timestamp is at most one minute behind ours
+# (MAVLink signing spec), in 10 µs units.
+NEW_STREAM_WINDOW = 60 * 100_000
+
+
+class Verdict(enum.Enum):
+    """What :meth:`SignatureVerifier.check` says of one frame."""
+
+    OK = "ok"
+    UNSIGNED = "unsigned"
+    BAD_SIGNATURE = "bad signature"  # another key, or altered in transit
+    REPLAYED = "replayed"  # timestamp not newer than the last one of its stream
+    STALE_STREAM = "stale stream"  # a new stream more than a minute behind our time
+
+
+def frame_signature(key: bytes, frame: bytes | bytearray) -> bytes:
+    """The 6-byte signature of a signed MAVLink 2 ``frame`` (header … link id, timestamp):
+    the first 48 bits of SHA-256(key ‖ frame without its last 6 bytes)."""
+    return hashlib.sha256(bytes(key) + bytes(frame[:-6])).digest()[:6]
+
+
+class SignatureVerifier:
+    """MAVLink 2 signature checks over raw frames: no sockets, no clocks.
+
+    A signing stream is (link id, system id, component id); within a stream each accepted
+    timestamp must be newer than the last, which refuses replays. ``timestamp`` is the local
+    signing time (10 µs since 2015-01-01), raised to every accepted timestamp; the owner also
+    raises it from its clock (:meth:`advance`). A stream's timestamp is recorded only once its
+    signature holds, so a forged frame stamped far ahead cannot make a real stream look old.
+    """
+
+    def __init__(self, key: bytes, timestamp: int = 0) -> None:
+        if len(key) != KEY_BYTES:
+            raise ConfigError(f"a signing key is {KEY_BYTES} bytes, got {len(key)}")
+        self.key = bytes(key)
+        self.timestamp = timestamp
+        self.streams: dict[tuple[int, int, int], int] = {}
+
+    def advance(self, timestamp: int) -> None:
+        """Local signing time is at least ``timestamp`` from now on (never goes back)."""
+        self.timestamp = max(self.timestamp, timestamp)
+
+    def check(self, frame: bytes | bytearray) -> Verdict:
+        """The verdict on one whole frame (CRC already checked by the framer)."""
+        if len(frame) < 12 + SIGNATURE_BLOCK_LEN or frame[0] != MAVLINK2_MAGIC:
+            return Verdict.UNSIGNED  # MAVLink 1 cannot be signed
+        if not frame[2] & IFLAG_SIGNED:
+            return Verdict.UNSIGNED
+        if not hmac.compare_digest(frame_signature(self.key, frame), bytes(frame[-6:])):
+            return Verdict.BAD_SIGNATURE
+        block = frame[-SIGNATURE_BLOCK_LEN:]
+        ts = int.from_bytes(bytes(block[1:7]), "little")
+        stream = (block[0], frame[5], frame[6])
+        last = self.streams.get(stream)
+        if last is None:
+            if ts + NEW_STREAM_WINDOW < self.timestamp:
+                return Verdict.STALE_STREAM
+        elif ts <= last:
+            return Verdict.REPLAYED
+        self.streams[stream] = ts
+        self.timestamp = max(self.timestamp, ts)
+        return Verdict.OK

@@ -22,7 +22,6 @@
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -80,6 +79,7 @@ class FlightController:
         compid: int = 1,
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
+        signing_key_file: str | None = None,
         stream_rates_hz: dict[str, float] | None = None,
         param_overrides: dict[str, float] | None = None,
         g: float = G0,
@@ -99,8 +99,7 @@ class FlightController:
             compid,
             signing_key=signing_key,
             signing_link_id=signing_link_id,
-            # MAVLink 2 signing counts 10 µs since 2015-01-01 (PX4 takes it from its RTC).
-            signing_timestamp=int((time.time() - 1420070400.0) * 1e5),
+            signing_key_file=signing_key_file,
         )
         self.port = self.link.local_addr[1]
         self.sysid, self.compid = sysid, compid

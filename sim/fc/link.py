@@ -2,6 +2,8 @@
 
 Like PX4 SITL's offboard link: bind one local port, send to a configured peer, and also answer
 every address that talks to us (so a second client, e.g. ``mavutil`` on ``udpout:``, works).
+With signing (:mod:`sim.fc.sign_control`) only addresses whose frames passed the check are
+answered: a stranger's datagram never earns it telemetry, nor evicts a client from the list.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import socket
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
+
+from sim.fc.sign_control import SignControl
 
 Addr = tuple[str, int]
 
@@ -36,7 +40,7 @@ class UdpMavlink:
         compid: int = 1,
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
-        signing_timestamp: int = 0,
+        signing_key_file: str | None = None,
         max_peers: int = 4,
     ) -> None:
         if any(
@@ -45,6 +49,9 @@ class UdpMavlink:
         ):
             # The SITL world stays on loopback (no traffic leaves the machine).
             raise ValueError(f"SITL MAVLink must use loopback addresses, got {bind} / {peer}")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("MAVLink 2 signing key must be 32 bytes")
+        self.sign = SignControl(signing_key, signing_key_file, signing_link_id)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         # No SO_REUSEADDR: a second FC on a taken port must fail, not share its datagrams.
         self.sock.bind(bind)
@@ -53,17 +60,11 @@ class UdpMavlink:
         self.peer = peer
         self.peers: list[Addr] = []
         self.max_peers = max_peers
+        self.pinned: Addr | None = None  # the controller's address (MavlinkIO): never evicted
+        # Encoder (signs when a key is set); the decoder has no key: sign_control checks.
         self.mav = mavlink2.MAVLink(_Fanout(self), srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
-        if signing_key is not None:
-            if len(signing_key) != 32:
-                raise ValueError("MAVLink 2 signing key must be 32 bytes")
-            s = self.mav.signing
-            s.secret_key = signing_key
-            s.link_id = signing_link_id
-            s.timestamp = signing_timestamp
-            s.sign_outgoing = True
-            s.allow_unsigned_callback = None  # unsigned frames are rejected
+        self._rx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._rx.robust_parsing = True
         self.rx_count = 0
         self.tx_count = 0
         self.tx_errors = 0
@@ -90,7 +91,9 @@ class UdpMavlink:
                 self.tx_errors += 1
 
     def send(self, msg: Any) -> None:
+        self.sign.apply_to(self.mav)
         self.mav.send(msg)
+        self.sign.sent(self.mav)
 
     def receive(self, max_datagrams: int = 256) -> list[tuple[Any, Addr]]:
         """All messages waiting on the socket (non-blocking), with their sender address."""
@@ -103,20 +106,28 @@ class UdpMavlink:
             except ConnectionRefusedError:
                 continue
             self.rx_datagrams[addr] = self.rx_datagrams.get(addr, 0) + 1
-            if addr not in self.peers:
-                self.peers.append(addr)
-                if len(self.peers) > self.max_peers:
-                    self.peers.pop(0)
             try:
-                msgs = self.mav.parse_buffer(data) or []
+                msgs = self._rx.parse_buffer(data) or []
             except mavlink2.MAVError:
                 continue  # garbage: pymavlink resynchronises on the next frame
+            took = False
             for m in msgs:
-                if m.get_type() == "BAD_DATA":
+                if m.get_type() == "BAD_DATA" or not self.sign.accept(m):
                     continue
                 self.rx_count += 1
                 out.append((m, addr))
+                took = True
+            if took:
+                self._answer(addr)
         return out
+
+    def _answer(self, addr: Addr) -> None:
+        """Send to ``addr`` from now on (the oldest client other than the pinned controller makes room)."""
+        if addr in self.peers:
+            return
+        self.peers.append(addr)
+        if len(self.peers) > self.max_peers:
+            self.peers.remove(next(a for a in self.peers if a != self.pinned))
 
     def discard(self, max_datagrams: int = 1024) -> int:
         """Read and drop whatever waits on the socket (a link that is down); → datagrams."""

@@ -1,6 +1,7 @@
 """MAVLink I/O of the FC (PX4 mavlink module): one handler per incoming message type
 (:attr:`MavlinkIO.handlers`), the stream scheduler over the table :data:`STREAMS` (message
-name → id, default rate, builder), the mavlink module's own commands, and TIMESYNC.
+name → id, default rate, builder), the mavlink module's own commands, TIMESYNC, SETUP_SIGNING
+(:mod:`sim.fc.sign_control`) and the controller pin (:class:`ControllerPin`).
 
 Builders and handlers read and drive the :class:`~sim.fc.fc.FlightController` they serve.
 """
@@ -19,7 +20,7 @@ from pymavlink.dialects.v20 import common as M
 from bridge.core.frames import euler_zyx, quat_to_rot
 from drivers.vehicle import px4_modes
 from sim.fc.battery import BatteryLevel
-from sim.fc.link import UdpMavlink
+from sim.fc.link import Addr, UdpMavlink
 from sim.fc.offboard import parse_attitude_target, parse_position_target
 from sim.fc.params import PARAM_MESSAGES, handle_param_message
 
@@ -46,6 +47,20 @@ EARTH_RADIUS_M = 6378137.0
 
 # Errors of a message with malformed fields: the message is dropped, the link kept.
 MALFORMED = (ValueError, KeyError, TypeError, struct.error)
+
+# Messages that command or steer the vehicle: the first one accepted pins its sender (system id
+# and address) as the controller, and the same messages from anyone else are then ignored.
+PINNING = frozenset(
+    {"COMMAND_LONG", "COMMAND_INT", "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED",
+     "DEBUG_VECT"}
+)  # fmt: skip
+# Taken only from the controller once there is one, but they do not pin it: a parameter or key
+# tool is a client of its own before a flight (``aerograsp tune --apply``, ``keys provision``).
+GUARDED = frozenset({"PARAM_SET", "SETUP_SIGNING"})
+# [s] of FC time without a single message from the controller after which the pin falls, so a
+# controller restarted on another port can take over; PX4's COM_DL_LOSS_T default (data link
+# lost). The offboard-loss failsafe (COM_OF_LOSS_T, 1 s) has the vehicle long before.
+PIN_RELEASE_S = 10.0
 
 
 # ------------------------------------------------------------------------------ time stamps
@@ -239,6 +254,40 @@ _ID_TO_NAME = {s.msg_id: name for name, s in STREAMS.items()}
 # ------------------------------------------------------------------------------ the module
 
 
+class ControllerPin:
+    """Who may command the vehicle: the sender of the first :data:`PINNING` message (system id,
+    and address over UDP), held while it is heard from (any message refreshes it) and released
+    after :data:`PIN_RELEASE_S` of silence. Pure: names, ids, addresses and times in."""
+
+    def __init__(self, release_s: float = PIN_RELEASE_S) -> None:
+        self.release_s = release_s
+        self.system: int | None = None
+        self.address: Addr | None = None
+        self.t_heard = -math.inf
+        self.foreign = 0  # PINNING/GUARDED messages ignored: another system or address
+        self.pins = 0
+
+    def admit(self, name: str, sysid: int, addr: Addr | None, t: float) -> bool:
+        """Whether message ``name`` from (``sysid``, ``addr``) at FC time ``t`` [s] may act."""
+        if self.system is not None and t - self.t_heard > self.release_s:
+            self.system, self.address = None, None
+        mine = self.system is not None and sysid == self.system and addr == self.address
+        if mine:
+            self.t_heard = t
+        if name in PINNING:
+            if self.system is None:
+                self.system, self.address, self.t_heard = sysid, addr, t
+                self.pins += 1
+                return True
+            if not mine:
+                self.foreign += 1
+                return False
+        elif name in GUARDED and self.system is not None and not mine:
+            self.foreign += 1
+            return False
+        return True
+
+
 @dataclass(frozen=True, slots=True)
 class Handler:
     """Handler of one incoming message type; ``targeted``: only when target_system is 0 or
@@ -268,6 +317,7 @@ class MavlinkIO:
         self.ts_rtt_ns: float | None = None
         self.ts_answered = 0
         self.listeners: list[Callable[[Any], None]] = []
+        self.pin = ControllerPin()
         self.handlers: dict[str, Handler] = {
             "COMMAND_LONG": Handler(self._on_command_long, targeted=True),
             "COMMAND_INT": Handler(self._on_command_int, targeted=True),
@@ -278,6 +328,7 @@ class MavlinkIO:
             "DEBUG_VECT": Handler(self._on_debug_vect),
             "PING": Handler(self._on_ping),
             "TIMESYNC": Handler(self._on_timesync),
+            "SETUP_SIGNING": Handler(self._on_setup_signing, targeted=True),
             # (addressing checked inside: listeners see parameter traffic for any target)
             **{t: Handler(self._on_param) for t in PARAM_MESSAGES},
         }
@@ -291,20 +342,25 @@ class MavlinkIO:
     # ---------------------------------------------------------------- I/O
     def poll(self) -> None:
         """Handle every waiting datagram, then send the streams that are due. Never blocks."""
-        for msg, _addr in self.link.receive():
+        for msg, addr in self.link.receive():
             try:
-                self.dispatch(msg)
+                self.dispatch(msg, addr)
             except MALFORMED:
                 continue
         self.send_streams()
 
-    def dispatch(self, msg: Any) -> None:
-        h = self.handlers.get(msg.get_type())
-        if h is not None:
-            if h.targeted and msg.target_system not in (0, self._fc.sysid):
-                return
-            if h.fn(msg, self._fc.fc_time()) is False:
-                return
+    def dispatch(self, msg: Any, addr: Addr | None = None) -> None:
+        """Handle ``msg`` from ``addr``: addressing, then the controller pin, then its handler;
+        listeners see what was not dropped."""
+        name = msg.get_type()
+        h = self.handlers.get(name)
+        if h is not None and h.targeted and msg.target_system not in (0, self._fc.sysid):
+            return
+        if not self.pin.admit(name, msg.get_srcSystem(), addr, self._fc.fc_time()):
+            return
+        self.link.pinned = self.pin.address
+        if h is not None and h.fn(msg, self._fc.fc_time()) is False:
+            return
         for cb in self.listeners:
             cb(msg)
 
@@ -454,6 +510,28 @@ class MavlinkIO:
                 )
             )
 
+    # ---------------------------------------------------------------- signing
+    def _on_setup_signing(self, msg: Any, fct: float) -> None:
+        # Reaching here, it passed the signing check: unsigned only while no key was set.
+        sign = self.link.sign
+        if sign.setup_signing(msg):
+            self._fc.events.append(
+                (self._fc.t_world, "signing key set" if sign.active else "signing off")
+            )
+
+    def link_counters(self) -> dict[str, int]:
+        """The link's guard counters (signing, controller pin) for reports."""
+        c = self.link.sign.counters
+        return {
+            "signing": int(self.link.sign.active),
+            "rx_signed_ok": c.rx_signed_ok,
+            "rx_unsigned": c.rx_unsigned,
+            "rx_bad_signature": c.rx_bad_signature,
+            "rx_replayed": c.rx_replayed,
+            "rx_foreign": self.pin.foreign,
+            "key_changes": c.key_changes,
+        }
+
     # ---------------------------------------------------------------- parameters
     def _on_param(self, msg: Any, fct: float) -> None:
         if msg.target_system not in (0, self._fc.sysid):
@@ -466,10 +544,14 @@ __all__ = [
     "CAPABILITIES",
     "DEFAULT_RATES_HZ",
     "FLIGHT_SW_VERSION",
+    "GUARDED",
     "ORIGIN_ALT_M",
     "ORIGIN_LAT_DEG",
     "ORIGIN_LON_DEG",
+    "PINNING",
+    "PIN_RELEASE_S",
     "STREAMS",
+    "ControllerPin",
     "Handler",
     "MavlinkIO",
     "Stream",

@@ -88,7 +88,8 @@ class ServoChain:
         self.honour_return_delay = honour_return_delay
         # SITL lockstep: end each answer with dxl.end_marker (see drivers.arm.dynamixel.protocol)
         self.end_marker = False
-        self._parser = dxl.PacketParser()
+        # a servo sees instruction packets only: no longer than a master can send
+        self._parser = dxl.PacketParser(dxl.MAX_INSTRUCTION_LENGTH)
         self._out: list[tuple[float, bytes]] = []  # (due time.monotonic(), bytes)
         self.t = 0.0
         self.rx_packets = 0

@@ -31,8 +31,10 @@ HEADER = b"\xff\xff\xfd\x00"
 BROADCAST_ID = 0xFE
 MAX_ID = 0xFC  # 253 (0xFD) and 0xFF are reserved
 STATUS = 0x55
-# The ROBOTIS SDK caps packets at 1 KiB; longer LEN fields are taken as garbage.
+# The ROBOTIS SDK takes a status with LEN up to 1024 and sends packets of at most 1024 bytes
+# (LEN ≤ 1017, TXPACKET_MAX_LEN): longer LEN fields are garbage.
 DEFAULT_MAX_LENGTH = 1024
+MAX_INSTRUCTION_LENGTH = 1024 - 7
 
 
 class Instruction(enum.IntEnum):
@@ -138,6 +140,38 @@ def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     for b in bytes(data):
         crc = ((crc << 8) ^ t[((crc >> 8) ^ b) & 0xFF]) & 0xFFFF
     return crc
+
+
+_POLY_X16 = 0x10000 | _POLY  # x^16 + x^15 + x^2 + 1
+
+
+def crc16_shift(crc: int, n_bytes: int) -> int:
+    """``crc`` carried over ``n_bytes`` zero bytes: crc · x^(8 n) mod P.
+
+    The CRC (init 0, no final XOR) is linear, so for a stream with running CRC R_k after its
+    first k bytes, the CRC of bytes [h, e) is R_e ⊕ crc16_shift(R_h, e − h): a frame anywhere in
+    a buffer is checked in O(1) once the running CRC has passed its end."""
+    x = _pow_x8(n_bytes)
+    out = 0
+    while x:  # carry-less product crc · x, reduced mod P as it goes
+        if x & 1:
+            out ^= crc
+        x >>= 1
+        crc <<= 1
+        if crc & 0x10000:
+            crc ^= _POLY_X16
+    return out
+
+
+_X8N: list[int] = [1]  # x^(8 n) mod P, grown on demand
+
+
+def _pow_x8(n: int) -> int:
+    t = CRC_TABLE
+    while len(_X8N) <= n:
+        r = _X8N[-1]
+        _X8N.append(((r << 8) ^ t[(r >> 8) & 0xFF]) & 0xFFFF)
+    return _X8N[n]
 
 
 # --- stuffing -----------------------------------------------------------------------------------
@@ -363,77 +397,138 @@ def decode_bulk_write(params: bytes) -> list[tuple[int, int, bytes]]:
 # --- streaming parser ---------------------------------------------------------------------------
 
 
+def stuffed_length_bound(n: int) -> int:
+    """The most bytes ``n`` body bytes can take once stuffed (one FD per FF FF FD)."""
+    return n + n // 3
+
+
+def status_length(n_params: int) -> int:
+    """The largest LEN of a status packet carrying ``n_params`` parameter bytes."""
+    return stuffed_length_bound(2 + n_params) + 2  # INST, ERROR, params stuffed; CRC
+
+
+def reply_params(tx: bytes) -> int:
+    """The parameter bytes of the largest status a servo sends back to ``tx`` (instruction
+    packets, back to back): the read length for READ / SYNC_READ / BULK_READ, 3 for PING
+    (model number, firmware), none for the rest. Bytes that are no instruction packet count as
+    the largest status there is."""
+    most = 0
+    for ev in PacketParser().feed(tx):
+        if isinstance(ev, FrameError) or ev.is_status:
+            return DEFAULT_MAX_LENGTH
+        p = ev.params
+        if ev.instruction == Instruction.PING:
+            most = max(most, 3)
+        elif ev.instruction in (Instruction.READ, Instruction.SYNC_READ) and len(p) >= 4:
+            most = max(most, p[2] | (p[3] << 8))
+        elif ev.instruction == Instruction.BULK_READ:
+            for k in range(0, len(p) - 4, 5):
+                most = max(most, p[k + 3] | (p[k + 4] << 8))
+    return most
+
+
 class PacketParser:
     """Streaming decoder: ``feed(bytes) -> list[Packet | FrameError]``.
 
     Garbage before a header, absurd lengths and bad CRCs yield a :class:`FrameError` and the
     parser resumes scanning one byte after the rejected header, so a real packet hidden inside a
     false frame is still found. It never raises on input bytes.
+
+    Work per input byte is bounded: a LEN above ``max_length`` is refused from the header
+    alone (set it to the largest packet the use can see: :func:`status_length` of the expected
+    reply, :data:`MAX_INSTRUCTION_LENGTH` on a servo's side), and a candidate frame's CRC is
+    read off a running CRC of the buffer (:func:`crc16_shift`), so overlapping false headers do
+    not each cost a pass over their claimed length. Each byte is scanned and CRC'd once.
     """
 
     def __init__(self, max_length: int = DEFAULT_MAX_LENGTH) -> None:
         self._buf = bytearray()
+        # _crc[k]: running CRC up to _buf[k] (from an arbitrary origin; only differences count)
+        self._crc: list[int] = [0]
         self.max_length = max_length
         self.packets = 0
         self.errors = 0
+        self.crc_bytes = 0  # bytes the running CRC has taken in: at most one pass over the input
 
     def reset(self) -> None:
         self._buf.clear()
+        self._crc = [0]
 
     @property
     def pending(self) -> int:
         """Bytes buffered waiting for the rest of a frame."""
         return len(self._buf)
 
+    def _crc_of(self, h: int, e: int) -> int:
+        """CRC-16 of ``_buf[h:e]`` (the running CRC extended to e as needed)."""
+        R, buf, t = self._crc, self._buf, CRC_TABLE
+        r = R[-1]
+        self.crc_bytes += max(0, e - (len(R) - 1))
+        for b in buf[len(R) - 1 : e]:
+            r = ((r << 8) ^ t[((r >> 8) ^ b) & 0xFF]) & 0xFFFF
+            R.append(r)
+        return R[e] ^ crc16_shift(R[h], e - h)
+
+    def _drop(self, k: int) -> None:
+        del self._buf[:k]
+        R = self._crc
+        if k < len(R):
+            del R[:k]
+        else:
+            self._crc = [0]
+
     def feed(self, data: bytes) -> list[Packet | FrameError]:
         buf = self._buf
         buf += data
         out: list[Packet | FrameError] = []
+        i = 0  # scan position; everything before it is consumed
         while True:
-            h = buf.find(HEADER)
+            h = buf.find(HEADER, i)
             if h < 0:
                 # keep a possible partial header at the end
                 keep = 0
                 for k in (3, 2, 1):
-                    if len(buf) >= k and buf[-k:] == HEADER[:k]:
+                    if len(buf) - i >= k and buf[-k:] == HEADER[:k]:
                         keep = k
                         break
-                drop = len(buf) - keep
+                drop = len(buf) - keep - i
                 if drop:
                     out.append(FrameError("no header", drop))
-                    del buf[:drop]
+                    i += drop
                 break
-            if h:
-                out.append(FrameError("garbage before header", h))
-                del buf[:h]
-            if len(buf) < 7:
+            if h > i:
+                out.append(FrameError("garbage before header", h - i))
+                i = h
+            if len(buf) - i < 7:
                 break
-            dxl_id = buf[4]
-            n = buf[5] | (buf[6] << 8)
+            dxl_id = buf[i + 4]
+            n = buf[i + 5] | (buf[i + 6] << 8)
             if n < 3 or n > self.max_length or dxl_id == 0xFF or dxl_id == 0xFD:
                 out.append(FrameError(f"bad id {dxl_id} or length {n}", 1))
-                del buf[:1]
+                i += 1
                 continue
-            if len(buf) < 7 + n:
+            end = i + 7 + n
+            if len(buf) < end:
                 break
-            frame = bytes(buf[: 7 + n])
-            inst = frame[7]
-            c = frame[-2] | (frame[-1] << 8)
-            if crc16(frame[:-2]) != c:
+            inst = buf[i + 7]
+            c = buf[end - 2] | (buf[end - 1] << 8)
+            if self._crc_of(i, end - 2) != c:
                 out.append(FrameError("CRC mismatch", 1, dxl_id, inst))
-                del buf[:1]
+                i += 1
                 continue
-            body = unstuff(frame[8:-2])
+            body = unstuff(bytes(buf[i + 8 : end - 2]))
             if inst == STATUS:
                 if not body:
                     out.append(FrameError("status without error byte", 1, dxl_id, inst))
-                    del buf[:1]
+                    i += 1
                     continue
                 pkt = Packet(dxl_id, inst, body[1:], body[0])
             else:
                 pkt = Packet(dxl_id, inst, body)
-            del buf[: 7 + n]
+            i = end
             out.append(pkt)
+        if i:
+            self._drop(i)
         for ev in out:
             if isinstance(ev, FrameError):
                 self.errors += 1

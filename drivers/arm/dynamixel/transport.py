@@ -16,7 +16,15 @@ from dataclasses import dataclass
 import serial
 
 from bridge.errors import DeviceTimeout, LinkError
-from drivers.arm.dynamixel.protocol import FrameError, Packet, PacketParser, is_end_marker
+from drivers.arm.dynamixel.protocol import (
+    DEFAULT_MAX_LENGTH,
+    FrameError,
+    Packet,
+    PacketParser,
+    is_end_marker,
+    reply_params,
+    status_length,
+)
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +137,11 @@ class SerialTransport:
         """
         self.counters.transactions += 1
         self._parser.reset()
+        # Only a status as long as the one asked for is legal here: a longer LEN is refused
+        # from its header (no waiting for bytes that never come; end markers carry 2 params).
+        self._parser.max_length = min(
+            status_length(max(reply_params(tx), 2 * self.end_marker)), DEFAULT_MAX_LENGTH
+        )
         self.send(tx)
         self.t_sent = self._now()
         if not reply_ids:
