@@ -432,17 +432,27 @@ def test_transport_refuses_a_len_1024_header_before_a_real_status() -> None:
     the servo's status. The transport refuses the header at once (longer than any answer to
     that read) and returns the status, rather than waiting for a kilobyte until it times out."""
     import os
+    import select
+    import threading
 
     master, slave = os.openpty()
     tr = SerialTransport(os.ttyname(slave))
     tr.open()
-    try:
-        good = dxl.encode_status(1, 0, struct.pack("<i", 2048))
+    good = dxl.encode_status(1, 0, struct.pack("<i", 2048))
+
+    def bus() -> None:  # answers the first request it sees
+        select.select([master], [], [], 10.0)
+        os.read(master, 4096)
         os.write(master, dxl.HEADER + bytes((1, 0x00, 0x04, dxl.STATUS)) + good)
+
+    th = threading.Thread(target=bus, daemon=True)
+    th.start()
+    try:
         (pk,) = tr.transact(dxl.read(1, ct.PRESENT_POSITION, 4), [1], timeout_s=5.0)
         assert struct.unpack("<i", pk.params)[0] == 2048
         assert tr.counters.bad_frames >= 1
     finally:
+        th.join(timeout=10)
         tr.close()
         os.close(master)
         os.close(slave)

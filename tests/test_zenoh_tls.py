@@ -75,11 +75,13 @@ def router(pki: Path) -> Iterator[tuple[Any, str]]:
 
 
 def _client(ep: str, name: str, pki: Path, cert_from: Path | None = None) -> Any:
-    """A session with the shipped config of identity ``name``; its certificate (and CA) from
-    ``cert_from`` when given."""
+    """A session with the shipped config of identity ``name``; its own certificate from
+    ``cert_from`` when given (it still trusts the lab CA for the router's)."""
     extra = _tls(pki, name, "connect")
     if cert_from is not None:
-        extra.update(_tls(cert_from, name, "connect"))
+        own = _tls(cert_from, name, "connect")
+        del own["transport/link/tls/root_ca_certificate"]
+        extra.update(own)
     return open_session(
         "client", None, [ep], extra=extra, config_file=DEPLOY / SESSION_FILE[name]
     )
@@ -141,15 +143,10 @@ def test_a_session_without_a_lab_certificate_is_refused(
     # a client certificate from another CA (trusting the lab CA for the router's)
     with pytest.raises(LinkError):
         _client(ep, "natnet-relay", pki, cert_from=rogue).close()
-    # no client certificate at all
+    # a plain TLS client without a certificate (it trusts the router's): the router asks for one
     no_cert = {"transport/link/tls/root_ca_certificate": str(pki / "ca.pem")}
-    conf = make_config("client", None, [ep], extra=no_cert, config_file=DEPLOY / "zenoh-bridge.json5")
-    for key in ("connect_certificate", "connect_private_key"):
-        conf.insert_json5(f"transport/link/tls/{key}", "null")
-    import zenoh
-
-    with pytest.raises(zenoh.ZError):
-        zenoh.open(conf).close()
+    with pytest.raises(LinkError):
+        open_session("client", (), [ep], extra=no_cert).close()
     # plain TCP to the TLS port gets nowhere either
     with pytest.raises(LinkError):
         open_session("client", (), ["tcp/" + ep.split("/", 1)[1]]).close()

@@ -23,8 +23,13 @@ position mode falls back to Land (descend). Vision ``usec`` is mapped to FC time
 FC's own TIMESYNC with the sender once that has an answer (PX4's ``sync_stamp``), else arrival.
 
 Link: MAVLink 2 (common dialect), sysid 1 / compid 1, binds ``127.0.0.1:mav_port`` (0 = any
-free port, read ``fc.port``), sends to ``peer`` and to every address that talked to it.
-Optional signing (``signing_key`` 32 bytes, ``signing_link_id``): unsigned input is dropped.
+free port, read ``fc.port``), sends to ``peer`` and to every address whose frames it took.
+Signing (:mod:`sim.fc.sign_control`, as PX4): a key from ``signing_key`` (32 bytes) or the key
+storage ``signing_key_file`` (read at boot), or set later by SETUP_SIGNING; with a key the FC
+signs what it sends (``signing_link_id``) and drops unsigned, badly signed and replayed input,
+counted in ``fc.link.sign.counters``. Controller pin (:class:`sim.fc.mavlink_io.ControllerPin`):
+the first command or setpoint pins its system id and address; commands, setpoints, COM_OFS,
+PARAM_SET and SETUP_SIGNING from anyone else are ignored (``fc.io.pin.foreign``).
 
 Streams (Hz, PX4 onboard-link defaults; SET_MESSAGE_INTERVAL / REQUEST_MESSAGE honoured):
 HEARTBEAT 1, ATTITUDE 100, ATTITUDE_QUATERNION 50, HIGHRES_IMU 50, LOCAL_POSITION_NED 30,
