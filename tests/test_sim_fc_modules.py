@@ -28,7 +28,7 @@ from sim.fc.commander import (
 )
 from sim.fc.fc import FlightController
 from sim.fc.land_detector import LandDetector, LandDetectorInput
-from sim.fc.mavlink_io import DEFAULT_RATES_HZ, STREAMS
+from sim.fc.mavlink_io import DEFAULT_RATES_HZ, GUARDED, PINNING, STREAMS
 from sim.fc.mixer import hover_thrust
 from sim.fc.navigator import LevelSetpoint, Navigator, PositionSetpoint, RtlPhase, land_setpoint
 from sim.fc.offboard import OffboardSetpoint, SetpointKind
@@ -202,9 +202,11 @@ def test_handler_table_covers_every_message_type_the_fc_handles(fc: Any) -> None
     handled = {
         "COMMAND_LONG", "COMMAND_INT", "SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED",
         "VISION_POSITION_ESTIMATE", "ODOMETRY", "DEBUG_VECT", "PING", "TIMESYNC",
-        "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET",
+        "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "SETUP_SIGNING",
     }  # fmt: skip
     assert set(fc.io.handlers) == handled
+    # every message the controller pin guards is one the FC acts on
+    assert PINNING | GUARDED <= handled
     dialect = {cls.msgname for cls in M.mavlink_map.values()}
     assert set(fc.io.handlers) <= dialect
     # Commands: the mavlink module's own, the autotune's and the commander's, as documented.
