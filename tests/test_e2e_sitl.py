@@ -241,7 +241,8 @@ def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
     m = _check_grasp_run(r)
     print(
         f"{scenario}: {m}, wall {r['wall_s']:.1f} s, "
-        f"largest mocap gap {r['mocap_max_gap_s'] * 1e3:.0f} ms"
+        f"largest mocap gap {r['mocap_max_gap_s'] * 1e3:.0f} ms; "
+        f"FC link {r['world_counters'].get('mavlink')}"
     )
     # signed both ways: the FC took every frame of the bridge as signed, and refused none
     mav = r["world_counters"]["mavlink"]
