@@ -7,7 +7,8 @@ with mode 0600 from the start (``O_EXCL``: never over an existing key unless ask
 
 MAVLink signing timestamps count 10 µs since 2015-01-01 00:00 UTC (:func:`signing_timestamp`);
 a receiver rejects a frame whose timestamp is not newer than the last one of its stream, which
-is what stops replays.
+is what stops replays. :class:`SignatureVerifier` applies those rules to raw frames (sans-IO; the
+SITL FC checks its input with it, ``sim/fc/sign_control.py``).
 """
 
 from __future__ import annotations
