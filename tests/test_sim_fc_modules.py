@@ -206,7 +206,7 @@ def test_handler_table_covers_every_message_type_the_fc_handles(fc: Any) -> None
     }  # fmt: skip
     assert set(fc.io.handlers) == handled
     # every message the controller pin guards is one the FC acts on
-    assert PINNING | GUARDED <= handled
+    assert handled >= PINNING | GUARDED
     dialect = {cls.msgname for cls in M.mavlink_map.values()}
     assert set(fc.io.handlers) <= dialect
     # Commands: the mavlink module's own, the autotune's and the commander's, as documented.
