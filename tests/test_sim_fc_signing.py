@@ -334,3 +334,51 @@ def test_keys_provision_sets_the_fc_key_and_only_the_key_holder_can_change_it(
         assert again.link.sign.key == OTHER_KEY
     finally:
         again.close()
+
+
+# --- the SITL world and aerograsp sim ------------------------------------------------------
+
+
+@pytest.mark.timeout(60)
+def test_world_fc_boots_signing_from_its_key_storage(tmp_path: Path) -> None:
+    from sim.scenario import ClockConfig, WorldConfig
+    from sim.world import World, describe
+
+    f = tmp_path / "fc.key"
+    signing.write_key_file(f, KEY)
+    cfg = WorldConfig(
+        clock=ClockConfig(lockstep=True, wait_for_follower=False), mav_port=0,
+        mav_peer=("127.0.0.1", 9), with_servos=False, with_mocap=False, with_zenoh=False,
+        with_target=False, fc_signing_key_file=str(f),
+    )  # fmt: skip
+    with World(cfg) as w:
+        ep = w.endpoints()
+        assert ep["mavlink"]["signing"] and w.fc is not None and w.fc.link.sign.key == KEY
+        assert "signed" in describe(ep)
+        w.run_for(0.1)
+        assert w.counters()["mavlink"]["signing"] == 1
+    os.chmod(f, 0o640)
+    with pytest.raises(ConfigError, match="group or others"), World(cfg):
+        pass
+
+
+def test_run_signing_makes_private_key_files_and_removes_them() -> None:
+    from bridge.app.sim_demo import run_signing, sitl_config
+
+    with run_signing() as sg:
+        assert sg.bridge_key_file is not None
+        bridge_key = Path(sg.bridge_key_file)
+        fc_key = Path(sg.world_args[sg.world_args.index("--signing-key-file") + 1])
+        assert signing.read_key_file(bridge_key) == signing.read_key_file(fc_key)
+        assert stat.S_IMODE(bridge_key.parent.stat().st_mode) == 0o700
+        ep = {
+            "mavlink": {"bridge_url": "udpin:127.0.0.1:14540", "signing": True},
+            "arm_pty": "/dev/null", "zenoh_listen": ["tcp/127.0.0.1:7447"],
+        }  # fmt: skip
+        cfg = sitl_config(ep, bridge_key.parent, signing_key_file=sg.bridge_key_file)
+        assert cfg.vehicle.signing and cfg.vehicle.signing_key_file == sg.bridge_key_file
+        with pytest.raises(ConfigError, match="needs its key"):
+            sitl_config(ep, bridge_key.parent)  # a signing FC and an unsigned bridge
+    assert not bridge_key.parent.exists()
+    with run_signing(False) as sg:
+        assert sg.world_args == [] and sg.bridge_key_file is None
