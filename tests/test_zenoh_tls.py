@@ -82,9 +82,7 @@ def _client(ep: str, name: str, pki: Path, cert_from: Path | None = None) -> Any
         own = _tls(cert_from, name, "connect")
         del own["transport/link/tls/root_ca_certificate"]
         extra.update(own)
-    return open_session(
-        "client", None, [ep], extra=extra, config_file=DEPLOY / SESSION_FILE[name]
-    )
+    return open_session("client", None, [ep], extra=extra, config_file=DEPLOY / SESSION_FILE[name])
 
 
 class Inbox:
@@ -225,3 +223,29 @@ def test_natnet_relay_runs_in_the_router_from_its_config(pki: Path, tmp_path: Pa
     assert rc == [0]
     # --zenoh-mode router is an accepted choice
     assert relay_mod._parser().parse_args(["--zenoh-mode", "router"]).zenoh_mode == "router"
+
+
+@pytest.mark.timeout(120)
+def test_bridge_opens_its_session_from_its_config(
+    router: tuple[Any, str], pki: Path, tmp_path: Path
+) -> None:
+    """``[mocap] zenoh_config`` names the shipped bridge session file (certificate paths moved
+    to the test's): the bridge's session, as ``aerograsp run`` opens it, gets the relay's poses."""
+    from bridge.app import config as cfgmod
+    from bridge.app.service import open_zenoh_session
+
+    _r, ep = router
+    session_file = tmp_path / "zenoh-bridge.json5"
+    session_file.write_text(
+        (DEPLOY / "zenoh-bridge.json5").read_text().replace("/etc/aerograsp/zenoh/", f"{pki}/")
+    )
+    cfg = cfgmod.parse(
+        f'[mocap]\nmode = "client"\nconnect = ["{ep}"]\nzenoh_config = "{session_file}"\n'
+    )
+    bridge = open_zenoh_session(cfg)
+    relay = _client(ep, "natnet-relay", pki)
+    try:
+        assert _put_until_seen(relay, MOCAP_KEY, Inbox(bridge, MOCAP_KEY), b"pose")
+    finally:
+        relay.close()
+        bridge.close()

@@ -31,7 +31,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -74,6 +74,9 @@ from drivers.mocap.gate import GateConfig
 from drivers.vehicle.base import Vehicle
 
 log = logging.getLogger("aerograsp.service")
+
+if TYPE_CHECKING:
+    import zenoh
 
 
 @dataclass
@@ -711,6 +714,15 @@ def build_drivers(
     return vehicle, arm, mocap
 
 
+def open_zenoh_session(cfg: Config) -> zenoh.Session:
+    """The bridge's Zenoh session from ``[mocap]``: its mode and endpoints over the session
+    file ``zenoh_config`` (mutual TLS in the lab), when one is named."""
+    from drivers.zenoh_session import open_session
+
+    m = cfg.mocap
+    return open_session(m.mode, m.listen, m.connect, config_file=m.zenoh_config or None)
+
+
 def open_run_log(cfg: Config, tag: str, header: dict[str, Any], publish: Any = None) -> RunLog:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     path = Path(cfg.telemetry.log_dir) / f"{tag}-{stamp}.jsonl"
@@ -763,11 +775,8 @@ def main(argv: list[str]) -> int:
 
 async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = False) -> int:
     from drivers.simclock import SimClockFollower, follow_sim_clock
-    from drivers.zenoh_session import open_session
-
     stack = ControlStack(cfg)
-    m = cfg.mocap
-    session = open_session(m.mode, m.listen, m.connect, config_file=m.zenoh_config or None)
+    session = open_zenoh_session(cfg)
     follower: SimClockFollower | None = None
     try:
         clock: Clock = MonotonicClock()

@@ -37,7 +37,7 @@ from bridge.app import report
 from bridge.app.config import Config
 from bridge.app.control_stack import ControlStack
 from bridge.app.mission import MissionParams
-from bridge.app.service import Service, build_drivers
+from bridge.app.service import Service, build_drivers, open_zenoh_session
 from bridge.app.telemetry import RunLog, json_safe
 from bridge.clock import Clock, MonotonicClock
 from bridge.errors import AerograspError, ConfigError
@@ -362,10 +362,8 @@ async def fly(
     (:class:`SimClockFollower`) and the hand-over is data-causal (drivers.simclock), as PX4 SITL
     waits for the autopilot. ``on_ready()`` is called when the service's links are up."""
     from drivers.simclock import SimClockFollower, follow_sim_clock
-    from drivers.zenoh_session import open_session
 
-    m = cfg.mocap
-    session = open_session(m.mode, m.listen, m.connect, config_file=m.zenoh_config or None)
+    session = open_zenoh_session(cfg)
     follower: SimClockFollower | None = None
     try:
         if ep.get("lockstep"):
