@@ -122,7 +122,7 @@ class UdpMavlink:
         return out
 
     def _answer(self, addr: Addr) -> None:
-        """Send to ``addr`` from now on (the oldest client other than the pinned controller makes room)."""
+        """Send to ``addr`` from now on; the oldest client but the pinned controller makes room."""
         if addr in self.peers:
             return
         self.peers.append(addr)
