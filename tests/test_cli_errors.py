@@ -71,8 +71,8 @@ def test_plot_of_a_missing_or_foreign_file(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(600)
 def test_run_without_hardware_is_one_line(tmp_path: Path) -> None:
-    """deploy/nuc.toml on a machine without the lab: the signing key, then the Zenoh router,
-    then the FC's serial port are missing; each ends in one line."""
+    """deploy/nuc.toml on a machine without the lab: the signing key, then the Zenoh TLS session
+    file, then the Zenoh router, then the FC's serial port are missing; each ends in one line."""
     text = (ROOT / "deploy" / "nuc.toml").read_text()
     text = text.replace('log_dir = "/var/log/aerograsp"', f'log_dir = "{tmp_path / "runs"}"')
     assert str(tmp_path) in text
@@ -81,9 +81,16 @@ def test_run_without_hardware_is_one_line(tmp_path: Path) -> None:
     r = _cli("run", "--config", str(cfg))
     _one_line_error(r)
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
-    # without signing and with a router that refuses: the Zenoh session cannot open
+    # without signing: the Zenoh session file (TLS certificates) is not installed
     no_sign = text.replace("signing = true", "signing = false", 1)
-    no_sign = no_sign.replace('connect = ["tcp/192.0.2.10:7447"]', 'connect = ["tcp/127.0.0.1:9"]')
+    cfg.write_text(no_sign)
+    r = _cli("run", "--config", str(cfg))
+    _one_line_error(r, "zenoh-bridge.json5")
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    # and without TLS, with a router that refuses: the Zenoh session cannot open
+    no_sign = "\n".join(ln for ln in no_sign.splitlines() if not ln.startswith("zenoh_config"))
+    no_sign = no_sign.replace('connect = ["tls/192.0.2.10:7447"]', 'connect = ["tcp/127.0.0.1:9"]')
+    assert 'connect = ["tcp/127.0.0.1:9"]' in no_sign
     cfg.write_text(no_sign)
     r = _cli("run", "--config", str(cfg))
     _one_line_error(r, "Zenoh")

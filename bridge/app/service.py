@@ -38,7 +38,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -89,6 +89,9 @@ from drivers.mocap.gate import GateConfig
 from drivers.vehicle.base import Vehicle
 
 log = logging.getLogger("aerograsp.service")
+
+if TYPE_CHECKING:
+    import zenoh
 
 
 @dataclass
@@ -878,6 +881,17 @@ def build_drivers(
     return vehicle, arm, mocap
 
 
+def open_zenoh_session(cfg: Config, lockstep: bool = False) -> zenoh.Session:
+    """The bridge's Zenoh session from ``[mocap]``: its mode and endpoints over the session
+    file ``zenoh_config`` (mutual TLS in the lab), when one is named. ``lockstep``: the bridge
+    follows a SITL world's clock (its links never close for slowness)."""
+    from drivers.zenoh_session import LOCKSTEP_EXTRA, open_session
+
+    m = cfg.mocap
+    return open_session(m.mode, m.listen, m.connect, LOCKSTEP_EXTRA if lockstep else None,
+                        config_file=m.zenoh_config or None)
+
+
 def open_run_log(cfg: Config, tag: str, header: dict[str, Any], publish: Any = None) -> RunLog:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     path = Path(cfg.telemetry.log_dir) / f"{tag}-{stamp}.jsonl"
@@ -952,11 +966,8 @@ def main(argv: list[str]) -> int:
 
 async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = False) -> int:
     from drivers.simclock import SimClockFollower, follow_sim_clock
-    from drivers.zenoh_session import LOCKSTEP_EXTRA, open_session
-
     stack = ControlStack(cfg)
-    m = cfg.mocap
-    session = open_session(m.mode, m.listen, m.connect, LOCKSTEP_EXTRA if sim_clock else None)
+    session = open_zenoh_session(cfg, lockstep=sim_clock)
     follower: SimClockFollower | None = None
     try:
         clock: Clock = MonotonicClock()
