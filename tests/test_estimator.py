@@ -447,3 +447,31 @@ def test_update_same_as_plain_joseph_form(with_imu: bool) -> None:
         scale = float(np.abs(P_ref).max())
         assert np.abs(s.P - P_ref).max() <= 1e-12 * scale
         assert np.array_equal(s.P, s.P.T)
+
+
+@pytest.mark.parametrize("use_imu", [False, True])
+def test_a_prediction_far_past_the_last_event_costs_a_bounded_number_of_steps(
+    use_imu: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With mocap and the FC link both gone no event comes, and every cycle asks for the state
+    further out; each prediction must cost the same (it once stepped the whole gap in 10 ms
+    steps, every cycle), and a constant-velocity one stays exact however far it goes."""
+    est, _ = run(2.0, use_imu=use_imu, t_eval_from=99.0)
+    steps = {"n": 0}
+    for name in ("_step_cv", "_step_inertial"):
+        orig = getattr(est, name)
+
+        def counted(*a, _orig=orig, **k):  # type: ignore[no-untyped-def]
+            steps["n"] += 1
+            return _orig(*a, **k)
+
+        monkeypatch.setattr(est, name, counted)
+    t0 = est.t_latest
+    base = est.state_at(t0)
+    for gap in (0.2, 5.0, 100.0, 3600.0):
+        steps["n"] = 0
+        s = est.state_at(t0 + gap)
+        assert steps["n"] <= 50, (gap, steps["n"])
+        assert np.all(np.isfinite(s.p_I)) and np.all(np.isfinite(s.q_IB))
+        if not use_imu:
+            assert np.allclose(s.p_I, base.p_I + base.v_I * gap, rtol=1e-9, atol=1e-9)

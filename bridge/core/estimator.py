@@ -239,6 +239,7 @@ class VehicleState(NamedTuple):
 
 _EYE15 = np.eye(15)
 _MAX_PENDING = 16  # propagation steps a covariance may defer before it is computed anyway
+_MAX_PREDICT_STEPS = 50  # sub-steps of one prediction (state_at): a bounded cost per call
 
 
 class _Cov:
@@ -775,9 +776,18 @@ class VehicleEstimator:
         self._imu.prune_before(self._log[0].t)
 
     def _propagate(self, s: _State, t: float, with_cov: bool = True) -> None:
-        """Move ``s`` forward to time ``t`` (sub-stepped; IMU interpolated at mid-step)."""
+        """Move ``s`` forward to time ``t`` (sub-stepped; IMU interpolated at mid-step).
+
+        A prediction only (``with_cov`` False, :meth:`state_at`) takes at most
+        ``_MAX_PREDICT_STEPS`` sub-steps: with no event for a long time (mocap and the FC link
+        both gone) each cycle would otherwise step the whole growing gap again, and the loop
+        that asks falls behind more with every cycle. That far out the estimate is an
+        extrapolation the failsafes already distrust."""
+        step = self.cfg.max_step_s
+        if not with_cov:
+            step = max(step, (t - s.t) / _MAX_PREDICT_STEPS)
         while t - s.t > 1e-12:
-            dt = min(t - s.t, self.cfg.max_step_s)
+            dt = min(t - s.t, step)
             if s.inertial:
                 u = self._imu.at_f(s.t + 0.5 * dt)
                 assert u is not None
