@@ -127,6 +127,9 @@ def _make_pathgen(
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     missing: list[str] = []
+    kernels = _load_optional("bridge.core.kernels")
+    if kernels is not None:
+        kernels.warm_up()  # compile (or load) the optional kernels outside the timed cycles
     n_total = args.warmup + args.cycles
     sc = _Scenario(n_total + 1, args.rate, args.imu_per_cycle, args.mocap_delay_ms * 1e-3)
     est = VehicleEstimator()
@@ -301,6 +304,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "cpu_share_one_core_p99": tot["p99_us"] / period_us,
         "cpu_share_process_time": (cpu / args.cycles) * 1e6 / period_us,
         "missing": missing,
+        "jit_kernels": bool(kernels is not None and kernels.ENABLED),
         "errors": errors,  # stage → why its trial call failed (API mismatch)
         # Wall-clock p99 on a loaded machine measures the scheduler; process time does not.
         "loadavg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else -1.0,
@@ -314,7 +318,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def _print_table(r: dict[str, Any]) -> None:
     print(f"aerograsp bench: {r['cycles']} cycles at {r['rate_hz']:g} Hz "
           f"(IMU {r['imu_per_cycle']}/cycle, mocap {r['mocap_delay_ms']:g} ms old, "
-          f"inner loop {r['inner']})")
+          f"inner loop {r['inner']}, compiled kernels "
+          f"{'on' if r.get('jit_kernels') else 'off'})")
     print(f"{'stage':<18}{'median µs':>11}{'p99 µs':>10}{'mean µs':>10}{'max µs':>10}")
     rows = [*r["stages"].items(), ("TOTAL", r["total"]), ("TOTAL (CPU time)", r["total_cpu"])]
     for name, s in rows:

@@ -35,6 +35,7 @@ from bridge.core.arm_control import (
     track_trajectory,
     unstow_trajectory,
 )
+from bridge.core import kernels
 from bridge.core.arm_model import Q_READY, Q_STOW, ArmModel
 from bridge.core.frames import E3, euler_zyx, quat_from_euler_zyx, quat_to_rot, rot_to_quat, rot_zyx
 from bridge.core.hover_thrust import HoverThrustEstimator, HoverThrustParams
@@ -124,6 +125,7 @@ class ControlStack:
     aircraft: AircraftParams = field(default_factory=AircraftParams)
 
     def __post_init__(self) -> None:
+        kernels.warm_up()  # compiled (or loaded from the cache) before the first cycle
         c = self.cfg
         s = c.safe_space
         self.space = SafeSpace(

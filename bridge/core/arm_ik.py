@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.core import kernels
 from bridge.core.arm_model import N_JOINTS, ArmModel
 from bridge.core.linalg import solve_small as _solve_small
 from bridge.core.linalg import svd_full as _svd_full
@@ -278,6 +279,13 @@ class ArmIk:
         self.W_diag: F64 = np.asarray(w, dtype=float)
         self.D_T: F64 = np.asarray(p.D_T, dtype=float)
         self.D_J: F64 = np.asarray(p.D_J, dtype=float)
+        self._DTDJ: F64 = self.D_T[:, None] * self.D_J[None, :]
+        # the compiled kernel's constants (kernels.ik_step)
+        self._k_C: F64 = np.zeros((6, N_JOINTS))
+        self._k_C[0, :6] = self.D_T
+        self._k_C[1:] = (self.D_J, self.W_diag, arm.q_lower, arm.q_upper, arm.dq_max)
+        self._k_g: F64 = np.array([p.eps, p.max_null_rate, p.sigma_damp, p.lambda_max,
+                                   p.limit_margin])
 
     # ---------------------------------------------------------------- objective (eq. 28)
     def objective(self, q: object) -> float:
@@ -305,6 +313,16 @@ class ArmIk:
         if not math.isfinite(a) or a < 0.0:
             raise InvalidInputError(f"alpha must be finite and >= 0, got {alpha!r}")
 
+        if kernels.ENABLED:
+            U, s, Vt = _svd_full(J * self._DTDJ)
+            dq, d_lim, f, smin, scale, ok, res = kernels.ik_step(J, U, s, Vt, V, qa, a,
+                                                                 self._k_C, self._k_g)
+            sat: tuple[int, ...] = ()
+            if not ok:
+                d_lim, scale, sat = self._apply_limits_saturating(qa, J, V, dq)
+                e = J @ d_lim - V
+                res = math.sqrt(float(e @ e))
+            return IkResult(d_lim, smin < p.sigma_damp, smin, f, scale, sat, res)
         f, grad, smin, n, U, s, Vt = _analyse_svd(J, self.D_T, self.D_J, p.eps)
         Wn = self.W_diag * n
         # self-motion rhs, capped so a steep ∇f near a singularity cannot demand huge rates

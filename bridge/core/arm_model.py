@@ -138,6 +138,9 @@ class ArmModel:
         self._R_is_identity = bool(np.array_equal(self.R_BA, np.eye(3)))
         self.hex = hex_params
         self._data = model.createData()
+        # q (bytes) whose joint placements and joint Jacobians self._data holds (one pinocchio
+        # pass serves the CoM, the Jacobian and FK of one control cycle); b"" = none.
+        self._kin_q = b""
         if not model.existFrame(EE_FRAME):
             raise ConfigError(f"URDF {urdf_path} has no frame {EE_FRAME!r}")
         self.ee_id: int = int(model.getFrameId(EE_FRAME))
@@ -217,8 +220,16 @@ class ArmModel:
                                         strict=True))
 
     # ----------------------------------------------------------------------------- kinematics
+    def _kinematics(self, q: F64) -> None:
+        """Joint placements and joint Jacobians of q in ``self._data`` (``computeJointJacobians``
+        runs the forward kinematics too), unless it holds them already."""
+        key = q.tobytes()
+        if key != self._kin_q:
+            pin.computeJointJacobians(self.model, self._data, q)
+            self._kin_q = key
+
     def _fk_frames(self, q: F64) -> None:
-        pin.forwardKinematics(self.model, self._data, q)
+        self._kinematics(q)
         pin.updateFramePlacements(self.model, self._data)
 
     def _frame_B(self, fid: int) -> tuple[F64, F64]:
@@ -228,7 +239,7 @@ class ArmModel:
     def fk(self, q: object) -> tuple[F64, F64]:
         """(p_e_B [m], R_BE): Σ_E's origin in Σ_B (relative to O) and its rotation Σ_E → Σ_B."""
         a = _as_q(q)
-        pin.forwardKinematics(self.model, self._data, a)
+        self._kinematics(a)
         M = pin.updateFramePlacement(self.model, self._data, self.ee_id)
         return self.mount_B + self.R_BA @ M.translation, self.R_BA @ M.rotation
 
@@ -236,8 +247,9 @@ class ArmModel:
         """Eq. (26): J_e^B (6×7) with [v_e^B; ω_e^B] = J q̇ — the velocity of Σ_E's origin and
         Σ_E's angular velocity relative to the hex-rotor, both expressed in Σ_B."""
         a = _as_q(q)
-        J_A = pin.computeFrameJacobian(
-            self.model, self._data, a, self.ee_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        self._kinematics(a)
+        J_A = pin.getFrameJacobian(
+            self.model, self._data, self.ee_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
         # LOCAL_WORLD_ALIGNED = axes of the root (arm_base), origin at ee: only rotate into Σ_B.
         if self._R_is_identity:
@@ -326,7 +338,8 @@ class ArmModel:
         """Σ m_i p_i over the arm's links [kg m, Σ_B]; leaves ``self._data`` with the joint
         placements for q (frame placements only on the slow path)."""
         if self._fast_com:
-            c_A = pin.centerOfMass(self.model, self._data, q, False)
+            self._kinematics(q)
+            c_A = pin.centerOfMass(self.model, self._data, pin.KinematicLevel.POSITION, False)
             mc_A = self._mc_fixed_A + self._m_moving * c_A
             if self._R_is_identity:
                 out: F64 = mc_A + self.arm_mass_kg * self.mount_B
@@ -358,6 +371,7 @@ class ArmModel:
         """∂r_OC^B/∂q (3×7) [m/rad]: ṙ_OC^B = this @ q̇ (hex-rotor held fixed)."""
         a = _as_q(q)
         mp = self._payload_mass(payload_kg)
+        self._kin_q = b""  # the algorithm below rewrites the joint data
         Jc_A = pin.jacobianCenterOfMass(self.model, self._data, a, False)
         m_pin = float(self._data.mass[0])
         Jm = m_pin * (self.R_BA @ Jc_A)
@@ -433,4 +447,5 @@ class ArmModel:
             return np.array(pin.rnea(self._model_rnea, self._data_rnea, a, v, acc), dtype=float)
         g_A = self.R_BA.T @ _as_vec3(g_B, "g_B")
         self.model.gravity = pin.Motion(g_A, np.zeros(3))
+        self._kin_q = b""  # rnea rewrites the joint data
         return np.array(pin.rnea(self.model, self._data, a, v, acc), dtype=float)

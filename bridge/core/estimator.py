@@ -38,6 +38,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from bridge.core import kernels
 from bridge.core.frames import quat_mul, quat_to_rot, skew
 from bridge.core.linalg import inv_small
 from bridge.core.params import G0
@@ -281,13 +282,17 @@ class _Cov:
             assert c._parent is not None
             c = c._parent
         P = c._P
+        jit = kernels.ENABLED
         for c in reversed(chain):
             assert c._step is not None
             u, q_rate, dt = c._step
-            F = _EYE15.copy()
-            F.put(_F_FLAT, _inertial_F(u, dt))
-            P = F @ P @ F.T
-            P.ravel()[::16] += q_rate * dt  # the diagonal (P is C-contiguous: a view)
+            if jit:
+                P = kernels.cov_step_inertial(P, u, q_rate, dt)
+            else:
+                F = _EYE15.copy()
+                F.put(_F_FLAT, _inertial_F(u, dt))
+                P = F @ P @ F.T
+                P.ravel()[::16] += q_rate * dt  # the diagonal (P is C-contiguous: a view)
             c._P, c._parent, c._step, c.depth = P, None, None, 0
         return P
 
@@ -887,6 +892,10 @@ class VehicleEstimator:
             return c[1]
         r = self._residual(s, p, q)
         P0 = s.P
+        if kernels.ENABLED:
+            out_k = (r, P0, P0, kernels.pose_nis(P0, r, rdiag))
+            self._innov_cache = (key, out_k)
+            return out_k
         if P0.shape[0] == 15:
             PHt, S = P0.take(_TAKE_PHT15), P0.take(_TAKE_HPHT)
         else:
@@ -905,12 +914,30 @@ class VehicleEstimator:
         n = s.P.shape[0]
         r, PHt, S_inv, _ = self._innovation(s, p, q, rdiag)
         self._innov_cache = None
+        if kernels.ENABLED:
+            dxa, P_new = kernels.pose_update(s.P, r, rdiag)
+            self._inject(s, dxa.tolist(), n)
+            s.P = P_new
+            return
         K = PHt @ S_inv  # S symmetric: K = P Hᵀ S⁻¹
         dx = (K @ r).tolist()
         # Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, with (I − KH) P = P − K (P Hᵀ)ᵀ =: A and
         # A (I − KH)ᵀ + K R Kᵀ = A − (A Hᵀ − K R) Kᵀ.
         A = s.P - K @ PHt.T
         P = A - (A.take(_TAKE_PHT15 if n == 15 else _TAKE_PHT12) - K * rdiag) @ K.T
+        self._inject(s, dx, n)
+        d0, d1, d2 = dx[6], dx[7], dx[8]
+        # G = I except its attitude block I − ½ S(δθ): P ← G P Gᵀ, then symmetrised.
+        G = _EYE15.copy() if n == 15 else np.eye(n)
+        # the attitude block by flat index (np.put: one C call, a slice assignment costs twice it)
+        G.put(_G_ATT15 if n == 15 else _G_ATT12, (1.0, 0.5 * d2, -0.5 * d1, -0.5 * d2, 1.0,
+                                                  0.5 * d0, 0.5 * d1, -0.5 * d0, 1.0))
+        P = G @ P @ G.T
+        s.P = 0.5 * (P + P.T)
+
+    @staticmethod
+    def _inject(s: _State, dx: list[float], n: int) -> None:
+        """Add the error-state correction δx to the nominal state."""
         # Inject the error into the nominal state and reset (attitude block of the reset Jacobian).
         p0, p1, p2 = s.p.tolist()
         s.p = np.array([p0 + dx[0], p1 + dx[1], p2 + dx[2]])
@@ -926,13 +953,6 @@ class VehicleEstimator:
         else:
             w0, w1, w2 = s.w.tolist()
             s.w = np.array([w0 + dx[9], w1 + dx[10], w2 + dx[11]])
-        # G = I except its attitude block I − ½ S(δθ): P ← G P Gᵀ, then symmetrised.
-        G = _EYE15.copy() if n == 15 else np.eye(n)
-        # the attitude block by flat index (np.put: one C call, a slice assignment costs twice it)
-        G.put(_G_ATT15 if n == 15 else _G_ATT12, (1.0, 0.5 * d2, -0.5 * d1, -0.5 * d2, 1.0,
-                                                  0.5 * d0, 0.5 * d1, -0.5 * d0, 1.0))
-        P = G @ P @ G.T
-        s.P = 0.5 * (P + P.T)
 
     @staticmethod
     def _update_rate(s: _State, w: F64, rdiag: F64) -> None:

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from bridge.core import kernels
 from bridge.core.estimator import FusionResult, Reject, SampleRejected, check_pose
 from bridge.core.frames import quat_from_euler_zyx, wrap_pi
 from bridge.core.linalg import inv_small
@@ -107,6 +108,7 @@ class TargetEstimator:
         self._qd = (c.acc_density_xy**2, c.acc_density_xy**2, c.acc_density_z**2,
                     c.yaw_acc_density**2)
         self._q_dt = math.nan
+        self._qd_arr = np.array(self._qd)
         self._q_mat = np.zeros((8, 8))
 
     @property
@@ -163,6 +165,16 @@ class TargetEstimator:
             return self._reject(Reject.DUPLICATE)
         if t < self._t:
             return self._reject(Reject.TIME_BACKWARDS)
+        if kernels.ENABLED:
+            nis, x, P = kernels.target_fuse(self._x, self._P, t - self._t, self.cfg.max_step_s,
+                                            self._qd_arr, np.array([*p.tolist(), psi]), rdiag)
+            if nis > self.cfg.gate_nis:
+                return self._gated(t, p, psi, rdiag, (phi, theta), nis)
+            self._gated_in_row = 0
+            self._x, self._P, self._t = x, P, t
+            self._roll_pitch = (phi, theta)
+            self.fused += 1
+            return FusionResult(True, nis=nis)
         x, P = self._predict(self._x, self._P, t - self._t, with_cov=True)
         xl = x.tolist()
         p0, p1, p2 = p.tolist()
@@ -173,12 +185,7 @@ class TargetEstimator:
         S_inv = inv_small(S)
         nis = float(r @ S_inv @ r)
         if nis > self.cfg.gate_nis:
-            self._gated_in_row += 1
-            if self._gated_in_row >= self.cfg.reset_after_gated:
-                self.resets += 1
-                self._initialise(t, p, psi, rdiag, (phi, theta))
-                return FusionResult(True, nis=nis)
-            return self._reject(Reject.INNOVATION_GATE, nis)
+            return self._gated(t, p, psi, rdiag, (phi, theta), nis)
         self._gated_in_row = 0
         K = PHt @ S_inv  # S symmetric: K = P Hᵀ S⁻¹
         # Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ (stays symmetric PSD), (I − KH) P = P − K (P Hᵀ)ᵀ
@@ -215,6 +222,17 @@ class TargetEstimator:
     def _reject(self, reason: Reject, nis: float = math.nan) -> FusionResult:
         self.rejections[reason] += 1
         return FusionResult(False, reason, nis)
+
+    def _gated(self, t: float, p: F64, psi: float, rdiag: F64, rp: tuple[float, float],
+               nis: float) -> FusionResult:
+        """A pose outside the gate: rejected, or the filter restarted on it after
+        ``reset_after_gated`` in a row."""
+        self._gated_in_row += 1
+        if self._gated_in_row >= self.cfg.reset_after_gated:
+            self.resets += 1
+            self._initialise(t, p, psi, rdiag, rp)
+            return FusionResult(True, nis=nis)
+        return self._reject(Reject.INNOVATION_GATE, nis)
 
     def _initialise(self, t: float, p: F64, psi: float, rdiag: F64,
                     rp: tuple[float, float]) -> None:

@@ -1,0 +1,579 @@
+"""Compiled kernels of the control cycle's small dense algebra (optional: numba).
+
+The estimators' covariance algebra and the IK's post-SVD arithmetic are a few thousand
+floating-point operations spread over dozens of numpy calls on 4×4 … 15×15 arrays: on such
+sizes numpy's per-call cost is most of the time. With the ``jit`` extra installed (numba), the
+functions here are compiled once (cached on disk beside this file) and run those steps as plain
+loops; without it, ``ENABLED`` is False and the callers keep their numpy forms. Each kernel states
+the numpy expression it computes; ``tests/test_cycle_equivalence.py`` holds both to the reference
+forms on random inputs (results agree to rounding: the same sums in another order).
+
+``AEROGRASP_NO_JIT=1`` in the environment disables the kernels (A/B comparisons, debugging).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+_Fn = TypeVar("_Fn", bound=Callable[..., Any])
+
+try:
+    if os.environ.get("AEROGRASP_NO_JIT", "") not in ("", "0"):
+        raise ImportError("disabled by AEROGRASP_NO_JIT")
+    import numba
+
+    ENABLED = True
+except ImportError:
+    numba = None
+    ENABLED = False
+
+
+def _njit(fn: _Fn) -> _Fn:
+    if numba is None:
+        return fn
+    out: _Fn = numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    return out
+
+
+# --- vehicle ESKF (15-state inertial, 12-state constant-velocity) ------------------------------
+
+# The inertial step's F as 45 (row, column) entries: the identity outside the attitude block,
+# δp/δv, δv/δθ, δv/δb_a, the attitude block R(dq)ᵀ, δθ/δb_g (order of the values in
+# _inertial_step_values).
+_INERTIAL_NZ_ROWS = np.array(
+    [0, 1, 2, 3, 4, 5, 9, 10, 11, 12, 13, 14, 0, 1, 2]
+    + [3 + i for i in range(3) for _ in range(3)] * 2
+    + [6 + i for i in range(3) for _ in range(3)] + [6, 7, 8], dtype=np.int64)
+_INERTIAL_NZ_COLS = np.array(
+    [0, 1, 2, 3, 4, 5, 9, 10, 11, 12, 13, 14, 3, 4, 5]
+    + [6, 7, 8] * 3 + [9, 10, 11] * 3 + [6, 7, 8] * 3 + [12, 13, 14], dtype=np.int64)
+
+
+@_njit
+def _inertial_step_values(u: F64, dt: float) -> F64:
+    """F's 45 entries (order of _INERTIAL_NZ_*) from u = (R row-major, a_B, dq) of one step."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = u[0], u[1], u[2], u[3], u[4], u[5], u[6], \
+        u[7], u[8]
+    a0, a1, a2, dw, dx, dy, dz = u[9], u[10], u[11], u[12], u[13], u[14], u[15]
+    md = -dt
+    v = np.empty(45)
+    for i in range(12):
+        v[i] = 1.0
+    v[12] = dt
+    v[13] = dt
+    v[14] = dt
+    # −dt R S(a_B)
+    v[15] = md * (r01 * a2 - r02 * a1)
+    v[16] = md * (r02 * a0 - r00 * a2)
+    v[17] = md * (r00 * a1 - r01 * a0)
+    v[18] = md * (r11 * a2 - r12 * a1)
+    v[19] = md * (r12 * a0 - r10 * a2)
+    v[20] = md * (r10 * a1 - r11 * a0)
+    v[21] = md * (r21 * a2 - r22 * a1)
+    v[22] = md * (r22 * a0 - r20 * a2)
+    v[23] = md * (r20 * a1 - r21 * a0)
+    # −dt R
+    v[24] = md * r00
+    v[25] = md * r01
+    v[26] = md * r02
+    v[27] = md * r10
+    v[28] = md * r11
+    v[29] = md * r12
+    v[30] = md * r20
+    v[31] = md * r21
+    v[32] = md * r22
+    # R(dq)ᵀ
+    v[33] = 1 - 2 * (dy * dy + dz * dz)
+    v[34] = 2 * (dx * dy + dw * dz)
+    v[35] = 2 * (dx * dz - dw * dy)
+    v[36] = 2 * (dx * dy - dw * dz)
+    v[37] = 1 - 2 * (dx * dx + dz * dz)
+    v[38] = 2 * (dy * dz + dw * dx)
+    v[39] = 2 * (dx * dz + dw * dy)
+    v[40] = 2 * (dy * dz - dw * dx)
+    v[41] = 1 - 2 * (dx * dx + dy * dy)
+    v[42] = md
+    v[43] = md
+    v[44] = md
+    return v
+
+
+@_njit
+def _sandwich_sparse(P: F64, rows: Any, cols: Any, vals: F64) -> F64:
+    """F P Fᵀ for F given by its nonzero entries (rows[e], cols[e], vals[e])."""
+    n = P.shape[0]
+    FP = np.zeros((n, n))
+    for e in range(rows.shape[0]):
+        r, c, f = rows[e], cols[e], vals[e]
+        for j in range(n):
+            FP[r, j] += f * P[c, j]
+    out = np.zeros((n, n))
+    for e in range(rows.shape[0]):
+        r, c, f = rows[e], cols[e], vals[e]
+        for i in range(n):
+            out[i, r] += FP[i, c] * f
+    return out
+
+
+@_njit
+def cov_step_inertial(P: F64, u: F64, q_rate: F64, dt: float) -> F64:
+    """F P Fᵀ + diag(q_rate) dt of one inertial step (F from ``u`` = (R, a_B, dq), as
+    ``estimator._inertial_F``)."""
+    out = _sandwich_sparse(P, _INERTIAL_NZ_ROWS, _INERTIAL_NZ_COLS, _inertial_step_values(u, dt))
+    for i in range(P.shape[0]):
+        out[i, i] += q_rate[i] * dt
+    return out
+
+
+@_njit
+def _chol_inv(S: F64) -> F64:
+    """S⁻¹ of a symmetric positive-definite matrix by Cholesky (NaNs if S is not SPD)."""
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for j in range(m):
+        d = S[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return np.full((m, m), np.nan)
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, m):
+            s = S[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    # L⁻¹ (lower), then S⁻¹ = L⁻ᵀ L⁻¹
+    Li = np.zeros((m, m))
+    for j in range(m):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, m):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * Li[k, j]
+            Li[i, j] = s / L[i, i]
+    out = np.empty((m, m))
+    for i in range(m):
+        for j in range(i, m):
+            s = 0.0
+            for k in range(j, m):
+                s += Li[k, i] * Li[k, j]
+            out[i, j] = s
+            out[j, i] = s
+    return out
+
+
+_POSE_IDX = np.array([0, 1, 2, 6, 7, 8], dtype=np.int64)
+
+
+@_njit
+def pose_nis(P: F64, r: F64, rdiag: F64) -> float:
+    """rᵀ (H P Hᵀ + R)⁻¹ r, H selecting (δp, δθ) = error-state indices 0–2, 6–8."""
+    S = np.empty((6, 6))
+    for a in range(6):
+        for b in range(6):
+            S[a, b] = P[_POSE_IDX[a], _POSE_IDX[b]]
+        S[a, a] += rdiag[a]
+    Si = _chol_inv(S)
+    nis = 0.0
+    for a in range(6):
+        for b in range(6):
+            nis += r[a] * Si[a, b] * r[b]
+    return nis
+
+
+@_njit
+def pose_update(P: F64, r: F64, rdiag: F64) -> tuple[F64, F64]:
+    """(δx, P⁺) of a pose update: K = P Hᵀ S⁻¹, δx = K r, Joseph form
+    (I − KH) P (I − KH)ᵀ + K R Kᵀ, then the attitude reset G P Gᵀ (G = I but its attitude block
+    I − ½ S(δθ)) and ½ (P + Pᵀ): ``VehicleEstimator._update``."""
+    n = P.shape[0]
+    S = np.empty((6, 6))
+    for a in range(6):
+        for b in range(6):
+            S[a, b] = P[_POSE_IDX[a], _POSE_IDX[b]]
+        S[a, a] += rdiag[a]
+    Si = _chol_inv(S)
+    K = np.zeros((n, 6))
+    for i in range(n):
+        for b in range(6):
+            s = 0.0
+            for a in range(6):
+                s += P[i, _POSE_IDX[a]] * Si[a, b]
+            K[i, b] = s
+    dx = np.zeros(n)
+    for i in range(n):
+        s = 0.0
+        for b in range(6):
+            s += K[i, b] * r[b]
+        dx[i] = s
+    # A = P − K (P Hᵀ)ᵀ
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            s = P[i, j]
+            for b in range(6):
+                s -= K[i, b] * P[j, _POSE_IDX[b]]
+            A[i, j] = s
+    # P1 = A − (A Hᵀ − K R) Kᵀ
+    M = np.empty((n, 6))
+    for i in range(n):
+        for b in range(6):
+            M[i, b] = A[i, _POSE_IDX[b]] - K[i, b] * rdiag[b]
+    P1 = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            s = A[i, j]
+            for b in range(6):
+                s -= M[i, b] * K[j, b]
+            P1[i, j] = s
+    # reset: rows then columns 6..8 multiplied by Gb = I − ½ S(δθ)
+    d0, d1, d2 = 0.5 * dx[6], 0.5 * dx[7], 0.5 * dx[8]
+    g = np.array([[1.0, d2, -d1], [-d2, 1.0, d0], [d1, -d0, 1.0]])
+    T = np.empty((3, n))
+    for a in range(3):
+        for j in range(n):
+            T[a, j] = g[a, 0] * P1[6, j] + g[a, 1] * P1[7, j] + g[a, 2] * P1[8, j]
+    for a in range(3):
+        for j in range(n):
+            P1[6 + a, j] = T[a, j]
+    C = np.empty((n, 3))
+    for i in range(n):
+        for a in range(3):
+            C[i, a] = P1[i, 6] * g[a, 0] + P1[i, 7] * g[a, 1] + P1[i, 8] * g[a, 2]
+    for i in range(n):
+        for a in range(3):
+            P1[i, 6 + a] = C[i, a]
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.5 * (P1[i, j] + P1[j, i])
+            out[i, j] = s
+            out[j, i] = s
+    return dx, out
+
+
+# --- target EKF (8 states, coordinated turn) ---------------------------------------------------
+
+_TGT_H = np.array([0, 1, 2, 6], dtype=np.int64)
+# F's nonzero entries: the identity but rows 3–4's diagonal, then the model's entries in the order
+# target_estimator writes them.
+_TGT_NZ_ROWS = np.array([0, 1, 2, 5, 6, 7, 0, 0, 1, 1, 3, 3, 4, 4, 3, 4, 0, 1, 2, 6],
+                        dtype=np.int64)
+_TGT_NZ_COLS = np.array([0, 1, 2, 5, 6, 7, 3, 4, 3, 4, 3, 4, 3, 4, 7, 7, 7, 7, 5, 7],
+                        dtype=np.int64)
+_TGT_Q_PAIRS = np.array([[0, 3], [1, 4], [2, 5], [6, 7]], dtype=np.int64)
+
+
+@_njit
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@_njit
+def target_fuse(x: F64, P: F64, dt_total: float, max_step: float, qd: F64, z: F64,
+                rdiag: F64) -> tuple[float, F64, F64]:
+    """(NIS, x⁺, P⁺) of one target pose z = (p, ψ): the prediction over ``dt_total`` in steps of at
+    most ``max_step`` (x and F P Fᵀ + Q, as ``TargetEstimator._predict``), then the EKF update
+    with the Joseph form, ψ wrapped (as ``TargetEstimator.update_pose``)."""
+    px, py, pz, vx, vy, vz, yaw, r = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7]
+    vals = np.ones(20)
+    Pc = P.copy()
+    while dt_total > 1e-12:
+        dt = min(dt_total, max_step)
+        dt_total -= dt
+        cs, sn = math.cos(r * dt), math.sin(r * dt)
+        vx1, vy1 = cs * vx - sn * vy, sn * vx + cs * vy
+        vals[6] = 0.5 * dt * (1 + cs)
+        vals[7] = -0.5 * dt * sn
+        vals[8] = 0.5 * dt * sn
+        vals[9] = 0.5 * dt * (1 + cs)
+        vals[10] = cs
+        vals[11] = -sn
+        vals[12] = sn
+        vals[13] = cs
+        vals[14] = -dt * vy1
+        vals[15] = dt * vx1
+        vals[16] = -0.5 * dt * dt * vy1
+        vals[17] = 0.5 * dt * dt * vx1
+        vals[18] = dt
+        vals[19] = dt
+        Pc = _sandwich_sparse(Pc, _TGT_NZ_ROWS, _TGT_NZ_COLS, vals)
+        d3, d2 = dt**3 / 3.0, dt**2 / 2.0
+        for k in range(4):
+            a, b = _TGT_Q_PAIRS[k, 0], _TGT_Q_PAIRS[k, 1]
+            Pc[a, a] += qd[k] * d3
+            Pc[a, b] += qd[k] * d2
+            Pc[b, a] += qd[k] * d2
+            Pc[b, b] += qd[k] * dt
+        px += 0.5 * dt * (vx + vx1)
+        py += 0.5 * dt * (vy + vy1)
+        pz += dt * vz
+        vx, vy = vx1, vy1
+        yaw += r * dt
+    xp = np.array([px, py, pz, vx, vy, vz, yaw, r])
+    res = np.array([z[0] - px, z[1] - py, z[2] - pz, _wrap_pi(z[3] - yaw)])
+    S = np.empty((4, 4))
+    for a in range(4):
+        for b in range(4):
+            S[a, b] = Pc[_TGT_H[a], _TGT_H[b]]
+        S[a, a] += rdiag[a]
+    Si = _chol_inv(S)
+    nis = 0.0
+    for a in range(4):
+        for b in range(4):
+            nis += res[a] * Si[a, b] * res[b]
+    K = np.zeros((8, 4))
+    for i in range(8):
+        for b in range(4):
+            t = 0.0
+            for a in range(4):
+                t += Pc[i, _TGT_H[a]] * Si[a, b]
+            K[i, b] = t
+    A = np.empty((8, 8))
+    for i in range(8):
+        for j in range(8):
+            t = Pc[i, j]
+            for b in range(4):
+                t -= K[i, b] * Pc[j, _TGT_H[b]]
+            A[i, j] = t
+    P1 = np.empty((8, 8))
+    for i in range(8):
+        for j in range(8):
+            t = A[i, j]
+            for b in range(4):
+                t += (K[i, b] * rdiag[b] - A[i, _TGT_H[b]]) * K[j, b]
+            P1[i, j] = t
+    out = np.empty((8, 8))
+    for i in range(8):
+        for j in range(i, 8):
+            t = 0.5 * (P1[i, j] + P1[j, i])
+            out[i, j] = t
+            out[j, i] = t
+    for i in range(8):
+        t = 0.0
+        for b in range(4):
+            t += K[i, b] * res[b]
+        xp[i] += t
+    xp[6] = _wrap_pi(xp[6])
+    return nis, xp, out
+
+
+# --- arm IK (eqs. 27–28) after the SVD of J_W --------------------------------------------------
+
+
+@_njit
+def ik_solve(J: F64, U: F64, s: F64, Vt: F64, D_T: F64, D_J: F64, W: F64, V: F64,
+             alpha: float, eps: float, max_null_rate: float, sigma_damp: float,
+             lambda_max: float) -> tuple[F64, float, F64, float]:
+    """(q̇ before limits, f, ∇f, σ_min) of eq. (27) from J and the SVD (U, s, Vᵀ) of
+    J_W = D_T J D_J: ``arm_ik._analyse_svd`` (f, ∇f, the null vector n) and the two branches of
+    ``ArmIk.solve`` (the SVD pseudo-inverse plus λ n; damped normal equations (AᵀA + λ²I) q̇ =
+    Aᵀb, solved by Cholesky, below ``sigma_damp``)."""
+    m = 6
+    nj = J.shape[1]
+    P = 1.0
+    for i in range(m):
+        P *= s[i]
+    others = np.empty(m)
+    acc = 1.0
+    for i in range(m):
+        others[i] = acc
+        acc *= s[i]
+    acc = 1.0
+    for i in range(m - 1, -1, -1):
+        others[i] *= acc
+        acc *= s[i]
+    # M[j] = (A_j, B_j) = Σ_i w̃_ij (∏_{l≠i} σ_l) ũ_i, ũ_i = D_T u_i, w̃_i = D_J v_i
+    M = np.zeros((nj, m))
+    for j in range(nj):
+        for i in range(m):
+            w = Vt[i, j] * D_J[j] * others[i]
+            for c in range(m):
+                M[j, c] += w * U[c, i] * D_T[c]
+    tx = np.empty((nj, 3))
+    cx = np.empty((nj, 3))
+    for j in range(nj):
+        a0, a1, a2, b0, b1, b2 = M[j, 0], M[j, 1], M[j, 2], M[j, 3], M[j, 4], M[j, 5]
+        v0, v1, v2, w0, w1, w2 = J[0, j], J[1, j], J[2, j], J[3, j], J[4, j], J[5, j]
+        tx[j, 0] = v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1
+        tx[j, 1] = v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2
+        tx[j, 2] = v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0
+        cx[j, 0] = w1 * a2 - w2 * a1
+        cx[j, 1] = w2 * a0 - w0 * a2
+        cx[j, 2] = w0 * a1 - w1 * a0
+    dP = np.zeros(nj)
+    s0 = s1 = s2 = 0.0
+    for k in range(nj - 1, -1, -1):
+        dP[k] = J[3, k] * s0 + J[4, k] * s1 + J[5, k] * s2
+        s0 += tx[k, 0]
+        s1 += tx[k, 1]
+        s2 += tx[k, 2]
+    s0 = s1 = s2 = 0.0
+    for k in range(nj):
+        s0 += cx[k, 0]
+        s1 += cx[k, 1]
+        s2 += cx[k, 2]
+        dP[k] -= J[0, k] * s0 + J[1, k] * s1 + J[2, k] * s2
+    f = 1.0 / (P + eps)
+    ff = f * f
+    grad = np.empty(nj)
+    for k in range(nj):
+        grad[k] = -dP[k] * ff
+    n = np.empty(nj)
+    nn = 0.0
+    for j in range(nj):
+        n[j] = D_J[j] * Vt[m, j]
+        nn += n[j] * n[j]
+    nn = math.sqrt(nn)
+    for j in range(nj):
+        n[j] /= nn
+    smin = s[m - 1]
+    # eq. (27): [J; (W n)ᵀ] q̇ = [V_d; c], c the capped self-motion rhs
+    Wn = np.empty(nj)
+    ng = 0.0
+    nWn = 0.0
+    nmax = 0.0
+    for j in range(nj):
+        Wn[j] = W[j] * n[j]
+        ng += n[j] * grad[j]
+        nWn += n[j] * Wn[j]
+        nmax = max(nmax, abs(n[j]))
+    c = -alpha * ng
+    c_max = max_null_rate * nWn / max(nmax, 1e-12)
+    c = max(-c_max, min(c_max, c))
+    dq = np.empty(nj)
+    if smin >= sigma_damp:
+        y = np.empty(m)  # Σ⁻¹ Uᵀ D_T V
+        for i in range(m):
+            t = 0.0
+            for r in range(m):
+                t += U[r, i] * (D_T[r] * V[r])
+            y[i] = t / s[i]
+        Wx = 0.0
+        for j in range(nj):
+            t = 0.0
+            for i in range(m):
+                t += y[i] * Vt[i, j]
+            dq[j] = D_J[j] * t
+            Wx += Wn[j] * dq[j]
+        lam = (c - Wx) / nWn
+        for j in range(nj):
+            dq[j] += lam * n[j]
+    else:
+        u = 1.0 - max(0.0, smin) / sigma_damp
+        lam2 = lambda_max * lambda_max * u * u
+        A = np.empty((nj, nj))
+        b = np.empty(nj)
+        for r in range(m):
+            for j in range(nj):
+                A[r, j] = J[r, j]
+            b[r] = V[r]
+        for j in range(nj):
+            A[m, j] = Wn[j]
+        b[m] = c
+        N = np.empty((nj, nj))
+        for i in range(nj):
+            for j in range(nj):
+                t = 0.0
+                for r in range(nj):
+                    t += A[r, i] * A[r, j]
+                N[i, j] = t
+            N[i, i] += lam2
+        Ni = _chol_inv(N)
+        Atb = np.empty(nj)
+        for i in range(nj):
+            t = 0.0
+            for r in range(nj):
+                t += A[r, i] * b[r]
+            Atb[i] = t
+        for i in range(nj):
+            t = 0.0
+            for j in range(nj):
+                t += Ni[i, j] * Atb[j]
+            dq[i] = t
+    return dq, f, grad, smin
+
+
+@_njit
+def ik_rate_limits(dq: F64, q: F64, q_lower: F64, q_upper: F64, dq_max: F64,
+                   margin: float) -> tuple[F64, float, bool]:
+    """``ArmIk._apply_limits``' common case: q̇ scaled by one factor so |q̇_i| ≤ q̇_max,i; (q̇,
+    scale, ok) with ok False when a joint still violates its tapered position bound (the caller
+    then saturates)."""
+    nj = dq.shape[0]
+    rmax = abs(dq[0]) / dq_max[0]
+    for i in range(1, nj):
+        r = abs(dq[i]) / dq_max[i]
+        if r > rmax:
+            rmax = r
+    out = dq.copy()
+    sc = 1.0
+    if rmax > 1.0:
+        sc = 1.0 / rmax
+        for i in range(nj):
+            out[i] = dq[i] / rmax
+    for i in range(nj):
+        y = dq_max[i]
+        u = (q_upper[i] - q[i]) / margin
+        u = 0.0 if u < 0.0 else u
+        ub = y * (1.0 if u > 1.0 else u)
+        w = (q[i] - q_lower[i]) / margin
+        w = 0.0 if w < 0.0 else w
+        lb = -y * (1.0 if w > 1.0 else w)
+        o_hi, o_lo = out[i] - ub, lb - out[i]
+        if (o_lo if o_lo > o_hi else o_hi) > 1e-12:
+            return out, sc, False
+    return out, sc, True
+
+
+@_njit
+def ik_step(J: F64, U: F64, s: F64, Vt: F64, V: F64, q: F64, alpha: float, C: F64,
+            g: F64) -> tuple[F64, F64, float, float, float, bool, float]:
+    """One IK step from J and the SVD (U, s, Vᵀ) of J_W = D_T J D_J: :func:`ik_solve`,
+    :func:`ik_rate_limits` and the task residual ‖J q̇ − V_d‖, in one call. ``C`` (6, 7): rows
+    D_T (first 6 entries), D_J, W, q_lower, q_upper, q̇_max; ``g``: (eps, max_null_rate,
+    sigma_damp, lambda_max, limit_margin). Returns (q̇ before limits, q̇, f, σ_min, rate scale,
+    ok, residual); ok False: the caller saturates (and recomputes the residual)."""
+    dq, f, _, smin = ik_solve(J, U, s, Vt, C[0, :6].copy(), C[1].copy(), C[2].copy(), V, alpha,
+                              g[0], g[1], g[2], g[3])
+    out, sc, ok = ik_rate_limits(dq, q, C[3].copy(), C[4].copy(), C[5].copy(), g[4])
+    e2 = 0.0
+    for r in range(J.shape[0]):
+        t = -V[r]
+        for j in range(J.shape[1]):
+            t += J[r, j] * out[j]
+        e2 += t * t
+    return dq, out, f, smin, sc, ok, math.sqrt(e2)
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, not inside the first control cycle."""
+    if not ENABLED:
+        return
+    P = np.eye(15) * 1e-2
+    u = np.zeros(16)
+    u[0] = u[4] = u[8] = u[12] = 1.0
+    cov_step_inertial(P, u, np.ones(15), 0.004)
+    r = np.zeros(6)
+    pose_nis(P, r, np.ones(6))
+    pose_update(P, r, np.ones(6))
+    pose_update(np.eye(12), r, np.ones(6))
+    target_fuse(np.zeros(8), np.eye(8), 0.01, 0.02, np.ones(4), np.zeros(4), np.ones(4))
+    J = np.eye(6, 7)
+    U, sv, Vt = np.linalg.svd(J, full_matrices=True)
+    one7 = np.ones(7)
+    for smin_damp in (0.0, 10.0):  # both branches
+        ik_solve(J, U, sv, Vt, np.ones(6), one7, one7, np.zeros(6), 0.05, 1e-3, 0.5, smin_damp,
+                 0.05)
+    ik_rate_limits(np.zeros(7), np.zeros(7), -one7, one7, one7, 0.25)
+    C = np.ones((6, 7))
+    C[3] = -1.0
+    ik_step(J, U, sv, Vt, np.zeros(6), np.zeros(7), 0.05, C,
+            np.array([1e-3, 0.5, 0.02, 0.05, 0.25]))

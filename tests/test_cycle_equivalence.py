@@ -1,0 +1,241 @@
+"""The control cycle's pure core against its reference forms (``tests/oracle``), stream by stream.
+
+The estimator, the target estimator, the arm model and the IK were restructured for speed
+(fused passes, validation at the boundary, structured small algebra, optional compiled kernels).
+Here the production modules and the reference forms they replaced see the same random inputs —
+IMU and delayed, jittered, out-of-order poses, model switches, rejections, joint angles across the
+workspace, at singularities and at the limits — and must agree:
+
+* every fusion outcome (accepted, reason) exactly; NIS to 1e-7 relative;
+* states to 1e-9 (m, m/s, rad, rad/s), covariances to 1e-9 relative to their largest entry
+  (rounding: the same algebra in another order; a Kalman filter damps such differences);
+* r_OC, J, FK to 1e-12; q̇ of the IK to max(1e-9, 1e-11 cond) relative to ‖q̇‖ (cond: the
+  condition number of eq. (27)'s 7×7 system, which amplifies rounding in J), its flags exactly
+  (away from the damping switch, where a flag is decided by a rounding-level σ_min difference).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from oracle import arm_ik as ik_ref
+from oracle import arm_model as am_ref
+from oracle import estimator as est_ref
+from oracle import target_estimator as tgt_ref
+
+from bridge.core import arm_ik, arm_model, estimator, kernels, target_estimator
+from bridge.core import frames as fr
+from bridge.core.params import G0
+from bridge.types import ImuSample, Stamp
+
+@pytest.fixture(params=["kernels", "numpy"], autouse=True)
+def kernel_mode(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Each test runs with the compiled kernels (if numba is installed) and with numpy alone."""
+    if request.param == "kernels" and not kernels.ENABLED:
+        pytest.skip("numba not installed (the jit extra)")
+    if request.param == "numpy":
+        monkeypatch.setattr(kernels, "ENABLED", False)
+    return str(request.param)
+
+
+STATE_ATOL = 1e-9
+COV_RTOL = 1e-9
+NIS_RTOL = 1e-7
+
+
+def _same_result(a: object, b: object) -> None:
+    assert bool(a) == bool(b), (a, b)
+    ra, rb = getattr(a, "reason", None), getattr(b, "reason", None)
+    assert (ra.value if ra else None) == (rb.value if rb else None), (a, b)
+    na, nb = float(getattr(a, "nis", math.nan)), float(getattr(b, "nis", math.nan))
+    assert (math.isnan(na) and math.isnan(nb)) or math.isclose(na, nb, rel_tol=NIS_RTOL,
+                                                               abs_tol=1e-9), (na, nb)
+
+
+def _close(a: object, b: object, atol: float = STATE_ATOL) -> None:
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    assert x.shape == y.shape
+    assert np.allclose(x, y, rtol=0.0, atol=atol), np.max(np.abs(x - y))
+
+
+def _close_cov(a: np.ndarray, b: np.ndarray) -> None:
+    assert a.shape == b.shape
+    scale = float(np.max(np.abs(b)))
+    assert np.max(np.abs(a - b)) <= COV_RTOL * scale, np.max(np.abs(a - b)) / scale
+
+
+def _events(rng: np.random.Generator, seconds: float, imu_hz: float, mocap_hz: float,
+            delay: float, jitter: float, imu_gap: tuple[float, float] | None,
+            rates_hz: float) -> list[tuple[float, int, float]]:
+    ev: list[tuple[float, int, float]] = []
+    for k in range(int(seconds * imu_hz)):
+        t = k / imu_hz
+        if imu_gap is None or not (imu_gap[0] <= t < imu_gap[1]):
+            ev.append((t + 0.001, 0, t))
+    jit = rng.uniform(0.0, jitter, int(seconds * mocap_hz))
+    ev += [(k / mocap_hz + delay + jit[k], 1, k / mocap_hz) for k in range(int(seconds * mocap_hz))]
+    if rates_hz:
+        ev += [(k / rates_hz + 0.008, 2, k / rates_hz) for k in range(int(seconds * rates_hz))]
+    ev.sort()
+    return ev
+
+
+def _truth(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    p = np.array([math.cos(0.6 * t), math.sin(0.6 * t), -1.5 + 0.2 * math.sin(0.7 * t)])
+    a = np.array([-0.36 * math.cos(0.6 * t), -0.36 * math.sin(0.6 * t),
+                  -0.098 * math.sin(0.7 * t)])
+    R = fr.rot_zyx(0.1 * math.sin(1.1 * t), 0.08 * math.cos(0.9 * t), 0.4 * t)
+    w = np.array([0.11 * math.cos(1.1 * t), -0.072 * math.sin(0.9 * t), 0.4])
+    return p, a, R, w
+
+
+CASES = [
+    # (imu_hz, mocap_hz, delay, jitter, imu gap, FC rates)
+    (250.0, 120.0, 0.010, 0.0, None, 0.0),
+    (200.0, 240.0, 0.004, 0.012, None, 0.0),  # poses out of order
+    (250.0, 100.0, 0.020, 0.005, (1.2, 1.6), 50.0),  # IMU gap: CV model with FC rates and back
+    (0.0, 120.0, 0.010, 0.003, None, 50.0),  # mocap only
+]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_vehicle_estimator_same_as_reference(case: tuple) -> None:
+    imu_hz, mocap_hz, delay, jitter, gap, rates_hz = case
+    rng = np.random.default_rng(11)
+    new, ref = estimator.VehicleEstimator(), est_ref.VehicleEstimator()
+    evs = _events(rng, 3.0, imu_hz, mocap_hz, delay, jitter, gap, rates_hz) if imu_hz else \
+        [e for e in _events(rng, 3.0, 1.0, mocap_hz, delay, jitter, None, rates_hz) if e[1] != 0]
+    n_states = 0
+    for k, (t_arr, kind, t_cap) in enumerate(evs):
+        p, a, R, w = _truth(t_cap)
+        if kind == 0:
+            acc = R.T @ (a - np.array([0.0, 0.0, G0])) + rng.normal(0, 0.05, 3) + 0.05
+            gyro = w + rng.normal(0, 0.003, 3) - 0.01
+            s = ImuSample(Stamp(t_cap, t_cap), acc, gyro)
+            _same_result(new.predict(s), ref.predict(s))
+        elif kind == 1:
+            q = fr.quat_mul(fr.rot_to_quat(R), est_ref.quat_exp(rng.normal(0, 8e-4, 3)))
+            pp = p + rng.normal(0, 5e-4, 3)
+            if k % 97 == 5:
+                pp = pp + 0.5  # an outlier for the gate
+            if k % 131 == 7:
+                q = -q  # the other hemisphere: same rotation
+            _same_result(new.update_pose(pp, q, t_cap), ref.update_pose(pp, q, t_cap))
+        else:
+            wm = w + rng.normal(0, 0.01, 3)
+            if new.initialised:
+                _same_result(new.update_rates(wm, t_cap), ref.update_rates(wm, t_cap))
+        if new.initialised and k % 3 == 0:
+            a_, b_ = new.state_at(t_arr), ref.state_at(t_arr)
+            for x, y in zip(a_, b_, strict=True):
+                _close(x, y)
+            n_states += 1
+        if new.initialised and k % 50 == 0:
+            _close_cov(new.covariance(), ref.covariance())
+    assert n_states > 100
+    assert new.inertial == ref.inertial and new.fused_poses == ref.fused_poses
+    assert {r.value: n for r, n in new.rejections.items()} == \
+        {r.value: n for r, n in ref.rejections.items()}
+    _close_cov(new.covariance(), ref.covariance())
+    for x, y in zip(new.biases(), ref.biases(), strict=True):
+        _close(x, y)
+
+
+def test_vehicle_estimator_rejections_same_as_reference() -> None:
+    new, ref = estimator.VehicleEstimator(), est_ref.VehicleEstimator()
+    bad_poses = [([0, 0, math.nan], [1, 0, 0, 0], 0.1), ([0, 0], [1, 0, 0, 0], 0.1),
+                 ([0, 0, 0], [2, 0, 0, 0], 0.1), ([0, 0, 0], [1, 0, 0, 0], math.inf)]
+    for p, q, t in bad_poses:
+        _same_result(new.update_pose(p, q, t), ref.update_pose(p, q, t))
+    for s in (ImuSample(Stamp(0.0, 0.0), np.array([0, 0, math.inf]), np.zeros(3)),
+              ImuSample(Stamp(0.0, 0.0), np.zeros(2), np.zeros(3)),
+              ImuSample(Stamp(0.0, math.nan), np.zeros(3), np.zeros(3)),
+              ImuSample(Stamp(0.0, 0.0), np.array([0.0, 0.0, -G0]), np.zeros(3)),
+              ImuSample(Stamp(0.0, 0.0), np.array([0.0, 0.0, -G0]), np.zeros(3))):
+        _same_result(new.predict(s), ref.predict(s))
+    _same_result(new.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0),
+                 ref.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0))
+    _same_result(new.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0),
+                 ref.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0))
+    _same_result(new.update_pose([0, 0, -1], [1, 0, 0, 0], -1.0),
+                 ref.update_pose([0, 0, -1], [1, 0, 0, 0], -1.0))
+    assert {r.value: n for r, n in new.rejections.items()} == \
+        {r.value: n for r, n in ref.rejections.items()}
+
+
+@pytest.mark.parametrize("turn", [0.0, 0.5])
+def test_target_estimator_same_as_reference(turn: float) -> None:
+    rng = np.random.default_rng(5)
+    new, ref = target_estimator.TargetEstimator(), tgt_ref.TargetEstimator()
+    t = 0.0
+    for k in range(900):
+        t += 1 / 120 + rng.uniform(-1e-4, 1e-4) + (0.05 if k % 200 == 150 else 0.0)
+        yaw = turn * t + 3.1  # wraps through ±π
+        p = np.array([0.3 * t, 0.2 * math.sin(turn * t), -0.4]) + rng.normal(0, 5e-4, 3)
+        q = fr.quat_from_euler_zyx(0.01, -0.02, yaw + rng.normal(0, 1e-3))
+        if k % 113 == 60:
+            p = p + 1.0  # gated
+        _same_result(new.update_pose(p, q, t), ref.update_pose(p, q, t))
+        if k % 4 == 0:
+            a_, b_ = new.state_at(t + 0.01), ref.state_at(t + 0.01)
+            for x, y in zip(a_, b_, strict=True):
+                _close(x, y)
+    _same_result(new.update_pose(p, q, t - 1.0), ref.update_pose(p, q, t - 1.0))
+    _same_result(new.update_pose(p, q, t), ref.update_pose(p, q, t))
+    _close_cov(new.covariance(), ref.covariance())
+
+
+ARM, ARM_REF = arm_model.ArmModel.load(), am_ref.ArmModel.load()
+IK, IK_REF = arm_ik.ArmIk(ARM), ik_ref.ArmIk(ARM_REF)
+
+
+def _qs(rng: np.random.Generator, n: int) -> list[np.ndarray]:
+    lo, hi = ARM.q_lower, ARM.q_upper
+    qs = [rng.uniform(lo, hi) for _ in range(n)]
+    qs += [ARM.clip_to_limits(np.zeros(7)), np.array([0.0, 0.3, 0.0, 1e-7, 0.0, 0.5, 0.0]),
+           np.array([0.2, 0.6, 0.0, 1.2, 0.0, 1e-9, 0.0]), lo + 1e-3, hi - 0.05,
+           arm_model.Q_READY, arm_model.Q_STOW]
+    return [ARM.clip_to_limits(q) for q in qs]
+
+
+def test_arm_model_same_as_reference() -> None:
+    rng = np.random.default_rng(2)
+    for q in _qs(rng, 200):
+        _close(ARM.com_offset(q), ARM_REF.com_offset(q), 1e-12)
+        _close(ARM.com_offset(q, 0.3, [0.0, 0.01, 0.02]),
+               ARM_REF.com_offset(q, 0.3, [0.0, 0.01, 0.02]), 1e-12)
+        _close(ARM.jacobian(q), ARM_REF.jacobian(q), 1e-12)
+        for x, y in zip(ARM.fk(q), ARM_REF.fk(q), strict=True):
+            _close(x, y, 1e-12)
+        for x, y in zip(ARM.fk_and_jacobian(q), ARM_REF.fk_and_jacobian(q), strict=True):
+            _close(x, y, 1e-12)
+        _close(ARM.clip_to_limits(q + 0.3), ARM_REF.clip_to_limits(q + 0.3), 0.0)
+        assert ARM.within_limits(q, 0.3) == ARM_REF.within_limits(q, 0.3)
+
+
+def test_arm_ik_same_as_reference() -> None:
+    rng = np.random.default_rng(3)
+    n_singular = n_sat = 0
+    for q in _qs(rng, 400):
+        V = rng.uniform(-0.3, 0.3, 6) * rng.choice([0.01, 1.0, 5.0])
+        a = float(rng.choice([0.0, 0.05, 2.0]))
+        new, ref = IK.solve(q, V, alpha=a), IK_REF.solve(q, V, alpha=a)
+        # Rounding in J (another pinocchio pass) and in the solve is amplified by the
+        # conditioning of eq. (27)'s system, and near a singularity by ∇f's (∝ 1/σ²).
+        J = ARM_REF.jacobian(q)
+        n = ik_ref._analyse(J, IK.D_T, IK.D_J, IK.params.eps)[3]
+        cond = float(np.linalg.cond(np.vstack([J, IK.W_diag * n])))
+        tol = max(1e-9, 1e-11 * cond) * (float(np.linalg.norm(ref.dq)) + 1e-12)
+        if abs(ref.sigma_min - IK.params.sigma_damp) > 1e-9:
+            assert new.singular == ref.singular
+            assert new.saturated == ref.saturated
+            assert np.max(np.abs(new.dq - ref.dq)) <= tol, (q, V, cond)
+            assert math.isclose(new.rate_scale, ref.rate_scale, rel_tol=1e-9)
+            assert math.isclose(new.residual, ref.residual, rel_tol=1e-6, abs_tol=1e-9)
+        assert math.isclose(new.f, ref.f, rel_tol=1e-9)
+        assert math.isclose(new.sigma_min, ref.sigma_min, rel_tol=1e-9, abs_tol=1e-12)
+        n_singular += ref.singular
+        n_sat += bool(ref.saturated)
+    assert n_singular >= 2 and n_sat >= 5  # both branches and the saturating path were seen
