@@ -768,7 +768,11 @@ class VehicleEstimator:
             self._stale = None  # every state after log[k] is recomputed
 
     def _prune(self) -> None:
-        t_keep = self._log[-1].t - self.cfg.horizon_s
+        log = self._log
+        t_keep = log[-1].t - self.cfg.horizon_s
+        imu_t = self._imu.t
+        if (len(log) < 2 or log[1].t > t_keep) and (len(imu_t) < 2 or imu_t[1] > log[0].t):
+            return  # nothing to drop (the common case: one call per event)
         i = self._last_index_at_or_before(t_keep)
         if i > 0:
             if self._stale is not None:
@@ -886,16 +890,16 @@ class VehicleEstimator:
         """(r, P Hᵀ, S⁻¹, NIS) of a pose measurement. The gate and the update of one pose see the
         same state and covariance (``update_pose`` gates on the state it then fuses into): the
         last result is kept and reused when ``s.P`` is the same array (never changed in place)."""
+        if kernels.ENABLED:  # no S⁻¹ to share: the kernels recompute S (cheaper than a cache)
+            P0 = s.P
+            r = self._residual(s, p, q)
+            return r, P0, P0, kernels.pose_nis(P0, r, rdiag)
         key = (s.P, s.p, s.q, p, q, rdiag)
         c = self._innov_cache
         if c is not None and all(a is b for a, b in zip(c[0], key, strict=True)):
             return c[1]
         r = self._residual(s, p, q)
         P0 = s.P
-        if kernels.ENABLED:
-            out_k = (r, P0, P0, kernels.pose_nis(P0, r, rdiag))
-            self._innov_cache = (key, out_k)
-            return out_k
         if P0.shape[0] == 15:
             PHt, S = P0.take(_TAKE_PHT15), P0.take(_TAKE_HPHT)
         else:
@@ -912,13 +916,13 @@ class VehicleEstimator:
     def _update(self, s: _State, p: F64, q: F64, rdiag: F64) -> None:
         """Pose update: H selects δp and δθ; Joseph form keeps P symmetric PSD."""
         n = s.P.shape[0]
-        r, PHt, S_inv, _ = self._innovation(s, p, q, rdiag)
-        self._innov_cache = None
         if kernels.ENABLED:
-            dxa, P_new = kernels.pose_update(s.P, r, rdiag)
+            dxa, P_new = kernels.pose_update(s.P, self._residual(s, p, q), rdiag)
             self._inject(s, dxa.tolist(), n)
             s.P = P_new
             return
+        r, PHt, S_inv, _ = self._innovation(s, p, q, rdiag)
+        self._innov_cache = None
         K = PHt @ S_inv  # S symmetric: K = P Hᵀ S⁻¹
         dx = (K @ r).tolist()
         # Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ, with (I − KH) P = P − K (P Hᵀ)ᵀ =: A and
@@ -937,8 +941,7 @@ class VehicleEstimator:
 
     @staticmethod
     def _inject(s: _State, dx: list[float], n: int) -> None:
-        """Add the error-state correction δx to the nominal state."""
-        # Inject the error into the nominal state and reset (attitude block of the reset Jacobian).
+        """Add the error-state correction δx to the nominal state (attitude: q ⊗ Exp(δθ))."""
         p0, p1, p2 = s.p.tolist()
         s.p = np.array([p0 + dx[0], p1 + dx[1], p2 + dx[2]])
         v0, v1, v2 = s.v.tolist()
