@@ -47,8 +47,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge.app import sim_demo  # noqa: E402
-from bridge.app.sim_demo import WorldProcess, sitl_config, world_args  # noqa: E402
+from bridge.app import sim_demo
+from bridge.app.sim_demo import WorldProcess, sitl_config, world_args
 
 _NS = 1e-6  # ns → ms
 

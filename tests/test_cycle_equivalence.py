@@ -30,6 +30,7 @@ from bridge.core import frames as fr
 from bridge.core.params import G0
 from bridge.types import ImuSample, Stamp
 
+
 @pytest.fixture(params=["kernels", "numpy"], autouse=True)
 def kernel_mode(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Each test runs with the compiled kernels (if numba is installed) and with numpy alone."""

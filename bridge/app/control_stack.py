@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from bridge.app.config import Config
 from bridge.app.mission import ArmIntent, Intent, VehicleIntent
+from bridge.core import kernels
 from bridge.core.arm_control import (
     ArmTaskController,
     ArmTaskGains,
@@ -35,7 +36,6 @@ from bridge.core.arm_control import (
     track_trajectory,
     unstow_trajectory,
 )
-from bridge.core import kernels
 from bridge.core.arm_model import Q_READY, Q_STOW, ArmModel
 from bridge.core.frames import E3, euler_zyx, quat_from_euler_zyx, quat_to_rot, rot_to_quat, rot_zyx
 from bridge.core.hover_thrust import HoverThrustEstimator, HoverThrustParams

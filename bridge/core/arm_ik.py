@@ -315,11 +315,11 @@ class ArmIk:
 
         if kernels.ENABLED:
             U, s, Vt = _svd_full(J * self._DTDJ)
-            dq, d_lim, f, smin, scale, ok, res = kernels.ik_step(J, U, s, Vt, V, qa, a,
-                                                                 self._k_C, self._k_g)
+            dq0, d_lim, f, smin, scale, ok, res = kernels.ik_step(J, U, s, Vt, V, qa, a,
+                                                                  self._k_C, self._k_g)
             sat: tuple[int, ...] = ()
             if not ok:
-                d_lim, scale, sat = self._apply_limits_saturating(qa, J, V, dq)
+                d_lim, scale, sat = self._apply_limits_saturating(qa, J, V, dq0)
                 e = J @ d_lim - V
                 res = math.sqrt(float(e @ e))
             return IkResult(d_lim, smin < p.sigma_damp, smin, f, scale, sat, res)

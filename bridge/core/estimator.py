@@ -674,7 +674,10 @@ class VehicleEstimator:
         return FusionResult(False, reason, nis)
 
     def _last_index_at_or_before(self, t: float) -> int:
-        return max(bisect.bisect_right(self._log, t, key=_ENTRY_T) - 1, 0)
+        log = self._log
+        if log and log[-1].t <= t:  # the common query: at or after the newest event
+            return len(log) - 1
+        return max(bisect.bisect_right(log, t, key=_ENTRY_T) - 1, 0)
 
     def _initialise(self, t: float, p: F64, q: F64, rdiag: F64) -> None:
         c = self.cfg

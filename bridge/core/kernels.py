@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,22 +24,20 @@ from numpy.typing import NDArray
 F64 = NDArray[np.float64]
 _Fn = TypeVar("_Fn", bound=Callable[..., Any])
 
+_numba: Any = None
 try:
     if os.environ.get("AEROGRASP_NO_JIT", "") not in ("", "0"):
         raise ImportError("disabled by AEROGRASP_NO_JIT")
-    import numba
-
-    ENABLED = True
+    import numba as _numba
 except ImportError:
-    numba = None
-    ENABLED = False
+    _numba = None
+ENABLED = _numba is not None
 
 
 def _njit(fn: _Fn) -> _Fn:
-    if numba is None:
+    if _numba is None:
         return fn
-    out: _Fn = numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
-    return out
+    return cast(_Fn, _numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
 
 
 # --- vehicle ESKF (15-state inertial, 12-state constant-velocity) ------------------------------
@@ -57,7 +55,7 @@ _INERTIAL_NZ_COLS = np.array(
 
 
 @_njit
-def _inertial_step_values(u: F64, dt: float) -> F64:
+def _inertial_step_values(u: Any, dt: float) -> F64:
     """F's 45 entries (order of _INERTIAL_NZ_*) from u = (R row-major, a_B, dq) of one step."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = u[0], u[1], u[2], u[3], u[4], u[5], u[6], \
         u[7], u[8]
@@ -123,7 +121,7 @@ def _sandwich_sparse(P: F64, rows: Any, cols: Any, vals: F64) -> F64:
 
 
 @_njit
-def cov_step_inertial(P: F64, u: F64, q_rate: F64, dt: float) -> F64:
+def cov_step_inertial(P: F64, u: Any, q_rate: F64, dt: float) -> F64:
     """F P Fᵀ + diag(q_rate) dt of one inertial step (F from ``u`` = (R, a_B, dq), as
     ``estimator._inertial_F``)."""
     out = _sandwich_sparse(P, _INERTIAL_NZ_ROWS, _INERTIAL_NZ_COLS, _inertial_step_values(u, dt))
@@ -395,8 +393,8 @@ def ik_solve(J: F64, U: F64, s: F64, Vt: F64, D_T: F64, D_J: F64, W: F64, V: F64
     for j in range(nj):
         for i in range(m):
             w = Vt[i, j] * D_J[j] * others[i]
-            for c in range(m):
-                M[j, c] += w * U[c, i] * D_T[c]
+            for cc in range(m):
+                M[j, cc] += w * U[cc, i] * D_T[cc]
     tx = np.empty((nj, 3))
     cx = np.empty((nj, 3))
     for j in range(nj):
@@ -558,8 +556,8 @@ def warm_up() -> None:
     if not ENABLED:
         return
     P = np.eye(15) * 1e-2
-    u = np.zeros(16)
-    u[0] = u[4] = u[8] = u[12] = 1.0
+    # the argument types the estimator passes (u: a tuple of 16 floats)
+    u = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     cov_step_inertial(P, u, np.ones(15), 0.004)
     r = np.zeros(6)
     pose_nis(P, r, np.ones(6))

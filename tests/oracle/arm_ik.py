@@ -26,10 +26,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.errors import ConfigError, InvalidInputError
 from oracle.arm_model import N_JOINTS, ArmModel
 from oracle.linalg import solve_small as _solve_small
 from oracle.linalg import svd_full as _svd_full
-from bridge.errors import ConfigError, InvalidInputError
 
 F64 = NDArray[np.float64]
 

@@ -39,10 +39,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bridge.core.frames import quat_mul, quat_to_rot, skew
-from oracle.linalg import inv_small
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
 from bridge.types import AttitudeSample, ImuSample, RigidBodyPose
+from oracle.linalg import inv_small
 
 F64 = NDArray[np.float64]
 

@@ -23,11 +23,11 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from oracle.estimator import FusionResult, Reject, SampleRejected, check_pose
 from bridge.core.frames import quat_from_euler_zyx, wrap_pi
-from oracle.linalg import inv_small
 from bridge.errors import InvalidInputError
 from bridge.types import RigidBodyPose
+from oracle.estimator import FusionResult, Reject, SampleRejected, check_pose
+from oracle.linalg import inv_small
 
 F64 = NDArray[np.float64]
 
