@@ -387,7 +387,10 @@ class _ImuLog:
 
     def prune_before(self, t: float) -> None:
         """Drop samples older than the last one at or before ``t`` (it is still needed)."""
-        i = bisect.bisect_right(self.t, t) - 1
+        ts = self.t
+        i, n = 0, len(ts)
+        while i + 1 < n and ts[i + 1] <= t:  # from the front: usually none or one to drop
+            i += 1
         if i > 0:
             del self.t[:i], self.u[:i]
 
@@ -775,8 +778,11 @@ class VehicleEstimator:
         t_keep = log[-1].t - self.cfg.horizon_s
         imu_t = self._imu.t
         if (len(log) < 2 or log[1].t > t_keep) and (len(imu_t) < 2 or imu_t[1] > log[0].t):
-            return  # nothing to drop (the common case: one call per event)
-        i = self._last_index_at_or_before(t_keep)
+            return  # nothing to drop
+        # the last entry at or before t_keep, scanning from the front (usually one to drop)
+        i, n = 0, len(log)
+        while i + 1 < n and log[i + 1].t <= t_keep:
+            i += 1
         if i > 0:
             if self._stale is not None:
                 if self._stale < i:  # the base of the stale states would go: recompute first
