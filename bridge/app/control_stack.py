@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from bridge.app.config import Config
 from bridge.app.mission import ArmIntent, Intent, VehicleIntent
+from bridge.core import kernels
 from bridge.core.arm_control import (
     ArmTaskController,
     ArmTaskGains,
@@ -124,6 +125,7 @@ class ControlStack:
     aircraft: AircraftParams = field(default_factory=AircraftParams)
 
     def __post_init__(self) -> None:
+        kernels.warm_up()  # compiled (or loaded from the cache) before the first cycle
         c = self.cfg
         s = c.safe_space
         self.space = SafeSpace(

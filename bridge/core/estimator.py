@@ -38,6 +38,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from bridge.core import kernels
 from bridge.core.frames import quat_mul, quat_to_rot, skew
 from bridge.core.linalg import inv_small
 from bridge.core.params import G0
@@ -282,13 +283,17 @@ class _Cov:
             assert c._parent is not None
             c = c._parent
         P = c._P
+        jit = kernels.ENABLED
         for c in reversed(chain):
             assert c._step is not None
             u, q_rate, dt = c._step
-            F = _EYE15.copy()
-            F.put(_F_FLAT, _inertial_F(u, dt))
-            P = F @ P @ F.T
-            P.ravel()[::16] += q_rate * dt  # the diagonal (P is C-contiguous: a view)
+            if jit:
+                P = kernels.cov_step_inertial(P, u, q_rate, dt)
+            else:
+                F = _EYE15.copy()
+                F.put(_F_FLAT, _inertial_F(u, dt))
+                P = F @ P @ F.T
+                P.ravel()[::16] += q_rate * dt  # the diagonal (P is C-contiguous: a view)
             c._P, c._parent, c._step, c.depth = P, None, None, 0
         return P
 
@@ -383,7 +388,10 @@ class _ImuLog:
 
     def prune_before(self, t: float) -> None:
         """Drop samples older than the last one at or before ``t`` (it is still needed)."""
-        i = bisect.bisect_right(self.t, t) - 1
+        ts = self.t
+        i, n = 0, len(ts)
+        while i + 1 < n and ts[i + 1] <= t:  # from the front: usually none or one to drop
+            i += 1
         if i > 0:
             del self.t[:i], self.u[:i]
 
@@ -670,7 +678,10 @@ class VehicleEstimator:
         return FusionResult(False, reason, nis)
 
     def _last_index_at_or_before(self, t: float) -> int:
-        return max(bisect.bisect_right(self._log, t, key=_ENTRY_T) - 1, 0)
+        log = self._log
+        if log and log[-1].t <= t:  # the common query: at or after the newest event
+            return len(log) - 1
+        return max(bisect.bisect_right(log, t, key=_ENTRY_T) - 1, 0)
 
     def _initialise(self, t: float, p: F64, q: F64, rdiag: F64) -> None:
         c = self.cfg
@@ -764,8 +775,15 @@ class VehicleEstimator:
             self._stale = None  # every state after log[k] is recomputed
 
     def _prune(self) -> None:
-        t_keep = self._log[-1].t - self.cfg.horizon_s
-        i = self._last_index_at_or_before(t_keep)
+        log = self._log
+        t_keep = log[-1].t - self.cfg.horizon_s
+        imu_t = self._imu.t
+        if (len(log) < 2 or log[1].t > t_keep) and (len(imu_t) < 2 or imu_t[1] > log[0].t):
+            return  # nothing to drop
+        # the last entry at or before t_keep, scanning from the front (usually one to drop)
+        i, n = 0, len(log)
+        while i + 1 < n and log[i + 1].t <= t_keep:
+            i += 1
         if i > 0:
             if self._stale is not None:
                 if self._stale < i:  # the base of the stale states would go: recompute first
@@ -891,6 +909,10 @@ class VehicleEstimator:
         """(r, P Hᵀ, S⁻¹, NIS) of a pose measurement. The gate and the update of one pose see the
         same state and covariance (``update_pose`` gates on the state it then fuses into): the
         last result is kept and reused when ``s.P`` is the same array (never changed in place)."""
+        if kernels.ENABLED:  # no S⁻¹ to share: the kernels recompute S (cheaper than a cache)
+            P0 = s.P
+            r = self._residual(s, p, q)
+            return r, P0, P0, kernels.pose_nis(P0, r, rdiag)
         key = (s.P, s.p, s.q, p, q, rdiag)
         c = self._innov_cache
         if c is not None and all(a is b for a, b in zip(c[0], key, strict=True)):
@@ -913,6 +935,11 @@ class VehicleEstimator:
     def _update(self, s: _State, p: F64, q: F64, rdiag: F64) -> None:
         """Pose update: H selects δp and δθ; Joseph form keeps P symmetric PSD."""
         n = s.P.shape[0]
+        if kernels.ENABLED:
+            dxa, P_new = kernels.pose_update(s.P, self._residual(s, p, q), rdiag)
+            self._inject(s, dxa.tolist(), n)
+            s.P = P_new
+            return
         r, PHt, S_inv, _ = self._innovation(s, p, q, rdiag)
         self._innov_cache = None
         K = PHt @ S_inv  # S symmetric: K = P Hᵀ S⁻¹
@@ -921,7 +948,19 @@ class VehicleEstimator:
         # A (I − KH)ᵀ + K R Kᵀ = A − (A Hᵀ − K R) Kᵀ.
         A = s.P - K @ PHt.T
         P = A - (A.take(_TAKE_PHT15 if n == 15 else _TAKE_PHT12) - K * rdiag) @ K.T
-        # Inject the error into the nominal state and reset (attitude block of the reset Jacobian).
+        self._inject(s, dx, n)
+        d0, d1, d2 = dx[6], dx[7], dx[8]
+        # G = I except its attitude block I − ½ S(δθ): P ← G P Gᵀ, then symmetrised.
+        G = _EYE15.copy() if n == 15 else np.eye(n)
+        # the attitude block by flat index (np.put: one C call, a slice assignment costs twice it)
+        G.put(_G_ATT15 if n == 15 else _G_ATT12, (1.0, 0.5 * d2, -0.5 * d1, -0.5 * d2, 1.0,
+                                                  0.5 * d0, 0.5 * d1, -0.5 * d0, 1.0))
+        P = G @ P @ G.T
+        s.P = 0.5 * (P + P.T)
+
+    @staticmethod
+    def _inject(s: _State, dx: list[float], n: int) -> None:
+        """Add the error-state correction δx to the nominal state (attitude: q ⊗ Exp(δθ))."""
         p0, p1, p2 = s.p.tolist()
         s.p = np.array([p0 + dx[0], p1 + dx[1], p2 + dx[2]])
         v0, v1, v2 = s.v.tolist()
@@ -936,13 +975,6 @@ class VehicleEstimator:
         else:
             w0, w1, w2 = s.w.tolist()
             s.w = np.array([w0 + dx[9], w1 + dx[10], w2 + dx[11]])
-        # G = I except its attitude block I − ½ S(δθ): P ← G P Gᵀ, then symmetrised.
-        G = _EYE15.copy() if n == 15 else np.eye(n)
-        # the attitude block by flat index (np.put: one C call, a slice assignment costs twice it)
-        G.put(_G_ATT15 if n == 15 else _G_ATT12, (1.0, 0.5 * d2, -0.5 * d1, -0.5 * d2, 1.0,
-                                                  0.5 * d0, 0.5 * d1, -0.5 * d0, 1.0))
-        P = G @ P @ G.T
-        s.P = 0.5 * (P + P.T)
 
     @staticmethod
     def _update_rate(s: _State, w: F64, rdiag: F64) -> None:
