@@ -97,12 +97,12 @@ class Probe:
         ingest = mocap._ingest
         by_stamp: dict[float, int] = {}
 
-        def ingest_timed(name: str, raw: bytes, t_arrival: float) -> None:
+        def ingest_timed(name: str, raw: bytes, t_arrival: float, *parsed: Any) -> None:
             with self.lock:
                 t_ns = arrivals.pop(raw, None)
                 if len(arrivals) > 1000:  # never taken in (rejected before _ingest)
                     arrivals.clear()
-            ingest(name, raw, t_arrival)
+            ingest(name, raw, t_arrival, *parsed)
             p = mocap.latest(name)
             if t_ns is not None and p is not None and name == veh_name:
                 by_stamp[p.stamp.t_local] = t_ns

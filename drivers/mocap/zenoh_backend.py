@@ -53,7 +53,7 @@ import numpy as np
 from bridge.clock import Clock, MonotonicClock, lockstep_of
 from bridge.core.clock_sync import ClockSampleRejected, LatencyMapper, LatencyMapperConfig
 from bridge.errors import ConfigError, InvalidInputError
-from bridge.types import RigidBodyPose, Stamp
+from bridge.types import F64, RigidBodyPose, Stamp
 from drivers.mocap import payload as pl
 from drivers.mocap.base import Mocap
 from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis, motive_to_ned
@@ -80,6 +80,17 @@ def _mount(cfg: object) -> RigidBodyMount:
         except (InvalidInputError, ValueError, TypeError) as e:
             raise ConfigError(f"mocap body mount: {e}") from None
     raise ConfigError(f"mocap body config {cfg!r} is not a table")
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class _Parsed:
+    """A payload decoded (or why not) and, for a valid pose, in NED: what needs no clock."""
+
+    sample: pl.MocapSample | None
+    error: pl.PayloadError | None = None
+    up: UpAxis | None = None
+    pose: tuple[F64, F64] | None = None  # (p_I [m], q_IB)
+    pose_error: InvalidInputError | None = None
 
 
 @register("mocap", "zenoh")
@@ -220,10 +231,27 @@ class ZenohMocap(Mocap):
         return cb
 
     def _arrive(self, key: str, name: str, raw: bytes, t_arrival: float | None) -> None:
-        self._lockstep.deliver(key, self._take, name, raw, t_arrival)
+        # Decoding and the frame transform depend on the bytes alone: done on arrival, so in
+        # lockstep they overlap the world's stepping; what depends on time waits for delivery.
+        self._lockstep.deliver(key, self._take, name, raw, t_arrival, self._parse(name, raw))
 
-    def _take(self, name: str, raw: bytes, t_arrival: float | None) -> None:
-        self._ingest(name, raw, self._clock.now() if t_arrival is None else t_arrival)
+    def _take(self, name: str, raw: bytes, t_arrival: float | None, parsed: _Parsed) -> None:
+        self._ingest(name, raw, self._clock.now() if t_arrival is None else t_arrival, parsed)
+
+    def _parse(self, name: str, raw: bytes) -> _Parsed:
+        """The time-free part of taking a sample in: decode, up axis, pose in NED."""
+        try:
+            s = pl.decode(raw)
+        except pl.PayloadError as e:
+            return _Parsed(None, e)
+        up = UpAxis.Z if s.z_up else UpAxis.Y
+        if not s.tracking_valid or (self._up_cfg is not None and up is not self._up_cfg):
+            return _Parsed(s, None, up)
+        try:
+            p_I, q_IB = motive_to_ned(s.position, s.quaternion_wxyz, self._align[up], self._mounts[name])
+        except InvalidInputError as e:
+            return _Parsed(s, None, up, None, e)
+        return _Parsed(s, None, up, (p_I, q_IB))
 
     def _count_restart(self, restart: bool, name: str, frame: int) -> None:
         if restart:
@@ -237,14 +265,16 @@ class ZenohMocap(Mocap):
             self._last_log = now
             log.warning("mocap %s: rejected sample (%s) %s; totals %s", name, reason, detail, self.rejected)
 
-    def _ingest(self, name: str, raw: bytes, t_arrival: float) -> None:
+    def _ingest(self, name: str, raw: bytes, t_arrival: float, parsed: _Parsed | None = None) -> None:
         self.counters["received"] += 1
-        try:
-            s = pl.decode(raw)
-        except pl.PayloadError as e:
+        if parsed is None:
+            parsed = self._parse(name, raw)
+        s, up = parsed.sample, parsed.up
+        if s is None or up is None:
+            e = parsed.error
+            assert e is not None
             self._reject(e.reason, name, e)
             return
-        up = UpAxis.Z if s.z_up else UpAxis.Y
         if self._up_cfg is not None and up is not self._up_cfg:
             self._reject("up_axis_mismatch", name, up)
             return
@@ -279,11 +309,10 @@ class ZenohMocap(Mocap):
             if prev is not None:
                 self._newest[name] = dataclasses.replace(prev, tracking_valid=False)
             return
-        try:
-            p_I, q_IB = motive_to_ned(s.position, s.quaternion_wxyz, self._align[up], self._mounts[name])
-        except InvalidInputError as e:
-            self._reject("bad_pose", name, e)
+        if parsed.pose is None:
+            self._reject("bad_pose", name, parsed.pose_error)
             return
+        p_I, q_IB = parsed.pose
         if not gate.in_workspace(p_I):
             self._reject("outside_workspace", name, np.round(p_I, 2).tolist())
             return

@@ -149,8 +149,10 @@ class _Datagrams(asyncio.DatagramProtocol):
         self._link = link
 
     def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        # Framing, CRC and signature depend on the bytes alone: done on arrival (in lockstep
+        # that overlaps the world's stepping); the messages are handed on at delivery time.
         link = self._link
-        link.lockstep.deliver(LOCKSTEP_CHANNEL, link._on_bytes, data, addr)
+        link.lockstep.deliver(LOCKSTEP_CHANNEL, link._deliver_all, link._parse(data, addr), addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable while the peer is not up yet: expected, not fatal.
@@ -334,11 +336,17 @@ class MavlinkLink:
 
     # -- rx ----------------------------------------------------------------------------------
     def _on_bytes(self, data: bytes, addr: tuple[str | Any, int] | None) -> None:
-        t_rx = self._now()
+        self._deliver_all(self._parse(data, addr), addr)
+
+    def _parse(self, data: bytes, addr: tuple[str | Any, int] | None) -> list[Any]:
+        """The frames in ``data`` (a datagram, or a serial read: ``addr`` None), decoded."""
         self.counters.rx_bytes += len(data)
         self._buf += data
         # A datagram holds whole frames: what is left at its end can never complete.
-        msgs = self._frames(final=addr is not None)
+        return self._frames(final=addr is not None)
+
+    def _deliver_all(self, msgs: list[Any], addr: tuple[str | Any, int] | None) -> None:
+        t_rx = self._now()
         for m in msgs:
             self._deliver(m, addr, t_rx)
 
