@@ -1,7 +1,7 @@
 """Typed samples that cross the driver/service seam.
 
 Every sample carries ``stamp``: the time it was *measured* on its source's clock and that time
-mapped onto the NUC's monotonic clock (DESIGN.md, Clocks). Vectors name their frame: ``_I`` is
+mapped onto the NUC's monotonic clock (docs/conventions.md, Time and clocks). Vectors name their frame: ``_I`` is
 NED inertial, ``_B`` is FRD body. Quaternions are (w, x, y, z); ``q_IB`` rotates Σ_B into Σ_I.
 Drivers add fields only in a backward-compatible way (new optional fields with defaults).
 """

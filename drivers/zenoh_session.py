@@ -10,7 +10,7 @@ the TLS certificates of mutual TLS (``transport/link/tls``) and, on the router, 
 control. Mode and endpoints given here go over the file's; multicast scouting is off either way.
 TLS files the config names must exist and be readable, or :class:`ConfigError` says which.
 
-Zenoh has no asyncio API: subscriber callbacks run on a Zenoh-owned thread (FACTS.md). Keep them
+Zenoh has no asyncio API: subscriber callbacks run on a Zenoh-owned thread (docs/dependencies.md). Keep them
 tiny and hand the bytes to the event loop with ``loop.call_soon_threadsafe``.
 """
 

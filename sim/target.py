@@ -1,7 +1,7 @@
 """The target: the paper's cylinder (Sec. II-A; 6 cm × 24 cm, 90 g) on a TurtleBot-like carrier.
 
 The carrier is a unicycle (velocity along its heading, ``ψ̇ = ω``) limited to the carrier's
-maximum speed, tangential acceleration and yaw rate (TargetParams, PARAMS.md: Kobuki 0.7 m/s,
+maximum speed, tangential acceleration and yaw rate (TargetParams, docs/parameters.md: Kobuki 0.7 m/s,
 180 °/s). It starts at rest and drives one of four paths on the floor plane ``D = 0``:
 
 * ``line`` — shuttles along a segment, braking to a stop at each end and turning in place;
@@ -20,7 +20,7 @@ for more than the yaw-rate limit, the speed is cut to ``ω_max / |κ|`` at once 
 harder there than the acceleration limit). Yaw acceleration is not limited: the random walk's arcs
 and the line's in-place turns start their yaw rate in one step.
 
-Frames: Σ_T sits at the cylinder's centre, ``z_T`` along its axis pointing **down** (DESIGN.md
+Frames: Σ_T sits at the cylinder's centre, ``z_T`` along its axis pointing **down** (docs/conventions.md
 Errata), ``x_T`` along the carrier's heading: ``R_IT = Rz(ψ)``. The cylinder stands upright in a
 holder whose rim is ``carrier_top_height_m`` above the floor, so ``p_T = (x, y, −(h_top + H/2))``.
 

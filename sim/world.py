@@ -875,7 +875,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         "--carrier",
         choices=sorted(CARRIERS),
         default="turtlebot2",
-        help="the target's carrier: its speed, acceleration and yaw-rate limits (PARAMS.md)",
+        help="the target's carrier: its speed, acceleration and yaw-rate limits (docs/parameters.md)",
     )
     ap.add_argument(
         "--carrier-max-speed",

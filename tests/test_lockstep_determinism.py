@@ -1,5 +1,5 @@
 """Same seed, same run: a lockstep ``aerograsp sim`` flight is a function of its options and seed
-only, on an idle machine and on one loaded by busy processes (DESIGN.md, SITL time and data).
+only, on an idle machine and on one loaded by busy processes (docs/conventions.md, SITL time and data).
 
 The flight is short (take-off and approach, ~7 s of sim time) but runs every channel: MAVLink
 both ways, mocap on Zenoh, the servo bus, gusts, mocap noise, latency and dropouts.

@@ -5,7 +5,7 @@ from drivers.vehicle import px4_modes as m
 
 
 def test_offboard_matches_px4_value():
-    # FACTS.md: MAVSDK reads 393216 as OFFBOARD.
+    # docs/dependencies.md: MAVSDK reads 393216 as OFFBOARD.
     assert m.custom_mode(FlightMode.OFFBOARD) == 393216
     assert m.decode(393216) is FlightMode.OFFBOARD
 

@@ -306,7 +306,7 @@ class GeometricAttitudeController:
 
 @dataclass(frozen=True)
 class Px4AttitudeParams:
-    """PX4 defaults (PARAMS.md): mc_att_control and mc_rate_control, normalised-torque gains."""
+    """PX4 defaults (docs/parameters.md): mc_att_control and mc_rate_control, normalised-torque gains."""
 
     att_p: Tuple3 = (6.5, 6.5, 2.8)  # MC_ROLL_P, MC_PITCH_P, MC_YAW_P [1/s]
     yaw_weight: float = 0.4  # MC_YAW_WEIGHT

@@ -1,4 +1,4 @@
-"""Map a source clock onto the NUC's monotonic clock (DESIGN.md, Clocks).
+"""Map a source clock onto the NUC's monotonic clock (docs/conventions.md, Time and clocks).
 
 Two estimators, both pure (every local time comes in as an argument, seconds on the NUC clock):
 

@@ -195,7 +195,7 @@ def _normalise(q: F64) -> F64:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Noise model and buffer sizes. Sources: PX4 ekf2 ``module.yaml`` defaults, PARAMS.md."""
+    """Noise model and buffer sizes. Sources: PX4 ekf2 ``module.yaml`` defaults, docs/parameters.md."""
 
     gyro_noise: float = 0.015  # [rad/s] EKF2_GYR_NOISE
     acc_noise: float = 0.35  # [m/s²] EKF2_ACC_NOISE
@@ -205,7 +205,7 @@ class EstimatorConfig:
     # step), so we use the equivalent density noise²·dt_imu per second: same at the nominal rate.
     imu_dt_nominal_s: float = 0.004  # 250 Hz
     # Mocap pose noise: OptiTrack Prime ±0.2–0.3 mm plus pivot calibration (estimate), rotation
-    # noise ~0.05–0.1° (PARAMS.md).
+    # noise ~0.05–0.1° (docs/parameters.md).
     mocap_pos_std_m: float = 1.0e-3
     mocap_att_std_rad: float = math.radians(0.1)
     # Constant-velocity model (no IMU): white-noise densities (estimate: the grasp manoeuvres are

@@ -1,6 +1,6 @@
 """Frames and rotation math: eq. (1) Z-Y-X Euler rotation, S(·), S⁻¹(·), quaternions.
 
-Conventions (DESIGN.md): Σ_I is NED, Σ_B is FRD. ``R_IB`` (the paper's R_b) maps a vector from
+Conventions (docs/conventions.md): Σ_I is NED, Σ_B is FRD. ``R_IB`` (the paper's R_b) maps a vector from
 Σ_B to Σ_I: ``v_I = R_IB @ v_B``. Euler angles are Z-Y-X (yaw ψ, then pitch θ, then roll φ), so
 ``R_IB = Rz(ψ) Ry(θ) Rx(φ)``, exactly eq. (1). Quaternions are (w, x, y, z), Hamilton, and
 ``q_IB`` rotates Σ_B vectors into Σ_I (same meaning as ``R_IB``).

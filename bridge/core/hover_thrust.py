@@ -9,7 +9,7 @@ where T is the normalised thrust being commanded. The filter is a random walk (p
 HT_NOISE = 0.0036 /√s), starts with σ = HT_ERR_INIT = 0.1, gates innovations at 3σ (rejected
 samples do not move the estimate), and adapts the measurement-noise variance from the accepted
 residuals (PX4 does too: vibration and drag vary). It only runs while airborne — on the ground the
-thrust does not lift the vehicle and the model is false. Values: PARAMS.md.
+thrust does not lift the vehicle and the model is false. Values: docs/parameters.md.
 
 After ``max_consecutive_rejections`` rejected samples in a row (a real change, e.g. a grasped
 payload, not an outlier) the state variance is re-opened to HT_ERR_INIT² so the filter can follow.

@@ -2,7 +2,7 @@
 
 The bridge's config starts from these; the SITL world uses them as its *truth* (and may perturb
 them: battery sag, a mis-identified thrust curve), so the bridge must estimate what it cannot know.
-Sources are ``../shared/PARAMS.md`` rows and the paper's Tables I–II; "estimate" means no source.
+Sources are docs/parameters.md rows and the paper's Tables I–II; "estimate" means no source.
 """
 
 from __future__ import annotations
@@ -28,13 +28,13 @@ class HexParams:
     n_rotors: int = 6
     # Hex-X: rotor i at azimuth 30° + 60° i from body x (FRD, seen from above), PX4 "hexa x".
     rotor_azimuth0_rad: float = math.radians(30.0)
-    max_thrust_per_rotor_N: float = 20.6  # E800 2.1 kgf (PARAMS.md)
+    max_thrust_per_rotor_N: float = 20.6  # E800 2.1 kgf (docs/parameters.md)
     min_thrust_per_rotor_N: float = 0.0
-    yaw_moment_per_thrust_m: float = 0.01  # E800 13" prop (PARAMS.md)
-    motor_tau_up_s: float = 0.03  # estimate: PARAMS.md gives 0.03–0.05 s for the real E800
+    yaw_moment_per_thrust_m: float = 0.01  # E800 13" prop (docs/parameters.md)
+    motor_tau_up_s: float = 0.03  # estimate: docs/parameters.md gives 0.03–0.05 s for the real E800
     motor_tau_down_s: float = 0.045  # estimate: spin-down slower, ratio as PX4 Gazebo iris (2×)
     # PX4 THR_MDL_FAC: per-rotor thrust T/T_max = f u² + (1 - f) u, u ∈ [0, 1]. f = 0.35 from the
-    # quadratic fit 1.2 / 7.5 / 16.5 N at 1100 / 1500 / 1900 µs (PARAMS.md: 5.4 u² + 9.9 u + 1.2).
+    # quadratic fit 1.2 / 7.5 / 16.5 N at 1100 / 1500 / 1900 µs (docs/parameters.md: 5.4 u² + 9.9 u + 1.2).
     thrust_model_factor: float = 0.35
     # Landing gear: four contact points [m] in FRD; frame height 40 cm (Table I), O assumed 0.10 m
     # below the top plate (estimate).
@@ -68,14 +68,14 @@ class HexParams:
         return self.n_rotors * self.max_thrust_per_rotor_N
 
 
-# The fastest carrier the SITL world accepts [m/s]: a Husky-class base (PARAMS.md: Clearpath
+# The fastest carrier the SITL world accepts [m/s]: a Husky-class base (docs/parameters.md: Clearpath
 # Husky 1.0 m/s) with headroom for a speed profile that varies around its nominal speed.
 CARRIER_SPEED_CEILING_MPS = 1.2
 
 
 @dataclass(frozen=True)
 class TargetParams:
-    """The paper's cylinder (Sec. II-A) on a TurtleBot-like carrier (PARAMS.md).
+    """The paper's cylinder (Sec. II-A) on a TurtleBot-like carrier (docs/parameters.md).
 
     The carrier limits bound every path the world drives: speed [m/s], tangential acceleration
     [m/s²] (speeding up and braking) and yaw rate [rad/s]."""
@@ -83,14 +83,14 @@ class TargetParams:
     diameter_m: float = 0.06
     height_m: float = 0.24
     mass_kg: float = 0.09
-    carrier_max_speed_mps: float = 0.7  # TurtleBot2 / Kobuki (PARAMS.md); CARRIERS has the others
+    carrier_max_speed_mps: float = 0.7  # TurtleBot2 / Kobuki (docs/parameters.md); CARRIERS has the others
     carrier_max_yaw_rate: float = math.pi  # 180 °/s Kobuki
     # estimate: no published Kobuki figure; a small indoor base ramps to full speed in ~1.5 s
     carrier_max_accel_mps2: float = 0.5
     carrier_top_height_m: float = 0.40  # estimate: cylinder base height above the floor
 
 
-# Carrier presets for the world's ``--carrier`` (limits from PARAMS.md where it has them).
+# Carrier presets for the world's ``--carrier`` (limits from docs/parameters.md where it has them).
 CARRIERS: dict[str, TargetParams] = {
     "turtlebot2": TargetParams(),
     # Husky: 1.0 m/s (spec sheet); yaw rate and acceleration have no published figure, so they

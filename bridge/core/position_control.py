@@ -1,7 +1,7 @@
 """Outer loop: position P + target-velocity feed-forward → velocity PID + target-acceleration
 feed-forward → (R_d, F_d), eqs. (16)–(21).
 
-Frames: Σ_I NED, Σ_B FRD (origin O). Implemented in the physically correct form of DESIGN.md's
+Frames: Σ_I NED, Σ_B FRD (origin O). Implemented in the physically correct form of docs/equations.md's
 errata for (17)–(19), derived from eq. (3):
 
 * (16) v_d = K_p e_p + v_t, e_p = p_d − p (velocity-limited: horizontal norm, up, down);

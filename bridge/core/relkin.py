@@ -1,6 +1,6 @@
 """Relative kinematics of the target in Σ_B, eqs. (6)–(9), in the form derived from (6).
 
-Erratum (DESIGN.md): (7)–(9) are loose as printed. Differentiating (6),
+Erratum (docs/equations.md): (7)–(9) are loose as printed. Differentiating (6),
 p_bt_B = R_IBᵀ (p_t − p_b), with Ṙ_IB = R_IB S(ω_B) (eq. (4)) gives
 
     v_bt_B = R_IBᵀ (v_t − v_b) − ω_B × p_bt_B,

@@ -57,7 +57,7 @@ def _euler_of_quat(q: F64) -> tuple[float, float, float]:
 
 @dataclass(frozen=True)
 class TargetEstimatorConfig:
-    """Noise model (estimates for a TurtleBot-class carrier, PARAMS.md) and timing."""
+    """Noise model (estimates for a TurtleBot-class carrier, docs/parameters.md) and timing."""
 
     # Smaller densities smooth more but lag a start/stop; these keep the velocity noise ~10 mm/s at
     # 120 Hz and the lag after a 0.5 m/s² start below ~40 mm/s.

@@ -22,7 +22,7 @@ F64 = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class ImuNoise:
-    """Pixhawk 4 BMI055 densities (PARAMS.md IMU rows) and PX4 Gazebo random walks."""
+    """Pixhawk 4 BMI055 densities (docs/parameters.md, IMU) and PX4 Gazebo random walks."""
 
     gyro_nd: float = math.radians(0.014)  # [rad/s/√Hz] BMI055
     accel_nd: float = 150e-6 * 9.80665  # [m/s²/√Hz] BMI055 150 µg/√Hz

@@ -75,7 +75,7 @@ TUNED_GAINS: dict[str, float] = {
     "MC_YAWRATE_I": 0.942,
     "MC_YAWRATE_D": 0.0,
 }
-# Stock PX4 (PARAMS.md: mc_att_control, mc_rate_control): the comparison row of the experiments.
+# Stock PX4 (PX4 mc_att_control, mc_rate_control; docs/parameters.md): the comparison row of the experiments.
 PX4_DEFAULT_GAINS: dict[str, float] = {
     "MC_ROLL_P": 4.0,
     "MC_PITCH_P": 4.0,

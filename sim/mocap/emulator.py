@@ -30,9 +30,9 @@ What it emulates:
   step that actually sent the frame (ticks of a ``clock_frequency`` high-resolution clock).
 * **Motive's frame**: poses go out as the rigid-body pivot in Σ_M (Y-up by default) via
   :func:`drivers.mocap.frames.ned_to_motive`, with the configured pivot offsets.
-* **Noise** (PARAMS.md, OptiTrack accuracy): Gaussian pivot position noise (default 0.05 mm per
+* **Noise** (docs/parameters.md, OptiTrack accuracy): Gaussian pivot position noise (default 0.05 mm per
   axis) and a small random rotation (default 0.075° per axis). Mean marker error ~0.2 mm.
-* **Latency** (PARAMS.md): mid-exposure → transmit ≈ 8 / 5 / 4 ms at 120 / 240 / 360 Hz, plus a
+* **Latency** (docs/parameters.md): mid-exposure → transmit ≈ 8 / 5 / 4 ms at 120 / 240 / 360 Hz, plus a
   small non-negative jitter; the frame is emitted on the first step at or after its transmit time.
 * **Dropouts**: each body of each frame loses tracking with ``dropout_prob`` (params bit 0 cleared,
   zero pose — as Motive streams an untracked rigid body). Separately, each NatNet frame datagram
@@ -68,7 +68,7 @@ from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis
 
 F64 = NDArray[np.float64]
 
-DEFAULT_LATENCY_S = {120.0: 0.008, 240.0: 0.005, 360.0: 0.004}  # PARAMS.md (estimates)
+DEFAULT_LATENCY_S = {120.0: 0.008, 240.0: 0.005, 360.0: 0.004}  # docs/parameters.md (estimates)
 _DEFAULT_MARKERS = ((0.05, 0.0, 0.0), (-0.04, 0.0, 0.03), (0.0, 0.02, -0.06), (-0.03, 0.01, -0.02))
 
 
