@@ -136,7 +136,10 @@ def test_yaw_accel_limit_default_is_half_the_yaw_torque_authority():
 
 
 def test_follow_sends_the_bearing_rate_as_yaw_feed_forward():
-    s = ControlStack(from_dict({"control": {"yaw_accel_max_deg_s2": 360.0}}))
+    # the yaw after the bearing (approach, or eq. (15) without the station, as here: O is in Ω)
+    s = ControlStack(
+        from_dict({"control": {"yaw_accel_max_deg_s2": 360.0, "follow_station": False}})
+    )
     # the target 0.25 m north of O (Ω's band), driving east at 0.1 m/s; O hovering
     p0, v = np.array([0.25, 0.0, -1.5 + 0.42]), np.array([0.0, 0.1, 0.0])
     cmd = None
@@ -199,13 +202,31 @@ def test_inside_omega_the_setpoint_is_the_station_behind_the_target():
             cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt, False)
         assert cmd.in_omega
         if station:
-            assert np.allclose(cmd.p_bd_I, station_point(s.space, p_t, np.eye(3), cmd.psi_d))
-            # its heading stays latched while ψ_d turns: the target moved 0.1 m east
+            # latched on the bearing from the vehicle (north here), the yaw held on it
+            assert np.allclose(cmd.p_bd_I, station_point(s.space, p_t, np.eye(3), 0.0))
+            # the target moved 0.1 m east (and the vehicle not): the bearing turned by 22°, but
+            # the station keeps its heading and ψ_d stays on it
             tgt2 = TargetView(p_t + np.array([0.0, 0.1, 0.0]), np.zeros(3), tgt.q_IT, 0.0)
             for k in range(3, 50):
                 cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt2,
                                      False)
-            assert cmd.psi_d > 0.05
+            assert abs(cmd.psi_d) < 1e-9 and cmd.yaw_rate_d == 0.0
             assert np.allclose(cmd.p_bd_I, station_point(s.space, tgt2.p_I, np.eye(3), 0.0))
+            # far outside Ω (the target jumped 1 m east) the station is still the setpoint:
+            # no re-latch that could put it on the far side of the target
+            tgt3 = TargetView(p_t + np.array([0.0, 1.0, 0.0]), np.zeros(3), tgt.q_IT, 0.0)
+            cmd = s.vehicle_step(0.5, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt3, False)
+            assert not cmd.in_omega
+            assert np.allclose(cmd.p_bd_I, station_point(s.space, tgt3.p_I, np.eye(3), 0.0))
+            cmd = s.vehicle_step(0.51, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt, False)
+            assert cmd.in_omega and abs(cmd.psi_d) < 1e-9
+            # a new FOLLOW (after another intent) latches afresh
+            s.vehicle_step(0.6, 0.01, _intent(VehicleIntent.HOLD), _veh(), tgt, False)
+            tgt4 = TargetView(np.array([0.0, 0.25, -1.5 + 0.42]), np.zeros(3), tgt.q_IT, 0.0)
+            for k in range(3):
+                cmd = s.vehicle_step(0.7 + 0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(),
+                                     tgt4, False)
+            assert cmd.in_omega
+            assert np.allclose(cmd.p_bd_I, station_point(s.space, tgt4.p_I, np.eye(3), math.pi / 2))
         else:  # eq. (15) as printed: inside Ω the desired position is the current one
             assert np.allclose(cmd.p_bd_I, _veh().p_I)

@@ -85,6 +85,28 @@ def test_yaw_points_at_the_target_with_rate_limit_and_deadband():
     assert abs(psi) > math.radians(170)
 
 
+def test_a_fixed_yaw_goal_replaces_the_bearing_within_the_same_limits():
+    prm = pg.PathGeneratorParams(yaw_rate_max=1.0, yaw_accel_max=2.0)
+    gen = pg.PathGenerator(OMEGA, prm)
+    p_t = np.array([0.0, 2.0, 0.0])  # east: the bearing is +90°, the goal −60°
+    goal = math.radians(-60.0)
+    rates, psi = [], 0.0
+    for _ in range(300):
+        _, psi, rate = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.01, psi_goal=goal)
+        rates.append(rate)
+    r = np.array(rates)
+    assert psi == pytest.approx(goal, abs=1e-3) and abs(r[-1]) < 1e-2  # settled on the goal
+    assert np.all(r[:50] < 0.0)  # turned towards it, away from the bearing
+    assert np.all(np.abs(r) <= 1.0 + 1e-12)
+    assert np.all(np.abs(np.diff(r)) <= 2.0 * 0.01 + 1e-12)
+    # the goal's rate is zero: the bearing's rate (target moving) is not fed forward
+    _, _, rate = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.01, np.zeros(3),
+                            np.array([1.0, 0.0, 0.0]), psi_goal=goal)
+    assert abs(rate) < 1e-2
+    with pytest.raises(InvalidInputError):
+        gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.01, psi_goal=math.nan)
+
+
 def test_rejects_bad_input():
     with pytest.raises(InvalidInputError):
         pg.SafeSpace(0.6, 0.3, 0.1, 0.5)

@@ -392,9 +392,21 @@ class ControlConfig:
         "over-rotates a_t on a figure-eight's short turns (docs/control.md)",
         "PX4 MC_ROLL_P 4.0", ge=0, le=0.5,
     )  # fmt: skip
+    along_track_tau_s: float = setting(
+        0.03, "s", "low-pass time constant of the target's along-track acceleration (the change "
+        "of speed the coordinated-turn estimate leaves out), fed forward with the turn's: three "
+        "control periods keep its noise as a tilt (0.1°) below the mocap's rotation noise, and "
+        "its lag far below the FC's attitude response (0.25 s)",
+        "docs/control.md; PARAMS.md (OptiTrack noise)", ge=0, le=1,
+    )  # fmt: skip
+    along_track_feedforward: bool = setting(
+        True, "", "feed the target's along-track acceleration forward (starts, stops, speed "
+        "changes); without it a ramp leaves e_p = a_s/(K_p K_p,v)", "docs/control.md",
+    )  # fmt: skip
     follow_station: bool = setting(
-        True, "", "inside Ω hold Ω's middle behind the target along the yaw at entry "
-        "(pathgen.station_point) instead of the current position (eq. (15) as printed)",
+        True, "", "from the first entry into Ω hold Ω's middle behind the target along the "
+        "bearing at entry (pathgen.station_point), with the yaw on that bearing, instead of the "
+        "current position and the yaw after the bearing (eq. (15) as printed)",
         "SITL measurement, figure-eight 1.0 m/s",
     )  # fmt: skip
     arm_view_cutoff_hz: float = setting(

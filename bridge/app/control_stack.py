@@ -7,9 +7,11 @@ the NUC clock, passed in.
 
 Vehicle setpoints by intent (all in Σ_I NED):
 ``TAKEOFF`` a vertical ramp over the take-off point; ``FOLLOW`` the path generator (eqs. 10–15)
-with the target velocity (eq. 16) and acceleration as feed-forward, the acceleration taken
-``accel_ff_lead_s`` ahead (the FC's attitude response), and the yaw at the target with its
-bearing rate sent as the FC's yaw-rate feed-forward; ``HOLD`` the position at entry; ``RETREAT`` a
+with the target velocity (eq. 16) and acceleration as feed-forward (the coordinated turn's, taken
+``accel_ff_lead_s`` ahead for the FC's attitude response, plus the along-track acceleration of
+:mod:`bridge.core.target_accel`), and the yaw at the target with its bearing rate sent as the
+FC's yaw-rate feed-forward; with ``follow_station``, from the first entry into Ω, the station
+behind the target (``pathgen.station_point``) on the bearing at entry, the yaw held on it; ``HOLD`` the position at entry; ``RETREAT`` a
 climb ramp over the position at entry; ``LAND`` a descent ramp to touchdown; ``BLIND_DESCENT``
 a level attitude with a thrust ramp below hover (no position feedback left).
 """
@@ -47,6 +49,7 @@ from bridge.core.position_control import (
     desired_rotation,
 )
 from bridge.core.relkin import relative_state
+from bridge.core.target_accel import AlongTrackAcceleration, AlongTrackParams
 from bridge.core.target_estimator import coordinated_turn_acceleration
 from bridge.core.thrust_curve import HoverThrustCurve
 
@@ -171,6 +174,7 @@ class ControlStack:
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
         self.swing_t0: float | None = None
         self.view = TargetViewFilter(c.control.arm_view_cutoff_hz, c.control.arm_lead_s)
+        self.along = AlongTrackAcceleration(AlongTrackParams(tau_s=c.control.along_track_tau_s))
         self._in_omega = False
         self._psi_station = math.nan  # [rad] heading of the station in Ω (latched on entry)
         self._yaw_rate_d = 0.0  # [rad/s] the last ψ̇_d sent (the arm's view rotates with it)
@@ -249,6 +253,8 @@ class ControlStack:
             if mode in (VehicleIntent.IDLE, VehicleIntent.TAKEOFF):
                 self.pos.reset()
                 self.path.reset()
+            self.along.reset()
+            self._psi_station = math.nan
         # hover-thrust estimation: kinematic vertical acceleration vs the thrust we commanded
         if (
             acc_z_I is not None
@@ -327,22 +333,36 @@ class ControlStack:
             at_alt = abs(float(veh.p_I[2]) - z_goal) < 0.1
         elif mode is VehicleIntent.FOLLOW and tgt is not None:
             R_IT = quat_to_rot(tgt.q_IT)
-            sp = self.path.update(veh.p_I, tgt.p_I, R_IT, psi, dt, veh.v_I, tgt.v_I)
+            station = self.cfg.control.follow_station
+            if station and self._in_omega and not math.isfinite(self._psi_station):
+                # Latched on the first entry into Ω, for the rest of FOLLOW: the bearing to the
+                # target from where the vehicle is, so the station starts next to it. Were it
+                # re-latched after each exit, a yaw lagging the bearing would put the new station
+                # on the far side of the target (a 0.4 m jump); were it ψ_d itself, the station
+                # would chase the vehicle round the target.
+                dx, dy = float(tgt.p_I[0] - veh.p_I[0]), float(tgt.p_I[1] - veh.p_I[1])
+                self._psi_station = math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-3 else psi
+            # At the station the target is dead ahead along its heading, so that heading is the
+            # yaw reference: the bearing from the vehicle differs from it only by the tracking
+            # error, which the station's short horizontal distance (l_s sin β_s ≈ 0.21 m) turns
+            # into tens of degrees, and yawing after it swings the arm's base under the grasp.
+            latched = station and math.isfinite(self._psi_station)
+            sp = self.path.update(
+                veh.p_I, tgt.p_I, R_IT, psi, dt, veh.v_I, tgt.v_I,
+                psi_goal=self._psi_station if latched else None,
+            )
             p_d, psi_d, yaw_rate_d = sp.p_bd_I, sp.psi_d, sp.yaw_rate_d
-            if self.cfg.control.follow_station and self._in_omega:
-                # the station's heading is latched on entering Ω: were it ψ_d, which follows the
-                # bearing from where the vehicle is, the station would chase the vehicle round
-                # the target and the yaw, not the position loop, would have to keep up
-                if not math.isfinite(self._psi_station):
-                    self._psi_station = psi_d
+            if latched:
                 p_d = station_point(self.space, tgt.p_I, R_IT, self._psi_station)
-            else:
-                self._psi_station = math.nan
             v_ff = tgt.v_I.copy()
             v_ff[2] = 0.0
-            a_ff = coordinated_turn_acceleration(
-                v_ff, tgt.yaw_rate, self.cfg.control.accel_ff_lead_s
-            )
+            lead = self.cfg.control.accel_ff_lead_s
+            a_ff = coordinated_turn_acceleration(v_ff, tgt.yaw_rate, lead)
+            a_s = self.along.update(v_ff, dt)
+            if self.cfg.control.along_track_feedforward:
+                # the speed change, taken constant over the lead along the turning track
+                cr, sr = math.cos(tgt.yaw_rate * lead), math.sin(tgt.yaw_rate * lead)
+                a_ff += np.array([cr * a_s[0] - sr * a_s[1], sr * a_s[0] + cr * a_s[1], 0.0])
         elif mode is VehicleIntent.RETREAT:
             z_goal = self._p_entry[2] - mc.retreat_climb_m
             self._z_sp = max(z_goal, self._p_entry[2] - 0.4 * (t - self._t_mode))

@@ -215,9 +215,12 @@ class PathGenerator:
         dt: float,
         v_b_I: Vec3 | None = None,
         v_t_I: Vec3 | None = None,
+        psi_goal: float | None = None,
     ) -> PathSetpoint:
         """→ (p_bd_I, ψ_d, ψ̇_d). ``psi_current`` [rad] seeds ψ_d on the first call; ``dt`` [s] > 0;
-        ``v_b_I``, ``v_t_I`` [m/s] (default zero) give the bearing rate for the feed-forward."""
+        ``v_b_I``, ``v_t_I`` [m/s] (default zero) give the bearing rate for the feed-forward.
+        ``psi_goal`` [rad]: a fixed heading for ψ_d to turn to (goal rate 0) instead of the
+        bearing, within the same limits."""
         if not (math.isfinite(dt) and dt > 0.0):
             raise InvalidInputError(f"dt must be finite and > 0, got {dt!r}")
         if not math.isfinite(psi_current):
@@ -236,8 +239,12 @@ class PathGenerator:
         q0, q1, _ = p_t.tolist()
         dx, dy = q0 - b0, q1 - b1
         prm = self.params
+        if psi_goal is not None:
+            if not math.isfinite(psi_goal):
+                raise InvalidInputError("psi_goal is not finite")
+            goal, goal_rate = wrap_pi(psi_goal), 0.0
         # atan2 is singular above the target: hold inside the deadband
-        if math.hypot(dx, dy) < prm.yaw_deadband_m:
+        elif math.hypot(dx, dy) < prm.yaw_deadband_m:
             goal, goal_rate = prev, 0.0
         else:
             zero = np.zeros(3)
