@@ -4,8 +4,8 @@
 Dynamixel chain on a pty, the OptiTrack emulator on Zenoh, the target robot; default noise,
 latency and dropouts, seeded gusts); the bridge runs here through ``bridge.app.sim_demo.fly`` with
 the drivers it uses on hardware, in lockstep on the world's clock as ``aerograsp sim`` runs it.
-One seed per path (``line``, ``circle``, ``figure8``) at 0.3 m/s, and one real-time run; every
-assertion reads the run log.
+One seed per path (``line``, ``circle``, ``figure8``) at 0.3 m/s, a circle at 0.7 m/s (the
+default carrier's top speed), and one real-time run; every assertion reads the run log.
 
 Each run takes ~20–40 s of wall time (``slow``).
 """
@@ -168,7 +168,9 @@ def _collapse_retries(phases: list[str]) -> list[str]:
     return out
 
 
-def _check_grasp_run(r: dict[str, Any], window_slack_m: float = 0.0) -> dict[str, float]:
+def _check_grasp_run(
+    r: dict[str, Any], window_slack_m: float = 0.0, speed_mps: float = 0.3
+) -> dict[str, float]:
     why = _describe(r)
     assert r["outcome"] == "grasped", why
     events, ticks = r["events"], r["ticks"]
@@ -204,9 +206,11 @@ def _check_grasp_run(r: dict[str, Any], window_slack_m: float = 0.0) -> dict[str
     assert np.all(np.isfinite(en))
     assert float(np.max(en)) < MAX_TRACK_ERR_M, (float(np.max(en)), why)
     assert float(np.mean(en)) < MEAN_TRACK_ERR_M, (float(np.mean(en)), why)
-    # the target was moving at the commanded speed while we tracked it
+    # the target was moving at about the commanded speed while we tracked it (the seeded speed
+    # profile cruises at 0.7–1.15 × it, capped at the carrier's top speed, and stops now and then)
     v_t = np.array([x["v_t_I"] for x in trk if "v_t_I" in x])
-    assert 0.2 < float(np.median(np.linalg.norm(v_t[:, :2], axis=1))) < 0.4
+    v_med = float(np.median(np.linalg.norm(v_t[:, :2], axis=1)))
+    assert 0.6 * speed_mps < v_med < 1.2 * speed_mps, v_med
 
     # landed with the payload: the last poses on the floor, gripper closed on the cylinder
     last = [x for x in ticks if "p_b_I" in x][-5:]
@@ -237,6 +241,16 @@ def test_grasps_a_moving_target(tmp_path: Path, scenario: str) -> None:
     for name in ("vehicle", "arm", "telemetry"):
         assert loops[name]["max_late_ms"] < 1.0 + 1e-6, loops  # the world's 1 ms step grid
         assert loops[name]["misses"] == 0, loops
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1500)  # a liveness bound: a lockstep run only slows on a loaded machine
+def test_grasps_a_target_at_the_carriers_top_speed(tmp_path: Path) -> None:
+    """A circle at 0.7 m/s, the TurtleBot2's top speed (the default carrier): the feed-forward of
+    the turn and of the speed changes, the station in Ω and the arm's lag-free view together."""
+    r = _fly(tmp_path, "circle", seed=0, speed=0.7)
+    m = _check_grasp_run(r, speed_mps=0.7)
+    print(f"circle at 0.7 m/s: {m}, wall {r['wall_s']:.1f} s")
 
 
 @pytest.mark.slow
