@@ -135,6 +135,15 @@ def test_yaw_accel_limit_default_is_half_the_yaw_torque_authority():
     )
 
 
+def test_accel_lead_default_is_the_transport_plus_the_fcs_attitude_response():
+    from bridge.app.config import ControlConfig, VehicleConfig
+    from sim.fc.params import TUNED_GAINS
+
+    c = ControlConfig()
+    transport = 0.5 / VehicleConfig().setpoint_rate_hz  # half the setpoint period
+    assert c.accel_ff_lead_s == pytest.approx(transport + 1.0 / TUNED_GAINS["MC_ROLL_P"], abs=0.005)
+
+
 def test_follow_sends_the_bearing_rate_as_yaw_feed_forward():
     # the yaw after the bearing (approach, or eq. (15) without the station, as here: O is in Ω)
     s = ControlStack(

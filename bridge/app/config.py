@@ -387,10 +387,10 @@ class ControlConfig:
         "the mixer's roll/pitch priority)", "bridge.core.params.HexParams, PARAMS.md", gt=0, le=360,
     )  # fmt: skip
     accel_ff_lead_s: float = setting(
-        0.26, "s", "lead of the target-acceleration feed-forward: the transport (half the 100 Hz "
-        "setpoint period) plus the FC's attitude response 1/MC_ROLL_P; pays on sustained turns, "
-        "over-rotates a_t on a figure-eight's short turns (docs/control.md)",
-        "PX4 MC_ROLL_P 4.0", ge=0, le=0.5,
+        0.15, "s", "lead of the target-acceleration feed-forward: the transport (half the 100 Hz "
+        "setpoint period) plus the FC's attitude response 1/MC_ROLL_P (0.005 + 1/6.97 s for the "
+        "SITL FC's tuned gains; 0.255 s on stock PX4, MC_ROLL_P 4.0): set it for your FC's gains",
+        "sim/fc/params.py TUNED_GAINS; docs/control.md", ge=0, le=0.5,
     )  # fmt: skip
     along_track_tau_s: float = setting(
         0.03, "s", "low-pass time constant of the target's along-track acceleration (the change "
