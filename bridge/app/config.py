@@ -243,11 +243,11 @@ class VehicleConfig:
     )  # fmt: skip
     setpoint_rate_hz: float = setting(
         100.0, "Hz", "SET_ATTITUDE_TARGET rate, also the vehicle loop rate",
-        "PX4 offboard needs ≥ 2 Hz; ≥ 250 Hz capable (DESIGN.md)", ge=10, le=1000,
+        "PX4 offboard needs ≥ 2 Hz; ≥ 250 Hz capable (docs/conventions.md)", ge=10, le=1000,
     )  # fmt: skip
     vision_rate_hz: float = setting(
         30.0, "Hz", "mocap forwarded to the FC as VISION_POSITION_ESTIMATE",
-        "DESIGN.md: 30–50 Hz, never the mocap rate", ge=1, le=100,
+        "docs/conventions.md: 30–50 Hz, never the mocap rate", ge=1, le=100,
     )  # fmt: skip
     heartbeat_timeout_s: float = setting(
         2.5, "s", "no FC HEARTBEAT this long → link_lost vehicle event",
@@ -406,17 +406,29 @@ class ControlConfig:
         45.0, "deg/s²", "limit of ψ̈_d: half the yaw torque authority over the yaw inertia "
         "(k_m·n·min(T_h, T_max − T_h) = 0.01 m · 6 · 7.35 N = 0.44 N m at 4.5 kg, I_zz = 0.28 "
         "kg m² with the arm reaching: 1.58 rad/s² = 90 °/s²; half stays for disturbances and "
-        "the mixer's roll/pitch priority)", "bridge.core.params.HexParams, PARAMS.md", gt=0, le=360,
+        "the mixer's roll/pitch priority)", "bridge.core.params.HexParams, docs/parameters.md", gt=0, le=360,
     )  # fmt: skip
     accel_ff_lead_s: float = setting(
-        0.26, "s", "lead of the target-acceleration feed-forward: the transport (half the 100 Hz "
-        "setpoint period) plus the FC's attitude response 1/MC_ROLL_P; pays on sustained turns, "
-        "over-rotates a_t on a figure-eight's short turns (docs/control.md)",
-        "PX4 MC_ROLL_P 4.0", ge=0, le=0.5,
+        0.15, "s", "lead of the target-acceleration feed-forward: the transport (half the 100 Hz "
+        "setpoint period) plus the FC's attitude response 1/MC_ROLL_P (0.005 + 1/6.97 s for the "
+        "SITL FC's tuned gains; 0.255 s on stock PX4, MC_ROLL_P 4.0): set it for your FC's gains",
+        "sim/fc/params.py TUNED_GAINS; docs/control.md", ge=0, le=0.5,
+    )  # fmt: skip
+    along_track_tau_s: float = setting(
+        0.03, "s", "low-pass time constant of the target's along-track acceleration (the change "
+        "of speed the coordinated-turn estimate leaves out), fed forward with the turn's: three "
+        "control periods keep its noise as a tilt (0.1°) below the mocap's rotation noise, and "
+        "its lag far below the FC's attitude response (0.25 s)",
+        "docs/control.md; docs/parameters.md (OptiTrack noise)", ge=0, le=1,
+    )  # fmt: skip
+    along_track_feedforward: bool = setting(
+        True, "", "feed the target's along-track acceleration forward (starts, stops, speed "
+        "changes); without it a ramp leaves e_p = a_s/(K_p K_p,v)", "docs/control.md",
     )  # fmt: skip
     follow_station: bool = setting(
-        True, "", "inside Ω hold Ω's middle behind the target along the yaw at entry "
-        "(pathgen.station_point) instead of the current position (eq. (15) as printed)",
+        True, "", "from the first entry into Ω hold Ω's middle behind the target along the "
+        "bearing at entry (pathgen.station_point), with the yaw on that bearing, instead of the "
+        "current position and the yaw after the bearing (eq. (15) as printed)",
         "SITL measurement, figure-eight 1.0 m/s",
     )  # fmt: skip
     arm_view_cutoff_hz: float = setting(
