@@ -69,8 +69,53 @@ def _quat(q: object, what: str) -> F64:
     return a / n
 
 
-def _rows(R: F64) -> tuple[float, ...]:
-    return tuple(float(c) for c in np.asarray(R, dtype=float).reshape(9))
+# The per-sample paths (this module's motive_to_ned, the SITL emulator's capture) work on plain
+# floats: numpy's per-call cost dominates 3-vector and 3×3 algebra.
+Mat9 = tuple[float, float, float, float, float, float, float, float, float]  # 3×3, row-major
+
+
+def mat9(R: object) -> Mat9:
+    """A 3×3 matrix as a row-major 9-tuple of floats."""
+    r = [float(c) for c in np.asarray(R, dtype=float).reshape(9)]
+    return r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
+
+
+def mat9_mul(a: Mat9, b: Mat9) -> Mat9:
+    """Product of two row-major 3×3 matrices."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (
+        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
+    )  # fmt: skip
+
+
+def unit_quat_mat9(q: object, what: str) -> Mat9:
+    """R (row-major) of a (w, x, y, z) quaternion that must be 4 finite numbers of unit norm
+    (within 1e-3); normalised. :class:`InvalidInputError` otherwise."""
+    w, x, y, z = _floats(q, 4, what, " (w, x, y, z)")
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if abs(n - 1.0) > 1e-3:
+        raise InvalidInputError(f"{what} is not a unit quaternion (norm {n})")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )  # fmt: skip
+
+
+def _floats(v: object, n: int, what: str, kind: str) -> tuple[float, ...]:
+    """``n`` finite floats from a tuple, list or array."""
+    try:
+        seq: Any = v.tolist() if isinstance(v, np.ndarray) else v
+        out = tuple(float(c) for c in seq)
+    except (TypeError, ValueError):
+        out = ()
+    if len(out) != n or not all(math.isfinite(c) for c in out):
+        raise InvalidInputError(f"{what} must be {n} finite numbers{kind}, got {v!r}")
+    return out
 
 
 @dataclass(frozen=True)
@@ -81,7 +126,7 @@ class MotiveAlignment:
     yaw_align: float = 0.0  # [rad] heading of Motive +X from north, towards east
     origin_I: F64 = field(default_factory=lambda: np.zeros(3))  # [m] Motive origin in NED
     _R_IM: F64 = field(init=False, repr=False, compare=False)
-    _rows: tuple[float, ...] = field(init=False, repr=False, compare=False)  # R_IM, row-major
+    _rows: Mat9 = field(init=False, repr=False, compare=False)  # R_IM, row-major
     _origin: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -89,7 +134,7 @@ class MotiveAlignment:
             raise InvalidInputError("yaw_align must be finite")
         object.__setattr__(self, "origin_I", _vec3(self.origin_I, "origin_I"))
         object.__setattr__(self, "_R_IM", rot_zyx(0.0, 0.0, self.yaw_align) @ r_canon(self.up))
-        object.__setattr__(self, "_rows", _rows(self._R_IM))
+        object.__setattr__(self, "_rows", mat9(self._R_IM))
         object.__setattr__(self, "_origin", tuple(float(c) for c in self.origin_I))
 
     @property
@@ -105,7 +150,7 @@ class RigidBodyMount:
     r_po_B: F64 = field(default_factory=lambda: np.zeros(3))  # [m] pivot → O (or T), in Σ_B
     q_RB: F64 | None = None  # Σ_B → Σ_R (w, x, y, z); None = created level, facing Motive +X
     _R_RB: dict[UpAxis, F64] = field(init=False, repr=False, compare=False)
-    _rows: dict[UpAxis, tuple[float, ...]] = field(init=False, repr=False, compare=False)
+    _rows: dict[UpAxis, Mat9] = field(init=False, repr=False, compare=False)
     _r_po: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -117,7 +162,7 @@ class RigidBodyMount:
             "_R_RB",
             {up: r_canon(up).T if self.q_RB is None else quat_to_rot(self.q_RB) for up in UpAxis},
         )
-        object.__setattr__(self, "_rows", {up: _rows(R) for up, R in self._R_RB.items()})
+        object.__setattr__(self, "_rows", {up: mat9(R) for up, R in self._R_RB.items()})
         object.__setattr__(self, "_r_po", tuple(float(c) for c in self.r_po_B))
 
     def R_RB(self, up: UpAxis) -> F64:
@@ -126,29 +171,6 @@ class RigidBodyMount:
 
 
 _NO_MOUNT = RigidBodyMount()
-
-
-def _floats(v: object, n: int, what: str, kind: str) -> tuple[float, ...]:
-    """``n`` finite floats from a tuple, list or array (the per-sample path: no numpy)."""
-    try:
-        seq: Any = v.tolist() if isinstance(v, np.ndarray) else v
-        out = tuple(float(c) for c in seq)
-    except (TypeError, ValueError):
-        out = ()
-    if len(out) != n or not all(math.isfinite(c) for c in out):
-        raise InvalidInputError(f"{what} must be {n} finite numbers{kind}, got {v!r}")
-    return out
-
-
-def _mm3(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, ...]:
-    """Row-major 3×3 product on plain floats (numpy's per-call cost dominates at this size)."""
-    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
-    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
-    return (
-        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
-        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
-        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
-    )
 
 
 def motive_to_ned(
@@ -161,18 +183,8 @@ def motive_to_ned(
     :func:`ned_to_motive`'s inverse (tested against it)."""
     mount = mount or _NO_MOUNT
     px, py, pz = _floats(p_P_M, 3, "p_P_M", "")
-    w, x, y, z = _floats(q_MR, 4, "q_MR", " (w, x, y, z)")
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if abs(n - 1.0) > 1e-3:
-        raise InvalidInputError(f"q_MR is not a unit quaternion (norm {n})")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    R_MR = (
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    )
     m = align._rows
-    R_IB = _mm3(_mm3(m, R_MR), mount._rows[align.up])
+    R_IB = mat9_mul(mat9_mul(m, unit_quat_mat9(q_MR, "q_MR")), mount._rows[align.up])
     rx, ry, rz = mount._r_po
     ox, oy, oz = align._origin
     p_I = np.array(

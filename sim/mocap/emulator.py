@@ -61,10 +61,18 @@ from numpy.typing import NDArray
 
 from bridge.core.checks import vec3_f
 from bridge.core.frames import rot_to_quat
-from bridge.errors import InvalidInputError, ProtocolError
+from bridge.errors import ProtocolError
 from drivers.mocap import natnet as nn
 from drivers.mocap import payload as pl
-from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis
+from drivers.mocap.frames import (
+    Mat9,
+    MotiveAlignment,
+    RigidBodyMount,
+    UpAxis,
+    mat9,
+    mat9_mul,
+    unit_quat_mat9,
+)
 
 F64 = NDArray[np.float64]
 
@@ -109,47 +117,12 @@ class _Pending:
 
 
 Vec3 = tuple[float, float, float]
-Mat9 = tuple[float, float, float, float, float, float, float, float, float]  # 3×3, row-major
 _Geometry = tuple[Mat9, Mat9, Vec3, Vec3, tuple[Vec3, ...]]
 
 
 def _vec3(v: Any) -> Vec3:
     x, y, z = (float(c) for c in v)
     return x, y, z
-
-
-def _mat9(m: F64) -> Mat9:
-    r = [float(c) for c in np.asarray(m, dtype=float).ravel()]
-    return r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
-
-
-def _unit_quat_rot(q: Any) -> Mat9:
-    """R (row-major) of a (w, x, y, z) quaternion that must be finite and of unit norm (within
-    1e-3), as :func:`drivers.mocap.frames.ned_to_motive` requires; normalised."""
-    a = np.asarray(q, dtype=float)
-    if a.shape != (4,):
-        raise InvalidInputError(f"q_IB must be 4 finite numbers (w, x, y, z), got {q!r}")
-    w, x, y, z = a.tolist()
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if not math.isfinite(n) or abs(n - 1.0) > 1e-3:
-        raise InvalidInputError(f"q_IB is not a finite unit quaternion (norm {n})")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return (
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    )  # fmt: skip
-
-
-def _mm(a: Mat9, b: Mat9) -> Mat9:
-    """3×3 product of row-major 9-tuples."""
-    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
-    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
-    return (
-        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
-        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
-        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
-    )  # fmt: skip
 
 
 def _exp_so3(x: float, y: float, z: float) -> Mat9:
@@ -355,7 +328,7 @@ class OptiTrackEmulator:
             M, N, off_M, r_po_B, markers_R = geo
             # ned_to_motive with the constant matrices folded (A = R_MI R_IB), on plain floats
             # (numpy's per-call overhead on 3-vectors was most of the capture).
-            A = _mm(M, _unit_quat_rot(pose[1]))
+            A = mat9_mul(M, unit_quat_mat9(pose[1], "q_IB"))
             x, y, z = vec3_f("p_I", pose[0])
             # One draw of 7 standard normals = the three normal() calls it replaces, in order.
             n0, n1, n2, w0, w1, w2, n6 = rng.standard_normal(7).tolist()
@@ -365,7 +338,7 @@ class OptiTrackEmulator:
             px = M[0] * x + M[1] * y + M[2] * z - off_M[0] - (a0 * rx + a1 * ry + a2 * rz) + sp * n0
             py = M[3] * x + M[4] * y + M[5] * z - off_M[1] - (a3 * rx + a4 * ry + a5 * rz) + sp * n1
             pz = M[6] * x + M[7] * y + M[8] * z - off_M[2] - (a6 * rx + a7 * ry + a8 * rz) + sp * n2
-            R = _mm(_mm(A, N), _exp_so3(sr * w0, sr * w1, sr * w2))
+            R = mat9_mul(mat9_mul(A, N), _exp_so3(sr * w0, sr * w1, sr * w2))
             qw, qx, qy, qz = rot_to_quat(np.array(R).reshape(3, 3)).tolist()
             err = abs(self.marker_error_m + 0.25 * self.marker_error_m * n6)
             # NatNet order: x, y, z, w
@@ -409,8 +382,8 @@ class OptiTrackEmulator:
             M = al.R_IM.T
             self._geo = [
                 (
-                    _mat9(M),
-                    _mat9(b.mount.R_RB(al.up).T),
+                    mat9(M),
+                    mat9(b.mount.R_RB(al.up).T),
                     _vec3(M @ al.origin_I),
                     _vec3(b.mount.r_po_B),
                     tuple(_vec3(m) for m in b.markers_R),
