@@ -13,7 +13,6 @@ wait for a restarting companion computer either); everything else is lockstep.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -29,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from sitl_helpers import bridge_config, free_port
 
 from bridge.app.lifecycle import ExitCode
 from bridge.app.telemetry import read_log
@@ -37,39 +37,14 @@ from bridge.types import FlightMode
 LIVENESS_S = 900.0  # wall-clock liveness bound per wait: lockstep only slows under load
 
 
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+_SETTLE = "[mission]\ntrack_settle_s = 60.0\n"
 
 
 def _config(ep: dict[str, Any], log_dir: Path, extra: str = "") -> str:
-    cal = ep["calibration"]
-    return f"""
-[vehicle]
-backend = "pymavlink"
-url = "{ep["mavlink"]["bridge_url"]}"
-signing = false
+    return bridge_config(ep, log_dir, _SETTLE + extra)
 
-[arm]
-backend = "dynamixel"
-port = "{ep["arm_pty"]}"
-baud = 4000000
 
-[mocap]
-backend = "zenoh"
-mode = "peer"
-connect = {json.dumps(ep["zenoh_listen"])}
-up_axis = "{cal["up_axis"]}"
-vehicle_pivot_B = {json.dumps(cal["vehicle_pivot_B"])}
-
-[mission]
-track_settle_s = 60.0
-
-[telemetry]
-log_dir = "{log_dir}"
-{extra}
-"""
+_free_port = free_port
 
 
 @dataclass

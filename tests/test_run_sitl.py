@@ -13,40 +13,12 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import pytest
+from sitl_helpers import bridge_config, free_port
 
-
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _config(ep: dict[str, Any], log_dir: Path) -> str:
-    cal = ep["calibration"]
-    return f"""
-[vehicle]
-backend = "pymavlink"
-url = "{ep["mavlink"]["bridge_url"]}"
-signing = false
-
-[arm]
-backend = "dynamixel"
-port = "{ep["arm_pty"]}"
-baud = 4000000
-
-[mocap]
-backend = "zenoh"
-mode = "peer"
-connect = {json.dumps(ep["zenoh_listen"])}
-up_axis = "{cal["up_axis"]}"
-vehicle_pivot_B = {json.dumps(cal["vehicle_pivot_B"])}
-
-[telemetry]
-log_dir = "{log_dir}"
-"""
+_free_port = free_port
+_config = bridge_config
 
 
 @pytest.mark.slow
