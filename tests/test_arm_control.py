@@ -404,3 +404,34 @@ def test_no_cartesian_cap_the_joint_rate_limits_bound_the_speed() -> None:
     assert float(v_e @ out.V_d[:3]) > 0.95 * np.linalg.norm(v_e) * np.linalg.norm(out.V_d[:3])
     with pytest.raises(ConfigError):
         ArmTaskGains(kp_pos=math.inf)
+
+
+def test_standoff_rate_feedforward_removes_the_ramp_lag() -> None:
+    """A standoff shrinking at ḋ: with ḋ fed forward the end effector is on p_ref when the ramp
+    ends; without it trails by |ḋ|/K_p (the P law's ramp lag) — the closed form, both ways."""
+    ctrl = ArmTaskController(ARM)
+    dt, rate, d0 = 0.005, 0.04, 0.08
+    p_t = np.array([0.27, 0.04, 0.47])
+    lags = {}
+    for ff in (True, False):
+        out = ctrl.update(Q_READY, p_t, np.zeros(3), np.eye(3), dt, standoff_m=d0)
+        q = Q_READY.copy()
+        for _ in range(600):  # settle on the standoff point
+            out = ctrl.update(q, p_t, np.zeros(3), np.eye(3), dt, standoff_m=d0)
+            q = q + out.dq_d * dt
+        t = 0.0
+        while True:
+            d = max(0.0, d0 - rate * t)
+            out = ctrl.update(
+                q, p_t, np.zeros(3), np.eye(3), dt, standoff_m=d,
+                standoff_rate_mps=(-rate if d > 0.0 and ff else 0.0),
+            )
+            q = q + out.dq_d * dt
+            t += dt
+            if d == 0.0:
+                break
+        lags[ff] = float(np.linalg.norm(out.e_p_B))
+    assert lags[False] == pytest.approx(rate / ctrl.gains.kp_pos, rel=0.15)
+    assert lags[True] < 0.1 * lags[False]
+    with pytest.raises(InvalidInputError):
+        ctrl.update(Q_READY, p_t, np.zeros(3), np.eye(3), dt, standoff_rate_mps=math.nan)

@@ -58,6 +58,11 @@ F64 = NDArray[np.float64]
 
 BLIND_BRAKE_S = 1.5  # [s] horizontal braking on dead-reckoned velocity after mocap loss
 BLIND_TRUST_S = 2.0  # [s] dead-reckoned velocity trusted for the vertical loop after mocap loss
+# The reach's approach: the open fingers start this far behind the grasp point along the approach
+# axis and close in at this rate, so they arrive from the side instead of sweeping through the
+# cylinder (2 s at 40 mm/s: slow against the arm loop's 1/K_p = 0.5 s).
+REACH_STANDOFF_M = 0.08  # [m]
+REACH_STANDOFF_RATE_MPS = 0.04  # [m/s]
 GEAR_HEIGHT_M = 0.30  # [m] O above the floor when landed (HexParams.gear_contacts_B z)
 
 
@@ -501,7 +506,8 @@ class ControlStack:
             return ArmCommand(dq, False, False, ee_err, p_e_B)
         # standoff along the approach axis shrinks to zero so the open fingers arrive sideways
         t_servo = t - self._traj.t_end
-        standoff = max(0.0, 0.08 - 0.04 * t_servo)
+        standoff = max(0.0, REACH_STANDOFF_M - REACH_STANDOFF_RATE_MPS * t_servo)
+        standoff_rate = -REACH_STANDOFF_RATE_MPS if standoff > 0.0 else 0.0
         # The arm must not chase the vehicle's fast attitude motion (ω × p_bt, −ω): the arm's
         # recoil would feed it — a reaction-wheel loop through eq. (5) that the SITL showed growing
         # at ~1.3 Hz. The paper's premise is the same: relative arm motion slow against the
@@ -527,6 +533,7 @@ class ControlStack:
             rel.R_BT,
             dt,
             standoff_m=standoff,
+            standoff_rate_mps=standoff_rate,
         )
         # the grasp decision looks at the unfiltered error: close only when really there
         out_err = rel.p_bt_B - p_e_B

@@ -226,11 +226,17 @@ class ArmTaskController:
         w_ff_B: object = None,
         grasp_offset_T: object = None,
         standoff_m: float = 0.0,
+        standoff_rate_mps: float = 0.0,
     ) -> ArmTaskOutput:
         """One control step. ``q`` [rad] measured joints; ``p_t_B`` [m] target position relative
         to O (eq. 6), ``v_t_B`` [m/s] its relative velocity v_bt^B (eq. 8, the feed-forward),
         ``R_BT`` target orientation in Σ_B, ``dt`` [s] control period, ``w_ff_B`` [rad/s]
-        optional angular feed-forward (e.g. −ω_b^B while the vehicle yaws)."""
+        optional angular feed-forward (e.g. −ω_b^B while the vehicle yaws), ``standoff_m`` d [m]
+        and its rate ``standoff_rate_mps`` ḋ [m/s] (the reference's own motion is fed forward).
+
+        The position feed-forward is the reference's rate, ṗ_ref = v_bt − ḋ z_E − d (ω_ref × z_E)
+        for p_ref = p_g − d z_E: without the ḋ term a standoff shrinking at ḋ trails by |ḋ|/K_p
+        when it reaches zero, and the grasp would start from that lag."""
         qa = _finite(q, (N_JOINTS,), "q")
         v_t = _finite(v_t_B, (3,), "v_t_B")
         w_ff = np.zeros(3) if w_ff_B is None else _finite(w_ff_B, (3,), "w_ff_B")
@@ -245,7 +251,12 @@ class ArmTaskController:
         # offset along z_T does not move with the target's yaw)
         p_g = p_ref + float(standoff_m) * R_d[:, 2]
         w_ref = grasp_orientation_rate(p_g, v_t, R_BT, self.arm.mount_B)
-        v_d = _clip_norm(g.kp_pos * e_p + v_t, g.v_max)
+        rate = float(standoff_rate_mps)
+        if not math.isfinite(rate):
+            raise InvalidInputError(f"standoff_rate_mps must be finite, got {standoff_rate_mps!r}")
+        z_e = R_d[:, 2]
+        v_ref = v_t - rate * z_e - float(standoff_m) * np.cross(w_ref, z_e)
+        v_d = _clip_norm(g.kp_pos * e_p + v_ref, g.v_max)
         w_d = _clip_norm(g.kp_rot * e_R + w_ref + w_ff, g.w_max)
         V_d = np.concatenate([v_d, w_d])
         res = self.ik.solve(qa, V_d)
