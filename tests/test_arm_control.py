@@ -435,3 +435,61 @@ def test_standoff_rate_feedforward_removes_the_ramp_lag() -> None:
     assert lags[True] < 0.1 * lags[False]
     with pytest.raises(InvalidInputError):
         ctrl.update(Q_READY, p_t, np.zeros(3), np.eye(3), dt, standoff_rate_mps=math.nan)
+
+
+def test_integral_removes_the_steady_error_of_a_biased_feedforward() -> None:
+    """The target drifts at v but the feed-forward says v − δ (a step δ of disturbance at t = 0):
+    ė = −K_p e − K_i ∫e + δ. P law: e = (δ/K_p)(1 − e^(−K_p t)), settling δ/K_p behind; with
+    K_i = K_p²/4 (double pole at a = K_p/2): e = δ t e^(−a t), back to zero, never past it.
+    Both closed forms are checked along the way."""
+    kp = 1.5
+    p0 = np.array([0.27, 0.04, 0.47])
+    h = p0 - ARM.mount_B
+    h[2] = 0.0
+    h /= np.linalg.norm(h)
+    # a slow drift towards the shoulder with δ along it: R_d's own rate (ω_ref ∝ h × v) is zero,
+    # so the position loop alone sees the bias
+    v = -0.02 * h
+    delta = 0.01 * h  # [m/s] feed-forward error
+    final = {}
+    for ki in (0.0, kp * kp / 4.0):
+        ctrl = ArmTaskController(
+            ARM, gains=ArmTaskGains(kp_pos=kp, kp_rot=kp, ki_pos=ki, v_max=math.inf)
+        )
+        q, p_t, dt = Q_READY.copy(), p0.copy(), 0.005
+        for _ in range(2000):  # settle on the target first (no drift yet)
+            q = q + ctrl.update(q, p_t, np.zeros(3), np.eye(3), dt).dq_d * dt
+        ctrl.reset()
+        along = []
+        for _ in range(int(6.0 / dt)):
+            out = ctrl.update(q, p_t, v - delta, np.eye(3), dt)
+            q = q + out.dq_d * dt
+            p_t = p_t + v * dt
+            p_e, _ = ARM.fk(q)
+            along.append(float((p_t - p_e) @ delta) / float(np.linalg.norm(delta)))
+        final[ki] = along[-1]
+        t = dt * np.arange(1, len(along) + 1)
+        d = float(np.linalg.norm(delta))
+        a = kp / 2.0
+        closed = d * t * np.exp(-a * t) if ki > 0.0 else d / kp * (1.0 - np.exp(-kp * t))
+        assert np.max(np.abs(np.array(along) - closed)) < 0.05 * d / kp
+        if ki > 0.0:
+            assert min(along) > -1e-4  # no overshoot along δ
+            assert float(np.linalg.norm(ctrl._v_int)) <= ctrl.gains.i_max + 1e-12
+    assert final[0.0] == pytest.approx(float(np.linalg.norm(delta)) / kp, rel=0.05)
+    assert abs(final[kp * kp / 4.0]) < 0.15 * final[0.0]
+
+
+def test_integral_does_not_wind_up_while_the_ik_is_rate_limited() -> None:
+    ctrl = ArmTaskController(ARM, gains=ArmTaskGains(kp_pos=1.5, ki_pos=0.5625, v_max=math.inf))
+    far = np.array([0.9, 0.6, 0.2])  # out of reach: the IK scales q̇ or holds joints at limits
+    q = Q_READY.copy()
+    for _ in range(200):
+        out = ctrl.update(q, far, np.zeros(3), np.eye(3), 0.01)
+        if out.ik.rate_scale < 1.0 or out.ik.saturated:
+            before = ctrl._v_int.copy()
+            ctrl.update(q, far, np.zeros(3), np.eye(3), 0.01)
+            assert np.array_equal(ctrl._v_int, before)
+            return
+        q = q + out.dq_d * 0.01
+    pytest.fail("the IK never hit a limit")
