@@ -493,33 +493,3 @@ def test_integral_does_not_wind_up_while_the_ik_is_rate_limited() -> None:
             return
         q = q + out.dq_d * 0.01
     pytest.fail("the IK never hit a limit")
-
-
-def test_integral_band_keeps_a_large_approach_from_overshooting() -> None:
-    """A 60 mm step of the target: the critically damped PI integrating everywhere overshoots by
-    e₀ e⁻² (closed form of e = e₀ (1 − a t) e^(−a t)); integrating only within ``i_band`` of the
-    goal it comes in as the P law does, without that overshoot."""
-    kp, e0 = 1.5, 0.06
-    p0 = np.array([0.27, 0.04, 0.47])
-    h = p0 - ARM.mount_B
-    h[2] = 0.0
-    h /= np.linalg.norm(h)
-    over = {}
-    for band in (math.inf, 0.03):
-        ctrl = ArmTaskController(
-            ARM,
-            gains=ArmTaskGains(kp_pos=kp, kp_rot=kp, ki_pos=kp * kp / 4, i_band=band, v_max=math.inf),
-        )
-        q, dt = Q_READY.copy(), 0.005
-        for _ in range(2000):
-            q = q + ctrl.update(q, p0, np.zeros(3), np.eye(3), dt).dq_d * dt
-        ctrl.reset()
-        p_t = p0 - e0 * h  # towards the shoulder: R_d keeps its heading
-        worst = 0.0
-        for _ in range(int(8.0 / dt)):
-            q = q + ctrl.update(q, p_t, np.zeros(3), np.eye(3), dt).dq_d * dt
-            p_e, _ = ARM.fk(q)
-            worst = max(worst, float((p_e - p_t) @ -h))  # past the target, towards the shoulder
-        over[band] = worst
-    assert over[math.inf] == pytest.approx(e0 * math.exp(-2.0), rel=0.1)
-    assert over[0.03] < 1.1 * 0.03 * math.exp(-2.0)

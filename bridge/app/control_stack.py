@@ -155,8 +155,7 @@ class ControlStack:
         self.payload_kg = 0.0
         self.thrust = HoverThrustCurve(self.arm.total_mass(), c.vehicle.hover_thrust)
         # gains slower than the defaults (2 /s): the arm moves slowly against the vehicle; the
-        # integral critically damped with it (K_i = K_p²/4), so no faster than the P loop, and only
-        # near the goal (within twice the capture tolerance). No
+        # integral critically damped with it (K_i = K_p²/4), so no faster than the P loop. No
         # Cartesian speed cap: the IK scales q̇ to the servos' rate limits (URDF, from the
         # XM540/XM430 no-load speeds), i.e. the end effector's speed limit in the commanded
         # direction through the Jacobian.
@@ -164,11 +163,7 @@ class ControlStack:
         self.task = ArmTaskController(
             self.arm,
             gains=ArmTaskGains(
-                kp_pos=kp_arm,
-                kp_rot=kp_arm,
-                ki_pos=kp_arm**2 / 4.0,
-                i_band=2.0 * c.mission.capture_tolerance_m,
-                v_max=math.inf,
+                kp_pos=kp_arm, kp_rot=kp_arm, ki_pos=kp_arm**2 / 4.0, v_max=math.inf
             ),
         )
         self.grasp = GraspDetector(c.mission.capture_tolerance_m, c.mission.capture_dwell_s)

@@ -131,10 +131,6 @@ class ArmTaskGains:
     # off by δ leaves (0: the paper's P law). Critically damped with K_p at K_i = K_p²/4.
     ki_pos: float = 0.0
     i_max: float = 0.05  # [m/s] cap on the integral's velocity contribution (anti-windup)
-    # [m] integrate only within this distance of the reference: the integral is for the small
-    # steady bias near the goal; large errors (the approach) are the P law's. Integrating a
-    # closing error e₀ overshoots by e₀ e⁻² (13.5 %): the band bounds that to i_band e⁻².
-    i_band: float = math.inf
     kp_rot: float = 2.0  # [1/s]
     # [m/s] cap on ‖v_e,d‖ (P term + feed-forward); inf: none, the IK's scaling to the joint-rate
     # limits alone bounds the speed (the servos' limit through the Jacobian, in that direction)
@@ -143,9 +139,9 @@ class ArmTaskGains:
     approach_tilt: float = 0.0  # τ [rad]
 
     def __post_init__(self) -> None:
-        for k in ("kp_pos", "kp_rot", "v_max", "w_max", "ki_pos", "i_max", "i_band"):
+        for k in ("kp_pos", "kp_rot", "v_max", "w_max", "ki_pos", "i_max"):
             v = getattr(self, k)
-            capped = k in ("v_max", "w_max", "i_band")
+            capped = k in ("v_max", "w_max")
             if math.isnan(v) or v < 0.0 or (math.isinf(v) and not capped):
                 raise ConfigError(f"ArmTaskGains.{k} must be >= 0 (finite gains), got {v!r}")
         if not math.isfinite(self.approach_tilt) or abs(self.approach_tilt) > 1.2:
@@ -276,13 +272,7 @@ class ArmTaskController:
         V_d = np.concatenate([v_d, w_d])
         res = self.ik.solve(qa, V_d)
         # integrate only while the command is carried out as asked (conditional anti-windup)
-        if (
-            g.ki_pos > 0.0
-            and float(np.linalg.norm(e_p)) < g.i_band
-            and v_d is v_pi
-            and res.rate_scale >= 1.0
-            and not res.saturated
-        ):
+        if g.ki_pos > 0.0 and v_d is v_pi and res.rate_scale >= 1.0 and not res.saturated:
             self._v_int = _clip_norm(self._v_int + g.ki_pos * e_p * dt, g.i_max)
         q_next = np.clip(qa + res.dq * dt, self.arm.q_lower, self.arm.q_upper)
         return ArmTaskOutput(res.dq, q_next, V_d, p_ref, R_d, e_p, e_R, res)
