@@ -62,7 +62,6 @@ BLIND_TRUST_S = 2.0  # [s] dead-reckoned velocity trusted for the vertical loop 
 # axis and close in at this rate, so they arrive from the side instead of sweeping through the
 # cylinder (2 s at 40 mm/s: slow against the arm loop's 1/K_p = 0.5 s).
 REACH_STANDOFF_M = 0.08  # [m]
-ARM_KP = 1.5  # [1/s] end-effector position and orientation gain (slower than the vehicle)
 REACH_STANDOFF_RATE_MPS = 0.04  # [m/s]
 GEAR_HEIGHT_M = 0.30  # [m] O above the floor when landed (HexParams.gear_contacts_B z)
 
@@ -154,17 +153,12 @@ class ControlStack:
         )
         self.payload_kg = 0.0
         self.thrust = HoverThrustCurve(self.arm.total_mass(), c.vehicle.hover_thrust)
-        # gains slower than the defaults (2 /s): the arm moves slowly against the vehicle; the
-        # integral critically damped with it (K_i = K_p²/4), so no faster than the P loop. No
+        # gains slower than the defaults (2 /s): the arm moves slowly against the vehicle. No
         # Cartesian speed cap: the IK scales q̇ to the servos' rate limits (URDF, from the
         # XM540/XM430 no-load speeds), i.e. the end effector's speed limit in the commanded
         # direction through the Jacobian.
-        kp_arm = ARM_KP
         self.task = ArmTaskController(
-            self.arm,
-            gains=ArmTaskGains(
-                kp_pos=kp_arm, kp_rot=kp_arm, ki_pos=kp_arm**2 / 4.0, v_max=math.inf
-            ),
+            self.arm, gains=ArmTaskGains(kp_pos=1.5, kp_rot=1.5, v_max=math.inf)
         )
         self.grasp = GraspDetector(c.mission.capture_tolerance_m, c.mission.capture_dwell_s)
         self._veh_mode: VehicleIntent | None = None
@@ -451,7 +445,6 @@ class ControlStack:
         mode = intent.arm
         if self._gripper_was_closed and not intent.gripper_closed:
             self.grasp.reset()  # a missed grasp: the dwell starts again once the fingers reopen
-            self.task.reset()
             self._t_reopen = t
         self._gripper_was_closed = intent.gripper_closed
         if mode is not self._arm_mode:
@@ -461,7 +454,6 @@ class ControlStack:
                 self._t_reach = t
                 self.grasp.reset()
                 self.view.reset()
-                self.task.reset()
         p_e_B, _ = self.arm.fk(self.q_arm)
         ee_err = math.nan
         rel = None

@@ -127,10 +127,6 @@ class ArmTaskGains:
     """Gains of the end-effector law (Sec. IV-C)."""
 
     kp_pos: float = 2.0  # [1/s]
-    # [1/s²] integral of the position error: removes the steady error ‖δ‖/K_p that a feed-forward
-    # off by δ leaves (0: the paper's P law). Critically damped with K_p at K_i = K_p²/4.
-    ki_pos: float = 0.0
-    i_max: float = 0.05  # [m/s] cap on the integral's velocity contribution (anti-windup)
     kp_rot: float = 2.0  # [1/s]
     # [m/s] cap on ‖v_e,d‖ (P term + feed-forward); inf: none, the IK's scaling to the joint-rate
     # limits alone bounds the speed (the servos' limit through the Jacobian, in that direction)
@@ -139,7 +135,7 @@ class ArmTaskGains:
     approach_tilt: float = 0.0  # τ [rad]
 
     def __post_init__(self) -> None:
-        for k in ("kp_pos", "kp_rot", "v_max", "w_max", "ki_pos", "i_max"):
+        for k in ("kp_pos", "kp_rot", "v_max", "w_max"):
             v = getattr(self, k)
             capped = k in ("v_max", "w_max")
             if math.isnan(v) or v < 0.0 or (math.isinf(v) and not capped):
@@ -168,8 +164,7 @@ def _clip_norm(v: F64, vmax: float) -> F64:
 
 
 class ArmTaskController:
-    """6-D end-effector control → eq. (27). Its one state is the position error's integral
-    (``ArmTaskGains.ki_pos``); :meth:`reset` clears it at the start of each reach."""
+    """6-D end-effector control → eq. (27). Stateless apart from configuration."""
 
     def __init__(
         self,
@@ -180,11 +175,6 @@ class ArmTaskController:
         self.arm = arm
         self.ik = ik if ik is not None else ArmIk(arm)
         self.gains = gains if gains is not None else ArmTaskGains()
-        self.reset()
-
-    def reset(self) -> None:
-        """Clear the integral (a new reach, or the fingers reopened after a miss)."""
-        self._v_int = np.zeros(3)  # [m/s, Σ_B] K_i ∫ e_p dt
 
     def reference(
         self,
@@ -266,14 +256,10 @@ class ArmTaskController:
             raise InvalidInputError(f"standoff_rate_mps must be finite, got {standoff_rate_mps!r}")
         z_e = R_d[:, 2]
         v_ref = v_t - rate * z_e - float(standoff_m) * np.cross(w_ref, z_e)
-        v_pi = g.kp_pos * e_p + v_ref + self._v_int
-        v_d = _clip_norm(v_pi, g.v_max)
+        v_d = _clip_norm(g.kp_pos * e_p + v_ref, g.v_max)
         w_d = _clip_norm(g.kp_rot * e_R + w_ref + w_ff, g.w_max)
         V_d = np.concatenate([v_d, w_d])
         res = self.ik.solve(qa, V_d)
-        # integrate only while the command is carried out as asked (conditional anti-windup)
-        if g.ki_pos > 0.0 and v_d is v_pi and res.rate_scale >= 1.0 and not res.saturated:
-            self._v_int = _clip_norm(self._v_int + g.ki_pos * e_p * dt, g.i_max)
         q_next = np.clip(qa + res.dq * dt, self.arm.q_lower, self.arm.q_upper)
         return ArmTaskOutput(res.dq, q_next, V_d, p_ref, R_d, e_p, e_R, res)
 
