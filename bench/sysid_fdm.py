@@ -26,17 +26,16 @@ import argparse
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.arm_model import Q_READY, Q_STOW, ArmModel
 from bridge.core.attitude_control import Px4AttitudeController, Px4AttitudeParams, max_torque_B
 from bridge.core.frames import quat_to_rot
 from bridge.core.params import HexParams
 from bridge.core.sysid import RateAxisModel, identify_rate_axis, prbs
+from bridge.types import F64
 from sim.fc.mixer import HexMixer
 from sim.fdm import HexFDM
 
-F64 = NDArray[np.float64]
 AXES = ("roll", "pitch", "yaw")
 POSES: dict[str, F64] = {"stowed": Q_STOW, "reaching": Q_READY}
 # Normalised-torque excitation per axis: ≈ 0.6 N·m roll/pitch, 0.12 N·m yaw (the yaw authority

@@ -37,13 +37,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.frames import quat_to_rot, wrap_pi
 from bridge.core.params import CARRIER_SPEED_CEILING_MPS, TargetParams
 from bridge.errors import ConfigError
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 
 class PathKind(enum.Enum):

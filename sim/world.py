@@ -50,10 +50,10 @@ from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.frames import quat_to_rot, rot_to_quat
 from bridge.core.params import CARRIER_SPEED_CEILING_MPS, CARRIERS, HexParams, TargetParams
+from bridge.types import F64
 from drivers.vehicle.mavlink_link import LOCKSTEP_CHANNEL as MAVLINK_CHANNEL
 from sim.clock import SimClock
 from sim.faults import (
@@ -76,8 +76,6 @@ from sim.scenario import (
     vehicle_start_offset,
 )
 from sim.target import TargetPath
-
-F64 = NDArray[np.float64]
 
 # How far off the gap's middle the closing fingers still pull the cylinder in [m, on the opening].
 CENTERING_SLACK_M = 0.02

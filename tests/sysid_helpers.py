@@ -13,9 +13,8 @@ from collections import deque
 from collections.abc import Callable
 
 import numpy as np
-from numpy.typing import NDArray
 
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 
 def simulate_plant(

@@ -22,7 +22,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.app.config import Config
 from bridge.app.mission import ArmIntent, Intent, VehicleIntent
@@ -53,8 +52,7 @@ from bridge.core.relkin import relative_state
 from bridge.core.target_accel import AlongTrackAcceleration, AlongTrackParams
 from bridge.core.target_estimator import coordinated_turn_acceleration
 from bridge.core.thrust_curve import HoverThrustCurve
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 BLIND_BRAKE_S = 1.5  # [s] horizontal braking on dead-reckoned velocity after mocap loss
 BLIND_TRUST_S = 2.0  # [s] dead-reckoned velocity trusted for the vertical loop after mocap loss

@@ -54,8 +54,7 @@ from bridge.core.tuning import (
     tune,
 )
 from bridge.errors import AerograspError, CommandRejected, ConfigError, IdentificationError
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 GAIN_NAMES = tuple(n for a in AXES for n in PX4_NAMES[a])
 MAV_PARAM_TYPE_INT32 = 6

@@ -30,14 +30,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
 from bridge.core.arm_ik import ArmIk, IkResult
 from bridge.core.arm_model import N_JOINTS, Q_READY, Q_STOW, ArmModel
 from bridge.core.params import AircraftParams
 from bridge.errors import ConfigError, InvalidInputError
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 GRIPPER_MAX_OPENING_M = AircraftParams().gripper_max_opening_m  # 0.12 m, Table II
 

@@ -24,15 +24,14 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core import kernels
 from bridge.core.arm_model import N_JOINTS, ArmModel
 from bridge.core.linalg import solve_small as _solve_small
 from bridge.core.linalg import svd_full as _svd_full
 from bridge.errors import ConfigError, InvalidInputError
+from bridge.types import F64
 
-F64 = NDArray[np.float64]
 
 def _default_D_T() -> tuple[float, ...]:
     # Linear rows divided by the reach (0.534 m, Table II) so that J_W is dimensionless.

@@ -36,16 +36,14 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from bridge.core import kernels
 from bridge.core.frames import quat_mul, quat_to_rot, skew
 from bridge.core.linalg import inv_small
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
-from bridge.types import AttitudeSample, ImuSample, RigidBodyPose
-
-F64 = NDArray[np.float64]
+from bridge.types import F64, AttitudeSample, ImuSample, RigidBodyPose
 
 _I3 = np.eye(3)
 _G_I = np.array([0.0, 0.0, G0])  # gravity in NED [m/s²]

@@ -19,9 +19,9 @@ from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
 import numpy as np
-from numpy.typing import NDArray
 
-F64 = NDArray[np.float64]
+from bridge.types import F64
+
 _Fn = TypeVar("_Fn", bound=Callable[..., Any])
 
 _numba: Any = None

@@ -18,11 +18,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.errors import IdentificationError, InvalidInputError
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 
 @dataclass(frozen=True)

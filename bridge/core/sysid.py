@@ -38,8 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.errors import IdentificationError, InvalidInputError
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 # Feedback taps (1-based register stages) of maximum-length Fibonacci LFSRs: each is a primitive
 # trinomial x^n + x^k + 1 over GF(2). ``prbs`` checks nothing at run time; tests/test_sysid.py

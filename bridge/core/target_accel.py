@@ -28,11 +28,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from bridge.errors import InvalidInputError
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 
 @dataclass(frozen=True)

@@ -48,8 +48,8 @@ from numpy.typing import NDArray
 
 from bridge.core.sysid import RateAxisModel
 from bridge.errors import InvalidInputError, TuningError
+from bridge.types import F64
 
-F64 = NDArray[np.float64]
 C128 = NDArray[np.complex128]
 
 AXES = ("roll", "pitch", "yaw")

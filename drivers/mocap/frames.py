@@ -30,12 +30,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.frames import quat_to_rot, rot_to_quat, rot_zyx
 from bridge.errors import InvalidInputError
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 # Σ_M → NED at zero yaw: rows are N, E, D expressed in Motive coordinates.
 _R_CANON_Y_UP: F64 = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])

@@ -9,7 +9,6 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.attitude_control import (
     GeometricAttitudeController,
@@ -18,8 +17,7 @@ from bridge.core.attitude_control import (
     Px4AttitudeParams,
 )
 from bridge.core.frames import E3
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 PROFILES = ("px4", "px4-com")
 

@@ -28,13 +28,11 @@ import enum
 from collections.abc import Callable
 
 import numpy as np
-from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as M
 
 from bridge.core.sysid import log_chirp, prbs
+from bridge.types import F64
 from drivers.vehicle.atune import AtuneSample
-
-F64 = NDArray[np.float64]
 
 AXIS_BITS = {"roll": 1, "pitch": 2, "yaw": 4}
 AXES = ("roll", "pitch", "yaw")

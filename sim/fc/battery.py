@@ -6,9 +6,8 @@ from __future__ import annotations
 import enum
 
 import numpy as np
-from numpy.typing import NDArray
 
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 
 class BatteryLevel(enum.IntEnum):

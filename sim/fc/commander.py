@@ -11,17 +11,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Protocol
 
-import numpy as np
-from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as M
 
-from bridge.types import FlightMode, LandedState
+from bridge.types import F64, FlightMode, LandedState
 from drivers.vehicle import px4_modes
 from sim.fc.battery import BatteryLevel, battery_level
 from sim.fc.land_detector import LandDetector, LandDetectorResult
 from sim.fc.offboard import OFFBOARD_SETPOINT_FRESH_S, OffboardSetpoint, SetpointKind
-
-F64 = NDArray[np.float64]
 
 FORCE_MAGIC = 21196.0  # ARM_DISARM param2 that skips the checks (MAVLink)
 

@@ -10,11 +10,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.frames import rot_to_quat
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 
 @dataclass

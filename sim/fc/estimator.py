@@ -13,11 +13,9 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.frames import euler_zyx, quat_to_rot, rot_to_quat, rot_zyx, wrap_pi
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 
 @dataclass(frozen=True)

@@ -26,13 +26,12 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as M
 
 from bridge.core.attitude_control import max_torque_B
 from bridge.core.frames import E3, euler_zyx, quat_to_rot
 from bridge.core.params import G0, HexParams
-from bridge.types import FlightMode, LandedState
+from bridge.types import F64, FlightMode, LandedState
 from drivers.vehicle.atune import atune_message
 from sim.fc.att_control import PROFILES, Inner, Px4Inner, build_inner, rate_gains
 from sim.fc.autotune import Autotune
@@ -55,8 +54,6 @@ from sim.fc.mixer import HexMixer, thrust_to_command
 from sim.fc.navigator import LevelSetpoint, Navigator, RtlPhase, Setpoint
 from sim.fc.offboard import OffboardSetpoint, SetpointKind
 from sim.fc.params import ParamStore, param_table
-
-F64 = NDArray[np.float64]
 
 COM_OFS_TIMEOUT_S = 0.2  # px4-com: a CoM offset older than this is dropped (ΔM → 0)
 COM_OFS_MAX_M = 1.0  # a CoM offset this far from O is not an offset but garbage

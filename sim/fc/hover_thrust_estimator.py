@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import numpy as np
-from numpy.typing import NDArray
-
 from bridge.core.frames import E3
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 TAU_S = 2.0  # low-pass time constant
 MIN_TILT_COS = 0.9  # only nearly level (cos of the tilt) ...

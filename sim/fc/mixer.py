@@ -16,12 +16,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.params import HexParams
+from bridge.types import F64
 from sim.fdm.rotors import RotorTable
-
-F64 = NDArray[np.float64]
 
 
 def thrust_to_command(t: F64, fac: float) -> F64:

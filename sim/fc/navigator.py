@@ -12,11 +12,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from bridge.types import FlightMode, LandedState
-
-F64 = NDArray[np.float64]
+from bridge.types import F64, FlightMode, LandedState
 
 TAKEOFF_REACHED_M = 0.15  # |z − z_takeoff| that completes AUTO_TAKEOFF
 RTL_OVER_HOME_M = 0.2  # horizontal distance to home ...

@@ -10,10 +10,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as M
 
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 OFFBOARD_SETPOINT_FRESH_S = 0.5  # PX4 offboard_control_mode timeout for entering OFFBOARD
 

@@ -25,18 +25,16 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.core.frames import euler_zyx
 from bridge.core.params import HexParams
 from bridge.errors import DeviceTimeout
+from bridge.types import F64
 from sim.fc.clock import DeviceClock
 from sim.fc.fc import FlightController
 from sim.fc.link import Addr
 from sim.fc.standin import RigidHex
-
-F64 = NDArray[np.float64]
 
 # [s] of wall time a sent datagram may take to reach the FC's socket before the rig gives up: a
 # liveness bound (a lost datagram or a dead sender), never a measure of speed.

@@ -11,13 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.frames import E3, exp_so3, rot_to_quat
 from bridge.core.params import G0, HexParams
+from bridge.types import F64
 from sim.fc.mixer import HexMixer, command_to_thrust
-
-F64 = NDArray[np.float64]
 
 
 @dataclass

@@ -65,7 +65,8 @@ from .wind import WindModel
 os.environ.setdefault("JSBSIM_DEBUG", "0")
 import jsbsim
 
-F64 = NDArray[np.float64]
+from bridge.types import F64
+
 VecLike = Sequence[float] | NDArray[np.float64]
 
 FT = 0.3048  # [m/ft]

@@ -29,11 +29,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.params import HexParams
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 # Our rotor index → PX4 "hexa x" motor number (1-based, PX4 airframe geometry).
 PX4_MOTOR_INDEX: tuple[int, ...] = (5, 1, 4, 6, 2, 3)

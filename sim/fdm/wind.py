@@ -11,9 +11,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-F64 = NDArray[np.float64]
+from bridge.types import F64
+
 RHO_AIR = 1.225  # [kg/m³] sea-level ISA
 
 

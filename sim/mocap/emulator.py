@@ -57,7 +57,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.checks import vec3_f
 from bridge.core.frames import rot_to_quat
@@ -73,8 +72,6 @@ from drivers.mocap.frames import (
     mat9_mul,
     unit_quat_mat9,
 )
-
-F64 = NDArray[np.float64]
 
 DEFAULT_LATENCY_S = {120.0: 0.008, 240.0: 0.005, 360.0: 0.004}  # docs/parameters.md (estimates)
 _DEFAULT_MARKERS = ((0.05, 0.0, 0.0), (-0.04, 0.0, 0.03), (0.0, 0.02, -0.06), (-0.03, 0.01, -0.02))

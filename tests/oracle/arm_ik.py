@@ -24,14 +24,13 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.errors import ConfigError, InvalidInputError
+from bridge.types import F64
 from oracle.arm_model import N_JOINTS, ArmModel
 from oracle.linalg import solve_small as _solve_small
 from oracle.linalg import svd_full as _svd_full
 
-F64 = NDArray[np.float64]
 
 def _default_D_T() -> tuple[float, ...]:
     # Linear rows divided by the reach (0.534 m, Table II) so that J_W is dimensionless.

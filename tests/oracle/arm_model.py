@@ -23,12 +23,10 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
 from bridge.core.params import HexParams
 from bridge.errors import ConfigError, InvalidInputError
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 N_JOINTS = 7
 EE_FRAME = "ee"

@@ -36,15 +36,13 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from bridge.core.frames import quat_mul, quat_to_rot, skew
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
-from bridge.types import AttitudeSample, ImuSample, RigidBodyPose
+from bridge.types import F64, AttitudeSample, ImuSample, RigidBodyPose
 from oracle.linalg import inv_small
-
-F64 = NDArray[np.float64]
 
 _I3 = np.eye(3)
 _G_I = np.array([0.0, 0.0, G0])  # gravity in NED [m/s²]

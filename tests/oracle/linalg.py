@@ -15,9 +15,8 @@ import math
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 try:
     _LA: Any = importlib.import_module("numpy.linalg._umath_linalg")

@@ -21,15 +21,13 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from bridge.core.frames import quat_from_euler_zyx, wrap_pi
 from bridge.errors import InvalidInputError
-from bridge.types import RigidBodyPose
+from bridge.types import F64, RigidBodyPose
 from oracle.estimator import FusionResult, Reject, SampleRejected, check_pose
 from oracle.linalg import inv_small
-
-F64 = NDArray[np.float64]
 
 _H_IDX = np.array([0, 1, 2, 6])
 _TAKE_PHT = np.arange(8)[:, None] * 8 + _H_IDX[None, :]  # flat indices of P[:, _H_IDX]
