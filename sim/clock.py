@@ -70,7 +70,7 @@ class DeviceClock:
     def to_sim(self, t_dev: float) -> float:
         return (t_dev - self.offset_s) / (1.0 + self.drift_ppm * 1e-6)
 
-    # Aliases matching sim.fc.clock.DeviceClock.
+    # Aliases matching sim.fc.clock.FcClock.
     device_time = from_sim
     world_time = to_sim
 

@@ -329,8 +329,7 @@ class World:
         if not c.with_fc:
             return
         try:
-            from sim.fc import DeviceClock as FcClock
-            from sim.fc import FlightController
+            from sim.fc import FcClock, FlightController
             from sim.fc.params import GAIN_SETS
         except ImportError as e:
             self.missing["fc"] = f"sim.fc not importable: {e}"

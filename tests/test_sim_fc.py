@@ -25,7 +25,7 @@ from bridge.core.frames import euler_zyx, quat_from_euler_zyx
 from bridge.core.params import HexParams
 from bridge.types import FlightMode, LandedState
 from drivers.vehicle import px4_modes
-from sim.fc import DeviceClock, HexMixer, command_to_thrust, thrust_to_command
+from sim.fc import FcClock, HexMixer, command_to_thrust, thrust_to_command
 from sim.fc.params import PX4_DEFAULT_GAINS, TUNED_GAINS
 from sim.fc.rig import TAKE_IN_LIVENESS_S, FcRig, free_udp_port
 
@@ -281,7 +281,7 @@ def test_timesync_answers_in_fc_time_and_sends_requests(rig_client: Any) -> None
     _run(rig, cl, 0.01)
     replies = [m for m in cl.msgs["TIMESYNC"] if m.tc1 != 0]
     assert len(replies) == 1 and replies[0].ts1 == 123456789
-    clk = DeviceClock()
+    clk = FcClock()
     # tc1 is FC time (offset + drift against world time), not world time.
     assert replies[0].tc1 * 1e-9 == pytest.approx(clk.device_time(rig.t), abs=0.02)
     assert replies[0].tc1 * 1e-9 > rig.t + clk.offset_s - 0.01
@@ -320,7 +320,7 @@ def test_vision_stamps_mapped_through_fc_timesync() -> None:
         rig.run(1.0, on_tick=companion)
         assert rig.fc.ts_offset_ns is not None
         # remote − local = (t + 100) − (37.5 + t·(1 + 20e-6)) ≈ 62.5 s
-        assert rig.fc.ts_offset_ns * 1e-9 == pytest.approx(off - DeviceClock().offset_s, abs=0.01)
+        assert rig.fc.ts_offset_ns * 1e-9 == pytest.approx(off - FcClock().offset_s, abs=0.01)
         lags = []
         for _ in range(20):
             t_meas = rig.t - 0.05  # 50 ms old when it leaves

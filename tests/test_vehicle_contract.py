@@ -469,7 +469,7 @@ class Target:
 
 class SimTarget(Target):
     """The SITL flight controller (``sim.fc``) with its stand-in airframe, its clock offset and
-    drift known (``DeviceClock``). On sim time the test steps its rig (:class:`RigPeer`); on the
+    drift known (``FcClock``). On sim time the test steps its rig (:class:`RigPeer`); on the
     wall clock (MAVSDK) the rig runs in a thread paced to the wall clock."""
 
     name = "sim"
@@ -494,11 +494,11 @@ class SimTarget(Target):
         self.peer: RigPeer | None = None
 
     async def start(self, vehicle_port: int, clock: Clock) -> None:
-        from sim.fc.clock import DeviceClock
+        from sim.fc.clock import FcClock
         from sim.fc.rig import FcRig
 
         self._clock = clock
-        self.rig = FcRig(client_port=vehicle_port, clock=DeviceClock(offset_s=1234.5,
+        self.rig = FcRig(client_port=vehicle_port, clock=FcClock(offset_s=1234.5,
                                                                      drift_ppm=40.0))
         self.rig.fc._listeners.append(self._record)  # test-side tap on what the FC parsed
         if isinstance(clock, MonotonicClock):

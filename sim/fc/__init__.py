@@ -3,7 +3,7 @@
 World-loop contract (``sim/world.py`` owns time and physics)::
 
     fc = FlightController(profile="px4" | "px4-com", params=HexParams(), mav_port=14580,
-                          peer=("127.0.0.1", 14540), clock=DeviceClock(offset_s, drift_ppm),
+                          peer=("127.0.0.1", 14540), clock=FcClock(offset_s, drift_ppm),
                           seed=0)              # clock: anything with .device_time(t_world)
     every physics tick (or every k-th, as long as the FC runs at ≥ 250 Hz of world time):
         fc.poll_io(t_world)                    # non-blocking: read/answer MAVLink, due streams
@@ -67,20 +67,20 @@ Battery: coulomb-counted from the rotor thrusts, or PX4 SITL's SIM_BAT_DRAIN / S
 loopback vision forwarder, for tests and demos.
 """
 
-from sim.fc.clock import ClockLike, DeviceClock
+from sim.fc.clock import ClockLike, FcClock
 from sim.fc.fc import DEFAULT_RATES_HZ, PROFILES, FlightController
 from sim.fc.mixer import HexMixer, command_to_thrust, thrust_to_command
-from sim.fc.standin import RigidHex, TruthState
+from sim.fc.standin import RigidHex, RigidHexState
 
 __all__ = [
     "DEFAULT_RATES_HZ",
     "PROFILES",
     "ClockLike",
-    "DeviceClock",
+    "FcClock",
     "FlightController",
     "HexMixer",
     "RigidHex",
-    "TruthState",
+    "RigidHexState",
     "command_to_thrust",
     "thrust_to_command",
 ]

@@ -18,7 +18,7 @@ class ClockLike(Protocol):
 
 
 @dataclass(frozen=True)
-class DeviceClock:
+class FcClock:
     offset_s: float = 37.5
     drift_ppm: float = 20.0
 

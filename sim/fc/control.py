@@ -54,7 +54,7 @@ def attitude_from_thrust(thr_I: F64, yaw: float) -> tuple[F64, float]:
     return rot_to_quat(R), mag
 
 
-class PositionController:
+class FcPositionController:
     """PX4 mc_pos_control, simplified: P on position, PID on velocity → acceleration → thrust
     vector with hover thrust → attitude setpoint. NED."""
 

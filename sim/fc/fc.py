@@ -36,9 +36,9 @@ from drivers.vehicle.atune import atune_message
 from sim.fc.att_control import PROFILES, Inner, Px4Inner, build_inner, rate_gains
 from sim.fc.autotune import Autotune
 from sim.fc.battery import Battery, BatteryLevel
-from sim.fc.clock import ClockLike, DeviceClock
+from sim.fc.clock import ClockLike, FcClock
 from sim.fc.commander import Commander
-from sim.fc.control import PosGains, PositionController, attitude_from_thrust
+from sim.fc.control import FcPositionController, PosGains, attitude_from_thrust
 from sim.fc.estimator import AttitudeFilter, ImuModel, VisionPositionEstimator
 from sim.fc.hover_thrust_estimator import update_hover_thrust
 from sim.fc.land_detector import LandDetector, LandDetectorInput
@@ -85,7 +85,7 @@ class FlightController:
             raise ValueError(f"profile must be one of {PROFILES}, got {profile!r}")
         self.profile = profile
         self.hex = params or HexParams()
-        self.clock: ClockLike = clock or DeviceClock()
+        self.clock: ClockLike = clock or FcClock()
         self.g = g
         self.rng = np.random.default_rng(seed)
         self.params = ParamStore(param_table(self.hex), param_overrides)
@@ -110,7 +110,7 @@ class FlightController:
         self.mixer = HexMixer(self.hex, self.p("THR_MDL_FAC"))
         # PX4 normalised torque → N m, as PX4's allocator normalises its effectiveness matrix.
         self.torque_scale_B = max_torque_B(self.hex)
-        self.pos = PositionController(PosGains())
+        self.pos = FcPositionController(PosGains())
         self.inner: Inner = build_inner(self.profile, self.p, self.torque_scale_B)
 
         # Sensors / estimate (the IMU draws its turn-on biases from rng after the uid)

@@ -31,7 +31,7 @@ from bridge.core.frames import euler_zyx
 from bridge.core.params import HexParams
 from bridge.errors import DeviceTimeout
 from bridge.types import F64
-from sim.fc.clock import DeviceClock
+from sim.fc.clock import FcClock
 from sim.fc.fc import FlightController
 from sim.fc.link import Addr
 from sim.fc.standin import RigidHex
@@ -122,7 +122,7 @@ class FcRig:
         r_oc_B: F64 | None = None,
         mass_kg: float | None = None,
         vision_hz: float = 50.0,
-        clock: DeviceClock | None = None,
+        clock: FcClock | None = None,
         seed: int = 0,
         world: World | None = None,
         **fc_kwargs: object,
@@ -134,7 +134,7 @@ class FcRig:
             params=self.hp,
             mav_port=0,
             peer=("127.0.0.1", client_port) if client_port else None,
-            clock=clock or DeviceClock(),
+            clock=clock or FcClock(),
             seed=seed,
             **fc_kwargs,  # type: ignore[arg-type]
         )

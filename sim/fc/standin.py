@@ -19,7 +19,7 @@ from sim.fc.mixer import HexMixer, command_to_thrust
 
 
 @dataclass
-class TruthState:
+class RigidHexState:
     """What the world knows (same field names as the FDM's TruthState)."""
 
     t: float
@@ -101,8 +101,8 @@ class RigidHex:
     def r_oc_B(self) -> F64:
         return self.r_oc.copy()
 
-    def state(self) -> TruthState:
-        return TruthState(
+    def state(self) -> RigidHexState:
+        return RigidHexState(
             self.t,
             self.p.copy(),
             self.v.copy(),

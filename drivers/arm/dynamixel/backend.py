@@ -52,7 +52,7 @@ from drivers.arm.base import N_JOINTS, Arm
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel import protocol as dxl
 from drivers.arm.dynamixel.protocol import DxlStatusError, Packet
-from drivers.arm.dynamixel.transport import CorruptReply, LinkCounters, SerialTransport
+from drivers.arm.dynamixel.transport import BusCounters, CorruptReply, SerialTransport
 from drivers.arm.limits import joint_calibration, joint_vector, limit_rates
 from drivers.registry import register
 
@@ -128,7 +128,7 @@ class DynamixelArm(Arm):
 
     # --- plumbing -------------------------------------------------------------------------------
     @property
-    def counters(self) -> LinkCounters:
+    def counters(self) -> BusCounters:
         return self.transport.counters
 
     async def _io(self, fn: Callable[..., T], *args: Any) -> T:

@@ -34,7 +34,7 @@ class CorruptReply(LinkError):
 
 
 @dataclass
-class LinkCounters:
+class BusCounters:
     transactions: int = 0
     retries: int = 0
     timeouts: int = 0
@@ -63,7 +63,7 @@ class SerialTransport:
         clock, as the bus is."""
         self.port = port
         self.baudrate = baudrate
-        self.counters = LinkCounters()
+        self.counters = BusCounters()
         self._ser: serial.Serial | None = None
         self._fd = -1
         self._parser = PacketParser()
