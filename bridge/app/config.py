@@ -476,12 +476,20 @@ class MissionConfig:
     takeoff_altitude_m: float = setting(
         1.5, "m", "height above the take-off point", _ROOM, ge=0.3, le=10
     )
+    takeoff_climb_rate_mps: float = setting(
+        0.5, "m/s", "climb speed of the take-off ramp", f"{_PX4} MPC_TKO_SPEED (1.5), slower "
+        "indoors", gt=0, le=3,
+    )  # fmt: skip
+    takeoff_reached_m: float = setting(
+        0.1, "m", "height error within which the take-off altitude counts as reached", _HERE,
+        gt=0, le=1,
+    )  # fmt: skip
     track_settle_s: float = setting(
         3.0, "s", "step I: inside Ω this long before reaching", "the paper, Sec. V-B", ge=0, le=60
     )
     # The fingers centre the cylinder only if it is within ~15 mm of the gap's middle when they
-    # meet it (half of (open gap − diameter) minus what the cylinder moves while they close);
-    # with 30 mm, 2 of 3 closings on the SITL figure-eight met nothing and had to be retried.
+    # meet it (half of (open gap − diameter) minus what the cylinder moves while they close); a
+    # wider tolerance closes on nothing (docs/parameters.md, Arm, gripper and target).
     capture_tolerance_m: float = setting(
         0.015, "m", "EE–target error that counts as aligned (what the closing fingers can "
         "still centre; set it for your gripper)", "the gripper's geometry", gt=0, le=0.1,
@@ -491,6 +499,10 @@ class MissionConfig:
     )
     pull_out_s: float = setting(1.5, "s", "duration of pull_out", _HERE, ge=0, le=10)
     retreat_climb_m: float = setting(0.6, "m", "climb of the retreat ramp", _HERE, ge=0, le=3)
+    retreat_climb_rate_mps: float = setting(
+        0.4, "m/s", "climb speed of the retreat ramp (slower than take-off: the target hangs "
+        "below the gripper)", _HERE, gt=0, le=3,
+    )  # fmt: skip
     reach_timeout_s: float = setting(
         15.0, "s", "reach longer than this → retry or abort_land", _HERE, gt=0, le=120
     )
@@ -551,6 +563,73 @@ class FailsafeConfig:
     descent_rate_mps: float = setting(
         0.4, "m/s", "descent speed of land, abort_land and blind_descent",
         f"{_PX4} MPC_LAND_SPEED (0.7)", gt=0, le=2,
+    )  # fmt: skip
+    land_setpoint_max_z_m: float = setting(
+        0.5, "m", "lowest point (NED z) of the land ramp's setpoint: through the floor it keeps "
+        "pressing down gently instead of running away", _HERE, ge=0, le=2,
+    )  # fmt: skip
+    touchdown_dwell_s: float = setting(
+        1.0, "s", "land, blind_descent: commanded down and not moving this long → touchdown "
+        "(the FC's land detector wants low thrust, which only comes after this)",
+        "PX4 land detector: ground contact, then maybe landed, then landed", gt=0, le=5,
+    )  # fmt: skip
+    touchdown_still_mps: float = setting(
+        0.1, "m/s", "vertical speed below which the vehicle counts as not moving (touchdown)",
+        f"{_PX4} LNDMC_Z_VEL_MAX (0.5), tighter on mocap velocity", gt=0, le=1,
+    )  # fmt: skip
+    land_pressing_m: float = setting(
+        0.15, "m", "land: the setpoint this far below the vehicle counts as commanded down "
+        "(touchdown detection)", _HERE, gt=0, le=1,
+    )  # fmt: skip
+    blind_trust_s: float = setting(
+        2.0, "s", "blind_descent: the dead-reckoned velocity (the FC's, else the integrated IMU) "
+        "drives a vertical-speed loop this long after mocap loss; then open loop",
+        "dead-reckoned velocity drifts within seconds", gt=0, le=10,
+    )  # fmt: skip
+    blind_brake_s: float = setting(
+        1.5, "s", "blind_descent: horizontal braking on the dead-reckoned velocity this long",
+        "dead-reckoned velocity drifts within seconds", ge=0, le=10,
+    )  # fmt: skip
+    blind_vz_kp: float = setting(
+        1.5, "1/s", "blind_descent: vertical-speed P gain", _HERE, ge=0, le=10
+    )
+    blind_vz_ki: float = setting(
+        0.3, "1/s²", "blind_descent: vertical-speed I gain", _HERE, ge=0, le=10
+    )
+    blind_vz_int_max: float = setting(
+        1.0, "m/s²", "blind_descent: clamp of the vertical-speed integrator", _HERE, ge=0, le=5
+    )
+    blind_brake_kp: float = setting(
+        1.0, "1/s", "blind_descent: horizontal braking gain on the dead-reckoned velocity", _HERE,
+        ge=0, le=10,
+    )  # fmt: skip
+    blind_brake_max: float = setting(
+        1.0, "m/s²", "blind_descent: per-axis limit of the braking acceleration", _HERE,
+        ge=0, le=5,
+    )  # fmt: skip
+    blind_thrust_deficit: float = setting(
+        0.02, "1", "blind_descent: open-loop thrust this fraction of the weight below hover once "
+        "the velocity is no longer trusted", "the hover-thrust estimate's error is below it",
+        gt=0, le=0.2,
+    )  # fmt: skip
+    blind_min_thrust: float = setting(
+        0.9, "1", "blind_descent: floor of the vertical loop's thrust as a fraction of the weight "
+        "(its ceiling is hover, so no velocity error can make it climb)", _HERE, gt=0, lt=1,
+    )  # fmt: skip
+    blind_fall_time_factor: float = setting(
+        1.3, "1", "blind_descent: touchdown assumed after blind_trust_s + FACTOR·√(2h/(deficit·g))"
+        " + blind_fall_margin_s from the last known height h", _HERE, ge=1, le=5,
+    )  # fmt: skip
+    blind_fall_margin_s: float = setting(
+        1.0, "s", "blind_descent: margin of the fall-time bound", _HERE, ge=0, le=10
+    )
+    blind_touchdown_error_mps: float = setting(
+        0.2, "m/s", "blind_descent, velocity trusted: descending this much slower than commanded "
+        "while still counts as commanded down (touchdown detection)", _HERE, gt=0, le=2,
+    )  # fmt: skip
+    blind_touchdown_after_s: float = setting(
+        0.5, "s", "blind_descent: touchdown detection starts this long after mocap loss (the "
+        "vertical loop settles first)", _HERE, ge=0, le=5,
     )  # fmt: skip
 
 

@@ -263,14 +263,6 @@ class ArmModel:
         M = pin.updateFramePlacement(self.model, self._data, self.ee_id)
         return self.mount_B + self.R_BA @ M.translation, self.R_BA @ M.rotation, J
 
-    def frame_pose(self, q: object, frame: str) -> tuple[F64, F64]:
-        """(p_B, R_B·) of any URDF frame (link or joint name)."""
-        a = _as_q(q)
-        if not self.model.existFrame(frame):
-            raise InvalidInputError(f"no frame {frame!r} in the arm model")
-        self._fk_frames(a)
-        return self._frame_B(int(self.model.getFrameId(frame)))
-
     def link_origins_B(self, q: object) -> dict[str, F64]:
         """Origin of every URDF link frame (and of ``ee``) in Σ_B [m]."""
         a = _as_q(q)

@@ -152,18 +152,6 @@ def quat_log(q: F64) -> F64:
     return (2.0 * math.atan2(s, float(q[0])) / s) * np.asarray(v, dtype=float)
 
 
-def _q2R(q: F64) -> F64:
-    """Rotation matrix of a quaternion already known to be unit (internal states)."""
-    w, x, y, z = q.tolist()
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-
-
 def _qmul_exp(q: F64, t0: float, t1: float, t2: float) -> F64:
     """normalise(q ⊗ quat_exp(θ)) with w ≥ 0, in floats."""
     ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
