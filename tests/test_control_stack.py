@@ -239,3 +239,50 @@ def test_inside_omega_the_setpoint_is_the_station_behind_the_target():
             assert np.allclose(cmd.p_bd_I, station_point(s.space, tgt4.p_I, np.eye(3), math.pi / 2))
         else:  # eq. (15) as printed: inside Ω the desired position is the current one
             assert np.allclose(cmd.p_bd_I, _veh().p_I)
+
+
+def test_every_vehicle_intent_has_a_step_and_none_sends_nothing():
+    from bridge.app.control_stack import _VEHICLE_STEPS
+
+    assert set(_VEHICLE_STEPS) == set(VehicleIntent)
+    s = ControlStack(from_dict({}))
+    cmd = s.vehicle_step(0.0, 0.01, _intent(VehicleIntent.NONE), _veh(), None, landed=False)
+    assert not cmd.send and cmd.F_d == 0.0
+
+
+@pytest.mark.parametrize(
+    ("intent", "key", "rate"),
+    [(VehicleIntent.TAKEOFF, "takeoff_climb_rate_mps", 0.8),
+     (VehicleIntent.RETREAT, "retreat_climb_rate_mps", 0.25)],
+)
+def test_climb_ramps_run_at_the_configured_rate(intent, key, rate):
+    s = ControlStack(from_dict({"mission": {key: rate}}))
+    z0 = -0.3 if intent is VehicleIntent.TAKEOFF else -1.5
+    veh = _veh(p=(0.0, 0.0, z0))
+    s.vehicle_step(0.0, 0.01, _intent(intent), veh, None, landed=False)
+    cmd = s.vehicle_step(0.5, 0.01, _intent(intent), veh, None, landed=False)
+    assert cmd.p_bd_I[2] == pytest.approx(z0 - rate * 0.5)  # NED: climbing is −z
+
+
+def test_land_setpoint_stops_at_its_configured_depth():
+    s = ControlStack(from_dict({"failsafe": {"land_setpoint_max_z_m": 0.2}}))
+    veh = _veh(p=(0.0, 0.0, -0.3), v=(0.0, 0.0, 0.3))  # still moving: no touchdown
+    s.vehicle_step(0.0, 0.01, _intent(VehicleIntent.LAND), veh, None, landed=False)
+    cmd = s.vehicle_step(10.0, 0.01, _intent(VehicleIntent.LAND), veh, None, landed=False)
+    assert cmd.p_bd_I[2] == pytest.approx(0.2)
+
+
+def test_blind_descent_fall_time_uses_the_gear_height_of_hex_params():
+    s = ControlStack(from_dict({}))
+    gear = s.aircraft.hex.gear_contacts_B[0][2]
+    fs = s.cfg.failsafe
+    veh = _veh(p=(0.0, 0.0, -(gear + 1.0)))  # 1 m of fall left
+    s.vehicle_step(0.0, 0.01, _intent(VehicleIntent.BLIND_DESCENT), veh, None, landed=False)
+    fall = math.sqrt(2.0 / (fs.blind_thrust_deficit * G0))
+    expected = fs.blind_trust_s + fs.blind_fall_time_factor * fall + fs.blind_fall_margin_s
+    before = s.vehicle_step(expected - 0.01, 0.01, _intent(VehicleIntent.BLIND_DESCENT), veh,
+                            None, landed=False)
+    assert not s.touchdown and before.F_d > 0.0
+    after = s.vehicle_step(expected + 0.01, 0.01, _intent(VehicleIntent.BLIND_DESCENT), veh,
+                           None, landed=False)
+    assert s.touchdown and after.F_d == 0.0

@@ -19,6 +19,7 @@ a level attitude with a thrust ramp below hover (no position feedback left).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,10 +54,6 @@ from bridge.core.target_accel import AlongTrackAcceleration, AlongTrackParams
 from bridge.core.target_estimator import coordinated_turn_acceleration
 from bridge.core.thrust_curve import HoverThrustCurve
 from bridge.types import F64
-
-BLIND_BRAKE_S = 1.5  # [s] horizontal braking on dead-reckoned velocity after mocap loss
-BLIND_TRUST_S = 2.0  # [s] dead-reckoned velocity trusted for the vertical loop after mocap loss
-GEAR_HEIGHT_M = 0.30  # [m] O above the floor when landed (HexParams.gear_contacts_B z)
 
 
 @dataclass
@@ -103,6 +100,34 @@ class VehicleView:
     v_I: F64
     q_IB: F64
     omega_B: F64
+
+
+@dataclass(frozen=True, slots=True)
+class _Cycle:
+    """One vehicle cycle's inputs, shared by the intents' steps."""
+
+    t: float
+    dt: float
+    veh: VehicleView
+    tgt: TargetView | None
+    landed: bool
+    v_blind: F64 | None  # dead-reckoned velocity [m/s] NED, for BLIND_DESCENT
+    impact: bool
+    m: float  # [kg] total mass
+    R_IB: F64
+    psi: float  # [rad] the vehicle's ZYX yaw
+    r_oc_B: F64
+
+
+@dataclass(frozen=True, slots=True)
+class _Setpoint:
+    """What an intent asks of the position loop (Σ_I NED)."""
+
+    p_I: F64
+    psi: float
+    v_ff_I: F64 = field(default_factory=lambda: np.zeros(3))
+    a_ff_I: F64 = field(default_factory=lambda: np.zeros(3))
+    yaw_rate: float = math.nan  # [rad/s] feed-forward for the FC (NaN: none)
 
 
 def omega_signed_distance(space: SafeSpace, p_I: F64, p_t_I: F64, R_IT: F64) -> float:
@@ -163,12 +188,13 @@ class ControlStack:
         self._traj: JointTrajectory | None = None
         self._traj_goal: F64 | None = None
         self._t_reach = 0.0
-        self._last_F = 0.0
         self._last_u = 0.0
         self._v_prev: F64 | None = None
         self._vz_int = 0.0
         self._t_still = math.nan
         self._t_blind_max = math.inf
+        # O above the floor when landed [m]: the landing gear's contact height
+        self._gear_height_m = max(c[2] for c in self.aircraft.hex.gear_contacts_B)
         self.touchdown = False  # ground contact detected in LAND / BLIND_DESCENT
         self.q_arm: F64 = Q_STOW.copy()
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s
@@ -182,13 +208,13 @@ class ControlStack:
         self._t_reopen = -math.inf  # when the swing proper started (experiment A)
 
     def _detect_touchdown(self, t: float, still_while_descending: bool) -> None:
-        """Ground contact: commanded down, not moving, for 1 s (the FC's land detector wants low
-        thrust, which only comes after this says so)."""
+        """Ground contact: commanded down, not moving, for ``failsafe.touchdown_dwell_s`` (the
+        FC's land detector wants low thrust, which only comes after this says so)."""
         if not still_while_descending:
             self._t_still = math.nan
         elif not math.isfinite(self._t_still):
             self._t_still = t
-        elif t - self._t_still > 1.0:
+        elif t - self._t_still > self.cfg.failsafe.touchdown_dwell_s:
             self.touchdown = True
 
     def _pos_params(self, compensation: bool) -> PositionControlParams:
@@ -236,25 +262,14 @@ class ControlStack:
         v_blind: F64 | None = None,
         impact: bool = False,
     ) -> VehicleCommand:
-        m = self.mass()
         R = quat_to_rot(veh.q_IB)
         _, _, psi = euler_zyx(R)
-        r_oc = self.r_oc_B()
+        cy = _Cycle(
+            t, dt, veh, tgt, landed, v_blind, impact, self.mass(), R, psi, self.r_oc_B()
+        )
         mode = intent.vehicle
         if mode is not self._veh_mode:
-            self._veh_mode = mode
-            self._t_mode = t
-            self._p_entry = veh.p_I.copy()
-            self._psi_entry = psi
-            self._z_sp = float(veh.p_I[2])
-            self._vz_int = 0.0
-            self._t_still = math.nan
-            self.touchdown = False
-            if mode in (VehicleIntent.IDLE, VehicleIntent.TAKEOFF):
-                self.pos.reset()
-                self.path.reset()
-            self.along.reset()
-            self._psi_station = math.nan
+            self._enter(mode, cy)
         # hover-thrust estimation: kinematic vertical acceleration vs the thrust we commanded
         if (
             acc_z_I is not None
@@ -265,135 +280,182 @@ class ControlStack:
             est = self.hover.update(acc_z_I, min(1.0, max(0.0, self._last_u)), dt, airborne=True)
             if est.valid:
                 self.thrust.hover_thrust = est.hover_thrust
+        return _VEHICLE_STEPS[mode](self, cy)
+
+    def _enter(self, mode: VehicleIntent, cy: _Cycle) -> None:
+        """A new vehicle intent: record where it starts."""
+        self._veh_mode = mode
+        self._t_mode = cy.t
+        self._p_entry = cy.veh.p_I.copy()
+        self._psi_entry = cy.psi
+        self._z_sp = float(cy.veh.p_I[2])
+        self._vz_int = 0.0
+        self._t_still = math.nan
+        self.touchdown = False
+        if mode in (VehicleIntent.IDLE, VehicleIntent.TAKEOFF):
+            self.pos.reset()
+            self.path.reset()
+        self.along.reset()
+        self._psi_station = math.nan
+
+    def _level(self, cy: _Cycle, send: bool, q_d: F64, F: float, u: float, p_bd: F64,
+               psi_d: float) -> VehicleCommand:
+        """A command outside the position loop (no Ω, no tracking error)."""
+        return VehicleCommand(
+            send, q_d, F, u, cy.r_oc_B, p_bd, psi_d, (0.0, 0.0, psi_d), False, math.nan, 0.0,
+            False,
+        )  # fmt: skip
+
+    def _step_none(self, cy: _Cycle) -> VehicleCommand:
         level_q = quat_from_euler_zyx(0.0, 0.0, self._psi_entry)
-        nan3 = np.full(3, math.nan)
+        return self._level(cy, False, level_q, 0.0, 0.0, np.full(3, math.nan), math.nan)
 
-        def simple(
-            send: bool, q_d: F64, F: float, u: float, p_bd: F64, psi_d: float
-        ) -> VehicleCommand:
-            eul = (0.0, 0.0, psi_d)
-            return VehicleCommand(
-                send, q_d, F, u, r_oc, p_bd, psi_d, eul, False, math.nan, 0.0, False
-            )
+    def _step_idle(self, cy: _Cycle) -> VehicleCommand:
+        """Level, zero thrust: keeps the offboard stream alive (PX4 needs it before OFFBOARD)."""
+        self._last_u = 0.0
+        level_q = quat_from_euler_zyx(0.0, 0.0, self._psi_entry)
+        return self._level(cy, True, level_q, 0.0, 0.0, cy.veh.p_I.copy(), self._psi_entry)
 
-        if mode is VehicleIntent.NONE:
-            return simple(False, level_q, 0.0, 0.0, nan3, math.nan)
-        if mode is VehicleIntent.IDLE or (
-            mode is VehicleIntent.LAND and (landed or self.touchdown)
-        ):
-            # level, zero thrust: keeps the offboard stream alive (PX4 needs it before OFFBOARD)
-            self._last_u = 0.0
-            return simple(True, level_q, 0.0, 0.0, veh.p_I.copy(), self._psi_entry)
-        if mode is VehicleIntent.BLIND_DESCENT:
-            # No mocap, so no position. Dead-reckoned velocity (the FC's, else the integrated
-            # IMU) drifts within seconds, so it is trusted only briefly: for BLIND_TRUST_S a
-            # vertical-speed loop on it (and horizontal braking for BLIND_BRAKE_S), thrust capped
-            # at hover so no velocity error can make it climb; after that, level attitude and an
-            # open-loop 2 % below the hover-thrust estimate until touchdown. Touchdown: the
-            # vehicle stops while commanded down (while velocity is trusted), an impact seen by
-            # the accelerometer, or the fall time from the last known height has run out.
-            t_in = t - self._t_mode
-            if t_in == 0.0:
-                h = max(0.0, -float(veh.p_I[2]) - GEAR_HEIGHT_M)
-                self._t_blind_max = BLIND_TRUST_S + 1.3 * math.sqrt(2.0 * h / (0.02 * G0)) + 1.0
-            a = np.zeros(3)
-            if t_in < BLIND_TRUST_S and v_blind is not None and np.all(np.isfinite(v_blind)):
-                e = self.cfg.failsafe.descent_rate_mps - float(v_blind[2])
-                self._vz_int = max(-1.0, min(1.0, self._vz_int + 0.3 * e * dt))
-                a[2] = 1.5 * e + self._vz_int  # desired NED vertical acceleration
-                if t_in < BLIND_BRAKE_S:
-                    a[:2] = np.clip(-1.0 * v_blind[:2], -1.0, 1.0)
-                self._detect_touchdown(t, abs(float(v_blind[2])) < 0.1 and e > 0.2 and t_in > 0.5)
-            else:
-                a[2] = 0.02 * G0
-            if impact or t_in > self._t_blind_max:
-                self.touchdown = True
-            f = G0 * E3 - a
-            f[2] = min(1.0 * G0, max(0.90 * G0, float(f[2])))
-            q_d = quat_from_euler_zyx(0.0, 0.0, self._psi_entry)
-            if np.linalg.norm(f[:2]) > 1e-6:
-                q_d = rot_to_quat(desired_rotation(f / np.linalg.norm(f), self._psi_entry))
-            F = m * float(np.linalg.norm(f))
-            if landed or self.touchdown:
-                F = 0.0
-            u = self.thrust.to_normalized(F).thrust_norm
-            self._last_u = u
-            return simple(True, q_d, F, u, nan3, self._psi_entry)
-
+    def _step_takeoff(self, cy: _Cycle) -> VehicleCommand:
         mc = self.cfg.mission
-        v_ff = np.zeros(3)
-        a_ff = np.zeros(3)
-        psi_d = self._psi_entry
-        yaw_rate_d = math.nan
-        at_alt = False
-        if mode is VehicleIntent.TAKEOFF:
-            z_goal = -mc.takeoff_altitude_m
-            self._z_sp = max(z_goal, self._p_entry[2] - 0.5 * (t - self._t_mode))
-            p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
-            at_alt = abs(float(veh.p_I[2]) - z_goal) < 0.1
-        elif mode is VehicleIntent.FOLLOW and tgt is not None:
-            R_IT = quat_to_rot(tgt.q_IT)
-            station = self.cfg.control.follow_station
-            if station and self._in_omega and not math.isfinite(self._psi_station):
-                # Latched on the first entry into Ω, for the rest of FOLLOW: the bearing to the
-                # target from where the vehicle is, so the station starts next to it. Were it
-                # re-latched after each exit, a yaw lagging the bearing would put the new station
-                # on the far side of the target (a 0.4 m jump); were it ψ_d itself, the station
-                # would chase the vehicle round the target.
-                dx, dy = float(tgt.p_I[0] - veh.p_I[0]), float(tgt.p_I[1] - veh.p_I[1])
-                self._psi_station = math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-3 else psi
-            # At the station the target is dead ahead along its heading, so that heading is the
-            # yaw reference: the bearing from the vehicle differs from it only by the tracking
-            # error, which the station's short horizontal distance (l_s sin β_s ≈ 0.21 m) turns
-            # into tens of degrees, and yawing after it swings the arm's base under the grasp.
-            latched = station and math.isfinite(self._psi_station)
-            sp = self.path.update(
-                veh.p_I, tgt.p_I, R_IT, psi, dt, veh.v_I, tgt.v_I,
-                psi_goal=self._psi_station if latched else None,
+        z_goal = -mc.takeoff_altitude_m
+        climbed = mc.takeoff_climb_rate_mps * (cy.t - self._t_mode)
+        self._z_sp = max(z_goal, self._p_entry[2] - climbed)
+        p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
+        at_alt = abs(float(cy.veh.p_I[2]) - z_goal) < mc.takeoff_reached_m
+        return self._track(cy, _Setpoint(p_d, self._psi_entry), at_alt)
+
+    def _step_hold(self, cy: _Cycle) -> VehicleCommand:
+        return self._track(cy, _Setpoint(self._p_entry.copy(), self._psi_entry))
+
+    def _step_follow(self, cy: _Cycle) -> VehicleCommand:
+        tgt, veh = cy.tgt, cy.veh
+        if tgt is None:
+            return self._step_hold(cy)
+        R_IT = quat_to_rot(tgt.q_IT)
+        station = self.cfg.control.follow_station
+        if station and self._in_omega and not math.isfinite(self._psi_station):
+            # Latched on the first entry into Ω, for the rest of FOLLOW: the bearing to the
+            # target from where the vehicle is, so the station starts next to it. Were it
+            # re-latched after each exit, a yaw lagging the bearing would put the new station
+            # on the far side of the target (a 0.4 m jump); were it ψ_d itself, the station
+            # would chase the vehicle round the target.
+            dx, dy = float(tgt.p_I[0] - veh.p_I[0]), float(tgt.p_I[1] - veh.p_I[1])
+            self._psi_station = math.atan2(dy, dx) if math.hypot(dx, dy) > 1e-3 else cy.psi
+        # At the station the target is dead ahead along its heading, so that heading is the
+        # yaw reference: the bearing from the vehicle differs from it only by the tracking
+        # error, which the station's short horizontal distance (l_s sin β_s ≈ 0.21 m) turns
+        # into tens of degrees, and yawing after it swings the arm's base under the grasp.
+        latched = station and math.isfinite(self._psi_station)
+        sp = self.path.update(
+            veh.p_I, tgt.p_I, R_IT, cy.psi, cy.dt, veh.v_I, tgt.v_I,
+            psi_goal=self._psi_station if latched else None,
+        )  # fmt: skip
+        p_d = sp.p_bd_I
+        if latched:
+            p_d = station_point(self.space, tgt.p_I, R_IT, self._psi_station)
+        v_ff = tgt.v_I.copy()
+        v_ff[2] = 0.0
+        lead = self.cfg.control.accel_ff_lead_s
+        a_ff = coordinated_turn_acceleration(v_ff, tgt.yaw_rate, lead)
+        a_s = self.along.update(v_ff, cy.dt)
+        if self.cfg.control.along_track_feedforward:
+            # the speed change, taken constant over the lead along the turning track
+            cr, sr = math.cos(tgt.yaw_rate * lead), math.sin(tgt.yaw_rate * lead)
+            a_ff += np.array([cr * a_s[0] - sr * a_s[1], sr * a_s[0] + cr * a_s[1], 0.0])
+        return self._track(cy, _Setpoint(p_d, sp.psi_d, v_ff, a_ff, sp.yaw_rate_d))
+
+    def _step_retreat(self, cy: _Cycle) -> VehicleCommand:
+        mc = self.cfg.mission
+        z_goal = self._p_entry[2] - mc.retreat_climb_m
+        climbed = mc.retreat_climb_rate_mps * (cy.t - self._t_mode)
+        self._z_sp = max(z_goal, self._p_entry[2] - climbed)
+        p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
+        return self._track(cy, _Setpoint(p_d, self._psi_entry))
+
+    def _step_land(self, cy: _Cycle) -> VehicleCommand:
+        if cy.landed or self.touchdown:
+            return self._step_idle(cy)
+        fs = self.cfg.failsafe
+        self._z_sp = self._p_entry[2] + fs.descent_rate_mps * (cy.t - self._t_mode)
+        self._z_sp = min(self._z_sp, fs.land_setpoint_max_z_m)
+        self._detect_touchdown(
+            cy.t,
+            self._z_sp > float(cy.veh.p_I[2]) + fs.land_pressing_m
+            and abs(float(cy.veh.v_I[2])) < fs.touchdown_still_mps,
+        )
+        p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
+        return self._track(cy, _Setpoint(p_d, self._psi_entry))
+
+    def _step_blind_descent(self, cy: _Cycle) -> VehicleCommand:
+        """No mocap, so no position. Dead-reckoned velocity (the FC's, else the integrated IMU)
+        drifts within seconds, so it is trusted only briefly: for ``blind_trust_s`` a
+        vertical-speed loop on it (and horizontal braking for ``blind_brake_s``), thrust capped at
+        hover so no velocity error can make it climb; after that, level attitude and an open-loop
+        ``blind_thrust_deficit`` below the hover-thrust estimate until touchdown. Touchdown: the
+        vehicle stops while commanded down (while velocity is trusted), an impact seen by the
+        accelerometer, or the fall time from the last known height has run out."""
+        fs = self.cfg.failsafe
+        t, v_blind = cy.t, cy.v_blind
+        t_in = t - self._t_mode
+        if t_in == 0.0:
+            h = max(0.0, -float(cy.veh.p_I[2]) - self._gear_height_m)
+            fall_s = math.sqrt(2.0 * h / (fs.blind_thrust_deficit * G0))
+            self._t_blind_max = (
+                fs.blind_trust_s + fs.blind_fall_time_factor * fall_s + fs.blind_fall_margin_s
             )
-            p_d, psi_d, yaw_rate_d = sp.p_bd_I, sp.psi_d, sp.yaw_rate_d
-            if latched:
-                p_d = station_point(self.space, tgt.p_I, R_IT, self._psi_station)
-            v_ff = tgt.v_I.copy()
-            v_ff[2] = 0.0
-            lead = self.cfg.control.accel_ff_lead_s
-            a_ff = coordinated_turn_acceleration(v_ff, tgt.yaw_rate, lead)
-            a_s = self.along.update(v_ff, dt)
-            if self.cfg.control.along_track_feedforward:
-                # the speed change, taken constant over the lead along the turning track
-                cr, sr = math.cos(tgt.yaw_rate * lead), math.sin(tgt.yaw_rate * lead)
-                a_ff += np.array([cr * a_s[0] - sr * a_s[1], sr * a_s[0] + cr * a_s[1], 0.0])
-        elif mode is VehicleIntent.RETREAT:
-            z_goal = self._p_entry[2] - mc.retreat_climb_m
-            self._z_sp = max(z_goal, self._p_entry[2] - 0.4 * (t - self._t_mode))
-            p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
-        elif mode is VehicleIntent.LAND:
-            self._z_sp = self._p_entry[2] + self.cfg.failsafe.descent_rate_mps * (t - self._t_mode)
-            self._z_sp = min(self._z_sp, 0.5)  # through the floor: keep pressing down gently
+        a = np.zeros(3)  # desired NED acceleration
+        if t_in < fs.blind_trust_s and v_blind is not None and np.all(np.isfinite(v_blind)):
+            e = fs.descent_rate_mps - float(v_blind[2])
+            lim = fs.blind_vz_int_max
+            self._vz_int = max(-lim, min(lim, self._vz_int + fs.blind_vz_ki * e * cy.dt))
+            a[2] = fs.blind_vz_kp * e + self._vz_int
+            if t_in < fs.blind_brake_s:
+                a[:2] = np.clip(-fs.blind_brake_kp * v_blind[:2], -fs.blind_brake_max,
+                                fs.blind_brake_max)  # fmt: skip
             self._detect_touchdown(
-                t, self._z_sp > float(veh.p_I[2]) + 0.15 and abs(float(veh.v_I[2])) < 0.1
+                t,
+                abs(float(v_blind[2])) < fs.touchdown_still_mps
+                and e > fs.blind_touchdown_error_mps
+                and t_in > fs.blind_touchdown_after_s,
             )
-            p_d = np.array([self._p_entry[0], self._p_entry[1], self._z_sp])
-        else:  # HOLD (and FOLLOW without a target estimate)
-            p_d = self._p_entry.copy()
+        else:
+            a[2] = fs.blind_thrust_deficit * G0
+        if cy.impact or t_in > self._t_blind_max:
+            self.touchdown = True
+        f = G0 * E3 - a
+        f[2] = min(1.0 * G0, max(fs.blind_min_thrust * G0, float(f[2])))
+        q_d = quat_from_euler_zyx(0.0, 0.0, self._psi_entry)
+        if np.linalg.norm(f[:2]) > 1e-6:
+            q_d = rot_to_quat(desired_rotation(f / np.linalg.norm(f), self._psi_entry))
+        F = cy.m * float(np.linalg.norm(f))
+        if cy.landed or self.touchdown:
+            F = 0.0
+        u = self.thrust.to_normalized(F).thrust_norm
+        self._last_u = u
+        return self._level(cy, True, q_d, F, u, np.full(3, math.nan), self._psi_entry)
+
+    def _track(self, cy: _Cycle, sp: _Setpoint, at_alt: bool = False) -> VehicleCommand:
+        """The position loop on ``sp``, and Ω membership for the mission."""
+        veh, tgt = cy.veh, cy.tgt
         out = self.pos.update(
             PositionControlInput(
                 p_b_I=veh.p_I,
                 v_b_I=veh.v_I,
-                R_IB=R,
+                R_IB=cy.R_IB,
                 omega_B=veh.omega_B,
-                p_bd_I=p_d,
-                psi_d=psi_d,
-                m=m,
-                r_oc_B=r_oc,
-                v_t_I=v_ff,
-                a_t_I=a_ff,
+                p_bd_I=sp.p_I,
+                psi_d=sp.psi,
+                m=cy.m,
+                r_oc_B=cy.r_oc_B,
+                v_t_I=sp.v_ff_I,
+                a_t_I=sp.a_ff_I,
             ),
-            dt,
+            cy.dt,
         )
         F = out.F_d
         u = self.thrust.to_normalized(F).thrust_norm
-        self._last_F, self._last_u = F, u
+        self._last_u = u
         dist = math.nan
         inside = False
         if tgt is not None:
@@ -404,21 +466,21 @@ class ControlStack:
             tol = ss.exit_tolerance_m if self._in_omega else ss.enter_tolerance_m
             inside = dist >= -tol
         self._in_omega = inside
-        self._yaw_rate_d = yaw_rate_d if math.isfinite(yaw_rate_d) else 0.0
+        self._yaw_rate_d = sp.yaw_rate if math.isfinite(sp.yaw_rate) else 0.0
         return VehicleCommand(
             send=True,
             q_d=out.q_d,
             F_d=F,
             thrust_norm=u,
-            r_oc_B=r_oc,
-            p_bd_I=p_d,
-            psi_d=psi_d,
+            r_oc_B=cy.r_oc_B,
+            p_bd_I=sp.p_I,
+            psi_d=sp.psi,
             euler_d=euler_zyx(out.R_d),
             in_omega=inside,
             omega_dist_m=dist,
-            tracking_error_m=float(np.linalg.norm(veh.p_I - p_d)),
+            tracking_error_m=float(np.linalg.norm(veh.p_I - sp.p_I)),
             at_takeoff_altitude=at_alt,
-            yaw_rate_d=yaw_rate_d,
+            yaw_rate_d=sp.yaw_rate,
         )
 
     # -- arm ------------------------------------------------------------------------------------
@@ -534,8 +596,16 @@ class ControlStack:
         return ArmCommand(out.dq_d, False, aligned, ee_err, p_e_B)
 
 
-def level_attitude(psi: float) -> F64:
-    return quat_from_euler_zyx(0.0, 0.0, psi)
+_VEHICLE_STEPS: dict[VehicleIntent, Callable[[ControlStack, _Cycle], VehicleCommand]] = {
+    VehicleIntent.NONE: ControlStack._step_none,
+    VehicleIntent.IDLE: ControlStack._step_idle,
+    VehicleIntent.TAKEOFF: ControlStack._step_takeoff,
+    VehicleIntent.HOLD: ControlStack._step_hold,
+    VehicleIntent.FOLLOW: ControlStack._step_follow,
+    VehicleIntent.RETREAT: ControlStack._step_retreat,
+    VehicleIntent.LAND: ControlStack._step_land,
+    VehicleIntent.BLIND_DESCENT: ControlStack._step_blind_descent,
+}
 
 
 __all__ = [
@@ -544,7 +614,6 @@ __all__ = [
     "TargetView",
     "VehicleCommand",
     "VehicleView",
-    "level_attitude",
     "omega_signed_distance",
     "rot_zyx",
 ]

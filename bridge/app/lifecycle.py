@@ -19,7 +19,7 @@ from bridge.app.phases import Phase
 from bridge.types import FlightMode, LandedState
 
 #: Height of O above the take-off point [m] below which the vehicle counts as landed when the FC
-#: reports no landed state: the gear height (0.30 m, ``control_stack.GEAR_HEIGHT_M``) + margin.
+#: reports no landed state: the gear height (0.30 m, ``HexParams.gear_contacts_B``) + margin.
 LANDED_ALTITUDE_M = 0.45
 
 #: FC modes an adopted vehicle is taken over from (OFFBOARD after our stream stopped, Hold after
