@@ -146,7 +146,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     ac_mod = _load_optional("bridge.core.attitude_control")
     am_mod = _load_optional("bridge.core.arm_model")
     ik_mod = _load_optional("bridge.core.arm_ik")
-    outer = pc_mod.PositionController() if pc_mod else None
+    outer = None
+    if pc_mod is not None:
+        from bridge.app.config import ControlConfig
+        from bridge.app.control_stack import position_control_params
+
+        outer = pc_mod.PositionController(position_control_params(ControlConfig()))
     if outer is None:
         missing.append("outer_loop")
     inner: Any = None

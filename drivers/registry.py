@@ -1,7 +1,8 @@
 """Backends by name: ``register("vehicle", "pymavlink")(cls)`` and ``create("vehicle", name, **cfg)``.
 
 Config names a backend; adding one is a class plus a ``register`` line (or an entry point in the
-``aerograsp.drivers.<family>`` group).
+``aerograsp.drivers.<family>`` group). :func:`from_config` builds the backend a config section
+names (``section.backend``) through the class's ``from_config(section, **context)``.
 """
 
 from __future__ import annotations
@@ -59,3 +60,19 @@ def lookup(family: str, name: str) -> type[Any]:
 
 def create(family: str, name: str, **kwargs: Any) -> Any:
     return lookup(family, name)(**kwargs)
+
+
+def from_config(family: str, section: Any, **context: Any) -> Any:
+    """The ``family`` backend named by ``section.backend``, built by its classmethod
+    ``from_config(section, **context)`` (context: what is not in the section, e.g. the clock)."""
+    name = getattr(section, "backend", None)
+    if not isinstance(name, str):
+        raise ConfigError(f"{family}: the config section names no backend")
+    cls = lookup(family, name)
+    build = getattr(cls, "from_config", None)
+    if build is None:
+        raise ConfigError(
+            f"{family} backend {name!r} cannot be built from its config section "
+            "(it has no from_config classmethod)"
+        )
+    return build(section, **context)

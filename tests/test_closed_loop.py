@@ -5,14 +5,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from bridge.app.config import ControlConfig
+from bridge.app.control_stack import position_control_params
 from bridge.core import attitude_control as ac
 from bridge.core import dynamics as dyn
 from bridge.core import position_control as pc
 from bridge.core.frames import E3, euler_zyx, rot_zyx, wrap_pi
+
+#: the outer loop as the service flies it: [control]'s defaults
+PARAMS = position_control_params(ControlConfig())
 
 M = 4.5  # hex 3 kg + arm 1.5 kg (Tables I–II)
 I_B = np.diag([0.15, 0.15, 0.27])
@@ -33,7 +39,7 @@ def _fly(
     outer: pc.PositionController | None = None,
     inner: ac.GeometricAttitudeController | ac.Px4AttitudeController | None = None,
 ) -> dict[str, np.ndarray]:
-    outer = outer or pc.PositionController()
+    outer = outer or pc.PositionController(PARAMS)
     inner = inner or ac.GeometricAttitudeController()
     s = s0
     n = round(T / DT)
@@ -114,7 +120,7 @@ def test_target_velocity_feedforward_reduces_tracking_error():
     s0 = dyn.RigidBodyState.at_rest(p_t(0.0))
     ff = _fly(12.0, s0, p_t, v_t)
     nf = _fly(12.0, s0, p_t, v_t,
-              outer=pc.PositionController(pc.PositionControlParams(velocity_feedforward=False)))
+              outer=pc.PositionController(replace(PARAMS, velocity_feedforward=False)))
     late = ff["t"] > 6.0
     e_ff, e_nf = _rms(ff["e"][late]), _rms(nf["e"][late])
     assert e_ff < 0.5 * e_nf, (e_ff, e_nf)  # measured: 0.14 m vs 0.36 m RMS
@@ -135,7 +141,7 @@ def test_com_compensation_reduces_error_with_a_swinging_arm():
     on = _fly(10.0, s0, lambda t: np.zeros(3), r_oc=_swinging_arm)
     off = _fly(
         10.0, s0, lambda t: np.zeros(3), r_oc=_swinging_arm,
-        outer=pc.PositionController(pc.PositionControlParams(compensation=False)),
+        outer=pc.PositionController(replace(PARAMS, compensation=False)),
         inner=ac.GeometricAttitudeController(ac.GeometricAttitudeParams(compensation=False)),
     )
     late = on["t"] > 2.0
@@ -178,7 +184,7 @@ def test_unfiltered_omega_dot_in_delta_f_oscillates_filtered_does_not():
     closes an acceleration loop of gain ≈ ω_att² r_z / g > 1; sampled raw at 100 Hz it rings."""
     s0 = dyn.RigidBodyState.at_rest(np.zeros(3))
     raw = _fly(5.0, s0, lambda t: np.zeros(3), r_oc=_swinging_arm,
-               outer=pc.PositionController(pc.PositionControlParams(omega_dot_cutoff_hz=0.0)))
+               outer=pc.PositionController(replace(PARAMS, omega_dot_cutoff_hz=0.0)))
     filt = _fly(5.0, s0, lambda t: np.zeros(3), r_oc=_swinging_arm)
     late = raw["t"] > 2.0
     assert _rms(raw["e"][late]) > 20 * _rms(filt["e"][late])

@@ -5,11 +5,16 @@ import math
 import numpy as np
 import pytest
 
+from bridge.app.config import ControlConfig
+from bridge.app.control_stack import position_control_params
 from bridge.core import hover_thrust as ht
 from bridge.core import position_control as pc
 from bridge.core import thrust_curve as tc
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
+
+#: the outer loop as the service flies it: [control]'s defaults
+PARAMS = position_control_params(ControlConfig())
 
 
 def _samples(T_h, seconds, rate=50.0, noise=0.35, seed=1):
@@ -97,7 +102,7 @@ def test_closed_loop_with_thrust_curve_learns_the_true_hover_thrust():
     rng = np.random.default_rng(7)
     curve = tc.HoverThrustCurve(m, 0.5)
     est = ht.HoverThrustEstimator()
-    ctrl = pc.PositionController()
+    ctrl = pc.PositionController(PARAMS)
     z, vz = 0.0, 0.0
     for k in range(1500):  # 30 s at 50 Hz
         p_d = np.array([0.0, 0.0, -0.3 * math.sin(0.4 * k * dt)])  # gentle altitude changes

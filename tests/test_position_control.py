@@ -1,17 +1,23 @@
 """Outer loop, eqs. (16)–(21) (errata form): closed forms, signs, saturations, ΔF vs eq. (3)."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from bridge.app.config import ControlConfig
+from bridge.app.control_stack import position_control_params
 from bridge.core import dynamics as dyn
 from bridge.core import position_control as pc
 from bridge.core.frames import E3, euler_zyx, exp_so3, quat_to_rot, rot_zyx, wrap_pi
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
+
+#: the outer loop as the service flies it: [control]'s defaults
+PARAMS = position_control_params(ControlConfig())
 
 M = 4.5
 I_B = np.diag([0.15, 0.15, 0.27])
@@ -36,7 +42,7 @@ def _inp(**kw):
 
 @given(ang)
 def test_hover_closed_form(psi):
-    out = pc.PositionController().update(_inp(psi_d=psi, R_IB=rot_zyx(0, 0, psi)), 0.01)
+    out = pc.PositionController(PARAMS).update(_inp(psi_d=psi, R_IB=rot_zyx(0, 0, psi)), 0.01)
     assert out.F_d == pytest.approx(M * G0)
     assert np.allclose(out.R_d, rot_zyx(0.0, 0.0, psi), atol=1e-12)
     assert np.allclose(quat_to_rot(out.q_d), out.R_d, atol=1e-12)
@@ -44,22 +50,22 @@ def test_hover_closed_form(psi):
 
 
 def test_below_setpoint_thrusts_up_above_setpoint_less():
-    c = pc.PositionController()
+    c = pc.PositionController(PARAMS)
     below = c.update(_inp(p_b_I=np.array([0.0, 0.0, 0.5])), 0.01)  # NED: z larger = lower
     assert below.v_d_I[2] < 0 and below.a_cmd_I[2] < 0
     assert below.F_d > M * G0
-    above = pc.PositionController().update(_inp(p_b_I=np.array([0.0, 0.0, -0.5])), 0.01)
+    above = pc.PositionController(PARAMS).update(_inp(p_b_I=np.array([0.0, 0.0, -0.5])), 0.01)
     assert above.F_d < M * G0
 
 
 def test_north_error_pitches_nose_down_east_error_rolls_right():
-    out = pc.PositionController().update(_inp(p_bd_I=np.array([0.3, 0.0, 0.0])), 0.01)
+    out = pc.PositionController(PARAMS).update(_inp(p_bd_I=np.array([0.3, 0.0, 0.0])), 0.01)
     phi, theta, psi = euler_zyx(out.R_d)
     assert theta < -0.01 and abs(phi) < 1e-12 and abs(psi) < 1e-12
     # thrust force −F R_d e₃ must point north-and-up
     thrust_I = -out.F_d * out.R_d[:, 2]
     assert thrust_I[0] > 0 and thrust_I[2] < 0
-    out = pc.PositionController().update(_inp(p_bd_I=np.array([0.0, 0.3, 0.0])), 0.01)
+    out = pc.PositionController(PARAMS).update(_inp(p_bd_I=np.array([0.0, 0.3, 0.0])), 0.01)
     phi, theta, _ = euler_zyx(out.R_d)
     assert phi > 0.01 and abs(theta) < 1e-12
 
@@ -67,7 +73,7 @@ def test_north_error_pitches_nose_down_east_error_rolls_right():
 @settings(max_examples=80)
 @given(ang, v3, v3)
 def test_rd_is_a_rotation_with_yaw_psi_d(psi, dp, vv):
-    out = pc.PositionController().update(_inp(p_bd_I=dp, v_b_I=vv, psi_d=psi), 0.01)
+    out = pc.PositionController(PARAMS).update(_inp(p_bd_I=dp, v_b_I=vv, psi_d=psi), 0.01)
     R = out.R_d
     assert np.allclose(R.T @ R, np.eye(3), atol=1e-12)
     assert np.linalg.det(R) == pytest.approx(1.0)
@@ -78,7 +84,7 @@ def test_rd_is_a_rotation_with_yaw_psi_d(psi, dp, vv):
     tilt = math.acos(min(1.0, float(R[2, 2])))
     assert abs(wrap_pi(euler_zyx(R)[2] - psi)) <= math.atan(0.5 * math.tan(tilt) ** 2) + 1e-9
     # "euler" heading: the Z-Y-X yaw of R_d is ψ_d exactly (PX4's construction)
-    pe = pc.PositionControlParams(heading="euler")
+    pe = replace(PARAMS, heading="euler")
     Re = pc.PositionController(pe).update(_inp(p_bd_I=dp, v_b_I=vv, psi_d=psi), 0.01).R_d
     assert abs(wrap_pi(euler_zyx(Re)[2] - psi)) < 1e-9
     assert np.allclose(Re[:, 2], R[:, 2]) and np.linalg.det(Re) == pytest.approx(1.0)
@@ -116,10 +122,10 @@ def test_eq3_with_the_commanded_thrust_gives_the_commanded_acceleration(psi, dp,
     R_IB = np.eye(3)
     for _ in range(40):  # R_d depends on R_IB through R_b Δ: iterate to the fixed point R_IB = R_d
         inp = _inp(p_bd_I=0.2 * dp, psi_d=psi, omega_B=w, omega_dot_B=wd, r_oc_B=r, R_IB=R_IB)
-        out = pc.PositionController().update(inp, 0.01)
+        out = pc.PositionController(PARAMS).update(inp, 0.01)
         R_IB = out.R_d
     inp = _inp(p_bd_I=0.2 * dp, psi_d=psi, omega_B=w, omega_dot_B=wd, r_oc_B=r, R_IB=R_IB)
-    out = pc.PositionController().update(inp, 0.01)
+    out = pc.PositionController(PARAMS).update(inp, 0.01)
     assert not (out.saturation.tilt or out.saturation.thrust_min or out.saturation.thrust_max)
     F = out.F_d
     Mt = I_B @ wd + np.cross(w, I_B @ w) - np.cross(r, F * E3)
@@ -128,7 +134,7 @@ def test_eq3_with_the_commanded_thrust_gives_the_commanded_acceleration(psi, dp,
     assert np.allclose(d.omega_dot_B, wd, atol=1e-9)
     assert np.allclose(d.v_dot_I, out.a_cmd_I, atol=1e-9)
     # ...and without compensation the mismatch is exactly the CoM term
-    c0 = pc.PositionController(pc.PositionControlParams(compensation=False))
+    c0 = pc.PositionController(replace(PARAMS, compensation=False))
     o0 = c0.update(inp, 0.01)
     s0 = dyn.RigidBodyState(np.zeros(3), np.zeros(3), o0.R_d, w)
     Mt0 = I_B @ wd + np.cross(w, I_B @ w) - np.cross(r, o0.F_d * E3)
@@ -137,7 +143,7 @@ def test_eq3_with_the_commanded_thrust_gives_the_commanded_acceleration(psi, dp,
 
 
 def test_tilt_limit_keeps_vertical_thrust():
-    p = pc.PositionControlParams(tilt_max=math.radians(20.0))
+    p = replace(PARAMS, tilt_max=math.radians(20.0))
     inp = _inp(p_bd_I=np.array([50.0, 0.0, 0.0]), v_b_I=np.array([-3.0, 0.0, 0.0]))
     out = pc.PositionController(p).update(inp, 0.01)
     assert out.saturation.tilt and out.saturation.velocity
@@ -147,7 +153,7 @@ def test_tilt_limit_keeps_vertical_thrust():
 
 
 def test_thrust_limits():
-    p = pc.PositionControlParams(thrust_max_N=60.0, thrust_min_N=20.0, v_max_up=10.0,
+    p = replace(PARAMS, thrust_max_N=60.0, thrust_min_N=20.0, v_max_up=10.0,
                                  v_max_down=10.0)
     up = pc.PositionController(p).update(_inp(p_bd_I=np.array([0.0, 0.0, -20.0])), 0.01)
     assert up.F_d == pytest.approx(60.0) and up.saturation.thrust_max
@@ -162,31 +168,31 @@ def test_thrust_limits():
 
 
 def test_anti_windup_no_integration_into_saturation():
-    p = pc.PositionControlParams(thrust_max_N=50.0)
+    p = replace(PARAMS, thrust_max_N=50.0)
     c = pc.PositionController(p)
     for _ in range(500):
         out = c.update(_inp(p_bd_I=np.array([0.0, 0.0, -5.0])), 0.01)
     assert out.saturation.thrust_max
     assert c.integrator_I[2] == 0.0
     # a free integrator grows and is clamped
-    c = pc.PositionController()
+    c = pc.PositionController(PARAMS)
     for _ in range(2000):
         c.update(_inp(v_b_I=np.array([-0.5, 0.0, 0.0])), 0.01)
     assert c.integrator_I[0] == pytest.approx(3.0)
 
 
 def test_velocity_limits_and_feedforward():
-    c = pc.PositionController()
+    c = pc.PositionController(PARAMS)
     out = c.update(_inp(p_bd_I=np.array([10.0, 10.0, 0.0])), 0.01)
     assert np.hypot(*out.v_d_I[:2]) == pytest.approx(2.0) and out.saturation.velocity
     out = c.update(_inp(v_t_I=np.array([0.3, -0.2, 0.0])), 0.01)
     assert np.allclose(out.v_d_I, [0.3, -0.2, 0.0])
-    nf = pc.PositionController(pc.PositionControlParams(velocity_feedforward=False))
+    nf = pc.PositionController(replace(PARAMS, velocity_feedforward=False))
     assert np.allclose(nf.update(_inp(v_t_I=np.array([0.3, -0.2, 0.0])), 0.01).v_d_I, 0.0)
 
 
 def test_seeded_integrator():
-    c = pc.PositionController()
+    c = pc.PositionController(PARAMS)
     c.seed_integrator(np.array([0.0, 0.0, -0.5]))
     out = c.update(_inp(), 0.01)
     assert out.F_d == pytest.approx(M * (G0 + 0.5))
@@ -200,12 +206,12 @@ def test_seeded_integrator():
 
 def test_tilted_vehicle_still_commands_level_hover():
     R = exp_so3(np.array([0.2, -0.1, 0.3]))
-    out = pc.PositionController().update(_inp(R_IB=R, psi_d=0.3), 0.01)
+    out = pc.PositionController(PARAMS).update(_inp(R_IB=R, psi_d=0.3), 0.01)
     assert np.allclose(out.R_d, rot_zyx(0, 0, 0.3))
 
 
 def test_rejects_bad_input():
-    c = pc.PositionController()
+    c = pc.PositionController(PARAMS)
     for kw in (
         dict(p_b_I=np.array([np.nan, 0, 0])),
         dict(v_b_I=np.array([0, np.inf, 0])),
@@ -220,7 +226,7 @@ def test_rejects_bad_input():
     with pytest.raises(InvalidInputError):
         c.update(_inp(), 0.0)
     with pytest.raises(InvalidInputError):
-        pc.PositionControlParams(tilt_max=2.0)
+        replace(PARAMS, tilt_max=2.0)
 
 
 def _follow_circle(params: pc.PositionControlParams, a_ff: bool, t_end: float = 20.0,
@@ -257,7 +263,7 @@ def test_acceleration_feedforward_removes_the_steady_state_lag_on_a_circle():
     # feed-forward, and ë + k_v ė + k_v k_p e = 0 with it. On the circle a_t = −ω² r, so the
     # steady-state lag is ω² R / |k_v k_p − ω² + j k_v ω| without it, and zero with it.
     kp, kv, R, w = 1.0, 3.0, 1.0, 1.0
-    prm = pc.PositionControlParams(k_p=(kp, kp, 1.2), k_pv=(kv, kv, 4.0), k_iv=(0.0, 0.0, 0.0),
+    prm = replace(PARAMS, k_p=(kp, kp, 1.2), k_pv=(kv, kv, 4.0), k_iv=(0.0, 0.0, 0.0),
                                    k_dv=(0.0, 0.0, 0.0))
     lag = w * w * R / abs(complex(kv * kp - w * w, kv * w))
     no_ff = _follow_circle(prm, a_ff=False)
@@ -265,19 +271,19 @@ def test_acceleration_feedforward_removes_the_steady_state_lag_on_a_circle():
     assert np.max(_follow_circle(prm, a_ff=True)) < 0.005 * lag  # Euler steps only
     # the full law (I term, D on a_t − v̇): what remains is the 5 Hz low-pass of v̇ in the D term,
     # K_d ω τ_f a_t / (K_v K_p) ≈ 3 mm
-    full = _follow_circle(pc.PositionControlParams(), a_ff=True)
+    full = _follow_circle(PARAMS, a_ff=True)
     assert np.max(full) < 4e-3
     # turned off in the parameters: the lag is back
-    off = pc.PositionControlParams(acceleration_feedforward=False)
+    off = replace(PARAMS, acceleration_feedforward=False)
     assert np.mean(_follow_circle(off, a_ff=True)) > 0.02
 
 
 def test_acceleration_feedforward_enters_a_cmd_and_tilts_towards_it():
     a_t = np.array([1.0, 0.0, 0.0])  # target accelerating north
-    out = pc.PositionController().update(_inp(a_t_I=a_t), 0.01)
+    out = pc.PositionController(PARAMS).update(_inp(a_t_I=a_t), 0.01)
     # at rest on the setpoint, nothing else acts on the first step: a_cmd = a_t (1 + K_d)
     assert out.a_cmd_I == pytest.approx(a_t * (1.0 + 0.2))
     _, theta, _ = euler_zyx(out.R_d)
     assert theta < -0.05  # nose down to accelerate north
     with pytest.raises(InvalidInputError):
-        pc.PositionController().update(_inp(a_t_I=np.array([np.nan, 0.0, 0.0])), 0.01)
+        pc.PositionController(PARAMS).update(_inp(a_t_I=np.array([np.nan, 0.0, 0.0])), 0.01)

@@ -27,8 +27,10 @@ from typing import Any, TypeVar, get_type_hints
 
 from bridge.errors import ConfigError
 from drivers.mocap.gate import GateConfig
+from drivers.vehicle.settings import LINK_DEFAULTS
 
 _GATE = GateConfig()  # the mocap backend's plausibility bounds; this config sets them
+_LINK = LINK_DEFAULTS  # the vehicle backends' link defaults; this config sets them
 
 T = TypeVar("T")
 
@@ -233,24 +235,24 @@ class VehicleConfig:
         choices=("pymavlink", "mavsdk"),
     )  # fmt: skip
     url: str = setting(
-        "udpin:127.0.0.1:14540", "",
+        _LINK.url, "",
         "MAVLink connection: udpin:HOST:PORT, or a serial device (/dev/pixhawk)",
         "pymavlink mavutil / MAVSDK connection strings", text=_mavlink_url,
     )  # fmt: skip
     baud: int = setting(
-        921600, "Bd", "serial baud rate (pymavlink backend)", "PX4 SER_TEL2_BAUD",
+        _LINK.baud, "Bd", "serial baud rate", "PX4 SER_TEL2_BAUD",
         ge=9600, le=3_000_000,
     )  # fmt: skip
     setpoint_rate_hz: float = setting(
-        100.0, "Hz", "SET_ATTITUDE_TARGET rate, also the vehicle loop rate",
+        _LINK.setpoint_rate_hz, "Hz", "SET_ATTITUDE_TARGET rate, also the vehicle loop rate",
         "PX4 offboard needs ≥ 2 Hz; ≥ 250 Hz capable (docs/conventions.md)", ge=10, le=1000,
     )  # fmt: skip
     vision_rate_hz: float = setting(
-        30.0, "Hz", "mocap forwarded to the FC as VISION_POSITION_ESTIMATE",
+        _LINK.vision_rate_hz, "Hz", "mocap forwarded to the FC as VISION_POSITION_ESTIMATE",
         "docs/conventions.md: 30–50 Hz, never the mocap rate", ge=1, le=100,
     )  # fmt: skip
     heartbeat_timeout_s: float = setting(
-        2.5, "s", "no FC HEARTBEAT this long → link_lost vehicle event",
+        _LINK.heartbeat_timeout_s, "s", "no FC HEARTBEAT this long → link_lost vehicle event",
         "PX4 beats at 1 Hz: one lost heartbeat is not a dead link", ge=1.2, le=10,
     )  # fmt: skip
     signing: bool = setting(
@@ -263,11 +265,11 @@ class VehicleConfig:
         "MAVLink 2 message signing", text=_path,
     )  # fmt: skip
     signing_link_id: int = setting(
-        0, "", "MAVLink 2 signing link id of the bridge", "MAVLink 2 message signing",
+        _LINK.signing_link_id, "", "MAVLink 2 signing link id of the bridge", "MAVLink 2 message signing",
         ge=0, le=255,
     )  # fmt: skip
     hover_thrust: float = setting(
-        0.37, "1", "normalised hover thrust seed, refined online", "PX4 MPC_THR_HOVER",
+        _LINK.hover_thrust, "1", "normalised hover thrust seed, refined online", "PX4 MPC_THR_HOVER",
         ge=0.05, le=0.9,
     )  # fmt: skip
 

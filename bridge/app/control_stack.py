@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bridge.app.config import Config
+from bridge.app.config import Config, ControlConfig
 from bridge.app.mission import ArmIntent, Intent, VehicleIntent
 from bridge.core import kernels
 from bridge.core.arm_control import (
@@ -130,6 +130,22 @@ class _Setpoint:
     yaw_rate: float = math.nan  # [rad/s] feed-forward for the FC (NaN: none)
 
 
+def position_control_params(
+    c: ControlConfig, compensation: bool | None = None
+) -> PositionControlParams:
+    """The outer loop's parameters from ``[control]`` (the one source of their defaults);
+    ``compensation`` None: the config's."""
+    return PositionControlParams(
+        k_p=c.pos_kp,
+        k_pv=c.vel_kp,
+        k_iv=c.vel_ki,
+        k_dv=c.vel_kd,
+        v_max_xy=c.max_speed_mps,
+        tilt_max=math.radians(c.max_tilt_deg),
+        compensation=c.compensation if compensation is None else compensation,
+    )
+
+
 def omega_signed_distance(space: SafeSpace, p_I: F64, p_t_I: F64, R_IT: F64) -> float:
     """Approximate signed distance [m] of ``p_I`` to Ω's boundary (> 0 inside): the smallest
     margin of the four constraints (10)–(11), angles converted to arc length at the radius."""
@@ -218,16 +234,7 @@ class ControlStack:
             self.touchdown = True
 
     def _pos_params(self, compensation: bool) -> PositionControlParams:
-        c = self.cfg.control
-        return PositionControlParams(
-            k_p=c.pos_kp,
-            k_pv=c.vel_kp,
-            k_iv=c.vel_ki,
-            k_dv=c.vel_kd,
-            tilt_max=math.radians(c.max_tilt_deg),
-            v_max_xy=c.max_speed_mps,
-            compensation=compensation,
-        )
+        return position_control_params(self.cfg.control, compensation)
 
     # -- model updates ----------------------------------------------------------------------
     def set_compensation(self, on: bool) -> None:
@@ -615,5 +622,6 @@ __all__ = [
     "VehicleCommand",
     "VehicleView",
     "omega_signed_distance",
+    "position_control_params",
     "rot_zyx",
 ]

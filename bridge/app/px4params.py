@@ -128,14 +128,7 @@ def load_file(path: str | Path) -> list[ParamEntry]:
 async def connect_fc(cfg: Any, timeout_s: float) -> Any:
     from drivers.vehicle.pymavlink_backend import PymavlinkVehicle
 
-    v = cfg.vehicle
-    kw: dict[str, Any] = dict(url=v.url, baud=v.baud, heartbeat_timeout_s=v.heartbeat_timeout_s)
-    if v.signing:
-        from drivers.vehicle.signing import read_key_file
-
-        kw["signing_key"] = read_key_file(v.signing_key_file)
-        kw["signing_link_id"] = v.signing_link_id
-    veh = PymavlinkVehicle(**kw)
+    veh = PymavlinkVehicle.from_config(cfg.vehicle)
     try:
         await veh.connect(timeout=timeout_s)
     except BaseException:

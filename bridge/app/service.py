@@ -85,7 +85,6 @@ from bridge.errors import AerograspError, ConfigError, DeviceTimeout
 from bridge.types import ArmState, FlightMode, LandedState, RigidBodyPose
 from drivers.arm.base import Arm
 from drivers.mocap.base import Mocap
-from drivers.mocap.gate import GateConfig
 from drivers.vehicle.base import Vehicle
 
 log = logging.getLogger("aerograsp.service")
@@ -810,74 +809,24 @@ class Service:
 def build_drivers(
     cfg: Config, clock: Clock, stack: ControlStack, zenoh_session: Any = None
 ) -> tuple[Vehicle, Arm, Mocap]:
-    """Drivers named in the config, through the registry (no backend imported until named)."""
+    """Drivers named in the config, through the registry (no backend imported until named): each
+    backend builds itself from its section; what is not in the section comes as context."""
     from drivers import registry
 
-    v, a, m = cfg.vehicle, cfg.arm, cfg.mocap
     thrust = stack.thrust
 
     def thrust_map(F_N: float) -> float:
         return thrust.to_normalized(F_N).thrust_norm
 
-    vkw: dict[str, Any] = dict(
-        url=v.url,
-        clock=clock,
-        thrust_curve=thrust_map,
-        setpoint_rate_hz=v.setpoint_rate_hz,
-        vision_rate_hz=v.vision_rate_hz,
-        heartbeat_timeout_s=v.heartbeat_timeout_s,
-    )
-    if v.backend == "pymavlink":
-        vkw["baud"] = v.baud
-        if v.signing:
-            from drivers.vehicle.signing import read_key_file
-
-            vkw["signing_key"] = read_key_file(v.signing_key_file)
-            vkw["signing_link_id"] = v.signing_link_id
-    vehicle = registry.create("vehicle", v.backend, **vkw)
-    if a.backend == "dynamixel":
-        arm = registry.create(
-            "arm",
-            "dynamixel",
-            port=a.port,
-            baudrate=a.baud,
-            joint_ids=a.joint_ids,
-            gripper_id=a.gripper_id,
-            directions=a.directions,
-            zero_offsets=a.zero_offsets_rad,
-            watchdog_s=a.watchdog_ms / 1000.0,
-            q_min=stack.arm.q_lower,
-            q_max=stack.arm.q_upper,
-            dq_max=stack.arm.dq_max,
-            clock=clock,
-        )
-    else:
-        arm = registry.create(
-            "arm", "can", channel=a.can_channel, interface=a.can_interface, clock=clock
-        )
-    bodies = {
-        m.vehicle_body: {"r_po_B": list(m.vehicle_pivot_B)},
-        m.target_body: {"r_po_B": list(m.target_pivot_T)},
-    }
-    mocap = registry.create(
-        "mocap",
-        m.backend,
-        bodies=bodies,
-        mode=m.mode,
-        connect=m.connect,
-        listen=m.listen,
-        session=zenoh_session,
-        up_axis=m.up_axis,
-        yaw_align=math.radians(m.yaw_offset_deg),
-        clock=clock,
+    vehicle = registry.from_config("vehicle", cfg.vehicle, clock=clock, thrust_curve=thrust_map)
+    arm = registry.from_config(
+        "arm", cfg.arm, clock=clock,
+        q_min=stack.arm.q_lower, q_max=stack.arm.q_upper, dq_max=stack.arm.dq_max,
+    )  # fmt: skip
+    mocap = registry.from_config(
+        "mocap", cfg.mocap, clock=clock, session=zenoh_session,
         stale_after_s=cfg.failsafe.mocap_stale_s,
-        gate=GateConfig(
-            workspace_min_I=m.workspace_min_I,
-            workspace_max_I=m.workspace_max_I,
-            max_latency_s=m.max_latency_s,
-            max_speed_mps=m.max_speed_mps,
-        ),
-    )
+    )  # fmt: skip
     return vehicle, arm, mocap
 
 

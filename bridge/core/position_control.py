@@ -95,18 +95,21 @@ def desired_rotation(b_z: Vec3, psi_d: float, heading: Literal["paper", "euler"]
 
 @dataclass(frozen=True)
 class PositionControlParams:
-    """Gains and limits. Gains per NED axis (x, y, z). Defaults: a conservative indoor tune of the
-    Table I hex-rotor, limits as PX4 defaults where one exists."""
+    """Gains and limits. Gains per NED axis (x, y, z). The gains, the horizontal speed limit and
+    the tilt limit have no defaults here: the config schema (``[control]``,
+    ``bridge.app.config.ControlConfig``) holds them with their units, ranges and sources, and
+    ``bridge.app.control_stack.position_control_params`` builds this class from it. The other
+    limits are PX4 defaults where one exists."""
 
-    k_p: Tuple3 = (1.0, 1.0, 1.2)  # [1/s] eq. (16) (MPC_XY_P 0.95, MPC_Z_P 1.0)
-    k_pv: Tuple3 = (2.0, 2.0, 4.0)  # [1/s] velocity P (MPC_XY_VEL_P_ACC 1.8, MPC_Z_VEL_P_ACC 4)
-    k_iv: Tuple3 = (0.4, 0.4, 2.0)  # [1/s²] velocity I (MPC_XY_VEL_I_ACC 0.4, MPC_Z_VEL_I_ACC 2)
-    k_dv: Tuple3 = (0.2, 0.2, 0.0)  # [-] velocity D (MPC_XY_VEL_D_ACC 0.2, MPC_Z_VEL_D_ACC 0)
+    k_p: Tuple3  # [1/s] eq. (16): config control.pos_kp
+    k_pv: Tuple3  # [1/s] velocity P: config control.vel_kp
+    k_iv: Tuple3  # [1/s²] velocity I: config control.vel_ki
+    k_dv: Tuple3  # [-] velocity D: config control.vel_kd
+    v_max_xy: float  # [m/s] horizontal speed limit of v_d: config control.max_speed_mps
+    tilt_max: float  # [rad] tilt limit of the thrust vector: config control.max_tilt_deg
     integrator_max: Tuple3 = (3.0, 3.0, 4.0)  # [m/s²] per-axis clamp of K_i∫e_v
-    v_max_xy: float = 2.0  # [m/s] horizontal speed limit of v_d
     v_max_up: float = 1.0  # [m/s] (MPC_Z_VEL_MAX_UP 3; slower indoors)
     v_max_down: float = 1.0  # [m/s]
-    tilt_max: float = math.radians(35.0)  # [rad] MPC_TILTMAX_AIR (PX4 default 45°)
     thrust_min_N: float = 0.12 * _HEX.max_total_thrust_N  # MPC_THR_MIN 0.12
     thrust_max_N: float = 1.0 * _HEX.max_total_thrust_N  # MPC_THR_MAX 1.0
     d_cutoff_hz: float = 5.0  # low-pass on the velocity derivative
@@ -175,8 +178,8 @@ class PositionControlOutput:
 class PositionController:
     """Eqs. (16)–(21). ``update(inp, dt) -> PositionControlOutput``; ``dt`` [s] since the last call."""
 
-    def __init__(self, params: PositionControlParams | None = None) -> None:
-        self.params = params or PositionControlParams()
+    def __init__(self, params: PositionControlParams) -> None:
+        self.params = params
         p = self.params
         self._kp = np.array(p.k_p, dtype=float)
         self._kpv = np.array(p.k_pv, dtype=float)

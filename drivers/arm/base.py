@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import final
+from typing import Protocol, final
 
 import numpy as np
 
@@ -18,6 +18,29 @@ from bridge.errors import InvalidInputError
 from bridge.types import F64, ArmState
 
 N_JOINTS = 7
+
+
+class ArmSection(Protocol):
+    """What the arm backends read of their config section (``[arm]``)."""
+
+    @property
+    def port(self) -> str: ...
+    @property
+    def baud(self) -> int: ...
+    @property
+    def joint_ids(self) -> tuple[int, ...]: ...
+    @property
+    def gripper_id(self) -> int: ...
+    @property
+    def directions(self) -> tuple[float, ...]: ...
+    @property
+    def zero_offsets_rad(self) -> tuple[float, ...]: ...
+    @property
+    def watchdog_ms(self) -> int: ...
+    @property
+    def can_channel(self) -> str: ...
+    @property
+    def can_interface(self) -> str: ...
 
 
 class Arm(ABC):

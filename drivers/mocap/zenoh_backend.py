@@ -43,6 +43,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import math
 import time
 from collections import Counter, deque
 from collections.abc import Iterable, Mapping, Sequence
@@ -55,7 +56,7 @@ from bridge.core.clock_sync import ClockSampleRejected, LatencyMapper, LatencyMa
 from bridge.errors import ConfigError, InvalidInputError
 from bridge.types import F64, RigidBodyPose, Stamp
 from drivers.mocap import payload as pl
-from drivers.mocap.base import Mocap
+from drivers.mocap.base import Mocap, MocapSection
 from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis, motive_to_ned
 from drivers.mocap.gate import BodyGate, GateConfig
 from drivers.registry import register
@@ -160,6 +161,29 @@ class ZenohMocap(Mocap):
         self._gate_cfg = gate or GateConfig()
         self._gates: dict[str, BodyGate] = {}
 
+    @classmethod
+    def from_config(
+        cls, section: MocapSection, *, clock: Clock | None = None, session: Any = None,
+        stale_after_s: float = 0.05,
+    ) -> ZenohMocap:
+        """The backend from its config section (``[mocap]``); ``session``: an open Zenoh session
+        to share (None: its own), ``stale_after_s``: the pose age that counts as stale (the
+        service's ``failsafe.mocap_stale_s``)."""
+        bodies = {
+            section.vehicle_body: {"r_po_B": list(section.vehicle_pivot_B)},
+            section.target_body: {"r_po_B": list(section.target_pivot_T)},
+        }
+        return cls(
+            bodies, mode=section.mode, connect=section.connect, listen=section.listen,
+            session=session, up_axis=section.up_axis,
+            yaw_align=math.radians(section.yaw_offset_deg), clock=clock,
+            stale_after_s=stale_after_s,
+            gate=GateConfig(
+                workspace_min_I=section.workspace_min_I, workspace_max_I=section.workspace_max_I,
+                max_latency_s=section.max_latency_s, max_speed_mps=section.max_speed_mps,
+            ),
+        )  # fmt: skip
+
     # --- Mocap hooks ------------------------------------------------------------------------
 
     async def _connect(self) -> None:
@@ -195,6 +219,8 @@ class ZenohMocap(Mocap):
         if self._queue is None:
             raise RuntimeError("mocap not connected")
         return await self._queue.get()
+
+
 
     def _latest(self, name: str) -> RigidBodyPose | None:
         return self._newest.get(name)

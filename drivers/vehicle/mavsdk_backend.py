@@ -68,6 +68,7 @@ from bridge.types import F64, BatterySample, FlightMode
 from drivers.registry import register
 from drivers.vehicle import mavlink_link as ml
 from drivers.vehicle.common import Px4Vehicle
+from drivers.vehicle.settings import LINK_DEFAULTS, VehicleSection
 
 log = logging.getLogger(__name__)
 M = ml.MAV
@@ -112,6 +113,12 @@ def mavsdk_url(url: str, baud: int = 921600) -> str:
     return f"{lu.kind}://{lu.host}:{lu.port}"
 
 
+_NO_SIGNING = (
+    "MAVLink signing is not available with the mavsdk backend (MAVSDK's Python API has no "
+    "signing setup): use backend 'pymavlink', or vehicle.signing = false on a trusted link"
+)
+
+
 @register("vehicle", "mavsdk")
 class MavsdkVehicle(Px4Vehicle):
     """PX4 via MAVSDK 4.x. ``url``: ``udpin://127.0.0.1:14540`` (or pymavlink-style
@@ -122,16 +129,16 @@ class MavsdkVehicle(Px4Vehicle):
     def __init__(
         self,
         url: str = "udpin://127.0.0.1:14540",
-        baud: int = 921600,
+        baud: int = LINK_DEFAULTS.baud,
         clock: Clock | None = None,
         thrust_curve: Any = None,
-        hover_thrust: float = 0.37,
-        setpoint_rate_hz: float = 100.0,
+        hover_thrust: float = LINK_DEFAULTS.hover_thrust,
+        setpoint_rate_hz: float = LINK_DEFAULTS.setpoint_rate_hz,
         setpoint_hold_s: float = 0.25,
-        vision_rate_hz: float = 30.0,
+        vision_rate_hz: float = LINK_DEFAULTS.vision_rate_hz,
         vision_message: str = "vision_position_estimate",
         vision_time_base: str = "local",
-        heartbeat_timeout_s: float = 1.5,
+        heartbeat_timeout_s: float = LINK_DEFAULTS.heartbeat_timeout_s,
         timesync_rate_hz: float = 10.0,
         mode_confirm_timeout_s: float = 2.5,
         command_timeout_s: float = 5.0,
@@ -152,9 +159,7 @@ class MavsdkVehicle(Px4Vehicle):
             command_timeout_s=command_timeout_s, message_rates_hz=message_rates_hz,
             timesync=timesync)
         if signing_key:
-            raise ConfigError("MAVLink signing is not available with the mavsdk backend "
-                              "(MAVSDK's Python API has no signing setup): use backend "
-                              "'pymavlink', or vehicle.signing = false on a trusted link")
+            raise ConfigError(_NO_SIGNING)
         self.url = mavsdk_url(url, baud)
         self.route_logs = route_logs
         self.offboard_via = offboard_via
@@ -175,6 +180,19 @@ class MavsdkVehicle(Px4Vehicle):
         self._sp: dict[str, Any] | None = None
         self._sp_plugin: tuple[float, float, float, float] | None = None
         self._closed = True
+
+    @classmethod
+    def from_config(
+        cls, section: VehicleSection, *, clock: Clock | None = None, thrust_curve: Any = None
+    ) -> MavsdkVehicle:
+        """The backend from its config section (``[vehicle]``); it cannot sign."""
+        if section.signing:
+            raise ConfigError(_NO_SIGNING)
+        return cls(
+            url=section.url, baud=section.baud, clock=clock, thrust_curve=thrust_curve,
+            setpoint_rate_hz=section.setpoint_rate_hz, vision_rate_hz=section.vision_rate_hz,
+            heartbeat_timeout_s=section.heartbeat_timeout_s,
+        )  # fmt: skip
 
     # ---------------------------------------------------------------------------- lifecycle --
     async def _connect(self, timeout: float) -> None:

@@ -57,6 +57,7 @@ from drivers.vehicle import mavlink_link as ml
 from drivers.vehicle.common import DEFAULT_MESSAGE_RATES_HZ as DEFAULT_MESSAGE_RATES_HZ
 from drivers.vehicle.common import Px4Vehicle
 from drivers.vehicle.common import VehicleCounters as VehicleCounters
+from drivers.vehicle.settings import LINK_DEFAULTS, VehicleSection
 
 log = logging.getLogger(__name__)
 
@@ -82,8 +83,8 @@ class PymavlinkVehicle(Px4Vehicle):
 
     def __init__(
         self,
-        url: str = "udpin:127.0.0.1:14540",
-        baud: int = 921600,
+        url: str = LINK_DEFAULTS.url,
+        baud: int = LINK_DEFAULTS.baud,
         clock: Clock | None = None,
         thrust_curve: Any = None,
         source_system: int = 1,
@@ -91,20 +92,20 @@ class PymavlinkVehicle(Px4Vehicle):
         target_system: int | None = None,
         target_component: int = 1,
         signing_key: bytes | str | None = None,
-        signing_link_id: int = 0,
-        setpoint_rate_hz: float = 100.0,
+        signing_link_id: int = LINK_DEFAULTS.signing_link_id,
+        setpoint_rate_hz: float = LINK_DEFAULTS.setpoint_rate_hz,
         setpoint_hold_s: float = 0.25,
-        vision_rate_hz: float = 30.0,
+        vision_rate_hz: float = LINK_DEFAULTS.vision_rate_hz,
         vision_message: str = "vision_position_estimate",
         vision_time_base: str = "local",
-        heartbeat_timeout_s: float = 1.5,
+        heartbeat_timeout_s: float = LINK_DEFAULTS.heartbeat_timeout_s,
         heartbeat_rate_hz: float = 1.0,
         timesync_rate_hz: float = 10.0,
         command_timeout_s: float = 0.5,
         command_retries: int = 3,
         mode_confirm_timeout_s: float = 2.5,
         message_rates_hz: dict[str, float] | None = None,
-        hover_thrust: float = 0.37,
+        hover_thrust: float = LINK_DEFAULTS.hover_thrust,
         timesync: Any = None,
     ) -> None:
         super().__init__(
@@ -141,6 +142,24 @@ class PymavlinkVehicle(Px4Vehicle):
         self._param_types: dict[str, int] = {}  # name → MAV_PARAM_TYPE, as the FC reports it
         self._param_list_seen: asyncio.Event | None = None
         self._sp_msg: Any = None  # the newest SET_ATTITUDE_TARGET
+
+    @classmethod
+    def from_config(
+        cls, section: VehicleSection, *, clock: Clock | None = None, thrust_curve: Any = None
+    ) -> PymavlinkVehicle:
+        """The backend from its config section (``[vehicle]``); with ``signing``, the key is read
+        from ``signing_key_file``."""
+        key: bytes | None = None
+        if section.signing:
+            from drivers.vehicle.signing import read_key_file
+
+            key = read_key_file(section.signing_key_file)
+        return cls(
+            url=section.url, baud=section.baud, clock=clock, thrust_curve=thrust_curve,
+            setpoint_rate_hz=section.setpoint_rate_hz, vision_rate_hz=section.vision_rate_hz,
+            heartbeat_timeout_s=section.heartbeat_timeout_s, signing_key=key,
+            signing_link_id=section.signing_link_id,
+        )  # fmt: skip
 
     # ---------------------------------------------------------------------------- lifecycle --
     async def _connect(self, timeout: float) -> None:

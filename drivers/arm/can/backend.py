@@ -25,7 +25,7 @@ import numpy as np
 from bridge.clock import Clock, MonotonicClock
 from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError, LinkError, ProtocolError
 from bridge.types import F64, ArmState, Stamp
-from drivers.arm.base import N_JOINTS, Arm
+from drivers.arm.base import N_JOINTS, Arm, ArmSection
 from drivers.arm.can import protocol as mit
 from drivers.arm.dynamixel.control_table import GripperGeometry
 from drivers.arm.limits import joint_calibration, limit_rates
@@ -81,7 +81,19 @@ class CanArm(Arm):
         self.retried = 0
         self.bad_frames = 0
 
+    @classmethod
+    def from_config(
+        cls, section: ArmSection, *, clock: Clock | None = None,
+        q_min: Any = None, q_max: Any = None, dq_max: Any = None,
+    ) -> CanArm:
+        """The backend from its config section (``[arm]``: channel and interface). The arm
+        model's joint limits are accepted for a uniform call; this backend keeps its own
+        (``q_min``/``q_max`` unset, ``dq_max`` 3 rad/s) and the actuators' MIT limits."""
+        del q_min, q_max, dq_max
+        return cls(section.can_channel, section.can_interface, clock=clock)
+
     # --- bus ------------------------------------------------------------------------------------
+
     def _send(self, can_id: int, data: bytes) -> None:
         assert self._bus is not None
         try:

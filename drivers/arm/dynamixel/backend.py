@@ -48,7 +48,7 @@ import numpy as np
 from bridge.clock import Clock, MonotonicClock, lockstep_of
 from bridge.errors import ConfigError, DeviceTimeout, InvalidInputError, LinkError, ProtocolError
 from bridge.types import F64, ArmState, Stamp
-from drivers.arm.base import N_JOINTS, Arm
+from drivers.arm.base import N_JOINTS, Arm, ArmSection
 from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel import protocol as dxl
 from drivers.arm.dynamixel.protocol import DxlStatusError, Packet
@@ -125,6 +125,19 @@ class DynamixelArm(Arm):
         self.watchdog_rearms = 0
         self.watchdog_trips = 0  # servos found with a fired watchdog (and re-armed)
         self._cycles_since_wd_check = 0
+
+    @classmethod
+    def from_config(
+        cls, section: ArmSection, *, clock: Clock | None = None,
+        q_min: Any = None, q_max: Any = None, dq_max: Any = None,
+    ) -> DynamixelArm:
+        """The backend from its config section (``[arm]``) and the arm model's joint limits."""
+        return cls(
+            section.port, section.baud, joint_ids=section.joint_ids,
+            gripper_id=section.gripper_id, directions=section.directions,
+            zero_offsets=section.zero_offsets_rad, watchdog_s=section.watchdog_ms / 1000.0,
+            q_min=q_min, q_max=q_max, dq_max=dq_max, clock=clock,
+        )  # fmt: skip
 
     # --- plumbing -------------------------------------------------------------------------------
     @property
