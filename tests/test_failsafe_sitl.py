@@ -755,7 +755,7 @@ def test_low_battery_fc_leaves_offboard_goes_fc_control_and_the_fc_lands(tmp_pat
     kinds = [f["failsafe"] for f in res.failsafes()]
     assert kinds == ["left_offboard"], res.describe()
     assert "abort_land" not in res.phases()
-    # the FC's own failsafe: critical battery → RTL (COM_LOW_BAT_ACT = 3)
+    # the FC's own failsafe: critical battery → Land (COM_LOW_BAT_ACT = 2)
     assert any("Critical battery" in t for t in texts), texts
     # the FC's RTL/land put it down and disarmed it (the bridge hears it: link is up)
     assert res.ctx.armed() is False

@@ -552,7 +552,7 @@ def test_low_battery_leaves_offboard(rig_client: Any) -> None:
             left = True
             break
     assert left
-    assert rig.fc.mode is FlightMode.AUTO_RTL  # COM_LOW_BAT_ACT = 3 (RTL at critical)
+    assert rig.fc.mode is FlightMode.AUTO_LAND  # COM_LOW_BAT_ACT = 2 (Land at critical)
     assert rig.fc.battery.remaining < 0.07
     texts = cl.texts()
     assert any("Low battery" in t for t in texts) and any("Critical battery" in t for t in texts)
@@ -564,7 +564,7 @@ def test_low_battery_leaves_offboard(rig_client: Any) -> None:
     assert bs.charge_state == M.MAV_BATTERY_CHARGE_STATE_CRITICAL
     # The FC left by itself and says so in HEARTBEAT.
     _run(rig, cl, 1.1)
-    assert px4_modes.decode(cl.msgs["HEARTBEAT"][-1].custom_mode) is FlightMode.AUTO_RTL
+    assert px4_modes.decode(cl.msgs["HEARTBEAT"][-1].custom_mode) is FlightMode.AUTO_LAND
 
 
 @pytest.mark.timeout(300)

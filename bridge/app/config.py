@@ -380,18 +380,19 @@ class ControlConfig:
     )  # fmt: skip
     vel_kp: tuple[float, float, float] = setting(
         (3.0, 3.0, 4.0), "1/s", "velocity P gain (eq. 17)",
-        f"{_PX4} MPC_XY_VEL_P_ACC / MPC_Z_VEL_P_ACC", gt=0, le=30,
+        f"{_PX4} MPC_XY_VEL_P_ACC / MPC_Z_VEL_P_ACC (1.8, 4); x, y stiffer here", gt=0, le=30,
     )  # fmt: skip
     vel_ki: tuple[float, float, float] = setting(
-        (0.4, 0.4, 1.0), "1/s²", "velocity I gain", f"{_PX4} MPC_XY_VEL_I_ACC", ge=0, le=60
-    )
+        (0.4, 0.4, 1.0), "1/s²", "velocity I gain",
+        f"{_PX4} MPC_XY_VEL_I_ACC / MPC_Z_VEL_I_ACC (0.4, 2); z softer here", ge=0, le=60,
+    )  # fmt: skip
     vel_kd: tuple[float, float, float] = setting(
         (0.2, 0.2, 0.0), "1", "velocity D gain (on the measurement)",
         f"{_PX4} MPC_XY_VEL_D_ACC", ge=0, le=10,
     )  # fmt: skip
     max_tilt_deg: float = setting(
-        30.0, "deg", "tilt limit of the outer loop's thrust vector", f"{_PX4} MPC_TILTMAX_AIR",
-        gt=0, le=60,
+        30.0, "deg", "tilt limit of the outer loop's thrust vector",
+        f"{_PX4} MPC_TILTMAX_AIR (45), tighter indoors", gt=0, le=60,
     )  # fmt: skip
     max_speed_mps: float = setting(
         2.0, "m/s", "horizontal speed limit of v_d", f"{_PX4} MPC_XY_VEL_MAX", gt=0, le=10

@@ -171,7 +171,7 @@ def design(rec: AutotuneRecord, models: dict[str, RateAxisModel]) -> TuneResult:
     D-term cutoff; the FC's gains at flight time evaluated on the same models."""
     fcp = {k: float(v) for k, v in rec.header.get("fc_params", {}).items()}
     T = next(iter(models.values())).sample_period_s
-    specs = default_specs(sample_period_s=T, d_cutoff_hz=fcp.get("MC_DTERM_CUTOFF", 30.0))
+    specs = default_specs(sample_period_s=T, d_cutoff_hz=fcp.get("IMU_DGYRO_CUTOFF", 30.0))
     res = TuneResult(models, tune(models, specs), specs=specs)
     for a, m in models.items():
         g = fc_gains(fcp, a)
@@ -438,7 +438,7 @@ class SitlAutotune:
         gs = self.gs
         if not self._run(5.0, lambda: gs.heartbeat is not None and gs.local_position is not None):
             raise AerograspError("SITL autotune: no heartbeat / local position from the FC")
-        for n in (*GAIN_NAMES, "MC_DTERM_CUTOFF"):
+        for n in (*GAIN_NAMES, "IMU_DGYRO_CUTOFF"):
             gs.mav.param_request_read_send(1, 1, n.encode(), -1)
         self._run(0.2)
         self.header["fc_params"] = {n: gs.params[n] for n in gs.params}

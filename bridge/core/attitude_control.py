@@ -213,7 +213,7 @@ class GeometricAttitudeParams:
     rate_max: Tuple3 = (math.radians(220.0), math.radians(220.0), math.radians(200.0))  # [rad/s]
     torque_max_B: Tuple3 | None = None  # [N·m] per-axis clamp of the output; None = no clamp
     yaw_weight: float = 0.4  # MC_YAW_WEIGHT
-    d_cutoff_hz: float = 30.0  # D-term low-pass (PX4 IMU_DGYRO_CUTOFF default)
+    d_cutoff_hz: float = 30.0  # D-term low-pass: the SITL FC's IMU_DGYRO_CUTOFF
     compensation: bool = True  # apply ΔM of eq. (25)
 
 
@@ -316,7 +316,7 @@ class Px4AttitudeParams:
     rate_d: Tuple3 = (0.003, 0.003, 0.0)  # MC_*RATE_D [1/(rad/s²)]
     rate_ff: Tuple3 = (0.0, 0.0, 0.0)  # MC_*RATE_FF
     int_lim: Tuple3 = (0.3, 0.3, 0.3)  # MC_RR_INT_LIM, MC_PR_INT_LIM, MC_YR_INT_LIM
-    d_cutoff_hz: float = 30.0  # IMU_DGYRO_CUTOFF
+    d_cutoff_hz: float = 30.0  # D-term low-pass: the SITL FC's IMU_DGYRO_CUTOFF
     # Full-scale torque per unit normalised torque [N·m]; None = max_torque_B(HexParams()).
     torque_scale_B: Tuple3 | None = None
 

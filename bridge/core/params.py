@@ -32,7 +32,7 @@ class HexParams:
     min_thrust_per_rotor_N: float = 0.0
     yaw_moment_per_thrust_m: float = 0.01  # E800 13" prop (docs/parameters.md)
     motor_tau_up_s: float = 0.03  # estimate: docs/parameters.md gives 0.03–0.05 s for the real E800
-    motor_tau_down_s: float = 0.045  # estimate: spin-down slower, ratio as PX4 Gazebo iris (2×)
+    motor_tau_down_s: float = 0.045  # estimate: spin-down slower, 1.5 × τ_up (PX4 Gazebo iris: 2×)
     # PX4 THR_MDL_FAC: per-rotor thrust T/T_max = f u² + (1 - f) u, u ∈ [0, 1]. f = 0.35 from the
     # quadratic fit 1.2 / 7.5 / 16.5 N at 1100 / 1500 / 1900 µs (docs/parameters.md: 5.4 u² + 9.9 u + 1.2).
     thrust_model_factor: float = 0.35

@@ -8,7 +8,7 @@ torque (PX4 units: b = M_fs / J). The controller is the FC's, as it runs at the 
     ω̇f_k = ω̇f_{k−1} + α ((ω_k − ω_{k−1}) / T − ω̇f_{k−1}),  α = T / (T + 1/(2π f_D))
 
 (the integrator is updated after the output, D acts on the measured rate through the D-term
-low-pass MC_DTERM_CUTOFF), and the attitude P above it, ω_sp = K_att (θ_sp − θ).
+low-pass IMU_DGYRO_CUTOFF), and the attitude P above it, ω_sp = K_att (θ_sp − θ).
 
 Loop at the plant input, evaluated at z = e^{jωT}:
 ``L = C_fb(z) · G_d(z)`` with C_fb = P + I T z⁻¹/(1 − z⁻¹) + D (1 − z⁻¹)/T · α/(1 − (1 − α) z⁻¹) and
@@ -72,7 +72,7 @@ class RateLoopSpec:
     gain_margin_db: float = 6.0
     integrator_ratio: float = 5.0  # ω_c / (I/P)
     use_derivative: bool = True
-    d_cutoff_hz: float = 30.0  # MC_DTERM_CUTOFF of the FC the gains are for
+    d_cutoff_hz: float = 30.0  # IMU_DGYRO_CUTOFF of the FC the gains are for
     sample_period_s: float = 0.004  # the FC's rate-loop period (250 Hz in the SITL)
     attitude_separation: float = 4.0  # rate-loop bandwidth / attitude crossover
     # Saturation cap: a rate error of this size [rad/s] may command at most full torque

@@ -56,7 +56,7 @@ Both are :mod:`bridge.core.attitude_control`, gains from the MC_* parameters.
 
 Failsafes (each with a STATUSTEXT): offboard loss after COM_OF_LOSS_T → COM_OBL_RC_ACT
 (default 4 = Land); battery below BAT_LOW/CRIT/EMERGEN_THR → warning / COM_LOW_BAT_ACT (default
-3: RTL at critical, Land at emergency); :meth:`FlightController.rc_override` → POSCTL.
+2: Land at critical; 3: RTL at critical, Land at emergency); :meth:`FlightController.rc_override` → POSCTL.
 Parameter defaults (:mod:`sim.fc.params`) equal ``deploy/px4-params.txt`` wherever both name
 a parameter, except MPC_THR_HOVER (derived from the simulated airframe) and EKF2_EVP_NOISE
 (see :mod:`sim.fc.params`).

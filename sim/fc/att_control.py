@@ -90,7 +90,7 @@ def build_inner(
     ki = (p("MC_ROLLRATE_I"), p("MC_PITCHRATE_I"), p("MC_YAWRATE_I"))
     kd = np.array([p("MC_ROLLRATE_D"), p("MC_PITCHRATE_D"), p("MC_YAWRATE_D")])
     ilim = (p("MC_RR_INT_LIM"), p("MC_PR_INT_LIM"), p("MC_YR_INT_LIM"))
-    cutoff = max(1.0, p("MC_DTERM_CUTOFF"))
+    cutoff = max(1.0, p("IMU_DGYRO_CUTOFF"))
     yw = p("MC_YAW_WEIGHT")
     sc = torque_scale_B
     if profile == "px4":

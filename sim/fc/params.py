@@ -142,7 +142,8 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
         ParamDef("MC_YAWRATE_I", TUNED_GAINS["MC_YAWRATE_I"], _R, "1/rad", 0.0, 10.0, _TUNE),
         ParamDef("MC_YAWRATE_D", TUNED_GAINS["MC_YAWRATE_D"], _R, "s/rad", 0.0, 0.01, _TUNE),
         ParamDef("MC_YR_INT_LIM", 0.3, _R, "", 0.0, 1.0, _PX4_RATE),
-        ParamDef("MC_DTERM_CUTOFF", 30.0, _R, "Hz", 0.0, 1000.0, _PX4_RATE),
+        # the rate loop's D-term low-pass; PX4's default for it differs between releases
+        ParamDef("IMU_DGYRO_CUTOFF", 30.0, _R, "Hz", 0.0, 1000.0, "PX4 sensors (30 Hz: this FC)"),
         ParamDef("MC_ROLLRATE_MAX", 220.0, _R, "deg/s", 0.0, 1800.0, _PX4_ATT),
         ParamDef("MC_PITCHRATE_MAX", 220.0, _R, "deg/s", 0.0, 1800.0, _PX4_ATT),
         ParamDef("MC_YAWRATE_MAX", 200.0, _R, "deg/s", 0.0, 1800.0, _PX4_ATT),
@@ -165,7 +166,7 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
         ParamDef("MPC_XY_VEL_MAX", 2.0, _R, "m/s", 0.0, 20.0, "indoor limit (PX4 default 12)"),
         ParamDef("MPC_Z_VEL_MAX_UP", 1.5, _R, "m/s", 0.5, 8.0, "indoor limit (PX4 default 3)"),
         ParamDef("MPC_Z_VEL_MAX_DN", 1.0, _R, "m/s", 0.5, 4.0, "indoor limit (PX4 default 1.5)"),
-        ParamDef("MPC_TILTMAX_AIR", 35.0, _R, "deg", 20.0, 89.0, _PX4_POS),
+        ParamDef("MPC_TILTMAX_AIR", 35.0, _R, "deg", 20.0, 89.0, "indoor limit (PX4 default 45)"),
         ParamDef("MPC_THR_HOVER", ht, _R, "", 0.1, 0.8, "hover_thrust(HexParams, mass_kg)"),
         ParamDef("MPC_USE_HTE", 1, _I, "bool", 0, 1, "PX4 mc_hover_thrust_estimator"),
         ParamDef("MPC_LAND_SPEED", 0.7, _R, "m/s", 0.6, 4.0, _PX4_POS),
@@ -176,8 +177,10 @@ def param_table(hx: HexParams) -> tuple[ParamDef, ...]:
         ParamDef("COM_OBL_RC_ACT", 4, _I, "enum", 0, 5, _DEPLOY + " (PX4 default 0)"),
         ParamDef("COM_DISARM_LAND", 2.0, _R, "s", -1.0, 20.0, _PX4_COM),
         ParamDef("COM_DISARM_PRFLT", 10.0, _R, "s", -1.0, 20.0, _PX4_COM),
-        # 0 warn, 2 land, 3 RTL at critical / land at emergency
-        ParamDef("COM_LOW_BAT_ACT", 3, _I, "enum", 0, 3, _PX4_COM),
+        # 0 warn, 2 land, 3 RTL at critical / land at emergency. Land: the bridge relies on the FC
+        # leaving OFFBOARD at critical battery and putting the vehicle down where it is; indoors
+        # RTL would first climb to its return altitude.
+        ParamDef("COM_LOW_BAT_ACT", 2, _I, "enum", 0, 3, _DEPLOY + " (PX4 default 0)"),
         ParamDef("BAT_LOW_THR", 0.15, _R, "", 0.12, 0.5, _PX4_BAT),
         ParamDef("BAT_CRIT_THR", 0.07, _R, "", 0.05, 0.5, _PX4_BAT),
         ParamDef("BAT_EMERGEN_THR", 0.05, _R, "", 0.03, 0.5, _PX4_BAT),
