@@ -379,10 +379,11 @@ def test_commander_battery_failsafe_latches_worst_level() -> None:
     com.update(0.10)
     assert com.bat_level is BatteryLevel.LOW and com.mode is FlightMode.AUTO_LOITER
     com.update(0.06)
-    assert (com.bat_level, com.mode) == (BatteryLevel.CRITICAL, FlightMode.AUTO_RTL)
+    # COM_LOW_BAT_ACT 2 (the deployed value): Land at critical
+    assert (com.bat_level, com.mode) == (BatteryLevel.CRITICAL, FlightMode.AUTO_LAND)
     com.update(0.5)  # a recovering voltage does not undo the level
     assert (com.bat_level,) == (BatteryLevel.CRITICAL,)
-    assert h.texts[-1] == "Critical battery level: failsafe auto.rtl"
+    assert h.texts[-1] == "Critical battery level: failsafe auto.land"
 
 
 def test_commander_rc_override_leaves_offboard() -> None:
