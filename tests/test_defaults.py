@@ -72,8 +72,9 @@ def test_each_backend_builds_itself_from_its_section():
     cfg = from_dict({"vehicle": {"signing": False, "heartbeat_timeout_s": 3.5}})
     veh = registry.from_config("vehicle", cfg.vehicle, clock=None, thrust_curve=None)
     assert type(veh).__name__ == "PymavlinkVehicle" and veh.heartbeat_timeout_s == 3.5
-    mavsdk_cfg = from_dict({"vehicle": {"backend": "mavsdk", "signing": False,
-                                        "url": "/dev/ttyACM0", "baud": 57600}})
+    mavsdk_cfg = from_dict(
+        {"vehicle": {"backend": "mavsdk", "signing": False, "url": "/dev/ttyACM0", "baud": 57600}}
+    )
     veh2 = registry.from_config("vehicle", mavsdk_cfg.vehicle, clock=None, thrust_curve=None)
     assert type(veh2).__name__ == "MavsdkVehicle"
     assert veh2.heartbeat_timeout_s == mavsdk_cfg.vehicle.heartbeat_timeout_s

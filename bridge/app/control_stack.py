@@ -271,9 +271,7 @@ class ControlStack:
     ) -> VehicleCommand:
         R = quat_to_rot(veh.q_IB)
         _, _, psi = euler_zyx(R)
-        cy = _Cycle(
-            t, dt, veh, tgt, landed, v_blind, impact, self.mass(), R, psi, self.r_oc_B()
-        )
+        cy = _Cycle(t, dt, veh, tgt, landed, v_blind, impact, self.mass(), R, psi, self.r_oc_B())
         mode = intent.vehicle
         if mode is not self._veh_mode:
             self._enter(mode, cy)
@@ -305,8 +303,9 @@ class ControlStack:
         self.along.reset()
         self._psi_station = math.nan
 
-    def _level(self, cy: _Cycle, send: bool, q_d: F64, F: float, u: float, p_bd: F64,
-               psi_d: float) -> VehicleCommand:
+    def _level(
+        self, cy: _Cycle, send: bool, q_d: F64, F: float, u: float, p_bd: F64, psi_d: float
+    ) -> VehicleCommand:
         """A command outside the position loop (no Ω, no tracking error)."""
         return VehicleCommand(
             send, q_d, F, u, cy.r_oc_B, p_bd, psi_d, (0.0, 0.0, psi_d), False, math.nan, 0.0,
