@@ -36,16 +36,14 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from bridge.core import kernels
 from bridge.core.frames import quat_mul, quat_to_rot, skew
 from bridge.core.linalg import inv_small
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
-from bridge.types import AttitudeSample, ImuSample, RigidBodyPose
-
-F64 = NDArray[np.float64]
+from bridge.types import F64, AttitudeSample, ImuSample, RigidBodyPose
 
 _I3 = np.eye(3)
 _G_I = np.array([0.0, 0.0, G0])  # gravity in NED [m/s²]
@@ -152,18 +150,6 @@ def quat_log(q: F64) -> F64:
     if s < 1e-12:
         return 2.0 * np.asarray(v, dtype=float)
     return (2.0 * math.atan2(s, float(q[0])) / s) * np.asarray(v, dtype=float)
-
-
-def _q2R(q: F64) -> F64:
-    """Rotation matrix of a quaternion already known to be unit (internal states)."""
-    w, x, y, z = q.tolist()
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 
 
 def _qmul_exp(q: F64, t0: float, t1: float, t2: float) -> F64:

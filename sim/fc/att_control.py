@@ -9,7 +9,6 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.attitude_control import (
     GeometricAttitudeController,
@@ -18,8 +17,7 @@ from bridge.core.attitude_control import (
     Px4AttitudeParams,
 )
 from bridge.core.frames import E3
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 PROFILES = ("px4", "px4-com")
 
@@ -92,7 +90,7 @@ def build_inner(
     ki = (p("MC_ROLLRATE_I"), p("MC_PITCHRATE_I"), p("MC_YAWRATE_I"))
     kd = np.array([p("MC_ROLLRATE_D"), p("MC_PITCHRATE_D"), p("MC_YAWRATE_D")])
     ilim = (p("MC_RR_INT_LIM"), p("MC_PR_INT_LIM"), p("MC_YR_INT_LIM"))
-    cutoff = max(1.0, p("MC_DTERM_CUTOFF"))
+    cutoff = max(1.0, p("IMU_DGYRO_CUTOFF"))
     yw = p("MC_YAW_WEIGHT")
     sc = torque_scale_B
     if profile == "px4":

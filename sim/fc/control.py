@@ -10,11 +10,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.frames import rot_to_quat
-
-F64 = NDArray[np.float64]
+from bridge.types import F64
 
 
 @dataclass
@@ -56,7 +54,7 @@ def attitude_from_thrust(thr_I: F64, yaw: float) -> tuple[F64, float]:
     return rot_to_quat(R), mag
 
 
-class PositionController:
+class FcPositionController:
     """PX4 mc_pos_control, simplified: P on position, PID on velocity → acceleration → thrust
     vector with hover thrust → attitude setpoint. NED."""
 

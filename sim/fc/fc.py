@@ -26,20 +26,19 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as M
 
 from bridge.core.attitude_control import max_torque_B
 from bridge.core.frames import E3, euler_zyx, quat_to_rot
 from bridge.core.params import G0, HexParams
-from bridge.types import FlightMode, LandedState
+from bridge.types import F64, FlightMode, LandedState
 from drivers.vehicle.atune import atune_message
 from sim.fc.att_control import PROFILES, Inner, Px4Inner, build_inner, rate_gains
 from sim.fc.autotune import Autotune
 from sim.fc.battery import Battery, BatteryLevel
-from sim.fc.clock import ClockLike, DeviceClock
+from sim.fc.clock import ClockLike, FcClock
 from sim.fc.commander import Commander
-from sim.fc.control import PosGains, PositionController, attitude_from_thrust
+from sim.fc.control import FcPositionController, PosGains, attitude_from_thrust
 from sim.fc.estimator import AttitudeFilter, ImuModel, VisionPositionEstimator
 from sim.fc.hover_thrust_estimator import update_hover_thrust
 from sim.fc.land_detector import LandDetector, LandDetectorInput
@@ -55,8 +54,6 @@ from sim.fc.mixer import HexMixer, thrust_to_command
 from sim.fc.navigator import LevelSetpoint, Navigator, RtlPhase, Setpoint
 from sim.fc.offboard import OffboardSetpoint, SetpointKind
 from sim.fc.params import ParamStore, param_table
-
-F64 = NDArray[np.float64]
 
 COM_OFS_TIMEOUT_S = 0.2  # px4-com: a CoM offset older than this is dropped (ΔM → 0)
 COM_OFS_MAX_M = 1.0  # a CoM offset this far from O is not an offset but garbage
@@ -88,7 +85,7 @@ class FlightController:
             raise ValueError(f"profile must be one of {PROFILES}, got {profile!r}")
         self.profile = profile
         self.hex = params or HexParams()
-        self.clock: ClockLike = clock or DeviceClock()
+        self.clock: ClockLike = clock or FcClock()
         self.g = g
         self.rng = np.random.default_rng(seed)
         self.params = ParamStore(param_table(self.hex), param_overrides)
@@ -113,7 +110,7 @@ class FlightController:
         self.mixer = HexMixer(self.hex, self.p("THR_MDL_FAC"))
         # PX4 normalised torque → N m, as PX4's allocator normalises its effectiveness matrix.
         self.torque_scale_B = max_torque_B(self.hex)
-        self.pos = PositionController(PosGains())
+        self.pos = FcPositionController(PosGains())
         self.inner: Inner = build_inner(self.profile, self.p, self.torque_scale_B)
 
         # Sensors / estimate (the IMU draws its turn-on biases from rng after the uid)

@@ -11,17 +11,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.core.frames import E3, exp_so3, rot_to_quat
 from bridge.core.params import G0, HexParams
+from bridge.types import F64
 from sim.fc.mixer import HexMixer, command_to_thrust
-
-F64 = NDArray[np.float64]
 
 
 @dataclass
-class TruthState:
+class RigidHexState:
     """What the world knows (same field names as the FDM's TruthState)."""
 
     t: float
@@ -103,8 +101,8 @@ class RigidHex:
     def r_oc_B(self) -> F64:
         return self.r_oc.copy()
 
-    def state(self) -> TruthState:
-        return TruthState(
+    def state(self) -> RigidHexState:
+        return RigidHexState(
             self.t,
             self.p.copy(),
             self.v.copy(),
