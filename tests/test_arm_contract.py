@@ -93,14 +93,15 @@ def test_contract(rig: Rig) -> None:
             await arm.set_gripper(0.10)
             st = await drive(arm, np.zeros(7), 1.0, sim)
             assert st.gripper_pos == pytest.approx(0.10, abs=3e-3)
-            assert not arm.grasp_detected()  # type: ignore[attr-defined]
+            assert not arm.grasp_detected()
             with rig.lock:
                 rig.sim.set_obstacle_width(0.06)
             await arm.set_gripper(0.0, 0.4)
             st = await drive(arm, np.zeros(7), 1.5, sim)
             assert st.gripper_pos == pytest.approx(0.06, abs=3e-3)
             assert abs(st.gripper_current_A) == pytest.approx(0.4, abs=0.03)
-            assert arm.grasp_detected()  # type: ignore[attr-defined]
+            assert arm.grasp_detected()
+            assert not arm.grasp_detected(still_rad_s=0.0)  # the hook gets the caller's bounds
             # bad input: clear errors, nothing sent
             n = arm.cycles
             for bad in (np.full(7, math.nan), np.zeros(3), np.array([0, 0, 0, math.inf, 0, 0, 0])):
@@ -108,6 +109,10 @@ def test_contract(rig: Rig) -> None:
                     await arm.cycle(bad)
             with pytest.raises(InvalidInputError):
                 await arm.set_gripper(-0.01)
+            for fraction, still in ((0.0, 0.05), (1.5, 0.05), (math.nan, 0.05), (0.8, -0.1),
+                                    (0.8, math.inf)):
+                with pytest.raises(InvalidInputError):
+                    arm.grasp_detected(fraction, still)
             with pytest.raises(InvalidInputError):
                 await arm.set_gripper(0.5)
             with pytest.raises(InvalidInputError):

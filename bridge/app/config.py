@@ -514,6 +514,11 @@ class MissionConfig:
         0.3, "1", "preflight: battery needed to start (> failsafe.low_battery_fraction)",
         "LiPo practice", gt=0, le=1,
     )  # fmt: skip
+    # -- grasp detection (bridge.app.observation) --
+    grasp_settle_s: float = setting(
+        0.3, "s", "grasp: the gripper is commanded closed this long before its stall is read as "
+        "holding the object (the fingers are still travelling before)", _HERE, ge=0, le=5,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -551,6 +556,13 @@ class FailsafeConfig:
     descent_rate_mps: float = setting(
         0.4, "m/s", "descent speed of land, abort_land and blind_descent",
         f"{_PX4} MPC_LAND_SPEED (0.7)", gt=0, le=2,
+    )  # fmt: skip
+    # -- blind-descent touchdown (bridge.core.blind_descent) --
+    touchdown_decel_mps2: float = setting(
+        4.0, "m/s²", "blind_descent: an upward acceleration (NED a_z below minus this, from the "
+        "FC's accelerometer) marks the touchdown; the descent's own thrust, capped at hover, "
+        "never accelerates it upward", "landing on the gear at 0.5–1 m/s decelerates at tens of m/s²",
+        gt=1, le=50,
     )  # fmt: skip
 
 

@@ -36,7 +36,7 @@ import math
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,9 +53,7 @@ from bridge.app.control_stack import (
     VehicleCommand,
     VehicleView,
 )
-from bridge.app.failsafe import FailsafeThresholds, Health, check, phase_facts
 from bridge.app.lifecycle import (
-    LANDED_ALTITUDE_M,
     ExitCode,
     StartState,
     exit_code,
@@ -72,12 +70,23 @@ from bridge.app.mission import (
     Phase,
     VehicleIntent,
 )
+from bridge.app.observation import (
+    ControlFacts,
+    FcSamples,
+    GripperFacts,
+    ObservationInputs,
+    ObservationParams,
+    gripper_settled,
+    newest,
+    observe,
+)
 from bridge.app.sdnotify import SdNotifier
 from bridge.app.telemetry import RunLog
 from bridge.clock import Clock, MonotonicClock
 from bridge.clock import sleep as clock_sleep
 from bridge.clock import wait_for as clock_wait_for
 from bridge.core.arm_control import gripper_close, gripper_open
+from bridge.core.blind_descent import BlindDescentParams, BlindSamples, BlindState, blind_step
 from bridge.core.estimator import VehicleEstimator
 from bridge.core.frames import euler_zyx, quat_to_rot
 from bridge.core.target_estimator import TargetEstimator
@@ -153,7 +162,7 @@ class Service:
         self.mission = Mission(mp)
         self.experiment = experiment
         self.experiment_switch_s = experiment_switch_s
-        self.thresholds = FailsafeThresholds.from_config(cfg.failsafe)
+        self.obs_params = ObservationParams.from_config(cfg)
         self.est = VehicleEstimator()
         self.tgt_est = TargetEstimator()
         self.s = ServiceState(compensation=cfg.control.compensation)
@@ -171,8 +180,8 @@ class Service:
         self._bg: set[asyncio.Task[Any]] = set()
         self._v_prev: tuple[float, np.ndarray] | None = None
         self._acc_z_f = 0.0
-        self._v_dr: np.ndarray | None = None
-        self._impact = False
+        self._blind = BlindState()
+        self.blind_params = BlindDescentParams(cfg.failsafe.touchdown_decel_mps2)
         self._n_refusals = 0
         self._stop_why: str | None = None  # a stop was requested (signal, --duration)
         self._handed_over = False
@@ -251,118 +260,59 @@ class Service:
             return None
         return TargetView(np.asarray(ts.p_I), np.asarray(ts.v_I), np.asarray(ts.q_IT), ts.yaw_rate)
 
-    def _newest(self, name: str, t_fallback: float) -> float:
+    def _newest(self, name: str, t_estimator: float) -> float:
+        """The newest valid pose time of ``name``: the backend's or the estimator's [s]."""
         p = self.mocap.latest(name)
-        if p is None or not p.tracking_valid:
-            return t_fallback
-        return max(p.stamp.t_local, t_fallback) if math.isfinite(t_fallback) else p.stamp.t_local
+        return newest(p.stamp.t_local if p is not None and p.tracking_valid else math.nan,
+                      t_estimator)
 
-    def _age(self, t: float, t_sample: float) -> float:
-        return t - t_sample if math.isfinite(t_sample) else math.nan
+    def _observation_inputs(self, t: float, veh: VehicleView | None) -> ObservationInputs:
+        """This cycle's samples for :func:`~bridge.app.observation.observe`."""
+        tel = self.vehicle.telemetry
+        att = tel.attitude
+        v, a = self.s.vcmd, self.s.acmd
+        gripper = GripperFacts(self.s.gripper_closed, self.s.gripper_closed_since)
+        if gripper_settled(t, gripper, self.obs_params.grasp_settle_s):
+            gripper = replace(gripper, grasp_detected=self.arm.grasp_detected())
+        return ObservationInputs(
+            t=t,
+            phase=self.mission.phase,
+            fc=FcSamples(
+                heartbeat_t=tel.last_heartbeat_local,
+                attitude_t=att.stamp.t_local if att is not None else math.nan,
+                q_IB=att.q_IB if att is not None else None,
+                status=tel.status,
+                battery_remaining=tel.battery.remaining if tel.battery is not None else math.nan,
+            ),
+            p_b_I=veh.p_I if veh is not None else None,
+            q_IB=veh.q_IB if veh is not None else None,
+            vehicle_pose_t=self._newest(self.cfg.mocap.vehicle_body, self.s.vehicle_pose_t),
+            target_pose_t=self._newest(self.cfg.mocap.target_body, self.s.target_pose_t),
+            mocap_yaw_rad=self.s.mocap_yaw,
+            arm_state=self.s.arm_state,
+            arm_state_t=self.s.arm_state_t,
+            gripper=gripper,
+            control=ControlFacts(
+                tracking_error_m=v.tracking_error_m if v is not None else 0.0,
+                at_takeoff_altitude=bool(v and v.at_takeoff_altitude),
+                in_omega=bool(v and v.in_omega),
+                arm_at_goal=bool(a and a.arm_at_goal),
+                grasp_aligned=bool(a and a.grasp_aligned),
+                touchdown=self.stack.touchdown,
+            ),
+            seen_offboard=self.s.seen_offboard,
+            handing_over=self.s.handing_over,
+        )
 
     def _observe(self, t: float, veh: VehicleView | None) -> Observation:
-        tel = self.vehicle.telemetry
-        st = tel.status
-        fs = self.cfg.failsafe
-        # The link is alive while anything arrives: HEARTBEAT is only 1 Hz, the attitude stream
-        # 50–100 Hz, so a single late heartbeat does not look like a dead link.
-        t_link = tel.last_heartbeat_local
-        if tel.attitude is not None and math.isfinite(tel.attitude.stamp.t_local):
-            t_link = (
-                max(t_link, tel.attitude.stamp.t_local)
-                if math.isfinite(t_link)
-                else tel.attitude.stamp.t_local
-            )
-        link_ok = math.isfinite(t_link) and t - t_link < fs.fc_link_timeout_s
-        armed = bool(st.armed) if st else False
-        offboard = bool(st and st.mode is FlightMode.OFFBOARD)
-        if offboard:
-            self.s.seen_offboard = True
-        landed_state = st.landed if st else LandedState.UNDEFINED
-        alt = -float(veh.p_I[2]) if veh is not None else 0.0
-        if landed_state in (LandedState.ON_GROUND,):
-            landed = True
-        elif landed_state in (LandedState.IN_AIR, LandedState.TAKEOFF, LandedState.LANDING):
-            landed = False
-        else:
-            landed = alt < LANDED_ALTITUDE_M  # no landed state from the FC
-        landed = landed or self.stack.touchdown
-        # ages from the backend's newest pose: the estimator may not have consumed it yet when
-        # this loop wakes first after a stall of the event loop
-        mocap_age = self._age(t, self._newest(self.cfg.mocap.vehicle_body, self.s.vehicle_pose_t))
-        tgt_age = self._age(t, self._newest(self.cfg.mocap.target_body, self.s.target_pose_t))
-        arm_age = self._age(t, self.s.arm_state_t)
-        arm_err = bool(self.s.arm_state and any(self.s.arm_state.hardware_errors))
-        arm_ok = math.isfinite(arm_age) and arm_age < fs.arm_silent_s and not arm_err
-        yaw_ok = False
-        if st is not None and tel.attitude is not None and math.isfinite(self.s.mocap_yaw):
-            fc_yaw = euler_zyx(quat_to_rot(tel.attitude.q_IB))[2]
-            d = math.atan2(math.sin(fc_yaw - self.s.mocap_yaw), math.cos(fc_yaw - self.s.mocap_yaw))
-            yaw_ok = abs(d) < math.radians(self.cfg.mission.yaw_agreement_deg)
-        batt = tel.battery.remaining if tel.battery is not None else math.nan
-        batt = batt if math.isfinite(batt) else 1.0
-        v = self.s.vcmd
-        a = self.s.acmd
-        phase = self.mission.phase
-        pf = phase_facts(phase, landed, self.s.seen_offboard and not self.s.handing_over)
-        tilt = 0.0
-        if veh is not None:
-            R = quat_to_rot(veh.q_IB)
-            tilt = math.acos(max(-1.0, min(1.0, float(R[2, 2]))))
-        track_err = v.tracking_error_m if v is not None else 0.0
-        if not pf.tracking_checked:
-            track_err = 0.0
-        health = Health(
-            airborne=pf.airborne,
-            commanding=pf.commanding,
-            fc_link_age_s=self._age(t, t_link),
-            offboard=offboard,
-            mocap_age_s=mocap_age,
-            target_age_s=tgt_age,
-            grasping=pf.grasping,
-            arm_age_s=arm_age,
-            arm_hw_error=arm_err,
-            tilt_rad=tilt,
-            tracking_error_m=track_err,
-            p_b_I=veh.p_I if veh is not None else np.full(3, math.nan),
-            battery_fraction=batt,
-        )
-        failsafes = check(health, self.thresholds)
-        for f in failsafes:
+        obs = observe(self._observation_inputs(t, veh), self.obs_params)
+        self.s.seen_offboard = self.s.seen_offboard or obs.offboard
+        for f in obs.failsafes:
             if f.kind.value not in self._failsafes_seen:
                 self._failsafes_seen.add(f.kind.value)
-                self._event("failsafe", failsafe=f.kind.value, detail=f.detail, phase=phase.value)
-        closed_on_object = False
-        grasp_fn = getattr(self.arm, "grasp_detected", None)
-        if (
-            self.s.gripper_closed
-            and math.isfinite(self.s.gripper_closed_since)
-            and t - self.s.gripper_closed_since > 0.3
-        ):
-            if callable(grasp_fn):
-                closed_on_object = bool(grasp_fn())
-            elif self.s.arm_state is not None:
-                closed_on_object = self.s.arm_state.gripper_pos > 0.03
-        return Observation(
-            t=t,
-            fc_link_ok=link_ok,
-            armed=armed,
-            offboard=offboard,
-            landed=landed,
-            mocap_ok=math.isfinite(mocap_age) and mocap_age < fs.mocap_stale_s,
-            target_ok=math.isfinite(tgt_age) and tgt_age < fs.target_lost_s,
-            arm_ok=arm_ok,
-            yaw_agrees=yaw_ok,
-            battery_fraction=batt,
-            altitude_m=alt,
-            at_takeoff_altitude=bool(v and v.at_takeoff_altitude),
-            in_omega=bool(v and v.in_omega),
-            tracking_error_m=track_err,
-            arm_at_goal=bool(a and a.arm_at_goal),
-            grasp_aligned=bool(a and a.grasp_aligned),
-            gripper_closed_on_object=closed_on_object,
-            failsafes=failsafes,
-        )
+                phase = self.mission.phase.value
+                self._event("failsafe", failsafe=f.kind.value, detail=f.detail, phase=phase)
+        return obs
 
     # ------------------------------------------------------------------ vehicle
     async def _arm_and_offboard(self) -> None:
@@ -465,25 +415,21 @@ class Service:
         return self._acc_z_f
 
     def _blind_v(self, t: float, dt: float, veh: VehicleView) -> np.ndarray | None:
-        """Velocity [m/s, NED] without mocap: the FC's own (dead-reckoned) estimate while it is
-        fresh, else the IMU's specific force integrated from the last good velocity."""
+        """Velocity [m/s, NED] without mocap (:func:`bridge.core.blind_descent.blind_step`)."""
         tel = self.vehicle.telemetry
-        lp = tel.local_position
-        if lp is not None and t - lp.stamp.t_local < 0.2 and np.all(np.isfinite(lp.v_I)):
-            self._v_dr = np.asarray(lp.v_I, dtype=float).copy()
-            return self._v_dr
-        if self._v_dr is None:
-            self._v_dr = np.asarray(veh.v_I, dtype=float).copy()  # last mocap-backed velocity
-        imu, att = tel.imu, tel.attitude
-        if imu is None or att is None or t - imu.stamp.t_local > 0.2:
-            return None
-        R = quat_to_rot(att.q_IB)
-        a_I = R @ np.asarray(imu.acc_B, dtype=float) + np.array([0.0, 0.0, 9.80665])
-        # touchdown shows as a hard upward deceleration (at ~0.5–1 m/s onto the gear)
-        if float(a_I[2]) < -4.0:
-            self._impact = True
-        self._v_dr = self._v_dr + a_I * dt
-        return self._v_dr
+        lp, imu, att = tel.local_position, tel.imu, tel.attitude
+        samples = BlindSamples(
+            t=t,
+            dt=dt,
+            v_mocap_I=veh.v_I,
+            fc_v_I=lp.v_I if lp is not None else None,
+            fc_v_t=lp.stamp.t_local if lp is not None else math.nan,
+            imu_f_B=imu.acc_B if imu is not None else None,
+            imu_t=imu.stamp.t_local if imu is not None else math.nan,
+            q_IB=att.q_IB if att is not None else None,
+        )
+        self._blind, v = blind_step(self._blind, samples, self.blind_params)
+        return v
 
     async def _vehicle_body(self, t: float) -> None:
         dt = (
@@ -529,10 +475,9 @@ class Service:
         blind = intent.vehicle is VehicleIntent.BLIND_DESCENT
         v_blind = self._blind_v(t, dt, veh) if blind else None
         if not blind:
-            self._v_dr = None
-            self._impact = False
+            self._blind = BlindState()
         cmd = self.stack.vehicle_step(
-            t, dt, intent, veh, tgt, obs.landed, acc_z, v_blind, self._impact
+            t, dt, intent, veh, tgt, obs.landed, acc_z, v_blind, self._blind.impact
         )
         self.s.vcmd = cmd
         if not cmd.send:

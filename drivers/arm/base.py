@@ -18,6 +18,11 @@ from bridge.errors import InvalidInputError
 from bridge.types import F64, ArmState
 
 N_JOINTS = 7
+#: Grasp detection defaults: a gripper closed on an object stalls at its current (or torque) limit
+#: and stops, while fingers still travelling draw less and move. Fraction of the limit [1] and the
+#: actuator speed [rad/s] below which it counts as still.
+GRASP_LOAD_FRACTION = 0.8
+GRASP_STILL_RAD_S = 0.05
 
 
 class Arm(ABC):
@@ -57,6 +62,19 @@ class Arm(ABC):
         await self._set_gripper(opening_m, current_limit_A)
 
     @final
+    def grasp_detected(
+        self, fraction: float = GRASP_LOAD_FRACTION, still_rad_s: float = GRASP_STILL_RAD_S
+    ) -> bool:
+        """The gripper stalled on something in the last cycle's state: its load (the servo's
+        current, an actuator's torque) at least ``fraction`` (0, 1] of the limit it was closed
+        with and its actuator slower than ``still_rad_s`` [rad/s]. False before any state."""
+        if not (math.isfinite(fraction) and 0.0 < fraction <= 1.0):
+            raise InvalidInputError(f"grasp load fraction must be in (0, 1], got {fraction!r}")
+        if not (math.isfinite(still_rad_s) and still_rad_s >= 0.0):
+            raise InvalidInputError(f"still speed must be finite and >= 0, got {still_rad_s!r}")
+        return bool(self._grasp_detected(fraction, still_rad_s))
+
+    @final
     async def stop(self) -> None:
         """Zero joint rates now (servos hold position)."""
         await self._cycle(np.zeros(N_JOINTS))
@@ -80,3 +98,6 @@ class Arm(ABC):
 
     @abstractmethod
     async def _reboot(self, servo_index: int) -> None: ...
+
+    @abstractmethod
+    def _grasp_detected(self, fraction: float, still_rad_s: float) -> bool: ...

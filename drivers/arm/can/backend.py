@@ -243,8 +243,9 @@ class CanArm(Arm):
     def gripper_current_A(self) -> float:
         return self.last_state.gripper_current_A if self.last_state else math.nan
 
-    def grasp_detected(self, fraction: float = 0.8, still_rad_s: float = 0.05) -> bool:
-        """The gripper stalled on something: |torque| ≥ fraction × its limit, not moving."""
+    def _grasp_detected(self, fraction: float, still_rad_s: float) -> bool:
+        """|torque| ≥ fraction × the gripper's torque limit and its actuator still, in the last
+        feedback."""
         if self.gripper_id is None or self.gripper_id not in self._fb:
             return False
         fb = self._fb[self.gripper_id]

@@ -391,9 +391,9 @@ class DynamixelArm(Arm):
     def gripper_current_A(self) -> float:
         return self.last_state.gripper_current_A if self.last_state else math.nan
 
-    def grasp_detected(self, fraction: float = 0.8, still_rad_s: float = 0.05) -> bool:
-        """The gripper stalled on something: |current| ≥ fraction × its limit, not moving
-        (from the last cycle)."""
+    def _grasp_detected(self, fraction: float, still_rad_s: float) -> bool:
+        """|current| ≥ fraction × the gripper's current limit and its servo still, in the last
+        cycle's state."""
         st = self.last_state
         return st is not None and abs(st.gripper_current_A) >= fraction * \
             self.gripper_current_limit_A and abs(self._gripper_rate) < still_rad_s
