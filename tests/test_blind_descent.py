@@ -29,8 +29,15 @@ AT_REST_B = np.array([0.0, 0.0, -G0])  # specific force of a level vehicle at re
 
 
 def _imu(t: float, f_B, q=LEVEL, v_mocap=(0.0, 0.0, 0.0), dt: float = 0.01, **kw) -> BlindSamples:
-    return BlindSamples(t=t, dt=dt, v_mocap_I=np.array(v_mocap, dtype=float),
-                        imu_f_B=np.asarray(f_B, dtype=float), imu_t=t, q_IB=q, **kw)
+    return BlindSamples(
+        t=t,
+        dt=dt,
+        v_mocap_I=np.array(v_mocap, dtype=float),
+        imu_f_B=np.asarray(f_B, dtype=float),
+        imu_t=t,
+        q_IB=q,
+        **kw,
+    )
 
 
 def _run(samples: list[BlindSamples], s: BlindState | None = None):
@@ -64,8 +71,9 @@ def test_free_fall_gains_g_downward_in_ned():
     dt=st.floats(1e-3, 0.1),
     n=st.integers(1, 50),
 )
-def test_integration_matches_the_closed_form_with_gravity_and_bias(roll, pitch, yaw, bias, v0, dt,
-                                                                   n):
+def test_integration_matches_the_closed_form_with_gravity_and_bias(
+    roll, pitch, yaw, bias, v0, dt, n
+):
     """A vehicle held at a constant attitude whose accelerometer reads the rest specific force
     plus a bias b_B: v(n dt) = v₀ + n dt (R_IB (f_rest + b_B) + g e₃) = v₀ + n dt R_IB b_B."""
     q = quat_from_euler_zyx(roll, pitch, yaw)
@@ -84,15 +92,19 @@ def test_the_fcs_velocity_wins_while_fresh_and_the_integration_starts_from_it():
     s, v = blind_step(BlindState(), x, P)
     assert v == pytest.approx(v_fc) and s.v_I == pytest.approx(v_fc)
     # the FC's velocity goes stale: integrate on from it, not from the mocap velocity
-    x2 = _imu(1.01, np.zeros(3), v_mocap=(5.0, 5.0, 5.0), fc_v_I=v_fc,
-              fc_v_t=1.01 - (FC_VELOCITY_MAX_AGE_S + 1e-6))
-    s2, v2 = blind_step(s, x2, P)
+    x2 = _imu(
+        1.01,
+        np.zeros(3),
+        v_mocap=(5.0, 5.0, 5.0),
+        fc_v_I=v_fc,
+        fc_v_t=1.01 - (FC_VELOCITY_MAX_AGE_S + 1e-6),
+    )
+    _, v2 = blind_step(s, x2, P)
     assert v2 == pytest.approx(v_fc + np.array([0.0, 0.0, G0 * 0.01]))
 
 
 def test_a_non_finite_fc_velocity_is_not_used():
-    x = _imu(1.0, AT_REST_B, v_mocap=(0.0, 0.0, 0.3), fc_v_I=np.array([math.nan, 0, 0]),
-             fc_v_t=1.0)
+    x = _imu(1.0, AT_REST_B, v_mocap=(0.0, 0.0, 0.3), fc_v_I=np.array([math.nan, 0, 0]), fc_v_t=1.0)
     _, v = blind_step(BlindState(), x, P)
     assert v == pytest.approx([0.0, 0.0, 0.3])
 
@@ -104,20 +116,39 @@ def test_the_first_cycle_starts_from_the_last_mocap_velocity():
 
 def test_no_velocity_without_a_fresh_imu_sample_but_the_state_is_kept():
     s0 = BlindState(np.array([0.0, 0.0, 0.5]))
-    stale = BlindSamples(t=2.0, dt=0.01, v_mocap_I=np.zeros(3), imu_f_B=np.zeros(3),
-                         imu_t=2.0 - IMU_MAX_AGE_S - 1e-6, q_IB=LEVEL)
+    stale = BlindSamples(
+        t=2.0,
+        dt=0.01,
+        v_mocap_I=np.zeros(3),
+        imu_f_B=np.zeros(3),
+        imu_t=2.0 - IMU_MAX_AGE_S - 1e-6,
+        q_IB=LEVEL,
+    )
     s, v = blind_step(s0, stale, P)
     assert v is None and s.v_I == pytest.approx([0.0, 0.0, 0.5])
-    young = BlindSamples(t=2.0, dt=0.01, v_mocap_I=np.zeros(3), imu_f_B=np.zeros(3),
-                         imu_t=2.0 - IMU_MAX_AGE_S + 1e-6, q_IB=LEVEL)
+    young = BlindSamples(
+        t=2.0,
+        dt=0.01,
+        v_mocap_I=np.zeros(3),
+        imu_f_B=np.zeros(3),
+        imu_t=2.0 - IMU_MAX_AGE_S + 1e-6,
+        q_IB=LEVEL,
+    )
     assert blind_step(s0, young, P)[1] is not None
     for x in (
         BlindSamples(t=2.0, dt=0.01, v_mocap_I=np.zeros(3)),  # no IMU, no attitude
         BlindSamples(t=2.0, dt=0.01, v_mocap_I=np.zeros(3), imu_f_B=np.zeros(3), imu_t=2.0),
-        BlindSamples(t=2.0, dt=0.01, v_mocap_I=np.zeros(3), imu_f_B=np.zeros(3),
-                     imu_t=math.nan, q_IB=LEVEL),
-        BlindSamples(t=2.0, dt=0.01, v_mocap_I=np.zeros(3), imu_f_B=np.array([0, 0, math.nan]),
-                     imu_t=2.0, q_IB=LEVEL),
+        BlindSamples(
+            t=2.0, dt=0.01, v_mocap_I=np.zeros(3), imu_f_B=np.zeros(3), imu_t=math.nan, q_IB=LEVEL
+        ),
+        BlindSamples(
+            t=2.0,
+            dt=0.01,
+            v_mocap_I=np.zeros(3),
+            imu_f_B=np.array([0, 0, math.nan]),
+            imu_t=2.0,
+            q_IB=LEVEL,
+        ),
     ):
         s, v = blind_step(s0, x, P)
         assert v is None and s.v_I == pytest.approx([0.0, 0.0, 0.5])

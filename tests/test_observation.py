@@ -53,8 +53,13 @@ def _flying(**kw) -> ObservationInputs:
     base = ObservationInputs(
         t=T,
         phase=Phase.TRACK,
-        fc=FcSamples(heartbeat_t=T - 0.5, attitude_t=T - 0.01, q_IB=quat_from_euler_zyx(0, 0, 0.3),
-                     status=_status(), battery_remaining=0.8),
+        fc=FcSamples(
+            heartbeat_t=T - 0.5,
+            attitude_t=T - 0.01,
+            q_IB=quat_from_euler_zyx(0, 0, 0.3),
+            status=_status(),
+            battery_remaining=0.8,
+        ),
         p_b_I=np.array([0.0, 0.0, -1.5]),
         q_IB=quat_from_euler_zyx(0.0, 0.0, 0.3),
         vehicle_pose_t=T - 0.005,
@@ -99,8 +104,10 @@ def test_landed_guess(state, alt, touchdown, landed):
 
 
 def test_landed_from_the_estimate_height_without_a_landed_state():
-    low = _flying(fc=replace(_flying().fc, status=_status(LandedState.UNDEFINED)),
-                  p_b_I=np.array([0.0, 0.0, -(LANDED_ALTITUDE_M - 0.05)]))
+    low = _flying(
+        fc=replace(_flying().fc, status=_status(LandedState.UNDEFINED)),
+        p_b_I=np.array([0.0, 0.0, -(LANDED_ALTITUDE_M - 0.05)]),
+    )
     assert observe(low, P).landed
     high = replace(low, p_b_I=np.array([0.0, 0.0, -(LANDED_ALTITUDE_M + 0.05)]))
     assert not observe(high, P).landed  # a sign error in −z would call 0.5 m up "landed"
@@ -149,16 +156,18 @@ def test_a_never_heard_fc_is_lost_only_once_we_command_it():
     assert math.isnan(health(silent).fc_link_age_s) and not observe(silent, P).fc_link_ok
     assert FailsafeKind.FC_LINK_LOST in _kinds(silent)
     # before OFFBOARD was ever seen, and while a stop hands the vehicle over, we command nothing
-    not_yet = replace(silent, seen_offboard=False,
-                      fc=replace(silent.fc, status=_status(mode=FlightMode.POSCTL)))
+    not_yet = replace(
+        silent, seen_offboard=False, fc=replace(silent.fc, status=_status(mode=FlightMode.POSCTL))
+    )
     assert FailsafeKind.FC_LINK_LOST not in _kinds(not_yet)
     handing = replace(silent, handing_over=True)
     assert FailsafeKind.FC_LINK_LOST not in _kinds(handing)
 
 
 def test_offboard_seen_this_cycle_counts_as_commanding():
-    x = _flying(seen_offboard=False, fc=replace(_flying().fc, heartbeat_t=math.nan,
-                                                attitude_t=math.nan))
+    x = _flying(
+        seen_offboard=False, fc=replace(_flying().fc, heartbeat_t=math.nan, attitude_t=math.nan)
+    )
     assert health(x).commanding  # the FC reports OFFBOARD now
     left = replace(x, fc=replace(x.fc, status=_status(mode=FlightMode.AUTO_LOITER)))
     assert not health(left).commanding
@@ -186,8 +195,9 @@ def test_target_lost_only_while_grasping():
     assert not observe(aged, P).target_ok
     assert FailsafeKind.TARGET_LOST not in _kinds(aged)  # TRACK: the target may wander off
     assert FailsafeKind.TARGET_LOST in _kinds(replace(aged, phase=Phase.REACH))
-    assert FailsafeKind.TARGET_LOST not in _kinds(_flying(phase=Phase.REACH,
-                                                          target_pose_t=T - 0.9 * lim))
+    assert FailsafeKind.TARGET_LOST not in _kinds(
+        _flying(phase=Phase.REACH, target_pose_t=T - 0.9 * lim)
+    )
 
 
 def test_an_arm_hardware_error_is_a_fault_even_when_fresh():
@@ -270,6 +280,10 @@ def test_grasp_needs_the_gripper_settled_and_the_arms_detection():
     assert not observe(_flying(gripper=early), P).gripper_closed_on_object
     nothing = replace(closed, grasp_detected=False)  # closed on air
     assert not observe(_flying(gripper=nothing), P).gripper_closed_on_object
-    for g in (GripperFacts(), replace(closed, closed=False), replace(closed, closed_since=math.nan)):
+    for g in (
+        GripperFacts(),
+        replace(closed, closed=False),
+        replace(closed, closed_since=math.nan),
+    ):
         assert not gripper_settled(T, g, settle)
         assert not observe(_flying(gripper=g), P).gripper_closed_on_object

@@ -561,8 +561,8 @@ class FailsafeConfig:
     touchdown_decel_mps2: float = setting(
         4.0, "m/s²", "blind_descent: an upward acceleration (NED a_z below minus this, from the "
         "FC's accelerometer) marks the touchdown; the descent's own thrust, capped at hover, "
-        "never accelerates it upward", "landing on the gear at 0.5–1 m/s decelerates at tens of m/s²",
-        gt=1, le=50,
+        "never accelerates it upward",
+        "landing on the gear at 0.5–1 m/s decelerates at tens of m/s²", gt=1, le=50,
     )  # fmt: skip
 
 

@@ -6,8 +6,9 @@ Pure: no I/O, no clock, no drivers. The service copies the drivers' newest sampl
 pinned by ``tests/test_observation.py``:
 
 - **Ages** [s] are ``t − t_sample`` of the newest sample, NaN when the stream never arrived. For
-  the mission a stream is *fresh* when its age is finite and below its limit (:func:`fresh`); the
-  failsafe monitor calls it *stale* when its age is NaN or above the limit (``bridge.app.failsafe``).
+  the mission a stream is *fresh* when its age is finite and below its limit (:func:`fresh`);
+  the failsafe monitor calls it *stale* when its age is NaN or above the limit
+  (``bridge.app.failsafe``).
 - **FC link**: the newest of HEARTBEAT and the attitude stream counts. HEARTBEAT is 1 Hz and the
   attitude stream 50–100 Hz, so one late heartbeat does not look like a dead link. Limit
   ``failsafe.fc_link_timeout_s``.
