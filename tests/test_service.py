@@ -1,6 +1,7 @@
 """A real Service on in-process fake drivers and virtual time (tests/service_helpers.py): the
 mission from preflight to done, and the failsafe paths end to end (mocap lost, with and without
-the FC's velocity; FC link lost; arm fault). Each run is tens of seconds of virtual time."""
+the FC's velocity; FC link lost; the FC leaving OFFBOARD; arm fault). Each run is 5–20 s of
+virtual time and about a second of CPU."""
 
 from __future__ import annotations
 
@@ -157,6 +158,29 @@ def test_fc_link_lost_stops_commanding_and_ends_once_the_fc_has_landed():
     assert rig.phases()[-2:] == ["fc_control", "done"]
     assert rig.world.mode is FlightMode.AUTO_LAND  # PX4's offboard loss, not the bridge
     assert rig.service.exit_status is ExitCode.SAFE_LANDED
+
+
+def test_the_fc_leaving_offboard_hands_the_vehicle_to_it():
+    """A pilot or an FC failsafe switches to Hold: the bridge stops commanding; the run ends once
+    the FC has landed and disarmed."""
+    rig = make_rig()
+
+    async def body(rig: Rig) -> None:
+        rig.start()
+        await rig.until(_phase_is(rig, Phase.TRACK), 30.0, "track")
+        rig.world.mode = FlightMode.AUTO_LOITER
+        await rig.until(_phase_is(rig, Phase.FC_CONTROL), 1.0, "fc_control")
+        n_sent = rig.vehicle.setpoints_sent
+        await rig.clock.run(rig.clock.sleep(2.0), 3.0)
+        assert rig.vehicle.setpoints_sent == n_sent  # nothing sent to an FC that flies itself
+        assert not rig.world.on_ground  # and nothing else done to it: it holds
+        rig.world.mode = FlightMode.AUTO_LAND  # the pilot lands it
+        assert await rig.finish(20.0) == "failsafe: left_offboard"
+
+    _run(rig, body)
+    assert _failsafes(rig)[0] == "left_offboard"
+    assert rig.phases()[-2:] == ["fc_control", "done"]
+    assert _on_the_floor_disarmed(rig) and rig.service.exit_status is ExitCode.SAFE_LANDED
 
 
 def test_an_arm_fault_holds_then_lands_with_the_arm_limp():
