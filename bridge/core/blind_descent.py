@@ -86,9 +86,9 @@ class BlindState:
     impact: bool = False
 
 
-def fresh(t: float, t_sample: float, max_age_s: float) -> bool:
-    """Whether a sample measured at ``t_sample`` is at most ``max_age_s`` old at ``t`` [s]
-    (False for NaN times)."""
+def _not_older(t: float, t_sample: float, max_age_s: float) -> bool:
+    """A sample measured at ``t_sample`` is at most ``max_age_s`` old at ``t`` [s] (False for
+    NaN times)."""
     return t - t_sample <= max_age_s
 
 
@@ -111,7 +111,7 @@ def blind_step(
     v0 = state.v_I
     if v0 is None:
         v0 = np.asarray(x.v_mocap_I, dtype=float).copy()
-    if x.imu_f_B is None or x.q_IB is None or not fresh(x.t, x.imu_t, IMU_MAX_AGE_S):
+    if x.imu_f_B is None or x.q_IB is None or not _not_older(x.t, x.imu_t, IMU_MAX_AGE_S):
         return BlindState(v0, state.impact), None
     f_B, q = np.asarray(x.imu_f_B, dtype=float), np.asarray(x.q_IB, dtype=float)
     if not (np.all(np.isfinite(f_B)) and np.all(np.isfinite(q))):
