@@ -604,6 +604,88 @@ class TelemetryConfig:
     )  # fmt: skip
 
 
+# -- [ros2]: the optional ROS 2 view (rmw_zenoh's wire format), kept apart from the rest ------
+
+_RMWZ = "rmw_zenoh (docs/design.md; its router rmw_zenohd listens on tcp/[::]:7447)"
+
+
+def _ros_namespace(s: str) -> str | None:
+    """'/' or a ROS namespace like /lab/hex1"""
+    from drivers.ros2.rmw_zenoh import check_namespace
+
+    return check_namespace(s)
+
+
+def _ros_name(s: str) -> str | None:
+    """a ROS name token ([A-Za-z_][A-Za-z0-9_]*)"""
+    from drivers.ros2.rmw_zenoh import check_name
+
+    return check_name(s)
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    enable: bool = setting(
+        False, "", "publish mocap, estimates and mission phase as ROS 2 topics over Zenoh "
+        "(docs/ros2.md; needs the extra aerograsp[ros2])", _RMWZ,
+    )  # fmt: skip
+    domain_id: int = setting(0, "", "ROS_DOMAIN_ID of the topics", "ROS 2 (DDS domains)", ge=0,
+                             le=232)  # fmt: skip
+    namespace: str = setting(
+        "/", "", "ROS namespace of the node and its relative topics", "ROS 2 names",
+        text=_ros_namespace,
+    )  # fmt: skip
+    node_name: str = setting("aerograsp", "", "ROS node name", "ROS 2 names", text=_ros_name)
+    mode: str = setting(
+        "client", "", "Zenoh session mode of the ROS 2 session (client: through the router; "
+        "peer: also direct links, needs a listen endpoint ROS nodes can reach)", _RMWZ,
+        choices=("peer", "client"),
+    )  # fmt: skip
+    connect: tuple[str, ...] = setting(
+        ("tcp/127.0.0.1:7447",), "", "Zenoh endpoints of the ROS 2 router (rmw_zenohd)", _RMWZ,
+        text=_zenoh_endpoint, length=(0, 16),
+    )  # fmt: skip
+    listen: tuple[str, ...] = setting(
+        (), "", "Zenoh endpoints the ROS 2 session listens on", _RMWZ, text=_zenoh_endpoint,
+        length=(0, 16),
+    )  # fmt: skip
+    zenoh_config: str = setting(
+        "", "", "Zenoh JSON5 config of the ROS 2 session, loaded first; empty: none", _RMWZ,
+        text=_path_or_empty,
+    )  # fmt: skip
+    rate_hz: float = setting(
+        20.0, "Hz", "publication rate of odometry, TF and clock (every k-th telemetry tick; at "
+        "most telemetry.rate_hz)", _HERE, ge=0.1, le=100,
+    )  # fmt: skip
+    mocap: bool = setting(
+        True, "", "mocap/<body>/pose (geometry_msgs/PoseStamped) for the vehicle and target "
+        "bodies, each new pose once", "REP 103/105",
+    )  # fmt: skip
+    odometry: bool = setting(
+        True, "", "vehicle/odom and target/odom (nav_msgs/Odometry) from the estimates",
+        "REP 105",
+    )  # fmt: skip
+    tf: bool = setting(True, "", "/tf (tf2_msgs/TFMessage): world → vehicle and world → target",
+                       "REP 105")  # fmt: skip
+    phase: bool = setting(
+        True, "", "mission/phase (std_msgs/String): on each change and once a second", _HERE
+    )
+    clock: bool = setting(
+        False, "", "/clock (rosgraph_msgs/Clock) from the bridge clock, for ROS nodes run with "
+        "use_sim_time (the header stamps are on this clock)", "ROS 2 Clock and Time design",
+    )  # fmt: skip
+    world_frame: str = setting(
+        "map", "", "frame_id of the ENU world (mocap's NED origin)", "REP 105", text=_ros_name
+    )
+    vehicle_frame: str = setting(
+        "base_link", "", "frame_id of the vehicle body (FLU at O)", "REP 105", text=_ros_name
+    )
+    target_frame: str = setting(
+        "target", "", "frame_id of the target (its Σ_T as a FLU-style frame: x, −y, −z)", _HERE,
+        text=_ros_name,
+    )  # fmt: skip
+
+
 @dataclass(frozen=True)
 class Config:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
@@ -615,6 +697,7 @@ class Config:
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     lifecycle: LifecycleConfig = field(default_factory=LifecycleConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
 
 
 # -- loading ---------------------------------------------------------------------------------

@@ -892,7 +892,14 @@ def open_zenoh_session(cfg: Config, lockstep: bool = False) -> zenoh.Session:
                         config_file=m.zenoh_config or None)
 
 
-def open_run_log(cfg: Config, tag: str, header: dict[str, Any], publish: Any = None) -> RunLog:
+def open_run_log(
+    cfg: Config,
+    tag: str,
+    header: dict[str, Any],
+    publish: Any = None,
+    clock: Clock | None = None,
+    mocap: Any = None,
+) -> RunLog:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     path = Path(cfg.telemetry.log_dir) / f"{tag}-{stamp}.jsonl"
     return RunLog(
@@ -901,17 +908,33 @@ def open_run_log(cfg: Config, tag: str, header: dict[str, Any], publish: Any = N
         publish=publish,
         key_prefix=cfg.telemetry.key_prefix,
         mcap_path=path.with_suffix(".mcap") if cfg.telemetry.mcap else None,
-        live=live_view(cfg),
+        live=live_view(cfg, clock, mocap),
     )
 
 
-def live_view(cfg: Config) -> Any:
-    """The live Foxglove view the config asks for (``telemetry.foxglove_ws``), or None."""
-    if not cfg.telemetry.foxglove_ws:
-        return None
-    from bridge.app.foxglove_live import FoxgloveLive
+def live_view(cfg: Config, clock: Clock | None = None, mocap: Any = None) -> Any:
+    """The live views the config asks for, or None: Foxglove (``telemetry.foxglove_ws``) and
+    ROS 2 (``[ros2]``, stamped on ``clock``, mocap poses from ``mocap``)."""
+    fox: Any = None
+    if cfg.telemetry.foxglove_ws:
+        from bridge.app.foxglove_live import FoxgloveLive
 
-    return FoxgloveLive(cfg.telemetry.foxglove_ws)
+        fox = FoxgloveLive(cfg.telemetry.foxglove_ws)
+    ros: Any = None
+    if cfg.ros2.enable:
+        from bridge.app.ros2_live import open_ros2_live
+
+        try:
+            ros = open_ros2_live(cfg, clock or MonotonicClock(), mocap)
+        except BaseException:
+            if fox is not None:
+                fox.close()
+            raise
+    if fox is None or ros is None:
+        return fox if ros is None else ros
+    from bridge.app.telemetry import LiveFanout
+
+    return LiveFanout(fox, ros)
 
 
 def main(argv: list[str]) -> int:
@@ -979,7 +1002,9 @@ async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = Fals
                 return int(ExitCode.USAGE)
             clock = follower
         vehicle, arm, mocap = build_drivers(cfg, clock, stack, session)
-        run_log = open_run_log(cfg, "run", {}, publish=lambda k, b: session.put(k, b))
+        run_log = open_run_log(
+            cfg, "run", {}, publish=lambda k, b: session.put(k, b), clock=clock, mocap=mocap
+        )
         svc = Service(
             cfg,
             vehicle=vehicle,

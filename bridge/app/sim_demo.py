@@ -329,7 +329,7 @@ def build_service(
         publish=lambda k, b: session.put(k, b),
         key_prefix=cfg.telemetry.key_prefix,
         mcap_path=out_dir / "run.mcap" if cfg.telemetry.mcap else None,
-        live=live_view(cfg),
+        live=live_view(cfg, clock, mocap),
     )
     svc = Service(
         cfg,

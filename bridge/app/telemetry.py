@@ -119,6 +119,28 @@ class RunLog:
             self._live = None
 
 
+class LiveFanout:
+    """Several live views (Foxglove, ROS 2) behind :class:`RunLog`'s one ``live``: each gets
+    every record, even when another one fails (the first failure is raised after all ran)."""
+
+    def __init__(self, *sinks: Any) -> None:
+        self.sinks = [s for s in sinks if s is not None]
+
+    def write(self, rec: dict[str, Any], line: str) -> None:
+        err: Exception | None = None
+        for s in self.sinks:
+            try:
+                s.write(rec, line)
+            except Exception as e:  # noqa: PERF203  (each sink on its own)
+                err = err or e
+        if err is not None:
+            raise err
+
+    def close(self) -> None:
+        for s in self.sinks:
+            s.close()
+
+
 def log_lines(path: str | Path) -> Iterator[str]:
     """The record texts of a run log, JSON Lines or MCAP (told by content)."""
     from bridge.app.mcap_log import is_mcap, read_lines
