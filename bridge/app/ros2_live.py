@@ -76,7 +76,9 @@ def odometry_msg(
     return cdr.Odometry(header, child, pose, twist=cdr.Twist(_vec(v_flu(v_I, q_IB))))
 
 
-def transform_msg(stamp_s: float, frame: str, child: str, p_I: F64, q_IB: F64) -> cdr.TransformStamped:
+def transform_msg(
+    stamp_s: float, frame: str, child: str, p_I: F64, q_IB: F64
+) -> cdr.TransformStamped:
     header = cdr.Header(cdr.Time.from_seconds(stamp_s), frame)
     return cdr.TransformStamped(header, child, _vec(p_enu(p_I)), _quat(q_enu_flu(q_IB)))
 
@@ -114,11 +116,12 @@ class Ros2Live:
         self._body_pubs: dict[str, Any] = {}
         if rc.mocap and latest is not None:
             for b in bodies:
-                self._body_pubs[b] = node.advertise(
-                    f"mocap/{name_token(b)}/pose", cdr.PoseStamped
-                )
+                self._body_pubs[b] = node.advertise(f"mocap/{name_token(b)}/pose", cdr.PoseStamped)
         self._odom = (
-            (node.advertise("vehicle/odom", cdr.Odometry), node.advertise("target/odom", cdr.Odometry))
+            (
+                node.advertise("vehicle/odom", cdr.Odometry),
+                node.advertise("target/odom", cdr.Odometry),
+            )
             if rc.odometry
             else None
         )
@@ -137,10 +140,10 @@ class Ros2Live:
         now = self._clock.now()
         self._mocap(now)
         phase = rec.get("phase")
-        if self._phase_pub is not None and isinstance(phase, str):
-            if phase != self._phase or now - self._phase_t >= PHASE_REPEAT_S:
-                self._put(self._phase_pub, cdr.String(phase))
-                self._phase, self._phase_t = phase, now
+        due = phase != self._phase or now - self._phase_t >= PHASE_REPEAT_S
+        if self._phase_pub is not None and isinstance(phase, str) and due:
+            self._put(self._phase_pub, cdr.String(phase))
+            self._phase, self._phase_t = phase, now
         self._ticks += 1
         if (self._ticks - 1) % self._every:
             return
@@ -215,5 +218,5 @@ def open_ros2_live(cfg: Config, clock: Clock, mocap: Any = None) -> Ros2Live | N
         bodies = (cfg.mocap.vehicle_body, cfg.mocap.target_body)
         return Ros2Live(rc, node, clock, bodies, latest, every, owned=session)
     except BaseException:
-        session.close()
+        session.close()  # type: ignore[no-untyped-call]
         raise

@@ -131,7 +131,7 @@ class LiveFanout:
         for s in self.sinks:
             try:
                 s.write(rec, line)
-            except Exception as e:  # noqa: PERF203  (each sink on its own)
+            except Exception as e:  # each sink on its own
                 err = err or e
         if err is not None:
             raise err
