@@ -65,3 +65,49 @@ def test_doctor_passes_a_healthy_world_and_fails_a_silent_servo(tmp_path: Path) 
     assert _row(r.stdout, "servo 4 (joint 4)")[:2] == ["FAIL", "no"], r.stdout
     assert _row(r.stdout, "servo 3 (joint 3)")[0] == "PASS"
     assert "NOT READY: 1 FAIL" in r.stdout
+
+
+def _doctor_twice(tmp_path: Path, mocap_extra: str) -> list[subprocess.CompletedProcess[str]]:
+    """``aerograsp doctor`` on one world: with the world's config, then with ``mocap_extra``
+    added to its ``[mocap]`` section."""
+    from bridge.app.sim_demo import WorldProcess, world_args
+
+    peer = _free_port(socket.SOCK_DGRAM)
+    zep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    out = []
+    with WorldProcess(world_args("px4-com", "line", 0, 0.3, peer, zep, [])) as world:
+        for extra in ("", mocap_extra):
+            cfg = tmp_path / "sitl.toml"
+            text = _config(world.endpoints, tmp_path / "runs")
+            cfg.write_text(text.replace("[mocap]\n", "[mocap]\n" + extra, 1))
+            # the rows under test do not depend on the stream rate, which a loaded machine lowers
+            cmd = [sys.executable, "-m", "bridge.cli", "doctor", "--config", str(cfg)]
+            cmd += ["--min-rate", "10"]
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env=ENV)
+            out.append(r)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_doctor_clock_and_yaw_rows_pass_aligned_and_fail_misaligned(tmp_path: Path) -> None:
+    # Motive's +X taken as 30° east of north while the world's points north; a latency bound
+    # below the emulator's reported exposure-to-transmit latency
+    good, bad = _doctor_twice(tmp_path, "yaw_offset_deg = 30.0\nmax_latency_s = 0.001\n")
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert _row(good.stdout, "FC clock")[0] in ("PASS", "WARN"), good.stdout  # WARN: slow RTT
+    assert _row(good.stdout, "FC clock")[1] == "TIMESYNC", good.stdout
+    assert _row(good.stdout, "mocap clock")[0] in ("PASS", "WARN"), good.stdout
+    yaw = _row(good.stdout, "yaw agreement")
+    assert yaw[0] == "PASS", good.stdout
+    assert abs(float(yaw[-1].rstrip("°"))) < 1.0, good.stdout  # "differ by X°"
+
+    assert bad.returncode == 1, bad.stdout + bad.stderr
+    yaw = _row(bad.stdout, "yaw agreement")
+    assert yaw[0] == "FAIL", bad.stdout
+    # the FC says north; mocap, rotated by the wrong offset, says 30° east of it
+    i = yaw.index("differ")
+    assert float(yaw[i + 2].rstrip("°")) == pytest.approx(-30.0, abs=1.0), bad.stdout
+    clock = _row(bad.stdout, "mocap clock")
+    assert clock[0] == "FAIL" and "max_latency_s" in " ".join(clock), bad.stdout
+    assert _row(bad.stdout, "FC clock")[0] in ("PASS", "WARN"), bad.stdout

@@ -2,12 +2,18 @@
 
 Nothing moves: the servos are pinged (Dynamixel PING: id, model number, firmware), the FC is
 listened to and read (HEARTBEAT, armed state, the parameter file against its parameters, signing),
-the mocap stream is sampled (each configured body: seen, tracked, its rate). Run it with the
-props off before the first flight of the day, on the hardware config, or against the SITL world.
+the mocap stream is sampled (each configured body: seen, tracked, its rate). Two rows compare
+the sources: the clocks (the FC's TIMESYNC converged, its round trip; the mocap latency fields
+and how steadily the mocap clock maps onto the NUC's) and the headings (the FC's attitude yaw
+against the vehicle body's yaw in NED, with the config's ``up_axis`` and ``yaw_offset_deg``: EV
+yaw fusion needs them to agree). Run it with the props off and the vehicle still, before the
+first flight of the day, on the hardware config, or against the SITL world.
 
 Rows are ``PASS``, ``WARN`` (flyable, but look at it: parameters that differ from the file,
-signing off) or ``FAIL`` (do not fly: a servo silent or of an unknown model, no FC, the FC armed,
-a body missing or slower than ``--min-rate``). Exit 0 without a FAIL, 1 with one, 2 on a usage
+signing off, a slow TIMESYNC round trip) or ``FAIL`` (do not fly: a servo silent or of an unknown
+model, no FC, the FC armed, a body missing or slower than ``--min-rate``, TIMESYNC unanswered,
+mocap latency above ``mocap.max_latency_s``, FC and mocap yaw more than ``--max-yaw-error``
+apart). Exit 0 without a FAIL, 1 with one, 2 on a usage
 or config error.
 """
 
@@ -16,9 +22,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import enum
+import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +60,86 @@ def table(rows: list[Check]) -> str:
     if n_warn:
         lines[-1] += f", {n_warn} WARN"
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ verdicts
+MAX_TIMESYNC_RTT_S = 0.02  # a USB/UART link answers in a few ms; more means a loaded link
+
+
+def timesync_check(synced: bool, rtt_s: float, offset_s: float, sent: int) -> Check:
+    """The FC clock row: TIMESYNC must have converged (else every FC stamp is unmapped)."""
+    if not synced:
+        return Check(
+            "FC clock", Verdict.FAIL, f"TIMESYNC not synchronised ({sent} requests sent): FC "
+            "stamps cannot be mapped, vision would reach EKF2 without a valid time",
+        )  # fmt: skip
+    detail = f"TIMESYNC offset {offset_s:+.3f} s, round trip {rtt_s * 1e3:.1f} ms"
+    if not rtt_s <= MAX_TIMESYNC_RTT_S:
+        return Check("FC clock", Verdict.WARN, f"{detail} (> {MAX_TIMESYNC_RTT_S * 1e3:g} ms)")
+    return Check("FC clock", Verdict.PASS, detail)
+
+
+def mocap_clock_check(latency_s: list[float], delay_s: list[float], max_latency_s: float) -> Check:
+    """The mocap clock row: the reported latencies (mid-exposure → transmit) within the gate's
+    bound ``mocap.max_latency_s`` (else the backend refuses every sample: FAIL), and
+    ``t_arrival_NUC − t_transmit_mocap`` steady: its 5–95 % spread is transport jitter plus
+    clock drift; above the latency bound the gate would refuse some samples (WARN)."""
+    if not latency_s or not delay_s:
+        return Check("mocap clock", Verdict.FAIL, "no vehicle frames to read latencies from")
+    worst = max(latency_s)
+    d = sorted(delay_s)
+    spread = d[min(len(d) - 1, (len(d) * 95) // 100)] - d[(len(d) * 5) // 100]
+    detail = (
+        f"latency ≤ {worst * 1e3:.1f} ms, clock offset {d[len(d) // 2]:+.3f} s (spread "
+        f"{spread * 1e3:.1f} ms)"
+    )
+    if worst > max_latency_s:
+        return Check(
+            "mocap clock", Verdict.FAIL, f"{detail}: latency above mocap.max_latency_s "
+            f"({max_latency_s * 1e3:g} ms)",
+        )  # fmt: skip
+    if spread > max_latency_s:
+        return Check("mocap clock", Verdict.WARN, f"{detail}: spread above the latency bound")
+    return Check("mocap clock", Verdict.PASS, detail)
+
+
+def wrap_pi(a: float) -> float:
+    """An angle [rad] in [−π, π)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def yaw_check(psi_fc: float | None, psi_mocap: float | None, max_err_deg: float) -> Check:
+    """FC yaw against mocap yaw (both NED, from north towards east)."""
+    if psi_fc is None or psi_mocap is None:
+        missing = "FC attitude" if psi_fc is None else "mocap vehicle pose"
+        return Check("yaw agreement", Verdict.FAIL, f"no {missing} to compare")
+    err = math.degrees(wrap_pi(psi_fc - psi_mocap))
+    detail = (
+        f"FC {math.degrees(psi_fc):.1f}°, mocap {math.degrees(psi_mocap):.1f}°, "
+        f"differ by {err:+.1f}°"
+    )
+    if abs(err) > max_err_deg:
+        return Check(
+            "yaw agreement", Verdict.FAIL, f"{detail} (> {max_err_deg:g}°): check "
+            "mocap.yaw_offset_deg and the FC's heading source",
+        )  # fmt: skip
+    return Check("yaw agreement", Verdict.PASS, detail)
+
+
+@dataclass
+class Readings:
+    """What the FC and mocap checks read, for the rows that compare the two."""
+
+    psi_fc: float | None = None  # [rad] NED yaw of the FC's attitude
+    psi_mocap: float | None = None  # [rad] NED yaw of the vehicle body
+    latency_s: list[float] = field(default_factory=list)
+    delay_s: list[float] = field(default_factory=list)
+
+
+def _yaw_of(q_IB: Any) -> float:
+    from bridge.core.frames import euler_zyx, quat_to_rot
+
+    return euler_zyx(quat_to_rot(q_IB))[2]
 
 
 # ------------------------------------------------------------------------------ servos
@@ -107,7 +194,9 @@ def check_servos(cfg: Any, timeout_s: float = 0.1) -> list[Check]:
 
 
 # ------------------------------------------------------------------------------ FC
-async def check_fc(cfg: Any, params_file: str | None, timeout_s: float) -> list[Check]:
+async def check_fc(
+    cfg: Any, params_file: str | None, timeout_s: float, got: Readings | None = None
+) -> list[Check]:
     from bridge.app import px4params
 
     try:
@@ -132,6 +221,14 @@ async def check_fc(cfg: Any, params_file: str | None, timeout_s: float) -> list[
         except AerograspError as e:
             rows.append(Check("FC parameters", Verdict.FAIL, f"parameter list: {e}"))
             return rows
+        # read after the parameter list: TIMESYNC has run for as long as that took
+        ts = veh.timesync
+        rows.append(
+            timesync_check(ts.synced, ts.rtt_s, ts.offset_s, veh.counters.timesync_sent)
+        )
+        att = veh.telemetry.attitude
+        if got is not None and att is not None:
+            got.psi_fc = _yaw_of(att.q_IB)
         ev = values.get("EKF2_EV_CTRL")
         if ev is None or int(ev) & 0b1011 != 0b1011:
             rows.append(
@@ -167,9 +264,13 @@ async def check_fc(cfg: Any, params_file: str | None, timeout_s: float) -> list[
 
 
 # ------------------------------------------------------------------------------ mocap
-async def check_mocap(cfg: Any, window_s: float, min_rate_hz: float) -> list[Check]:
-    """Sample the mocap stream on the config's Zenoh session for ``window_s`` [s]."""
-    from drivers.mocap.payload import PayloadError, decode, key_for
+async def check_mocap(
+    cfg: Any, window_s: float, min_rate_hz: float, got: Readings | None = None
+) -> list[Check]:
+    """Sample the mocap stream on the config's Zenoh session for ``window_s`` [s]; ``got``
+    receives the vehicle body's latencies, transport delays and NED yaw."""
+    from drivers.mocap.frames import MotiveAlignment, UpAxis, motive_to_ned
+    from drivers.mocap.payload import MocapSample, PayloadError, decode, key_for
     from drivers.zenoh_session import open_session
 
     m = cfg.mocap
@@ -180,14 +281,20 @@ async def check_mocap(cfg: Any, window_s: float, min_rate_hz: float) -> list[Che
     bodies = (m.vehicle_body, m.target_body)
     counts = dict.fromkeys(bodies, 0)
     tracked = dict.fromkeys(bodies, 0)
+    last: list[MocapSample] = []
 
-    def on_sample(name: str, payload: bytes) -> None:  # on Zenoh's thread: count only
+    def on_sample(name: str, payload: bytes) -> None:  # on Zenoh's thread: count and keep
+        t_arrival = time.monotonic()
         try:
             s = decode(payload)
         except PayloadError:
             return
         counts[name] += 1
         tracked[name] += bool(s.tracking_valid)
+        if name == m.vehicle_body and s.tracking_valid and got is not None:
+            got.latency_s.append(s.latency)
+            got.delay_s.append(t_arrival - s.t_transmit)
+            last[:] = [s]
 
     def handler(name: str) -> Any:
         return lambda smp: on_sample(name, bytes(smp.payload.to_bytes()))
@@ -199,6 +306,10 @@ async def check_mocap(cfg: Any, window_s: float, min_rate_hz: float) -> list[Che
         for sub in subs:
             sub.undeclare()  # type: ignore[no-untyped-call]
         session.close()  # type: ignore[no-untyped-call]
+    if last and got is not None:
+        s = last[0]
+        align = MotiveAlignment(UpAxis.Z if s.z_up else UpAxis.Y, math.radians(m.yaw_offset_deg))
+        got.psi_mocap = _yaw_of(motive_to_ned(s.position, s.quaternion_wxyz, align)[1])
     rows = [Check("mocap link", Verdict.PASS, f"Zenoh {m.mode}, connect {list(m.connect)}")]
     for b in bodies:
         rate = counts[b] / window_s
@@ -228,7 +339,8 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog=PROG,
         description="Props-off bring-up checklist: servos (PING), FC (link, armed, parameters, "
-        "EV fusion, signing), mocap (bodies and rates); prints a pass/fail table.",
+        "EV fusion, signing, TIMESYNC), mocap (bodies, rates, latency), FC vs mocap yaw; "
+        "prints a pass/fail table.",
     )
     ap.add_argument("--config", required=True, metavar="FILE", help="the bridge config to check")
     ap.add_argument(
@@ -247,6 +359,10 @@ def _parser() -> argparse.ArgumentParser:
         "--min-rate", type=positive_float, default=100.0, metavar="HZ",
         help="slowest acceptable mocap rate per body (default 100 Hz)",
     )  # fmt: skip
+    ap.add_argument(
+        "--max-yaw-error", type=positive_float, default=5.0, metavar="DEG",
+        help="largest acceptable difference of FC and mocap yaw (default 5°)",
+    )  # fmt: skip
     return ap
 
 
@@ -254,12 +370,16 @@ async def _all(cfg: Any, a: argparse.Namespace) -> list[Check]:
     loop = asyncio.get_running_loop()
     servos = loop.run_in_executor(None, check_servos, cfg)
     params = a.params if Path(a.params).is_file() else None
-    fc = await check_fc(cfg, params, a.timeout)
-    mocap = await check_mocap(cfg, a.mocap_window, a.min_rate)
+    got = Readings()
+    fc = await check_fc(cfg, params, a.timeout, got)
+    mocap = await check_mocap(cfg, a.mocap_window, a.min_rate, got)
     rows = await servos
     if params is None:
         fc.append(Check("FC parameters", Verdict.WARN, f"{a.params}: no such file"))
-    return rows + fc + mocap
+    both = [mocap_clock_check(got.latency_s, got.delay_s, cfg.mocap.max_latency_s)]
+    if any(r.item == "FC link" and r.verdict is Verdict.PASS for r in fc):
+        both.append(yaw_check(got.psi_fc, got.psi_mocap, a.max_yaw_error))
+    return rows + fc + mocap + both
 
 
 def main(argv: list[str]) -> int:
