@@ -12,8 +12,8 @@ first flight of the day, on the hardware config, or against the SITL world.
 Rows are ``PASS``, ``WARN`` (flyable, but look at it: parameters that differ from the file,
 signing off, a slow TIMESYNC round trip) or ``FAIL`` (do not fly: a servo silent or of an unknown
 model, no FC, the FC armed, a body missing or slower than ``--min-rate``, TIMESYNC unanswered,
-mocap latency above ``mocap.max_latency_s``, FC and mocap yaw more than ``--max-yaw-error``
-apart). Exit 0 without a FAIL, 1 with one, 2 on a usage
+mocap latency above ``mocap.max_latency_s``, FC and mocap yaw further apart than preflight
+allows, ``mission.yaw_agreement_deg``). Exit 0 without a FAIL, 1 with one, 2 on a usage
 or config error.
 """
 
@@ -360,8 +360,9 @@ def _parser() -> argparse.ArgumentParser:
         help="slowest acceptable mocap rate per body (default 100 Hz)",
     )  # fmt: skip
     ap.add_argument(
-        "--max-yaw-error", type=positive_float, default=5.0, metavar="DEG",
-        help="largest acceptable difference of FC and mocap yaw (default 5°)",
+        "--max-yaw-error", type=positive_float, default=None, metavar="DEG",
+        help="largest acceptable difference of FC and mocap yaw (default: the config's "
+        "mission.yaw_agreement_deg, which preflight uses)",
     )  # fmt: skip
     return ap
 
@@ -378,7 +379,8 @@ async def _all(cfg: Any, a: argparse.Namespace) -> list[Check]:
         fc.append(Check("FC parameters", Verdict.WARN, f"{a.params}: no such file"))
     both = [mocap_clock_check(got.latency_s, got.delay_s, cfg.mocap.max_latency_s)]
     if any(r.item == "FC link" and r.verdict is Verdict.PASS for r in fc):
-        both.append(yaw_check(got.psi_fc, got.psi_mocap, a.max_yaw_error))
+        tol = a.max_yaw_error if a.max_yaw_error is not None else cfg.mission.yaw_agreement_deg
+        both.append(yaw_check(got.psi_fc, got.psi_mocap, tol))
     return rows + fc + mocap + both
 
 
