@@ -1,7 +1,7 @@
 """The ROS 2 view over real Zenoh sessions on loopback, seen as an rmw_zenoh node would see it.
 
 A router session stands in for ``rmw_zenohd``; the service's ROS 2 view connects to it as a
-client (the default); a second client subscribes to the domain's topic keys and queries its
+peer (the default, as rmw_zenoh's own sessions); a second session, a client, subscribes to the domain's topic keys and queries its
 liveliness tokens. Everything received is checked field by field against the formats of rmw_zenoh
 (docs/design.md, liveliness_utils.cpp, attachment_helpers.cpp): the topic key, the tokens, the
 attachment; the payloads are decoded by ``rosbags`` and the type hashes in the keys are rosbags'.
@@ -232,9 +232,37 @@ def _data_key(token: str) -> str:
     return f"{p[1]}/{p[9].replace('%', '/').strip('/')}/{p[10]}/{p[11]}"
 
 
-def test_off_by_default_and_no_router_is_one_clear_error() -> None:
+def test_off_by_default() -> None:
     assert live_view(cfgmod.parse("")) is None
-    ep = free_tcp_endpoint()  # nobody listens there
-    cfg = cfgmod.parse(f'[ros2]\nenable = true\nconnect = ["{ep}"]\n')
+
+
+def test_starts_before_the_router_and_is_seen_once_it_is_up() -> None:
+    ep = free_tcp_endpoint()  # nobody listens there yet
+    cfg = cfgmod.parse(f'[ros2]\nenable = true\nconnect = ["{ep}"]\n')  # peer, the default
+    clock = StepClock(7.0)
+    live = live_view(cfg, clock, None)  # must not wait for, or fail without, the router
+    router = open_session("router", [ep], [])
+    sub = open_session("client", [], [ep])
+    try:
+        got: list[str] = []
+        subscriber = sub.declare_subscriber("0/**", lambda s: got.append(str(s.key_expr)))
+        tokens: list[str] = []
+        assert _wait(lambda: len(_tokens(sub, tokens)) >= 5), tokens  # NN + 2 odom, tf, phase
+
+        def tick_seen() -> bool:
+            live.write(_tick(0.0), "")
+            return any("/vehicle/odom/" in k for k in got)
+
+        assert _wait(tick_seen)
+        subscriber.undeclare()
+    finally:
+        live.close()
+        sub.close()
+        router.close()
+
+
+def test_client_mode_without_router_is_one_clear_error() -> None:
+    ep = free_tcp_endpoint()
+    cfg = cfgmod.parse(f'[ros2]\nenable = true\nmode = "client"\nconnect = ["{ep}"]\n')
     with pytest.raises(LinkError, match="Zenoh client session"):
         live_view(cfg, StepClock(0.0), None)

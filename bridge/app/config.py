@@ -637,9 +637,9 @@ class Ros2Config:
     )  # fmt: skip
     node_name: str = setting("aerograsp", "", "ROS node name", "ROS 2 names", text=_ros_name)
     mode: str = setting(
-        "client", "", "Zenoh session mode of the ROS 2 session (client: through the router; "
-        "peer: also direct links, needs a listen endpoint ROS nodes can reach)", _RMWZ,
-        choices=("peer", "client"),
+        "peer", "", "Zenoh session mode of the ROS 2 session, as rmw_zenoh's own (peer: starts "
+        "without the router and connects when it comes up; client: refuses to start without "
+        "it)", _RMWZ, choices=("peer", "client"),
     )  # fmt: skip
     connect: tuple[str, ...] = setting(
         ("tcp/127.0.0.1:7447",), "", "Zenoh endpoints of the ROS 2 router (rmw_zenohd)", _RMWZ,
