@@ -164,6 +164,23 @@ def test_truncated_or_foreign_bytes_are_protocol_errors(m: object, data: st.Data
     assert got == m
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(ALL), st.binary(max_size=200))
+def test_garbage_is_a_protocol_error_or_a_message(cls: type, raw: bytes) -> None:
+    try:
+        m = cdr.decode(cls, b"\x00\x01\x00\x00" + raw)
+    except ProtocolError:
+        return
+    assert type(m) is cls
+
+
+def test_out_of_range_integers_are_value_errors() -> None:
+    with pytest.raises(ValueError, match="int32"):
+        cdr.encode(cdr.Clock(cdr.Time(2**31, 0)))
+    with pytest.raises(ValueError, match="uint32"):
+        cdr.encode(cdr.Clock(cdr.Time(0, -1)))
+
+
 def test_decode_rejects_big_endian_and_trailing_bytes() -> None:
     raw = cdr.encode(cdr.String("x"))
     with pytest.raises(ProtocolError, match="CDR_LE"):
@@ -310,3 +327,28 @@ def test_gid_is_xxh3_128_low_then_high_little_endian() -> None:
     h = xxhash.xxh3_128(key.encode()).intdigest()
     low, high = h & (2**64 - 1), h >> 64
     assert gid_of(key) == low.to_bytes(8, "little") + high.to_bytes(8, "little")
+
+
+def test_live_fanout_feeds_every_sink_even_after_one_fails(tmp_path: object) -> None:
+    from pathlib import Path
+
+    from bridge.app.telemetry import LiveFanout, RunLog
+
+    class Sink:
+        def __init__(self, fail: bool) -> None:
+            self.fail, self.recs, self.closed = fail, [], False
+
+        def write(self, rec: dict, line: str) -> None:
+            self.recs.append(rec["kind"])
+            if self.fail:
+                raise RuntimeError("view down")
+
+        def close(self) -> None:
+            self.closed = True
+
+    bad, good = Sink(True), Sink(False)
+    log = RunLog(Path(str(tmp_path)) / "r.jsonl", {}, live=LiveFanout(bad, None, good))
+    log.tick(t=0.0)
+    log.close()
+    assert good.recs == ["header", "tick"] and bad.recs == ["header", "tick"]
+    assert log.live_errors == 2 and good.closed and bad.closed

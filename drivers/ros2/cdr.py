@@ -44,10 +44,14 @@ class CdrWriter:
         self._buf += b"\x00" * pad
 
     def i32(self, v: int) -> None:
+        if not -(2**31) <= v < 2**31:
+            raise ValueError(f"{v} does not fit an int32")
         self._align(4)
         self._buf += _I32.pack(v)
 
     def u32(self, v: int) -> None:
+        if not 0 <= v < 2**32:
+            raise ValueError(f"{v} does not fit a uint32")
         self._align(4)
         self._buf += _U32.pack(v)
 
