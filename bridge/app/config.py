@@ -659,7 +659,7 @@ class Ros2Config:
     )  # fmt: skip
     mocap: bool = setting(
         True, "", "mocap/<body>/pose (geometry_msgs/PoseStamped) for the vehicle and target "
-        "bodies, each new pose once", "REP 103/105",
+        "bodies: the newest pose at each telemetry tick, each sample once", "REP 103/105",
     )  # fmt: skip
     odometry: bool = setting(
         True, "", "vehicle/odom and target/odom (nav_msgs/Odometry) from the estimates",

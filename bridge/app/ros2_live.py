@@ -6,7 +6,7 @@ Topics, relative ones under ``ros2.namespace``:
 
 | topic | type | from |
 |---|---|---|
-| ``mocap/<body>/pose`` | geometry_msgs/PoseStamped | each new mocap pose of the vehicle and target bodies (at O and T) |
+| ``mocap/<body>/pose`` | geometry_msgs/PoseStamped | the newest mocap pose of the vehicle and target bodies (at O and T) at each tick, each sample once |
 | ``vehicle/odom``, ``target/odom`` | nav_msgs/Odometry | the estimates of the tick |
 | ``/tf`` | tf2_msgs/TFMessage | world → vehicle, world → target |
 | ``mission/phase`` | std_msgs/String | the mission phase, on each change and once a second |
