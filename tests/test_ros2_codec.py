@@ -48,10 +48,12 @@ def test_string_hash_is_the_one_rmw_zenoh_documents() -> None:
     assert rihs01("std_msgs/msg/String") == STRING_HASH
 
 
+@pytest.mark.parametrize("store", ["ROS2_IRON", "ROS2_JAZZY", "ROS2_KILTED", "ROS2_LYRICAL"])
 @pytest.mark.parametrize("cls", ALL)
-def test_type_hashes_match_rosbags(cls: type) -> None:
+def test_type_hashes_match_rosbags_in_every_distro_with_hashes(cls: type, store: str) -> None:
+    ts = rosbags_typesys.get_typestore(getattr(rosbags_typesys.Stores, store))
     name = cdr.type_of(cls).name
-    assert rihs01(name) == TS.hash_rihs01(name)
+    assert rihs01(name) == ts.hash_rihs01(name)
 
 
 def test_hash_covers_referenced_types_sorted() -> None:
