@@ -31,13 +31,13 @@ from typing import Any, TypeVar
 import numpy as np
 
 from bridge.app.config import Config, from_dict
-from bridge.app.control_stack import GEAR_HEIGHT_M, ControlStack
+from bridge.app.control_stack import ControlStack
 from bridge.app.mission import MissionParams
 from bridge.app.sdnotify import SdNotifier
 from bridge.app.service import Service
 from bridge.core.arm_model import Q_STOW
 from bridge.core.frames import euler_zyx, quat_from_euler_zyx, quat_to_rot
-from bridge.core.params import G0
+from bridge.core.params import G0, HexParams
 from bridge.errors import CommandRejected, DeviceTimeout
 from bridge.types import (
     F64,
@@ -55,6 +55,8 @@ from bridge.types import (
 from drivers.arm.base import N_JOINTS, Arm
 from drivers.mocap.base import Mocap
 from drivers.vehicle.base import Vehicle
+
+GEAR_HEIGHT_M = max(c[2] for c in HexParams().gear_contacts_B)  # [m] O above the floor, landed
 
 T = TypeVar("T")
 
