@@ -61,20 +61,21 @@ def rot_f(name: str, R: object) -> tuple[F9, Mat3]:
         raise InvalidInputError(f"{name} must have shape (3, 3), got {a.shape}")
     (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
     # AᵀA − I entry-wise and det(A) = (a₀ × a₁)·a₂ over columns; NaN fails every comparison
-    e = (
-        a00 * a00 + a10 * a10 + a20 * a20 - 1.0,
-        a01 * a01 + a11 * a11 + a21 * a21 - 1.0,
-        a02 * a02 + a12 * a12 + a22 * a22 - 1.0,
-        a00 * a01 + a10 * a11 + a20 * a21,
-        a00 * a02 + a10 * a12 + a20 * a22,
-        a01 * a02 + a11 * a12 + a21 * a22,
-    )
+    # (chained comparisons: a generator over the six would cost more than the arithmetic)
     det = (
         (a10 * a21 - a20 * a11) * a02
         + (a20 * a01 - a00 * a21) * a12
         + (a00 * a11 - a10 * a01) * a22
     )
-    if not (all(abs(x) <= 1e-3 for x in e) and abs(det - 1.0) <= 1e-3):
+    if not (
+        -1e-3 <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= 1e-3
+        and -1e-3 <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= 1e-3
+        and -1e-3 <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= 1e-3
+        and -1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
+        and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
+        and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3
+        and -1e-3 <= det - 1.0 <= 1e-3
+    ):
         if not np.isfinite(a).all():
             raise InvalidInputError(f"{name} is not finite")
         raise InvalidInputError(f"{name} is not a rotation matrix")

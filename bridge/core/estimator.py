@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bridge.core import kernels
-from bridge.core.frames import quat_mul, quat_to_rot, skew
+from bridge.core.frames import quat_mul, skew
 from bridge.core.linalg import inv_small
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
@@ -166,14 +166,22 @@ def _q2R(q: F64) -> F64:
 
 
 
-def _qmul_exp(q: F64, t0: float, t1: float, t2: float) -> F64:
-    """normalise(q ⊗ quat_exp(θ)) with w ≥ 0, in floats."""
+def _exp_f(t0: float, t1: float, t2: float) -> tuple[float, float, float, float]:
+    """quat_exp(θ) in floats."""
     ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
     if ang < 1e-12:
-        dw, dx, dy, dz = 1.0, 0.5 * t0, 0.5 * t1, 0.5 * t2
-    else:
-        sa = math.sin(0.5 * ang) / ang
-        dw, dx, dy, dz = math.cos(0.5 * ang), sa * t0, sa * t1, sa * t2
+        return 1.0, 0.5 * t0, 0.5 * t1, 0.5 * t2
+    sa = math.sin(0.5 * ang) / ang
+    return math.cos(0.5 * ang), sa * t0, sa * t1, sa * t2
+
+
+def _qmul_exp(q: F64, t0: float, t1: float, t2: float) -> F64:
+    """normalise(q ⊗ quat_exp(θ)) with w ≥ 0, in floats."""
+    return _qmul_unit(q, *_exp_f(t0, t1, t2))
+
+
+def _qmul_unit(q: F64, dw: float, dx: float, dy: float, dz: float) -> F64:
+    """normalise(q ⊗ dq) with w ≥ 0, in floats."""
     qw, qx, qy, qz = q.tolist()
     nw = qw * dw - qx * dx - qy * dy - qz * dz
     nx = qw * dx + qx * dw + qy * dz - qz * dy
@@ -239,6 +247,14 @@ class VehicleState(NamedTuple):
 
 
 _EYE15 = np.eye(15)
+_EYE12 = np.eye(12)
+# Flat indices (12×12) of the CV step's F off the identity: δp/δv, the attitude block (row-major),
+# δθ/δω; and of its process noise (a, a), (a, b), (b, a), (b, b) for the pairs (p_i, v_i), (θ_i, ω_i).
+_F_CV_FLAT = np.array([0 * 12 + 3, 1 * 12 + 4, 2 * 12 + 5]
+                      + [r * 12 + c for r in (6, 7, 8) for c in (6, 7, 8)]
+                      + [6 * 12 + 9, 7 * 12 + 10, 8 * 12 + 11])
+_Q_CV_FLAT = np.array([i * 12 + j for a in (0, 1, 2, 6, 7, 8) for b in (a + 3,)
+                       for i, j in ((a, a), (a, b), (b, a), (b, b))])
 _MAX_PENDING = 16  # propagation steps a covariance may defer before it is computed anyway
 _MAX_PREDICT_STEPS = 50  # sub-steps of one prediction (state_at): a bounded cost per call
 
@@ -404,6 +420,13 @@ _F_ROWS = np.array([0, 1, 2] + [3 + i for i in range(3) for _ in range(3)] * 2
                    + [6 + i for i in range(3) for _ in range(3)] + [6, 7, 8])
 _F_COLS = np.array([3, 4, 5] + [6, 7, 8] * 3 + [9, 10, 11] * 3 + [6, 7, 8] * 3 + [12, 13, 14])
 _F_FLAT = _F_ROWS * 15 + _F_COLS  # flat indices: F.put is one cheap call
+
+
+def _rot_t_f(dw: float, dx: float, dy: float, dz: float) -> tuple[float, ...]:
+    """R(dq)ᵀ row-major, dq unit (w, x, y, z)."""
+    return (1 - 2 * (dy * dy + dz * dz), 2 * (dx * dy + dw * dz), 2 * (dx * dz - dw * dy),
+            2 * (dx * dy - dw * dz), 1 - 2 * (dx * dx + dz * dz), 2 * (dy * dz + dw * dx),
+            2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy))
 
 
 def _inertial_F(u: tuple[float, ...], dt: float) -> tuple[float, ...]:
@@ -865,25 +888,28 @@ class VehicleEstimator:
 
 
     def _step_cv(self, s: _State, dt: float, with_cov: bool) -> None:
-        c = self.cfg
-        dq = quat_exp(s.w * dt)
-        s.p = s.p + s.v * dt
-        s.q = _normalise(quat_mul(s.q, dq))
+        # The nominal step in floats; F P Fᵀ + Q by one kernel or by flat-index numpy calls.
+        w0, w1, w2 = s.w.tolist()
+        dw, dx, dy, dz = _exp_f(w0 * dt, w1 * dt, w2 * dt)
+        px, py, pz = s.p.tolist()
+        vx, vy, vz = s.v.tolist()
+        s.p = np.array([px + vx * dt, py + vy * dt, pz + vz * dt])
+        s.q = _qmul_unit(s.q, dw, dx, dy, dz)
         if not with_cov:
             return
-        F = np.eye(12)
-        F[0:3, 3:6] = _I3 * dt
-        F[6:9, 6:9] = quat_to_rot(dq).T
-        F[6:9, 9:12] = _I3 * dt
+        c = self.cfg
+        qa, qw = c.cv_acc_density**2, c.cv_angacc_density**2
+        if kernels.ENABLED:
+            s.P = kernels.cov_step_cv(s.P, dw, dx, dy, dz, dt, qa, qw)
+            return
+        # F = I but δp/δv = δθ/δω = I dt and the attitude block R(dq)ᵀ
+        F = _EYE12.copy()
+        F.put(_F_CV_FLAT, (dt, dt, dt, *_rot_t_f(dw, dx, dy, dz), dt, dt, dt))
         P = F @ s.P @ F.T
         # Discretised white-noise acceleration (position/velocity and angle/rate pairs).
-        for i0, qd in ((0, c.cv_acc_density**2), (6, c.cv_angacc_density**2)):
-            for j in range(3):
-                a, b = i0 + j, i0 + 3 + j
-                P[a, a] += qd * dt**3 / 3.0
-                P[a, b] += qd * dt**2 / 2.0
-                P[b, a] += qd * dt**2 / 2.0
-                P[b, b] += qd * dt
+        d3, d2 = dt**3 / 3.0, dt**2 / 2.0
+        P.ravel()[_Q_CV_FLAT] += (qa * d3, qa * d2, qa * d2, qa * dt) * 3 + (
+            qw * d3, qw * d2, qw * d2, qw * dt) * 3
         s.P = 0.5 * (P + P.T)
 
     @staticmethod

@@ -130,6 +130,55 @@ def cov_step_inertial(P: F64, u: Any, q_rate: F64, dt: float) -> F64:
     return out
 
 
+# The constant-velocity step's F (12×12) as 24 (row, column) entries: the identity outside the
+# attitude block, δp/δv, R(dq)ᵀ, δθ/δω (order of the values in cov_step_cv).
+_CV_NZ_ROWS = np.array([0, 1, 2, 3, 4, 5, 9, 10, 11, 0, 1, 2]
+                       + [6 + i for i in range(3) for _ in range(3)] + [6, 7, 8], dtype=np.int64)
+_CV_NZ_COLS = np.array([0, 1, 2, 3, 4, 5, 9, 10, 11, 3, 4, 5]
+                       + [6, 7, 8] * 3 + [9, 10, 11], dtype=np.int64)
+
+
+@_njit
+def cov_step_cv(P: F64, dw: float, dx: float, dy: float, dz: float, dt: float, qa: float,
+                qw: float) -> F64:
+    """½ (P' + P'ᵀ), P' = F P Fᵀ + Q of one constant-velocity step (F from the unit dq and dt,
+    Q the discretised white-noise acceleration with densities² ``qa``, ``qw``), as
+    ``VehicleEstimator._step_cv``."""
+    v = np.ones(24)
+    v[9] = dt
+    v[10] = dt
+    v[11] = dt
+    v[12] = 1 - 2 * (dy * dy + dz * dz)
+    v[13] = 2 * (dx * dy + dw * dz)
+    v[14] = 2 * (dx * dz - dw * dy)
+    v[15] = 2 * (dx * dy - dw * dz)
+    v[16] = 1 - 2 * (dx * dx + dz * dz)
+    v[17] = 2 * (dy * dz + dw * dx)
+    v[18] = 2 * (dx * dz + dw * dy)
+    v[19] = 2 * (dy * dz - dw * dx)
+    v[20] = 1 - 2 * (dx * dx + dy * dy)
+    v[21] = dt
+    v[22] = dt
+    v[23] = dt
+    out = _sandwich_sparse(P, _CV_NZ_ROWS, _CV_NZ_COLS, v)
+    d3, d2 = dt**3 / 3.0, dt**2 / 2.0
+    for a0 in (0, 6):
+        qd = qa if a0 == 0 else qw
+        for j in range(3):
+            a, b = a0 + j, a0 + 3 + j
+            out[a, a] += qd * d3
+            out[a, b] += qd * d2
+            out[b, a] += qd * d2
+            out[b, b] += qd * dt
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            t = 0.5 * (out[i, j] + out[j, i])
+            out[i, j] = t
+            out[j, i] = t
+    return out
+
+
 @_njit
 def _chol_inv(S: F64) -> F64:
     """S⁻¹ of a symmetric positive-definite matrix by Cholesky (NaNs if S is not SPD)."""
@@ -559,6 +608,7 @@ def warm_up() -> None:
     # the argument types the estimator passes (u: a tuple of 16 floats)
     u = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     cov_step_inertial(P, u, np.ones(15), 0.004)
+    cov_step_cv(np.eye(12), 1.0, 0.0, 0.0, 0.0, 0.01, 1.0, 4.0)
     r = np.zeros(6)
     pose_nis(P, r, np.ones(6))
     pose_update(P, r, np.ones(6))
