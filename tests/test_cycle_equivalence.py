@@ -240,3 +240,28 @@ def test_arm_ik_same_as_reference() -> None:
         n_singular += ref.singular
         n_sat += bool(ref.saturated)
     assert n_singular >= 2 and n_sat >= 5  # both branches and the saturating path were seen
+
+
+@pytest.mark.parametrize("rate_scale", [0.0, 1e-14, 1.0, 40.0])
+def test_cv_step_same_as_reference(rate_scale: float) -> None:
+    """One constant-velocity step (the mocap-only model) from random states: nominal state and
+    F P Fᵀ + Q as the reference, including a zero and a rounding-level body rate (the small-angle
+    branch of Exp) and fast spins."""
+    rng = np.random.default_rng(17)
+    new, ref = estimator.VehicleEstimator(), est_ref.VehicleEstimator()
+    for _ in range(50):
+        A = rng.normal(0, 0.1, (12, 12))
+        P = A @ A.T + np.eye(12) * 1e-4
+        q = fr.quat_from_euler_zyx(*rng.uniform(-1.0, 1.0, 3))
+        args = (0.0, rng.normal(0, 2, 3), rng.normal(0, 1, 3), q, np.zeros(3), np.zeros(3),
+                rng.normal(0, 1, 3) * rate_scale)
+        sn = estimator._State(*args, estimator._Cov.of(P.copy()))
+        sr = est_ref._State(*args, est_ref._Cov.of(P.copy()))
+        dt = float(rng.uniform(1e-4, 0.01))
+        for with_cov in (False, True):
+            new._step_cv(sn, dt, with_cov)
+            ref._step_cv(sr, dt, with_cov)
+            for x, y in ((sn.p, sr.p), (sn.v, sr.v), (sn.q, sr.q), (sn.w, sr.w)):
+                _close(x, y)
+            _close_cov(sn.P, sr.P)
+        assert sn.q[0] >= 0.0 and abs(float(sn.q @ sn.q) - 1.0) < 1e-12
