@@ -3,6 +3,7 @@
     python bench/latency.py                        # lockstep world, 20 s of flight
     python bench/latency.py --realtime --seconds 30
     python bench/latency.py --json
+    python bench/latency.py --set vehicle.cycle_on_mocap=true   # the event-driven vehicle loop
 
 One SITL world (``aerograsp world``, a child process) and the bridge as ``aerograsp sim`` runs it
 (this process, same service and drivers). Probes wrap, on the built service only, the points a
@@ -242,7 +243,7 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
     args = world_args("px4-com", "line", a.seed, 0.3, peer, zep, extra)
     load0 = os.getloadavg()
     with WorldProcess(args) as world:
-        cfg = sitl_config(world.endpoints, out_dir)
+        cfg = sitl_config(world.endpoints, out_dir, sim_demo.parse_overrides(a.set))
         bare.start()
         t0 = time.monotonic()
         try:
@@ -261,6 +262,8 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
         "bare": {"zenoh_put_to_callback": _stats(bare.zenoh_ms),
                  "udp_send_to_recv": _stats(bare.udp_ms)},
         "vehicle_rate_hz": cfg.vehicle.setpoint_rate_hz,
+        "cycle_on_mocap": cfg.vehicle.cycle_on_mocap,
+        "overrides": a.set,
         "loadavg_before": load0, "loadavg_after": load1, "out_dir": str(out_dir),
     }
 
@@ -268,11 +271,12 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
 def _print(r: dict[str, Any]) -> None:
     print(f"latency, {r['clock']} world, {r['seconds_bridge_clock']:g} s on the bridge clock "
           f"({r['wall_s']:.0f} s wall), {r['setpoints']} setpoints at "
-          f"{r['vehicle_rate_hz']:g} Hz, outcome {r['outcome']}")
+          f"{r['vehicle_rate_hz']:g} Hz ({'on fused poses, the timer a floor' if r['cycle_on_mocap'] else 'timer'}), "
+          f"outcome {r['outcome']}")
     print(f"{'path':<34}{'n':>7}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}")
     rows = [("mocap arrival → wire (wall)", r["latency"]["arrival_to_wire"]),
             ("  arrival → fused", r["latency"]["arrival_to_fused"]),
-            ("  fused → cycle start (timer)", r["latency"]["fused_to_cycle"]),
+            ("  fused → cycle start", r["latency"]["fused_to_cycle"]),
             ("  cycle start → wire", r["latency"]["cycle_to_wire"]),
             ("mocap capture → wire (bridge clk)", r["latency"]["capture_to_wire"]),
             ("bare Zenoh put → callback", r["bare"]["zenoh_put_to_callback"]),
@@ -290,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="flight length on the bridge's clock [s] (default 20)")
     ap.add_argument("--realtime", action="store_true", help="world on the wall clock")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a bridge config value (TOML syntax), as `aerograsp sim --set`")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     r = run(a)

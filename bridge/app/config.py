@@ -245,6 +245,11 @@ class VehicleConfig:
         100.0, "Hz", "SET_ATTITUDE_TARGET rate, also the vehicle loop rate",
         "PX4 offboard needs ≥ 2 Hz; ≥ 250 Hz capable (docs/conventions.md)", ge=10, le=1000,
     )  # fmt: skip
+    cycle_on_mocap: bool = setting(
+        False, "", "run the vehicle loop when a vehicle pose is fused and its setpoint slot is "
+        "free (0.9 periods after the last cycle), the setpoint period as the longest interval",
+        "measured: docs/benchmarks.md (latency)",
+    )  # fmt: skip
     vision_rate_hz: float = setting(
         30.0, "Hz", "mocap forwarded to the FC as VISION_POSITION_ESTIMATE",
         "docs/conventions.md: 30–50 Hz, never the mocap rate", ge=1, le=100,

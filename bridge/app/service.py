@@ -61,7 +61,7 @@ from bridge.app.lifecycle import (
     exit_code,
     start_phase,
 )
-from bridge.app.loops import LoopStats, run_periodic
+from bridge.app.loops import LoopStats, run_periodic, run_triggered
 from bridge.app.mission import (
     ArmIntent,
     Command,
@@ -163,6 +163,7 @@ class Service:
             "telemetry": LoopStats("telemetry", cfg.telemetry.rate_hz),
         }
         self._stop = asyncio.Event()
+        self._fresh_pose = asyncio.Event()  # a vehicle pose was fused (vehicle.cycle_on_mocap)
         self._t0 = math.nan
         self._last_v_t = math.nan
         self._last_a_t = math.nan
@@ -219,6 +220,7 @@ class Service:
                 res = self.est.update_rigid_body(pose)
                 if res:
                     self.s.vehicle_pose_t = pose.stamp.t_local
+                    self._fresh_pose.set()
                     self.s.mocap_yaw = euler_zyx(quat_to_rot(pose.q_IB))[2]
                     with contextlib.suppress(AerograspError):
                         self.vehicle.send_vision_pose(pose.stamp.t_local, pose.p_I, pose.q_IB)
@@ -485,6 +487,15 @@ class Service:
         self._v_dr = self._v_dr + a_I * dt
         return self._v_dr
 
+    async def _vehicle_loop(self) -> None:
+        v = self.cfg.vehicle
+        if v.cycle_on_mocap:
+            await run_triggered(self.clock, v.setpoint_rate_hz, self._vehicle_body,
+                                self.stats["vehicle"], self._stop, self._fresh_pose)
+        else:
+            await run_periodic(self.clock, v.setpoint_rate_hz, self._vehicle_body,
+                               self.stats["vehicle"], self._stop)
+
     async def _vehicle_body(self, t: float) -> None:
         dt = (
             t - self._last_v_t
@@ -717,16 +728,7 @@ class Service:
         tasks = [
             asyncio.create_task(self._mocap_task(), name="mocap"),
             asyncio.create_task(self._events_task(), name="events"),
-            asyncio.create_task(
-                run_periodic(
-                    self.clock,
-                    self.cfg.vehicle.setpoint_rate_hz,
-                    self._vehicle_body,
-                    self.stats["vehicle"],
-                    self._stop,
-                ),
-                name="vehicle",
-            ),
+            asyncio.create_task(self._vehicle_loop(), name="vehicle"),
             asyncio.create_task(
                 run_periodic(
                     self.clock,
