@@ -282,7 +282,10 @@ def pose_update(P: F64, r: F64, rdiag: F64) -> tuple[F64, F64]:
             P1[i, j] = s
     # reset: rows then columns 6..8 multiplied by Gb = I − ½ S(δθ)
     d0, d1, d2 = 0.5 * dx[6], 0.5 * dx[7], 0.5 * dx[8]
-    g = np.array([[1.0, d2, -d1], [-d2, 1.0, d0], [d1, -d0, 1.0]])
+    g = np.empty((3, 3))  # entry by entry: a nested list literal costs more than the update
+    g[0, 0], g[0, 1], g[0, 2] = 1.0, d2, -d1
+    g[1, 0], g[1, 1], g[1, 2] = -d2, 1.0, d0
+    g[2, 0], g[2, 1], g[2, 2] = d1, -d0, 1.0
     T = np.empty((3, n))
     for a in range(3):
         for j in range(n):
