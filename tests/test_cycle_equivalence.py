@@ -1,7 +1,8 @@
 """The control cycle's pure core against its reference forms (``tests/oracle``), stream by stream.
 
-The estimator, the target estimator, the arm model and the IK were restructured for speed
-(fused passes, validation at the boundary, structured small algebra, optional compiled kernels).
+The estimator, the target estimator, the path generator, the arm model and the IK were
+restructured for speed (fused passes, validation at the boundary, structured small algebra,
+optional compiled kernels).
 Here the production modules and the reference forms they replaced see the same random inputs —
 IMU and delayed, jittered, out-of-order poses, model switches, rejections, joint angles across the
 workspace, at singularities and at the limits — and must agree:
@@ -9,6 +10,7 @@ workspace, at singularities and at the limits — and must agree:
 * every fusion outcome (accepted, reason) exactly; NIS to 1e-7 relative;
 * states to 1e-9 (m, m/s, rad, rad/s), covariances to 1e-9 relative to their largest entry
   (rounding: the same algebra in another order; a Kalman filter damps such differences);
+* the path generator's setpoints bit for bit (the same float arithmetic, checked once);
 * r_OC, J, FK to 1e-12; q̇ of the IK to max(1e-9, 1e-11 cond) relative to ‖q̇‖ (cond: the
   condition number of eq. (27)'s 7×7 system, which amplifies rounding in J), its flags exactly
   (away from the damping switch, where a flag is decided by a rounding-level σ_min difference).
@@ -23,11 +25,13 @@ import pytest
 from oracle import arm_ik as ik_ref
 from oracle import arm_model as am_ref
 from oracle import estimator as est_ref
+from oracle import pathgen as pg_ref
 from oracle import target_estimator as tgt_ref
 
-from bridge.core import arm_ik, arm_model, estimator, kernels, target_estimator
+from bridge.core import arm_ik, arm_model, estimator, kernels, pathgen, target_estimator
 from bridge.core import frames as fr
 from bridge.core.params import G0
+from bridge.errors import InvalidInputError
 from bridge.types import ImuSample, Stamp
 
 
@@ -265,3 +269,38 @@ def test_cv_step_same_as_reference(rate_scale: float) -> None:
                 _close(x, y)
             _close_cov(sn.P, sr.P)
         assert sn.q[0] >= 0.0 and abs(float(sn.q @ sn.q) - 1.0) < 1e-12
+
+
+def test_path_generator_same_as_reference() -> None:
+    """Ω projection and ψ_d with the bearing feed-forward (inputs checked once in ``update``):
+    the same floats as the reference, call by call, through the deadband, ψ wrapping, a fixed
+    heading goal, and the same errors for bad input."""
+    rng = np.random.default_rng(23)
+    args = (0.45, 0.75, math.radians(10.0), math.radians(40.0))
+    new = pathgen.PathGenerator(pathgen.SafeSpace(*args),
+                                pathgen.PathGeneratorParams(yaw_accel_max=3.0))
+    ref = pg_ref.PathGenerator(pg_ref.SafeSpace(*args), pg_ref.PathGeneratorParams(yaw_accel_max=3.0))
+    for k in range(600):
+        t = 0.01 * k
+        p_t = np.array([0.3 * t, 0.2 * math.sin(t), -0.4])
+        p_b = p_t + rng.normal(0.0, 0.6, 3) * (0.05 if k % 50 == 7 else 1.0)  # some in the deadband
+        R_IT = fr.rot_zyx(0.02 * rng.normal(), 0.02 * rng.normal(), 4.0 * t)
+        v_b = rng.normal(0.0, 0.5, 3) if k % 3 else None
+        v_t = np.array([0.3, 0.2 * math.cos(t), 0.0]) if k % 4 else None
+        goal = float(rng.uniform(-4, 4)) if k % 97 == 11 else None
+        a = new.update(p_b, p_t, R_IT, 0.3, 0.01, v_b, v_t, goal)
+        b = ref.update(p_b, p_t, R_IT, 0.3, 0.01, v_b, v_t, goal)
+        assert np.array_equal(a.p_bd_I, b.p_bd_I) and a.psi_d == b.psi_d
+        assert a.yaw_rate_d == b.yaw_rate_d and new.inside == ref.inside
+        assert np.array_equal(new.space.project(p_b, p_t, R_IT), ref.space.project(p_b, p_t, R_IT))
+    bad = [(np.array([np.nan, 0.0, 0.0]), np.zeros(3), np.eye(3), None),
+           (np.zeros(3), np.zeros(2), np.eye(3), None),
+           (np.zeros(3), np.array([1.0, 0.0, 0.0]), 2 * np.eye(3), None),
+           (np.zeros(3), np.array([1.0, 0.0, 0.0]), np.eye(3), np.array([0.0, np.inf, 0.0]))]
+    for p_b, p_t, R_IT, v_b in bad:
+        msgs = []
+        for g in (new, ref):
+            with pytest.raises(InvalidInputError) as e:
+                g.update(p_b, p_t, R_IT, 0.0, 0.01, v_b)
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]

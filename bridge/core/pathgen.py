@@ -34,7 +34,6 @@ from typing import NamedTuple
 import numpy as np
 
 from bridge.core.frames import Mat3, Vec3, wrap_pi
-from bridge.core.relkin import bearing_and_rate
 from bridge.errors import InvalidInputError
 
 
@@ -111,8 +110,11 @@ class SafeSpace:
     def project(self, p_I: Vec3, p_t_I: Vec3, R_IT: Mat3) -> Vec3:
         """Eqs. (12)–(15): the desired position p_b,d [m, Σ_I] for a vehicle at p_I."""
         p_t = _v("p_t_I", p_t_I)
-        R_IT = _R("R_IT", R_IT)
-        p = _v("p_I", p_I)
+        R = _R("R_IT", R_IT)
+        return self._project(_v("p_I", p_I), p_t, R)
+
+    def _project(self, p: Vec3, p_t: Vec3, R_IT: Mat3) -> Vec3:
+        """:meth:`project` of inputs already checked (``_v``, ``_R``)."""
         # plain floats from here: numpy's per-call cost dominates 3-vector algebra
         t0, t1, t2 = p_t.tolist()
         p0, p1, p2 = p.tolist()
@@ -179,6 +181,16 @@ def _rotate(w0: float, w1: float, w2: float, r0: float, r1: float,
     return r0 + a * c0 + b * d0, r1 + a * c1 + b * d1, r2 + a * c2 + b * d2
 
 
+def _bearing_and_rate_f(rx: float, ry: float, rdx: float, rdy: float) -> tuple[float, float]:
+    """:func:`bridge.core.relkin.bearing_and_rate` from the horizontal relative position
+    (r_x, r_y) = p_t − p_b [m] and velocity (ṙ_x, ṙ_y) = v_t − v_b [m/s], Σ_I, already checked:
+    the same arithmetic on floats (same results, same error above the target)."""
+    h2 = rx * rx + ry * ry
+    if h2 < 1e-12:
+        raise InvalidInputError("the target is directly above or below O: no bearing")
+    return math.atan2(ry, rx), (rx * rdy - ry * rdx) / h2
+
+
 class PathSetpoint(NamedTuple):
     p_bd_I: Vec3  # [m] desired position of O, Σ_I
     psi_d: float  # [rad] desired yaw
@@ -228,9 +240,10 @@ class PathGenerator:
             raise InvalidInputError(f"dt must be finite and > 0, got {dt!r}")
         if not math.isfinite(psi_current):
             raise InvalidInputError("psi_current is not finite")
+        # each input checked once, here (project and the bearing get them checked)
         p_b = _v("p_b_I", p_b_I)
         p_t = _v("p_t_I", p_t_I)
-        p_d = self.space.project(p_b, p_t, R_IT)
+        p_d = self.space._project(p_b, p_t, _R("R_IT", R_IT))
         b0, b1, b2 = p_b.tolist()
         d0, d1, d2 = p_d.tolist()
         # = np.allclose(p_d, p_b, atol=1e-9, rtol=0.0)
@@ -250,10 +263,9 @@ class PathGenerator:
         elif math.hypot(dx, dy) < prm.yaw_deadband_m:
             goal, goal_rate = prev, 0.0
         else:
-            zero = np.zeros(3)
-            goal, goal_rate = bearing_and_rate(
-                p_b, zero if v_b_I is None else v_b_I, p_t, zero if v_t_I is None else v_t_I
-            )
+            vb0, vb1 = (0.0, 0.0) if v_b_I is None else _v("v_b_I", v_b_I).tolist()[:2]
+            vt0, vt1 = (0.0, 0.0) if v_t_I is None else _v("v_t_I", v_t_I).tolist()[:2]
+            goal, goal_rate = _bearing_and_rate_f(dx, dy, vt0 - vb0, vt1 - vb1)
         err = wrap_pi(goal - prev)
         a_max = prm.yaw_accel_max
         r_fb = err / dt  # deadbeat …
