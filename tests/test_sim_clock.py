@@ -188,16 +188,18 @@ def test_lockstep_follower_gone_with_its_session() -> None:
         await follower.wait_started(timeout=10.0)
         await follower.sleep_until(0.010)  # then its loop ends: no more acks, session still up
 
-    th = threading.Thread(target=_run_world, args=(clock, 30, []), daemon=True)
+    # 100 steps: more than the bridge's last ack lets the world run ahead (its 10 ms deadline plus
+    # at most the 20 ms lead of an ack with nothing due), so the world must be waiting when checked
+    th = threading.Thread(target=_run_world, args=(clock, 100, []), daemon=True)
     th.start()
     asyncio.run(bridge())
     time.sleep(0.5)  # a slow follower is waited for, however long
     assert th.is_alive() and not clock.follower_gone
-    assert clock.t == pytest.approx(0.010) or clock.t == pytest.approx(0.030)
+    assert 0.010 - 1e-9 <= clock.t <= 0.030 + 1e-9
     bridge_s.close()  # type: ignore[no-untyped-call]
     th.join(timeout=20)
     assert not th.is_alive()
-    assert clock.follower_gone and clock.t == pytest.approx(0.030)
+    assert clock.follower_gone and clock.t == pytest.approx(0.100)
     clock.close()
     world_s2.close()  # type: ignore[no-untyped-call]
 
