@@ -618,6 +618,10 @@ def run_hover_swing(a: argparse.Namespace) -> int:
     return 0 if all(table.values()) else 1
 
 
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(
         prog="aerograsp sim",
@@ -717,6 +721,9 @@ def main(argv: list[str]) -> int:
         return 2
     if a.profile is None:
         a.profile = "px4-com"
+    # SIGTERM (systemd, kill, a CI runner) unwinds like Ctrl-C: the world process is stopped and
+    # the run's signing-key directory removed, instead of both outliving the run
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         if a.experiment == "hover-swing":
             return run_hover_swing(a)
