@@ -102,20 +102,18 @@ def _make_pathgen(
     missing: list[str], dt: float
 ) -> Callable[[Any, Any, Any], tuple[Any, float]] | None:
     """``(vehicle_state, target_state, R_IB) -> (p_bd_I, psi_d)`` over ``PathGenerator``, with the
-    service's default Ω (``bridge.app.config.SafeSpaceConfig``)."""
+    service's default Ω and yaw limits (``bridge.app.config``)."""
     mod = _load_optional("bridge.core.pathgen")
     if mod is None or not hasattr(mod, "PathGenerator"):
         missing.append("pathgen")
         return None
-    try:
-        from bridge.app.config import SafeSpaceConfig
+    from bridge.app.config import ControlConfig, SafeSpaceConfig
+    from bridge.app.control_stack import path_generator_params
 
-        c = SafeSpaceConfig()
-        space = mod.SafeSpace(c.l_min_m, c.l_max_m, math.radians(c.beta_min_deg),
-                              math.radians(c.beta_max_deg))
-    except ImportError:
-        space = mod.SafeSpace(0.45, 0.75, math.radians(10.0), math.radians(40.0))
-    gen = mod.PathGenerator(space)
+    c = SafeSpaceConfig()
+    space = mod.SafeSpace(c.l_min_m, c.l_max_m, math.radians(c.beta_min_deg),
+                          math.radians(c.beta_max_deg))
+    gen = mod.PathGenerator(space, path_generator_params(ControlConfig()))
 
     def step(xv: Any, xt: Any, R_IB: Any) -> tuple[Any, float]:
         psi = fr.euler_zyx(R_IB)[2]

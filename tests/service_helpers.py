@@ -56,7 +56,7 @@ from drivers.arm.base import N_JOINTS, Arm
 from drivers.mocap.base import Mocap
 from drivers.vehicle.base import Vehicle
 
-GEAR_HEIGHT_M = max(c[2] for c in HexParams().gear_contacts_B)  # [m] O above the floor, landed
+GEAR_HEIGHT_M = HexParams().gear_height_m  # [m] O above the floor, landed
 
 T = TypeVar("T")
 

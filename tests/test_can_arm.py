@@ -20,7 +20,9 @@ from arm_helpers import CAN_REPLY_SLACK_S, SimTime, drive, running, wait_until
 from hypothesis import given
 from hypothesis import strategies as st
 
+from bridge.app.config import from_dict
 from bridge.errors import DeviceTimeout, InvalidInputError, ProtocolError
+from drivers import registry
 from drivers.arm.can import protocol as mit
 from drivers.arm.can.backend import CanArm
 from drivers.registry import lookup
@@ -171,6 +173,40 @@ def test_backend_velocity_gripper_reboot(can_sim: tuple[Sim, str]) -> None:
             return not any(r.set.torque_enabled())
 
     assert wait_until(torque_off)
+
+
+def test_the_config_and_the_arm_models_limits_reach_the_backend(can_sim: tuple[Sim, str]) -> None:
+    """As the service builds it (``from_config`` with the arm model's limits): directions and
+    zero offsets from ``[arm]``, rates clamped to ``dq_max`` and stopped at ``q_max``, the same
+    guard as the Dynamixel backend's (tests/test_dxl_backend.py)."""
+    sim, ch = can_sim
+    r = sim.runner
+    dirs = [1, -1, 1, -1, 1, -1, 1]
+    offs = [0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 0.3]
+    cfg = from_dict({"arm": {"backend": "can", "can_channel": ch, "can_interface": "virtual",
+                             "directions": dirs, "zero_offsets_rad": offs}})
+    arm = registry.from_config("arm", cfg.arm, clock=sim.clock, q_min=-1.0, q_max=0.05,
+                               dq_max=0.5)
+    arm.timeout_s = CAN_REPLY_SLACK_S
+
+    async def main() -> None:
+        await arm.connect()
+        try:
+            st = await arm.cycle(np.zeros(7))
+            # q = direction · (actuator angle − offset), actuator angle 0 at start
+            assert np.allclose(st.q, -np.array(dirs) * np.array(offs), atol=2e-3)
+            st = await drive(arm, np.full(7, 2.0), 0.1, sim)  # clamped to 0.5 rad/s
+            assert np.all(np.abs(st.dq) <= 0.5 + 0.05) and np.all(st.dq > 0.2)
+            st = await drive(arm, np.full(7, 2.0), 0.9, sim)  # stops at q_max
+            assert np.allclose(st.q, 0.05, atol=0.02)
+            with r.lock:
+                assert np.all(np.abs(r.set.joint_velocities()) < 0.05)
+            st = await drive(arm, np.full(7, -0.5), 0.1, sim)  # away from the limit is allowed
+            assert np.all(st.dq < 0)
+        finally:
+            await arm.close()
+
+    asyncio.run(main())
 
 
 def test_backend_timeout_when_an_actuator_is_missing() -> None:

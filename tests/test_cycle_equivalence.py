@@ -278,7 +278,8 @@ def test_path_generator_same_as_reference() -> None:
     rng = np.random.default_rng(23)
     args = (0.45, 0.75, math.radians(10.0), math.radians(40.0))
     new = pathgen.PathGenerator(pathgen.SafeSpace(*args),
-                                pathgen.PathGeneratorParams(yaw_accel_max=3.0))
+                                pathgen.PathGeneratorParams(yaw_rate_max=math.radians(45.0),
+                                                            yaw_accel_max=3.0))
     ref = pg_ref.PathGenerator(pg_ref.SafeSpace(*args), pg_ref.PathGeneratorParams(yaw_accel_max=3.0))
     for k in range(600):
         t = 0.01 * k

@@ -552,7 +552,7 @@ def _default(name: str) -> float:
     """A failsafe threshold's documented default (``bridge.app.failsafe``) [s]."""
     from bridge.app.failsafe import FailsafeThresholds
 
-    return float(getattr(FailsafeThresholds(), name))
+    return float(getattr(FailsafeThresholds.from_config(), name))
 
 
 def _assert_default(res: Result, name: str) -> float:

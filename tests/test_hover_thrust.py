@@ -1,6 +1,7 @@
 """Hover-thrust estimator: convergence from a wrong start under noise, outlier gating, NED sign."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,6 +16,8 @@ from bridge.errors import InvalidInputError
 
 #: the outer loop as the service flies it: [control]'s defaults
 PARAMS = position_control_params(ControlConfig())
+#: a seed away from the vehicles' hover thrusts below, so convergence shows
+SEED = ht.HoverThrustParams(hover_thrust_init=0.5)
 
 
 def _samples(T_h, seconds, rate=50.0, noise=0.35, seed=1):
@@ -29,7 +32,7 @@ def _samples(T_h, seconds, rate=50.0, noise=0.35, seed=1):
 
 
 def test_converges_from_a_wrong_start():
-    est = ht.HoverThrustEstimator()  # starts at 0.5
+    est = ht.HoverThrustEstimator(SEED)  # starts at 0.5
     T, a_z, dt = _samples(0.37, 30.0)
     for Ti, ai in zip(T, a_z, strict=True):
         e = est.update(ai, Ti, dt, airborne=True)
@@ -42,7 +45,7 @@ def test_converges_from_a_wrong_start():
 def test_sign_convention_ned():
     """Thrust above hover accelerates UP (a_z < 0 in NED): a vehicle seen accelerating up at the
     commanded 0.5 must have a lower hover thrust than 0.5."""
-    est = ht.HoverThrustEstimator()
+    est = ht.HoverThrustEstimator(SEED)
     for _ in range(100):
         e = est.update(-1.0, 0.5, 0.02, airborne=True)
     assert e.hover_thrust < 0.5
@@ -51,8 +54,8 @@ def test_sign_convention_ned():
 
 def test_rejects_outliers():
     T, a_z, dt = _samples(0.4, 20.0, seed=2)
-    clean = ht.HoverThrustEstimator()
-    dirty = ht.HoverThrustEstimator()
+    clean = ht.HoverThrustEstimator(SEED)
+    dirty = ht.HoverThrustEstimator(SEED)
     rejected = 0
     for i, (Ti, ai) in enumerate(zip(T, a_z, strict=True)):
         clean.update(ai, Ti, dt, airborne=True)
@@ -67,7 +70,7 @@ def test_rejects_outliers():
 
 
 def test_follows_a_real_change_after_consecutive_rejections():
-    est = ht.HoverThrustEstimator(ht.HoverThrustParams(adapt_noise=False, acc_noise_var_init=0.1))
+    est = ht.HoverThrustEstimator(replace(SEED, adapt_noise=False, acc_noise_var_init=0.1))
     T, a_z, dt = _samples(0.4, 20.0, noise=0.3, seed=3)
     for Ti, ai in zip(T, a_z, strict=True):
         est.update(ai, Ti, dt, airborne=True)
@@ -79,7 +82,7 @@ def test_follows_a_real_change_after_consecutive_rejections():
 
 
 def test_no_update_on_the_ground():
-    est = ht.HoverThrustEstimator()
+    est = ht.HoverThrustEstimator(SEED)
     for _ in range(200):
         e = est.update(0.0, 0.2, 0.02, airborne=False)  # on the ground: a = 0 at low thrust
     assert e.hover_thrust == 0.5 and not e.accepted and not e.valid
@@ -87,7 +90,7 @@ def test_no_update_on_the_ground():
 
 
 def test_rejects_bad_input():
-    est = ht.HoverThrustEstimator()
+    est = ht.HoverThrustEstimator(SEED)
     for args in ((math.nan, 0.5, 0.02), (0.0, math.inf, 0.02), (0.0, 0.5, 0.0), (0.0, 1.5, 0.02)):
         with pytest.raises(InvalidInputError):
             est.update(*args, airborne=True)
@@ -101,7 +104,7 @@ def test_closed_loop_with_thrust_curve_learns_the_true_hover_thrust():
     m, u_h_true, dt = 4.5, 0.42, 0.02
     rng = np.random.default_rng(7)
     curve = tc.HoverThrustCurve(m, 0.5)
-    est = ht.HoverThrustEstimator()
+    est = ht.HoverThrustEstimator(SEED)
     ctrl = pc.PositionController(PARAMS)
     z, vz = 0.0, 0.0
     for k in range(1500):  # 30 s at 50 Hz

@@ -144,7 +144,7 @@ def _health(**kw):
 
 
 def test_failsafe_thresholds():
-    th = FailsafeThresholds()
+    th = FailsafeThresholds.from_config()
     assert check(_health(), th) == ()
     kinds = lambda h: {f.kind for f in check(h, th)}  # noqa: E731
     assert kinds(_health(mocap_age_s=0.11)) == {FailsafeKind.MOCAP_STALE}
@@ -207,7 +207,7 @@ def test_failsafes_fire_during_the_hover_swing_experiment():
     from bridge.app.failsafe import phase_facts
 
     pf = phase_facts(Phase.EXPERIMENT, landed=False, seen_offboard=True)
-    kinds = {f.kind for f in check(_dead(pf), FailsafeThresholds())}
+    kinds = {f.kind for f in check(_dead(pf), FailsafeThresholds.from_config())}
     assert {FailsafeKind.FC_LINK_LOST, FailsafeKind.MOCAP_STALE, FailsafeKind.TILT,
             FailsafeKind.GEOFENCE, FailsafeKind.LOW_BATTERY} <= kinds
     # and the mission acts on them from EXPERIMENT
@@ -219,7 +219,7 @@ def test_failsafes_fire_during_the_hover_swing_experiment():
         t += 0.01
         m.update(Observation(t=t, **GOOD, **extra))
     assert m.phase is Phase.EXPERIMENT
-    fs = check(_dead(pf), FailsafeThresholds())
+    fs = check(_dead(pf), FailsafeThresholds.from_config())
     m.update(Observation(t=t + 0.1, **GOOD, armed=True, offboard=True, landed=False, failsafes=fs))
     assert m.phase is Phase.FC_CONTROL
 
@@ -229,13 +229,14 @@ def test_airborne_rows_get_every_airborne_failsafe(phase):
     from bridge.app.failsafe import phase_facts
     from bridge.app.phases import PHASES
 
-    kinds = {f.kind for f in check(_dead(phase_facts(phase, False, True)), FailsafeThresholds())}
+    th = FailsafeThresholds.from_config()
+    kinds = {f.kind for f in check(_dead(phase_facts(phase, False, True)), th)}
     if PHASES[phase].airborne:
         assert FailsafeKind.MOCAP_STALE in kinds and FailsafeKind.FC_LINK_LOST in kinds
     else:
         assert kinds == set()
     # once the FC reports landed nothing airborne is checked
-    assert check(_dead(phase_facts(phase, True, True)), FailsafeThresholds()) == ()
+    assert check(_dead(phase_facts(phase, True, True)), th) == ()
 
 
 def test_track_forgives_short_exits_from_omega():

@@ -16,6 +16,7 @@ coord = st.floats(-3.0, 3.0, allow_nan=False)
 pt = st.tuples(coord, coord, coord).map(np.array)
 small = st.floats(-0.3, 0.3, allow_nan=False)
 R_T = st.tuples(small, small, st.floats(-math.pi, math.pi)).map(lambda a: rot_zyx(*a))
+YAW = pg.PathGeneratorParams(yaw_rate_max=math.radians(45.0), yaw_accel_max=math.inf)
 
 
 @settings(max_examples=200)
@@ -36,7 +37,7 @@ def test_inside_omega_desired_is_current(length, beta, az, p_t, R_IT):
     p = p_t + R_IT @ r_T
     assume(OMEGA.contains(p, p_t, R_IT, tol=-1e-9))  # strictly inside (avoid boundary rounding)
     assert np.allclose(OMEGA.project(p, p_t, R_IT), p, atol=1e-12)
-    gen = pg.PathGenerator(OMEGA)
+    gen = pg.PathGenerator(OMEGA, YAW)
     p_d, _, _ = gen.update(p, p_t, R_IT, 0.0, 0.01)
     assert gen.inside and np.array_equal(p_d, p)
 
@@ -67,7 +68,7 @@ def test_fallback_axis_directly_above_and_at_the_target():
 
 
 def test_yaw_points_at_the_target_with_rate_limit_and_deadband():
-    gen = pg.PathGenerator(OMEGA, pg.PathGeneratorParams(yaw_rate_max=1.0, yaw_deadband_m=0.15))
+    gen = pg.PathGenerator(OMEGA, pg.PathGeneratorParams(yaw_rate_max=1.0, yaw_accel_max=math.inf, yaw_deadband_m=0.15))
     p_t = np.array([0.0, 2.0, 0.0])  # east of the vehicle
     _, psi, _ = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.1)
     assert psi == pytest.approx(0.1)  # rate limited from the current yaw
@@ -78,7 +79,7 @@ def test_yaw_points_at_the_target_with_rate_limit_and_deadband():
     _, psi2, _ = gen.update(np.array([0.05, 1.95, -0.5]), p_t, np.eye(3), 0.0, 0.1)
     assert psi2 == pytest.approx(math.pi / 2)
     # wrap-around: from +170° towards −170° goes through 180°, not through 0
-    gen = pg.PathGenerator(OMEGA, pg.PathGeneratorParams(yaw_rate_max=0.1))
+    gen = pg.PathGenerator(OMEGA, pg.PathGeneratorParams(yaw_rate_max=0.1, yaw_accel_max=math.inf))
     _, psi, _ = gen.update(np.zeros(3), np.array([-1.0, -0.18, 0.0]), np.eye(3),
                         math.radians(170), 1.0)
     assert abs(wrap_pi(psi - math.radians(170))) == pytest.approx(0.1)
@@ -114,7 +115,7 @@ def test_rejects_bad_input():
         pg.SafeSpace(0.3, 0.6, 0.5, 0.1)
     with pytest.raises(InvalidInputError):
         OMEGA.project(np.array([np.nan, 0, 0]), np.zeros(3), np.eye(3))
-    gen = pg.PathGenerator(OMEGA)
+    gen = pg.PathGenerator(OMEGA, YAW)
     with pytest.raises(InvalidInputError):
         gen.update(np.zeros(3), np.zeros(3), np.eye(3), float("inf"), 0.01)
     with pytest.raises(InvalidInputError):

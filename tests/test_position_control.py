@@ -92,6 +92,53 @@ def test_rd_is_a_rotation_with_yaw_psi_d(psi, dp, vv):
     assert np.allclose(out.F_d * R[:, 2], M * out.f_I)
 
 
+def _rd_reference(b_z, psi, heading):
+    """Eqs. (20)–(21) written independently with numpy (the core has one implementation in
+    floats, which the outer loop, ``desired_rotation`` and the SITL FC all call)."""
+    if heading == "paper":
+        b_y = np.cross(b_z, [math.cos(psi), math.sin(psi), 0.0])
+        b_y = b_y / np.linalg.norm(b_y)
+        b_x = np.cross(b_y, b_z)
+    else:
+        b_x = np.cross([-math.sin(psi), math.cos(psi), 0.0], b_z)
+        b_x = b_x / np.linalg.norm(b_x)
+        b_y = np.cross(b_z, b_x)
+    return np.column_stack((b_x, b_y, b_z))
+
+
+#: unit thrust axes pointing down (FRD b_z of a vehicle in flight), up to 80° of tilt
+b_z_down = st.tuples(st.floats(0.0, math.radians(80.0)), ang).map(
+    lambda a: np.array([math.sin(a[0]) * math.cos(a[1]), math.sin(a[0]) * math.sin(a[1]),
+                        math.cos(a[0])]))  # fmt: skip
+
+
+@settings(max_examples=300)
+@given(b_z_down, ang, st.sampled_from(["paper", "euler"]))
+def test_eqs_20_21_match_a_reference_form(b_z, psi, heading):
+    R = pc.desired_rotation(b_z, psi, heading)
+    assert np.abs(R - _rd_reference(b_z, psi, heading)).max() <= 1e-12
+    assert np.array_equal(R, pc.desired_rotation_f(*b_z.tolist(), psi, heading))
+
+
+@settings(max_examples=300)
+@given(b_z_down, ang, st.floats(0.05, 1.0), st.booleans())
+def test_the_sitl_fcs_attitude_setpoint_is_the_cores_euler_form(b_z, psi, mag, upside_down):
+    """sim/fc's bodyzToAttitude calls eqs. (20)–(21) of the core; PX4's own addition is the flip
+    of body x and y for a thrust that points down."""
+    from sim.fc.control import attitude_from_thrust
+
+    thr_I = -mag * b_z * (-1.0 if upside_down else 1.0)  # thrust points against b_z
+    q, m = attitude_from_thrust(thr_I, psi)
+    assert m == pytest.approx(mag, rel=1e-12)
+    z = -thr_I / np.linalg.norm(thr_I)
+    R_ref = _rd_reference(z, psi, "euler")
+    if upside_down:
+        R_ref[:, :2] *= -1.0
+    assert np.abs(quat_to_rot(q) - R_ref).max() <= 1e-12
+    if not upside_down:
+        assert abs(wrap_pi(euler_zyx(quat_to_rot(q))[2] - psi)) < 1e-9
+
+
 def test_com_term_matches_second_derivative_of_R_r():
     """Δ of eq. (3): d²/dt² (R r_OC) = R (ω̇ × r + ω × (ω × r)) for constant r (finite differences)."""
     r = np.array([0.05, -0.03, 0.12])

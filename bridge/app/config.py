@@ -26,11 +26,14 @@ from pathlib import Path
 from typing import Any, TypeVar, get_type_hints
 
 from bridge.errors import ConfigError
+from drivers.arm.settings import ARM_DEFAULTS
+from drivers.mocap.base import MOCAP_STALE_S
 from drivers.mocap.gate import GateConfig
 from drivers.vehicle.settings import LINK_DEFAULTS
 
 _GATE = GateConfig()  # the mocap backend's plausibility bounds; this config sets them
 _LINK = LINK_DEFAULTS  # the vehicle backends' link defaults; this config sets them
+_ARM = ARM_DEFAULTS  # the arm backends' defaults; this config sets them
 
 T = TypeVar("T")
 
@@ -289,15 +292,17 @@ class ArmConfig:
         text=_path,
     )  # fmt: skip
     baud: int = setting(
-        4_000_000, "Bd", "Dynamixel bus baud rate", f"{_DXL}, Baud Rate (8)", choices=_DXL_BAUDS
+        _ARM.baud, "Bd", "Dynamixel bus baud rate", f"{_DXL}, Baud Rate (8)", choices=_DXL_BAUDS
     )
     joint_ids: tuple[int, ...] = setting(
-        (1, 2, 3, 4, 5, 6, 7), "", "servo ids of joints 1…7 (distinct)", _DXL_IDS,
+        _ARM.joint_ids, "", "servo ids (Dynamixel) or actuator CAN ids of joints 1…7 "
+        "(distinct)", _DXL_IDS,
         ge=0, le=252, length=7,
     )  # fmt: skip
     gripper_id: int = setting(
-        8, "", "servo id of the gripper (not a joint's)", _DXL_IDS, ge=0, le=252
-    )
+        _ARM.gripper_id, "", "servo or actuator id of the gripper (not a joint's)", _DXL_IDS,
+        ge=0, le=252,
+    )  # fmt: skip
     directions: tuple[float, ...] = setting(
         (1.0,) * 7, "", "sign of each servo relative to the model's joint axis", "arm wiring",
         choices=(-1.0, 1.0), length=7,
@@ -307,16 +312,18 @@ class ArmConfig:
         ge=-math.pi, le=math.pi, length=7,
     )  # fmt: skip
     watchdog_ms: int = setting(
-        100, "ms", "servo-side watchdog: the servos stop by themselves this long after the "
-        "bridge goes silent", f"{_DXL}, Bus Watchdog (98): 1–127 × 20 ms", ge=20, le=2540,
+        _ARM.watchdog_ms, "ms", "servo-side watchdog: the servos stop by themselves this long "
+        "after the bridge goes silent", f"{_DXL}, Bus Watchdog (98): 1–127 × 20 ms", ge=20, le=2540,
     )  # fmt: skip
     rate_hz: float = setting(100.0, "Hz", "arm loop rate", _HERE, ge=10, le=1000)
     can_channel: str = setting(
-        "aerograsp", "", "python-can channel (CAN backend)", "python-can", text=_nonempty
-    )
+        _ARM.can_channel, "", "python-can channel (CAN backend)",
+        "python-can; SocketCAN's first bus on the vehicle", text=_nonempty,
+    )  # fmt: skip
     can_interface: str = setting(
-        "virtual", "", "python-can interface (CAN backend)", "python-can", text=_nonempty
-    )
+        _ARM.can_interface, "", "python-can interface (CAN backend; tests use virtual)",
+        "python-can", text=_nonempty,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -544,7 +551,7 @@ class MissionConfig:
 @dataclass(frozen=True)
 class FailsafeConfig:
     mocap_stale_s: float = setting(
-        0.1, "s", "vehicle pose age → mocap_stale",
+        MOCAP_STALE_S, "s", "vehicle pose age → mocap_stale",
         "PX4 EKF2 EV timeout is 0.2 s; the bridge acts first", gt=0, le=1,
     )  # fmt: skip
     fc_link_timeout_s: float = setting(

@@ -152,6 +152,14 @@ def position_control_params(
     )
 
 
+def path_generator_params(c: ControlConfig) -> PathGeneratorParams:
+    """The yaw setpoint's limits from ``[control]`` (the one source of their defaults)."""
+    return PathGeneratorParams(
+        yaw_rate_max=math.radians(c.yaw_rate_max_deg_s),
+        yaw_accel_max=math.radians(c.yaw_accel_max_deg_s2),
+    )
+
+
 def omega_signed_distance(space: SafeSpace, p_I: F64, p_t_I: F64, R_IT: F64) -> float:
     """Approximate signed distance [m] of ``p_I`` to Ω's boundary (> 0 inside): the smallest
     margin of the four constraints (10)–(11), angles converted to arc length at the radius."""
@@ -179,13 +187,7 @@ class ControlStack:
         self.space = SafeSpace(
             s.l_min_m, s.l_max_m, math.radians(s.beta_min_deg), math.radians(s.beta_max_deg)
         )
-        self.path = PathGenerator(
-            self.space,
-            PathGeneratorParams(
-                yaw_rate_max=math.radians(c.control.yaw_rate_max_deg_s),
-                yaw_accel_max=math.radians(c.control.yaw_accel_max_deg_s2),
-            ),
-        )
+        self.path = PathGenerator(self.space, path_generator_params(c.control))
         self.compensation = c.control.compensation
         self.pos = PositionController(self._pos_params(self.compensation))
         self.hover = HoverThrustEstimator(
@@ -215,8 +217,7 @@ class ControlStack:
         self._vz_int = 0.0
         self._t_still = math.nan
         self._t_blind_max = math.inf
-        # O above the floor when landed [m]: the landing gear's contact height
-        self._gear_height_m = max(c[2] for c in self.aircraft.hex.gear_contacts_B)
+        self._gear_height_m = self.aircraft.hex.gear_height_m  # O above the floor when landed
         self.touchdown = False  # ground contact detected in LAND / BLIND_DESCENT
         self.q_arm: F64 = Q_STOW.copy()
         self.swing_period_s = 6.0  # Fig. 6; ≥ 5.2 s keeps the shoulder under 1.9 rad/s

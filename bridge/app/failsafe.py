@@ -20,9 +20,11 @@ is flown.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -88,34 +90,35 @@ class Health:
     battery_fraction: float
 
 
-_CFG = FailsafeConfig()  # the one source of the defaults (range, unit and source there)
-
-
 @dataclass(frozen=True)
 class FailsafeThresholds:
-    mocap_stale_s: float = _CFG.mocap_stale_s
-    fc_link_timeout_s: float = _CFG.fc_link_timeout_s
-    arm_silent_s: float = _CFG.arm_silent_s
-    target_lost_s: float = _CFG.target_lost_s
-    geofence_min_I: tuple[float, float, float] = _CFG.geofence_min_I
-    geofence_max_I: tuple[float, float, float] = _CFG.geofence_max_I
-    max_tilt_rad: float = math.radians(_CFG.max_tilt_deg)
-    max_tracking_error_m: float = _CFG.max_tracking_error_m
-    low_battery_fraction: float = _CFG.low_battery_fraction
+    """The monitor's thresholds: each field is the ``[failsafe]`` key of the same name
+    (``FailsafeConfig``, the one source of the defaults, ranges and units), an angle ``*_rad``
+    the key ``*_deg`` in radians. :meth:`from_config` builds it from that list of fields."""
+
+    mocap_stale_s: float
+    fc_link_timeout_s: float
+    arm_silent_s: float
+    target_lost_s: float
+    geofence_min_I: tuple[float, float, float]
+    geofence_max_I: tuple[float, float, float]
+    max_tilt_rad: float
+    max_tracking_error_m: float
+    low_battery_fraction: float
 
     @classmethod
-    def from_config(cls, fs: FailsafeConfig) -> FailsafeThresholds:
-        return cls(
-            mocap_stale_s=fs.mocap_stale_s,
-            fc_link_timeout_s=fs.fc_link_timeout_s,
-            arm_silent_s=fs.arm_silent_s,
-            target_lost_s=fs.target_lost_s,
-            geofence_min_I=fs.geofence_min_I,
-            geofence_max_I=fs.geofence_max_I,
-            max_tilt_rad=math.radians(fs.max_tilt_deg),
-            max_tracking_error_m=fs.max_tracking_error_m,
-            low_battery_fraction=fs.low_battery_fraction,
-        )
+    def from_config(cls, fs: FailsafeConfig | None = None) -> FailsafeThresholds:
+        """From ``[failsafe]`` (None: its defaults)."""
+        fs = FailsafeConfig() if fs is None else fs
+        return cls(**{f.name: config_value(fs, f.name) for f in dataclasses.fields(cls)})
+
+
+def config_value(fs: FailsafeConfig, name: str) -> Any:
+    """The value of threshold ``name`` in ``fs``: the key of that name, or for ``X_rad`` the key
+    ``X_deg`` converted to radians."""
+    if name.endswith("_rad"):
+        return math.radians(getattr(fs, name.removesuffix("_rad") + "_deg"))
+    return getattr(fs, name)
 
 
 @dataclass(frozen=True)

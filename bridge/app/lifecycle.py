@@ -16,11 +16,16 @@ import math
 from dataclasses import dataclass
 
 from bridge.app.phases import Phase
+from bridge.core.params import HexParams
 from bridge.types import FlightMode, LandedState
 
+#: [m] Margin above the gear height within which the vehicle still counts as landed: mocap
+#: noise and a floor that is not quite at the take-off point's height.
+LANDED_MARGIN_M = 0.15
+
 #: Height of O above the take-off point [m] below which the vehicle counts as landed when the FC
-#: reports no landed state: the gear height (0.30 m, ``HexParams.gear_contacts_B``) + margin.
-LANDED_ALTITUDE_M = 0.45
+#: reports no landed state: the gear height (``HexParams.gear_height_m``) + ``LANDED_MARGIN_M``.
+LANDED_ALTITUDE_M = HexParams().gear_height_m + LANDED_MARGIN_M
 
 #: FC modes an adopted vehicle is taken over from (OFFBOARD after our stream stopped, Hold after
 #: PX4's offboard-loss failsafe). Any other mode is flown by the FC or a pilot: left to them.

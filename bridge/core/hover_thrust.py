@@ -26,7 +26,10 @@ from bridge.errors import InvalidInputError
 
 @dataclass(frozen=True)
 class HoverThrustParams:
-    hover_thrust_init: float = 0.5  # MPC_THR_HOVER default
+    """The filter's tuning (PX4's defaults). The seed has no default here: the config's
+    ``vehicle.hover_thrust`` (PX4 MPC_THR_HOVER, the vehicle's own value) is the one source."""
+
+    hover_thrust_init: float  # normalised seed of T_h: config vehicle.hover_thrust
     ht_noise: float = 0.0036  # HTE_HT_NOISE [1/√s] process noise
     ht_err_init: float = 0.1  # HTE_HT_ERR_INIT, initial σ
     acc_noise_var_init: float = 5.0  # [(m/s²)²] initial measurement variance (PX4 starts at 5)
@@ -56,8 +59,8 @@ class HoverThrustEstimate:
 class HoverThrustEstimator:
     """``update(acc_z_I, thrust_norm, dt, airborne) -> HoverThrustEstimate``."""
 
-    def __init__(self, params: HoverThrustParams | None = None) -> None:
-        self.params = params or HoverThrustParams()
+    def __init__(self, params: HoverThrustParams) -> None:
+        self.params = params
         self.reset()
 
     def reset(self, hover_thrust: float | None = None) -> None:

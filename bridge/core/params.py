@@ -49,6 +49,11 @@ class HexParams:
     battery_cells: int = 6  # 6S LiPo (paper, Sec. II-A)
     battery_capacity_Ah: float = 10.0  # estimate for a 15 min flight (Table I)
 
+    @property
+    def gear_height_m(self) -> float:
+        """[m] O above a level floor when the vehicle stands on its gear: the lowest contact."""
+        return max(c[2] for c in self.gear_contacts_B)
+
     def inertia_matrix(self) -> NDArray[np.float64]:
         return np.diag(np.asarray(self.inertia_B, dtype=float))
 

@@ -199,9 +199,14 @@ class PathSetpoint(NamedTuple):
 
 @dataclass(frozen=True)
 class PathGeneratorParams:
+    """The yaw setpoint's limits. They have no defaults here: the config schema (``[control]``,
+    ``bridge.app.config.ControlConfig``) holds them with their units, ranges and sources, and
+    ``bridge.app.control_stack.path_generator_params`` builds this class from it."""
+
+    yaw_rate_max: float  # [rad/s] limit of ψ̇_d: config control.yaw_rate_max_deg_s
+    yaw_accel_max: float  # [rad/s²] limit of ψ̈_d (inf: rate-limited slew only): config
+    # control.yaw_accel_max_deg_s2
     yaw_deadband_m: float = 0.15  # hold ψ_d when the target is closer than this horizontally
-    yaw_rate_max: float = math.radians(45.0)  # [rad/s] limit of ψ̇_d
-    yaw_accel_max: float = math.inf  # [rad/s²] limit of ψ̈_d (inf: rate-limited slew only)
 
     def __post_init__(self) -> None:
         if not (self.yaw_rate_max > 0.0 and self.yaw_accel_max > 0.0):
@@ -211,9 +216,9 @@ class PathGeneratorParams:
 class PathGenerator:
     """Eqs. (10)–(15) plus the yaw setpoint. ``update(p_b_I, p_t_I, R_IT, psi_current, dt)``."""
 
-    def __init__(self, space: SafeSpace, params: PathGeneratorParams | None = None) -> None:
+    def __init__(self, space: SafeSpace, params: PathGeneratorParams) -> None:
         self.space = space
-        self.params = params or PathGeneratorParams()
+        self.params = params
         self.reset()
 
     def reset(self) -> None:

@@ -52,10 +52,6 @@ Tuple3 = tuple[float, float, float]
 _HEX = HexParams()
 
 
-
-
-
-
 def com_acceleration_B(omega_B: Vec3, omega_dot_B: Vec3, r_oc_B: Vec3) -> Vec3:
     """Δ_B = ω̇ × r_OC + ω × (ω × r_OC) [m/s², Σ_B]: acceleration of C relative to O (eq. (3))."""
     return cross3(omega_dot_B, r_oc_B) + cross3(omega_B, cross3(omega_B, r_oc_B))
@@ -68,29 +64,12 @@ def desired_rotation(b_z: Vec3, psi_d: float, heading: Literal["paper", "euler"]
     when level and differs slightly under combined roll and pitch.
     ``heading="euler"``: b_x ⊥ [−sψ_d, cψ_d, 0] (PX4's construction), so the Z-Y-X yaw of R_d is
     exactly ψ_d. Both share b_z. Raises :class:`InvalidInputError` if b_z is not a finite unit
-    vector, ψ_d is not finite, or b_z is (nearly) horizontal (R_d undefined)."""
+    vector, ψ_d is not finite, or b_z is (nearly) horizontal (R_d undefined). The construction is
+    :func:`desired_rotation_f`'s, the one implementation of eqs. (20)–(21)."""
     z0, z1, z2 = (float(c) for c in b_z)
     if not (abs(z0 * z0 + z1 * z1 + z2 * z2 - 1.0) <= 1e-6 and math.isfinite(psi_d)):
         raise InvalidInputError(f"b_z must be a finite unit vector and ψ_d finite: {b_z!r}, {psi_d!r}")
-    if heading == "paper":
-        c = np.array([math.cos(psi_d), math.sin(psi_d), 0.0])
-        b_y = cross3(b_z, c)
-        n = float(np.linalg.norm(b_y))
-        if n < 1e-6:
-            raise InvalidInputError("desired thrust axis is parallel to the heading: R_d undefined")
-        b_y /= n  # erratum (20): normalised
-        b_x = cross3(b_y, b_z)  # (21)
-    elif heading == "euler":
-        y_c = np.array([-math.sin(psi_d), math.cos(psi_d), 0.0])
-        b_x = cross3(y_c, b_z)
-        n = float(np.linalg.norm(b_x))
-        if n < 1e-6:
-            raise InvalidInputError("desired thrust axis is horizontal: R_d undefined")
-        b_x /= n
-        b_y = cross3(b_z, b_x)
-    else:
-        raise InvalidInputError(f"heading must be 'paper' or 'euler', got {heading!r}")
-    return np.column_stack((b_x, b_y, b_z))
+    return desired_rotation_f(z0, z1, z2, float(psi_d), heading)
 
 
 @dataclass(frozen=True)
@@ -327,7 +306,7 @@ class PositionController:
             sat_min = True
 
         # (19)–(21)
-        R_d = _desired_rotation_f(fx / n, fy / n, fz / n, psi_d, p.heading)
+        R_d = desired_rotation_f(fx / n, fy / n, fz / n, psi_d, p.heading)
         F_d = m * n
 
         # anti-windup: integrate after the output, only away from the active saturation
@@ -356,9 +335,11 @@ class PositionController:
         )
 
 
-def _desired_rotation_f(z0: float, z1: float, z2: float, psi_d: float,
-                        heading: str) -> Mat3:
-    """:func:`desired_rotation` for a unit b_z given as floats (same construction and errors)."""
+def desired_rotation_f(z0: float, z1: float, z2: float, psi_d: float, heading: str) -> Mat3:
+    """Eqs. (20)–(21): :func:`desired_rotation` for a unit b_z = (z0, z1, z2) given as floats,
+    unchecked (the caller's b_z is a unit vector and ψ_d finite). Plain floats: numpy's per-call
+    cost dominates 3-vector algebra, and this runs in every outer-loop and FC cycle. Raises
+    :class:`InvalidInputError` when R_d is undefined (b_z along the heading, or horizontal)."""
     if heading == "paper":
         cp, sp = math.cos(psi_d), math.sin(psi_d)
         y0, y1, y2 = -z2 * sp, z2 * cp, z0 * sp - z1 * cp  # b_z × [cψ, sψ, 0]

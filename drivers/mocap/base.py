@@ -7,6 +7,11 @@ from typing import Protocol, final
 
 from bridge.types import RigidBodyPose
 
+#: Age [s] past which a body's newest valid pose counts as stale: the config's
+#: ``failsafe.mocap_stale_s`` takes its default from here (its range and source are there), and the
+#: service hands that value to the backend.
+MOCAP_STALE_S = 0.1
+
 
 class MocapSection(Protocol):
     """What a mocap backend reads of its config section (``[mocap]``)."""

@@ -56,7 +56,7 @@ from bridge.core.clock_sync import ClockSampleRejected, LatencyMapper, LatencyMa
 from bridge.errors import ConfigError, InvalidInputError
 from bridge.types import F64, RigidBodyPose, Stamp
 from drivers.mocap import payload as pl
-from drivers.mocap.base import Mocap, MocapSection
+from drivers.mocap.base import MOCAP_STALE_S, Mocap, MocapSection
 from drivers.mocap.frames import MotiveAlignment, RigidBodyMount, UpAxis, motive_to_ned
 from drivers.mocap.gate import BodyGate, GateConfig
 from drivers.registry import register
@@ -112,7 +112,7 @@ class ZenohMocap(Mocap):
         yaw_align: float = 0.0,
         origin_I: Sequence[float] = (0.0, 0.0, 0.0),
         queue_size: int = 32,
-        stale_after_s: float = 0.05,
+        stale_after_s: float = MOCAP_STALE_S,
         clock: Clock | None = None,
         mapper: LatencyMapper | None = None,
         mapper_config: LatencyMapperConfig | None = None,
@@ -164,7 +164,7 @@ class ZenohMocap(Mocap):
     @classmethod
     def from_config(
         cls, section: MocapSection, *, clock: Clock | None = None, session: Any = None,
-        stale_after_s: float = 0.05,
+        stale_after_s: float = MOCAP_STALE_S,
     ) -> ZenohMocap:
         """The backend from its config section (``[mocap]``); ``session``: an open Zenoh session
         to share (None: its own), ``stale_after_s``: the pose age that counts as stale (the

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from bridge.core.frames import rot_to_quat
+from bridge.core.position_control import desired_rotation_f
+from bridge.errors import InvalidInputError
 from bridge.types import F64
 
 
@@ -35,22 +37,24 @@ class PosGains:
 
 def attitude_from_thrust(thr_I: F64, yaw: float) -> tuple[F64, float]:
     """PX4 bodyzToAttitude: (q_sp, collective thrust) from the NED thrust vector (pointing up,
-    i.e. negative z) and yaw ψ [rad]."""
+    i.e. negative z) and yaw ψ [rad]. R_sp is eqs. (20)–(21) in PX4's Euler-yaw form
+    (:func:`bridge.core.position_control.desired_rotation_f`), with PX4's two special cases: a
+    thrust pointing down flips body x and y (the construction would yaw by π), a horizontal one
+    takes body x = e₃."""
     tx, ty, tz = (float(c) for c in thr_I)
     mag = math.sqrt(tx * tx + ty * ty + tz * tz)
     zx, zy, zz = (-tx / mag, -ty / mag, -tz / mag) if mag > 1e-6 else (0.0, 0.0, 1.0)
-    # (plain floats: np.cross costs ~15 µs of argument handling per call)
-    yx, yy = -math.sin(yaw), math.cos(yaw)  # y_c = (−sin ψ, cos ψ, 0)
-    xx, xy, xz = yy * zz, -yx * zz, yx * zy - yy * zx  # y_c × body_z
-    if zz < 0:
-        xx, xy, xz = -xx, -xy, -xz
-    if abs(zz) < 1e-6:
-        xx, xy, xz = 0.0, 0.0, 1.0
-    n = math.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / n, xy / n, xz / n
-    # body_y = body_z × body_x
-    bx, by, bz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    R = np.array([[xx, bx, zx], [xy, by, zy], [xz, bz, zz]])
+    R: F64 | None = None
+    if abs(zz) >= 1e-6:
+        try:
+            R = desired_rotation_f(zx, zy, zz, yaw, "euler")
+        except InvalidInputError:  # |b_x| rounded just below its bound: horizontal after all
+            R = None
+    if R is None:
+        bx, by, bz = zy, -zx, 0.0  # body_y = body_z × e₃ for body_x = e₃
+        R = np.array([[0.0, bx, zx], [0.0, by, zy], [1.0, bz, zz]])
+    elif zz < 0:
+        R[:, :2] = -R[:, :2]
     return rot_to_quat(R), mag
 
 

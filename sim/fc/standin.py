@@ -49,7 +49,7 @@ class RigidHex:
         self.r_oc = np.zeros(3) if r_oc_B is None else np.asarray(r_oc_B, float)
         self.g = g
         self.mixer = HexMixer(self.hp)
-        self.gear_z = max(c[2] for c in self.hp.gear_contacts_B)
+        self.gear_z = self.hp.gear_height_m
         self.p = np.array([0.0, 0.0, -self.gear_z]) if p0_I is None else np.array(p0_I, float)
         self.v = np.zeros(3)
         self.R = np.eye(3)

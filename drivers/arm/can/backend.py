@@ -7,8 +7,15 @@ wind up) and sends ``(p_ref, dq, kp, kd, 0)``; ``kp = 0`` gives pure velocity da
 gripper actuator gets a position command whose lead is capped so that ``kp·lead`` never exceeds
 the torque limit (the MIT protocol has no current limit of its own).
 
-Bus: any python-can interface (``socketcan`` on the vehicle with ``can0`` at 1 Mbit/s,
-``virtual`` in tests); received frames reach the event loop through ``can.Notifier``.
+Bus: any python-can interface (``socketcan`` on the vehicle with ``can0`` at 1 Mbit/s, the
+defaults of :mod:`drivers.arm.settings`; ``virtual`` in tests); received frames reach the event
+loop through ``can.Notifier``.
+
+Joint limits as the Dynamixel backend's: goal rates are clamped to ``dq_max`` and zeroed when the
+next cycle would carry a joint past ``q_min``/``q_max`` [rad, model convention]
+(:func:`drivers.arm.limits.limit_rates`). The actuators have no velocity limit of their own
+(the MIT protocol's range is the encoding's, tens of rad/s), hence the default ``dq_max``
+of :data:`DEFAULT_DQ_MAX_RAD_S` when none is given; the service gives the arm model's.
 """
 
 from __future__ import annotations
@@ -28,21 +35,26 @@ from bridge.types import F64, ArmState, Stamp
 from drivers.arm.base import N_JOINTS, Arm, ArmSection
 from drivers.arm.can import protocol as mit
 from drivers.arm.dynamixel.control_table import GripperGeometry
-from drivers.arm.limits import joint_calibration, limit_rates
+from drivers.arm.limits import joint_calibration, joint_vector, limit_rates
+from drivers.arm.settings import ARM_DEFAULTS
 from drivers.registry import register
+
+#: [rad/s] joint rate limit when neither the caller nor the arm model gives one
+DEFAULT_DQ_MAX_RAD_S = 3.0
 
 
 @register("arm", "can")
 class CanArm(Arm):
-    def __init__(self, channel: str = "can0", interface: str = "socketcan", *,
-                 bitrate: int | None = None, motor_ids: Sequence[int] = (1, 2, 3, 4, 5, 6, 7),
-                 gripper_id: int | None = 8, master_id: int = 0,
+    def __init__(self, channel: str = ARM_DEFAULTS.can_channel,
+                 interface: str = ARM_DEFAULTS.can_interface, *,
+                 bitrate: int | None = None, motor_ids: Sequence[int] = ARM_DEFAULTS.joint_ids,
+                 gripper_id: int | None = ARM_DEFAULTS.gripper_id, master_id: int = 0,
                  limits: mit.MitLimits | None = None,
                  directions: Sequence[float] | None = None,
                  zero_offsets: Sequence[float] | None = None,
                  q_min: Sequence[float] | float | None = None,
                  q_max: Sequence[float] | float | None = None,
-                 dq_max: float = 3.0, kp: float = 20.0, kd: float = 1.0,
+                 dq_max: Sequence[float] | float | None = None, kp: float = 20.0, kd: float = 1.0,
                  max_lead_rad: float = 0.2, gripper: GripperGeometry | None = None,
                  gripper_kp: float = 5.0, gripper_kd: float = 0.05,
                  gripper_torque_limit_Nm: float = 0.6, torque_constant_Nm_per_A: float = 1.0,
@@ -50,6 +62,10 @@ class CanArm(Arm):
         super().__init__()
         if len(motor_ids) != N_JOINTS or len(set(motor_ids)) != N_JOINTS:
             raise ConfigError(f"motor_ids must be {N_JOINTS} distinct ids, got {motor_ids!r}")
+        if gripper_id is not None and gripper_id in motor_ids:
+            raise ConfigError("gripper_id collides with a joint's motor id")
+        if master_id in motor_ids or master_id == gripper_id:
+            raise ConfigError(f"master_id {master_id} collides with an actuator id")
         self.channel, self.interface, self.bitrate = channel, interface, bitrate
         self.motor_ids = tuple(int(i) for i in motor_ids)
         self.gripper_id = gripper_id
@@ -58,7 +74,7 @@ class CanArm(Arm):
         self.lim = limits or mit.MitLimits()
         self.directions, self.zero_offsets, self.q_min, self.q_max = joint_calibration(
             directions, zero_offsets, q_min, q_max)
-        self.dq_max = dq_max
+        self.dq_max = joint_vector(dq_max, DEFAULT_DQ_MAX_RAD_S, "dq_max")  # [rad/s]
         self.kp, self.kd = kp, kd
         self.max_lead = max_lead_rad
         self.gripper_geometry = gripper or GripperGeometry()
@@ -86,11 +102,15 @@ class CanArm(Arm):
         cls, section: ArmSection, *, clock: Clock | None = None,
         q_min: Any = None, q_max: Any = None, dq_max: Any = None,
     ) -> CanArm:
-        """The backend from its config section (``[arm]``: channel and interface). The arm
-        model's joint limits are accepted for a uniform call; this backend keeps its own
-        (``q_min``/``q_max`` unset, ``dq_max`` 3 rad/s) and the actuators' MIT limits."""
-        del q_min, q_max, dq_max
-        return cls(section.can_channel, section.can_interface, clock=clock)
+        """The backend from its config section (``[arm]``: channel, interface, the joints' and
+        the gripper's actuator ids, directions and zero offsets) and the arm model's joint
+        limits, enforced as the Dynamixel backend does."""
+        return cls(
+            section.can_channel, section.can_interface, motor_ids=section.joint_ids,
+            gripper_id=section.gripper_id, directions=section.directions,
+            zero_offsets=section.zero_offsets_rad, q_min=q_min, q_max=q_max, dq_max=dq_max,
+            clock=clock,
+        )  # fmt: skip
 
     # --- bus ------------------------------------------------------------------------------------
 

@@ -54,6 +54,7 @@ from drivers.arm.dynamixel import protocol as dxl
 from drivers.arm.dynamixel.protocol import DxlStatusError, Packet
 from drivers.arm.dynamixel.transport import BusCounters, CorruptReply, SerialTransport
 from drivers.arm.limits import joint_calibration, joint_vector, limit_rates
+from drivers.arm.settings import ARM_DEFAULTS
 from drivers.registry import register
 
 log = logging.getLogger(__name__)
@@ -69,8 +70,9 @@ WATCHDOG_CHECK_EVERY = 10  # cycles between reads of the Bus Watchdog items (10 
 
 @register("arm", "dynamixel")
 class DynamixelArm(Arm):
-    def __init__(self, port: str, baudrate: int = 4_000_000, *,
-                 joint_ids: Sequence[int] = (1, 2, 3, 4, 5, 6, 7), gripper_id: int | None = 8,
+    def __init__(self, port: str, baudrate: int = ARM_DEFAULTS.baud, *,
+                 joint_ids: Sequence[int] = ARM_DEFAULTS.joint_ids,
+                 gripper_id: int | None = ARM_DEFAULTS.gripper_id,
                  joint_models: Sequence[str] | None = DEFAULT_JOINT_MODELS,
                  gripper_model: str | None = "XM430-W350",
                  directions: Sequence[float] | None = None,
@@ -78,7 +80,8 @@ class DynamixelArm(Arm):
                  q_min: Sequence[float] | float | None = None,
                  q_max: Sequence[float] | float | None = None,
                  dq_max: Sequence[float] | float | None = None,
-                 watchdog_s: float = 0.1, timeout_s: float = 0.02, retries: int = 2,
+                 watchdog_s: float = ARM_DEFAULTS.watchdog_ms / 1000.0, timeout_s: float = 0.02,
+                 retries: int = 2,
                  gripper: ct.GripperGeometry | None = None,
                  gripper_current_limit_A: float = 0.6, torque_after_reboot: bool = True,
                  clock: Clock | None = None) -> None:
