@@ -9,6 +9,15 @@ against the vehicle body's yaw in NED, with the config's ``up_axis`` and ``yaw_o
 yaw fusion needs them to agree). Run it with the props off and the vehicle still, before the
 first flight of the day, on the hardware config, or against the SITL world.
 
+``--jog`` (props off, arm clear, after a confirmation; ``--yes`` skips it) also moves each joint
+by a small angle (``--jog-deg``, 3° by default) away from its nearer limit, one at a time, slowly,
+and back, through the config's ``directions`` and ``zero_offsets_rad``: its row fails when the
+joint reads outside the arm's range before the jog (a flipped direction or a wrong zero offset on
+a joint resting off centre), when the jog's goal is outside the servo's own position limits, or
+when it does not arrive or return. The bus alone cannot tell a flipped direction on a joint
+resting mid-range (the reading and the goal flip together): interactively, the operator is asked
+after each jog whether the joint turned towards the limit it was announced to turn to.
+
 Rows are ``PASS``, ``WARN`` (flyable, but look at it: parameters that differ from the file,
 signing off, a slow TIMESYNC round trip) or ``FAIL`` (do not fly: a servo silent or of an unknown
 model, no FC, the FC armed, a body missing or slower than ``--min-rate``, TIMESYNC unanswered,
@@ -193,6 +202,227 @@ def check_servos(cfg: Any, timeout_s: float = 0.1) -> list[Check]:
     return rows
 
 
+# ------------------------------------------------------------------------------ servo jog
+JOG_TOL_RAD = math.radians(0.5)  # arrival and return tolerance (a few counts of 0.088°)
+JOG_MARGIN_RAD = math.radians(2.0)  # the jog keeps this far inside the arm's joint limits
+JOG_SPEED_RAD_S = math.radians(5.0)  # Profile Velocity of the jog: slow enough to watch
+
+
+@dataclass(frozen=True)
+class JointCal:
+    """One joint's calibration: ``q = direction · (servo angle − zero_offset)`` [rad]."""
+
+    direction: float
+    zero_offset_rad: float
+    q_min_rad: float
+    q_max_rad: float
+
+    def q_of(self, servo_rad: float) -> float:
+        return self.direction * (servo_rad - self.zero_offset_rad)
+
+    def servo_of(self, q_rad: float) -> float:
+        return self.zero_offset_rad + self.direction * q_rad
+
+
+def jog_step(q_rad: float, cal: JointCal, step_rad: float) -> float | None:
+    """The signed jog [rad] from ``q_rad``: ``+step`` unless that comes within
+    :data:`JOG_MARGIN_RAD` of ``q_max``, then ``−step``; None when neither fits."""
+    if q_rad + step_rad <= cal.q_max_rad - JOG_MARGIN_RAD:
+        return step_rad
+    if q_rad - step_rad >= cal.q_min_rad + JOG_MARGIN_RAD:
+        return -step_rad
+    return None
+
+
+def range_check(item: str, k: int, q_rad: float, cal: JointCal) -> Check | None:
+    """A FAIL when joint ``k`` (0-based) reads outside the arm's range before the jog: the
+    config's direction or zero offset disagrees with the servo's mounting."""
+    if cal.q_min_rad <= q_rad <= cal.q_max_rad:
+        return None
+    return Check(
+        item, Verdict.FAIL, f"reads {math.degrees(q_rad):.1f}°, outside the arm's range "
+        f"[{math.degrees(cal.q_min_rad):.1f}°, {math.degrees(cal.q_max_rad):.1f}°]: "
+        f"arm.directions[{k}] or arm.zero_offsets_rad[{k}] is wrong; not jogged",
+    )  # fmt: skip
+
+
+def jog_verdict(
+    item: str, q0_rad: float, step_rad: float, q1_rad: float | None, q2_rad: float | None
+) -> Check:
+    """The jog row from the readings: ``q1`` after the jog (None: never arrived), ``q2`` after
+    the return (None: never returned), all joint angles [rad]."""
+    want = f"{math.degrees(step_rad):+.1f}°"
+    if q1_rad is None:
+        return Check(item, Verdict.FAIL, f"jog {want} from {math.degrees(q0_rad):.1f}°: no reading")
+    moved = q1_rad - q0_rad
+    got = f"moved {math.degrees(moved):+.2f}°"
+    if moved * step_rad <= 0.0:
+        return Check(item, Verdict.FAIL, f"jog {want}: {got}, not the commanded way")
+    if abs(moved - step_rad) > JOG_TOL_RAD:
+        return Check(item, Verdict.FAIL, f"jog {want}: {got} (did not arrive)")
+    if q2_rad is None or abs(q2_rad - q0_rad) > JOG_TOL_RAD:
+        back = "no reading" if q2_rad is None else f"{math.degrees(q2_rad - q0_rad):+.2f}° off"
+        return Check(item, Verdict.FAIL, f"jog {want}: {got}, return {back}")
+    return Check(
+        item, Verdict.PASS, f"jog {want} from {math.degrees(q0_rad):.1f}°: {got}, returned "
+        f"within {math.degrees(abs(q2_rad - q0_rad)):.2f}°",
+    )  # fmt: skip
+
+
+class _Bus:
+    """Register reads and writes of one servo bus (blocking), errors as typed exceptions."""
+
+    def __init__(self, tr: Any, timeout_s: float) -> None:
+        self.tr = tr
+        self.timeout_s = timeout_s
+
+    def _txn(self, tx: bytes, dxl_id: int) -> Any:
+        from drivers.arm.dynamixel.protocol import DxlStatusError
+
+        last: AerograspError | None = None
+        for _ in range(3):  # a reply lost to noise is retried
+            try:
+                pkt = self.tr.transact(tx, [dxl_id], self.timeout_s)[0]
+            except AerograspError as e:
+                last = e
+                continue
+            if pkt.error & 0x7F:
+                raise DxlStatusError(dxl_id, pkt.error)
+            return pkt
+        assert last is not None
+        raise last
+
+    def read_u(self, dxl_id: int, address: int, size: int, signed: bool = False) -> int:
+        from drivers.arm.dynamixel.protocol import read
+
+        pkt = self._txn(read(dxl_id, address, size), dxl_id)
+        return int.from_bytes(pkt.params[:size], "little", signed=signed)
+
+    def write_u(self, dxl_id: int, address: int, size: int, value: int) -> None:
+        from drivers.arm.dynamixel.protocol import write
+
+        self._txn(write(dxl_id, address, value.to_bytes(size, "little", signed=value < 0)), dxl_id)
+
+
+def _settle(bus: _Bus, dxl_id: int, goal: int, timeout_s: float) -> int | None:
+    """Poll Present Position until it is within the jog tolerance of ``goal`` [counts] and
+    still; the last reading, or None when there is none. Wall clock: the servo's time."""
+    from drivers.arm.dynamixel import control_table as ct
+
+    tol = max(1, int(JOG_TOL_RAD / ct.RAD_PER_COUNT) // 2)
+    pos: int | None = None
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        prev, pos = pos, bus.read_u(dxl_id, ct.PRESENT_POSITION, 4, signed=True)
+        if abs(pos - goal) <= tol and prev is not None and abs(pos - prev) <= 1:
+            break
+        time.sleep(0.05)
+    return pos
+
+
+def jog_joint(bus: _Bus, k: int, dxl_id: int, cal: JointCal, step_rad: float,
+              ask: Any = None) -> Check:  # fmt: skip
+    """Jog joint ``k`` (0-based, servo ``dxl_id``) by ``±step_rad`` in position mode and back,
+    then restore its torque, operating mode and profile. ``ask(text) -> bool``: the operator's
+    answer whether it turned the announced way (None: not asked)."""
+    from drivers.arm.dynamixel import control_table as ct
+
+    item = f"jog joint {k + 1} (servo {dxl_id})"
+    pos0 = bus.read_u(dxl_id, ct.PRESENT_POSITION, 4, signed=True)
+    q0 = cal.q_of(ct.position_to_rad(pos0))
+    bad = range_check(item, k, q0, cal)
+    if bad is not None:
+        return bad
+    step = jog_step(q0, cal, step_rad)
+    if step is None:
+        return Check(item, Verdict.FAIL, f"at {math.degrees(q0):.1f}°: no room for a jog")
+    goal = ct.rad_to_position(cal.servo_of(q0 + step))
+    lo = bus.read_u(dxl_id, ct.MIN_POSITION_LIMIT, 4, signed=True)
+    hi = bus.read_u(dxl_id, ct.MAX_POSITION_LIMIT, 4, signed=True)
+    if not lo <= goal <= hi:
+        return Check(
+            item, Verdict.FAIL, f"jog goal {goal} outside the servo's position limits "
+            f"[{lo}, {hi}] (counts): arm.directions[{k}] or the servo's limits are wrong",
+        )  # fmt: skip
+    torque = bus.read_u(dxl_id, ct.TORQUE_ENABLE, 1)
+    mode = bus.read_u(dxl_id, ct.OPERATING_MODE, 1)
+    p_vel = bus.read_u(dxl_id, ct.PROFILE_VELOCITY, 4)
+    p_acc = bus.read_u(dxl_id, ct.PROFILE_ACCELERATION, 4)
+    move_s = abs(step) / JOG_SPEED_RAD_S
+    q1 = q2 = None
+    try:
+        bus.write_u(dxl_id, ct.BUS_WATCHDOG, 1, 0)  # a fired watchdog refuses every goal
+        if mode != ct.OperatingMode.POSITION:
+            bus.write_u(dxl_id, ct.TORQUE_ENABLE, 1, 0)  # EEPROM: torque off to write the mode
+            bus.write_u(dxl_id, ct.OPERATING_MODE, 1, int(ct.OperatingMode.POSITION))
+        bus.write_u(dxl_id, ct.PROFILE_VELOCITY, 4, max(1, round(JOG_SPEED_RAD_S / ct.RAD_S_PER_VEL_COUNT)))
+        bus.write_u(dxl_id, ct.PROFILE_ACCELERATION, 4, 0)
+        bus.write_u(dxl_id, ct.GOAL_POSITION, 4, pos0)  # torque on holds where it is
+        bus.write_u(dxl_id, ct.TORQUE_ENABLE, 1, 1)
+        bus.write_u(dxl_id, ct.GOAL_POSITION, 4, goal)
+        p1 = _settle(bus, dxl_id, goal, 3.0 * move_s + 2.0)
+        q1 = None if p1 is None else cal.q_of(ct.position_to_rad(p1))
+        bus.write_u(dxl_id, ct.GOAL_POSITION, 4, pos0)
+        p2 = _settle(bus, dxl_id, pos0, 3.0 * move_s + 2.0)
+        q2 = None if p2 is None else cal.q_of(ct.position_to_rad(p2))
+    finally:  # leave the servo as it was found
+        bus.write_u(dxl_id, ct.TORQUE_ENABLE, 1, 0)
+        if mode != ct.OperatingMode.POSITION:
+            bus.write_u(dxl_id, ct.OPERATING_MODE, 1, mode)
+        bus.write_u(dxl_id, ct.PROFILE_VELOCITY, 4, p_vel)
+        bus.write_u(dxl_id, ct.PROFILE_ACCELERATION, 4, p_acc)
+        if torque:
+            bus.write_u(dxl_id, ct.TORQUE_ENABLE, 1, 1)
+    row = jog_verdict(item, q0, step, q1, q2)
+    if row.verdict is Verdict.PASS and ask is not None:
+        limit = cal.q_max_rad if step > 0 else cal.q_min_rad
+        if not ask(f"joint {k + 1} turned towards its {math.degrees(limit):+.0f}° limit and "
+                   "back? [y/N] "):  # fmt: skip
+            return Check(
+                item, Verdict.FAIL, f"{row.detail}; the operator saw it turn the other way: "
+                f"flip arm.directions[{k}]",
+            )  # fmt: skip
+    return row
+
+
+def jog_servos(cfg: Any, step_deg: float, ask: Any = None, timeout_s: float = 0.1) -> list[Check]:
+    """Jog every joint in turn (blocking). ``ask``: see :func:`jog_joint`."""
+    from bridge.core.arm_model import ArmModel
+    from drivers.arm.dynamixel.transport import SerialTransport
+    from drivers.arm.limits import joint_calibration
+
+    a = cfg.arm
+    if a.backend != "dynamixel":
+        return [Check("servo jog", Verdict.WARN, f"arm backend {a.backend}: not jogged")]
+    model = ArmModel.load()
+    d, z, lo, hi = joint_calibration(a.directions, a.zero_offsets_rad, model.q_lower, model.q_upper)
+    tr = SerialTransport(a.port, a.baud)
+    try:
+        tr.open()
+    except AerograspError as e:
+        return [Check("servo jog", Verdict.FAIL, str(e))]
+    bus = _Bus(tr, timeout_s)
+    rows: list[Check] = []
+    try:
+        for k, dxl_id in enumerate(a.joint_ids):
+            cal = JointCal(float(d[k]), float(z[k]), float(lo[k]), float(hi[k]))
+            try:
+                rows.append(jog_joint(bus, k, dxl_id, cal, math.radians(step_deg), ask))
+            except AerograspError as e:
+                rows.append(Check(f"jog joint {k + 1} (servo {dxl_id})", Verdict.FAIL, str(e)))
+    finally:
+        tr.close()
+    return rows
+
+
+def _ask_tty(prompt: str) -> bool:
+    """A yes/no answer on stdin (no answer: no)."""
+    try:
+        return input(prompt).strip().lower() in ("y", "yes")
+    except EOFError:
+        return False
+
+
 # ------------------------------------------------------------------------------ FC
 async def check_fc(
     cfg: Any, params_file: str | None, timeout_s: float, got: Readings | None = None
@@ -275,7 +505,7 @@ async def check_mocap(
 
     m = cfg.mocap
     try:
-        session = open_session(m.mode, m.listen, m.connect)
+        session = open_session(m.mode, m.listen, m.connect, config_file=m.zenoh_config or None)
     except AerograspError as e:
         return [Check("mocap link", Verdict.FAIL, str(e))]
     bodies = (m.vehicle_body, m.target_body)
@@ -364,12 +594,33 @@ def _parser() -> argparse.ArgumentParser:
         help="largest acceptable difference of FC and mocap yaw (default: the config's "
         "mission.yaw_agreement_deg, which preflight uses)",
     )  # fmt: skip
+    ap.add_argument(
+        "--jog", action="store_true",
+        help="also move each joint by --jog-deg away from its nearer limit and back, one at a "
+        "time, slowly (props off, arm clear; asks first)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--jog-deg", type=positive_float, default=3.0, metavar="DEG",
+        help="jog amplitude (default 3°)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--yes", action="store_true",
+        help="with --jog: do not ask before moving, nor after each jog which way it turned",
+    )  # fmt: skip
     return ap
 
 
 async def _all(cfg: Any, a: argparse.Namespace) -> list[Check]:
     loop = asyncio.get_running_loop()
-    servos = loop.run_in_executor(None, check_servos, cfg)
+    def servo_rows() -> list[Check]:
+        rows = check_servos(cfg)
+        if a.jog and all(r.verdict is Verdict.PASS for r in rows):
+            rows += jog_servos(cfg, a.jog_deg, None if a.yes else _ask_tty)
+        elif a.jog:
+            rows.append(Check("servo jog", Verdict.FAIL, "not jogged: a servo row failed"))
+        return rows
+
+    servos = loop.run_in_executor(None, servo_rows)
     params = a.params if Path(a.params).is_file() else None
     got = Readings()
     fc = await check_fc(cfg, params, a.timeout, got)
@@ -390,6 +641,12 @@ def main(argv: list[str]) -> int:
 
     try:
         cfg = cfgmod.load(a.config)
+        if a.jog and not a.yes and not _ask_tty(
+            f"--jog moves each of the arm's joints by {a.jog_deg:g}° and back, one at a time. "
+            "Props off, arm clear of people and the frame? [y/N] "
+        ):
+            print(f"{PROG}: not confirmed, nothing moved", file=sys.stderr)
+            return 2
         t0 = time.monotonic()
         rows = asyncio.run(_all(cfg, a))
     except AerograspError as e:
