@@ -33,18 +33,23 @@ async def record(cfg: Any, body: str, duration_s: float) -> tuple[np.ndarray, np
     """Pivot poses (p_P_I (N, 3) [m], R_IB (N, 3, 3)) of ``body`` for ``duration_s`` [s]."""
     from drivers.mocap.gate import GateConfig
     from drivers.mocap.zenoh_backend import ZenohMocap
+    from drivers.zenoh_session import open_session
 
     m = cfg.mocap
+    # the session file (mutual TLS in the lab) as the service opens it
+    session = open_session(m.mode, m.listen, m.connect, config_file=m.zenoh_config or None)
     mocap = ZenohMocap(
         {body: {"r_po_B": [0.0, 0.0, 0.0]}},
-        mode=m.mode,
-        connect=m.connect,
-        listen=m.listen,
+        session=session,
         up_axis=m.up_axis,
         yaw_align=math.radians(m.yaw_offset_deg),
         gate=GateConfig(max_latency_s=m.max_latency_s, max_speed_mps=m.max_speed_mps),
     )
-    await mocap.connect()
+    try:
+        await mocap.connect()
+    except BaseException:
+        session.close()  # type: ignore[no-untyped-call]
+        raise
     ps: list[np.ndarray] = []
     Rs: list[np.ndarray] = []
     t_end = time.monotonic() + duration_s
@@ -59,6 +64,7 @@ async def record(cfg: Any, body: str, duration_s: float) -> tuple[np.ndarray, np
                 Rs.append(quat_to_rot(np.asarray(pose.q_IB, dtype=float)))
     finally:
         await mocap.close()
+        session.close()  # type: ignore[no-untyped-call]
     return np.asarray(ps).reshape(-1, 3), np.asarray(Rs).reshape(-1, 3, 3)
 
 

@@ -6,7 +6,10 @@ publishes on ``<telemetry.key_prefix>/event``: that record is the acknowledgemen
 waits for (``--timeout``), then it prints the phase of the next telemetry tick. Exit 0 when
 acknowledged, 1 when no service answered, 2 on a usage or config error.
 
-The Zenoh session reaches the service the way its config says: it connects to the service's
+With ``--zenoh-config FILE`` the session is the file's (mode, endpoints, TLS): in the lab an
+operator's ``deploy/zenoh-operator.json5``, as the router's access control lets only the
+``operator`` identity put on ``aerograsp/cmd``. Otherwise the session reaches the service the way
+its config says (over ``mocap.zenoh_config`` when it names one): it connects to the service's
 ``[mocap]`` listen endpoints (a wildcard address as loopback) and to its connect endpoints (a
 router, in client mode), or to the endpoints given with ``--zenoh-connect``. Zenoh peers do not
 forward for each other: in peer mode the service must listen on an endpoint for this to reach it
@@ -53,6 +56,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
         help="endpoint to listen on (repeatable)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--zenoh-config", metavar="FILE", default=None,
+        help="Zenoh JSON5 session file (an operator's: deploy/zenoh-operator.json5, mutual TLS "
+        "as 'operator', the one identity the lab router lets put commands); default the "
+        "config's mocap.zenoh_config",
     )  # fmt: skip
     ap.add_argument(
         "--zenoh-mode", choices=("peer", "client"), default=None,
@@ -146,16 +155,21 @@ def main(argv: list[str]) -> int:
     try:
         cfg = cfgmod.load(a.config) if a.config else cfgmod.from_dict({})
         m, tel = cfg.mocap, cfg.telemetry
-        connect = a.zenoh_connect or [reachable(e) for e in m.listen] + list(m.connect)
+        zconf = a.zenoh_config or m.zenoh_config or None
+        if a.zenoh_config is not None and not a.zenoh_connect:
+            connect: list[str] | None = None  # the session file's endpoints
+        else:
+            connect = a.zenoh_connect or [reachable(e) for e in m.listen] + list(m.connect)
         listen = list(a.zenoh_listen)
-        if not connect and not listen:
+        if not connect and not listen and a.zenoh_config is None:
             print(
                 f"{PROG}: no Zenoh endpoint: give --config or --zenoh-connect "
                 "(multicast scouting is off)",
                 file=sys.stderr,
             )
             return 2
-        session = open_session(a.zenoh_mode or m.mode, listen, connect)
+        mode = a.zenoh_mode or (None if a.zenoh_config is not None else m.mode)
+        session = open_session(mode, listen, connect, config_file=zconf)
     except AerograspError as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 2

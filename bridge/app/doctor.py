@@ -395,7 +395,9 @@ def jog_servos(cfg: Any, step_deg: float, ask: Any = None, timeout_s: float = 0.
     if a.backend != "dynamixel":
         return [Check("servo jog", Verdict.WARN, f"arm backend {a.backend}: not jogged")]
     model = ArmModel.load()
-    d, z, lo, hi = joint_calibration(a.directions, a.zero_offsets_rad, model.q_lower, model.q_upper)
+    d, z, lo, hi = joint_calibration(
+        a.directions, a.zero_offsets_rad, model.q_lower.tolist(), model.q_upper.tolist()
+    )
     tr = SerialTransport(a.port, a.baud)
     try:
         tr.open()
