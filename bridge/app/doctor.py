@@ -206,6 +206,7 @@ def check_servos(cfg: Any, timeout_s: float = 0.1) -> list[Check]:
 JOG_TOL_RAD = math.radians(0.5)  # arrival and return tolerance (a few counts of 0.088°)
 JOG_MARGIN_RAD = math.radians(2.0)  # the jog keeps this far inside the arm's joint limits
 JOG_SPEED_RAD_S = math.radians(5.0)  # Profile Velocity of the jog: slow enough to watch
+JOG_SETTLE_S = 10.0  # [s] beyond the move's time, a liveness bound on the arrival
 
 
 @dataclass(frozen=True)
@@ -360,10 +361,10 @@ def jog_joint(bus: _Bus, k: int, dxl_id: int, cal: JointCal, step_rad: float,
         bus.write_u(dxl_id, ct.GOAL_POSITION, 4, pos0)  # torque on holds where it is
         bus.write_u(dxl_id, ct.TORQUE_ENABLE, 1, 1)
         bus.write_u(dxl_id, ct.GOAL_POSITION, 4, goal)
-        p1 = _settle(bus, dxl_id, goal, 3.0 * move_s + 2.0)
+        p1 = _settle(bus, dxl_id, goal, 3.0 * move_s + JOG_SETTLE_S)
         q1 = None if p1 is None else cal.q_of(ct.position_to_rad(p1))
         bus.write_u(dxl_id, ct.GOAL_POSITION, 4, pos0)
-        p2 = _settle(bus, dxl_id, pos0, 3.0 * move_s + 2.0)
+        p2 = _settle(bus, dxl_id, pos0, 3.0 * move_s + JOG_SETTLE_S)
         q2 = None if p2 is None else cal.q_of(ct.position_to_rad(p2))
     finally:  # leave the servo as it was found
         bus.write_u(dxl_id, ct.TORQUE_ENABLE, 1, 0)
@@ -385,8 +386,9 @@ def jog_joint(bus: _Bus, k: int, dxl_id: int, cal: JointCal, step_rad: float,
     return row
 
 
-def jog_servos(cfg: Any, step_deg: float, ask: Any = None, timeout_s: float = 0.1) -> list[Check]:
-    """Jog every joint in turn (blocking). ``ask``: see :func:`jog_joint`."""
+def jog_servos(cfg: Any, step_deg: float, ask: Any = None, timeout_s: float = 0.5) -> list[Check]:
+    """Jog every joint in turn (blocking). ``ask``: see :func:`jog_joint`. ``timeout_s``: per
+    reply; a bus answers in a millisecond, the bound only costs time on a silent servo."""
     from bridge.core.arm_model import ArmModel
     from drivers.arm.dynamixel.transport import SerialTransport
     from drivers.arm.limits import joint_calibration
