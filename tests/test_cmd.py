@@ -100,3 +100,33 @@ def test_cmd_usage_errors() -> None:
     assert len(err.strip().splitlines()) == 1, err
     rc, _out, err = asyncio.run(_cli("start", "--zenoh-connect", "127.0.0.1:7447"))
     assert rc == 2 and "tcp/127.0.0.1:7447" in err and "Traceback" not in err
+
+
+@pytest.mark.timeout(600)
+def test_cmd_with_a_session_file_reaches_the_service(tmp_path: Path) -> None:
+    """``--zenoh-config FILE``: mode and endpoints come from the file (the lab's operator file
+    adds TLS; tests/test_install_doc.py runs that one through the router)."""
+    ep = free_tcp_endpoint()
+    session = open_session("peer", [ep], [])
+    cfg = cfgmod.from_dict({"telemetry": {"log_dir": str(tmp_path)}})
+    log = RunLog(tmp_path / "run.jsonl", {}, publish=lambda k, b: session.put(k, b),
+                 key_prefix=cfg.telemetry.key_prefix)  # fmt: skip
+    svc = Service(cfg, vehicle=None, arm=None, mocap=None, run_log=log, zenoh_session=session)  # type: ignore[arg-type]
+    conf = tmp_path / "operator.json5"
+    conf.write_text(f'{{ mode: "peer", connect: {{ endpoints: ["{ep}"] }} }}\n')
+
+    async def body() -> tuple[int, str, str]:
+        sub = svc.listen_for_commands()
+        try:
+            return await _cli("pause", "--zenoh-config", str(conf), "--timeout", "30")
+        finally:
+            sub.undeclare()
+
+    try:
+        rc, out, err = asyncio.run(body())
+    finally:
+        log.close()
+        session.close()
+    assert rc == 0 and out.startswith("pause: acknowledged by the service"), out + err
+    rc, _out, err = asyncio.run(_cli("start", "--zenoh-config", str(tmp_path / "none.json5")))
+    assert rc == 2 and "no such file" in err and "Traceback" not in err

@@ -6,7 +6,11 @@ joint's row, and only that one. The pure pieces: the jog's direction and its ver
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +30,7 @@ from bridge.core.arm_model import Q_STOW, ArmModel
 from drivers.arm.dynamixel import control_table as ct
 from sim.servos import ServoChain, ServoChainThread
 
+ROOT = Path(__file__).resolve().parents[1]
 STEP = math.radians(3.0)
 CAL = JointCal(1.0, 0.0, math.radians(-10.0), math.radians(150.0))
 
@@ -110,3 +115,29 @@ def test_a_joint_that_does_not_move_fails(chain: ServoChain) -> None:
     rows = _rows(_cfg(chain.port, [1] * 7))
     assert rows[3][0] is Verdict.FAIL and "position limits" in rows[3][1], rows[3]
     assert rows[2][0] is Verdict.PASS
+
+
+@pytest.mark.timeout(180)
+def test_the_operator_saying_it_turned_the_other_way_fails_the_row(chain: ServoChain) -> None:
+    asked: list[str] = []
+
+    def no(prompt: str) -> bool:
+        asked.append(prompt)
+        return False
+
+    rows = jog_servos(_cfg(chain.port, [1] * 7), 3.0, ask=no)
+    # joint 4 rests near its +150° limit: it turns towards -10°
+    assert len(asked) == 7 and "-10° limit" in asked[3] and "+90° limit" in asked[0], asked
+    assert all(r.verdict is Verdict.FAIL and "flip arm.directions" in r.detail for r in rows)
+
+
+def test_jog_not_confirmed_moves_nothing(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[arm]\nport = "/dev/null-no-such-bus"\n')
+    r = subprocess.run(
+        [sys.executable, "-m", "bridge.cli", "doctor", "--config", str(cfg), "--jog"],
+        input="n\n", capture_output=True, text=True, timeout=120, cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )  # fmt: skip
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "not confirmed, nothing moved" in r.stderr and "Traceback" not in r.stderr
