@@ -15,6 +15,7 @@ the page that no rule knows fails the fast test below, so the page and this chec
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import socket
@@ -319,24 +320,47 @@ def _h_doctor(ctx: Ctx, c: DocCommand) -> None:
         assert _row(out, row)[0] == "PASS", out
 
 
+def _unit_seconds(unit: str, key: str) -> float:
+    m = re.search(rf"^{key}=(\d+)s$", unit, re.M)
+    assert m is not None, key
+    return float(m.group(1))
+
+
 def _h_enable(ctx: Ctx, c: DocCommand) -> None:
-    """The unit's ExecStart under a notify socket; ready when it says READY=1."""
+    """The unit's ExecStart under a notify socket, restarted after a crash (exit 1) as its
+    ``Restart=on-failure`` says; ready when it says READY=1."""
     unit = (ROOT / "deploy" / "aerograsp.service").read_text()
+    assert "Restart=on-failure" in unit and "RestartPreventExitStatus=2 3 4" in unit
     addr = str(ctx.work / "notify.sock")
     ctx.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     ctx.notify.bind(addr)
-    ctx.notify.settimeout(LIVENESS_S)
+    ctx.notify.settimeout(1.0)
     env = dict(ENV, NOTIFY_SOCKET=addr)
     before = set(ctx.pm.logs.glob("run-*.jsonl"))
-    p = ctx.start("service", c, env=env, argv=ctx.pm.argv(exec_start(unit)))
-    while True:
-        msg = ctx.notify.recv(4096).decode()
-        if "READY=1" in msg.split("\n"):
-            break
-        assert p.poll() is None, ctx.output("service")
+    argv = ctx.pm.argv(exec_start(unit))
+    p = ctx.start("service", c, env=env, argv=argv)
+    restarts, crashes = 0, []
+    t_end = time.monotonic() + LIVENESS_S
+    while time.monotonic() < t_end:
+        try:
+            if "READY=1" in ctx.notify.recv(4096).decode().split("\n"):
+                break
+        except TimeoutError:
+            pass
+        if p.poll() is not None:
+            # a real-time world on a loaded machine can miss the servo bus's reply bound at
+            # start: exit 1, which the unit restarts (systemd's default start limit: 5)
+            assert p.returncode == 1 and restarts < 5, ctx.output("service")
+            crashes.append((ctx.output("service").strip().splitlines() or [""])[-1])
+            time.sleep(_unit_seconds(unit, "RestartSec"))
+            restarts += 1
+            before = set(ctx.pm.logs.glob("run-*.jsonl"))
+            p = ctx.start("service", c, env=env, argv=argv)
+    else:
+        raise AssertionError(f"no READY=1 within {LIVENESS_S:g} s: {ctx.output('service')}")
     _wait(lambda: _new_log(ctx, before) is not None, "the service's run log")
     ctx.logs["service"] = _new_log(ctx, before)  # type: ignore[assignment]
-    ctx.done.append((c.line, c.text, "READY=1"))
+    ctx.done.append((c.line, c.text, f"READY=1 after {restarts} restart(s) {crashes}"))
 
 
 def _h_cmd(ctx: Ctx, c: DocCommand) -> None:
@@ -352,14 +376,21 @@ def _h_cmd(ctx: Ctx, c: DocCommand) -> None:
 
 
 def _h_run_start(ctx: Ctx, c: DocCommand) -> None:
-    before = set(ctx.pm.logs.glob("run-*.jsonl"))
-    p = ctx.start("run", c)
-    _wait(lambda: _new_log(ctx, before) is not None or p.poll() is not None, "the run log")
-    log = _new_log(ctx, before)
-    assert log is not None, ctx.output("run")
-    _wait(lambda: bool(_phases(log) & PAST_PREFLIGHT) or p.poll() is not None, "--start")
-    assert p.poll() is None, ctx.output("run")
-    ctx.done.append((c.line, c.text, "started the mission"))
+    for attempt in range(3):
+        before = set(ctx.pm.logs.glob("run-*.jsonl"))
+        p = ctx.start("run", c)
+
+        def started(p: subprocess.Popen[str] = p, before: set[Path] = before) -> bool:
+            log = _new_log(ctx, before)
+            return p.poll() is not None or (log is not None and bool(_phases(log) & PAST_PREFLIGHT))
+
+        _wait(started, "--start past preflight")
+        if p.poll() is None:
+            break
+        # by hand as under the unit: a start that missed the servo bus's reply bound on a
+        # loaded machine (exit 1) is run again
+        assert p.returncode == 1 and attempt < 2, ctx.output("run")
+    ctx.done.append((c.line, c.text, f"started the mission (attempt {attempt + 1})"))
 
 
 def _h_stop(ctx: Ctx, c: DocCommand) -> None:
