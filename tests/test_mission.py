@@ -106,6 +106,37 @@ def test_abort_on_ground_is_done():
     assert m.phase is Phase.DONE and m.outcome.startswith("aborted")
 
 
+def test_abort_while_arming_is_done_only_once_the_fc_is_seen_disarmed():
+    """The arm command may have been taken while its HEARTBEAT is late or the link dropped: an
+    abort in ARMING never ends the run on a stale "disarmed" (a live, disarmed FC does end it)."""
+    m = Mission()
+    t = fly_to(m, Phase.ARMING)
+    assert m.phase is Phase.ARMING
+    m.command(Command.ABORT)
+    lost = dict(GOOD, fc_link_ok=False)
+    i = m.update(Observation(t=t + 0.1, **lost, armed=False, landed=True))
+    assert m.phase is Phase.ABORT_LAND and not i.request_arm
+    for k in range(20):  # link still down: the FC's last word is stale, nothing ends
+        m.update(Observation(t=t + 0.2 + 0.1 * k, **lost, armed=False, landed=True))
+    assert m.phase is Phase.ABORT_LAND
+    i = m.update(Observation(t=t + 3.0, **GOOD, armed=True, landed=True))  # it had armed
+    assert m.phase is Phase.ABORT_LAND and i.request_disarm
+    m.update(Observation(t=t + 3.5, **GOOD, armed=False, landed=True))
+    assert m.phase is Phase.DONE and m.outcome == "aborted: operator (on ground)"
+
+
+def test_landing_ends_only_on_the_fcs_live_word():
+    m = Mission(MissionParams(track_settle_s=0.5))
+    t = fly_to(m, Phase.TRACK)
+    m.command(Command.ABORT)
+    m.update(Observation(t=t + 0.1, **GOOD, armed=True, offboard=True, landed=False))
+    assert m.phase is Phase.ABORT_LAND
+    m.update(Observation(t=t + 5.0, **dict(GOOD, fc_link_ok=False), armed=False, landed=True))
+    assert m.phase is Phase.ABORT_LAND
+    m.update(Observation(t=t + 5.1, **GOOD, armed=False, landed=True))
+    assert m.phase is Phase.DONE
+
+
 def test_failsafes_escalate_never_down():
     m = Mission(MissionParams(track_settle_s=0.5))
     t = fly_to(m, Phase.REACH)

@@ -271,9 +271,14 @@ class Mission:
                                                            f"{self.phase.value}"))
             elif cmd is Command.ABORT:
                 row = PHASES[self.phase]
-                if row.grounded or (self.phase is Phase.ARMING and o.landed):
+                if row.grounded:
                     self.outcome = self.outcome or "aborted: operator (on ground)"
                     self._go(o.t, Phase.DONE, "operator: abort on the ground")
+                elif self.phase is Phase.ARMING and o.landed:
+                    # the arm command may have been taken without its HEARTBEAT seen yet (or the
+                    # link dropped meanwhile): done only once the FC is seen disarmed
+                    self.outcome = self.outcome or "aborted: operator (on ground)"
+                    self._go(o.t, Phase.ABORT_LAND, "operator: abort on the ground while arming")
                 elif not row.safe:
                     self.outcome = "aborted: operator"
                     self._go(o.t, Phase.ABORT_LAND, "operator: abort")
@@ -344,8 +349,9 @@ class Mission:
             elif o.armed and o.offboard:
                 self._go(o.t, Phase.TAKEOFF, "armed, offboard")
             elif dt_phase > prm.arming_timeout_s:
+                # armed without OFFBOARD, or armed unseen: disarmed and seen so before the end
                 self.outcome = "aborted: could not arm / enter offboard"
-                self._go(o.t, Phase.DONE, self.outcome)
+                self._go(o.t, Phase.ABORT_LAND, self.outcome)
         elif p is Phase.TAKEOFF:
             if o.at_takeoff_altitude and prm.experiment_s > 0.0:
                 self._go(o.t, Phase.EXPERIMENT, "take-off altitude reached: experiment")
@@ -407,7 +413,8 @@ class Mission:
                 self.outcome = self.outcome or "grasped"
                 self._go(o.t, Phase.LAND, "stowed with payload")
         elif PHASES[p].lands:
-            if o.landed and not o.armed:
+            # the FC's own word, live: a stale "disarmed" (link lost) ends nothing
+            if o.fc_link_ok and o.landed and not o.armed:
                 self._go(o.t, Phase.DONE, "landed and disarmed")
         elif p is Phase.HOLD and dt_phase > prm.hold_timeout_s:
             self._go(o.t, Phase.ABORT_LAND, "hold timeout")
@@ -422,7 +429,7 @@ class Mission:
                 self._fc_land = True
                 self._go(o.t, Phase.FC_CONTROL, f"adopted: not in offboard after "
                          f"{prm.takeover_timeout_s:.1f} s, the FC lands it")
-        elif p is Phase.FC_CONTROL and o.landed and not o.armed:
+        elif p is Phase.FC_CONTROL and o.fc_link_ok and o.landed and not o.armed:
             self._go(o.t, Phase.DONE, "the FC reports landed and disarmed")
 
         return self._intent(o)

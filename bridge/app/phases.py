@@ -158,7 +158,7 @@ _P = Phase
 NEXT: MappingProxyType[Phase, frozenset[Phase]] = MappingProxyType({
     _P.IDLE:          frozenset({_P.PREFLIGHT, _P.DONE, _P.ADOPT, _P.FC_CONTROL, _P.ABORT_LAND}),
     _P.PREFLIGHT:     frozenset({_P.ARMING, _P.DONE}),
-    _P.ARMING:        frozenset({_P.TAKEOFF, _P.DONE, _P.ABORT_LAND, _P.FC_CONTROL}),
+    _P.ARMING:        frozenset({_P.TAKEOFF, _P.ABORT_LAND, _P.FC_CONTROL}),
     _P.TAKEOFF:       frozenset({_P.APPROACH, _P.EXPERIMENT, _P.ABORT_LAND}),
     _P.EXPERIMENT:    frozenset({_P.LAND, _P.ABORT_LAND}),
     _P.APPROACH:      frozenset({_P.TRACK, _P.ABORT_LAND}),
