@@ -442,6 +442,32 @@ def test_land_detector_takeoff_needs_thrust_for_0_3_s() -> None:
     assert d2.landed is LandedState.ON_GROUND and not d2.was_in_air
 
 
+def test_land_or_descend_engaged_on_the_ground_stays_landed_and_auto_disarms() -> None:
+    """Armed on the ground, then Land (or the position-loss Descend at DESCEND_FRAC of hover,
+    above the take-off fraction): still on the ground, so the preflight auto-disarm applies."""
+    from sim.fc.navigator import DESCEND_FRAC
+
+    h = _Host(valid=True)
+    det = LandDetector()
+    com = Commander(h, _params(COM_DISARM_PRFLT=10.0), det)
+    com.arm(force=False)
+    assert com.armed
+    det.on_arm(0.0)
+    descend = _inp(DESCEND_FRAC * 0.4, landing=True)
+    for t in np.arange(0.0, 9.5, 0.01):
+        com.auto_disarm(float(t), det.update(float(t), descend))
+    assert det.landed is LandedState.ON_GROUND and not det.was_in_air and com.armed
+    for t in np.arange(9.5, 10.2, 0.01):
+        com.auto_disarm(float(t), det.update(float(t), descend))
+    assert not com.armed and h.texts[-1] == "Disarmed (auto preflight)"
+    # the same thrust outside a landing mode is a take-off
+    d2 = LandDetector()
+    d2.on_arm(0.0)
+    for t in np.arange(0.0, 0.5, 0.01):
+        d2.update(float(t), _inp(DESCEND_FRAC * 0.4))
+    assert d2.was_in_air
+
+
 def _airborne() -> LandDetector:
     d = LandDetector()
     d.on_arm(0.0)

@@ -75,7 +75,10 @@ class LandDetector:
             return LandDetectorResult()
         idle = False
         if self.landed == LandedState.ON_GROUND:
-            if i.thrust > TAKEOFF_THRUST_FRAC * i.hover_thrust:
+            # a landing mode on the ground never takes off (PX4 stays landed when Land or the
+            # position-loss Descend is engaged on the ground, and auto-disarms), whatever its
+            # open-loop descent thrust (DESCEND_FRAC of hover is above the take-off fraction)
+            if i.thrust > TAKEOFF_THRUST_FRAC * i.hover_thrust and not i.landing:
                 if not math.isfinite(self._t_thrust_high):
                     self._t_thrust_high = t
                 if t - self._t_thrust_high > TAKEOFF_TIME_S:
