@@ -304,3 +304,58 @@ def test_path_generator_same_as_reference() -> None:
                 g.update(p_b, p_t, R_IT, 0.0, 0.01, v_b)
             msgs.append(str(e.value))
         assert msgs[0] == msgs[1]
+
+
+def _jacobi_forms() -> list[object]:
+    """The SVD kernel compiled (if numba is installed) and as the plain Python it is written in."""
+    f = kernels.svd_jacobi
+    return [f, getattr(f, "py_func", f)]
+
+
+def test_jacobi_svd_same_as_lapack() -> None:
+    rng = np.random.default_rng(11)
+    for form in _jacobi_forms():
+        for k in range(60):
+            A = rng.normal(size=(6, 7)) * float(rng.choice([1e-3, 1.0, 1e2]))
+            if k % 3 == 0:
+                A[:, 3] = 2.0 * A[:, 2]  # two dependent columns: rank 6 all the same
+            if k % 4 == 0:
+                A[5] = A[4] * (1.0 + 1e-9)  # σ_min ~1e-9 σ_max
+            V0 = np.eye(7) if k % 2 else np.linalg.qr(rng.normal(size=(7, 7)))[0]
+            U, s, Vt, ok = form(A, V0)  # type: ignore[operator]
+            assert ok
+            s_ref = np.linalg.svd(A, compute_uv=False)
+            tol = 1e-13 * s_ref[0]
+            assert np.max(np.abs(s - s_ref)) <= tol
+            assert np.max(np.abs(U @ np.diag(s) @ Vt[:6] - A)) <= tol
+            assert np.max(np.abs(U.T @ U - np.eye(6))) <= 1e-13
+            assert np.max(np.abs(Vt @ Vt.T - np.eye(7))) <= 1e-13
+            assert np.max(np.abs(A @ Vt[6])) <= tol  # the null vector
+        # rank 4 (two σ zero), a non-finite entry, a start that is no rotation: refused
+        A = rng.normal(size=(6, 7))
+        A[4:] = 0.0
+        assert not form(A, np.eye(7))[3]  # type: ignore[operator]
+        A[0, 0] = math.nan
+        assert not form(A, np.eye(7))[3]  # type: ignore[operator]
+        assert not form(rng.normal(size=(6, 7)), np.zeros((7, 7)))[3]  # type: ignore[operator]
+
+
+def test_arm_ik_warm_started_svd_same_as_reference() -> None:
+    """Along a slow joint trajectory (the warm-started SVD converges in a sweep or two), after a
+    jump, and with a warm start that is refused (LAPACK's SVD then): the same q̇ as the oracle."""
+    ik = arm_ik.ArmIk(ARM)
+    q = ARM.clip_to_limits(np.array([0.0, 0.6, 0.0, 1.2, 0.0, 0.6, 0.0]))
+    V = np.array([0.05, 0.0, 0.02, 0.0, 0.01, 0.0])
+    for k in range(300):
+        if k == 150:
+            q = ARM.clip_to_limits(np.array([0.5, 1.0, -0.3, 0.4, 0.2, -0.5, 0.1]))
+        if k == 200:
+            ik._k_Vt[:] = 0.0
+        new, ref = ik.solve(q, V), IK_REF.solve(q, V)
+        assert new.singular == ref.singular and new.saturated == ref.saturated
+        assert np.max(np.abs(new.dq - ref.dq)) <= 1e-9 * (float(np.linalg.norm(ref.dq)) + 1e-12)
+        assert math.isclose(new.f, ref.f, rel_tol=1e-9)
+        assert math.isclose(new.sigma_min, ref.sigma_min, rel_tol=1e-9, abs_tol=1e-12)
+        q = ARM.clip_to_limits(q + new.dq * 0.01)
+        if not ARM.within_limits(q, 0.3):
+            V = -V

@@ -285,6 +285,9 @@ class ArmIk:
         self._k_C[1:] = (self.D_J, self.W_diag, arm.q_lower, arm.q_upper, arm.dq_max)
         self._k_g: F64 = np.array([p.eps, p.max_null_rate, p.sigma_damp, p.lambda_max,
                                    p.limit_margin])
+        # the last call's Vᵀ of J_W: the kernel's Jacobi SVD starts from it (q moves little
+        # between calls: one or two sweeps); only the rounding of the result depends on it
+        self._k_Vt: F64 = np.eye(N_JOINTS)
 
     # ---------------------------------------------------------------- objective (eq. 28)
     def objective(self, q: object) -> float:
@@ -313,9 +316,14 @@ class ArmIk:
             raise InvalidInputError(f"alpha must be finite and >= 0, got {alpha!r}")
 
         if kernels.ENABLED:
-            U, s, Vt = _svd_full(J * self._DTDJ)
-            dq0, d_lim, f, smin, scale, ok, res = kernels.ik_step(J, U, s, Vt, V, qa, a,
-                                                                  self._k_C, self._k_g)
+            # J_W's SVD by one-sided Jacobi inside the kernel (LAPACK's call costs more than the
+            # whole kernel); LAPACK's if it reports a failure (rank < 5, no convergence)
+            ok_svd, dq0, d_lim, f, smin, scale, ok, res = kernels.ik_step_jw(
+                J, self._DTDJ, V, qa, a, self._k_C, self._k_g, self._k_Vt)
+            if not ok_svd:
+                U, s, Vt = _svd_full(J * self._DTDJ)
+                dq0, d_lim, f, smin, scale, ok, res = kernels.ik_step(J, U, s, Vt, V, qa, a,
+                                                                      self._k_C, self._k_g)
             sat: tuple[int, ...] = ()
             if not ok:
                 d_lim, scale, sat = self._apply_limits_saturating(qa, J, V, dq0)

@@ -603,6 +603,174 @@ def ik_step(J: F64, U: F64, s: F64, Vt: F64, V: F64, q: F64, alpha: float, C: F6
     return dq, out, f, smin, sc, ok, math.sqrt(e2)
 
 
+@_njit
+def svd_jacobi(A: F64, V0t: F64) -> tuple[F64, F64, F64, bool]:
+    """(U, s, Vᵀ, ok) of an m×n matrix, m < n (the IK's 6×7 J_W), as ``np.linalg.svd(A,
+    full_matrices=True)`` up to the signs of the pairs (u_i, v_i) and the choice of the null
+    space's basis: one-sided Jacobi (Hestenes) on A's columns, V the accumulated rotations (n×n,
+    its last n − m rows span null(A)), U = A v_i / σ_i but its last column, the unit vector
+    orthogonal to the others (defined at σ_min = 0 too). ``V0t`` (n×n, rows near orthonormal,
+    e.g. the last call's Vᵀ or the identity): the rotation to start from, orthonormalised first
+    (modified Gram–Schmidt); from a nearby matrix's Vᵀ one or two sweeps converge. ok False
+    (results not to be used): no convergence in 40 sweeps, a non-finite entry, or rank < m − 1."""
+    m, n = A.shape
+    # Aᵀ's rows are A's columns (contiguous); Vt's rows collect the rotations of V's columns
+    Vt0 = V0t.copy()
+    for i in range(n):
+        for _rep in range(2):
+            for k in range(i):
+                d = 0.0
+                for r in range(n):
+                    d += Vt0[i, r] * Vt0[k, r]
+                for r in range(n):
+                    Vt0[i, r] -= d * Vt0[k, r]
+        d = 0.0
+        for r in range(n):
+            d += Vt0[i, r] * Vt0[i, r]
+        d = math.sqrt(d)
+        if not d > 0.5:  # not a rotation to start from
+            return np.zeros((m, m)), np.zeros(m), np.eye(n), False
+        for r in range(n):
+            Vt0[i, r] /= d
+    # (A V0)ᵀ: its rows are the columns to orthogonalise (contiguous); Vt0's rows collect the
+    # rotations of V's columns
+    Bt = np.empty((n, m))
+    for j in range(n):
+        for r in range(m):
+            t = 0.0
+            for k in range(n):
+                t += A[r, k] * Vt0[j, k]
+            Bt[j, r] = t
+    ok = False
+    # a column below this squared norm is zero to working precision (A's null direction): its
+    # rotations would only stir rounding noise
+    fro2 = 0.0
+    for r in range(m):
+        for j in range(n):
+            fro2 += A[r, j] * A[r, j]
+    tiny = 1e-30 * fro2
+    nrm = np.empty(n)  # squared column norms, recomputed every sweep, updated per rotation
+    for _ in range(40):
+        for j in range(n):
+            t = 0.0
+            for r in range(m):
+                t += Bt[j, r] * Bt[j, r]
+            nrm[j] = t
+        rotated = False
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                al = nrm[p]
+                be = nrm[q]
+                if al < tiny or be < tiny:
+                    continue
+                ga = 0.0
+                for r in range(m):
+                    ga += Bt[p, r] * Bt[q, r]
+                if not abs(ga) > 1e-15 * math.sqrt(al * be):
+                    continue  # orthogonal to working precision
+                rotated = True
+                zeta = (be - al) / (2.0 * ga)
+                if abs(zeta) > 1e8:
+                    t = 0.5 / zeta
+                else:
+                    t = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                sn = c * t
+                for r in range(m):
+                    bp, bq = Bt[p, r], Bt[q, r]
+                    Bt[p, r] = c * bp - sn * bq
+                    Bt[q, r] = sn * bp + c * bq
+                for r in range(n):
+                    vp, vq = Vt0[p, r], Vt0[q, r]
+                    Vt0[p, r] = c * vp - sn * vq
+                    Vt0[q, r] = sn * vp + c * vq
+                nrm[p] = al - t * ga
+                nrm[q] = be + t * ga
+        if not rotated:
+            ok = True
+            break
+    B = Bt.T
+    V = Vt0.T
+    sig = np.empty(n)
+    for j in range(n):
+        t = 0.0
+        for r in range(m):
+            t += B[r, j] * B[r, j]
+        sig[j] = math.sqrt(t)
+    # columns by decreasing norm (selection sort: n is 7)
+    order = np.arange(n)
+    for i in range(n):
+        k = i
+        for j in range(i + 1, n):
+            if sig[order[j]] > sig[order[k]]:
+                k = j
+        order[i], order[k] = order[k], order[i]
+    s = np.empty(m)
+    Vt = np.empty((n, n))
+    for i in range(n):
+        for r in range(n):
+            Vt[i, r] = V[r, order[i]]
+    U = np.zeros((m, m))
+    for i in range(m):
+        s[i] = sig[order[i]]
+    if not (math.isfinite(s[0]) and s[m - 2] > 1e-12 * s[0]):
+        return U, s, Vt, False
+    for i in range(m - 1):
+        j = order[i]
+        for r in range(m):
+            U[r, i] = B[r, j] / s[i]
+    # the last column: the standard basis vector with the largest part orthogonal to the other
+    # columns, that part normalised (twice Gram-Schmidt), signed like A v_m
+    best = -1.0
+    for e in range(m):
+        w = np.zeros(m)
+        w[e] = 1.0
+        for _rep in range(2):
+            for i in range(m - 1):
+                d = 0.0
+                for r in range(m):
+                    d += U[r, i] * w[r]
+                for r in range(m):
+                    w[r] -= d * U[r, i]
+        nw = 0.0
+        for r in range(m):
+            nw += w[r] * w[r]
+        if nw > best:
+            best = nw
+            for r in range(m):
+                U[r, m - 1] = w[r]
+    nw = math.sqrt(best)
+    d = 0.0
+    jl = order[m - 1]
+    for r in range(m):
+        d += U[r, m - 1] * B[r, jl]
+    sg = -1.0 if d < 0.0 else 1.0
+    for r in range(m):
+        U[r, m - 1] *= sg / nw
+    return U, s, Vt, ok
+
+
+@_njit
+def ik_step_jw(J: F64, DTDJ: F64, V: F64, q: F64, alpha: float, C: F64, g: F64,
+               Vt_warm: F64) -> tuple[bool, F64, F64, float, float, float, bool, float]:
+    """:func:`ik_step` with the SVD of J_W = D_T J D_J (``DTDJ`` = D_T D_Jᵀ, 6×7) by
+    :func:`svd_jacobi` in the same call, started from ``Vt_warm`` (7×7), which is then
+    overwritten with this call's Vᵀ (the next call's start). A leading False: that SVD failed
+    (the rest is not to be used, the caller takes LAPACK's; ``Vt_warm`` is reset to I)."""
+    JW = np.empty(J.shape)
+    for r in range(J.shape[0]):
+        for j in range(J.shape[1]):
+            JW[r, j] = J[r, j] * DTDJ[r, j]
+    U, s, Vt, ok_svd = svd_jacobi(JW, Vt_warm)
+    if not ok_svd:
+        Vt_warm[:, :] = np.eye(J.shape[1])
+        z = np.zeros(J.shape[1])
+        return False, z, z, math.nan, math.nan, math.nan, False, math.nan
+    Vt_warm[:, :] = Vt
+    dq, out, f, smin, sc, ok, res = ik_step(J, U, s, Vt, V, q, alpha, C, g)
+    return True, dq, out, f, smin, sc, ok, res
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, not inside the first control cycle."""
     if not ENABLED:
@@ -628,3 +796,5 @@ def warm_up() -> None:
     C[3] = -1.0
     ik_step(J, U, sv, Vt, np.zeros(6), np.zeros(7), 0.05, C,
             np.array([1e-3, 0.5, 0.02, 0.05, 0.25]))
+    ik_step_jw(J, np.ones((6, 7)), np.zeros(6), np.zeros(7), 0.05, C,
+               np.array([1e-3, 0.5, 0.02, 0.05, 0.25]), np.eye(7))
