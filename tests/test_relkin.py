@@ -91,3 +91,41 @@ def test_rejects_bad_input():
         rk.relative_position_B(np.zeros(3), np.zeros(3), 2 * np.eye(3))
     with pytest.raises(InvalidInputError):
         rk.relative_angular_velocity_B(np.eye(3), np.zeros(2), np.zeros(3))
+
+
+def test_relative_state_is_the_four_functions():
+    """The bundle checks each input once and shares R_IBᵀ and p_bt: the same numbers as (6)–(9)
+    one by one."""
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        R_IB = rot_zyx(*rng.uniform(-3, 3, 3))
+        R_IT = rot_zyx(*rng.uniform(-3, 3, 3))
+        pb, vb, wb, pt, vt, wt = (rng.normal(size=3) for _ in range(6))
+        s = rk.relative_state(pb, vb, R_IB, wb, pt, vt, R_IT, wt)
+        assert np.allclose(s.p_bt_B, rk.relative_position_B(pb, pt, R_IB), rtol=0, atol=1e-15)
+        assert np.allclose(s.v_bt_B, rk.relative_velocity_B(pb, vb, pt, vt, R_IB, wb),
+                           rtol=0, atol=1e-14)
+        assert np.allclose(s.R_BT, rk.relative_rotation(R_IB, R_IT), rtol=0, atol=1e-15)
+        assert np.allclose(s.omega_bt_B, rk.relative_angular_velocity_B(R_IB, wb, wt),
+                           rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("bad", range(7))
+def test_relative_state_rejects_each_bad_input(bad):
+    args = [np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.ones(3), np.zeros(3), np.eye(3),
+            np.zeros(3)]
+    reflection = np.diag([1.0, 1.0, -1.0])
+    args[[0, 2, 2, 3, 5, 6, 7][bad]] = [np.array([np.nan, 0, 0]), reflection,
+                                        np.full((3, 3), np.nan), np.zeros(2), np.array([0, np.inf, 0]),
+                                        np.eye(3) * 1.01, np.zeros(4)][bad]
+    with pytest.raises(InvalidInputError):
+        rk.relative_state(*args)
+
+
+def test_rotation_check_tolerance():
+    """Float drift (1e-4) passes, a 1 % scale or a reflection does not."""
+    R = rot_zyx(0.3, -0.2, 1.0)
+    rk.relative_rotation(R * (1 + 1e-4), R)
+    for bad in (R * 1.01, R @ np.diag([1.0, -1.0, 1.0])):
+        with pytest.raises(InvalidInputError):
+            rk.relative_rotation(bad, R)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bridge.core.checks import rot_f as _rot_f
 from bridge.core.dynamics import cross3
 from bridge.core.frames import Mat3, Vec3
 from bridge.errors import InvalidInputError
@@ -32,12 +33,9 @@ def _v(name: str, x: object) -> Vec3:
 
 
 def _R(name: str, x: object) -> Mat3:
-    a = np.asarray(x, dtype=float)
-    if a.shape != (3, 3) or not np.isfinite(a).all():
-        raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
-    if not np.allclose(a.T @ a, np.eye(3), atol=1e-3) or abs(np.linalg.det(a) - 1.0) > 1e-3:
-        raise InvalidInputError(f"{name} is not a rotation matrix")
-    return a
+    # loose orthonormality (|AᵀA − I| ≤ 1e-3 entry-wise, |det A − 1| ≤ 1e-3) in plain floats:
+    # np.allclose and det cost more than eqs. (6)–(9) themselves
+    return _rot_f(name, x)[1]
 
 
 def relative_position_B(p_b_I: Vec3, p_t_I: Vec3, R_IB: Mat3) -> Vec3:
@@ -89,12 +87,16 @@ def relative_state(
     R_IT: Mat3,
     omega_t_I: Vec3,
 ) -> RelativeState:
-    """Eqs. (6)–(9) in one call."""
+    """Eqs. (6)–(9) in one call (each input checked once)."""
+    R = _R("R_IB", R_IB)
+    Rt = R.T
+    p_bt = Rt @ (_v("p_t_I", p_t_I) - _v("p_b_I", p_b_I))
+    w_B = _v("omega_B", omega_B)
     return RelativeState(
-        relative_position_B(p_b_I, p_t_I, R_IB),
-        relative_velocity_B(p_b_I, v_b_I, p_t_I, v_t_I, R_IB, omega_B),
-        relative_rotation(R_IB, R_IT),
-        relative_angular_velocity_B(R_IB, omega_B, omega_t_I),
+        p_bt,
+        Rt @ (_v("v_t_I", v_t_I) - _v("v_b_I", v_b_I)) - cross3(w_B, p_bt),
+        Rt @ _R("R_IT", R_IT),
+        Rt @ _v("omega_t_I", omega_t_I) - w_B,
     )
 
 
