@@ -359,3 +359,40 @@ def test_arm_ik_warm_started_svd_same_as_reference() -> None:
         q = ARM.clip_to_limits(q + new.dq * 0.01)
         if not ARM.within_limits(q, 0.3):
             V = -V
+
+
+def _both_forms(f: object) -> list[object]:
+    """A kernel compiled (if numba is installed) and as the plain Python it is written in."""
+    return [f, getattr(f, "py_func", f)]
+
+
+def test_fused_estimator_kernels_same_as_their_parts() -> None:
+    """cov_chain_inertial is cov_step_inertial k times; pose_fuse is pose_nis and pose_update."""
+    rng = np.random.default_rng(12)
+    q_rate = rng.uniform(0.0, 1e-2, 15)
+    for chain, step, fuse in zip(_both_forms(kernels.cov_chain_inertial),
+                                 _both_forms(kernels.cov_step_inertial),
+                                 _both_forms(kernels.pose_fuse), strict=True):
+        for k in (1, 2, 5):
+            A = rng.normal(size=(15, 15)) * 0.1
+            P = A @ A.T + np.eye(15) * 1e-4
+            qs = [fr.quat_from_euler_zyx(*rng.uniform(-1, 1, 3)) for _ in range(k)]
+            U = np.array([[*fr.quat_to_rot(qs[i]).ravel(), *rng.normal(size=3),
+                           *fr.quat_from_euler_zyx(*rng.uniform(-0.01, 0.01, 3))]
+                          for i in range(k)])
+            dts = rng.uniform(1e-3, 1e-2, k)
+            Ps = chain(P, U, dts, q_rate)  # type: ignore[operator]
+            cur = P
+            for i in range(k):
+                cur = step(cur, tuple(U[i].tolist()), q_rate, float(dts[i]))  # type: ignore[operator]
+                _close_cov(Ps[i], cur)
+        for n in (15, 12):
+            A = rng.normal(size=(n, n)) * 0.05
+            P = A @ A.T + np.eye(n) * 1e-5
+            r = rng.normal(size=6) * 1e-3
+            rdiag = rng.uniform(1e-7, 1e-5, 6)
+            nis, dx, P1 = fuse(P, r, rdiag)  # type: ignore[operator]
+            dx_ref, P1_ref = kernels.pose_update(P, r, rdiag)
+            assert math.isclose(nis, kernels.pose_nis(P, r, rdiag), rel_tol=1e-12)
+            _close(dx, dx_ref, 1e-15)
+            _close_cov(P1, P1_ref)

@@ -286,6 +286,16 @@ class _Cov:
             c = c._parent
         P = c._P
         jit = kernels.ENABLED
+        if jit and len(chain) > 1:  # the whole chain in one kernel call
+            steps = [c._step for c in reversed(chain)]
+            q_rate = steps[0][1]  # type: ignore[index]
+            if all(st[1] is q_rate for st in steps):  # type: ignore[index]
+                Ps = kernels.cov_chain_inertial(
+                    P, np.array([st[0] for st in steps]),  # type: ignore[index]
+                    np.array([st[2] for st in steps]), q_rate)  # type: ignore[index]
+                for i, c in enumerate(reversed(chain)):
+                    c._P, c._parent, c._step, c.depth = Ps[i], None, None, 0
+                return Ps[-1]
         for c in reversed(chain):
             assert c._step is not None
             u, q_rate, dt = c._step
@@ -578,7 +588,12 @@ class VehicleEstimator:
             self._fresh()
         s = self._log[k].s.copy()
         self._propagate(s, t)
-        nis = self._nis(s, p, q, rdiag)
+        fused: tuple[F64, F64] | None = None
+        if kernels.ENABLED:  # gate and update share the residual and S⁻¹: one kernel call
+            nis, dxa, P_new = kernels.pose_fuse(s.P, self._residual(s, p, q), rdiag)
+            fused = (dxa, P_new)
+        else:
+            nis = self._nis(s, p, q, rdiag)
         if nis > self.cfg.gate_nis:
             self._gated_in_row += 1
             if self._gated_in_row >= self.cfg.reset_after_gated and t >= self._log[-1].t:
@@ -586,7 +601,7 @@ class VehicleEstimator:
                 return FusionResult(True, nis=nis)
             return self._reject(Reject.INNOVATION_GATE, nis)
         self._gated_in_row = 0
-        self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s), s_at_new=s)
+        self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s), s_at_new=s, fused=fused)
         self.fused_poses += 1
         self._prune()
         return FusionResult(True, nis=nis)
@@ -756,10 +771,12 @@ class VehicleEstimator:
         if self._stale is not None:
             self._replay(self._stale, None)
 
-    def _replay(self, k: int, new: _Entry | None, s_at_new: _State | None = None) -> None:
+    def _replay(self, k: int, new: _Entry | None, s_at_new: _State | None = None,
+                fused: tuple[F64, F64] | None = None) -> None:
         """Keep log[:k+1], insert ``new`` in time order, recompute every state after log[k].
 
-        ``s_at_new``: log[k]'s state already propagated to ``new.t`` (saves one propagation)."""
+        ``s_at_new``: log[k]'s state already propagated to ``new.t`` (saves one propagation);
+        ``fused``: (δx, P⁺) of the pose ``new`` at ``s_at_new``, already computed (by the gate)."""
         tail = self._log[k + 1:]
         del self._log[k + 1:]
         i = -1
@@ -770,11 +787,16 @@ class VehicleEstimator:
             tail.insert(i, new)
         s = self._log[k].s.copy()
         for j, e in enumerate(tail):
-            if j == 0 and i == 0 and s_at_new is not None:
+            first = j == 0 and i == 0 and s_at_new is not None
+            if first:
+                assert s_at_new is not None
                 s = s_at_new.copy()
             else:
                 self._propagate(s, e.t)
-            if e.kind == _POSE and e.z is not None:
+            if first and fused is not None:
+                self._inject(s, fused[0].tolist(), s.cov.n)
+                s.P = fused[1]
+            elif e.kind == _POSE and e.z is not None:
                 self._update(s, *e.z)
             elif e.kind == _RATE and e.z is not None and not s.inertial:
                 self._update_rate(s, e.z[0], e.z[2])

@@ -130,6 +130,23 @@ def cov_step_inertial(P: F64, u: Any, q_rate: F64, dt: float) -> F64:
     return out
 
 
+@_njit
+def cov_chain_inertial(P: F64, U: F64, dts: F64, q_rate: F64) -> F64:
+    """The covariances after each of k inertial steps from ``P`` (k×n×n): step i is
+    :func:`cov_step_inertial` with u = U[i] (k×16) and dts[i], the same arithmetic in one call."""
+    k = U.shape[0]
+    n = P.shape[0]
+    out = np.empty((k, n, n))
+    cur = P
+    for i in range(k):
+        cur = _sandwich_sparse(cur, _INERTIAL_NZ_ROWS, _INERTIAL_NZ_COLS,
+                               _inertial_step_values(U[i], dts[i]))
+        for a in range(n):
+            cur[a, a] += q_rate[a] * dts[i]
+        out[i] = cur
+    return out
+
+
 # The constant-velocity step's F (12×12) as 24 (row, column) entries: the identity outside the
 # attitude block, δp/δv, R(dq)ᵀ, δθ/δω (order of the values in cov_step_cv).
 _CV_NZ_ROWS = np.array([0, 1, 2, 3, 4, 5, 9, 10, 11, 0, 1, 2]
@@ -240,6 +257,18 @@ def pose_update(P: F64, r: F64, rdiag: F64) -> tuple[F64, F64]:
     """(δx, P⁺) of a pose update: K = P Hᵀ S⁻¹, δx = K r, Joseph form
     (I − KH) P (I − KH)ᵀ + K R Kᵀ, then the attitude reset G P Gᵀ (G = I but its attitude block
     I − ½ S(δθ)) and ½ (P + Pᵀ): ``VehicleEstimator._update``."""
+    return _pose_fuse(P, r, rdiag)[1:]
+
+
+@_njit
+def pose_fuse(P: F64, r: F64, rdiag: F64) -> tuple[float, F64, F64]:
+    """(NIS, δx, P⁺): :func:`pose_nis` and :func:`pose_update` of one pose with S⁻¹ shared (the
+    gate and the update of ``update_pose`` see the same state)."""
+    return _pose_fuse(P, r, rdiag)
+
+
+@_njit
+def _pose_fuse(P: F64, r: F64, rdiag: F64) -> tuple[float, F64, F64]:
     n = P.shape[0]
     S = np.empty((6, 6))
     for a in range(6):
@@ -247,6 +276,10 @@ def pose_update(P: F64, r: F64, rdiag: F64) -> tuple[F64, F64]:
             S[a, b] = P[_POSE_IDX[a], _POSE_IDX[b]]
         S[a, a] += rdiag[a]
     Si = _chol_inv(S)
+    nis = 0.0
+    for a in range(6):
+        for b in range(6):
+            nis += r[a] * Si[a, b] * r[b]
     K = np.zeros((n, 6))
     for i in range(n):
         for b in range(6):
@@ -306,7 +339,7 @@ def pose_update(P: F64, r: F64, rdiag: F64) -> tuple[F64, F64]:
             s = 0.5 * (P1[i, j] + P1[j, i])
             out[i, j] = s
             out[j, i] = s
-    return dx, out
+    return nis, dx, out
 
 
 # --- target EKF (8 states, coordinated turn) ---------------------------------------------------
@@ -784,6 +817,9 @@ def warm_up() -> None:
     pose_nis(P, r, np.ones(6))
     pose_update(P, r, np.ones(6))
     pose_update(np.eye(12), r, np.ones(6))
+    pose_fuse(P, r, np.ones(6))
+    pose_fuse(np.eye(12), r, np.ones(6))
+    cov_chain_inertial(P, np.array([u, u]), np.array([0.004, 0.004]), np.ones(15))
     target_fuse(np.zeros(8), np.eye(8), 0.01, 0.02, np.ones(4), np.zeros(4), np.ones(4))
     J = np.eye(6, 7)
     U, sv, Vt = np.linalg.svd(J, full_matrices=True)
