@@ -12,6 +12,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from bridge.core import kernels
 from bridge.core.arm_ik import (
     ArmIk,
     IkParams,
@@ -293,17 +294,19 @@ def test_svd_full_and_solve_small_match_numpy() -> None:
 @settings(max_examples=40, deadline=None)
 @given(q_strategy(0.0), twist)
 def test_solve_same_as_with_numpy_linalg(q: np.ndarray, V: np.ndarray) -> None:
-    """IK through the direct gufuncs and through numpy.linalg: same result (both branches)."""
+    """IK through the direct gufuncs and through numpy.linalg: same result (both branches; the
+    numpy forms: the compiled kernel takes its SVD from neither)."""
     import bridge.core.arm_ik as ik_mod
 
-    new = IK.solve(q, V)
-    svd, sol = ik_mod._svd_full, ik_mod._solve_small
+    svd, sol, jit = ik_mod._svd_full, ik_mod._solve_small, kernels.ENABLED
     try:
+        kernels.ENABLED = False
+        new = IK.solve(q, V)
         ik_mod._svd_full = lambda A: np.linalg.svd(A, full_matrices=True)  # type: ignore[assignment]
         ik_mod._solve_small = np.linalg.solve
         ref = IK.solve(q, V)
     finally:
-        ik_mod._svd_full, ik_mod._solve_small = svd, sol
+        ik_mod._svd_full, ik_mod._solve_small, kernels.ENABLED = svd, sol, jit
     assert new.singular == ref.singular and new.saturated == ref.saturated
     assert np.allclose(new.dq, ref.dq, rtol=1e-12, atol=1e-15)
     assert new.sigma_min == ref.sigma_min and new.f == ref.f
@@ -318,14 +321,15 @@ def test_solve_same_as_numpy_near_singular() -> None:
           np.array([0.2, 0.6, 0.0, 1.2, 0.0, 1e-9, 0.0])]
     for q in qs:
         q = ARM.clip_to_limits(q)
-        new = IK.solve(q, V)
-        svd, sol = ik_mod._svd_full, ik_mod._solve_small
+        svd, sol, jit = ik_mod._svd_full, ik_mod._solve_small, kernels.ENABLED
         try:
+            kernels.ENABLED = False  # the numpy forms (see above)
+            new = IK.solve(q, V)
             ik_mod._svd_full = lambda A: np.linalg.svd(A, full_matrices=True)  # type: ignore[assignment]
             ik_mod._solve_small = np.linalg.solve
             ref = IK.solve(q, V)
         finally:
-            ik_mod._svd_full, ik_mod._solve_small = svd, sol
+            ik_mod._svd_full, ik_mod._solve_small, kernels.ENABLED = svd, sol, jit
         assert np.allclose(new.dq, ref.dq, rtol=1e-12, atol=1e-15)
         assert new.singular == ref.singular
     assert IK.solve(ARM.clip_to_limits(np.zeros(7)), V).singular

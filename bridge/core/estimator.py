@@ -287,15 +287,15 @@ class _Cov:
         P = c._P
         jit = kernels.ENABLED
         if jit and len(chain) > 1:  # the whole chain in one kernel call
-            steps = [c._step for c in reversed(chain)]
-            q_rate = steps[0][1]  # type: ignore[index]
-            if all(st[1] is q_rate for st in steps):  # type: ignore[index]
-                Ps = kernels.cov_chain_inertial(
-                    P, np.array([st[0] for st in steps]),  # type: ignore[index]
-                    np.array([st[2] for st in steps]), q_rate)  # type: ignore[index]
+            steps = [c._step for c in reversed(chain) if c._step is not None]
+            q_rate = steps[0][1]
+            if len(steps) == len(chain) and all(st[1] is q_rate for st in steps):
+                Ps: F64 = kernels.cov_chain_inertial(P, np.array([st[0] for st in steps]),
+                                                     np.array([st[2] for st in steps]), q_rate)
                 for i, c in enumerate(reversed(chain)):
                     c._P, c._parent, c._step, c.depth = Ps[i], None, None, 0
-                return Ps[-1]
+                out: F64 = Ps[-1]
+                return out
         for c in reversed(chain):
             assert c._step is not None
             u, q_rate, dt = c._step
