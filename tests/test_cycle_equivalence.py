@@ -396,3 +396,57 @@ def test_fused_estimator_kernels_same_as_their_parts() -> None:
             assert math.isclose(nis, kernels.pose_nis(P, r, rdiag), rel_tol=1e-12)
             _close(dx, dx_ref, 1e-15)
             _close_cov(P1, P1_ref)
+
+
+def _attitude_controllers() -> list[tuple[str, dict[str, object]]]:
+    return [("default", {}), ("yaw_weight 1", {"yaw_weight": 1.0}),
+            ("no compensation", {"compensation": False}),
+            ("no D filter, clamp", {"d_cutoff_hz": 0.0, "torque_max_B": (0.5, 0.5, 0.2)})]
+
+
+@pytest.mark.parametrize("name, kw", _attitude_controllers())
+def test_inner_loop_same_as_float_path(name: str, kw: dict[str, object],
+                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled inner-loop step against the plain-float path over a sequence (the D-term
+    filter's state carried): torques, ω_d, e_R, ΔM to 1e-12; upside-down and 180° yaw errors
+    (the setpoint's special branches) included; a bad input raises the same error either way."""
+    from bridge.core import attitude_control as ac
+
+    rng = np.random.default_rng(13)
+    prm = ac.GeometricAttitudeParams(**kw)  # type: ignore[arg-type]
+    a, b = ac.GeometricAttitudeController(prm), ac.GeometricAttitudeController(prm)
+    jit = kernels.ENABLED
+    if jit:  # the compiled step must be the one taken (not the fallback)
+        assert ac._kernel_args_ok(np.eye(3), fr.rot_zyx(0.1, 0.2, 0.3), np.zeros(3),
+                                  rng.normal(size=3))
+    for k in range(300):
+        R = fr.rot_zyx(*rng.uniform(-1.5, 1.5, 3)) if k % 50 else np.diag([1.0, -1.0, -1.0])
+        Rd = fr.rot_zyx(*rng.uniform(-1.5, 1.5, 3)) if k % 37 else R @ fr.rot_zyx(0, 0, np.pi)
+        if k % 50 == 0:
+            Rd = np.eye(3)  # R upside down against it: thrust axes antiparallel
+        w, c = rng.normal(size=3), rng.normal(size=3) * 0.1
+        dt, F = float(rng.uniform(0.002, 0.02)), float(rng.uniform(0.0, 80.0))
+        monkeypatch.setattr(kernels, "ENABLED", jit)
+        Ma = a.update(R, Rd, w, dt, c, F)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        Mb = b.update(R, Rd, w, dt, c, F)
+        for x, y in ((Ma, Mb), (a.omega_d_B, b.omega_d_B), (a.e_R, b.e_R),
+                     (a.delta_M_B, b.delta_M_B)):
+            _close(x, y, 1e-12)
+    monkeypatch.setattr(kernels, "ENABLED", jit)
+    R = np.eye(3)
+    bad = [(2 * R, R, np.zeros(3), 0.01, np.zeros(3), 1.0),
+           (R, np.full((3, 3), np.nan), np.zeros(3), 0.01, np.zeros(3), 1.0),
+           (R, R, np.array([0.0, np.inf, 0.0]), 0.01, np.zeros(3), 1.0),
+           (R, R, np.zeros(3), 0.0, np.zeros(3), 1.0),
+           (R, R, np.zeros(3), 0.01, np.array([np.nan, 0.0, 0.0]), 1.0),
+           (R, R, np.zeros(3), 0.01, np.zeros(3), -1.0),
+           (R.T, R, [0.0, 0.0, 0.0], 0.01, np.zeros(3), math.nan)]
+    for args in bad:
+        msgs = []
+        for on in (jit, False):
+            monkeypatch.setattr(kernels, "ENABLED", on)
+            with pytest.raises(InvalidInputError) as e:
+                ac.GeometricAttitudeController(prm).update(*args)  # type: ignore[arg-type]
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bridge.core import kernels
 from bridge.core.checks import F9
 from bridge.core.checks import rot as _rot
 from bridge.core.checks import rot_f as _rot_pair
@@ -40,6 +41,7 @@ from bridge.core.checks import vec3_f as _vec3_f
 from bridge.core.dynamics import cross3
 from bridge.core.frames import Mat3, Vec3, exp_so3, quat_mul, rot_to_quat, vee
 from bridge.core.params import HexParams
+from bridge.types import F64
 
 Tuple3 = tuple[float, float, float]
 
@@ -113,6 +115,19 @@ def _attitude_error_f(R: F9, Rsp: F9) -> tuple[float, float, float]:
     return 0.5 * (e21 - e12), 0.5 * (e02 - e20), 0.5 * (e10 - e01)
 
 
+
+
+def _kernel_args_ok(R: object, Rd: object, w: object, c: object) -> bool:
+    """The compiled step's argument types: C-contiguous float64 arrays of the right shapes (an
+    other type takes the Python path; numba would otherwise compile a variant)."""
+    return (type(R) is np.ndarray and type(Rd) is np.ndarray and type(w) is np.ndarray
+            and type(c) is np.ndarray and R.shape == (3, 3) and Rd.shape == (3, 3)
+            and w.shape == (3,) and c.shape == (3,) and R.dtype == _F64 and Rd.dtype == _F64
+            and w.dtype == _F64 and c.dtype == _F64 and R.flags.c_contiguous
+            and Rd.flags.c_contiguous and w.flags.c_contiguous and c.flags.c_contiguous)
+
+
+_F64 = np.dtype(np.float64)
 
 
 def _lpf_alpha(cutoff_hz: float, dt: float) -> float:
@@ -234,6 +249,9 @@ class GeometricAttitudeController:
         self._rate_max_f = tuple(self._rate_max.tolist())
         self._k_p_f = tuple(self._k_p.tolist())
         self._k_d_f = tuple(self._k_d.tolist())
+        self._k_prm: F64 = np.array([p.yaw_weight, *self._k_R_f, *self._rate_max_f,
+                                     *self._k_p_f, *self._k_d_f, p.d_cutoff_hz,
+                                     1.0 if p.compensation else 0.0])
         self.omega_d_B: Vec3 = np.zeros(3)
         self.e_R: Vec3 = np.zeros(3)
         self.delta_M_B: Vec3 = np.zeros(3)
@@ -263,6 +281,25 @@ class GeometricAttitudeController:
         self, R_IB: Mat3, R_d: Mat3, omega_B: Vec3, dt: float, r_oc_B: Vec3, F_d: float
     ) -> Vec3:
         """One inner-loop step → M_B [N·m] about O in Σ_B."""
+        if (kernels.ENABLED and type(self).rate_setpoint is GeometricAttitudeController.rate_setpoint
+                and _kernel_args_ok(R_IB, R_d, omega_B, r_oc_B)):
+            # the whole step, its input checks included, in one compiled call (not for a
+            # subclass that reshapes the rate setpoint); an input that fails them takes the
+            # path below, whose checks raise with the input's name
+            prev = self._omega_prev
+            ok, out = kernels.geometric_attitude_step(
+                R_IB, R_d, omega_B, r_oc_B, float(dt), float(F_d), self._k_prm,
+                self._omega_dot_f if prev is None else prev, prev is not None,
+                self._omega_dot_f)
+            if ok:
+                self.omega_d_B, self.e_R, self.delta_M_B = out[3:6], out[6:9], out[9:12]
+                if prev is not None:
+                    self._omega_dot_f = out[12:15]
+                self._omega_prev = out[15:18]
+                M_k: Vec3 = out[0:3]
+                if self._m_max is not None:
+                    np.clip(M_k, -self._m_max, self._m_max, out=M_k)
+                return M_k
         # Written out in plain floats: numpy's per-call cost dominates 3-vector algebra.
         R = _rot_pair("R_IB", R_IB)[0]
         Rd = _rot_pair("R_d", R_d)[0]

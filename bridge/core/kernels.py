@@ -804,6 +804,129 @@ def ik_step_jw(J: F64, DTDJ: F64, V: F64, q: F64, alpha: float, C: F64, g: F64,
     return True, dq, out, f, smin, sc, ok, res
 
 
+# --- inner loop, eqs. (22)–(25) -----------------------------------------------------------------
+
+
+@_njit
+def _rot_ok(a: F64) -> bool:
+    """``checks.rot_f``'s test (same comparisons): finite, columns orthonormal and det +1 to 1e-3."""
+    a00, a01, a02 = a[0, 0], a[0, 1], a[0, 2]
+    a10, a11, a12 = a[1, 0], a[1, 1], a[1, 2]
+    a20, a21, a22 = a[2, 0], a[2, 1], a[2, 2]
+    det = ((a10 * a21 - a20 * a11) * a02 + (a20 * a01 - a00 * a21) * a12
+           + (a00 * a11 - a10 * a01) * a22)
+    return bool(-1e-3 <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= 1e-3
+                and -1e-3 <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= 1e-3
+                and -1e-3 <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= 1e-3
+                and -1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
+                and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
+                and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3
+                and -1e-3 <= det - 1.0 <= 1e-3)
+
+
+@_njit
+def _exp3(v0: float, v1: float, v2: float) -> F64:
+    """exp_so3 (``attitude_control._exp9``'s series) as a 3×3 array."""
+    th = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if th < 1e-9:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    t2 = th * th
+    E = np.empty((3, 3))
+    E[0, 0], E[0, 1], E[0, 2] = 1.0 + b * (v0 * v0 - t2), -a * v2 + b * v0 * v1, a * v1 + b * v0 * v2
+    E[1, 0], E[1, 1], E[1, 2] = a * v2 + b * v0 * v1, 1.0 + b * (v1 * v1 - t2), -a * v0 + b * v1 * v2
+    E[2, 0], E[2, 1], E[2, 2] = -a * v1 + b * v0 * v2, a * v0 + b * v1 * v2, 1.0 + b * (v2 * v2 - t2)
+    return E
+
+
+@_njit
+def _mul3(a: F64, b: F64) -> F64:
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return out
+
+
+@_njit
+def geometric_attitude_step(R: F64, Rd: F64, omega: F64, r_oc: F64, dt: float, F_d: float,
+                            prm: F64, omega_prev: F64, has_prev: bool,
+                            omega_dot_f: F64) -> tuple[bool, F64]:
+    """One step of ``GeometricAttitudeController.update`` (eqs. (22)–(25) with yaw weighting,
+    the rate limits, the D-term low-pass and ΔM; the torque clamp stays with the caller), the
+    same arithmetic. ``prm``: (yaw_weight, k_R (3), rate_max (3), k_p,ω (3), k_d,ω (3),
+    d_cutoff_hz, compensation 0/1). Returns (ok, out) with out = (M, ω_d, e_R, ΔM, ω̇ filtered,
+    ω) (18); ok False: an input failed its check (out not to be used; the caller's checks then
+    name it)."""
+    out = np.empty(18)
+    if not (_rot_ok(R) and _rot_ok(Rd) and math.isfinite(omega[0] + omega[1] + omega[2])
+            and math.isfinite(r_oc[0] + r_oc[1] + r_oc[2]) and math.isfinite(dt) and dt > 0.0
+            and math.isfinite(F_d) and F_d >= 0.0):
+        return False, out
+    # yaw-weighted setpoint (attitude_control._yaw_weighted_setpoint_f)
+    w = min(1.0, max(0.0, prm[0]))
+    if w >= 1.0:
+        Rsp = Rd
+    else:
+        z0, z1, z2 = R[0, 2], R[1, 2], R[2, 2]
+        d0, d1, d2 = Rd[0, 2], Rd[1, 2], Rd[2, 2]
+        a0, a1, a2 = z1 * d2 - z2 * d1, z2 * d0 - z0 * d2, z0 * d1 - z1 * d0
+        sn = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        c = z0 * d0 + z1 * d1 + z2 * d2
+        if sn < 1e-9:
+            if c > 0.0:
+                R_red = R
+            else:
+                R_red = _mul3(_exp3(R[0, 0] * math.pi, R[1, 0] * math.pi, R[2, 0] * math.pi), R)
+        else:
+            k = math.atan2(sn, c) / sn
+            R_red = _mul3(_exp3(a0 * k, a1 * k, a2 * k), R)
+        x0, y0, q0 = R_red[0, 0], R_red[0, 1], R_red[0, 2]
+        x1, y1, q1 = R_red[1, 0], R_red[1, 1], R_red[1, 2]
+        x2, y2, q2 = R_red[2, 0], R_red[2, 1], R_red[2, 2]
+        alpha = math.atan2(y0 * Rd[0, 0] + y1 * Rd[1, 0] + y2 * Rd[2, 0],
+                           x0 * Rd[0, 0] + x1 * Rd[1, 0] + x2 * Rd[2, 0])
+        ca, sa = math.cos(w * alpha), math.sin(w * alpha)
+        Rsp = np.empty((3, 3))
+        Rsp[0, 0], Rsp[0, 1], Rsp[0, 2] = ca * x0 + sa * y0, -sa * x0 + ca * y0, q0
+        Rsp[1, 0], Rsp[1, 1], Rsp[1, 2] = ca * x1 + sa * y1, -sa * x1 + ca * y1, q1
+        Rsp[2, 0], Rsp[2, 1], Rsp[2, 2] = ca * x2 + sa * y2, -sa * x2 + ca * y2, q2
+    # eq. (22) (attitude_control._attitude_error_f)
+    e21 = Rsp[0, 2] * R[0, 1] + Rsp[1, 2] * R[1, 1] + Rsp[2, 2] * R[2, 1]
+    e12 = Rsp[0, 1] * R[0, 2] + Rsp[1, 1] * R[1, 2] + Rsp[2, 1] * R[2, 2]
+    e02 = Rsp[0, 0] * R[0, 2] + Rsp[1, 0] * R[1, 2] + Rsp[2, 0] * R[2, 2]
+    e20 = Rsp[0, 2] * R[0, 0] + Rsp[1, 2] * R[1, 0] + Rsp[2, 2] * R[2, 0]
+    e10 = Rsp[0, 1] * R[0, 0] + Rsp[1, 1] * R[1, 0] + Rsp[2, 1] * R[2, 0]
+    e01 = Rsp[0, 0] * R[0, 1] + Rsp[1, 0] * R[1, 1] + Rsp[2, 0] * R[2, 1]
+    e = (0.5 * (e21 - e12), 0.5 * (e02 - e20), 0.5 * (e10 - e01))
+    # eq. (23), erratum sign, rate limits; the D-term filter; eq. (24); eq. (25)
+    a = 1.0
+    if has_prev:
+        cut = prm[13]
+        if cut > 0.0:
+            rc = 1.0 / (2.0 * math.pi * cut)
+            a = dt / (rc + dt)
+    for i in range(3):
+        m = prm[4 + i]
+        wd = min(max(-prm[1 + i] * e[i], -m), m)
+        f = omega_dot_f[i]
+        if has_prev:
+            f += a * ((omega[i] - omega_prev[i]) / dt - f)
+        out[3 + i] = wd
+        out[6 + i] = e[i]
+        out[12 + i] = f
+        out[15 + i] = omega[i]
+        out[i] = prm[7 + i] * (wd - omega[i]) - prm[10 + i] * f
+    if prm[14] != 0.0:
+        d0, d1 = r_oc[1] * F_d, -r_oc[0] * F_d
+        out[9], out[10], out[11] = d0, d1, 0.0
+        out[0], out[1], out[2] = out[0] - d0, out[1] - d1, out[2] - 0.0
+    else:
+        out[9] = out[10] = out[11] = 0.0
+    return True, out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, not inside the first control cycle."""
     if not ENABLED:
@@ -832,5 +955,10 @@ def warm_up() -> None:
     C[3] = -1.0
     ik_step(J, U, sv, Vt, np.zeros(6), np.zeros(7), 0.05, C,
             np.array([1e-3, 0.5, 0.02, 0.05, 0.25]))
+    I3, z3 = np.eye(3), np.zeros(3)
+    prm = np.ones(15)
+    for yw in (0.4, 1.0):  # both setpoint branches
+        prm[0] = yw
+        geometric_attitude_step(I3, I3, z3, z3, 0.01, 10.0, prm, z3, True, z3)
     ik_step_jw(J, np.ones((6, 7)), np.zeros(6), np.zeros(7), 0.05, C,
                np.array([1e-3, 0.5, 0.02, 0.05, 0.25]), np.eye(7))
