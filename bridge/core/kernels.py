@@ -1,8 +1,8 @@
 """Compiled kernels of the control cycle's small dense algebra (optional: numba).
 
-The estimators' covariance algebra and the IK's post-SVD arithmetic are a few thousand
-floating-point operations spread over dozens of numpy calls on 4×4 … 15×15 arrays: on such
-sizes numpy's per-call cost is most of the time. With the ``jit`` extra installed (numba), the
+The estimators' covariance algebra, the IK (J_W's SVD and what follows it) and the inner loop
+are a few thousand floating-point operations spread over dozens of numpy calls (or Python float
+expressions) on 3×3 … 15×15 arrays: on such sizes the per-call cost is most of the time. With the ``jit`` extra installed (numba), the
 functions here are compiled once (cached on disk beside this file) and run those steps as plain
 loops; without it, ``ENABLED`` is False and the callers keep their numpy forms. Each kernel states
 the numpy expression it computes; ``tests/test_cycle_equivalence.py`` holds both to the reference
