@@ -450,3 +450,44 @@ def test_inner_loop_same_as_float_path(name: str, kw: dict[str, object],
                 ac.GeometricAttitudeController(prm).update(*args)  # type: ignore[arg-type]
             msgs.append(str(e.value))
         assert msgs[0] == msgs[1]
+
+
+def test_relative_state_same_as_reference() -> None:
+    """relkin.relative_state (inputs checked once, rotations in floats) against the reference
+    form: the same outputs, and the same inputs accepted and refused, rotations perturbed around
+    the bounds included (within 1e-12 of a bound the two sums may round apart: left out)."""
+    from oracle import relkin as rk_ref
+
+    from bridge.core import relkin
+
+    rng = np.random.default_rng(14)
+
+    def run(mod: object, args: list[object]) -> object:
+        try:
+            return mod.relative_state(*args)  # type: ignore[attr-defined]
+        except InvalidInputError:
+            return None
+
+    n_refused = 0
+    for k in range(400):
+        R_IB = fr.rot_zyx(*rng.uniform(-3, 3, 3))
+        R_IT = fr.rot_zyx(*rng.uniform(-3, 3, 3))
+        if k % 2:  # a scale or shear near the bound
+            E = np.eye(3) + rng.uniform(-1.2e-3, 1.2e-3, (3, 3)) * float(rng.choice([0.1, 0.5, 1.0]))
+            R_IB = R_IB @ E
+        args: list[object] = [R_IB if i == 2 else R_IT if i == 6 else rng.normal(size=3)
+                              for i in range(8)]
+        A = np.asarray(args[2])
+        G = A.T @ A - np.eye(3)
+        off = G[np.triu_indices(3, 1)]
+        near = np.concatenate([np.abs(np.abs(np.diag(G)) - 1.01e-3), np.abs(np.abs(off) - 1e-3),
+                               [abs(abs(np.linalg.det(A) - 1.0) - 1e-3)]])
+        if np.min(near) < 1e-12:
+            continue
+        new, ref = run(relkin, args), run(rk_ref, args)
+        assert (new is None) == (ref is None), (k, G)
+        n_refused += new is None
+        if new is not None and ref is not None:
+            for f in ("p_bt_B", "v_bt_B", "R_BT", "omega_bt_B"):
+                _close(getattr(new, f), getattr(ref, f), 1e-14)
+    assert 20 <= n_refused <= 380  # both outcomes seen

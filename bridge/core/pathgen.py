@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from bridge.core.checks import rot_allclose as _R
 from bridge.core.frames import Mat3, Vec3, wrap_pi
 from bridge.errors import InvalidInputError
 
@@ -42,30 +43,6 @@ def _v(name: str, x: object) -> Vec3:
     # a float sum is finite iff every entry is (overflow aside: then checked exactly)
     if a.shape != (3,) or (not math.isfinite(sum(a.tolist())) and not np.isfinite(a).all()):
         raise InvalidInputError(f"{name} must be a finite 3-vector, got {x!r}")
-    return a
-
-
-def _R(name: str, x: object) -> Mat3:
-    a = np.asarray(x, dtype=float)
-    if a.shape != (3, 3):
-        raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
-    if not math.isfinite(a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22) and not (
-            np.isfinite(a).all()):
-        raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
-    # RᵀR ≈ I (entry-wise, as np.allclose(atol=1e-3) with rtol 1e-5) and det ≈ +1, in floats
-    # (chained comparisons: generators over the entries would cost more than the arithmetic)
-    td = 1e-3 + 1e-5
-    ok_diag = (-td <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= td
-               and -td <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= td
-               and -td <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= td)
-    ok_off = (-1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
-              and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
-              and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3)
-    det = (a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20)
-           + a02 * (a10 * a21 - a11 * a20))
-    if not (ok_diag and ok_off) or abs(det - 1.0) > 1e-3:
-        raise InvalidInputError(f"{name} is not a rotation matrix")
     return a
 
 

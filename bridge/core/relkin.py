@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridge.core.checks import rot_f as _rot_f
+from bridge.core.checks import rot_allclose as _R  # in floats: np.allclose costs more than (6)–(9)
 from bridge.core.dynamics import cross3
 from bridge.core.frames import Mat3, Vec3
 from bridge.errors import InvalidInputError
@@ -30,12 +30,6 @@ def _v(name: str, x: object) -> Vec3:
     if a.shape != (3,) or (not math.isfinite(sum(a.tolist())) and not np.isfinite(a).all()):
         raise InvalidInputError(f"{name} must be a finite 3-vector, got {x!r}")
     return a
-
-
-def _R(name: str, x: object) -> Mat3:
-    # loose orthonormality (|AᵀA − I| ≤ 1e-3 entry-wise, |det A − 1| ≤ 1e-3) in plain floats:
-    # np.allclose and det cost more than eqs. (6)–(9) themselves
-    return _rot_f(name, x)[1]
 
 
 def relative_position_B(p_b_I: Vec3, p_t_I: Vec3, R_IB: Mat3) -> Vec3:

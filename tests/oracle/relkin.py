@@ -1,0 +1,117 @@
+"""Reference form (test oracle) of ``bridge.core.relkin``: relative kinematics of the target in
+Σ_B, eqs. (6)–(9), in the form derived from (6), each function checking its own inputs.
+
+Erratum (docs/equations.md): (7)–(9) are loose as printed. Differentiating (6),
+p_bt_B = R_IBᵀ (p_t − p_b), with Ṙ_IB = R_IB S(ω_B) (eq. (4)) gives
+
+    v_bt_B = R_IBᵀ (v_t − v_b) − ω_B × p_bt_B,
+
+whereas print (8) adds ω × (p_t − p_b) with the wrong sign and frame. The relative orientation is
+R_BT = R_IBᵀ R_IT (what (7) means; Euler angles of it via ``frames.euler_zyx``), and with
+Ṙ_IT = S(ω_t,I) R_IT, Ṙ_BT = S(ω_bt_B) R_BT where ω_bt_B = R_IBᵀ ω_t,I − ω_B — eq. (9) as
+printed, read with ω_t in Σ_I. All outputs are in Σ_B (FRD); inputs name their frames.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bridge.core.dynamics import cross3
+from bridge.core.frames import Mat3, Vec3
+from bridge.errors import InvalidInputError
+
+
+def _v(name: str, x: object) -> Vec3:
+    a = np.asarray(x, dtype=float)
+    # a float sum is finite iff every entry is (overflow aside: then checked exactly)
+    if a.shape != (3,) or (not math.isfinite(sum(a.tolist())) and not np.isfinite(a).all()):
+        raise InvalidInputError(f"{name} must be a finite 3-vector, got {x!r}")
+    return a
+
+
+def _R(name: str, x: object) -> Mat3:
+    a = np.asarray(x, dtype=float)
+    if a.shape != (3, 3) or not np.isfinite(a).all():
+        raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
+    if not np.allclose(a.T @ a, np.eye(3), atol=1e-3) or abs(np.linalg.det(a) - 1.0) > 1e-3:
+        raise InvalidInputError(f"{name} is not a rotation matrix")
+    return a
+
+
+def relative_position_B(p_b_I: Vec3, p_t_I: Vec3, R_IB: Mat3) -> Vec3:
+    """Eq. (6): p_bt_B = R_IBᵀ (p_t − p_b) [m], target T seen from O in Σ_B."""
+    R = _R("R_IB", R_IB)
+    return R.T @ (_v("p_t_I", p_t_I) - _v("p_b_I", p_b_I))
+
+
+def relative_velocity_B(
+    p_b_I: Vec3, v_b_I: Vec3, p_t_I: Vec3, v_t_I: Vec3, R_IB: Mat3, omega_B: Vec3
+) -> Vec3:
+    """d/dt of eq. (6): v_bt_B = R_IBᵀ (v_t − v_b) − ω_B × p_bt_B [m/s] (erratum to (8))."""
+    R = _R("R_IB", R_IB)
+    p_bt = R.T @ (_v("p_t_I", p_t_I) - _v("p_b_I", p_b_I))
+    return R.T @ (_v("v_t_I", v_t_I) - _v("v_b_I", v_b_I)) - cross3(_v("omega_B", omega_B), p_bt)
+
+
+def relative_rotation(R_IB: Mat3, R_IT: Mat3) -> Mat3:
+    """(7) read as rotations: R_BT = R_IBᵀ R_IT maps Σ_T → Σ_B."""
+    R: Mat3 = _R("R_IB", R_IB).T @ _R("R_IT", R_IT)
+    return R
+
+
+def relative_angular_velocity_B(R_IB: Mat3, omega_B: Vec3, omega_t_I: Vec3) -> Vec3:
+    """Eq. (9): ω_bt_B = R_IBᵀ ω_t,I − ω_B [rad/s], so that Ṙ_BT = S(ω_bt_B) R_BT.
+
+    ``omega_t_I`` is the target's angular velocity in Σ_I; for one given in Σ_T use
+    ``R_IT @ omega_t_T``."""
+    return _R("R_IB", R_IB).T @ _v("omega_t_I", omega_t_I) - _v("omega_B", omega_B)
+
+
+@dataclass(frozen=True, slots=True)
+class RelativeState:
+    """Target relative to the vehicle, all in Σ_B."""
+
+    p_bt_B: Vec3  # [m]
+    v_bt_B: Vec3  # [m/s]
+    R_BT: Mat3  # Σ_T → Σ_B
+    omega_bt_B: Vec3  # [rad/s]
+
+
+def relative_state(
+    p_b_I: Vec3,
+    v_b_I: Vec3,
+    R_IB: Mat3,
+    omega_B: Vec3,
+    p_t_I: Vec3,
+    v_t_I: Vec3,
+    R_IT: Mat3,
+    omega_t_I: Vec3,
+) -> RelativeState:
+    """Eqs. (6)–(9) in one call."""
+    return RelativeState(
+        relative_position_B(p_b_I, p_t_I, R_IB),
+        relative_velocity_B(p_b_I, v_b_I, p_t_I, v_t_I, R_IB, omega_B),
+        relative_rotation(R_IB, R_IT),
+        relative_angular_velocity_B(R_IB, omega_B, omega_t_I),
+    )
+
+
+def bearing_and_rate(p_b_I: Vec3, v_b_I: Vec3, p_t_I: Vec3, v_t_I: Vec3) -> tuple[float, float]:
+    """Horizontal bearing ψ_bt = atan2(r_y, r_x) [rad] of the target seen from O, and its rate
+    [rad/s], from the relative position r = p_t − p_b and velocity ṙ = v_t − v_b (Σ_I; eq. (6)
+    rotated back by R_IB, so the vehicle's attitude drops out):
+
+        ψ̇_bt = (r_x ṙ_y − r_y ṙ_x) / (r_x² + r_y²).
+
+    The yaw that points x_B at the target is ψ_bt, and ψ̇_bt is its feed-forward. Directly above
+    the target (r_x = r_y = 0) the bearing is undefined: raises."""
+    r = _v("p_t_I", p_t_I) - _v("p_b_I", p_b_I)
+    rd = _v("v_t_I", v_t_I) - _v("v_b_I", v_b_I)
+    rx, ry = float(r[0]), float(r[1])
+    h2 = rx * rx + ry * ry
+    if h2 < 1e-12:
+        raise InvalidInputError("the target is directly above or below O: no bearing")
+    return math.atan2(ry, rx), (rx * float(rd[1]) - ry * float(rd[0])) / h2
