@@ -305,3 +305,190 @@ def test_path_generator_same_as_reference() -> None:
                 g.update(p_b, p_t, R_IT, 0.0, 0.01, v_b)
             msgs.append(str(e.value))
         assert msgs[0] == msgs[1]
+
+
+def _jacobi_forms() -> list[object]:
+    """The SVD kernel compiled (if numba is installed) and as the plain Python it is written in."""
+    f = kernels.svd_jacobi
+    return [f, getattr(f, "py_func", f)]
+
+
+def test_jacobi_svd_same_as_lapack() -> None:
+    rng = np.random.default_rng(11)
+    for form in _jacobi_forms():
+        for k in range(60):
+            A = rng.normal(size=(6, 7)) * float(rng.choice([1e-3, 1.0, 1e2]))
+            if k % 3 == 0:
+                A[:, 3] = 2.0 * A[:, 2]  # two dependent columns: rank 6 all the same
+            if k % 4 == 0:
+                A[5] = A[4] * (1.0 + 1e-9)  # σ_min ~1e-9 σ_max
+            V0 = np.eye(7) if k % 2 else np.linalg.qr(rng.normal(size=(7, 7)))[0]
+            U, s, Vt, ok = form(A, V0)  # type: ignore[operator]
+            assert ok
+            s_ref = np.linalg.svd(A, compute_uv=False)
+            tol = 1e-13 * s_ref[0]
+            assert np.max(np.abs(s - s_ref)) <= tol
+            assert np.max(np.abs(U @ np.diag(s) @ Vt[:6] - A)) <= tol
+            assert np.max(np.abs(U.T @ U - np.eye(6))) <= 1e-13
+            assert np.max(np.abs(Vt @ Vt.T - np.eye(7))) <= 1e-13
+            assert np.max(np.abs(A @ Vt[6])) <= tol  # the null vector
+        # rank 4 (two σ zero), a non-finite entry, a start that is no rotation: refused
+        A = rng.normal(size=(6, 7))
+        A[4:] = 0.0
+        assert not form(A, np.eye(7))[3]  # type: ignore[operator]
+        A[0, 0] = math.nan
+        assert not form(A, np.eye(7))[3]  # type: ignore[operator]
+        assert not form(rng.normal(size=(6, 7)), np.zeros((7, 7)))[3]  # type: ignore[operator]
+
+
+def test_arm_ik_warm_started_svd_same_as_reference() -> None:
+    """Along a slow joint trajectory (the warm-started SVD converges in a sweep or two), after a
+    jump, and with a warm start that is refused (LAPACK's SVD then): the same q̇ as the oracle."""
+    ik = arm_ik.ArmIk(ARM)
+    q = ARM.clip_to_limits(np.array([0.0, 0.6, 0.0, 1.2, 0.0, 0.6, 0.0]))
+    V = np.array([0.05, 0.0, 0.02, 0.0, 0.01, 0.0])
+    for k in range(300):
+        if k == 150:
+            q = ARM.clip_to_limits(np.array([0.5, 1.0, -0.3, 0.4, 0.2, -0.5, 0.1]))
+        if k == 200:
+            ik._k_Vt[:] = 0.0
+        new, ref = ik.solve(q, V), IK_REF.solve(q, V)
+        assert new.singular == ref.singular and new.saturated == ref.saturated
+        assert np.max(np.abs(new.dq - ref.dq)) <= 1e-9 * (float(np.linalg.norm(ref.dq)) + 1e-12)
+        assert math.isclose(new.f, ref.f, rel_tol=1e-9)
+        assert math.isclose(new.sigma_min, ref.sigma_min, rel_tol=1e-9, abs_tol=1e-12)
+        q = ARM.clip_to_limits(q + new.dq * 0.01)
+        if not ARM.within_limits(q, 0.3):
+            V = -V
+
+
+def _both_forms(f: object) -> list[object]:
+    """A kernel compiled (if numba is installed) and as the plain Python it is written in."""
+    return [f, getattr(f, "py_func", f)]
+
+
+def test_fused_estimator_kernels_same_as_their_parts() -> None:
+    """cov_chain_inertial is cov_step_inertial k times; pose_fuse is pose_nis and pose_update."""
+    rng = np.random.default_rng(12)
+    q_rate = rng.uniform(0.0, 1e-2, 15)
+    for chain, step, fuse in zip(_both_forms(kernels.cov_chain_inertial),
+                                 _both_forms(kernels.cov_step_inertial),
+                                 _both_forms(kernels.pose_fuse), strict=True):
+        for k in (1, 2, 5):
+            A = rng.normal(size=(15, 15)) * 0.1
+            P = A @ A.T + np.eye(15) * 1e-4
+            qs = [fr.quat_from_euler_zyx(*rng.uniform(-1, 1, 3)) for _ in range(k)]
+            U = np.array([[*fr.quat_to_rot(qs[i]).ravel(), *rng.normal(size=3),
+                           *fr.quat_from_euler_zyx(*rng.uniform(-0.01, 0.01, 3))]
+                          for i in range(k)])
+            dts = rng.uniform(1e-3, 1e-2, k)
+            Ps = chain(P, U, dts, q_rate)  # type: ignore[operator]
+            cur = P
+            for i in range(k):
+                cur = step(cur, tuple(U[i].tolist()), q_rate, float(dts[i]))  # type: ignore[operator]
+                _close_cov(Ps[i], cur)
+        for n in (15, 12):
+            A = rng.normal(size=(n, n)) * 0.05
+            P = A @ A.T + np.eye(n) * 1e-5
+            r = rng.normal(size=6) * 1e-3
+            rdiag = rng.uniform(1e-7, 1e-5, 6)
+            nis, dx, P1 = fuse(P, r, rdiag)  # type: ignore[operator]
+            dx_ref, P1_ref = kernels.pose_update(P, r, rdiag)
+            assert math.isclose(nis, kernels.pose_nis(P, r, rdiag), rel_tol=1e-12)
+            _close(dx, dx_ref, 1e-15)
+            _close_cov(P1, P1_ref)
+
+
+def _attitude_controllers() -> list[tuple[str, dict[str, object]]]:
+    return [("default", {}), ("yaw_weight 1", {"yaw_weight": 1.0}),
+            ("no compensation", {"compensation": False}),
+            ("no D filter, clamp", {"d_cutoff_hz": 0.0, "torque_max_B": (0.5, 0.5, 0.2)})]
+
+
+@pytest.mark.parametrize("name, kw", _attitude_controllers())
+def test_inner_loop_same_as_float_path(name: str, kw: dict[str, object],
+                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled inner-loop step against the plain-float path over a sequence (the D-term
+    filter's state carried): torques, ω_d, e_R, ΔM to 1e-12; upside-down and 180° yaw errors
+    (the setpoint's special branches) included; a bad input raises the same error either way."""
+    from bridge.core import attitude_control as ac
+
+    rng = np.random.default_rng(13)
+    prm = ac.GeometricAttitudeParams(**kw)  # type: ignore[arg-type]
+    a, b = ac.GeometricAttitudeController(prm), ac.GeometricAttitudeController(prm)
+    jit = kernels.ENABLED
+    if jit:  # the compiled step must be the one taken (not the fallback)
+        assert ac._kernel_args_ok(np.eye(3), fr.rot_zyx(0.1, 0.2, 0.3), np.zeros(3),
+                                  rng.normal(size=3))
+    for k in range(300):
+        R = fr.rot_zyx(*rng.uniform(-1.5, 1.5, 3)) if k % 50 else np.diag([1.0, -1.0, -1.0])
+        Rd = fr.rot_zyx(*rng.uniform(-1.5, 1.5, 3)) if k % 37 else R @ fr.rot_zyx(0, 0, np.pi)
+        if k % 50 == 0:
+            Rd = np.eye(3)  # R upside down against it: thrust axes antiparallel
+        w, c = rng.normal(size=3), rng.normal(size=3) * 0.1
+        dt, F = float(rng.uniform(0.002, 0.02)), float(rng.uniform(0.0, 80.0))
+        monkeypatch.setattr(kernels, "ENABLED", jit)
+        Ma = a.update(R, Rd, w, dt, c, F)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        Mb = b.update(R, Rd, w, dt, c, F)
+        for x, y in ((Ma, Mb), (a.omega_d_B, b.omega_d_B), (a.e_R, b.e_R),
+                     (a.delta_M_B, b.delta_M_B)):
+            _close(x, y, 1e-12)
+    monkeypatch.setattr(kernels, "ENABLED", jit)
+    R = np.eye(3)
+    bad = [(2 * R, R, np.zeros(3), 0.01, np.zeros(3), 1.0),
+           (R, np.full((3, 3), np.nan), np.zeros(3), 0.01, np.zeros(3), 1.0),
+           (R, R, np.array([0.0, np.inf, 0.0]), 0.01, np.zeros(3), 1.0),
+           (R, R, np.zeros(3), 0.0, np.zeros(3), 1.0),
+           (R, R, np.zeros(3), 0.01, np.array([np.nan, 0.0, 0.0]), 1.0),
+           (R, R, np.zeros(3), 0.01, np.zeros(3), -1.0),
+           (R.T, R, [0.0, 0.0, 0.0], 0.01, np.zeros(3), math.nan)]
+    for args in bad:
+        msgs = []
+        for on in (jit, False):
+            monkeypatch.setattr(kernels, "ENABLED", on)
+            with pytest.raises(InvalidInputError) as e:
+                ac.GeometricAttitudeController(prm).update(*args)  # type: ignore[arg-type]
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]
+
+
+def test_relative_state_same_as_reference() -> None:
+    """relkin.relative_state (inputs checked once, rotations in floats) against the reference
+    form: the same outputs, and the same inputs accepted and refused, rotations perturbed around
+    the bounds included (within 1e-12 of a bound the two sums may round apart: left out)."""
+    from oracle import relkin as rk_ref
+
+    from bridge.core import relkin
+
+    rng = np.random.default_rng(14)
+
+    def run(mod: object, args: list[object]) -> object:
+        try:
+            return mod.relative_state(*args)  # type: ignore[attr-defined]
+        except InvalidInputError:
+            return None
+
+    n_refused = 0
+    for k in range(400):
+        R_IB = fr.rot_zyx(*rng.uniform(-3, 3, 3))
+        R_IT = fr.rot_zyx(*rng.uniform(-3, 3, 3))
+        if k % 2:  # a scale or shear near the bound
+            E = np.eye(3) + rng.uniform(-1.2e-3, 1.2e-3, (3, 3)) * float(rng.choice([0.1, 0.5, 1.0]))
+            R_IB = R_IB @ E
+        args: list[object] = [R_IB if i == 2 else R_IT if i == 6 else rng.normal(size=3)
+                              for i in range(8)]
+        A = np.asarray(args[2])
+        G = A.T @ A - np.eye(3)
+        off = G[np.triu_indices(3, 1)]
+        near = np.concatenate([np.abs(np.abs(np.diag(G)) - 1.01e-3), np.abs(np.abs(off) - 1e-3),
+                               [abs(abs(np.linalg.det(A) - 1.0) - 1e-3)]])
+        if np.min(near) < 1e-12:
+            continue
+        new, ref = run(relkin, args), run(rk_ref, args)
+        assert (new is None) == (ref is None), (k, G)
+        n_refused += new is None
+        if new is not None and ref is not None:
+            for f in ("p_bt_B", "v_bt_B", "R_BT", "omega_bt_B"):
+                _close(getattr(new, f), getattr(ref, f), 1e-14)
+    assert 20 <= n_refused <= 380  # both outcomes seen

@@ -1,8 +1,8 @@
 """Compiled kernels of the control cycle's small dense algebra (optional: numba).
 
-The estimators' covariance algebra and the IK's post-SVD arithmetic are a few thousand
-floating-point operations spread over dozens of numpy calls on 4×4 … 15×15 arrays: on such
-sizes numpy's per-call cost is most of the time. With the ``jit`` extra installed (numba), the
+The estimators' covariance algebra, the IK (J_W's SVD and what follows it) and the inner loop
+are a few thousand floating-point operations spread over dozens of numpy calls (or Python float
+expressions) on 3×3 … 15×15 arrays: on such sizes the per-call cost is most of the time. With the ``jit`` extra installed (numba), the
 functions here are compiled once (cached on disk beside this file) and run those steps as plain
 loops; without it, ``ENABLED`` is False and the callers keep their numpy forms. Each kernel states
 the numpy expression it computes; ``tests/test_cycle_equivalence.py`` holds both to the reference
@@ -130,6 +130,23 @@ def cov_step_inertial(P: F64, u: Any, q_rate: F64, dt: float) -> F64:
     return out
 
 
+@_njit
+def cov_chain_inertial(P: F64, U: F64, dts: F64, q_rate: F64) -> F64:
+    """The covariances after each of k inertial steps from ``P`` (k×n×n): step i is
+    :func:`cov_step_inertial` with u = U[i] (k×16) and dts[i], the same arithmetic in one call."""
+    k = U.shape[0]
+    n = P.shape[0]
+    out = np.empty((k, n, n))
+    cur = P
+    for i in range(k):
+        cur = _sandwich_sparse(cur, _INERTIAL_NZ_ROWS, _INERTIAL_NZ_COLS,
+                               _inertial_step_values(U[i], dts[i]))
+        for a in range(n):
+            cur[a, a] += q_rate[a] * dts[i]
+        out[i] = cur
+    return out
+
+
 # The constant-velocity step's F (12×12) as 24 (row, column) entries: the identity outside the
 # attitude block, δp/δv, R(dq)ᵀ, δθ/δω (order of the values in cov_step_cv).
 _CV_NZ_ROWS = np.array([0, 1, 2, 3, 4, 5, 9, 10, 11, 0, 1, 2]
@@ -240,6 +257,18 @@ def pose_update(P: F64, r: F64, rdiag: F64) -> tuple[F64, F64]:
     """(δx, P⁺) of a pose update: K = P Hᵀ S⁻¹, δx = K r, Joseph form
     (I − KH) P (I − KH)ᵀ + K R Kᵀ, then the attitude reset G P Gᵀ (G = I but its attitude block
     I − ½ S(δθ)) and ½ (P + Pᵀ): ``VehicleEstimator._update``."""
+    return _pose_fuse(P, r, rdiag)[1:]
+
+
+@_njit
+def pose_fuse(P: F64, r: F64, rdiag: F64) -> tuple[float, F64, F64]:
+    """(NIS, δx, P⁺): :func:`pose_nis` and :func:`pose_update` of one pose with S⁻¹ shared (the
+    gate and the update of ``update_pose`` see the same state)."""
+    return _pose_fuse(P, r, rdiag)
+
+
+@_njit
+def _pose_fuse(P: F64, r: F64, rdiag: F64) -> tuple[float, F64, F64]:
     n = P.shape[0]
     S = np.empty((6, 6))
     for a in range(6):
@@ -247,6 +276,10 @@ def pose_update(P: F64, r: F64, rdiag: F64) -> tuple[F64, F64]:
             S[a, b] = P[_POSE_IDX[a], _POSE_IDX[b]]
         S[a, a] += rdiag[a]
     Si = _chol_inv(S)
+    nis = 0.0
+    for a in range(6):
+        for b in range(6):
+            nis += r[a] * Si[a, b] * r[b]
     K = np.zeros((n, 6))
     for i in range(n):
         for b in range(6):
@@ -306,7 +339,7 @@ def pose_update(P: F64, r: F64, rdiag: F64) -> tuple[F64, F64]:
             s = 0.5 * (P1[i, j] + P1[j, i])
             out[i, j] = s
             out[j, i] = s
-    return dx, out
+    return nis, dx, out
 
 
 # --- target EKF (8 states, coordinated turn) ---------------------------------------------------
@@ -603,6 +636,297 @@ def ik_step(J: F64, U: F64, s: F64, Vt: F64, V: F64, q: F64, alpha: float, C: F6
     return dq, out, f, smin, sc, ok, math.sqrt(e2)
 
 
+@_njit
+def svd_jacobi(A: F64, V0t: F64) -> tuple[F64, F64, F64, bool]:
+    """(U, s, Vᵀ, ok) of an m×n matrix, m < n (the IK's 6×7 J_W), as ``np.linalg.svd(A,
+    full_matrices=True)`` up to the signs of the pairs (u_i, v_i) and the choice of the null
+    space's basis: one-sided Jacobi (Hestenes) on A's columns, V the accumulated rotations (n×n,
+    its last n − m rows span null(A)), U = A v_i / σ_i but its last column, the unit vector
+    orthogonal to the others (defined at σ_min = 0 too). ``V0t`` (n×n, rows near orthonormal,
+    e.g. the last call's Vᵀ or the identity): the rotation to start from, orthonormalised first
+    (modified Gram–Schmidt); from a nearby matrix's Vᵀ one or two sweeps converge. ok False
+    (results not to be used): no convergence in 40 sweeps, a non-finite entry, or rank < m − 1."""
+    m, n = A.shape
+    # Aᵀ's rows are A's columns (contiguous); Vt's rows collect the rotations of V's columns
+    Vt0 = V0t.copy()
+    for i in range(n):
+        for _rep in range(2):
+            for k in range(i):
+                d = 0.0
+                for r in range(n):
+                    d += Vt0[i, r] * Vt0[k, r]
+                for r in range(n):
+                    Vt0[i, r] -= d * Vt0[k, r]
+        d = 0.0
+        for r in range(n):
+            d += Vt0[i, r] * Vt0[i, r]
+        d = math.sqrt(d)
+        if not d > 0.5:  # not a rotation to start from
+            return np.zeros((m, m)), np.zeros(m), np.eye(n), False
+        for r in range(n):
+            Vt0[i, r] /= d
+    # (A V0)ᵀ: its rows are the columns to orthogonalise (contiguous); Vt0's rows collect the
+    # rotations of V's columns
+    Bt = np.empty((n, m))
+    for j in range(n):
+        for r in range(m):
+            t = 0.0
+            for k in range(n):
+                t += A[r, k] * Vt0[j, k]
+            Bt[j, r] = t
+    ok = False
+    # a column below this squared norm is zero to working precision (A's null direction): its
+    # rotations would only stir rounding noise
+    fro2 = 0.0
+    for r in range(m):
+        for j in range(n):
+            fro2 += A[r, j] * A[r, j]
+    tiny = 1e-30 * fro2
+    nrm = np.empty(n)  # squared column norms, recomputed every sweep, updated per rotation
+    for _ in range(40):
+        for j in range(n):
+            t = 0.0
+            for r in range(m):
+                t += Bt[j, r] * Bt[j, r]
+            nrm[j] = t
+        rotated = False
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                al = nrm[p]
+                be = nrm[q]
+                if al < tiny or be < tiny:
+                    continue
+                ga = 0.0
+                for r in range(m):
+                    ga += Bt[p, r] * Bt[q, r]
+                if not abs(ga) > 1e-15 * math.sqrt(al * be):
+                    continue  # orthogonal to working precision
+                rotated = True
+                zeta = (be - al) / (2.0 * ga)
+                if abs(zeta) > 1e8:
+                    t = 0.5 / zeta
+                else:
+                    t = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                sn = c * t
+                for r in range(m):
+                    bp, bq = Bt[p, r], Bt[q, r]
+                    Bt[p, r] = c * bp - sn * bq
+                    Bt[q, r] = sn * bp + c * bq
+                for r in range(n):
+                    vp, vq = Vt0[p, r], Vt0[q, r]
+                    Vt0[p, r] = c * vp - sn * vq
+                    Vt0[q, r] = sn * vp + c * vq
+                nrm[p] = al - t * ga
+                nrm[q] = be + t * ga
+        if not rotated:
+            ok = True
+            break
+    B = Bt.T
+    V = Vt0.T
+    sig = np.empty(n)
+    for j in range(n):
+        t = 0.0
+        for r in range(m):
+            t += B[r, j] * B[r, j]
+        sig[j] = math.sqrt(t)
+    # columns by decreasing norm (selection sort: n is 7)
+    order = np.arange(n)
+    for i in range(n):
+        k = i
+        for j in range(i + 1, n):
+            if sig[order[j]] > sig[order[k]]:
+                k = j
+        order[i], order[k] = order[k], order[i]
+    s = np.empty(m)
+    Vt = np.empty((n, n))
+    for i in range(n):
+        for r in range(n):
+            Vt[i, r] = V[r, order[i]]
+    U = np.zeros((m, m))
+    for i in range(m):
+        s[i] = sig[order[i]]
+    if not (math.isfinite(s[0]) and s[m - 2] > 1e-12 * s[0]):
+        return U, s, Vt, False
+    for i in range(m - 1):
+        j = order[i]
+        for r in range(m):
+            U[r, i] = B[r, j] / s[i]
+    # the last column: the standard basis vector with the largest part orthogonal to the other
+    # columns, that part normalised (twice Gram-Schmidt), signed like A v_m
+    best = -1.0
+    for e in range(m):
+        w = np.zeros(m)
+        w[e] = 1.0
+        for _rep in range(2):
+            for i in range(m - 1):
+                d = 0.0
+                for r in range(m):
+                    d += U[r, i] * w[r]
+                for r in range(m):
+                    w[r] -= d * U[r, i]
+        nw = 0.0
+        for r in range(m):
+            nw += w[r] * w[r]
+        if nw > best:
+            best = nw
+            for r in range(m):
+                U[r, m - 1] = w[r]
+    nw = math.sqrt(best)
+    d = 0.0
+    jl = order[m - 1]
+    for r in range(m):
+        d += U[r, m - 1] * B[r, jl]
+    sg = -1.0 if d < 0.0 else 1.0
+    for r in range(m):
+        U[r, m - 1] *= sg / nw
+    return U, s, Vt, ok
+
+
+@_njit
+def ik_step_jw(J: F64, DTDJ: F64, V: F64, q: F64, alpha: float, C: F64, g: F64,
+               Vt_warm: F64) -> tuple[bool, F64, F64, float, float, float, bool, float]:
+    """:func:`ik_step` with the SVD of J_W = D_T J D_J (``DTDJ`` = D_T D_Jᵀ, 6×7) by
+    :func:`svd_jacobi` in the same call, started from ``Vt_warm`` (7×7), which is then
+    overwritten with this call's Vᵀ (the next call's start). A leading False: that SVD failed
+    (the rest is not to be used, the caller takes LAPACK's; ``Vt_warm`` is reset to I)."""
+    JW = np.empty(J.shape)
+    for r in range(J.shape[0]):
+        for j in range(J.shape[1]):
+            JW[r, j] = J[r, j] * DTDJ[r, j]
+    U, s, Vt, ok_svd = svd_jacobi(JW, Vt_warm)
+    if not ok_svd:
+        Vt_warm[:, :] = np.eye(J.shape[1])
+        z = np.zeros(J.shape[1])
+        return False, z, z, math.nan, math.nan, math.nan, False, math.nan
+    Vt_warm[:, :] = Vt
+    dq, out, f, smin, sc, ok, res = ik_step(J, U, s, Vt, V, q, alpha, C, g)
+    return True, dq, out, f, smin, sc, ok, res
+
+
+# --- inner loop, eqs. (22)–(25) -----------------------------------------------------------------
+
+
+@_njit
+def _rot_ok(a: F64) -> bool:
+    """``checks.rot_f``'s test (same comparisons): finite, columns orthonormal and det +1 to 1e-3."""
+    a00, a01, a02 = a[0, 0], a[0, 1], a[0, 2]
+    a10, a11, a12 = a[1, 0], a[1, 1], a[1, 2]
+    a20, a21, a22 = a[2, 0], a[2, 1], a[2, 2]
+    det = ((a10 * a21 - a20 * a11) * a02 + (a20 * a01 - a00 * a21) * a12
+           + (a00 * a11 - a10 * a01) * a22)
+    return bool(-1e-3 <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= 1e-3
+                and -1e-3 <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= 1e-3
+                and -1e-3 <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= 1e-3
+                and -1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
+                and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
+                and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3
+                and -1e-3 <= det - 1.0 <= 1e-3)
+
+
+@_njit
+def _exp3(v0: float, v1: float, v2: float) -> F64:
+    """exp_so3 (``attitude_control._exp9``'s series) as a 3×3 array."""
+    th = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if th < 1e-9:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    t2 = th * th
+    E = np.empty((3, 3))
+    E[0, 0], E[0, 1], E[0, 2] = 1.0 + b * (v0 * v0 - t2), -a * v2 + b * v0 * v1, a * v1 + b * v0 * v2
+    E[1, 0], E[1, 1], E[1, 2] = a * v2 + b * v0 * v1, 1.0 + b * (v1 * v1 - t2), -a * v0 + b * v1 * v2
+    E[2, 0], E[2, 1], E[2, 2] = -a * v1 + b * v0 * v2, a * v0 + b * v1 * v2, 1.0 + b * (v2 * v2 - t2)
+    return E
+
+
+@_njit
+def _mul3(a: F64, b: F64) -> F64:
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return out
+
+
+@_njit
+def geometric_attitude_step(R: F64, Rd: F64, omega: F64, r_oc: F64, dt: float, F_d: float,
+                            prm: F64, omega_prev: F64, has_prev: bool,
+                            omega_dot_f: F64) -> tuple[bool, F64]:
+    """One step of ``GeometricAttitudeController.update`` (eqs. (22)–(25) with yaw weighting,
+    the rate limits, the D-term low-pass and ΔM; the torque clamp stays with the caller), the
+    same arithmetic. ``prm``: (yaw_weight, k_R (3), rate_max (3), k_p,ω (3), k_d,ω (3),
+    d_cutoff_hz, compensation 0/1). Returns (ok, out) with out = (M, ω_d, e_R, ΔM, ω̇ filtered,
+    ω) (18); ok False: an input failed its check (out not to be used; the caller's checks then
+    name it)."""
+    out = np.empty(18)
+    if not (_rot_ok(R) and _rot_ok(Rd) and math.isfinite(omega[0] + omega[1] + omega[2])
+            and math.isfinite(r_oc[0] + r_oc[1] + r_oc[2]) and math.isfinite(dt) and dt > 0.0
+            and math.isfinite(F_d) and F_d >= 0.0):
+        return False, out
+    # yaw-weighted setpoint (attitude_control._yaw_weighted_setpoint_f)
+    w = min(1.0, max(0.0, prm[0]))
+    if w >= 1.0:
+        Rsp = Rd
+    else:
+        z0, z1, z2 = R[0, 2], R[1, 2], R[2, 2]
+        d0, d1, d2 = Rd[0, 2], Rd[1, 2], Rd[2, 2]
+        a0, a1, a2 = z1 * d2 - z2 * d1, z2 * d0 - z0 * d2, z0 * d1 - z1 * d0
+        sn = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        c = z0 * d0 + z1 * d1 + z2 * d2
+        if sn < 1e-9:
+            if c > 0.0:
+                R_red = R
+            else:
+                R_red = _mul3(_exp3(R[0, 0] * math.pi, R[1, 0] * math.pi, R[2, 0] * math.pi), R)
+        else:
+            k = math.atan2(sn, c) / sn
+            R_red = _mul3(_exp3(a0 * k, a1 * k, a2 * k), R)
+        x0, y0, q0 = R_red[0, 0], R_red[0, 1], R_red[0, 2]
+        x1, y1, q1 = R_red[1, 0], R_red[1, 1], R_red[1, 2]
+        x2, y2, q2 = R_red[2, 0], R_red[2, 1], R_red[2, 2]
+        alpha = math.atan2(y0 * Rd[0, 0] + y1 * Rd[1, 0] + y2 * Rd[2, 0],
+                           x0 * Rd[0, 0] + x1 * Rd[1, 0] + x2 * Rd[2, 0])
+        ca, sa = math.cos(w * alpha), math.sin(w * alpha)
+        Rsp = np.empty((3, 3))
+        Rsp[0, 0], Rsp[0, 1], Rsp[0, 2] = ca * x0 + sa * y0, -sa * x0 + ca * y0, q0
+        Rsp[1, 0], Rsp[1, 1], Rsp[1, 2] = ca * x1 + sa * y1, -sa * x1 + ca * y1, q1
+        Rsp[2, 0], Rsp[2, 1], Rsp[2, 2] = ca * x2 + sa * y2, -sa * x2 + ca * y2, q2
+    # eq. (22) (attitude_control._attitude_error_f)
+    e21 = Rsp[0, 2] * R[0, 1] + Rsp[1, 2] * R[1, 1] + Rsp[2, 2] * R[2, 1]
+    e12 = Rsp[0, 1] * R[0, 2] + Rsp[1, 1] * R[1, 2] + Rsp[2, 1] * R[2, 2]
+    e02 = Rsp[0, 0] * R[0, 2] + Rsp[1, 0] * R[1, 2] + Rsp[2, 0] * R[2, 2]
+    e20 = Rsp[0, 2] * R[0, 0] + Rsp[1, 2] * R[1, 0] + Rsp[2, 2] * R[2, 0]
+    e10 = Rsp[0, 1] * R[0, 0] + Rsp[1, 1] * R[1, 0] + Rsp[2, 1] * R[2, 0]
+    e01 = Rsp[0, 0] * R[0, 1] + Rsp[1, 0] * R[1, 1] + Rsp[2, 0] * R[2, 1]
+    e = (0.5 * (e21 - e12), 0.5 * (e02 - e20), 0.5 * (e10 - e01))
+    # eq. (23), erratum sign, rate limits; the D-term filter; eq. (24); eq. (25)
+    a = 1.0
+    if has_prev:
+        cut = prm[13]
+        if cut > 0.0:
+            rc = 1.0 / (2.0 * math.pi * cut)
+            a = dt / (rc + dt)
+    for i in range(3):
+        m = prm[4 + i]
+        wd = min(max(-prm[1 + i] * e[i], -m), m)
+        f = omega_dot_f[i]
+        if has_prev:
+            f += a * ((omega[i] - omega_prev[i]) / dt - f)
+        out[3 + i] = wd
+        out[6 + i] = e[i]
+        out[12 + i] = f
+        out[15 + i] = omega[i]
+        out[i] = prm[7 + i] * (wd - omega[i]) - prm[10 + i] * f
+    if prm[14] != 0.0:
+        d0, d1 = r_oc[1] * F_d, -r_oc[0] * F_d
+        out[9], out[10], out[11] = d0, d1, 0.0
+        out[0], out[1], out[2] = out[0] - d0, out[1] - d1, out[2] - 0.0
+    else:
+        out[9] = out[10] = out[11] = 0.0
+    return True, out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, not inside the first control cycle."""
     if not ENABLED:
@@ -616,6 +940,9 @@ def warm_up() -> None:
     pose_nis(P, r, np.ones(6))
     pose_update(P, r, np.ones(6))
     pose_update(np.eye(12), r, np.ones(6))
+    pose_fuse(P, r, np.ones(6))
+    pose_fuse(np.eye(12), r, np.ones(6))
+    cov_chain_inertial(P, np.array([u, u]), np.array([0.004, 0.004]), np.ones(15))
     target_fuse(np.zeros(8), np.eye(8), 0.01, 0.02, np.ones(4), np.zeros(4), np.ones(4))
     J = np.eye(6, 7)
     U, sv, Vt = np.linalg.svd(J, full_matrices=True)
@@ -628,3 +955,10 @@ def warm_up() -> None:
     C[3] = -1.0
     ik_step(J, U, sv, Vt, np.zeros(6), np.zeros(7), 0.05, C,
             np.array([1e-3, 0.5, 0.02, 0.05, 0.25]))
+    I3, z3 = np.eye(3), np.zeros(3)
+    prm = np.ones(15)
+    for yw in (0.4, 1.0):  # both setpoint branches
+        prm[0] = yw
+        geometric_attitude_step(I3, I3, z3, z3, 0.01, 10.0, prm, z3, True, z3)
+    ik_step_jw(J, np.ones((6, 7)), np.zeros(6), np.zeros(7), 0.05, C,
+               np.array([1e-3, 0.5, 0.02, 0.05, 0.25]), np.eye(7))
