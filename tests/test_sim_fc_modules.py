@@ -583,3 +583,30 @@ def test_battery_current_model_and_linear_drain() -> None:
     assert d.remaining == pytest.approx(0.5)
     d.update(hover, 60.0, 60.0, 0.2)
     assert d.remaining == pytest.approx(0.2)  # SIM_BAT_MIN_PCT floor
+
+
+@pytest.mark.parametrize("profile", ["px4", "px4-com"])
+def test_inner_loop_takes_the_yaw_rate_feedforward_and_the_rate_override(profile: str) -> None:
+    """SET_ATTITUDE_TARGET's body yaw rate is fed forward (world z seen in Σ_B) and a body-rate
+    setpoint bypasses the attitude P, on both profiles (the px4-com loop's compiled and float
+    paths included)."""
+    from bridge.core.frames import rot_zyx
+    from sim.fc.att_control import build_inner
+    from sim.fc.params import ParamStore, param_table
+
+    ps = ParamStore(param_table(HexParams()))
+    inner = build_inner(profile, ps.get, np.array([1.0, 1.0, 1.0]))
+    R = rot_zyx(0.1, -0.05, 0.3)
+    R_d = R.copy()  # no attitude error: the P term is zero
+    w = np.zeros(3)
+
+    def step() -> np.ndarray:
+        inner.update(R, R_d, w, 0.004, np.zeros(3), 40.0)
+        return np.asarray(inner.omega_d_B)
+
+    assert np.allclose(step(), 0.0, atol=1e-12)
+    inner.yaw_ff = 0.5
+    assert np.allclose(step(), R.T @ np.array([0.0, 0.0, 1.0]) * 0.5, atol=1e-9)
+    inner.yaw_ff = 0.0
+    inner.rate_override = np.array([0.1, -0.2, 0.3])
+    assert np.allclose(step(), [0.1, -0.2, 0.3], atol=1e-12)

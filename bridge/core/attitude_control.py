@@ -308,7 +308,10 @@ class GeometricAttitudeController:
         dt = _scalar("dt", dt, positive=True)
         F_d = _scalar("F_d", F_d, nonneg=True)
 
-        w0, w1, w2 = self._rate_setpoint_f(R, Rd)
+        if type(self).rate_setpoint is GeometricAttitudeController.rate_setpoint:
+            w0, w1, w2 = self._rate_setpoint_f(R, Rd)
+        else:  # a subclass reshapes the rate setpoint (the SITL FC's rate override, yaw ff)
+            w0, w1, w2 = (float(x) for x in self.rate_setpoint(R_IB, R_d))
         self.omega_d_B = np.array([w0, w1, w2])
         f0, f1, f2 = self._omega_dot_f.tolist()
         if self._omega_prev is not None:
