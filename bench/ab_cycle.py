@@ -59,7 +59,10 @@ def _bench_once(root: Path, bench_args: list[str]) -> dict[str, Any]:
     env = dict(os.environ, PYTHONPATH=str(root), PYTHONHASHSEED="0")
     r = subprocess.run(
         [sys.executable, "-c", _RUNNER, str(root), "--json", *bench_args],
-        capture_output=True, text=True, cwd=root, env=env,
+        capture_output=True,
+        text=True,
+        cwd=root,
+        env=env,
     )
     if r.returncode != 0:
         raise SystemExit(f"bench in {root} failed ({r.returncode}):\n{r.stderr[-2000:]}")
@@ -79,15 +82,26 @@ def _summary(runs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Per stage (and ``total``, ``total_cpu``): median over runs of each run's median / p99."""
     out: dict[str, dict[str, float]] = {}
     for name in (*STAGES, "total", "total_cpu"):
-        rows = [r["total"] if name == "total" else r["total_cpu"] if name == "total_cpu"
-                else r["stages"].get(name) for r in runs]
+        rows = [
+            r["total"]
+            if name == "total"
+            else r["total_cpu"]
+            if name == "total_cpu"
+            else r["stages"].get(name)
+            for r in runs
+        ]
         if any(x is None for x in rows):
             continue
         med = [float(x["median_us"]) for x in rows]
         p99 = [float(x["p99_us"]) for x in rows]
-        out[name] = {"median_us": statistics.median(med), "median_min_us": min(med),
-                     "median_max_us": max(med), "p99_us": statistics.median(p99),
-                     "p99_min_us": min(p99), "p99_max_us": max(p99)}
+        out[name] = {
+            "median_us": statistics.median(med),
+            "median_min_us": min(med),
+            "median_max_us": max(med),
+            "p99_us": statistics.median(p99),
+            "p99_min_us": min(p99),
+            "p99_max_us": max(p99),
+        }
     return out
 
 
@@ -96,11 +110,14 @@ def main(argv: list[str] | None = None) -> int:
     bench_args: list[str] = []
     if "--" in argv:
         i = argv.index("--")
-        argv, bench_args = argv[:i], argv[i + 1:]
+        argv, bench_args = argv[:i], argv[i + 1 :]
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", default=DEFAULT_BASE, help=f"revision A (default {DEFAULT_BASE})")
-    ap.add_argument("--rev", default="HEAD",
-                    help="revision B (default HEAD; '.' = this checkout, uncommitted changes too)")
+    ap.add_argument(
+        "--rev",
+        default="HEAD",
+        help="revision B (default HEAD; '.' = this checkout, uncommitted changes too)",
+    )
     ap.add_argument("--reps", type=int, default=5, help="processes per revision (default 5)")
     ap.add_argument("--cycles", type=int, default=10_000, help="cycles per process (default 10000)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -109,8 +126,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("need --reps >= 1 and --cycles >= 1")
     repo = Path(_git(Path.cwd(), "rev-parse", "--show-toplevel"))
     revs = [a.base, a.rev]
-    shas = [_git(repo, "rev-parse", "--verify", f"{r}^{{commit}}") if r != "." else "working tree"
-            for r in revs]
+    shas = [
+        _git(repo, "rev-parse", "--verify", f"{r}^{{commit}}") if r != "." else "working tree"
+        for r in revs
+    ]
     load_before = os.getloadavg()
     runs: list[list[dict[str, Any]]] = [[], []]
     with tempfile.TemporaryDirectory(prefix="ab_cycle_") as tmp:
@@ -143,33 +162,46 @@ def main(argv: list[str] | None = None) -> int:
         "B": {"rev": revs[1], "sha": shas[1], "summary": sb},
         "ratio_median": ratio,  # A / B of the medians (> 1: B cheaper)
         "ratio_p99": ratio_p99,
-        "reps": a.reps, "cycles": a.cycles, "bench_args": bench_args,
-        "loadavg_before": load_before, "loadavg_after": load_after,
-        "cpus": os.cpu_count(), "wall_s": wall,
-        "bench_options": {k: runs[1][0][k] for k in
-                          ("rate_hz", "imu_per_cycle", "mocap_delay_ms", "inner")},
+        "reps": a.reps,
+        "cycles": a.cycles,
+        "bench_args": bench_args,
+        "loadavg_before": load_before,
+        "loadavg_after": load_after,
+        "cpus": os.cpu_count(),
+        "wall_s": wall,
+        "bench_options": {
+            k: runs[1][0][k] for k in ("rate_hz", "imu_per_cycle", "mocap_delay_ms", "inner")
+        },
     }
     if a.json:
         print(json.dumps(result))
         return 0
-    print(f"A = {revs[0]} ({shas[0][:10]}), B = {revs[1]} ({shas[1][:10]}); {a.reps} processes "
-          f"each, {a.cycles} cycles per process, alternating; bench options "
-          f"{result['bench_options']}")
+    print(
+        f"A = {revs[0]} ({shas[0][:10]}), B = {revs[1]} ({shas[1][:10]}); {a.reps} processes "
+        f"each, {a.cycles} cycles per process, alternating; bench options "
+        f"{result['bench_options']}"
+    )
     print("median over processes of each process's median / p99 [µs] (min–max of the medians)")
-    print(f"{'stage':<18}{'A median':>10}{'B median':>10}{'A/B':>7}{'A p99':>10}{'B p99':>10}"
-          f"{'A/B':>7}   {'A range':>15} {'B range':>15}")
+    print(
+        f"{'stage':<18}{'A median':>10}{'B median':>10}{'A/B':>7}{'A p99':>10}{'B p99':>10}"
+        f"{'A/B':>7}   {'A range':>15} {'B range':>15}"
+    )
     for k in (*STAGES, "total", "total_cpu"):
         if k not in ratio:
             continue
         x, y = sa[k], sb[k]
-        print(f"{k:<18}{x['median_us']:>10.1f}{y['median_us']:>10.1f}{ratio[k]:>7.2f}"
-              f"{x['p99_us']:>10.1f}{y['p99_us']:>10.1f}{ratio_p99[k]:>7.2f}   "
-              f"{x['median_min_us']:>7.1f}–{x['median_max_us']:<7.1f} "
-              f"{y['median_min_us']:>7.1f}–{y['median_max_us']:<7.1f}")
-    print(f"full cycle A/B: {ratio['total']:.2f} (wall clock), {ratio['total_cpu']:.2f} "
-          f"(thread CPU time); load average before {load_before[0]:.2f} {load_before[1]:.2f} "
-          f"{load_before[2]:.2f}, after {load_after[0]:.2f} {load_after[1]:.2f} "
-          f"{load_after[2]:.2f}; {os.cpu_count()} CPUs; {wall:.0f} s")
+        print(
+            f"{k:<18}{x['median_us']:>10.1f}{y['median_us']:>10.1f}{ratio[k]:>7.2f}"
+            f"{x['p99_us']:>10.1f}{y['p99_us']:>10.1f}{ratio_p99[k]:>7.2f}   "
+            f"{x['median_min_us']:>7.1f}–{x['median_max_us']:<7.1f} "
+            f"{y['median_min_us']:>7.1f}–{y['median_max_us']:<7.1f}"
+        )
+    print(
+        f"full cycle A/B: {ratio['total']:.2f} (wall clock), {ratio['total_cpu']:.2f} "
+        f"(thread CPU time); load average before {load_before[0]:.2f} {load_before[1]:.2f} "
+        f"{load_before[2]:.2f}, after {load_after[0]:.2f} {load_after[1]:.2f} "
+        f"{load_after[2]:.2f}; {os.cpu_count()} CPUs; {wall:.0f} s"
+    )
     return 0
 
 

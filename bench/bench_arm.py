@@ -46,15 +46,22 @@ async def measure(arm: Arm, seconds: float, period_s: float = 0.0) -> dict[str, 
     finally:
         await arm.close()
     lat.sort()
-    return {"cycles": len(lat), "hz": len(lat) / wall,
-            "p50_ms": 1e3 * statistics.median(lat), "p99_ms": 1e3 * lat[int(0.99 * len(lat))],
-            "max_ms": 1e3 * lat[-1], "errors": float(arm.errors)}
+    return {
+        "cycles": len(lat),
+        "hz": len(lat) / wall,
+        "p50_ms": 1e3 * statistics.median(lat),
+        "p99_ms": 1e3 * lat[int(0.99 * len(lat))],
+        "max_ms": 1e3 * lat[-1],
+        "errors": float(arm.errors),
+    }
 
 
 def show(name: str, r: dict[str, float]) -> None:
-    print(f"{name:38s} {r['hz']:8.0f} cycles/s   p50 {r['p50_ms']:.3f} ms   "
-          f"p99 {r['p99_ms']:.3f} ms   max {r['max_ms']:.2f} ms   "
-          f"({int(r['cycles'])} cycles, {int(r['errors'])} errors)")
+    print(
+        f"{name:38s} {r['hz']:8.0f} cycles/s   p50 {r['p50_ms']:.3f} ms   "
+        f"p99 {r['p99_ms']:.3f} ms   max {r['max_ms']:.2f} ms   "
+        f"({int(r['cycles'])} cycles, {int(r['errors'])} errors)"
+    )
 
 
 def _chain_process(conn: object, stop: object) -> None:
@@ -66,10 +73,14 @@ def _chain_process(conn: object, stop: object) -> None:
 
 
 def bench_dynamixel(port: str, seconds: float) -> None:
-    show("dynamixel/pty, back to back", asyncio.run(measure(create("arm", "dynamixel", port=port),
-                                                            seconds)))
-    show("dynamixel/pty, paced at 500 Hz", asyncio.run(measure(
-        create("arm", "dynamixel", port=port), seconds, 0.002)))
+    show(
+        "dynamixel/pty, back to back",
+        asyncio.run(measure(create("arm", "dynamixel", port=port), seconds)),
+    )
+    show(
+        "dynamixel/pty, paced at 500 Hz",
+        asyncio.run(measure(create("arm", "dynamixel", port=port), seconds, 0.002)),
+    )
 
 
 def main() -> None:

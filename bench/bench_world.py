@@ -72,9 +72,12 @@ def _follower(endpoint: str, mav_port: int) -> None:
         await fol.start()
         await fol.wait_started(timeout=30.0)
         got = {"mav": 0}
-        link = MavlinkLink(f"udpin:127.0.0.1:{mav_port}",
-                           lambda m, t: got.__setitem__("mav", got["mav"] + 1), fol.now,
-                           lockstep=fol)
+        link = MavlinkLink(
+            f"udpin:127.0.0.1:{mav_port}",
+            lambda m, t: got.__setitem__("mav", got["mav"] + 1),
+            fol.now,
+            lockstep=fol,
+        )
         await link.open()
         mocap = ZenohMocap(["hex", "target"], session=session, clock=fol)
         await mocap.connect()
@@ -133,8 +136,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0, help="sim seconds per measurement")
     ap.add_argument("--no-follower", action="store_true")
-    ap.add_argument("--max-gap", type=float, default=0.020,
-                    help="lockstep: longest free run between hand-overs [s] (default 0.020)")
+    ap.add_argument(
+        "--max-gap",
+        type=float,
+        default=0.020,
+        help="lockstep: longest free run between hand-overs [s] (default 0.020)",
+    )
     ap.add_argument("--follower", nargs=2, metavar=("ENDPOINT", "PORT"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.follower:

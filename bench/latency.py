@@ -58,8 +58,12 @@ def _stats(ms: list[float]) -> dict[str, float]:
     if not ms:
         return {"n": 0, "median_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
     a = np.asarray(ms, dtype=float)
-    return {"n": len(ms), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max())}
+    return {
+        "n": len(ms),
+        "median_ms": float(np.median(a)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
 
 
 class Probe:
@@ -137,16 +141,27 @@ class Probe:
             if f is None:
                 return
             t_arr, t_fused, t_cap = f
-            self.rows.append(((t_wire - t_arr) * _NS, (t_fused - t_arr) * _NS,
-                              (self.cycle_ns - t_fused) * _NS, (t_wire - self.cycle_ns) * _NS,
-                              (svc.clock.now() - t_cap) * 1e3))
+            self.rows.append(
+                (
+                    (t_wire - t_arr) * _NS,
+                    (t_fused - t_arr) * _NS,
+                    (self.cycle_ns - t_fused) * _NS,
+                    (t_wire - self.cycle_ns) * _NS,
+                    (svc.clock.now() - t_cap) * 1e3,
+                )
+            )
 
         vehicle.send_attitude_target = send_timed
 
     def table(self) -> dict[str, dict[str, float]]:
         cols = list(zip(*self.rows, strict=True)) if self.rows else [[]] * 5
-        names = ("arrival_to_wire", "arrival_to_fused", "fused_to_cycle", "cycle_to_wire",
-                 "capture_to_wire")
+        names = (
+            "arrival_to_wire",
+            "arrival_to_fused",
+            "fused_to_cycle",
+            "cycle_to_wire",
+            "capture_to_wire",
+        )
         out = {n: _stats(list(c)) for n, c in zip(names, cols, strict=True)}
         out["arrival_to_wire"]["distinct_poses"] = len({r[0] - r[1] for r in self.rows})
         return out
@@ -247,55 +262,83 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
         bare.start()
         t0 = time.monotonic()
         try:
-            outcome, _ = asyncio.run(sim_demo.fly(
-                cfg, world.endpoints, out_dir, {"run_kind": "latency-bench", "seed": a.seed},
-                max_duration_s=a.seconds, progress=False))
+            outcome, _ = asyncio.run(
+                sim_demo.fly(
+                    cfg,
+                    world.endpoints,
+                    out_dir,
+                    {"run_kind": "latency-bench", "seed": a.seed},
+                    max_duration_s=a.seconds,
+                    progress=False,
+                )
+            )
         finally:
             bare.stop()
         wall = time.monotonic() - t0
     load1 = os.getloadavg()
     return {
         "clock": "realtime" if a.realtime else "lockstep",
-        "seconds_bridge_clock": a.seconds, "wall_s": wall, "outcome": outcome,
+        "seconds_bridge_clock": a.seconds,
+        "wall_s": wall,
+        "outcome": outcome,
         "setpoints": len(probe.rows),
         "latency": probe.table(),
-        "bare": {"zenoh_put_to_callback": _stats(bare.zenoh_ms),
-                 "udp_send_to_recv": _stats(bare.udp_ms)},
+        "bare": {
+            "zenoh_put_to_callback": _stats(bare.zenoh_ms),
+            "udp_send_to_recv": _stats(bare.udp_ms),
+        },
         "vehicle_rate_hz": cfg.vehicle.setpoint_rate_hz,
         "cycle_on_mocap": cfg.vehicle.cycle_on_mocap,
         "overrides": a.set,
-        "loadavg_before": load0, "loadavg_after": load1, "out_dir": str(out_dir),
+        "loadavg_before": load0,
+        "loadavg_after": load1,
+        "out_dir": str(out_dir),
     }
 
 
 def _print(r: dict[str, Any]) -> None:
-    print(f"latency, {r['clock']} world, {r['seconds_bridge_clock']:g} s on the bridge clock "
-          f"({r['wall_s']:.0f} s wall), {r['setpoints']} setpoints at "
-          f"{r['vehicle_rate_hz']:g} Hz ({'on fused poses, the timer a floor' if r['cycle_on_mocap'] else 'timer'}), "
-          f"outcome {r['outcome']}")
+    print(
+        f"latency, {r['clock']} world, {r['seconds_bridge_clock']:g} s on the bridge clock "
+        f"({r['wall_s']:.0f} s wall), {r['setpoints']} setpoints at "
+        f"{r['vehicle_rate_hz']:g} Hz ({'on fused poses, the timer a floor' if r['cycle_on_mocap'] else 'timer'}), "
+        f"outcome {r['outcome']}"
+    )
     print(f"{'path':<34}{'n':>7}{'median ms':>11}{'p99 ms':>9}{'max ms':>9}")
-    rows = [("mocap arrival → wire (wall)", r["latency"]["arrival_to_wire"]),
-            ("  arrival → fused", r["latency"]["arrival_to_fused"]),
-            ("  fused → cycle start", r["latency"]["fused_to_cycle"]),
-            ("  cycle start → wire", r["latency"]["cycle_to_wire"]),
-            ("mocap capture → wire (bridge clk)", r["latency"]["capture_to_wire"]),
-            ("bare Zenoh put → callback", r["bare"]["zenoh_put_to_callback"]),
-            ("bare UDP sendto → recv", r["bare"]["udp_send_to_recv"])]
+    rows = [
+        ("mocap arrival → wire (wall)", r["latency"]["arrival_to_wire"]),
+        ("  arrival → fused", r["latency"]["arrival_to_fused"]),
+        ("  fused → cycle start", r["latency"]["fused_to_cycle"]),
+        ("  cycle start → wire", r["latency"]["cycle_to_wire"]),
+        ("mocap capture → wire (bridge clk)", r["latency"]["capture_to_wire"]),
+        ("bare Zenoh put → callback", r["bare"]["zenoh_put_to_callback"]),
+        ("bare UDP sendto → recv", r["bare"]["udp_send_to_recv"]),
+    ]
     for name, s in rows:
         print(f"{name:<34}{s['n']:>7}{s['median_ms']:>11.3f}{s['p99_ms']:>9.3f}{s['max_ms']:>9.2f}")
     lb, la = r["loadavg_before"], r["loadavg_after"]
-    print(f"load average before {lb[0]:.2f} {lb[1]:.2f} {lb[2]:.2f}, after {la[0]:.2f} "
-          f"{la[1]:.2f} {la[2]:.2f}; {os.cpu_count()} CPUs")
+    print(
+        f"load average before {lb[0]:.2f} {lb[1]:.2f} {lb[2]:.2f}, after {la[0]:.2f} "
+        f"{la[1]:.2f} {la[2]:.2f}; {os.cpu_count()} CPUs"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=20.0,
-                    help="flight length on the bridge's clock [s] (default 20)")
+    ap.add_argument(
+        "--seconds",
+        type=float,
+        default=20.0,
+        help="flight length on the bridge's clock [s] (default 20)",
+    )
     ap.add_argument("--realtime", action="store_true", help="world on the wall clock")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="override a bridge config value (TOML syntax), as `aerograsp sim --set`")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a bridge config value (TOML syntax), as `aerograsp sim --set`",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     r = run(a)

@@ -26,8 +26,19 @@ BUSY = "import time\nt = time.monotonic() + {s}\nwhile time.monotonic() < t: pas
 
 def one_run(k: int, seconds: float, out: Path, seed: int) -> dict[str, object]:
     cmd = [
-        sys.executable, "-m", "bridge.cli", "sim", "--scenario", "random", "--seed", str(seed),
-        "--max-duration", str(seconds), "--quiet", "--out", str(out),
+        sys.executable,
+        "-m",
+        "bridge.cli",
+        "sim",
+        "--scenario",
+        "random",
+        "--seed",
+        str(seed),
+        "--max-duration",
+        str(seconds),
+        "--quiet",
+        "--out",
+        str(out),
     ]
     w0 = time.monotonic()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
@@ -64,9 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--runs >= 1, --seconds > 0, --busy >= 0")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    hogs = [
-        subprocess.Popen([sys.executable, "-c", BUSY.format(s=3600)]) for _ in range(a.busy)
-    ]
+    hogs = [subprocess.Popen([sys.executable, "-c", BUSY.format(s=3600)]) for _ in range(a.busy)]
     recs = []
     try:
         with open(out / "soak.jsonl", "w") as f:

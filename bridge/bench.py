@@ -50,12 +50,24 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--cycles", type=int, default=10_000, help="timed cycles (default 10000)")
     ap.add_argument("--warmup", type=int, default=200, help="untimed cycles first (default 200)")
     ap.add_argument("--rate", type=float, default=100.0, help="control rate [Hz] (default 100)")
-    ap.add_argument("--imu-per-cycle", type=int, default=2,
-                    help="IMU samples fused per cycle (0 = mocap-only estimator; default 2)")
-    ap.add_argument("--mocap-delay-ms", type=float, default=10.0,
-                    help="age of the mocap pose when it is fused [ms] (default 10)")
-    ap.add_argument("--inner", choices=("paper", "px4"), default="paper",
-                    help="inner loop: eqs. (22)-(25) or the stock-PX4 model (default paper)")
+    ap.add_argument(
+        "--imu-per-cycle",
+        type=int,
+        default=2,
+        help="IMU samples fused per cycle (0 = mocap-only estimator; default 2)",
+    )
+    ap.add_argument(
+        "--mocap-delay-ms",
+        type=float,
+        default=10.0,
+        help="age of the mocap pose when it is fused [ms] (default 10)",
+    )
+    ap.add_argument(
+        "--inner",
+        choices=("paper", "px4"),
+        default="paper",
+        help="inner loop: eqs. (22)-(25) or the stock-PX4 model (default paper)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     if a.cycles < 1 or a.warmup < 0 or not (a.rate > 0) or a.imu_per_cycle < 0:
@@ -81,14 +93,26 @@ class _Scenario:
         self.q_b = np.array([fr.quat_from_euler_zyx(0.02, -0.01, 0.1 * ti) for ti in t])
         self.p_t = np.stack([0.3 * t, np.zeros(n), np.full(n, -0.4)], axis=1)
         self.p_t += rng.normal(0, 5e-4, self.p_t.shape)
-        self.q_t = np.array([fr.quat_from_euler_zyx(0.0, 0.0, 0.0 + 1e-3 * rng.normal())
-                             for _ in t])
+        self.q_t = np.array(
+            [fr.quat_from_euler_zyx(0.0, 0.0, 0.0 + 1e-3 * rng.normal()) for _ in t]
+        )
         m = max(imu_per_cycle, 1)
         acc = np.array([0.0, 0.0, -G0]) + rng.normal(0, 0.05, (n, m, 3))
         gyro = np.array([0.0, 0.0, 0.1]) + rng.normal(0, 0.003, (n, m, 3))
-        self.imu = [[ImuSample(Stamp(t[i] - self.dt + (j + 1) * self.dt / m,
-                                     t[i] - self.dt + (j + 1) * self.dt / m), acc[i, j], gyro[i, j])
-                     for j in range(imu_per_cycle)] for i in range(n)]
+        self.imu = [
+            [
+                ImuSample(
+                    Stamp(
+                        t[i] - self.dt + (j + 1) * self.dt / m,
+                        t[i] - self.dt + (j + 1) * self.dt / m,
+                    ),
+                    acc[i, j],
+                    gyro[i, j],
+                )
+                for j in range(imu_per_cycle)
+            ]
+            for i in range(n)
+        ]
 
 
 def _load_optional(name: str) -> Any | None:
@@ -111,8 +135,9 @@ def _make_pathgen(
     from bridge.app.control_stack import path_generator_params
 
     c = SafeSpaceConfig()
-    space = mod.SafeSpace(c.l_min_m, c.l_max_m, math.radians(c.beta_min_deg),
-                          math.radians(c.beta_max_deg))
+    space = mod.SafeSpace(
+        c.l_min_m, c.l_max_m, math.radians(c.beta_min_deg), math.radians(c.beta_max_deg)
+    )
     gen = mod.PathGenerator(space, path_generator_params(ControlConfig()))
 
     def step(xv: Any, xt: Any, R_IB: Any) -> tuple[Any, float]:
@@ -154,8 +179,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         missing.append("outer_loop")
     inner: Any = None
     if ac_mod is not None:
-        inner = (ac_mod.GeometricAttitudeController() if args.inner == "paper"
-                 else ac_mod.Px4AttitudeController())
+        inner = (
+            ac_mod.GeometricAttitudeController()
+            if args.inner == "paper"
+            else ac_mod.Px4AttitudeController()
+        )
     else:
         missing.append("inner_loop")
     arm = ik = None
@@ -187,9 +215,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             pathgen = None
     if outer is not None and pc_mod is not None:
         oc, pcm = outer, pc_mod
-        if probe("outer_loop", lambda: oc.update(pcm.PositionControlInput(
-                p_b_I=xv0.p_I, v_b_I=xv0.v_I, R_IB=R0, omega_B=xv0.omega_B,
-                p_bd_I=xt0.p_I + np.array([0.0, 0.0, -0.6]), psi_d=0.0, m=mass), sc.dt)):
+        if probe(
+            "outer_loop",
+            lambda: oc.update(
+                pcm.PositionControlInput(
+                    p_b_I=xv0.p_I,
+                    v_b_I=xv0.v_I,
+                    R_IB=R0,
+                    omega_B=xv0.omega_B,
+                    p_bd_I=xt0.p_I + np.array([0.0, 0.0, -0.6]),
+                    psi_d=0.0,
+                    m=mass,
+                ),
+                sc.dt,
+            ),
+        ):
             oc.reset()
         else:
             outer = None
@@ -243,9 +283,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         c3 = clock()
         # 4. outer loop
         if outer is not None and pc_mod is not None:
-            out = outer.update(pc_mod.PositionControlInput(
-                p_b_I=xv.p_I, v_b_I=xv.v_I, R_IB=R_IB, omega_B=xv.omega_B, p_bd_I=p_bd,
-                psi_d=psi_d, m=mass, r_oc_B=r_oc, v_t_I=xt.v_I), sc.dt)
+            out = outer.update(
+                pc_mod.PositionControlInput(
+                    p_b_I=xv.p_I,
+                    v_b_I=xv.v_I,
+                    R_IB=R_IB,
+                    omega_B=xv.omega_B,
+                    p_bd_I=p_bd,
+                    psi_d=psi_d,
+                    m=mass,
+                    r_oc_B=r_oc,
+                    v_t_I=xt.v_I,
+                ),
+                sc.dt,
+            )
             R_d, F_d = out.R_d, out.F_d
         c4 = clock()
         # 5. inner loop
@@ -275,8 +326,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     def stats(a: np.ndarray) -> dict[str, float]:
         us = a.astype(float) / 1e3
-        return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
-                "mean_us": float(us.mean()), "max_us": float(us.max())}
+        return {
+            "median_us": float(np.median(us)),
+            "p99_us": float(np.percentile(us, 99)),
+            "mean_us": float(us.mean()),
+            "max_us": float(us.max()),
+        }
 
     tot = stats(total)
     tot_cpu = stats(total_cpu)
@@ -319,23 +374,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _print_table(r: dict[str, Any]) -> None:
-    print(f"aerograsp bench: {r['cycles']} cycles at {r['rate_hz']:g} Hz "
-          f"(IMU {r['imu_per_cycle']}/cycle, mocap {r['mocap_delay_ms']:g} ms old, "
-          f"inner loop {r['inner']}, compiled kernels "
-          f"{'on' if r.get('jit_kernels') else 'off'})")
+    print(
+        f"aerograsp bench: {r['cycles']} cycles at {r['rate_hz']:g} Hz "
+        f"(IMU {r['imu_per_cycle']}/cycle, mocap {r['mocap_delay_ms']:g} ms old, "
+        f"inner loop {r['inner']}, compiled kernels "
+        f"{'on' if r.get('jit_kernels') else 'off'})"
+    )
     print(f"{'stage':<18}{'median µs':>11}{'p99 µs':>10}{'mean µs':>10}{'max µs':>10}")
     rows = [*r["stages"].items(), ("TOTAL", r["total"]), ("TOTAL (CPU time)", r["total_cpu"])]
     for name, s in rows:
-        print(f"{name:<18}{s['median_us']:>11.1f}{s['p99_us']:>10.1f}{s['mean_us']:>10.1f}"
-              f"{s['max_us']:>10.0f}")
-    print(f"CPU share of one core at {r['rate_hz']:g} Hz: {100 * r['cpu_share_one_core']:.1f} % "
-          f"(p99 cycle: {100 * r['cpu_share_one_core_p99']:.1f} %, process time: "
-          f"{100 * r['cpu_share_process_time']:.1f} %; load average {r['loadavg_1min']:.2f})")
+        print(
+            f"{name:<18}{s['median_us']:>11.1f}{s['p99_us']:>10.1f}{s['mean_us']:>10.1f}"
+            f"{s['max_us']:>10.0f}"
+        )
+    print(
+        f"CPU share of one core at {r['rate_hz']:g} Hz: {100 * r['cpu_share_one_core']:.1f} % "
+        f"(p99 cycle: {100 * r['cpu_share_one_core_p99']:.1f} %, process time: "
+        f"{100 * r['cpu_share_process_time']:.1f} %; load average {r['loadavg_1min']:.2f})"
+    )
     g = r["goal"]
-    print(f"goal: median <= {g['median_us']:g} µs ({'met' if g['median_met'] else 'NOT met'}), "
-          f"p99 <= {g['p99_us']:g} µs ({'met' if g['p99_met'] else 'NOT met'})"
-          + ("" if g["enough_cycles"] else
-             f"; fewer than {MIN_CYCLES_FOR_P99} cycles: the p99 is not the goal's figure"))
+    print(
+        f"goal: median <= {g['median_us']:g} µs ({'met' if g['median_met'] else 'NOT met'}), "
+        f"p99 <= {g['p99_us']:g} µs ({'met' if g['p99_met'] else 'NOT met'})"
+        + (
+            ""
+            if g["enough_cycles"]
+            else f"; fewer than {MIN_CYCLES_FOR_P99} cycles: the p99 is not the goal's figure"
+        )
+    )
     if r["missing"]:
         print("not benchmarked (module not available): " + ", ".join(r["missing"]))
     for name, why in r["errors"].items():

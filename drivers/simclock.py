@@ -117,8 +117,12 @@ class ClockSample:
 
     def encode(self) -> bytes:
         return json.dumps(
-            {"v": PROTOCOL, "t": _finite_time(self.t, "t"), "for": self.follower,
-             "sent": dict(self.sent)},
+            {
+                "v": PROTOCOL,
+                "t": _finite_time(self.t, "t"),
+                "for": self.follower,
+                "sent": dict(self.sent),
+            },
             separators=(",", ":"),
         ).encode()
 
@@ -129,8 +133,11 @@ class ClockSample:
         fol = obj.get("for", "")
         if not isinstance(fol, str) or len(fol) > 64:
             raise ProtocolError("clock sample: 'for' must be a short string")
-        return cls(_finite_time(obj.get("t"), "clock sample t"), fol,
-                   _counts(obj.get("sent", {}), "clock sample sent"))
+        return cls(
+            _finite_time(obj.get("t"), "clock sample t"),
+            fol,
+            _counts(obj.get("sent", {}), "clock sample sent"),
+        )
 
 
 @dataclass(frozen=True)
@@ -146,9 +153,14 @@ class Ack:
 
     def encode(self) -> bytes:
         return json.dumps(
-            {"v": PROTOCOL, "id": self.follower, "t": _finite_time(self.t, "t"),
-             "next": self.next_t if math.isfinite(self.next_t) else None,
-             "open": list(self.channels), "sent": dict(self.sent)},
+            {
+                "v": PROTOCOL,
+                "id": self.follower,
+                "t": _finite_time(self.t, "t"),
+                "next": self.next_t if math.isfinite(self.next_t) else None,
+                "open": list(self.channels),
+                "sent": dict(self.sent),
+            },
             separators=(",", ":"),
         ).encode()
 
@@ -166,8 +178,13 @@ class Ack:
             raise ProtocolError("clock ack: 'open' must be a short list")
         if not all(isinstance(c, str) and c and len(c) <= 200 for c in chans):
             raise ProtocolError("clock ack: channel names must be non-empty strings")
-        return cls(fid, _finite_time(obj.get("t"), "clock ack t"), next_t, tuple(chans),
-                   _counts(obj.get("sent", {}), "clock ack sent"))
+        return cls(
+            fid,
+            _finite_time(obj.get("t"), "clock ack t"),
+            next_t,
+            tuple(chans),
+            _counts(obj.get("sent", {}), "clock ack sent"),
+        )
 
 
 @dataclass

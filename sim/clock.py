@@ -75,8 +75,6 @@ class DeviceClock:
     world_time = to_sim
 
 
-
-
 class SimClock:
     """Sim time, its publication and its pacing. Not thread-safe: one thread ticks it."""
 
@@ -354,8 +352,11 @@ class SimClock:
                     break
                 if time.monotonic() - w0 > self.data_timeout_s:
                     self.data_timeouts += 1
-                    print(f"world: lockstep: {ch}: {want - self.rx_counts().get(ch, 0)} item(s) "
-                          f"of the bridge never arrived; moving on", flush=True)
+                    print(
+                        f"world: lockstep: {ch}: {want - self.rx_counts().get(ch, 0)} item(s) "
+                        f"of the bridge never arrived; moving on",
+                        flush=True,
+                    )
                     self._rx_base[ch] -= want - self.rx_counts().get(ch, 0)
                     break
                 fd = self.pump_fd(ch)

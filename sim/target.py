@@ -140,7 +140,9 @@ class GroundTarget:
         try:
             self.kind = PathKind(self.path.kind)
         except ValueError:
-            raise ConfigError(f"target path {self.path.kind!r} is not one of {[k.value for k in PathKind]}") from None
+            raise ConfigError(
+                f"target path {self.path.kind!r} is not one of {[k.value for k in PathKind]}"
+            ) from None
         p = self.params
         if not (0.0 < p.carrier_max_speed_mps <= CARRIER_SPEED_CEILING_MPS):
             raise ConfigError(
@@ -151,7 +153,9 @@ class GroundTarget:
             raise ConfigError("carrier_max_accel_mps2 and carrier_max_yaw_rate must be positive")
         sp = self.path.speed_mps
         if not (math.isfinite(sp) and 0.0 <= sp <= p.carrier_max_speed_mps):
-            raise ConfigError(f"target speed {sp} m/s outside [0, {p.carrier_max_speed_mps}] (carrier limit)")
+            raise ConfigError(
+                f"target speed {sp} m/s outside [0, {p.carrier_max_speed_mps}] (carrier limit)"
+            )
         if self.path.speed_profile is not None:
             self.path.speed_profile.validate()
         self._schedule = (

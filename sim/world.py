@@ -186,7 +186,9 @@ class World:
             ]
             self.zenoh_listen = tuple(listen)
             self.session = open_session(
-                "peer", listen=listen, connect=list(c.zenoh_connect),
+                "peer",
+                listen=listen,
+                connect=list(c.zenoh_connect),
                 extra=LOCKSTEP_EXTRA if c.clock.lockstep else None,
             )
             inbox = self.faults
@@ -863,9 +865,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         default="tuned",
         help="FC rate/attitude gains: the SITL vehicle's tune (default) or PX4's stock ones",
     )
-    ap.add_argument(
-        "--scenario", choices=SCENARIOS, default="circle", help="the target's path"
-    )
+    ap.add_argument("--scenario", choices=SCENARIOS, default="circle", help="the target's path")
     ap.add_argument("--seed", type=int, default=0, help="scenario, noise and gust seed")
     ap.add_argument("--target-speed", type=float, default=0.3, help="[m/s]")
     ap.add_argument(

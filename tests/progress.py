@@ -59,7 +59,10 @@ class FileProgress:
 def pytest_configure(config: pytest.Config) -> None:
     if hasattr(config, "workerinput"):
         return  # a worker: its reports go to the controller
-    n = config.getoption("numprocesses", default=None) if config.pluginmanager.hasplugin(
-        "xdist") else None
+    n = (
+        config.getoption("numprocesses", default=None)
+        if config.pluginmanager.hasplugin("xdist")
+        else None
+    )
     if n:
         config.pluginmanager.register(FileProgress(config), "aerograsp-file-progress")

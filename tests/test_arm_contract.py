@@ -51,8 +51,14 @@ def make_rig(backend: str) -> Iterator[Rig]:
         ch = f"contract-{uuid.uuid4().hex}"
         with running(CanActuatorThread(ch, manual_time=True)) as c:
             tc = SimTime(c)
-            arm = create("arm", "can", channel=ch, interface="virtual",
-                         timeout_s=CAN_REPLY_SLACK_S, clock=tc.clock)
+            arm = create(
+                "arm",
+                "can",
+                channel=ch,
+                interface="virtual",
+                timeout_s=CAN_REPLY_SLACK_S,
+                clock=tc.clock,
+            )
             yield Rig("can", arm, c.set, c.lock, tc)
 
 
@@ -109,8 +115,13 @@ def test_contract(rig: Rig) -> None:
                     await arm.cycle(bad)
             with pytest.raises(InvalidInputError):
                 await arm.set_gripper(-0.01)
-            for fraction, still in ((0.0, 0.05), (1.5, 0.05), (math.nan, 0.05), (0.8, -0.1),
-                                    (0.8, math.inf)):
+            for fraction, still in (
+                (0.0, 0.05),
+                (1.5, 0.05),
+                (math.nan, 0.05),
+                (0.8, -0.1),
+                (0.8, math.inf),
+            ):
                 with pytest.raises(InvalidInputError):
                     arm.grasp_detected(fraction, still)
             with pytest.raises(InvalidInputError):
@@ -146,8 +157,16 @@ def test_a_run_on_sim_time_repeats_exactly(backend: str) -> None:
             arm, sim = rig.arm, rig.time
 
             def record(st: ArmState) -> None:
-                out.append((st.stamp.t_local, *st.q, *st.dq, *st.current_A, st.gripper_pos,
-                            st.gripper_current_A))
+                out.append(
+                    (
+                        st.stamp.t_local,
+                        *st.q,
+                        *st.dq,
+                        *st.current_A,
+                        st.gripper_pos,
+                        st.gripper_current_A,
+                    )
+                )
 
             async def main() -> None:
                 await arm.connect()

@@ -423,7 +423,12 @@ def test_standoff_rate_feedforward_removes_the_ramp_lag() -> None:
         while True:
             d = max(0.0, d0 - rate * t)
             out = ctrl.update(
-                q, p_t, np.zeros(3), np.eye(3), dt, standoff_m=d,
+                q,
+                p_t,
+                np.zeros(3),
+                np.eye(3),
+                dt,
+                standoff_m=d,
                 standoff_rate_mps=(-rate if d > 0.0 and ff else 0.0),
             )
             q = q + out.dq_d * dt

@@ -317,8 +317,11 @@ def test_solve_same_as_numpy_near_singular() -> None:
     import bridge.core.arm_ik as ik_mod
 
     V = np.array([0.05, -0.02, 0.03, 0.1, 0.0, -0.1])
-    qs = [np.zeros(7), np.array([0.0, 0.3, 0.0, 1e-7, 0.0, 0.5, 0.0]),
-          np.array([0.2, 0.6, 0.0, 1.2, 0.0, 1e-9, 0.0])]
+    qs = [
+        np.zeros(7),
+        np.array([0.0, 0.3, 0.0, 1e-7, 0.0, 0.5, 0.0]),
+        np.array([0.2, 0.6, 0.0, 1.2, 0.0, 1e-9, 0.0]),
+    ]
     for q in qs:
         q = ARM.clip_to_limits(q)
         svd, sol, jit = ik_mod._svd_full, ik_mod._solve_small, kernels.ENABLED
@@ -335,11 +338,14 @@ def test_solve_same_as_numpy_near_singular() -> None:
     assert IK.solve(ARM.clip_to_limits(np.zeros(7)), V).singular
 
 
-def _analyse_svd_batched(J: np.ndarray, D_T: np.ndarray, D_J: np.ndarray,
-                         eps: float) -> tuple[float, np.ndarray, float]:
+def _analyse_svd_batched(
+    J: np.ndarray, D_T: np.ndarray, D_J: np.ndarray, eps: float
+) -> tuple[float, np.ndarray, float]:
     """The previous batched form of ∇f (S(a_i) stacks and triangular masks), kept as a check."""
-    E = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0],
-                  [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=float)
+    E = np.array(
+        [[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0], [0, -1, 0, 1, 0, 0, 0, 0, 0]],
+        dtype=float,
+    )
     gt = np.tril(np.ones((7, 7)), -1)
     le = np.triu(np.ones((7, 7)))
     U, s, Vt = np.linalg.svd(J * (D_T[:, None] * D_J[None, :]), full_matrices=True)
@@ -398,8 +404,9 @@ def test_gradient_same_as_batched_and_tensor_forms() -> None:
     assert f == 1e3 and smin == 0.0 and np.all(g == 0.0)
 
 
-def _apply_limits_reference(ik: ArmIk, q: np.ndarray, J: np.ndarray, V: np.ndarray,
-                            dq: np.ndarray) -> tuple[np.ndarray, float, tuple[int, ...]]:
+def _apply_limits_reference(
+    ik: ArmIk, q: np.ndarray, J: np.ndarray, V: np.ndarray, dq: np.ndarray
+) -> tuple[np.ndarray, float, tuple[int, ...]]:
     """The limit step's common case as written before (builtins min/max)."""
     arm = ik.arm
     m = ik.params.limit_margin
@@ -409,8 +416,9 @@ def _apply_limits_reference(ik: ArmIk, q: np.ndarray, J: np.ndarray, V: np.ndarr
     sc = 1.0 if rmax <= 1.0 else 1.0 / rmax
     if rmax > 1.0:
         d = [x / rmax for x in d]
-    for x, qi, lo, hi, y in zip(d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(),
-                                dm, strict=True):
+    for x, qi, lo, hi, y in zip(
+        d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(), dm, strict=True
+    ):
         ub = y * min(max((hi - qi) / m, 0.0), 1.0)
         lb = -y * min(max((qi - lo) / m, 0.0), 1.0)
         if max(x - ub, lb - x) > 1e-12:

@@ -176,8 +176,9 @@ rotvec = st.tuples(*[st.floats(-4.0, 4.0, allow_nan=False)] * 3).map(np.array)
 @given(rotvec, rotvec, st.sampled_from(["random", "flipped", "equal"]))
 def test_outputs_are_finite_and_bounded_for_any_attitudes(a, b, case):
     R = exp_so3(a)
-    R_d = {"random": exp_so3(b), "flipped": R @ exp_so3(np.array([math.pi, 0, 0])),
-           "equal": R}[case]
+    R_d = {"random": exp_so3(b), "flipped": R @ exp_so3(np.array([math.pi, 0, 0])), "equal": R}[
+        case
+    ]
     for c in (ac.GeometricAttitudeController(), ac.Px4AttitudeController()):
         M = c.update(R, R_d, np.zeros(3), 0.004, np.array([0.02, 0.0, 0.1]), 40.0)
         assert np.isfinite(M).all()

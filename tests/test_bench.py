@@ -15,8 +15,17 @@ def test_bench_json_keys(capsys, extra):
     assert bench.main(["--cycles", "30", "--warmup", "5", "--json", *extra]) == 0
     out = capsys.readouterr().out
     r = json.loads(out)
-    for k in ("cycles", "rate_hz", "stages", "total", "cpu_share_one_core",
-              "cpu_share_one_core_p99", "cpu_share_process_time", "missing", "errors"):
+    for k in (
+        "cycles",
+        "rate_hz",
+        "stages",
+        "total",
+        "cpu_share_one_core",
+        "cpu_share_one_core_p99",
+        "cpu_share_process_time",
+        "missing",
+        "errors",
+    ):
         assert k in r
     assert r["cycles"] == 30
     for k in ("median_us", "p99_us", "mean_us", "max_us"):

@@ -33,15 +33,14 @@ LIM = mit.MitLimits()
 RES = mit.resolution(LIM)
 
 
-
 def fl(lo: float, hi: float) -> st.SearchStrategy[float]:
     return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 
 
-@given(fl(-12.5, 12.5), fl(-65, 65), fl(0, 500),
-       fl(0, 5), fl(-18, 18))
-def test_command_roundtrip_within_one_count(p: float, v: float, kp: float, kd: float,
-                                            t: float) -> None:
+@given(fl(-12.5, 12.5), fl(-65, 65), fl(0, 500), fl(0, 5), fl(-18, 18))
+def test_command_roundtrip_within_one_count(
+    p: float, v: float, kp: float, kd: float, t: float
+) -> None:
     data = mit.encode_command(mit.MitCommand(p, v, kp, kd, t))
     assert len(data) == 8 and data not in mit.SPECIAL
     c = mit.decode_command(data)
@@ -52,10 +51,17 @@ def test_command_roundtrip_within_one_count(p: float, v: float, kp: float, kd: f
     assert abs(c.t_ff - t) <= RES.t_ff * 3.5 + 1e-12  # a few counts when it dodges a special frame
 
 
-@given(st.integers(0, 255), fl(-12.5, 12.5), fl(-65, 65),
-       fl(-18, 18), st.none() | fl(-40, 120), st.integers(0, 255))
-def test_feedback_roundtrip(i: int, p: float, v: float, t: float, temp: float | None,
-                            err: int) -> None:
+@given(
+    st.integers(0, 255),
+    fl(-12.5, 12.5),
+    fl(-65, 65),
+    fl(-18, 18),
+    st.none() | fl(-40, 120),
+    st.integers(0, 255),
+)
+def test_feedback_roundtrip(
+    i: int, p: float, v: float, t: float, temp: float | None, err: int
+) -> None:
     data = mit.encode_feedback(mit.MitFeedback(i, p, v, t, temp, err))
     fb = mit.decode_feedback(data)
     assert fb.motor_id == i
@@ -101,8 +107,13 @@ def test_actuator_set_physics_on_virtual_bus() -> None:
         assert fb is not None and mit.decode_feedback(bytes(fb.data)).motor_id == 1
         assert acts.torque_enabled()[0] and not acts.torque_enabled()[1]
         # a pure spring: kp (p_des − p) settles at p_des with a constant load offset
-        host.send(can.Message(arbitration_id=1, data=mit.encode_command(
-            mit.MitCommand(0.5, 0, 20, 1.0, 0)), is_extended_id=False))
+        host.send(
+            can.Message(
+                arbitration_id=1,
+                data=mit.encode_command(mit.MitCommand(0.5, 0, 20, 1.0, 0)),
+                is_extended_id=False,
+            )
+        )
         acts.poll_io()
         acts.set_load_torques([1.0, 0, 0, 0, 0, 0, 0])
         for k in range(3000):
@@ -132,8 +143,13 @@ def test_registered() -> None:
 def test_backend_velocity_gripper_reboot(can_sim: tuple[Sim, str]) -> None:
     sim, ch = can_sim
     r = sim.runner
-    arm = CanArm(ch, "virtual", directions=[1, -1, 1, 1, 1, 1, 1], timeout_s=CAN_REPLY_SLACK_S,
-                 clock=sim.clock)
+    arm = CanArm(
+        ch,
+        "virtual",
+        directions=[1, -1, 1, 1, 1, 1, 1],
+        timeout_s=CAN_REPLY_SLACK_S,
+        clock=sim.clock,
+    )
 
     async def main() -> None:
         await arm.connect()
@@ -183,10 +199,18 @@ def test_the_config_and_the_arm_models_limits_reach_the_backend(can_sim: tuple[S
     r = sim.runner
     dirs = [1, -1, 1, -1, 1, -1, 1]
     offs = [0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 0.3]
-    cfg = from_dict({"arm": {"backend": "can", "can_channel": ch, "can_interface": "virtual",
-                             "directions": dirs, "zero_offsets_rad": offs}})
-    arm = registry.from_config("arm", cfg.arm, clock=sim.clock, q_min=-1.0, q_max=0.05,
-                               dq_max=0.5)
+    cfg = from_dict(
+        {
+            "arm": {
+                "backend": "can",
+                "can_channel": ch,
+                "can_interface": "virtual",
+                "directions": dirs,
+                "zero_offsets_rad": offs,
+            }
+        }
+    )
+    arm = registry.from_config("arm", cfg.arm, clock=sim.clock, q_min=-1.0, q_max=0.05, dq_max=0.5)
     arm.timeout_s = CAN_REPLY_SLACK_S
 
     async def main() -> None:

@@ -60,9 +60,11 @@ def run_timesync(remote, duration=60.0, hz=10.0, seed=0, est=None):
 def test_timesync_offset_and_drift():
     remote = RemoteClock(offset=-1234.5678, drift=40e-6)
     est, errs = run_timesync(remote)
-    print(f"TIMESYNC mapped-time error: max {np.abs(errs).max()*1e6:.0f} µs, "
-          f"rms {np.sqrt((errs**2).mean())*1e6:.0f} µs; drift {est.drift*1e6:.1f} ppm (true "
-          f"{-40e6/(1e6+40):.1f}); rejections {dict(est.rejections)}")
+    print(
+        f"TIMESYNC mapped-time error: max {np.abs(errs).max() * 1e6:.0f} µs, "
+        f"rms {np.sqrt((errs**2).mean()) * 1e6:.0f} µs; drift {est.drift * 1e6:.1f} ppm (true "
+        f"{-40e6 / (1e6 + 40):.1f}); rejections {dict(est.rejections)}"
+    )
     assert np.abs(errs).max() < 5e-4
     assert abs(est.drift - (-40e-6)) < 10e-6
     assert est.rejections[SyncReject.RTT_TOO_HIGH] > 0  # the spikes were gated
@@ -118,8 +120,10 @@ def run_mocap(remote, duration=30.0, hz=240.0, seed=0, latency=0.004):
 def test_mocap_capture_time_with_offset_drift_jitter():
     remote = RemoteClock(offset=3600.25, drift=-50e-6)
     m, errs = run_mocap(remote)
-    print(f"mocap capture-time error: max {np.abs(errs).max()*1e6:.0f} µs, "
-          f"mean {errs.mean()*1e6:.0f} µs; drift {m.drift*1e6:.1f} ppm")
+    print(
+        f"mocap capture-time error: max {np.abs(errs).max() * 1e6:.0f} µs, "
+        f"mean {errs.mean() * 1e6:.0f} µs; drift {m.drift * 1e6:.1f} ppm"
+    )
     assert np.abs(errs).max() < 1e-4  # jitter up to 30 ms does not leak in
     assert abs(m.drift - 50e-6) < 10e-6
 
@@ -130,7 +134,7 @@ def test_mocap_step_is_relearned(step):
     m, errs = run_mocap(remote, duration=30.0)
     assert m.resets >= 1
     # errs index 0 is t_cap = 8 s; after the step plus the confirmation time, mapping is good again.
-    after = errs[int((20.0 + 0.5 - 8.0) * 240):]
+    after = errs[int((20.0 + 0.5 - 8.0) * 240) :]
     assert np.abs(after).max() < 1e-4
 
 

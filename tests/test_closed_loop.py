@@ -55,8 +55,16 @@ def _fly(
         if k % OUTER_EVERY == 0:
             out = outer.update(
                 pc.PositionControlInput(
-                    p_b_I=s.p_I, v_b_I=s.v_I, R_IB=s.R_IB, omega_B=s.omega_B, p_bd_I=p_d(t),
-                    psi_d=psi_d, m=M, r_oc_B=r, v_t_I=v_t(t), omega_dot_B=w_dot,
+                    p_b_I=s.p_I,
+                    v_b_I=s.v_I,
+                    R_IB=s.R_IB,
+                    omega_B=s.omega_B,
+                    p_bd_I=p_d(t),
+                    psi_d=psi_d,
+                    m=M,
+                    r_oc_B=r,
+                    v_t_I=v_t(t),
+                    omega_dot_B=w_dot,
                 ),
                 OUTER_EVERY * DT,
             )
@@ -119,8 +127,9 @@ def test_target_velocity_feedforward_reduces_tracking_error():
 
     s0 = dyn.RigidBodyState.at_rest(p_t(0.0))
     ff = _fly(12.0, s0, p_t, v_t)
-    nf = _fly(12.0, s0, p_t, v_t,
-              outer=pc.PositionController(replace(PARAMS, velocity_feedforward=False)))
+    nf = _fly(
+        12.0, s0, p_t, v_t, outer=pc.PositionController(replace(PARAMS, velocity_feedforward=False))
+    )
     late = ff["t"] > 6.0
     e_ff, e_nf = _rms(ff["e"][late]), _rms(nf["e"][late])
     assert e_ff < 0.5 * e_nf, (e_ff, e_nf)  # measured: 0.14 m vs 0.36 m RMS
@@ -140,7 +149,10 @@ def test_com_compensation_reduces_error_with_a_swinging_arm():
     s0 = dyn.RigidBodyState.at_rest(np.zeros(3))
     on = _fly(10.0, s0, lambda t: np.zeros(3), r_oc=_swinging_arm)
     off = _fly(
-        10.0, s0, lambda t: np.zeros(3), r_oc=_swinging_arm,
+        10.0,
+        s0,
+        lambda t: np.zeros(3),
+        r_oc=_swinging_arm,
         outer=pc.PositionController(replace(PARAMS, compensation=False)),
         inner=ac.GeometricAttitudeController(ac.GeometricAttitudeParams(compensation=False)),
     )
@@ -160,9 +172,13 @@ def test_static_offset_at_rest_stays_exactly_level_with_delta_m():
     assert log["tilt"].max() < 1e-9
     assert np.abs(log["e"]).max() < 1e-9
     # uncompensated PD: the static torque tilts the vehicle by ≈ |r × F e₃| / (K_p,ω K_R)
-    off = _fly(2.0, s0, lambda t: np.zeros(3), r_oc=lambda t: r,
-               inner=ac.GeometricAttitudeController(
-                   ac.GeometricAttitudeParams(compensation=False)))
+    off = _fly(
+        2.0,
+        s0,
+        lambda t: np.zeros(3),
+        r_oc=lambda t: r,
+        inner=ac.GeometricAttitudeController(ac.GeometricAttitudeParams(compensation=False)),
+    )
     assert off["tilt"].max() > 0.05
 
 
@@ -183,8 +199,13 @@ def test_unfiltered_omega_dot_in_delta_f_oscillates_filtered_does_not():
     """Why ``omega_dot_cutoff_hz`` exists: with the arm's CoM 0.14 m below O the ω̇ × r_OC term
     closes an acceleration loop of gain ≈ ω_att² r_z / g > 1; sampled raw at 100 Hz it rings."""
     s0 = dyn.RigidBodyState.at_rest(np.zeros(3))
-    raw = _fly(5.0, s0, lambda t: np.zeros(3), r_oc=_swinging_arm,
-               outer=pc.PositionController(replace(PARAMS, omega_dot_cutoff_hz=0.0)))
+    raw = _fly(
+        5.0,
+        s0,
+        lambda t: np.zeros(3),
+        r_oc=_swinging_arm,
+        outer=pc.PositionController(replace(PARAMS, omega_dot_cutoff_hz=0.0)),
+    )
     filt = _fly(5.0, s0, lambda t: np.zeros(3), r_oc=_swinging_arm)
     late = raw["t"] > 2.0
     assert _rms(raw["e"][late]) > 20 * _rms(filt["e"][late])

@@ -72,10 +72,14 @@ def test_shipped_configs_are_valid():
         ({"failsafe": {"fc_link_timeout_s": 0}}, "failsafe.fc_link_timeout_s: must be in (0"),
         ({"failsafe": {"low_battery_fraction": -3}}, "failsafe.low_battery_fraction"),
         ({"failsafe": {"low_battery_fraction": 1.0}}, "failsafe.low_battery_fraction"),
-        ({"failsafe": {"geofence_min_I": [-1e9, -1e9, -1e9], "geofence_max_I": [1e9, 1e9, 1e9]}},
-         "failsafe.geofence_min_I[0]: must be in [-500, 500]"),
-        ({"failsafe": {"geofence_min_I": [1, 1, 1], "geofence_max_I": [-1, -1, -1]}},
-         "failsafe.geofence_max_I"),
+        (
+            {"failsafe": {"geofence_min_I": [-1e9, -1e9, -1e9], "geofence_max_I": [1e9, 1e9, 1e9]}},
+            "failsafe.geofence_min_I[0]: must be in [-500, 500]",
+        ),
+        (
+            {"failsafe": {"geofence_min_I": [1, 1, 1], "geofence_max_I": [-1, -1, -1]}},
+            "failsafe.geofence_max_I",
+        ),
         ({"failsafe": {"mocap_stale_s": 30}}, "failsafe.mocap_stale_s"),
         ({"failsafe": {"max_tilt_deg": 20}}, "failsafe.max_tilt_deg: must exceed control"),
         ({"telemetry": {"rate_hz": 0}}, "telemetry.rate_hz: must be in [1, 100]"),
@@ -178,7 +182,11 @@ def _toml(v):
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
-        return "nan" if v != v else ("inf" if v == float("inf") else "-inf" if v == -float("inf") else repr(v))
+        return (
+            "nan"
+            if v != v
+            else ("inf" if v == float("inf") else "-inf" if v == -float("inf") else repr(v))
+        )
     if isinstance(v, int):
         return str(v)
     if isinstance(v, str):

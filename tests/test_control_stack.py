@@ -40,8 +40,12 @@ def test_hold_at_setpoint_asks_for_weight_and_level(stack):
 
 def test_follow_puts_the_setpoint_in_omega_and_yaws_at_the_target(stack):
     s = ControlStack(from_dict({}))
-    tgt = TargetView(np.array([2.0, 1.0, -0.52]), np.array([0.3, 0.0, 0.0]),
-                     quat_from_euler_zyx(0.0, 0.0, 0.0), 0.0)
+    tgt = TargetView(
+        np.array([2.0, 1.0, -0.52]),
+        np.array([0.3, 0.0, 0.0]),
+        quat_from_euler_zyx(0.0, 0.0, 0.0),
+        0.0,
+    )
     veh = _veh(p=(0.0, 0.0, -1.5))
     cmd = None
     for k in range(400):  # ψ_d slews at 60 °/s
@@ -178,7 +182,9 @@ def test_yaw_reference_respects_the_rate_and_acceleration_limits():
 
 
 def test_omega_membership_has_hysteresis():
-    s = ControlStack(from_dict({"safe_space": {"enter_tolerance_m": 0.0, "exit_tolerance_m": 0.05}}))
+    s = ControlStack(
+        from_dict({"safe_space": {"enter_tolerance_m": 0.0, "exit_tolerance_m": 0.05}})
+    )
     R_IT = np.eye(3)
     beta = math.radians(26.0)
     p_t = np.array([0.0, 0.0, -0.52])
@@ -188,8 +194,7 @@ def test_omega_membership_has_hysteresis():
     def step(length: float) -> bool:
         veh = _veh(p=tuple(p_t + length * u))
         cmd = s.vehicle_step(0.0, 0.01, _intent(VehicleIntent.FOLLOW), veh, tgt, False)
-        assert cmd.omega_dist_m == pytest.approx(
-            omega_signed_distance(s.space, veh.p_I, p_t, R_IT))
+        assert cmd.omega_dist_m == pytest.approx(omega_signed_distance(s.space, veh.p_I, p_t, R_IT))
         return cmd.in_omega
 
     assert not step(0.55)  # 3 cm outside l_max, never entered
@@ -217,8 +222,9 @@ def test_inside_omega_the_setpoint_is_the_station_behind_the_target():
             # the station keeps its heading and ψ_d stays on it
             tgt2 = TargetView(p_t + np.array([0.0, 0.1, 0.0]), np.zeros(3), tgt.q_IT, 0.0)
             for k in range(3, 50):
-                cmd = s.vehicle_step(0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt2,
-                                     False)
+                cmd = s.vehicle_step(
+                    0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt2, False
+                )
             assert abs(cmd.psi_d) < 1e-9 and cmd.yaw_rate_d == 0.0
             assert np.allclose(cmd.p_bd_I, station_point(s.space, tgt2.p_I, np.eye(3), 0.0))
             # far outside Ω (the target jumped 1 m east) the station is still the setpoint:
@@ -233,8 +239,9 @@ def test_inside_omega_the_setpoint_is_the_station_behind_the_target():
             s.vehicle_step(0.6, 0.01, _intent(VehicleIntent.HOLD), _veh(), tgt, False)
             tgt4 = TargetView(np.array([0.0, 0.25, -1.5 + 0.42]), np.zeros(3), tgt.q_IT, 0.0)
             for k in range(3):
-                cmd = s.vehicle_step(0.7 + 0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(),
-                                     tgt4, False)
+                cmd = s.vehicle_step(
+                    0.7 + 0.01 * k, 0.01, _intent(VehicleIntent.FOLLOW), _veh(), tgt4, False
+                )
             assert cmd.in_omega
             assert np.allclose(cmd.p_bd_I, station_point(s.space, tgt4.p_I, np.eye(3), math.pi / 2))
         else:  # eq. (15) as printed: inside Ω the desired position is the current one
@@ -252,8 +259,10 @@ def test_every_vehicle_intent_has_a_step_and_none_sends_nothing():
 
 @pytest.mark.parametrize(
     ("intent", "key", "rate"),
-    [(VehicleIntent.TAKEOFF, "takeoff_climb_rate_mps", 0.8),
-     (VehicleIntent.RETREAT, "retreat_climb_rate_mps", 0.25)],
+    [
+        (VehicleIntent.TAKEOFF, "takeoff_climb_rate_mps", 0.8),
+        (VehicleIntent.RETREAT, "retreat_climb_rate_mps", 0.25),
+    ],
 )
 def test_climb_ramps_run_at_the_configured_rate(intent, key, rate):
     s = ControlStack(from_dict({"mission": {key: rate}}))
@@ -280,9 +289,11 @@ def test_blind_descent_fall_time_uses_the_gear_height_of_hex_params():
     s.vehicle_step(0.0, 0.01, _intent(VehicleIntent.BLIND_DESCENT), veh, None, landed=False)
     fall = math.sqrt(2.0 / (fs.blind_thrust_deficit * G0))
     expected = fs.blind_trust_s + fs.blind_fall_time_factor * fall + fs.blind_fall_margin_s
-    before = s.vehicle_step(expected - 0.01, 0.01, _intent(VehicleIntent.BLIND_DESCENT), veh,
-                            None, landed=False)
+    before = s.vehicle_step(
+        expected - 0.01, 0.01, _intent(VehicleIntent.BLIND_DESCENT), veh, None, landed=False
+    )
     assert not s.touchdown and before.F_d > 0.0
-    after = s.vehicle_step(expected + 0.01, 0.01, _intent(VehicleIntent.BLIND_DESCENT), veh,
-                           None, landed=False)
+    after = s.vehicle_step(
+        expected + 0.01, 0.01, _intent(VehicleIntent.BLIND_DESCENT), veh, None, landed=False
+    )
     assert s.touchdown and after.F_d == 0.0

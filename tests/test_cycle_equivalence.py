@@ -55,8 +55,9 @@ def _same_result(a: object, b: object) -> None:
     ra, rb = getattr(a, "reason", None), getattr(b, "reason", None)
     assert (ra.value if ra else None) == (rb.value if rb else None), (a, b)
     na, nb = float(getattr(a, "nis", math.nan)), float(getattr(b, "nis", math.nan))
-    assert (math.isnan(na) and math.isnan(nb)) or math.isclose(na, nb, rel_tol=NIS_RTOL,
-                                                               abs_tol=1e-9), (na, nb)
+    assert (math.isnan(na) and math.isnan(nb)) or math.isclose(
+        na, nb, rel_tol=NIS_RTOL, abs_tol=1e-9
+    ), (na, nb)
 
 
 def _close(a: object, b: object, atol: float = STATE_ATOL) -> None:
@@ -71,9 +72,16 @@ def _close_cov(a: np.ndarray, b: np.ndarray) -> None:
     assert np.max(np.abs(a - b)) <= COV_RTOL * scale, np.max(np.abs(a - b)) / scale
 
 
-def _events(rng: np.random.Generator, seconds: float, imu_hz: float, mocap_hz: float,
-            delay: float, jitter: float, imu_gap: tuple[float, float] | None,
-            rates_hz: float) -> list[tuple[float, int, float]]:
+def _events(
+    rng: np.random.Generator,
+    seconds: float,
+    imu_hz: float,
+    mocap_hz: float,
+    delay: float,
+    jitter: float,
+    imu_gap: tuple[float, float] | None,
+    rates_hz: float,
+) -> list[tuple[float, int, float]]:
     ev: list[tuple[float, int, float]] = []
     for k in range(int(seconds * imu_hz)):
         t = k / imu_hz
@@ -89,8 +97,7 @@ def _events(rng: np.random.Generator, seconds: float, imu_hz: float, mocap_hz: f
 
 def _truth(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     p = np.array([math.cos(0.6 * t), math.sin(0.6 * t), -1.5 + 0.2 * math.sin(0.7 * t)])
-    a = np.array([-0.36 * math.cos(0.6 * t), -0.36 * math.sin(0.6 * t),
-                  -0.098 * math.sin(0.7 * t)])
+    a = np.array([-0.36 * math.cos(0.6 * t), -0.36 * math.sin(0.6 * t), -0.098 * math.sin(0.7 * t)])
     R = fr.rot_zyx(0.1 * math.sin(1.1 * t), 0.08 * math.cos(0.9 * t), 0.4 * t)
     w = np.array([0.11 * math.cos(1.1 * t), -0.072 * math.sin(0.9 * t), 0.4])
     return p, a, R, w
@@ -110,8 +117,13 @@ def test_vehicle_estimator_same_as_reference(case: tuple) -> None:
     imu_hz, mocap_hz, delay, jitter, gap, rates_hz = case
     rng = np.random.default_rng(11)
     new, ref = estimator.VehicleEstimator(), est_ref.VehicleEstimator()
-    evs = _events(rng, 3.0, imu_hz, mocap_hz, delay, jitter, gap, rates_hz) if imu_hz else \
-        [e for e in _events(rng, 3.0, 1.0, mocap_hz, delay, jitter, None, rates_hz) if e[1] != 0]
+    evs = (
+        _events(rng, 3.0, imu_hz, mocap_hz, delay, jitter, gap, rates_hz)
+        if imu_hz
+        else [
+            e for e in _events(rng, 3.0, 1.0, mocap_hz, delay, jitter, None, rates_hz) if e[1] != 0
+        ]
+    )
     n_states = 0
     for k, (t_arr, kind, t_cap) in enumerate(evs):
         p, a, R, w = _truth(t_cap)
@@ -141,8 +153,9 @@ def test_vehicle_estimator_same_as_reference(case: tuple) -> None:
             _close_cov(new.covariance(), ref.covariance())
     assert n_states > 100
     assert new.inertial == ref.inertial and new.fused_poses == ref.fused_poses
-    assert {r.value: n for r, n in new.rejections.items()} == \
-        {r.value: n for r, n in ref.rejections.items()}
+    assert {r.value: n for r, n in new.rejections.items()} == {
+        r.value: n for r, n in ref.rejections.items()
+    }
     _close_cov(new.covariance(), ref.covariance())
     for x, y in zip(new.biases(), ref.biases(), strict=True):
         _close(x, y)
@@ -150,24 +163,37 @@ def test_vehicle_estimator_same_as_reference(case: tuple) -> None:
 
 def test_vehicle_estimator_rejections_same_as_reference() -> None:
     new, ref = estimator.VehicleEstimator(), est_ref.VehicleEstimator()
-    bad_poses = [([0, 0, math.nan], [1, 0, 0, 0], 0.1), ([0, 0], [1, 0, 0, 0], 0.1),
-                 ([0, 0, 0], [2, 0, 0, 0], 0.1), ([0, 0, 0], [1, 0, 0, 0], math.inf)]
+    bad_poses = [
+        ([0, 0, math.nan], [1, 0, 0, 0], 0.1),
+        ([0, 0], [1, 0, 0, 0], 0.1),
+        ([0, 0, 0], [2, 0, 0, 0], 0.1),
+        ([0, 0, 0], [1, 0, 0, 0], math.inf),
+    ]
     for p, q, t in bad_poses:
         _same_result(new.update_pose(p, q, t), ref.update_pose(p, q, t))
-    for s in (ImuSample(Stamp(0.0, 0.0), np.array([0, 0, math.inf]), np.zeros(3)),
-              ImuSample(Stamp(0.0, 0.0), np.zeros(2), np.zeros(3)),
-              ImuSample(Stamp(0.0, math.nan), np.zeros(3), np.zeros(3)),
-              ImuSample(Stamp(0.0, 0.0), np.array([0.0, 0.0, -G0]), np.zeros(3)),
-              ImuSample(Stamp(0.0, 0.0), np.array([0.0, 0.0, -G0]), np.zeros(3))):
+    for s in (
+        ImuSample(Stamp(0.0, 0.0), np.array([0, 0, math.inf]), np.zeros(3)),
+        ImuSample(Stamp(0.0, 0.0), np.zeros(2), np.zeros(3)),
+        ImuSample(Stamp(0.0, math.nan), np.zeros(3), np.zeros(3)),
+        ImuSample(Stamp(0.0, 0.0), np.array([0.0, 0.0, -G0]), np.zeros(3)),
+        ImuSample(Stamp(0.0, 0.0), np.array([0.0, 0.0, -G0]), np.zeros(3)),
+    ):
         _same_result(new.predict(s), ref.predict(s))
-    _same_result(new.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0),
-                 ref.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0))
-    _same_result(new.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0),
-                 ref.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0))
-    _same_result(new.update_pose([0, 0, -1], [1, 0, 0, 0], -1.0),
-                 ref.update_pose([0, 0, -1], [1, 0, 0, 0], -1.0))
-    assert {r.value: n for r, n in new.rejections.items()} == \
-        {r.value: n for r, n in ref.rejections.items()}
+    _same_result(
+        new.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0),
+        ref.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0),
+    )
+    _same_result(
+        new.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0),
+        ref.update_pose([0, 0, -1], [1, 0, 0, 0], 0.0),
+    )
+    _same_result(
+        new.update_pose([0, 0, -1], [1, 0, 0, 0], -1.0),
+        ref.update_pose([0, 0, -1], [1, 0, 0, 0], -1.0),
+    )
+    assert {r.value: n for r, n in new.rejections.items()} == {
+        r.value: n for r, n in ref.rejections.items()
+    }
 
 
 @pytest.mark.parametrize("turn", [0.0, 0.5])
@@ -199,9 +225,15 @@ IK, IK_REF = arm_ik.ArmIk(ARM), ik_ref.ArmIk(ARM_REF)
 def _qs(rng: np.random.Generator, n: int) -> list[np.ndarray]:
     lo, hi = ARM.q_lower, ARM.q_upper
     qs = [rng.uniform(lo, hi) for _ in range(n)]
-    qs += [ARM.clip_to_limits(np.zeros(7)), np.array([0.0, 0.3, 0.0, 1e-7, 0.0, 0.5, 0.0]),
-           np.array([0.2, 0.6, 0.0, 1.2, 0.0, 1e-9, 0.0]), lo + 1e-3, hi - 0.05,
-           arm_model.Q_READY, arm_model.Q_STOW]
+    qs += [
+        ARM.clip_to_limits(np.zeros(7)),
+        np.array([0.0, 0.3, 0.0, 1e-7, 0.0, 0.5, 0.0]),
+        np.array([0.2, 0.6, 0.0, 1.2, 0.0, 1e-9, 0.0]),
+        lo + 1e-3,
+        hi - 0.05,
+        arm_model.Q_READY,
+        arm_model.Q_STOW,
+    ]
     return [ARM.clip_to_limits(q) for q in qs]
 
 
@@ -209,8 +241,11 @@ def test_arm_model_same_as_reference() -> None:
     rng = np.random.default_rng(2)
     for q in _qs(rng, 200):
         _close(ARM.com_offset(q), ARM_REF.com_offset(q), 1e-12)
-        _close(ARM.com_offset(q, 0.3, [0.0, 0.01, 0.02]),
-               ARM_REF.com_offset(q, 0.3, [0.0, 0.01, 0.02]), 1e-12)
+        _close(
+            ARM.com_offset(q, 0.3, [0.0, 0.01, 0.02]),
+            ARM_REF.com_offset(q, 0.3, [0.0, 0.01, 0.02]),
+            1e-12,
+        )
         _close(ARM.jacobian(q), ARM_REF.jacobian(q), 1e-12)
         for x, y in zip(ARM.fk(q), ARM_REF.fk(q), strict=True):
             _close(x, y, 1e-12)
@@ -257,8 +292,15 @@ def test_cv_step_same_as_reference(rate_scale: float) -> None:
         A = rng.normal(0, 0.1, (12, 12))
         P = A @ A.T + np.eye(12) * 1e-4
         q = fr.quat_from_euler_zyx(*rng.uniform(-1.0, 1.0, 3))
-        args = (0.0, rng.normal(0, 2, 3), rng.normal(0, 1, 3), q, np.zeros(3), np.zeros(3),
-                rng.normal(0, 1, 3) * rate_scale)
+        args = (
+            0.0,
+            rng.normal(0, 2, 3),
+            rng.normal(0, 1, 3),
+            q,
+            np.zeros(3),
+            np.zeros(3),
+            rng.normal(0, 1, 3) * rate_scale,
+        )
         sn = estimator._State(*args, estimator._Cov.of(P.copy()))
         sr = est_ref._State(*args, est_ref._Cov.of(P.copy()))
         dt = float(rng.uniform(1e-4, 0.01))
@@ -277,10 +319,13 @@ def test_path_generator_same_as_reference() -> None:
     heading goal, and the same errors for bad input."""
     rng = np.random.default_rng(23)
     args = (0.45, 0.75, math.radians(10.0), math.radians(40.0))
-    new = pathgen.PathGenerator(pathgen.SafeSpace(*args),
-                                pathgen.PathGeneratorParams(yaw_rate_max=math.radians(45.0),
-                                                            yaw_accel_max=3.0))
-    ref = pg_ref.PathGenerator(pg_ref.SafeSpace(*args), pg_ref.PathGeneratorParams(yaw_accel_max=3.0))
+    new = pathgen.PathGenerator(
+        pathgen.SafeSpace(*args),
+        pathgen.PathGeneratorParams(yaw_rate_max=math.radians(45.0), yaw_accel_max=3.0),
+    )
+    ref = pg_ref.PathGenerator(
+        pg_ref.SafeSpace(*args), pg_ref.PathGeneratorParams(yaw_accel_max=3.0)
+    )
     for k in range(600):
         t = 0.01 * k
         p_t = np.array([0.3 * t, 0.2 * math.sin(t), -0.4])
@@ -294,10 +339,12 @@ def test_path_generator_same_as_reference() -> None:
         assert np.array_equal(a.p_bd_I, b.p_bd_I) and a.psi_d == b.psi_d
         assert a.yaw_rate_d == b.yaw_rate_d and new.inside == ref.inside
         assert np.array_equal(new.space.project(p_b, p_t, R_IT), ref.space.project(p_b, p_t, R_IT))
-    bad = [(np.array([np.nan, 0.0, 0.0]), np.zeros(3), np.eye(3), None),
-           (np.zeros(3), np.zeros(2), np.eye(3), None),
-           (np.zeros(3), np.array([1.0, 0.0, 0.0]), 2 * np.eye(3), None),
-           (np.zeros(3), np.array([1.0, 0.0, 0.0]), np.eye(3), np.array([0.0, np.inf, 0.0]))]
+    bad = [
+        (np.array([np.nan, 0.0, 0.0]), np.zeros(3), np.eye(3), None),
+        (np.zeros(3), np.zeros(2), np.eye(3), None),
+        (np.zeros(3), np.array([1.0, 0.0, 0.0]), 2 * np.eye(3), None),
+        (np.zeros(3), np.array([1.0, 0.0, 0.0]), np.eye(3), np.array([0.0, np.inf, 0.0])),
+    ]
     for p_b, p_t, R_IT, v_b in bad:
         msgs = []
         for g in (new, ref):
@@ -371,16 +418,26 @@ def test_fused_estimator_kernels_same_as_their_parts() -> None:
     """cov_chain_inertial is cov_step_inertial k times; pose_fuse is pose_nis and pose_update."""
     rng = np.random.default_rng(12)
     q_rate = rng.uniform(0.0, 1e-2, 15)
-    for chain, step, fuse in zip(_both_forms(kernels.cov_chain_inertial),
-                                 _both_forms(kernels.cov_step_inertial),
-                                 _both_forms(kernels.pose_fuse), strict=True):
+    for chain, step, fuse in zip(
+        _both_forms(kernels.cov_chain_inertial),
+        _both_forms(kernels.cov_step_inertial),
+        _both_forms(kernels.pose_fuse),
+        strict=True,
+    ):
         for k in (1, 2, 5):
             A = rng.normal(size=(15, 15)) * 0.1
             P = A @ A.T + np.eye(15) * 1e-4
             qs = [fr.quat_from_euler_zyx(*rng.uniform(-1, 1, 3)) for _ in range(k)]
-            U = np.array([[*fr.quat_to_rot(qs[i]).ravel(), *rng.normal(size=3),
-                           *fr.quat_from_euler_zyx(*rng.uniform(-0.01, 0.01, 3))]
-                          for i in range(k)])
+            U = np.array(
+                [
+                    [
+                        *fr.quat_to_rot(qs[i]).ravel(),
+                        *rng.normal(size=3),
+                        *fr.quat_from_euler_zyx(*rng.uniform(-0.01, 0.01, 3)),
+                    ]
+                    for i in range(k)
+                ]
+            )
             dts = rng.uniform(1e-3, 1e-2, k)
             Ps = chain(P, U, dts, q_rate)  # type: ignore[operator]
             cur = P
@@ -400,14 +457,18 @@ def test_fused_estimator_kernels_same_as_their_parts() -> None:
 
 
 def _attitude_controllers() -> list[tuple[str, dict[str, object]]]:
-    return [("default", {}), ("yaw_weight 1", {"yaw_weight": 1.0}),
-            ("no compensation", {"compensation": False}),
-            ("no D filter, clamp", {"d_cutoff_hz": 0.0, "torque_max_B": (0.5, 0.5, 0.2)})]
+    return [
+        ("default", {}),
+        ("yaw_weight 1", {"yaw_weight": 1.0}),
+        ("no compensation", {"compensation": False}),
+        ("no D filter, clamp", {"d_cutoff_hz": 0.0, "torque_max_B": (0.5, 0.5, 0.2)}),
+    ]
 
 
 @pytest.mark.parametrize("name, kw", _attitude_controllers())
-def test_inner_loop_same_as_float_path(name: str, kw: dict[str, object],
-                                       monkeypatch: pytest.MonkeyPatch) -> None:
+def test_inner_loop_same_as_float_path(
+    name: str, kw: dict[str, object], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The compiled inner-loop step against the plain-float path over a sequence (the D-term
     filter's state carried): torques, ω_d, e_R, ΔM to 1e-12; upside-down and 180° yaw errors
     (the setpoint's special branches) included; a bad input raises the same error either way."""
@@ -418,8 +479,9 @@ def test_inner_loop_same_as_float_path(name: str, kw: dict[str, object],
     a, b = ac.GeometricAttitudeController(prm), ac.GeometricAttitudeController(prm)
     jit = kernels.ENABLED
     if jit:  # the compiled step must be the one taken (not the fallback)
-        assert ac._kernel_args_ok(np.eye(3), fr.rot_zyx(0.1, 0.2, 0.3), np.zeros(3),
-                                  rng.normal(size=3))
+        assert ac._kernel_args_ok(
+            np.eye(3), fr.rot_zyx(0.1, 0.2, 0.3), np.zeros(3), rng.normal(size=3)
+        )
     for k in range(300):
         R = fr.rot_zyx(*rng.uniform(-1.5, 1.5, 3)) if k % 50 else np.diag([1.0, -1.0, -1.0])
         Rd = fr.rot_zyx(*rng.uniform(-1.5, 1.5, 3)) if k % 37 else R @ fr.rot_zyx(0, 0, np.pi)
@@ -431,18 +493,24 @@ def test_inner_loop_same_as_float_path(name: str, kw: dict[str, object],
         Ma = a.update(R, Rd, w, dt, c, F)
         monkeypatch.setattr(kernels, "ENABLED", False)
         Mb = b.update(R, Rd, w, dt, c, F)
-        for x, y in ((Ma, Mb), (a.omega_d_B, b.omega_d_B), (a.e_R, b.e_R),
-                     (a.delta_M_B, b.delta_M_B)):
+        for x, y in (
+            (Ma, Mb),
+            (a.omega_d_B, b.omega_d_B),
+            (a.e_R, b.e_R),
+            (a.delta_M_B, b.delta_M_B),
+        ):
             _close(x, y, 1e-12)
     monkeypatch.setattr(kernels, "ENABLED", jit)
     R = np.eye(3)
-    bad = [(2 * R, R, np.zeros(3), 0.01, np.zeros(3), 1.0),
-           (R, np.full((3, 3), np.nan), np.zeros(3), 0.01, np.zeros(3), 1.0),
-           (R, R, np.array([0.0, np.inf, 0.0]), 0.01, np.zeros(3), 1.0),
-           (R, R, np.zeros(3), 0.0, np.zeros(3), 1.0),
-           (R, R, np.zeros(3), 0.01, np.array([np.nan, 0.0, 0.0]), 1.0),
-           (R, R, np.zeros(3), 0.01, np.zeros(3), -1.0),
-           (R.T, R, [0.0, 0.0, 0.0], 0.01, np.zeros(3), math.nan)]
+    bad = [
+        (2 * R, R, np.zeros(3), 0.01, np.zeros(3), 1.0),
+        (R, np.full((3, 3), np.nan), np.zeros(3), 0.01, np.zeros(3), 1.0),
+        (R, R, np.array([0.0, np.inf, 0.0]), 0.01, np.zeros(3), 1.0),
+        (R, R, np.zeros(3), 0.0, np.zeros(3), 1.0),
+        (R, R, np.zeros(3), 0.01, np.array([np.nan, 0.0, 0.0]), 1.0),
+        (R, R, np.zeros(3), 0.01, np.zeros(3), -1.0),
+        (R.T, R, [0.0, 0.0, 0.0], 0.01, np.zeros(3), math.nan),
+    ]
     for args in bad:
         msgs = []
         for on in (jit, False):
@@ -474,15 +542,23 @@ def test_relative_state_same_as_reference() -> None:
         R_IB = fr.rot_zyx(*rng.uniform(-3, 3, 3))
         R_IT = fr.rot_zyx(*rng.uniform(-3, 3, 3))
         if k % 2:  # a scale or shear near the bound
-            E = np.eye(3) + rng.uniform(-1.2e-3, 1.2e-3, (3, 3)) * float(rng.choice([0.1, 0.5, 1.0]))
+            E = np.eye(3) + rng.uniform(-1.2e-3, 1.2e-3, (3, 3)) * float(
+                rng.choice([0.1, 0.5, 1.0])
+            )
             R_IB = R_IB @ E
-        args: list[object] = [R_IB if i == 2 else R_IT if i == 6 else rng.normal(size=3)
-                              for i in range(8)]
+        args: list[object] = [
+            R_IB if i == 2 else R_IT if i == 6 else rng.normal(size=3) for i in range(8)
+        ]
         A = np.asarray(args[2])
         G = A.T @ A - np.eye(3)
         off = G[np.triu_indices(3, 1)]
-        near = np.concatenate([np.abs(np.abs(np.diag(G)) - 1.01e-3), np.abs(np.abs(off) - 1e-3),
-                               [abs(abs(np.linalg.det(A) - 1.0) - 1e-3)]])
+        near = np.concatenate(
+            [
+                np.abs(np.abs(np.diag(G)) - 1.01e-3),
+                np.abs(np.abs(off) - 1e-3),
+                [abs(abs(np.linalg.det(A) - 1.0) - 1e-3)],
+            ]
+        )
         if np.min(near) < 1e-12:
             continue
         new, ref = run(relkin, args), run(rk_ref, args)

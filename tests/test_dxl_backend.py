@@ -161,8 +161,9 @@ def test_cycle_moves_joints_in_commanded_direction(sim: Sim) -> None:
 def test_directions_offsets_limits(sim: Sim) -> None:
     dirs = [1, -1, 1, -1, 1, -1, 1]
     offs = [0.1, 0.0, 0.2, 0.0, 0.0, 0.0, 0.3]
-    arm = DynamixelArm(sim.runner.port, clock=sim.clock, directions=dirs, zero_offsets=offs,
-                       q_max=0.05, dq_max=0.5)
+    arm = DynamixelArm(
+        sim.runner.port, clock=sim.clock, directions=dirs, zero_offsets=offs, q_max=0.05, dq_max=0.5
+    )
 
     async def body(arm: DynamixelArm) -> None:
         st = await arm.cycle(np.zeros(7))
@@ -345,8 +346,7 @@ def test_missing_servo_times_out(runner: ServoChainThread) -> None:
 def test_missing_servo_known_from_the_end_marker(sim: Sim) -> None:
     """Lockstep: the chain's end marker says the answer is complete, so the missing servo is
     known without waiting out any timeout (the default 20 ms is never what decides)."""
-    arm = DynamixelArm(sim.runner.port, joint_ids=(1, 2, 3, 4, 5, 6, 9), retries=1,
-                       clock=sim.clock)
+    arm = DynamixelArm(sim.runner.port, joint_ids=(1, 2, 3, 4, 5, 6, 9), retries=1, clock=sim.clock)
 
     async def main() -> None:
         with pytest.raises(DeviceTimeout, match=r"\[9\] \(the simulated bus answered without"):

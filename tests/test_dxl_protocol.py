@@ -52,8 +52,11 @@ def _sdk_frame(dxl_id: int, inst: int, params: bytes) -> bytes:
     return bytes(pkt[:total])
 
 
-@given(st.integers(0, 252), st.sampled_from(list(Instruction)),
-       st.lists(st.sampled_from([0x00, 0xFD, 0xFF, 0x01]), max_size=40).map(bytes))
+@given(
+    st.integers(0, 252),
+    st.sampled_from(list(Instruction)),
+    st.lists(st.sampled_from([0x00, 0xFD, 0xFF, 0x01]), max_size=40).map(bytes),
+)
 def test_encoding_matches_sdk_including_stuffing(dxl_id: int, inst: int, params: bytes) -> None:
     assert dxl.encode_instruction(dxl_id, inst, params) == _sdk_frame(dxl_id, inst, params)
 
@@ -75,14 +78,20 @@ def test_stuff_roundtrip(body: bytes) -> None:
     assert b"\xff\xff\xfd" not in s.replace(b"\xff\xff\xfd\xfd", b"")
 
 
-params_st = st.lists(st.sampled_from([0x00, 0xFD, 0xFF, 0x55, 0x7F]) | st.integers(0, 255),
-                     max_size=120).map(bytes)
+params_st = st.lists(
+    st.sampled_from([0x00, 0xFD, 0xFF, 0x55, 0x7F]) | st.integers(0, 255), max_size=120
+).map(bytes)
 
 
-@given(st.integers(0, 0xFE).filter(lambda i: i != 0xFD), st.integers(0, 0xFF).filter(lambda i: i != dxl.STATUS), params_st,
-       st.lists(st.integers(1, 30), max_size=8))
-def test_instruction_roundtrip_in_chunks(dxl_id: int, inst: int, params: bytes,
-                                         cuts: list[int]) -> None:
+@given(
+    st.integers(0, 0xFE).filter(lambda i: i != 0xFD),
+    st.integers(0, 0xFF).filter(lambda i: i != dxl.STATUS),
+    params_st,
+    st.lists(st.integers(1, 30), max_size=8),
+)
+def test_instruction_roundtrip_in_chunks(
+    dxl_id: int, inst: int, params: bytes, cuts: list[int]
+) -> None:
     raw = dxl.encode_instruction(dxl_id, inst, params)
     parser = PacketParser()
     out: list[Packet | FrameError] = []
@@ -112,8 +121,11 @@ def test_garbage_never_raises(data: bytes) -> None:
     assert parser.pending <= max(len(data), 3)
 
 
-@given(st.binary(max_size=60).filter(lambda b: dxl.HEADER[:1] not in b), params_st,
-       st.binary(max_size=60))
+@given(
+    st.binary(max_size=60).filter(lambda b: dxl.HEADER[:1] not in b),
+    params_st,
+    st.binary(max_size=60),
+)
 def test_resync_after_garbage(pre: bytes, params: bytes, post: bytes) -> None:
     good = dxl.encode_instruction(3, Instruction.WRITE, params)
     evs = PacketParser().feed(pre + good + good + post)
@@ -121,8 +133,9 @@ def test_resync_after_garbage(pre: bytes, params: bytes, post: bytes) -> None:
 
 
 @given(params_st, st.integers(0, 200), st.integers(1, 255))
-def test_corrupted_crc_is_reported_and_next_packet_found(params: bytes, pos: int,
-                                                        flip: int) -> None:
+def test_corrupted_crc_is_reported_and_next_packet_found(
+    params: bytes, pos: int, flip: int
+) -> None:
     good = dxl.encode_instruction(5, Instruction.WRITE, params)
     bad = bytearray(good)
     i = 7 + pos % (len(bad) - 7)  # corrupt after the header (inst, params or CRC)
@@ -149,7 +162,8 @@ def test_absurd_length_and_truncation() -> None:
     assert any(isinstance(e, FrameError) and "length" in e.reason for e in evs)
     # too-short length (< inst + CRC)
     assert packets(p.feed(dxl.HEADER + bytes((1, 2, 0)) + dxl.ping(3))) == [
-        Packet(3, Instruction.PING)]
+        Packet(3, Instruction.PING)
+    ]
     # truncated: nothing yet, the rest completes it
     raw = dxl.read(4, 132, 4)
     assert p.feed(raw[:9]) == []
@@ -171,14 +185,16 @@ def test_group_builders_and_decoders() -> None:
     assert dxl.decode_bulk_write(p.params) == items
     (p,) = packets(PacketParser().feed(dxl.factory_reset(1, 0x02)))
     assert p.params == b"\x02"
-    for bad in (lambda: dxl.decode_sync_write(b"\x68\x00\x04\x00\x01\x00"),
-                lambda: dxl.decode_bulk_read(b"\x01\x02"),
-                lambda: dxl.decode_bulk_write(b"\x01\x74\x00\x04\x00\x00"),
-                lambda: dxl.decode_read(b"\x00"),
-                lambda: dxl.sync_write(104, 4, {1: b"\x00"}),
-                lambda: dxl.ping(300),
-                lambda: dxl.sync_read(126, 10, [254]),
-                lambda: dxl.factory_reset(1, 7)):
+    for bad in (
+        lambda: dxl.decode_sync_write(b"\x68\x00\x04\x00\x01\x00"),
+        lambda: dxl.decode_bulk_read(b"\x01\x02"),
+        lambda: dxl.decode_bulk_write(b"\x01\x74\x00\x04\x00\x00"),
+        lambda: dxl.decode_read(b"\x00"),
+        lambda: dxl.sync_write(104, 4, {1: b"\x00"}),
+        lambda: dxl.ping(300),
+        lambda: dxl.sync_read(126, 10, [254]),
+        lambda: dxl.factory_reset(1, 7),
+    ):
         with pytest.raises(ProtocolError):
             bad()
 

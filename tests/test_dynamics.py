@@ -50,8 +50,9 @@ def test_eq3_uses_the_omega_dot_of_eq5(w, Mb, r, ang, F):
     assert np.allclose(d.omega_dot_B, w_dot)
     a = G0 * E3 - F / M * R @ E3 - R @ (np.cross(w_dot, r) + np.cross(w, np.cross(w, r)))
     assert np.allclose(d.v_dot_I, a)
-    assert np.allclose(d.R_dot_IB, R @ np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]],
-                                                 [-w[1], w[0], 0]]))
+    assert np.allclose(
+        d.R_dot_IB, R @ np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    )
 
 
 def test_torque_free_motion_conserves_energy_and_angular_momentum():
@@ -89,11 +90,13 @@ def test_unpowered_com_falls_freely_while_tumbling():
 
 def test_rk4_is_fourth_order():
     def run(dt, T=0.5):
-        s = dyn.RigidBodyState(np.zeros(3), np.array([0.3, 0, 0]), rot_zyx(0.2, -0.1, 0.5),
-                               np.array([0.5, -0.8, 1.1]))
+        s = dyn.RigidBodyState(
+            np.zeros(3), np.array([0.3, 0, 0]), rot_zyx(0.2, -0.1, 0.5), np.array([0.5, -0.8, 1.1])
+        )
         for _ in range(round(T / dt)):
-            s = dyn.step(s, 50.0, np.array([0.2, -0.1, 0.05]), np.array([0.05, 0.0, 0.1]), M,
-                         I_B, dt)
+            s = dyn.step(
+                s, 50.0, np.array([0.2, -0.1, 0.05]), np.array([0.05, 0.0, 0.1]), M, I_B, dt
+            )
         return s
 
     ref = run(1e-3)
@@ -117,8 +120,9 @@ def test_rejects_bad_input():
         dyn.step(bad, 1.0, np.zeros(3), np.zeros(3), M, I_B, 0.01)
 
 
-def _free_flyer_aba(I_O: np.ndarray, r: np.ndarray, m: float, w: np.ndarray, F: float,
-                    Mb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _free_flyer_aba(
+    I_O: np.ndarray, r: np.ndarray, m: float, w: np.ndarray, F: float, Mb: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Independent: pinocchio's articulated-body algorithm on one free-flyer body with its
     reference point at O, CoM at r, inertia about O ``I_O``; thrust −F e₃ at O, couple Mb; no
     gravity; at rest in translation, spinning at ω. → (a_O in Σ_B, ω̇)."""

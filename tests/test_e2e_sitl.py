@@ -141,8 +141,11 @@ def _fly(
         "world_tail": list(world.lines[-12:]),
         "mocap_max_gap_s": gaps.max_gap_s,
         "world_counters": next(
-            (json.loads(ln.split("counters ", 1)[1]) for ln in world.lines
-             if ln.startswith("world: counters ")),
+            (
+                json.loads(ln.split("counters ", 1)[1])
+                for ln in world.lines
+                if ln.startswith("world: counters ")
+            ),
             {},
         ),
     }

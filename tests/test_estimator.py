@@ -31,8 +31,9 @@ def truth(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.
     r, w = 1.0, 0.6
     p = np.array([r * math.cos(w * t), r * math.sin(w * t), -1.5 + 0.2 * math.sin(0.7 * t)])
     v = np.array([-r * w * math.sin(w * t), r * w * math.cos(w * t), 0.14 * math.cos(0.7 * t)])
-    a = np.array([-r * w * w * math.cos(w * t), -r * w * w * math.sin(w * t),
-                  -0.098 * math.sin(0.7 * t)])
+    a = np.array(
+        [-r * w * w * math.cos(w * t), -r * w * w * math.sin(w * t), -0.098 * math.sin(0.7 * t)]
+    )
 
     def R_of(tt: float) -> np.ndarray:
         return fr.rot_zyx(0.1 * math.sin(1.1 * tt), 0.08 * math.cos(0.9 * tt), 0.4 * tt)
@@ -62,9 +63,22 @@ def att_err(q, R):
     return float(np.linalg.norm(quat_log(fr.quat_mul(fr.quat_conj(fr.rot_to_quat(R)), q))))
 
 
-def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, ba=None,
-        bg=None, use_imu=True, seed=1, t_eval_from=3.0, imu_delay=0.0, fc_rates_hz=0.0,
-        delay_jitter=0.0):
+def run(
+    duration,
+    *,
+    imu_hz=250.0,
+    mocap_hz=120.0,
+    delay=0.0,
+    compensate=True,
+    ba=None,
+    bg=None,
+    use_imu=True,
+    seed=1,
+    t_eval_from=3.0,
+    imu_delay=0.0,
+    fc_rates_hz=0.0,
+    delay_jitter=0.0,
+):
     """Feed events in arrival order; return the estimator and per-sample errors at 'now'."""
     rng = np.random.default_rng(seed)
     est = VehicleEstimator()
@@ -72,11 +86,14 @@ def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, b
     if use_imu:
         events += [(k / imu_hz + imu_delay, 0, k / imu_hz) for k in range(int(duration * imu_hz))]
     jit = np.random.default_rng(seed + 100).uniform(0.0, delay_jitter, int(duration * mocap_hz))
-    events += [(k / mocap_hz + delay + jit[k], 1, k / mocap_hz)
-               for k in range(int(duration * mocap_hz))]
+    events += [
+        (k / mocap_hz + delay + jit[k], 1, k / mocap_hz) for k in range(int(duration * mocap_hz))
+    ]
     if fc_rates_hz:  # the FC's ATTITUDE body rates, 8 ms old on arrival
-        events += [(k / fc_rates_hz + 0.008, 2, k / fc_rates_hz)
-                   for k in range(int(duration * fc_rates_hz))]
+        events += [
+            (k / fc_rates_hz + 0.008, 2, k / fc_rates_hz)
+            for k in range(int(duration * fc_rates_hz))
+        ]
     events.sort()
     errs = []
     for t_arr, kind, t_cap in events:
@@ -93,8 +110,14 @@ def run(duration, *, imu_hz=250.0, mocap_hz=120.0, delay=0.0, compensate=True, b
         if t_arr >= t_eval_from and est.initialised:
             s = est.state_at(t_arr)
             p_t, v_t, _, R_t, w_t = truth(t_arr)
-            errs.append((np.linalg.norm(s.p_I - p_t), np.linalg.norm(s.v_I - v_t),
-                         att_err(s.q_IB, R_t), np.linalg.norm(s.omega_B - w_t)))
+            errs.append(
+                (
+                    np.linalg.norm(s.p_I - p_t),
+                    np.linalg.norm(s.v_I - v_t),
+                    att_err(s.q_IB, R_t),
+                    np.linalg.norm(s.omega_B - w_t),
+                )
+            )
     return est, np.array(errs)
 
 
@@ -118,8 +141,10 @@ def test_synthetic_imu_is_consistent():
 def test_converges_on_circle_with_rotation():
     est, e = run(8.0)
     rms = np.sqrt((e**2).mean(axis=0))
-    print(f"ESKF rms errors p {rms[0]*1e3:.2f} mm, v {rms[1]*1e3:.1f} mm/s, "
-          f"att {math.degrees(rms[2]):.3f} deg, omega {rms[3]:.4f} rad/s")
+    print(
+        f"ESKF rms errors p {rms[0] * 1e3:.2f} mm, v {rms[1] * 1e3:.1f} mm/s, "
+        f"att {math.degrees(rms[2]):.3f} deg, omega {rms[3]:.4f} rad/s"
+    )
     assert est.inertial
     assert rms[0] < 2e-3 and rms[1] < 0.03 and rms[2] < math.radians(0.2) and rms[3] < 0.02
 
@@ -128,9 +153,15 @@ def test_filter_is_consistent_nees():
     """With the filter's noise model equal to the simulated noise, the normalised estimation error
     squared of (δp, δv, δθ) averages to its 9 degrees of freedom: Jacobians, noise scaling and
     the error-state reset are right (an optimistic or pessimistic filter lands far off)."""
-    cfg = EstimatorConfig(acc_noise=0.05, gyro_noise=0.003, imu_dt_nominal_s=1 / 250,
-                          mocap_pos_std_m=5e-4, mocap_att_std_rad=8.7e-4, acc_bias_rw=1e-4,
-                          gyro_bias_rw=1e-5)
+    cfg = EstimatorConfig(
+        acc_noise=0.05,
+        gyro_noise=0.003,
+        imu_dt_nominal_s=1 / 250,
+        mocap_pos_std_m=5e-4,
+        mocap_att_std_rad=8.7e-4,
+        acc_bias_rw=1e-4,
+        gyro_bias_rw=1e-5,
+    )
     rng = np.random.default_rng(3)
     est = VehicleEstimator(cfg)
     nees = []
@@ -156,8 +187,10 @@ def test_latency_compensation_beats_naive_fusion():
     _, naive = run(6.0, delay=0.015, compensate=False)
     rc = np.sqrt((comp**2).mean(axis=0))
     rn = np.sqrt((naive**2).mean(axis=0))
-    print(f"15 ms delay: compensated p {rc[0]*1e3:.2f} mm att {math.degrees(rc[2]):.3f} deg; "
-          f"naive p {rn[0]*1e3:.2f} mm att {math.degrees(rn[2]):.3f} deg")
+    print(
+        f"15 ms delay: compensated p {rc[0] * 1e3:.2f} mm att {math.degrees(rc[2]):.3f} deg; "
+        f"naive p {rn[0] * 1e3:.2f} mm att {math.degrees(rn[2]):.3f} deg"
+    )
     assert rc[0] < 2e-3 and rc[0] < 0.5 * rn[0]
     assert rc[2] < 0.5 * rn[2]
 
@@ -166,7 +199,7 @@ def test_poses_arriving_out_of_order_are_fused_at_their_capture_time():
     # Mocap latency 5-25 ms, uniformly random: at 120 Hz consecutive poses swap order often.
     est, e = run(5.0, delay=0.005, delay_jitter=0.02)
     rms = np.sqrt((e**2).mean(axis=0))
-    print(f"shuffled poses: p {rms[0]*1e3:.2f} mm att {math.degrees(rms[2]):.3f} deg")
+    print(f"shuffled poses: p {rms[0] * 1e3:.2f} mm att {math.degrees(rms[2]):.3f} deg")
     n_rej = sum(est.rejections.values())
     assert n_rej <= 3 and est.fused_poses == int(5.0 * 120) - 1 - n_rej
     assert rms[0] < 2e-3 and rms[2] < math.radians(0.1)
@@ -179,8 +212,10 @@ def test_imu_arriving_after_the_mocap_is_replayed():
     _, prompt = run(6.0, delay=0.005)
     rl = np.sqrt((late**2).mean(axis=0))
     rp = np.sqrt((prompt**2).mean(axis=0))
-    print(f"IMU 20 ms late: p {rl[0]*1e3:.2f} mm att {math.degrees(rl[2]):.3f} deg "
-          f"(prompt IMU: p {rp[0]*1e3:.2f} mm att {math.degrees(rp[2]):.3f} deg)")
+    print(
+        f"IMU 20 ms late: p {rl[0] * 1e3:.2f} mm att {math.degrees(rl[2]):.3f} deg "
+        f"(prompt IMU: p {rp[0] * 1e3:.2f} mm att {math.degrees(rp[2]):.3f} deg)"
+    )
     assert est.inertial and sum(est.rejections.values()) == 0
     assert rl[0] < 2e-3 and rl[2] < math.radians(0.1)
 
@@ -198,7 +233,7 @@ def test_bias_estimation_converges():
 def test_mocap_only_constant_velocity_mode():
     est, e = run(6.0, use_imu=False, delay=0.01)
     rms = np.sqrt((e**2).mean(axis=0))
-    print(f"mocap-only rms p {rms[0]*1e3:.2f} mm v {rms[1]*1e3:.1f} mm/s omega {rms[3]:.3f}")
+    print(f"mocap-only rms p {rms[0] * 1e3:.2f} mm v {rms[1] * 1e3:.1f} mm/s omega {rms[3]:.3f}")
     assert not est.inertial
     assert rms[0] < 3e-3 and rms[1] < 0.07 and rms[3] < 0.15
 
@@ -208,8 +243,10 @@ def test_mocap_only_with_fc_body_rates():
     est, e = run(6.0, use_imu=False, delay=0.01, fc_rates_hz=100.0)
     rp = np.sqrt((plain**2).mean(axis=0))
     rms = np.sqrt((e**2).mean(axis=0))
-    print(f"mocap-only + FC rates at 100 Hz: omega rms {rms[3]:.4f} rad/s (without {rp[3]:.4f}), "
-          f"att {math.degrees(rms[2]):.3f} deg (without {math.degrees(rp[2]):.3f})")
+    print(
+        f"mocap-only + FC rates at 100 Hz: omega rms {rms[3]:.4f} rad/s (without {rp[3]:.4f}), "
+        f"att {math.degrees(rms[2]):.3f} deg (without {math.degrees(rp[2]):.3f})"
+    )
     assert not est.inertial
     assert rms[3] < 0.5 * rp[3] and rms[3] < 0.04
     assert rms[2] <= rp[2] * 1.05
@@ -249,10 +286,11 @@ def test_rejections_are_typed_and_counted():
     before = est.state_at(est.t_latest)
     p, q = pose_at(0.3, rng)
     bad = [
-        (est.predict(ImuSample(Stamp(1, 1), np.array([0, np.nan, 0]), np.zeros(3))),
-         Reject.NON_FINITE),
-        (est.predict(ImuSample(Stamp(0.2, 0.2), np.zeros(3), np.zeros(3))),
-         Reject.TIME_BACKWARDS),
+        (
+            est.predict(ImuSample(Stamp(1, 1), np.array([0, np.nan, 0]), np.zeros(3))),
+            Reject.NON_FINITE,
+        ),
+        (est.predict(ImuSample(Stamp(0.2, 0.2), np.zeros(3), np.zeros(3))), Reject.TIME_BACKWARDS),
         (est.predict(imu_at(99 / 250, rng)), Reject.DUPLICATE),
         (est.predict(ImuSample(Stamp(1, 1), np.zeros(2), np.zeros(3))), Reject.BAD_SHAPE),
         (est.update_pose(p, q, math.inf), Reject.NON_FINITE),
@@ -261,8 +299,12 @@ def test_rejections_are_typed_and_counted():
         (est.update_pose(p, q, 0.2), Reject.TOO_OLD),
         (est.update_pose(p, q, 98 / 250), Reject.DUPLICATE),
         (est.update_pose(p + 1.0, q, 0.395), Reject.INNOVATION_GATE),
-        (est.update_rigid_body(RigidBodyPose("uav", Stamp(0.397, 0.397), p, q,
-                                             tracking_valid=False)), Reject.TRACKING_LOST),
+        (
+            est.update_rigid_body(
+                RigidBodyPose("uav", Stamp(0.397, 0.397), p, q, tracking_valid=False)
+            ),
+            Reject.TRACKING_LOST,
+        ),
     ]
     for res, reason in bad:
         assert not res.accepted and res.reason is reason
@@ -300,8 +342,16 @@ finite = st.floats(-20, 20, allow_nan=False, allow_infinity=False)
 
 @settings(max_examples=40, deadline=None)
 @given(
-    st.lists(st.tuples(st.integers(0, 3), st.lists(finite, min_size=6, max_size=6),
-                       st.floats(0.0005, 0.02), st.floats(0.0, 0.03)), min_size=5, max_size=60),
+    st.lists(
+        st.tuples(
+            st.integers(0, 3),
+            st.lists(finite, min_size=6, max_size=6),
+            st.floats(0.0005, 0.02),
+            st.floats(0.0, 0.03),
+        ),
+        min_size=5,
+        max_size=60,
+    ),
     st.booleans(),
 )
 def test_covariance_stays_symmetric_psd(ops, with_imu):
@@ -312,8 +362,11 @@ def test_covariance_stays_symmetric_psd(ops, with_imu):
     for kind, xs, dt, lag in ops:
         t += dt
         if kind == 0 and with_imu:
-            est.predict(ImuSample(Stamp(t, t), np.array(xs[:3]) + np.array([0, 0, -G0]),
-                                  0.2 * np.array(xs[3:])))
+            est.predict(
+                ImuSample(
+                    Stamp(t, t), np.array(xs[:3]) + np.array([0, 0, -G0]), 0.2 * np.array(xs[3:])
+                )
+            )
         elif kind == 3:
             est.update_rates(0.05 * np.array(xs[3:]), t - lag)
         else:
@@ -360,8 +413,13 @@ def test_pose_fusion_same_as_with_numpy_inverse(monkeypatch: pytest.MonkeyPatch)
         t = 0.0
         for k in range(200):
             t = k * 0.004
-            e.predict(ImuSample(Stamp(t, t), np.array([0.0, 0.0, -G0]) + rng.normal(0, 0.05, 3),
-                                np.array([0.0, 0.0, 0.1]) + rng.normal(0, 0.003, 3)))
+            e.predict(
+                ImuSample(
+                    Stamp(t, t),
+                    np.array([0.0, 0.0, -G0]) + rng.normal(0, 0.05, 3),
+                    np.array([0.0, 0.0, 0.1]) + rng.normal(0, 0.003, 3),
+                )
+            )
             if k % 3 == 2:
                 q = fr.quat_from_euler_zyx(0.01, -0.02, 0.1 * t)
                 if k % 2:
@@ -416,11 +474,17 @@ def test_update_same_as_plain_joseph_form(with_imu: bool) -> None:
         for k in range(30):
             t = 0.004 * k
             if with_imu:
-                e.predict(ImuSample(Stamp(t, t), np.array([0.0, 0.0, -G0]) + rng.normal(0, 0.3, 3),
-                                    rng.normal(0, 0.2, 3)))
+                e.predict(
+                    ImuSample(
+                        Stamp(t, t),
+                        np.array([0.0, 0.0, -G0]) + rng.normal(0, 0.3, 3),
+                        rng.normal(0, 0.2, 3),
+                    )
+                )
             if k % 5 == 4:
-                e.update_pose(rng.normal(0, 1e-3, 3), fr.quat_from_euler_zyx(*rng.normal(0, 0.01, 3)),
-                              t)
+                e.update_pose(
+                    rng.normal(0, 1e-3, 3), fr.quat_from_euler_zyx(*rng.normal(0, 0.01, 3)), t
+                )
         s = e._log[-1].s.copy()
         assert s.inertial == with_imu
         z = rng.normal(0, 3e-3, 3)
@@ -436,11 +500,19 @@ def test_update_same_as_plain_joseph_form(with_imu: bool) -> None:
         e._update(s, z, qz, rdiag)
         assert np.allclose(s.p, p0 + dx_ref[:3], rtol=1e-12, atol=1e-15)
         assert np.allclose(s.v, v0 + dx_ref[3:6], rtol=1e-12, atol=1e-15)
-        q_ref = fr.quat_mul(q0, np.concatenate([[1.0], 0.5 * dx_ref[6:9]]) if
-                            np.linalg.norm(dx_ref[6:9]) < 1e-12 else
-                            np.concatenate([[math.cos(0.5 * np.linalg.norm(dx_ref[6:9]))],
-                                            math.sin(0.5 * np.linalg.norm(dx_ref[6:9]))
-                                            * dx_ref[6:9] / np.linalg.norm(dx_ref[6:9])]))
+        q_ref = fr.quat_mul(
+            q0,
+            np.concatenate([[1.0], 0.5 * dx_ref[6:9]])
+            if np.linalg.norm(dx_ref[6:9]) < 1e-12
+            else np.concatenate(
+                [
+                    [math.cos(0.5 * np.linalg.norm(dx_ref[6:9]))],
+                    math.sin(0.5 * np.linalg.norm(dx_ref[6:9]))
+                    * dx_ref[6:9]
+                    / np.linalg.norm(dx_ref[6:9]),
+                ]
+            ),
+        )
         q_ref = q_ref / np.linalg.norm(q_ref)
         q_ref = q_ref if q_ref[0] >= 0.0 else -q_ref
         assert np.allclose(s.q, q_ref, rtol=1e-12, atol=1e-15)

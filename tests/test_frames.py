@@ -51,8 +51,9 @@ def test_quaternion_roundtrip(phi, theta, psi):
 @given(ang, pitch, ang, ang, pitch, ang)
 def test_quat_mul_composes_rotations(a, b, c, d, e, f):
     qa, qb = fr.quat_from_euler_zyx(a, b, c), fr.quat_from_euler_zyx(d, e, f)
-    assert np.allclose(fr.quat_to_rot(fr.quat_mul(qa, qb)),
-                       fr.rot_zyx(a, b, c) @ fr.rot_zyx(d, e, f), atol=1e-9)
+    assert np.allclose(
+        fr.quat_to_rot(fr.quat_mul(qa, qb)), fr.rot_zyx(a, b, c) @ fr.rot_zyx(d, e, f), atol=1e-9
+    )
 
 
 @given(vec)
@@ -61,8 +62,9 @@ def test_exp_so3_matches_pinocchio(w):
 
 
 @given(ang, st.floats(-math.pi / 2, math.pi / 2, allow_nan=False), ang)
-def test_quat_from_euler_is_eq1_rotation_with_w_nonnegative(phi: float, theta: float,
-                                                            psi: float) -> None:
+def test_quat_from_euler_is_eq1_rotation_with_w_nonnegative(
+    phi: float, theta: float, psi: float
+) -> None:
     q = fr.quat_from_euler_zyx(phi, theta, psi)
     assert abs(float(np.linalg.norm(q)) - 1.0) < 1e-12
     assert q[0] >= 0.0

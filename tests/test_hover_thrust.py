@@ -110,8 +110,11 @@ def test_closed_loop_with_thrust_curve_learns_the_true_hover_thrust():
     for k in range(1500):  # 30 s at 50 Hz
         p_d = np.array([0.0, 0.0, -0.3 * math.sin(0.4 * k * dt)])  # gentle altitude changes
         out = ctrl.update(
-            pc.PositionControlInput(np.array([0, 0, z]), np.array([0, 0, vz]), np.eye(3),
-                                    np.zeros(3), p_d, 0.0, m), dt)
+            pc.PositionControlInput(
+                np.array([0, 0, z]), np.array([0, 0, vz]), np.eye(3), np.zeros(3), p_d, 0.0, m
+            ),
+            dt,
+        )
         u = curve.to_normalized(out.F_d).thrust_norm
         a_z = G0 - G0 * u / u_h_true  # truth (NED)
         vz += a_z * dt

@@ -20,8 +20,20 @@ BUSY = "import time\nt = time.monotonic() + 240\nwhile time.monotonic() < t: pas
 
 def _fly(out: Path, extra: list[str]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     cmd = [
-        sys.executable, "-m", "bridge.cli", "sim", "--scenario", "circle", "--seed", "3",
-        "--max-duration", "7", "--quiet", "--out", str(out), *extra,
+        sys.executable,
+        "-m",
+        "bridge.cli",
+        "sim",
+        "--scenario",
+        "circle",
+        "--seed",
+        "3",
+        "--max-duration",
+        "7",
+        "--quiet",
+        "--out",
+        str(out),
+        *extra,
     ]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)  # liveness
     assert (out / "metrics.json").exists(), p.stdout + p.stderr
@@ -35,10 +47,12 @@ def _fly(out: Path, extra: list[str]) -> tuple[dict[str, Any], list[dict[str, An
 
 @pytest.mark.slow
 @pytest.mark.timeout(1500)  # liveness bound
-@pytest.mark.parametrize("extra", [[], ["--set", "vehicle.cycle_on_mocap=true"]],
-                         ids=["timer", "cycle_on_mocap"])
-def test_same_seed_same_run_on_an_idle_and_a_loaded_machine(tmp_path: Path,
-                                                             extra: list[str]) -> None:
+@pytest.mark.parametrize(
+    "extra", [[], ["--set", "vehicle.cycle_on_mocap=true"]], ids=["timer", "cycle_on_mocap"]
+)
+def test_same_seed_same_run_on_an_idle_and_a_loaded_machine(
+    tmp_path: Path, extra: list[str]
+) -> None:
     m1, r1 = _fly(tmp_path / "idle", extra)
     hogs = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(2)]
     try:

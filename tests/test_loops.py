@@ -21,8 +21,11 @@ async def _drive(triggered: bool, triggers: list[int], until: int) -> tuple[list
     async def body(t: float) -> None:
         cycles.append(round(t / U))
 
-    loop = (run_triggered(clock, RATE_HZ, body, stats, stop, fresh) if triggered
-            else run_periodic(clock, RATE_HZ, body, stats, stop))
+    loop = (
+        run_triggered(clock, RATE_HZ, body, stats, stop, fresh)
+        if triggered
+        else run_periodic(clock, RATE_HZ, body, stats, stop)
+    )
     task = asyncio.create_task(loop)
     for k in range(until + 1):
         await clock.advance_to(k * U)
@@ -46,8 +49,11 @@ def test_triggered_loop_runs_on_fresh_data_with_the_period_as_floor() -> None:
 
 
 def test_triggered_loop_without_data_is_the_periodic_loop() -> None:
-    assert asyncio.run(_drive(True, [], 100))[0] == asyncio.run(_drive(False, [], 100))[0] == \
-        [0, 20, 40, 60, 80, 100]
+    assert (
+        asyncio.run(_drive(True, [], 100))[0]
+        == asyncio.run(_drive(False, [], 100))[0]
+        == [0, 20, 40, 60, 80, 100]
+    )
 
 
 def test_triggered_loop_never_runs_faster_than_its_slots() -> None:

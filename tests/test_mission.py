@@ -60,8 +60,14 @@ def test_nominal_path_reaches_done_with_grasp():
     m.update(Observation(t=t + 11, **GOOD, armed=False, landed=True))
     assert m.phase is Phase.DONE and m.outcome == "grasped"
     phases = [tr.dst for tr in m.transitions]
-    assert phases[:6] == [Phase.PREFLIGHT, Phase.ARMING, Phase.TAKEOFF, Phase.APPROACH,
-                          Phase.TRACK, Phase.REACH]
+    assert phases[:6] == [
+        Phase.PREFLIGHT,
+        Phase.ARMING,
+        Phase.TAKEOFF,
+        Phase.APPROACH,
+        Phase.TRACK,
+        Phase.REACH,
+    ]
     assert all(tr.reason for tr in m.transitions)
 
 
@@ -79,8 +85,11 @@ def test_track_settle_restarts_when_omega_is_left():
 def test_preflight_waits_then_fails_with_the_missing_items():
     m = Mission(MissionParams(preflight_timeout_s=1.0))
     m.command(Command.START)
-    m.update(Observation(t=0.0, fc_link_ok=True, mocap_ok=True, target_ok=True, arm_ok=False,
-                         yaw_agrees=False))
+    m.update(
+        Observation(
+            t=0.0, fc_link_ok=True, mocap_ok=True, target_ok=True, arm_ok=False, yaw_agrees=False
+        )
+    )
     assert m.phase is Phase.PREFLIGHT
     m.update(Observation(t=2.0, fc_link_ok=True, mocap_ok=True, target_ok=True))
     assert m.phase is Phase.DONE
@@ -147,7 +156,9 @@ def test_failsafes_escalate_never_down():
     assert m.phase is Phase.BLIND_DESCENT
     m.update(Observation(t=t + 0.3, **air, failsafes=(Failsafe(FailsafeKind.ARM_FAULT, "x"),)))
     assert m.phase is Phase.BLIND_DESCENT  # not a milder one
-    i = m.update(Observation(t=t + 0.4, **air, failsafes=(Failsafe(FailsafeKind.LEFT_OFFBOARD, "x"),)))
+    i = m.update(
+        Observation(t=t + 0.4, **air, failsafes=(Failsafe(FailsafeKind.LEFT_OFFBOARD, "x"),))
+    )
     assert m.phase is Phase.FC_CONTROL and i.vehicle is VehicleIntent.NONE
     assert m.outcome == "failsafe: left_offboard"
     assert m.phase in SAFE_PHASES
@@ -166,10 +177,21 @@ def test_pause_holds_and_resume_continues():
 
 
 def _health(**kw):
-    base = dict(airborne=True, commanding=True, fc_link_age_s=0.1, offboard=True,
-                mocap_age_s=0.01, target_age_s=0.01, grasping=False, arm_age_s=0.01,
-                arm_hw_error=False, tilt_rad=0.05, tracking_error_m=0.1,
-                p_b_I=np.array([0.0, 0.0, -1.5]), battery_fraction=0.9)
+    base = dict(
+        airborne=True,
+        commanding=True,
+        fc_link_age_s=0.1,
+        offboard=True,
+        mocap_age_s=0.01,
+        target_age_s=0.01,
+        grasping=False,
+        arm_age_s=0.01,
+        arm_hw_error=False,
+        tilt_rad=0.05,
+        tracking_error_m=0.1,
+        p_b_I=np.array([0.0, 0.0, -1.5]),
+        battery_fraction=0.9,
+    )
     base.update(kw)
     return Health(**base)
 
@@ -229,9 +251,16 @@ def test_experiment_is_airborne():
 
 def _dead(pf):
     """Every airborne failsafe condition at once, with the phase's own flags."""
-    return _health(airborne=pf.airborne, commanding=pf.commanding, grasping=pf.grasping,
-                   fc_link_age_s=5.0, mocap_age_s=5.0, tilt_rad=math.radians(69),
-                   p_b_I=np.array([20.0, 0.0, -1.0]), battery_fraction=0.01)
+    return _health(
+        airborne=pf.airborne,
+        commanding=pf.commanding,
+        grasping=pf.grasping,
+        fc_link_age_s=5.0,
+        mocap_age_s=5.0,
+        tilt_rad=math.radians(69),
+        p_b_I=np.array([20.0, 0.0, -1.0]),
+        battery_fraction=0.01,
+    )
 
 
 def test_failsafes_fire_during_the_hover_swing_experiment():
@@ -239,14 +268,22 @@ def test_failsafes_fire_during_the_hover_swing_experiment():
 
     pf = phase_facts(Phase.EXPERIMENT, landed=False, seen_offboard=True)
     kinds = {f.kind for f in check(_dead(pf), FailsafeThresholds.from_config())}
-    assert {FailsafeKind.FC_LINK_LOST, FailsafeKind.MOCAP_STALE, FailsafeKind.TILT,
-            FailsafeKind.GEOFENCE, FailsafeKind.LOW_BATTERY} <= kinds
+    assert {
+        FailsafeKind.FC_LINK_LOST,
+        FailsafeKind.MOCAP_STALE,
+        FailsafeKind.TILT,
+        FailsafeKind.GEOFENCE,
+        FailsafeKind.LOW_BATTERY,
+    } <= kinds
     # and the mission acts on them from EXPERIMENT
     m = Mission(MissionParams(experiment_s=30.0))
     m.command(Command.START)
     t = 0.0
-    for extra in (dict(), dict(armed=True, offboard=True),
-                  dict(armed=True, offboard=True, landed=False, at_takeoff_altitude=True)):
+    for extra in (
+        dict(),
+        dict(armed=True, offboard=True),
+        dict(armed=True, offboard=True, landed=False, at_takeoff_altitude=True),
+    ):
         t += 0.01
         m.update(Observation(t=t, **GOOD, **extra))
     assert m.phase is Phase.EXPERIMENT

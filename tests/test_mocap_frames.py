@@ -44,7 +44,9 @@ def test_rotation_matrices_proper() -> None:
         R = r_canon(up)
         assert np.allclose(R @ R.T, np.eye(3))
         assert math.isclose(np.linalg.det(R), 1.0)  # right-handed to right-handed
-        assert np.allclose(MotiveAlignment(up, 0.7).R_IM @ MotiveAlignment(up, 0.7).R_IM.T, np.eye(3))
+        assert np.allclose(
+            MotiveAlignment(up, 0.7).R_IM @ MotiveAlignment(up, 0.7).R_IM.T, np.eye(3)
+        )
 
 
 def test_yaw_alignment() -> None:
@@ -86,13 +88,23 @@ angles = st.floats(-3.0, 3.0)
 
 
 @given(
-    up=st.sampled_from(list(UpAxis)), yaw=angles, phi=st.floats(-1.4, 1.4), th=st.floats(-1.4, 1.4),
-    psi=angles, off=st.tuples(*(st.floats(-1, 1),) * 3), org=st.tuples(*(st.floats(-5, 5),) * 3),
-    mphi=angles, mth=st.floats(-1.4, 1.4), mpsi=angles,
+    up=st.sampled_from(list(UpAxis)),
+    yaw=angles,
+    phi=st.floats(-1.4, 1.4),
+    th=st.floats(-1.4, 1.4),
+    psi=angles,
+    off=st.tuples(*(st.floats(-1, 1),) * 3),
+    org=st.tuples(*(st.floats(-5, 5),) * 3),
+    mphi=angles,
+    mth=st.floats(-1.4, 1.4),
+    mpsi=angles,
 )
 def test_round_trip(up, yaw, phi, th, psi, off, org, mphi, mth, mpsi) -> None:  # type: ignore[no-untyped-def]
     a = MotiveAlignment(up, yaw, np.array(org))
-    for mount in (RigidBodyMount(np.array(off)), RigidBodyMount(np.array(off), quat_from_euler_zyx(mphi, mth, mpsi))):
+    for mount in (
+        RigidBodyMount(np.array(off)),
+        RigidBodyMount(np.array(off), quat_from_euler_zyx(mphi, mth, mpsi)),
+    ):
         p = np.array([1.0, -2.0, -0.5])
         q = quat_from_euler_zyx(phi, th, psi)
         p_M, q_MR = ned_to_motive(p, q, a, mount)

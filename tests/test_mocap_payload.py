@@ -71,8 +71,16 @@ def test_round_trip(rb, frame, t, lat, lat_rx, err, p, axis, ang, valid, zup) ->
     n = math.sqrt(sum(c * c for c in axis))
     q = (math.cos(ang / 2), *(math.sin(ang / 2) * c / n for c in axis))
     s = _sample(
-        rigid_body_id=rb, frame_number=frame, t_transmit=t, latency=lat, latency_received=lat_rx,
-        mean_marker_error=err, position=p, quaternion_wxyz=q, tracking_valid=valid, z_up=zup,
+        rigid_body_id=rb,
+        frame_number=frame,
+        t_transmit=t,
+        latency=lat,
+        latency_received=lat_rx,
+        mean_marker_error=err,
+        position=p,
+        quaternion_wxyz=q,
+        tracking_valid=valid,
+        z_up=zup,
     )
     d = pl.decode(pl.encode(s))
     assert d.rigid_body_id == rb and d.frame_number == frame and d.t_transmit == t

@@ -37,9 +37,16 @@ async def _matched(pub: Any) -> None:
 
 def _sample(frame: int, **kw: Any) -> bytes:
     base: dict[str, Any] = dict(
-        rigid_body_id=1, frame_number=frame, t_transmit=50.0 + frame / 240, latency=0.005,
-        latency_received=0.002, mean_marker_error=1e-4, position=(1.0, 2.0, 3.0),
-        quaternion_wxyz=(1.0, 0.0, 0.0, 0.0), tracking_valid=True, z_up=False,
+        rigid_body_id=1,
+        frame_number=frame,
+        t_transmit=50.0 + frame / 240,
+        latency=0.005,
+        latency_received=0.002,
+        mean_marker_error=1e-4,
+        position=(1.0, 2.0, 3.0),
+        quaternion_wxyz=(1.0, 0.0, 0.0, 0.0),
+        tracking_valid=True,
+        z_up=False,
     )
     base.update(kw)
     return pl.encode(pl.MocapSample(**base))
@@ -48,7 +55,9 @@ def _sample(frame: int, **kw: Any) -> bytes:
 def test_registry_and_config_errors() -> None:
     cls = registry.lookup("mocap", "zenoh")
     assert cls is ZenohMocap
-    m = registry.create("mocap", "zenoh", bodies={"hex": {"r_po_B": [0, 0, 0.1]}}, connect=["tcp/127.0.0.1:1"])
+    m = registry.create(
+        "mocap", "zenoh", bodies={"hex": {"r_po_B": [0, 0, 0.1]}}, connect=["tcp/127.0.0.1:1"]
+    )
     assert isinstance(m, ZenohMocap)
     with pytest.raises(ConfigError):
         ZenohMocap({"bad/name": None})
@@ -66,13 +75,21 @@ def test_emulator_to_backend_end_to_end() -> None:
         align = MotiveAlignment(UpAxis.Y, yaw_align=0.4, origin_I=np.array([0.5, -0.2, 0.0]))
         mount = RigidBodyMount(r_po_B=np.array([0.05, 0.0, 0.1]))
         emu = OptiTrackEmulator(
-            [EmulatedBody("hex", 1, mount), EmulatedBody("target", 2)], rate_hz=240, seed=4,
-            natnet_port=None, zenoh_listen=[ep], alignment=align, clock_drift_ppm=100.0,
+            [EmulatedBody("hex", 1, mount), EmulatedBody("target", 2)],
+            rate_hz=240,
+            seed=4,
+            natnet_port=None,
+            zenoh_listen=[ep],
+            alignment=align,
+            clock_drift_ppm=100.0,
         )
         emu.start()
         mocap = ZenohMocap(
-            {"hex": {"r_po_B": [0.05, 0.0, 0.1]}, "target": None}, connect=[ep], up_axis="y",
-            yaw_align=0.4, origin_I=(0.5, -0.2, 0.0),
+            {"hex": {"r_po_B": [0.05, 0.0, 0.1]}, "target": None},
+            connect=[ep],
+            up_axis="y",
+            yaw_align=0.4,
+            origin_I=(0.5, -0.2, 0.0),
         )
         await mocap.connect()
         try:
@@ -81,7 +98,10 @@ def test_emulator_to_backend_end_to_end() -> None:
 
             def truth(t: float) -> dict[str, Any]:
                 return {
-                    "hex": (np.array([math.cos(t), math.sin(t), -1.5]), quat_from_euler_zyx(0.1, -0.05, t)),
+                    "hex": (
+                        np.array([math.cos(t), math.sin(t), -1.5]),
+                        quat_from_euler_zyx(0.1, -0.05, t),
+                    ),
                     "target": (np.array([0.3 * t, 0.0, -0.52]), quat_from_euler_zyx(0, 0, 0.2)),
                 }
 
@@ -160,11 +180,18 @@ def test_rejections_invalid_tracking_stale_and_newest_wins() -> None:
             # configured Y-up stream says Z-up? (not configured here); NED (1, 3, -2) again
             await put(_sample(2, z_up=True, position=(1.0, -3.0, 2.0)))
             await put(_sample(3, tracking_valid=False, quaternion_wxyz=(0.0, 0.0, 0.0, 0.0)))
-            assert mocap.rejected == {"bad_length": 1, "bad_version": 1, "non_finite": 1, "out_of_order": 1}
+            assert mocap.rejected == {
+                "bad_length": 1,
+                "bad_version": 1,
+                "non_finite": 1,
+                "out_of_order": 1,
+            }
             assert mocap.counters["invalid_tracking"] == 1
             lat = mocap.latest("hex")
             assert lat is not None and not lat.tracking_valid
-            assert lat.frame_number == 2 and lat.stamp == (await mocap.next_pose()).stamp  # frame 2 (Z-up) valid
+            assert (
+                lat.frame_number == 2 and lat.stamp == (await mocap.next_pose()).stamp
+            )  # frame 2 (Z-up) valid
             assert mocap._queue.empty()  # type: ignore[union-attr]  # the invalid one never queued
             # Z-up sample: Motive (1, -3, 2) → NED (1, 3, -2)
             assert np.allclose(lat.p_I, [1.0, 3.0, -2.0], atol=1e-6)
@@ -346,7 +373,9 @@ def test_one_future_stamp_does_not_reset_the_clock_model() -> None:
                 lat = mocap.latest("hex")
                 assert lat is not None and lat.frame_number == j
                 ages.append(mocap.recent_age_s[-1])  # capture → arrival
-            assert max(ages) < 0.5  # real poses keep their true age (ms; a loaded VM: tens), not 10 s
+            assert (
+                max(ages) < 0.5
+            )  # real poses keep their true age (ms; a loaded VM: tens), not 10 s
             assert not mocap.is_stale("hex")
         finally:
             await _teardown(pubs, mocap)

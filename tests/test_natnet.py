@@ -56,7 +56,9 @@ def test_decode_hand_built_41() -> None:
 
 def test_decode_hand_built_30_no_sizes() -> None:
     p = struct.pack("<i", 1) + struct.pack("<i", 0) + struct.pack("<i", 0)
-    p += struct.pack("<i", 1) + struct.pack("<i3f4ffh", 2, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0)
+    p += struct.pack("<i", 1) + struct.pack(
+        "<i3f4ffh", 2, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0
+    )
     p += struct.pack("<i", 0) + struct.pack("<i", 0) + struct.pack("<ii", 0, 0)
     p += struct.pack("<IIdQQQh", 0, 0, 1.0, 1, 2, 3, 0)
     f = nn.decode_frame(p, (3, 0))
@@ -83,7 +85,11 @@ def test_connect_layout_and_server_info() -> None:
 
 def test_model_def_hand_built_41() -> None:
     rb = b"target\0" + struct.pack("<ii3f", 2, -1, 0.0, 0.0, 0.0) + struct.pack("<i", 2)
-    rb += struct.pack("<3f3f", 0.01, 0.0, 0.0, 0.0, 0.02, 0.0) + struct.pack("<ii", 1, 2) + b"M1\0M2\0"
+    rb += (
+        struct.pack("<3f3f", 0.01, 0.0, 0.0, 0.0, 0.02, 0.0)
+        + struct.pack("<ii", 1, 2)
+        + b"M1\0M2\0"
+    )
     p = struct.pack("<i", 1) + struct.pack("<ii", 1, len(rb)) + rb
     d = nn.decode_model_def(p, (4, 1))
     assert nn.rigid_body_names(d) == {2: "target"}
@@ -98,7 +104,9 @@ i16 = st.integers(-(2**15), 2**15 - 1)
 name = st.text(st.characters(blacklist_characters="\0", blacklist_categories=("Cs",)), max_size=12)
 rbd = st.builds(nn.RigidBodyData, i32, v3, st.tuples(f32, f32, f32, f32), f32, i16)
 lmd = st.builds(nn.LabeledMarker, i32, v3, f32, i16, f32)
-ana = st.builds(nn.AnalogData, i32, st.lists(st.lists(f32, max_size=3).map(tuple), max_size=2).map(tuple))
+ana = st.builds(
+    nn.AnalogData, i32, st.lists(st.lists(f32, max_size=3).map(tuple), max_size=2).map(tuple)
+)
 small = {"max_size": 3}
 
 
@@ -106,11 +114,37 @@ small = {"max_size": 3}
 def frames(draw: st.DrawFn, version: tuple[int, int]) -> nn.FrameOfData:
     return nn.FrameOfData(
         frame_number=draw(i32),
-        marker_sets=tuple(draw(st.lists(st.builds(nn.MarkerSetData, name, st.lists(v3, **small).map(tuple)), **small))),
+        marker_sets=tuple(
+            draw(
+                st.lists(
+                    st.builds(nn.MarkerSetData, name, st.lists(v3, **small).map(tuple)), **small
+                )
+            )
+        ),
         legacy_markers=tuple(draw(st.lists(v3, **small))),
         rigid_bodies=tuple(draw(st.lists(rbd, max_size=4))),
-        skeletons=tuple(draw(st.lists(st.builds(nn.SkeletonData, i32, st.lists(rbd, **small).map(tuple)), max_size=2))),
-        assets=tuple(draw(st.lists(st.builds(nn.AssetData, i32, st.lists(rbd, max_size=2).map(tuple), st.lists(lmd, max_size=2).map(tuple)), max_size=2))) if version >= (4, 1) else (),
+        skeletons=tuple(
+            draw(
+                st.lists(
+                    st.builds(nn.SkeletonData, i32, st.lists(rbd, **small).map(tuple)), max_size=2
+                )
+            )
+        ),
+        assets=tuple(
+            draw(
+                st.lists(
+                    st.builds(
+                        nn.AssetData,
+                        i32,
+                        st.lists(rbd, max_size=2).map(tuple),
+                        st.lists(lmd, max_size=2).map(tuple),
+                    ),
+                    max_size=2,
+                )
+            )
+        )
+        if version >= (4, 1)
+        else (),
         labeled_markers=tuple(draw(st.lists(lmd, **small))),
         force_plates=tuple(draw(st.lists(ana, max_size=2))),
         devices=tuple(draw(st.lists(ana, max_size=2))),
@@ -137,7 +171,11 @@ def test_frame_round_trip(version: tuple[int, int], data: st.DataObject) -> None
 
 
 rbdesc = st.builds(
-    nn.RigidBodyDescription, name, i32, i32, v3,
+    nn.RigidBodyDescription,
+    name,
+    i32,
+    i32,
+    v3,
     st.lists(st.builds(nn.RigidBodyMarkerDescription, v3, i32, name), **small).map(tuple),
 )
 desc = st.one_of(
@@ -157,7 +195,10 @@ def test_model_def_round_trip(version: tuple[int, int], ds: list[nn.Description]
 
 
 def test_raw_description_skipped_in_41() -> None:
-    ds: list[nn.Description] = [nn.RawDescription(5, b"\x01\x02\x03"), nn.RigidBodyDescription("a", 1)]
+    ds: list[nn.Description] = [
+        nn.RawDescription(5, b"\x01\x02\x03"),
+        nn.RigidBodyDescription("a", 1),
+    ]
     out = nn.decode_model_def(nn.decode_packet(nn.encode_model_def(ds, (4, 1)))[1], (4, 1))
     assert out == ds
     with pytest.raises(ProtocolError):  # 3.x cannot skip an unknown type

@@ -40,7 +40,10 @@ LATE_REASONS = {"clock_past", "clock_future", "latency", "too_old"}
 
 def _emu(**kw: Any) -> OptiTrackEmulator:
     return OptiTrackEmulator(
-        [EmulatedBody("hex", 1, MOUNT), EmulatedBody("Rigid_Body_7", 7)], rate_hz=kw.pop("rate_hz", 240), seed=11, **kw
+        [EmulatedBody("hex", 1, MOUNT), EmulatedBody("Rigid_Body_7", 7)],
+        rate_hz=kw.pop("rate_hz", 240),
+        seed=11,
+        **kw,
     )
 
 
@@ -57,7 +60,9 @@ class World:
         while (t := time.monotonic() - self.t0) < duration:
             if not self.paused:
                 tr = truth(t)
-                self.frames += len(self.emu.step(t, {"hex": tr["hex"], "Rigid_Body_7": tr["Rigid Body 7"]}))
+                self.frames += len(
+                    self.emu.step(t, {"hex": tr["hex"], "Rigid_Body_7": tr["Rigid Body 7"]})
+                )
             await asyncio.sleep(0.0005)
 
 
@@ -82,7 +87,9 @@ def test_emulator_relay_zenoh_backend_chain(version: tuple[int, int]) -> None:
         emu.start()
         relay_session = open_session("peer", listen=[ep])
         host, port = emu.natnet_address
-        relay = NatNetRelay(RelayConfig(server=host, command_port=port), zenoh_session=relay_session)
+        relay = NatNetRelay(
+            RelayConfig(server=host, command_port=port), zenoh_session=relay_session
+        )
         mocap = ZenohMocap({"hex": MOUNT, "Rigid_Body_7": None}, connect=[ep], up_axis="y")
         await mocap.connect()
         stop = asyncio.Event()
@@ -108,13 +115,21 @@ def test_emulator_relay_zenoh_backend_chain(version: tuple[int, int]) -> None:
                 poses.append(p)
             await asyncio.sleep(0.1)
             c = relay.counters
-            print(f"\nrelay counters {dict(c)}; emulator {emu.counters}; backend {dict(mocap.counters)}")
+            print(
+                f"\nrelay counters {dict(c)}; emulator {emu.counters}; backend {dict(mocap.counters)}"
+            )
             assert c["decode_errors"] == 1
             # every frame the emulator sent after the relay connected arrived and was published
-            sent_to_relay = emu.counters.natnet_datagrams_sent - 2  # minus server info and model def
+            sent_to_relay = (
+                emu.counters.natnet_datagrams_sent - 2
+            )  # minus server info and model def
             assert c["frames"] == sent_to_relay
             # (a frame may overtake the model definitions right after the handshake)
-            assert c["published"] == 2 * (c["frames"] - c["frames_before_modeldef"]) == mocap.counters["received"]
+            assert (
+                c["published"]
+                == 2 * (c["frames"] - c["frames_before_modeldef"])
+                == mocap.counters["received"]
+            )
             # This chain runs on the wall clock: a starved loop sends frames late, and the backend
             # rightly refuses what is too old (counted). Nothing else may be refused.
             late = sum(mocap.rejected.get(k, 0) for k in LATE_REASONS)
@@ -153,8 +168,13 @@ def test_modeldef_refresh_and_reconnect() -> None:
         host, port = emu.natnet_address
         got: list[tuple[str, bytes]] = []
         relay = NatNetRelay(
-            RelayConfig(server=host, command_port=port, silence_reconnect_s=0.3, modeldef_min_interval_s=0.1,
-                        bodies=("hex",)),
+            RelayConfig(
+                server=host,
+                command_port=port,
+                silence_reconnect_s=0.3,
+                modeldef_min_interval_s=0.1,
+                bodies=("hex",),
+            ),
             publish=lambda k, b: got.append((k, b)),
         )
         stop = asyncio.Event()
@@ -169,7 +189,9 @@ def test_modeldef_refresh_and_reconnect() -> None:
             n_req = relay.counters["modeldef_requests"]
             relay.names = {7: "Rigid_Body_7"}
             await _until(lambda: relay.names is not None and 1 in relay.names)
-            assert relay.counters["unknown_ids"] >= 1 and relay.counters["modeldef_requests"] > n_req
+            assert (
+                relay.counters["unknown_ids"] >= 1 and relay.counters["modeldef_requests"] > n_req
+            )
             # Motive falls silent: the relay reconnects, then data flows again
             world.paused = True
             await _until(lambda: relay.counters["reconnects"] >= 1, 3.0)
@@ -209,8 +231,20 @@ def test_cli_main_against_emulator() -> None:
         rc: list[int] = []
         th = threading.Thread(
             target=lambda: rc.append(
-                main(["--server", host, "--command-port", str(port), "--zenoh-listen", ep,
-                      "--duration", "2.0", "--stats-interval", "0"])
+                main(
+                    [
+                        "--server",
+                        host,
+                        "--command-port",
+                        str(port),
+                        "--zenoh-listen",
+                        ep,
+                        "--duration",
+                        "2.0",
+                        "--stats-interval",
+                        "0",
+                    ]
+                )
             )
         )
         th.start()

@@ -21,10 +21,15 @@ from sim.mocap import EmulatedBody, OptiTrackEmulator
 HEX = EmulatedBody("hex", 1, RigidBodyMount(r_po_B=np.array([0.0, 0.0, 0.08])))
 TGT = EmulatedBody("target", 2)
 Q_HEX = quat_from_euler_zyx(0.05, -0.02, 0.7)
-TRUTH = {"hex": (np.array([1.0, 2.0, -1.5]), Q_HEX), "target": (np.array([0.5, 0.0, -0.5]), np.array([1.0, 0, 0, 0]))}
+TRUTH = {
+    "hex": (np.array([1.0, 2.0, -1.5]), Q_HEX),
+    "target": (np.array([0.5, 0.0, -0.5]), np.array([1.0, 0, 0, 0])),
+}
 
 
-def _run(emu: OptiTrackEmulator, t_end: float, dt: float = 1e-3, t0: float = 0.0) -> list[nn.FrameOfData]:
+def _run(
+    emu: OptiTrackEmulator, t_end: float, dt: float = 1e-3, t0: float = 0.0
+) -> list[nn.FrameOfData]:
     out = []
     for i in range(round((t_end - t0) / dt)):
         out += emu.step(t0 + i * dt, TRUTH)
@@ -32,17 +37,23 @@ def _run(emu: OptiTrackEmulator, t_end: float, dt: float = 1e-3, t0: float = 0.0
 
 
 def test_rate_latency_and_clock() -> None:
-    emu = OptiTrackEmulator([HEX, TGT], rate_hz=240, natnet_port=None, seed=1, clock_drift_ppm=200.0)
+    emu = OptiTrackEmulator(
+        [HEX, TGT], rate_hz=240, natnet_port=None, seed=1, clock_drift_ppm=200.0
+    )
     frames = _run(emu, 1.0)
     # 240 frames per second of mocap time; the mocap clock runs 200 ppm fast
     assert abs(len(frames) - 240 * 1.0002) <= 2
     f = emu.clock_frequency
     lat = np.array([(fr.stamp_transmit - fr.stamp_mid_exposure) / f for fr in frames])
-    assert lat.min() >= 0.005 and np.median(lat) < 0.0065 and lat.max() < 0.008  # ~5 ms + jitter + 1 ms step
+    assert (
+        lat.min() >= 0.005 and np.median(lat) < 0.0065 and lat.max() < 0.008
+    )  # ~5 ms + jitter + 1 ms step
     mids = np.array([fr.stamp_mid_exposure for fr in frames]) / f
     assert np.all(np.diff(mids) > 0)
     assert abs(np.median(np.diff(mids)) - 1 / 240) < 1.1e-3  # quantised by the 1 ms world step
-    assert [fr.frame_number for fr in frames] == list(range(frames[0].frame_number, frames[0].frame_number + len(frames)))
+    assert [fr.frame_number for fr in frames] == list(
+        range(frames[0].frame_number, frames[0].frame_number + len(frames))
+    )
     # stamps are on the mocap clock: offset + (1 + drift) t_sim
     assert abs(mids[0] - emu.mocap_time(0.0)) < 1e-6
     assert all(fr.stamp_mid_exposure < fr.stamp_data_received <= fr.stamp_transmit for fr in frames)
@@ -80,7 +91,12 @@ def test_pose_in_motive_frame_with_noise_stats() -> None:
     # Y-up: the hex pivot is 1.5 + 0.08·cos(tilt) m up, i.e. Motive y ≈ 1.58
     assert abs(frames[0].rigid_bodies[0].position[1] - 1.58) < 0.01
     # markers of the marker set sit around the pivot
-    assert np.linalg.norm(np.array(frames[0].marker_sets[0].markers[0]) - frames[0].rigid_bodies[0].position) < 0.1
+    assert (
+        np.linalg.norm(
+            np.array(frames[0].marker_sets[0].markers[0]) - frames[0].rigid_bodies[0].position
+        )
+        < 0.1
+    )
 
 
 def test_dropouts_seeded_and_missing_truth() -> None:
@@ -95,7 +111,9 @@ def test_dropouts_seeded_and_missing_truth() -> None:
     out = []
     for i in range(50):
         out += emu.step(i * 1e-3, {"hex": TRUTH["hex"]})
-    assert out and all(not fr.rigid_bodies[1].tracking_valid and fr.rigid_bodies[0].tracking_valid for fr in out)
+    assert out and all(
+        not fr.rigid_bodies[1].tracking_valid and fr.rigid_bodies[0].tracking_valid for fr in out
+    )
 
 
 def test_slow_world_steps_skip_frames() -> None:
@@ -105,7 +123,9 @@ def test_slow_world_steps_skip_frames() -> None:
     assert emu.counters.frames_skipped > 100
 
 
-def _recv(sock: socket.socket, emu: OptiTrackEmulator, t: list[float], want: int, timeout: float = 3.0) -> tuple[int, bytes]:
+def _recv(
+    sock: socket.socket, emu: OptiTrackEmulator, t: list[float], want: int, timeout: float = 3.0
+) -> tuple[int, bytes]:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         t[0] += 1e-3
@@ -138,7 +158,10 @@ def test_natnet_unicast_over_loopback(version: tuple[int, int]) -> None:
             assert si.version == version and si.high_res_clock_frequency == emu.clock_frequency
             c.sendto(nn.encode_empty(nn.MessageId.REQUEST_MODELDEF) + b"\0", server)
             _, p = _recv(c, emu, t, nn.MessageId.MODELDEF)
-            assert nn.rigid_body_names(nn.decode_model_def(p, si.version)) == {1: "hex", 2: "target"}
+            assert nn.rigid_body_names(nn.decode_model_def(p, si.version)) == {
+                1: "hex",
+                2: "target",
+            }
             _, p = _recv(c, emu, t, nn.MessageId.FRAMEOFDATA)
             fr = nn.decode_frame(p, si.version)
             assert [rb.id for rb in fr.rigid_bodies] == [1, 2]
@@ -264,7 +287,11 @@ def test_third_party_natnet_sdk_client(version: tuple[int, int]) -> None:
         assert fn in sent  # the SDK read the same frame numbers …
     for i, pos, rot in got[-40:]:
         assert i in (1, 2)
-        ref = [f for f in emu.emitted if any(rb.position == pytest.approx(pos) for rb in f.rigid_bodies)]
+        ref = [
+            f
+            for f in emu.emitted
+            if any(rb.position == pytest.approx(pos) for rb in f.rigid_bodies)
+        ]
         n += bool(ref)
         assert len(rot) == 4 and abs(sum(x * x for x in rot) - 1) < 1e-5  # … and unit (x, y, z, w)
     assert n >= 38  # … and the same poses (float32 on the wire)

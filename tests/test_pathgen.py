@@ -28,12 +28,18 @@ def test_projection_lies_in_omega_and_is_idempotent(p, p_t, R_IT):
 
 
 @settings(max_examples=200)
-@given(st.floats(0.35, 0.6), st.floats(math.radians(10), math.radians(50)),
-       st.floats(-math.pi, math.pi), pt, R_T)
+@given(
+    st.floats(0.35, 0.6),
+    st.floats(math.radians(10), math.radians(50)),
+    st.floats(-math.pi, math.pi),
+    pt,
+    R_T,
+)
 def test_inside_omega_desired_is_current(length, beta, az, p_t, R_IT):
     # build a point of Ω in the target frame (z_T down: "up" is −z_T), then map to Σ_I
-    r_T = length * np.array([math.sin(beta) * math.cos(az), math.sin(beta) * math.sin(az),
-                             -math.cos(beta)])
+    r_T = length * np.array(
+        [math.sin(beta) * math.cos(az), math.sin(beta) * math.sin(az), -math.cos(beta)]
+    )
     p = p_t + R_IT @ r_T
     assume(OMEGA.contains(p, p_t, R_IT, tol=-1e-9))  # strictly inside (avoid boundary rounding)
     assert np.allclose(OMEGA.project(p, p_t, R_IT), p, atol=1e-12)
@@ -57,8 +63,12 @@ def test_omega_sits_above_the_target():
 
 def test_fallback_axis_directly_above_and_at_the_target():
     p_t = np.zeros(3)
-    for p in (np.array([0.0, 0.0, -0.5]), np.array([0.0, 0.0, -3.0]), np.zeros(3),
-              np.array([0.0, 0.0, 0.5])):
+    for p in (
+        np.array([0.0, 0.0, -0.5]),
+        np.array([0.0, 0.0, -3.0]),
+        np.zeros(3),
+        np.array([0.0, 0.0, 0.5]),
+    ):
         p_d = OMEGA.project(p, p_t, np.eye(3))
         assert np.isfinite(p_d).all() and OMEGA.contains(p_d, p_t, np.eye(3), tol=1e-9)
     # straight above: tilted by β_min about u × x_T = (−e₃) × e₁ = −e₂, i.e. towards +x_T
@@ -68,7 +78,9 @@ def test_fallback_axis_directly_above_and_at_the_target():
 
 
 def test_yaw_points_at_the_target_with_rate_limit_and_deadband():
-    gen = pg.PathGenerator(OMEGA, pg.PathGeneratorParams(yaw_rate_max=1.0, yaw_accel_max=math.inf, yaw_deadband_m=0.15))
+    gen = pg.PathGenerator(
+        OMEGA, pg.PathGeneratorParams(yaw_rate_max=1.0, yaw_accel_max=math.inf, yaw_deadband_m=0.15)
+    )
     p_t = np.array([0.0, 2.0, 0.0])  # east of the vehicle
     _, psi, _ = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.1)
     assert psi == pytest.approx(0.1)  # rate limited from the current yaw
@@ -80,8 +92,9 @@ def test_yaw_points_at_the_target_with_rate_limit_and_deadband():
     assert psi2 == pytest.approx(math.pi / 2)
     # wrap-around: from +170° towards −170° goes through 180°, not through 0
     gen = pg.PathGenerator(OMEGA, pg.PathGeneratorParams(yaw_rate_max=0.1, yaw_accel_max=math.inf))
-    _, psi, _ = gen.update(np.zeros(3), np.array([-1.0, -0.18, 0.0]), np.eye(3),
-                        math.radians(170), 1.0)
+    _, psi, _ = gen.update(
+        np.zeros(3), np.array([-1.0, -0.18, 0.0]), np.eye(3), math.radians(170), 1.0
+    )
     assert abs(wrap_pi(psi - math.radians(170))) == pytest.approx(0.1)
     assert abs(psi) > math.radians(170)
 
@@ -101,8 +114,16 @@ def test_a_fixed_yaw_goal_replaces_the_bearing_within_the_same_limits():
     assert np.all(np.abs(r) <= 1.0 + 1e-12)
     assert np.all(np.abs(np.diff(r)) <= 2.0 * 0.01 + 1e-12)
     # the goal's rate is zero: the bearing's rate (target moving) is not fed forward
-    _, _, rate = gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.01, np.zeros(3),
-                            np.array([1.0, 0.0, 0.0]), psi_goal=goal)
+    _, _, rate = gen.update(
+        np.zeros(3),
+        p_t,
+        np.eye(3),
+        0.0,
+        0.01,
+        np.zeros(3),
+        np.array([1.0, 0.0, 0.0]),
+        psi_goal=goal,
+    )
     assert abs(rate) < 1e-2
     with pytest.raises(InvalidInputError):
         gen.update(np.zeros(3), p_t, np.eye(3), 0.0, 0.01, psi_goal=math.nan)

@@ -200,8 +200,7 @@ def test_tilt_limit_keeps_vertical_thrust():
 
 
 def test_thrust_limits():
-    p = replace(PARAMS, thrust_max_N=60.0, thrust_min_N=20.0, v_max_up=10.0,
-                                 v_max_down=10.0)
+    p = replace(PARAMS, thrust_max_N=60.0, thrust_min_N=20.0, v_max_up=10.0, v_max_down=10.0)
     up = pc.PositionController(p).update(_inp(p_bd_I=np.array([0.0, 0.0, -20.0])), 0.01)
     assert up.F_d == pytest.approx(60.0) and up.saturation.thrust_max
     assert np.allclose(up.R_d, np.eye(3))
@@ -276,8 +275,14 @@ def test_rejects_bad_input():
         replace(PARAMS, tilt_max=2.0)
 
 
-def _follow_circle(params: pc.PositionControlParams, a_ff: bool, t_end: float = 20.0,
-                   radius: float = 1.0, omega: float = 1.0, dt: float = 0.002):
+def _follow_circle(
+    params: pc.PositionControlParams,
+    a_ff: bool,
+    t_end: float = 20.0,
+    radius: float = 1.0,
+    omega: float = 1.0,
+    dt: float = 0.002,
+):
     """Reference dynamics (p̈ = g e₃ − f_I, the attitude loop ideal) of O following a desired
     position that moves on a circle (a target at 1 m/s on a 1 m circle, fixed offset in Ω):
     v_t, a_t are the circle's. Returns the horizontal error ‖p_d − p‖ over the last period."""
@@ -295,8 +300,9 @@ def _follow_circle(params: pc.PositionControlParams, a_ff: bool, t_end: float = 
     for k in range(int(t_end / dt)):
         t = k * dt
         p_d, v_t, a_t = ref(t)
-        out = c.update(_inp(p_b_I=p, v_b_I=v, p_bd_I=p_d, v_t_I=v_t,
-                            a_t_I=a_t if a_ff else np.zeros(3)), dt)
+        out = c.update(
+            _inp(p_b_I=p, v_b_I=v, p_bd_I=p_d, v_t_I=v_t, a_t_I=a_t if a_ff else np.zeros(3)), dt
+        )
         if t > t_end - 2 * math.pi / omega:
             errs.append(float(np.linalg.norm((p_d - p)[:2])))
         a = G0 * E3 - out.f_I
@@ -310,8 +316,9 @@ def test_acceleration_feedforward_removes_the_steady_state_lag_on_a_circle():
     # feed-forward, and ë + k_v ė + k_v k_p e = 0 with it. On the circle a_t = −ω² r, so the
     # steady-state lag is ω² R / |k_v k_p − ω² + j k_v ω| without it, and zero with it.
     kp, kv, R, w = 1.0, 3.0, 1.0, 1.0
-    prm = replace(PARAMS, k_p=(kp, kp, 1.2), k_pv=(kv, kv, 4.0), k_iv=(0.0, 0.0, 0.0),
-                                   k_dv=(0.0, 0.0, 0.0))
+    prm = replace(
+        PARAMS, k_p=(kp, kp, 1.2), k_pv=(kv, kv, 4.0), k_iv=(0.0, 0.0, 0.0), k_dv=(0.0, 0.0, 0.0)
+    )
     lag = w * w * R / abs(complex(kv * kp - w * w, kv * w))
     no_ff = _follow_circle(prm, a_ff=False)
     assert np.mean(no_ff) == pytest.approx(lag, rel=0.03)  # ≈ 0.22 m

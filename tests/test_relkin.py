@@ -79,8 +79,16 @@ def test_eq6_closed_form_and_bundle():
     R = rot_zyx(0.0, 0.0, math.pi / 2)  # facing east
     p = rk.relative_position_B(np.zeros(3), np.array([0.0, 2.0, 0.5]), R)
     assert np.allclose(p, [2.0, 0.0, 0.5])  # target dead ahead, below
-    s = rk.relative_state(np.zeros(3), np.zeros(3), R, np.zeros(3), np.array([0.0, 2.0, 0.5]),
-                          np.zeros(3), np.eye(3), np.zeros(3))
+    s = rk.relative_state(
+        np.zeros(3),
+        np.zeros(3),
+        R,
+        np.zeros(3),
+        np.array([0.0, 2.0, 0.5]),
+        np.zeros(3),
+        np.eye(3),
+        np.zeros(3),
+    )
     assert np.allclose(s.p_bt_B, p) and np.allclose(s.R_BT, R.T)
 
 
@@ -103,21 +111,37 @@ def test_relative_state_is_the_four_functions():
         pb, vb, wb, pt, vt, wt = (rng.normal(size=3) for _ in range(6))
         s = rk.relative_state(pb, vb, R_IB, wb, pt, vt, R_IT, wt)
         assert np.allclose(s.p_bt_B, rk.relative_position_B(pb, pt, R_IB), rtol=0, atol=1e-15)
-        assert np.allclose(s.v_bt_B, rk.relative_velocity_B(pb, vb, pt, vt, R_IB, wb),
-                           rtol=0, atol=1e-14)
+        assert np.allclose(
+            s.v_bt_B, rk.relative_velocity_B(pb, vb, pt, vt, R_IB, wb), rtol=0, atol=1e-14
+        )
         assert np.allclose(s.R_BT, rk.relative_rotation(R_IB, R_IT), rtol=0, atol=1e-15)
-        assert np.allclose(s.omega_bt_B, rk.relative_angular_velocity_B(R_IB, wb, wt),
-                           rtol=0, atol=1e-15)
+        assert np.allclose(
+            s.omega_bt_B, rk.relative_angular_velocity_B(R_IB, wb, wt), rtol=0, atol=1e-15
+        )
 
 
 @pytest.mark.parametrize("bad", range(7))
 def test_relative_state_rejects_each_bad_input(bad):
-    args = [np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.ones(3), np.zeros(3), np.eye(3),
-            np.zeros(3)]
+    args = [
+        np.zeros(3),
+        np.zeros(3),
+        np.eye(3),
+        np.zeros(3),
+        np.ones(3),
+        np.zeros(3),
+        np.eye(3),
+        np.zeros(3),
+    ]
     reflection = np.diag([1.0, 1.0, -1.0])
-    args[[0, 2, 2, 3, 5, 6, 7][bad]] = [np.array([np.nan, 0, 0]), reflection,
-                                        np.full((3, 3), np.nan), np.zeros(2), np.array([0, np.inf, 0]),
-                                        np.eye(3) * 1.01, np.zeros(4)][bad]
+    args[[0, 2, 2, 3, 5, 6, 7][bad]] = [
+        np.array([np.nan, 0, 0]),
+        reflection,
+        np.full((3, 3), np.nan),
+        np.zeros(2),
+        np.array([0, np.inf, 0]),
+        np.eye(3) * 1.01,
+        np.zeros(4),
+    ][bad]
     with pytest.raises(InvalidInputError):
         rk.relative_state(*args)
 

@@ -36,9 +36,20 @@ def test_run_follows_a_lockstep_world(tmp_path: Path) -> None:
         cfg = tmp_path / "sitl.toml"
         cfg.write_text(_config(ep, tmp_path / "runs"))
         out = subprocess.run(
-            [sys.executable, "-m", "bridge.cli", "run", "--config", str(cfg), "--sim-clock",
-             "--duration", "4"],
-            capture_output=True, text=True, timeout=600,  # liveness bound
+            [
+                sys.executable,
+                "-m",
+                "bridge.cli",
+                "run",
+                "--config",
+                str(cfg),
+                "--sim-clock",
+                "--duration",
+                "4",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,  # liveness bound
         )
         w_gone = time.monotonic()
         time.sleep(1.0)  # the bridge is gone: the world runs on at the wall clock's pace

@@ -249,12 +249,20 @@ def test_sync_and_bulk(host: Host) -> None:
     run(host.chain, 0.2)
     replies = host.xfer(dxl.sync_read(126, 10, ids))
     assert [ct.decode_state_block(p.params)[1] for p in replies] == [10 * i for i in ids]
-    assert host.xfer(dxl.bulk_write([(1, ct.LED, b"\x01"), (8, ct.GOAL_CURRENT,
-                                                              struct.pack("<h", 100))])) == []
-    replies = host.xfer(dxl.bulk_read([(8, ct.GOAL_CURRENT, 2), (1, ct.LED, 1),
-                                       (3, ct.MODEL_NUMBER, 2)]))
-    assert [(p.id, p.params) for p in replies] == [(8, struct.pack("<h", 100)), (1, b"\x01"),
-                                                   (3, struct.pack("<H", 1020))]
+    assert (
+        host.xfer(
+            dxl.bulk_write([(1, ct.LED, b"\x01"), (8, ct.GOAL_CURRENT, struct.pack("<h", 100))])
+        )
+        == []
+    )
+    replies = host.xfer(
+        dxl.bulk_read([(8, ct.GOAL_CURRENT, 2), (1, ct.LED, 1), (3, ct.MODEL_NUMBER, 2)])
+    )
+    assert [(p.id, p.params) for p in replies] == [
+        (8, struct.pack("<h", 100)),
+        (1, b"\x01"),
+        (3, struct.pack("<H", 1020)),
+    ]
 
 
 def test_status_return_level(host: Host) -> None:
@@ -358,11 +366,21 @@ def test_units() -> None:
     assert addr["hardware_error_status"] == (70, 1) and addr["present_temperature"] == (146, 1)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.lists(st.binary(max_size=40) | st.builds(
-    dxl.encode_instruction, st.sampled_from([1, 2, 8, 9, dxl.BROADCAST_ID]),
-    st.sampled_from([*list(dxl.Instruction), 0x00, 0x42]),
-    st.binary(max_size=30)), max_size=8))
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    st.lists(
+        st.binary(max_size=40)
+        | st.builds(
+            dxl.encode_instruction,
+            st.sampled_from([1, 2, 8, 9, dxl.BROADCAST_ID]),
+            st.sampled_from([*list(dxl.Instruction), 0x00, 0x42]),
+            st.binary(max_size=30),
+        ),
+        max_size=8,
+    )
+)
 def test_chain_survives_fuzz(host: Host, chunks: list[bytes]) -> None:
     """Random bytes and random (well-framed) instructions: the chain never raises and keeps
     answering afterwards."""

@@ -105,8 +105,14 @@ def test_fc_defaults_equal_the_deployed_px4_parameters() -> None:
     deployed = _deploy_params()
     table = {d.name: d for d in param_table(HexParams())}
     shared = sorted(set(table) & set(deployed))
-    assert {"COM_OBL_RC_ACT", "COM_DISARM_LAND", "COM_DISARM_PRFLT", "EKF2_EV_DELAY",
-            "MC_ROLL_P", "MC_YAWRATE_P"} <= set(shared)
+    assert {
+        "COM_OBL_RC_ACT",
+        "COM_DISARM_LAND",
+        "COM_DISARM_PRFLT",
+        "EKF2_EV_DELAY",
+        "MC_ROLL_P",
+        "MC_YAWRATE_P",
+    } <= set(shared)
     wrong = {
         n: (table[n].default, deployed[n])
         for n in shared

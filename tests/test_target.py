@@ -58,7 +58,16 @@ def test_speed_yaw_rate_and_unicycle_constraint(kind: PathKind) -> None:
 
 def test_circle_geometry_and_direction() -> None:
     for cw in (True, False):
-        g = GroundTarget(TargetPath(PathKind.CIRCLE, speed_mps=0.3, radius_m=1.2, origin_I=(2.0, -1.0), heading=0.4, clockwise=cw))
+        g = GroundTarget(
+            TargetPath(
+                PathKind.CIRCLE,
+                speed_mps=0.3,
+                radius_m=1.2,
+                origin_I=(2.0, -1.0),
+                heading=0.4,
+                clockwise=cw,
+            )
+        )
         xs, _, oms = _run(g, 40.0)
         r = np.linalg.norm(xs - np.array([2.0, -1.0]), axis=1)
         assert np.allclose(r, 1.2, atol=1e-9)
@@ -96,7 +105,11 @@ def test_line_shuttles_and_turns_in_place() -> None:
 
 
 def test_random_walk_seeded_and_bounded() -> None:
-    mk = lambda s: GroundTarget(TargetPath(PathKind.RANDOM_WALK, speed_mps=0.3, arena_radius_m=1.5, seed=s))  # noqa: E731
+    def mk(s: int) -> GroundTarget:
+        return GroundTarget(
+            TargetPath(PathKind.RANDOM_WALK, speed_mps=0.3, arena_radius_m=1.5, seed=s)
+        )
+
     a, _, oa = _run(mk(3), 120.0)
     b, _, _ = _run(mk(3), 120.0)
     c, _, _ = _run(mk(4), 120.0)
@@ -109,7 +122,9 @@ def test_random_walk_seeded_and_bounded() -> None:
 def test_pose_frame_and_velocity() -> None:
     g = GroundTarget(TargetPath(PathKind.CIRCLE, heading=0.3))
     p, q = g.pose()
-    assert math.isclose(p[2], -(P.carrier_top_height_m + P.height_m / 2))  # cylinder centre above floor
+    assert math.isclose(
+        p[2], -(P.carrier_top_height_m + P.height_m / 2)
+    )  # cylinder centre above floor
     R = quat_to_rot(q)
     assert np.allclose(R @ [0, 0, 1], [0, 0, 1])  # z_T along the axis, pointing down
     assert np.allclose(R, rot_zyx(0, 0, 0.3))
@@ -133,15 +148,23 @@ def test_gripper_encloses() -> None:
     p_T, _ = g.pose()
     level = rot_zyx(0, 0, 0.7)  # closing axis y_E horizontal
     assert g.gripper_encloses(p_T, level, 0.10)
-    assert g.gripper_encloses(p_T + np.array([0.015, 0, 0.05]), level, 0.10)  # within the gap and the height
-    assert not g.gripper_encloses(p_T + np.array([0.04, 0, 0]), level, 0.10)  # cylinder would hit a finger
-    assert not g.gripper_encloses(p_T + np.array([0, 0, 0.11]), level, 0.10)  # below the cylinder's end
+    assert g.gripper_encloses(
+        p_T + np.array([0.015, 0, 0.05]), level, 0.10
+    )  # within the gap and the height
+    assert not g.gripper_encloses(
+        p_T + np.array([0.04, 0, 0]), level, 0.10
+    )  # cylinder would hit a finger
+    assert not g.gripper_encloses(
+        p_T + np.array([0, 0, 0.11]), level, 0.10
+    )  # below the cylinder's end
     assert not g.gripper_encloses(p_T, level, 0.05)  # opening smaller than the 6 cm diameter
     assert not g.gripper_encloses(p_T, rot_zyx(math.pi / 2, 0, 0), 0.10)  # closing along the axis
 
 
 def test_pull_out_model() -> None:
-    m = PullOutModel(static_N=4.0, kinetic_N=2.0, damping_Ns_per_m=8.0, stiffness_N_per_m=2000.0, depth_m=0.05)
+    m = PullOutModel(
+        static_N=4.0, kinetic_N=2.0, damping_Ns_per_m=8.0, stiffness_N_per_m=2000.0, depth_m=0.05
+    )
     assert m.force(0.0, 0.0) == 0.0
     assert math.isclose(m.force(0.001, 0.0), 2.0) and not m.slipping  # elastic, stuck
     assert math.isclose(m.force(0.0025, 0.1), 2.0 + 0.8) and m.slipping  # broke away at 4 N

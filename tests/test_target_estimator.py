@@ -54,9 +54,11 @@ def run(path, duration=12.0, hz=120.0, delay=0.012, seed=0, sp=5e-4, sa=8.7e-4):
 @pytest.mark.parametrize("name,path", [("line", line), ("circle", circle)])
 def test_velocity_and_yaw_rate(name, path):
     _, ev, ey, er = run(path)
-    print(f"{name} @0.3 m/s: |v| err rms {np.sqrt((ev**2).mean())*1e3:.1f} mm/s "
-          f"(max {ev.max()*1e3:.1f}), yaw err rms {math.degrees(np.sqrt((ey**2).mean())):.3f} deg, "
-          f"yaw-rate err rms {np.sqrt((er**2).mean()):.4f} rad/s")
+    print(
+        f"{name} @0.3 m/s: |v| err rms {np.sqrt((ev**2).mean()) * 1e3:.1f} mm/s "
+        f"(max {ev.max() * 1e3:.1f}), yaw err rms {math.degrees(np.sqrt((ey**2).mean())):.3f} deg, "
+        f"yaw-rate err rms {np.sqrt((er**2).mean()):.4f} rad/s"
+    )
     assert np.sqrt((ev**2).mean()) < 0.015 and ev.max() < 0.045
     assert np.sqrt((ey**2).mean()) < math.radians(0.3)
     assert np.sqrt((er**2).mean()) < 0.025
@@ -92,7 +94,7 @@ def test_start_from_rest_lag_is_bounded():
         est.update_pose(p + rng.normal(0, 5e-4, 3), fr.quat_from_euler_zyx(0, 0, yaw), t)
         if t > 1.0:
             worst = max(worst, float(np.linalg.norm(est.state_at(t).v_I - start(t)[1])))
-    print(f"start 0.5 m/s² → 0.3 m/s: worst velocity error {worst*1e3:.1f} mm/s")
+    print(f"start 0.5 m/s² → 0.3 m/s: worst velocity error {worst * 1e3:.1f} mm/s")
     assert worst < 0.06
 
 
@@ -123,8 +125,12 @@ def test_rejections_stale_and_reset():
         (est.update_pose([0, 0, 0], q, 1.0), Reject.DUPLICATE),
         (est.update_pose([0, 0, 0], 0.5 * q, 1.1), Reject.BAD_QUATERNION),
         (est.update_pose([3, 0, 0], q, 1.01), Reject.INNOVATION_GATE),
-        (est.update_rigid_body(RigidBodyPose("t", Stamp(1.1, 1.1), np.zeros(3), q,
-                                             tracking_valid=False)), Reject.TRACKING_LOST),
+        (
+            est.update_rigid_body(
+                RigidBodyPose("t", Stamp(1.1, 1.1), np.zeros(3), q, tracking_valid=False)
+            ),
+            Reject.TRACKING_LOST,
+        ),
     ]
     for res, reason in cases:
         assert not res and res.reason is reason
@@ -137,8 +143,15 @@ def test_rejections_stale_and_reset():
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.lists(st.tuples(st.floats(0.001, 0.2), st.floats(-5, 5), st.floats(-5, 5),
-                          st.floats(-math.pi, math.pi)), min_size=2, max_size=40))
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(0.001, 0.2), st.floats(-5, 5), st.floats(-5, 5), st.floats(-math.pi, math.pi)
+        ),
+        min_size=2,
+        max_size=40,
+    )
+)
 def test_covariance_symmetric_psd(samples):
     est = TargetEstimator()
     t = 0.0
@@ -187,9 +200,11 @@ def test_coordinated_turn_acceleration_is_the_centripetal_one():
     # finite differences of the turning velocity, and the lead turns it with v
     dt = 1e-6
     for lead in (0.0, 0.26):
+
         def v_at(t):
             c, s = math.cos(r * t), math.sin(r * t)
             return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], 0.0])
+
         fd = (v_at(lead + dt) - v_at(lead - dt)) / (2 * dt)
         assert np.allclose(coordinated_turn_acceleration(v, r, lead), fd, atol=1e-6)
     assert np.allclose(coordinated_turn_acceleration(np.array([0.5, 0.2, 0.1]), 0.0), 0.0)

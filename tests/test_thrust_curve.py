@@ -63,8 +63,13 @@ def test_factory_and_validation():
     assert isinstance(tc.thrust_curve("linear"), tc.LinearThrustCurve)
     assert isinstance(tc.thrust_curve("rotor_model"), tc.RotorModelThrustCurve)
     assert isinstance(tc.thrust_curve("hover", mass_kg=4.5, hover_thrust=0.4), tc.HoverThrustCurve)
-    for bad in (lambda: tc.thrust_curve("cubic"), lambda: tc.thrust_curve("hover"),
-                lambda: tc.HoverThrustCurve(4.5, 1.2), lambda: tc.HoverThrustCurve(0.0, 0.4),
-                lambda: tc.RotorModelThrustCurve(FMAX, 1.5), lambda: tc.LinearThrustCurve(0.0)):
+    for bad in (
+        lambda: tc.thrust_curve("cubic"),
+        lambda: tc.thrust_curve("hover"),
+        lambda: tc.HoverThrustCurve(4.5, 1.2),
+        lambda: tc.HoverThrustCurve(0.0, 0.4),
+        lambda: tc.RotorModelThrustCurve(FMAX, 1.5),
+        lambda: tc.LinearThrustCurve(0.0),
+    ):
         with pytest.raises(InvalidInputError):
             bad()

@@ -67,10 +67,20 @@ class FakeAutopilot:
     sim time waits for them, as the SITL lockstep does).
     """
 
-    def __init__(self, *, hb_rate: float = 10.0, telem_rate: float = 50.0, fc_offset: float = 500.0,
-                 fc_drift: float = 50e-6, sysid: int = 1, compid: int = 1,
-                 telemetry_latency: float = 0.003, offboard_timeout: float = 0.5,
-                 signing_key: bytes | None = None, clock: Clock | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        hb_rate: float = 10.0,
+        telem_rate: float = 50.0,
+        fc_offset: float = 500.0,
+        fc_drift: float = 50e-6,
+        sysid: int = 1,
+        compid: int = 1,
+        telemetry_latency: float = 0.003,
+        offboard_timeout: float = 0.5,
+        signing_key: bytes | None = None,
+        clock: Clock | None = None,
+    ) -> None:
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.mav = M.MAVLink(_Sink(self._write), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
@@ -95,8 +105,13 @@ class FakeAutopilot:
         self.reject_commands: dict[int, int] = {}  # command → MAV_RESULT to answer
         self.in_progress_commands: set[int] = set()
         self.foreign_ack_first: set[int] = set()  # answer another GCS (255/190) first, DENIED
-        self.params: dict[str, tuple[float, int]] = {"MPC_THR_HOVER": (0.37, M.MAV_PARAM_TYPE_REAL32),
-                                                     "COM_RC_IN_MODE": (struct.unpack("<f", struct.pack("<i", 4))[0], M.MAV_PARAM_TYPE_INT32)}
+        self.params: dict[str, tuple[float, int]] = {
+            "MPC_THR_HOVER": (0.37, M.MAV_PARAM_TYPE_REAL32),
+            "COM_RC_IN_MODE": (
+                struct.unpack("<f", struct.pack("<i", 4))[0],
+                M.MAV_PARAM_TYPE_INT32,
+            ),
+        }
         self.received: dict[str, list[tuple[float, Any]]] = {}
         self.commands: list[Any] = []
         self.message_intervals: dict[int, float] = {}
@@ -119,8 +134,9 @@ class FakeAutopilot:
         return (t_fc - self.fc_offset) / (1.0 + self.fc_drift) + self.t0
 
     # -- transport ------------------------------------------------------------------------
-    async def start_udp(self, vehicle_addr: tuple[str, int] | None = None,
-                        bind: tuple[str, int] = ("127.0.0.1", 0)) -> tuple[str, int]:
+    async def start_udp(
+        self, vehicle_addr: tuple[str, int] | None = None, bind: tuple[str, int] = ("127.0.0.1", 0)
+    ) -> tuple[str, int]:
         """Bind; send to ``vehicle_addr`` (udpin vehicle) or to whoever talks first."""
         loop = asyncio.get_running_loop()
         fake = self
@@ -239,10 +255,24 @@ class FakeAutopilot:
         elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
             self._ack(cmd, M.MAV_RESULT_ACCEPTED)
             if int(m.param1) == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-                self.send(M.MAVLink_autopilot_version_message(
-                    M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                    | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
-                    0x010E0000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1))
+                self.send(
+                    M.MAVLink_autopilot_version_message(
+                        M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                        | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                        | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                        | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+                        0x010E0000,
+                        0,
+                        0,
+                        0,
+                        [0] * 8,
+                        [0] * 8,
+                        [0] * 8,
+                        0,
+                        0,
+                        1,
+                    )
+                )
         else:
             self._ack(cmd, M.MAV_RESULT_UNSUPPORTED)
 
@@ -255,6 +285,7 @@ class FakeAutopilot:
 
     def _after(self, delay_s: float, fn: Callable[[], None]) -> None:
         """Call ``fn`` ``delay_s`` [s] from now on the fake's clock."""
+
         async def later() -> None:
             await clock_sleep(self.clock, delay_s)
             fn()
@@ -291,10 +322,18 @@ class FakeAutopilot:
     # -- tx loop ----------------------------------------------------------------------------
     def _heartbeat(self) -> None:
         base = px4_modes.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
-            px4_modes.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
-        self.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_HEXAROTOR, M.MAV_AUTOPILOT_PX4, base,
-                                              px4_modes.custom_mode(self.mode),
-                                              M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY, 3))
+            px4_modes.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
+        )
+        self.send(
+            M.MAVLink_heartbeat_message(
+                M.MAV_TYPE_HEXAROTOR,
+                M.MAV_AUTOPILOT_PX4,
+                base,
+                px4_modes.custom_mode(self.mode),
+                M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY,
+                3,
+            )
+        )
 
     def force_mode(self, mode: FlightMode, reason: str) -> None:
         """The FC changes mode on its own (failsafe), announcing why."""
@@ -306,10 +345,31 @@ class FakeAutopilot:
         t_meas = self.fc_time(t - self.telemetry_latency)
         ms = int(t_meas * 1e3)
         cy, sy = math.cos(self.yaw / 2), math.sin(self.yaw / 2)
-        self.send(M.MAVLink_attitude_quaternion_message(ms, cy, 0.0, 0.0, sy, 0.01, -0.02, 0.03,
-                                                        [0.0] * 4))
-        self.send(M.MAVLink_highres_imu_message(int(t_meas * 1e6), 0.1, -0.2, -9.81, 0.01, -0.02,
-                                                0.03, 0.2, 0.0, 0.4, 1013.0, 0.0, 10.0, 25.0, 0x1FFF, 0))
+        self.send(
+            M.MAVLink_attitude_quaternion_message(
+                ms, cy, 0.0, 0.0, sy, 0.01, -0.02, 0.03, [0.0] * 4
+            )
+        )
+        self.send(
+            M.MAVLink_highres_imu_message(
+                int(t_meas * 1e6),
+                0.1,
+                -0.2,
+                -9.81,
+                0.01,
+                -0.02,
+                0.03,
+                0.2,
+                0.0,
+                0.4,
+                1013.0,
+                0.0,
+                10.0,
+                25.0,
+                0x1FFF,
+                0,
+            )
+        )
         self.send(M.MAVLink_local_position_ned_message(ms, 1.0, 2.0, -3.0, 0.1, 0.2, -0.3))
 
     async def _run(self) -> None:
@@ -324,13 +384,18 @@ class FakeAutopilot:
             if t - t_slow >= 0.2:
                 t_slow = t
                 self.send(M.MAVLink_extended_sys_state_message(0, M.MAV_LANDED_STATE_ON_GROUND))
-                self.send(M.MAVLink_sys_status_message(0, 0, 0, 500, 24200, 1250, 87, 0, 0, 0, 0,
-                                                       0, 0))
+                self.send(
+                    M.MAVLink_sys_status_message(0, 0, 0, 500, 24200, 1250, 87, 0, 0, 0, 0, 0, 0)
+                )
                 cells = [4030] * 6 + [0xFFFF] * 4
-                self.send(M.MAVLink_battery_status_message(0, 0, 0, 2500, cells, 1250, 100, 0,
-                                                           86, 0, 0))
+                self.send(
+                    M.MAVLink_battery_status_message(0, 0, 0, 2500, cells, 1250, 100, 0, 86, 0, 0)
+                )
             self._telemetry(t)
-            if (self.mode is FlightMode.OFFBOARD and t - self.last_setpoint_t > self.offboard_timeout):
+            if (
+                self.mode is FlightMode.OFFBOARD
+                and t - self.last_setpoint_t > self.offboard_timeout
+            ):
                 self.force_mode(FlightMode.AUTO_LOITER, "Offboard signal lost, switching to hold")
             await clock_sleep(self.clock, period)
 
@@ -368,8 +433,13 @@ def level_q(yaw: float = 0.0) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
-async def stream_setpoints(veh: Any, duration: float, rate: float = 100.0,
-                           thrust_N: float = 30.0, clock: Clock | None = None) -> None:
+async def stream_setpoints(
+    veh: Any,
+    duration: float,
+    rate: float = 100.0,
+    thrust_N: float = 30.0,
+    clock: Clock | None = None,
+) -> None:
     """Level setpoints at ``rate`` [Hz] for ``duration`` [s] on ``clock`` (the vehicle's)."""
     clk = clock or veh.clock
     t_end = clk.now() + duration
@@ -498,8 +568,7 @@ class SimTarget(Target):
         from sim.fc.rig import FcRig
 
         self._clock = clock
-        self.rig = FcRig(client_port=vehicle_port, clock=FcClock(offset_s=1234.5,
-                                                                     drift_ppm=40.0))
+        self.rig = FcRig(client_port=vehicle_port, clock=FcClock(offset_s=1234.5, drift_ppm=40.0))
         self.rig.fc._listeners.append(self._record)  # test-side tap on what the FC parsed
         if isinstance(clock, MonotonicClock):
             self._run()
@@ -520,8 +589,9 @@ class SimTarget(Target):
 
     def _run(self) -> None:
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self.rig.run_realtime, args=(600.0, self._stop),
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self.rig.run_realtime, args=(600.0, self._stop), daemon=True
+        )
         self._thread.start()
 
     def _halt(self) -> None:
@@ -589,18 +659,27 @@ except ImportError:  # the SITL FC is optional for this suite
     pass
 
 
-def make_vehicle(backend: str, port: int, heartbeat_timeout_s: float = 1.0,
-                 clock: Clock | None = None, **kw: Any) -> Any:
+def make_vehicle(
+    backend: str, port: int, heartbeat_timeout_s: float = 1.0, clock: Clock | None = None, **kw: Any
+) -> Any:
     if backend == "pymavlink":
         from drivers.vehicle.pymavlink_backend import PymavlinkVehicle
 
-        return PymavlinkVehicle(url=f"udpin:127.0.0.1:{port}",
-                                heartbeat_timeout_s=heartbeat_timeout_s, clock=clock, **kw)
+        return PymavlinkVehicle(
+            url=f"udpin:127.0.0.1:{port}",
+            heartbeat_timeout_s=heartbeat_timeout_s,
+            clock=clock,
+            **kw,
+        )
     if backend == "mavsdk":
         from drivers.vehicle.mavsdk_backend import MavsdkVehicle
 
-        return MavsdkVehicle(url=f"udpin://127.0.0.1:{port}",
-                             heartbeat_timeout_s=heartbeat_timeout_s, clock=clock, **kw)
+        return MavsdkVehicle(
+            url=f"udpin://127.0.0.1:{port}",
+            heartbeat_timeout_s=heartbeat_timeout_s,
+            clock=clock,
+            **kw,
+        )
     raise ValueError(backend)
 
 
@@ -619,8 +698,9 @@ SIM_TIME_BACKENDS = {"pymavlink"}
 
 
 @contextlib.asynccontextmanager
-async def session(backend: str, target_name: str, wall: bool = False, **kw: Any
-                  ) -> AsyncIterator[tuple[Any, Target, Pace]]:
+async def session(
+    backend: str, target_name: str, wall: bool = False, **kw: Any
+) -> AsyncIterator[tuple[Any, Target, Pace]]:
     """A connected vehicle, its target FC and the time they share: sim time for a backend in
     :data:`SIM_TIME_BACKENDS` (unless ``wall``), else the wall clock."""
     port = free_udp_port()
@@ -658,8 +738,12 @@ async def session(backend: str, target_name: str, wall: bool = False, **kw: Any
 # The SITL FC runs its physics in Python beside the vehicle: a few s per test.
 params = pytest.mark.parametrize(
     ("backend", "target"),
-    [pytest.param(b, t, marks=[pytest.mark.slow] if t == "sim" else [])
-     for b in BACKENDS for t in TARGETS])
+    [
+        pytest.param(b, t, marks=[pytest.mark.slow] if t == "sim" else [])
+        for b in BACKENDS
+        for t in TARGETS
+    ],
+)
 
 
 # ------------------------------------------------------------------------------- suite --
@@ -673,9 +757,15 @@ async def test_connect_and_telemetry(backend: str, target: str) -> None:
         t_start = pace.now()
         ev = await pace.event(veh, VehicleEventKind.LINK_UP, 3.0)
         assert ev.kind is VehicleEventKind.LINK_UP
-        await pace.until(lambda: veh.telemetry.attitude is not None
-                         and veh.telemetry.local_position is not None
-                         and veh.telemetry.imu is not None, 5.0, "telemetry")
+        await pace.until(
+            lambda: (
+                veh.telemetry.attitude is not None
+                and veh.telemetry.local_position is not None
+                and veh.telemetry.imu is not None
+            ),
+            5.0,
+            "telemetry",
+        )
         await pace.sleep(1.0)  # let the clock offset converge
         now = pace.now()
         st = veh.telemetry.status
@@ -689,8 +779,9 @@ async def test_connect_and_telemetry(backend: str, target: str) -> None:
             assert s.t_local <= now + 1e-6
         if not pace.sim:  # a loaded machine delays the wall path: only the sign and magnitude
             for s in stamps:
-                assert s.t_local == pytest.approx(tgt.fc_to_local(s.t_source),
-                                                  abs=tgt.wall_timesync_bound_s)
+                assert s.t_local == pytest.approx(
+                    tgt.fc_to_local(s.t_source), abs=tgt.wall_timesync_bound_s
+                )
             return
         tol = 2 * tgt.timesync_tolerance_s
         for s in stamps:
@@ -710,9 +801,11 @@ async def test_timesync_offset_error(backend: str, target: str) -> None:
         errs = [veh.fc_time(t) - f for t, f in tgt.clock_pairs(t0, pace.now())]
         assert len(errs) >= (20 if pace.sim else 1)  # a starved paced rig parses few messages
         e = np.abs(np.asarray(errs))
-        print(f"\n[{backend}/{target}] TIMESYNC offset error vs the FC's known clock: "
-              f"mean {np.mean(errs) * 1e6:+.0f} us, median |err| {np.median(e) * 1e6:.0f} us, "
-              f"max {e.max() * 1e6:.0f} us ({'sim time' if pace.sim else 'wall clock'})")
+        print(
+            f"\n[{backend}/{target}] TIMESYNC offset error vs the FC's known clock: "
+            f"mean {np.mean(errs) * 1e6:+.0f} us, median |err| {np.median(e) * 1e6:.0f} us, "
+            f"max {e.max() * 1e6:.0f} us ({'sim time' if pace.sim else 'wall clock'})"
+        )
         if pace.sim:
             assert float(np.max(e)) < tgt.timesync_tolerance_s
         else:  # the wall path under load: no gross error
@@ -754,8 +847,10 @@ async def test_attitude_setpoints_and_com_offset_reach_fc(backend: str, target: 
             await pace.sleep(0.01)
         await pace.sleep(0.1)
         sps = tgt.received("SET_ATTITUDE_TARGET", since=t0)
-        print(f"\n[{backend}/{target}] setpoints at the FC: {len(sps)} in 1 s "
-              f"({n_offered} offered, 100 Hz configured)")
+        print(
+            f"\n[{backend}/{target}] setpoints at the FC: {len(sps)} in 1 s "
+            f"({n_offered} offered, 100 Hz configured)"
+        )
         if pace.sim:  # one per offer (each slot free), then hold-last repeats for 0.25 s
             assert n_offered <= len(sps) <= n_offered + 26
         else:
@@ -764,8 +859,9 @@ async def test_attitude_setpoints_and_com_offset_reach_fc(backend: str, target: 
         assert np.allclose(list(last.q), q, atol=1e-4)
         assert last.type_mask & 0b111 == 0b111  # roll/pitch (and, not given, yaw) rates masked
         assert last.thrust == pytest.approx(normalized(veh.thrust_map, 40.0)[0], abs=1e-6)
-        coms = [m for m in tgt.received("DEBUG_VECT", since=t0)
-                if str(m.name).rstrip("\0") == "COM_OFS"]
+        coms = [
+            m for m in tgt.received("DEBUG_VECT", since=t0) if str(m.name).rstrip("\0") == "COM_OFS"
+        ]
         assert coms, "no DEBUG_VECT COM_OFS"
         c = coms[-1]
         assert (c.x, c.y, c.z) == pytest.approx((0.01, -0.02, 0.05), abs=1e-6)
@@ -797,8 +893,11 @@ async def test_mode_change_detection(backend: str, target: str) -> None:
             # MAVSDK hands STATUSTEXT and HEARTBEAT over on different plugin callbacks: on a
             # loaded machine the reason may come after the mode change, but it comes.
             assert "FC switched to" in ev.detail
-            await pace.until(lambda: tgt.failsafe_reason in veh._last_statustext, 5.0,
-                             "the failsafe's STATUSTEXT")
+            await pace.until(
+                lambda: tgt.failsafe_reason in veh._last_statustext,
+                5.0,
+                "the failsafe's STATUSTEXT",
+            )
         stream.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await stream
@@ -815,10 +914,15 @@ async def test_vision_pose_reaches_fc_rate_limited(backend: str, target: str) ->
             veh.send_vision_pose(pace.now(), np.array([0.1, -0.2, -0.3]), level_q(0.25))
             await pace.sleep(0.005)
         await pace.sleep(0.1)
-        ours = [m for m in tgt.received("VISION_POSITION_ESTIMATE", since=t0)
-                if m.get_srcComponent() != 197]  # the SITL rig's own forwarder is comp 197
-        print(f"\n[{backend}/{target}] VISION_POSITION_ESTIMATE at the FC: {len(ours)} in 1 s "
-              f"(30 Hz configured, 200 Hz offered)")
+        ours = [
+            m
+            for m in tgt.received("VISION_POSITION_ESTIMATE", since=t0)
+            if m.get_srcComponent() != 197
+        ]  # the SITL rig's own forwarder is comp 197
+        print(
+            f"\n[{backend}/{target}] VISION_POSITION_ESTIMATE at the FC: {len(ours)} in 1 s "
+            f"(30 Hz configured, 200 Hz offered)"
+        )
         # 30 Hz: one per 1/30 s slot over the 1 s of offers, the last pending one flushed after
         # it. Never more on any machine (the limiter counts on the vehicle's clock); on sim time
         # exactly the slots.
@@ -894,8 +998,10 @@ async def test_setpoint_latency_to_fc(backend: str) -> None:
             if k in sent and abs(yaw - 1e-3 * (k + 1)) < 2e-4:
                 lat.append(t_rx - sent.pop(k))  # first arrival of each
         a = np.asarray(lat) * 1e3
-        print(f"\n[{backend}] setpoint call→FC latency ({'sim' if pace.sim else 'wall'}): "
-              f"median {np.median(a):.2f} ms, p99 {np.percentile(a, 99):.2f} ms over {len(a)}")
+        print(
+            f"\n[{backend}] setpoint call→FC latency ({'sim' if pace.sim else 'wall'}): "
+            f"median {np.median(a):.2f} ms, p99 {np.percentile(a, 99):.2f} ms over {len(a)}"
+        )
         if pace.sim:
             assert len(lat) == 200 and float(np.max(a)) == 0.0
         else:
@@ -921,8 +1027,9 @@ async def test_wall_clock_path_outcomes(target: str) -> None:
     """The pymavlink backend on the NUC's monotonic clock (the hardware path), against the fake
     and the SITL FC paced to the wall clock: connect, telemetry, arm, offboard with setpoints,
     a parameter — outcomes only, with generous bounds (the timing is the sim-time tests')."""
-    async with session("pymavlink", target, wall=True, command_timeout_s=2.0,
-                       mode_confirm_timeout_s=10.0) as (veh, tgt, pace):
+    async with session(
+        "pymavlink", target, wall=True, command_timeout_s=2.0, mode_confirm_timeout_s=10.0
+    ) as (veh, tgt, pace):
         assert isinstance(veh.clock, MonotonicClock)
         await pace.until(lambda: veh.telemetry.attitude is not None, 5.0, "telemetry")
         assert float(await pace.run(veh.get_param("MPC_THR_HOVER"), 10.0)) > 0.0

@@ -39,8 +39,9 @@ MavsdkVehicle = mavsdk_backend.MavsdkVehicle
 
 
 @contextlib.asynccontextmanager
-async def connected(fake: FakeAutopilot | None = None, **kw: Any) -> AsyncIterator[
-        tuple[Any, FakeAutopilot]]:
+async def connected(
+    fake: FakeAutopilot | None = None, **kw: Any
+) -> AsyncIterator[tuple[Any, FakeAutopilot]]:
     fake = fake or FakeAutopilot()
     port = free_udp_port()
     kw.setdefault("mode_confirm_timeout_s", 10.0)
@@ -73,8 +74,14 @@ async def test_timesync_and_stamps() -> None:
         err = await fc_time_error(veh, fake, WallPace())
         print(f"\nmavsdk TIMESYNC offset error vs fake FC clock: max |err| = {err * 1e6:.0f} us")
         assert err < 0.05  # no gross error (the offset is 4321 s); accuracy: pymavlink, sim time
-        await wait_until(lambda: None not in (veh.telemetry.attitude, veh.telemetry.imu,
-                                              veh.telemetry.local_position), 5.0, "telemetry")
+        await wait_until(
+            lambda: (
+                None
+                not in (veh.telemetry.attitude, veh.telemetry.imu, veh.telemetry.local_position)
+            ),
+            5.0,
+            "telemetry",
+        )
         att, imu, lp = veh.telemetry.attitude, veh.telemetry.imu, veh.telemetry.local_position
         assert att is not None and imu is not None and lp is not None
         for s in (att.stamp, imu.stamp, lp.stamp):
@@ -94,8 +101,10 @@ async def test_direct_setpoints_rate_yawrate_and_hold() -> None:
         await asyncio.sleep(0.05)
         n = fake.count("SET_ATTITUDE_TARGET", since=t0)
         span = time.monotonic() - t0
-        print(f"\nmavsdk direct setpoints at the FC: {n} in {span:.2f} s (offered 250/s, "
-              f"configured 100/s)")
+        print(
+            f"\nmavsdk direct setpoints at the FC: {n} in {span:.2f} s (offered 250/s, "
+            f"configured 100/s)"
+        )
         # Never faster than the limiter allows (a free slot after 0.9 periods), on any machine.
         assert 1 <= n <= 1 + span / (0.9 * 0.01)
         veh.send_attitude_target(level_q(0.5), 30.0, yaw_rate=-0.2)
@@ -170,10 +179,12 @@ async def test_actions_modes_rejections_params() -> None:
 async def test_vision_through_mocap_plugin() -> None:
     async with connected(vision_rate_hz=30.0, vision_time_base="fc") as (veh, fake):
         await wait_until(lambda: veh.timesync.synced, 5.0, "TIMESYNC")
-        t0, stamps = await stream_vision(veh, WallPace(), np.array([0.5, 0.25, -1.0]),
-                                         level_q(-1.0))
-        await wait_until(lambda: fake.count("VISION_POSITION_ESTIMATE", since=t0) >= 1, 5.0,
-                         "a vision pose")
+        t0, stamps = await stream_vision(
+            veh, WallPace(), np.array([0.5, 0.25, -1.0]), level_q(-1.0)
+        )
+        await wait_until(
+            lambda: fake.count("VISION_POSITION_ESTIMATE", since=t0) >= 1, 5.0, "a vision pose"
+        )
         await asyncio.sleep(0.5)
         vis = [m for t, m in fake.received.get("VISION_POSITION_ESTIMATE", []) if t >= t0]
         print(f"\nmavsdk VISION_POSITION_ESTIMATE at the FC: {len(vis)} from 1 s of poses")

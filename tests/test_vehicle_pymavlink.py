@@ -42,8 +42,9 @@ from drivers.vehicle.thrust import as_thrust_map, normalized
 
 
 @contextlib.asynccontextmanager
-async def connected(fake_kw: dict[str, Any] | None = None, timeout: float = 3.0,
-                    **kw: Any) -> AsyncIterator[tuple[PymavlinkVehicle, FakeAutopilot, SimPace]]:
+async def connected(
+    fake_kw: dict[str, Any] | None = None, timeout: float = 3.0, **kw: Any
+) -> AsyncIterator[tuple[PymavlinkVehicle, FakeAutopilot, SimPace]]:
     """A pymavlink vehicle connected to a fake PX4 (``FakeAutopilot(**fake_kw)``), both on sim
     time (``vehicle_time.SimPace``): what they do is the same on an idle and a loaded machine."""
     clock = VehicleClock()
@@ -56,7 +57,6 @@ async def connected(fake_kw: dict[str, Any] | None = None, timeout: float = 3.0,
     pace = SimPace(clock, FakePeer(fake))
     async with running(veh, fake, pace.run(task, timeout + 1.0)):
         yield veh, fake, pace
-
 
 
 def test_parse_url() -> None:
@@ -83,10 +83,20 @@ def test_registry_and_config_errors() -> None:
 
 def test_euler_and_covariance() -> None:
     r, p, y = 0.1, -0.2, 2.5
-    cr, sr, cp, sp, cy, sy = (math.cos(r / 2), math.sin(r / 2), math.cos(p / 2), math.sin(p / 2),
-                              math.cos(y / 2), math.sin(y / 2))
-    q = [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-         cr * cp * sy - sr * sp * cy]
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r / 2),
+        math.sin(r / 2),
+        math.cos(p / 2),
+        math.sin(p / 2),
+        math.cos(y / 2),
+        math.sin(y / 2),
+    )
+    q = [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
     assert ml.quat_to_euler_zyx(q) == pytest.approx((r, p, y), abs=1e-12)
     cov = ml.vision_covariance_ut21(1e-4, 4e-4)
     # upper triangle row-major: the diagonal of row i sits at sum_{k<i} (6-k)
@@ -122,8 +132,9 @@ async def test_timesync_maps_fc_stamps_onto_nuc_clock() -> None:
     fake_kw = {"fc_offset": 8123.25, "fc_drift": 80e-6, "telemetry_latency": 0.004}
     async with connected(fake_kw) as (veh, fake, pace):
         err = await fc_time_error(veh, fake, pace)
-        print(f"\nTIMESYNC offset error vs fake FC clock (sim time): max |err| = "
-              f"{err * 1e6:.1f} us")
+        print(
+            f"\nTIMESYNC offset error vs fake FC clock (sim time): max |err| = {err * 1e6:.1f} us"
+        )
         # The fake answers at once (round trip 0 on sim time): what is left is the filter's.
         assert err < 1e-4
         # A sample measured 4 ms before it was sent is stamped 4 ms before its arrival.
@@ -139,7 +150,10 @@ async def test_timesync_maps_fc_stamps_onto_nuc_clock() -> None:
 async def test_setpoint_stream_rate_mask_thrust_and_hold() -> None:
     curve = HoverThrustCurve(mass_kg=5.0, hover_thrust=0.5, g=10.0)
     async with connected(thrust_curve=curve, setpoint_rate_hz=100.0, setpoint_hold_s=0.2) as (
-            veh, fake, pace):
+        veh,
+        fake,
+        pace,
+    ):
         # the controller calls at 250 Hz: the link carries 100 Hz, newest wins
         t0 = pace.now()
         await pace.run(stream_setpoints(veh, 1.0, rate=250.0, thrust_N=25.0), 2.0)
@@ -175,8 +189,10 @@ async def test_setpoint_stream_250hz_capable() -> None:
         await pace.run(stream_setpoints(veh, 1.0, rate=250.0), 2.0)
         n = fake.count("SET_ATTITUDE_TARGET", since=t0)
         ts = np.diff([t for t, _ in fake.received["SET_ATTITUDE_TARGET"] if t >= t0])
-        print(f"\nsetpoints at the FC with setpoint_rate_hz=250: {n} in 1 s of sim time; "
-              f"inter-arrival median {np.median(ts) * 1e3:.2f} ms, max {ts.max() * 1e3:.2f} ms")
+        print(
+            f"\nsetpoints at the FC with setpoint_rate_hz=250: {n} in 1 s of sim time; "
+            f"inter-arrival median {np.median(ts) * 1e3:.2f} ms, max {ts.max() * 1e3:.2f} ms"
+        )
         assert 249 <= n <= 251
         assert float(np.median(ts)) == pytest.approx(0.004, abs=1e-6)
 
@@ -201,14 +217,26 @@ async def test_setpoint_input_validation() -> None:
 @run_async
 async def test_vision_rate_limited_fc_time_and_odometry_option() -> None:
     async with connected({"fc_offset": 321.0}, vision_rate_hz=30.0, vision_time_base="fc") as (
-            veh, fake, pace):
+        veh,
+        fake,
+        pace,
+    ):
         await pace.sleep(0.3)
         # mocap at 240 Hz, each pose measured 10 ms before it is sent
-        t0, stamps = await stream_vision(veh, pace, np.array([1.0, -2.0, -1.5]), level_q(0.7),
-                                         age_s=0.01, pos_var=1e-4, ang_var=4e-4)
+        t0, stamps = await stream_vision(
+            veh,
+            pace,
+            np.array([1.0, -2.0, -1.5]),
+            level_q(0.7),
+            age_s=0.01,
+            pos_var=1e-4,
+            ang_var=4e-4,
+        )
         vis = [m for t, m in fake.received.get("VISION_POSITION_ESTIMATE", []) if t >= t0]
-        print(f"\nVISION_POSITION_ESTIMATE at the FC: {len(vis)} in 1 s of sim time from "
-              f"{len(stamps)} poses")
+        print(
+            f"\nVISION_POSITION_ESTIMATE at the FC: {len(vis)} in 1 s of sim time from "
+            f"{len(stamps)} poses"
+        )
         assert 30 <= len(vis) <= 31  # the 1/30 s slots of 1 s, the last pending one flushed
         m = vis[-1]
         assert (m.x, m.y, m.z) == pytest.approx((1.0, -2.0, -1.5))
@@ -292,8 +320,11 @@ async def test_command_retry_timeout_rejection_in_progress() -> None:
         await pace.run(veh.takeoff(), 5.0)
         assert status_of(veh).mode is FlightMode.AUTO_TAKEOFF
         # message intervals were requested on connect
-        await pace.until(lambda: M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION in fake.message_intervals,
-                         2.0, "SET_MESSAGE_INTERVAL")
+        await pace.until(
+            lambda: M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION in fake.message_intervals,
+            2.0,
+            "SET_MESSAGE_INTERVAL",
+        )
         assert fake.message_intervals[M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION] == pytest.approx(1e4)
 
 
@@ -401,8 +432,13 @@ async def test_signing() -> None:
 async def test_serial_over_pty() -> None:
     """The wall-clock (hardware) path on a serial port: outcomes, generous bounds."""
     async with fake_on_pty() as (fake, device):
-        veh = PymavlinkVehicle(url=device, baud=921600, command_timeout_s=2.0,
-                               mode_confirm_timeout_s=10.0, heartbeat_timeout_s=5.0)
+        veh = PymavlinkVehicle(
+            url=device,
+            baud=921600,
+            command_timeout_s=2.0,
+            mode_confirm_timeout_s=10.0,
+            heartbeat_timeout_s=5.0,
+        )
         try:
             await veh.connect(timeout=wall_limit(3.0))
             await asyncio.wait_for(veh.arm(), wall_limit(10.0))
@@ -450,8 +486,6 @@ def test_int_param_bytewise_roundtrip() -> None:
 
 @pytest.mark.slow
 @pytest.mark.timeout(30)
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 @run_async
@@ -463,8 +497,9 @@ async def test_signing_against_sitl_fc() -> None:
     for veh_key, ok in ((key, True), (bytes(32), False)):
         port = free_udp_port()
         clock = VehicleClock()
-        veh = PymavlinkVehicle(url=f"udpin:127.0.0.1:{port}", signing_key=veh_key,
-                               heartbeat_timeout_s=2.5, clock=clock)
+        veh = PymavlinkVehicle(
+            url=f"udpin:127.0.0.1:{port}", signing_key=veh_key, heartbeat_timeout_s=2.5, clock=clock
+        )
         task = asyncio.create_task(veh.connect(timeout=2.0))
         await bound(veh, task)
         rig = rig_mod.FcRig(client_port=port, signing_key=key)
@@ -489,16 +524,19 @@ async def test_signing_against_sitl_fc() -> None:
             rig.close()
 
 
-
 @settings(max_examples=80, deadline=None)
-@given(st.lists(st.binary(min_size=0, max_size=40), min_size=1, max_size=6),
-       st.integers(1, 40))
+@given(st.lists(st.binary(min_size=0, max_size=40), min_size=1, max_size=6), st.integers(1, 40))
 def test_link_parser_resynchronises_after_garbage(garbage: list[bytes], chunk: int) -> None:
     """A byte stream (serial-like: arbitrary chunking) of garbage and good frames: never raises,
     counts the garbage, and every good frame comes through (late by at most one bogus length)."""
     got: list[Any] = []
-    link = ml.MavlinkLink("udpin:127.0.0.1:0", lambda m, t: got.append(m), time.monotonic,
-                          source_system=42, source_component=42)
+    link = ml.MavlinkLink(
+        "udpin:127.0.0.1:0",
+        lambda m, t: got.append(m),
+        time.monotonic,
+        source_system=42,
+        source_component=42,
+    )
     fc = M.MAVLink(None, 1, 1)
     stream = bytearray()
     for g in garbage:
@@ -512,7 +550,7 @@ def test_link_parser_resynchronises_after_garbage(garbage: list[bytes], chunk: i
     for _ in range(15):
         stream += M.MAVLink_heartbeat_message(13, 12, 0, 0, 4, 3).pack(fc)
     for i in range(0, len(stream), chunk):
-        link._on_bytes(bytes(stream[i:i + chunk]), None)
+        link._on_bytes(bytes(stream[i : i + chunk]), None)
     texts = [ml.statustext_str(m) for m in got if m.get_type() == "STATUSTEXT"]
     # a stray start byte in the garbage costs nothing but itself: every good frame survives
     # (up to a CRC-16 collision of a bogus frame, 2^-16 per stray start byte)
@@ -558,8 +596,9 @@ class _Foreign:
 
 
 def _autopilot_hb() -> Any:
-    return M.MAVLink_heartbeat_message(M.MAV_TYPE_HEXAROTOR, M.MAV_AUTOPILOT_PX4, 0, 0,
-                                       M.MAV_STATE_STANDBY, 3)
+    return M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_HEXAROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, M.MAV_STATE_STANDBY, 3
+    )
 
 
 @pytest.mark.timeout(20)
@@ -588,8 +627,12 @@ async def test_a_foreign_datagram_never_takes_the_link_over() -> None:
         spoof = _Foreign(1)
         intruder.send(_autopilot_hb(), to)
         spoof.send(_autopilot_hb(), to)
-        spoof.send(M.MAVLink_command_ack_message(M.MAV_CMD_COMPONENT_ARM_DISARM,
-                                                 M.MAV_RESULT_DENIED, 0, 0, 0, 0), to)
+        spoof.send(
+            M.MAVLink_command_ack_message(
+                M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_DENIED, 0, 0, 0, 0
+            ),
+            to,
+        )
         await wait_until(lambda: c.rx_foreign >= 13, 2.0, "foreign frames")
         n0 = fake.count("SET_ATTITUDE_TARGET")
         for _ in range(10):

@@ -24,8 +24,9 @@ def status_of(veh: Any) -> VehicleStatus:
 
 
 @contextlib.asynccontextmanager
-async def running(veh: Any, fake: FakeAutopilot, connecting: Awaitable[None]
-                  ) -> AsyncIterator[None]:
+async def running(
+    veh: Any, fake: FakeAutopilot, connecting: Awaitable[None]
+) -> AsyncIterator[None]:
     """Await the vehicle's connect task; close the vehicle, then the fake, on the way out."""
     try:
         await connecting
@@ -36,8 +37,9 @@ async def running(veh: Any, fake: FakeAutopilot, connecting: Awaitable[None]
 
 
 @contextlib.asynccontextmanager
-async def fake_on_pty(fake: FakeAutopilot | None = None
-                      ) -> AsyncIterator[tuple[FakeAutopilot, str]]:
+async def fake_on_pty(
+    fake: FakeAutopilot | None = None,
+) -> AsyncIterator[tuple[FakeAutopilot, str]]:
     """A fake FC on the master side of a raw pty; yields it and the slave's device path."""
     master, slave = os.openpty()
     tty.setraw(slave)
@@ -60,8 +62,9 @@ async def fake_on_pty(fake: FakeAutopilot | None = None
         os.close(slave)
 
 
-async def fc_time_error(veh: Any, fake: FakeAutopilot, pace: Pace, settle_s: float = 1.5,
-                        n: int = 20) -> float:
+async def fc_time_error(
+    veh: Any, fake: FakeAutopilot, pace: Pace, settle_s: float = 1.5, n: int = 20
+) -> float:
     """max |veh.fc_time(t) − true FC time| [s] over ``n`` instants 10 ms apart, after TIMESYNC
     had ``settle_s`` to converge (on ``pace``'s time)."""
     await pace.sleep(settle_s)
@@ -73,9 +76,17 @@ async def fc_time_error(veh: Any, fake: FakeAutopilot, pace: Pace, settle_s: flo
     return max(abs(e) for e in errs)
 
 
-async def stream_vision(veh: Any, pace: Pace, p_I: Any, q_IB: Any, duration_s: float = 1.0,
-                        rate_hz: float = 240.0, age_s: float = 0.0, pos_var: float = 1e-4,
-                        ang_var: float = 1e-4) -> tuple[float, list[float]]:
+async def stream_vision(
+    veh: Any,
+    pace: Pace,
+    p_I: Any,
+    q_IB: Any,
+    duration_s: float = 1.0,
+    rate_hz: float = 240.0,
+    age_s: float = 0.0,
+    pos_var: float = 1e-4,
+    ang_var: float = 1e-4,
+) -> tuple[float, list[float]]:
     """Mocap poses at ``rate_hz`` for ``duration_s``, each measured ``age_s`` before it is
     sent; then 0.1 s for the last to arrive. Returns (start time, the poses' times) [s]."""
     t0 = pace.now()

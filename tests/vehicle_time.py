@@ -189,8 +189,9 @@ class SimPace:
         if self.peer is None:
             return True
         ls = self.clock.lockstep
-        return (ls.delivered >= self.peer.sent_to_vehicle()
-                and self.peer.received_from_vehicle(ls.sent_count))
+        return ls.delivered >= self.peer.sent_to_vehicle() and self.peer.received_from_vehicle(
+            ls.sent_count
+        )
 
     async def settle(self) -> None:
         """Return once both sides have taken in what the other sent and the event loop has

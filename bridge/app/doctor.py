@@ -356,7 +356,9 @@ def jog_joint(bus: _Bus, k: int, dxl_id: int, cal: JointCal, step_rad: float,
         if mode != ct.OperatingMode.POSITION:
             bus.write_u(dxl_id, ct.TORQUE_ENABLE, 1, 0)  # EEPROM: torque off to write the mode
             bus.write_u(dxl_id, ct.OPERATING_MODE, 1, int(ct.OperatingMode.POSITION))
-        bus.write_u(dxl_id, ct.PROFILE_VELOCITY, 4, max(1, round(JOG_SPEED_RAD_S / ct.RAD_S_PER_VEL_COUNT)))
+        bus.write_u(
+            dxl_id, ct.PROFILE_VELOCITY, 4, max(1, round(JOG_SPEED_RAD_S / ct.RAD_S_PER_VEL_COUNT))
+        )
         bus.write_u(dxl_id, ct.PROFILE_ACCELERATION, 4, 0)
         bus.write_u(dxl_id, ct.GOAL_POSITION, 4, pos0)  # torque on holds where it is
         bus.write_u(dxl_id, ct.TORQUE_ENABLE, 1, 1)
@@ -457,9 +459,7 @@ async def check_fc(
             return rows
         # read after the parameter list: TIMESYNC has run for as long as that took
         ts = veh.timesync
-        rows.append(
-            timesync_check(ts.synced, ts.rtt_s, ts.offset_s, veh.counters.timesync_sent)
-        )
+        rows.append(timesync_check(ts.synced, ts.rtt_s, ts.offset_s, veh.counters.timesync_sent))
         att = veh.telemetry.attitude
         if got is not None and att is not None:
             got.psi_fc = _yaw_of(att.q_IB)
@@ -616,6 +616,7 @@ def _parser() -> argparse.ArgumentParser:
 
 async def _all(cfg: Any, a: argparse.Namespace) -> list[Check]:
     loop = asyncio.get_running_loop()
+
     def servo_rows() -> list[Check]:
         rows = check_servos(cfg)
         if a.jog and all(r.verdict is Verdict.PASS for r in rows):
@@ -645,9 +646,13 @@ def main(argv: list[str]) -> int:
 
     try:
         cfg = cfgmod.load(a.config)
-        if a.jog and not a.yes and not _ask_tty(
-            f"--jog moves each of the arm's joints by {a.jog_deg:g}° and back, one at a time. "
-            "Props off, arm clear of people and the frame? [y/N] "
+        if (
+            a.jog
+            and not a.yes
+            and not _ask_tty(
+                f"--jog moves each of the arm's joints by {a.jog_deg:g}° and back, one at a time. "
+                "Props off, arm clear of people and the frame? [y/N] "
+            )
         ):
             print(f"{PROG}: not confirmed, nothing moved", file=sys.stderr)
             return 2

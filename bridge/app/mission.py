@@ -267,8 +267,9 @@ class Mission:
                     self.outcome = f"released to the FC{air}: {self.outcome or 'operator'}"
                     self._go(o.t, Phase.DONE, f"operator: release{air}")
                 else:
-                    self.refusals.append(Refusal(o.t, cmd, f"only in fc_control, not in "
-                                                           f"{self.phase.value}"))
+                    self.refusals.append(
+                        Refusal(o.t, cmd, f"only in fc_control, not in {self.phase.value}")
+                    )
             elif cmd is Command.ABORT:
                 row = PHASES[self.phase]
                 if row.grounded:
@@ -305,8 +306,12 @@ class Mission:
             if PHASES[Phase.FC_CONTROL].rank > PHASES[self.phase].rank:
                 self._fc_land = True
                 self.outcome = f"failsafe: {worst.kind.value}"
-                self._go(o.t, Phase.FC_CONTROL, f"failsafe {worst.kind.value} before the "
-                         f"takeover ({worst.detail}): the FC lands it")
+                self._go(
+                    o.t,
+                    Phase.FC_CONTROL,
+                    f"failsafe {worst.kind.value} before the "
+                    f"takeover ({worst.detail}): the FC lands it",
+                )
             return
         # Never escalate *down*: a BLIND_DESCENT is not replaced by a HOLD, FC_CONTROL by nothing.
         if PHASES[target].rank > PHASES[self.phase].rank:
@@ -376,8 +381,12 @@ class Mission:
                 self._track_failures += 1
                 best = f"longest stay in Ω {self._best_stay:.1f} s of {prm.track_settle_s:.1f} s"
                 if self._track_failures < prm.max_track_attempts:
-                    self._go(o.t, Phase.APPROACH, f"track timeout ({best}): retry "
-                             f"{self._track_failures + 1} of {prm.max_track_attempts}")
+                    self._go(
+                        o.t,
+                        Phase.APPROACH,
+                        f"track timeout ({best}): retry "
+                        f"{self._track_failures + 1} of {prm.max_track_attempts}",
+                    )
                 else:
                     self.outcome = f"aborted: cannot follow the target in Ω ({best})"
                     self._go(o.t, Phase.ABORT_LAND, self.outcome)
@@ -389,8 +398,12 @@ class Mission:
                 self._reach_failures += 1
                 if self._reach_failures < prm.max_reach_attempts:
                     # stow, settle inside Ω again and retry (the arm re-plans from scratch)
-                    self._go(o.t, Phase.TRACK, f"reach timeout: retry {self._reach_failures + 1}"
-                             f" of {prm.max_reach_attempts}")
+                    self._go(
+                        o.t,
+                        Phase.TRACK,
+                        f"reach timeout: retry {self._reach_failures + 1}"
+                        f" of {prm.max_reach_attempts}",
+                    )
                 else:
                     self.outcome = "aborted: reach timeout"
                     self._go(o.t, Phase.ABORT_LAND, self.outcome)
@@ -423,12 +436,19 @@ class Mission:
                 if math.isnan(self._t_offboard):
                     self._t_offboard = o.t
                 if o.t - self._t_offboard >= prm.adopt_hold_s:
-                    self._go(o.t, Phase.ABORT_LAND, f"adopted: held {prm.adopt_hold_s:.1f} s "
-                             "in offboard, landing")
+                    self._go(
+                        o.t,
+                        Phase.ABORT_LAND,
+                        f"adopted: held {prm.adopt_hold_s:.1f} s in offboard, landing",
+                    )
             elif dt_phase > prm.takeover_timeout_s:
                 self._fc_land = True
-                self._go(o.t, Phase.FC_CONTROL, f"adopted: not in offboard after "
-                         f"{prm.takeover_timeout_s:.1f} s, the FC lands it")
+                self._go(
+                    o.t,
+                    Phase.FC_CONTROL,
+                    f"adopted: not in offboard after "
+                    f"{prm.takeover_timeout_s:.1f} s, the FC lands it",
+                )
         elif p is Phase.FC_CONTROL and o.fc_link_ok and o.landed and not o.armed:
             self._go(o.t, Phase.DONE, "the FC reports landed and disarmed")
 

@@ -110,8 +110,7 @@ def load_file(path: str | Path) -> list[ParamEntry]:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(
-            f"{p}: no such parameter file (give --params FILE; the repository's is "
-            f"{DEFAULT_FILE})"
+            f"{p}: no such parameter file (give --params FILE; the repository's is {DEFAULT_FILE})"
         ) from None
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{p}: cannot read ({e})") from None

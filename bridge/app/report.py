@@ -89,11 +89,7 @@ def mission_metrics(
     ee_at_grasp = None
     if grasp_t is not None and t.size:
         k = int(np.searchsorted(t, grasp_t))
-        before = [
-            j
-            for j in range(max(0, k - 50), min(k + 1, len(ticks)))
-            if phase[j] in _GRASPING
-        ]
+        before = [j for j in range(max(0, k - 50), min(k + 1, len(ticks))) if phase[j] in _GRASPING]
         if before:
             ee_at_grasp = float(ee[before[-1]])
     outcome = next((e.get("outcome") for e in reversed(events) if e.get("what") == "outcome"), "")
@@ -166,9 +162,7 @@ def plot_mission(ticks: list[dict[str, Any]], out: Path) -> list[Path]:
     phase = [r.get("phase", "") for r in ticks]
     p_b, p_t, p_bd = _arr(ticks, "p_b_I", 3), _arr(ticks, "p_t_I", 3), _arr(ticks, "p_bd_I", 3)
     # Fig. 8: trajectories (x north, y east; plotted east right, north up) and altitudes
-    fig, (ax, ax_h) = plt.subplots(
-        2, 1, figsize=(6.5, 8), gridspec_kw={"height_ratios": [3, 1.3]}
-    )
+    fig, (ax, ax_h) = plt.subplots(2, 1, figsize=(6.5, 8), gridspec_kw={"height_ratios": [3, 1.3]})
     traces = (("hex-rotor", p_b, "C0", "^"), ("target", p_t, "C1", "o"))
     for label, arr, color, marker in traces:
         ok = np.isfinite(arr[:, 0])

@@ -264,8 +264,9 @@ class Service:
     def _newest(self, name: str, t_estimator: float) -> float:
         """The newest valid pose time of ``name``: the backend's or the estimator's [s]."""
         p = self.mocap.latest(name)
-        return newest(p.stamp.t_local if p is not None and p.tracking_valid else math.nan,
-                      t_estimator)
+        return newest(
+            p.stamp.t_local if p is not None and p.tracking_valid else math.nan, t_estimator
+        )
 
     def _observation_inputs(self, t: float, veh: VehicleView | None) -> ObservationInputs:
         """This cycle's samples for :func:`~bridge.app.observation.observe`."""
@@ -435,11 +436,22 @@ class Service:
     async def _vehicle_loop(self) -> None:
         v = self.cfg.vehicle
         if v.cycle_on_mocap:
-            await run_triggered(self.clock, v.setpoint_rate_hz, self._vehicle_body,
-                                self.stats["vehicle"], self._stop, self._fresh_pose)
+            await run_triggered(
+                self.clock,
+                v.setpoint_rate_hz,
+                self._vehicle_body,
+                self.stats["vehicle"],
+                self._stop,
+                self._fresh_pose,
+            )
         else:
-            await run_periodic(self.clock, v.setpoint_rate_hz, self._vehicle_body,
-                               self.stats["vehicle"], self._stop)
+            await run_periodic(
+                self.clock,
+                v.setpoint_rate_hz,
+                self._vehicle_body,
+                self.stats["vehicle"],
+                self._stop,
+            )
 
     async def _vehicle_body(self, t: float) -> None:
         dt = (
@@ -784,8 +796,13 @@ def open_zenoh_session(cfg: Config, lockstep: bool = False) -> zenoh.Session:
     from drivers.zenoh_session import LOCKSTEP_EXTRA, open_session
 
     m = cfg.mocap
-    return open_session(m.mode, m.listen, m.connect, LOCKSTEP_EXTRA if lockstep else None,
-                        config_file=m.zenoh_config or None)
+    return open_session(
+        m.mode,
+        m.listen,
+        m.connect,
+        LOCKSTEP_EXTRA if lockstep else None,
+        config_file=m.zenoh_config or None,
+    )
 
 
 def open_run_log(
@@ -885,6 +902,7 @@ def main(argv: list[str]) -> int:
 
 async def _run(cfg: Config, start: bool, duration: float, sim_clock: bool = False) -> int:
     from drivers.simclock import SimClockFollower, follow_sim_clock
+
     stack = ControlStack(cfg)
     session = open_zenoh_session(cfg, lockstep=sim_clock)
     follower: SimClockFollower | None = None

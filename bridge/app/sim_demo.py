@@ -717,7 +717,9 @@ def main(argv: list[str]) -> int:
         print(f"aerograsp sim: {e}", file=sys.stderr)
         return 2
     if backend == "mavsdk" and not a.unsigned:
-        print("aerograsp sim: the mavsdk backend cannot sign MAVLink: add --unsigned", file=sys.stderr)
+        print(
+            "aerograsp sim: the mavsdk backend cannot sign MAVLink: add --unsigned", file=sys.stderr
+        )
         return 2
     if a.profile is None:
         a.profile = "px4-com"

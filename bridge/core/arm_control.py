@@ -273,8 +273,9 @@ class TargetViewFilter:
     ahead (interception), the rest low-passed at ``cutoff_hz`` [Hz]."""
 
     def __init__(self, cutoff_hz: float, lead_s: float = 0.0) -> None:
-        if not (math.isfinite(cutoff_hz) and cutoff_hz > 0.0 and math.isfinite(lead_s)
-                and lead_s >= 0.0):
+        if not (
+            math.isfinite(cutoff_hz) and cutoff_hz > 0.0 and math.isfinite(lead_s) and lead_s >= 0.0
+        ):
             raise ConfigError("TargetViewFilter: need cutoff_hz > 0 and lead_s >= 0, finite")
         self.cutoff_hz = float(cutoff_hz)
         self.lead_s = float(lead_s)

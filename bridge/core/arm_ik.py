@@ -161,9 +161,13 @@ def _analyse_svd(
     c: list[tuple[float, float, float]] = []  # z_j × A_j
     for j, (a0, a1, a2, b0, b1, b2) in enumerate(M.tolist()):
         v0, v1, v2, w0, w1, w2 = jv0[j], jv1[j], jv2[j], z0[j], z1[j], z2[j]
-        t.append((v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
-                  v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
-                  v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0))
+        t.append(
+            (
+                v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
+                v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
+                v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0,
+            )
+        )
         c.append((w1 * a2 - w2 * a1, w2 * a0 - w0 * a2, w0 * a1 - w1 * a0))
     dP = [0.0] * n_j
     s0 = s1 = s2 = 0.0  # Σ_{j>k} t_j
@@ -283,8 +287,9 @@ class ArmIk:
         self._k_C: F64 = np.zeros((6, N_JOINTS))
         self._k_C[0, :6] = self.D_T
         self._k_C[1:] = (self.D_J, self.W_diag, arm.q_lower, arm.q_upper, arm.dq_max)
-        self._k_g: F64 = np.array([p.eps, p.max_null_rate, p.sigma_damp, p.lambda_max,
-                                   p.limit_margin])
+        self._k_g: F64 = np.array(
+            [p.eps, p.max_null_rate, p.sigma_damp, p.lambda_max, p.limit_margin]
+        )
         # the last call's Vᵀ of J_W: the kernel's Jacobi SVD starts from it (q moves little
         # between calls: one or two sweeps); only the rounding of the result depends on it
         self._k_Vt: F64 = np.eye(N_JOINTS)
@@ -307,8 +312,7 @@ class ArmIk:
         qa = np.asarray(q, dtype=float)
         V = np.asarray(V_d, dtype=float)
         # one float sum is finite iff every entry is (overflow aside, then checked exactly)
-        if V.shape != (6,) or (not math.isfinite(sum(V.tolist()))
-                               and not np.all(np.isfinite(V))):
+        if V.shape != (6,) or (not math.isfinite(sum(V.tolist())) and not np.all(np.isfinite(V))):
             raise InvalidInputError(f"V_d must be a finite (6,) twist, got {V_d!r}")
         p = self.params
         a = p.alpha if alpha is None else float(alpha)
@@ -319,11 +323,13 @@ class ArmIk:
             # J_W's SVD by one-sided Jacobi inside the kernel (LAPACK's call costs more than the
             # whole kernel); LAPACK's if it reports a failure (rank < 5, no convergence)
             ok_svd, dq0, d_lim, f, smin, scale, ok, res = kernels.ik_step_jw(
-                J, self._DTDJ, V, qa, a, self._k_C, self._k_g, self._k_Vt)
+                J, self._DTDJ, V, qa, a, self._k_C, self._k_g, self._k_Vt
+            )
             if not ok_svd:
                 U, s, Vt = _svd_full(J * self._DTDJ)
-                dq0, d_lim, f, smin, scale, ok, res = kernels.ik_step(J, U, s, Vt, V, qa, a,
-                                                                      self._k_C, self._k_g)
+                dq0, d_lim, f, smin, scale, ok, res = kernels.ik_step(
+                    J, U, s, Vt, V, qa, a, self._k_C, self._k_g
+                )
             sat: tuple[int, ...] = ()
             if not ok:
                 d_lim, scale, sat = self._apply_limits_saturating(qa, J, V, dq0)
@@ -398,8 +404,9 @@ class ArmIk:
         sc = 1.0 if rmax <= 1.0 else 1.0 / rmax
         if rmax > 1.0:
             d = [x / rmax for x in d]
-        for x, qi, lo, hi, y in zip(d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(),
-                                    dm, strict=True):
+        for x, qi, lo, hi, y in zip(
+            d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(), dm, strict=True
+        ):
             u = (hi - qi) / m
             u = 0.0 if u < 0.0 else u
             ub = y * (1.0 if u > 1.0 else u)

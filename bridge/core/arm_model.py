@@ -213,9 +213,10 @@ class ArmModel:
     def within_limits(self, q: object, margin: float = 0.0) -> bool:
         a = _as_q(q).tolist()
         m = float(margin)
-        return all(lo + m <= x <= hi - m
-                   for x, lo, hi in zip(a, self.q_lower.tolist(), self.q_upper.tolist(),
-                                        strict=True))
+        return all(
+            lo + m <= x <= hi - m
+            for x, lo, hi in zip(a, self.q_lower.tolist(), self.q_upper.tolist(), strict=True)
+        )
 
     # ----------------------------------------------------------------------------- kinematics
     def _kinematics(self, q: F64) -> None:

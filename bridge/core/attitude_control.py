@@ -49,17 +49,21 @@ Tuple3 = tuple[float, float, float]
 # --- input checks (cheap: these run at the FC rate) -----------------------------------------
 
 
-
-
 def _mul9(a: F9, b: F9) -> F9:
     """Product of two row-major 3×3 matrices."""
     a00, a01, a02, a10, a11, a12, a20, a21, a22 = a
     b00, b01, b02, b10, b11, b12, b20, b21, b22 = b
-    return (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21,
-            a00 * b02 + a01 * b12 + a02 * b22, a10 * b00 + a11 * b10 + a12 * b20,
-            a10 * b01 + a11 * b11 + a12 * b21, a10 * b02 + a11 * b12 + a12 * b22,
-            a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21,
-            a20 * b02 + a21 * b12 + a22 * b22)
+    return (
+        a00 * b00 + a01 * b10 + a02 * b20,
+        a00 * b01 + a01 * b11 + a02 * b21,
+        a00 * b02 + a01 * b12 + a02 * b22,
+        a10 * b00 + a11 * b10 + a12 * b20,
+        a10 * b01 + a11 * b11 + a12 * b21,
+        a10 * b02 + a11 * b12 + a12 * b22,
+        a20 * b00 + a21 * b10 + a22 * b20,
+        a20 * b01 + a21 * b11 + a22 * b21,
+        a20 * b02 + a21 * b12 + a22 * b22,
+    )
 
 
 def _exp9(v0: float, v1: float, v2: float) -> F9:
@@ -71,9 +75,17 @@ def _exp9(v0: float, v1: float, v2: float) -> F9:
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
     t2 = th * th
     # I + a S(v) + b S(v)², S(v)² = v vᵀ − ‖v‖² I
-    return (1.0 + b * (v0 * v0 - t2), -a * v2 + b * v0 * v1, a * v1 + b * v0 * v2,
-            a * v2 + b * v0 * v1, 1.0 + b * (v1 * v1 - t2), -a * v0 + b * v1 * v2,
-            -a * v1 + b * v0 * v2, a * v0 + b * v1 * v2, 1.0 + b * (v2 * v2 - t2))
+    return (
+        1.0 + b * (v0 * v0 - t2),
+        -a * v2 + b * v0 * v1,
+        a * v1 + b * v0 * v2,
+        a * v2 + b * v0 * v1,
+        1.0 + b * (v1 * v1 - t2),
+        -a * v0 + b * v1 * v2,
+        -a * v1 + b * v0 * v2,
+        a * v0 + b * v1 * v2,
+        1.0 + b * (v2 * v2 - t2),
+    )
 
 
 def _yaw_weighted_setpoint_f(R: F9, Rd: F9, yaw_weight: float) -> F9:
@@ -97,9 +109,17 @@ def _yaw_weighted_setpoint_f(R: F9, Rd: F9, yaw_weight: float) -> F9:
     alpha = math.atan2(y0 * Rd[0] + y1 * Rd[3] + y2 * Rd[6], x0 * Rd[0] + x1 * Rd[3] + x2 * Rd[6])
     ca, sa = math.cos(w * alpha), math.sin(w * alpha)
     # R_red Rz(w α)
-    return (ca * x0 + sa * y0, -sa * x0 + ca * y0, q0,
-            ca * x1 + sa * y1, -sa * x1 + ca * y1, q1,
-            ca * x2 + sa * y2, -sa * x2 + ca * y2, q2)
+    return (
+        ca * x0 + sa * y0,
+        -sa * x0 + ca * y0,
+        q0,
+        ca * x1 + sa * y1,
+        -sa * x1 + ca * y1,
+        q1,
+        ca * x2 + sa * y2,
+        -sa * x2 + ca * y2,
+        q2,
+    )
 
 
 def _attitude_error_f(R: F9, Rsp: F9) -> tuple[float, float, float]:
@@ -115,16 +135,27 @@ def _attitude_error_f(R: F9, Rsp: F9) -> tuple[float, float, float]:
     return 0.5 * (e21 - e12), 0.5 * (e02 - e20), 0.5 * (e10 - e01)
 
 
-
-
 def _kernel_args_ok(R: object, Rd: object, w: object, c: object) -> bool:
     """The compiled step's argument types: C-contiguous float64 arrays of the right shapes (an
     other type takes the Python path; numba would otherwise compile a variant)."""
-    return (type(R) is np.ndarray and type(Rd) is np.ndarray and type(w) is np.ndarray
-            and type(c) is np.ndarray and R.shape == (3, 3) and Rd.shape == (3, 3)
-            and w.shape == (3,) and c.shape == (3,) and R.dtype == _F64 and Rd.dtype == _F64
-            and w.dtype == _F64 and c.dtype == _F64 and R.flags.c_contiguous
-            and Rd.flags.c_contiguous and w.flags.c_contiguous and c.flags.c_contiguous)
+    return (
+        type(R) is np.ndarray
+        and type(Rd) is np.ndarray
+        and type(w) is np.ndarray
+        and type(c) is np.ndarray
+        and R.shape == (3, 3)
+        and Rd.shape == (3, 3)
+        and w.shape == (3,)
+        and c.shape == (3,)
+        and R.dtype == _F64
+        and Rd.dtype == _F64
+        and w.dtype == _F64
+        and c.dtype == _F64
+        and R.flags.c_contiguous
+        and Rd.flags.c_contiguous
+        and w.flags.c_contiguous
+        and c.flags.c_contiguous
+    )
 
 
 _F64 = np.dtype(np.float64)
@@ -201,7 +232,12 @@ def max_torque_B(hex_params: HexParams | None = None) -> Vec3:
     spin = hp.rotor_spin_dirs()
     # rotor i pushes −T e₃ at (x_i, y_i, 0): torque (−y_i T, x_i T, ±k T)
     B = np.vstack(
-        (-pos[:, 1] * T, pos[:, 0] * T, spin * hp.yaw_moment_per_thrust_m * T, -np.ones(len(pos)) * T)
+        (
+            -pos[:, 1] * T,
+            pos[:, 0] * T,
+            spin * hp.yaw_moment_per_thrust_m * T,
+            -np.ones(len(pos)) * T,
+        )
     )
     P = np.linalg.pinv(B)
     scales = []
@@ -249,9 +285,17 @@ class GeometricAttitudeController:
         self._rate_max_f = tuple(self._rate_max.tolist())
         self._k_p_f = tuple(self._k_p.tolist())
         self._k_d_f = tuple(self._k_d.tolist())
-        self._k_prm: F64 = np.array([p.yaw_weight, *self._k_R_f, *self._rate_max_f,
-                                     *self._k_p_f, *self._k_d_f, p.d_cutoff_hz,
-                                     1.0 if p.compensation else 0.0])
+        self._k_prm: F64 = np.array(
+            [
+                p.yaw_weight,
+                *self._k_R_f,
+                *self._rate_max_f,
+                *self._k_p_f,
+                *self._k_d_f,
+                p.d_cutoff_hz,
+                1.0 if p.compensation else 0.0,
+            ]
+        )
         self.omega_d_B: Vec3 = np.zeros(3)
         self.e_R: Vec3 = np.zeros(3)
         self.delta_M_B: Vec3 = np.zeros(3)
@@ -274,23 +318,37 @@ class GeometricAttitudeController:
         k0, k1, k2 = self._k_R_f
         m0, m1, m2 = self._rate_max_f
         # eq. (23), erratum sign, then the per-axis rate limits
-        return (min(max(-k0 * e0, -m0), m0), min(max(-k1 * e1, -m1), m1),
-                min(max(-k2 * e2, -m2), m2))
+        return (
+            min(max(-k0 * e0, -m0), m0),
+            min(max(-k1 * e1, -m1), m1),
+            min(max(-k2 * e2, -m2), m2),
+        )
 
     def update(
         self, R_IB: Mat3, R_d: Mat3, omega_B: Vec3, dt: float, r_oc_B: Vec3, F_d: float
     ) -> Vec3:
         """One inner-loop step → M_B [N·m] about O in Σ_B."""
-        if (kernels.ENABLED and type(self).rate_setpoint is GeometricAttitudeController.rate_setpoint
-                and _kernel_args_ok(R_IB, R_d, omega_B, r_oc_B)):
+        if (
+            kernels.ENABLED
+            and type(self).rate_setpoint is GeometricAttitudeController.rate_setpoint
+            and _kernel_args_ok(R_IB, R_d, omega_B, r_oc_B)
+        ):
             # the whole step, its input checks included, in one compiled call (not for a
             # subclass that reshapes the rate setpoint); an input that fails them takes the
             # path below, whose checks raise with the input's name
             prev = self._omega_prev
             ok, out = kernels.geometric_attitude_step(
-                R_IB, R_d, omega_B, r_oc_B, float(dt), float(F_d), self._k_prm,
-                self._omega_dot_f if prev is None else prev, prev is not None,
-                self._omega_dot_f)
+                R_IB,
+                R_d,
+                omega_B,
+                r_oc_B,
+                float(dt),
+                float(F_d),
+                self._k_prm,
+                self._omega_dot_f if prev is None else prev,
+                prev is not None,
+                self._omega_dot_f,
+            )
             if ok:
                 self.omega_d_B, self.e_R, self.delta_M_B = out[3:6], out[6:9], out[9:12]
                 if prev is not None:

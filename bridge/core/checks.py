@@ -90,19 +90,27 @@ def rot_allclose(name: str, x: object) -> Mat3:
         raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
     (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
     if not math.isfinite(a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22) and not (
-            np.isfinite(a).all()):
+        np.isfinite(a).all()
+    ):
         raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
     # RᵀR ≈ I (entry-wise, as np.allclose(atol=1e-3) with rtol 1e-5) and det ≈ +1, in floats
     # (chained comparisons: generators over the entries would cost more than the arithmetic)
     td = 1e-3 + 1e-5
-    ok_diag = (-td <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= td
-               and -td <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= td
-               and -td <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= td)
-    ok_off = (-1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
-              and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
-              and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3)
-    det = (a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20)
-           + a02 * (a10 * a21 - a11 * a20))
+    ok_diag = (
+        -td <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= td
+        and -td <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= td
+        and -td <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= td
+    )
+    ok_off = (
+        -1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
+        and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
+        and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3
+    )
+    det = (
+        a00 * (a11 * a22 - a12 * a21)
+        - a01 * (a10 * a22 - a12 * a20)
+        + a02 * (a10 * a21 - a11 * a20)
+    )
     if not (ok_diag and ok_off) or abs(det - 1.0) > 1e-3:
         raise InvalidInputError(f"{name} is not a rotation matrix")
     return a

@@ -146,8 +146,10 @@ class TimesyncEstimator:
             return self._reject(SyncReject.NEGATIVE_RTT, rtt)
         self._rtts.append(rtt)
         rtt_floor = min(self._rtts)
-        gate = min(self.cfg.max_rtt_s,
-                   max(self.cfg.rtt_rel_gate * rtt_floor, rtt_floor + self.cfg.rtt_abs_margin_s))
+        gate = min(
+            self.cfg.max_rtt_s,
+            max(self.cfg.rtt_rel_gate * rtt_floor, rtt_floor + self.cfg.rtt_abs_margin_s),
+        )
         if rtt > gate:
             return self._reject(SyncReject.RTT_TOO_HIGH, rtt)
         t_mid = 0.5 * (t_sent + t_local_s)
@@ -328,8 +330,9 @@ class LatencyMapper:
             raise ClockSampleRejected(SyncReject.NON_FINITE)
         if t_arrival_local_s < self._last_arrival:
             self.rejections[SyncReject.TIME_BACKWARDS] += 1
-            raise ClockSampleRejected(SyncReject.TIME_BACKWARDS,
-                                      f"{t_arrival_local_s} < {self._last_arrival}")
+            raise ClockSampleRejected(
+                SyncReject.TIME_BACKWARDS, f"{t_arrival_local_s} < {self._last_arrival}"
+            )
         self._last_arrival = t_arrival_local_s
         t, y = t_arrival_local_s, t_arrival_local_s - t_transmit_remote_s
         c = self.cfg
@@ -362,8 +365,7 @@ class LatencyMapper:
                     # Seed from the second half of the streak only: a frame sent before the step
                     # and delayed by about the step size would fake a too-low envelope.
                     t_half = self._above_since + 0.5 * c.jump_confirm_s
-                    self._jump(*min((s for s in self._above if s[0] >= t_half),
-                                    key=lambda s: s[1]))
+                    self._jump(*min((s for s in self._above if s[0] >= t_half), key=lambda s: s[1]))
                     return True
                 if y > env + c.past_tol_s:
                     return self._refuse(SyncReject.PAST, y - env)
@@ -385,9 +387,7 @@ class LatencyMapper:
         if streak and abs(y - streak[0][1]) > c.step_agree_s:
             streak.clear()  # not the same step: start over from this sample
         streak.append((t, y))
-        return (
-            len(streak) >= c.jump_confirm_samples and t - streak[0][0] >= c.jump_confirm_s
-        )
+        return len(streak) >= c.jump_confirm_samples and t - streak[0][0] >= c.jump_confirm_s
 
     def _agreeing(self, streak: list[tuple[float, float]]) -> bool:
         c = self.cfg

@@ -149,12 +149,15 @@ def step(
 
     k1 = _derivative(v0, R0, w0, F, M, r, m, J, g)
     h = 0.5 * dt
-    k2 = _derivative(v0 + h * k1.v_dot_I, R0 + h * k1.R_dot_IB, w0 + h * k1.omega_dot_B,
-                     F, M, r, m, J, g)
-    k3 = _derivative(v0 + h * k2.v_dot_I, R0 + h * k2.R_dot_IB, w0 + h * k2.omega_dot_B,
-                     F, M, r, m, J, g)
-    k4 = _derivative(v0 + dt * k3.v_dot_I, R0 + dt * k3.R_dot_IB, w0 + dt * k3.omega_dot_B,
-                     F, M, r, m, J, g)
+    k2 = _derivative(
+        v0 + h * k1.v_dot_I, R0 + h * k1.R_dot_IB, w0 + h * k1.omega_dot_B, F, M, r, m, J, g
+    )
+    k3 = _derivative(
+        v0 + h * k2.v_dot_I, R0 + h * k2.R_dot_IB, w0 + h * k2.omega_dot_B, F, M, r, m, J, g
+    )
+    k4 = _derivative(
+        v0 + dt * k3.v_dot_I, R0 + dt * k3.R_dot_IB, w0 + dt * k3.omega_dot_B, F, M, r, m, J, g
+    )
     s = dt / 6.0
     p = p0 + s * (k1.p_dot_I + 2 * k2.p_dot_I + 2 * k3.p_dot_I + k4.p_dot_I)
     v = v0 + s * (k1.v_dot_I + 2 * k2.v_dot_I + 2 * k3.v_dot_I + k4.v_dot_I)

@@ -106,7 +106,8 @@ def _floats3(x: ArrayLike) -> tuple[float, float, float] | Reject:
         return Reject.BAD_SHAPE
     v0, v1, v2 = a.tolist()
     if not math.isfinite(v0 + v1 + v2) and not (
-            math.isfinite(v0) and math.isfinite(v1) and math.isfinite(v2)):
+        math.isfinite(v0) and math.isfinite(v1) and math.isfinite(v2)
+    ):
         return Reject.NON_FINITE
     return v0, v1, v2
 
@@ -236,11 +237,19 @@ _EYE15 = np.eye(15)
 _EYE12 = np.eye(12)
 # Flat indices (12×12) of the CV step's F off the identity: δp/δv, the attitude block (row-major),
 # δθ/δω; and of its process noise (a, a), (a, b), (b, a), (b, b) for the pairs (p_i, v_i), (θ_i, ω_i).
-_F_CV_FLAT = np.array([0 * 12 + 3, 1 * 12 + 4, 2 * 12 + 5]
-                      + [r * 12 + c for r in (6, 7, 8) for c in (6, 7, 8)]
-                      + [6 * 12 + 9, 7 * 12 + 10, 8 * 12 + 11])
-_Q_CV_FLAT = np.array([i * 12 + j for a in (0, 1, 2, 6, 7, 8) for b in (a + 3,)
-                       for i, j in ((a, a), (a, b), (b, a), (b, b))])
+_F_CV_FLAT = np.array(
+    [0 * 12 + 3, 1 * 12 + 4, 2 * 12 + 5]
+    + [r * 12 + c for r in (6, 7, 8) for c in (6, 7, 8)]
+    + [6 * 12 + 9, 7 * 12 + 10, 8 * 12 + 11]
+)
+_Q_CV_FLAT = np.array(
+    [
+        i * 12 + j
+        for a in (0, 1, 2, 6, 7, 8)
+        for b in (a + 3,)
+        for i, j in ((a, a), (a, b), (b, a), (b, b))
+    ]
+)
 _MAX_PENDING = 16  # propagation steps a covariance may defer before it is computed anyway
 _MAX_PREDICT_STEPS = 50  # sub-steps of one prediction (state_at): a bounded cost per call
 
@@ -256,8 +265,14 @@ class _Cov:
 
     __slots__ = ("_P", "_parent", "_step", "depth", "n")
 
-    def __init__(self, P: F64 | None, n: int, parent: _Cov | None = None,
-                 step: tuple[tuple[float, ...], F64, float] | None = None, depth: int = 0) -> None:
+    def __init__(
+        self,
+        P: F64 | None,
+        n: int,
+        parent: _Cov | None = None,
+        step: tuple[tuple[float, ...], F64, float] | None = None,
+        depth: int = 0,
+    ) -> None:
         self._P = P
         self.n = n
         self._parent = parent
@@ -290,8 +305,9 @@ class _Cov:
             steps = [c._step for c in reversed(chain) if c._step is not None]
             q_rate = steps[0][1]
             if len(steps) == len(chain) and all(st[1] is q_rate for st in steps):
-                Ps: F64 = kernels.cov_chain_inertial(P, np.array([st[0] for st in steps]),
-                                                     np.array([st[2] for st in steps]), q_rate)
+                Ps: F64 = kernels.cov_chain_inertial(
+                    P, np.array([st[0] for st in steps]), np.array([st[2] for st in steps]), q_rate
+                )
                 for i, c in enumerate(reversed(chain)):
                     c._P, c._parent, c._step, c.depth = Ps[i], None, None, 0
                 out: F64 = Ps[-1]
@@ -387,9 +403,14 @@ class _ImuLog:
         t0 = ts[i - 1]
         a = (t - t0) / (ts[i] - t0)
         u0, u1 = self.u[i - 1], self.u[i]
-        return (u0[0] + a * (u1[0] - u0[0]), u0[1] + a * (u1[1] - u0[1]),
-                u0[2] + a * (u1[2] - u0[2]), u0[3] + a * (u1[3] - u0[3]),
-                u0[4] + a * (u1[4] - u0[4]), u0[5] + a * (u1[5] - u0[5]))
+        return (
+            u0[0] + a * (u1[0] - u0[0]),
+            u0[1] + a * (u1[1] - u0[1]),
+            u0[2] + a * (u1[2] - u0[2]),
+            u0[3] + a * (u1[3] - u0[3]),
+            u0[4] + a * (u1[4] - u0[4]),
+            u0[5] + a * (u1[5] - u0[5]),
+        )
 
     def at(self, t: float) -> tuple[F64, F64] | None:
         """IMU value (acc, gyro arrays) at ``t``: linear between samples, held after the last."""
@@ -412,17 +433,29 @@ _ENTRY_T = operator.attrgetter("t")
 
 # Where the inertial model's transition matrix F differs from I (row, column), in the order the
 # values are written by _step_inertial: δp/δv, δv/δθ, δv/δb_a, δθ/δθ, δθ/δb_g.
-_F_ROWS = np.array([0, 1, 2] + [3 + i for i in range(3) for _ in range(3)] * 2
-                   + [6 + i for i in range(3) for _ in range(3)] + [6, 7, 8])
+_F_ROWS = np.array(
+    [0, 1, 2]
+    + [3 + i for i in range(3) for _ in range(3)] * 2
+    + [6 + i for i in range(3) for _ in range(3)]
+    + [6, 7, 8]
+)
 _F_COLS = np.array([3, 4, 5] + [6, 7, 8] * 3 + [9, 10, 11] * 3 + [6, 7, 8] * 3 + [12, 13, 14])
 _F_FLAT = _F_ROWS * 15 + _F_COLS  # flat indices: F.put is one cheap call
 
 
 def _rot_t_f(dw: float, dx: float, dy: float, dz: float) -> tuple[float, ...]:
     """R(dq)ᵀ row-major, dq unit (w, x, y, z)."""
-    return (1 - 2 * (dy * dy + dz * dz), 2 * (dx * dy + dw * dz), 2 * (dx * dz - dw * dy),
-            2 * (dx * dy - dw * dz), 1 - 2 * (dx * dx + dz * dz), 2 * (dy * dz + dw * dx),
-            2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy))
+    return (
+        1 - 2 * (dy * dy + dz * dz),
+        2 * (dx * dy + dw * dz),
+        2 * (dx * dz - dw * dy),
+        2 * (dx * dy - dw * dz),
+        1 - 2 * (dx * dx + dz * dz),
+        2 * (dy * dz + dw * dx),
+        2 * (dx * dz + dw * dy),
+        2 * (dy * dz - dw * dx),
+        1 - 2 * (dx * dx + dy * dy),
+    )
 
 
 def _inertial_F(u: tuple[float, ...], dt: float) -> tuple[float, ...]:
@@ -434,16 +467,43 @@ def _inertial_F(u: tuple[float, ...], dt: float) -> tuple[float, ...]:
     e00, e01, e02 = 1 - 2 * (dy * dy + dz * dz), 2 * (dx * dy + dw * dz), 2 * (dx * dz - dw * dy)
     e10, e11, e12 = 2 * (dx * dy - dw * dz), 1 - 2 * (dx * dx + dz * dz), 2 * (dy * dz + dw * dx)
     e20, e21, e22 = 2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy)
-    return (dt, dt, dt,
-            # −dt R S(a_B)
-            md * (r01 * a2 - r02 * a1), md * (r02 * a0 - r00 * a2), md * (r00 * a1 - r01 * a0),
-            md * (r11 * a2 - r12 * a1), md * (r12 * a0 - r10 * a2), md * (r10 * a1 - r11 * a0),
-            md * (r21 * a2 - r22 * a1), md * (r22 * a0 - r20 * a2), md * (r20 * a1 - r21 * a0),
-            # −dt R
-            md * r00, md * r01, md * r02, md * r10, md * r11, md * r12,
-            md * r20, md * r21, md * r22,
-            e00, e01, e02, e10, e11, e12, e20, e21, e22,
-            md, md, md)
+    return (
+        dt,
+        dt,
+        dt,
+        # −dt R S(a_B)
+        md * (r01 * a2 - r02 * a1),
+        md * (r02 * a0 - r00 * a2),
+        md * (r00 * a1 - r01 * a0),
+        md * (r11 * a2 - r12 * a1),
+        md * (r12 * a0 - r10 * a2),
+        md * (r10 * a1 - r11 * a0),
+        md * (r21 * a2 - r22 * a1),
+        md * (r22 * a0 - r20 * a2),
+        md * (r20 * a1 - r21 * a0),
+        # −dt R
+        md * r00,
+        md * r01,
+        md * r02,
+        md * r10,
+        md * r11,
+        md * r12,
+        md * r20,
+        md * r21,
+        md * r22,
+        e00,
+        e01,
+        e02,
+        e10,
+        e11,
+        e12,
+        e20,
+        e21,
+        e22,
+        md,
+        md,
+        md,
+    )
 
 
 class VehicleEstimator:
@@ -469,9 +529,13 @@ class VehicleEstimator:
         self._rdiag_mocap = np.array([c.mocap_pos_std_m**2] * 3 + [c.mocap_att_std_rad**2] * 3)
         self._innov_cache: tuple[tuple[F64, ...], tuple[F64, F64, F64, float]] | None = None
         # Process noise per second of propagation (every term is linear in dt, see the config).
-        self._q15 = np.array([0.0] * 3 + [c.acc_noise**2 * c.imu_dt_nominal_s] * 3
-                             + [c.gyro_noise**2 * c.imu_dt_nominal_s] * 3
-                             + [c.acc_bias_rw**2] * 3 + [c.gyro_bias_rw**2] * 3)
+        self._q15 = np.array(
+            [0.0] * 3
+            + [c.acc_noise**2 * c.imu_dt_nominal_s] * 3
+            + [c.gyro_noise**2 * c.imu_dt_nominal_s] * 3
+            + [c.acc_bias_rw**2] * 3
+            + [c.gyro_bias_rw**2] * 3
+        )
 
     # --- public API ---------------------------------------------------------------------------
 
@@ -504,8 +568,15 @@ class VehicleEstimator:
         t = float(imu.stamp.t_local)
         acc = _floats3(imu.acc_B)
         gyro = _floats3(imu.gyro_B)
-        bad = (Reject.NON_FINITE if not math.isfinite(t) else
-               acc if isinstance(acc, Reject) else gyro if isinstance(gyro, Reject) else None)
+        bad = (
+            Reject.NON_FINITE
+            if not math.isfinite(t)
+            else acc
+            if isinstance(acc, Reject)
+            else gyro
+            if isinstance(gyro, Reject)
+            else None
+        )
         if bad is not None:
             return self._reject(bad)
         assert not isinstance(acc, Reject) and not isinstance(gyro, Reject)
@@ -554,8 +625,14 @@ class VehicleEstimator:
             self._fresh()
         return res
 
-    def _update_pose(self, p_I: ArrayLike, q_IB: ArrayLike, t_local: float,
-                     pos_std_m: float | None, att_std_rad: float | None) -> FusionResult:
+    def _update_pose(
+        self,
+        p_I: ArrayLike,
+        q_IB: ArrayLike,
+        t_local: float,
+        pos_std_m: float | None,
+        att_std_rad: float | None,
+    ) -> FusionResult:
         t = float(t_local)
         chk = check_pose(p_I, q_IB, t)
         if isinstance(chk, Reject):
@@ -612,8 +689,9 @@ class VehicleEstimator:
             return self._reject(Reject.TRACKING_LOST)
         return self.update_pose(pose.p_I, pose.q_IB, pose.stamp.t_local)
 
-    def update_rates(self, omega_B: ArrayLike, t_local: float, *,
-                     std_rad_s: float = 0.02) -> FusionResult:
+    def update_rates(
+        self, omega_B: ArrayLike, t_local: float, *, std_rad_s: float = 0.02
+    ) -> FusionResult:
         """Fuse the flight controller's body rates [rad/s, FRD] (ATTITUDE's rollspeed… or
         ATTITUDE_QUATERNION's), captured at ``t_local``, in the mocap-only model, where they are
         the only direct measurement of ω_B. With IMU they add nothing to the gyro: ignored (the
@@ -711,14 +789,33 @@ class VehicleEstimator:
         c = self.cfg
         inertial = bool(self._imu.t) and t - self._imu.t[-1] <= c.imu_timeout_s
         if inertial:
-            P = np.diag(np.concatenate([rdiag[:3], [c.init_vel_std**2] * 3, rdiag[3:],
-                                        [c.init_acc_bias_std**2] * 3,
-                                        [c.init_gyro_bias_std**2] * 3]))
+            P = np.diag(
+                np.concatenate(
+                    [
+                        rdiag[:3],
+                        [c.init_vel_std**2] * 3,
+                        rdiag[3:],
+                        [c.init_acc_bias_std**2] * 3,
+                        [c.init_gyro_bias_std**2] * 3,
+                    ]
+                )
+            )
         else:
-            P = np.diag(np.concatenate([rdiag[:3], [c.init_vel_std**2] * 3, rdiag[3:],
-                                        [c.init_rate_std**2] * 3]))
-        s = _State(t, p.copy(), np.zeros(3), q.copy(), self._ba_keep.copy(),
-                   self._bg_keep.copy(), np.zeros(3), _Cov.of(P))
+            P = np.diag(
+                np.concatenate(
+                    [rdiag[:3], [c.init_vel_std**2] * 3, rdiag[3:], [c.init_rate_std**2] * 3]
+                )
+            )
+        s = _State(
+            t,
+            p.copy(),
+            np.zeros(3),
+            q.copy(),
+            self._ba_keep.copy(),
+            self._bg_keep.copy(),
+            np.zeros(3),
+            _Cov.of(P),
+        )
         self._log = [_Entry(t, _POSE, None, s)]
         self._stale = None
         self._gated_in_row = 0
@@ -741,8 +838,16 @@ class VehicleEstimator:
             P[:9, :9] = P9
             P[9:12, 9:12] = np.eye(3) * c.init_acc_bias_std**2
             P[12:15, 12:15] = np.eye(3) * c.init_gyro_bias_std**2
-            s = _State(t, last.p, last.v, last.q, self._ba_keep.copy(), self._bg_keep.copy(),
-                       np.zeros(3), _Cov.of(P))
+            s = _State(
+                t,
+                last.p,
+                last.v,
+                last.q,
+                self._ba_keep.copy(),
+                self._bg_keep.copy(),
+                np.zeros(3),
+                _Cov.of(P),
+            )
         else:
             self._ba_keep, self._bg_keep = last.ba.copy(), last.bg.copy()
             u = self._imu.at(t)
@@ -771,14 +876,19 @@ class VehicleEstimator:
         if self._stale is not None:
             self._replay(self._stale, None)
 
-    def _replay(self, k: int, new: _Entry | None, s_at_new: _State | None = None,
-                fused: tuple[F64, F64] | None = None) -> None:
+    def _replay(
+        self,
+        k: int,
+        new: _Entry | None,
+        s_at_new: _State | None = None,
+        fused: tuple[F64, F64] | None = None,
+    ) -> None:
         """Keep log[:k+1], insert ``new`` in time order, recompute every state after log[k].
 
         ``s_at_new``: log[k]'s state already propagated to ``new.t`` (saves one propagation);
         ``fused``: (δx, P⁺) of the pose ``new`` at ``s_at_new``, already computed (by the gate)."""
-        tail = self._log[k + 1:]
-        del self._log[k + 1:]
+        tail = self._log[k + 1 :]
+        del self._log[k + 1 :]
         i = -1
         if new is not None:
             i = 0
@@ -845,18 +955,34 @@ class VehicleEstimator:
                 self._step_cv(s, dt, with_cov)
             s.t += dt
 
-    def _step_inertial(self, s: _State, dt: float,
-                       u: tuple[float, float, float, float, float, float],
-                       with_cov: bool) -> None:
+    def _step_inertial(
+        self,
+        s: _State,
+        dt: float,
+        u: tuple[float, float, float, float, float, float],
+        with_cov: bool,
+    ) -> None:
         # Written out in floats: numpy's per-call cost dominates 3-vector and 3×3 algebra.
         ax, ay, az, gx, gy, gz = u
         bax, bay, baz = s.ba.tolist()
         bgx, bgy, bgz = s.bg.tolist()
         qw, qx, qy, qz = s.q.tolist()
         # R = R(q), q unit
-        r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
-        r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
-        r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+        r00, r01, r02 = (
+            1 - 2 * (qy * qy + qz * qz),
+            2 * (qx * qy - qw * qz),
+            2 * (qx * qz + qw * qy),
+        )
+        r10, r11, r12 = (
+            2 * (qx * qy + qw * qz),
+            1 - 2 * (qx * qx + qz * qz),
+            2 * (qy * qz - qw * qx),
+        )
+        r20, r21, r22 = (
+            2 * (qx * qz - qw * qy),
+            2 * (qy * qz + qw * qx),
+            1 - 2 * (qx * qx + qy * qy),
+        )
         a0, a1, a2 = ax - bax, ay - bay, az - baz  # a_B
         t0, t1, t2 = (gx - bgx) * dt, (gy - bgy) * dt, (gz - bgz) * dt  # θ
         # dq = Exp(θ) (quat_exp)
@@ -875,8 +1001,9 @@ class VehicleEstimator:
         dv2 = r20 * m0 + r21 * m1 + r22 * m2 + G0 * dt
         vx, vy, vz = s.v.tolist()
         px, py, pz = s.p.tolist()
-        s.p = np.array([px + (vx + 0.5 * dv0) * dt, py + (vy + 0.5 * dv1) * dt,
-                        pz + (vz + 0.5 * dv2) * dt])
+        s.p = np.array(
+            [px + (vx + 0.5 * dv0) * dt, py + (vy + 0.5 * dv1) * dt, pz + (vz + 0.5 * dv2) * dt]
+        )
         s.v = np.array([vx + dv0, vy + dv1, vz + dv2])
         # q ⊗ dq, normalised, w ≥ 0
         nw = qw * dw - qx * dx - qy * dy - qz * dz
@@ -890,10 +1017,9 @@ class VehicleEstimator:
         if not with_cov:
             return
         # F P Fᵀ + Q dt, computed when first needed (see _Cov) from R, a_B and dq
-        s.cov = s.cov.then((r00, r01, r02, r10, r11, r12, r20, r21, r22, a0, a1, a2,
-                            dw, dx, dy, dz), self._q15, dt)
-
-
+        s.cov = s.cov.then(
+            (r00, r01, r02, r10, r11, r12, r20, r21, r22, a0, a1, a2, dw, dx, dy, dz), self._q15, dt
+        )
 
     def _step_cv(self, s: _State, dt: float, with_cov: bool) -> None:
         # The nominal step in floats; F P Fᵀ + Q by one kernel or by flat-index numpy calls.
@@ -917,7 +1043,11 @@ class VehicleEstimator:
         # Discretised white-noise acceleration (position/velocity and angle/rate pairs).
         d3, d2 = dt**3 / 3.0, dt**2 / 2.0
         P.ravel()[_Q_CV_FLAT] += (qa * d3, qa * d2, qa * d2, qa * dt) * 3 + (
-            qw * d3, qw * d2, qw * d2, qw * dt) * 3
+            qw * d3,
+            qw * d2,
+            qw * d2,
+            qw * dt,
+        ) * 3
         s.P = 0.5 * (P + P.T)
 
     @staticmethod
@@ -938,8 +1068,7 @@ class VehicleEstimator:
         b0, b1, b2 = s.p.tolist()
         return np.array([a0 - b0, a1 - b1, a2 - b2, k * x, k * y, k * z])
 
-    def _innovation(self, s: _State, p: F64, q: F64,
-                    rdiag: F64) -> tuple[F64, F64, F64, float]:
+    def _innovation(self, s: _State, p: F64, q: F64, rdiag: F64) -> tuple[F64, F64, F64, float]:
         """(r, P Hᵀ, S⁻¹, NIS) of a pose measurement. The gate and the update of one pose see the
         same state and covariance (``update_pose`` gates on the state it then fuses into): the
         last result is kept and reused when ``s.P`` is the same array (never changed in place)."""
@@ -987,8 +1116,10 @@ class VehicleEstimator:
         # G = I except its attitude block I − ½ S(δθ): P ← G P Gᵀ, then symmetrised.
         G = _EYE15.copy() if n == 15 else np.eye(n)
         # the attitude block by flat index (np.put: one C call, a slice assignment costs twice it)
-        G.put(_G_ATT15 if n == 15 else _G_ATT12, (1.0, 0.5 * d2, -0.5 * d1, -0.5 * d2, 1.0,
-                                                  0.5 * d0, 0.5 * d1, -0.5 * d0, 1.0))
+        G.put(
+            _G_ATT15 if n == 15 else _G_ATT12,
+            (1.0, 0.5 * d2, -0.5 * d1, -0.5 * d2, 1.0, 0.5 * d0, 0.5 * d1, -0.5 * d0, 1.0),
+        )
         P = G @ P @ G.T
         s.P = 0.5 * (P + P.T)
 

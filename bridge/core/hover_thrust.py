@@ -89,7 +89,9 @@ class HoverThrustEstimator:
         T = float(thrust_norm)
         dt = float(dt)
         if not (math.isfinite(a_z) and math.isfinite(T) and math.isfinite(dt)):
-            raise InvalidInputError(f"non-finite input: a_z={acc_z_I!r} T={thrust_norm!r} dt={dt!r}")
+            raise InvalidInputError(
+                f"non-finite input: a_z={acc_z_I!r} T={thrust_norm!r} dt={dt!r}"
+            )
         if dt <= 0.0:
             raise InvalidInputError(f"dt must be > 0, got {dt}")
         if not 0.0 <= T <= 1.0:

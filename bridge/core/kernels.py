@@ -48,17 +48,34 @@ def _njit(fn: _Fn) -> _Fn:
 _INERTIAL_NZ_ROWS = np.array(
     [0, 1, 2, 3, 4, 5, 9, 10, 11, 12, 13, 14, 0, 1, 2]
     + [3 + i for i in range(3) for _ in range(3)] * 2
-    + [6 + i for i in range(3) for _ in range(3)] + [6, 7, 8], dtype=np.int64)
+    + [6 + i for i in range(3) for _ in range(3)]
+    + [6, 7, 8],
+    dtype=np.int64,
+)
 _INERTIAL_NZ_COLS = np.array(
     [0, 1, 2, 3, 4, 5, 9, 10, 11, 12, 13, 14, 3, 4, 5]
-    + [6, 7, 8] * 3 + [9, 10, 11] * 3 + [6, 7, 8] * 3 + [12, 13, 14], dtype=np.int64)
+    + [6, 7, 8] * 3
+    + [9, 10, 11] * 3
+    + [6, 7, 8] * 3
+    + [12, 13, 14],
+    dtype=np.int64,
+)
 
 
 @_njit
 def _inertial_step_values(u: Any, dt: float) -> F64:
     """F's 45 entries (order of _INERTIAL_NZ_*) from u = (R row-major, a_B, dq) of one step."""
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = u[0], u[1], u[2], u[3], u[4], u[5], u[6], \
-        u[7], u[8]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
+        u[0],
+        u[1],
+        u[2],
+        u[3],
+        u[4],
+        u[5],
+        u[6],
+        u[7],
+        u[8],
+    )
     a0, a1, a2, dw, dx, dy, dz = u[9], u[10], u[11], u[12], u[13], u[14], u[15]
     md = -dt
     v = np.empty(45)
@@ -139,8 +156,9 @@ def cov_chain_inertial(P: F64, U: F64, dts: F64, q_rate: F64) -> F64:
     out = np.empty((k, n, n))
     cur = P
     for i in range(k):
-        cur = _sandwich_sparse(cur, _INERTIAL_NZ_ROWS, _INERTIAL_NZ_COLS,
-                               _inertial_step_values(U[i], dts[i]))
+        cur = _sandwich_sparse(
+            cur, _INERTIAL_NZ_ROWS, _INERTIAL_NZ_COLS, _inertial_step_values(U[i], dts[i])
+        )
         for a in range(n):
             cur[a, a] += q_rate[a] * dts[i]
         out[i] = cur
@@ -149,15 +167,21 @@ def cov_chain_inertial(P: F64, U: F64, dts: F64, q_rate: F64) -> F64:
 
 # The constant-velocity step's F (12×12) as 24 (row, column) entries: the identity outside the
 # attitude block, δp/δv, R(dq)ᵀ, δθ/δω (order of the values in cov_step_cv).
-_CV_NZ_ROWS = np.array([0, 1, 2, 3, 4, 5, 9, 10, 11, 0, 1, 2]
-                       + [6 + i for i in range(3) for _ in range(3)] + [6, 7, 8], dtype=np.int64)
-_CV_NZ_COLS = np.array([0, 1, 2, 3, 4, 5, 9, 10, 11, 3, 4, 5]
-                       + [6, 7, 8] * 3 + [9, 10, 11], dtype=np.int64)
+_CV_NZ_ROWS = np.array(
+    [0, 1, 2, 3, 4, 5, 9, 10, 11, 0, 1, 2]
+    + [6 + i for i in range(3) for _ in range(3)]
+    + [6, 7, 8],
+    dtype=np.int64,
+)
+_CV_NZ_COLS = np.array(
+    [0, 1, 2, 3, 4, 5, 9, 10, 11, 3, 4, 5] + [6, 7, 8] * 3 + [9, 10, 11], dtype=np.int64
+)
 
 
 @_njit
-def cov_step_cv(P: F64, dw: float, dx: float, dy: float, dz: float, dt: float, qa: float,
-                qw: float) -> F64:
+def cov_step_cv(
+    P: F64, dw: float, dx: float, dy: float, dz: float, dt: float, qa: float, qw: float
+) -> F64:
     """½ (P' + P'ᵀ), P' = F P Fᵀ + Q of one constant-velocity step (F from the unit dq and dt,
     Q the discretised white-noise acceleration with densities² ``qa``, ``qw``), as
     ``VehicleEstimator._step_cv``."""
@@ -347,10 +371,12 @@ def _pose_fuse(P: F64, r: F64, rdiag: F64) -> tuple[float, F64, F64]:
 _TGT_H = np.array([0, 1, 2, 6], dtype=np.int64)
 # F's nonzero entries: the identity but rows 3–4's diagonal, then the model's entries in the order
 # target_estimator writes them.
-_TGT_NZ_ROWS = np.array([0, 1, 2, 5, 6, 7, 0, 0, 1, 1, 3, 3, 4, 4, 3, 4, 0, 1, 2, 6],
-                        dtype=np.int64)
-_TGT_NZ_COLS = np.array([0, 1, 2, 5, 6, 7, 3, 4, 3, 4, 3, 4, 3, 4, 7, 7, 7, 7, 5, 7],
-                        dtype=np.int64)
+_TGT_NZ_ROWS = np.array(
+    [0, 1, 2, 5, 6, 7, 0, 0, 1, 1, 3, 3, 4, 4, 3, 4, 0, 1, 2, 6], dtype=np.int64
+)
+_TGT_NZ_COLS = np.array(
+    [0, 1, 2, 5, 6, 7, 3, 4, 3, 4, 3, 4, 3, 4, 7, 7, 7, 7, 5, 7], dtype=np.int64
+)
 _TGT_Q_PAIRS = np.array([[0, 3], [1, 4], [2, 5], [6, 7]], dtype=np.int64)
 
 
@@ -360,8 +386,9 @@ def _wrap_pi(a: float) -> float:
 
 
 @_njit
-def target_fuse(x: F64, P: F64, dt_total: float, max_step: float, qd: F64, z: F64,
-                rdiag: F64) -> tuple[float, F64, F64]:
+def target_fuse(
+    x: F64, P: F64, dt_total: float, max_step: float, qd: F64, z: F64, rdiag: F64
+) -> tuple[float, F64, F64]:
     """(NIS, x⁺, P⁺) of one target pose z = (p, ψ): the prediction over ``dt_total`` in steps of at
     most ``max_step`` (x and F P Fᵀ + Q, as ``TargetEstimator._predict``), then the EKF update
     with the Joseph form, ψ wrapped (as ``TargetEstimator.update_pose``)."""
@@ -452,9 +479,21 @@ def target_fuse(x: F64, P: F64, dt_total: float, max_step: float, qd: F64, z: F6
 
 
 @_njit
-def ik_solve(J: F64, U: F64, s: F64, Vt: F64, D_T: F64, D_J: F64, W: F64, V: F64,
-             alpha: float, eps: float, max_null_rate: float, sigma_damp: float,
-             lambda_max: float) -> tuple[F64, float, F64, float]:
+def ik_solve(
+    J: F64,
+    U: F64,
+    s: F64,
+    Vt: F64,
+    D_T: F64,
+    D_J: F64,
+    W: F64,
+    V: F64,
+    alpha: float,
+    eps: float,
+    max_null_rate: float,
+    sigma_damp: float,
+    lambda_max: float,
+) -> tuple[F64, float, F64, float]:
     """(q̇ before limits, f, ∇f, σ_min) of eq. (27) from J and the SVD (U, s, Vᵀ) of
     J_W = D_T J D_J: ``arm_ik._analyse_svd`` (f, ∇f, the null vector n) and the two branches of
     ``ArmIk.solve`` (the SVD pseudo-inverse plus λ n; damped normal equations (AᵀA + λ²I) q̇ =
@@ -585,8 +624,9 @@ def ik_solve(J: F64, U: F64, s: F64, Vt: F64, D_T: F64, D_J: F64, W: F64, V: F64
 
 
 @_njit
-def ik_rate_limits(dq: F64, q: F64, q_lower: F64, q_upper: F64, dq_max: F64,
-                   margin: float) -> tuple[F64, float, bool]:
+def ik_rate_limits(
+    dq: F64, q: F64, q_lower: F64, q_upper: F64, dq_max: F64, margin: float
+) -> tuple[F64, float, bool]:
     """``ArmIk._apply_limits``' common case: q̇ scaled by one factor so |q̇_i| ≤ q̇_max,i; (q̇,
     scale, ok) with ok False when a joint still violates its tapered position bound (the caller
     then saturates)."""
@@ -617,15 +657,17 @@ def ik_rate_limits(dq: F64, q: F64, q_lower: F64, q_upper: F64, dq_max: F64,
 
 
 @_njit
-def ik_step(J: F64, U: F64, s: F64, Vt: F64, V: F64, q: F64, alpha: float, C: F64,
-            g: F64) -> tuple[F64, F64, float, float, float, bool, float]:
+def ik_step(
+    J: F64, U: F64, s: F64, Vt: F64, V: F64, q: F64, alpha: float, C: F64, g: F64
+) -> tuple[F64, F64, float, float, float, bool, float]:
     """One IK step from J and the SVD (U, s, Vᵀ) of J_W = D_T J D_J: :func:`ik_solve`,
     :func:`ik_rate_limits` and the task residual ‖J q̇ − V_d‖, in one call. ``C`` (6, 7): rows
     D_T (first 6 entries), D_J, W, q_lower, q_upper, q̇_max; ``g``: (eps, max_null_rate,
     sigma_damp, lambda_max, limit_margin). Returns (q̇ before limits, q̇, f, σ_min, rate scale,
     ok, residual); ok False: the caller saturates (and recomputes the residual)."""
-    dq, f, _, smin = ik_solve(J, U, s, Vt, C[0, :6].copy(), C[1].copy(), C[2].copy(), V, alpha,
-                              g[0], g[1], g[2], g[3])
+    dq, f, _, smin = ik_solve(
+        J, U, s, Vt, C[0, :6].copy(), C[1].copy(), C[2].copy(), V, alpha, g[0], g[1], g[2], g[3]
+    )
     out, sc, ok = ik_rate_limits(dq, q, C[3].copy(), C[4].copy(), C[5].copy(), g[4])
     e2 = 0.0
     for r in range(J.shape[0]):
@@ -784,8 +826,9 @@ def svd_jacobi(A: F64, V0t: F64) -> tuple[F64, F64, F64, bool]:
 
 
 @_njit
-def ik_step_jw(J: F64, DTDJ: F64, V: F64, q: F64, alpha: float, C: F64, g: F64,
-               Vt_warm: F64) -> tuple[bool, F64, F64, float, float, float, bool, float]:
+def ik_step_jw(
+    J: F64, DTDJ: F64, V: F64, q: F64, alpha: float, C: F64, g: F64, Vt_warm: F64
+) -> tuple[bool, F64, F64, float, float, float, bool, float]:
     """:func:`ik_step` with the SVD of J_W = D_T J D_J (``DTDJ`` = D_T D_Jᵀ, 6×7) by
     :func:`svd_jacobi` in the same call, started from ``Vt_warm`` (7×7), which is then
     overwritten with this call's Vᵀ (the next call's start). A leading False: that SVD failed
@@ -813,15 +856,20 @@ def _rot_ok(a: F64) -> bool:
     a00, a01, a02 = a[0, 0], a[0, 1], a[0, 2]
     a10, a11, a12 = a[1, 0], a[1, 1], a[1, 2]
     a20, a21, a22 = a[2, 0], a[2, 1], a[2, 2]
-    det = ((a10 * a21 - a20 * a11) * a02 + (a20 * a01 - a00 * a21) * a12
-           + (a00 * a11 - a10 * a01) * a22)
-    return bool(-1e-3 <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= 1e-3
-                and -1e-3 <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= 1e-3
-                and -1e-3 <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= 1e-3
-                and -1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
-                and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
-                and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3
-                and -1e-3 <= det - 1.0 <= 1e-3)
+    det = (
+        (a10 * a21 - a20 * a11) * a02
+        + (a20 * a01 - a00 * a21) * a12
+        + (a00 * a11 - a10 * a01) * a22
+    )
+    return bool(
+        -1e-3 <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= 1e-3
+        and -1e-3 <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= 1e-3
+        and -1e-3 <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= 1e-3
+        and -1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
+        and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
+        and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3
+        and -1e-3 <= det - 1.0 <= 1e-3
+    )
 
 
 @_njit
@@ -834,9 +882,21 @@ def _exp3(v0: float, v1: float, v2: float) -> F64:
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
     t2 = th * th
     E = np.empty((3, 3))
-    E[0, 0], E[0, 1], E[0, 2] = 1.0 + b * (v0 * v0 - t2), -a * v2 + b * v0 * v1, a * v1 + b * v0 * v2
-    E[1, 0], E[1, 1], E[1, 2] = a * v2 + b * v0 * v1, 1.0 + b * (v1 * v1 - t2), -a * v0 + b * v1 * v2
-    E[2, 0], E[2, 1], E[2, 2] = -a * v1 + b * v0 * v2, a * v0 + b * v1 * v2, 1.0 + b * (v2 * v2 - t2)
+    E[0, 0], E[0, 1], E[0, 2] = (
+        1.0 + b * (v0 * v0 - t2),
+        -a * v2 + b * v0 * v1,
+        a * v1 + b * v0 * v2,
+    )
+    E[1, 0], E[1, 1], E[1, 2] = (
+        a * v2 + b * v0 * v1,
+        1.0 + b * (v1 * v1 - t2),
+        -a * v0 + b * v1 * v2,
+    )
+    E[2, 0], E[2, 1], E[2, 2] = (
+        -a * v1 + b * v0 * v2,
+        a * v0 + b * v1 * v2,
+        1.0 + b * (v2 * v2 - t2),
+    )
     return E
 
 
@@ -850,9 +910,18 @@ def _mul3(a: F64, b: F64) -> F64:
 
 
 @_njit
-def geometric_attitude_step(R: F64, Rd: F64, omega: F64, r_oc: F64, dt: float, F_d: float,
-                            prm: F64, omega_prev: F64, has_prev: bool,
-                            omega_dot_f: F64) -> tuple[bool, F64]:
+def geometric_attitude_step(
+    R: F64,
+    Rd: F64,
+    omega: F64,
+    r_oc: F64,
+    dt: float,
+    F_d: float,
+    prm: F64,
+    omega_prev: F64,
+    has_prev: bool,
+    omega_dot_f: F64,
+) -> tuple[bool, F64]:
     """One step of ``GeometricAttitudeController.update`` (eqs. (22)–(25) with yaw weighting,
     the rate limits, the D-term low-pass and ΔM; the torque clamp stays with the caller), the
     same arithmetic. ``prm``: (yaw_weight, k_R (3), rate_max (3), k_p,ω (3), k_d,ω (3),
@@ -860,9 +929,16 @@ def geometric_attitude_step(R: F64, Rd: F64, omega: F64, r_oc: F64, dt: float, F
     ω) (18); ok False: an input failed its check (out not to be used; the caller's checks then
     name it)."""
     out = np.empty(18)
-    if not (_rot_ok(R) and _rot_ok(Rd) and math.isfinite(omega[0] + omega[1] + omega[2])
-            and math.isfinite(r_oc[0] + r_oc[1] + r_oc[2]) and math.isfinite(dt) and dt > 0.0
-            and math.isfinite(F_d) and F_d >= 0.0):
+    if not (
+        _rot_ok(R)
+        and _rot_ok(Rd)
+        and math.isfinite(omega[0] + omega[1] + omega[2])
+        and math.isfinite(r_oc[0] + r_oc[1] + r_oc[2])
+        and math.isfinite(dt)
+        and dt > 0.0
+        and math.isfinite(F_d)
+        and F_d >= 0.0
+    ):
         return False, out
     # yaw-weighted setpoint (attitude_control._yaw_weighted_setpoint_f)
     w = min(1.0, max(0.0, prm[0]))
@@ -885,8 +961,10 @@ def geometric_attitude_step(R: F64, Rd: F64, omega: F64, r_oc: F64, dt: float, F
         x0, y0, q0 = R_red[0, 0], R_red[0, 1], R_red[0, 2]
         x1, y1, q1 = R_red[1, 0], R_red[1, 1], R_red[1, 2]
         x2, y2, q2 = R_red[2, 0], R_red[2, 1], R_red[2, 2]
-        alpha = math.atan2(y0 * Rd[0, 0] + y1 * Rd[1, 0] + y2 * Rd[2, 0],
-                           x0 * Rd[0, 0] + x1 * Rd[1, 0] + x2 * Rd[2, 0])
+        alpha = math.atan2(
+            y0 * Rd[0, 0] + y1 * Rd[1, 0] + y2 * Rd[2, 0],
+            x0 * Rd[0, 0] + x1 * Rd[1, 0] + x2 * Rd[2, 0],
+        )
         ca, sa = math.cos(w * alpha), math.sin(w * alpha)
         Rsp = np.empty((3, 3))
         Rsp[0, 0], Rsp[0, 1], Rsp[0, 2] = ca * x0 + sa * y0, -sa * x0 + ca * y0, q0
@@ -948,17 +1026,27 @@ def warm_up() -> None:
     U, sv, Vt = np.linalg.svd(J, full_matrices=True)
     one7 = np.ones(7)
     for smin_damp in (0.0, 10.0):  # both branches
-        ik_solve(J, U, sv, Vt, np.ones(6), one7, one7, np.zeros(6), 0.05, 1e-3, 0.5, smin_damp,
-                 0.05)
+        ik_solve(
+            J, U, sv, Vt, np.ones(6), one7, one7, np.zeros(6), 0.05, 1e-3, 0.5, smin_damp, 0.05
+        )
     ik_rate_limits(np.zeros(7), np.zeros(7), -one7, one7, one7, 0.25)
     C = np.ones((6, 7))
     C[3] = -1.0
-    ik_step(J, U, sv, Vt, np.zeros(6), np.zeros(7), 0.05, C,
-            np.array([1e-3, 0.5, 0.02, 0.05, 0.25]))
+    ik_step(
+        J, U, sv, Vt, np.zeros(6), np.zeros(7), 0.05, C, np.array([1e-3, 0.5, 0.02, 0.05, 0.25])
+    )
     I3, z3 = np.eye(3), np.zeros(3)
     prm = np.ones(15)
     for yw in (0.4, 1.0):  # both setpoint branches
         prm[0] = yw
         geometric_attitude_step(I3, I3, z3, z3, 0.01, 10.0, prm, z3, True, z3)
-    ik_step_jw(J, np.ones((6, 7)), np.zeros(6), np.zeros(7), 0.05, C,
-               np.array([1e-3, 0.5, 0.02, 0.05, 0.25]), np.eye(7))
+    ik_step_jw(
+        J,
+        np.ones((6, 7)),
+        np.zeros(6),
+        np.zeros(7),
+        0.05,
+        C,
+        np.array([1e-3, 0.5, 0.02, 0.05, 0.25]),
+        np.eye(7),
+    )

@@ -88,7 +88,9 @@ class TargetParams:
     diameter_m: float = 0.06
     height_m: float = 0.24
     mass_kg: float = 0.09
-    carrier_max_speed_mps: float = 0.7  # TurtleBot2 / Kobuki (docs/parameters.md); CARRIERS has the others
+    carrier_max_speed_mps: float = (
+        0.7  # TurtleBot2 / Kobuki (docs/parameters.md); CARRIERS has the others
+    )
     carrier_max_yaw_rate: float = math.pi  # 180 °/s Kobuki
     # estimate: no published Kobuki figure; a small indoor base ramps to full speed in ~1.5 s
     carrier_max_accel_mps2: float = 0.5

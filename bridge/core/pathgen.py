@@ -145,8 +145,9 @@ def station_point(space: SafeSpace, p_t_I: Vec3, R_IT: Mat3, psi: float) -> Vec3
     return np.asarray(p_t + l_s * (math.cos(b_s) * u - math.sin(b_s) * h), dtype=float)
 
 
-def _rotate(w0: float, w1: float, w2: float, r0: float, r1: float,
-            r2: float) -> tuple[float, float, float]:
+def _rotate(
+    w0: float, w1: float, w2: float, r0: float, r1: float, r2: float
+) -> tuple[float, float, float]:
     """exp_so3(w) @ r (Rodrigues, the same series as :func:`bridge.core.frames.exp_so3`)."""
     th = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     if th < 1e-9:

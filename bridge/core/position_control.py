@@ -68,7 +68,9 @@ def desired_rotation(b_z: Vec3, psi_d: float, heading: Literal["paper", "euler"]
     :func:`desired_rotation_f`'s, the one implementation of eqs. (20)–(21)."""
     z0, z1, z2 = (float(c) for c in b_z)
     if not (abs(z0 * z0 + z1 * z1 + z2 * z2 - 1.0) <= 1e-6 and math.isfinite(psi_d)):
-        raise InvalidInputError(f"b_z must be a finite unit vector and ψ_d finite: {b_z!r}, {psi_d!r}")
+        raise InvalidInputError(
+            f"b_z must be a finite unit vector and ψ_d finite: {b_z!r}, {psi_d!r}"
+        )
     return desired_rotation_f(z0, z1, z2, float(psi_d), heading)
 
 
@@ -101,7 +103,9 @@ class PositionControlParams:
     omega_dot_cutoff_hz: float = 10.0  # low-pass on the ω̇ input [Hz]
     velocity_feedforward: bool = True  # add v_t in eq. (16)
     acceleration_feedforward: bool = True  # add a_t to a_cmd (and take ė_v = a_t − v̇)
-    heading: Literal["paper", "euler"] = "paper"  # "paper" = eq. (20) as printed; "euler" = ZYX yaw exactly ψ_d
+    heading: Literal["paper", "euler"] = (
+        "paper"  # "paper" = eq. (20) as printed; "euler" = ZYX yaw exactly ψ_d
+    )
 
     def __post_init__(self) -> None:
         if not 0.0 < self.tilt_max < math.pi / 2:
@@ -167,7 +171,8 @@ class PositionController:
         self._imax = np.array(p.integrator_max, dtype=float)
         self._tan_tilt = math.tan(p.tilt_max)
         self._kp_f, self._kpv_f, self._kiv_f, self._kdv_f, self._imax_f = (
-            tuple(float(x) for x in k) for k in (p.k_p, p.k_pv, p.k_iv, p.k_dv, p.integrator_max))
+            tuple(float(x) for x in k) for k in (p.k_p, p.k_pv, p.k_iv, p.k_dv, p.integrator_max)
+        )
         self.reset()
 
     def reset(self, integrator_I: Vec3 | None = None) -> None:

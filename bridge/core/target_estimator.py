@@ -103,8 +103,12 @@ class TargetEstimator:
         self._gated_in_row = 0
         c = self.cfg
         self._F = np.eye(8)  # work buffer of _predict (only its off-identity entries change)
-        self._qd = (c.acc_density_xy**2, c.acc_density_xy**2, c.acc_density_z**2,
-                    c.yaw_acc_density**2)
+        self._qd = (
+            c.acc_density_xy**2,
+            c.acc_density_xy**2,
+            c.acc_density_z**2,
+            c.yaw_acc_density**2,
+        )
         self._q_dt = math.nan
         self._qd_arr = np.array(self._qd)
         self._q_mat = np.zeros((8, 8))
@@ -164,8 +168,15 @@ class TargetEstimator:
         if t < self._t:
             return self._reject(Reject.TIME_BACKWARDS)
         if kernels.ENABLED:
-            nis, x, P = kernels.target_fuse(self._x, self._P, t - self._t, self.cfg.max_step_s,
-                                            self._qd_arr, np.array([*p.tolist(), psi]), rdiag)
+            nis, x, P = kernels.target_fuse(
+                self._x,
+                self._P,
+                t - self._t,
+                self.cfg.max_step_s,
+                self._qd_arr,
+                np.array([*p.tolist(), psi]),
+                rdiag,
+            )
             if nis > self.cfg.gate_nis:
                 return self._gated(t, p, psi, rdiag, (phi, theta), nis)
             self._gated_in_row = 0
@@ -221,8 +232,9 @@ class TargetEstimator:
         self.rejections[reason] += 1
         return FusionResult(False, reason, nis)
 
-    def _gated(self, t: float, p: F64, psi: float, rdiag: F64, rp: tuple[float, float],
-               nis: float) -> FusionResult:
+    def _gated(
+        self, t: float, p: F64, psi: float, rdiag: F64, rp: tuple[float, float], nis: float
+    ) -> FusionResult:
         """A pose outside the gate: rejected, or the filter restarted on it after
         ``reset_after_gated`` in a row."""
         self._gated_in_row += 1
@@ -232,12 +244,23 @@ class TargetEstimator:
             return FusionResult(True, nis=nis)
         return self._reject(Reject.INNOVATION_GATE, nis)
 
-    def _initialise(self, t: float, p: F64, psi: float, rdiag: F64,
-                    rp: tuple[float, float]) -> None:
+    def _initialise(
+        self, t: float, p: F64, psi: float, rdiag: F64, rp: tuple[float, float]
+    ) -> None:
         c = self.cfg
         self._x = np.array([p[0], p[1], p[2], 0.0, 0.0, 0.0, psi, 0.0])
-        self._P = np.diag([rdiag[0], rdiag[1], rdiag[2], c.init_vel_std**2, c.init_vel_std**2,
-                           c.init_vel_std**2, rdiag[3], c.init_yaw_rate_std**2])
+        self._P = np.diag(
+            [
+                rdiag[0],
+                rdiag[1],
+                rdiag[2],
+                c.init_vel_std**2,
+                c.init_vel_std**2,
+                c.init_vel_std**2,
+                rdiag[3],
+                c.init_yaw_rate_std**2,
+            ]
+        )
         self._t = t
         self._roll_pitch = rp
         self._gated_in_row = 0
@@ -264,10 +287,25 @@ class TargetEstimator:
             if with_cov:
                 # p' = p + dt (v + v')/2, v' = Rot(r dt) v; ∂v'/∂r = dt J v'.
                 F = self._F
-                F.put(_F_FLAT, (
-                    0.5 * dt * (1 + cs), -0.5 * dt * sn, 0.5 * dt * sn, 0.5 * dt * (1 + cs),
-                    cs, -sn, sn, cs, -dt * vy1, dt * vx1,
-                    -0.5 * dt * dt * vy1, 0.5 * dt * dt * vx1, dt, dt))
+                F.put(
+                    _F_FLAT,
+                    (
+                        0.5 * dt * (1 + cs),
+                        -0.5 * dt * sn,
+                        0.5 * dt * sn,
+                        0.5 * dt * (1 + cs),
+                        cs,
+                        -sn,
+                        sn,
+                        cs,
+                        -dt * vy1,
+                        dt * vx1,
+                        -0.5 * dt * dt * vy1,
+                        0.5 * dt * dt * vx1,
+                        dt,
+                        dt,
+                    ),
+                )
                 P = F @ P @ F.T
                 P += self._q_of(dt)
             px += 0.5 * dt * (vx + vx1)

@@ -27,9 +27,12 @@ def joint_vector(v: Sequence[float] | float | None, default: float, name: str) -
     return a
 
 
-def joint_calibration(directions: Sequence[float] | None, zero_offsets: Sequence[float] | None,
-                      q_min: Sequence[float] | float | None,
-                      q_max: Sequence[float] | float | None) -> tuple[F64, F64, F64, F64]:
+def joint_calibration(
+    directions: Sequence[float] | None,
+    zero_offsets: Sequence[float] | None,
+    q_min: Sequence[float] | float | None,
+    q_max: Sequence[float] | float | None,
+) -> tuple[F64, F64, F64, F64]:
     """Validated (directions ±1, zero offsets [rad], q_min, q_max [rad]) for
     ``q_k = direction_k · (actuator angle − zero_offset_k)``; limits default to ±DEFAULT_Q_LIMIT."""
     d = joint_vector(directions, 1.0, "directions")
@@ -43,8 +46,7 @@ def joint_calibration(directions: Sequence[float] | None, zero_offsets: Sequence
     return d, z, lo, hi
 
 
-def limit_rates(q: F64, dq_meas: F64, dq_cmd: F64, q_min: F64, q_max: F64,
-                horizon_s: float) -> F64:
+def limit_rates(q: F64, dq_meas: F64, dq_cmd: F64, q_min: F64, q_max: F64, horizon_s: float) -> F64:
     """Zero every commanded rate [rad/s] that would carry its joint past a limit [rad] by the
     next cycle: ``q`` was measured about ``horizon_s`` ago and the command holds for about as
     long again, so ``q + (dq_meas + dq_cmd)·horizon`` predicts the joint at the next cycle.

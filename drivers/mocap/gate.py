@@ -69,7 +69,9 @@ class BodyGate:
         # Equal capture times happen (arrivals on a stepped clock); ordering is the frame's job.
         dt = max(t_local - prev.t_local, 0.0)
         c = self.cfg
-        return math.dist(p_I.tolist(), prev.p_I.tolist()) <= c.max_speed_mps * dt + c.position_slack_m
+        return (
+            math.dist(p_I.tolist(), prev.p_I.tolist()) <= c.max_speed_mps * dt + c.position_slack_m
+        )
 
     # -- the checks, in the order the backend runs them --------------------------------------
     def frame_problem(self, frame: int, t_tx: float) -> str | None:

@@ -116,7 +116,9 @@ class _Reader:
 
     def take(self, s: struct.Struct) -> tuple[Any, ...]:
         if self.pos + s.size > self.end:
-            raise ProtocolError(f"truncated NatNet packet at byte {self.pos} (+{s.size} > {self.end})")
+            raise ProtocolError(
+                f"truncated NatNet packet at byte {self.pos} (+{s.size} > {self.end})"
+            )
         v = s.unpack_from(self.buf, self.pos)
         self.pos += s.size
         return v
@@ -217,7 +219,9 @@ def decode_packet(data: bytes | memoryview) -> tuple[int, bytes]:
         raise ProtocolError(f"NatNet datagram of {len(data)} bytes has no header")
     mid, size = _HDR.unpack_from(data, 0)
     if size < 0 or 4 + size > len(data):
-        raise ProtocolError(f"NatNet header says {size} payload bytes, datagram has {len(data) - 4}")
+        raise ProtocolError(
+            f"NatNet header says {size} payload bytes, datagram has {len(data) - 4}"
+        )
     return int(mid), bytes(data[4 : 4 + size])
 
 
@@ -272,8 +276,12 @@ def encode_server_info(si: ServerInfo) -> bytes:
         raise ValueError("application name must be < 256 bytes without NUL")
     try:
         tail = _SI.pack(
-            *si.app_version, *si.natnet_version, si.high_res_clock_frequency, si.data_port,
-            1 if si.is_multicast else 0, *si.multicast_group,
+            *si.app_version,
+            *si.natnet_version,
+            si.high_res_clock_frequency,
+            si.data_port,
+            1 if si.is_multicast else 0,
+            *si.multicast_group,
         )
     except struct.error as e:
         raise ValueError(f"server info field out of range: {e}") from None
@@ -287,9 +295,7 @@ def decode_server_info(payload: bytes) -> ServerInfo:
     v = _SI.unpack_from(payload, 256)
     if v[8] == 0:
         raise ProtocolError("NAT_SERVERINFO high-resolution clock frequency is 0")
-    return ServerInfo(
-        name, tuple(v[0:4]), tuple(v[4:8]), v[8], v[9], bool(v[10]), tuple(v[11:15])
-    )
+    return ServerInfo(name, tuple(v[0:4]), tuple(v[4:8]), v[8], v[9], bool(v[10]), tuple(v[11:15]))
 
 
 def encode_string_message(message_id: int, text: str) -> bytes:
@@ -379,12 +385,15 @@ def _r_rb_desc(r: _Reader, v: Version) -> RigidBodyDescription:
     labels = [r.i32() for _ in range(n)]
     names = [r.cstr() for _ in range(n)] if v >= (4, 0) else [""] * n
     markers = tuple(
-        RigidBodyMarkerDescription(o, lab, nm) for o, lab, nm in zip(offs, labels, names, strict=True)
+        RigidBodyMarkerDescription(o, lab, nm)
+        for o, lab, nm in zip(offs, labels, names, strict=True)
     )
     return RigidBodyDescription(name, rid, parent, off, markers)
 
 
-def encode_model_def(descriptions: list[Description] | tuple[Description, ...], version: Version) -> bytes:
+def encode_model_def(
+    descriptions: list[Description] | tuple[Description, ...], version: Version
+) -> bytes:
     _check_version(version)
     w = _Writer()
     w.put(_I32, len(descriptions))
@@ -440,7 +449,9 @@ def decode_model_def(payload: bytes, version: Version) -> list[Description]:
             name = r.cstr()
             sid = r.i32()
             k = r.count(25, "skeleton bone")
-            out.append(SkeletonDescription(name, sid, tuple(_r_rb_desc(r, version) for _ in range(k))))
+            out.append(
+                SkeletonDescription(name, sid, tuple(_r_rb_desc(r, version) for _ in range(k)))
+            )
         elif size is not None:
             out.append(RawDescription(t, r.raw(size)))
         else:
@@ -725,6 +736,22 @@ def decode_frame(payload: bytes | memoryview, version: Version = (4, 1)) -> Fram
         pfrac = r.u32()
     params = r.i16()
     return FrameOfData(
-        frame_number, tuple(msets), legacy, rbs, tuple(sks), tuple(assets), lms, fps, devs,
-        timecode, sub, ts, t_mid, t_rx, t_tx, psec, pfrac, params,
+        frame_number,
+        tuple(msets),
+        legacy,
+        rbs,
+        tuple(sks),
+        tuple(assets),
+        lms,
+        fps,
+        devs,
+        timecode,
+        sub,
+        ts,
+        t_mid,
+        t_rx,
+        t_tx,
+        psec,
+        pfrac,
+        params,
     )

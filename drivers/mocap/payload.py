@@ -107,7 +107,14 @@ def _finite(*xs: float) -> bool:
 
 def encode(s: MocapSample) -> bytes:
     """Pack a sample (raises ValueError on values that the decoder would reject)."""
-    vals = (s.t_transmit, s.latency, s.latency_received, s.mean_marker_error, *s.position, *s.quaternion_wxyz)
+    vals = (
+        s.t_transmit,
+        s.latency,
+        s.latency_received,
+        s.mean_marker_error,
+        *s.position,
+        *s.quaternion_wxyz,
+    )
     if not _finite(*vals):
         raise ValueError("mocap sample holds NaN/Inf")
     if s.latency < 0 or s.latency_received < 0 or s.mean_marker_error < 0:
@@ -136,9 +143,25 @@ def decode(data: bytes | bytearray | memoryview) -> MocapSample:
     """Unpack and validate one payload (raises :class:`PayloadError`)."""
     if len(data) != SIZE:
         raise PayloadError("bad_length", f"{len(data)} bytes, expected {SIZE}")
-    (magic, version, flags, rb_id, frame, t_tx, lat, lat_rx, err, px, py, pz, qw, qx, qy, qz, rsv) = (
-        _STRUCT.unpack(bytes(data))
-    )
+    (
+        magic,
+        version,
+        flags,
+        rb_id,
+        frame,
+        t_tx,
+        lat,
+        lat_rx,
+        err,
+        px,
+        py,
+        pz,
+        qw,
+        qx,
+        qy,
+        qz,
+        rsv,
+    ) = _STRUCT.unpack(bytes(data))
     if magic != MAGIC:
         raise PayloadError("bad_magic", repr(magic))
     if version != VERSION:

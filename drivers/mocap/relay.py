@@ -137,7 +137,9 @@ class NatNetRelay:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind(("", self.cfg.data_port))
             mreq = struct.pack(
-                "4s4s", socket.inet_aton(self.cfg.multicast_group), socket.inet_aton(self.cfg.local_address)
+                "4s4s",
+                socket.inet_aton(self.cfg.multicast_group),
+                socket.inet_aton(self.cfg.local_address),
             )
             s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
             m, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=s)
@@ -151,8 +153,13 @@ class NatNetRelay:
         try:
             while not stop.is_set():
                 now = time.monotonic()
-                if self.server_info is not None and now - self._last_rx > self.cfg.silence_reconnect_s:
-                    log.warning("NatNet server silent for %.1f s: reconnecting", now - self._last_rx)
+                if (
+                    self.server_info is not None
+                    and now - self._last_rx > self.cfg.silence_reconnect_s
+                ):
+                    log.warning(
+                        "NatNet server silent for %.1f s: reconnecting", now - self._last_rx
+                    )
                     self.counters["reconnects"] += 1
                     self.server_info = None
                     self._version = None
@@ -242,7 +249,10 @@ class NatNetRelay:
         if first:
             log.info(
                 "NatNet server %s %s, NatNet %d.%d, clock %d Hz",
-                si.app_name, ".".join(map(str, si.app_version)), *si.version, si.high_res_clock_frequency,
+                si.app_name,
+                ".".join(map(str, si.app_version)),
+                *si.version,
+                si.high_res_clock_frequency,
             )
             self._request_modeldef(force=True)
 
@@ -272,7 +282,11 @@ class NatNetRelay:
             return
         t_tx = f.stamp_transmit / freq
         latency = (f.stamp_transmit - f.stamp_mid_exposure) / freq
-        latency_rx = max(0.0, (f.stamp_transmit - f.stamp_data_received) / freq) if f.stamp_data_received else 0.0
+        latency_rx = (
+            max(0.0, (f.stamp_transmit - f.stamp_data_received) / freq)
+            if f.stamp_data_received
+            else 0.0
+        )
         z_up = self.cfg.up_axis == "z"
         for rb in f.rigid_bodies:
             name = self.names.get(rb.id)
@@ -290,11 +304,18 @@ class NatNetRelay:
             try:
                 raw = pl.encode(
                     pl.MocapSample(
-                        rigid_body_id=rb.id, frame_number=f.frame_number & 0xFFFFFFFF, t_transmit=t_tx,
-                        latency=latency, latency_received=latency_rx,
-                        mean_marker_error=max(0.0, rb.mean_error) if math.isfinite(rb.mean_error) else math.nan,
-                        position=rb.position if valid else (0.0, 0.0, 0.0), quaternion_wxyz=q,
-                        tracking_valid=valid, z_up=z_up,
+                        rigid_body_id=rb.id,
+                        frame_number=f.frame_number & 0xFFFFFFFF,
+                        t_transmit=t_tx,
+                        latency=latency,
+                        latency_received=latency_rx,
+                        mean_marker_error=max(0.0, rb.mean_error)
+                        if math.isfinite(rb.mean_error)
+                        else math.nan,
+                        position=rb.position if valid else (0.0, 0.0, 0.0),
+                        quaternion_wxyz=q,
+                        tracking_valid=valid,
+                        z_up=z_up,
                     )
                 )
             except ValueError as e:  # NaN/Inf or a non-unit quaternion from the wire
@@ -313,21 +334,41 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--server", default="127.0.0.1", help="Motive host (default 127.0.0.1)")
     p.add_argument("--command-port", type=int, default=1510)
     p.add_argument("--local", default="127.0.0.1", help="local interface address to bind")
-    p.add_argument("--multicast", metavar="GROUP", default=None, help="also join this multicast group (off by default)")
+    p.add_argument(
+        "--multicast",
+        metavar="GROUP",
+        default=None,
+        help="also join this multicast group (off by default)",
+    )
     p.add_argument("--data-port", type=int, default=1511, help="multicast data port")
     p.add_argument("--up-axis", choices=("y", "z"), default="y", help="Motive's streaming up axis")
-    p.add_argument("--bodies", default="", help="comma-separated Motive names to relay (default all)")
     p.add_argument(
-        "--zenoh-config", metavar="FILE", default=None,
+        "--bodies", default="", help="comma-separated Motive names to relay (default all)"
+    )
+    p.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        default=None,
         help="Zenoh JSON5 config (TLS certificates, access control; deploy/zenoh-router.json5 "
         "runs the relay inside the lab's router); the flags below go over it",
     )
-    p.add_argument("--zenoh-mode", choices=("peer", "client", "router"), default=None,
-                   help="session mode (default: the config file's, else peer)")
+    p.add_argument(
+        "--zenoh-mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help="session mode (default: the config file's, else peer)",
+    )
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--stats-interval", type=float, default=5.0, help="print counters every S seconds (0 = never)")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0 = run until signalled)")
+    p.add_argument(
+        "--stats-interval",
+        type=float,
+        default=5.0,
+        help="print counters every S seconds (0 = never)",
+    )
+    p.add_argument(
+        "--duration", type=float, default=0.0, help="stop after S seconds (0 = run until signalled)"
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -336,8 +377,12 @@ async def _amain(args: argparse.Namespace) -> int:
     from drivers.zenoh_session import open_session
 
     cfg = RelayConfig(
-        server=args.server, command_port=args.command_port, local_address=args.local,
-        multicast_group=args.multicast, data_port=args.data_port, up_axis=args.up_axis,
+        server=args.server,
+        command_port=args.command_port,
+        local_address=args.local,
+        multicast_group=args.multicast,
+        data_port=args.data_port,
+        up_axis=args.up_axis,
         bodies=tuple(b for b in args.bodies.split(",") if b),
     )
     if args.zenoh_config is None:
@@ -374,7 +419,10 @@ async def _amain(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(list(argv) if argv is not None else None)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         return asyncio.run(_amain(args))
     except KeyboardInterrupt:

@@ -163,7 +163,11 @@ class ZenohMocap(Mocap):
 
     @classmethod
     def from_config(
-        cls, section: MocapSection, *, clock: Clock | None = None, session: Any = None,
+        cls,
+        section: MocapSection,
+        *,
+        clock: Clock | None = None,
+        session: Any = None,
         stale_after_s: float = MOCAP_STALE_S,
     ) -> ZenohMocap:
         """The backend from its config section (``[mocap]``); ``session``: an open Zenoh session
@@ -195,11 +199,16 @@ class ZenohMocap(Mocap):
             from drivers.zenoh_session import open_session
 
             self._session = await self._loop.run_in_executor(
-                None, lambda: open_session(self._mode, self._listen_eps, self._connect_eps, self._zenoh_extra)
+                None,
+                lambda: open_session(
+                    self._mode, self._listen_eps, self._connect_eps, self._zenoh_extra
+                ),
             )
             self._owns_session = True
         for name in self._mounts:
-            self._subs.append(self._session.declare_subscriber(pl.key_for(name), self._callback(name)))
+            self._subs.append(
+                self._session.declare_subscriber(pl.key_for(name), self._callback(name))
+            )
             self._lockstep.open_channel(pl.key_for(name))
 
     async def _close(self) -> None:
@@ -219,8 +228,6 @@ class ZenohMocap(Mocap):
         if self._queue is None:
             raise RuntimeError("mocap not connected")
         return await self._queue.get()
-
-
 
     def _latest(self, name: str) -> RigidBodyPose | None:
         return self._newest.get(name)
@@ -274,7 +281,9 @@ class ZenohMocap(Mocap):
         if not s.tracking_valid or (self._up_cfg is not None and up is not self._up_cfg):
             return _Parsed(s, None, up)
         try:
-            p_I, q_IB = motive_to_ned(s.position, s.quaternion_wxyz, self._align[up], self._mounts[name])
+            p_I, q_IB = motive_to_ned(
+                s.position, s.quaternion_wxyz, self._align[up], self._mounts[name]
+            )
         except InvalidInputError as e:
             return _Parsed(s, None, up, None, e)
         return _Parsed(s, None, up, (p_I, q_IB))
@@ -289,9 +298,13 @@ class ZenohMocap(Mocap):
         now = time.monotonic()
         if now - self._last_log > 1.0:  # rate-limited: a broken publisher must not flood the log
             self._last_log = now
-            log.warning("mocap %s: rejected sample (%s) %s; totals %s", name, reason, detail, self.rejected)
+            log.warning(
+                "mocap %s: rejected sample (%s) %s; totals %s", name, reason, detail, self.rejected
+            )
 
-    def _ingest(self, name: str, raw: bytes, t_arrival: float, parsed: _Parsed | None = None) -> None:
+    def _ingest(
+        self, name: str, raw: bytes, t_arrival: float, parsed: _Parsed | None = None
+    ) -> None:
         self.counters["received"] += 1
         if parsed is None:
             parsed = self._parse(name, raw)

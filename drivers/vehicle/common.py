@@ -87,12 +87,24 @@ class Px4Vehicle(Vehicle):
     # Errors of SET_MESSAGE_INTERVAL that only log (the rest end the request task).
     _interval_errors: tuple[type[Exception], ...] = (CommandRejected, DeviceTimeout)
 
-    def __init__(self, *, clock: Clock | None, thrust_curve: Any, hover_thrust: float,
-                 setpoint_rate_hz: float, setpoint_hold_s: float, vision_rate_hz: float,
-                 vision_message: str, vision_time_base: str, heartbeat_timeout_s: float,
-                 timesync_rate_hz: float, mode_confirm_timeout_s: float,
-                 command_timeout_s: float, message_rates_hz: dict[str, float] | None,
-                 timesync: Any) -> None:
+    def __init__(
+        self,
+        *,
+        clock: Clock | None,
+        thrust_curve: Any,
+        hover_thrust: float,
+        setpoint_rate_hz: float,
+        setpoint_hold_s: float,
+        vision_rate_hz: float,
+        vision_message: str,
+        vision_time_base: str,
+        heartbeat_timeout_s: float,
+        timesync_rate_hz: float,
+        mode_confirm_timeout_s: float,
+        command_timeout_s: float,
+        message_rates_hz: dict[str, float] | None,
+        timesync: Any,
+    ) -> None:
         super().__init__()
         if not 1.0 <= setpoint_rate_hz <= 1000.0:
             raise ConfigError(f"setpoint_rate_hz {setpoint_rate_hz} must be in [1, 1000]")
@@ -112,8 +124,9 @@ class Px4Vehicle(Vehicle):
         self.timesync_period = 1.0 / timesync_rate_hz
         self.mode_confirm_timeout_s = mode_confirm_timeout_s
         self.command_timeout_s = command_timeout_s
-        self.message_rates_hz = (dict(DEFAULT_MESSAGE_RATES_HZ) if message_rates_hz is None
-                                 else dict(message_rates_hz))
+        self.message_rates_hz = (
+            dict(DEFAULT_MESSAGE_RATES_HZ) if message_rates_hz is None else dict(message_rates_hz)
+        )
         self.timesync = timesync if timesync is not None else TimesyncEstimator()
         self.counters = VehicleCounters()
         self.target_system: int | None = None
@@ -195,8 +208,13 @@ class Px4Vehicle(Vehicle):
         if self._link_up and self.clock.now() - t_hb > self.heartbeat_timeout_s:
             self._link_up = False
             self.counters.link_losses += 1
-            self._emit(VehicleEvent(VehicleEventKind.LINK_LOST, self.clock.now(),
-                                    f"no HEARTBEAT for {self.heartbeat_timeout_s} s"))
+            self._emit(
+                VehicleEvent(
+                    VehicleEventKind.LINK_LOST,
+                    self.clock.now(),
+                    f"no HEARTBEAT for {self.heartbeat_timeout_s} s",
+                )
+            )
 
     async def _request_intervals(self) -> None:
         for name, hz in self.message_rates_hz.items():
@@ -267,8 +285,13 @@ class Px4Vehicle(Vehicle):
         self.telemetry.last_heartbeat_local = t_rx
         if not self._link_up:
             self._link_up = True
-            self._emit(VehicleEvent(VehicleEventKind.LINK_UP, t_rx,
-                                    f"sys {self.target_system} comp {self.target_component}"))
+            self._emit(
+                VehicleEvent(
+                    VehicleEventKind.LINK_UP,
+                    t_rx,
+                    f"sys {self.target_system} comp {self.target_component}",
+                )
+            )
         self._heartbeat_seen()
         for ev in ml.status_events(prev, st, t_rx, self._expected_mode, self._recent_text()):
             if ev.kind is VehicleEventKind.LEFT_OFFBOARD:
@@ -282,8 +305,9 @@ class Px4Vehicle(Vehicle):
         self._landed = landed
         st = self.telemetry.status
         if st is not None and st.landed is not landed:
-            self.telemetry.status = VehicleStatus(st.stamp, st.armed, st.mode, landed,
-                                                  st.system_status)
+            self.telemetry.status = VehicleStatus(
+                st.stamp, st.armed, st.mode, landed, st.system_status
+            )
 
     def _note_statustext(self, text: str, severity: str, t_rx: float) -> None:
         self._last_statustext = text
@@ -316,9 +340,11 @@ class Px4Vehicle(Vehicle):
             self._status_waiters.remove(entry)
 
     async def _wait_armed(self, arm: bool) -> None:
-        await self._wait_status(lambda: self.telemetry.status is not None
-                                and self.telemetry.status.armed == arm,
-                                self.mode_confirm_timeout_s, "armed" if arm else "disarmed")
+        await self._wait_status(
+            lambda: self.telemetry.status is not None and self.telemetry.status.armed == arm,
+            self.mode_confirm_timeout_s,
+            "armed" if arm else "disarmed",
+        )
 
     @staticmethod
     def _encode_mode(mode: FlightMode) -> tuple[int, int]:
@@ -347,13 +373,16 @@ class Px4Vehicle(Vehicle):
         except BaseException:
             self._expected_mode = prev_expected
             raise
-        await self._wait_status(lambda: self.telemetry.status is not None
-                                and self.telemetry.status.mode is mode,
-                                self.mode_confirm_timeout_s, f"mode {mode.value}")
+        await self._wait_status(
+            lambda: self.telemetry.status is not None and self.telemetry.status.mode is mode,
+            self.mode_confirm_timeout_s,
+            f"mode {mode.value}",
+        )
 
     # ---------------------------------------------------------------------------- setpoints --
-    def _attitude_setpoint(self, thrust_N: float, yaw_rate: float | None
-                           ) -> tuple[float, int, float]:
+    def _attitude_setpoint(
+        self, thrust_N: float, yaw_rate: float | None
+    ) -> tuple[float, int, float]:
         """(normalised thrust u, SET_ATTITUDE_TARGET type_mask, yaw rate [rad/s]): roll/pitch
         rates masked, the yaw rate too unless given and finite."""
         u, saturated = normalized(self.thrust_map, thrust_N)
@@ -383,8 +412,10 @@ class Px4Vehicle(Vehicle):
         now = self.clock.now()
         if self._sp_pending:
             self._tx_setpoint(now)
-        elif (now - self._sp_t <= self.setpoint_hold_s
-              and now - self._sp_last_tx >= 1.5 * self.setpoint_period):
+        elif (
+            now - self._sp_t <= self.setpoint_hold_s
+            and now - self._sp_last_tx >= 1.5 * self.setpoint_period
+        ):
             # the controller missed a slot: repeat the last setpoint (only to fill gaps, so a
             # controller slightly slower than the stream rate does not get doubled)
             self._tx_setpoint(now)
@@ -395,8 +426,9 @@ class Px4Vehicle(Vehicle):
         """Tell the FC's estimator the vision frame jumped (bumps reset_counter)."""
         self._vision_reset_counter = (self._vision_reset_counter + 1) & 0xFF
 
-    def _send_vision_pose(self, t_local: float, p_I: F64, q_IB: F64, pos_var: float,
-                          ang_var: float) -> None:
+    def _send_vision_pose(
+        self, t_local: float, p_I: F64, q_IB: F64, pos_var: float, ang_var: float
+    ) -> None:
         p = p_I.copy()
         q = q_IB / float(np.linalg.norm(q_IB))
         self._vision_throttle.offer(lambda: self._tx_vision(t_local, p, q, pos_var, ang_var))

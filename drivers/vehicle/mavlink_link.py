@@ -197,8 +197,9 @@ class MavlinkLink:
         self._on_message = on_message
         self._now = clock_now
         self.counters = LinkCounters()
-        self.mav = mavlink2.MAVLink(_Writer(self), srcSystem=source_system,
-                                    srcComponent=source_component)
+        self.mav = mavlink2.MAVLink(
+            _Writer(self), srcSystem=source_system, srcComponent=source_component
+        )
         if signing_key is not None:
             self._setup_signing(signing_key, signing_link_id, allow_unsigned)
         self._transport: asyncio.DatagramTransport | None = None
@@ -213,7 +214,9 @@ class MavlinkLink:
         self.local_address: tuple[str, int] | None = None
 
     # -- signing ---------------------------------------------------------------------------
-    def set_signing(self, key: bytes | None, link_id: int = 0, allow_unsigned: bool = False) -> None:
+    def set_signing(
+        self, key: bytes | None, link_id: int = 0, allow_unsigned: bool = False
+    ) -> None:
         """Sign with ``key`` from the next frame on (None: stop signing, accept anything)."""
         if key is None:
             s = self.mav.signing
@@ -243,12 +246,14 @@ class MavlinkLink:
         try:
             if u.kind == "udpin":
                 tr, _ = await loop.create_datagram_endpoint(
-                    lambda: _Datagrams(self), local_addr=(u.host, u.port))
+                    lambda: _Datagrams(self), local_addr=(u.host, u.port)
+                )
                 self._transport = tr
             elif u.kind == "udpout":
                 self._peer = (u.host, u.port)
                 tr, _ = await loop.create_datagram_endpoint(
-                    lambda: _Datagrams(self), local_addr=(u.host, 0))
+                    lambda: _Datagrams(self), local_addr=(u.host, 0)
+                )
                 self._transport = tr
             else:
                 self._open_serial(loop)
@@ -262,8 +267,7 @@ class MavlinkLink:
         import serial  # pyserial
 
         try:
-            self._serial = serial.Serial(self.url.device, self.url.baud, timeout=0,
-                                         write_timeout=0)
+            self._serial = serial.Serial(self.url.device, self.url.baud, timeout=0, write_timeout=0)
         except (serial.SerialException, ValueError) as e:
             raise LinkError(f"cannot open serial port {self.url.device}: {e}") from e
         loop.add_reader(self._serial.fileno(), self._on_serial_readable)
@@ -422,7 +426,9 @@ class MavlinkLink:
             c.rx_bad_data += 1
         return out
 
-    def _signed_stream(self, frame: bytes, v2: bool) -> tuple[tuple[int, int, int], int | None] | None:
+    def _signed_stream(
+        self, frame: bytes, v2: bool
+    ) -> tuple[tuple[int, int, int], int | None] | None:
         """For a signed frame while signing is on: its signing stream (link id, system,
         component) and that stream's last accepted timestamp."""
         if self.mav.signing.secret_key is None or not v2 or not frame[2] & 1:
@@ -545,23 +551,35 @@ class Throttle:
 # --- parsers (sans-IO) ----------------------------------------------------------------------
 
 
-def status_events(prev: VehicleStatus | None, st: VehicleStatus, t_rx: float,
-                  expected_mode: FlightMode | None, last_statustext: str) -> list[VehicleEvent]:
+def status_events(
+    prev: VehicleStatus | None,
+    st: VehicleStatus,
+    t_rx: float,
+    expected_mode: FlightMode | None,
+    last_statustext: str,
+) -> list[VehicleEvent]:
     """Events implied by a new HEARTBEAT status. LEFT_OFFBOARD when the FC left OFFBOARD while
     OFFBOARD is what we last asked for (failsafe, RC override, battery), with its last STATUSTEXT."""
     out: list[VehicleEvent] = []
     if prev is None:
         return out
     if st.armed != prev.armed:
-        out.append(VehicleEvent(VehicleEventKind.ARMED if st.armed else VehicleEventKind.DISARMED,
-                                t_rx))
+        out.append(
+            VehicleEvent(VehicleEventKind.ARMED if st.armed else VehicleEventKind.DISARMED, t_rx)
+        )
     if st.mode is not prev.mode:
-        out.append(VehicleEvent(VehicleEventKind.MODE_CHANGED, t_rx,
-                                f"{prev.mode.value}->{st.mode.value}"))
+        out.append(
+            VehicleEvent(VehicleEventKind.MODE_CHANGED, t_rx, f"{prev.mode.value}->{st.mode.value}")
+        )
         if prev.mode is FlightMode.OFFBOARD and expected_mode is FlightMode.OFFBOARD:
             reason = last_statustext or "no STATUSTEXT"
-            out.append(VehicleEvent(VehicleEventKind.LEFT_OFFBOARD, t_rx,
-                                    f"FC switched to {st.mode.value}: {reason}"))
+            out.append(
+                VehicleEvent(
+                    VehicleEventKind.LEFT_OFFBOARD,
+                    t_rx,
+                    f"FC switched to {st.mode.value}: {reason}",
+                )
+            )
     return out
 
 
@@ -571,8 +589,13 @@ def heartbeat_is_autopilot(msg: Any) -> bool:
 
 def status_from_heartbeat(msg: Any, stamp: Stamp, landed: LandedState) -> VehicleStatus:
     armed = bool(int(msg.base_mode) & px4_modes.MAV_MODE_FLAG_SAFETY_ARMED)
-    return VehicleStatus(stamp=stamp, armed=armed, mode=px4_modes.decode(int(msg.custom_mode)),
-                         landed=landed, system_status=int(msg.system_status))
+    return VehicleStatus(
+        stamp=stamp,
+        armed=armed,
+        mode=px4_modes.decode(int(msg.custom_mode)),
+        landed=landed,
+        system_status=int(msg.system_status),
+    )
 
 
 def landed_state(value: Any) -> LandedState:

@@ -73,8 +73,15 @@ from drivers.vehicle.settings import LINK_DEFAULTS, VehicleSection
 log = logging.getLogger(__name__)
 M = ml.MAV
 
-_MAV_RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported",
-                     4: "failed", 5: "in progress", 6: "cancelled"}
+_MAV_RESULT_NAMES = {
+    0: "accepted",
+    1: "temporarily rejected",
+    2: "denied",
+    3: "unsupported",
+    4: "failed",
+    5: "in progress",
+    6: "cancelled",
+}
 
 
 _logs_routed = False
@@ -89,8 +96,12 @@ def route_mavsdk_logs() -> None:
     from mavsdk import LogLevel, log_subscribe
 
     lg = logging.getLogger("mavsdk")
-    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO,
-              LogLevel.WARN: logging.WARNING, LogLevel.ERROR: logging.ERROR}
+    levels = {
+        LogLevel.DEBUG: logging.DEBUG,
+        LogLevel.INFO: logging.INFO,
+        LogLevel.WARN: logging.WARNING,
+        LogLevel.ERROR: logging.ERROR,
+    }
 
     def handler(level: Any, message: str, file: str | None, line: int) -> bool:
         lg.log(levels.get(level, logging.INFO), "%s (%s:%s)", message, file, line)
@@ -151,13 +162,21 @@ class MavsdkVehicle(Px4Vehicle):
         if offboard_via not in ("direct", "plugin"):
             raise ConfigError("offboard_via must be 'direct' or 'plugin'")
         super().__init__(
-            clock=clock, thrust_curve=thrust_curve, hover_thrust=hover_thrust,
-            setpoint_rate_hz=setpoint_rate_hz, setpoint_hold_s=setpoint_hold_s,
-            vision_rate_hz=vision_rate_hz, vision_message=vision_message,
-            vision_time_base=vision_time_base, heartbeat_timeout_s=heartbeat_timeout_s,
-            timesync_rate_hz=timesync_rate_hz, mode_confirm_timeout_s=mode_confirm_timeout_s,
-            command_timeout_s=command_timeout_s, message_rates_hz=message_rates_hz,
-            timesync=timesync)
+            clock=clock,
+            thrust_curve=thrust_curve,
+            hover_thrust=hover_thrust,
+            setpoint_rate_hz=setpoint_rate_hz,
+            setpoint_hold_s=setpoint_hold_s,
+            vision_rate_hz=vision_rate_hz,
+            vision_message=vision_message,
+            vision_time_base=vision_time_base,
+            heartbeat_timeout_s=heartbeat_timeout_s,
+            timesync_rate_hz=timesync_rate_hz,
+            mode_confirm_timeout_s=mode_confirm_timeout_s,
+            command_timeout_s=command_timeout_s,
+            message_rates_hz=message_rates_hz,
+            timesync=timesync,
+        )
         if signing_key:
             raise ConfigError(_NO_SIGNING)
         self.url = mavsdk_url(url, baud)
@@ -219,17 +238,20 @@ class MavsdkVehicle(Px4Vehicle):
         self._subscribe()
         # wait for the first HEARTBEAT through our own subscription (status known)
         try:
-            await self._wait_status(lambda: self.telemetry.status is not None, timeout,
-                                    "first HEARTBEAT")
+            await self._wait_status(
+                lambda: self.telemetry.status is not None, timeout, "first HEARTBEAT"
+            )
         except DeviceTimeout:
             await self._close()
             raise
         self._tasks = [
             asyncio.create_task(self._every(0.05, self._check_link), name="mavsdk-watchdog"),
-            asyncio.create_task(self._every(self.timesync_period, self._send_timesync),
-                                name="mavsdk-timesync"),
-            asyncio.create_task(self._every(self.setpoint_period, self._setpoint_tick),
-                                name="mavsdk-setpoints"),
+            asyncio.create_task(
+                self._every(self.timesync_period, self._send_timesync), name="mavsdk-timesync"
+            ),
+            asyncio.create_task(
+                self._every(self.setpoint_period, self._setpoint_tick), name="mavsdk-setpoints"
+            ),
         ]
         await self._await_timesync(timeout)
         self._tasks.append(asyncio.create_task(self._request_intervals(), name="mavsdk-intervals"))
@@ -256,8 +278,7 @@ class MavsdkVehicle(Px4Vehicle):
         tel = self._plugins["telemetry"]
         direct = self._plugins["direct"]
 
-        def sub(plugin: Any, name: str, handler: Callable[[Any, float], None],
-                *args: Any) -> None:
+        def sub(plugin: Any, name: str, handler: Callable[[Any, float], None], *args: Any) -> None:
             def cb(data: Any, _ud: Any) -> None:  # MAVSDK thread
                 t_rx = self.clock.now()
                 loop = self._loop
@@ -335,8 +356,9 @@ class MavsdkVehicle(Px4Vehicle):
         direct = self._plugins.get("direct")
         if direct is None:
             return
-        msg = MavlinkMessage(name, 0, 0, self.target_system, self.target_component,
-                             json.dumps(fields))
+        msg = MavlinkMessage(
+            name, 0, 0, self.target_system, self.target_component, json.dumps(fields)
+        )
         self._fire(lambda: direct.send_message(msg))
 
     # ------------------------------------------------------------------------------ receive --
@@ -385,8 +407,9 @@ class MavsdkVehicle(Px4Vehicle):
 
     def _on_battery(self, b: Any, t_rx: float) -> None:
         rem = b.remaining_percent / 100.0 if math.isfinite(b.remaining_percent) else math.nan
-        self.telemetry.battery = BatterySample(self._stamp_arrival(t_rx), float(b.voltage_v),
-                                               float(b.current_battery_a), rem)
+        self.telemetry.battery = BatterySample(
+            self._stamp_arrival(t_rx), float(b.voltage_v), float(b.current_battery_a), rem
+        )
 
     def _on_landed(self, ls: Any, t_rx: float) -> None:
         self._set_landed(ml.landed_state(ls))
@@ -428,19 +451,23 @@ class MavsdkVehicle(Px4Vehicle):
         if direct is None:
             raise LinkError("vehicle not connected")
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        fields: dict[str, Any] = {"target_system": self.target_system,
-                                  "target_component": self.target_component,
-                                  "command": int(command), "confirmation": 0}
-        fields.update({f"param{i + 1}": (v if math.isfinite(v) else None)
-                       for i, v in enumerate(p)})
+        fields: dict[str, Any] = {
+            "target_system": self.target_system,
+            "target_component": self.target_component,
+            "command": int(command),
+            "confirmation": 0,
+        }
+        fields.update({f"param{i + 1}": (v if math.isfinite(v) else None) for i, v in enumerate(p)})
         # JSON has no NaN: MAVLink's "unset" NaN params are sent as null → libmav's default
         fields = {k: v for k, v in fields.items() if v is not None}
-        msg = MavlinkMessage("COMMAND_LONG", 0, 0, self.target_system, self.target_component,
-                             json.dumps(fields))
+        msg = MavlinkMessage(
+            "COMMAND_LONG", 0, 0, self.target_system, self.target_component, json.dumps(fields)
+        )
         self.counters.commands_sent += 1
         try:
             result, ack = await self._callback_call(
-                lambda cb: direct.send_command_async(msg, cb), self.command_timeout_s)
+                lambda cb: direct.send_command_async(msg, cb), self.command_timeout_s
+            )
         except TimeoutError:
             self.counters.commands_timed_out += 1
             raise DeviceTimeout(f"{ml.command_name(command)}: no COMMAND_ACK") from None
@@ -467,12 +494,14 @@ class MavsdkVehicle(Px4Vehicle):
             raise LinkError("vehicle not connected")
         self.counters.commands_sent += 1
         try:
-            (result,) = await self._callback_call(getattr(act, f"{name}_async"),
-                                                  self.command_timeout_s)
+            (result,) = await self._callback_call(
+                getattr(act, f"{name}_async"), self.command_timeout_s
+            )
         except TimeoutError:
             self.counters.commands_timed_out += 1
-            raise DeviceTimeout(f"action {name}: no answer within {self.command_timeout_s} s"
-                                ) from None
+            raise DeviceTimeout(
+                f"action {name}: no answer within {self.command_timeout_s} s"
+            ) from None
         self._check_result(f"action {name}", result, ActionResult)
 
     def _check_result(self, what: str, result: Any, kind: Any) -> None:
@@ -485,8 +514,9 @@ class MavsdkVehicle(Px4Vehicle):
             raise DeviceTimeout(f"{what}: {result.name}")
         raise self._rejection(f"{what}: {result.name}")
 
-    async def _callback_call(self, start: Callable[[Callable[..., None]], None],
-                             timeout: float) -> tuple[Any, ...]:
+    async def _callback_call(
+        self, start: Callable[[Callable[..., None]], None], timeout: float
+    ) -> tuple[Any, ...]:
         """Run one of MAVSDK's ``*_async(callback)`` requests: no thread of ours blocks on it,
         and a request MAVSDK never answers (link gone, instance destroyed) just times out."""
         loop = asyncio.get_running_loop()
@@ -557,8 +587,7 @@ class MavsdkVehicle(Px4Vehicle):
             elif mode is FlightMode.AUTO_TAKEOFF:
                 await self._action("takeoff")
             else:
-                await self.command_long(M.MAV_CMD_DO_SET_MODE,
-                                        *self._do_set_mode_params(main, sub))
+                await self.command_long(M.MAV_CMD_DO_SET_MODE, *self._do_set_mode_params(main, sub))
 
         await self._change_mode(mode, request)
 
@@ -581,8 +610,11 @@ class MavsdkVehicle(Px4Vehicle):
 
     async def get_param(self, name: str, integer: bool = False) -> float | int:
         p = self._plugins["param"]
-        fn = (lambda: int(p.get_param_int(name))) if integer else (
-            lambda: float(p.get_param_float(name)))
+        fn = (
+            (lambda: int(p.get_param_int(name)))
+            if integer
+            else (lambda: float(p.get_param_float(name)))
+        )
         try:
             return await self._blocking(fn, self.command_timeout_s)  # type: ignore[no-any-return]
         except TimeoutError:
@@ -611,17 +643,29 @@ class MavsdkVehicle(Px4Vehicle):
         if self.offboard_via == "plugin":
             r, p, y = ml.quat_to_euler_zyx(q)
             self._sp_plugin = (math.degrees(r), math.degrees(p), math.degrees(y), u)
-        self._sp = {"target_system": self.target_system,
-                    "target_component": self.target_component, "type_mask": mask,
-                    "q": [float(v) for v in q], "body_roll_rate": 0.0, "body_pitch_rate": 0.0,
-                    "body_yaw_rate": yr, "thrust": u}
+        self._sp = {
+            "target_system": self.target_system,
+            "target_component": self.target_component,
+            "type_mask": mask,
+            "q": [float(v) for v in q],
+            "body_roll_rate": 0.0,
+            "body_pitch_rate": 0.0,
+            "body_yaw_rate": yr,
+            "thrust": u,
+        }
         self._offer_setpoint(now)
 
     def _send_com_offset(self, r_oc_B: F64) -> None:
-        self._send_direct("DEBUG_VECT", {"name": "COM_OFS",
-                                         "time_usec": int(self.clock.now() * 1e6),
-                                         "x": float(r_oc_B[0]), "y": float(r_oc_B[1]),
-                                         "z": float(r_oc_B[2])})
+        self._send_direct(
+            "DEBUG_VECT",
+            {
+                "name": "COM_OFS",
+                "time_usec": int(self.clock.now() * 1e6),
+                "x": float(r_oc_B[0]),
+                "y": float(r_oc_B[1]),
+                "z": float(r_oc_B[2]),
+            },
+        )
         self.counters.com_sent += 1
 
     def _tx_vision(self, t_local: float, p: F64, q: F64, pos_var: float, ang_var: float) -> None:
@@ -644,14 +688,24 @@ class MavsdkVehicle(Px4Vehicle):
         pos = PositionBody(float(p[0]), float(p[1]), float(p[2]))
         if self.vision_message == "odometry":
             nan = math.nan
-            od = Odometry(t_us, Odometry.MavFrame.LOCAL_FRD, pos,
-                          Quaternion(*(float(v) for v in q)), SpeedBody(nan, nan, nan),
-                          AngularVelocityBody(nan, nan, nan), cov, Covariance([nan]),
-                          self._vision_reset_counter, Odometry.MavEstimatorType.VISION, 0)
+            od = Odometry(
+                t_us,
+                Odometry.MavFrame.LOCAL_FRD,
+                pos,
+                Quaternion(*(float(v) for v in q)),
+                SpeedBody(nan, nan, nan),
+                AngularVelocityBody(nan, nan, nan),
+                cov,
+                Covariance([nan]),
+                self._vision_reset_counter,
+                Odometry.MavEstimatorType.VISION,
+                0,
+            )
             self._fire(lambda: mocap.set_odometry(od))
         else:
             r, pi, y = ml.quat_to_euler_zyx(q)
-            vpe = VisionPositionEstimate(t_us, pos, AngleBody(r, pi, y), cov,
-                                         self._vision_reset_counter)
+            vpe = VisionPositionEstimate(
+                t_us, pos, AngleBody(r, pi, y), cov, self._vision_reset_counter
+            )
             self._fire(lambda: mocap.set_vision_position_estimate(vpe))
         self.counters.vision_sent += 1

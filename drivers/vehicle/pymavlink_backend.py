@@ -109,13 +109,21 @@ class PymavlinkVehicle(Px4Vehicle):
         timesync: Any = None,
     ) -> None:
         super().__init__(
-            clock=clock, thrust_curve=thrust_curve, hover_thrust=hover_thrust,
-            setpoint_rate_hz=setpoint_rate_hz, setpoint_hold_s=setpoint_hold_s,
-            vision_rate_hz=vision_rate_hz, vision_message=vision_message,
-            vision_time_base=vision_time_base, heartbeat_timeout_s=heartbeat_timeout_s,
-            timesync_rate_hz=timesync_rate_hz, mode_confirm_timeout_s=mode_confirm_timeout_s,
-            command_timeout_s=command_timeout_s, message_rates_hz=message_rates_hz,
-            timesync=timesync)
+            clock=clock,
+            thrust_curve=thrust_curve,
+            hover_thrust=hover_thrust,
+            setpoint_rate_hz=setpoint_rate_hz,
+            setpoint_hold_s=setpoint_hold_s,
+            vision_rate_hz=vision_rate_hz,
+            vision_message=vision_message,
+            vision_time_base=vision_time_base,
+            heartbeat_timeout_s=heartbeat_timeout_s,
+            timesync_rate_hz=timesync_rate_hz,
+            mode_confirm_timeout_s=mode_confirm_timeout_s,
+            command_timeout_s=command_timeout_s,
+            message_rates_hz=message_rates_hz,
+            timesync=timesync,
+        )
         if heartbeat_timeout_s <= 0 or command_timeout_s <= 0 or command_retries < 0:
             raise ConfigError("timeouts must be > 0 and retries >= 0")
         key: bytes | None
@@ -123,11 +131,18 @@ class PymavlinkVehicle(Px4Vehicle):
             key = bytes.fromhex(signing_key) if signing_key else None
         else:
             key = signing_key
-        self.link = ml.MavlinkLink(url, self._on_message, self.clock.now, baud=baud,
-                                   source_system=source_system, source_component=source_component,
-                                   signing_key=key, signing_link_id=signing_link_id,
-                                   target_system=target_system,
-                                   lockstep=lockstep_of(self.clock))
+        self.link = ml.MavlinkLink(
+            url,
+            self._on_message,
+            self.clock.now,
+            baud=baud,
+            source_system=source_system,
+            source_component=source_component,
+            signing_key=key,
+            signing_link_id=signing_link_id,
+            target_system=target_system,
+            lockstep=lockstep_of(self.clock),
+        )
         self.target_system = target_system
         self.target_component = target_component
         self.heartbeat_period = 1.0 / heartbeat_rate_hz
@@ -176,8 +191,9 @@ class PymavlinkVehicle(Px4Vehicle):
             await clock_wait_for(self.clock, self._first_hb.wait(), timeout)
         except TimeoutError:
             await self._close()
-            raise DeviceTimeout(f"no autopilot HEARTBEAT on {self.link.url} within {timeout} s"
-                                ) from None
+            raise DeviceTimeout(
+                f"no autopilot HEARTBEAT on {self.link.url} within {timeout} s"
+            ) from None
         await self._await_timesync(timeout)
         self._tasks.append(asyncio.create_task(self._request_intervals(), name="mav-intervals"))
 
@@ -194,8 +210,16 @@ class PymavlinkVehicle(Px4Vehicle):
         await self._every(self.heartbeat_period, self._send_heartbeat)
 
     def _send_heartbeat(self) -> None:
-        self.link.send(M.MAVLink_heartbeat_message(
-            ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE, 3))
+        self.link.send(
+            M.MAVLink_heartbeat_message(
+                ml.MAV_TYPE_ONBOARD_CONTROLLER,
+                ml.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                M.MAV_STATE_ACTIVE,
+                3,
+            )
+        )
 
     async def _watchdog_loop(self) -> None:
         await self._every(0.05, self._check_link)
@@ -269,8 +293,10 @@ class PymavlinkVehicle(Px4Vehicle):
         if self.target_system is None:
             self.target_system = msg.get_srcSystem()
             self.target_component = msg.get_srcComponent()
-        elif (msg.get_srcSystem(), msg.get_srcComponent()) != (self.target_system,
-                                                               self.target_component):
+        elif (msg.get_srcSystem(), msg.get_srcComponent()) != (
+            self.target_system,
+            self.target_component,
+        ):
             return
         self._on_autopilot_heartbeat(msg, t_rx)
 
@@ -296,19 +322,20 @@ class PymavlinkVehicle(Px4Vehicle):
             return
         fut.set_result(msg)
 
-    async def command_long(self, command: int, *params: float, timeout: float | None = None,
-                           retries: int | None = None) -> Any:
+    async def command_long(
+        self, command: int, *params: float, timeout: float | None = None, retries: int | None = None
+    ) -> Any:
         """Send COMMAND_LONG and await its final COMMAND_ACK (returns it when ACCEPTED).
 
         Raises CommandRejected (any other result) or DeviceTimeout (no ack after retries).
         Two calls with the same command id run one after the other (acks carry no request id)."""
         lock = self._cmd_locks.setdefault(command, asyncio.Lock())
         async with lock:
-            return await self._command_long_once(command, *params, timeout=timeout,
-                                                 retries=retries)
+            return await self._command_long_once(command, *params, timeout=timeout, retries=retries)
 
-    async def _command_long_once(self, command: int, *params: float,
-                                 timeout: float | None = None, retries: int | None = None) -> Any:
+    async def _command_long_once(
+        self, command: int, *params: float, timeout: float | None = None, retries: int | None = None
+    ) -> Any:
         if not self.link.is_open:
             raise LinkError("vehicle link is not open")
         if len(params) > 7:
@@ -324,8 +351,11 @@ class PymavlinkVehicle(Px4Vehicle):
             for attempt in range(retries + 1):
                 if attempt:
                     self.counters.command_retries += 1
-                self.link.send(M.MAVLink_command_long_message(
-                    tgt_s, self.target_component, command, min(attempt, 255), *p))
+                self.link.send(
+                    M.MAVLink_command_long_message(
+                        tgt_s, self.target_component, command, min(attempt, 255), *p
+                    )
+                )
                 self.counters.commands_sent += 1
                 try:
                     ack = await clock_wait_for(self.clock, asyncio.shield(fut), timeout)
@@ -334,15 +364,19 @@ class PymavlinkVehicle(Px4Vehicle):
                     if command in self._cmd_in_progress:
                         # FC is working on it: wait (longer) without resending
                         try:
-                            ack = await clock_wait_for(self.clock, asyncio.shield(fut), 10 * timeout)
+                            ack = await clock_wait_for(
+                                self.clock, asyncio.shield(fut), 10 * timeout
+                            )
                             break
                         except TimeoutError:
                             pass
                     continue
             else:
                 self.counters.commands_timed_out += 1
-                raise DeviceTimeout(f"{ml.command_name(command)}: no COMMAND_ACK after "
-                                    f"{retries + 1} tries of {timeout} s")
+                raise DeviceTimeout(
+                    f"{ml.command_name(command)}: no COMMAND_ACK after "
+                    f"{retries + 1} tries of {timeout} s"
+                )
         finally:
             if self._cmd_waiters.get(command) is fut:
                 del self._cmd_waiters[command]
@@ -356,8 +390,9 @@ class PymavlinkVehicle(Px4Vehicle):
         return ack
 
     async def _arm(self, arm: bool, force: bool = False) -> None:
-        await self.command_long(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
-                                21196.0 if force else 0.0)
+        await self.command_long(
+            M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0, 21196.0 if force else 0.0
+        )
         await self._wait_armed(arm)
 
     async def _set_mode(self, mode: FlightMode) -> None:
@@ -370,14 +405,24 @@ class PymavlinkVehicle(Px4Vehicle):
 
     async def _land(self) -> None:
         nan = math.nan
-        await self._mode_command(FlightMode.AUTO_LAND, M.MAV_CMD_NAV_LAND, nan, nan, nan, nan,
-                                 nan, nan, nan)
+        await self._mode_command(
+            FlightMode.AUTO_LAND, M.MAV_CMD_NAV_LAND, nan, nan, nan, nan, nan, nan, nan
+        )
 
     async def takeoff(self, altitude_amsl_m: float = math.nan) -> None:
         """MAV_CMD_NAV_TAKEOFF (PX4: AUTO.TAKEOFF to MIS_TAKEOFF_ALT if altitude is NaN)."""
         nan = math.nan
-        await self._mode_command(FlightMode.AUTO_TAKEOFF, M.MAV_CMD_NAV_TAKEOFF, nan, nan, nan,
-                                 nan, nan, nan, altitude_amsl_m)
+        await self._mode_command(
+            FlightMode.AUTO_TAKEOFF,
+            M.MAV_CMD_NAV_TAKEOFF,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            nan,
+            altitude_amsl_m,
+        )
 
     # ---------------------------------------------------------------------------- parameters --
     def _on_param_value(self, msg: Any) -> None:
@@ -393,9 +438,14 @@ class PymavlinkVehicle(Px4Vehicle):
             if self._param_list_seen is not None:
                 self._param_list_seen.set()
 
-    async def _param_exchange(self, name: str, send: Callable[[], None],
-                              accept: Callable[[Any], bool], timeout: float | None,
-                              retries: int | None) -> Any:
+    async def _param_exchange(
+        self,
+        name: str,
+        send: Callable[[], None],
+        accept: Callable[[Any], bool],
+        timeout: float | None,
+        retries: int | None,
+    ) -> Any:
         if len(name) > 16:
             raise ConfigError(f"parameter name {name!r} longer than 16 characters")
         timeout = 4 * self.command_timeout_s if timeout is None else timeout
@@ -417,7 +467,9 @@ class PymavlinkVehicle(Px4Vehicle):
                     waiters.remove(fut)
             if accept(msg):
                 return msg
-        raise DeviceTimeout(f"parameter {name}: no (matching) PARAM_VALUE after {retries + 1} tries")
+        raise DeviceTimeout(
+            f"parameter {name}: no (matching) PARAM_VALUE after {retries + 1} tries"
+        )
 
     @staticmethod
     def _decode_param(msg: Any) -> float | int:
@@ -426,25 +478,34 @@ class PymavlinkVehicle(Px4Vehicle):
             return float(msg.param_value)
         # PX4 sends integers bytewise in the float's four bytes
         raw = struct.pack("<f", msg.param_value)
-        fmt = {M.MAV_PARAM_TYPE_UINT8: "<Bxxx", M.MAV_PARAM_TYPE_INT8: "<bxxx",
-               M.MAV_PARAM_TYPE_UINT16: "<Hxx", M.MAV_PARAM_TYPE_INT16: "<hxx",
-               M.MAV_PARAM_TYPE_UINT32: "<I"}.get(t, "<i")
+        fmt = {
+            M.MAV_PARAM_TYPE_UINT8: "<Bxxx",
+            M.MAV_PARAM_TYPE_INT8: "<bxxx",
+            M.MAV_PARAM_TYPE_UINT16: "<Hxx",
+            M.MAV_PARAM_TYPE_INT16: "<hxx",
+            M.MAV_PARAM_TYPE_UINT32: "<I",
+        }.get(t, "<i")
         return int(struct.unpack(fmt, raw)[0])
 
-    async def get_param(self, name: str, timeout: float | None = None,
-                        retries: int | None = None) -> float | int:
+    async def get_param(
+        self, name: str, timeout: float | None = None, retries: int | None = None
+    ) -> float | int:
         """PARAM_REQUEST_READ → value (float, or int for integer parameters)."""
         tgt = self.target_system if self.target_system is not None else 1
 
         def send() -> None:
-            self.link.send(M.MAVLink_param_request_read_message(
-                tgt, self.target_component, name.encode("ascii"), -1))
+            self.link.send(
+                M.MAVLink_param_request_read_message(
+                    tgt, self.target_component, name.encode("ascii"), -1
+                )
+            )
 
         msg = await self._param_exchange(name, send, lambda _m: True, timeout, retries)
         return self._decode_param(msg)
 
-    async def list_params(self, idle_timeout: float = 1.0,
-                          retries: int = 3) -> dict[str, float | int]:
+    async def list_params(
+        self, idle_timeout: float = 1.0, retries: int = 3
+    ) -> dict[str, float | int]:
         """Every parameter of the autopilot: PARAM_REQUEST_LIST, then PARAM_REQUEST_READ by
         index for those the stream missed (``retries`` rounds, each ending after
         ``idle_timeout`` [s] without a new PARAM_VALUE); DeviceTimeout if none answers or
@@ -474,11 +535,11 @@ class PymavlinkVehicle(Px4Vehicle):
                     raise DeviceTimeout(f"parameter list: {what} after {retries + 1} rounds")
                 self.counters.param_retries += 1
                 if not got:
-                    self.link.send(M.MAVLink_param_request_list_message(tgt,
-                                                                        self.target_component))
+                    self.link.send(M.MAVLink_param_request_list_message(tgt, self.target_component))
                 for i in missing:
-                    self.link.send(M.MAVLink_param_request_read_message(
-                        tgt, self.target_component, b"", i))
+                    self.link.send(
+                        M.MAVLink_param_request_read_message(tgt, self.target_component, b"", i)
+                    )
             out: dict[str, float | int] = {}
             for msg in got.values():
                 pid = msg.param_id
@@ -494,8 +555,13 @@ class PymavlinkVehicle(Px4Vehicle):
         """The MAV_PARAM_TYPE the autopilot reported for ``name`` (after a read or a list)."""
         return self._param_types.get(name)
 
-    async def set_param(self, name: str, value: float | int, timeout: float | None = None,
-                        retries: int | None = None) -> float | int:
+    async def set_param(
+        self,
+        name: str,
+        value: float | int,
+        timeout: float | None = None,
+        retries: int | None = None,
+    ) -> float | int:
         """PARAM_SET until a PARAM_VALUE echoes the new value; ints go as INT32 (bytewise)."""
         tgt = self.target_system if self.target_system is not None else 1
         if isinstance(value, int):  # bool too
@@ -509,8 +575,11 @@ class PymavlinkVehicle(Px4Vehicle):
         want = struct.pack("<f", wire)
 
         def send() -> None:
-            self.link.send(M.MAVLink_param_set_message(
-                tgt, self.target_component, name.encode("ascii"), wire, ptype))
+            self.link.send(
+                M.MAVLink_param_set_message(
+                    tgt, self.target_component, name.encode("ascii"), wire, ptype
+                )
+            )
 
         def accept(m: Any) -> bool:
             return struct.pack("<f", m.param_value) == want
@@ -524,15 +593,26 @@ class PymavlinkVehicle(Px4Vehicle):
         tgt = self.target_system if self.target_system is not None else 1
         now = self.clock.now()
         msg = M.MAVLink_set_attitude_target_message(
-            self._boot_ms(now), tgt, self.target_component, mask,
-            [float(q[0]), float(q[1]), float(q[2]), float(q[3])], 0.0, 0.0, yr, u)
+            self._boot_ms(now),
+            tgt,
+            self.target_component,
+            mask,
+            [float(q[0]), float(q[1]), float(q[2]), float(q[3])],
+            0.0,
+            0.0,
+            yr,
+            u,
+        )
         self._sp_msg = msg
         self._offer_setpoint(now)
 
     def _send_com_offset(self, r_oc_B: F64) -> None:
         t_us = int(self.clock.now() * 1e6)
-        self.link.send(M.MAVLink_debug_vect_message(
-            b"COM_OFS", t_us, float(r_oc_B[0]), float(r_oc_B[1]), float(r_oc_B[2])))
+        self.link.send(
+            M.MAVLink_debug_vect_message(
+                b"COM_OFS", t_us, float(r_oc_B[0]), float(r_oc_B[1]), float(r_oc_B[2])
+            )
+        )
         self.counters.com_sent += 1
 
     def _tx_vision(self, t_local: float, p: F64, q: F64, pos_var: float, ang_var: float) -> None:
@@ -541,14 +621,37 @@ class PymavlinkVehicle(Px4Vehicle):
         if self.vision_message == "odometry":
             nan21 = [math.nan] + [0.0] * 20
             msg = M.MAVLink_odometry_message(
-                t_us, ml.MAV_FRAME_LOCAL_FRD, M.MAV_FRAME_BODY_FRD,
-                float(p[0]), float(p[1]), float(p[2]), [float(v) for v in q],
-                math.nan, math.nan, math.nan, math.nan, math.nan, math.nan,
-                cov, nan21, self._vision_reset_counter, M.MAV_ESTIMATOR_TYPE_VISION, 0)
+                t_us,
+                ml.MAV_FRAME_LOCAL_FRD,
+                M.MAV_FRAME_BODY_FRD,
+                float(p[0]),
+                float(p[1]),
+                float(p[2]),
+                [float(v) for v in q],
+                math.nan,
+                math.nan,
+                math.nan,
+                math.nan,
+                math.nan,
+                math.nan,
+                cov,
+                nan21,
+                self._vision_reset_counter,
+                M.MAV_ESTIMATOR_TYPE_VISION,
+                0,
+            )
         else:
             roll, pitch, yaw = ml.quat_to_euler_zyx(q)
             msg = M.MAVLink_vision_position_estimate_message(
-                t_us, float(p[0]), float(p[1]), float(p[2]), roll, pitch, yaw, cov,
-                self._vision_reset_counter)
+                t_us,
+                float(p[0]),
+                float(p[1]),
+                float(p[2]),
+                roll,
+                pitch,
+                yaw,
+                cov,
+                self._vision_reset_counter,
+            )
         if self.link.send(msg):
             self.counters.vision_sent += 1

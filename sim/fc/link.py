@@ -44,8 +44,7 @@ class UdpMavlink:
         max_peers: int = 4,
     ) -> None:
         if any(
-            h not in ("127.0.0.1", "localhost")
-            for h in [bind[0]] + ([peer[0]] if peer else [])
+            h not in ("127.0.0.1", "localhost") for h in [bind[0]] + ([peer[0]] if peer else [])
         ):
             # The SITL world stays on loopback (no traffic leaves the machine).
             raise ValueError(f"SITL MAVLink must use loopback addresses, got {bind} / {peer}")

@@ -147,8 +147,6 @@ def _R_NE(lat: float, lon: float) -> F64:
     return np.array([[-sf * cl, -sf * sl, cf], [-sl, cl, 0.0], [-cf * cl, -cf * sl, -sf]])
 
 
-
-
 def _finite(name: str, x: Any, shape: tuple[int, ...]) -> F64:
     a = np.asarray(x, dtype=float)
     if a.shape != shape:

@@ -235,7 +235,9 @@ class OptiTrackEmulator:
         if self._zenoh is not None and not self._publishers:
             import zenoh
 
-            cc = zenoh.CongestionControl.BLOCK if self._zenoh_block else zenoh.CongestionControl.DROP
+            cc = (
+                zenoh.CongestionControl.BLOCK if self._zenoh_block else zenoh.CongestionControl.DROP
+            )
             for b in self.bodies:
                 key = pl.key_for(b.name)
                 self._publishers[b.name] = self._zenoh.declare_publisher(key, congestion_control=cc)
@@ -319,7 +321,9 @@ class OptiTrackEmulator:
             lost = pose is None or (self.dropout_prob > 0 and rng.random() < self.dropout_prob)
             if lost or pose is None:
                 self.counters.dropouts += 1
-                rbs.append(nn.RigidBodyData(b.streaming_id, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.0, 0))
+                rbs.append(
+                    nn.RigidBodyData(b.streaming_id, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.0, 0)
+                )
                 msets.append(nn.MarkerSetData(b.name, tuple((0.0, 0.0, 0.0) for _ in b.markers_R)))
                 continue
             M, N, off_M, r_po_B, markers_R = geo
@@ -461,17 +465,26 @@ class OptiTrackEmulator:
     def server_info(self) -> nn.ServerInfo:
         port = self.natnet_address[1] if self._sock is not None else 0
         return nn.ServerInfo(
-            self.app_name, (3, 1, 0, 0), (*self.natnet_version, 0, 0), self.clock_frequency,
-            port, False,
+            self.app_name,
+            (3, 1, 0, 0),
+            (*self.natnet_version, 0, 0),
+            self.clock_frequency,
+            port,
+            False,
         )
 
     def model_definitions(self) -> list[nn.Description]:
         out: list[nn.Description] = []
         for b in self.bodies:
-            out.append(nn.MarkerSetDescription(b.name, tuple(f"Marker{i + 1}" for i in range(len(b.markers_R)))))
+            out.append(
+                nn.MarkerSetDescription(
+                    b.name, tuple(f"Marker{i + 1}" for i in range(len(b.markers_R)))
+                )
+            )
         for b in self.bodies:
             marks = tuple(
-                nn.RigidBodyMarkerDescription(m, i + 1, f"Marker{i + 1}") for i, m in enumerate(b.markers_R)
+                nn.RigidBodyMarkerDescription(m, i + 1, f"Marker{i + 1}")
+                for i, m in enumerate(b.markers_R)
             )
             out.append(nn.RigidBodyDescription(b.name, b.streaming_id, -1, (0.0, 0.0, 0.0), marks))
         return out
@@ -523,7 +536,10 @@ class OptiTrackEmulator:
                 return
             if cmd == "Bitstream":
                 v = self.natnet_version
-                self._send(nn.encode_string_message(nn.MessageId.RESPONSE, f"Bitstream,{v[0]}.{v[1]}"), addr)
+                self._send(
+                    nn.encode_string_message(nn.MessageId.RESPONSE, f"Bitstream,{v[0]}.{v[1]}"),
+                    addr,
+                )
             elif cmd.split(",")[0] in ("TimelinePlay", "TimelineStop", "SetPlaybackCurrentFrame"):
                 self._send(nn.encode_packet(nn.MessageId.RESPONSE, (0).to_bytes(4, "little")), addr)
             else:

@@ -75,31 +75,45 @@ class MitActuator:
         self.p, self.v = p, v
 
     def feedback(self) -> bytes:
-        return mit.encode_feedback(mit.MitFeedback(self.can_id, self.p - self.offset, self.v,
-                                                   self.tau), self.lim)
+        return mit.encode_feedback(
+            mit.MitFeedback(self.can_id, self.p - self.offset, self.v, self.tau), self.lim
+        )
 
 
 class CanActuatorSet:
-    def __init__(self, bus: can.BusABC, *, joint_ids: Sequence[int] = JOINT_IDS,
-                 gripper_id: int | None = GRIPPER_ID, master_id: int = 0,
-                 limits: mit.MitLimits | None = None,
-                 q_min: Sequence[float] | None = None, q_max: Sequence[float] | None = None,
-                 gripper: GripperGeometry | None = None) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        joint_ids: Sequence[int] = JOINT_IDS,
+        gripper_id: int | None = GRIPPER_ID,
+        master_id: int = 0,
+        limits: mit.MitLimits | None = None,
+        q_min: Sequence[float] | None = None,
+        q_max: Sequence[float] | None = None,
+        gripper: GripperGeometry | None = None,
+    ) -> None:
         self.bus = bus
         self.master_id = master_id
         lim = limits or mit.MitLimits()
         lo = list(q_min) if q_min is not None else [-math.pi + 0.05] * len(joint_ids)
         hi = list(q_max) if q_max is not None else [math.pi - 0.05] * len(joint_ids)
-        self.joints = [MitActuator(i, lim, angle_min=lo[k], angle_max=hi[k])
-                       for k, i in enumerate(joint_ids)]
+        self.joints = [
+            MitActuator(i, lim, angle_min=lo[k], angle_max=hi[k]) for k, i in enumerate(joint_ids)
+        ]
         self.gripper_geometry = gripper or GripperGeometry()
         g = self.gripper_geometry
         self.gripper: MitActuator | None = None
         if gripper_id is not None:
-            self.gripper = MitActuator(gripper_id, lim, inertia=0.002,
-                                       angle_min=min(g.closed_rad, g.open_rad),
-                                       angle_max=max(g.closed_rad, g.open_rad), p=g.open_rad,
-                                       stop_sign=-1.0 if g.closed_rad < g.open_rad else 1.0)
+            self.gripper = MitActuator(
+                gripper_id,
+                lim,
+                inertia=0.002,
+                angle_min=min(g.closed_rad, g.open_rad),
+                angle_max=max(g.closed_rad, g.open_rad),
+                p=g.open_rad,
+                stop_sign=-1.0 if g.closed_rad < g.open_rad else 1.0,
+            )
         self.actuators = self.joints + ([self.gripper] if self.gripper else [])
         self._by_id = {a.can_id: a for a in self.actuators}
         self.rx_frames = 0
@@ -126,8 +140,9 @@ class CanActuatorSet:
             except ProtocolError:
                 self.rx_bad += 1
                 return
-        self.bus.send(can.Message(arbitration_id=self.master_id, data=a.feedback(),
-                                  is_extended_id=False))
+        self.bus.send(
+            can.Message(arbitration_id=self.master_id, data=a.feedback(), is_extended_id=False)
+        )
 
     def poll_io(self) -> int:
         n = 0
@@ -188,8 +203,15 @@ class CanActuatorThread(RealtimeRunner):
 
     thread_name = "can-actuators"
 
-    def __init__(self, channel: str, interface: str = "virtual", step_hz: float = 1000.0, *,
-                 manual_time: bool = False, **kwargs: object) -> None:
+    def __init__(
+        self,
+        channel: str,
+        interface: str = "virtual",
+        step_hz: float = 1000.0,
+        *,
+        manual_time: bool = False,
+        **kwargs: object,
+    ) -> None:
         super().__init__(step_hz, manual_time=manual_time)
         self.bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
         self.set = CanActuatorSet(self.bus, **kwargs)  # type: ignore[arg-type]

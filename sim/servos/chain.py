@@ -48,8 +48,15 @@ from sim.servos.servo import SimServo
 
 JOINT_IDS = (1, 2, 3, 4, 5, 6, 7)
 GRIPPER_ID = 8
-JOINT_MODELS = ("XM540-W270", "XM540-W270", "XM430-W350", "XM430-W350", "XM430-W350",
-                "XM430-W350", "XM430-W350")
+JOINT_MODELS = (
+    "XM540-W270",
+    "XM540-W270",
+    "XM430-W350",
+    "XM430-W350",
+    "XM430-W350",
+    "XM430-W350",
+    "XM430-W350",
+)
 GRIPPER_MODEL = "XM430-W350"
 DEFAULT_JOINT_LIMIT = math.pi - 0.05  # [rad] mechanical stops when no limits are given
 
@@ -57,12 +64,20 @@ DEFAULT_JOINT_LIMIT = math.pi - 0.05  # [rad] mechanical stops when no limits ar
 class ServoChain:
     """Eight servos on one pty. Not thread-safe: one thread calls ``poll_io``/``step``."""
 
-    def __init__(self, *, joint_models: Sequence[str] = JOINT_MODELS,
-                 gripper_model: str = GRIPPER_MODEL,
-                 joint_ids: Sequence[int] = JOINT_IDS, gripper_id: int = GRIPPER_ID,
-                 q_min: Sequence[float] | None = None, q_max: Sequence[float] | None = None,
-                 gripper: ct.GripperGeometry | None = None, reply_crc_error: bool = True,
-                 honour_return_delay: bool = True, initial_q: Sequence[float] | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        joint_models: Sequence[str] = JOINT_MODELS,
+        gripper_model: str = GRIPPER_MODEL,
+        joint_ids: Sequence[int] = JOINT_IDS,
+        gripper_id: int = GRIPPER_ID,
+        q_min: Sequence[float] | None = None,
+        q_max: Sequence[float] | None = None,
+        gripper: ct.GripperGeometry | None = None,
+        reply_crc_error: bool = True,
+        honour_return_delay: bool = True,
+        initial_q: Sequence[float] | None = None,
+    ) -> None:
         if len(joint_models) != len(joint_ids):
             raise ValueError("one model per joint id")
         n = len(joint_ids)
@@ -72,15 +87,24 @@ class ServoChain:
         self.joints: list[SimServo] = []
         for k, (i, m) in enumerate(zip(joint_ids, joint_models, strict=True)):
             big = m.startswith("XM540") or m.startswith("XH540")
-            s = SimServo(i, ct.MODELS[m], inertia_kgm2=0.03 if big else 0.01,
-                         angle_min=lo[k], angle_max=hi[k])
+            s = SimServo(
+                i,
+                ct.MODELS[m],
+                inertia_kgm2=0.03 if big else 0.01,
+                angle_min=lo[k],
+                angle_max=hi[k],
+            )
             if initial_q is not None:
                 s.angle = float(initial_q[k])
             self.joints.append(s)
         g = self.gripper_geometry
-        self.gripper = SimServo(gripper_id, ct.MODELS[gripper_model], inertia_kgm2=0.002,
-                                angle_min=min(g.closed_rad, g.open_rad),
-                                angle_max=max(g.closed_rad, g.open_rad))
+        self.gripper = SimServo(
+            gripper_id,
+            ct.MODELS[gripper_model],
+            inertia_kgm2=0.002,
+            angle_min=min(g.closed_rad, g.open_rad),
+            angle_max=max(g.closed_rad, g.open_rad),
+        )
         self.gripper.stop_sign = -1.0 if g.closed_rad < g.open_rad else 1.0
         self.gripper.angle = g.open_rad
         self.servos: list[SimServo] = [*self.joints, self.gripper]
@@ -206,13 +230,17 @@ class ServoChain:
         target = None if bcast else self._by_id(p.id)
         if not bcast and target is None:
             return  # for a device that is not on this chain
-        for s in (self.servos if bcast else [target]):
+        for s in self.servos if bcast else [target]:
             if s is not None:
                 s.last_comm_t = self.t
         inst = p.instruction
         try:
-            if inst in (Instruction.SYNC_READ, Instruction.SYNC_WRITE, Instruction.BULK_READ,
-                        Instruction.BULK_WRITE):
+            if inst in (
+                Instruction.SYNC_READ,
+                Instruction.SYNC_WRITE,
+                Instruction.BULK_READ,
+                Instruction.BULK_WRITE,
+            ):
                 if bcast:
                     self._group(p, now)
                 return
@@ -402,8 +430,9 @@ class ServoChainThread(RealtimeRunner):
 
     thread_name = "servo-chain"
 
-    def __init__(self, chain: ServoChain | None = None, step_hz: float = 1000.0, *,
-                 manual_time: bool = False) -> None:
+    def __init__(
+        self, chain: ServoChain | None = None, step_hz: float = 1000.0, *, manual_time: bool = False
+    ) -> None:
         super().__init__(step_hz, manual_time=manual_time)
         self.chain = chain if chain is not None else ServoChain()
 

@@ -25,16 +25,28 @@ from drivers.arm.dynamixel import control_table as ct
 from drivers.arm.dynamixel.protocol import ErrorCode
 
 _GOALS = (ct.GOAL_CURRENT, ct.GOAL_VELOCITY, ct.GOAL_POSITION, 100)  # 100 = Goal PWM
-_POSITION_MODES = (ct.OperatingMode.POSITION, ct.OperatingMode.EXTENDED_POSITION,
-                   ct.OperatingMode.CURRENT_BASED_POSITION)
+_POSITION_MODES = (
+    ct.OperatingMode.POSITION,
+    ct.OperatingMode.EXTENDED_POSITION,
+    ct.OperatingMode.CURRENT_BASED_POSITION,
+)
 
 
 class SimServo:
     """Control table + dynamics of one servo (no I/O: the chain hands it decoded requests)."""
 
-    def __init__(self, dxl_id: int, model: ct.ModelSpec, *, inertia_kgm2: float = 0.01,
-                 damping_Nms: float = 0.05, tau_s: float = 0.01, kp_pos: float = 15.0,
-                 angle_min: float = -math.inf, angle_max: float = math.inf) -> None:
+    def __init__(
+        self,
+        dxl_id: int,
+        model: ct.ModelSpec,
+        *,
+        inertia_kgm2: float = 0.01,
+        damping_Nms: float = 0.05,
+        tau_s: float = 0.01,
+        kp_pos: float = 15.0,
+        angle_min: float = -math.inf,
+        angle_max: float = math.inf,
+    ) -> None:
         self.model = model
         self.items = ct.items_for(model)
         self._owner: list[ct.Item | None] = [None] * ct.MEMORY_SIZE
@@ -180,8 +192,12 @@ class SimServo:
         for it in seen:
             off = it.address - address
             self.mem[it.address : it.address + it.size] = data[off : off + it.size]
-        if not torque_was and self.torque_enabled and self.mode in _POSITION_MODES \
-                and not any(it.address == ct.GOAL_POSITION for it in seen):
+        if (
+            not torque_was
+            and self.torque_enabled
+            and self.mode in _POSITION_MODES
+            and not any(it.address == ct.GOAL_POSITION for it in seen)
+        ):
             # torque on holds the present position instead of jumping to a stale goal
             self.set_u("goal_position", round(self.angle / ct.RAD_PER_COUNT) + ct.POS_ZERO)
         return ErrorCode.NONE
@@ -191,9 +207,11 @@ class SimServo:
             return ErrorCode.DATA_LIMIT
         if address == ct.GOAL_CURRENT and abs(v) > self.get("current_limit"):
             return ErrorCode.DATA_LIMIT
-        if address == ct.GOAL_POSITION and self.mode in (ct.OperatingMode.POSITION,
-                                                         ct.OperatingMode.CURRENT_BASED_POSITION) \
-                and not self.get("min_position_limit") <= v <= self.get("max_position_limit"):
+        if (
+            address == ct.GOAL_POSITION
+            and self.mode in (ct.OperatingMode.POSITION, ct.OperatingMode.CURRENT_BASED_POSITION)
+            and not self.get("min_position_limit") <= v <= self.get("max_position_limit")
+        ):
             return ErrorCode.DATA_LIMIT
         return ErrorCode.NONE
 
@@ -201,7 +219,11 @@ class SimServo:
     def step(self, t: float, dt: float) -> None:
         self.t = t
         wd = self.mem[ct.BUS_WATCHDOG]
-        if 0 < wd <= 127 and self.torque_enabled and t - self.last_comm_t > wd * ct.WATCHDOG_S_PER_COUNT:
+        if (
+            0 < wd <= 127
+            and self.torque_enabled
+            and t - self.last_comm_t > wd * ct.WATCHDOG_S_PER_COUNT
+        ):
             self.mem[ct.BUS_WATCHDOG] = ct.BUS_WATCHDOG_ERROR
         prev_rate = self.rate
         if not self.torque_enabled or self.hw_error:

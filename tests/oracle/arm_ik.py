@@ -160,9 +160,13 @@ def _analyse_svd(
     c: list[tuple[float, float, float]] = []  # z_j × A_j
     for j, (a0, a1, a2, b0, b1, b2) in enumerate(M.tolist()):
         v0, v1, v2, w0, w1, w2 = jv0[j], jv1[j], jv2[j], z0[j], z1[j], z2[j]
-        t.append((v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
-                  v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
-                  v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0))
+        t.append(
+            (
+                v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
+                v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
+                v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0,
+            )
+        )
         c.append((w1 * a2 - w2 * a1, w2 * a0 - w0 * a2, w0 * a1 - w1 * a0))
     dP = [0.0] * n_j
     s0 = s1 = s2 = 0.0  # Σ_{j>k} t_j
@@ -296,8 +300,7 @@ class ArmIk:
         qa = np.asarray(q, dtype=float)
         V = np.asarray(V_d, dtype=float)
         # one float sum is finite iff every entry is (overflow aside, then checked exactly)
-        if V.shape != (6,) or (not math.isfinite(sum(V.tolist()))
-                               and not np.all(np.isfinite(V))):
+        if V.shape != (6,) or (not math.isfinite(sum(V.tolist())) and not np.all(np.isfinite(V))):
             raise InvalidInputError(f"V_d must be a finite (6,) twist, got {V_d!r}")
         p = self.params
         a = p.alpha if alpha is None else float(alpha)
@@ -372,8 +375,9 @@ class ArmIk:
         sc = 1.0 if rmax <= 1.0 else 1.0 / rmax
         if rmax > 1.0:
             d = [x / rmax for x in d]
-        for x, qi, lo, hi, y in zip(d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(),
-                                    dm, strict=True):
+        for x, qi, lo, hi, y in zip(
+            d, q.tolist(), arm.q_lower.tolist(), arm.q_upper.tolist(), dm, strict=True
+        ):
             u = (hi - qi) / m
             u = 0.0 if u < 0.0 else u
             ub = y * (1.0 if u > 1.0 else u)

@@ -52,14 +52,23 @@ def _R(name: str, x: object) -> Mat3:
         raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
     (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
     if not math.isfinite(a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22) and not (
-            np.isfinite(a).all()):
+        np.isfinite(a).all()
+    ):
         raise InvalidInputError(f"{name} must be a finite 3×3 matrix")
     # RᵀR ≈ I (entry-wise, as np.allclose(atol=1e-3) with rtol 1e-5) and det ≈ +1, in floats
-    g = (a00 * a00 + a10 * a10 + a20 * a20 - 1.0, a01 * a01 + a11 * a11 + a21 * a21 - 1.0,
-         a02 * a02 + a12 * a12 + a22 * a22 - 1.0, a00 * a01 + a10 * a11 + a20 * a21,
-         a00 * a02 + a10 * a12 + a20 * a22, a01 * a02 + a11 * a12 + a21 * a22)
-    det = (a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20)
-           + a02 * (a10 * a21 - a11 * a20))
+    g = (
+        a00 * a00 + a10 * a10 + a20 * a20 - 1.0,
+        a01 * a01 + a11 * a11 + a21 * a21 - 1.0,
+        a02 * a02 + a12 * a12 + a22 * a22 - 1.0,
+        a00 * a01 + a10 * a11 + a20 * a21,
+        a00 * a02 + a10 * a12 + a20 * a22,
+        a01 * a02 + a11 * a12 + a21 * a22,
+    )
+    det = (
+        a00 * (a11 * a22 - a12 * a21)
+        - a01 * (a10 * a22 - a12 * a20)
+        + a02 * (a10 * a21 - a11 * a20)
+    )
     ok_diag = all(abs(e) <= 1e-3 + 1e-5 for e in g[:3])
     ok_off = all(abs(e) <= 1e-3 for e in g[3:])
     if not (ok_diag and ok_off) or abs(det - 1.0) > 1e-3:
@@ -163,8 +172,9 @@ def station_point(space: SafeSpace, p_t_I: Vec3, R_IT: Mat3, psi: float) -> Vec3
     return np.asarray(p_t + l_s * (math.cos(b_s) * u - math.sin(b_s) * h), dtype=float)
 
 
-def _rotate(w0: float, w1: float, w2: float, r0: float, r1: float,
-            r2: float) -> tuple[float, float, float]:
+def _rotate(
+    w0: float, w1: float, w2: float, r0: float, r1: float, r2: float
+) -> tuple[float, float, float]:
     """exp_so3(w) @ r (Rodrigues, the same series as :func:`bridge.core.frames.exp_so3`)."""
     th = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     if th < 1e-9:

@@ -45,20 +45,33 @@ DEFAULT_DQ_MAX_RAD_S = 3.0
 
 @register("arm", "can")
 class CanArm(Arm):
-    def __init__(self, channel: str = ARM_DEFAULTS.can_channel,
-                 interface: str = ARM_DEFAULTS.can_interface, *,
-                 bitrate: int | None = None, motor_ids: Sequence[int] = ARM_DEFAULTS.joint_ids,
-                 gripper_id: int | None = ARM_DEFAULTS.gripper_id, master_id: int = 0,
-                 limits: mit.MitLimits | None = None,
-                 directions: Sequence[float] | None = None,
-                 zero_offsets: Sequence[float] | None = None,
-                 q_min: Sequence[float] | float | None = None,
-                 q_max: Sequence[float] | float | None = None,
-                 dq_max: Sequence[float] | float | None = None, kp: float = 20.0, kd: float = 1.0,
-                 max_lead_rad: float = 0.2, gripper: GripperGeometry | None = None,
-                 gripper_kp: float = 5.0, gripper_kd: float = 0.05,
-                 gripper_torque_limit_Nm: float = 0.6, torque_constant_Nm_per_A: float = 1.0,
-                 timeout_s: float = 0.02, retries: int = 1, clock: Clock | None = None) -> None:
+    def __init__(
+        self,
+        channel: str = ARM_DEFAULTS.can_channel,
+        interface: str = ARM_DEFAULTS.can_interface,
+        *,
+        bitrate: int | None = None,
+        motor_ids: Sequence[int] = ARM_DEFAULTS.joint_ids,
+        gripper_id: int | None = ARM_DEFAULTS.gripper_id,
+        master_id: int = 0,
+        limits: mit.MitLimits | None = None,
+        directions: Sequence[float] | None = None,
+        zero_offsets: Sequence[float] | None = None,
+        q_min: Sequence[float] | float | None = None,
+        q_max: Sequence[float] | float | None = None,
+        dq_max: Sequence[float] | float | None = None,
+        kp: float = 20.0,
+        kd: float = 1.0,
+        max_lead_rad: float = 0.2,
+        gripper: GripperGeometry | None = None,
+        gripper_kp: float = 5.0,
+        gripper_kd: float = 0.05,
+        gripper_torque_limit_Nm: float = 0.6,
+        torque_constant_Nm_per_A: float = 1.0,
+        timeout_s: float = 0.02,
+        retries: int = 1,
+        clock: Clock | None = None,
+    ) -> None:
         super().__init__()
         if len(motor_ids) != N_JOINTS or len(set(motor_ids)) != N_JOINTS:
             raise ConfigError(f"motor_ids must be {N_JOINTS} distinct ids, got {motor_ids!r}")
@@ -73,7 +86,8 @@ class CanArm(Arm):
         self.master_id = master_id
         self.lim = limits or mit.MitLimits()
         self.directions, self.zero_offsets, self.q_min, self.q_max = joint_calibration(
-            directions, zero_offsets, q_min, q_max)
+            directions, zero_offsets, q_min, q_max
+        )
         self.dq_max = joint_vector(dq_max, DEFAULT_DQ_MAX_RAD_S, "dq_max")  # [rad/s]
         self.kp, self.kd = kp, kd
         self.max_lead = max_lead_rad
@@ -99,8 +113,13 @@ class CanArm(Arm):
 
     @classmethod
     def from_config(
-        cls, section: ArmSection, *, clock: Clock | None = None,
-        q_min: Any = None, q_max: Any = None, dq_max: Any = None,
+        cls,
+        section: ArmSection,
+        *,
+        clock: Clock | None = None,
+        q_min: Any = None,
+        q_max: Any = None,
+        dq_max: Any = None,
     ) -> CanArm:
         """The backend from its config section (``[arm]``: channel, interface, the joints' and
         the gripper's actuator ids, directions and zero offsets) and the arm model's joint
@@ -159,8 +178,9 @@ class CanArm(Arm):
             if got == want:
                 return
             self.timeouts += 1
-        raise DeviceTimeout(f"CAN {what}: no feedback from {sorted(want - got)} "
-                            f"after {self.retries} retries")
+        raise DeviceTimeout(
+            f"CAN {what}: no feedback from {sorted(want - got)} after {self.retries} retries"
+        )
 
     async def _connect(self) -> None:
         kw: dict[str, Any] = {"interface": self.interface, "channel": self.channel}
@@ -212,8 +232,9 @@ class CanArm(Arm):
         p = self._fb[self.gripper_id].p if self.gripper_id in self._fb else self._gripper_goal
         lead = self.gripper_torque_limit / self.gripper_kp if self.gripper_kp > 0 else math.inf
         target = p + max(-lead, min(lead, self._gripper_goal - p))
-        return mit.encode_command(mit.MitCommand(target, 0.0, self.gripper_kp, self.gripper_kd,
-                                                 0.0), self.lim)
+        return mit.encode_command(
+            mit.MitCommand(target, 0.0, self.gripper_kp, self.gripper_kd, 0.0), self.lim
+        )
 
     async def _cycle(self, dq_goal: F64) -> ArmState:
         if self._bus is None:
@@ -229,8 +250,9 @@ class CanArm(Arm):
             dq_act = self.directions * dq
             if self.motor_ids[0] in self._fb:
                 p_meas = np.array([self._fb[i].p for i in self.motor_ids])
-                self._p_ref = np.clip(self._p_ref + dq_act * dt, p_meas - self.max_lead,
-                                      p_meas + self.max_lead)
+                self._p_ref = np.clip(
+                    self._p_ref + dq_act * dt, p_meas - self.max_lead, p_meas + self.max_lead
+                )
             await self._exchange(self._joint_frames(dq_act), "cycle")
             st = self._state(self.clock.now())
             self.last_state = st
@@ -256,12 +278,12 @@ class CanArm(Arm):
         if self._bus is None:
             raise LinkError("arm is not connected")
         if opening_m > self.gripper_geometry.max_opening_m * (1.0 + 1e-9):
-            raise InvalidInputError(f"gripper opening {opening_m} m exceeds "
-                                    f"{self.gripper_geometry.max_opening_m} m")
+            raise InvalidInputError(
+                f"gripper opening {opening_m} m exceeds {self.gripper_geometry.max_opening_m} m"
+            )
         if current_limit_A is not None:
             if not math.isfinite(current_limit_A) or current_limit_A <= 0:
-                raise InvalidInputError(f"gripper current limit must be > 0, got "
-                                        f"{current_limit_A}")
+                raise InvalidInputError(f"gripper current limit must be > 0, got {current_limit_A}")
             self.gripper_torque_limit = min(self.lim.t_max, current_limit_A * self.kt)
         async with self._lock:
             self._gripper_goal = self.gripper_geometry.angle_rad(opening_m)

@@ -72,8 +72,13 @@ def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
 
 def resolution(lim: MitLimits) -> MitCommand:
     """One count of each command field (for tolerances)."""
-    return MitCommand(2 * lim.p_max / 65535, 2 * lim.v_max / 4095, lim.kp_max / 4095,
-                      lim.kd_max / 4095, 2 * lim.t_max / 4095)
+    return MitCommand(
+        2 * lim.p_max / 65535,
+        2 * lim.v_max / 4095,
+        lim.kp_max / 4095,
+        lim.kd_max / 4095,
+        2 * lim.t_max / 4095,
+    )
 
 
 def encode_command(cmd: MitCommand, lim: MitLimits = MitLimits()) -> bytes:
@@ -82,11 +87,22 @@ def encode_command(cmd: MitCommand, lim: MitLimits = MitLimits()) -> bytes:
     kp = float_to_uint(cmd.kp, 0.0, lim.kp_max, 12)
     kd = float_to_uint(cmd.kd, 0.0, lim.kd_max, 12)
     t = float_to_uint(cmd.t_ff, -lim.t_max, lim.t_max, 12)
-    data = bytes((p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (kp >> 8), kp & 0xFF, kd >> 4,
-                  ((kd & 0xF) << 4) | (t >> 8), t & 0xFF))
+    data = bytes(
+        (
+            p >> 8,
+            p & 0xFF,
+            v >> 4,
+            ((v & 0xF) << 4) | (kp >> 8),
+            kp & 0xFF,
+            kd >> 4,
+            ((kd & 0xF) << 4) | (t >> 8),
+            t & 0xFF,
+        )
+    )
     if data in SPECIAL:
-        return encode_command(MitCommand(cmd.p, cmd.v, cmd.kp, cmd.kd,
-                                         cmd.t_ff - 2 * lim.t_max / 4095), lim)
+        return encode_command(
+            MitCommand(cmd.p, cmd.v, cmd.kp, cmd.kd, cmd.t_ff - 2 * lim.t_max / 4095), lim
+        )
     return data
 
 
@@ -100,11 +116,13 @@ def decode_command(data: bytes, lim: MitLimits = MitLimits()) -> MitCommand:
     kp = ((data[3] & 0xF) << 8) | data[4]
     kd = (data[5] << 4) | (data[6] >> 4)
     t = ((data[6] & 0xF) << 8) | data[7]
-    return MitCommand(uint_to_float(p, -lim.p_max, lim.p_max, 16),
-                      uint_to_float(v, -lim.v_max, lim.v_max, 12),
-                      uint_to_float(kp, 0.0, lim.kp_max, 12),
-                      uint_to_float(kd, 0.0, lim.kd_max, 12),
-                      uint_to_float(t, -lim.t_max, lim.t_max, 12))
+    return MitCommand(
+        uint_to_float(p, -lim.p_max, lim.p_max, 16),
+        uint_to_float(v, -lim.v_max, lim.v_max, 12),
+        uint_to_float(kp, 0.0, lim.kp_max, 12),
+        uint_to_float(kd, 0.0, lim.kd_max, 12),
+        uint_to_float(t, -lim.t_max, lim.t_max, 12),
+    )
 
 
 def encode_feedback(fb: MitFeedback, lim: MitLimits = MitLimits()) -> bytes:
@@ -128,6 +146,11 @@ def decode_feedback(data: bytes, lim: MitLimits = MitLimits()) -> MitFeedback:
     t = ((data[4] & 0xF) << 8) | data[5]
     temp = float(data[6] - 40) if len(data) == 8 else None
     err = data[7] if len(data) == 8 else 0
-    return MitFeedback(data[0], uint_to_float(p, -lim.p_max, lim.p_max, 16),
-                       uint_to_float(v, -lim.v_max, lim.v_max, 12),
-                       uint_to_float(t, -lim.t_max, lim.t_max, 12), temp, err)
+    return MitFeedback(
+        data[0],
+        uint_to_float(p, -lim.p_max, lim.p_max, 16),
+        uint_to_float(v, -lim.v_max, lim.v_max, 12),
+        uint_to_float(t, -lim.t_max, lim.t_max, 12),
+        temp,
+        err,
+    )

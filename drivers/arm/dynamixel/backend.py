@@ -60,8 +60,15 @@ from drivers.registry import register
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-DEFAULT_JOINT_MODELS = ("XM540-W270", "XM540-W270", "XM430-W350", "XM430-W350", "XM430-W350",
-                        "XM430-W350", "XM430-W350")
+DEFAULT_JOINT_MODELS = (
+    "XM540-W270",
+    "XM540-W270",
+    "XM430-W350",
+    "XM430-W350",
+    "XM430-W350",
+    "XM430-W350",
+    "XM430-W350",
+)
 MIN_FIRMWARE = 38  # Bus Watchdog (98) exists from firmware v38 (e-Manual)
 
 
@@ -70,21 +77,28 @@ WATCHDOG_CHECK_EVERY = 10  # cycles between reads of the Bus Watchdog items (10 
 
 @register("arm", "dynamixel")
 class DynamixelArm(Arm):
-    def __init__(self, port: str, baudrate: int = ARM_DEFAULTS.baud, *,
-                 joint_ids: Sequence[int] = ARM_DEFAULTS.joint_ids,
-                 gripper_id: int | None = ARM_DEFAULTS.gripper_id,
-                 joint_models: Sequence[str] | None = DEFAULT_JOINT_MODELS,
-                 gripper_model: str | None = "XM430-W350",
-                 directions: Sequence[float] | None = None,
-                 zero_offsets: Sequence[float] | None = None,
-                 q_min: Sequence[float] | float | None = None,
-                 q_max: Sequence[float] | float | None = None,
-                 dq_max: Sequence[float] | float | None = None,
-                 watchdog_s: float = ARM_DEFAULTS.watchdog_ms / 1000.0, timeout_s: float = 0.02,
-                 retries: int = 2,
-                 gripper: ct.GripperGeometry | None = None,
-                 gripper_current_limit_A: float = 0.6, torque_after_reboot: bool = True,
-                 clock: Clock | None = None) -> None:
+    def __init__(
+        self,
+        port: str,
+        baudrate: int = ARM_DEFAULTS.baud,
+        *,
+        joint_ids: Sequence[int] = ARM_DEFAULTS.joint_ids,
+        gripper_id: int | None = ARM_DEFAULTS.gripper_id,
+        joint_models: Sequence[str] | None = DEFAULT_JOINT_MODELS,
+        gripper_model: str | None = "XM430-W350",
+        directions: Sequence[float] | None = None,
+        zero_offsets: Sequence[float] | None = None,
+        q_min: Sequence[float] | float | None = None,
+        q_max: Sequence[float] | float | None = None,
+        dq_max: Sequence[float] | float | None = None,
+        watchdog_s: float = ARM_DEFAULTS.watchdog_ms / 1000.0,
+        timeout_s: float = 0.02,
+        retries: int = 2,
+        gripper: ct.GripperGeometry | None = None,
+        gripper_current_limit_A: float = 0.6,
+        torque_after_reboot: bool = True,
+        clock: Clock | None = None,
+    ) -> None:
         super().__init__()
         if len(joint_ids) != N_JOINTS or len(set(joint_ids)) != N_JOINTS:
             raise ConfigError(f"joint_ids must be {N_JOINTS} distinct ids, got {joint_ids!r}")
@@ -104,8 +118,11 @@ class DynamixelArm(Arm):
         self.joint_models = tuple(joint_models) if joint_models is not None else None
         self.gripper_model = gripper_model
         self.directions, self.zero_offsets, self.q_min, self.q_max = joint_calibration(
-            directions, zero_offsets, q_min, q_max)
-        self.dq_max = joint_vector(dq_max, math.inf, "dq_max")  # [rad/s]; the servos' limit applies too
+            directions, zero_offsets, q_min, q_max
+        )
+        self.dq_max = joint_vector(
+            dq_max, math.inf, "dq_max"
+        )  # [rad/s]; the servos' limit applies too
         self.watchdog_counts = max(1, round(watchdog_s / ct.WATCHDOG_S_PER_COUNT))
         self.timeout_s = timeout_s
         self.retries = retries
@@ -131,8 +148,13 @@ class DynamixelArm(Arm):
 
     @classmethod
     def from_config(
-        cls, section: ArmSection, *, clock: Clock | None = None,
-        q_min: Any = None, q_max: Any = None, dq_max: Any = None,
+        cls,
+        section: ArmSection,
+        *,
+        clock: Clock | None = None,
+        q_min: Any = None,
+        q_max: Any = None,
+        dq_max: Any = None,
     ) -> DynamixelArm:
         """The backend from its config section (``[arm]``) and the arm model's joint limits."""
         return cls(
@@ -184,8 +206,7 @@ class DynamixelArm(Arm):
         (pk,) = self._txn(dxl.read(dxl_id, address, length), [dxl_id], what)
         self._check(pk, what)
         if len(pk.params) != length:
-            raise ProtocolError(f"servo {dxl_id} {what}: {len(pk.params)} bytes, "
-                                    f"expected {length}")
+            raise ProtocolError(f"servo {dxl_id} {what}: {len(pk.params)} bytes, expected {length}")
         return pk.params
 
     # --- connect / close ------------------------------------------------------------------------
@@ -211,20 +232,28 @@ class DynamixelArm(Arm):
                 model = ct.MODELS_BY_NUMBER.get(number)
                 want = self._expected_model(i)
                 if model is None or (want is not None and model.name != want):
-                    raise ConfigError(f"servo {i}: model number {number} "
-                                      f"({model.name if model else 'unknown'}), expected {want}")
+                    raise ConfigError(
+                        f"servo {i}: model number {number} "
+                        f"({model.name if model else 'unknown'}), expected {want}"
+                    )
                 fw = pk.params[2] if len(pk.params) >= 3 else 0
                 if fw < MIN_FIRMWARE:
-                    raise ConfigError(f"servo {i}: firmware v{fw} has no bus watchdog "
-                                      f"(needs v{MIN_FIRMWARE}+): update it with DYNAMIXEL Wizard")
+                    raise ConfigError(
+                        f"servo {i}: firmware v{fw} has no bus watchdog "
+                        f"(needs v{MIN_FIRMWARE}+): update it with DYNAMIXEL Wizard"
+                    )
                 self.models[i] = model
             for i in self.all_ids:
-                mode = (ct.OperatingMode.CURRENT_BASED_POSITION if i == self.gripper_id
-                        else ct.OperatingMode.VELOCITY)
+                mode = (
+                    ct.OperatingMode.CURRENT_BASED_POSITION
+                    if i == self.gripper_id
+                    else ct.OperatingMode.VELOCITY
+                )
                 self._configure(i, mode)
             for k, i in enumerate(self.joint_ids):
                 self._vel_limit_raw[k] = struct.unpack(
-                    "<I", self._read(i, ct.VELOCITY_LIMIT, 4, "velocity limit"))[0]
+                    "<I", self._read(i, ct.VELOCITY_LIMIT, 4, "velocity limit")
+                )[0]
             self._arm_ram(self.all_ids)
             self._refresh_hw_errors()
             self.last_state = self._read_state()  # joint limits apply from the first cycle
@@ -248,8 +277,10 @@ class DynamixelArm(Arm):
             self._write(i, ct.BUS_WATCHDOG, b"\x00", "clear watchdog")
             if i == self.gripper_id:
                 model = self.models[i]
-                cur = min(ct.A_to_current(self.gripper_current_limit_A, model.current_unit_A),
-                          model.current_limit)
+                cur = min(
+                    ct.A_to_current(self.gripper_current_limit_A, model.current_unit_A),
+                    model.current_limit,
+                )
                 self._write(i, ct.GOAL_CURRENT, struct.pack("<h", cur), "goal current")
                 pos = struct.unpack("<i", self._read(i, ct.PRESENT_POSITION, 4, "position"))[0]
                 self._write(i, ct.GOAL_POSITION, struct.pack("<i", pos), "goal position")
@@ -279,8 +310,9 @@ class DynamixelArm(Arm):
     def _close_sync(self) -> None:
         try:
             if self.transport.is_open:
-                self.transport.send(dxl.sync_write(ct.TORQUE_ENABLE, 1,
-                                                   dict.fromkeys(self.all_ids, b"\x00")))
+                self.transport.send(
+                    dxl.sync_write(ct.TORQUE_ENABLE, 1, dict.fromkeys(self.all_ids, b"\x00"))
+                )
                 time.sleep(0.002)  # let the bytes leave before the port closes
         finally:
             self.transport.close()
@@ -308,8 +340,11 @@ class DynamixelArm(Arm):
             self._cycles_since_wd_check = 0
             self._check_watchdogs()
         goals = self._goal_raw(dq_goal)
-        tx = dxl.sync_write(ct.GOAL_VELOCITY, 4, {
-            i: struct.pack("<i", g) for i, g in zip(self.joint_ids, goals, strict=True)})
+        tx = dxl.sync_write(
+            ct.GOAL_VELOCITY,
+            4,
+            {i: struct.pack("<i", g) for i, g in zip(self.joint_ids, goals, strict=True)},
+        )
         st = self._read_state(tx)
         self.last_state = st
         return st
@@ -318,9 +353,12 @@ class DynamixelArm(Arm):
         """Read every joint's Bus Watchdog (98): a servo whose watchdog fired (value −1) refuses
         goals until it is cleared, and says so only there (sync writes get no status). A pause
         seen by the servo but not by us (a stalled USB adapter, a busy bus) trips it silently."""
-        pks = self._txn(dxl.sync_read(ct.BUS_WATCHDOG, 1, self.joint_ids), self.joint_ids,
-                        "watchdog check")
-        tripped = [pk.id for pk in pks if len(pk.params) == 1 and pk.params[0] == ct.BUS_WATCHDOG_ERROR]
+        pks = self._txn(
+            dxl.sync_read(ct.BUS_WATCHDOG, 1, self.joint_ids), self.joint_ids, "watchdog check"
+        )
+        tripped = [
+            pk.id for pk in pks if len(pk.params) == 1 and pk.params[0] == ct.BUS_WATCHDOG_ERROR
+        ]
         if tripped:
             self.watchdog_trips += len(tripped)
             log.warning("bus watchdog fired on servo(s) %s: clearing and re-arming", tripped)
@@ -356,8 +394,9 @@ class DynamixelArm(Arm):
 
     def _state(self, raw: list[tuple[int, int, int]], t: float) -> ArmState:
         n = N_JOINTS
-        cur = np.array([raw[k][0] * self.models[i].current_unit_A
-                        for k, i in enumerate(self.joint_ids)])
+        cur = np.array(
+            [raw[k][0] * self.models[i].current_unit_A for k, i in enumerate(self.joint_ids)]
+        )
         vel = np.array([r[1] for r in raw[:n]], dtype=float) * ct.RAD_S_PER_VEL_COUNT
         ang = (np.array([r[2] for r in raw[:n]], dtype=float) - ct.POS_ZERO) * ct.RAD_PER_COUNT
         q = self.directions * (ang - self.zero_offsets)
@@ -369,9 +408,15 @@ class DynamixelArm(Arm):
             self._gripper_rate = gv * ct.RAD_S_PER_VEL_COUNT
             g_pos = self.gripper_geometry.opening_m(ct.position_to_rad(gp))
             g_cur = gc * self.models[self.gripper_id].current_unit_A
-        return ArmState(stamp=Stamp(t, t), q=q, dq=dq, current_A=i_a, gripper_pos=g_pos,
-                        gripper_current_A=g_cur,
-                        hardware_errors=tuple(self._hw_errors[i] for i in self.all_ids))
+        return ArmState(
+            stamp=Stamp(t, t),
+            q=q,
+            dq=dq,
+            current_A=i_a,
+            gripper_pos=g_pos,
+            gripper_current_A=g_cur,
+            hardware_errors=tuple(self._hw_errors[i] for i in self.all_ids),
+        )
 
     # --- gripper / reboot -----------------------------------------------------------------------
     async def _set_gripper(self, opening_m: float, current_limit_A: float | None) -> None:
@@ -380,8 +425,9 @@ class DynamixelArm(Arm):
         g = self.gripper_geometry
         if opening_m > g.max_opening_m * (1.0 + 1e-9):
             raise InvalidInputError(f"gripper opening {opening_m} m exceeds {g.max_opening_m} m")
-        if current_limit_A is not None and (not math.isfinite(current_limit_A)
-                                            or current_limit_A <= 0):
+        if current_limit_A is not None and (
+            not math.isfinite(current_limit_A) or current_limit_A <= 0
+        ):
             raise InvalidInputError(f"gripper current limit must be > 0, got {current_limit_A}")
         await self._io(self._set_gripper_sync, opening_m, current_limit_A)
 
@@ -392,8 +438,9 @@ class DynamixelArm(Arm):
         if current_limit_A is not None:
             cur = ct.A_to_current(current_limit_A, model.current_unit_A)
             if cur > model.current_limit:
-                raise InvalidInputError(f"gripper current {current_limit_A} A exceeds the "
-                                        f"{model.name} limit")
+                raise InvalidInputError(
+                    f"gripper current {current_limit_A} A exceeds the {model.name} limit"
+                )
             self._write(i, ct.GOAL_CURRENT, struct.pack("<h", cur), "gripper current")
             self.gripper_current_limit_A = current_limit_A
         pos = ct.rad_to_position(self.gripper_geometry.angle_rad(opening_m))
@@ -411,8 +458,11 @@ class DynamixelArm(Arm):
         """|current| ≥ fraction × the gripper's current limit and its servo still, in the last
         cycle's state."""
         st = self.last_state
-        return st is not None and abs(st.gripper_current_A) >= fraction * \
-            self.gripper_current_limit_A and abs(self._gripper_rate) < still_rad_s
+        return (
+            st is not None
+            and abs(st.gripper_current_A) >= fraction * self.gripper_current_limit_A
+            and abs(self._gripper_rate) < still_rad_s
+        )
 
     async def _reboot(self, servo_index: int) -> None:
         if not 0 <= servo_index < len(self.all_ids):

@@ -35,20 +35,32 @@ class Item:
     signed: bool = False
 
     def pack(self, value: int) -> bytes:
-        fmt = {1: "b", 2: "h", 4: "i"}[self.size] if self.signed else {1: "B", 2: "H", 4: "I"}[
-            self.size
-        ]
+        fmt = (
+            {1: "b", 2: "h", 4: "i"}[self.size]
+            if self.signed
+            else {1: "B", 2: "H", 4: "I"}[self.size]
+        )
         return struct.pack("<" + fmt, value)
 
     def unpack(self, data: bytes | bytearray) -> int:
-        fmt = {1: "b", 2: "h", 4: "i"}[self.size] if self.signed else {1: "B", 2: "H", 4: "I"}[
-            self.size
-        ]
+        fmt = (
+            {1: "b", 2: "h", 4: "i"}[self.size]
+            if self.signed
+            else {1: "B", 2: "H", 4: "I"}[self.size]
+        )
         return int(struct.unpack("<" + fmt, bytes(data[: self.size]))[0])
 
 
-def _i(name: str, addr: int, size: int, rw: bool, default: int = 0, lo: int = 0,
-       hi: int | None = None, signed: bool = False) -> Item:
+def _i(
+    name: str,
+    addr: int,
+    size: int,
+    rw: bool,
+    default: int = 0,
+    lo: int = 0,
+    hi: int | None = None,
+    signed: bool = False,
+) -> Item:
     if hi is None:
         hi = (1 << (8 * size - (1 if signed else 0))) - 1
     return Item(name, addr, size, rw, addr < 64, default, lo, hi, signed)
@@ -218,11 +230,21 @@ def items_for(model: ModelSpec) -> tuple[Item, ...]:
         if it.name == "model_number":
             it = Item(it.name, it.address, it.size, False, True, model.model_number, 0, 0xFFFF)
         elif it.name == "current_limit":
-            it = Item(it.name, it.address, 2, True, True, model.current_limit, 0,
-                      model.current_limit)
+            it = Item(
+                it.name, it.address, 2, True, True, model.current_limit, 0, model.current_limit
+            )
         elif it.name == "goal_current":
-            it = Item(it.name, it.address, 2, True, False, model.current_limit,
-                      -model.current_limit, model.current_limit, True)
+            it = Item(
+                it.name,
+                it.address,
+                2,
+                True,
+                False,
+                model.current_limit,
+                -model.current_limit,
+                model.current_limit,
+                True,
+            )
         elif it.name == "velocity_limit":
             it = Item(it.name, it.address, 4, True, True, model.velocity_limit, 0, 1023)
         out.append(it)
@@ -307,7 +329,9 @@ class GripperGeometry:
     max_opening_m: float = 0.12
 
     def opening_m(self, angle_rad: float) -> float:
-        return self.max_opening_m * (angle_rad - self.closed_rad) / (self.open_rad - self.closed_rad)
+        return (
+            self.max_opening_m * (angle_rad - self.closed_rad) / (self.open_rad - self.closed_rad)
+        )
 
     def angle_rad(self, opening_m: float) -> float:
         if not math.isfinite(opening_m):

@@ -56,8 +56,9 @@ def usb_latency_timer_ms(port: str) -> int | None:
 
 
 class SerialTransport:
-    def __init__(self, port: str, baudrate: int = 4_000_000, *,
-                 now: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, port: str, baudrate: int = 4_000_000, *, now: Callable[[], float] = time.monotonic
+    ) -> None:
         """``now``: the clock [s] that stamps :attr:`t_sent`/:attr:`t_done` (the owner's injected
         clock, so a sim clock's stamps carry no wall time); reply deadlines are on the wall
         clock, as the bus is."""
@@ -79,16 +80,22 @@ class SerialTransport:
 
     def open(self) -> None:
         try:
-            self._ser = serial.Serial(self.port, self.baudrate, timeout=0,
-                                      write_timeout=self.write_timeout_s, exclusive=True)
+            self._ser = serial.Serial(
+                self.port,
+                self.baudrate,
+                timeout=0,
+                write_timeout=self.write_timeout_s,
+                exclusive=True,
+            )
         except (serial.SerialException, OSError) as e:
             raise LinkError(f"cannot open DYNAMIXEL port {self.port}: {e}") from e
         self._fd = self._ser.fileno()
         os.set_blocking(self._fd, False)  # reads and writes wait in select, never in the call
         lat = usb_latency_timer_ms(self.port)
         if lat is not None and lat > 1:
-            log.warning("%s: USB latency_timer is %d ms (set 1 ms, see the udev rule)", self.port,
-                        lat)
+            log.warning(
+                "%s: USB latency_timer is %d ms (set 1 ms, see the udev rule)", self.port, lat
+            )
 
     def close(self) -> None:
         if self._ser is not None:
@@ -125,8 +132,10 @@ class SerialTransport:
                 raise LinkError(f"{self.port}: write failed: {e}") from e
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise LinkError(f"{self.port}: write timed out: {len(left)} of {len(tx)} bytes "
-                                f"not sent in {self.write_timeout_s * 1e3:.0f} ms")
+                raise LinkError(
+                    f"{self.port}: write timed out: {len(left)} of {len(tx)} bytes "
+                    f"not sent in {self.write_timeout_s * 1e3:.0f} ms"
+                )
             select.select([], [self._fd], [], remaining)
 
     def transact(self, tx: bytes, reply_ids: Sequence[int], timeout_s: float) -> list[Packet]:
@@ -177,15 +186,20 @@ class SerialTransport:
                 elif marker and is_end_marker(ev, tx):
                     ended = True
         if marker and not ended:
-            raise DeviceTimeout(f"{self.port}: the simulated bus did not answer in "
-                                f"{self.liveness_timeout_s:.1f} s (lockstep world gone?)")
+            raise DeviceTimeout(
+                f"{self.port}: the simulated bus did not answer in "
+                f"{self.liveness_timeout_s:.1f} s (lockstep world gone?)"
+            )
         if garbled and len(got) + len(garbled) == len(want):
             raise CorruptReply(f"{self.port}: corrupted status from id(s) {sorted(garbled)}")
         if len(got) < len(want):
             self.counters.timeouts += 1
             missing = [i for i in want if i not in got]
-            within = "(the simulated bus answered without it)" if marker else (
-                f"in {timeout_s * 1e3:.1f} ms")
+            within = (
+                "(the simulated bus answered without it)"
+                if marker
+                else (f"in {timeout_s * 1e3:.1f} ms")
+            )
             raise DeviceTimeout(f"{self.port}: no status from id(s) {missing} {within}")
         self.t_done = self._now()
         return [got[i] for i in want]
