@@ -40,6 +40,38 @@ class LoopStats:
         }
 
 
+async def _cycle(
+    clock: Clock,
+    body: Callable[[float], Awaitable[None]],
+    t0: float,
+    period: float,
+    stats: LoopStats,
+    in_a_row: int,
+    max_errors: int,
+) -> int:
+    """One cycle's body and its bookkeeping (errors, run time, misses); → errors in a row. A
+    body that keeps failing past ``max_errors`` in a row ends the loop with its exception."""
+    try:
+        await body(t0)
+        in_a_row = 0
+    except asyncio.CancelledError:
+        raise
+    except Exception as e:
+        stats.errors += 1
+        in_a_row += 1
+        stats.last_error = f"{type(e).__name__}: {e}"
+        if in_a_row == 1 or stats.errors % 100 == 0:
+            log.warning("%s loop: %s", stats.name, stats.last_error)
+        if in_a_row > max_errors:
+            raise
+    run = clock.now() - t0
+    stats.max_run_s = max(stats.max_run_s, run)
+    if run > period:
+        stats.misses += 1
+    stats.cycles += 1
+    return in_a_row
+
+
 async def run_periodic(
     clock: Clock,
     rate_hz: float,
@@ -63,24 +95,7 @@ async def run_periodic(
         if late > period:
             stats.misses += 1
             t_next = t0  # re-phase: no burst of catch-up cycles
-        try:
-            await body(t0)
-            in_a_row = 0
-        except asyncio.CancelledError:
-            raise
-        except Exception as e:
-            stats.errors += 1
-            in_a_row += 1
-            stats.last_error = f"{type(e).__name__}: {e}"
-            if in_a_row == 1 or stats.errors % 100 == 0:
-                log.warning("%s loop: %s", stats.name, stats.last_error)
-            if in_a_row > max_errors:
-                raise
-        run = clock.now() - t0
-        stats.max_run_s = max(stats.max_run_s, run)
-        if run > period:
-            stats.misses += 1
-        stats.cycles += 1
+        in_a_row = await _cycle(clock, body, t0, period, stats, in_a_row, max_errors)
         t_next += period
         if not math.isfinite(t_next):
             raise RuntimeError("loop clock is not finite")
@@ -131,24 +146,7 @@ async def run_triggered(
         if late > period:
             stats.misses += 1
         t_last = t0
-        try:
-            await body(t0)
-            in_a_row = 0
-        except asyncio.CancelledError:
-            raise
-        except Exception as e:
-            stats.errors += 1
-            in_a_row += 1
-            stats.last_error = f"{type(e).__name__}: {e}"
-            if in_a_row == 1 or stats.errors % 100 == 0:
-                log.warning("%s loop: %s", stats.name, stats.last_error)
-            if in_a_row > max_errors:
-                raise
-        run = clock.now() - t0
-        stats.max_run_s = max(stats.max_run_s, run)
-        if run > period:
-            stats.misses += 1
-        stats.cycles += 1
+        in_a_row = await _cycle(clock, body, t0, period, stats, in_a_row, max_errors)
         t_floor = t0 + period
         if not math.isfinite(t_floor):
             raise RuntimeError("loop clock is not finite")
