@@ -153,3 +153,50 @@ def test_rotation_check_tolerance():
     for bad in (R * 1.01, R @ np.diag([1.0, -1.0, 1.0])):
         with pytest.raises(InvalidInputError):
             rk.relative_rotation(bad, R)
+
+
+# ---- ω_s: the rotation a vehicle makes on purpose while following a coordinated turn
+def _attitude_following(t: float, v: float, r: float, psi_rate: float, psi0: float) -> np.ndarray:
+    """R_IB of a vehicle with the target's acceleration a(t) = r e₃ × v_xy(t) (the heading of
+    v_xy turns at r), tilted exactly so that b_z ∥ g e₃ − a, and yawing at ``psi_rate``."""
+    chi = r * t
+    a = r * v * np.array([-math.sin(chi), math.cos(chi), 0.0])
+    b = np.array([0.0, 0.0, 9.80665]) - a
+    b /= np.linalg.norm(b)
+    psi = psi0 + psi_rate * t
+    c, s = math.cos(psi), math.sin(psi)
+    bh = np.array([c * b[0] + s * b[1], -s * b[0] + c * b[1], b[2]])  # Rz(ψ)ᵀ b
+    phi, theta = -math.asin(bh[1]), math.atan2(bh[0], bh[2])
+    return rot_zyx(phi, theta, psi)
+
+
+@pytest.mark.parametrize(
+    ("v", "r", "psi_rate"),
+    [(1.0, 1.0, 1.0), (1.0, -0.8, -0.8), (0.7, 1.2, 0.0), (1.0, 0.9, 0.4), (0.3, -1.5, 0.5)],
+)
+def test_following_rotation_rate_is_the_attitudes_rate(v, r, psi_rate):
+    h, t0 = 1e-4, 0.37
+    R0, R1 = (_attitude_following(t0 + d, v, r, psi_rate, 0.2) for d in (-h, h))
+    R = _attitude_following(t0, v, r, psi_rate, 0.2)
+    w_true = vee((R1 - R0) / (2 * h) @ R.T)  # Ṙ Rᵀ = S(ω_I)
+    chi = r * t0
+    v_I = v * np.array([math.cos(chi), math.sin(chi), 0.0])
+    w = rk.following_rotation_rate_I(psi_rate, v_I, r)
+    tilt = r * v / 9.80665
+    # small-tilt model: exact up to O(tilt²) of the rates
+    assert np.allclose(w, w_true, atol=2.0 * tilt**2 * (abs(r) + abs(psi_rate)) + 1e-6)
+    if psi_rate == r:
+        assert np.allclose(w, [0.0, 0.0, r])  # a steady coordinated turn is pure yaw
+    # the inertial-ȧ form counts the bank's precession with the yaw: off by r ψ̇ v/g
+    old = np.array([0.0, 0.0, psi_rate]) + r * r * np.cross([0.0, 0.0, 1.0], v_I) / 9.80665
+    if abs(r * psi_rate) * v / 9.80665 > 0.02:
+        assert np.linalg.norm(old - w_true) > 5 * np.linalg.norm(w - w_true)
+
+
+def test_following_rotation_rate_rejects_bad_input():
+    with pytest.raises(InvalidInputError):
+        rk.following_rotation_rate_I(math.nan, [1.0, 0.0, 0.0], 0.5)
+    with pytest.raises(InvalidInputError):
+        rk.following_rotation_rate_I(0.1, [1.0, math.inf, 0.0], 0.5)
+    with pytest.raises(InvalidInputError):
+        rk.following_rotation_rate_I(0.1, [1.0, 0.0, 0.0], math.nan)

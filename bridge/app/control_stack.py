@@ -49,7 +49,7 @@ from bridge.core.position_control import (
     PositionControlParams,
     desired_rotation,
 )
-from bridge.core.relkin import relative_state
+from bridge.core.relkin import following_rotation_rate_I, relative_state
 from bridge.core.target_accel import AlongTrackAcceleration, AlongTrackParams
 from bridge.core.target_estimator import coordinated_turn_acceleration
 from bridge.core.thrust_curve import HoverThrustCurve
@@ -535,7 +535,7 @@ class ControlStack:
                 tgt.p_I,
                 tgt.v_I,
                 quat_to_rot(tgt.q_IT),
-                tgt.yaw_rate * (quat_to_rot(tgt.q_IT) @ -E3),
+                tgt.yaw_rate * (quat_to_rot(tgt.q_IT) @ E3),  # z_T down: yaw about z_T
             )
             ee_err = float(np.linalg.norm(p_e_B - rel.p_bt_B))
         zero = np.zeros(7)
@@ -582,16 +582,14 @@ class ControlStack:
         # vehicle's dynamics. So its view of the target is split: the smooth part of p_bt's rate,
         # v_view = R_bᵀ(v_t − v_b) − ω_s × p_bt, is the feed-forward as it is, where ω_s is the
         # rotation the vehicle makes on purpose (not its measured rate): the commanded yaw rate
-        # plus the tilt that follows the target's acceleration, ω_s,I = ψ̇_d e₃ − (e₃ × ȧ_t)/g
-        # (b_z ≈ (g e₃ − a_t)/g turns at −ȧ_t/g; coordinated turn: ȧ_t = −r² v_t). The position
+        # plus the tilt that follows the target's acceleration in the heading frame
+        # (relkin.following_rotation_rate_I; a steady coordinated turn is pure yaw). The position
         # goes through TargetViewFilter: the smooth part unfiltered and arm_lead_s ahead (it
         # intercepts where the target will be when the servos have answered), the rest low-passed.
         R_IB = quat_to_rot(veh.q_IB)
         v_view = np.zeros(3)
         if tgt is not None:
-            v_h = np.array([tgt.v_I[0], tgt.v_I[1], 0.0])
-            a_dot = -(tgt.yaw_rate**2) * v_h
-            w_s_I = self._yaw_rate_d * E3 - np.cross(E3, a_dot) / G0
+            w_s_I = following_rotation_rate_I(self._yaw_rate_d, tgt.v_I, tgt.yaw_rate)
             v_view = R_IB.T @ (tgt.v_I - veh.v_I) - np.cross(R_IB.T @ w_s_I, rel.p_bt_B)
         p_view = self.view.update(rel.p_bt_B, v_view, dt)
         out = self.task.update(

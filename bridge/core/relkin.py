@@ -21,6 +21,7 @@ import numpy as np
 from bridge.core.checks import rot_allclose as _R  # in floats: np.allclose costs more than (6)–(9)
 from bridge.core.dynamics import cross3
 from bridge.core.frames import Mat3, Vec3
+from bridge.core.params import G0
 from bridge.errors import InvalidInputError
 
 
@@ -110,3 +111,32 @@ def bearing_and_rate(p_b_I: Vec3, v_b_I: Vec3, p_t_I: Vec3, v_t_I: Vec3) -> tupl
     if h2 < 1e-12:
         raise InvalidInputError("the target is directly above or below O: no bearing")
     return math.atan2(ry, rx), (rx * float(rd[1]) - ry * float(rd[0])) / h2
+
+
+def following_rotation_rate_I(
+    yaw_rate_d: float, v_t_I: Vec3, yaw_rate_t: float, g: float = G0
+) -> Vec3:
+    """ω_s [rad/s, Σ_I NED]: the rotation a vehicle makes on purpose while it follows a target
+    in a coordinated turn — its commanded yaw rate ``yaw_rate_d`` ψ̇_d about e₃ plus the tilt
+    that tracks the target's acceleration, without the vehicle's own attitude wobble.
+
+    Z-Y-X Euler angles: ω_I = ψ̇ e₃ + (tilt rates in the heading frame, the frame that yaws at
+    ψ̇ e₃). With small tilt the body z axis is b_z ≈ e₃ − a/g, so in the heading frame it moves
+    only as the acceleration moves there: ȧ_h = ȧ − ψ̇ e₃ × a, and the tilt rate is the
+    minimal rotation −(e₃ × ȧ_h)/g. The target's coordinated turn (yaw rate r about e₃, speed
+    v_xy) gives a = r e₃ × v_xy and ȧ = −r² v_xy, so
+
+        ω_s = ψ̇_d e₃ − e₃ × (ȧ − ψ̇_d e₃ × a) / g = ψ̇_d e₃ + r (r − ψ̇_d) (e₃ × v_xy) / g.
+
+    A vehicle yawing with the turn (ψ̇_d = r) banks by a constant angle in its heading frame:
+    ω_s = r e₃, a pure yaw rotation. Differentiating with the inertial ȧ instead counts the
+    bank's precession twice (an extra r² v/g about the horizontal)."""
+    v = _v("v_t_I", v_t_I)
+    wd, r = float(yaw_rate_d), float(yaw_rate_t)
+    if not (math.isfinite(wd) and math.isfinite(r) and math.isfinite(g) and g > 0.0):
+        raise InvalidInputError(
+            f"yaw rates and g must be finite (g > 0), got {yaw_rate_d!r}, {yaw_rate_t!r}, {g!r}"
+        )
+    k = r * (r - wd) / g
+    # e₃ × v_xy = (−v_y, v_x, 0)
+    return np.array([-k * float(v[1]), k * float(v[0]), wd])
