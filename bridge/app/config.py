@@ -255,6 +255,11 @@ class VehicleConfig:
         "free (0.9 periods after the last cycle), the setpoint period as the longest interval",
         "measured: docs/benchmarks.md (latency)",
     )  # fmt: skip
+    imu_extrapolation: bool = setting(
+        True, "", "carry the mocap-only estimate from the newest pose to the control time with "
+        "the FC's accelerometer (HIGHRES_IMU, when ≤ 50 ms old) instead of a constant velocity",
+        "measured: docs/control.md (velocity lag in turns)",
+    )  # fmt: skip
     vision_rate_hz: float = setting(
         _LINK.vision_rate_hz, "Hz", "mocap forwarded to the FC as VISION_POSITION_ESTIMATE",
         "docs/conventions.md: 30–50 Hz, never the mocap rate", ge=1, le=100,

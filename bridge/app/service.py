@@ -97,6 +97,7 @@ from drivers.mocap.base import Mocap
 from drivers.vehicle.base import Vehicle
 
 log = logging.getLogger("aerograsp.service")
+IMU_FRESH_S = 0.05  # [s] an accelerometer sample older than this does not extrapolate the estimate
 
 if TYPE_CHECKING:
     import zenoh
@@ -243,8 +244,13 @@ class Service:
         if att is not None and t - att.stamp.t_local < 0.1:
             with contextlib.suppress(AerograspError):
                 self.est.update_attitude_sample(att)
+        imu = self.vehicle.telemetry.imu
+        f_B = None
+        fresh = imu is not None and 0.0 <= t - imu.stamp.t_local < IMU_FRESH_S
+        if self.cfg.vehicle.imu_extrapolation and fresh and imu is not None:
+            f_B = imu.acc_B
         try:
-            st = self.est.state_at(max(t, self.est.t_latest))
+            st = self.est.state_at(max(t, self.est.t_latest), specific_force_B=f_B)
         except AerograspError:
             return None
         omega = st.omega_B

@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from bridge.core import kernels
-from bridge.core.frames import quat_mul, skew
+from bridge.core.frames import quat_mul, quat_to_rot, skew
 from bridge.core.linalg import inv_small
 from bridge.core.params import G0
 from bridge.errors import InvalidInputError
@@ -213,6 +213,9 @@ class EstimatorConfig:
     init_gyro_bias_std: float = 0.1  # [rad/s]
     init_rate_std: float = 1.0  # [rad/s] (CV model)
     horizon_s: float = 0.25  # latency-compensation log length (EKF2_EV_DELAY ≤ 300 ms)
+    # a measured acceleration extrapolates the mocap-only state no further than this past the
+    # newest pose (a few mocap periods plus latency; beyond, mocap is stale anyway)
+    accel_extrapolation_max_s: float = 0.05  # [s]
     imu_timeout_s: float = 0.1  # no IMU for this long: fall back to the CV model
     max_step_s: float = 0.01  # sub-step long propagation intervals
     gate_nis: float = 200.0  # 6-dof NIS gate (χ²₆ 99.9 % is 22.5: loose against tuning errors)
@@ -733,8 +736,23 @@ class VehicleEstimator:
         """:meth:`update_rates` from a driver sample (its ``omega_B``, at ``stamp.t_local``)."""
         return self.update_rates(sample.omega_B, sample.stamp.t_local)
 
-    def state_at(self, t: float) -> VehicleState:
+    @property
+    def t_last_pose(self) -> float:
+        """Capture time of the newest fused pose [s] (NaN before initialisation)."""
+        for e in reversed(self._log):
+            if e.kind == _POSE:
+                return e.t
+        return self._log[0].t if self._log else math.nan
+
+    def state_at(self, t: float, specific_force_B: ArrayLike | None = None) -> VehicleState:
         """Estimate at NUC time ``t`` [s]: propagated (nominal only) from the last event before it.
+
+        ``specific_force_B`` f_B [m/s², FRD]: the FC's accelerometer at about ``t`` (≈ (0, 0, −g)
+        at rest level). The mocap-only model uses a = R_IB f_B + g e₃ as a known input over the
+        time since the newest pose (at most ``accel_extrapolation_max_s``): its velocity is
+        otherwise the one at that pose's capture time, which in a 1 m/s² turn trails the truth
+        by the pose's age × 1 m/s² (10–20 mm/s at 7 ms of mocap latency). The inertial model
+        has the IMU already and ignores it.
 
         Raises :class:`SampleRejected` before initialisation or for ``t`` older than the log.
         """
@@ -744,9 +762,20 @@ class VehicleEstimator:
             raise SampleRejected(Reject.NON_FINITE, f"t = {t!r}")
         if t < self._log[0].t:
             raise SampleRejected(Reject.TOO_OLD, f"t = {t} < {self._log[0].t}")
+        f = None
+        if specific_force_B is not None:
+            f_ = _floats3(specific_force_B)
+            if isinstance(f_, Reject):
+                raise SampleRejected(f_, f"specific_force_B = {specific_force_B!r}")
+            f = np.array(f_)
         self._fresh()
         s = self._log[self._last_index_at_or_before(t)].s.copy()
         self._propagate(s, t, with_cov=False)
+        if f is not None and not s.inertial:
+            a = quat_to_rot(s.q) @ f + _G_I
+            age = min(max(t - self.t_last_pose, 0.0), self.cfg.accel_extrapolation_max_s)
+            s.v = s.v + a * age
+            s.p = s.p + (0.5 * age * age) * a
         if s.inertial:
             u = self._imu.at_f(t)
             if u is None:
