@@ -78,9 +78,13 @@ def run(
     imu_delay=0.0,
     fc_rates_hz=0.0,
     delay_jitter=0.0,
+    specific_force=False,
 ):
-    """Feed events in arrival order; return the estimator and per-sample errors at 'now'."""
+    """Feed events in arrival order; return the estimator and per-sample errors at 'now'
+    (``specific_force``: the true accelerometer reading at 'now', noisy, given to ``state_at``;
+    a fifth column then holds the velocity error along the true acceleration)."""
     rng = np.random.default_rng(seed)
+    rng_f = np.random.default_rng(seed + 200)  # its own stream: runs with and without pair up
     est = VehicleEstimator()
     events = []
     if use_imu:
@@ -108,14 +112,16 @@ def run(
             # Only at start-up may a pose predate the first one fused (shuffled arrivals).
             assert res.accepted or (res.reason is Reject.TOO_OLD and t_cap < 0.05), res
         if t_arr >= t_eval_from and est.initialised:
-            s = est.state_at(t_arr)
-            p_t, v_t, _, R_t, w_t = truth(t_arr)
+            p_t, v_t, a_t, R_t, w_t = truth(t_arr)
+            f = R_t.T @ (a_t - G_I) + rng_f.normal(0, 0.05, 3) if specific_force else None
+            s = est.state_at(t_arr, specific_force_B=f)
             errs.append(
                 (
                     np.linalg.norm(s.p_I - p_t),
                     np.linalg.norm(s.v_I - v_t),
                     att_err(s.q_IB, R_t),
                     np.linalg.norm(s.omega_B - w_t),
+                    float((s.v_I - v_t) @ a_t) / float(np.linalg.norm(a_t)),
                 )
             )
     return est, np.array(errs)
@@ -236,6 +242,48 @@ def test_mocap_only_constant_velocity_mode():
     print(f"mocap-only rms p {rms[0] * 1e3:.2f} mm v {rms[1] * 1e3:.1f} mm/s omega {rms[3]:.3f}")
     assert not est.inertial
     assert rms[0] < 3e-3 and rms[1] < 0.07 and rms[3] < 0.15
+
+
+def test_mocap_only_state_carried_to_now_with_the_accelerometer():
+    """The CV model's velocity is the one at the newest pose's capture time: in the circle
+    (0.36 m/s² centripetal) it trails along the acceleration by the filter's own lag plus
+    a × the pose's age (here the mocap delay). The accelerometer as a known input over that
+    age removes the second part; in the inertial model the reading is ignored (the IMU is
+    already in it)."""
+    for delay in (0.01, 0.03):
+        _, plain = run(6.0, use_imu=False, delay=delay)
+        _, imu = run(6.0, use_imu=False, delay=delay, specific_force=True)
+        lag, lag_imu = float(np.mean(plain[:, 4])), float(np.mean(imu[:, 4]))
+        a = 0.6**2
+        print(f"delay {delay}: v along a {lag * 1e3:.1f} → {lag_imu * 1e3:.1f} mm/s")
+        assert lag < -a * delay  # the lag is there, along −a
+        assert abs((lag_imu - lag) - a * delay) < 0.2 * a * delay
+        rp, ri = (np.sqrt((e[:, :2] ** 2).mean(axis=0)) for e in (plain, imu))
+        assert ri[0] <= rp[0] * 1.02 and ri[1] <= rp[1]  # rms
+    est, e = run(3.0, use_imu=True, delay=0.01)
+    s0 = est.state_at(est.t_latest + 0.02)
+    s1 = est.state_at(est.t_latest + 0.02, specific_force_B=[5.0, 0.0, -G0])
+    assert np.array_equal(s0.v_I, s1.v_I) and np.array_equal(s0.p_I, s1.p_I)
+
+
+def test_state_at_specific_force_frame_cap_and_rejection():
+    """a = R_IB f_B + g e₃ (a wrong frame or a missing g shows), over the age since the newest
+    pose, capped at ``accel_extrapolation_max_s``; non-finite input is rejected."""
+    est = VehicleEstimator()
+    q = fr.rot_to_quat(fr.rot_zyx(0.0, 0.0, math.pi / 2))  # facing east: x_B = east
+    assert est.update_pose([0.0, 0.0, -1.0], q, 1.0)
+    t = 1.02
+    s0 = est.state_at(t)
+    s1 = est.state_at(t, specific_force_B=[2.0, 0.0, -G0])  # 2 m/s² forward = east
+    assert np.allclose(s1.v_I - s0.v_I, [0.0, 2.0 * 0.02, 0.0], atol=1e-12)
+    assert np.allclose(s1.p_I - s0.p_I, [0.0, 0.5 * 2.0 * 0.02**2, 0.0], atol=1e-12)
+    cap = est.cfg.accel_extrapolation_max_s
+    s2 = est.state_at(1.0 + 10 * cap, specific_force_B=[0.0, 0.0, -G0 - 1.0])  # 1 m/s² up
+    s3 = est.state_at(1.0 + 10 * cap)
+    assert np.allclose(s2.v_I - s3.v_I, [0.0, 0.0, -cap], atol=1e-12)
+    for bad in ([math.nan, 0.0, 0.0], [0.0, math.inf, 0.0], [1.0, 2.0]):
+        with pytest.raises(SampleRejected):
+            est.state_at(t, specific_force_B=bad)
 
 
 def test_mocap_only_with_fc_body_rates():
