@@ -260,7 +260,7 @@ def test_mocap_only_state_carried_to_now_with_the_accelerometer():
         assert abs((lag_imu - lag) - a * delay) < 0.2 * a * delay
         rp, ri = (np.sqrt((e[:, :2] ** 2).mean(axis=0)) for e in (plain, imu))
         assert ri[0] <= rp[0] * 1.02 and ri[1] <= rp[1]  # rms
-    est, e = run(3.0, use_imu=True, delay=0.01)
+    est, _ = run(3.0, use_imu=True, delay=0.01)
     s0 = est.state_at(est.t_latest + 0.02)
     s1 = est.state_at(est.t_latest + 0.02, specific_force_B=[5.0, 0.0, -G0])
     assert np.array_equal(s0.v_I, s1.v_I) and np.array_equal(s0.p_I, s1.p_I)
