@@ -200,3 +200,23 @@ def test_following_rotation_rate_rejects_bad_input():
         rk.following_rotation_rate_I(0.1, [1.0, math.inf, 0.0], 0.5)
     with pytest.raises(InvalidInputError):
         rk.following_rotation_rate_I(0.1, [1.0, 0.0, 0.0], math.nan)
+
+
+@pytest.mark.parametrize("r", [0.8, -1.3])
+def test_target_angular_velocity_matches_the_estimators_yaw(r):
+    """The target estimator integrates ψ += r dt about NED z (down, z_T for an upright
+    cylinder): Ṙ_IT = S(ω_t,I) R_IT must hold for ω_t,I = r R_IT e₃."""
+    from bridge.core.frames import quat_from_euler_zyx, quat_to_rot
+
+    def R_of(yaw: float) -> np.ndarray:  # as TargetEstimator builds q_IT
+        return quat_to_rot(quat_from_euler_zyx(0.0, 0.0, yaw))
+
+    psi, h = 0.4, 1e-6
+    R0, R1 = (R_of(psi + d * r) for d in (-h, h))
+    R = R_of(psi)
+    w_fd = vee((R1 - R0) / (2 * h) @ R.T)
+    w = rk.target_angular_velocity_I(r, R)
+    assert np.allclose(w, w_fd, atol=1e-8)
+    assert np.allclose(w, [0.0, 0.0, r])
+    with pytest.raises(InvalidInputError):
+        rk.target_angular_velocity_I(math.nan, R)

@@ -49,7 +49,11 @@ from bridge.core.position_control import (
     PositionControlParams,
     desired_rotation,
 )
-from bridge.core.relkin import following_rotation_rate_I, relative_state
+from bridge.core.relkin import (
+    following_rotation_rate_I,
+    relative_state,
+    target_angular_velocity_I,
+)
 from bridge.core.target_accel import AlongTrackAcceleration, AlongTrackParams
 from bridge.core.target_estimator import coordinated_turn_acceleration
 from bridge.core.thrust_curve import HoverThrustCurve
@@ -527,6 +531,7 @@ class ControlStack:
         rel = None
         if tgt is not None:
             R = quat_to_rot(veh.q_IB)
+            R_IT = quat_to_rot(tgt.q_IT)
             rel = relative_state(
                 veh.p_I,
                 veh.v_I,
@@ -534,8 +539,8 @@ class ControlStack:
                 veh.omega_B,
                 tgt.p_I,
                 tgt.v_I,
-                quat_to_rot(tgt.q_IT),
-                tgt.yaw_rate * (quat_to_rot(tgt.q_IT) @ E3),  # z_T down: yaw about z_T
+                R_IT,
+                target_angular_velocity_I(tgt.yaw_rate, R_IT),
             )
             ee_err = float(np.linalg.norm(p_e_B - rel.p_bt_B))
         zero = np.zeros(7)

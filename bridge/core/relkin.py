@@ -140,3 +140,14 @@ def following_rotation_rate_I(
     k = r * (r - wd) / g
     # e₃ × v_xy = (−v_y, v_x, 0)
     return np.array([-k * float(v[1]), k * float(v[0]), wd])
+
+
+def target_angular_velocity_I(yaw_rate: float, R_IT: Mat3) -> Vec3:
+    """ω_t,I [rad/s, NED] of a carrier turning at ``yaw_rate`` r [rad/s] (positive clockwise
+    seen from above, as ψ in NED): it yaws about its own z_T, which points down along the
+    cylinder, so ω_t,I = r R_IT e₃ (= r e₃ for an upright target)."""
+    r = float(yaw_rate)
+    if not math.isfinite(r):
+        raise InvalidInputError(f"yaw_rate must be finite, got {yaw_rate!r}")
+    R = _R("R_IT", R_IT)
+    return np.array([r * float(R[0, 2]), r * float(R[1, 2]), r * float(R[2, 2])])
