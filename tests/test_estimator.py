@@ -281,6 +281,9 @@ def test_state_at_specific_force_frame_cap_and_rejection():
     s2 = est.state_at(1.0 + 10 * cap, specific_force_B=[0.0, 0.0, -G0 - 1.0])  # 1 m/s² up
     s3 = est.state_at(1.0 + 10 * cap)
     assert np.allclose(s2.v_I - s3.v_I, [0.0, 0.0, -cap], atol=1e-12)
+    # 3 g sideways is no flight of this vehicle: a bad sample, left out
+    s4 = est.state_at(t, specific_force_B=[3.0 * G0, 0.0, -G0])
+    assert np.array_equal(s4.v_I, s0.v_I) and np.array_equal(s4.p_I, s0.p_I)
     for bad in ([math.nan, 0.0, 0.0], [0.0, math.inf, 0.0], [1.0, 2.0]):
         with pytest.raises(SampleRejected):
             est.state_at(t, specific_force_B=bad)

@@ -216,6 +216,8 @@ class EstimatorConfig:
     # a measured acceleration extrapolates the mocap-only state no further than this past the
     # newest pose (a few mocap periods plus latency; beyond, mocap is stale anyway)
     accel_extrapolation_max_s: float = 0.05  # [s]
+    # an acceleration beyond this is a bad sample (clipping, a glitch), not flight: not used
+    accel_extrapolation_max_mps2: float = 2.0 * G0  # [m/s²]
     imu_timeout_s: float = 0.1  # no IMU for this long: fall back to the CV model
     max_step_s: float = 0.01  # sub-step long propagation intervals
     gate_nis: float = 200.0  # 6-dof NIS gate (χ²₆ 99.9 % is 22.5: loose against tuning errors)
@@ -751,8 +753,9 @@ class VehicleEstimator:
         at rest level). The mocap-only model uses a = R_IB f_B + g e₃ as a known input over the
         time since the newest pose (at most ``accel_extrapolation_max_s``): its velocity is
         otherwise the one at that pose's capture time, which in a 1 m/s² turn trails the truth
-        by the pose's age × 1 m/s² (10–20 mm/s at 7 ms of mocap latency). The inertial model
-        has the IMU already and ignores it.
+        by the pose's age × 1 m/s² (10–20 mm/s at 7 ms of mocap latency). An implausible a
+        (beyond ``accel_extrapolation_max_mps2``) is not used. The inertial model has the IMU
+        already and ignores it.
 
         Raises :class:`SampleRejected` before initialisation or for ``t`` older than the log.
         """
@@ -773,9 +776,10 @@ class VehicleEstimator:
         self._propagate(s, t, with_cov=False)
         if f is not None and not s.inertial:
             a = quat_to_rot(s.q) @ f + _G_I
-            age = min(max(t - self.t_last_pose, 0.0), self.cfg.accel_extrapolation_max_s)
-            s.v = s.v + a * age
-            s.p = s.p + (0.5 * age * age) * a
+            if float(np.linalg.norm(a)) <= self.cfg.accel_extrapolation_max_mps2:
+                age = min(max(t - self.t_last_pose, 0.0), self.cfg.accel_extrapolation_max_s)
+                s.v = s.v + a * age
+                s.p = s.p + (0.5 * age * age) * a
         if s.inertial:
             u = self._imu.at_f(t)
             if u is None:
