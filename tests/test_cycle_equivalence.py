@@ -568,3 +568,125 @@ def test_relative_state_same_as_reference() -> None:
             for f in ("p_bt_B", "v_bt_B", "R_BT", "omega_bt_B"):
                 _close(getattr(new, f), getattr(ref, f), 1e-14)
     assert 20 <= n_refused <= 380  # both outcomes seen
+
+
+def _position_controllers() -> list[tuple[str, dict[str, object]]]:
+    return [
+        ("default", {}),
+        ("euler heading", {"heading": "euler"}),
+        ("no compensation", {"compensation": False}),
+        ("raw omega dot, no D filter", {"omega_dot_compensation": False, "d_cutoff_hz": 0.0}),
+        (
+            "no feed-forward, tight limits",
+            {
+                "velocity_feedforward": False,
+                "acceleration_feedforward": False,
+                "omega_dot_cutoff_hz": 0.0,
+                "tilt_max": math.radians(20.0),
+                "thrust_min_N": 0.0,
+            },
+        ),
+    ]
+
+
+@pytest.mark.parametrize("name, kw", _position_controllers())
+def test_outer_loop_same_as_float_path(
+    name: str, kw: dict[str, object], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The compiled outer-loop step against the plain-float path over a sequence (the D-term and
+    ω̇ filters and the I term carried): R_d, q_d, F_d, a_cmd, v_d, f, Δ and the I term to 1e-12
+    (relative for F_d), the saturation flags exactly, through every saturation (velocity, tilt,
+    thrust floor and ceiling, the I clamp: errors of metres and large feed-forwards); an input
+    that fails a check raises the same error either way, and list inputs (the float path) give
+    the kernel's results."""
+    from dataclasses import replace
+
+    from bridge.app.config import ControlConfig
+    from bridge.app.control_stack import position_control_params
+    from bridge.core import position_control as pc
+
+    rng = np.random.default_rng(17)
+    prm = replace(position_control_params(ControlConfig()), **kw)  # type: ignore[arg-type]
+    a, b = pc.PositionController(prm), pc.PositionController(prm)
+    jit = kernels.ENABLED
+    saturated: set[str] = set()
+
+    def inp(k: int) -> pc.PositionControlInput:
+        big = 3.0 if k % 7 == 0 else 0.3  # some cycles far from the setpoint: saturations
+        return pc.PositionControlInput(
+            p_b_I=rng.normal(0.0, big, 3),
+            v_b_I=rng.normal(0.0, 0.5, 3),
+            R_IB=fr.rot_zyx(*rng.uniform(-0.6, 0.6, 2), rng.uniform(-3.0, 3.0)),
+            omega_B=rng.normal(0.0, 0.5, 3),
+            p_bd_I=rng.normal(0.0, 0.1, 3),
+            psi_d=float(rng.uniform(-4.0, 4.0)),
+            m=float(rng.uniform(3.0, 6.0)),
+            r_oc_B=rng.normal(0.0, 0.05, 3),
+            v_t_I=rng.normal(0.0, 0.5, 3),
+            # every 11th a hard climb: the thrust ceiling
+            a_t_I=rng.normal(0.0, 0.3, 3) - (0.0, 0.0, 25.0 if k % 11 == 0 else 0.0),
+            omega_dot_B=rng.normal(0.0, 1.0, 3),
+        )
+
+    if jit:  # the compiled step must be the one taken (not the fallback)
+        assert pc._kernel_args_ok(inp(1))
+    for k in range(400):
+        x, dt = inp(k), float(rng.uniform(0.002, 0.02))
+        if k % 100 == 50:  # the I term at its clamp
+            for ctl in (a, b):
+                ctl.seed_integrator(np.array(prm.integrator_max) * (1.0, -1.0, 1.0))
+        monkeypatch.setattr(kernels, "ENABLED", jit)
+        oa = a.update(x, dt)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        ob = b.update(x, dt)
+        for u, w in (
+            (oa.R_d, ob.R_d),
+            (oa.q_d, ob.q_d),
+            (oa.a_cmd_I, ob.a_cmd_I),
+            (oa.v_d_I, ob.v_d_I),
+            (oa.f_I, ob.f_I),
+            (oa.delta_I, ob.delta_I),
+            (a.integrator_I, b.integrator_I),
+        ):
+            _close(u, w, 1e-12)
+        assert math.isclose(oa.F_d, ob.F_d, rel_tol=1e-12)
+        assert oa.saturation == ob.saturation
+        assert isinstance(oa.saturation.tilt, bool) and isinstance(oa.F_d, float)
+        saturated |= {f for f in oa.saturation._fields if getattr(oa.saturation, f)}
+    need = {"velocity", "tilt", "integrator"} | (
+        {"thrust_max"} if prm.acceleration_feedforward else set()
+    )
+    assert need <= saturated, saturated  # (the ceiling needs the climbs' feed-forward)
+    # lists take the float path and give the same numbers as the kernel did on arrays
+    x = inp(3)
+    c, d = pc.PositionController(prm), pc.PositionController(prm)
+    monkeypatch.setattr(kernels, "ENABLED", jit)
+    ol = c.update(pc.PositionControlInput(*(np.asarray(f).tolist() for f in x)), 0.01)
+    oc = d.update(x, 0.01)
+    _close(ol.R_d, oc.R_d, 1e-12)
+    _close(ol.f_I, oc.f_I, 1e-12)
+    ok = inp(5)
+    bad = [
+        ok._replace(p_b_I=np.array([np.nan, 0.0, 0.0])),
+        ok._replace(v_b_I=np.zeros(4)),
+        ok._replace(R_IB=2.0 * np.eye(3)),
+        ok._replace(R_IB=np.full((3, 3), np.nan)),
+        ok._replace(omega_B=np.array([0.0, np.inf, 0.0])),
+        ok._replace(p_bd_I=np.zeros(2)),
+        ok._replace(psi_d=math.nan),
+        ok._replace(m=0.0),
+        ok._replace(m=math.inf),
+        ok._replace(r_oc_B=np.array([0.0, 0.0, np.nan])),
+        ok._replace(v_t_I=np.array([np.inf, 0.0, 0.0])),
+        ok._replace(a_t_I=np.array([0.0, np.nan, 0.0])),
+        ok._replace(omega_dot_B=np.array([0.0, 0.0, -np.inf])),
+    ]
+    for x in bad:
+        for dt in (0.01, 0.0, math.nan):
+            msgs = []
+            for on in (jit, False):
+                monkeypatch.setattr(kernels, "ENABLED", on)
+                with pytest.raises(InvalidInputError) as e:
+                    pc.PositionController(prm).update(x, dt)
+                msgs.append(str(e.value))
+            assert msgs[0] == msgs[1]

@@ -1005,6 +1005,225 @@ def geometric_attitude_step(
     return True, out
 
 
+# --- outer loop, eqs. (16)–(21) -----------------------------------------------------------------
+
+# Length of position_control_step's ``prm`` (its docstring gives the order).
+PC_PRM_LEN = 30
+
+
+@_njit
+def _fin3(a: F64) -> bool:
+    return a.shape[0] == 3 and math.isfinite(a[0] + a[1] + a[2])
+
+
+@_njit
+def position_control_step(
+    p: F64,
+    v: F64,
+    R: F64,
+    w: F64,
+    pd: F64,
+    c: F64,
+    vt: F64,
+    at: F64,
+    wd: F64,
+    psi_d: float,
+    m: float,
+    dt: float,
+    prm: F64,
+    integ: F64,
+    v_prev: F64,
+    has_v_prev: bool,
+    v_dot_f: F64,
+    w_dot_f: F64,
+    has_w_dot_f: bool,
+) -> tuple[bool, F64]:
+    """One step of ``PositionController.update`` (eq. (16) with the velocity limits, the velocity
+    PID and its D-term filter, Δ_B, the saturations, eqs. (19)–(21) and q_d, the anti-windup), the
+    same arithmetic, its input checks included. Inputs p, v, ω, p_d, r_OC, v_t, a_t, ω̇ (3 each),
+    R_IB (3×3), ψ_d, m, dt; state: the I term, the last v (if ``has_v_prev``), v̇ filtered, ω̇
+    filtered (if ``has_w_dot_f``). ``prm``: k_p (3), k_p,v (3), k_i,v (3), k_d,v (3),
+    integrator_max (3), v_max_xy, v_max_up, v_max_down, thrust_min_N, thrust_max_N, d_cutoff_hz,
+    g, compensation, omega_dot_compensation, omega_dot_cutoff_hz, velocity_feedforward,
+    acceleration_feedforward (flags 0/1), heading (0 paper, 1 euler), tan and cos of tilt_max.
+    Returns (ok, out), out = (R_d row-major (9), q_d (4), F_d, a_cmd (3), v_d (3), f (3), Δ_I
+    (3), saturation velocity, tilt, thrust_max, thrust_min, integrator (5, 0/1), the I term (3),
+    v (3), v̇ filtered (3), ω̇ filtered (3)) (43); ok False: an input failed its check or R_d is
+    undefined (out not to be used: the float path then raises with the input's name)."""
+    out = np.empty(43)
+    if not (
+        _fin3(p)
+        and _fin3(v)
+        and _rot_ok(R)
+        and _fin3(w)
+        and _fin3(pd)
+        and math.isfinite(psi_d)
+        and math.isfinite(m)
+        and m > 0.0
+        and _fin3(c)
+        and _fin3(vt)
+        and _fin3(at)
+        and _fin3(wd)
+        and math.isfinite(dt)
+        and dt > 0.0
+    ):
+        return False, out
+    at0, at1, at2 = at[0], at[1], at[2]
+    if prm[26] == 0.0:
+        at0 = at1 = at2 = 0.0
+    # (16) position P + target-velocity feed-forward, then velocity limits
+    vd0, vd1, vd2 = prm[0] * (pd[0] - p[0]), prm[1] * (pd[1] - p[1]), prm[2] * (pd[2] - p[2])
+    if prm[25] != 0.0:
+        vd0, vd1, vd2 = vd0 + vt[0], vd1 + vt[1], vd2 + vt[2]
+    sat_v = False
+    h = math.hypot(vd0, vd1)
+    if h > prm[15]:
+        s = prm[15] / h
+        vd0, vd1 = vd0 * s, vd1 * s
+        sat_v = True
+    if vd2 < -prm[16] or vd2 > prm[17]:
+        vd2 = min(max(vd2, -prm[16]), prm[17])
+        sat_v = True
+    # velocity PID → desired acceleration of O (NED)
+    e0, e1, e2 = vd0 - v[0], vd1 - v[1], vd2 - v[2]
+    f0_, f1_, f2_ = v_dot_f[0], v_dot_f[1], v_dot_f[2]
+    if has_v_prev:
+        a = 1.0
+        if prm[20] > 0.0:
+            rc = 1.0 / (2.0 * math.pi * prm[20])
+            a = dt / (rc + dt)
+        f0_ += a * ((v[0] - v_prev[0]) / dt - f0_)
+        f1_ += a * ((v[1] - v_prev[1]) / dt - f1_)
+        f2_ += a * ((v[2] - v_prev[2]) / dt - f2_)
+    i0, i1, i2 = integ[0], integ[1], integ[2]
+    ac0 = at0 + prm[3] * e0 + i0 + prm[9] * (at0 - f0_)
+    ac1 = at1 + prm[4] * e1 + i1 + prm[10] * (at1 - f1_)
+    ac2 = at2 + prm[5] * e2 + i2 + prm[11] * (at2 - f2_)
+    # eq. (3) inverted: F R_b e₃ = m (g e₃ − a_cmd − R_b Δ)
+    if has_w_dot_f:
+        b = 1.0
+        if prm[24] > 0.0:
+            rc = 1.0 / (2.0 * math.pi * prm[24])
+            b = dt / (rc + dt)
+        g0, g1, g2 = w_dot_f[0], w_dot_f[1], w_dot_f[2]
+        g0, g1, g2 = g0 + b * (wd[0] - g0), g1 + b * (wd[1] - g1), g2 + b * (wd[2] - g2)
+    else:
+        g0, g1, g2 = wd[0], wd[1], wd[2]
+    out[40], out[41], out[42] = g0, g1, g2
+    if prm[22] != 0.0:
+        if prm[23] == 0.0:
+            g0 = g1 = g2 = 0.0
+        w0, w1, w2 = w[0], w[1], w[2]
+        c0, c1, c2 = c[0], c[1], c[2]
+        # Δ_B = ω̇ × r_OC + ω × (ω × r_OC), then R_b Δ_B
+        x0, x1, x2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0
+        D0 = (g1 * c2 - g2 * c1) + (w1 * x2 - w2 * x1)
+        D1 = (g2 * c0 - g0 * c2) + (w2 * x0 - w0 * x2)
+        D2 = (g0 * c1 - g1 * c0) + (w0 * x1 - w1 * x0)
+        di0 = R[0, 0] * D0 + R[0, 1] * D1 + R[0, 2] * D2
+        di1 = R[1, 0] * D0 + R[1, 1] * D1 + R[1, 2] * D2
+        di2 = R[2, 0] * D0 + R[2, 1] * D1 + R[2, 2] * D2
+    else:
+        di0 = di1 = di2 = 0.0
+    fx, fy, fz = -ac0 - di0, -ac1 - di1, prm[21] - ac2 - di2
+    # saturations: vertical floor, tilt, maximum thrust (vertical priority), minimum thrust
+    sat_min = sat_max = sat_tilt = False
+    fz_floor = (prm[18] / m) * prm[29] if prm[18] > 0 else 1e-3
+    if fz < fz_floor:
+        fz = fz_floor
+        sat_min = True
+    h = math.hypot(fx, fy)
+    h_max = fz * prm[28]
+    if h > h_max:
+        s = h_max / h
+        fx, fy = fx * s, fy * s
+        h = h_max
+        sat_tilt = True
+    f_max = prm[19] / m
+    if math.sqrt(fx * fx + fy * fy + fz * fz) > f_max:
+        sat_max = True
+        if fz >= f_max:
+            fx, fy, fz = 0.0, 0.0, f_max
+        else:
+            s = math.sqrt(f_max * f_max - fz * fz) / h
+            fx, fy = fx * s, fy * s
+    f_min = prm[18] / m
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if n < f_min:
+        s = f_min / n
+        fx, fy, fz = fx * s, fy * s, fz * s
+        n = f_min
+        sat_min = True
+    # (19)–(21) (position_control.desired_rotation_f)
+    z0, z1, z2 = fx / n, fy / n, fz / n
+    if prm[27] == 0.0:
+        cp, sp = math.cos(psi_d), math.sin(psi_d)
+        y0, y1, y2 = -z2 * sp, z2 * cp, z0 * sp - z1 * cp  # b_z × [cψ, sψ, 0]
+        ny = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+        if ny < 1e-6:
+            return False, out
+        y0, y1, y2 = y0 / ny, y1 / ny, y2 / ny  # erratum (20): normalised
+        x0, x1, x2 = y1 * z2 - y2 * z1, y2 * z0 - y0 * z2, y0 * z1 - y1 * z0  # (21)
+    else:
+        yc0, yc1 = -math.sin(psi_d), math.cos(psi_d)
+        x0, x1, x2 = yc1 * z2, -yc0 * z2, yc0 * z1 - yc1 * z0  # [−sψ, cψ, 0] × b_z
+        nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        if nx < 1e-6:
+            return False, out
+        x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
+        y0, y1, y2 = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+    out[0], out[1], out[2] = x0, y0, z0
+    out[3], out[4], out[5] = x1, y1, z1
+    out[6], out[7], out[8] = x2, y2, z2
+    # q_d (frames.rot_to_quat of R_d = [[x0, y0, z0], [x1, y1, z1], [x2, y2, z2]], w ≥ 0)
+    tr = x0 + y1 + z2
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        qw, qx, qy, qz = 0.25 * s, (y2 - z1) / s, (z0 - x2) / s, (x1 - y0) / s
+    elif x0 > y1 and x0 > z2:
+        s = 2.0 * math.sqrt(1.0 + x0 - y1 - z2)
+        qw, qx, qy, qz = (y2 - z1) / s, 0.25 * s, (y0 + x1) / s, (z0 + x2) / s
+    elif y1 > z2:
+        s = 2.0 * math.sqrt(1.0 + y1 - x0 - z2)
+        qw, qx, qy, qz = (z0 - x2) / s, (y0 + x1) / s, 0.25 * s, (z1 + y2) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + z2 - x0 - y1)
+        qw, qx, qy, qz = (x1 - y0) / s, (z0 + x2) / s, (z1 + y2) / s, 0.25 * s
+    nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    if not abs(nq - 1.0) <= 1e-3:
+        return False, out
+    if qw < 0.0:
+        nq = -nq
+    out[9], out[10], out[11], out[12] = qw / nq, qx / nq, qy / nq, qz / nq
+    out[13] = m * n
+    # anti-windup: integrate after the output, only away from the active saturation
+    n0, n1, n2 = prm[6] * e0 * dt, prm[7] * e1 * dt, prm[8] * e2 * dt
+    if sat_max and n2 < 0.0:
+        n2 = 0.0
+    if sat_min and n2 > 0.0:
+        n2 = 0.0
+    if (sat_tilt or sat_max) and ac0 * n0 + ac1 * n1 > 0.0:
+        n0 = n1 = 0.0
+    im0, im1, im2 = prm[12], prm[13], prm[14]
+    i0 = min(max(i0 + n0, -im0), im0)
+    i1 = min(max(i1 + n1, -im1), im1)
+    i2 = min(max(i2 + n2, -im2), im2)
+    sat_i = abs(i0) >= im0 or abs(i1) >= im1 or abs(i2) >= im2
+    out[14], out[15], out[16] = ac0, ac1, ac2
+    out[17], out[18], out[19] = vd0, vd1, vd2
+    out[20], out[21], out[22] = fx, fy, fz
+    out[23], out[24], out[25] = di0, di1, di2
+    out[26] = 1.0 if sat_v else 0.0
+    out[27] = 1.0 if sat_tilt else 0.0
+    out[28] = 1.0 if sat_max else 0.0
+    out[29] = 1.0 if sat_min else 0.0
+    out[30] = 1.0 if sat_i else 0.0
+    out[31], out[32], out[33] = i0, i1, i2
+    out[34], out[35], out[36] = v[0], v[1], v[2]
+    out[37], out[38], out[39] = f0_, f1_, f2_
+    return True, out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, not inside the first control cycle."""
     if not ENABLED:

@@ -33,11 +33,12 @@ shortened first) and the minimum thrust (f is lengthened along its direction).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
 
 import numpy as np
 
+from bridge.core import kernels
 from bridge.core.checks import rot_f as _rot_f
 from bridge.core.checks import scalar as _scalar
 from bridge.core.checks import vec3 as _vec3
@@ -116,9 +117,14 @@ class PositionControlParams:
             raise InvalidInputError("need 0 <= thrust_min_N < thrust_max_N")
 
 
-@dataclass(frozen=True, slots=True)
-class PositionControlInput:
-    """One outer-loop sample. p/v of O in Σ_I; ω, ω̇ in Σ_B; r_oc_B the CoM offset; m total mass."""
+# The shared default of the optional vector inputs: read-only, so no caller can change it for all.
+_ZERO3: Vec3 = np.zeros(3)
+_ZERO3.flags.writeable = False
+
+
+class PositionControlInput(NamedTuple):
+    """One outer-loop sample. p/v of O in Σ_I; ω, ω̇ in Σ_B; r_oc_B the CoM offset; m total mass.
+    (A named tuple: built every cycle, and a frozen dataclass costs several times as much.)"""
 
     p_b_I: Vec3
     v_b_I: Vec3
@@ -127,14 +133,13 @@ class PositionControlInput:
     p_bd_I: Vec3
     psi_d: float
     m: float
-    r_oc_B: Vec3 = field(default_factory=lambda: np.zeros(3))
-    v_t_I: Vec3 = field(default_factory=lambda: np.zeros(3))  # target velocity, eq. (16) FF
-    a_t_I: Vec3 = field(default_factory=lambda: np.zeros(3))  # [m/s²] target acceleration FF
-    omega_dot_B: Vec3 = field(default_factory=lambda: np.zeros(3))  # [rad/s²]
+    r_oc_B: Vec3 = _ZERO3
+    v_t_I: Vec3 = _ZERO3  # target velocity, eq. (16) FF
+    a_t_I: Vec3 = _ZERO3  # [m/s²] target acceleration FF
+    omega_dot_B: Vec3 = _ZERO3  # [rad/s²]
 
 
-@dataclass(frozen=True, slots=True)
-class Saturation:
+class Saturation(NamedTuple):
     velocity: bool = False  # v_d limited
     tilt: bool = False  # thrust axis limited to tilt_max
     thrust_max: bool = False
@@ -146,8 +151,7 @@ class Saturation:
         return self.velocity or self.tilt or self.thrust_max or self.thrust_min or self.integrator
 
 
-@dataclass(frozen=True, slots=True)
-class PositionControlOutput:
+class PositionControlOutput(NamedTuple):
     R_d: Mat3  # desired attitude Σ_B → Σ_I
     q_d: Quat  # same as (w, x, y, z)
     F_d: float  # [N] collective thrust along −z_B
@@ -173,6 +177,33 @@ class PositionController:
         self._kp_f, self._kpv_f, self._kiv_f, self._kdv_f, self._imax_f = (
             tuple(float(x) for x in k) for k in (p.k_p, p.k_pv, p.k_iv, p.k_dv, p.integrator_max)
         )
+        # the compiled step's parameters (kernels.position_control_step gives the order)
+        self._k_prm = np.array(
+            [
+                *self._kp_f,
+                *self._kpv_f,
+                *self._kiv_f,
+                *self._kdv_f,
+                *self._imax_f,
+                p.v_max_xy,
+                p.v_max_up,
+                p.v_max_down,
+                p.thrust_min_N,
+                p.thrust_max_N,
+                p.d_cutoff_hz,
+                p.g,
+                float(p.compensation),
+                float(p.omega_dot_compensation),
+                p.omega_dot_cutoff_hz,
+                float(p.velocity_feedforward),
+                float(p.acceleration_feedforward),
+                0.0 if p.heading == "paper" else 1.0,
+                self._tan_tilt,
+                math.cos(p.tilt_max),
+            ],
+            dtype=float,
+        )
+        assert self._k_prm.shape == (kernels.PC_PRM_LEN,)
         self.reset()
 
     def reset(self, integrator_I: Vec3 | None = None) -> None:
@@ -202,7 +233,53 @@ class PositionController:
         self.seed_integrator(np.array([0.0, 0.0, -self.params.g * (t / mdl - 1.0)]))
 
     def update(self, inp: PositionControlInput, dt: float) -> PositionControlOutput:
-        # Written out in plain floats: numpy's per-call cost dominates 3-vector algebra.
+        if kernels.ENABLED and _kernel_args_ok(inp):
+            # the whole step, its input checks included, in one compiled call; an input that
+            # fails them (or an undefined R_d) takes the path below, which raises with its name
+            v_prev, w_dot_f = self._v_prev, self._w_dot_f
+            ok, o = kernels.position_control_step(
+                inp.p_b_I,
+                inp.v_b_I,
+                inp.R_IB,
+                inp.omega_B,
+                inp.p_bd_I,
+                inp.r_oc_B,
+                inp.v_t_I,
+                inp.a_t_I,
+                inp.omega_dot_B,
+                float(inp.psi_d),
+                float(inp.m),
+                float(dt),
+                self._k_prm,
+                self.integrator_I,
+                _ZERO3 if v_prev is None else v_prev,
+                v_prev is not None,
+                self._v_dot_f,
+                _ZERO3 if w_dot_f is None else w_dot_f,
+                w_dot_f is not None,
+            )
+            if ok:
+                self.integrator_I = o[31:34]
+                self._v_prev, self._v_dot_f, self._w_dot_f = o[34:37], o[37:40], o[40:43]
+                sat = o[26:31].tolist()
+                return PositionControlOutput(
+                    o[0:9].reshape(3, 3),
+                    o[9:13],
+                    float(o[13]),
+                    o[14:17],
+                    o[17:20],
+                    o[20:23],
+                    o[23:26],
+                    Saturation(
+                        sat[0] != 0.0, sat[1] != 0.0, sat[2] != 0.0, sat[3] != 0.0, sat[4] != 0.0
+                    ),
+                )
+        return self._update_f(inp, dt)
+
+    def _update_f(self, inp: PositionControlInput, dt: float) -> PositionControlOutput:
+        """:meth:`update` in plain floats (numpy's per-call cost dominates 3-vector algebra):
+        without the compiled kernels, for other argument types, and where the kernel's checks
+        fail (the checks here raise with the input's name)."""
         p = self.params
         dt = _scalar("dt", dt)
         if dt <= 0.0:
@@ -338,6 +415,29 @@ class PositionController:
             delta_I=np.array([di0, di1, di2]),
             saturation=Saturation(sat_v, sat_tilt, sat_max, sat_min, sat_i),
         )
+
+
+_F64 = np.dtype(np.float64)
+
+
+def _kernel_args_ok(inp: PositionControlInput) -> bool:
+    """The compiled step's argument types: C-contiguous float64 arrays, 1-D vectors and a 2-D R_IB
+    (another type takes the float path; numba would otherwise compile a variant). The shapes are
+    the kernel's to check."""
+    for a in (
+        inp.p_b_I,
+        inp.v_b_I,
+        inp.omega_B,
+        inp.p_bd_I,
+        inp.r_oc_B,
+        inp.v_t_I,
+        inp.a_t_I,
+        inp.omega_dot_B,
+    ):
+        if not (type(a) is np.ndarray and a.dtype is _F64 and a.ndim == 1 and a.flags.c_contiguous):
+            return False
+    R = inp.R_IB
+    return type(R) is np.ndarray and R.dtype is _F64 and R.shape == (3, 3) and R.flags.c_contiguous
 
 
 def desired_rotation_f(z0: float, z1: float, z2: float, psi_d: float, heading: str) -> Mat3:
