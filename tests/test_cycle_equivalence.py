@@ -334,6 +334,10 @@ def test_path_generator_same_as_reference() -> None:
         v_b = rng.normal(0.0, 0.5, 3) if k % 3 else None
         v_t = np.array([0.3, 0.2 * math.cos(t), 0.0]) if k % 4 else None
         goal = float(rng.uniform(-4, 4)) if k % 97 == 11 else None
+        if k % 89 == 5:  # at the target itself, and directly above it (the fallback axis)
+            p_b = p_t.copy() if k % 2 else p_t - 0.3 * R_IT[:, 2]
+        if k == 0 and kernels.ENABLED:  # the compiled update must be the one taken
+            assert pathgen._kernel_args_ok(p_b, p_t, R_IT, v_b, v_t)
         a = new.update(p_b, p_t, R_IT, 0.3, 0.01, v_b, v_t, goal)
         b = ref.update(p_b, p_t, R_IT, 0.3, 0.01, v_b, v_t, goal)
         assert np.array_equal(a.p_bd_I, b.p_bd_I) and a.psi_d == b.psi_d
@@ -352,6 +356,31 @@ def test_path_generator_same_as_reference() -> None:
                 g.update(p_b, p_t, R_IT, 0.0, 0.01, v_b)
             msgs.append(str(e.value))
         assert msgs[0] == msgs[1]
+    ok = (np.zeros(3), np.array([1.0, 0.0, 0.0]), np.eye(3))
+    R_nan = np.eye(3)
+    R_nan[1, 2] = np.nan
+    for args in (
+        (*ok, math.nan, 0.01),
+        (*ok, 0.0, 0.0),
+        (*ok, 0.0, math.nan),
+        (*ok, 0.0, 0.01, None, None, math.nan),
+        (ok[0], ok[1], R_nan, 0.0, 0.01),
+        (*ok, 0.0, 0.01, None, np.array([0.0, np.nan, 0.0])),
+    ):
+        msgs = []
+        for g in (new, ref):
+            with pytest.raises(InvalidInputError) as e:
+                g.update(*args)  # type: ignore[arg-type]
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]
+    # a bad velocity is not looked at inside the deadband (no bearing taken): both accept it
+    p_t = np.array([0.05, 0.0, -0.6])
+    for g in (new, ref):
+        g.reset()
+    a = new.update(np.zeros(3), p_t, np.eye(3), 0.2, 0.01, np.full(3, np.nan))
+    b = ref.update(np.zeros(3), p_t, np.eye(3), 0.2, 0.01, np.full(3, np.nan))
+    assert np.array_equal(a.p_bd_I, b.p_bd_I) and a.psi_d == b.psi_d
+    assert a.yaw_rate_d == b.yaw_rate_d == 0.0
 
 
 def _jacobi_forms() -> list[object]:

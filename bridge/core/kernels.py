@@ -1224,6 +1224,155 @@ def position_control_step(
     return True, out
 
 
+# --- path generator, eqs. (10)–(15) and ψ_d -------------------------------------------------------
+
+
+@_njit
+def _rot_allclose_ok(a: F64) -> bool:
+    """``checks.rot_allclose``'s test (same comparisons): finite, RᵀR ≈ I as np.allclose(atol=1e-3)
+    judges it, det within 1e-3 of +1."""
+    a00, a01, a02 = a[0, 0], a[0, 1], a[0, 2]
+    a10, a11, a12 = a[1, 0], a[1, 1], a[1, 2]
+    a20, a21, a22 = a[2, 0], a[2, 1], a[2, 2]
+    if not math.isfinite(a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22):
+        return False
+    td = 1e-3 + 1e-5
+    ok_diag = (
+        -td <= a00 * a00 + a10 * a10 + a20 * a20 - 1.0 <= td
+        and -td <= a01 * a01 + a11 * a11 + a21 * a21 - 1.0 <= td
+        and -td <= a02 * a02 + a12 * a12 + a22 * a22 - 1.0 <= td
+    )
+    ok_off = (
+        -1e-3 <= a00 * a01 + a10 * a11 + a20 * a21 <= 1e-3
+        and -1e-3 <= a00 * a02 + a10 * a12 + a20 * a22 <= 1e-3
+        and -1e-3 <= a01 * a02 + a11 * a12 + a21 * a22 <= 1e-3
+    )
+    det = (
+        a00 * (a11 * a22 - a12 * a21)
+        - a01 * (a10 * a22 - a12 * a20)
+        + a02 * (a10 * a21 - a11 * a20)
+    )
+    return bool(ok_diag and ok_off and abs(det - 1.0) <= 1e-3)
+
+
+@_njit
+def _angle_f(u0: float, u1: float, u2: float, r0: float, r1: float, r2: float) -> float:
+    c0, c1, c2 = u1 * r2 - u2 * r1, u2 * r0 - u0 * r2, u0 * r1 - u1 * r0
+    return math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), u0 * r0 + u1 * r1 + u2 * r2)
+
+
+@_njit
+def path_step(
+    p_b: F64,
+    p_t: F64,
+    R_IT: F64,
+    psi_current: float,
+    dt: float,
+    v_b: F64,
+    v_t: F64,
+    psi_goal: float,
+    has_goal: bool,
+    psi_prev: float,
+    has_prev: bool,
+    yaw_rate_prev: float,
+    prm: F64,
+) -> tuple[bool, F64]:
+    """One ``PathGenerator.update``: Ω's projection (eqs. (12)–(15), ``SafeSpace._project``) and
+    the shaped ψ_d with the bearing feed-forward, the same arithmetic, its input checks included.
+    ``prm``: l_min, l_max, β_min, β_max, yaw_rate_max, yaw_accel_max, yaw_deadband_m. Returns
+    (ok, out), out = (p_bd (3), ψ_d, ψ̇_d, inside 0/1) (6); ok False: an input failed its check
+    or the bearing is undefined (out not to be used: the float path then raises)."""
+    out = np.empty(6)
+    if not (
+        math.isfinite(dt)
+        and dt > 0.0
+        and math.isfinite(psi_current)
+        and p_b.shape[0] == 3
+        and math.isfinite(p_b[0] + p_b[1] + p_b[2])
+        and p_t.shape[0] == 3
+        and math.isfinite(p_t[0] + p_t[1] + p_t[2])
+        and _rot_allclose_ok(R_IT)
+    ):
+        return False, out
+    l_min, l_max, beta_min, beta_max = prm[0], prm[1], prm[2], prm[3]
+    t0, t1, t2 = p_t[0], p_t[1], p_t[2]
+    b0, b1, b2 = p_b[0], p_b[1], p_b[2]
+    x0, x1, x2 = R_IT[0, 0], R_IT[1, 0], R_IT[2, 0]
+    r0, r1, r2 = b0 - t0, b1 - t1, b2 - t2
+    u0, u1, u2 = -R_IT[0, 2], -R_IT[1, 2], -R_IT[2, 2]
+    n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    if n < 1e-9:  # at the target itself: straight up (β = 0), then (13)–(14)
+        r0, r1, r2 = u0 * l_min, u1 * l_min, u2 * l_min
+        n = l_min
+    beta = _angle_f(u0, u1, u2, r0, r1, r2)
+    # (13): rotate into the cone band about the unit axis r_k (erratum (12))
+    if beta < beta_min or beta > beta_max:
+        target_beta = beta_min if beta < beta_min else beta_max
+        k0, k1, k2 = u1 * r2 - u2 * r1, u2 * r0 - u0 * r2, u0 * r1 - u1 * r0
+        kn = math.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+        if kn < 1e-9 * n:  # above/below the target: u × x_T
+            k0, k1, k2 = u1 * x2 - u2 * x1, u2 * x0 - u0 * x2, u0 * x1 - u1 * x0
+            kn = math.sqrt(k0 * k0 + k1 * k1 + k2 * k2)
+        s = (target_beta - beta) / kn
+        w0, w1, w2 = k0 * s, k1 * s, k2 * s
+        # exp_so3(w) r (pathgen._rotate)
+        th = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+        if th < 1e-9:
+            a, b = 1.0, 0.5
+        else:
+            a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+        c0, c1, c2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0
+        d0, d1, d2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0
+        r0, r1, r2 = r0 + a * c0 + b * d0, r1 + a * c1 + b * d1, r2 + a * c2 + b * d2
+    # (14): clamp the length
+    if n < l_min:
+        c = l_min / n
+        r0, r1, r2 = r0 * c, r1 * c, r2 * c
+    elif n > l_max:
+        c = l_max / n
+        r0, r1, r2 = r0 * c, r1 * c, r2 * c
+    d0, d1, d2 = t0 + r0, t1 + r1, t2 + r2  # (15)
+    inside = abs(d0 - b0) <= 1e-9 and abs(d1 - b1) <= 1e-9 and abs(d2 - b2) <= 1e-9
+    if inside:
+        d0, d1, d2 = b0, b1, b2
+    # ψ_d (PathGenerator.update)
+    prev = psi_prev if has_prev else _wrap_pi(psi_current)
+    dx, dy = t0 - b0, t1 - b1
+    if has_goal:
+        if not math.isfinite(psi_goal):
+            return False, out
+        goal, goal_rate = _wrap_pi(psi_goal), 0.0
+    elif math.hypot(dx, dy) < prm[6]:
+        goal, goal_rate = prev, 0.0
+    else:
+        if not (
+            v_b.shape[0] == 3
+            and math.isfinite(v_b[0] + v_b[1] + v_b[2])
+            and v_t.shape[0] == 3
+            and math.isfinite(v_t[0] + v_t[1] + v_t[2])
+        ):
+            return False, out
+        h2 = dx * dx + dy * dy
+        if h2 < 1e-12:
+            return False, out
+        goal = math.atan2(dy, dx)
+        goal_rate = (dx * (v_t[1] - v_b[1]) - dy * (v_t[0] - v_b[0])) / h2
+    err = _wrap_pi(goal - prev)
+    a_max = prm[5]
+    r_fb = err / dt  # deadbeat …
+    if math.isfinite(a_max):  # … or the braking curve that stops on the goal within a_max
+        r_fb = math.copysign(min(abs(r_fb), math.sqrt(2.0 * a_max * abs(err))), err)
+    rate = max(-prm[4], min(prm[4], goal_rate + r_fb))
+    if math.isfinite(a_max):
+        dr = a_max * dt
+        rate = max(yaw_rate_prev - dr, min(yaw_rate_prev + dr, rate))
+    out[0], out[1], out[2] = d0, d1, d2
+    out[3] = _wrap_pi(prev + rate * dt)
+    out[4] = rate
+    out[5] = 1.0 if inside else 0.0
+    return True, out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, not inside the first control cycle."""
     if not ENABLED:

@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from bridge.core import kernels
 from bridge.core.checks import rot_allclose as _R
 from bridge.core.frames import Mat3, Vec3, wrap_pi
 from bridge.errors import InvalidInputError
@@ -169,6 +170,32 @@ def _bearing_and_rate_f(rx: float, ry: float, rdx: float, rdy: float) -> tuple[f
     return math.atan2(ry, rx), (rx * rdy - ry * rdx) / h2
 
 
+_F64 = np.dtype(np.float64)
+_ZERO3: Vec3 = np.zeros(3)  # the default velocities (read-only: shared)
+_ZERO3.flags.writeable = False
+
+
+def _kernel_args_ok(
+    p_b_I: object, p_t_I: object, R_IT: object, v_b_I: object, v_t_I: object
+) -> bool:
+    """The compiled update's argument types: C-contiguous float64 arrays, 1-D vectors (or None for
+    the velocities) and a 3×3 R_IT; another type takes the float path (numba would otherwise
+    compile a variant). The vectors' lengths are the kernel's to check."""
+    for a in (p_b_I, p_t_I, v_b_I, v_t_I):
+        if a is not None and not (
+            type(a) is np.ndarray and a.dtype is _F64 and a.ndim == 1 and a.flags.c_contiguous
+        ):
+            return False
+    return (
+        p_b_I is not None
+        and p_t_I is not None
+        and type(R_IT) is np.ndarray
+        and R_IT.dtype is _F64
+        and R_IT.shape == (3, 3)
+        and R_IT.flags.c_contiguous
+    )
+
+
 class PathSetpoint(NamedTuple):
     p_bd_I: Vec3  # [m] desired position of O, Σ_I
     psi_d: float  # [rad] desired yaw
@@ -197,6 +224,19 @@ class PathGenerator:
     def __init__(self, space: SafeSpace, params: PathGeneratorParams) -> None:
         self.space = space
         self.params = params
+        # the compiled update's parameters (kernels.path_step gives the order)
+        self._k_prm = np.array(
+            [
+                space.l_min,
+                space.l_max,
+                space.beta_min,
+                space.beta_max,
+                params.yaw_rate_max,
+                params.yaw_accel_max,
+                params.yaw_deadband_m,
+            ],
+            dtype=float,
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -219,6 +259,29 @@ class PathGenerator:
         ``v_b_I``, ``v_t_I`` [m/s] (default zero) give the bearing rate for the feed-forward.
         ``psi_goal`` [rad]: a fixed heading for ψ_d to turn to (goal rate 0) instead of the
         bearing, within the same limits."""
+        if kernels.ENABLED and _kernel_args_ok(p_b_I, p_t_I, R_IT, v_b_I, v_t_I):
+            # the whole update, its input checks included, in one compiled call; an input that
+            # fails them takes the path below, which raises with its name
+            prm = self.params
+            ok, o = kernels.path_step(
+                p_b_I,
+                p_t_I,
+                R_IT,
+                float(psi_current),
+                float(dt),
+                _ZERO3 if v_b_I is None else v_b_I,
+                _ZERO3 if v_t_I is None else v_t_I,
+                math.nan if psi_goal is None else float(psi_goal),
+                psi_goal is not None,
+                math.nan if self._psi_d is None else self._psi_d,
+                self._psi_d is not None,
+                self._yaw_rate,
+                self._k_prm,
+            )
+            if ok:
+                _, _, _, psi_d, rate, inside = o.tolist()
+                self._psi_d, self._yaw_rate, self.inside = psi_d, rate, inside != 0.0
+                return PathSetpoint(o[0:3], psi_d, rate)
         if not (math.isfinite(dt) and dt > 0.0):
             raise InvalidInputError(f"dt must be finite and > 0, got {dt!r}")
         if not math.isfinite(psi_current):
