@@ -719,3 +719,65 @@ def test_outer_loop_same_as_float_path(
                     pc.PositionController(prm).update(x, dt)
                 msgs.append(str(e.value))
             assert msgs[0] == msgs[1]
+
+
+@pytest.mark.parametrize("imu_hz, delay, jitter", [(200.0, 0.010, 0.0), (250.0, 0.004, 0.012)])
+def test_compiled_replay_same_as_general_path(
+    imu_hz: float, delay: float, jitter: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The inertial pose fusion and replay in one kernel (``kernels.pose_replay_inertial``)
+    against the general path (propagation, gate, update, replay step by step, with its deferred
+    covariances; held to the reference form above): the same outcomes, states to 1e-9,
+    covariances to 1e-9 relative, through delayed and out-of-order poses (a later pose in the log:
+    the general path), lone outliers and twelve in a row (gated: older than the newest IMU sample, so
+    no re-initialisation), a NaN pose
+    (rejected as a value) and a NaN query (a typed error)."""
+    if not kernels.ENABLED:
+        pytest.skip("the compiled replay needs numba")
+    calls = 0
+    real = kernels.pose_replay_inertial
+
+    def counted(*args: object) -> object:
+        nonlocal calls
+        calls += 1
+        return real(*args)
+
+    monkeypatch.setattr(kernels, "pose_replay_inertial", counted)
+    rng = np.random.default_rng(5)
+    new, gen = estimator.VehicleEstimator(), estimator.VehicleEstimator()
+    monkeypatch.setattr(gen, "_fuse_replay_compiled", lambda *a: None)
+    evs = _events(rng, 3.0, imu_hz, 120.0, delay, jitter, None, 0.0)
+    n_pose = 0
+    for k, (t_arr, kind, t_cap) in enumerate(evs):
+        p, a, R, w = _truth(t_cap)
+        if kind == 0:
+            acc = R.T @ (a - np.array([0.0, 0.0, G0])) + rng.normal(0, 0.05, 3) + 0.05
+            gyro = w + rng.normal(0, 0.003, 3) - 0.01
+            s = ImuSample(Stamp(t_cap, t_cap), acc, gyro)
+            _same_result(new.predict(s), gen.predict(s))
+            continue
+        n_pose += 1
+        q = fr.quat_mul(fr.rot_to_quat(R), est_ref.quat_exp(rng.normal(0, 8e-4, 3)))
+        pp = p + rng.normal(0, 5e-4, 3)
+        if n_pose % 41 == 5 or 200 <= n_pose < 212:
+            pp = pp + 0.5  # a lone outlier, then twelve in a row
+        if n_pose % 53 == 9:
+            pp = np.array([0.0, math.nan, 0.0])
+        ra, rb = new.update_pose(pp, q, t_cap), gen.update_pose(pp, q, t_cap)
+        _same_result(ra, rb)
+        if new.initialised and k % 3 == 0:
+            for x, y in zip(new.state_at(t_arr), gen.state_at(t_arr), strict=True):
+                _close(x, y)
+        if new.initialised and k % 25 == 0:
+            _close_cov(new.covariance(), gen.covariance())
+    assert new.resets == gen.resets and new.fused_poses == gen.fused_poses
+    assert {r.value: n for r, n in new.rejections.items()} == {
+        r.value: n for r, n in gen.rejections.items()
+    }
+    assert new.rejections[estimator.Reject.INNOVATION_GATE] >= 10
+    assert new.rejections[estimator.Reject.NON_FINITE] >= 1
+    assert calls > 0.8 * new.fused_poses, (calls, new.fused_poses)
+    for x, y in zip(new.biases(), gen.biases(), strict=True):
+        _close(x, y)
+    with pytest.raises(InvalidInputError):
+        new.state_at(math.nan)

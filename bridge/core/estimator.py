@@ -528,6 +528,8 @@ class VehicleEstimator:
         c = self.cfg
         self._rdiag_mocap = np.array([c.mocap_pos_std_m**2] * 3 + [c.mocap_att_std_rad**2] * 3)
         self._innov_cache: tuple[tuple[F64, ...], tuple[F64, F64, F64, float]] | None = None
+        # the replay kernel's parameters (kernels.pose_replay_inertial)
+        self._k_prm = np.array([c.max_step_s, c.gate_nis, G0])
         # Process noise per second of propagation (every term is linear in dt, see the config).
         self._q15 = np.array(
             [0.0] * 3
@@ -663,25 +665,93 @@ class VehicleEstimator:
         # Gate against the state propagated to the capture time, before touching the log.
         if self._stale is not None and k > self._stale:
             self._fresh()
-        s = self._log[k].s.copy()
-        self._propagate(s, t)
-        fused: tuple[F64, F64] | None = None
-        if kernels.ENABLED:  # gate and update share the residual and S⁻¹: one kernel call
-            nis, dxa, P_new = kernels.pose_fuse(s.P, self._residual(s, p, q), rdiag)
-            fused = (dxa, P_new)
+        replayed = self._fuse_replay_compiled(k, t, p, q, rdiag)
+        if replayed is not None:  # the common case, in one kernel call: see there
+            nis, gated, X, Ps = replayed
         else:
-            nis = self._nis(s, p, q, rdiag)
-        if nis > self.cfg.gate_nis:
+            s = self._log[k].s.copy()
+            self._propagate(s, t)
+            fused: tuple[F64, F64] | None = None
+            if kernels.ENABLED:  # gate and update share the residual and S⁻¹: one kernel call
+                nis, dxa, P_new = kernels.pose_fuse(s.P, self._residual(s, p, q), rdiag)
+                fused = (dxa, P_new)
+            else:
+                nis = self._nis(s, p, q, rdiag)
+            gated = nis > self.cfg.gate_nis
+        if gated:
             self._gated_in_row += 1
             if self._gated_in_row >= self.cfg.reset_after_gated and t >= self._log[-1].t:
                 self._reinitialise_at(t, p, q, rdiag)
                 return FusionResult(True, nis=nis)
             return self._reject(Reject.INNOVATION_GATE, nis)
         self._gated_in_row = 0
-        self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s), s_at_new=s, fused=fused)
+        if replayed is not None:
+            self._replay_from(k, _Entry(t, _POSE, (p, q, rdiag), self._log[k].s), X, Ps)
+        else:
+            self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s), s_at_new=s, fused=fused)
         self.fused_poses += 1
         self._prune()
         return FusionResult(True, nis=nis)
+
+    def _fuse_replay_compiled(
+        self, k: int, t: float, p: F64, q: F64, rdiag: F64
+    ) -> tuple[float, bool, F64, F64] | None:
+        """(NIS, gated, X, Ps) of ``kernels.pose_replay_inertial``: the pose at ``t`` fused into
+        log[k]'s state propagated to ``t``, and the states of the events after log[k] recomputed
+        from it — what the gate, :meth:`_replay` and its propagations compute, in one call, the
+        covariances at once (no deferred steps). None where that kernel does not apply (numba
+        absent, the constant-velocity model, a later pose in the log that the replay must fuse
+        again): the caller then takes the general path."""
+        if not kernels.ENABLED:
+            return None
+        s0 = self._log[k].s
+        if not s0.inertial:
+            return None
+        tail = self._log[k + 1 :]
+        for e in tail:
+            if e.kind == _POSE:
+                return None
+        imu = self._imu
+        ts = imu.t
+        if not ts:
+            return None
+        # The IMU samples every interpolation of the replay reads: from the last one at or
+        # before log[k] to the first one after the last event (as _ImuLog.at_f brackets them).
+        t_end = tail[-1].t if tail else t
+        i0 = max(bisect.bisect_right(ts, s0.t) - 1, 0)
+        i1 = min(bisect.bisect_right(ts, t_end) + 1, len(ts))
+        x0 = np.concatenate((s0.p, s0.v, s0.q, s0.ba, s0.bg))
+        out: tuple[float, bool, F64, F64] = kernels.pose_replay_inertial(
+            x0,
+            s0.P,
+            s0.t,
+            t,
+            p,
+            q,
+            rdiag,
+            np.array([e.t for e in tail]),
+            np.array(ts[i0:i1]),
+            np.array(imu.u[i0:i1]),
+            self._q15,
+            self._k_prm,
+        )
+        return out
+
+    def _replay_from(self, k: int, new: _Entry, X: F64, Ps: F64) -> None:
+        """:meth:`_replay` of a pose ``new`` whose state and the later events' states the kernel
+        computed (:meth:`_fuse_replay_compiled`; rows t, p, v, q, b_a, b_g and covariances)."""
+        log = self._log
+        tail = log[k + 1 :]
+        del log[k + 1 :]
+        w = new.s.w  # the CV model's rate, carried unchanged by inertial states
+        for j, e in enumerate((new, *tail)):
+            x = X[j]
+            e.s = _State(
+                float(x[0]), x[1:4], x[4:7], x[7:11], x[11:14], x[14:17], w, _Cov(Ps[j], 15)
+            )
+            log.append(e)
+        if self._stale is not None and self._stale >= k:
+            self._stale = None
 
     def update_rigid_body(self, pose: RigidBodyPose) -> FusionResult:
         """:meth:`update_pose` from a driver sample (skipped if tracking is not valid)."""

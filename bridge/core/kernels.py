@@ -366,6 +366,167 @@ def _pose_fuse(P: F64, r: F64, rdiag: F64) -> tuple[float, F64, F64]:
     return nis, dx, out
 
 
+@_njit
+def _imu_at(ts: F64, us: F64, t: float) -> F64:
+    """``estimator._ImuLog.at_f``: the IMU value (acc, gyro) at ``t``, linear between samples,
+    held before the first and after the last."""
+    n = ts.shape[0]
+    lo, hi = 0, n
+    while lo < hi:  # bisect_right
+        mid = (lo + hi) // 2
+        if t < ts[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    out = np.empty(6)
+    if lo >= n or lo == 0:
+        j = n - 1 if lo >= n else 0
+        for c in range(6):
+            out[c] = us[j, c]
+        return out
+    t0 = ts[lo - 1]
+    a = (t - t0) / (ts[lo] - t0)
+    for c in range(6):
+        out[c] = us[lo - 1, c] + a * (us[lo, c] - us[lo - 1, c])
+    return out
+
+
+@_njit
+def _inertial_nominal(x: F64, dt: float, u: F64, g: float, uF: F64) -> None:
+    """``VehicleEstimator._step_inertial``'s nominal step on x = (p, v, q, b_a, b_g) in place;
+    writes (R row-major, a_B, dq) of the step, from which F follows, to ``uF``."""
+    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+    r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+    r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+    r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+    a0, a1, a2 = u[0] - x[10], u[1] - x[11], u[2] - x[12]  # a_B
+    t0, t1, t2 = (u[3] - x[13]) * dt, (u[4] - x[14]) * dt, (u[5] - x[15]) * dt  # θ
+    ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    if ang < 1e-12:
+        dw, dx, dy, dz = 1.0, 0.5 * t0, 0.5 * t1, 0.5 * t2
+    else:
+        sa = math.sin(0.5 * ang) / ang
+        dw, dx, dy, dz = math.cos(0.5 * ang), sa * t0, sa * t1, sa * t2
+    # velocity increment with the attitude at mid-step: R (a_B + ½ θ × a_B) dt
+    m0 = (a0 + 0.5 * (t1 * a2 - t2 * a1)) * dt
+    m1 = (a1 + 0.5 * (t2 * a0 - t0 * a2)) * dt
+    m2 = (a2 + 0.5 * (t0 * a1 - t1 * a0)) * dt
+    dv0 = r00 * m0 + r01 * m1 + r02 * m2
+    dv1 = r10 * m0 + r11 * m1 + r12 * m2
+    dv2 = r20 * m0 + r21 * m1 + r22 * m2 + g * dt
+    vx, vy, vz = x[3], x[4], x[5]
+    x[0] = x[0] + (vx + 0.5 * dv0) * dt
+    x[1] = x[1] + (vy + 0.5 * dv1) * dt
+    x[2] = x[2] + (vz + 0.5 * dv2) * dt
+    x[3], x[4], x[5] = vx + dv0, vy + dv1, vz + dv2
+    nw = qw * dw - qx * dx - qy * dy - qz * dz
+    nx = qw * dx + qx * dw + qy * dz - qz * dy
+    ny = qw * dy - qx * dz + qy * dw + qz * dx
+    nz = qw * dz + qx * dy - qy * dx + qz * dw
+    n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    if nw < 0.0:
+        n = -n
+    x[6], x[7], x[8], x[9] = nw / n, nx / n, ny / n, nz / n
+    uF[0], uF[1], uF[2], uF[3], uF[4], uF[5] = r00, r01, r02, r10, r11, r12
+    uF[6], uF[7], uF[8], uF[9], uF[10], uF[11] = r20, r21, r22, a0, a1, a2
+    uF[12], uF[13], uF[14], uF[15] = dw, dx, dy, dz
+
+
+@_njit
+def _propagate_inertial(
+    x: F64, P: F64, t0: float, t: float, ts: F64, us: F64, q_rate: F64, step: float, g: float
+) -> tuple[float, F64]:
+    """``VehicleEstimator._propagate`` with the covariance (inertial model): x in place from
+    ``t0`` to ``t`` in sub-steps of at most ``step``, the IMU interpolated at mid-step; returns
+    (the time reached, the covariance)."""
+    uF = np.empty(16)
+    st = t0
+    while t - st > 1e-12:
+        dt = min(t - st, step)
+        _inertial_nominal(x, dt, _imu_at(ts, us, st + 0.5 * dt), g, uF)
+        P = _sandwich_sparse(P, _INERTIAL_NZ_ROWS, _INERTIAL_NZ_COLS, _inertial_step_values(uF, dt))
+        for a in range(P.shape[0]):
+            P[a, a] += q_rate[a] * dt
+        st += dt
+    return st, P
+
+
+@_njit
+def pose_replay_inertial(
+    x0: F64,
+    P0: F64,
+    t0: float,
+    t: float,
+    z_p: F64,
+    z_q: F64,
+    rdiag: F64,
+    tail_t: F64,
+    ts: F64,
+    us: F64,
+    q_rate: F64,
+    prm: F64,
+) -> tuple[float, bool, F64, F64]:
+    """A delayed pose fused at its capture time and the log after it replayed, inertial model,
+    in one call: the state x0 = (p, v, q, b_a, b_g) with covariance P0 at ``t0`` propagated to the
+    capture time ``t``, gated (NIS), updated (``_pose_fuse``, the correction injected as
+    ``VehicleEstimator._inject``) and propagated to each later event's time ``tail_t`` (IMU
+    samples ``ts``, ``us`` (acc, gyro)); the same arithmetic as ``update_pose`` → ``_replay``
+    with the covariances computed at once. ``prm``: (max_step_s, gate_nis, g). Returns (NIS,
+    gated, X, Ps): X (1 + len(tail_t)) × 17 rows (t, p, v, q, b_a, b_g) and their covariances
+    Ps, the pose's state first; gated (NIS above the gate): nothing after the NIS computed."""
+    m = tail_t.shape[0]
+    X = np.empty((m + 1, 17))
+    Ps = np.empty((m + 1, 15, 15))
+    step, gate, g = prm[0], prm[1], prm[2]
+    x = x0.copy()
+    st, P = _propagate_inertial(x, P0, t0, t, ts, us, q_rate, step, g)
+    # the residual [p − p̂; Log(q̂⁻¹ ⊗ q)] (VehicleEstimator._residual)
+    pw, px, py, pz = x[6], x[7], x[8], x[9]
+    mw, mx, my, mz = z_q[0], z_q[1], z_q[2], z_q[3]
+    w = pw * mw + px * mx + py * my + pz * mz
+    qx = pw * mx - px * mw - py * mz + pz * my
+    qy = pw * my + px * mz - py * mw - pz * mx
+    qz = pw * mz - px * my + py * mx - pz * mw
+    if w < 0.0:
+        w, qx, qy, qz = -w, -qx, -qy, -qz
+    sn = math.sqrt(qx * qx + qy * qy + qz * qz)
+    k = 2.0 if sn < 1e-12 else 2.0 * math.atan2(sn, w) / sn
+    r = np.array([z_p[0] - x[0], z_p[1] - x[1], z_p[2] - x[2], k * qx, k * qy, k * qz])
+    nis, dxa, P = _pose_fuse(P, r, rdiag)
+    if nis > gate:
+        return nis, True, X, Ps
+    # inject δx (attitude: normalise(q ⊗ Exp(δθ)), w ≥ 0)
+    for i in range(6):
+        x[i] += dxa[i]
+    for i in range(9, 15):
+        x[i + 1] += dxa[i]
+    t0_, t1_, t2_ = dxa[6], dxa[7], dxa[8]
+    ang = math.sqrt(t0_ * t0_ + t1_ * t1_ + t2_ * t2_)
+    if ang < 1e-12:
+        dw, dx, dy, dz = 1.0, 0.5 * t0_, 0.5 * t1_, 0.5 * t2_
+    else:
+        sa = math.sin(0.5 * ang) / ang
+        dw, dx, dy, dz = math.cos(0.5 * ang), sa * t0_, sa * t1_, sa * t2_
+    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+    nw = qw * dw - qx * dx - qy * dy - qz * dz
+    nx = qw * dx + qx * dw + qy * dz - qz * dy
+    ny = qw * dy - qx * dz + qy * dw + qz * dx
+    nz = qw * dz + qx * dy - qy * dx + qz * dw
+    n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    if nw < 0.0:
+        n = -n
+    x[6], x[7], x[8], x[9] = nw / n, nx / n, ny / n, nz / n
+    X[0, 0] = st
+    X[0, 1:] = x
+    Ps[0] = P
+    for j in range(m):
+        st, P = _propagate_inertial(x, P, st, tail_t[j], ts, us, q_rate, step, g)
+        X[j + 1, 0] = st
+        X[j + 1, 1:] = x
+        Ps[j + 1] = P
+    return nis, False, X, Ps
+
+
 # --- target EKF (8 states, coordinated turn) ---------------------------------------------------
 
 _TGT_H = np.array([0, 1, 2, 6], dtype=np.int64)
@@ -1408,6 +1569,62 @@ def warm_up() -> None:
     for yw in (0.4, 1.0):  # both setpoint branches
         prm[0] = yw
         geometric_attitude_step(I3, I3, z3, z3, 0.01, 10.0, prm, z3, True, z3)
+    # the argument types the estimator's replay passes (one IMU interval and one later event)
+    x0 = np.zeros(16)
+    x0[6] = 1.0
+    imu_u = np.array([[0.0, 0.0, -9.8, 0.0, 0.0, 0.0]] * 2)
+    pose_replay_inertial(
+        x0,
+        P,
+        0.0,
+        0.004,
+        np.zeros(3),
+        np.array([1.0, 0.0, 0.0, 0.0]),
+        np.ones(6),
+        np.array([0.008]),
+        np.array([0.0, 0.004]),
+        imu_u,
+        np.ones(15),
+        np.array([0.01, 200.0, 9.8]),
+    )
+    z3r = np.zeros(3)
+    for has in (False, True):  # both filter branches
+        position_control_step(
+            z3r,
+            z3r,
+            I3,
+            z3r,
+            z3r,
+            z3r,
+            z3r,
+            z3r,
+            z3r,
+            0.0,
+            4.0,
+            0.01,
+            np.ones(PC_PRM_LEN),
+            z3r,
+            z3r,
+            has,
+            z3r,
+            z3r,
+            has,
+        )
+    path_step(
+        z3r,
+        np.array([1.0, 0.0, 0.0]),
+        I3,
+        0.0,
+        0.01,
+        z3r,
+        z3r,
+        math.nan,
+        False,
+        math.nan,
+        False,
+        0.0,
+        np.array([0.45, 0.75, 0.2, 0.7, 0.8, 3.0, 0.15]),
+    )
     ik_step_jw(
         J,
         np.ones((6, 7)),

@@ -183,14 +183,14 @@ def _kernel_args_ok(
     compile a variant). The vectors' lengths are the kernel's to check."""
     for a in (p_b_I, p_t_I, v_b_I, v_t_I):
         if a is not None and not (
-            type(a) is np.ndarray and a.dtype is _F64 and a.ndim == 1 and a.flags.c_contiguous
+            type(a) is np.ndarray and a.dtype == _F64 and a.ndim == 1 and a.flags.c_contiguous
         ):
             return False
     return (
         p_b_I is not None
         and p_t_I is not None
         and type(R_IT) is np.ndarray
-        and R_IT.dtype is _F64
+        and R_IT.dtype == _F64
         and R_IT.shape == (3, 3)
         and R_IT.flags.c_contiguous
     )

@@ -434,10 +434,10 @@ def _kernel_args_ok(inp: PositionControlInput) -> bool:
         inp.a_t_I,
         inp.omega_dot_B,
     ):
-        if not (type(a) is np.ndarray and a.dtype is _F64 and a.ndim == 1 and a.flags.c_contiguous):
+        if not (type(a) is np.ndarray and a.dtype == _F64 and a.ndim == 1 and a.flags.c_contiguous):
             return False
     R = inp.R_IB
-    return type(R) is np.ndarray and R.dtype is _F64 and R.shape == (3, 3) and R.flags.c_contiguous
+    return type(R) is np.ndarray and R.dtype == _F64 and R.shape == (3, 3) and R.flags.c_contiguous
 
 
 def desired_rotation_f(z0: float, z1: float, z2: float, psi_d: float, heading: str) -> Mat3:
