@@ -781,3 +781,82 @@ def test_compiled_replay_same_as_general_path(
         _close(x, y)
     with pytest.raises(InvalidInputError):
         new.state_at(math.nan)
+
+
+def test_target_compiled_update_same_as_general_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The target's pose checks, angles, prediction and update in one kernel
+    (``kernels.target_pose_fuse``) and its prediction with q_IT (``kernels.target_predict``)
+    against the general path, call by call: the same outcomes (reasons, NIS to 1e-7), states to
+    1e-9, covariances to 1e-9 relative; through NaN, wrong shapes, quaternions off unit norm
+    (within the tolerance and beyond), the other hemisphere, duplicates, time going backwards,
+    lone outliers and more than ten in a row (the restart), list input and a custom noise (the general path
+    either way)."""
+    jit = kernels.ENABLED
+    if not jit:
+        pytest.skip("the compiled update needs numba")
+    calls = {"fuse": 0, "predict": 0}
+    real_f, real_p = kernels.target_pose_fuse, kernels.target_predict
+
+    def fuse(*a: object) -> object:
+        calls["fuse"] += 1
+        return real_f(*a)
+
+    def predict(*a: object) -> object:
+        calls["predict"] += 1
+        return real_p(*a)
+
+    monkeypatch.setattr(kernels, "target_pose_fuse", fuse)
+    monkeypatch.setattr(kernels, "target_predict", predict)
+    rng = np.random.default_rng(29)
+    a, b = target_estimator.TargetEstimator(), target_estimator.TargetEstimator()
+    t = 0.0
+    for k in range(600):
+        t += 1.0 / 120.0 if k % 61 != 3 else -0.02  # sometimes backwards
+        if k % 67 == 4:
+            t -= 1.0 / 120.0  # a duplicate time
+        p = np.array([0.4 * t, 0.1 * math.sin(t), -0.4]) + rng.normal(0, 5e-4, 3)
+        q = fr.quat_from_euler_zyx(0.01 * rng.normal(), 0.01 * rng.normal(), 0.3 * t)
+        kw: dict[str, float] = {}
+        if k % 43 == 5 or 300 <= k < 316:
+            p = p + 0.4  # a lone outlier, then more than ten in a row
+        pa: object = p
+        qa: object = q
+        if k % 29 == 7:
+            qa = q * 1.005  # off unit norm within the tolerance
+        elif k % 29 == 8:
+            qa = q * 1.05  # beyond it
+        elif k % 29 == 9:
+            qa = -q  # the other hemisphere
+        elif k % 29 == 10:
+            pa = np.array([0.0, math.nan, 0.0])
+        elif k % 29 == 11:
+            pa = np.zeros(2)
+        elif k % 29 == 12:
+            pa, qa = p.tolist(), q.tolist()
+        elif k % 29 == 13:
+            kw = {"pos_std_m": 2e-3}
+        monkeypatch.setattr(kernels, "ENABLED", jit)
+        ra = a.update_pose(pa, qa, t, **kw)  # type: ignore[arg-type]
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        rb = b.update_pose(pa, qa, t, **kw)  # type: ignore[arg-type]
+        _same_result(ra, rb)
+        if a.initialised and k % 2 == 0:
+            t_q = a.t_last + 0.012
+            monkeypatch.setattr(kernels, "ENABLED", jit)
+            sa = a.state_at(t_q)
+            monkeypatch.setattr(kernels, "ENABLED", False)
+            sb = b.state_at(t_q)
+            for x, y in zip(sa, sb, strict=True):
+                _close(x, y)
+            _close_cov(a.covariance(), b.covariance())
+    monkeypatch.setattr(kernels, "ENABLED", jit)
+    assert a.resets == b.resets >= 1 and a.fused == b.fused
+    assert {r.value: n for r, n in a.rejections.items()} == {
+        r.value: n for r, n in b.rejections.items()
+    }
+    assert {"innovation_gate", "non_finite", "bad_shape", "bad_quaternion", "duplicate"} <= {
+        r.value for r in a.rejections
+    }
+    assert calls["fuse"] > 300 and calls["predict"] > 200, calls
+    with pytest.raises(InvalidInputError):
+        a.state_at(math.nan)

@@ -547,6 +547,94 @@ def _wrap_pi(a: float) -> float:
 
 
 @_njit
+def target_pose_fuse(
+    p: F64,
+    q: F64,
+    t: float,
+    t_last: float,
+    x: F64,
+    P: F64,
+    max_step: float,
+    qd: F64,
+    rdiag: F64,
+) -> tuple[bool, float, F64, F64, float, float]:
+    """``TargetEstimator.update_pose`` of an initialised filter up to its gate, in one call: the
+    pose's checks (``estimator.check_pose``: finite, shapes, |‖q‖ − 1| ≤ 1e-2, then q normalised
+    with w ≥ 0), its Z-Y-X angles (``target_estimator._euler_of_quat``), capture time after the
+    last pose's, and :func:`target_fuse` with z = (p, ψ). Returns (ok, NIS, x⁺, P⁺, φ, θ); ok
+    False: a check failed (nothing else computed: the caller's general path finds the reason)."""
+    nan = math.nan
+    if not (
+        math.isfinite(t)
+        and t > t_last
+        and p.shape[0] == 3
+        and q.shape[0] == 4
+        and math.isfinite(p[0])
+        and math.isfinite(p[1])
+        and math.isfinite(p[2])
+        and math.isfinite(q[0])
+        and math.isfinite(q[1])
+        and math.isfinite(q[2])
+        and math.isfinite(q[3])
+    ):
+        return False, nan, x, P, nan, nan
+    w, qx, qy, qz = q[0], q[1], q[2], q[3]
+    n = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+    if abs(n - 1.0) > 1e-2:
+        return False, nan, x, P, nan, nan
+    n = n if w >= 0.0 else -n
+    w, qx, qy, qz = w / n, qx / n, qy / n, qz / n
+    # _euler_of_quat (which normalises once more)
+    n2 = w * w + qx * qx + qy * qy + qz * qz
+    r2 = math.sqrt(n2)
+    w, qx, qy, qz = w / r2, qx / r2, qy / r2, qz / r2
+    theta = -math.asin(max(-1.0, min(1.0, 2 * (qx * qz - w * qy))))
+    phi = math.atan2(2 * (qy * qz + w * qx), 1 - 2 * (qx * qx + qy * qy))
+    psi = math.atan2(2 * (qx * qy + w * qz), 1 - 2 * (qy * qy + qz * qz))
+    z = np.array([p[0], p[1], p[2], psi])
+    nis, x1, P1 = target_fuse(x, P, t - t_last, max_step, qd, z, rdiag)
+    return True, nis, x1, P1, phi, theta
+
+
+@_njit
+def target_predict(x: F64, dt_total: float, max_step: float, phi: float, theta: float) -> F64:
+    """``TargetEstimator.state_at``'s prediction: x over ``dt_total`` in steps of at most
+    ``max_step`` (``_predict`` without the covariance), ψ wrapped, and q_IT (w, x, y, z) of
+    (φ, θ, ψ) (``frames.quat_from_euler_zyx``). Returns (x (8), q (4)); NaN in q when an angle
+    is not finite (the caller's general path then raises)."""
+    px, py, pz, vx, vy, vz, yaw, r = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7]
+    while dt_total > 1e-12:
+        dt = min(dt_total, max_step)
+        dt_total -= dt
+        cs, sn = math.cos(r * dt), math.sin(r * dt)
+        vx1, vy1 = cs * vx - sn * vy, sn * vx + cs * vy
+        px += 0.5 * dt * (vx + vx1)
+        py += 0.5 * dt * (vy + vy1)
+        pz += dt * vz
+        vx, vy = vx1, vy1
+        yaw += r * dt
+    out = np.empty(12)
+    out[0], out[1], out[2], out[3] = px, py, pz, vx
+    out[4], out[5], out[6], out[7] = vy, vz, _wrap_pi(yaw), r
+    psi = out[6]
+    if not (math.isfinite(phi) and math.isfinite(theta) and math.isfinite(psi)):
+        out[8:] = math.nan
+        return out
+    cf, sf = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    ct, st = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cp, sp = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    w = cp * ct * cf + sp * st * sf
+    qx = cp * ct * sf - sp * st * cf
+    qy = cp * st * cf + sp * ct * sf
+    qz = sp * ct * cf - cp * st * sf
+    n = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
+    if w < 0.0:
+        n = -n
+    out[8], out[9], out[10], out[11] = w / n, qx / n, qy / n, qz / n
+    return out
+
+
+@_njit
 def target_fuse(
     x: F64, P: F64, dt_total: float, max_step: float, qd: F64, z: F64, rdiag: F64
 ) -> tuple[float, F64, F64]:
@@ -1551,6 +1639,11 @@ def warm_up() -> None:
     pose_fuse(np.eye(12), r, np.ones(6))
     cov_chain_inertial(P, np.array([u, u]), np.array([0.004, 0.004]), np.ones(15))
     target_fuse(np.zeros(8), np.eye(8), 0.01, 0.02, np.ones(4), np.zeros(4), np.ones(4))
+    q1 = np.array([1.0, 0.0, 0.0, 0.0])
+    target_pose_fuse(
+        np.zeros(3), q1, 0.01, 0.0, np.zeros(8), np.eye(8), 0.02, np.ones(4), np.ones(4)
+    )
+    target_predict(np.zeros(8), 0.01, 0.02, 0.0, 0.0)
     J = np.eye(6, 7)
     U, sv, Vt = np.linalg.svd(J, full_matrices=True)
     one7 = np.ones(7)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeGuard
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -51,6 +51,15 @@ def _euler_of_quat(q: F64) -> tuple[float, float, float]:
     phi = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
     psi = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
     return phi, theta, psi
+
+
+_F64 = np.dtype(np.float64)
+
+
+def _kernel_vec_ok(a: object) -> TypeGuard[F64]:
+    """A C-contiguous 1-D float64 array: the compiled update's argument type (another takes the
+    general path; numba would otherwise compile a variant). Its length is the kernel's to check."""
+    return type(a) is np.ndarray and a.dtype == _F64 and a.ndim == 1 and a.flags.c_contiguous
 
 
 @dataclass(frozen=True)
@@ -111,6 +120,11 @@ class TargetEstimator:
         )
         self._q_dt = math.nan
         self._qd_arr = np.array(self._qd)
+        sp, sy = (
+            c.mocap_pos_std_m,
+            c.mocap_yaw_std_rad,
+        )  # the default rdiag, as update_pose forms it
+        self._rdiag = np.array([sp * sp, sp * sp, sp * sp, sy * sy])
         self._q_mat = np.zeros((8, 8))
 
     @property
@@ -150,6 +164,33 @@ class TargetEstimator:
         """Fuse the target's mocap pose (NED position [m], attitude (w, x, y, z)) captured at
         ``t_local`` on the NUC clock."""
         t = float(t_local)
+        if (
+            kernels.ENABLED
+            and self._x is not None
+            and pos_std_m is None
+            and yaw_std_rad is None
+            and _kernel_vec_ok(p_I)
+            and _kernel_vec_ok(q_IT)
+        ):
+            # checks, angles, prediction and update in one compiled call; a pose that fails a
+            # check or the gate takes the path below (same arithmetic), which says why
+            ok, nis, x, P, phi, theta = kernels.target_pose_fuse(
+                p_I,
+                q_IT,
+                t,
+                self._t,
+                self._x,
+                self._P,
+                self.cfg.max_step_s,
+                self._qd_arr,
+                self._rdiag,
+            )
+            if ok and not nis > self.cfg.gate_nis:
+                self._gated_in_row = 0
+                self._x, self._P, self._t = x, P, t
+                self._roll_pitch = (phi, theta)
+                self.fused += 1
+                return FusionResult(True, nis=nis)
         chk = check_pose(p_I, q_IT, t)
         if isinstance(chk, Reject):
             return self._reject(chk)
@@ -216,6 +257,11 @@ class TargetEstimator:
             raise SampleRejected(Reject.NON_FINITE, f"t = {t!r}")
         if t < self._t:
             raise SampleRejected(Reject.TOO_OLD, f"t = {t} < {self._t}")
+        if kernels.ENABLED:
+            rp = self._roll_pitch
+            o = kernels.target_predict(self._x, t - self._t, self.cfg.max_step_s, rp[0], rp[1])
+            if o[8] == o[8]:  # not NaN: the angles were finite
+                return TargetState(o[0:3], o[3:6], float(o[6]), float(o[7]), o[8:12])
         x, _ = self._predict(self._x, self._P, t - self._t, with_cov=False)
         yaw = wrap_pi(float(x[6]))
         q = quat_from_euler_zyx(self._roll_pitch[0], self._roll_pitch[1], yaw)
