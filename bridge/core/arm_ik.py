@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -74,9 +75,9 @@ class IkParams:
             raise ConfigError("IkParams: W_diag needs 7 positive entries (W symmetric pos. def.)")
 
 
-@dataclass(frozen=True)
-class IkResult:
-    """One solution of eq. (27) after limits. ``dq`` [rad/s]."""
+class IkResult(NamedTuple):
+    """One solution of eq. (27) after limits. ``dq`` [rad/s]. (A named tuple: built every arm
+    cycle, and a frozen dataclass costs several times as much.)"""
 
     dq: F64
     singular: bool  # damped solve: J q̇ = V_d is only approximated

@@ -211,12 +211,14 @@ class ArmModel:
         return np.minimum(np.maximum(_as_q(q), self.q_lower), self.q_upper)
 
     def within_limits(self, q: object, margin: float = 0.0) -> bool:
+        """Every joint within its URDF limits shrunk by ``margin`` [rad] (NaN margin: False)."""
         a = _as_q(q).tolist()
         m = float(margin)
-        return all(
-            lo + m <= x <= hi - m
-            for x, lo, hi in zip(a, self.q_lower.tolist(), self.q_upper.tolist(), strict=True)
-        )
+        # a loop, not all() over a generator: this runs every arm cycle
+        for x, lo, hi in zip(a, self.q_lower.tolist(), self.q_upper.tolist(), strict=True):
+            if not lo + m <= x <= hi - m:
+                return False
+        return True
 
     # ----------------------------------------------------------------------------- kinematics
     def _kinematics(self, q: F64) -> None:
