@@ -169,6 +169,13 @@ def test_vehicle_estimator_rejections_same_as_reference() -> None:
         ([0, 0, 0], [2, 0, 0, 0], 0.1),
         ([0, 0, 0], [1, 0, 0, 0], math.inf),
     ]
+    # as lists and as float arrays (the plain-float check), overflowing sums included
+    bad_poses += [(np.array(p, dtype=float), np.array(q, dtype=float), t) for p, q, t in bad_poses]
+    bad_poses += [
+        (np.array([1e308, 1e308, 0.0]), np.array([2.0, 0.0, 0.0, 0.0]), 0.1),
+        (np.zeros(3), np.array([1.0, 0.0, 0.0, np.inf]), 0.1),
+        (np.zeros(3), np.array([0.5, 0.5, 0.5, 0.6]), 0.1),
+    ]
     for p, q, t in bad_poses:
         _same_result(new.update_pose(p, q, t), ref.update_pose(p, q, t))
     for s in (

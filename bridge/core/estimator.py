@@ -46,6 +46,7 @@ from bridge.errors import InvalidInputError
 from bridge.types import F64, AttitudeSample, ImuSample, RigidBodyPose
 
 _I3 = np.eye(3)
+_F64 = np.dtype(np.float64)
 _G_I = np.array([0.0, 0.0, G0])  # gravity in NED [m/s²]
 
 # --- shared result types (also used by the target estimator) ----------------------------------
@@ -116,6 +117,23 @@ def check_pose(p_I: ArrayLike, q_IB: ArrayLike, t: float) -> tuple[F64, F64] | R
     """Validate a pose sample; returns (p_I, unit q_IB with w ≥ 0) or the reason to reject it."""
     if not math.isfinite(t):
         return Reject.NON_FINITE
+    if (
+        type(p_I) is np.ndarray
+        and type(q_IB) is np.ndarray
+        and p_I.shape == (3,)
+        and q_IB.shape == (4,)
+        and p_I.dtype == _F64
+        and q_IB.dtype == _F64
+    ):  # the driver's arrays: the same checks in plain floats
+        p0, p1, p2 = p_I.tolist()
+        w, x, y, z = q_IB.tolist()
+        # a float sum is finite iff every entry is (overflow aside: the general path below)
+        if math.isfinite(p0 + p1 + p2) and math.isfinite(w + x + y + z):
+            n = math.sqrt(w * w + x * x + y * y + z * z)
+            if abs(n - 1.0) > 1e-2:
+                return Reject.BAD_QUATERNION
+            n = n if w >= 0.0 else -n
+            return np.array((p0, p1, p2)), np.array((w / n, x / n, y / n, z / n))
     p = _vec(p_I, 3)
     if isinstance(p, Reject):
         return p
@@ -336,6 +354,9 @@ class _State:
     bg: F64  # inertial model
     w: F64  # CV model: body rate [rad/s]
     cov: _Cov  # P: 15×15 (inertial) or 12×12 (CV)
+    # (p, v, q, b_a, b_g) packed, when the replay kernel made this state (its next call starts
+    # from it); a copy has none: copies are the states that steps and updates change
+    x: F64 | None = None
 
     def copy(self) -> _State:
         # Shallow on purpose: every step and update rebinds new arrays, none is changed in place
@@ -720,7 +741,7 @@ class VehicleEstimator:
         t_end = tail[-1].t if tail else t
         i0 = max(bisect.bisect_right(ts, s0.t) - 1, 0)
         i1 = min(bisect.bisect_right(ts, t_end) + 1, len(ts))
-        x0 = np.concatenate((s0.p, s0.v, s0.q, s0.ba, s0.bg))
+        x0 = s0.x if s0.x is not None else np.concatenate((s0.p, s0.v, s0.q, s0.ba, s0.bg))
         out: tuple[float, bool, F64, F64] = kernels.pose_replay_inertial(
             x0,
             s0.P,
@@ -747,7 +768,15 @@ class VehicleEstimator:
         for j, e in enumerate((new, *tail)):
             x = X[j]
             e.s = _State(
-                float(x[0]), x[1:4], x[4:7], x[7:11], x[11:14], x[14:17], w, _Cov(Ps[j], 15)
+                float(x[0]),
+                x[1:4],
+                x[4:7],
+                x[7:11],
+                x[11:14],
+                x[14:17],
+                w,
+                _Cov(Ps[j], 15),
+                x[1:17],
             )
             log.append(e)
         if self._stale is not None and self._stale >= k:

@@ -52,7 +52,10 @@ def rot_zyx(phi: float, theta: float, psi: float) -> Mat3:
 def _fast(a: object, shape: tuple[int, ...]) -> bool:
     """True for a float64 ndarray of ``shape``: its ``tolist()`` gives the plain floats (the cheap
     path; anything else goes the general way)."""
-    return type(a) is np.ndarray and a.shape == shape and a.dtype == np.float64
+    return type(a) is np.ndarray and a.shape == shape and a.dtype == _F64
+
+
+_F64 = np.dtype(np.float64)  # against a dtype, == is 3× cheaper than against the scalar type
 
 
 def euler_zyx(R: Mat3) -> tuple[float, float, float]:
