@@ -867,3 +867,27 @@ def test_target_compiled_update_same_as_general_path(monkeypatch: pytest.MonkeyP
     assert calls["fuse"] > 300 and calls["predict"] > 200, calls
     with pytest.raises(InvalidInputError):
         a.state_at(math.nan)
+
+
+def test_quat_to_rot_compiled_same_as_float_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """frames.quat_to_rot's compiled form against its float path: the same matrix bit for bit
+    (non-unit quaternions normalised, either hemisphere, a non-contiguous view and a list take
+    the float path), and the same error for no rotation (zero, tiny, NaN, Inf)."""
+    rng = np.random.default_rng(31)
+    jit = kernels.ENABLED
+    qs = [rng.normal(size=4) * rng.uniform(0.5, 2.0) for _ in range(200)]
+    qs += [np.array([1.0, 0.0, 0.0, 0.0]), np.array([-0.0, 0.0, 1.0, 0.0]), np.ones(8)[::2]]
+    for q in qs:
+        monkeypatch.setattr(kernels, "ENABLED", jit)
+        a = fr.quat_to_rot(q)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        b = fr.quat_to_rot(q)
+        assert np.array_equal(a, b) and a.shape == (3, 3)
+    for bad in ([0.0, 0.0, 0.0, 0.0], [1e-10, 0, 0, 0], [math.nan, 0, 0, 1], [math.inf, 0, 0, 0]):
+        msgs = []
+        for on in (jit, False):
+            monkeypatch.setattr(kernels, "ENABLED", on)
+            with pytest.raises(InvalidInputError) as e:
+                fr.quat_to_rot(np.array(bad))
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]

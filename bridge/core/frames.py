@@ -13,6 +13,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.core import kernels
 from bridge.errors import InvalidInputError
 
 Vec3 = NDArray[np.float64]
@@ -93,6 +94,12 @@ def vee(M: Mat3) -> Vec3:
 
 def quat_to_rot(q: Quat) -> Mat3:
     """Rotation matrix of a unit quaternion (w, x, y, z). Normalises defensively."""
+    if kernels.ENABLED and _fast(q, (4,)) and q.flags.c_contiguous:
+        # compiled (numpy builds the matrix in a third of the time); NaN: not a rotation, the
+        # path below says so
+        Rk: Mat3 = kernels.quat_to_rot(q)
+        if Rk[0, 0] == Rk[0, 0]:
+            return Rk
     w, x, y, z = q.tolist() if _fast(q, (4,)) else (float(c) for c in q)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-9:

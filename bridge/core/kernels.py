@@ -40,6 +40,26 @@ def _njit(fn: _Fn) -> _Fn:
     return cast(_Fn, _numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
 
 
+# --- frames ------------------------------------------------------------------------------------
+
+
+@_njit
+def quat_to_rot(q: F64) -> F64:
+    """``frames.quat_to_rot`` of a (w, x, y, z) array, normalised first, the same arithmetic; NaN
+    in R[0, 0] when its norm is not finite or below 1e-9 (no rotation)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    R = np.empty((3, 3))
+    if not (math.isfinite(n) and n >= 1e-9):
+        R[0, 0] = math.nan
+        return R
+    w, x, y, z = w / n, x / n, y / n, z / n
+    R[0, 0], R[0, 1], R[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    R[1, 0], R[1, 1], R[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    R[2, 0], R[2, 1], R[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return R
+
+
 # --- vehicle ESKF (15-state inertial, 12-state constant-velocity) ------------------------------
 
 # The inertial step's F as 45 (row, column) entries: the identity outside the attitude block,
@@ -1626,6 +1646,7 @@ def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, not inside the first control cycle."""
     if not ENABLED:
         return
+    quat_to_rot(np.array([1.0, 0.0, 0.0, 0.0]))
     P = np.eye(15) * 1e-2
     # the argument types the estimator passes (u: a tuple of 16 floats)
     u = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
