@@ -891,3 +891,21 @@ def test_quat_to_rot_compiled_same_as_float_path(monkeypatch: pytest.MonkeyPatch
                 fr.quat_to_rot(np.array(bad))
             msgs.append(str(e.value))
         assert msgs[0] == msgs[1]
+
+
+def test_com_offset_float_path_same_as_array_form() -> None:
+    """ArmModel.com_offset's plain-float form (no payload) against the array form it replaces
+    (``_arm_first_moment_B`` / total mass): bit for bit across the workspace, and a payload still
+    takes the array form."""
+    arm, ref = arm_model.ArmModel.load(), am_ref.ArmModel.load()
+    assert arm._fast_com and arm._R_is_identity  # the shipped arm takes the float form
+    rng = np.random.default_rng(37)
+    m = arm.hex.mass_kg + arm.arm_mass_kg
+    for _ in range(200):
+        q = rng.uniform(arm.q_lower, arm.q_upper)
+        a = arm.com_offset(q)
+        b = arm._arm_first_moment_B(q) / m
+        assert np.array_equal(a, b), (a, b)
+        _close(arm.com_offset(q, 0.2), ref.com_offset(q, 0.2), 1e-12)
+    with pytest.raises(InvalidInputError):
+        arm.com_offset(np.full(7, np.nan))

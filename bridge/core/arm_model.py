@@ -352,6 +352,18 @@ class ArmModel:
         payload of ``payload_kg`` whose CoM is ``payload_r_E`` in Σ_E, default Σ_E's origin)."""
         a = _as_q(q)
         mp = self._payload_mass(payload_kg)
+        if mp == 0.0 and self._fast_com and self._R_is_identity:
+            # _arm_first_moment_B's fast path in plain floats, the same sums (every arm cycle)
+            self._kinematics(a)
+            c0, c1, c2 = pin.centerOfMass(
+                self.model, self._data, pin.KinematicLevel.POSITION, False
+            ).tolist()
+            f0, f1, f2 = self._mc_fixed_A.tolist()
+            b0, b1, b2 = (self.arm_mass_kg * self.mount_B).tolist()
+            mm, mt = self._m_moving, self.hex.mass_kg + self.arm_mass_kg + mp
+            return np.array(
+                ((f0 + mm * c0 + b0) / mt, (f1 + mm * c1 + b1) / mt, (f2 + mm * c2 + b2) / mt)
+            )
         s = self._arm_first_moment_B(a)
         if mp > 0.0:
             pin.updateFramePlacement(self.model, self._data, self.ee_id)
