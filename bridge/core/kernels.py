@@ -1,6 +1,7 @@
 """Compiled kernels of the control cycle's small dense algebra (optional: numba).
 
-The estimators' covariance algebra, the IK (J_W's SVD and what follows it) and the inner loop
+The estimators' covariance algebra and the vehicle estimator's replay, the target estimator's
+update, the IK (J_W's SVD and what follows it), the path generator and the outer and inner loops
 are a few thousand floating-point operations spread over dozens of numpy calls (or Python float
 expressions) on 3×3 … 15×15 arrays: on such sizes the per-call cost is most of the time. With the ``jit`` extra installed (numba), the
 functions here are compiled once (cached on disk beside this file) and run those steps as plain
