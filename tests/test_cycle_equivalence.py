@@ -728,12 +728,25 @@ def test_outer_loop_same_as_float_path(
             assert msgs[0] == msgs[1]
 
 
-@pytest.mark.parametrize("imu_hz, delay, jitter", [(200.0, 0.010, 0.0), (250.0, 0.004, 0.012)])
+@pytest.mark.parametrize(
+    "imu_hz, delay, jitter, gap",
+    [
+        (200.0, 0.010, 0.0, None),
+        (250.0, 0.004, 0.012, None),  # out of order
+        (250.0, 0.020, 0.005, (1.2, 1.6)),  # IMU gap: the CV model and back
+        (0.0, 0.010, 0.0, None),  # mocap only (the CV kernel)
+        (0.0, 0.004, 0.012, None),
+    ],
+)
 def test_compiled_replay_same_as_general_path(
-    imu_hz: float, delay: float, jitter: float, monkeypatch: pytest.MonkeyPatch
+    imu_hz: float,
+    delay: float,
+    jitter: float,
+    gap: tuple[float, float] | None,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """The inertial pose fusion and replay in one kernel (``kernels.pose_replay_inertial``)
-    against the general path (propagation, gate, update, replay step by step, with its deferred
+    """The inertial pose fusion and replay in one kernel (``kernels.pose_replay_inertial``), and
+    the CV model's fusion of the newest pose (``kernels.pose_fuse_cv``), against the general path (propagation, gate, update, replay step by step, with its deferred
     covariances; held to the reference form above): the same outcomes, states to 1e-9,
     covariances to 1e-9 relative, through delayed and out-of-order poses (a later pose in the log:
     the general path), lone outliers and twelve in a row (gated: older than the newest IMU sample, so
@@ -742,18 +755,24 @@ def test_compiled_replay_same_as_general_path(
     if not kernels.ENABLED:
         pytest.skip("the compiled replay needs numba")
     calls = 0
-    real = kernels.pose_replay_inertial
+    real, real_cv = kernels.pose_replay_inertial, kernels.pose_fuse_cv
 
     def counted(*args: object) -> object:
         nonlocal calls
         calls += 1
         return real(*args)
 
+    def counted_cv(*args: object) -> object:
+        nonlocal calls
+        calls += 1
+        return real_cv(*args)
+
     monkeypatch.setattr(kernels, "pose_replay_inertial", counted)
+    monkeypatch.setattr(kernels, "pose_fuse_cv", counted_cv)
     rng = np.random.default_rng(5)
     new, gen = estimator.VehicleEstimator(), estimator.VehicleEstimator()
     monkeypatch.setattr(gen, "_fuse_replay_compiled", lambda *a: None)
-    evs = _events(rng, 3.0, imu_hz, 120.0, delay, jitter, None, 0.0)
+    evs = _events(rng, 3.0, imu_hz, 120.0, delay, jitter, gap, 0.0)
     n_pose = 0
     for k, (t_arr, kind, t_cap) in enumerate(evs):
         p, a, R, w = _truth(t_cap)
@@ -783,7 +802,7 @@ def test_compiled_replay_same_as_general_path(
     }
     assert new.rejections[estimator.Reject.INNOVATION_GATE] >= 10
     assert new.rejections[estimator.Reject.NON_FINITE] >= 1
-    assert calls > 0.8 * new.fused_poses, (calls, new.fused_poses)
+    assert calls > 0.5 * new.fused_poses, (calls, new.fused_poses)
     for x, y in zip(new.biases(), gen.biases(), strict=True):
         _close(x, y)
     with pytest.raises(InvalidInputError):

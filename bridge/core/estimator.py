@@ -354,8 +354,8 @@ class _State:
     bg: F64  # inertial model
     w: F64  # CV model: body rate [rad/s]
     cov: _Cov  # P: 15×15 (inertial) or 12×12 (CV)
-    # (p, v, q, b_a, b_g) packed, when the replay kernel made this state (its next call starts
-    # from it); a copy has none: copies are the states that steps and updates change
+    # (p, v, q, b_a, b_g) packed (CV model: (p, v, q, ω_B)), when a fusion kernel made this state
+    # (its next call starts from it); a copy has none: copies are the states that steps change
     x: F64 | None = None
 
     def copy(self) -> _State:
@@ -551,6 +551,10 @@ class VehicleEstimator:
         self._innov_cache: tuple[tuple[F64, ...], tuple[F64, F64, F64, float]] | None = None
         # the replay kernel's parameters (kernels.pose_replay_inertial)
         self._k_prm = np.array([c.max_step_s, c.gate_nis, G0])
+        # … and the CV fusion kernel's (kernels.pose_fuse_cv; the densities² as _step_cv forms them)
+        self._k_prm_cv = np.array(
+            [c.max_step_s, c.gate_nis, c.cv_acc_density**2, c.cv_angacc_density**2]
+        )
         # Process noise per second of propagation (every term is linear in dt, see the config).
         self._q15 = np.array(
             [0.0] * 3
@@ -720,15 +724,22 @@ class VehicleEstimator:
         """(NIS, gated, X, Ps) of ``kernels.pose_replay_inertial``: the pose at ``t`` fused into
         log[k]'s state propagated to ``t``, and the states of the events after log[k] recomputed
         from it — what the gate, :meth:`_replay` and its propagations compute, in one call, the
-        covariances at once (no deferred steps). None where that kernel does not apply (numba
-        absent, the constant-velocity model, a later pose in the log that the replay must fuse
-        again): the caller then takes the general path."""
+        covariances at once (no deferred steps); in the constant-velocity model
+        ``kernels.pose_fuse_cv`` for the newest event. None where neither applies (numba absent,
+        a later pose in the log that the replay must fuse again, a later event in the CV model):
+        the caller then takes the general path."""
         if not kernels.ENABLED:
             return None
         s0 = self._log[k].s
-        if not s0.inertial:
-            return None
         tail = self._log[k + 1 :]
+        if not s0.inertial:  # the constant-velocity model: the newest pose only
+            if tail:
+                return None
+            x_cv = s0.x if s0.x is not None else np.concatenate((s0.p, s0.v, s0.q, s0.w))
+            cv: tuple[float, bool, F64, F64] = kernels.pose_fuse_cv(
+                x_cv, s0.P, s0.t, t, p, q, rdiag, self._k_prm_cv
+            )
+            return cv
         for e in tail:
             if e.kind == _POSE:
                 return None
@@ -760,11 +771,29 @@ class VehicleEstimator:
 
     def _replay_from(self, k: int, new: _Entry, X: F64, Ps: F64) -> None:
         """:meth:`_replay` of a pose ``new`` whose state and the later events' states the kernel
-        computed (:meth:`_fuse_replay_compiled`; rows t, p, v, q, b_a, b_g and covariances)."""
+        computed (:meth:`_fuse_replay_compiled`; rows t, p, v, q, b_a, b_g (inertial) or t, p, v,
+        q, ω_B (CV), and covariances)."""
         log = self._log
         tail = log[k + 1 :]
         del log[k + 1 :]
-        w = new.s.w  # the CV model's rate, carried unchanged by inertial states
+        s0 = new.s  # log[k]'s: what the other model's quantities are carried from
+        if X.shape[1] == 14:  # the CV model (no later events)
+            x = X[0]
+            new.s = _State(
+                float(x[0]),
+                x[1:4],
+                x[4:7],
+                x[7:11],
+                s0.ba,
+                s0.bg,
+                x[11:14],
+                _Cov(Ps[0], 12),
+                x[1:14],
+            )
+            log.append(new)
+            if self._stale is not None and self._stale >= k:
+                self._stale = None
+            return
         for j, e in enumerate((new, *tail)):
             x = X[j]
             e.s = _State(
@@ -774,7 +803,7 @@ class VehicleEstimator:
                 x[7:11],
                 x[11:14],
                 x[14:17],
-                w,
+                s0.w,
                 _Cov(Ps[j], 15),
                 x[1:17],
             )

@@ -548,6 +548,99 @@ def pose_replay_inertial(
     return nis, False, X, Ps
 
 
+@_njit
+def pose_fuse_cv(
+    x0: F64,
+    P0: F64,
+    t0: float,
+    t: float,
+    z_p: F64,
+    z_q: F64,
+    rdiag: F64,
+    prm: F64,
+) -> tuple[float, bool, F64, F64]:
+    """The newest pose fused in the constant-velocity model, in one call: the state x0 = (p, v,
+    q, ω_B) with covariance P0 at ``t0`` propagated to the capture time ``t`` (sub-steps of at most
+    max_step_s, ``VehicleEstimator._step_cv`` with :func:`cov_step_cv`), gated (NIS), updated
+    (``_pose_fuse``) and the correction injected (``VehicleEstimator._inject``): the same
+    arithmetic as ``update_pose`` with no later event to replay. ``prm``: (max_step_s, gate_nis,
+    cv_acc_density², cv_angacc_density²). Returns (NIS, gated, X, Ps) as
+    :func:`pose_replay_inertial` (one row: t, p, v, q, ω_B)."""
+    X = np.empty((1, 14))
+    Ps = np.empty((1, 12, 12))
+    step, gate, qa, qw = prm[0], prm[1], prm[2], prm[3]
+    x = x0.copy()
+    P = P0
+    st = t0
+    while t - st > 1e-12:
+        dt = min(t - st, step)
+        a0, a1, a2 = x[10] * dt, x[11] * dt, x[12] * dt
+        ang = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        if ang < 1e-12:
+            dw, dx, dy, dz = 1.0, 0.5 * a0, 0.5 * a1, 0.5 * a2
+        else:
+            sa = math.sin(0.5 * ang) / ang
+            dw, dx, dy, dz = math.cos(0.5 * ang), sa * a0, sa * a1, sa * a2
+        x[0], x[1], x[2] = x[0] + x[3] * dt, x[1] + x[4] * dt, x[2] + x[5] * dt
+        _qmul_unit_into(x, dw, dx, dy, dz)
+        P = cov_step_cv(P, dw, dx, dy, dz, dt, qa, qw)
+        st += dt
+    r = _pose_residual(x, z_p, z_q)
+    nis, dxa, P = _pose_fuse(P, r, rdiag)
+    if nis > gate:
+        return nis, True, X, Ps
+    for i in range(6):
+        x[i] += dxa[i]
+    _qmul_exp_into(x, dxa[6], dxa[7], dxa[8])
+    for i in range(3):
+        x[10 + i] += dxa[9 + i]
+    X[0, 0] = st
+    X[0, 1:] = x
+    Ps[0] = P
+    return nis, False, X, Ps
+
+
+@_njit
+def _qmul_unit_into(x: F64, dw: float, dx: float, dy: float, dz: float) -> None:
+    """x[6:10] ← normalise(x[6:10] ⊗ dq) with w ≥ 0 (``estimator._qmul_unit``)."""
+    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+    nw = qw * dw - qx * dx - qy * dy - qz * dz
+    nx = qw * dx + qx * dw + qy * dz - qz * dy
+    ny = qw * dy - qx * dz + qy * dw + qz * dx
+    nz = qw * dz + qx * dy - qy * dx + qz * dw
+    n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+    if nw < 0.0:
+        n = -n
+    x[6], x[7], x[8], x[9] = nw / n, nx / n, ny / n, nz / n
+
+
+@_njit
+def _qmul_exp_into(x: F64, t0: float, t1: float, t2: float) -> None:
+    """x[6:10] ← normalise(x[6:10] ⊗ Exp(θ)) with w ≥ 0 (``estimator._qmul_exp``)."""
+    ang = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    if ang < 1e-12:
+        _qmul_unit_into(x, 1.0, 0.5 * t0, 0.5 * t1, 0.5 * t2)
+    else:
+        sa = math.sin(0.5 * ang) / ang
+        _qmul_unit_into(x, math.cos(0.5 * ang), sa * t0, sa * t1, sa * t2)
+
+
+@_njit
+def _pose_residual(x: F64, z_p: F64, z_q: F64) -> F64:
+    """[p − p̂; Log(q̂⁻¹ ⊗ q)] with p̂ = x[0:3], q̂ = x[6:10] (``VehicleEstimator._residual``)."""
+    pw, px, py, pz = x[6], x[7], x[8], x[9]
+    mw, mx, my, mz = z_q[0], z_q[1], z_q[2], z_q[3]
+    w = pw * mw + px * mx + py * my + pz * mz
+    qx = pw * mx - px * mw - py * mz + pz * my
+    qy = pw * my + px * mz - py * mw - pz * mx
+    qz = pw * mz - px * my + py * mx - pz * mw
+    if w < 0.0:
+        w, qx, qy, qz = -w, -qx, -qy, -qz
+    sn = math.sqrt(qx * qx + qy * qy + qz * qz)
+    k = 2.0 if sn < 1e-12 else 2.0 * math.atan2(sn, w) / sn
+    return np.array([z_p[0] - x[0], z_p[1] - x[1], z_p[2] - x[2], k * qx, k * qy, k * qz])
+
+
 # --- target EKF (8 states, coordinated turn) ---------------------------------------------------
 
 _TGT_H = np.array([0, 1, 2, 6], dtype=np.int64)
@@ -1701,6 +1794,18 @@ def warm_up() -> None:
         imu_u,
         np.ones(15),
         np.array([0.01, 200.0, 9.8]),
+    )
+    x_cv = np.zeros(13)
+    x_cv[6] = 1.0
+    pose_fuse_cv(
+        x_cv,
+        np.eye(12),
+        0.0,
+        0.004,
+        np.zeros(3),
+        np.array([1.0, 0.0, 0.0, 0.0]),
+        np.ones(6),
+        np.array([0.01, 200.0, 1.0, 4.0]),
     )
     z3r = np.zeros(3)
     for has in (False, True):  # both filter branches
