@@ -928,3 +928,53 @@ def test_com_offset_float_path_same_as_array_form() -> None:
         _close(arm.com_offset(q, 0.2), ref.com_offset(q, 0.2), 1e-12)
     with pytest.raises(InvalidInputError):
         arm.com_offset(np.full(7, np.nan))
+
+
+@pytest.mark.parametrize("imu_hz", [250.0, 0.0])
+def test_state_at_compiled_same_as_general_path(
+    imu_hz: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``state_at``'s prediction in one kernel (``kernels.predict_state``) against its float
+    path, inertial and constant-velocity: between events, at an event, and far past the last one
+    (the bounded number of sub-steps), to 1e-9; NaN and too-old queries raise the same typed
+    errors."""
+    jit = kernels.ENABLED
+    if not jit:
+        pytest.skip("the compiled prediction needs numba")
+    rng = np.random.default_rng(41)
+    est = estimator.VehicleEstimator()
+    calls = 0
+    real = kernels.predict_state
+
+    def counted(*args: object) -> object:
+        nonlocal calls
+        calls += 1
+        return real(*args)
+
+    monkeypatch.setattr(kernels, "predict_state", counted)
+    for _, kind, t_cap in _events(rng, 1.5, imu_hz, 120.0, 0.01, 0.003, None, 0.0):
+        p, a, R, w = _truth(t_cap)
+        if kind == 0:
+            acc = R.T @ (a - np.array([0.0, 0.0, G0])) + rng.normal(0, 0.05, 3)
+            est.predict(ImuSample(Stamp(t_cap, t_cap), acc, w + rng.normal(0, 0.003, 3)))
+        else:
+            q = fr.quat_mul(fr.rot_to_quat(R), est_ref.quat_exp(rng.normal(0, 8e-4, 3)))
+            est.update_pose(p + rng.normal(0, 5e-4, 3), q, t_cap)
+        if est.initialised and rng.uniform() < 0.3:
+            for dt in (-0.003, 0.0, 0.0021, 0.013, 3.0):
+                t_q = est.t_latest + dt
+                monkeypatch.setattr(kernels, "ENABLED", jit)
+                xa = est.state_at(t_q)
+                monkeypatch.setattr(kernels, "ENABLED", False)
+                xb = est.state_at(t_q)
+                for x, y in zip(xa, xb, strict=True):
+                    _close(x, y)
+    assert est.inertial == (imu_hz > 0) and calls > 100
+    for bad in (math.nan, -1.0):
+        msgs = []
+        for on in (jit, False):
+            monkeypatch.setattr(kernels, "ENABLED", on)
+            with pytest.raises(InvalidInputError) as e:
+                est.state_at(bad)
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]

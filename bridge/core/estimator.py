@@ -270,6 +270,8 @@ _Q_CV_FLAT = np.array(
 )
 _MAX_PENDING = 16  # propagation steps a covariance may defer before it is computed anyway
 _MAX_PREDICT_STEPS = 50  # sub-steps of one prediction (state_at): a bounded cost per call
+_NO_IMU_T = np.zeros(0)  # the IMU arguments of the CV model's prediction kernel (unused)
+_NO_IMU_U = np.zeros((0, 6))
 
 
 class _Cov:
@@ -873,7 +875,26 @@ class VehicleEstimator:
         if t < self._log[0].t:
             raise SampleRejected(Reject.TOO_OLD, f"t = {t} < {self._log[0].t}")
         self._fresh()
-        s = self._log[self._last_index_at_or_before(t)].s.copy()
+        s = self._log[self._last_index_at_or_before(t)].s
+        ts = self._imu.t
+        if kernels.ENABLED and t - s.t > 1e-12 and (ts or not s.inertial):
+            # the prediction below in one compiled call (the same arithmetic; at an event's
+            # time there is nothing to step and the float path is the cheaper)
+            inertial = s.inertial
+            x = s.x
+            if x is None:
+                x = np.concatenate(
+                    (s.p, s.v, s.q, s.ba, s.bg) if inertial else (s.p, s.v, s.q, s.w)
+                )
+            ta, ua = _NO_IMU_T, _NO_IMU_U
+            if inertial:  # the samples _propagate's interpolations read (see _fuse_replay…)
+                i0 = max(bisect.bisect_right(ts, s.t) - 1, 0)
+                i1 = min(bisect.bisect_right(ts, t) + 1, len(ts))
+                ta, ua = np.array(ts[i0:i1]), np.array(self._imu.u[i0:i1])
+            step = max(self.cfg.max_step_s, (t - s.t) / _MAX_PREDICT_STEPS)
+            o = kernels.predict_state(x, inertial, s.t, t, ta, ua, step, G0)
+            return VehicleState(o[0:3], o[3:6], o[6:10], o[10:13])
+        s = s.copy()
         self._propagate(s, t, with_cov=False)
         if s.inertial:
             u = self._imu.at_f(t)

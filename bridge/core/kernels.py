@@ -641,6 +641,44 @@ def _pose_residual(x: F64, z_p: F64, z_q: F64) -> F64:
     return np.array([z_p[0] - x[0], z_p[1] - x[1], z_p[2] - x[2], k * qx, k * qy, k * qz])
 
 
+@_njit
+def predict_state(
+    x0: F64, inertial: bool, t0: float, t: float, ts: F64, us: F64, step: float, g: float
+) -> F64:
+    """``VehicleEstimator.state_at``'s prediction: the nominal state x0 — (p, v, q, b_a, b_g)
+    inertial, (p, v, q, ω_B) constant-velocity — from ``t0`` to ``t`` in sub-steps of at most
+    ``step`` (``_propagate`` without the covariance; the IMU samples ``ts``, ``us`` interpolated
+    at mid-step), then the body rate at ``t`` (inertial: the gyro there less b_g). Returns
+    (p, v, q, ω_B) (13)."""
+    x = x0.copy()
+    uF = np.empty(16)
+    st = t0
+    while t - st > 1e-12:
+        dt = min(t - st, step)
+        if inertial:
+            _inertial_nominal(x, dt, _imu_at(ts, us, st + 0.5 * dt), g, uF)
+        else:
+            a0, a1, a2 = x[10] * dt, x[11] * dt, x[12] * dt
+            ang = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            if ang < 1e-12:
+                dw, dx, dy, dz = 1.0, 0.5 * a0, 0.5 * a1, 0.5 * a2
+            else:
+                sa = math.sin(0.5 * ang) / ang
+                dw, dx, dy, dz = math.cos(0.5 * ang), sa * a0, sa * a1, sa * a2
+            x[0], x[1], x[2] = x[0] + x[3] * dt, x[1] + x[4] * dt, x[2] + x[5] * dt
+            _qmul_unit_into(x, dw, dx, dy, dz)
+        st += dt
+    out = np.empty(13)
+    for i in range(10):
+        out[i] = x[i]
+    if inertial:
+        u = _imu_at(ts, us, t)
+        out[10], out[11], out[12] = u[3] - x[13], u[4] - x[14], u[5] - x[15]
+    else:
+        out[10], out[11], out[12] = x[10], x[11], x[12]
+    return out
+
+
 # --- target EKF (8 states, coordinated turn) ---------------------------------------------------
 
 _TGT_H = np.array([0, 1, 2, 6], dtype=np.int64)
@@ -1797,6 +1835,8 @@ def warm_up() -> None:
     )
     x_cv = np.zeros(13)
     x_cv[6] = 1.0
+    for xs, inertial in ((x0, True), (x_cv, False)):
+        predict_state(xs, inertial, 0.0, 0.01, np.array([0.0, 0.004]), imu_u, 0.01, 9.8)
     pose_fuse_cv(
         x_cv,
         np.eye(12),
