@@ -169,6 +169,13 @@ def test_vehicle_estimator_rejections_same_as_reference() -> None:
         ([0, 0, 0], [2, 0, 0, 0], 0.1),
         ([0, 0, 0], [1, 0, 0, 0], math.inf),
     ]
+    # as lists and as float arrays (the plain-float check), overflowing sums included
+    bad_poses += [(np.array(p, dtype=float), np.array(q, dtype=float), t) for p, q, t in bad_poses]
+    bad_poses += [
+        (np.array([1e308, 1e308, 0.0]), np.array([2.0, 0.0, 0.0, 0.0]), 0.1),
+        (np.zeros(3), np.array([1.0, 0.0, 0.0, np.inf]), 0.1),
+        (np.zeros(3), np.array([0.5, 0.5, 0.5, 0.6]), 0.1),
+    ]
     for p, q, t in bad_poses:
         _same_result(new.update_pose(p, q, t), ref.update_pose(p, q, t))
     for s in (
@@ -334,6 +341,10 @@ def test_path_generator_same_as_reference() -> None:
         v_b = rng.normal(0.0, 0.5, 3) if k % 3 else None
         v_t = np.array([0.3, 0.2 * math.cos(t), 0.0]) if k % 4 else None
         goal = float(rng.uniform(-4, 4)) if k % 97 == 11 else None
+        if k % 89 == 5:  # at the target itself, and directly above it (the fallback axis)
+            p_b = p_t.copy() if k % 2 else p_t - 0.3 * R_IT[:, 2]
+        if k == 0 and kernels.ENABLED:  # the compiled update must be the one taken
+            assert pathgen._kernel_args_ok(p_b, p_t, R_IT, v_b, v_t)
         a = new.update(p_b, p_t, R_IT, 0.3, 0.01, v_b, v_t, goal)
         b = ref.update(p_b, p_t, R_IT, 0.3, 0.01, v_b, v_t, goal)
         assert np.array_equal(a.p_bd_I, b.p_bd_I) and a.psi_d == b.psi_d
@@ -352,6 +363,31 @@ def test_path_generator_same_as_reference() -> None:
                 g.update(p_b, p_t, R_IT, 0.0, 0.01, v_b)
             msgs.append(str(e.value))
         assert msgs[0] == msgs[1]
+    ok = (np.zeros(3), np.array([1.0, 0.0, 0.0]), np.eye(3))
+    R_nan = np.eye(3)
+    R_nan[1, 2] = np.nan
+    for args in (
+        (*ok, math.nan, 0.01),
+        (*ok, 0.0, 0.0),
+        (*ok, 0.0, math.nan),
+        (*ok, 0.0, 0.01, None, None, math.nan),
+        (ok[0], ok[1], R_nan, 0.0, 0.01),
+        (*ok, 0.0, 0.01, None, np.array([0.0, np.nan, 0.0])),
+    ):
+        msgs = []
+        for g in (new, ref):
+            with pytest.raises(InvalidInputError) as e:
+                g.update(*args)  # type: ignore[arg-type]
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]
+    # a bad velocity is not looked at inside the deadband (no bearing taken): both accept it
+    p_t = np.array([0.05, 0.0, -0.6])
+    for g in (new, ref):
+        g.reset()
+    a = new.update(np.zeros(3), p_t, np.eye(3), 0.2, 0.01, np.full(3, np.nan))
+    b = ref.update(np.zeros(3), p_t, np.eye(3), 0.2, 0.01, np.full(3, np.nan))
+    assert np.array_equal(a.p_bd_I, b.p_bd_I) and a.psi_d == b.psi_d
+    assert a.yaw_rate_d == b.yaw_rate_d == 0.0
 
 
 def _jacobi_forms() -> list[object]:
@@ -568,3 +604,377 @@ def test_relative_state_same_as_reference() -> None:
             for f in ("p_bt_B", "v_bt_B", "R_BT", "omega_bt_B"):
                 _close(getattr(new, f), getattr(ref, f), 1e-14)
     assert 20 <= n_refused <= 380  # both outcomes seen
+
+
+def _position_controllers() -> list[tuple[str, dict[str, object]]]:
+    return [
+        ("default", {}),
+        ("euler heading", {"heading": "euler"}),
+        ("no compensation", {"compensation": False}),
+        ("raw omega dot, no D filter", {"omega_dot_compensation": False, "d_cutoff_hz": 0.0}),
+        (
+            "no feed-forward, tight limits",
+            {
+                "velocity_feedforward": False,
+                "acceleration_feedforward": False,
+                "omega_dot_cutoff_hz": 0.0,
+                "tilt_max": math.radians(20.0),
+                "thrust_min_N": 0.0,
+            },
+        ),
+    ]
+
+
+@pytest.mark.parametrize("name, kw", _position_controllers())
+def test_outer_loop_same_as_float_path(
+    name: str, kw: dict[str, object], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The compiled outer-loop step against the plain-float path over a sequence (the D-term and
+    ω̇ filters and the I term carried): R_d, q_d, F_d, a_cmd, v_d, f, Δ and the I term to 1e-12
+    (relative for F_d), the saturation flags exactly, through every saturation (velocity, tilt,
+    thrust floor and ceiling, the I clamp: errors of metres and large feed-forwards); an input
+    that fails a check raises the same error either way, and list inputs (the float path) give
+    the kernel's results."""
+    from dataclasses import replace
+
+    from bridge.app.config import ControlConfig
+    from bridge.app.control_stack import position_control_params
+    from bridge.core import position_control as pc
+
+    rng = np.random.default_rng(17)
+    prm = replace(position_control_params(ControlConfig()), **kw)  # type: ignore[arg-type]
+    a, b = pc.PositionController(prm), pc.PositionController(prm)
+    jit = kernels.ENABLED
+    saturated: set[str] = set()
+
+    def inp(k: int) -> pc.PositionControlInput:
+        big = 3.0 if k % 7 == 0 else 0.3  # some cycles far from the setpoint: saturations
+        return pc.PositionControlInput(
+            p_b_I=rng.normal(0.0, big, 3),
+            v_b_I=rng.normal(0.0, 0.5, 3),
+            R_IB=fr.rot_zyx(*rng.uniform(-0.6, 0.6, 2), rng.uniform(-3.0, 3.0)),
+            omega_B=rng.normal(0.0, 0.5, 3),
+            p_bd_I=rng.normal(0.0, 0.1, 3),
+            psi_d=float(rng.uniform(-4.0, 4.0)),
+            m=float(rng.uniform(3.0, 6.0)),
+            r_oc_B=rng.normal(0.0, 0.05, 3),
+            v_t_I=rng.normal(0.0, 0.5, 3),
+            # every 11th a hard climb: the thrust ceiling
+            a_t_I=rng.normal(0.0, 0.3, 3) - (0.0, 0.0, 25.0 if k % 11 == 0 else 0.0),
+            omega_dot_B=rng.normal(0.0, 1.0, 3),
+        )
+
+    if jit:  # the compiled step must be the one taken (not the fallback)
+        assert pc._kernel_args_ok(inp(1))
+    for k in range(400):
+        x, dt = inp(k), float(rng.uniform(0.002, 0.02))
+        if k % 100 == 50:  # the I term at its clamp
+            for ctl in (a, b):
+                ctl.seed_integrator(np.array(prm.integrator_max) * (1.0, -1.0, 1.0))
+        monkeypatch.setattr(kernels, "ENABLED", jit)
+        oa = a.update(x, dt)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        ob = b.update(x, dt)
+        for u, w in (
+            (oa.R_d, ob.R_d),
+            (oa.q_d, ob.q_d),
+            (oa.a_cmd_I, ob.a_cmd_I),
+            (oa.v_d_I, ob.v_d_I),
+            (oa.f_I, ob.f_I),
+            (oa.delta_I, ob.delta_I),
+            (a.integrator_I, b.integrator_I),
+        ):
+            _close(u, w, 1e-12)
+        assert math.isclose(oa.F_d, ob.F_d, rel_tol=1e-12)
+        assert oa.saturation == ob.saturation
+        assert isinstance(oa.saturation.tilt, bool) and isinstance(oa.F_d, float)
+        saturated |= {f for f in oa.saturation._fields if getattr(oa.saturation, f)}
+    need = {"velocity", "tilt", "integrator"} | (
+        {"thrust_max"} if prm.acceleration_feedforward else set()
+    )
+    assert need <= saturated, saturated  # (the ceiling needs the climbs' feed-forward)
+    # lists take the float path and give the same numbers as the kernel did on arrays
+    x = inp(3)
+    c, d = pc.PositionController(prm), pc.PositionController(prm)
+    monkeypatch.setattr(kernels, "ENABLED", jit)
+    ol = c.update(pc.PositionControlInput(*(np.asarray(f).tolist() for f in x)), 0.01)
+    oc = d.update(x, 0.01)
+    _close(ol.R_d, oc.R_d, 1e-12)
+    _close(ol.f_I, oc.f_I, 1e-12)
+    ok = inp(5)
+    bad = [
+        ok._replace(p_b_I=np.array([np.nan, 0.0, 0.0])),
+        ok._replace(v_b_I=np.zeros(4)),
+        ok._replace(R_IB=2.0 * np.eye(3)),
+        ok._replace(R_IB=np.full((3, 3), np.nan)),
+        ok._replace(omega_B=np.array([0.0, np.inf, 0.0])),
+        ok._replace(p_bd_I=np.zeros(2)),
+        ok._replace(psi_d=math.nan),
+        ok._replace(m=0.0),
+        ok._replace(m=math.inf),
+        ok._replace(r_oc_B=np.array([0.0, 0.0, np.nan])),
+        ok._replace(v_t_I=np.array([np.inf, 0.0, 0.0])),
+        ok._replace(a_t_I=np.array([0.0, np.nan, 0.0])),
+        ok._replace(omega_dot_B=np.array([0.0, 0.0, -np.inf])),
+    ]
+    for x in bad:
+        for dt in (0.01, 0.0, math.nan):
+            msgs = []
+            for on in (jit, False):
+                monkeypatch.setattr(kernels, "ENABLED", on)
+                with pytest.raises(InvalidInputError) as e:
+                    pc.PositionController(prm).update(x, dt)
+                msgs.append(str(e.value))
+            assert msgs[0] == msgs[1]
+
+
+@pytest.mark.parametrize(
+    "imu_hz, delay, jitter, gap",
+    [
+        (200.0, 0.010, 0.0, None),
+        (250.0, 0.004, 0.012, None),  # out of order
+        (250.0, 0.020, 0.005, (1.2, 1.6)),  # IMU gap: the CV model and back
+        (0.0, 0.010, 0.0, None),  # mocap only (the CV kernel)
+        (0.0, 0.004, 0.012, None),
+    ],
+)
+def test_compiled_replay_same_as_general_path(
+    imu_hz: float,
+    delay: float,
+    jitter: float,
+    gap: tuple[float, float] | None,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The inertial pose fusion and replay in one kernel (``kernels.pose_replay_inertial``), and
+    the CV model's fusion of the newest pose (``kernels.pose_fuse_cv``), against the general path (propagation, gate, update, replay step by step, with its deferred
+    covariances; held to the reference form above): the same outcomes, states to 1e-9,
+    covariances to 1e-9 relative, through delayed and out-of-order poses (a later pose in the log:
+    the general path), lone outliers and twelve in a row (gated: older than the newest IMU sample, so
+    no re-initialisation), a NaN pose
+    (rejected as a value) and a NaN query (a typed error)."""
+    if not kernels.ENABLED:
+        pytest.skip("the compiled replay needs numba")
+    calls = 0
+    real, real_cv = kernels.pose_replay_inertial, kernels.pose_fuse_cv
+
+    def counted(*args: object) -> object:
+        nonlocal calls
+        calls += 1
+        return real(*args)
+
+    def counted_cv(*args: object) -> object:
+        nonlocal calls
+        calls += 1
+        return real_cv(*args)
+
+    monkeypatch.setattr(kernels, "pose_replay_inertial", counted)
+    monkeypatch.setattr(kernels, "pose_fuse_cv", counted_cv)
+    rng = np.random.default_rng(5)
+    new, gen = estimator.VehicleEstimator(), estimator.VehicleEstimator()
+    monkeypatch.setattr(gen, "_fuse_replay_compiled", lambda *a: None)
+    evs = _events(rng, 3.0, imu_hz, 120.0, delay, jitter, gap, 0.0)
+    n_pose = 0
+    for k, (t_arr, kind, t_cap) in enumerate(evs):
+        p, a, R, w = _truth(t_cap)
+        if kind == 0:
+            acc = R.T @ (a - np.array([0.0, 0.0, G0])) + rng.normal(0, 0.05, 3) + 0.05
+            gyro = w + rng.normal(0, 0.003, 3) - 0.01
+            s = ImuSample(Stamp(t_cap, t_cap), acc, gyro)
+            _same_result(new.predict(s), gen.predict(s))
+            continue
+        n_pose += 1
+        q = fr.quat_mul(fr.rot_to_quat(R), est_ref.quat_exp(rng.normal(0, 8e-4, 3)))
+        pp = p + rng.normal(0, 5e-4, 3)
+        if n_pose % 41 == 5 or 200 <= n_pose < 212:
+            pp = pp + 0.5  # a lone outlier, then twelve in a row
+        if n_pose % 53 == 9:
+            pp = np.array([0.0, math.nan, 0.0])
+        ra, rb = new.update_pose(pp, q, t_cap), gen.update_pose(pp, q, t_cap)
+        _same_result(ra, rb)
+        if new.initialised and k % 3 == 0:
+            for x, y in zip(new.state_at(t_arr), gen.state_at(t_arr), strict=True):
+                _close(x, y)
+        if new.initialised and k % 25 == 0:
+            _close_cov(new.covariance(), gen.covariance())
+    assert new.resets == gen.resets and new.fused_poses == gen.fused_poses
+    assert {r.value: n for r, n in new.rejections.items()} == {
+        r.value: n for r, n in gen.rejections.items()
+    }
+    assert new.rejections[estimator.Reject.INNOVATION_GATE] >= 10
+    assert new.rejections[estimator.Reject.NON_FINITE] >= 1
+    assert calls > 0.5 * new.fused_poses, (calls, new.fused_poses)
+    for x, y in zip(new.biases(), gen.biases(), strict=True):
+        _close(x, y)
+    with pytest.raises(InvalidInputError):
+        new.state_at(math.nan)
+
+
+def test_target_compiled_update_same_as_general_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The target's pose checks, angles, prediction and update in one kernel
+    (``kernels.target_pose_fuse``) and its prediction with q_IT (``kernels.target_predict``)
+    against the general path, call by call: the same outcomes (reasons, NIS to 1e-7), states to
+    1e-9, covariances to 1e-9 relative; through NaN, wrong shapes, quaternions off unit norm
+    (within the tolerance and beyond), the other hemisphere, duplicates, time going backwards,
+    lone outliers and more than ten in a row (the restart), list input and a custom noise (the general path
+    either way)."""
+    jit = kernels.ENABLED
+    if not jit:
+        pytest.skip("the compiled update needs numba")
+    calls = {"fuse": 0, "predict": 0}
+    real_f, real_p = kernels.target_pose_fuse, kernels.target_predict
+
+    def fuse(*a: object) -> object:
+        calls["fuse"] += 1
+        return real_f(*a)
+
+    def predict(*a: object) -> object:
+        calls["predict"] += 1
+        return real_p(*a)
+
+    monkeypatch.setattr(kernels, "target_pose_fuse", fuse)
+    monkeypatch.setattr(kernels, "target_predict", predict)
+    rng = np.random.default_rng(29)
+    a, b = target_estimator.TargetEstimator(), target_estimator.TargetEstimator()
+    t = 0.0
+    for k in range(600):
+        t += 1.0 / 120.0 if k % 61 != 3 else -0.02  # sometimes backwards
+        if k % 67 == 4:
+            t -= 1.0 / 120.0  # a duplicate time
+        p = np.array([0.4 * t, 0.1 * math.sin(t), -0.4]) + rng.normal(0, 5e-4, 3)
+        q = fr.quat_from_euler_zyx(0.01 * rng.normal(), 0.01 * rng.normal(), 0.3 * t)
+        kw: dict[str, float] = {}
+        if k % 43 == 5 or 300 <= k < 316:
+            p = p + 0.4  # a lone outlier, then more than ten in a row
+        pa: object = p
+        qa: object = q
+        if k % 29 == 7:
+            qa = q * 1.005  # off unit norm within the tolerance
+        elif k % 29 == 8:
+            qa = q * 1.05  # beyond it
+        elif k % 29 == 9:
+            qa = -q  # the other hemisphere
+        elif k % 29 == 10:
+            pa = np.array([0.0, math.nan, 0.0])
+        elif k % 29 == 11:
+            pa = np.zeros(2)
+        elif k % 29 == 12:
+            pa, qa = p.tolist(), q.tolist()
+        elif k % 29 == 13:
+            kw = {"pos_std_m": 2e-3}
+        monkeypatch.setattr(kernels, "ENABLED", jit)
+        ra = a.update_pose(pa, qa, t, **kw)  # type: ignore[arg-type]
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        rb = b.update_pose(pa, qa, t, **kw)  # type: ignore[arg-type]
+        _same_result(ra, rb)
+        if a.initialised and k % 2 == 0:
+            t_q = a.t_last + 0.012
+            monkeypatch.setattr(kernels, "ENABLED", jit)
+            sa = a.state_at(t_q)
+            monkeypatch.setattr(kernels, "ENABLED", False)
+            sb = b.state_at(t_q)
+            for x, y in zip(sa, sb, strict=True):
+                _close(x, y)
+            _close_cov(a.covariance(), b.covariance())
+    monkeypatch.setattr(kernels, "ENABLED", jit)
+    assert a.resets == b.resets >= 1 and a.fused == b.fused
+    assert {r.value: n for r, n in a.rejections.items()} == {
+        r.value: n for r, n in b.rejections.items()
+    }
+    assert {"innovation_gate", "non_finite", "bad_shape", "bad_quaternion", "duplicate"} <= {
+        r.value for r in a.rejections
+    }
+    assert calls["fuse"] > 300 and calls["predict"] > 200, calls
+    with pytest.raises(InvalidInputError):
+        a.state_at(math.nan)
+
+
+def test_quat_to_rot_compiled_same_as_float_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """frames.quat_to_rot's compiled form against its float path: the same matrix bit for bit
+    (non-unit quaternions normalised, either hemisphere, a non-contiguous view and a list take
+    the float path), and the same error for no rotation (zero, tiny, NaN, Inf)."""
+    rng = np.random.default_rng(31)
+    jit = kernels.ENABLED
+    qs = [rng.normal(size=4) * rng.uniform(0.5, 2.0) for _ in range(200)]
+    qs += [np.array([1.0, 0.0, 0.0, 0.0]), np.array([-0.0, 0.0, 1.0, 0.0]), np.ones(8)[::2]]
+    for q in qs:
+        monkeypatch.setattr(kernels, "ENABLED", jit)
+        a = fr.quat_to_rot(q)
+        monkeypatch.setattr(kernels, "ENABLED", False)
+        b = fr.quat_to_rot(q)
+        assert np.array_equal(a, b) and a.shape == (3, 3)
+    for bad in ([0.0, 0.0, 0.0, 0.0], [1e-10, 0, 0, 0], [math.nan, 0, 0, 1], [math.inf, 0, 0, 0]):
+        msgs = []
+        for on in (jit, False):
+            monkeypatch.setattr(kernels, "ENABLED", on)
+            with pytest.raises(InvalidInputError) as e:
+                fr.quat_to_rot(np.array(bad))
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]
+
+
+def test_com_offset_float_path_same_as_array_form() -> None:
+    """ArmModel.com_offset's plain-float form (no payload) against the array form it replaces
+    (``_arm_first_moment_B`` / total mass): bit for bit across the workspace, and a payload still
+    takes the array form."""
+    arm, ref = arm_model.ArmModel.load(), am_ref.ArmModel.load()
+    assert arm._fast_com and arm._R_is_identity  # the shipped arm takes the float form
+    rng = np.random.default_rng(37)
+    m = arm.hex.mass_kg + arm.arm_mass_kg
+    for _ in range(200):
+        q = rng.uniform(arm.q_lower, arm.q_upper)
+        a = arm.com_offset(q)
+        b = arm._arm_first_moment_B(q) / m
+        assert np.array_equal(a, b), (a, b)
+        _close(arm.com_offset(q, 0.2), ref.com_offset(q, 0.2), 1e-12)
+    with pytest.raises(InvalidInputError):
+        arm.com_offset(np.full(7, np.nan))
+
+
+@pytest.mark.parametrize("imu_hz", [250.0, 0.0])
+def test_state_at_compiled_same_as_general_path(
+    imu_hz: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``state_at``'s prediction in one kernel (``kernels.predict_state``) against its float
+    path, inertial and constant-velocity: between events, at an event, and far past the last one
+    (the bounded number of sub-steps), to 1e-9; NaN and too-old queries raise the same typed
+    errors."""
+    jit = kernels.ENABLED
+    if not jit:
+        pytest.skip("the compiled prediction needs numba")
+    rng = np.random.default_rng(41)
+    est = estimator.VehicleEstimator()
+    calls = 0
+    real = kernels.predict_state
+
+    def counted(*args: object) -> object:
+        nonlocal calls
+        calls += 1
+        return real(*args)
+
+    monkeypatch.setattr(kernels, "predict_state", counted)
+    for _, kind, t_cap in _events(rng, 1.5, imu_hz, 120.0, 0.01, 0.003, None, 0.0):
+        p, a, R, w = _truth(t_cap)
+        if kind == 0:
+            acc = R.T @ (a - np.array([0.0, 0.0, G0])) + rng.normal(0, 0.05, 3)
+            est.predict(ImuSample(Stamp(t_cap, t_cap), acc, w + rng.normal(0, 0.003, 3)))
+        else:
+            q = fr.quat_mul(fr.rot_to_quat(R), est_ref.quat_exp(rng.normal(0, 8e-4, 3)))
+            est.update_pose(p + rng.normal(0, 5e-4, 3), q, t_cap)
+        if est.initialised and rng.uniform() < 0.3:
+            for dt in (-0.003, 0.0, 0.0021, 0.013, 3.0):
+                t_q = est.t_latest + dt
+                monkeypatch.setattr(kernels, "ENABLED", jit)
+                xa = est.state_at(t_q)
+                monkeypatch.setattr(kernels, "ENABLED", False)
+                xb = est.state_at(t_q)
+                for x, y in zip(xa, xb, strict=True):
+                    _close(x, y)
+    assert est.inertial == (imu_hz > 0) and calls > 100
+    for bad in (math.nan, -1.0):
+        msgs = []
+        for on in (jit, False):
+            monkeypatch.setattr(kernels, "ENABLED", on)
+            with pytest.raises(InvalidInputError) as e:
+                est.state_at(bad)
+            msgs.append(str(e.value))
+        assert msgs[0] == msgs[1]

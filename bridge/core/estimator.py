@@ -46,6 +46,7 @@ from bridge.errors import InvalidInputError
 from bridge.types import F64, AttitudeSample, ImuSample, RigidBodyPose
 
 _I3 = np.eye(3)
+_F64 = np.dtype(np.float64)
 _G_I = np.array([0.0, 0.0, G0])  # gravity in NED [m/s²]
 
 # --- shared result types (also used by the target estimator) ----------------------------------
@@ -116,6 +117,23 @@ def check_pose(p_I: ArrayLike, q_IB: ArrayLike, t: float) -> tuple[F64, F64] | R
     """Validate a pose sample; returns (p_I, unit q_IB with w ≥ 0) or the reason to reject it."""
     if not math.isfinite(t):
         return Reject.NON_FINITE
+    if (
+        type(p_I) is np.ndarray
+        and type(q_IB) is np.ndarray
+        and p_I.shape == (3,)
+        and q_IB.shape == (4,)
+        and p_I.dtype == _F64
+        and q_IB.dtype == _F64
+    ):  # the driver's arrays: the same checks in plain floats
+        p0, p1, p2 = p_I.tolist()
+        w, x, y, z = q_IB.tolist()
+        # a float sum is finite iff every entry is (overflow aside: the general path below)
+        if math.isfinite(p0 + p1 + p2) and math.isfinite(w + x + y + z):
+            n = math.sqrt(w * w + x * x + y * y + z * z)
+            if abs(n - 1.0) > 1e-2:
+                return Reject.BAD_QUATERNION
+            n = n if w >= 0.0 else -n
+            return np.array((p0, p1, p2)), np.array((w / n, x / n, y / n, z / n))
     p = _vec(p_I, 3)
     if isinstance(p, Reject):
         return p
@@ -257,6 +275,8 @@ _Q_CV_FLAT = np.array(
 )
 _MAX_PENDING = 16  # propagation steps a covariance may defer before it is computed anyway
 _MAX_PREDICT_STEPS = 50  # sub-steps of one prediction (state_at): a bounded cost per call
+_NO_IMU_T = np.zeros(0)  # the IMU arguments of the CV model's prediction kernel (unused)
+_NO_IMU_U = np.zeros((0, 6))
 
 
 class _Cov:
@@ -341,6 +361,9 @@ class _State:
     bg: F64  # inertial model
     w: F64  # CV model: body rate [rad/s]
     cov: _Cov  # P: 15×15 (inertial) or 12×12 (CV)
+    # (p, v, q, b_a, b_g) packed (CV model: (p, v, q, ω_B)), when a fusion kernel made this state
+    # (its next call starts from it); a copy has none: copies are the states that steps change
+    x: F64 | None = None
 
     def copy(self) -> _State:
         # Shallow on purpose: every step and update rebinds new arrays, none is changed in place
@@ -533,6 +556,12 @@ class VehicleEstimator:
         c = self.cfg
         self._rdiag_mocap = np.array([c.mocap_pos_std_m**2] * 3 + [c.mocap_att_std_rad**2] * 3)
         self._innov_cache: tuple[tuple[F64, ...], tuple[F64, F64, F64, float]] | None = None
+        # the replay kernel's parameters (kernels.pose_replay_inertial)
+        self._k_prm = np.array([c.max_step_s, c.gate_nis, G0])
+        # … and the CV fusion kernel's (kernels.pose_fuse_cv; the densities² as _step_cv forms them)
+        self._k_prm_cv = np.array(
+            [c.max_step_s, c.gate_nis, c.cv_acc_density**2, c.cv_angacc_density**2]
+        )
         # Process noise per second of propagation (every term is linear in dt, see the config).
         self._q15 = np.array(
             [0.0] * 3
@@ -668,25 +697,126 @@ class VehicleEstimator:
         # Gate against the state propagated to the capture time, before touching the log.
         if self._stale is not None and k > self._stale:
             self._fresh()
-        s = self._log[k].s.copy()
-        self._propagate(s, t)
-        fused: tuple[F64, F64] | None = None
-        if kernels.ENABLED:  # gate and update share the residual and S⁻¹: one kernel call
-            nis, dxa, P_new = kernels.pose_fuse(s.P, self._residual(s, p, q), rdiag)
-            fused = (dxa, P_new)
+        replayed = self._fuse_replay_compiled(k, t, p, q, rdiag)
+        if replayed is not None:  # the common case, in one kernel call: see there
+            nis, gated, X, Ps = replayed
         else:
-            nis = self._nis(s, p, q, rdiag)
-        if nis > self.cfg.gate_nis:
+            s = self._log[k].s.copy()
+            self._propagate(s, t)
+            fused: tuple[F64, F64] | None = None
+            if kernels.ENABLED:  # gate and update share the residual and S⁻¹: one kernel call
+                nis, dxa, P_new = kernels.pose_fuse(s.P, self._residual(s, p, q), rdiag)
+                fused = (dxa, P_new)
+            else:
+                nis = self._nis(s, p, q, rdiag)
+            gated = nis > self.cfg.gate_nis
+        if gated:
             self._gated_in_row += 1
             if self._gated_in_row >= self.cfg.reset_after_gated and t >= self._log[-1].t:
                 self._reinitialise_at(t, p, q, rdiag)
                 return FusionResult(True, nis=nis)
             return self._reject(Reject.INNOVATION_GATE, nis)
         self._gated_in_row = 0
-        self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s), s_at_new=s, fused=fused)
+        if replayed is not None:
+            self._replay_from(k, _Entry(t, _POSE, (p, q, rdiag), self._log[k].s), X, Ps)
+        else:
+            self._replay(k, _Entry(t, _POSE, (p, q, rdiag), s), s_at_new=s, fused=fused)
         self.fused_poses += 1
         self._prune()
         return FusionResult(True, nis=nis)
+
+    def _fuse_replay_compiled(
+        self, k: int, t: float, p: F64, q: F64, rdiag: F64
+    ) -> tuple[float, bool, F64, F64] | None:
+        """(NIS, gated, X, Ps) of ``kernels.pose_replay_inertial``: the pose at ``t`` fused into
+        log[k]'s state propagated to ``t``, and the states of the events after log[k] recomputed
+        from it — what the gate, :meth:`_replay` and its propagations compute, in one call, the
+        covariances at once (no deferred steps); in the constant-velocity model
+        ``kernels.pose_fuse_cv`` for the newest event. None where neither applies (numba absent,
+        a later pose in the log that the replay must fuse again, a later event in the CV model):
+        the caller then takes the general path."""
+        if not kernels.ENABLED:
+            return None
+        s0 = self._log[k].s
+        tail = self._log[k + 1 :]
+        if not s0.inertial:  # the constant-velocity model: the newest pose only
+            if tail:
+                return None
+            x_cv = s0.x if s0.x is not None else np.concatenate((s0.p, s0.v, s0.q, s0.w))
+            cv: tuple[float, bool, F64, F64] = kernels.pose_fuse_cv(
+                x_cv, s0.P, s0.t, t, p, q, rdiag, self._k_prm_cv
+            )
+            return cv
+        for e in tail:
+            if e.kind == _POSE:
+                return None
+        imu = self._imu
+        ts = imu.t
+        if not ts:
+            return None
+        # The IMU samples every interpolation of the replay reads: from the last one at or
+        # before log[k] to the first one after the last event (as _ImuLog.at_f brackets them).
+        t_end = tail[-1].t if tail else t
+        i0 = max(bisect.bisect_right(ts, s0.t) - 1, 0)
+        i1 = min(bisect.bisect_right(ts, t_end) + 1, len(ts))
+        x0 = s0.x if s0.x is not None else np.concatenate((s0.p, s0.v, s0.q, s0.ba, s0.bg))
+        out: tuple[float, bool, F64, F64] = kernels.pose_replay_inertial(
+            x0,
+            s0.P,
+            s0.t,
+            t,
+            p,
+            q,
+            rdiag,
+            np.array([e.t for e in tail]),
+            np.array(ts[i0:i1]),
+            np.array(imu.u[i0:i1]),
+            self._q15,
+            self._k_prm,
+        )
+        return out
+
+    def _replay_from(self, k: int, new: _Entry, X: F64, Ps: F64) -> None:
+        """:meth:`_replay` of a pose ``new`` whose state and the later events' states the kernel
+        computed (:meth:`_fuse_replay_compiled`; rows t, p, v, q, b_a, b_g (inertial) or t, p, v,
+        q, ω_B (CV), and covariances)."""
+        log = self._log
+        tail = log[k + 1 :]
+        del log[k + 1 :]
+        s0 = new.s  # log[k]'s: what the other model's quantities are carried from
+        if X.shape[1] == 14:  # the CV model (no later events)
+            x = X[0]
+            new.s = _State(
+                float(x[0]),
+                x[1:4],
+                x[4:7],
+                x[7:11],
+                s0.ba,
+                s0.bg,
+                x[11:14],
+                _Cov(Ps[0], 12),
+                x[1:14],
+            )
+            log.append(new)
+            if self._stale is not None and self._stale >= k:
+                self._stale = None
+            return
+        for j, e in enumerate((new, *tail)):
+            x = X[j]
+            e.s = _State(
+                float(x[0]),
+                x[1:4],
+                x[4:7],
+                x[7:11],
+                x[11:14],
+                x[14:17],
+                s0.w,
+                _Cov(Ps[j], 15),
+                x[1:17],
+            )
+            log.append(e)
+        if self._stale is not None and self._stale >= k:
+            self._stale = None
 
     def update_rigid_body(self, pose: RigidBodyPose) -> FusionResult:
         """:meth:`update_pose` from a driver sample (skipped if tracking is not valid)."""
@@ -772,24 +902,50 @@ class VehicleEstimator:
                 raise SampleRejected(f_, f"specific_force_B = {specific_force_B!r}")
             f = np.array(f_)
         self._fresh()
-        s = self._log[self._last_index_at_or_before(t)].s.copy()
-        self._propagate(s, t, with_cov=False)
-        if f is not None and not s.inertial:
-            a = quat_to_rot(s.q) @ f + _G_I
-            if float(np.linalg.norm(a)) <= self.cfg.accel_extrapolation_max_mps2:
-                age = min(max(t - self.t_last_pose, 0.0), self.cfg.accel_extrapolation_max_s)
-                s.v = s.v + a * age
-                s.p = s.p + (0.5 * age * age) * a
-        if s.inertial:
-            u = self._imu.at_f(t)
-            if u is None:
-                w = np.zeros(3)
-            else:
-                b0, b1, b2 = s.bg.tolist()
-                w = np.array([u[3] - b0, u[4] - b1, u[5] - b2])
+        s = self._log[self._last_index_at_or_before(t)].s
+        ts = self._imu.t
+        if kernels.ENABLED and t - s.t > 1e-12 and (ts or not s.inertial):
+            # the prediction below in one compiled call (the same arithmetic; at an event's
+            # time there is nothing to step and the float path is the cheaper)
+            inertial = s.inertial
+            x = s.x
+            if x is None:
+                x = np.concatenate(
+                    (s.p, s.v, s.q, s.ba, s.bg) if inertial else (s.p, s.v, s.q, s.w)
+                )
+            ta, ua = _NO_IMU_T, _NO_IMU_U
+            if inertial:  # the samples _propagate's interpolations read (see _fuse_replay…)
+                i0 = max(bisect.bisect_right(ts, s.t) - 1, 0)
+                i1 = min(bisect.bisect_right(ts, t) + 1, len(ts))
+                ta, ua = np.array(ts[i0:i1]), np.array(self._imu.u[i0:i1])
+            step = max(self.cfg.max_step_s, (t - s.t) / _MAX_PREDICT_STEPS)
+            o = kernels.predict_state(x, inertial, s.t, t, ta, ua, step, G0)
+            out = VehicleState(o[0:3], o[3:6], o[6:10], o[10:13])
         else:
-            w = np.array(s.w, dtype=float)
-        return VehicleState(s.p.copy(), s.v.copy(), s.q.copy(), w)
+            s = s.copy()
+            self._propagate(s, t, with_cov=False)
+            if s.inertial:
+                u = self._imu.at_f(t)
+                if u is None:
+                    w = np.zeros(3)
+                else:
+                    b0, b1, b2 = s.bg.tolist()
+                    w = np.array([u[3] - b0, u[4] - b1, u[5] - b2])
+            else:
+                w = np.array(s.w, dtype=float)
+            out = VehicleState(s.p.copy(), s.v.copy(), s.q.copy(), w)
+        if f is not None and not s.inertial:
+            return self._carried_by_accel(out, t, f)
+        return out
+
+    def _carried_by_accel(self, st: VehicleState, t: float, f_B: F64) -> VehicleState:
+        """``st`` (mocap-only model) carried over the newest pose's age with a = R_IB f_B + g e₃
+        (see :meth:`state_at`); unchanged for an implausible a."""
+        a = quat_to_rot(st.q_IB) @ f_B + _G_I
+        if not float(np.linalg.norm(a)) <= self.cfg.accel_extrapolation_max_mps2:
+            return st
+        age = min(max(t - self.t_last_pose, 0.0), self.cfg.accel_extrapolation_max_s)
+        return VehicleState(st.p_I + (0.5 * age * age) * a, st.v_I + a * age, st.q_IB, st.omega_B)
 
     def covariance(self) -> F64:
         """Error-state covariance after the newest event (15×15 inertial, 12×12 CV)."""

@@ -13,6 +13,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.core import kernels
 from bridge.errors import InvalidInputError
 
 Vec3 = NDArray[np.float64]
@@ -52,7 +53,10 @@ def rot_zyx(phi: float, theta: float, psi: float) -> Mat3:
 def _fast(a: object, shape: tuple[int, ...]) -> bool:
     """True for a float64 ndarray of ``shape``: its ``tolist()`` gives the plain floats (the cheap
     path; anything else goes the general way)."""
-    return type(a) is np.ndarray and a.shape == shape and a.dtype == np.float64
+    return type(a) is np.ndarray and a.shape == shape and a.dtype == _F64
+
+
+_F64 = np.dtype(np.float64)  # against a dtype, == is 3× cheaper than against the scalar type
 
 
 def euler_zyx(R: Mat3) -> tuple[float, float, float]:
@@ -90,18 +94,31 @@ def vee(M: Mat3) -> Vec3:
 
 def quat_to_rot(q: Quat) -> Mat3:
     """Rotation matrix of a unit quaternion (w, x, y, z). Normalises defensively."""
+    if kernels.ENABLED and _fast(q, (4,)) and q.flags.c_contiguous:
+        # compiled (numpy builds the matrix in a third of the time); NaN: not a rotation, the
+        # path below says so
+        Rk: Mat3 = kernels.quat_to_rot(q)
+        if Rk[0, 0] == Rk[0, 0]:
+            return Rk
     w, x, y, z = q.tolist() if _fast(q, (4,)) else (float(c) for c in q)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-9:
         raise InvalidInputError(f"quaternion is not a rotation: {q!r}")
     w, x, y, z = w / n, x / n, y / n, z / n
+    # from a flat tuple: numpy builds that a third faster than from nested lists
     return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+        (
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        )
+    ).reshape(3, 3)
 
 
 def rot_to_quat(R: Mat3) -> Quat:
