@@ -153,7 +153,8 @@ def _yaw_of(q_IB: Any) -> float:
 
 # ------------------------------------------------------------------------------ servos
 def check_servos(cfg: Any, timeout_s: float = 0.1) -> list[Check]:
-    """PING every configured servo (blocking; nothing is written to the control table)."""
+    """PING every configured servo (blocking; nothing is written to the control table), up to
+    three times, waiting ``timeout_s`` [s] for the first reply and 3× longer for each retry."""
     from drivers.arm.dynamixel.control_table import MODELS_BY_NUMBER
     from drivers.arm.dynamixel.protocol import ping
     from drivers.arm.dynamixel.transport import SerialTransport
@@ -172,9 +173,11 @@ def check_servos(cfg: Any, timeout_s: float = 0.1) -> list[Check]:
     try:
         for item, dxl_id in ids:
             pkt = None
-            for _ in range(3):  # a reply lost to noise is retried, a silent servo stays silent
+            # a reply lost to noise is retried, with more patience each time (a bus shared with
+            # a busy host answers late, not never); a silent servo stays silent
+            for k in range(3):
                 try:
-                    pkt = tr.transact(ping(dxl_id), [dxl_id], timeout_s)[0]
+                    pkt = tr.transact(ping(dxl_id), [dxl_id], timeout_s * 3**k)[0]
                     break
                 except AerograspError:
                     continue
