@@ -501,18 +501,7 @@ def pose_replay_inertial(
     step, gate, g = prm[0], prm[1], prm[2]
     x = x0.copy()
     st, P = _propagate_inertial(x, P0, t0, t, ts, us, q_rate, step, g)
-    # the residual [p − p̂; Log(q̂⁻¹ ⊗ q)] (VehicleEstimator._residual)
-    pw, px, py, pz = x[6], x[7], x[8], x[9]
-    mw, mx, my, mz = z_q[0], z_q[1], z_q[2], z_q[3]
-    w = pw * mw + px * mx + py * my + pz * mz
-    qx = pw * mx - px * mw - py * mz + pz * my
-    qy = pw * my + px * mz - py * mw - pz * mx
-    qz = pw * mz - px * my + py * mx - pz * mw
-    if w < 0.0:
-        w, qx, qy, qz = -w, -qx, -qy, -qz
-    sn = math.sqrt(qx * qx + qy * qy + qz * qz)
-    k = 2.0 if sn < 1e-12 else 2.0 * math.atan2(sn, w) / sn
-    r = np.array([z_p[0] - x[0], z_p[1] - x[1], z_p[2] - x[2], k * qx, k * qy, k * qz])
+    r = _pose_residual(x, z_p, z_q)
     nis, dxa, P = _pose_fuse(P, r, rdiag)
     if nis > gate:
         return nis, True, X, Ps
