@@ -331,11 +331,12 @@ def test_bad_input_and_config() -> None:
 
 def test_missing_servo_times_out(runner: ServoChainThread) -> None:
     """Hardware path: no end marker, the reply timeout on the wall clock. The missing servo is
-    the first one pinged, so no late reply of a present servo can be what times out."""
+    the first one pinged, so no late reply of a present servo can be what times out. At
+    bring-up the retry waits 3× longer (10 ms, then 30 ms)."""
     arm = DynamixelArm(runner.port, joint_ids=(9, 2, 3, 4, 5, 6, 7), timeout_s=0.01, retries=1)
 
     async def main() -> None:
-        with pytest.raises(DeviceTimeout, match=r"no status from id\(s\) \[9\] in 10\.0 ms"):
+        with pytest.raises(DeviceTimeout, match=r"no status from id\(s\) \[9\] in 30\.0 ms"):
             await arm.connect()
         await arm.close()
 

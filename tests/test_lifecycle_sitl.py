@@ -320,6 +320,17 @@ def test_sigterm_in_the_air_hands_the_vehicle_to_the_fc_and_exits_stopped(
 
             _wait(down, "the vehicle on the ground")
             t_down = time.monotonic()
+            # and at rest there (a starved world's descent is slow in wall time): the pivot's
+            # height steady within 1 cm over one second
+            hist: list[tuple[float, float]] = []
+
+            def at_rest() -> bool:
+                now = time.monotonic()
+                hist.append((now, heights.h))
+                old = [h for t, h in hist if t <= now - 1.0]
+                return bool(old) and abs(old[-1] - heights.h) < 0.01
+
+            _wait(at_rest, "the vehicle at rest on the ground")
 
             def heard() -> bool:  # the FC's mode after the exit, from its 1 Hz HEARTBEAT
                 modes = [bt.mode for bt in obs.beats if bt.wall > t_exit]

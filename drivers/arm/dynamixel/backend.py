@@ -126,6 +126,7 @@ class DynamixelArm(Arm):
         self.watchdog_counts = max(1, round(watchdog_s / ct.WATCHDOG_S_PER_COUNT))
         self.timeout_s = timeout_s
         self.retries = retries
+        self._bringing_up = False
         self.gripper_geometry = gripper or ct.GripperGeometry()
         self.gripper_current_limit_A = gripper_current_limit_A
         self._gripper_rate = 0.0  # [rad/s] of the gripper servo, last cycle
@@ -182,8 +183,12 @@ class DynamixelArm(Arm):
         for attempt in range(self.retries + 1):
             if attempt:
                 self.transport.counters.retries += 1
+            # bring-up (nothing moves yet) waits 3× longer on each retry: a servo on a bus
+            # shared with a busy host answers late, not never; in flight the watchdog's
+            # bound stays the fixed timeout
+            t_out = self.timeout_s * (3**attempt if self._bringing_up else 1)
             try:
-                pk = self.transport.transact(tx, ids, self.timeout_s)
+                pk = self.transport.transact(tx, ids, t_out)
                 self._last_tx = self.clock.now()
                 return pk
             except (DeviceTimeout, CorruptReply) as e:
@@ -224,6 +229,7 @@ class DynamixelArm(Arm):
 
     def _connect_sync(self) -> None:
         self.transport.open()
+        self._bringing_up = True
         try:
             for i in self.all_ids:
                 (pk,) = self._txn(dxl.ping(i), [i], f"ping {i}")
@@ -260,6 +266,8 @@ class DynamixelArm(Arm):
         except BaseException:
             self.transport.close()
             raise
+        finally:
+            self._bringing_up = False
 
     def _configure(self, i: int, mode: int) -> None:
         """EEPROM items, written only when they differ (torque off costs holding torque)."""
